@@ -1,0 +1,72 @@
+"""The ``starnetd`` command line: each command builds its config and calls one function."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+
+import click
+
+from . import __version__
+
+log = logging.getLogger("starnetd")
+
+DATA_ROOT_HELP = "ETH/UCY root (<set>/<split>/*.txt); default $STARNET_DATA, else ../shared/data/eth_ucy"
+
+
+def _setup_logging(level: str) -> None:
+    logging.basicConfig(level=getattr(logging, level.upper()), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+@click.group()
+@click.version_option(__version__)
+@click.option("--log-level", default="info", show_default=True,
+              type=click.Choice(["debug", "info", "warning", "error"]), help="Logging level.")
+def main(log_level: str) -> None:
+    """starnetd: StarNet pedestrian trajectory prediction (ETH/UCY) and its streaming engine."""
+    _setup_logging(log_level)
+
+
+@main.command()
+@click.option("--test-set", type=click.Choice(["eth", "hotel", "univ", "zara1", "zara2", "all"]),
+              required=True, help="Leave-one-out fold to train (its <set>/train split), or 'all' "
+              "for the deployment model (every set's train split).")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="Where the best-validation checkpoint is written.")
+@click.option("--run-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Resume state (last.pt); default runs/<out stem>.")
+@click.option("--data-root", default=None, help=DATA_ROOT_HELP)
+@click.option("--no-interaction", is_flag=True, help="Train the plain LSTM baseline (no hub).")
+@click.option("--max-epochs", default=60, show_default=True, type=click.IntRange(1))
+@click.option("--patience", default=8, show_default=True, type=click.IntRange(1),
+              help="Epochs without a better validation ADE before stopping.")
+@click.option("--max-minutes", default=120.0, show_default=True, type=click.FloatRange(0.1),
+              help="Wall-clock budget; the run stops after the epoch that passes it.")
+@click.option("--batch-windows", default=64, show_default=True, type=click.IntRange(1))
+@click.option("--samples", default=20, show_default=True, type=click.IntRange(1),
+              help="K of the best-of-K loss.")
+@click.option("--loss", type=click.Choice(["agent", "scene"]), default="agent", show_default=True,
+              help="agent: per-pedestrian best-of-K ADE; scene: eq. 10 as printed.")
+@click.option("--lr", default=1e-3, show_default=True, type=float)
+@click.option("--threads", default=2, show_default=True, type=click.IntRange(1))
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def train(test_set, out, run_dir, data_root, no_interaction, max_epochs, patience, max_minutes,
+          batch_windows, samples, loss, lr, threads, seed, progress) -> None:
+    """Train StarNet (or the LSTM baseline) on one leave-one-out fold; resumable."""
+    from .train import fold_config, train as run_training
+
+    cfg = fold_config(None if test_set == "all" else test_set, max_epochs=max_epochs,
+                      patience=patience, max_minutes=max_minutes, batch_windows=batch_windows,
+                      samples=samples, loss=loss, lr=lr, threads=threads, seed=seed,
+                      model={"interaction": not no_interaction})
+    result = run_training(cfg, data_root, out, run_dir or Path("runs") / out.stem,
+                          progress=progress)
+    click.echo(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

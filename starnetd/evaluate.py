@@ -1,0 +1,95 @@
+"""Best-of-K ADE/FDE on the standard ETH/UCY test windows.
+
+Two conventions (shared/data/eth_ucy README, caveat 3):
+* ``ade``/``fde``: minimum over the K samples per target pedestrian, min-ADE and min-FDE taken
+  independently, averaged over all target pedestrians of the set (Social-STGCNN and most later
+  code).
+* ``ade_joint``/``fde_joint``: per window, the sample with the smallest error summed over that
+  window's targets (Social-GAN ``evaluate_model.py``), summed over windows, divided by targets.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from . import data
+from .batch import SceneBatch, collate
+from .noise import standard_normal
+
+Predictor = Callable[[SceneBatch, int, int], torch.Tensor]  # (batch, samples, pred_len) -> [K,T,A,2]
+
+
+@dataclass
+class ErrorSums:
+    """Running sums; ``result()`` turns them into the averages."""
+
+    windows: int = 0
+    agents: int = 0
+    ade: float = 0.0
+    fde: float = 0.0
+    ade_joint: float = 0.0
+    fde_joint: float = 0.0
+
+    def add(self, pred: torch.Tensor, batch: SceneBatch) -> None:
+        """pred [K, T, A, 2] world positions for the batch's agents."""
+        pred_len = pred.shape[1]
+        tgt = batch.target
+        gt = batch.future[:pred_len, tgt]                             # [T, At, 2]
+        err = torch.linalg.vector_norm(pred[:, :, tgt] - gt, dim=-1).double()  # [K, T, At]
+        ade_k, fde_k = err.mean(1), err[:, -1]                        # [K, At]
+        self.ade += float(ade_k.min(0).values.sum())
+        self.fde += float(fde_k.min(0).values.sum())
+        window = batch.agent_window[tgt]
+        for sums, name in ((ade_k, "ade_joint"), (fde_k, "fde_joint")):
+            per_window = sums.new_zeros(sums.shape[0], batch.num_windows)
+            per_window.index_add_(1, window, sums)                    # [K, B]
+            setattr(self, name, getattr(self, name) + float(per_window.min(0).values.sum()))
+        self.windows += batch.num_windows
+        self.agents += int(tgt.sum())
+
+    def result(self) -> dict:
+        n = max(self.agents, 1)
+        return {"windows": self.windows, "agents": self.agents, "ade": self.ade / n,
+                "fde": self.fde / n, "ade_joint": self.ade_joint / n, "fde_joint": self.fde_joint / n}
+
+
+def chunks(items: list, size: int):
+    for i in range(0, len(items), size):
+        yield items[i:i + size]
+
+
+def evaluate_windows(windows: list[data.Window], predict: Predictor, samples: int, pred_len: int,
+                     batch_windows: int = 128, progress: bool = False, desc: str = "") -> dict:
+    sums = ErrorSums()
+    bar = tqdm(total=len(windows), desc=desc, unit="win", disable=not progress, leave=False)
+    with torch.no_grad():
+        for group in chunks(windows, batch_windows):
+            b = collate(group)
+            sums.add(predict(b, samples, pred_len), b)
+            bar.update(len(group))
+    bar.close()
+    return sums.result()
+
+
+def model_predictor(model, seed: int) -> Predictor:
+    def predict(b: SceneBatch, samples: int, pred_len: int) -> torch.Tensor:
+        z = sample_noise(seed, b.agent_key, b.agent_tick, samples, model.cfg.noise_dim)
+        return model(b, z, pred_len)
+    return predict
+
+
+def sample_noise(seed: int, keys: np.ndarray, ticks: np.ndarray, samples: int,
+                 dim: int) -> torch.Tensor:
+    """[K, A, dim] latent noise of StarNet, keyed by (seed, track, tick)."""
+    return torch.from_numpy(standard_normal(seed, keys, ticks, samples, dim))
+
+
+def test_windows(root, dataset: str, pred_len: int = 12, obs_len: int = 8,
+                 eval_obs_len: int | None = None) -> list[data.Window]:
+    recs = data.load_split(root, dataset, "test")
+    return data.windows(recs, obs_len=obs_len, pred_len=pred_len, eval_obs_len=eval_obs_len)
