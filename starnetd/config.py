@@ -52,3 +52,29 @@ class TrainConfig:
     threads: int = 2
     full_history_fraction: float = 0.5  # share of batches at obs_len; the rest draw 2..obs_len-1
     model: ModelConfig = field(default_factory=ModelConfig)
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    """One scene's streaming engine. dt_s / obs_len / pred_len come from the checkpoint."""
+
+    dt_s: float = 0.4
+    obs_len: int = 8
+    pred_len: int = 12
+    samples: int = 20
+    min_obs: int = 2             # observations before a track gets predictions
+    track_timeout_s: float = 2.0  # unseen this long: the track is dropped and its state freed
+    max_gap_ticks: int = 2       # missed ticks bridged by interpolation; longer restarts its history
+    max_tracks: int = 1000       # live tracks per scene; a frame that would exceed it is rejected
+    max_abs_coord_m: float = 1.0e5  # |x| or |y| beyond this is rejected as absurd
+    reset_backward_s: float = 10.0  # a timestamp this far back resets the scene (a replay restart)
+    seed: int = 0
+    tick_tolerance_s: float = 1e-4  # a frame this close to a tick time is taken as on the tick
+
+    def __post_init__(self):
+        if self.dt_s <= 0 or self.obs_len < 2 or self.pred_len < 1 or self.samples < 1:
+            raise ValueError(f"invalid engine config {self}")
+        if not 2 <= self.min_obs <= self.obs_len:
+            raise ValueError(f"min_obs must be in [2, obs_len], got {self.min_obs}")
+        if self.max_gap_ticks < 0 or self.track_timeout_s <= 0 or self.max_tracks < 1:
+            raise ValueError(f"invalid engine config {self}")

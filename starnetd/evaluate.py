@@ -93,3 +93,55 @@ def test_windows(root, dataset: str, pred_len: int = 12, obs_len: int = 8,
                  eval_obs_len: int | None = None) -> list[data.Window]:
     recs = data.load_split(root, dataset, "test")
     return data.windows(recs, obs_len=obs_len, pred_len=pred_len, eval_obs_len=eval_obs_len)
+
+
+def replay_recording(engine, rec: data.Recording) -> dict[int, object]:
+    """Feed a recording frame by frame; -> {tick: TickPrediction}."""
+    stamps = rec.timestamps_s()
+    out = {}
+    for f in range(len(rec.frames)):
+        cols = np.flatnonzero(rec.present[f])
+        dets = [(int(rec.ped_ids[c]), float(rec.positions[f, c, 0]), float(rec.positions[f, c, 1]))
+                for c in cols]
+        result = engine.push(float(stamps[f]), dets)
+        if not result.accepted:
+            raise RuntimeError(f"{rec.name}: frame {rec.frames[f]} rejected: {result.detail}")
+        for pred in result.predictions:
+            out[pred.scene_tick] = pred
+    return out
+
+
+def evaluate_streaming(model, recordings: list[data.Recording], windows: list[data.Window],
+                       engine_cfg, progress: bool = False) -> dict:
+    """Score the streaming engine's predictions at each standard window's decision tick.
+
+    Raises if the engine decoded a different set of pedestrians than the window says: that
+    would mean streaming and batch disagree on who is predicted.
+    """
+    from .streaming import SceneEngine
+
+    by_rec: dict[str, list[data.Window]] = {}
+    for w in windows:
+        by_rec.setdefault(w.recording, []).append(w)
+    sums = ErrorSums()
+    bar = tqdm(total=len(windows), desc="streaming", unit="win", disable=not progress,
+               leave=False)
+    for rec in recordings:
+        preds = replay_recording(SceneEngine(model, engine_cfg), rec)
+        for w in by_rec.get(rec.name, []):
+            sums.add(torch.from_numpy(streamed_samples(preds, w)), collate([w]))
+            bar.update(1)
+    bar.close()
+    return sums.result()
+
+
+def streamed_samples(preds: dict, w: data.Window) -> np.ndarray:
+    """[K, T, A, 2] of the window's agents, in the window's agent order."""
+    pred = preds.get(w.last_tick)
+    want = [int(p) for p in w.ped_ids[w.agents]]
+    if pred is None or sorted(pred.track_ids) != sorted(want):
+        got = None if pred is None else sorted(pred.track_ids)
+        raise RuntimeError(f"{w.recording} tick {w.last_tick}: streaming decoded {got}, "
+                           f"the window decodes {sorted(want)}")
+    column = {tid: i for i, tid in enumerate(pred.track_ids)}
+    return pred.samples[:, :, [column[t] for t in want]]

@@ -239,10 +239,10 @@ class CrowdLayout:
         counts = torch.bincount(member_group, minlength=groups)
         first = torch.cumsum(counts, 0) - counts
         slot = torch.arange(member_group.shape[0]) - first[member_group]
-        return CrowdLayout(member_group, slot, groups, int(counts.max()) if len(counts) else 0)
+        return CrowdLayout(member_group, slot, groups, max(1, int(counts.max()) if len(counts) else 1))
 
     @staticmethod
     def single(members: int) -> "CrowdLayout":
         """Everyone in one crowd (one scene in the streaming engine)."""
         return CrowdLayout(torch.zeros(members, dtype=torch.long), torch.arange(members), 1,
-                           members)
+                           max(1, members))
