@@ -68,5 +68,55 @@ def train(test_set, out, run_dir, data_root, no_interaction, max_epochs, patienc
     click.echo(json.dumps(result, indent=2))
 
 
+@main.command("eval")
+@click.option("--model", "model_path", type=click.Path(dir_okay=False, path_type=Path),
+              default=None, help="Checkpoint to evaluate (or use --baseline).")
+@click.option("--baseline", type=click.Choice(["cvm", "cvm-s"]), default=None,
+              help="Evaluate a constant-velocity baseline instead of a model.")
+@click.option("--dataset", type=click.Choice(["eth", "hotel", "univ", "zara1", "zara2"]),
+              required=True, help="Test set (its <set>/test split).")
+@click.option("--data-root", default=None, help=DATA_ROOT_HELP)
+@click.option("--samples", default=20, show_default=True, type=click.IntRange(1), help="K.")
+@click.option("--pred-len", default=12, show_default=True, type=click.IntRange(1),
+              help="Predicted steps of 0.4 s (12 standard; 8 = the horizon of the paper's Table 2).")
+@click.option("--obs-len", default=8, show_default=True, type=click.IntRange(2, 8),
+              help="Observed ticks shown to the model (same windows and targets as 8).")
+@click.option("--seed", default=0, show_default=True, type=int, help="Noise seed.")
+@click.option("--streaming", is_flag=True,
+              help="Replay each test file frame by frame through the streaming engine.")
+@click.option("--threads", default=2, show_default=True, type=click.IntRange(1))
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def eval_command(model_path, baseline, dataset, data_root, samples, pred_len, obs_len, seed,
+                 streaming, threads, as_json) -> None:
+    """Best-of-K ADE/FDE (per agent and Social-GAN joint) on a test set."""
+    import torch
+
+    from .evaluate import run_evaluation
+
+    if (model_path is None) == (baseline is None):
+        raise click.UsageError("give exactly one of --model or --baseline")
+    if streaming and baseline:
+        raise click.UsageError("--streaming runs a model; baselines have no streaming engine")
+    torch.set_num_threads(threads)
+    result = run_evaluation(dataset=dataset, model_path=model_path, baseline=baseline,
+                            data_root=data_root, samples=samples, pred_len=pred_len,
+                            obs_len=obs_len, seed=seed, streaming=streaming,
+                            progress=not as_json)
+    if as_json:
+        click.echo(json.dumps(result))
+    else:
+        click.echo(format_result(result))
+
+
+def format_result(r: dict) -> str:
+    lines = [f"{r['model']} on {r['dataset']} (pred_len {r['pred_len']}, obs_len {r['obs_len']}, "
+             f"K={r['samples']}, seed {r['seed']}{', streaming' if r['streaming'] else ''})",
+             f"  windows {r['windows']}, target agents {r['agents']}",
+             f"  {'':12}{'ADE':>8}{'FDE':>8}",
+             f"  {'per agent':12}{r['ade']:8.4f}{r['fde']:8.4f}",
+             f"  {'joint':12}{r['ade_joint']:8.4f}{r['fde_joint']:8.4f}"]
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":
     main()

@@ -18,7 +18,7 @@ import torch
 from tqdm import tqdm
 
 from . import data
-from .batch import SceneBatch, collate
+from .batch import SceneBatch, collate, rotation_matrices
 from .noise import standard_normal
 
 Predictor = Callable[[SceneBatch, int, int], torch.Tensor]  # (batch, samples, pred_len) -> [K,T,A,2]
@@ -64,12 +64,16 @@ def chunks(items: list, size: int):
 
 
 def evaluate_windows(windows: list[data.Window], predict: Predictor, samples: int, pred_len: int,
-                     batch_windows: int = 128, progress: bool = False, desc: str = "") -> dict:
+                     batch_windows: int = 128, progress: bool = False, desc: str = "",
+                     rotation_deg: float = 0.0) -> dict:
+    """Score ``predict`` on windows; ``rotation_deg`` rotates every scene about the world origin
+    first (to measure the rotation invariance StarNet learns from random rotations)."""
     sums = ErrorSums()
+    rot = rotation_matrices(np.full(batch_windows, np.deg2rad(rotation_deg))) if rotation_deg else None
     bar = tqdm(total=len(windows), desc=desc, unit="win", disable=not progress, leave=False)
     with torch.no_grad():
         for group in chunks(windows, batch_windows):
-            b = collate(group)
+            b = collate(group, None if rot is None else rot[:len(group)])
             sums.add(predict(b, samples, pred_len), b)
             bar.update(len(group))
     bar.close()
@@ -145,3 +149,35 @@ def streamed_samples(preds: dict, w: data.Window) -> np.ndarray:
                            f"the window decodes {sorted(want)}")
     column = {tid: i for i, tid in enumerate(pred.track_ids)}
     return pred.samples[:, :, [column[t] for t in want]]
+
+
+def run_evaluation(dataset: str, model_path=None, baseline: str | None = None, data_root=None,
+                   samples: int = 20, pred_len: int = 12, obs_len: int = 8, seed: int = 0,
+                   streaming: bool = False, progress: bool = False) -> dict:
+    """One evaluation as the CLI prints it (the JSON contract of ``starnetd eval``)."""
+    from .baselines import predict_baseline
+    from .checkpoint import load_model
+    from .config import EngineConfig
+
+    root = data.resolve_data_root(data_root)
+    recordings = data.load_split(root, dataset, "test")
+    windows = data.windows(recordings, obs_len=8, pred_len=pred_len,
+                           eval_obs_len=obs_len if obs_len < 8 else None)
+    if baseline:
+        name = baseline
+        metrics = evaluate_windows(windows, lambda b, k, t: predict_baseline(baseline, b, k, t, seed),
+                                   samples, pred_len, progress=progress, desc=name)
+    else:
+        model, meta = load_model(model_path)
+        name = str(model_path)
+        if streaming:
+            if obs_len != meta["obs_len"]:
+                raise ValueError("--streaming uses the checkpoint's obs_len; drop --obs-len")
+            cfg = EngineConfig(dt_s=meta["dt_s"], obs_len=meta["obs_len"], pred_len=pred_len,
+                               samples=samples, seed=seed, max_tracks=10_000)
+            metrics = evaluate_streaming(model, recordings, windows, cfg, progress=progress)
+        else:
+            metrics = evaluate_windows(windows, model_predictor(model, seed), samples, pred_len,
+                                       progress=progress, desc=dataset)
+    return {"dataset": dataset, "model": name, "pred_len": pred_len, "obs_len": obs_len,
+            "samples": samples, "seed": seed, "streaming": streaming, **metrics}

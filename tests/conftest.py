@@ -1,0 +1,35 @@
+from pathlib import Path
+
+import pytest
+import torch
+
+from starnetd import data
+from starnetd.checkpoint import load_model
+from starnetd.model import StarNet
+
+PROJECT = Path(__file__).resolve().parent.parent
+MODELS = PROJECT / "models"
+
+
+@pytest.fixture(scope="session")
+def data_root() -> Path:
+    # No skip: the data is part of the test environment (../shared beside the clone, or
+    # $STARNET_DATA); a missing data root must fail loudly.
+    return data.resolve_data_root(None)
+
+
+@pytest.fixture(scope="session")
+def zara1_test(data_root):
+    return data.load_split(data_root, "zara1", "test")
+
+
+@pytest.fixture(scope="session")
+def random_model() -> StarNet:
+    torch.manual_seed(0)
+    return StarNet().eval()
+
+
+@pytest.fixture(scope="session")
+def zara1_model():
+    model, meta = load_model(MODELS / "starnet-zara1.pt")
+    return model
