@@ -78,3 +78,82 @@ class EngineConfig:
             raise ValueError(f"min_obs must be in [2, obs_len], got {self.min_obs}")
         if self.max_gap_ticks < 0 or self.track_timeout_s <= 0 or self.max_tracks < 1:
             raise ValueError(f"invalid engine config {self}")
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    """How the daemon and the tools reach Zenoh (mirrors Zenoh's own tools' flags)."""
+
+    mode: str = "peer"                       # peer | client | router
+    connect: tuple[str, ...] = ()            # e.g. ("tcp/10.0.0.5:7447",)
+    listen: tuple[str, ...] = ()             # e.g. ("tcp/127.0.0.1:7447",); () = zenoh default
+    config_file: str | None = None           # a Zenoh JSON5 config; the fields above override it
+    multicast_scouting: bool = False         # off by default: explicit endpoints are reliable
+
+
+@dataclass(frozen=True)
+class KeysConfig:
+    detections: str = "starnet/det/**"       # subscribed; the rest of the key is the scene
+    predictions: str = "starnet/pred"        # published as <predictions>/<scene>
+    alive: str = "starnet/alive"             # liveliness token <alive>/<instance>
+    status: str = "starnet/status"           # status queryable <status>/<instance>
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    model_path: str = "models/best.pt"
+    instance: str = ""                       # "" = <hostname>-<pid>
+    engine: EngineConfig = field(default_factory=EngineConfig)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    keys: KeysConfig = field(default_factory=KeysConfig)
+    max_message_bytes: int = 1 << 20         # larger detection payloads are rejected
+    max_scenes: int = 256                    # new scenes beyond this are rejected
+    inbox_frames: int = 4096                 # frames waiting for the worker, all scenes together
+    scene_idle_s: float = 60.0               # a scene with no frames this long is forgotten
+    log_every_s: float = 10.0                # rate limit of per-reason rejection log lines
+    shutdown_timeout_s: float = 2.0
+
+
+class ConfigError(ValueError):
+    """A config file or flag names an unknown key or a value of the wrong type."""
+
+
+def _build(cls, values: dict, where: str):
+    known = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; "
+                          f"known: {', '.join(sorted(known))}")
+    kwargs = {}
+    for name, value in values.items():
+        sub = _SECTIONS.get((cls, name))
+        if sub is not None:
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}.{name}: expected a table, got {value!r}")
+            value = _build(sub, value, f"{where}.{name}")
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[name] = value
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from exc
+
+
+_SECTIONS = {(DaemonConfig, "engine"): EngineConfig, (DaemonConfig, "zenoh"): ZenohConfig,
+             (DaemonConfig, "keys"): KeysConfig}
+
+
+def load_daemon_config(path: str | None = None) -> DaemonConfig:
+    """DaemonConfig from a TOML file (top-level keys, [engine], [zenoh], [keys] tables)."""
+    if not path:
+        return DaemonConfig()
+    import tomllib
+    try:
+        with open(path, "rb") as f:
+            values = tomllib.load(f)
+    except OSError as exc:
+        raise ConfigError(f"config file {path!r}: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path!r}: {exc}") from exc
+    return _build(DaemonConfig, values, str(path))
