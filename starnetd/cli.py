@@ -118,5 +118,146 @@ def format_result(r: dict) -> str:
     return "\n".join(lines)
 
 
+def zenoh_options(f):
+    """--mode/--connect/--listen/--zenoh-config, as in Zenoh's own tools."""
+    f = click.option("--zenoh-config", type=click.Path(exists=True, dir_okay=False), default=None,
+                     help="Zenoh JSON5 config file; the flags below override it.")(f)
+    f = click.option("--listen", "-l", multiple=True, metavar="ENDPOINT",
+                     help="Endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable).")(f)
+    f = click.option("--connect", "-e", multiple=True, metavar="ENDPOINT",
+                     help="Endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).")(f)
+    f = click.option("--mode", "-m", type=click.Choice(["peer", "client", "router"]), default=None,
+                     help="Zenoh session mode [default: peer, or the config file's].")(f)
+    return f
+
+
+def _zenoh_config(base, mode, connect, listen, zenoh_config):
+    from dataclasses import replace
+
+    from .config import ZenohConfig
+    base = base or ZenohConfig()
+    return replace(base, mode=mode or base.mode, connect=tuple(connect) or base.connect,
+                   listen=tuple(listen) or base.listen,
+                   config_file=zenoh_config or base.config_file)
+
+
+@main.command()
+@click.option("--model", "model_path", default=None, metavar="FILE",
+              help="Checkpoint to serve [default: the config's model_path, models/best.pt].")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+              help="starnetd TOML config (see deploy/starnetd.toml).")
+@click.option("--instance", default=None, help="Instance name [default: <hostname>-<pid>].")
+@click.option("--samples", default=None, type=click.IntRange(1), help="K samples per track.")
+@click.option("--seed", default=None, type=int, help="Noise seed.")
+@zenoh_options
+def run(model_path, config_path, instance, samples, seed, mode, connect, listen,
+        zenoh_config) -> None:
+    """Run the prediction daemon: subscribe to detections, publish predictions."""
+    from dataclasses import replace
+
+    from .config import ConfigError, load_daemon_config
+    from .daemon import EXIT_CONFIG, run as run_daemon
+
+    try:
+        cfg = load_daemon_config(config_path)
+    except ConfigError as exc:
+        log.error("%s", exc)
+        sys.exit(EXIT_CONFIG)
+    engine = replace(cfg.engine, samples=samples or cfg.engine.samples,
+                     seed=cfg.engine.seed if seed is None else seed)
+    cfg = replace(cfg, model_path=model_path or cfg.model_path, instance=instance or cfg.instance,
+                  engine=engine,
+                  zenoh=_zenoh_config(cfg.zenoh, mode, connect, listen, zenoh_config))
+    sys.exit(run_daemon(cfg))
+
+
+@main.command()
+@click.argument("file", type=click.Path(exists=True, dir_okay=False))
+@click.option("--scene", required=True, help="Scene name: frames go to starnet/det/<scene>.")
+@click.option("--speed", default="1.0", show_default=True,
+              help="Playback speed factor, or 'max' for as fast as possible.")
+@click.option("--rate", "rate_hz", default=None, type=click.FloatRange(min=0.1),
+              help="Publish at this rate (Hz), upsampling the 2.5 Hz file by interpolation.")
+@zenoh_options
+def replay(file, scene, speed, rate_hz, mode, connect, listen, zenoh_config) -> None:
+    """Publish an ETH/UCY-format file (frame ped x y) as detection frames."""
+    from .config import KeysConfig
+    from .tools import replay as run_replay
+
+    if speed == "max":
+        factor = None
+    else:
+        try:
+            factor = float(speed)
+        except ValueError:
+            raise click.BadParameter(f"{speed!r} is neither a number nor 'max'", param_hint="--speed")
+        if factor <= 0:
+            raise click.BadParameter("must be > 0", param_hint="--speed")
+    run_replay(_zenoh_config(None, mode, connect, listen, zenoh_config), KeysConfig(), file, scene,
+               factor, rate_hz)
+
+
+@main.command()
+@click.argument("keyexpr", default="starnet/pred/**")
+@click.option("--duration", default=None, type=float, help="Stop after this many seconds.")
+@zenoh_options
+def watch(keyexpr, duration, mode, connect, listen, zenoh_config) -> None:
+    """Live one-line-per-scene summary of published predictions."""
+    from .tools import watch as run_watch
+    run_watch(_zenoh_config(None, mode, connect, listen, zenoh_config), keyexpr, click.echo,
+              duration_s=duration)
+
+
+@main.command()
+@click.argument("keyexpr", default="starnet/pred/**")
+@click.option("--track", default=None, help="Only this track id.")
+@click.option("--summary", is_flag=True, help="Mean and covariance only, no samples.")
+@click.option("--timeout", default=2.0, show_default=True, type=float)
+@zenoh_options
+def query(keyexpr, track, summary, timeout, mode, connect, listen, zenoh_config) -> None:
+    """Latest predictions of every matching scene, as JSON (one object per line)."""
+    from .tools import query as run_query
+    params = [p for p in (f"track={track}" if track else "", "summary=true" if summary else "") if p]
+    selector = keyexpr + ("?" + ";".join(params) if params else "")
+    for p in run_query(_zenoh_config(None, mode, connect, listen, zenoh_config), selector, timeout):
+        click.echo(json.dumps({k: v.tolist() if hasattr(v, "tolist") else v for k, v in p.items()}))
+
+
+@main.command()
+@click.option("--json", "as_json", is_flag=True, help="Print JSON.")
+@click.option("--timeout", default=2.0, show_default=True, type=float)
+@zenoh_options
+def status(as_json, timeout, mode, connect, listen, zenoh_config) -> None:
+    """Status of every live starnetd instance; exits 1 when none answers."""
+    from .config import KeysConfig
+    from .tools import status as run_status
+    found = run_status(_zenoh_config(None, mode, connect, listen, zenoh_config), KeysConfig(),
+                       timeout)
+    if as_json:
+        click.echo(json.dumps(found))
+    else:
+        for s in found:
+            lat = s["tick_latency_ms"]
+            click.echo(f"{s['instance']}: model {s['model']}, up {s['uptime_s']:.0f} s, "
+                       f"scenes {s['scenes']}, tracks {s['tracks']}, ticks {s['ticks']}, "
+                       f"frames {s['frames_received']} ({s['frames_rejected']} rejected), "
+                       f"skipped decodes {s['skipped_decodes']}, latency p50 {lat['p50']} ms "
+                       f"p99 {lat['p99']} ms")
+    sys.exit(0 if found else 1)
+
+
+@main.command()
+@zenoh_options
+def router(mode, connect, listen, zenoh_config) -> None:
+    """A Zenoh router in-process (for tests, the demo and small sites)."""
+    from .tools import router as run_router
+    from .transport import TransportError
+    try:
+        run_router(_zenoh_config(None, "router", connect, listen, zenoh_config))
+    except TransportError as exc:
+        log.error("%s", exc)
+        sys.exit(4)
+
+
 if __name__ == "__main__":
     main()

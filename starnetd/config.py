@@ -112,6 +112,9 @@ class DaemonConfig:
     scene_idle_s: float = 60.0               # a scene with no frames this long is forgotten
     log_every_s: float = 10.0                # rate limit of per-reason rejection log lines
     shutdown_timeout_s: float = 2.0
+    # Intra-op threads of the worker. 1 by default: at tens of tracks a step is too small to
+    # split, and spinning OpenMP threads on a busy host cost far more than they give.
+    torch_threads: int = 1
 
 
 class ConfigError(ValueError):

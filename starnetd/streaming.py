@@ -120,8 +120,15 @@ class SceneEngine:
     def next_tick(self) -> int | None:
         return self._next_tick
 
-    def push(self, stamp_s: float, detections) -> FrameResult:
-        """Take one frame; returns whether it was accepted and the predictions it triggered."""
+    def push(self, stamp_s: float, detections, decode: str = "all") -> FrameResult:
+        """Take one frame; returns whether it was accepted and the predictions it triggered.
+
+        decode: "all" decodes every tick the frame completes; "last" only the newest of them
+        (older ones are stale on arrival); "none" advances the encoder state only (a backlog:
+        a newer frame of this scene is already waiting). Skipped decodes are counted.
+        """
+        if decode not in ("all", "last", "none"):
+            raise ValueError(f"decode must be 'all', 'last' or 'none', got {decode!r}")
         self.counters["frames"] += 1
         frame, reason, detail = self._validate(stamp_s, detections)
         if reason == "reset":
@@ -137,8 +144,10 @@ class SceneEngine:
         self.counters["accepted"] += 1
         predictions = []
         with torch.inference_mode():
+            last = math.floor((stamp_s + self.cfg.tick_tolerance_s) / self.cfg.dt_s)
             for tick, observed in self._ticks_due(stamp_s, frame):
-                pred = self._tick(tick, observed)
+                wanted = decode == "all" or (decode == "last" and tick == last)
+                pred = self._tick(tick, observed, wanted)
                 self.counters["ticks"] += 1
                 if pred is not None:
                     predictions.append(pred)
@@ -230,7 +239,7 @@ class SceneEngine:
 
     # ---- one tick ------------------------------------------------------------------------
 
-    def _tick(self, T: int, observed: dict) -> TickPrediction | None:
+    def _tick(self, T: int, observed: dict, decode: bool = True) -> TickPrediction | None:
         cfg, model = self.cfg, self.model
         L = cfg.obs_len
         self._expire(T)
@@ -276,9 +285,12 @@ class SceneEngine:
             track.last_pos = p.copy()
         history = np.array([min(T - t.first_tick + 1, L) for t in tracks])
         decoded = np.flatnonzero(history >= cfg.min_obs)
-        self.counters["decoded_tracks"] += len(decoded)
         if len(decoded) == 0:
             return None
+        if not decode:
+            self.counters["skipped_decodes"] += 1
+            return None
+        self.counters["decodes"] += 1
         start = T - history[decoded] + 1                                          # [D]
         row = torch.from_numpy(decoded * L + start % L)                           # into N*L
         used, agent_stream = np.unique(start % L, return_inverse=True)

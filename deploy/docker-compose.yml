@@ -1,0 +1,60 @@
+# A Zenoh router and one starnetd daemon connected to it as a client.
+#   docker compose -f deploy/docker-compose.yml up -d --build
+# Relative paths below are relative to this file (deploy/). Trackers, robots and dashboards
+# connect to the router at tcp/<this host>:7447.
+name: starnetd
+
+x-image: &image
+  image: starnetd:latest
+  build:
+    context: ..                      # the repository root
+    dockerfile: deploy/Dockerfile
+
+services:
+  router:
+    <<: *image
+    # No zenohd exists for this stack (the Python wheel ships none): the router is a Zenoh
+    # session in router mode inside starnetd.
+    command: ["router", "--listen", "tcp/0.0.0.0:7447",
+              "--zenoh-config", "/etc/zenoh/router.json5"]
+    volumes:
+      - ./zenoh-router.json5:/etc/zenoh/router.json5:ro
+      # With usrpwd / TLS on, mount these as well (see README.md):
+      # - ./secrets/users.txt:/etc/zenoh/users.txt:ro
+      # - ./secrets/tls:/etc/zenoh/tls:ro
+    ports:
+      - "7447:7447"
+    restart: unless-stopped
+    healthcheck:
+      # Healthy once the router accepts TCP connections.
+      test: ["CMD", "python", "-c",
+             "import socket; socket.create_connection(('127.0.0.1', 7447), 2).close()"]
+      interval: 10s
+      timeout: 3s
+      retries: 3
+      start_period: 10s
+
+  starnetd:
+    <<: *image
+    depends_on:
+      router:
+        condition: service_healthy
+    command: ["run", "--model", "/app/models/best.pt",
+              "--config", "/etc/starnetd/starnetd.toml",
+              "--zenoh-config", "/etc/starnetd/zenoh-client.json5",
+              "--mode", "client", "--connect", "tcp/router:7447"]
+    volumes:
+      - ./starnetd.toml:/etc/starnetd/starnetd.toml:ro
+      - ./zenoh-client.json5:/etc/starnetd/zenoh-client.json5:ro
+    # Exit codes 2 (config) and 3 (model) repeat on every restart, and compose cannot exclude
+    # exit codes the way RestartPreventExitStatus does. So the retries are capped; 4 (router
+    # unreachable) usually clears within them.
+    restart: "on-failure:5"
+    healthcheck:
+      # Exits 0 when at least one starnetd instance answers its status query.
+      test: ["CMD", "starnetd", "status", "--json",
+             "--connect", "tcp/router:7447", "--mode", "client"]
+      interval: 30s
+      timeout: 10s
+      retries: 3
+      start_period: 30s

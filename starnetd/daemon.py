@@ -1,0 +1,319 @@
+"""The daemon: Zenoh detections in, one streaming engine per scene, predictions out.
+
+Threads: Zenoh's receive thread only appends (scene, bytes) to a bounded inbox; one worker
+thread decodes, steps the engines and publishes; the main thread waits for a signal. Under
+overload the worker stays current: every frame still advances its scene's encoders (encoder
+steps are never skipped), but a frame whose scene already has a newer frame waiting is not
+decoded (counted as a skipped decode), so the newest tick is the one predicted.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .checkpoint import CheckpointError, load_model
+from .config import DaemonConfig
+from .messages import MessageError, decode_detections, encode_predictions
+from .streaming import SceneEngine, TickPrediction
+from .transport import DaemonTransport, TransportError
+
+log = logging.getLogger(__name__)
+
+EXIT_OK, EXIT_CONFIG, EXIT_MODEL, EXIT_TRANSPORT = 0, 2, 3, 4
+
+
+class Inbox:
+    """Bounded FIFO of (scene, payload, received_ns) shared by all scenes.
+
+    ``put`` never blocks (it runs on a Zenoh thread): when full, the frame is refused and the
+    caller counts it.
+    """
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self.received = 0
+        self.refused = 0
+        self._items: deque = deque()
+        self._pending: Counter = Counter()
+        self._cond = threading.Condition()
+
+    def put(self, scene: str, payload: bytes) -> bool:
+        with self._cond:
+            self.received += 1
+            if len(self._items) >= self.capacity:
+                self.refused += 1
+                return False
+            self._items.append((scene, payload, time.monotonic_ns()))
+            self._pending[scene] += 1
+            self._cond.notify()
+            return True
+
+    def get(self, timeout_s: float):
+        """-> (scene, payload, received_ns, newer_waiting) or None after timeout."""
+        with self._cond:
+            if not self._items and not self._cond.wait(timeout_s):
+                return None
+            if not self._items:
+                return None
+            scene, payload, received = self._items.popleft()
+            self._pending[scene] -= 1
+            newer = self._pending[scene] > 0
+            if not newer:
+                del self._pending[scene]
+            return scene, payload, received, newer
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+@dataclass(frozen=True)
+class Latest:
+    """The last prediction of a scene, pre-encoded for the common queries."""
+
+    full: bytes
+    summary: bytes
+    pred: TickPrediction
+
+
+class LatencyWindow:
+    """Percentiles over the most recent tick latencies (frame received -> published)."""
+
+    def __init__(self, size: int = 2048):
+        self._ms: deque = deque(maxlen=size)
+
+    def add(self, ms: float) -> None:
+        self._ms.append(ms)
+
+    def percentiles(self) -> dict:
+        if not self._ms:
+            return {"p50": None, "p99": None, "n": 0}
+        arr = np.fromiter(self._ms, dtype=np.float64)
+        return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99)),
+                "n": len(arr)}
+
+
+def model_id(path: str) -> str:
+    digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+    return f"{Path(path).stem}-{digest}"
+
+
+class Daemon:
+    def __init__(self, cfg: DaemonConfig, model, meta: dict, transport: DaemonTransport):
+        self.cfg = cfg
+        self.model = model
+        self.meta = meta
+        self.model_id = model_id(cfg.model_path)
+        self.engine_cfg = replace(cfg.engine, dt_s=meta["dt_s"], obs_len=meta["obs_len"],
+                                  pred_len=meta["pred_len"])
+        self.transport = transport
+        self.inbox = Inbox(cfg.inbox_frames)
+        self.engines: dict[str, SceneEngine] = {}
+        self._last_frame_at: dict[str, float] = {}
+        self.latest: dict[str, Latest] = {}
+        self.counters: Counter = Counter()       # daemon-level; engine counters are summed in
+        self._retired: Counter = Counter()       # counters of scenes forgotten when idle
+        self.latency = LatencyWindow()
+        self._log_at: dict[str, float] = {}
+        self._log_missed: Counter = Counter()
+        self._refusals_logged = 0
+        self._started = time.monotonic()
+        self._stop = threading.Event()
+        self._worker = threading.Thread(target=self._work, name="starnetd-worker", daemon=True)
+
+    # ---- lifecycle -----------------------------------------------------------------------
+
+    def start(self) -> None:
+        torch.set_num_threads(self.cfg.torch_threads)
+        self.transport.open(self._on_detection, self._answer_predictions, self._status_bytes)
+        self._worker.start()
+
+    def stop(self, timeout_s: float) -> None:
+        self._stop.set()
+        self._worker.join(timeout_s)
+        self.transport.close()
+
+    # ---- Zenoh threads: hand over only -----------------------------------------------------
+
+    def _on_detection(self, scene: str, payload: bytes) -> None:
+        # Zenoh's thread: enqueue or count a refusal (the inbox counts), nothing else.
+        self.inbox.put(scene, payload)
+
+    def _answer_predictions(self, wanted, params: dict) -> list[tuple[str, bytes]]:
+        summary = params.get("summary", "false").lower() in ("1", "true", "yes")
+        track = params.get("track")
+        out = []
+        for scene, latest in list(self.latest.items()):
+            if not wanted(scene):
+                continue
+            if track is None:
+                out.append((scene, latest.summary if summary else latest.full))
+                continue
+            ids = [str(t) for t in latest.pred.track_ids]
+            if track in ids:
+                out.append((scene, self._encode(scene, latest.pred, summary,
+                                                latest.pred.track_ids[ids.index(track)])))
+        return out
+
+    # ---- worker --------------------------------------------------------------------------
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            item = self.inbox.get(0.1)
+            if self.inbox.refused > self._refusals_logged:
+                self._reject("inbox_full", "*", f"{self.inbox.refused - self._refusals_logged} "
+                             "frames refused: the worker is behind", already_counted=True)
+                self._refusals_logged = self.inbox.refused
+            if item is None:
+                self._forget_idle_scenes()
+                continue
+            try:
+                self._handle(*item)
+            except Exception:  # a bug must not kill the worker: log it, count it, go on
+                log.exception("internal error while handling a frame of scene %r", item[0])
+                self.counters["internal_errors"] += 1
+
+    def _handle(self, scene: str, payload: bytes, received_ns: int, newer_waiting: bool) -> None:
+        if not scene:
+            return self._reject("bad_scene", scene, "empty scene name")
+        try:
+            det = decode_detections(payload, max_bytes=self.cfg.max_message_bytes,
+                                    max_tracks=self.engine_cfg.max_tracks)
+        except MessageError as exc:
+            return self._reject(exc.reason, scene, str(exc))
+        engine = self.engines.get(scene)
+        if engine is None:
+            if len(self.engines) >= self.cfg.max_scenes:
+                return self._reject("too_many_scenes", scene,
+                                    f"max_scenes={self.cfg.max_scenes} reached")
+            engine = self.engines[scene] = SceneEngine(self.model, self.engine_cfg)
+            log.info("new scene %r", scene)
+        self._last_frame_at[scene] = time.monotonic()
+        result = engine.push(det.stamp_s, det.tracks(), decode="none" if newer_waiting else "last")
+        if not result.accepted:
+            return self._reject(result.reason, scene, result.detail, already_counted=True)
+        for pred in result.predictions:
+            full = self._encode(scene, pred, summary=False)
+            self.transport.publish(scene, full)
+            self.latest[scene] = Latest(full, self._encode(scene, pred, summary=True), pred)
+            self.latency.add((time.monotonic_ns() - received_ns) / 1e6)
+
+    def _encode(self, scene: str, pred: TickPrediction, summary: bool, track=None) -> bytes:
+        return encode_predictions(
+            scene=scene, tick=pred.scene_tick, stamp_s=pred.stamp_s, dt_s=self.engine_cfg.dt_s,
+            model_id=self.model_id, ids=pred.track_ids, history_len=pred.history_len,
+            positions=pred.positions, samples=pred.samples, summary=summary, track=track)
+
+    def _reject(self, reason: str, scene: str, detail: str | None,
+                already_counted: bool = False) -> None:
+        if not already_counted:
+            self.counters[f"rejected_{reason}"] += 1
+            self.counters["rejected"] += 1
+        now = time.monotonic()
+        if now - self._log_at.get(reason, -1e9) >= self.cfg.log_every_s:
+            missed = self._log_missed.pop(reason, 0)
+            log.warning("rejected a frame of scene %r (%s): %s%s", scene, reason, detail,
+                        f" [+{missed} more since the last such line]" if missed else "")
+            self._log_at[reason] = now
+        else:
+            self._log_missed[reason] += 1
+
+    def _forget_idle_scenes(self) -> None:
+        now = time.monotonic()
+        for scene, at in list(self._last_frame_at.items()):
+            if now - at > self.cfg.scene_idle_s:
+                self._retired.update(self.engines.pop(scene).counters)
+                self._last_frame_at.pop(scene)
+                self.latest.pop(scene, None)
+                self.transport.forget_scene(scene)
+                log.info("scene %r idle for %.0f s: forgotten", scene, self.cfg.scene_idle_s)
+
+    # ---- status --------------------------------------------------------------------------
+
+    def status(self) -> dict:
+        engines = Counter(self._retired)
+        for engine in list(self.engines.values()):
+            engines.update(engine.counters)
+        rejected = {k[len("rejected_"):]: v for k, v in (self.counters + engines).items()
+                    if k.startswith("rejected_")}
+        if self.inbox.refused:
+            rejected["inbox_full"] = self.inbox.refused
+        return {
+            "instance": self.transport.instance,
+            "model": self.model_id,
+            "parameters": self.meta.get("parameters"),
+            "uptime_s": time.monotonic() - self._started,
+            "frames_received": self.inbox.received,
+            "frames_accepted": engines["accepted"],
+            "frames_rejected": sum(rejected.values()),
+            "rejected_by_reason": rejected,
+            "ticks": engines["ticks"],
+            "decodes": engines["decodes"],
+            "skipped_decodes": engines["skipped_decodes"],
+            "scenes": len(self.engines),
+            "tracks": sum(len(e.tracks) for e in list(self.engines.values())),
+            "tick_latency_ms": self.latency.percentiles(),
+            "inbox": {"depth": len(self.inbox), "capacity": self.inbox.capacity},
+            "internal_errors": self.counters["internal_errors"],
+        }
+
+    def _status_bytes(self) -> bytes:
+        return json.dumps(self.status()).encode()
+
+
+def default_instance() -> str:
+    return f"{socket.gethostname()}-{os.getpid()}"
+
+
+def run(cfg: DaemonConfig) -> int:
+    """Run until SIGINT/SIGTERM; -> exit code (EXIT_*)."""
+    try:
+        model, meta = load_model(cfg.model_path)
+    except CheckpointError as exc:
+        log.error("%s", exc)
+        return EXIT_MODEL
+    instance = cfg.instance or default_instance()
+    log.info("model %s: %d parameters, dt %.2f s, obs_len %d, pred_len %d, trained on %s",
+             cfg.model_path, meta["parameters"], meta["dt_s"], meta["obs_len"], meta["pred_len"],
+             ",".join(meta.get("train_sets", [])))
+    transport = DaemonTransport(cfg.zenoh, cfg.keys, instance)
+    daemon = Daemon(cfg, model, meta, transport)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        if stop.is_set():
+            log.warning("second signal: exiting now")
+            os._exit(128 + signum)
+        log.info("%s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        try:
+            daemon.start()
+        except TransportError as exc:
+            log.error("%s", exc)
+            transport.close()
+            return EXIT_TRANSPORT
+        log.info("running as %s (samples %d, seed %d)", instance, daemon.engine_cfg.samples,
+                 daemon.engine_cfg.seed)
+        while not stop.wait(0.2):
+            pass
+        daemon.stop(cfg.shutdown_timeout_s)
+        log.info("stopped")
+        return EXIT_OK
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
