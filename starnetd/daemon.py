@@ -130,6 +130,8 @@ class Daemon:
         self._log_missed: Counter = Counter()
         self._refusals_logged = 0
         self._started = time.monotonic()
+        self._snapshot_at = 0.0
+        self._snapshot = json.dumps(self.status()).encode()
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._work, name="starnetd-worker", daemon=True)
 
@@ -178,12 +180,14 @@ class Daemon:
                 self._refusals_logged = self.inbox.refused
             if item is None:
                 self._forget_idle_scenes()
+                self._snapshot_status(force=True)
                 continue
             try:
                 self._handle(*item)
             except Exception:  # a bug must not kill the worker: log it, count it, go on
                 log.exception("internal error while handling a frame of scene %r", item[0])
                 self.counters["internal_errors"] += 1
+            self._snapshot_status()
 
     def _handle(self, scene: str, payload: bytes, received_ns: int, newer_waiting: bool) -> None:
         if not scene:
@@ -269,8 +273,15 @@ class Daemon:
             "internal_errors": self.counters["internal_errors"],
         }
 
+    def _snapshot_status(self, force: bool = False) -> None:
+        """The worker owns the counters; queries read the snapshot it leaves here (<= 0.2 s old)."""
+        now = time.monotonic()
+        if force or now - self._snapshot_at >= 0.2:
+            self._snapshot = json.dumps(self.status()).encode()
+            self._snapshot_at = now
+
     def _status_bytes(self) -> bytes:
-        return json.dumps(self.status()).encode()
+        return self._snapshot
 
 
 def default_instance() -> str:

@@ -153,7 +153,8 @@ def streamed_samples(preds: dict, w: data.Window) -> np.ndarray:
 
 def run_evaluation(dataset: str, model_path=None, baseline: str | None = None, data_root=None,
                    samples: int = 20, pred_len: int = 12, obs_len: int = 8, seed: int = 0,
-                   streaming: bool = False, progress: bool = False) -> dict:
+                   streaming: bool = False, rotation_deg: float = 0.0,
+                   progress: bool = False) -> dict:
     """One evaluation as the CLI prints it (the JSON contract of ``starnetd eval``)."""
     from .baselines import predict_baseline
     from .checkpoint import load_model
@@ -166,11 +167,14 @@ def run_evaluation(dataset: str, model_path=None, baseline: str | None = None, d
     if baseline:
         name = baseline
         metrics = evaluate_windows(windows, lambda b, k, t: predict_baseline(baseline, b, k, t, seed),
-                                   samples, pred_len, progress=progress, desc=name)
+                                   samples, pred_len, progress=progress, desc=name,
+                                   rotation_deg=rotation_deg)
     else:
         model, meta = load_model(model_path)
         name = str(model_path)
         if streaming:
+            if rotation_deg:
+                raise ValueError("--rotate is for batch evaluation; drop --streaming")
             if obs_len != meta["obs_len"]:
                 raise ValueError("--streaming uses the checkpoint's obs_len; drop --obs-len")
             cfg = EngineConfig(dt_s=meta["dt_s"], obs_len=meta["obs_len"], pred_len=pred_len,
@@ -178,6 +182,7 @@ def run_evaluation(dataset: str, model_path=None, baseline: str | None = None, d
             metrics = evaluate_streaming(model, recordings, windows, cfg, progress=progress)
         else:
             metrics = evaluate_windows(windows, model_predictor(model, seed), samples, pred_len,
-                                       progress=progress, desc=dataset)
+                                       progress=progress, desc=dataset, rotation_deg=rotation_deg)
     return {"dataset": dataset, "model": name, "pred_len": pred_len, "obs_len": obs_len,
-            "samples": samples, "seed": seed, "streaming": streaming, **metrics}
+            "samples": samples, "seed": seed, "streaming": streaming,
+            "rotation_deg": rotation_deg, **metrics}

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Creates .venv and installs starnetd with its test tools. Safe to re-run.
+# The CPU build of torch goes in first: a bare "torch" requirement with nothing installed pulls
+# a multi-GB CUDA build. On our machines `pip install torch==2.13.0` finds the local CPU wheel;
+# elsewhere set TORCH_INDEX=https://download.pytorch.org/whl/cpu.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+python=${PYTHON:-python3}
+[ -x .venv/bin/python ] || "$python" -m venv .venv
+. .venv/bin/activate
+if ! python -c "import torch" 2>/dev/null; then
+  if [ -n "${TORCH_INDEX:-}" ]; then
+    pip install -q torch==2.13.0 --index-url "$TORCH_INDEX"
+  else
+    pip install -q torch==2.13.0
+  fi
+fi
+pip install -q -e ".[test]"
+python -c "import torch, zenoh, starnetd; print('starnetd', starnetd.__version__, '| torch', torch.__version__)"

@@ -1,0 +1,256 @@
+"""``starnetd bench``: what a tick costs here, against this machine's floor and a pairwise model.
+
+Figures are medians over repeated ticks of a synthetic scene (walkers on straight lines with
+jitter; the cost of a tick does not depend on what the people do, only on how many there are).
+
+* floor: FLOPs of the gate matmuls of one tick (hub, encoder rows, decoder rollout) divided by
+  the GEMM throughput measured here, now, at exactly those shapes;
+* tick: the streaming engine's push of one frame, steady state;
+* flat: the same at tick 10 and at tick ``long_tick`` of one long scene (encoder-only ticks in
+  between, which leave the state exactly as decoded ticks would);
+* pairwise: a Social-GAN-style pooling model of the same LSTM sizes whose decoder pools over
+  all pairs at every step (2 -> 16 embedding, MLP to 512, bottleneck 8, max over neighbours),
+  random weights: only its cost matters;
+* memory per track: preallocated state per slot plus the track's Python record;
+* e2e / capacity: through the daemon over Zenoh on loopback (see ``zenoh_latency``).
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import statistics
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+import torch
+from torch import nn
+
+from .config import EngineConfig, ModelConfig
+from .model import StarNet
+from .streaming import SceneEngine
+
+log = logging.getLogger(__name__)
+
+
+class WalkerScene:
+    """N people on straight lines with a little jitter, as detection frames at 2.5 Hz."""
+
+    def __init__(self, n: int, seed: int = 0, dt_s: float = 0.4):
+        rng = np.random.default_rng(seed)
+        self.n, self.dt_s, self.rng = n, dt_s, rng
+        self.x0 = rng.uniform(0, 30, (n, 2))
+        self.v = rng.uniform(-1.2, 1.2, (n, 2))
+
+    def frame(self, k: int) -> tuple[float, list]:
+        xy = (self.x0 + self.v * self.dt_s * k) % 60.0 + self.rng.normal(0, 0.02, (self.n, 2))
+        return k * self.dt_s, [(i, float(x), float(y)) for i, (x, y) in enumerate(xy)]
+
+
+def tick_flops(cfg: ModelConfig, n: int, samples: int, pred_len: int, obs_len: int) -> float:
+    """Multiply-adds x 2 of the gate matmuls of one tick (every other op is far smaller)."""
+    e, hh, hd, zd = cfg.crowd_embed, cfg.hub_hidden, cfg.host_hidden, cfg.noise_dim
+    hub = obs_len * 4 * hh * (e + hh) + samples * (pred_len - 1) * obs_len * 4 * hh * (e + hh)
+    enc = n * obs_len * 4 * hd * (e + 2 + hd)
+    dec = samples * n * pred_len * 4 * hd * (e + 2 + zd + hd)
+    return 2.0 * (hub + enc + dec)
+
+
+def gemm_gflops(rows: int, inner: int, cols: int, repeats: int = 30) -> float:
+    a, b = torch.randn(rows, inner), torch.randn(inner, cols)
+    out = torch.empty(rows, cols)
+    for _ in range(3):
+        torch.mm(a, b, out=out)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        torch.mm(a, b, out=out)
+        times.append(time.perf_counter() - t)
+    return 2.0 * rows * inner * cols / statistics.median(times) / 1e9
+
+
+def floor_ms(cfg: ModelConfig, n: int, samples: int, pred_len: int, obs_len: int) -> float:
+    """Gate FLOPs of a tick at the GEMM throughput measured at the tick's own shapes."""
+    e, hd, zd = cfg.crowd_embed, cfg.host_hidden, cfg.noise_dim
+    enc_s = (n * obs_len * 4 * hd * (e + 2 + hd) * 2) / (gemm_gflops(n * obs_len, e + 2 + hd, 4 * hd) * 1e9)
+    dec_rows = samples * n
+    dec_s = pred_len * (dec_rows * 4 * hd * (e + 2 + zd + hd) * 2) / \
+        (gemm_gflops(dec_rows, e + 2 + zd + hd, 4 * hd) * 1e9)
+    return 1e3 * (enc_s + dec_s)
+
+
+def engine_tick_ms(model: StarNet, n: int, samples: int = 20, warm: int = 10, measured: int = 20,
+                   seed: int = 0) -> float:
+    scene = WalkerScene(n, seed)
+    engine = SceneEngine(model, EngineConfig(samples=samples, max_tracks=max(n, 1)))
+    times = []
+    for k in range(warm + measured):
+        stamp, dets = scene.frame(k)
+        t = time.perf_counter()
+        r = engine.push(stamp, dets)
+        times.append(time.perf_counter() - t)
+        assert r.accepted and (k < 2 or r.predictions), r.detail
+    return 1e3 * statistics.median(times[warm:])
+
+
+def flat_over_time(model: StarNet, n: int, long_tick: int, samples: int = 20,
+                   measured: int = 10) -> tuple[float, float]:
+    """Median tick cost around tick 10 and around tick ``long_tick`` of the same scene."""
+    scene = WalkerScene(n, seed=1)
+    engine = SceneEngine(model, EngineConfig(samples=samples, max_tracks=max(n, 1)))
+
+    def measure(start: int) -> float:
+        times = []
+        for k in range(start, start + measured):
+            stamp, dets = scene.frame(k)
+            t = time.perf_counter()
+            engine.push(stamp, dets)
+            times.append(time.perf_counter() - t)
+        return 1e3 * statistics.median(times)
+
+    for k in range(10):
+        engine.push(*scene.frame(k))
+    early = measure(10)
+    for k in range(10 + measured, long_tick):
+        engine.push(*scene.frame(k), decode="none")
+    return early, measure(long_tick)
+
+
+def memory_per_track_bytes(model: StarNet, n: int = 500) -> dict:
+    cfg = EngineConfig(samples=1, pred_len=1, max_tracks=n)
+    gc.collect()
+    tracemalloc.start()
+    engine = SceneEngine(model, cfg)
+    before = tracemalloc.get_traced_memory()[0]
+    scene = WalkerScene(n)
+    for k in range(3):
+        engine.push(*scene.frame(k))
+    gc.collect()
+    python_bytes = (tracemalloc.get_traced_memory()[0] - before) / n
+    tracemalloc.stop()
+    state = (engine._enc_h.nelement() + engine._enc_c.nelement()) * 4 / cfg.max_tracks
+    return {"state_bytes": state, "python_bytes": python_bytes, "total_bytes": state + python_bytes}
+
+
+class PairwisePooling(nn.Module):
+    """Social-GAN-style pooling over all pairs (Gupta et al. 2018, PoolHiddenNet), per sample."""
+
+    def __init__(self, hidden: int = 64, embed: int = 16, mlp: int = 512, bottleneck: int = 8):
+        super().__init__()
+        self.embed = nn.Linear(2, embed)
+        self.mlp = nn.Sequential(nn.Linear(embed + hidden, mlp), nn.ReLU(),
+                                 nn.Linear(mlp, bottleneck), nn.ReLU())
+
+    def forward(self, pos: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """pos [S, N, 2], h [S, N, H] -> [S, N, bottleneck]."""
+        rel = pos.unsqueeze(1) - pos.unsqueeze(2)                        # [S, N, N, 2]
+        hidden = h.unsqueeze(1).expand(-1, h.shape[1], -1, -1)           # [S, N, N, H]
+        feats = self.mlp(torch.cat([self.embed(rel), hidden], dim=-1))   # [S, N, N, b]
+        return feats.amax(dim=2)
+
+
+class PairwiseModel(nn.Module):
+    """Same encoder/decoder sizes as StarNet; the hub replaced by pairwise pooling."""
+
+    def __init__(self, hidden: int = 64, noise: int = 8, bottleneck: int = 8):
+        super().__init__()
+        self.encoder = nn.LSTMCell(2, hidden)
+        self.pool = PairwisePooling(hidden, bottleneck=bottleneck)
+        self.decoder = nn.LSTMCell(2 + noise + bottleneck, hidden)
+        self.head = nn.Linear(hidden, 2)
+
+    def encode(self, dp: torch.Tensor, state):
+        return self.encoder(dp, state)
+
+    def decode_step(self, p, d, z, hs, cs, samples: int, n: int):
+        pooled = self.pool(p.view(samples, n, 2), hs.view(samples, n, -1)).reshape(samples * n, -1)
+        hs, cs = self.decoder(torch.cat([d, z, pooled], 1), (hs, cs))
+        d = self.head(hs)
+        return p + d, d, hs, cs
+
+
+def pairwise_tick_ms(n: int, samples: int = 20, pred_len: int = 12, steps: int = 3) -> float:
+    """One encoder step plus pred_len pooled decoder steps. Every decoder step costs the same
+    (all pairs, every sample), so the median of ``steps`` measured steps stands for each of the
+    pred_len; at N = 200 a full rollout takes minutes on 2 cores."""
+    model = PairwiseModel().eval()
+    _, dets = WalkerScene(n).frame(0)
+    pos = torch.tensor([d[1:] for d in dets], dtype=torch.float32)
+    with torch.inference_mode():
+        model.encode(torch.zeros_like(pos), None)
+        t = time.perf_counter()
+        h, c = model.encode(torch.zeros_like(pos), None)
+        enc = time.perf_counter() - t
+        hs, cs = h.repeat(samples, 1), c.repeat(samples, 1)
+        p, d = pos.repeat(samples, 1), torch.zeros(samples * n, 2)
+        z = torch.randn(samples * n, 8)
+        times = []
+        for _ in range(steps):
+            t = time.perf_counter()
+            p, d, hs, cs = model.decode_step(p, d, z, hs, cs, samples, n)
+            times.append(time.perf_counter() - t)
+    return 1e3 * (enc + pred_len * statistics.median(times))
+
+
+def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
+              progress=lambda msg: None) -> dict:
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    model = StarNet().eval()
+    cfg = EngineConfig()
+    sizes = [1, 10, 50, 100, 200, 500] if quick else [1, 10, 50, 100, 200, 500, 1000]
+    out: dict = {"threads": threads, "samples": cfg.samples, "pred_len": cfg.pred_len,
+                 "obs_len": cfg.obs_len, "torch": torch.__version__, "python": sys.version.split()[0],
+                 "floor_ms": {}, "tick_ms": {}, "pairwise_ms": {}, "gflop_per_tick": {}}
+    for n in sizes:
+        progress(f"N={n}: floor and tick")
+        out["gflop_per_tick"][n] = tick_flops(model.cfg, n, cfg.samples, cfg.pred_len, cfg.obs_len) / 1e9
+        out["floor_ms"][n] = floor_ms(model.cfg, n, cfg.samples, cfg.pred_len, cfg.obs_len)
+        measured = 5 if (quick and n >= 200) else (10 if n >= 500 else 20)
+        out["tick_ms"][n] = engine_tick_ms(model, n, measured=measured)
+    for n in ([10, 50, 100, 200] if quick else [10, 50, 100, 200, 500]):
+        progress(f"N={n}: pairwise baseline")
+        out["pairwise_ms"][n] = pairwise_tick_ms(n, steps=1 if (quick and n >= 200) else 3)
+    long_tick = 1_000 if quick else 10_000
+    out["flat"] = {"long_tick": long_tick}
+    for n in ([10, 100] if quick else [1, 10, 100, 500]):
+        progress(f"N={n}: tick 10 vs tick {long_tick}")
+        out["flat"][n] = dict(zip(("tick_10_ms", f"tick_{long_tick}_ms"),
+                                  flat_over_time(model, n, long_tick)))
+    out["memory_per_track"] = memory_per_track_bytes(model)
+    if with_zenoh:
+        from .bench_zenoh import capacity_tracks, e2e_latency
+        progress("end-to-end latency over Zenoh")
+        out["e2e_ms"] = e2e_latency(quick=quick)
+        progress("capacity at 2.5 Hz")
+        out["capacity_tracks"] = capacity_tracks(quick=quick)
+    return out
+
+
+def format_table(r: dict) -> str:
+    lines = [f"threads {r['threads']}, K={r['samples']}, pred_len {r['pred_len']}, torch {r['torch']}",
+             "", "| N | GFLOP/tick | floor ms | tick ms | tick / floor | pairwise ms | pairwise / tick |",
+             "|---|---|---|---|---|---|---|"]
+    for n in r["tick_ms"]:
+        pw = r["pairwise_ms"].get(n)
+        tick, floor = r["tick_ms"][n], r["floor_ms"][n]
+        lines.append(f"| {n} | {r['gflop_per_tick'][n]:.3f} | {floor:.2f} | {tick:.2f} | "
+                     f"{tick / floor:.2f} | {'' if pw is None else f'{pw:.1f}'} | "
+                     f"{'' if pw is None else f'{pw / tick:.1f}x'} |")
+    flat = r["flat"]
+    lt = flat["long_tick"]
+    lines += ["", f"| N | tick 10 ms | tick {lt} ms |", "|---|---|---|"]
+    for n, v in flat.items():
+        if n != "long_tick":
+            lines.append(f"| {n} | {v['tick_10_ms']:.2f} | {v[f'tick_{lt}_ms']:.2f} |")
+    m = r["memory_per_track"]
+    lines += ["", f"memory per track: {m['total_bytes'] / 1024:.1f} KiB "
+              f"({m['state_bytes'] / 1024:.1f} KiB LSTM state, {m['python_bytes'] / 1024:.1f} KiB record)"]
+    if "e2e_ms" in r:
+        lines += ["", "| end-to-end case | p50 ms | p99 ms |", "|---|---|---|"]
+        for case, v in r["e2e_ms"].items():
+            lines.append(f"| {case} | {v['p50']:.1f} | {v['p99']:.1f} |")
+        lines += ["", f"capacity at 2.5 Hz: {r['capacity_tracks']} tracks"]
+    return "\n".join(lines)
