@@ -194,6 +194,38 @@ def pairwise_tick_ms(n: int, samples: int = 20, pred_len: int = 12, steps: int =
     return 1e3 * (enc + pred_len * statistics.median(times))
 
 
+def codec_us(repeats: int = 200) -> dict:
+    """Median microseconds to encode / decode wire messages (messages.py)."""
+    from .messages import (decode_detections, decode_predictions, encode_detections,
+                           encode_predictions)
+
+    def median_us(fn) -> float:
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t)
+        return 1e6 * statistics.median(times)
+
+    out = {}
+    rng = np.random.default_rng(0)
+    for n in (100, 500):
+        ids, xy = list(range(n)), rng.uniform(0, 30, (n, 2))
+        payload = encode_detections(12.4, ids, xy)
+        out[f"detections_{n}"] = {"bytes": len(payload),
+                                  "encode_us": median_us(lambda: encode_detections(12.4, ids, xy)),
+                                  "decode_us": median_us(lambda: decode_detections(payload))}
+    n, k, t = 100, 20, 12
+    kw = dict(scene="s", tick=31, stamp_s=12.4, dt_s=0.4, model_id="m", ids=list(range(n)),
+              history_len=np.full(n, 8), positions=rng.uniform(0, 30, (n, 2)),
+              samples=rng.uniform(0, 30, (k, t, n, 2)).astype(np.float32))
+    payload = encode_predictions(**kw)
+    out["predictions_100_k20"] = {"bytes": len(payload),
+                                  "encode_us": median_us(lambda: encode_predictions(**kw)),
+                                  "decode_us": median_us(lambda: decode_predictions(payload))}
+    return out
+
+
 def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
               progress=lambda msg: None) -> dict:
     torch.set_num_threads(threads)
@@ -220,6 +252,7 @@ def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
         out["flat"][n] = dict(zip(("tick_10_ms", f"tick_{long_tick}_ms"),
                                   flat_over_time(model, n, long_tick)))
     out["memory_per_track"] = memory_per_track_bytes(model)
+    out["codec_us"] = codec_us()
     if with_zenoh:
         from .bench_zenoh import capacity_tracks, e2e_latency
         progress("end-to-end latency over Zenoh")
@@ -248,6 +281,9 @@ def format_table(r: dict) -> str:
     m = r["memory_per_track"]
     lines += ["", f"memory per track: {m['total_bytes'] / 1024:.1f} KiB "
               f"({m['state_bytes'] / 1024:.1f} KiB LSTM state, {m['python_bytes'] / 1024:.1f} KiB record)"]
+    lines += ["", "| message | bytes | encode µs | decode µs |", "|---|---|---|---|"]
+    for name, v in r["codec_us"].items():
+        lines.append(f"| {name} | {v['bytes']} | {v['encode_us']:.0f} | {v['decode_us']:.0f} |")
     if "e2e_ms" in r:
         lines += ["", "| end-to-end case | p50 ms | p99 ms |", "|---|---|---|"]
         for case, v in r["e2e_ms"].items():

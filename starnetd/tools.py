@@ -19,6 +19,8 @@ from .transport import open_session, scene_of
 
 log = logging.getLogger(__name__)
 
+DRAIN_S = 0.5
+
 
 def _stop_event() -> threading.Event:
     stop = threading.Event()
@@ -70,6 +72,8 @@ def replay(zc: ZenohConfig, keys: KeysConfig, path: str, scene: str, speed: floa
                     break
             pub.put(encode_detections(stamp, ids, xy, seq=sent))
             sent += 1
+        # close() drops what is still queued (shared/notes/zenoh.md, E4): let the tail drain.
+        time.sleep(DRAIN_S)
         log.info("replayed %d frames of %s as scene %r", sent, path, scene)
     finally:
         session.close()

@@ -120,9 +120,11 @@ def test_replayed_zara1_over_zenoh_scores_like_eval_streaming(daemon, data_root)
     last_tick = max(w.last_tick for w in windows)
     assert collector.wait_for(lambda m: any(p["tick"] >= last_tick for p in m), 30)
     by_tick = {p["tick"]: p for p in collector.messages}
-    status = get_status(session, "t1")
+    deadline = time.monotonic() + 5
+    while (status := get_status(session, "t1"))["frames_accepted"] < len(rec.frames):
+        assert time.monotonic() < deadline, status
+        time.sleep(0.2)
     assert status["skipped_decodes"] == 0 and status["frames_rejected"] == 0, status
-    assert status["frames_received"] >= len(rec.frames)
     sums = ErrorSums()
     for w in windows:
         p = by_tick[w.last_tick]

@@ -108,3 +108,20 @@ def test_short_training_lowers_the_loss(zara1_test):
         optim.step()
         losses.append(loss.item())
     assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5])
+
+
+@pytest.mark.slow
+def test_rotation_invariance_is_learned(data_root):
+    """Measured, not built in: rotated test scenes score like the unrotated ones.
+
+    Reference (zara1, K=20): seed-to-seed spread of the unrotated figures is about 0.006 ADE and
+    0.012 FDE (seeds 0-3); rotations of 90 and 217 degrees moved them by up to 0.008 / 0.024.
+    The bounds below are a few times that spread (the invariance is learned, so approximate).
+    """
+    from starnetd.evaluate import run_evaluation
+    kw = dict(dataset="zara1", model_path="models/starnet-zara1.pt", data_root=data_root)
+    ref = run_evaluation(**kw)
+    for deg in (90.0, 217.0):
+        rot = run_evaluation(rotation_deg=deg, **kw)
+        assert abs(rot["ade"] - ref["ade"]) < 0.02, (deg, rot["ade"], ref["ade"])
+        assert abs(rot["fde"] - ref["fde"]) < 0.04, (deg, rot["fde"], ref["fde"])
