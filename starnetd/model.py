@@ -66,6 +66,16 @@ class StarNet(nn.Module):
     def count_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
+    def fused(self) -> "FusedRollout":
+        """The inference layout of the current weights, rebuilt whenever a weight changes
+        (an optimiser step or load_state_dict bumps the parameters' versions)."""
+        version = tuple((p.data_ptr(), p._version) for p in self.parameters())
+        cached = getattr(self, "_fused", None)
+        if cached is None or cached[0] != version:
+            cached = (version, FusedRollout(self))
+            self._fused = cached
+        return cached[1]
+
     # ---- step functions (shared with the streaming engine) ---------------------------------
 
     def crowd_max(self, pos: torch.Tensor, layout: "CrowdLayout",
@@ -77,6 +87,9 @@ class StarNet(nn.Module):
         one (every agent is observed at each tick of its own stream).
         """
         emb = self.crowd_embed(pos)                                          # [..., M, E]
+        if valid is None and layout.groups == 1:
+            return emb.amax(dim=-2, keepdim=True) if emb.shape[-2] else \
+                emb.new_zeros((*emb.shape[:-2], 1, emb.shape[-1]))
         if valid is not None:
             emb = emb.masked_fill(~valid.unsqueeze(-1), -math.inf)
         # Scatter into a padded [..., G, S, E] grid and take a dense max: its backward is a
@@ -121,6 +134,9 @@ class StarNet(nn.Module):
                 pred_len: int) -> torch.Tensor:
         """Decode K samples for every agent, the hub following each sample's predicted crowd.
 
+        Without autograd (evaluation, streaming) this runs ``FusedRollout``, the same arithmetic
+        laid out for speed; with autograd (training) the plain step functions below.
+
         enc_state: ([A, Hd], [A, Hd]) encoder state at the last observed tick
         q, dp, pos: [A, E], [A, 2], [A, 2] last observed q, displacement and world position
         hub_state:  ([H, Hh], [H, Hh]) state of each hub stream, or None without interaction
@@ -130,6 +146,9 @@ class StarNet(nn.Module):
         z:          [K, A, Z] latent noise
         returns     [K, pred_len, A, 2] world positions
         """
+        if not torch.is_grad_enabled():
+            return self.fused().rollout(enc_state, q, dp, pos, hub_state, origin, agent_stream,
+                                        stream_group, crowd, z, pred_len)
         samples, agents = z.shape[:2]
         streams = origin.shape[0]
         state = (_expand_samples(enc_state[0], samples), _expand_samples(enc_state[1], samples))
@@ -246,3 +265,113 @@ class CrowdLayout:
         """Everyone in one crowd (one scene in the streaming engine)."""
         return CrowdLayout(torch.zeros(members, dtype=torch.long), torch.arange(members), 1,
                            max(1, members))
+
+
+# Rows of one decoder chunk. Samples are independent during a rollout, so it runs a few samples
+# at a time: a chunk's gates ([rows, 4 * hidden] floats, 1 MiB here) and its [q, dp, h] buffer
+# stay in a core's 2 MiB L2 across the pred_len steps instead of streaming through DRAM.
+ROLLOUT_CHUNK_ROWS = 1024
+
+
+class _InferenceCell:
+    """An nn.LSTMCell's weights laid out for inference: one addmm per step over a [x | h] buffer.
+
+    Gates are reordered from torch's (i, f, g, o) to (i, f, o, g) so the three sigmoid gates are
+    one contiguous block. Inputs listed in ``constant`` (trailing columns of the cell's input that
+    do not change during a rollout, like the noise z) are folded once into a per-row gate base.
+    """
+
+    def __init__(self, cell: nn.LSTMCell, constant: int = 0):
+        hd = cell.hidden_size
+        order = torch.cat([torch.arange(0, 2 * hd), torch.arange(3 * hd, 4 * hd),
+                           torch.arange(2 * hd, 3 * hd)])
+        w_ih, w_hh = cell.weight_ih.detach()[order], cell.weight_hh.detach()[order]
+        varying = w_ih.shape[1] - constant
+        self.hidden = hd
+        self.weight_t = torch.cat([w_ih[:, :varying], w_hh], 1).t().contiguous()  # [In+Hd, 4Hd]
+        self.constant_t = w_ih[:, varying:].t().contiguous()                       # [C, 4Hd]
+        self.bias = (cell.bias_ih + cell.bias_hh).detach()[order].contiguous()     # [4Hd]
+
+    def base(self, constant: torch.Tensor) -> torch.Tensor:
+        """constant [R, C] -> [R, 4Hd]: its share of the gates plus both biases."""
+        return torch.addmm(self.bias, constant, self.constant_t)
+
+    def step(self, xh: torch.Tensor, base: torch.Tensor, gates: torch.Tensor, c: torch.Tensor,
+             scratch: torch.Tensor, h_out: torch.Tensor) -> None:
+        """xh [R, In+Hd] (input then h), base [R, 4Hd]; updates c [R, Hd] and h_out in place."""
+        hd = self.hidden
+        torch.addmm(base, xh, self.weight_t, out=gates)
+        gates[:, :3 * hd].sigmoid_()
+        g = gates[:, 3 * hd:].tanh_()
+        c.mul_(gates[:, hd:2 * hd]).addcmul_(gates[:, :hd], g)
+        torch.mul(gates[:, 2 * hd:3 * hd], torch.tanh(c, out=scratch), out=h_out)
+
+
+class FusedRollout:
+    """``StarNet.rollout`` without autograd, for evaluation and the streaming engine.
+
+    Same arithmetic as the step functions (equal to float rounding; a test holds them to 1e-5),
+    arranged so that a decoder step is one GEMM plus a handful of in-place pointwise ops on
+    preallocated buffers: no per-step concatenation, the noise's share of the gates computed
+    once, and sample chunks sized to stay in cache (ROLLOUT_CHUNK_ROWS).
+    """
+
+    def __init__(self, model: StarNet):
+        self.model = model
+        self.decoder = _InferenceCell(model.decoder, constant=model.cfg.noise_dim)
+        self.head_t = model.head.weight.detach().t().contiguous()                 # [Hd, 2]
+        self.head_b = model.head.bias.detach()
+        self.host_embed_t = model.host_embed.weight.detach().t().contiguous()     # [2, E]
+
+    def rollout(self, enc_state: State, q, dp, pos, hub_state, origin, agent_stream,
+                stream_group, crowd, z, pred_len: int) -> torch.Tensor:
+        """Arguments as ``StarNet.rollout``; -> [K, pred_len, A, 2] world positions."""
+        samples, agents = z.shape[:2]
+        out = pos.new_empty(pred_len, samples, agents, 2)
+        if agents == 0:
+            return out.transpose(0, 1)
+        chunk = max(1, min(samples, ROLLOUT_CHUNK_ROWS // agents))
+        for k0 in range(0, samples, chunk):
+            k1 = min(samples, k0 + chunk)
+            self._chunk(enc_state, q, dp, pos, hub_state, origin, agent_stream, stream_group,
+                        crowd, z[k0:k1], out[:, k0:k1])
+        return out.transpose(0, 1)
+
+    def _chunk(self, enc_state, q, dp, pos, hub_state, origin, agent_stream, stream_group,
+               crowd, z, out) -> None:
+        """z [S, A, Z]; writes out [pred_len, S, A, 2]."""
+        model, cell = self.model, self.decoder
+        samples, agents = z.shape[:2]
+        rows, e, hd = samples * agents, q.shape[1], cell.hidden
+        streams = origin.shape[0]
+        xh = q.new_empty(rows, e + 2 + hd)                        # [R, q | dp | h], sample-major
+        xh3 = xh.view(samples, agents, -1)
+        xh3[:, :, :e] = q
+        xh3[:, :, e:e + 2] = dp
+        xh3[:, :, e + 2:] = enc_state[0]
+        h = xh[:, e + 2:]
+        c = enc_state[1].repeat(samples, 1)                       # [R, Hd]
+        base = cell.base(z.reshape(rows, -1))                     # [R, 4Hd]
+        gates, scratch = q.new_empty(rows, 4 * hd), q.new_empty(rows, hd)
+        agent_origin = origin[agent_stream].repeat(samples, 1)    # [R, 2]
+        stream_k = _sample_offsets(agent_stream, streams, samples)  # [R]
+        hub = None
+        if hub_state is not None:
+            hub = (hub_state[0].repeat(samples, 1), hub_state[1].repeat(samples, 1))
+        p = pos.repeat(samples, 1)                                # [R, 2]
+        pred_len = out.shape[0]
+        for j in range(pred_len):
+            cell.step(xh, base, gates, c, scratch, h)
+            step = torch.addmm(self.head_b, h, self.head_t)       # [R, 2]
+            p = torch.add(p, step, out=out[j].view(rows, 2))
+            if j + 1 == pred_len:
+                break
+            emb = torch.mm(p - agent_origin, self.host_embed_t)   # [R, E] = W5 (p - origin)
+            if hub is not None:
+                pooled = model.centre_pooled(model.crowd_max(p.view(samples, agents, 2), crowd),
+                                             stream_group, origin)               # [S, H, E]
+                r_stream, hub = model.hub_step(pooled.reshape(samples * streams, -1), hub)
+                torch.mul(r_stream[stream_k], emb, out=xh[:, :e])
+            else:
+                xh[:, :e] = emb
+            xh[:, e:e + 2] = step

@@ -125,3 +125,30 @@ def test_rotation_invariance_is_learned(data_root):
         rot = run_evaluation(rotation_deg=deg, **kw)
         assert abs(rot["ade"] - ref["ade"]) < 0.02, (deg, rot["ade"], ref["ade"])
         assert abs(rot["fde"] - ref["fde"]) < 0.04, (deg, rot["fde"], ref["fde"])
+
+
+@pytest.mark.parametrize("chunk_rows", [1024, 7])
+def test_fused_inference_rollout_matches_the_training_step_functions(random_model, zara1_test,
+                                                                     monkeypatch, chunk_rows):
+    """Evaluation and streaming decode through FusedRollout; training through the step
+    functions. They must compute the same thing, whatever the sample chunking."""
+    import starnetd.model as model_module
+    monkeypatch.setattr(model_module, "ROLLOUT_CHUNK_ROWS", chunk_rows)
+    b = collate(data.windows(zara1_test)[30:45])
+    z = sample_noise(0, b.agent_key, b.agent_tick, 6, random_model.cfg.noise_dim)
+    with torch.enable_grad():
+        trained_path = random_model(b, z, 12).detach()
+    with torch.no_grad():
+        fused = random_model(b, z, 12)
+    torch.testing.assert_close(fused, trained_path, atol=1e-5, rtol=0)
+
+
+def test_fused_layout_follows_weight_updates(zara1_test):
+    torch.manual_seed(1)
+    model = StarNet().eval()
+    b = collate(data.windows(zara1_test)[:3])
+    before = _predict(model, b)
+    with torch.no_grad():
+        model.head.bias.add_(1.0)               # an optimiser step is also in place
+    after = _predict(model, b)
+    torch.testing.assert_close(after[:, 0], before[:, 0] + 1.0, atol=1e-5, rtol=0)
