@@ -59,8 +59,11 @@ def replay(zc: ZenohConfig, keys: KeysConfig, path: str, scene: str, speed: floa
     session = open_session(zc)
     sent = 0
     try:
+        # BLOCK: a replay is a recording, so it is paced by the daemon rather than thinned by
+        # Zenoh's default DROP (which loses frames in the publisher's queue under load).
         pub = session.declare_publisher(f"{prefix}/{scene}",
-                                        encoding=zenoh.Encoding("application/msgpack"))
+                                        encoding=zenoh.Encoding("application/msgpack"),
+                                        congestion_control=zenoh.CongestionControl.BLOCK)
         t0_wall, t0_data = time.monotonic(), None
         for stamp, ids, xy in replay_frames(rec, rate_hz):
             if stop.is_set():

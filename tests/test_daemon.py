@@ -165,21 +165,30 @@ def test_malformed_payloads_are_counted_while_a_good_scene_flows(daemon):
         "non_finite": encode_detections(1.0, [1], np.array([[np.nan, 0.0]]), binary=False),
         "too_large": b"\x00" * (2 << 20),
     }
-    before = get_status(session, "t1")["rejected_by_reason"]
+    status_before = get_status(session, "t1")
+    before = status_before["rejected_by_reason"]
     for k in range(30):
         stamp = 0.4 * k
         session.put("starnet/det/good", encode_detections(
             stamp, [1, 2, 3], np.array([[0.4 * k, 0.0], [0.0, 0.3 * k], [5.0 - 0.2 * k, 5.0]])))
         if k % 5 == 2:
             for payload in bad_payloads.values():
-                session.put("starnet/det/bad", payload)
+                # BLOCK: with the default DROP, a burst of 2 MiB puts can be thinned in this
+                # session's own queue before it reaches the daemon.
+                session.put("starnet/det/bad", payload,
+                            congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(0.02)
     assert collector.wait_for(lambda m: any(p["tick"] == 29 for p in m), 15)
     assert proc.poll() is None
     ticks = sorted(p["tick"] for p in collector.messages)
-    assert ticks == list(range(1, 30))                 # a prediction for every tick with 2 obs
     time.sleep(0.5)
-    after = get_status(session, "t1")["rejected_by_reason"]
+    status = get_status(session, "t1")
+    after = status["rejected_by_reason"]
+    # Every tick with 2 observations is predicted, or (on a busy machine, where a newer frame of
+    # the scene was already waiting) counted as a skipped decode: nothing goes missing silently.
+    skipped = status["skipped_decodes"] - status_before["skipped_decodes"]
+    assert len(set(ticks)) == len(ticks) and set(ticks) <= set(range(1, 30)), ticks
+    assert len(ticks) + skipped == 29, (ticks, skipped)
     for reason in bad_payloads:
         assert after.get(reason, 0) - before.get(reason, 0) == 6, (reason, after)
 

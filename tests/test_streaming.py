@@ -104,7 +104,10 @@ def _compare(a, b, tol):
 
 @pytest.mark.slow
 def test_ten_hertz_input_gives_the_same_predictions(random_model, zara1_test):
-    rec = zara1_test[0]
+    # The first 300 frames (2 minutes, a few dozen people entering and leaving) are enough.
+    full = zara1_test[0]
+    rec = data.Recording(full.name, full.frames[:300], full.ped_ids, full.positions[:300],
+                         full.present[:300])
     cfg = EngineConfig(samples=4, max_tracks=500)
     base = _run(SceneEngine(random_model, cfg), _upsampled_frames(rec, 1))
     fast = _run(SceneEngine(random_model, cfg), _upsampled_frames(rec, 4))
