@@ -1,8 +1,11 @@
 """StarNet (Zhu et al., IROS 2019): a hub LSTM over a max-pooled crowd, one host LSTM per person.
 
 The batch ``forward`` used for training and evaluation is built from the same step functions
-(``pool``, ``hub_step``, ``host_input``, ``encode_step``, ``rollout``) that the streaming engine
-calls one tick at a time, so the two agree by construction. This module holds no per-track state.
+(``crowd_max``, ``hub_step``, ``host_input``, ``encode_step``, ``rollout``) that the streaming
+engine calls one tick at a time, so the two agree by construction. Without autograd, ``rollout``
+runs ``FusedRollout``: the same arithmetic with the LSTM weights laid out for one GEMM per step
+(tests hold it to the step functions within 1e-5); evaluation and streaming both use it. This
+module holds no per-track state.
 
 Choices where the paper is ambiguous (also in README "Model"):
 
@@ -281,30 +284,52 @@ class _InferenceCell:
     do not change during a rollout, like the noise z) are folded once into a per-row gate base.
     """
 
-    def __init__(self, cell: nn.LSTMCell, constant: int = 0):
+    def __init__(self, cell: nn.LSTMCell, constant: int = 0, before: nn.Linear | None = None):
+        """before: a linear layer whose output is the cell's whole input (the hub's W2),
+        folded into the input weights: W_ih (W x + b) = (W_ih W) x + W_ih b."""
         hd = cell.hidden_size
         order = torch.cat([torch.arange(0, 2 * hd), torch.arange(3 * hd, 4 * hd),
                            torch.arange(2 * hd, 3 * hd)])
         w_ih, w_hh = cell.weight_ih.detach()[order], cell.weight_hh.detach()[order]
+        bias = (cell.bias_ih + cell.bias_hh).detach()[order]
+        if before is not None:
+            bias = bias + w_ih @ before.bias.detach()
+            w_ih = w_ih @ before.weight.detach()
         varying = w_ih.shape[1] - constant
         self.hidden = hd
         self.weight_t = torch.cat([w_ih[:, :varying], w_hh], 1).t().contiguous()  # [In+Hd, 4Hd]
         self.constant_t = w_ih[:, varying:].t().contiguous()                       # [C, 4Hd]
-        self.bias = (cell.bias_ih + cell.bias_hh).detach()[order].contiguous()     # [4Hd]
+        self.bias = bias.contiguous()                                              # [4Hd]
 
     def base(self, constant: torch.Tensor) -> torch.Tensor:
         """constant [R, C] -> [R, 4Hd]: its share of the gates plus both biases."""
         return torch.addmm(self.bias, constant, self.constant_t)
 
-    def step(self, xh: torch.Tensor, base: torch.Tensor, gates: torch.Tensor, c: torch.Tensor,
-             scratch: torch.Tensor, h_out: torch.Tensor) -> None:
-        """xh [R, In+Hd] (input then h), base [R, 4Hd]; updates c [R, Hd] and h_out in place."""
-        hd = self.hidden
-        torch.addmm(base, xh, self.weight_t, out=gates)
-        gates[:, :3 * hd].sigmoid_()
-        g = gates[:, 3 * hd:].tanh_()
-        c.mul_(gates[:, hd:2 * hd]).addcmul_(gates[:, :hd], g)
-        torch.mul(gates[:, 2 * hd:3 * hd], torch.tanh(c, out=scratch), out=h_out)
+    def run(self, xh: torch.Tensor, c: torch.Tensor, base: torch.Tensor | None = None) -> "_CellRun":
+        """Buffers for stepping R rows: xh [R, In+Hd] holds (input, h), c [R, Hd]."""
+        return _CellRun(self, xh, c, self.bias if base is None else base)
+
+
+class _CellRun:
+    """One cell stepping the same R rows repeatedly, every view made once."""
+
+    def __init__(self, cell: _InferenceCell, xh: torch.Tensor, c: torch.Tensor,
+                 base: torch.Tensor):
+        hd, rows = cell.hidden, xh.shape[0]
+        self.weight_t, self.xh, self.c, self.base = cell.weight_t, xh, c, base
+        self.h = xh[:, xh.shape[1] - hd:]                                          # [R, Hd]
+        self.gates = xh.new_empty(rows, 4 * hd)                                    # i f o | g
+        self.sigmoid_block, self.g = self.gates[:, :3 * hd], self.gates[:, 3 * hd:]
+        self.i, self.f, self.o = (self.gates[:, k * hd:(k + 1) * hd] for k in range(3))
+        self.scratch = xh.new_empty(rows, hd)
+
+    def step(self) -> torch.Tensor:
+        """Reads xh, updates c and the h part of xh in place; returns h [R, Hd]."""
+        torch.addmm(self.base, self.xh, self.weight_t, out=self.gates)
+        self.sigmoid_block.sigmoid_()
+        self.g.tanh_()
+        self.c.mul_(self.f).addcmul_(self.i, self.g)
+        return torch.mul(self.o, torch.tanh(self.c, out=self.scratch), out=self.h)
 
 
 class FusedRollout:
@@ -317,11 +342,17 @@ class FusedRollout:
     """
 
     def __init__(self, model: StarNet):
-        self.model = model
+        def t(linear: nn.Linear) -> torch.Tensor:
+            return linear.weight.detach().t().contiguous()
+
         self.decoder = _InferenceCell(model.decoder, constant=model.cfg.noise_dim)
-        self.head_t = model.head.weight.detach().t().contiguous()                 # [Hd, 2]
-        self.head_b = model.head.bias.detach()
-        self.host_embed_t = model.host_embed.weight.detach().t().contiguous()     # [2, E]
+        self.head_t, self.head_b = t(model.head), model.head.bias.detach()        # [Hd, 2]
+        self.host_embed_t = t(model.host_embed)                                   # [2, E]
+        self.interaction = model.cfg.interaction
+        if self.interaction:
+            self.crowd_embed_t = t(model.crowd_embed)                             # [2, E]
+            self.hub = _InferenceCell(model.hub_lstm, before=model.hub_embed)     # W2 folded in
+            self.hub_out_t, self.hub_out_b = t(model.hub_out), model.hub_out.bias.detach()
 
     def rollout(self, enc_state: State, q, dp, pos, hub_state, origin, agent_stream,
                 stream_group, crowd, z, pred_len: int) -> torch.Tensor:
@@ -337,41 +368,51 @@ class FusedRollout:
                         crowd, z[k0:k1], out[:, k0:k1])
         return out.transpose(0, 1)
 
+    def _crowd_max(self, pos: torch.Tensor, crowd: "CrowdLayout") -> torch.Tensor:
+        """As StarNet.crowd_max without a validity mask: pos [S, A, 2] -> [S, G, E]."""
+        emb = torch.matmul(pos, self.crowd_embed_t)                              # [S, A, E]
+        if crowd.groups == 1:
+            return emb.amax(dim=1, keepdim=True)
+        dense = emb.new_full((emb.shape[0], crowd.groups, crowd.width, emb.shape[2]), -math.inf)
+        dense[:, crowd.group, crowd.slot, :] = emb
+        return dense.amax(dim=2)           # every crowd of a rollout has a decoded member
+
     def _chunk(self, enc_state, q, dp, pos, hub_state, origin, agent_stream, stream_group,
                crowd, z, out) -> None:
         """z [S, A, Z]; writes out [pred_len, S, A, 2]."""
-        model, cell = self.model, self.decoder
         samples, agents = z.shape[:2]
-        rows, e, hd = samples * agents, q.shape[1], cell.hidden
+        rows, e, hd = samples * agents, q.shape[1], self.decoder.hidden
         streams = origin.shape[0]
-        xh = q.new_empty(rows, e + 2 + hd)                        # [R, q | dp | h], sample-major
-        xh3 = xh.view(samples, agents, -1)
-        xh3[:, :, :e] = q
-        xh3[:, :, e:e + 2] = dp
-        xh3[:, :, e + 2:] = enc_state[0]
-        h = xh[:, e + 2:]
-        c = enc_state[1].repeat(samples, 1)                       # [R, Hd]
-        base = cell.base(z.reshape(rows, -1))                     # [R, 4Hd]
-        gates, scratch = q.new_empty(rows, 4 * hd), q.new_empty(rows, hd)
-        agent_origin = origin[agent_stream].repeat(samples, 1)    # [R, 2]
+        xh = q.new_empty(samples, agents, e + 2 + hd)             # [S, A, q | dp | h]
+        xh[:, :, :e], xh[:, :, e:e + 2], xh[:, :, e + 2:] = q, dp, enc_state[0]
+        xh = xh.view(rows, e + 2 + hd)                            # sample-major rows
+        q_in, dp_in = xh[:, :e], xh[:, e:e + 2]
+        decoder = self.decoder.run(xh, enc_state[1].repeat(samples, 1),
+                                   base=self.decoder.base(z.reshape(rows, -1)))
+        # W5 (p - origin) = W5 p - W5 origin: the origin's share once, [R, E]
+        origin_emb = -(origin[agent_stream] @ self.host_embed_t).repeat(samples, 1)
         stream_k = _sample_offsets(agent_stream, streams, samples)  # [R]
-        hub = None
         if hub_state is not None:
-            hub = (hub_state[0].repeat(samples, 1), hub_state[1].repeat(samples, 1))
+            hh = self.hub.hidden
+            hub_xh = q.new_empty(samples, streams, e + hh)        # [S, H, pooled | h]
+            hub_xh[:, :, e:] = hub_state[0]
+            pooled_in = hub_xh[:, :, :e]                          # [S, H, E]
+            hub = self.hub.run(hub_xh.view(samples * streams, e + hh),
+                               hub_state[1].repeat(samples, 1))
+            crowd_origin = origin @ self.crowd_embed_t            # [H, E] = W1 c (eq. 1 + 4)
         p = pos.repeat(samples, 1)                                # [R, 2]
         pred_len = out.shape[0]
         for j in range(pred_len):
-            cell.step(xh, base, gates, c, scratch, h)
-            step = torch.addmm(self.head_b, h, self.head_t)       # [R, 2]
+            h = decoder.step()
+            step = torch.addmm(self.head_b, h, self.head_t, out=dp_in)   # [R, 2], next dp
             p = torch.add(p, step, out=out[j].view(rows, 2))
             if j + 1 == pred_len:
                 break
-            emb = torch.mm(p - agent_origin, self.host_embed_t)   # [R, E] = W5 (p - origin)
-            if hub is not None:
-                pooled = model.centre_pooled(model.crowd_max(p.view(samples, agents, 2), crowd),
-                                             stream_group, origin)               # [S, H, E]
-                r_stream, hub = model.hub_step(pooled.reshape(samples * streams, -1), hub)
-                torch.mul(r_stream[stream_k], emb, out=xh[:, :e])
-            else:
-                xh[:, :e] = emb
-            xh[:, e:e + 2] = step
+            if hub_state is None:
+                torch.addmm(origin_emb, p, self.host_embed_t, out=q_in)
+                continue
+            crowd_max = self._crowd_max(p.view(samples, agents, 2), crowd)        # [S, G, E]
+            torch.sub(crowd_max[:, stream_group], crowd_origin, out=pooled_in)    # [S, H, E]
+            r_stream = torch.addmm(self.hub_out_b, hub.step(), self.hub_out_t)    # [S*H, E]
+            torch.mul(r_stream[stream_k], torch.addmm(origin_emb, p, self.host_embed_t),
+                      out=q_in)

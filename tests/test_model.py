@@ -127,19 +127,21 @@ def test_rotation_invariance_is_learned(data_root):
         assert abs(rot["fde"] - ref["fde"]) < 0.04, (deg, rot["fde"], ref["fde"])
 
 
-@pytest.mark.parametrize("chunk_rows", [1024, 7])
-def test_fused_inference_rollout_matches_the_training_step_functions(random_model, zara1_test,
-                                                                     monkeypatch, chunk_rows):
+@pytest.mark.parametrize("chunk_rows,interaction", [(1024, True), (7, True), (1024, False)])
+def test_fused_inference_rollout_matches_the_training_step_functions(zara1_test, monkeypatch,
+                                                                     chunk_rows, interaction):
     """Evaluation and streaming decode through FusedRollout; training through the step
     functions. They must compute the same thing, whatever the sample chunking."""
     import starnetd.model as model_module
     monkeypatch.setattr(model_module, "ROLLOUT_CHUNK_ROWS", chunk_rows)
+    torch.manual_seed(2)
+    model = StarNet(ModelConfig(interaction=interaction)).eval()
     b = collate(data.windows(zara1_test)[30:45])
-    z = sample_noise(0, b.agent_key, b.agent_tick, 6, random_model.cfg.noise_dim)
+    z = sample_noise(0, b.agent_key, b.agent_tick, 6, model.cfg.noise_dim)
     with torch.enable_grad():
-        trained_path = random_model(b, z, 12).detach()
+        trained_path = model(b, z, 12).detach()
     with torch.no_grad():
-        fused = random_model(b, z, 12)
+        fused = model(b, z, 12)
     torch.testing.assert_close(fused, trained_path, atol=1e-5, rtol=0)
 
 
