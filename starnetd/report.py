@@ -7,6 +7,7 @@ tables from that file only.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import time
@@ -15,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from . import data
+from .docs import replace_block
 from .evaluate import run_evaluation
 
 log = logging.getLogger(__name__)
@@ -67,24 +69,40 @@ def _key(cell: dict) -> str:
 
 
 def run_report(results_path: Path, out_md: Path, data_root=None, only_missing: bool = True,
-               progress: bool = True) -> None:
+               progress: bool = True, columns=None, datasets=None,
+               readme: Path = Path("README.md")) -> None:
+    """columns / datasets: run only those cells (None = all); the others are kept as they are."""
     results = json.loads(results_path.read_text()) if results_path.exists() else {}
     for cell in plan():
         key = _key(cell)
-        if only_missing and key in results:
+        if (columns and cell["column"] not in columns) or \
+                (datasets and cell["dataset"] not in datasets):
             continue
         src = _source(cell["column"], cell["dataset"])
+        digest = None
+        if "model_path" in src:
+            if not Path(src["model_path"]).exists():
+                log.warning("%s: %s does not exist yet; its cell stays empty", key,
+                            src["model_path"])
+                results.pop(key, None)
+                continue
+            digest = hashlib.sha256(Path(src["model_path"]).read_bytes()).hexdigest()
+        # A cell is current when it was computed from the checkpoint now on disk.
+        if only_missing and key in results and results[key].get("model_sha256") == digest:
+            continue
         t0 = time.monotonic()
         r = run_evaluation(dataset=cell["dataset"], data_root=data_root,
                            pred_len=cell["pred_len"], obs_len=cell.get("obs_len", 8),
                            rotation_deg=cell.get("rotation_deg", 0.0), **src)
         r["seconds"] = time.monotonic() - t0
         r["command"] = command(**cell)
+        r["model_sha256"] = digest
         results[key] = r
         results_path.parent.mkdir(parents=True, exist_ok=True)
         results_path.write_text(json.dumps(results, indent=1, sort_keys=True))
         log.info("%s: ADE %.3f FDE %.3f (%.0f s)", key, r["ade"], r["fde"], r["seconds"])
     out_md.write_text(render(results))
+    replace_block(readme, "accuracy", readme_summary(results))
 
 
 def _cell(results: dict, **cell) -> dict | None:
@@ -105,24 +123,7 @@ def render(results: dict) -> str:
            "five sets. Test agents: 181 / 1053 / 24334 / 2253 / 5833 at 12 steps.", ""]
     for pred_len in (12, 8):
         out += [f"## Prediction horizon {pred_len} steps ({pred_len * 0.4:.1f} s)", ""]
-        head = [name for _, name in COLUMNS] + ["StarNet (paper, Table 2)"]
-        out.append("| metric | dataset | " + " | ".join(head) + " |")
-        out.append("|---|---|" + "---|" * len(head))
-        for metric in ("ade", "fde"):
-            sums = {c: [] for c, _ in COLUMNS}
-            for ds in data.DATASETS:
-                row = []
-                for c, _ in COLUMNS:
-                    r = _cell(results, column=c, dataset=ds, pred_len=pred_len)
-                    row.append(_fmt(r, metric))
-                    if r is not None:
-                        sums[c].append(r[metric])
-                paper = PAPER_STARNET[ds][0 if metric == "ade" else 1]
-                out.append(f"| {metric.upper()} | {ds} | " + " | ".join(row) + f" | {paper:.2f} |")
-            avg = [f"**{np.mean(v):.2f}**" if len(v) == 5 else "–" for v in sums.values()]
-            paper_avg = np.mean([v[0 if metric == "ade" else 1] for v in PAPER_STARNET.values()])
-            out.append(f"| {metric.upper()} | **average** | " + " | ".join(avg) +
-                       f" | **{paper_avg:.2f}** |")
+        out += horizon_table(results, pred_len)
         out += ["", "The paper's StarNet column is the same in both tables: the paper prints one "
                 "set of numbers, most likely at 8 steps (shared/notes/accuracy-anchors.md, C1).",
                 "", "<details><summary>Commands</summary>", ""]
@@ -160,6 +161,40 @@ def render(results: dict) -> str:
         out.append(f"| {ds} | " + " | ".join(
             "–" if r is None else f"{r['ade_joint']:.2f} / {r['fde_joint']:.2f}" for r in cells) + " |")
     out.append("")
+    return "\n".join(out)
+
+
+def horizon_table(results: dict, pred_len: int) -> list[str]:
+    """Table 2's shape: ADE and FDE rows per set plus the average, one column per method."""
+    head = [name for _, name in COLUMNS] + ["StarNet (paper, Table 2)"]
+    out = ["| metric | dataset | " + " | ".join(head) + " |", "|---|---|" + "---|" * len(head)]
+    for metric in ("ade", "fde"):
+        sums = {c: [] for c, _ in COLUMNS}
+        for ds in data.DATASETS:
+            row = []
+            for c, _ in COLUMNS:
+                r = _cell(results, column=c, dataset=ds, pred_len=pred_len)
+                row.append(_fmt(r, metric))
+                if r is not None:
+                    sums[c].append(r[metric])
+            paper = PAPER_STARNET[ds][0 if metric == "ade" else 1]
+            out.append(f"| {metric.upper()} | {ds} | " + " | ".join(row) + f" | {paper:.2f} |")
+        avg = [f"**{np.mean(v):.2f}**" if len(v) == 5 else "–" for v in sums.values()]
+        paper_avg = np.mean([v[0 if metric == "ade" else 1] for v in PAPER_STARNET.values()])
+        out.append(f"| {metric.upper()} | **average** | " + " | ".join(avg) +
+                   f" | **{paper_avg:.2f}** |")
+    return out
+
+
+def readme_summary(results: dict) -> str:
+    """The README's accuracy block: both horizons, pointing at EVALUATION.md for commands."""
+    out = []
+    for pred_len in (12, 8):
+        out += [f"Best-of-20 at {pred_len} steps ({pred_len * 0.4:.1f} s):", ""]
+        out += horizon_table(results, pred_len) + [""]
+    out.append("Every cell is one `starnetd eval ... --json` run, listed in "
+               "[EVALUATION.md](EVALUATION.md) with by-observed-length, rotation and Social-GAN "
+               "joint tables; `starnetd report` reruns them and rewrites this block.")
     return "\n".join(out)
 
 
