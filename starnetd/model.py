@@ -401,18 +401,20 @@ class FusedRollout:
                                hub_state[1].repeat(samples, 1))
             crowd_origin = origin @ self.crowd_embed_t            # [H, E] = W1 c (eq. 1 + 4)
         p = pos.repeat(samples, 1)                                # [R, 2]
-        pred_len = out.shape[0]
-        for j in range(pred_len):
+        positions = [out[j].view(rows, 2) for j in range(out.shape[0])]
+        for j, out_j in enumerate(positions):
             h = decoder.step()
             step = torch.addmm(self.head_b, h, self.head_t, out=dp_in)   # [R, 2], next dp
-            p = torch.add(p, step, out=out[j].view(rows, 2))
-            if j + 1 == pred_len:
+            p = torch.add(p, step, out=out_j)
+            if j + 1 == len(positions):
                 break
             if hub_state is None:
                 torch.addmm(origin_emb, p, self.host_embed_t, out=q_in)
                 continue
             crowd_max = self._crowd_max(p.view(samples, agents, 2), crowd)        # [S, G, E]
-            torch.sub(crowd_max[:, stream_group], crowd_origin, out=pooled_in)    # [S, H, E]
+            per_stream = crowd_max.expand(-1, streams, -1) if crowd.groups == 1 else \
+                torch.index_select(crowd_max, 1, stream_group)                    # [S, H, E]
+            torch.sub(per_stream, crowd_origin, out=pooled_in)
             r_stream = torch.addmm(self.hub_out_b, hub.step(), self.hub_out_t)    # [S*H, E]
-            torch.mul(r_stream[stream_k], torch.addmm(origin_emb, p, self.host_embed_t),
-                      out=q_in)
+            torch.mul(torch.index_select(r_stream, 0, stream_k),
+                      torch.addmm(origin_emb, p, self.host_embed_t), out=q_in)
