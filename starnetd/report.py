@@ -103,6 +103,9 @@ def run_report(results_path: Path, out_md: Path, data_root=None, only_missing: b
         log.info("%s: ADE %.3f FDE %.3f (%.0f s)", key, r["ade"], r["fde"], r["seconds"])
     out_md.write_text(render(results))
     replace_block(readme, "accuracy", readme_summary(results))
+    runs = training_runs()
+    if runs:
+        replace_block(readme, "training", training_table(runs))
 
 
 def _cell(results: dict, **cell) -> dict | None:
@@ -195,6 +198,45 @@ def readme_summary(results: dict) -> str:
     out.append("Every cell is one `starnetd eval ... --json` run, listed in "
                "[EVALUATION.md](EVALUATION.md) with by-observed-length, rotation and Social-GAN "
                "joint tables; `starnetd report` reruns them and rewrites this block.")
+    return "\n".join(out)
+
+
+def training_runs(logs: Path = Path("models/training-logs")) -> list[dict]:
+    """The closing summary (a JSON object) of each training log written by
+    scripts/train_all.sh; a run that was resumed has one summary per session, the last counts."""
+    runs = []
+    for log_path in sorted(logs.glob("*.log")):
+        text = log_path.read_text()
+        start = text.rfind("\n{\n")
+        if start < 0:
+            continue
+        try:
+            summary = json.loads(text[start:])
+        except json.JSONDecodeError:
+            continue
+        runs.append({"name": log_path.stem, **summary})
+    return runs
+
+
+def training_table(runs: list[dict], models: Path = Path("models")) -> str:
+    """One row per shipped checkpoint: from its training log where we have it, else from the
+    metadata the checkpoint itself stores (epoch and validation metrics, no timing)."""
+    from .checkpoint import read_checkpoint
+
+    by_name = {r["name"]: r for r in runs}
+    out = ["| checkpoint | epochs run | s / epoch | best epoch | val ADE | val FDE |",
+           "|---|---|---|---|---|---|"]
+    for path in sorted(models.glob("*.pt")):
+        r = by_name.get(path.stem)
+        if r is not None:
+            val = r.get("best_val") or {}
+            out.append(f"| {path} | {r['epochs']} | {r['seconds_per_epoch']:.0f} | "
+                       f"{r['best_epoch']} | {val['ade']:.3f} | {val['fde']:.3f} |")
+        else:
+            meta = read_checkpoint(path)
+            val = meta.get("val_metrics") or {}
+            out.append(f"| {path} | – | – (log lost) | {meta.get('epoch', '–')} | "
+                       f"{val.get('ade', float('nan')):.3f} | {val.get('fde', float('nan')):.3f} |")
     return "\n".join(out)
 
 
