@@ -256,9 +256,9 @@ def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
     if with_zenoh:
         from .bench_zenoh import capacity_tracks, e2e_latency
         progress("end-to-end latency over Zenoh")
-        out["e2e_ms"] = e2e_latency(quick=quick)
+        out["e2e_ms"] = e2e_latency(quick=quick, threads=threads)
         progress("capacity at 2.5 Hz")
-        out["capacity_tracks"] = capacity_tracks(quick=quick)
+        out["capacity_tracks"] = capacity_tracks(quick=quick, threads=threads)
     return out
 
 

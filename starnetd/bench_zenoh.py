@@ -112,9 +112,9 @@ def _run_case(d: DaemonProcess, tag: str, scenes: int, per_scene: int, ticks: in
             "received": len(received), "expected": expected}
 
 
-def e2e_latency(quick: bool = False) -> dict:
+def e2e_latency(quick: bool = False, threads: int = 1) -> dict:
     ticks = 12 if quick else 30
-    d = DaemonProcess()
+    d = DaemonProcess(threads)
     try:
         out = {}
         for n in (10, 100, 500):
@@ -125,9 +125,9 @@ def e2e_latency(quick: bool = False) -> dict:
         d.close()
 
 
-def capacity_tracks(quick: bool = False, per_scene: int = 100) -> int:
+def capacity_tracks(quick: bool = False, per_scene: int = 100, threads: int = 1) -> int:
     ticks = 8 if quick else 15
-    d = DaemonProcess()
+    d = DaemonProcess(threads)
     best = 0
     try:
         for total in (500, 1000, 1500, 2000, 3000, 4000):
