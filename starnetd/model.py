@@ -279,9 +279,15 @@ ROLLOUT_CHUNK_ROWS = 1024
 class _InferenceCell:
     """An nn.LSTMCell's weights laid out for inference: one addmm per step over a [x | h] buffer.
 
-    Gates are reordered from torch's (i, f, g, o) to (i, f, o, g) so the three sigmoid gates are
-    one contiguous block. Inputs listed in ``constant`` (trailing columns of the cell's input that
-    do not change during a rollout, like the noise z) are folded once into a per-row gate base.
+    Gates are reordered from torch's (i, f, g, o) to (i, f, o, g), and the g rows are doubled so
+    that one sigmoid over the whole gate buffer gives i, f, o and sigmoid(2 g'), from which
+    tanh(g') = 2 sigmoid(2 g') - 1; tanh(c) is computed the same way. Why: per element, torch's
+    CPU tanh costs about twice its sigmoid here (measured: 4.9 vs 2.2 ns), and the gate
+    nonlinearities are the largest cost of a step after the GEMM. The identity is exact in real
+    arithmetic; in float32 it differs from tanh by about 1e-7 absolute.
+
+    Inputs listed in ``constant`` (trailing columns of the cell's input that do not change during
+    a rollout, like the noise z) are folded once into a per-row gate base.
     """
 
     def __init__(self, cell: nn.LSTMCell, constant: int = 0, before: nn.Linear | None = None):
@@ -295,6 +301,9 @@ class _InferenceCell:
         if before is not None:
             bias = bias + w_ih @ before.bias.detach()
             w_ih = w_ih @ before.weight.detach()
+        doubled_g = torch.ones(4 * hd, 1)
+        doubled_g[3 * hd:] = 2.0
+        w_ih, w_hh, bias = w_ih * doubled_g, w_hh * doubled_g, bias * doubled_g[:, 0]
         varying = w_ih.shape[1] - constant
         self.hidden = hd
         self.weight_t = torch.cat([w_ih[:, :varying], w_hh], 1).t().contiguous()  # [In+Hd, 4Hd]
@@ -319,17 +328,18 @@ class _CellRun:
         self.weight_t, self.xh, self.c, self.base = cell.weight_t, xh, c, base
         self.h = xh[:, xh.shape[1] - hd:]                                          # [R, Hd]
         self.gates = xh.new_empty(rows, 4 * hd)                                    # i f o | g
-        self.sigmoid_block, self.g = self.gates[:, :3 * hd], self.gates[:, 3 * hd:]
-        self.i, self.f, self.o = (self.gates[:, k * hd:(k + 1) * hd] for k in range(3))
+        self.i, self.f, self.o, self.g = (self.gates[:, k * hd:(k + 1) * hd] for k in range(4))
         self.scratch = xh.new_empty(rows, hd)
 
     def step(self) -> torch.Tensor:
         """Reads xh, updates c and the h part of xh in place; returns h [R, Hd]."""
         torch.addmm(self.base, self.xh, self.weight_t, out=self.gates)
-        self.sigmoid_block.sigmoid_()
-        self.g.tanh_()
-        self.c.mul_(self.f).addcmul_(self.i, self.g)
-        return torch.mul(self.o, torch.tanh(self.c, out=self.scratch), out=self.h)
+        self.gates.sigmoid_()                     # i, f, o and s = sigmoid(2 g')
+        # c = f c + i tanh(g') = f c + 2 i s - i
+        self.c.mul_(self.f).addcmul_(self.i, self.g, value=2.0).sub_(self.i)
+        # h = o tanh(c) = 2 o sigmoid(2 c) - o
+        torch.mul(self.c, 2.0, out=self.scratch).sigmoid_()
+        return torch.mul(self.o, self.scratch, out=self.h).mul_(2.0).sub_(self.o)
 
 
 class FusedRollout:
