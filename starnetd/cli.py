@@ -353,7 +353,7 @@ def status(as_json, timeout, mode, connect, listen, zenoh_config) -> None:
         click.echo(json.dumps(found))
     else:
         for s in found:
-            lat = s["tick_latency_ms"]
+            lat = {k: "–" if v is None else f"{v:.1f}" for k, v in s["tick_latency_ms"].items()}
             click.echo(f"{s['instance']}: model {s['model']}, up {s['uptime_s']:.0f} s, "
                        f"scenes {s['scenes']}, tracks {s['tracks']}, ticks {s['ticks']}, "
                        f"frames {s['frames_received']} ({s['frames_rejected']} rejected), "

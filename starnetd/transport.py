@@ -99,9 +99,12 @@ class DaemonTransport:
             def wanted(scene: str) -> bool:
                 return asked.intersects(zenoh.KeyExpr(f"{pred_prefix}/{scene}"))
 
-            params = {k: v for k, v in query.parameters.items()}
-            for scene, payload in answer_predictions(wanted, params):
-                query.reply(f"{pred_prefix}/{scene}", payload, encoding=MSGPACK)
+            try:
+                params = dict(query.parameters)      # zenoh.Parameters iterates (key, value)
+                for scene, payload in answer_predictions(wanted, params):
+                    query.reply(f"{pred_prefix}/{scene}", payload, encoding=MSGPACK)
+            except Exception:  # zenoh would swallow it and the asker would see no reply
+                log.exception("answering prediction query %s", query.selector)
 
         status_key = f"{self.keys.status}/{self.instance}"
 

@@ -145,7 +145,8 @@ def test_replayed_zara1_over_zenoh_scores_like_eval_streaming(daemon, data_root)
     assert [p["tick"] for p in latest if p["scene"] == "zara1"] == [max(by_tick)]
     summary = [decode_predictions(r.ok.payload.to_bytes())
                for r in session.get("starnet/pred/zara1?summary=true", timeout=3.0) if r.ok]
-    assert len(summary) == 1 and "trajectories" not in summary[0] and "mean" in summary[0]
+    assert len(summary) == 1 and summary[0]["summary"] and summary[0]["trajectories"] is None
+    assert summary[0]["mean"].shape == (len(by_tick[max(by_tick)]["ids"]), 12, 2)
     one_id = by_tick[max(by_tick)]["ids"][0]
     one = [decode_predictions(r.ok.payload.to_bytes())
            for r in session.get(f"starnet/pred/zara1?track={one_id}", timeout=3.0) if r.ok]
