@@ -245,7 +245,7 @@ def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
     for n in ([10, 50, 100, 200] if quick else [10, 50, 100, 200, 500]):
         progress(f"N={n}: pairwise baseline")
         out["pairwise_ms"][n] = pairwise_tick_ms(n, steps=1 if (quick and n >= 200) else 3)
-    long_tick = 1_000 if quick else 10_000
+    long_tick = 500 if quick else 10_000
     out["flat"] = {"long_tick": long_tick}
     for n in ([10, 100] if quick else [1, 10, 100, 500]):
         progress(f"N={n}: tick 10 vs tick {long_tick}")

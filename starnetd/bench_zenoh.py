@@ -73,7 +73,7 @@ class DaemonProcess:
 
 
 def _run_case(d: DaemonProcess, tag: str, scenes: int, per_scene: int, ticks: int,
-              rate_hz: float = 2.5) -> dict:
+              rate_hz: float = 2.5, drain_s: float = 1.5) -> dict:
     sent: dict[tuple[str, int], int] = {}
     latencies: list[float] = []
     received: set = set()
@@ -102,7 +102,7 @@ def _run_case(d: DaemonProcess, tag: str, scenes: int, per_scene: int, ticks: in
         delay = start + (k + 1) / rate_hz - time.monotonic()
         if delay > 0:
             time.sleep(delay)
-    time.sleep(1.5)
+    time.sleep(drain_s)          # the last predictions are still on their way
     sub.undeclare()
     for pub in pubs:
         pub.undeclare()
@@ -113,26 +113,26 @@ def _run_case(d: DaemonProcess, tag: str, scenes: int, per_scene: int, ticks: in
 
 
 def e2e_latency(quick: bool = False, threads: int = 1) -> dict:
-    ticks = 12 if quick else 30
+    ticks, drain_s = (6, 1.0) if quick else (30, 1.5)
     d = DaemonProcess(threads)
     try:
         out = {}
         for n in (10, 100, 500):
-            out[f"1 scene x {n} tracks"] = _run_case(d, f"lat{n}", 1, n, ticks)
-        out["20 scenes x 25 tracks"] = _run_case(d, "lat20x25", 20, 25, ticks)
+            out[f"1 scene x {n} tracks"] = _run_case(d, f"lat{n}", 1, n, ticks, drain_s=drain_s)
+        out["20 scenes x 25 tracks"] = _run_case(d, "lat20x25", 20, 25, ticks, drain_s=drain_s)
         return out
     finally:
         d.close()
 
 
 def capacity_tracks(quick: bool = False, per_scene: int = 100, threads: int = 1) -> int:
-    ticks = 8 if quick else 15
+    ticks, drain_s = (6, 1.0) if quick else (15, 1.5)
     d = DaemonProcess(threads)
     best = 0
     try:
         for total in (500, 1000, 1500, 2000, 3000, 4000):
             before = d.status()["skipped_decodes"]
-            r = _run_case(d, f"cap{total}", total // per_scene, per_scene, ticks)
+            r = _run_case(d, f"cap{total}", total // per_scene, per_scene, ticks, drain_s=drain_s)
             skipped = d.status()["skipped_decodes"] - before
             if skipped or r["received"] < r["expected"] or r["p99"] > 400.0:
                 break
