@@ -8,7 +8,7 @@ starnetd=.venv/bin/starnetd
 logs=models/training-logs
 mkdir -p "$logs"
 starnet_minutes=${STARNET_MINUTES:-30}
-lstm_minutes=${LSTM_MINUTES:-8}
+lstm_minutes=${LSTM_MINUTES:-16}
 
 train() {  # name test-set minutes [extra flags]
   local name=$1 set=$2 minutes=$3; shift 3

@@ -270,9 +270,10 @@ class CrowdLayout:
                            max(1, members))
 
 
-# Rows of one decoder chunk. Samples are independent during a rollout, so it runs a few samples
-# at a time: a chunk's gates ([rows, 4 * hidden] floats, 1 MiB here) and its [q, dp, h] buffer
-# stay in a core's 2 MiB L2 across the pred_len steps instead of streaming through DRAM.
+# Rows of one decoder chunk. Samples are independent during a rollout, so it can run a few
+# samples at a time, keeping a chunk's gates ([rows, 4 * hidden] floats: 1 MiB at 1024 rows)
+# near the cores' 1 MiB L2 caches across the pred_len steps. Measured here, 1024 to 4096 rows
+# cost the same within noise and 256 was slower (more small ops), so the value is not critical.
 ROLLOUT_CHUNK_ROWS = 1024
 
 
