@@ -90,17 +90,9 @@ class StarNet(nn.Module):
         one (every agent is observed at each tick of its own stream).
         """
         emb = self.crowd_embed(pos)                                          # [..., M, E]
-        if valid is None and layout.groups == 1:
-            return emb.amax(dim=-2, keepdim=True) if emb.shape[-2] else \
-                emb.new_zeros((*emb.shape[:-2], 1, emb.shape[-1]))
         if valid is not None:
             emb = emb.masked_fill(~valid.unsqueeze(-1), -math.inf)
-        # Scatter into a padded [..., G, S, E] grid and take a dense max: its backward is a
-        # gather, where a gather-then-max would backpropagate through a slow index_put.
-        dense = emb.new_full((*emb.shape[:-2], layout.groups, layout.width, emb.shape[-1]),
-                             -math.inf)
-        dense[..., layout.group, layout.slot, :] = emb
-        pooled = dense.amax(dim=-2)                                          # [..., G, E]
+        pooled = _max_by_group(emb, layout)                                  # [..., G, E]
         return torch.where(torch.isfinite(pooled), pooled, torch.zeros_like(pooled))
 
     def centre_pooled(self, crowd: torch.Tensor, stream_group: torch.Tensor,
@@ -232,6 +224,17 @@ class StarNet(nn.Module):
             live = (agent_start <= t).unsqueeze(1)
             enc = (torch.where(live, new_enc[0], enc[0]), torch.where(live, new_enc[1], enc[1]))
         return enc, q, dp, pos, hub, origin, agent_stream, stream_window, crowd
+
+
+def _max_by_group(emb: torch.Tensor, layout: "CrowdLayout") -> torch.Tensor:
+    """emb [..., M, E] -> [..., G, E]: the max over each group's members, -inf for an empty one."""
+    if layout.groups == 1 and emb.shape[-2] > 0:
+        return emb.amax(dim=-2, keepdim=True)
+    # Scatter into a padded [..., G, S, E] grid and take a dense max: its backward is a
+    # gather, where a gather-then-max would backpropagate through a slow index_put.
+    dense = emb.new_full((*emb.shape[:-2], layout.groups, layout.width, emb.shape[-1]), -math.inf)
+    dense[..., layout.group, layout.slot, :] = emb
+    return dense.amax(dim=-2)
 
 
 def _centroids(obs: torch.Tensor, observed: torch.Tensor, ped_window: torch.Tensor,
@@ -380,13 +383,9 @@ class FusedRollout:
         return out.transpose(0, 1)
 
     def _crowd_max(self, pos: torch.Tensor, crowd: "CrowdLayout") -> torch.Tensor:
-        """As StarNet.crowd_max without a validity mask: pos [S, A, 2] -> [S, G, E]."""
-        emb = torch.matmul(pos, self.crowd_embed_t)                              # [S, A, E]
-        if crowd.groups == 1:
-            return emb.amax(dim=1, keepdim=True)
-        dense = emb.new_full((emb.shape[0], crowd.groups, crowd.width, emb.shape[2]), -math.inf)
-        dense[:, crowd.group, crowd.slot, :] = emb
-        return dense.amax(dim=2)           # every crowd of a rollout has a decoded member
+        """As StarNet.crowd_max without a validity mask (every crowd of a rollout has a decoded
+        member, so none is empty): pos [S, A, 2] -> [S, G, E]."""
+        return _max_by_group(torch.matmul(pos, self.crowd_embed_t), crowd)
 
     def _chunk(self, enc_state, q, dp, pos, hub_state, origin, agent_stream, stream_group,
                crowd, z, out) -> None:
