@@ -274,9 +274,10 @@ class CrowdLayout:
 
 
 # Rows of one decoder chunk. Samples are independent during a rollout, so it can run a few
-# samples at a time, keeping a chunk's gates ([rows, 4 * hidden] floats: 1 MiB at 1024 rows)
-# near the cores' 1 MiB L2 caches across the pred_len steps. Measured here, 1024 to 4096 rows
-# cost the same within noise and 256 was slower (more small ops), so the value is not critical.
+# samples at a time, keeping a chunk's step buffers (gates [rows, 4 * hidden] and the gathered
+# per-stream gate terms [rows, 8 * hidden]: 3 MiB at 1024 rows) close to the cores' 1 MiB L2
+# caches across the pred_len steps. Measured here, 512 to 4096 rows cost the same within noise
+# and 256 was slower (more small ops), so the value is not critical.
 ROLLOUT_CHUNK_ROWS = 1024
 
 
@@ -318,18 +319,21 @@ class _InferenceCell:
         """constant [R, C] -> [R, 4Hd]: its share of the gates plus both biases."""
         return torch.addmm(self.bias, constant, self.constant_t)
 
-    def run(self, xh: torch.Tensor, c: torch.Tensor, base: torch.Tensor | None = None) -> "_CellRun":
-        """Buffers for stepping R rows: xh [R, In+Hd] holds (input, h), c [R, Hd]."""
-        return _CellRun(self, xh, c, self.bias if base is None else base)
+    def run(self, xh: torch.Tensor, c: torch.Tensor, base: torch.Tensor | None = None,
+            weight_t: torch.Tensor | None = None) -> "_CellRun":
+        """Buffers for stepping R rows: xh [R, In+Hd] holds (input, h), c [R, Hd]; weight_t
+        replaces the cell's own [In+Hd, 4Hd] layout (the decoder's folded one)."""
+        return _CellRun(self.hidden, self.weight_t if weight_t is None else weight_t, xh, c,
+                        self.bias if base is None else base)
 
 
 class _CellRun:
     """One cell stepping the same R rows repeatedly, every view made once."""
 
-    def __init__(self, cell: _InferenceCell, xh: torch.Tensor, c: torch.Tensor,
+    def __init__(self, hd: int, weight_t: torch.Tensor, xh: torch.Tensor, c: torch.Tensor,
                  base: torch.Tensor):
-        hd, rows = cell.hidden, xh.shape[0]
-        self.weight_t, self.xh, self.c, self.base = cell.weight_t, xh, c, base
+        rows = xh.shape[0]
+        self.weight_t, self.xh, self.c, self.base = weight_t, xh, c, base
         self.h = xh[:, xh.shape[1] - hd:]                                          # [R, Hd]
         self.gates = xh.new_empty(rows, 4 * hd)                                    # i f o | g
         self.i, self.f, self.o, self.g = (self.gates[:, k * hd:(k + 1) * hd] for k in range(4))
@@ -338,6 +342,10 @@ class _CellRun:
     def step(self) -> torch.Tensor:
         """Reads xh, updates c and the h part of xh in place; returns h [R, Hd]."""
         torch.addmm(self.base, self.xh, self.weight_t, out=self.gates)
+        return self.activate()
+
+    def activate(self) -> torch.Tensor:
+        """The step after its gate pre-activations are in ``gates``."""
         self.gates.sigmoid_()                     # i, f, o and s = sigmoid(2 g')
         # c = f c + i tanh(g') = f c + 2 i s - i
         self.c.mul_(self.f).addcmul_(self.i, self.g, value=2.0).sub_(self.i)
@@ -346,27 +354,56 @@ class _CellRun:
         return torch.mul(self.o, self.scratch, out=self.h).mul_(2.0).sub_(self.o)
 
 
+def _folded(product: torch.Tensor) -> torch.Tensor:
+    """A weight product computed in float64 and stored in float32: folding must not add error."""
+    return product.to(torch.float32).contiguous()
+
+
 class FusedRollout:
     """``StarNet.rollout`` without autograd, for evaluation and the streaming engine.
 
-    Same arithmetic as the step functions (equal to float rounding; a test holds them to 1e-5),
-    arranged so that a decoder step is one GEMM plus a handful of in-place pointwise ops on
-    preallocated buffers: no per-step concatenation, the noise's share of the gates computed
-    once, and sample chunks sized to stay in cache (ROLLOUT_CHUNK_ROWS).
+    The same function as the step functions (equal to float rounding; a test holds them to 1e-5),
+    with its algebra rearranged so that a decoder step after the first multiplies only h:
+
+    * dp = W8 h + b8 is the previous step's head output, so its gate term W_dp dp folds into
+      the recurrent weights: (W_hh + W_dp W8) h + W_dp b8;
+    * q = r (*) W5 u, u = p - origin being 2-D, so W_q q = u_x G_x + u_y G_y with
+      G_c = W_q (r (*) W5[:, c]) = r B_c: per hub stream and sample, not per row. r = W4 h_hub
+      + b4, so G = h_hub (W4^T B) + b4 B is one small GEMM over the hub rows (K = hub_hidden);
+      each row then adds its stream's two gate vectors scaled by its own u (two fused
+      multiply-adds per gate). Without interaction r = 1 and G is a constant.
+    * the noise's share of the gates is computed once; the hub's W2 is folded into its LSTM.
+
+    So the per-row GEMM of a step has K = host_hidden (64) instead of E + 2 + Hd (130): about
+    half the multiplications of the model as written. The first step, whose q and dp are
+    observed, uses the unfolded weights. Sample chunks are sized to stay in cache.
     """
 
     def __init__(self, model: StarNet):
         def t(linear: nn.Linear) -> torch.Tensor:
             return linear.weight.detach().t().contiguous()
 
+        e, hd = model.cfg.crowd_embed, model.cfg.host_hidden
         self.decoder = _InferenceCell(model.decoder, constant=model.cfg.noise_dim)
         self.head_t, self.head_b = t(model.head), model.head.bias.detach()        # [Hd, 2]
-        self.host_embed_t = t(model.host_embed)                                   # [2, E]
+        self.head_w = model.head.weight.detach().contiguous()                    # [2, Hd]
+        self.head_b_col = self.head_b.unsqueeze(1).contiguous()                  # [2, 1]
+        full = self.decoder.weight_t.double()                                     # [E+2+Hd, 4Hd]
+        w_q, w_dp, w_h = full[:e], full[e:e + 2], full[e + 2:]
+        self.step_t = _folded(w_h + self.head_t.double() @ w_dp)                  # [Hd, 4Hd]
+        self.step_shift = _folded(self.head_b.double() @ w_dp)                    # [4Hd]
+        w5 = model.host_embed.weight.detach().double()                            # [E, 2]
+        # B_c[e, g] = W5[e, c] W_q[g, e], both coordinates side by side: [E, 2 * 4Hd]
+        per_coord = torch.cat([w5[:, c:c + 1] * w_q for c in range(2)], dim=1)
         self.interaction = model.cfg.interaction
         if self.interaction:
             self.crowd_embed_t = t(model.crowd_embed)                             # [2, E]
             self.hub = _InferenceCell(model.hub_lstm, before=model.hub_embed)     # W2 folded in
-            self.hub_out_t, self.hub_out_b = t(model.hub_out), model.hub_out.bias.detach()
+            w4 = model.hub_out.weight.detach().double()                           # [E, Hh]
+            self.stream_gates_t = _folded(w4.t() @ per_coord)                     # [Hh, 8Hd]
+            self.stream_gates_b = _folded(model.hub_out.bias.detach().double() @ per_coord)
+        else:
+            self.constant_gates = _folded(per_coord.sum(0).view(2, 4 * hd))       # [2, 4Hd]
 
     def rollout(self, enc_state: State, q, dp, pos, hub_state, origin, agent_stream,
                 stream_group, crowd, z, pred_len: int) -> torch.Tensor:
@@ -393,15 +430,16 @@ class FusedRollout:
         samples, agents = z.shape[:2]
         rows, e, hd = samples * agents, q.shape[1], self.decoder.hidden
         streams = origin.shape[0]
-        xh = q.new_empty(samples, agents, e + 2 + hd)             # [S, A, q | dp | h]
-        xh[:, :, :e], xh[:, :, e:e + 2], xh[:, :, e + 2:] = q, dp, enc_state[0]
-        xh = xh.view(rows, e + 2 + hd)                            # sample-major rows
-        q_in, dp_in = xh[:, :e], xh[:, e:e + 2]
-        decoder = self.decoder.run(xh, enc_state[1].repeat(samples, 1),
-                                   base=self.decoder.base(z.reshape(rows, -1)))
-        # W5 (p - origin) = W5 p - W5 origin: the origin's share once, [R, E]
-        origin_emb = -(origin[agent_stream] @ self.host_embed_t).repeat(samples, 1)
-        stream_k = _sample_offsets(agent_stream, streams, samples)  # [R]
+        first_in = q.new_empty(samples, agents, e + 2 + hd)      # [S, A, q | dp | h], step 1
+        first_in[:, :, :e], first_in[:, :, e:e + 2], first_in[:, :, e + 2:] = q, dp, enc_state[0]
+        h = q.new_empty(rows, hd)                                 # sample-major rows
+        base = self.decoder.base(z.reshape(rows, -1))             # [R, 4Hd] noise + biases
+        decoder = self.decoder.run(h, enc_state[1].repeat(samples, 1), base=base,
+                                   weight_t=self.step_t)
+        torch.addmm(base, first_in.view(rows, -1), self.decoder.weight_t, out=decoder.gates)
+        base.add_(self.step_shift)                                # steps 2.. (dp folded)
+        row_origin = origin[agent_stream].repeat(samples, 1)      # [R, 2]
+        u = q.new_empty(rows, 2)                                  # p - origin of its stream
         if hub_state is not None:
             hh = self.hub.hidden
             hub_xh = q.new_empty(samples, streams, e + hh)        # [S, H, pooled | h]
@@ -410,21 +448,63 @@ class FusedRollout:
             hub = self.hub.run(hub_xh.view(samples * streams, e + hh),
                                hub_state[1].repeat(samples, 1))
             crowd_origin = origin @ self.crowd_embed_t            # [H, E] = W1 c (eq. 1 + 4)
+            stream_term = _StreamTerm(agent_stream, streams, samples, 4 * hd)
+        dp_t = q.new_empty(2, rows)                               # head output, transposed
         p = pos.repeat(samples, 1)                                # [R, 2]
         positions = [out[j].view(rows, 2) for j in range(out.shape[0])]
         for j, out_j in enumerate(positions):
-            h = decoder.step()
-            step = torch.addmm(self.head_b, h, self.head_t, out=dp_in)   # [R, 2], next dp
+            if j > 0:
+                torch.addmm(base, h, self.step_t, out=decoder.gates)
+                if hub_state is None:
+                    decoder.gates.addmm_(u, self.constant_gates)
+                else:
+                    stream_term.add_to(decoder.gates, u, stream_gates)
+            decoder.activate()
+            # W8 h as [2, Hd] @ h^T: measured twice as fast here as h @ W8^T's 2-column output
+            step = torch.addmm(self.head_b_col, self.head_w, h.t(), out=dp_t).t()  # [R, 2]
             p = torch.add(p, step, out=out_j)
             if j + 1 == len(positions):
                 break
+            torch.sub(p, row_origin, out=u)
             if hub_state is None:
-                torch.addmm(origin_emb, p, self.host_embed_t, out=q_in)
                 continue
             crowd_max = self._crowd_max(p.view(samples, agents, 2), crowd)        # [S, G, E]
             per_stream = crowd_max.expand(-1, streams, -1) if crowd.groups == 1 else \
                 torch.index_select(crowd_max, 1, stream_group)                    # [S, H, E]
             torch.sub(per_stream, crowd_origin, out=pooled_in)
-            r_stream = torch.addmm(self.hub_out_b, hub.step(), self.hub_out_t)    # [S*H, E]
-            torch.mul(torch.index_select(r_stream, 0, stream_k),
-                      torch.addmm(origin_emb, p, self.host_embed_t), out=q_in)
+            stream_gates = torch.addmm(self.stream_gates_b, hub.step(),
+                                       self.stream_gates_t)                       # [S*H, 8Hd]
+
+
+# A sample reading at most this many hub streams adds its rows' stream terms with one batched
+# GEMM over one-hot rows (K = 2 x streams); more streams (evaluation batches of many windows)
+# gather each row's two gate vectors instead. Measured at 1000 rows: one stream 38 us, eight
+# 121 us, the gather 127 us whatever the count.
+ONE_HOT_STREAMS = 8
+
+
+class _StreamTerm:
+    """Adds u_x G_x[stream] + u_y G_y[stream] to every row's gates (FusedRollout's q term)."""
+
+    def __init__(self, agent_stream: torch.Tensor, streams: int, samples: int, width: int):
+        agents = agent_stream.shape[0]
+        self.samples, self.agents, self.streams, self.width = samples, agents, streams, width
+        if streams <= ONE_HOT_STREAMS:
+            self.one_hot = torch.zeros(agents, streams, 1)
+            self.one_hot[torch.arange(agents), agent_stream] = 1.0            # [A, H, 1]
+            self.scaled = torch.empty(samples, agents, streams, 2)            # [S, A, H, 2]
+        else:
+            self.row_stream = _sample_offsets(agent_stream, streams, samples)  # [R] into S*H
+            self.row_gates = torch.empty(samples * agents, 2 * width)          # [R, G_x | G_y]
+
+    def add_to(self, gates: torch.Tensor, u: torch.Tensor, stream_gates: torch.Tensor) -> None:
+        """gates [R, W] += per row; u [R, 2]; stream_gates [S*H, 2W] = (G_x | G_y) per stream."""
+        s, a, h, w = self.samples, self.agents, self.streams, self.width
+        if self.streams <= ONE_HOT_STREAMS:
+            # [S, A, 2H] (one-hot x u, index 2 stream + coordinate) @ [S, 2H, W]
+            torch.mul(self.one_hot, u.view(s, a, 1, 2), out=self.scaled)
+            gates.view(s, a, w).baddbmm_(self.scaled.view(s, a, 2 * h),
+                                         stream_gates.view(s, 2 * h, w))
+        else:
+            torch.index_select(stream_gates, 0, self.row_stream, out=self.row_gates)
+            gates.addcmul_(self.row_gates[:, :w], u[:, :1]).addcmul_(self.row_gates[:, w:], u[:, 1:])

@@ -127,13 +127,17 @@ def test_rotation_invariance_is_learned(data_root):
         assert abs(rot["fde"] - ref["fde"]) < 0.04, (deg, rot["fde"], ref["fde"])
 
 
-@pytest.mark.parametrize("chunk_rows,interaction", [(1024, True), (7, True), (1024, False)])
-def test_fused_inference_rollout_matches_the_training_step_functions(zara1_test, monkeypatch,
-                                                                     chunk_rows, interaction):
+@pytest.mark.parametrize("chunk_rows,one_hot_streams,interaction",
+                         [(1024, 8, True), (7, 8, True), (1024, 1000, True), (1024, 8, False)])
+def test_fused_inference_rollout_matches_the_training_step_functions(
+        zara1_test, monkeypatch, chunk_rows, one_hot_streams, interaction):
     """Evaluation and streaming decode through FusedRollout; training through the step
-    functions. They must compute the same thing, whatever the sample chunking."""
+    functions. They must compute the same thing, whatever the sample chunking and whichever
+    way the per-stream gate terms are added (gathered for these 15 windows' streams, or by
+    one-hot rows when the limit is raised)."""
     import starnetd.model as model_module
     monkeypatch.setattr(model_module, "ROLLOUT_CHUNK_ROWS", chunk_rows)
+    monkeypatch.setattr(model_module, "ONE_HOT_STREAMS", one_hot_streams)
     torch.manual_seed(2)
     model = StarNet(ModelConfig(interaction=interaction)).eval()
     b = collate(data.windows(zara1_test)[30:45])
