@@ -349,9 +349,11 @@ class _CellRun:
         self.gates.sigmoid_()                     # i, f, o and s = sigmoid(2 g')
         # c = f c + i tanh(g') = f c + 2 i s - i
         self.c.mul_(self.f).addcmul_(self.i, self.g, value=2.0).sub_(self.i)
-        # h = o tanh(c) = 2 o sigmoid(2 c) - o
-        torch.mul(self.c, 2.0, out=self.scratch).sigmoid_()
-        return torch.mul(self.o, self.scratch, out=self.h).mul_(2.0).sub_(self.o)
+        # h = o tanh(c) = 2 o sigmoid(2 c) - o; x + x rather than 2 * x: a Python scalar
+        # operand costs a tensor conversion per call, a fifth of these small ops' time
+        torch.add(self.c, self.c, out=self.scratch).sigmoid_()
+        h = torch.mul(self.o, self.scratch, out=self.h)
+        return h.add_(h).sub_(self.o)
 
 
 def _folded(product: torch.Tensor) -> torch.Tensor:

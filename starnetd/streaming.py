@@ -245,10 +245,11 @@ class SceneEngine:
         self._expire(T)
         ids = list(observed)
         pos = torch.tensor([observed[i] for i in ids], dtype=torch.float32).reshape(-1, 2)
-        tracks = [self._resolve(tid, T, p) for tid, p in zip(ids, pos.numpy())]
-        for track, p in zip(tracks, pos):
+        pos_np = pos.numpy()                                                      # [N, 2] view
+        tracks = [self._resolve(tid, T, p) for tid, p in zip(ids, pos_np)]
+        for i, track in enumerate(tracks):
             if T - track.last_tick > 1:
-                self._catch_up(track, p, T)
+                self._catch_up(track, pos[i], T)
 
         # A new hub stream starts in the slot of the one retired after the previous tick.
         j_new = T % L
@@ -280,7 +281,7 @@ class SceneEngine:
         self._enc_h[slots] = h.view(n, L, -1)
         self._enc_c[slots] = c.view(n, L, -1)
 
-        for track, p in zip(tracks, pos.numpy()):
+        for track, p in zip(tracks, pos_np):
             track.last_tick = T
             track.last_pos = p.copy()
         history = np.array([min(T - t.first_tick + 1, L) for t in tracks])
