@@ -3,8 +3,11 @@
 Figures are medians over repeated ticks of a synthetic scene (walkers on straight lines with
 jitter; the cost of a tick does not depend on what the people do, only on how many there are).
 
-* floor: FLOPs of the gate matmuls of one tick (hub, encoder rows, decoder rollout) divided by
-  the GEMM throughput measured here, now, at exactly those shapes;
+* floor: FLOPs of the gate matmuls of one tick (hub, encoder rows, decoder rollout) of the model
+  as written, divided by the GEMM throughput measured here, now, at exactly those shapes. The
+  fused inference path folds dp and q out of the decoder's GEMM (model.py) and performs about
+  half those FLOPs ("fused GFLOP/tick"), so a tick below the floor is possible in principle;
+* fused: the FLOPs FusedRollout actually performs, for comparison;
 * tick: the streaming engine's push of one frame, steady state;
 * flat: the same at tick 10 and at tick ``long_tick`` of one long scene (encoder-only ticks in
   between, which leave the state exactly as decoded ticks would);
@@ -58,17 +61,35 @@ def tick_flops(cfg: ModelConfig, n: int, samples: int, pred_len: int, obs_len: i
     return 2.0 * (hub + enc + dec)
 
 
-def gemm_gflops(rows: int, inner: int, cols: int, repeats: int = 30) -> float:
-    a, b = torch.randn(rows, inner), torch.randn(inner, cols)
-    out = torch.empty(rows, cols)
+def fused_tick_flops(cfg: ModelConfig, n: int, samples: int, pred_len: int, obs_len: int,
+                     streams: int = 1) -> float:
+    """Multiply-adds x 2 that FusedRollout actually performs for one tick (model.py: after the
+    first decoder step, dp and q are folded out of the per-row GEMM), with ``streams`` hub
+    streams read per sample (1 in the benchmark's steady state: every track has a full history)."""
+    e, hh, hd, zd = cfg.crowd_embed, cfg.hub_hidden, cfg.host_hidden, cfg.noise_dim
+    rows = samples * n
+    enc = n * obs_len * 4 * hd * (e + 2 + hd)
+    hub = obs_len * 4 * hh * (e + hh) + samples * (pred_len - 1) * streams * (
+        4 * hh * (e + hh) + 8 * hd * hh)                       # hub LSTM + its gate vectors
+    dec = rows * 4 * hd * (zd + e + 2 + hd) + (pred_len - 1) * rows * 4 * hd * (hd + 2 * streams)
+    return 2.0 * (enc + hub + dec)
+
+
+def _median_us(fn, repeats: int = 30) -> float:
     for _ in range(3):
-        torch.mm(a, b, out=out)
+        fn()
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
-        torch.mm(a, b, out=out)
+        fn()
         times.append(time.perf_counter() - t)
-    return 2.0 * rows * inner * cols / statistics.median(times) / 1e9
+    return 1e6 * statistics.median(times)
+
+
+def gemm_gflops(rows: int, inner: int, cols: int, repeats: int = 30) -> float:
+    a, b = torch.randn(rows, inner), torch.randn(inner, cols)
+    out = torch.empty(rows, cols)
+    return 2.0 * rows * inner * cols / _median_us(lambda: torch.mm(a, b, out=out), repeats) / 1e3
 
 
 def floor_ms(cfg: ModelConfig, n: int, samples: int, pred_len: int, obs_len: int) -> float:
@@ -79,6 +100,22 @@ def floor_ms(cfg: ModelConfig, n: int, samples: int, pred_len: int, obs_len: int
     dec_s = pred_len * (dec_rows * 4 * hd * (e + 2 + zd + hd) * 2) / \
         (gemm_gflops(dec_rows, e + 2 + zd + hd, 4 * hd) * 1e9)
     return 1e3 * (enc_s + dec_s)
+
+
+def kernel_bound_ms(cfg: ModelConfig, n: int, samples: int, pred_len: int) -> float:
+    """What the fused rollout cannot avoid with torch's kernels: per decoder step and sample
+    chunk, its h GEMM ([rows, Hd] x [Hd, 4Hd] plus the per-row base) and the five sigmoids per
+    hidden unit (gates and tanh(c)), timed here at the chunk's shapes; the encoder, the hub and
+    every smaller op are left out, so a tick can only be slower."""
+    from .model import ROLLOUT_CHUNK_ROWS
+    hd = cfg.host_hidden
+    per_chunk = max(1, min(samples, ROLLOUT_CHUNK_ROWS // n))
+    chunks, rows = -(-samples // per_chunk), per_chunk * n
+    h, w, base = torch.randn(rows, hd), torch.randn(hd, 4 * hd), torch.randn(rows, 4 * hd)
+    gates, c = torch.empty(rows, 4 * hd), torch.randn(rows, hd)
+    step_us = (_median_us(lambda: torch.addmm(base, h, w, out=gates))
+               + _median_us(lambda: gates.sigmoid_()) + _median_us(lambda: c.sigmoid_()))
+    return 1e-3 * pred_len * chunks * step_us
 
 
 def engine_tick_ms(model: StarNet, n: int, samples: int = 20, warm: int = 10, measured: int = 20,
@@ -200,12 +237,7 @@ def codec_us(repeats: int = 200) -> dict:
                            encode_predictions)
 
     def median_us(fn) -> float:
-        times = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t)
-        return 1e6 * statistics.median(times)
+        return _median_us(fn, repeats)
 
     out = {}
     rng = np.random.default_rng(0)
@@ -235,10 +267,14 @@ def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
     sizes = [1, 10, 50, 100, 200, 500] if quick else [1, 10, 50, 100, 200, 500, 1000]
     out: dict = {"threads": threads, "samples": cfg.samples, "pred_len": cfg.pred_len,
                  "obs_len": cfg.obs_len, "torch": torch.__version__, "python": sys.version.split()[0],
-                 "floor_ms": {}, "tick_ms": {}, "pairwise_ms": {}, "gflop_per_tick": {}}
+                 "floor_ms": {}, "tick_ms": {}, "pairwise_ms": {}, "gflop_per_tick": {},
+                 "fused_gflop_per_tick": {}, "kernel_bound_ms": {}}
     for n in sizes:
         progress(f"N={n}: floor and tick")
         out["gflop_per_tick"][n] = tick_flops(model.cfg, n, cfg.samples, cfg.pred_len, cfg.obs_len) / 1e9
+        out["fused_gflop_per_tick"][n] = fused_tick_flops(model.cfg, n, cfg.samples, cfg.pred_len,
+                                                          cfg.obs_len) / 1e9
+        out["kernel_bound_ms"][n] = kernel_bound_ms(model.cfg, n, cfg.samples, cfg.pred_len)
         out["floor_ms"][n] = floor_ms(model.cfg, n, cfg.samples, cfg.pred_len, cfg.obs_len)
         measured = 5 if (quick and n >= 200) else (10 if n >= 500 else 20)
         out["tick_ms"][n] = engine_tick_ms(model, n, measured=measured)
@@ -264,12 +300,18 @@ def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
 
 def format_table(r: dict) -> str:
     lines = [f"threads {r['threads']}, K={r['samples']}, pred_len {r['pred_len']}, torch {r['torch']}",
-             "", "| N | GFLOP/tick | floor ms | tick ms | tick / floor | pairwise ms | pairwise / tick |",
-             "|---|---|---|---|---|---|---|"]
+             "", "| N | GFLOP/tick | fused GFLOP/tick | floor ms | GEMM+σ ms | tick ms | "
+             "tick / floor | pairwise ms | pairwise / tick |", "|---|---|---|---|---|---|---|---|---|"]
+
+    def cell(key: str, n: int, fmt: str) -> str:
+        value = r.get(key, {}).get(n)
+        return "" if value is None else format(value, fmt)
+
     for n in r["tick_ms"]:
         pw = r["pairwise_ms"].get(n)
         tick, floor = r["tick_ms"][n], r["floor_ms"][n]
-        lines.append(f"| {n} | {r['gflop_per_tick'][n]:.3f} | {floor:.2f} | {tick:.2f} | "
+        lines.append(f"| {n} | {r['gflop_per_tick'][n]:.3f} | {cell('fused_gflop_per_tick', n, '.3f')} | "
+                     f"{floor:.2f} | {cell('kernel_bound_ms', n, '.2f')} | {tick:.2f} | "
                      f"{tick / floor:.2f} | {'' if pw is None else f'{pw:.1f}'} | "
                      f"{'' if pw is None else f'{pw / tick:.1f}x'} |")
     flat = r["flat"]

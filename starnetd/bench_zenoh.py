@@ -130,7 +130,7 @@ def capacity_tracks(quick: bool = False, per_scene: int = 100, threads: int = 1)
     d = DaemonProcess(threads)
     best = 0
     try:
-        for total in (500, 1000, 1500, 2000, 3000, 4000):
+        for total in (500, 750, 1000, 1250, 1500, 2000, 2500, 3000, 4000):
             before = d.status()["skipped_decodes"]
             r = _run_case(d, f"cap{total}", total // per_scene, per_scene, ticks, drain_s=drain_s)
             skipped = d.status()["skipped_decodes"] - before

@@ -3,9 +3,9 @@
 The batch ``forward`` used for training and evaluation is built from the same step functions
 (``crowd_max``, ``hub_step``, ``host_input``, ``encode_step``, ``rollout``) that the streaming
 engine calls one tick at a time, so the two agree by construction. Without autograd, ``rollout``
-runs ``FusedRollout``: the same arithmetic with the LSTM weights laid out for one GEMM per step
-(tests hold it to the step functions within 1e-5); evaluation and streaming both use it. This
-module holds no per-track state.
+runs ``FusedRollout``: the same function with its algebra rearranged so that a decoder step
+multiplies only the hidden state (tests hold it to the step functions within 1e-5); evaluation
+and streaming both use it. This module holds no per-track state.
 
 Choices where the paper is ambiguous (also in README "Model"):
 

@@ -17,12 +17,24 @@ def test_tick_flops_counts_the_gate_matmuls():
     assert bench.tick_flops(cfg, n, k, t, l) == 2.0 * (dec + enc + hub)
 
 
+def test_fused_tick_flops_counts_what_the_folded_decoder_multiplies():
+    cfg = ModelConfig()
+    n, k, t, l = 100, 20, 12, 8
+    # first decoder step on [q, dp, z | h] (138), then h (64) plus the one-stream term (2)
+    dec = k * n * 4 * 64 * 138 + (t - 1) * k * n * 4 * 64 * (64 + 2)
+    enc = n * l * 4 * 64 * (66 + 64)
+    hub = l * 4 * 32 * 96 + k * (t - 1) * (4 * 32 * 96 + 8 * 64 * 32)
+    assert bench.fused_tick_flops(cfg, n, k, t, l) == 2.0 * (dec + enc + hub)
+    assert bench.fused_tick_flops(cfg, n, k, t, l) < 0.55 * bench.tick_flops(cfg, n, k, t, l)
+
+
 def test_engine_and_pairwise_tick_run_and_scale(tmp_path):
     torch.manual_seed(0)
     model = StarNet().eval()
     assert bench.engine_tick_ms(model, 5, samples=4, warm=3, measured=3) > 0
     assert bench.pairwise_tick_ms(5, samples=2, pred_len=2, steps=1) > 0
     assert bench.floor_ms(model.cfg, 5, 4, 12, 8) > 0
+    assert bench.kernel_bound_ms(model.cfg, 5, 4, 12) > 0
     mem = bench.memory_per_track_bytes(model, n=50)
     assert mem["state_bytes"] == 2 * 8 * 64 * 4          # h and c, obs_len rows of 64 floats
 
@@ -30,10 +42,11 @@ def test_engine_and_pairwise_tick_run_and_scale(tmp_path):
 def test_table_renders_every_measured_size():
     r = {"threads": 2, "samples": 20, "pred_len": 12, "torch": "x",
          "tick_ms": {1: 2.0, 10: 4.0}, "floor_ms": {1: 1.0, 10: 2.0},
-         "gflop_per_tick": {1: 0.1, 10: 0.2}, "pairwise_ms": {10: 80.0},
+         "gflop_per_tick": {1: 0.1, 10: 0.2}, "fused_gflop_per_tick": {1: 0.05, 10: 0.1},
+         "kernel_bound_ms": {10: 1.5}, "pairwise_ms": {10: 80.0},
          "flat": {"long_tick": 100, 10: {"tick_10_ms": 4.0, "tick_100_ms": 4.1}},
          "memory_per_track": {"total_bytes": 4096, "state_bytes": 4096, "python_bytes": 0},
          "codec_us": {"detections_100": {"bytes": 10, "encode_us": 1, "decode_us": 1}}}
     table = bench.format_table(r)
-    assert "| 10 | 0.200 | 2.00 | 4.00 | 2.00 | 80.0 | 20.0x |" in table
+    assert "| 10 | 0.200 | 0.100 | 2.00 | 1.50 | 4.00 | 2.00 | 80.0 | 20.0x |" in table
     assert "| 10 | 4.00 | 4.10 |" in table
