@@ -32,7 +32,7 @@ import torch
 from torch import nn
 
 from .config import EngineConfig, ModelConfig
-from .model import StarNet
+from .model import StarNet, chunk_samples
 from .streaming import SceneEngine
 
 log = logging.getLogger(__name__)
@@ -105,17 +105,19 @@ def floor_ms(cfg: ModelConfig, n: int, samples: int, pred_len: int, obs_len: int
 def kernel_bound_ms(cfg: ModelConfig, n: int, samples: int, pred_len: int) -> float:
     """What the fused rollout cannot avoid with torch's kernels: per decoder step and sample
     chunk, its h GEMM ([rows, Hd] x [Hd, 4Hd] plus the per-row base) and the five sigmoids per
-    hidden unit (gates and tanh(c)), timed here at the chunk's shapes; the encoder, the hub and
+    hidden unit (gates and tanh(c)), timed here at the chunks' shapes; the encoder, the hub and
     every smaller op are left out, so a tick can only be slower."""
-    from .model import ROLLOUT_CHUNK_ROWS
-    hd = cfg.host_hidden
-    per_chunk = max(1, min(samples, ROLLOUT_CHUNK_ROWS // n))
-    chunks, rows = -(-samples // per_chunk), per_chunk * n
-    h, w, base = torch.randn(rows, hd), torch.randn(hd, 4 * hd), torch.randn(rows, 4 * hd)
-    gates, c = torch.empty(rows, 4 * hd), torch.randn(rows, hd)
-    step_us = (_median_us(lambda: torch.addmm(base, h, w, out=gates))
-               + _median_us(lambda: gates.sigmoid_()) + _median_us(lambda: c.sigmoid_()))
-    return 1e-3 * pred_len * chunks * step_us
+    hd, per_chunk = cfg.host_hidden, chunk_samples(samples, n)
+    chunk_sizes = [min(per_chunk, samples - k0) for k0 in range(0, samples, per_chunk)]
+
+    def step_us(rows: int) -> float:
+        h, w, base = torch.randn(rows, hd), torch.randn(hd, 4 * hd), torch.randn(rows, 4 * hd)
+        gates, c = torch.empty(rows, 4 * hd), torch.randn(rows, hd)
+        return (_median_us(lambda: torch.addmm(base, h, w, out=gates))
+                + _median_us(lambda: gates.sigmoid_()) + _median_us(lambda: c.sigmoid_()))
+
+    timed = {k: step_us(k * n) for k in set(chunk_sizes)}
+    return 1e-3 * pred_len * sum(timed[k] for k in chunk_sizes)
 
 
 def engine_tick_ms(model: StarNet, n: int, samples: int = 20, warm: int = 10, measured: int = 20,
@@ -278,9 +280,6 @@ def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
         out["floor_ms"][n] = floor_ms(model.cfg, n, cfg.samples, cfg.pred_len, cfg.obs_len)
         measured = 5 if (quick and n >= 200) else (10 if n >= 500 else 20)
         out["tick_ms"][n] = engine_tick_ms(model, n, measured=measured)
-    for n in ([10, 50, 100, 200] if quick else [10, 50, 100, 200, 500]):
-        progress(f"N={n}: pairwise baseline")
-        out["pairwise_ms"][n] = pairwise_tick_ms(n, steps=1 if (quick and n >= 200) else 3)
     long_tick = 500 if quick else 10_000
     out["flat"] = {"long_tick": long_tick}
     for n in ([10, 100] if quick else [1, 10, 100, 500]):
@@ -295,6 +294,12 @@ def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
         out["e2e_ms"] = e2e_latency(quick=quick, threads=threads)
         progress("capacity at 2.5 Hz")
         out["capacity_tracks"] = capacity_tracks(quick=quick, threads=threads)
+    # Last: at N = 500 the pairwise model allocates ~10 GB per step, and the machine is slower
+    # for a while after that (measured: small-N ticks twice as slow), which must not touch
+    # the figures above.
+    for n in ([10, 50, 100, 200] if quick else [10, 50, 100, 200, 500]):
+        progress(f"N={n}: pairwise baseline")
+        out["pairwise_ms"][n] = pairwise_tick_ms(n, steps=1 if (quick and n >= 200) else 3)
     return out
 
 

@@ -273,12 +273,19 @@ class CrowdLayout:
                            max(1, members))
 
 
-# Rows of one decoder chunk. Samples are independent during a rollout, so it can run a few
-# samples at a time, keeping a chunk's step buffers (gates [rows, 4 * hidden] and the gathered
-# per-stream gate terms [rows, 8 * hidden]: 3 MiB at 1024 rows) close to the cores' 1 MiB L2
-# caches across the pred_len steps. Measured here, 512 to 4096 rows cost the same within noise
-# and 256 was slower (more small ops), so the value is not critical.
-ROLLOUT_CHUNK_ROWS = 1024
+# Most rows of one decoder chunk. Samples are independent during a rollout, so it can run a
+# few samples at a time, keeping a chunk's step buffers (gates [rows, 4 * hidden]: 2 MiB at
+# 2048 rows) near the cores' 1 MiB L2 caches across the pred_len steps. Each chunk also pays
+# the per-step small ops (hub, head) once, so fewer chunks are cheaper until the buffers
+# leave the cache. Measured here (engine tick, 2 threads): 2048 and 4096 rows cost the same
+# within noise, 1024 was 5-10 % slower at N = 100 to 500 and 20 % at N = 60.
+ROLLOUT_CHUNK_ROWS = 2048
+
+
+def chunk_samples(samples: int, agents: int) -> int:
+    """Samples per decoder chunk: at most ROLLOUT_CHUNK_ROWS rows, chunks as even as can be."""
+    chunks = -(-samples // max(1, min(samples, ROLLOUT_CHUNK_ROWS // max(agents, 1))))
+    return -(-samples // chunks)
 
 
 class _InferenceCell:
@@ -414,7 +421,7 @@ class FusedRollout:
         out = pos.new_empty(pred_len, samples, agents, 2)
         if agents == 0:
             return out.transpose(0, 1)
-        chunk = max(1, min(samples, ROLLOUT_CHUNK_ROWS // agents))
+        chunk = chunk_samples(samples, agents)
         for k0 in range(0, samples, chunk):
             k1 = min(samples, k0 + chunk)
             self._chunk(enc_state, q, dp, pos, hub_state, origin, agent_stream, stream_group,
