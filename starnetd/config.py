@@ -108,13 +108,23 @@ class DaemonConfig:
     keys: KeysConfig = field(default_factory=KeysConfig)
     max_message_bytes: int = 1 << 20         # larger detection payloads are rejected
     max_scenes: int = 256                    # new scenes beyond this are rejected
-    inbox_frames: int = 4096                 # frames waiting for the worker, all scenes together
+    inbox_frames: int = 4096                 # frames waiting for the workers, all scenes together
     scene_idle_s: float = 60.0               # a scene with no frames this long is forgotten
     log_every_s: float = 10.0                # rate limit of per-reason rejection log lines
     shutdown_timeout_s: float = 2.0
-    # Intra-op threads of the worker. 1 by default: at tens of tracks a step is too small to
+    # Intra-op threads of each worker. 1 by default: at tens of tracks a step is too small to
     # split, and spinning OpenMP threads on a busy host cost far more than they give.
     torch_threads: int = 1
+    # Inference workers, each owning the scenes hashed to it (daemon.worker_of). Several scenes
+    # on a host with C cores: workers = C, torch_threads = 1 (measured on 2 cores, 4 scenes of
+    # 100 tracks: 16 % more ticks per second than 1 worker x 2 threads); one large scene:
+    # workers = 1, torch_threads = C (lower latency for that scene).
+    workers: int = 1
+
+    def __post_init__(self):
+        if self.workers < 1 or self.torch_threads < 1 or self.inbox_frames < self.workers:
+            raise ValueError(f"need workers >= 1, torch_threads >= 1 and inbox_frames >= workers; "
+                             f"got {self.workers}, {self.torch_threads}, {self.inbox_frames}")
 
 
 class ConfigError(ValueError):
