@@ -292,8 +292,14 @@ def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
         from .bench_zenoh import capacity_tracks, e2e_latency
         progress("end-to-end latency over Zenoh")
         out["e2e_ms"] = e2e_latency(quick=quick, threads=threads)
-        progress("capacity at 2.5 Hz")
-        out["capacity_tracks"] = capacity_tracks(quick=quick, threads=threads)
+        # Scenes of 100 tracks: one worker per core beats one worker using every core (see
+        # DaemonConfig.workers); both splits are measured, the better one is the capacity.
+        out["capacity_by_split"] = {}
+        for workers, per_worker in ((1, threads), (threads, 1)) if threads > 1 else ((1, 1),):
+            progress(f"capacity at 2.5 Hz: {workers} worker(s) x {per_worker} torch thread(s)")
+            out["capacity_by_split"][f"{workers}x{per_worker}"] = capacity_tracks(
+                quick=quick, threads=per_worker, workers=workers)
+        out["capacity_tracks"] = max(out["capacity_by_split"].values())
     # Last: at N = 500 the pairwise model allocates ~10 GB per step, and the machine is slower
     # for a while after that (measured: small-N ticks twice as slow), which must not touch
     # the figures above.
@@ -335,5 +341,8 @@ def format_table(r: dict) -> str:
         lines += ["", "| end-to-end case | p50 ms | p99 ms |", "|---|---|---|"]
         for case, v in r["e2e_ms"].items():
             lines.append(f"| {case} | {v['p50']:.1f} | {v['p99']:.1f} |")
-        lines += ["", f"capacity at 2.5 Hz: {r['capacity_tracks']} tracks"]
+        splits = ", ".join(f"{split.replace('x', ' worker(s) x ')} thread(s): {tracks}"
+                           for split, tracks in r.get("capacity_by_split", {}).items())
+        lines += ["", f"capacity at 2.5 Hz: {r['capacity_tracks']} tracks"
+                  + (f" (scenes of 100; {splits})" if splits else "")]
     return "\n".join(lines)

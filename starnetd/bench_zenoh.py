@@ -2,7 +2,8 @@
 
 Latency = detection ``put`` to prediction received, both on this process's monotonic clock.
 Capacity = the most tracks (in scenes of 100) the daemon keeps current at 2.5 Hz: no skipped
-decodes, every tick predicted, p99 latency under one tick.
+decodes, every tick predicted, p99 latency under one tick; for a given split of the cores into
+workers x torch threads.
 """
 
 from __future__ import annotations
@@ -41,11 +42,12 @@ def _model_path() -> str:
 
 
 class DaemonProcess:
-    def __init__(self, threads: int = 1):
+    def __init__(self, threads: int = 1, workers: int = 1):
         self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
         cfg = PROJECT / "runs" / "bench-daemon.toml"
         cfg.parent.mkdir(exist_ok=True)
-        cfg.write_text(f"torch_threads = {threads}\n[engine]\nmax_tracks = 2000\n")
+        cfg.write_text(f"torch_threads = {threads}\nworkers = {workers}\n"
+                       "[engine]\nmax_tracks = 2000\n")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "starnetd.cli", "--log-level", "warning", "run", "--model",
              _model_path(), "--listen", self.endpoint, "--instance", "bench", "--config", str(cfg)],
@@ -125,9 +127,10 @@ def e2e_latency(quick: bool = False, threads: int = 1) -> dict:
         d.close()
 
 
-def capacity_tracks(quick: bool = False, per_scene: int = 100, threads: int = 1) -> int:
+def capacity_tracks(quick: bool = False, per_scene: int = 100, threads: int = 1,
+                    workers: int = 1) -> int:
     ticks, drain_s = (6, 1.0) if quick else (15, 1.5)
-    d = DaemonProcess(threads)
+    d = DaemonProcess(threads, workers)
     best = 0
     try:
         for total in (500, 750, 1000, 1250, 1500, 2000, 2500, 3000, 4000):

@@ -115,10 +115,10 @@ class DaemonConfig:
     # Intra-op threads of each worker. 1 by default: at tens of tracks a step is too small to
     # split, and spinning OpenMP threads on a busy host cost far more than they give.
     torch_threads: int = 1
-    # Inference workers, each owning the scenes hashed to it (daemon.worker_of). Several scenes
-    # on a host with C cores: workers = C, torch_threads = 1 (measured on 2 cores, 4 scenes of
-    # 100 tracks: 16 % more ticks per second than 1 worker x 2 threads); one large scene:
-    # workers = 1, torch_threads = C (lower latency for that scene).
+    # Inference workers, each owning the scenes hashed to it (daemon.worker_of): a slow scene
+    # delays only the scenes of its own worker. workers x torch_threads should not exceed the
+    # cores. Which split of the cores sustains more tracks is measured by `starnetd bench`
+    # (capacity_by_split); on our 2-core machine the two splits tied.
     workers: int = 1
 
     def __post_init__(self):

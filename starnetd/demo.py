@@ -106,16 +106,6 @@ class LiveErrors:
                 "pairs": self.pairs, "predictions": self.predictions}
 
 
-def _status(daemon: Daemon) -> dict:
-    # status() reads counters the worker thread updates; a dict resized mid-read is retried.
-    for _ in range(5):
-        try:
-            return daemon.status()
-        except RuntimeError:
-            time.sleep(0.001)
-    return daemon.status()
-
-
 def _ms(value) -> str:
     return "  -  " if value is None else f"{value:5.1f}"
 
@@ -225,7 +215,7 @@ def run_demo(model_path="models/best.pt", duration_s: float = 20.0, rate_hz: flo
                 drain(robot)
                 if now >= next_summary:
                     echo(_summary_line(now - t0, duration_s, received, last_tracks,
-                                       len(seen_ids), _status(daemon)))
+                                       len(seen_ids), daemon.status()))
                     next_summary += 1.0
                 if now >= due:
                     break
@@ -241,7 +231,7 @@ def run_demo(model_path="models/best.pt", duration_s: float = 20.0, rate_hz: flo
         deadline = time.monotonic() + SETTLE_TIMEOUT_S
         while time.monotonic() < deadline:
             drain(robot)
-            st = _status(daemon)
+            st = daemon.status()
             latest = daemon.latest.get(scene)
             newest = max((p["tick"] for p in recent), default=None)
             if st["frames_received"] >= sent and st["inbox"]["depth"] == 0 and (
@@ -250,7 +240,7 @@ def run_demo(model_path="models/best.pt", duration_s: float = 20.0, rate_hz: flo
             time.sleep(0.05)
         drain(robot)
         elapsed = time.monotonic() - t0
-        status = _status(daemon)
+        status = daemon.status()
         echo(_summary_line(elapsed, duration_s, received, last_tracks, len(seen_ids), status))
     finally:
         for s in reversed(sessions):

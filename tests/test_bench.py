@@ -50,3 +50,8 @@ def test_table_renders_every_measured_size():
     table = bench.format_table(r)
     assert "| 10 | 0.200 | 0.100 | 2.00 | 1.50 | 4.00 | 2.00 | 80.0 | 20.0x |" in table
     assert "| 10 | 4.00 | 4.10 |" in table
+    assert "capacity" not in table                       # no Zenoh figures, no Zenoh lines
+    r.update(e2e_ms={"1 scene x 10 tracks": {"p50": 9.0, "p99": 30.0}}, capacity_tracks=1000,
+             capacity_by_split={"1x2": 1000, "2x1": 750})
+    assert ("capacity at 2.5 Hz: 1000 tracks (scenes of 100; 1 worker(s) x 2 thread(s): 1000, "
+            "2 worker(s) x 1 thread(s): 750)") in bench.format_table(r)

@@ -20,6 +20,7 @@ import zenoh
 
 from starnetd import data
 from starnetd.config import KeysConfig, ZenohConfig
+from starnetd.daemon import worker_of
 from starnetd.evaluate import ErrorSums, run_evaluation
 from starnetd.batch import collate
 from starnetd.messages import decode_predictions, encode_detections
@@ -93,10 +94,14 @@ class Collector:
 
 
 @pytest.fixture(scope="module")
-def daemon():
+def daemon(tmp_path_factory):
+    """Two workers of one torch thread each: the tests below send scenes owned by each."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    proc = start_daemon("--model", str(MODEL), "--listen", endpoint, "--instance", "t1")
+    config = tmp_path_factory.mktemp("t1") / "starnetd.toml"
+    config.write_text("workers = 2\ntorch_threads = 1\n")
+    proc = start_daemon("--model", str(MODEL), "--listen", endpoint, "--instance", "t1",
+                        "--config", str(config))
     session = open_client(endpoint)
     try:
         wait_alive(session, "t1")
@@ -166,7 +171,10 @@ def test_malformed_payloads_are_counted_while_a_good_scene_flows(daemon):
         "non_finite": encode_detections(1.0, [1], np.array([[np.nan, 0.0]]), binary=False),
         "too_large": b"\x00" * (2 << 20),
     }
+    # the good and the bad scene are owned by different workers
+    assert {worker_of("good", 2), worker_of("bad", 2)} == {0, 1}
     status_before = get_status(session, "t1")
+    assert status_before["workers"] == 2
     before = status_before["rejected_by_reason"]
     for k in range(30):
         stamp = 0.4 * k
@@ -298,3 +306,55 @@ def test_failed_start_exits_with_a_distinct_code(tmp_path, case, code):
     assert "pwned" not in out
     errors = [line for line in out.splitlines() if " ERROR " in line]
     assert len(errors) == 1, out
+
+
+class RecordingTransport:
+    """The daemon's transport seam without a network: what would be published is kept."""
+
+    instance = "unit"
+
+    def __init__(self):
+        self.published: list[str] = []
+
+    def open(self, *callbacks) -> None:
+        pass
+
+    def publish(self, scene: str, payload: bytes) -> None:
+        self.published.append(scene)
+
+    def forget_scene(self, scene: str) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def test_workers_own_their_scenes_and_share_the_scene_limit():
+    """Scenes hashed to two workers, max_scenes counted across both; the status merges them."""
+    from starnetd.checkpoint import load_model
+    from starnetd.config import DaemonConfig
+    from starnetd.daemon import Daemon
+    model, meta = load_model(MODEL)
+    cfg = DaemonConfig(model_path=str(MODEL), workers=2, max_scenes=3)
+    transport = RecordingTransport()
+    daemon = Daemon(cfg, model, meta, transport)
+    scenes = [f"s{i}" for i in range(6)]
+    assert {worker_of(s, 2) for s in scenes} == {0, 1}
+    daemon.start()
+    try:
+        for k in range(4):
+            for scene in scenes:
+                xy = np.array([[0.4 * k, 0.0], [1.0, 0.3 * k]])
+                daemon._on_detection(scene, encode_detections(0.4 * k, [1, 2], xy))
+        deadline = time.monotonic() + 20
+        while (status := daemon.status())["frames_received"] < 24 or \
+                status["frames_accepted"] + status["frames_rejected"] < 24:
+            assert time.monotonic() < deadline, status
+            time.sleep(0.05)
+    finally:
+        daemon.stop(2.0)
+    assert status["workers"] == 2 and status["scenes"] == 3 and status["frames_received"] == 24
+    assert status["rejected_by_reason"] == {"too_many_scenes": 12}
+    assert status["frames_accepted"] == 12 and status["tracks"] == 6
+    admitted = {s for s in scenes if s in daemon.latest}
+    assert len(admitted) == 3 and set(transport.published) == admitted
