@@ -63,15 +63,17 @@ def tick_flops(cfg: ModelConfig, n: int, samples: int, pred_len: int, obs_len: i
 
 def fused_tick_flops(cfg: ModelConfig, n: int, samples: int, pred_len: int, obs_len: int,
                      streams: int = 1) -> float:
-    """Multiply-adds x 2 that FusedRollout actually performs for one tick (model.py: after the
-    first decoder step, dp and q are folded out of the per-row GEMM), with ``streams`` hub
+    """Multiply-adds x 2 that FusedRollout actually performs for one tick (model.py: step 1 once
+    per agent, then dp and q folded out of the per-row GEMM), with ``streams`` hub
     streams read per sample (1 in the benchmark's steady state: every track has a full history)."""
     e, hh, hd, zd = cfg.crowd_embed, cfg.hub_hidden, cfg.host_hidden, cfg.noise_dim
     rows = samples * n
     enc = n * obs_len * 4 * hd * (e + 2 + hd)
     hub = obs_len * 4 * hh * (e + hh) + samples * (pred_len - 1) * streams * (
         4 * hh * (e + hh) + 8 * hd * hh)                       # hub LSTM + its gate vectors
-    dec = rows * 4 * hd * (zd + e + 2 + hd) + (pred_len - 1) * rows * 4 * hd * (hd + 2 * streams)
+    # noise share per row once; step 1 per agent (its inputs are the same for every sample)
+    dec = rows * 4 * hd * zd + n * 4 * hd * (e + 2 + hd) + \
+        (pred_len - 1) * rows * 4 * hd * (hd + 2 * streams)
     return 2.0 * (enc + hub + dec)
 
 

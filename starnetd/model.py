@@ -384,8 +384,9 @@ class FusedRollout:
     * the noise's share of the gates is computed once; the hub's W2 is folded into its LSTM.
 
     So the per-row GEMM of a step has K = host_hidden (64) instead of E + 2 + Hd (130): about
-    half the multiplications of the model as written. The first step, whose q and dp are
-    observed, uses the unfolded weights. Sample chunks are sized to stay in cache.
+    half the multiplications of the model as written. The first step, whose q, dp and h are
+    observed and so the same for every sample, multiplies the unfolded weights once per agent.
+    Sample chunks are sized to stay in cache.
     """
 
     def __init__(self, model: StarNet):
@@ -439,13 +440,15 @@ class FusedRollout:
         samples, agents = z.shape[:2]
         rows, e, hd = samples * agents, q.shape[1], self.decoder.hidden
         streams = origin.shape[0]
-        first_in = q.new_empty(samples, agents, e + 2 + hd)      # [S, A, q | dp | h], step 1
-        first_in[:, :, :e], first_in[:, :, e:e + 2], first_in[:, :, e + 2:] = q, dp, enc_state[0]
+        # Step 1 reads the observed q, dp and the encoder's h: the same for every sample, so
+        # its share of the gates is one GEMM over the agents, broadcast to the samples.
+        first_in = torch.cat([q, dp, enc_state[0]], dim=1)        # [A, q | dp | h]
+        first = first_in @ self.decoder.weight_t                  # [A, 4Hd]
         h = q.new_empty(rows, hd)                                 # sample-major rows
         base = self.decoder.base(z.reshape(rows, -1))             # [R, 4Hd] noise + biases
         decoder = self.decoder.run(h, enc_state[1].repeat(samples, 1), base=base,
                                    weight_t=self.step_t)
-        torch.addmm(base, first_in.view(rows, -1), self.decoder.weight_t, out=decoder.gates)
+        torch.add(base.view(samples, agents, -1), first, out=decoder.gates.view(samples, agents, -1))
         base.add_(self.step_shift)                                # steps 2.. (dp folded)
         row_origin = origin[agent_stream].repeat(samples, 1)      # [R, 2]
         u = q.new_empty(rows, 2)                                  # p - origin of its stream

@@ -20,8 +20,9 @@ def test_tick_flops_counts_the_gate_matmuls():
 def test_fused_tick_flops_counts_what_the_folded_decoder_multiplies():
     cfg = ModelConfig()
     n, k, t, l = 100, 20, 12, 8
-    # first decoder step on [q, dp, z | h] (138), then h (64) plus the one-stream term (2)
-    dec = k * n * 4 * 64 * 138 + (t - 1) * k * n * 4 * 64 * (64 + 2)
+    # noise (8) per row, step 1 on [q, dp | h] (130) per agent, then h (64) plus the
+    # one-stream term (2) per row
+    dec = k * n * 4 * 64 * 8 + n * 4 * 64 * 130 + (t - 1) * k * n * 4 * 64 * (64 + 2)
     enc = n * l * 4 * 64 * (66 + 64)
     hub = l * 4 * 32 * 96 + k * (t - 1) * (4 * 32 * 96 + 8 * 64 * 32)
     assert bench.fused_tick_flops(cfg, n, k, t, l) == 2.0 * (dec + enc + hub)
