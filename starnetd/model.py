@@ -299,7 +299,8 @@ class _InferenceCell:
     arithmetic; in float32 it differs from tanh by about 1e-7 absolute.
 
     Inputs listed in ``constant`` (trailing columns of the cell's input that do not change during
-    a rollout, like the noise z) are folded once into a per-row gate base.
+    a rollout, like the noise z) get weights of their own (``constant_t``), so that their share
+    of the gates can be computed once per rollout.
     """
 
     def __init__(self, cell: nn.LSTMCell, constant: int = 0, before: nn.Linear | None = None):
@@ -321,10 +322,6 @@ class _InferenceCell:
         self.weight_t = torch.cat([w_ih[:, :varying], w_hh], 1).t().contiguous()  # [In+Hd, 4Hd]
         self.constant_t = w_ih[:, varying:].t().contiguous()                       # [C, 4Hd]
         self.bias = bias.contiguous()                                              # [4Hd]
-
-    def base(self, constant: torch.Tensor) -> torch.Tensor:
-        """constant [R, C] -> [R, 4Hd]: its share of the gates plus both biases."""
-        return torch.addmm(self.bias, constant, self.constant_t)
 
     def run(self, xh: torch.Tensor, c: torch.Tensor, base: torch.Tensor | None = None,
             weight_t: torch.Tensor | None = None) -> "_CellRun":
@@ -402,6 +399,7 @@ class FusedRollout:
         w_q, w_dp, w_h = full[:e], full[e:e + 2], full[e + 2:]
         self.step_t = _folded(w_h + self.head_t.double() @ w_dp)                  # [Hd, 4Hd]
         self.step_shift = _folded(self.head_b.double() @ w_dp)                    # [4Hd]
+        self.step_bias = self.decoder.bias + self.step_shift                      # [4Hd]
         w5 = model.host_embed.weight.detach().double()                            # [E, 2]
         # B_c[e, g] = W5[e, c] W_q[g, e], both coordinates side by side: [E, 2 * 4Hd]
         per_coord = torch.cat([w5[:, c:c + 1] * w_q for c in range(2)], dim=1)
@@ -443,13 +441,13 @@ class FusedRollout:
         # Step 1 reads the observed q, dp and the encoder's h: the same for every sample, so
         # its share of the gates is one GEMM over the agents, broadcast to the samples.
         first_in = torch.cat([q, dp, enc_state[0]], dim=1)        # [A, q | dp | h]
-        first = first_in @ self.decoder.weight_t                  # [A, 4Hd]
+        # base: noise + biases + the folded dp's bias, for steps 2..; step 1 has no folded dp
+        first = torch.addmm(-self.step_shift, first_in, self.decoder.weight_t)   # [A, 4Hd]
         h = q.new_empty(rows, hd)                                 # sample-major rows
-        base = self.decoder.base(z.reshape(rows, -1))             # [R, 4Hd] noise + biases
+        base = torch.addmm(self.step_bias, z.reshape(rows, -1), self.decoder.constant_t)
         decoder = self.decoder.run(h, enc_state[1].repeat(samples, 1), base=base,
                                    weight_t=self.step_t)
         torch.add(base.view(samples, agents, -1), first, out=decoder.gates.view(samples, agents, -1))
-        base.add_(self.step_shift)                                # steps 2.. (dp folded)
         row_origin = origin[agent_stream].repeat(samples, 1)      # [R, 2]
         u = q.new_empty(rows, 2)                                  # p - origin of its stream
         if hub_state is not None:
