@@ -29,7 +29,8 @@ import torch
 
 from .checkpoint import CheckpointError, load_model
 from .config import DaemonConfig
-from .messages import MessageError, decode_detections, encode_predictions
+from .messages import (MessageError, decode_detections, encode_full_and_summary,
+                       encode_predictions)
 from .streaming import SceneEngine, TickPrediction
 from .transport import DaemonTransport, TransportError
 
@@ -185,9 +186,9 @@ class _SceneWorker:
         if not result.accepted:
             return self._reject(result.reason, scene, result.detail, already_counted=True)
         for pred in result.predictions:
-            full = daemon.encode(scene, pred, summary=False)
+            full, summary = encode_full_and_summary(**daemon.message_fields(scene, pred))
             daemon.transport.publish(scene, full)
-            daemon.latest[scene] = Latest(full, daemon.encode(scene, pred, summary=True), pred)
+            daemon.latest[scene] = Latest(full, summary, pred)
             self.latency.add((time.monotonic_ns() - received_ns) / 1e6)
 
     def _reject(self, reason: str, scene: str, detail: str | None,
@@ -285,8 +286,9 @@ class Daemon:
                 continue
             ids = [str(t) for t in latest.pred.track_ids]
             if track in ids:
-                out.append((scene, self.encode(scene, latest.pred, summary,
-                                               latest.pred.track_ids[ids.index(track)])))
+                out.append((scene, encode_predictions(
+                    **self.message_fields(scene, latest.pred), summary=summary,
+                    track=latest.pred.track_ids[ids.index(track)])))
         return out
 
     # ---- shared by the workers -----------------------------------------------------------
@@ -303,11 +305,10 @@ class Daemon:
         with self._scenes_lock:
             self._scenes -= 1
 
-    def encode(self, scene: str, pred: TickPrediction, summary: bool, track=None) -> bytes:
-        return encode_predictions(
-            scene=scene, tick=pred.scene_tick, stamp_s=pred.stamp_s, dt_s=self.engine_cfg.dt_s,
-            model_id=self.model_id, ids=pred.track_ids, history_len=pred.history_len,
-            positions=pred.positions, samples=pred.samples, summary=summary, track=track)
+    def message_fields(self, scene: str, pred: TickPrediction) -> dict:
+        return dict(scene=scene, tick=pred.scene_tick, stamp_s=pred.stamp_s,
+                    dt_s=self.engine_cfg.dt_s, model_id=self.model_id, ids=pred.track_ids,
+                    history_len=pred.history_len, positions=pred.positions, samples=pred.samples)
 
     # ---- status --------------------------------------------------------------------------
 

@@ -131,6 +131,22 @@ def encode_predictions(*, scene, tick, stamp_s, dt_s, model_id, ids, history_len
     ==, so the caller turns a selector's "7" into 7 where the ids are ints); absent ->
     MessageError("unknown_track").
     """
+    message, samples = _prediction_message(scene, tick, stamp_s, dt_s, model_id, ids,
+                                           history_len, positions, samples, track)
+    return _pack_prediction(message, samples, summary)
+
+
+def encode_full_and_summary(*, scene, tick, stamp_s, dt_s, model_id, ids, history_len,
+                            positions, samples) -> tuple[bytes, bytes]:
+    """Both forms of one tick's message, the mean and covariance computed once."""
+    message, samples = _prediction_message(scene, tick, stamp_s, dt_s, model_id, ids,
+                                           history_len, positions, samples, None)
+    return _pack_prediction(message, samples, False), _pack_prediction(message, samples, True)
+
+
+def _prediction_message(scene, tick, stamp_s, dt_s, model_id, ids, history_len, positions,
+                        samples, track) -> tuple[dict, np.ndarray]:
+    """Checked fields of a predictions message but ``summary`` and ``trajectories``."""
     ids = _wire_ids(ids)
     samples = np.asarray(samples)
     if samples.ndim != 4 or samples.shape[2] != len(ids) or samples.shape[3] != 2:
@@ -157,7 +173,12 @@ def encode_predictions(*, scene, tick, stamp_s, dt_s, model_id, ids, history_len
                "model": str(model_id), "ids": ids,
                "history_len": [int(h) for h in history_len.tolist()],
                "position": _f32_bin(positions), "mean": _f32_bin(mean),
-               "cov": _f32_bin(cov), "summary": bool(summary)}
+               "cov": _f32_bin(cov)}
+    return message, samples
+
+
+def _pack_prediction(message: dict, samples: np.ndarray, summary: bool) -> bytes:
+    message = dict(message, summary=bool(summary))
     if not summary:
         message["trajectories"] = _f32_bin(samples.transpose(2, 0, 1, 3))
     return msgpack.packb(message, use_bin_type=True)

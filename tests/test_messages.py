@@ -15,7 +15,8 @@ from hypothesis import strategies as st
 
 from starnetd.messages import (DETECTIONS_SCHEMA, PREDICTIONS_SCHEMA, REJECT_REASONS, VERSION,
                                MessageError, decode_detections, decode_predictions,
-                               encode_detections, encode_predictions, summarize)
+                               encode_detections, encode_full_and_summary, encode_predictions,
+                               summarize)
 
 SCHEMAS = Path(__file__).resolve().parent.parent / "schemas"
 FLOAT_FIELDS = ("xy", "position", "mean", "cov", "trajectories")
@@ -338,3 +339,10 @@ def test_version_constant_matches_schemas():
 def test_messages_does_not_import_torch():
     code = "import sys, starnetd.messages; assert 'torch' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def test_full_and_summary_together_are_the_two_single_encodings():
+    kw = _prediction_inputs(N=4, K=6, T=3, seed=5)
+    full, summary = encode_full_and_summary(**kw)
+    assert full == encode_predictions(**kw, summary=False)
+    assert summary == encode_predictions(**kw, summary=True)
