@@ -270,6 +270,7 @@ def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
     cfg = EngineConfig()
     sizes = [1, 10, 50, 100, 200, 500] if quick else [1, 10, 50, 100, 200, 500, 1000]
     out: dict = {"threads": threads, "samples": cfg.samples, "pred_len": cfg.pred_len,
+                 "dt_s": cfg.dt_s,
                  "obs_len": cfg.obs_len, "torch": torch.__version__, "python": sys.version.split()[0],
                  "floor_ms": {}, "tick_ms": {}, "pairwise_ms": {}, "gflop_per_tick": {},
                  "fused_gflop_per_tick": {}, "kernel_bound_ms": {}}
@@ -311,6 +312,40 @@ def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
     return out
 
 
+def target_lines(r: dict) -> list[str]:
+    """Issue 6's targets, each with the figure of this run that decides it."""
+    tick, floor = r["tick_ms"], r["floor_ms"]
+    bound = r.get("kernel_bound_ms", {})
+    checks = []       # (target, measured, met, why-not when unmet)
+
+    def add(target: str, measured: str, met: bool, context: str = "") -> None:
+        checks.append(f"- {target}: {measured}: {'met' if met else 'not met'}"
+                      + (f" ({context})" if context and not met else ""))
+
+    if 100 in tick:
+        add("N = 100, tick ≤ 2 × floor", f"{tick[100] / floor[100]:.2f} ×",
+            tick[100] <= 2 * floor[100])
+    if 500 in tick:
+        add("N = 500, tick ≤ 1.6 × floor", f"{tick[500] / floor[500]:.2f} ×",
+            tick[500] <= 1.6 * floor[500])
+    if 10 in tick:
+        why = f"GEMM+σ alone is {bound[10]:.2f} ms, the floor {floor[10]:.2f} ms" if 10 in bound else ""
+        add("N = 10, tick ≤ 2 ms", f"{tick[10]:.2f} ms", tick[10] <= 2.0, why)
+    if 100 in tick and 1000 in tick:
+        add("cost(1000) / cost(100) ≤ 11", f"{tick[1000] / tick[100]:.2f}",
+            tick[1000] <= 11 * tick[100])
+    if 200 in r["pairwise_ms"] and 200 in tick:
+        ratio = r["pairwise_ms"][200] / tick[200]
+        add("≥ 20 × faster than pairwise at N = 200", f"{ratio:.0f} ×", ratio >= 20)
+    if "capacity_tracks" in r:
+        budget = 1e3 * r.get("dt_s", 0.4) / 30   # ms per scene of 100 for 3,000 tracks
+        why = (f"3,000 tracks in scenes of 100 need the N = 100 GEMM+σ alone under "
+               f"{budget:.1f} ms; it is {bound[100]:.1f} ms") if 100 in bound else ""
+        add("capacity ≥ 3,000 tracks at 2.5 Hz", f"{r['capacity_tracks']} tracks",
+            r["capacity_tracks"] >= 3000, why)
+    return checks
+
+
 def format_table(r: dict) -> str:
     lines = [f"threads {r['threads']}, K={r['samples']}, pred_len {r['pred_len']}, torch {r['torch']}",
              "", "| N | GFLOP/tick | fused GFLOP/tick | floor ms | GEMM+σ ms | tick ms | "
@@ -347,4 +382,5 @@ def format_table(r: dict) -> str:
                            for split, tracks in r.get("capacity_by_split", {}).items())
         lines += ["", f"capacity at 2.5 Hz: {r['capacity_tracks']} tracks"
                   + (f" (scenes of 100; {splits})" if splits else "")]
+    lines += ["", "Targets (issue 6), from the figures above:", ""] + target_lines(r)
     return "\n".join(lines)

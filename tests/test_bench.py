@@ -51,8 +51,19 @@ def test_table_renders_every_measured_size():
     table = bench.format_table(r)
     assert "| 10 | 0.200 | 0.100 | 2.00 | 1.50 | 4.00 | 2.00 | 80.0 | 20.0x |" in table
     assert "| 10 | 4.00 | 4.10 |" in table
+    assert "- N = 10, tick ≤ 2 ms: 4.00 ms: not met (GEMM+σ alone is 1.50 ms, the floor 2.00 ms)" \
+        in table
     assert "capacity" not in table                       # no Zenoh figures, no Zenoh lines
     r.update(e2e_ms={"1 scene x 10 tracks": {"p50": 9.0, "p99": 30.0}}, capacity_tracks=1000,
              capacity_by_split={"1x2": 1000, "2x1": 750})
+    table = bench.format_table(r)
     assert ("capacity at 2.5 Hz: 1000 tracks (scenes of 100; 1 worker(s) x 2 thread(s): 1000, "
-            "2 worker(s) x 1 thread(s): 750)") in bench.format_table(r)
+            "2 worker(s) x 1 thread(s): 750)") in table
+    assert "- capacity ≥ 3,000 tracks at 2.5 Hz: 1000 tracks: not met" in table
+    r.update(tick_ms={10: 1.9, 100: 3.0, 1000: 30.0}, floor_ms={10: 2.0, 100: 2.0, 1000: 20.0},
+             gflop_per_tick={10: 0.2, 100: 2.0, 1000: 20.0}, capacity_tracks=3000)
+    table = bench.format_table(r)
+    for line in ("- N = 100, tick ≤ 2 × floor: 1.50 ×: met", "- N = 10, tick ≤ 2 ms: 1.90 ms: met",
+                 "- cost(1000) / cost(100) ≤ 11: 10.00: met",
+                 "- capacity ≥ 3,000 tracks at 2.5 Hz: 3000 tracks: met"):
+        assert line in table, line
