@@ -26,6 +26,7 @@ import statistics
 import sys
 import time
 import tracemalloc
+import warnings
 
 import numpy as np
 import torch
@@ -120,6 +121,21 @@ def kernel_bound_ms(cfg: ModelConfig, n: int, samples: int, pred_len: int) -> fl
 
     timed = {k: step_us(k * n) for k in set(chunk_sizes)}
     return 1e-3 * pred_len * sum(timed[k] for k in chunk_sizes)
+
+
+def int8_step_gemm_us(cfg: ModelConfig, rows: int = 2000) -> dict:
+    """The decoder's per-step GEMM ([rows, Hd] x [Hd, 4Hd]) in float32 and as fbgemm's int8
+    dynamically quantised linear: whether lower precision would pay here at all."""
+    hd = cfg.host_hidden
+    w, b = torch.randn(4 * hd, hd), torch.randn(4 * hd)
+    h, out = torch.rand(rows, hd) * 2 - 1, torch.empty(rows, 4 * hd)
+    with warnings.catch_warnings():   # torch deprecates quantized tensors; timed, not used
+        warnings.simplefilter("ignore", UserWarning)
+        qw = torch.quantize_per_tensor(w, 0.05, 0, torch.qint8)
+    packed = torch.ops.quantized.linear_prepack(qw, b)
+    w_t = w.t().contiguous()
+    return {"rows": rows, "float32_us": _median_us(lambda: torch.addmm(b, h, w_t, out=out)),
+            "int8_dynamic_us": _median_us(lambda: torch.ops.quantized.linear_dynamic(h, packed, True))}
 
 
 def engine_tick_ms(model: StarNet, n: int, samples: int = 20, warm: int = 10, measured: int = 20,
@@ -290,6 +306,7 @@ def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
         out["flat"][n] = dict(zip(("tick_10_ms", f"tick_{long_tick}_ms"),
                                   flat_over_time(model, n, long_tick)))
     out["memory_per_track"] = memory_per_track_bytes(model)
+    out["step_gemm_precision_us"] = int8_step_gemm_us(model.cfg)
     out["codec_us"] = codec_us()
     if with_zenoh:
         from .bench_zenoh import capacity_tracks, e2e_latency
@@ -371,6 +388,10 @@ def format_table(r: dict) -> str:
     m = r["memory_per_track"]
     lines += ["", f"memory per track: {m['total_bytes'] / 1024:.1f} KiB "
               f"({m['state_bytes'] / 1024:.1f} KiB LSTM state, {m['python_bytes'] / 1024:.1f} KiB record)"]
+    if "step_gemm_precision_us" in r:
+        p = r["step_gemm_precision_us"]
+        lines += ["", f"decoder step GEMM at {p['rows']} rows: float32 {p['float32_us']:.0f} µs, "
+                  f"int8 (fbgemm dynamic quantisation) {p['int8_dynamic_us']:.0f} µs"]
     lines += ["", "| message | bytes | encode µs | decode µs |", "|---|---|---|---|"]
     for name, v in r["codec_us"].items():
         lines.append(f"| {name} | {v['bytes']} | {v['encode_us']:.0f} | {v['decode_us']:.0f} |")
