@@ -154,25 +154,31 @@ def engine_tick_ms(model: StarNet, n: int, samples: int = 20, warm: int = 10, me
 
 def flat_over_time(model: StarNet, n: int, long_tick: int, samples: int = 20,
                    measured: int = 10) -> tuple[float, float]:
-    """Median tick cost around tick 10 and around tick ``long_tick`` of the same scene."""
-    scene = WalkerScene(n, seed=1)
-    engine = SceneEngine(model, EngineConfig(samples=samples, max_tracks=max(n, 1)))
+    """Median tick cost around tick 10 of a scene and around tick ``long_tick`` of the same
+    scene run that long (encoder-only ticks in between, which leave the state exactly as
+    decoded ticks would). The two are measured tick by tick in turn, so that the machine's own
+    drift (we have seen +-15 % within minutes) falls on both alike."""
+    def engine() -> tuple[WalkerScene, SceneEngine]:
+        return WalkerScene(n, seed=1), SceneEngine(model, EngineConfig(samples=samples,
+                                                                       max_tracks=max(n, 1)))
 
-    def measure(start: int) -> float:
-        times = []
-        for k in range(start, start + measured):
-            stamp, dets = scene.frame(k)
-            t = time.perf_counter()
-            engine.push(stamp, dets)
-            times.append(time.perf_counter() - t)
-        return 1e3 * statistics.median(times)
+    def timed(scene: WalkerScene, eng: SceneEngine, k: int) -> float:
+        stamp, dets = scene.frame(k)
+        t = time.perf_counter()
+        eng.push(stamp, dets)
+        return time.perf_counter() - t
 
+    long_scene, long_lived = engine()
+    for k in range(long_tick):
+        long_lived.push(*long_scene.frame(k), decode="none" if k < long_tick - 10 else "all")
+    young_scene, young = engine()
     for k in range(10):
-        engine.push(*scene.frame(k))
-    early = measure(10)
-    for k in range(10 + measured, long_tick):
-        engine.push(*scene.frame(k), decode="none")
-    return early, measure(long_tick)
+        young.push(*young_scene.frame(k))
+    early, late = [], []
+    for i in range(measured):
+        early.append(timed(young_scene, young, 10 + i))
+        late.append(timed(long_scene, long_lived, long_tick + i))
+    return 1e3 * statistics.median(early), 1e3 * statistics.median(late)
 
 
 def memory_per_track_bytes(model: StarNet, n: int = 500) -> dict:
@@ -304,7 +310,7 @@ def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
     for n in ([10, 100] if quick else [1, 10, 100, 500]):
         progress(f"N={n}: tick 10 vs tick {long_tick}")
         out["flat"][n] = dict(zip(("tick_10_ms", f"tick_{long_tick}_ms"),
-                                  flat_over_time(model, n, long_tick)))
+                                  flat_over_time(model, n, long_tick, measured=20)))
     out["memory_per_track"] = memory_per_track_bytes(model)
     out["step_gemm_precision_us"] = int8_step_gemm_us(model.cfg)
     out["codec_us"] = codec_us()
@@ -312,10 +318,11 @@ def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
         from .bench_zenoh import capacity_tracks, e2e_latency
         progress("end-to-end latency over Zenoh")
         out["e2e_ms"] = e2e_latency(quick=quick, threads=threads)
-        # Scenes of 100 tracks: one worker per core beats one worker using every core (see
-        # DaemonConfig.workers); both splits are measured, the better one is the capacity.
+        # Both splits of the cores into workers x torch threads (DaemonConfig.workers); the
+        # better one is the capacity. --quick measures the default split only.
         out["capacity_by_split"] = {}
-        for workers, per_worker in ((1, threads), (threads, 1)) if threads > 1 else ((1, 1),):
+        splits = ((1, threads), (threads, 1)) if threads > 1 and not quick else ((1, threads),)
+        for workers, per_worker in splits:
             progress(f"capacity at 2.5 Hz: {workers} worker(s) x {per_worker} torch thread(s)")
             out["capacity_by_split"][f"{workers}x{per_worker}"] = capacity_tracks(
                 quick=quick, threads=per_worker, workers=workers)

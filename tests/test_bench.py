@@ -36,6 +36,8 @@ def test_engine_and_pairwise_tick_run_and_scale(tmp_path):
     assert bench.pairwise_tick_ms(5, samples=2, pred_len=2, steps=1) > 0
     assert bench.floor_ms(model.cfg, 5, 4, 12, 8) > 0
     assert bench.kernel_bound_ms(model.cfg, 5, 4, 12) > 0
+    early, late = bench.flat_over_time(model, 3, 20, samples=2, measured=2)
+    assert early > 0 and late > 0
     precision = bench.int8_step_gemm_us(model.cfg, rows=50)
     assert precision["float32_us"] > 0 and precision["int8_dynamic_us"] > 0
     mem = bench.memory_per_track_bytes(model, n=50)
