@@ -138,18 +138,28 @@ def int8_step_gemm_us(cfg: ModelConfig, rows: int = 2000) -> dict:
             "int8_dynamic_us": _median_us(lambda: torch.ops.quantized.linear_dynamic(h, packed, True))}
 
 
+def engine_ticks_ms(model: StarNet, sizes, samples: int = 20, warm: int = 10,
+                    measured: int = 20, seed: int = 0) -> dict:
+    """Median steady-state tick of one scene of each size, {N: ms}. The sizes take one tick
+    each in turn, so that the machine's drift falls on every size alike (ratios between sizes,
+    like cost(1000) / cost(100), are what the targets compare)."""
+    runs = {n: (WalkerScene(n, seed), SceneEngine(model, EngineConfig(samples=samples,
+                                                                      max_tracks=max(n, 1))))
+            for n in sizes}
+    times: dict = {n: [] for n in sizes}
+    for k in range(warm + measured):
+        for n, (scene, engine) in runs.items():
+            stamp, dets = scene.frame(k)
+            t = time.perf_counter()
+            r = engine.push(stamp, dets)
+            times[n].append(time.perf_counter() - t)
+            assert r.accepted and (k < 2 or r.predictions), r.detail
+    return {n: 1e3 * statistics.median(t[warm:]) for n, t in times.items()}
+
+
 def engine_tick_ms(model: StarNet, n: int, samples: int = 20, warm: int = 10, measured: int = 20,
                    seed: int = 0) -> float:
-    scene = WalkerScene(n, seed)
-    engine = SceneEngine(model, EngineConfig(samples=samples, max_tracks=max(n, 1)))
-    times = []
-    for k in range(warm + measured):
-        stamp, dets = scene.frame(k)
-        t = time.perf_counter()
-        r = engine.push(stamp, dets)
-        times.append(time.perf_counter() - t)
-        assert r.accepted and (k < 2 or r.predictions), r.detail
-    return 1e3 * statistics.median(times[warm:])
+    return engine_ticks_ms(model, [n], samples, warm, measured, seed)[n]
 
 
 def flat_over_time(model: StarNet, n: int, long_tick: int, samples: int = 20,
@@ -297,14 +307,15 @@ def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
                  "floor_ms": {}, "tick_ms": {}, "pairwise_ms": {}, "gflop_per_tick": {},
                  "fused_gflop_per_tick": {}, "kernel_bound_ms": {}}
     for n in sizes:
-        progress(f"N={n}: floor and tick")
+        progress(f"N={n}: floor")
         out["gflop_per_tick"][n] = tick_flops(model.cfg, n, cfg.samples, cfg.pred_len, cfg.obs_len) / 1e9
         out["fused_gflop_per_tick"][n] = fused_tick_flops(model.cfg, n, cfg.samples, cfg.pred_len,
                                                           cfg.obs_len) / 1e9
         out["kernel_bound_ms"][n] = kernel_bound_ms(model.cfg, n, cfg.samples, cfg.pred_len)
         out["floor_ms"][n] = floor_ms(model.cfg, n, cfg.samples, cfg.pred_len, cfg.obs_len)
-        measured = 5 if (quick and n >= 200) else (10 if n >= 500 else 20)
-        out["tick_ms"][n] = engine_tick_ms(model, n, measured=measured)
+    progress(f"ticks of N = {sizes}, in turn")
+    out["tick_ms"] = engine_ticks_ms(model, sizes, warm=5 if quick else 10,
+                                     measured=5 if quick else 20)
     long_tick = 500 if quick else 10_000
     out["flat"] = {"long_tick": long_tick}
     for n in ([10, 100] if quick else [1, 10, 100, 500]):
