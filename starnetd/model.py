@@ -441,9 +441,10 @@ class FusedRollout:
         # Step 1 reads the observed q, dp and the encoder's h: the same for every sample, so
         # its share of the gates is one GEMM over the agents, broadcast to the samples.
         first_in = torch.cat([q, dp, enc_state[0]], dim=1)        # [A, q | dp | h]
-        # base: noise + biases + the folded dp's bias, for steps 2..; step 1 has no folded dp
+        # less the folded dp's bias: base carries it for steps 2.., and step 1 has its own dp
         first = torch.addmm(-self.step_shift, first_in, self.decoder.weight_t)   # [A, 4Hd]
         h = q.new_empty(rows, hd)                                 # sample-major rows
+        # [R, 4Hd]: the noise's share, both biases and the folded dp's bias, once per rollout
         base = torch.addmm(self.step_bias, z.reshape(rows, -1), self.decoder.constant_t)
         decoder = self.decoder.run(h, enc_state[1].repeat(samples, 1), base=base,
                                    weight_t=self.step_t)
