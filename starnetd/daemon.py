@@ -102,14 +102,12 @@ class LatencyWindow:
         self._ms.append(ms)
 
     def values(self) -> np.ndarray:
-        """A copy, taken by the window's own thread."""
+        """A copy; taken by the thread that adds, so the window cannot change meanwhile."""
         return np.fromiter(self._ms, dtype=np.float64, count=len(self._ms))
-
-    def percentiles(self) -> dict:
-        return self.percentiles_of(self.values())
 
     @staticmethod
     def percentiles_of(arr: np.ndarray) -> dict:
+        """Of the values of one or more windows, concatenated."""
         if not len(arr):
             return {"p50": None, "p99": None, "n": 0}
         return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99)),
