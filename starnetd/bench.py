@@ -326,17 +326,22 @@ def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
     out["step_gemm_precision_us"] = int8_step_gemm_us(model.cfg)
     out["codec_us"] = codec_us()
     if with_zenoh:
-        from .bench_zenoh import capacity_tracks, e2e_latency
-        progress("end-to-end latency over Zenoh")
-        out["e2e_ms"] = e2e_latency(quick=quick, threads=threads)
+        from .bench_zenoh import DaemonProcess, capacity_tracks, e2e_latency
         # Both splits of the cores into workers x torch threads (DaemonConfig.workers); the
-        # better one is the capacity. --quick measures the default split only.
+        # better one is the capacity. --quick measures the default split only. The first
+        # daemon also gives the end-to-end latencies.
         out["capacity_by_split"] = {}
         splits = ((1, threads), (threads, 1)) if threads > 1 and not quick else ((1, threads),)
         for workers, per_worker in splits:
-            progress(f"capacity at 2.5 Hz: {workers} worker(s) x {per_worker} torch thread(s)")
-            out["capacity_by_split"][f"{workers}x{per_worker}"] = capacity_tracks(
-                quick=quick, threads=per_worker, workers=workers)
+            daemon = DaemonProcess(per_worker, workers)
+            try:
+                if "e2e_ms" not in out:
+                    progress("end-to-end latency over Zenoh")
+                    out["e2e_ms"] = e2e_latency(daemon, quick=quick)
+                progress(f"capacity at 2.5 Hz: {workers} worker(s) x {per_worker} torch thread(s)")
+                out["capacity_by_split"][f"{workers}x{per_worker}"] = capacity_tracks(daemon, quick)
+            finally:
+                daemon.close()
         out["capacity_tracks"] = max(out["capacity_by_split"].values())
     # Last: at N = 500 the pairwise model allocates ~10 GB per step, and the machine is slower
     # for a while after that (measured: small-N ticks twice as slow), which must not touch

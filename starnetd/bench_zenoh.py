@@ -114,32 +114,23 @@ def _run_case(d: DaemonProcess, tag: str, scenes: int, per_scene: int, ticks: in
             "received": len(received), "expected": expected}
 
 
-def e2e_latency(quick: bool = False, threads: int = 1) -> dict:
+def e2e_latency(d: DaemonProcess, quick: bool = False) -> dict:
     ticks, drain_s = (6, 1.0) if quick else (30, 1.5)
-    d = DaemonProcess(threads)
-    try:
-        out = {}
-        for n in (10, 100, 500):
-            out[f"1 scene x {n} tracks"] = _run_case(d, f"lat{n}", 1, n, ticks, drain_s=drain_s)
-        out["20 scenes x 25 tracks"] = _run_case(d, "lat20x25", 20, 25, ticks, drain_s=drain_s)
-        return out
-    finally:
-        d.close()
+    out = {}
+    for n in (10, 100, 500):
+        out[f"1 scene x {n} tracks"] = _run_case(d, f"lat{n}", 1, n, ticks, drain_s=drain_s)
+    out["20 scenes x 25 tracks"] = _run_case(d, "lat20x25", 20, 25, ticks, drain_s=drain_s)
+    return out
 
 
-def capacity_tracks(quick: bool = False, per_scene: int = 100, threads: int = 1,
-                    workers: int = 1) -> int:
+def capacity_tracks(d: DaemonProcess, quick: bool = False, per_scene: int = 100) -> int:
     ticks, drain_s = (6, 1.0) if quick else (15, 1.5)
-    d = DaemonProcess(threads, workers)
     best = 0
-    try:
-        for total in (500, 750, 1000, 1250, 1500, 2000, 2500, 3000, 4000):
-            before = d.status()["skipped_decodes"]
-            r = _run_case(d, f"cap{total}", total // per_scene, per_scene, ticks, drain_s=drain_s)
-            skipped = d.status()["skipped_decodes"] - before
-            if skipped or r["received"] < r["expected"] or r["p99"] > 400.0:
-                break
-            best = total
-    finally:
-        d.close()
+    for total in (500, 750, 1000, 1250, 1500, 2000, 2500, 3000, 4000):
+        before = d.status()["skipped_decodes"]
+        r = _run_case(d, f"cap{total}", total // per_scene, per_scene, ticks, drain_s=drain_s)
+        skipped = d.status()["skipped_decodes"] - before
+        if skipped or r["received"] < r["expected"] or r["p99"] > 400.0:
+            break
+        best = total
     return best
