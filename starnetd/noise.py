@@ -19,11 +19,16 @@ _M2 = np.uint64(0x94D049BB133111EB)
 
 
 def _splitmix64(x: np.ndarray) -> np.ndarray:
-    with np.errstate(over="ignore"):
-        z = x + _GOLDEN
-        z = (z ^ (z >> np.uint64(30))) * _M1
-        z = (z ^ (z >> np.uint64(27))) * _M2
-        return z ^ (z >> np.uint64(31))
+    # In place on one copy: the same arithmetic as z = x + G; z = (z ^ z >> 30) * M1; ...,
+    # without a fresh array per operation (half the time at the engine's sizes).
+    z = np.add(x, _GOLDEN, dtype=np.uint64)
+    shifted = np.empty_like(z)
+    for shift, mult in ((30, _M1), (27, _M2), (31, None)):
+        np.right_shift(z, np.uint64(shift), out=shifted)
+        np.bitwise_xor(z, shifted, out=z)
+        if mult is not None:
+            np.multiply(z, mult, out=z)
+    return z
 
 
 def track_key(track_id: int | str) -> int:
