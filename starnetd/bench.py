@@ -4,18 +4,20 @@ Figures are medians over repeated ticks of a synthetic scene (walkers on straigh
 jitter; the cost of a tick does not depend on what the people do, only on how many there are).
 
 * floor: FLOPs of the gate matmuls of one tick (hub, encoder rows, decoder rollout) of the model
-  as written, divided by the GEMM throughput measured here, now, at exactly those shapes. The
-  fused inference path folds dp and q out of the decoder's GEMM (model.py) and performs about
-  half those FLOPs ("fused GFLOP/tick"), so a tick below the floor is possible in principle;
-* fused: the FLOPs FusedRollout actually performs, for comparison;
-* tick: the streaming engine's push of one frame, steady state;
+  as written, divided by the GEMM throughput measured here, now, at exactly those shapes;
+* fused: the FLOPs FusedRollout actually performs (model.py: dp and q folded out of the
+  decoder's GEMM, step 1 once per agent), under half the floor's, so a tick below the floor
+  is possible in principle;
+* GEMM+σ: the part of a rollout no arrangement avoids with torch's kernels (its h GEMMs and
+  gate sigmoids), timed at the tick's shapes;
+* tick: the streaming engine's push of one frame, steady state, every size in turn;
 * flat: the same at tick 10 and at tick ``long_tick`` of one long scene (encoder-only ticks in
-  between, which leave the state exactly as decoded ticks would);
+  between, which leave the state exactly as decoded ticks would), measured in turn;
 * pairwise: a Social-GAN-style pooling model of the same LSTM sizes whose decoder pools over
   all pairs at every step (2 -> 16 embedding, MLP to 512, bottleneck 8, max over neighbours),
   random weights: only its cost matters;
 * memory per track: preallocated state per slot plus the track's Python record;
-* e2e / capacity: through the daemon over Zenoh on loopback (see ``zenoh_latency``).
+* e2e / capacity: through the daemon over Zenoh on loopback (bench_zenoh.py).
 """
 
 from __future__ import annotations
