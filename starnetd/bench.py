@@ -140,6 +140,14 @@ def int8_step_gemm_us(cfg: ModelConfig, rows: int = 2000) -> dict:
             "int8_dynamic_us": _median_us(lambda: torch.ops.quantized.linear_dynamic(h, packed, True))}
 
 
+def _timed_push(scene: WalkerScene, engine: SceneEngine, k: int):
+    """-> (seconds engine.push took for frame k of the scene, its FrameResult)."""
+    stamp, dets = scene.frame(k)
+    t = time.perf_counter()
+    result = engine.push(stamp, dets)
+    return time.perf_counter() - t, result
+
+
 def engine_ticks_ms(model: StarNet, sizes, samples: int = 20, warm: int = 10,
                     measured: int = 20, seed: int = 0) -> dict:
     """Median steady-state tick of one scene of each size, {N: ms}. The sizes take one tick
@@ -151,10 +159,8 @@ def engine_ticks_ms(model: StarNet, sizes, samples: int = 20, warm: int = 10,
     times: dict = {n: [] for n in sizes}
     for k in range(warm + measured):
         for n, (scene, engine) in runs.items():
-            stamp, dets = scene.frame(k)
-            t = time.perf_counter()
-            r = engine.push(stamp, dets)
-            times[n].append(time.perf_counter() - t)
+            seconds, r = _timed_push(scene, engine, k)
+            times[n].append(seconds)
             assert r.accepted and (k < 2 or r.predictions), r.detail
     return {n: 1e3 * statistics.median(t[warm:]) for n, t in times.items()}
 
@@ -174,12 +180,6 @@ def flat_over_time(model: StarNet, n: int, long_tick: int, samples: int = 20,
         return WalkerScene(n, seed=1), SceneEngine(model, EngineConfig(samples=samples,
                                                                        max_tracks=max(n, 1)))
 
-    def timed(scene: WalkerScene, eng: SceneEngine, k: int) -> float:
-        stamp, dets = scene.frame(k)
-        t = time.perf_counter()
-        eng.push(stamp, dets)
-        return time.perf_counter() - t
-
     long_scene, long_lived = engine()
     for k in range(long_tick):
         long_lived.push(*long_scene.frame(k), decode="none" if k < long_tick - 10 else "all")
@@ -188,8 +188,8 @@ def flat_over_time(model: StarNet, n: int, long_tick: int, samples: int = 20,
         young.push(*young_scene.frame(k))
     early, late = [], []
     for i in range(measured):
-        early.append(timed(young_scene, young, 10 + i))
-        late.append(timed(long_scene, long_lived, long_tick + i))
+        early.append(_timed_push(young_scene, young, 10 + i)[0])
+        late.append(_timed_push(long_scene, long_lived, long_tick + i)[0])
     return 1e3 * statistics.median(early), 1e3 * statistics.median(late)
 
 
@@ -358,7 +358,7 @@ def target_lines(r: dict) -> list[str]:
     """Issue 6's targets, each with the figure of this run that decides it."""
     tick, floor = r["tick_ms"], r["floor_ms"]
     bound = r.get("kernel_bound_ms", {})
-    checks = []       # (target, measured, met, why-not when unmet)
+    checks = []       # one Markdown list line per target
 
     def add(target: str, measured: str, met: bool, context: str = "") -> None:
         checks.append(f"- {target}: {measured}: {'met' if met else 'not met'}"

@@ -345,8 +345,12 @@ class _CellRun:
 
     def step(self) -> torch.Tensor:
         """Reads xh, updates c and the h part of xh in place; returns h [R, Hd]."""
-        torch.addmm(self.base, self.xh, self.weight_t, out=self.gates)
+        self.multiply()
         return self.activate()
+
+    def multiply(self) -> torch.Tensor:
+        """gates = base + xh W: the step's GEMM, before anything else is added to the gates."""
+        return torch.addmm(self.base, self.xh, self.weight_t, out=self.gates)
 
     def activate(self) -> torch.Tensor:
         """The step after its gate pre-activations are in ``gates``."""
@@ -465,11 +469,11 @@ class FusedRollout:
         positions = [out[j].view(rows, 2) for j in range(out.shape[0])]
         for j, out_j in enumerate(positions):
             if j > 0:
-                torch.addmm(base, h, self.step_t, out=decoder.gates)
+                gates = decoder.multiply()                        # base + h W_step
                 if hub_state is None:
-                    decoder.gates.addmm_(u, self.constant_gates)
+                    gates.addmm_(u, self.constant_gates)
                 else:
-                    stream_term.add_to(decoder.gates, u, stream_gates)
+                    stream_term.add_to(gates, u, stream_gates)
             decoder.activate()
             # W8 h as [2, Hd] @ h^T: measured twice as fast here as h @ W8^T's 2-column output
             step = torch.addmm(self.head_b_col, self.head_w, h.t(), out=dp_t).t()  # [R, 2]
@@ -500,7 +504,8 @@ class _StreamTerm:
     def __init__(self, agent_stream: torch.Tensor, streams: int, samples: int, width: int):
         agents = agent_stream.shape[0]
         self.samples, self.agents, self.streams, self.width = samples, agents, streams, width
-        if streams <= ONE_HOT_STREAMS:
+        self.by_one_hot = streams <= ONE_HOT_STREAMS
+        if self.by_one_hot:
             self.one_hot = torch.zeros(agents, streams, 1)
             self.one_hot[torch.arange(agents), agent_stream] = 1.0            # [A, H, 1]
             self.scaled = torch.empty(samples, agents, streams, 2)            # [S, A, H, 2]
@@ -511,7 +516,7 @@ class _StreamTerm:
     def add_to(self, gates: torch.Tensor, u: torch.Tensor, stream_gates: torch.Tensor) -> None:
         """gates [R, W] += per row; u [R, 2]; stream_gates [S*H, 2W] = (G_x | G_y) per stream."""
         s, a, h, w = self.samples, self.agents, self.streams, self.width
-        if self.streams <= ONE_HOT_STREAMS:
+        if self.by_one_hot:
             # [S, A, 2H] (one-hot x u, index 2 stream + coordinate) @ [S, 2H, W]
             torch.mul(self.one_hot, u.view(s, a, 1, 2), out=self.scaled)
             gates.view(s, a, w).baddbmm_(self.scaled.view(s, a, 2 * h),
