@@ -93,10 +93,53 @@ class ZenohConfig:
 
 @dataclass(frozen=True)
 class KeysConfig:
+    """The key space, and the one place that turns scenes and instances into keys and back."""
+
     detections: str = "starnet/det/**"       # subscribed; the rest of the key is the scene
     predictions: str = "starnet/pred"        # published as <predictions>/<scene>
     alive: str = "starnet/alive"             # liveliness token <alive>/<instance>
     status: str = "starnet/status"           # status queryable <status>/<instance>
+
+    @property
+    def detections_prefix(self) -> str:
+        """The literal part of ``detections``: ``starnet/det/**`` -> ``starnet/det``."""
+        return literal_prefix(self.detections)
+
+    def detection_key(self, scene: str) -> str:
+        return f"{self.detections_prefix}/{scene}"
+
+    def prediction_key(self, scene: str) -> str:
+        return f"{self.predictions}/{scene}"
+
+    def alive_key(self, instance: str) -> str:
+        return f"{self.alive}/{instance}"
+
+    def status_key(self, instance: str) -> str:
+        return f"{self.status}/{instance}"
+
+    def scene_of_detection(self, key: str) -> str:
+        return strip_prefix(key, self.detections_prefix)
+
+    def scene_of_prediction(self, key: str) -> str:
+        return strip_prefix(key, self.predictions)
+
+    def instance_of_alive(self, key: str) -> str:
+        return strip_prefix(key, self.alive)
+
+
+def literal_prefix(keyexpr: str) -> str:
+    """The chunks of a key expression before its first wildcard or DSL chunk."""
+    parts = []
+    for chunk in keyexpr.split("/"):
+        if "*" in chunk or "$" in chunk:
+            break
+        parts.append(chunk)
+    return "/".join(parts)
+
+
+def strip_prefix(key: str, prefix: str) -> str:
+    """``starnet/det/site-a/cam3`` with prefix ``starnet/det`` -> ``site-a/cam3``."""
+    return key[len(prefix) + 1:] if key.startswith(prefix + "/") else key
 
 
 @dataclass(frozen=True)

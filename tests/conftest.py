@@ -3,9 +3,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from starnetd import data
-from starnetd.checkpoint import load_model
-from starnetd.model import StarNet
+from starnetd.research import data
+from starnetd.model.checkpoint import load_model
+from starnetd.model.starnet import StarNet
 
 PROJECT = Path(__file__).resolve().parent.parent
 MODELS = PROJECT / "models"

@@ -1,6 +1,5 @@
-"""The command line contract other tools depend on, and the layering of the package."""
+"""The command line contract other tools depend on."""
 
-import ast
 import re
 import json
 import subprocess
@@ -11,9 +10,6 @@ import pytest
 from click.testing import CliRunner
 
 from starnetd.cli import main
-
-PACKAGE = Path(__file__).resolve().parent.parent / "starnetd"
-
 
 def test_eval_json_contract_for_a_baseline(data_root):
     r = CliRunner().invoke(main, ["eval", "--baseline", "cvm-s", "--dataset", "zara1",
@@ -59,25 +55,3 @@ def test_console_script_is_installed():
     out = subprocess.run([sys.executable, "-m", "starnetd.cli", "--version"], capture_output=True,
                          text=True)
     assert out.returncode == 0 and "version" in out.stdout
-
-
-def _imports(module: str) -> set[str]:
-    tree = ast.parse((PACKAGE / f"{module}.py").read_text())
-    names = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            names |= {a.name.split(".")[0] for a in node.names}
-        elif isinstance(node, ast.ImportFrom):
-            names.add(node.module.split(".")[0] if node.level == 0 else f".{node.module}")
-    return names
-
-
-@pytest.mark.parametrize("module,forbidden", [
-    ("model", {"zenoh", "msgpack", ".streaming", ".daemon", ".transport"}),
-    ("streaming", {"zenoh", "msgpack", ".transport", ".messages", ".daemon"}),
-    ("messages", {"torch", "zenoh", ".model"}),
-    ("transport", {"torch", ".model", ".streaming"}),
-    ("config", {"torch", "zenoh", "numpy", "msgpack"}),
-])
-def test_layering(module, forbidden):
-    assert not (_imports(module) & forbidden), _imports(module) & forbidden

@@ -1,0 +1,66 @@
+"""Counter-based Gaussian noise keyed by (seed, track, tick).
+
+Offline evaluation, the streaming engine and the daemon must draw the same latent samples for
+the same pedestrian at the same tick, whatever order tracks are listed in and whatever else is in
+the batch. A stateful generator cannot give that; a hash of (seed, track key, tick, index) can.
+splitmix64 is the mixing function (Steele et al., 2014): cheap, vectorised in numpy, and good
+enough for latent noise.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import torch
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    # In place on one copy: the same arithmetic as z = x + G; z = (z ^ z >> 30) * M1; ...,
+    # without a fresh array per operation (half the time at the engine's sizes).
+    z = np.add(x, _GOLDEN, dtype=np.uint64)
+    shifted = np.empty_like(z)
+    for shift, mult in ((30, _M1), (27, _M2), (31, None)):
+        np.right_shift(z, np.uint64(shift), out=shifted)
+        np.bitwise_xor(z, shifted, out=z)
+        if mult is not None:
+            np.multiply(z, mult, out=z)
+    return z
+
+
+def track_key(track_id: int | str) -> int:
+    """Stable 64-bit key of a track id; ``7`` and ``"7"`` give the same key."""
+    if isinstance(track_id, float) and track_id.is_integer():
+        track_id = int(track_id)
+    digest = hashlib.blake2b(str(track_id).encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "little")
+
+
+def standard_normal(seed: int, keys: np.ndarray, ticks: np.ndarray, samples: int,
+                    dim: int) -> np.ndarray:
+    """[samples, A, dim] float32 N(0, 1) draws; row a depends only on (seed, keys[a], ticks[a]).
+
+    keys: [A] uint64 track keys; ticks: [A] int tick indices.
+    """
+    keys = np.asarray(keys, dtype=np.uint64)
+    ticks = np.asarray(ticks, dtype=np.int64).astype(np.uint64)
+    base = _splitmix64(_splitmix64(keys ^ np.uint64(seed & 0xFFFFFFFFFFFFFFFF)) ^ ticks)  # [A]
+    n = samples * dim
+    counters = np.arange(2 * n, dtype=np.uint64)  # two uniforms per normal (Box-Muller)
+    with np.errstate(over="ignore"):
+        bits = _splitmix64(base[None, :] + counters[:, None] * _GOLDEN)  # [2n, A]
+    uniform = ((bits >> np.uint64(11)).astype(np.float64) + 0.5) * (1.0 / (1 << 53))  # (0, 1)
+    u1, u2 = uniform[:n], uniform[n:]
+    normal = np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)  # [n, A]
+    # [samples * dim, A] -> [samples, dim, A] -> [samples, A, dim]
+    return normal.reshape(samples, dim, -1).transpose(0, 2, 1).astype(np.float32)
+
+
+def sample_noise(seed: int, keys: np.ndarray, ticks: np.ndarray, samples: int,
+                 dim: int) -> torch.Tensor:
+    """[K, A, dim] latent noise of StarNet, keyed by (seed, track, tick)."""
+    return torch.from_numpy(standard_normal(seed, keys, ticks, samples, dim))

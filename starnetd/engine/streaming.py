@@ -1,0 +1,361 @@
+"""The streaming engine: frames of one scene in, one batched StarNet step per tick out.
+
+No transport here. A frame is (timestamp in seconds, [(track_id, x, y), ...] in metres).
+Timestamps decide everything; the model's tick is the checkpoint's dt.
+
+Ticks. Tick k is at k * dt. It fires when a frame at or past it arrives. Positions at the tick
+are the frame's own when the frame is on the tick, else the linear interpolation between the
+frames around it (for tracks in both, when they are at most max_gap_ticks + 1 ticks apart).
+
+State, so that a tick costs one batched encoder call and one batched decoder rollout:
+* per scene, ``obs_len`` staggered *hub streams* in a ring: the stream in slot ``s % obs_len``
+  started at tick s, is centred on the centroid of everyone observed at tick s, and lives
+  obs_len ticks (model.py explains why this is StarNet's causal normalisation);
+* per track, one encoder state per live stream (``[obs_len, hidden]``): the row of stream s has
+  consumed the track's observations from tick s on. A track whose history at tick T is L ticks
+  long (L <= obs_len) is decoded from the row of stream T - L + 1: exactly the batch model's
+  window. Every live row advances in the same batched call, so a tick's cost does not depend
+  on how long the scene or the track has lived.
+* a gap of up to max_gap_ticks is bridged: when the track is seen again, its rows are advanced
+  through the missed ticks on positions interpolated between its last and new position, reading
+  the hub outputs recorded at those ticks (the hub itself did not see it then: context is what
+  was observed). A longer gap restarts its history; track_timeout_s without a sighting frees it.
+
+Noise is keyed by (seed, track id, tick) (noise.py), so it does not depend on track order, on
+the other tracks, or on whether the tick was computed here or offline.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from starnetd.config import EngineConfig
+from starnetd.model.starnet import CrowdLayout, StarNet
+from starnetd.engine.noise import sample_noise, track_key
+from starnetd.model.fused import select_rollout
+
+log = logging.getLogger(__name__)
+
+# Why a frame was rejected; every rejection is counted under one of these.
+REJECT_REASONS = ("bad_timestamp", "stale_timestamp", "bad_track_id", "duplicate_id",
+                  "non_finite", "absurd_coordinate", "too_many_tracks")
+
+
+@dataclass
+class TickPrediction:
+    """Predictions of every track with at least min_obs observations at one tick.
+
+    positions:   [N, 2] observed position at the tick
+    history_len: [N] observed ticks the prediction used (<= obs_len)
+    samples:     [K, pred_len, N, 2] predicted world positions, step j at (tick + j + 1) * dt
+    """
+
+    scene_tick: int
+    stamp_s: float
+    track_ids: list
+    positions: np.ndarray
+    history_len: np.ndarray
+    samples: np.ndarray
+
+
+@dataclass
+class FrameResult:
+    accepted: bool
+    reason: str | None = None
+    detail: str | None = None
+    predictions: list[TickPrediction] = field(default_factory=list)
+
+
+@dataclass
+class _Track:
+    track_id: object
+    key: int
+    slot: int
+    first_tick: int          # first tick of the current run of observations
+    last_tick: int           # last tick it was observed (or bridged)
+    last_pos: np.ndarray     # [2] float32 position at last_tick
+
+
+class SceneEngine:
+    """Incremental StarNet for one scene. Not thread-safe: one caller per scene."""
+
+    def __init__(self, model: StarNet, cfg: EngineConfig, fused: bool = True):
+        """fused: decode through the fused inference path (model/fused.py), else the
+        reference step functions."""
+        if not model.cfg.interaction:
+            raise ValueError("the streaming engine runs StarNet with its hub (interaction=True)")
+        self.model = model.eval()
+        self.cfg = cfg
+        self.fused = fused
+        self.counters: Counter = Counter()
+        self._dim = model.cfg
+        self._timeout_ticks = max(1, math.ceil(cfg.track_timeout_s / cfg.dt_s - 1e-9))
+        cap, L = cfg.max_tracks, cfg.obs_len
+        self._enc_h = torch.zeros(cap, L, model.cfg.host_hidden)
+        self._enc_c = torch.zeros(cap, L, model.cfg.host_hidden)
+        self._free_slots = list(range(cap - 1, -1, -1))
+        self.reset()
+
+    # ---- public --------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Forget the scene (tracks, hub, clock); counters are kept."""
+        cfg, dim = self.cfg, self._dim
+        L = cfg.obs_len
+        self.tracks: dict[object, _Track] = {}
+        self._free_slots = list(range(cfg.max_tracks - 1, -1, -1))
+        self._hub_h = torch.zeros(L, dim.hub_hidden)
+        self._hub_c = torch.zeros(L, dim.hub_hidden)
+        self._origin = torch.zeros(L, 2)
+        self._stream_start = [-(10 ** 12)] * L
+        self._r_hist = torch.zeros(L, L, dim.crowd_embed)   # [tick slot, stream slot, E]
+        self._next_tick: int | None = None
+        self._last_stamp: float | None = None
+        self._prev_frame: dict[object, tuple[float, float]] = {}
+
+    @property
+    def next_tick(self) -> int | None:
+        return self._next_tick
+
+    def push(self, stamp_s: float, detections, decode: str = "all") -> FrameResult:
+        """Take one frame; returns whether it was accepted and the predictions it triggered.
+
+        decode: "all" decodes every tick the frame completes; "last" only the newest of them
+        (older ones are stale on arrival); "none" advances the encoder state only (a backlog:
+        a newer frame of this scene is already waiting). Skipped decodes are counted.
+        """
+        if decode not in ("all", "last", "none"):
+            raise ValueError(f"decode must be 'all', 'last' or 'none', got {decode!r}")
+        self.counters["frames"] += 1
+        frame, reason, detail = self._validate(stamp_s, detections)
+        if reason == "reset":
+            log.info("scene reset: timestamp %.3f s is %.1f s before the last one", stamp_s,
+                     self._last_stamp - stamp_s)
+            self.counters["scene_resets"] += 1
+            self.reset()
+            reason = None
+        if reason is not None:
+            self.counters[f"rejected_{reason}"] += 1
+            self.counters["rejected"] += 1
+            return FrameResult(False, reason, detail)
+        self.counters["accepted"] += 1
+        predictions = []
+        with torch.inference_mode():
+            last = math.floor((stamp_s + self.cfg.tick_tolerance_s) / self.cfg.dt_s)
+            for tick, observed in self._ticks_due(stamp_s, frame):
+                wanted = decode == "all" or (decode == "last" and tick == last)
+                pred = self._tick(tick, observed, wanted)
+                self.counters["ticks"] += 1
+                if pred is not None:
+                    predictions.append(pred)
+        self._prev_frame = frame
+        self._last_stamp = stamp_s
+        return FrameResult(True, predictions=predictions)
+
+    # ---- input checks --------------------------------------------------------------------
+
+    def _validate(self, stamp_s, detections):
+        cfg = self.cfg
+        if not isinstance(stamp_s, (int, float)) or isinstance(stamp_s, bool) \
+                or not math.isfinite(stamp_s):
+            return None, "bad_timestamp", f"timestamp {stamp_s!r} is not a finite number"
+        if self._last_stamp is not None and stamp_s <= self._last_stamp:
+            if self._last_stamp - stamp_s > cfg.reset_backward_s:
+                return self._validate_detections(detections)[0], "reset", None
+            return None, "stale_timestamp", (f"timestamp {stamp_s} is not after the last "
+                                             f"accepted one ({self._last_stamp})")
+        frame, reason, detail = self._validate_detections(detections)
+        if reason is None:
+            new = sum(1 for tid in frame if tid not in self.tracks)
+            live = len(self.tracks) - self._expired_count(stamp_s)
+            if len(frame) > cfg.max_tracks or live + new > cfg.max_tracks:
+                return None, "too_many_tracks", (f"{len(frame)} detections, {new} new, would "
+                                                 f"exceed max_tracks={cfg.max_tracks}")
+        return frame, reason, detail
+
+    def _validate_detections(self, detections):
+        frame: dict[object, tuple[float, float]] = {}
+        limit = self.cfg.max_abs_coord_m
+        for det in detections:
+            try:
+                tid, x, y = det
+            except (TypeError, ValueError):
+                return None, "bad_track_id", f"detection {det!r} is not (track_id, x, y)"
+            if isinstance(tid, bool) or not isinstance(tid, (int, str)) or tid == "":
+                return None, "bad_track_id", f"track id {tid!r} is not an int or a non-empty str"
+            try:
+                x, y = float(x), float(y)
+            except (TypeError, ValueError):
+                return None, "non_finite", f"track {tid!r}: coordinates {x!r}, {y!r} are not numbers"
+            if not (math.isfinite(x) and math.isfinite(y)):
+                return None, "non_finite", f"track {tid!r}: coordinates ({x}, {y}) are not finite"
+            if abs(x) > limit or abs(y) > limit:
+                return None, "absurd_coordinate", (f"track {tid!r}: ({x}, {y}) is beyond "
+                                                   f"max_abs_coord_m={limit}")
+            if tid in frame:
+                return None, "duplicate_id", f"track id {tid!r} appears twice in one frame"
+            frame[tid] = (x, y)
+        return frame, None, None
+
+    def _expired_count(self, stamp_s: float) -> int:
+        if self._next_tick is None:
+            return 0
+        newest = math.floor((stamp_s + self.cfg.tick_tolerance_s) / self.cfg.dt_s)
+        return sum(1 for t in self.tracks.values() if newest - t.last_tick > self._timeout_ticks)
+
+    # ---- time ----------------------------------------------------------------------------
+
+    def _ticks_due(self, stamp_s: float, frame: dict):
+        """Yield (tick, {track_id: (x, y)}) for every tick this frame completes."""
+        cfg = self.cfg
+        tol, dt = cfg.tick_tolerance_s, cfg.dt_s
+        last = math.floor((stamp_s + tol) / dt)
+        if self._next_tick is None:
+            self._next_tick = math.ceil((stamp_s - tol) / dt)
+        elif last - self._next_tick > self._timeout_ticks + cfg.obs_len:
+            # A long silence: everyone timed out; fire from the present instead of replaying
+            # hundreds of empty ticks.
+            self.counters["tracks_timed_out"] += len(self.tracks)
+            self.reset()
+            self._next_tick = math.ceil((stamp_s - tol) / dt)
+        prev, prev_stamp = self._prev_frame, self._last_stamp
+        bridge_s = (cfg.max_gap_ticks + 1) * dt
+        while self._next_tick <= last:
+            tick = self._next_tick
+            tick_s = tick * dt
+            if abs(stamp_s - tick_s) <= tol:
+                observed = frame
+            elif prev_stamp is not None and stamp_s - prev_stamp <= bridge_s + tol:
+                w = (tick_s - prev_stamp) / (stamp_s - prev_stamp)
+                observed = {tid: (px + w * (frame[tid][0] - px), py + w * (frame[tid][1] - py))
+                            for tid, (px, py) in prev.items() if tid in frame}
+            else:
+                observed = {}
+            self._next_tick += 1
+            yield tick, observed
+
+    # ---- one tick ------------------------------------------------------------------------
+
+    def _tick(self, T: int, observed: dict, decode: bool = True) -> TickPrediction | None:
+        cfg, model = self.cfg, self.model
+        L = cfg.obs_len
+        self._expire(T)
+        ids = list(observed)
+        pos = torch.tensor([observed[i] for i in ids], dtype=torch.float32).reshape(-1, 2)
+        pos_np = pos.numpy()                                                      # [N, 2] view
+        tracks = [self._resolve(tid, T, p) for tid, p in zip(ids, pos_np)]
+        for i, track in enumerate(tracks):
+            if T - track.last_tick > 1:
+                self._catch_up(track, pos[i], T)
+
+        # A new hub stream starts in the slot of the one retired after the previous tick.
+        j_new = T % L
+        self._stream_start[j_new] = T
+        self._hub_h[j_new] = 0
+        self._hub_c[j_new] = 0
+        self._origin[j_new] = pos.sum(0) / max(len(ids), 1)
+        crowd = model.crowd_max(pos, CrowdLayout.single(len(ids)))                # [1, E]
+        pooled = model.centre_pooled(crowd, torch.zeros(L, dtype=torch.long), self._origin)
+        r, (self._hub_h, self._hub_c) = model.hub_step(pooled, (self._hub_h, self._hub_c))
+        self._r_hist[T % L] = r                                                   # [L, E]
+
+        if not ids:
+            return None
+        slots = torch.tensor([t.slot for t in tracks])
+        n = len(ids)
+        h, c = self._enc_h[slots], self._enc_c[slots]                             # [N, L, Hd]
+        h[:, j_new] = 0
+        c[:, j_new] = 0
+        last_pos = torch.from_numpy(np.stack([t.last_pos for t in tracks]))       # [N, 2]
+        started = torch.tensor([s < T for s in self._stream_start])               # [L]
+        dp = torch.where(started.view(1, L, 1), (pos - last_pos).unsqueeze(1),
+                         torch.zeros(1, 1, 2))                                    # [N, L, 2]
+        rel = pos.unsqueeze(1) - self._origin.unsqueeze(0)                        # [N, L, 2]
+        q = model.host_input(r.unsqueeze(0).expand(n, L, -1).reshape(n * L, -1),
+                             rel.reshape(n * L, 2))                               # [N*L, E]
+        dp = dp.expand(n, L, 2).reshape(n * L, 2)
+        h, c = model.encode_step(q, dp, (h.reshape(n * L, -1), c.reshape(n * L, -1)))
+        self._enc_h[slots] = h.view(n, L, -1)
+        self._enc_c[slots] = c.view(n, L, -1)
+
+        for track, p in zip(tracks, pos_np):
+            track.last_tick = T
+            track.last_pos = p.copy()
+        history = np.array([min(T - t.first_tick + 1, L) for t in tracks])
+        decoded = np.flatnonzero(history >= cfg.min_obs)
+        if len(decoded) == 0:
+            return None
+        if not decode:
+            self.counters["skipped_decodes"] += 1
+            return None
+        self.counters["decodes"] += 1
+        start = T - history[decoded] + 1                                          # [D]
+        row = torch.from_numpy(decoded * L + start % L)                           # into N*L
+        used, agent_stream = np.unique(start % L, return_inverse=True)
+        used_t = torch.from_numpy(used)
+        keys = np.array([tracks[i].key for i in decoded], dtype=np.uint64)
+        z = sample_noise(cfg.seed, keys, np.full(len(decoded), T), cfg.samples,
+                         model.cfg.noise_dim)
+        samples = select_rollout(model, self.fused)(
+            (h[row], c[row]), q[row], dp[row], pos[torch.from_numpy(decoded)],
+            (self._hub_h[used_t], self._hub_c[used_t]), self._origin[used_t],
+            torch.from_numpy(agent_stream), torch.zeros(len(used), dtype=torch.long),
+            CrowdLayout.single(len(decoded)), z, cfg.pred_len)
+        return TickPrediction(
+            scene_tick=T, stamp_s=T * cfg.dt_s, track_ids=[ids[i] for i in decoded],
+            positions=pos[torch.from_numpy(decoded)].numpy(), history_len=history[decoded],
+            samples=samples.numpy())
+
+    # ---- track table ---------------------------------------------------------------------
+
+    def _resolve(self, tid, T: int, p: np.ndarray) -> _Track:
+        """The track of ``tid`` at tick T: admitted, continued, bridged or restarted."""
+        track = self.tracks.get(tid)
+        if track is None:
+            track = _Track(tid, track_key(tid), self._free_slots.pop(), T, T - 1, p)
+            self.tracks[tid] = track
+            self.counters["tracks_started"] += 1
+        elif T - track.last_tick - 1 > self.cfg.max_gap_ticks:
+            track.first_tick, track.last_tick, track.last_pos = T, T - 1, p
+            self.counters["tracks_restarted"] += 1
+        # A fresh run has last_pos = p: its displacement into its first tick is 0 (eq. 7).
+        return track
+
+    def _expire(self, T: int) -> None:
+        gone = [tid for tid, t in self.tracks.items() if T - t.last_tick > self._timeout_ticks]
+        for tid in gone:
+            self._free_slots.append(self.tracks.pop(tid).slot)
+        self.counters["tracks_timed_out"] += len(gone)
+
+    def _catch_up(self, track: _Track, p_new: torch.Tensor, T: int) -> None:
+        """Advance a bridged track's rows through its missed ticks (interpolated positions)."""
+        model, L = self.model, self.cfg.obs_len
+        p_old = torch.from_numpy(track.last_pos)
+        t0, span = track.last_tick, T - track.last_tick
+        h, c = self._enc_h[track.slot], self._enc_c[track.slot]                   # [L, Hd]
+        prev = p_old
+        for t in range(t0 + 1, T):
+            p = p_old + (p_new - p_old) * ((t - t0) / span)
+            h[t % L] = 0
+            c[t % L] = 0
+            starts = torch.tensor([t - ((t - j) % L) for j in range(L)])          # start per slot
+            dp = torch.where((starts < t).unsqueeze(1), (p - prev).unsqueeze(0),
+                             torch.zeros(1, 2))
+            origin = self._origin_at(starts)
+            q = model.host_input(self._r_hist[t % L], p.unsqueeze(0) - origin)
+            h, c = model.encode_step(q, dp, (h, c))
+            prev = p
+        self._enc_h[track.slot], self._enc_c[track.slot] = h, c
+        track.last_pos = prev.numpy().copy()
+        track.last_tick = T - 1
+        self.counters["ticks_bridged"] += span - 1
+
+    def _origin_at(self, starts: torch.Tensor) -> torch.Tensor:
+        """Origins of the streams that started at ``starts`` (all still in the ring)."""
+        return self._origin[starts % self.cfg.obs_len]

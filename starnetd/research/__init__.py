@@ -1,0 +1,1 @@
+"""Offline work on ETH/UCY: data, batches, training, evaluation, baselines, the report."""

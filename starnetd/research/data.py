@@ -1,0 +1,251 @@
+"""ETH/UCY reading and windowing (Social-GAN leave-one-out splits).
+
+A *recording* is one annotation file: a dense ``[F, P]`` table over its unique frames and
+pedestrians. A *window* is what the model sees at one decision tick: ``obs_len`` observed
+ticks of the whole crowd, and who gets decoded. The rule for who is decoded is the one the
+streaming engine applies at every tick, so that offline evaluation and streaming agree:
+
+* context (hub pooling) at an observed tick = every pedestrian observed at that tick;
+* decoded agents = pedestrians observed at the last observed tick whose contiguous run up to it
+  is at least ``min_obs`` ticks long; each is encoded from ``start = obs_len - min(run, obs_len)``;
+* targets (scored) = decoded agents present in every frame of the window (the standard rule).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+# Social-GAN files step frame ids by 10 between annotations, and an annotation step is 0.4 s
+# (2.5 fps). For ETH (biwi_eth) the original step was 6 frames, so one "0.4 s" step spans about
+# 0.67 s of real motion there (shared/data/eth_ucy README, caveat 1); we keep the community
+# convention so our numbers compare with published ones.
+DT_S = 0.4
+FRAME_STEP = 10
+SECONDS_PER_FRAME = DT_S / FRAME_STEP
+
+DATASETS = ("eth", "hotel", "univ", "zara1", "zara2")
+SPLITS = ("train", "val", "test")
+
+
+class DataError(ValueError):
+    """The data root or a file in it is not what the ETH/UCY layout promises."""
+
+
+def default_data_root() -> Path:
+    """``$STARNET_DATA``, else ``../shared/data/eth_ucy`` beside the project root."""
+    env = os.environ.get("STARNET_DATA")
+    if env:
+        return Path(env)
+    project_root = Path(__file__).resolve().parents[2]
+    return project_root.parent / "shared" / "data" / "eth_ucy"
+
+
+def resolve_data_root(data_root: str | os.PathLike | None) -> Path:
+    root = Path(data_root) if data_root else default_data_root()
+    if not (root / "zara1" / "test").is_dir():
+        raise DataError(
+            f"data root {str(root)!r} does not hold the ETH/UCY layout (<set>/<split>/*.txt); "
+            "pass --data-root or set STARNET_DATA")
+    return root
+
+
+@dataclass(frozen=True)
+class Recording:
+    """One annotation file as a dense table.
+
+    frames:    [F] int, unique frame ids, ascending
+    ped_ids:   [P] int
+    positions: [F, P, 2] float32 metres, NaN where absent
+    present:   [F, P] bool
+    """
+
+    name: str
+    frames: np.ndarray
+    ped_ids: np.ndarray
+    positions: np.ndarray
+    present: np.ndarray
+
+    @property
+    def ticks(self) -> np.ndarray:
+        """[F] int tick index of each frame (frame id / 10)."""
+        return self.frames // FRAME_STEP
+
+    def timestamps_s(self) -> np.ndarray:
+        return self.frames * SECONDS_PER_FRAME
+
+
+def read_recording(path: str | os.PathLike) -> Recording:
+    path = Path(path)
+    raw = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    if raw.shape[1] != 4:
+        raise DataError(f"{path}: expected 4 tab-separated columns, got {raw.shape[1]}")
+    frame_col = np.rint(raw[:, 0]).astype(np.int64)
+    ped_col = np.rint(raw[:, 1]).astype(np.int64)
+    frames, frame_idx = np.unique(frame_col, return_inverse=True)
+    ped_ids, ped_idx = np.unique(ped_col, return_inverse=True)
+    if np.any(frames % FRAME_STEP):
+        raise DataError(f"{path}: frame ids are not multiples of {FRAME_STEP}")
+    positions = np.full((len(frames), len(ped_ids), 2), np.nan, dtype=np.float32)
+    positions[frame_idx, ped_idx] = raw[:, 2:4]
+    present = ~np.isnan(positions[..., 0])
+    if present.sum() != len(raw):
+        raise DataError(f"{path}: duplicate (frame, ped_id) rows")
+    return Recording(path.stem, frames, ped_ids, positions, present)
+
+
+def split_files(root: Path, dataset: str, split: str) -> list[Path]:
+    if dataset not in DATASETS:
+        raise DataError(f"unknown dataset {dataset!r}; expected one of {', '.join(DATASETS)}")
+    files = sorted((root / dataset / split).glob("*.txt"))
+    if not files:
+        raise DataError(f"no files in {root / dataset / split}")
+    return files
+
+
+def load_split(root: Path, datasets: str | list[str], split: str) -> list[Recording]:
+    """Recordings of a split; with several datasets, each distinct file once.
+
+    ``best.pt`` trains on the train splits of all five sets; the leave-one-out folds repeat files
+    (zara1/train and zara2/train both hold crowds_zara03_train), so files are de-duplicated by name.
+    """
+    names = [datasets] if isinstance(datasets, str) else list(datasets)
+    seen: dict[str, Path] = {}
+    for name in names:
+        for f in split_files(root, name, split):
+            seen.setdefault(f.name, f)
+    return [read_recording(seen[k]) for k in sorted(seen)]
+
+
+@dataclass(frozen=True)
+class Window:
+    """The scene at one decision tick, in world coordinates.
+
+    obs:          [L, P, 2] float32, NaN where absent (P = everyone observed in the L ticks)
+    observed:     [L, P] bool: hub context at each tick
+    ped_ids:      [P] int
+    agents:       [A] int index into P of the decoded agents
+    agent_start:  [A] int in [0, L - min_obs]: first observed tick each agent is encoded from
+    target:       [A] bool: present in every frame of the window (scored)
+    future:       [pred_len, A, 2] float32, NaN where absent
+    last_tick:    tick index of the last observed frame (seeds the noise)
+    """
+
+    recording: str
+    first_frame: int
+    obs: np.ndarray
+    observed: np.ndarray
+    ped_ids: np.ndarray
+    agents: np.ndarray
+    agent_start: np.ndarray
+    target: np.ndarray
+    future: np.ndarray
+    last_tick: int
+
+    @property
+    def obs_len(self) -> int:
+        return self.obs.shape[0]
+
+
+def _run_length_at_end(present: np.ndarray) -> np.ndarray:
+    """[L, P] bool -> [P] int: length of the run of True ending at the last row."""
+    length = np.zeros(present.shape[1], dtype=np.int64)
+    alive = np.ones(present.shape[1], dtype=bool)
+    for row in present[::-1]:
+        alive &= row
+        length += alive
+    return length
+
+
+def make_window(rec: Recording, first: int, obs_len: int, pred_len: int, min_obs: int = 2,
+                require_targets: int = 2) -> Window | None:
+    """The window whose observed part starts at frame index ``first``, or None if it is not kept.
+
+    Kept when at least ``require_targets`` pedestrians are present in all obs_len + pred_len
+    frames and those frames are consecutive annotation steps (no frame-id jump).
+    """
+    seq_len = obs_len + pred_len
+    frames = rec.frames[first:first + seq_len]
+    if len(frames) < seq_len:
+        return None
+    present = rec.present[first:first + seq_len]
+    full = present.all(axis=0)
+    if full.sum() < require_targets:
+        return None
+    if np.any(np.diff(frames) != FRAME_STEP):
+        # A target present in every frame across a jump would be a gap in its track; the files
+        # have none (README), so this never triggers on them. Guard it anyway: ticks must be real.
+        return None
+    obs_present = present[:obs_len]
+    in_view = obs_present.any(axis=0)
+    ped_cols = np.flatnonzero(in_view)
+    run = _run_length_at_end(obs_present[:, ped_cols])
+    decoded = np.flatnonzero(run >= min_obs)
+    start = obs_len - np.minimum(run[decoded], obs_len)
+    return Window(
+        recording=rec.name,
+        first_frame=int(frames[0]),
+        obs=rec.positions[first:first + obs_len, ped_cols],
+        observed=obs_present[:, ped_cols],
+        ped_ids=rec.ped_ids[ped_cols],
+        agents=decoded,
+        agent_start=start,
+        target=full[ped_cols][decoded],
+        future=rec.positions[first + obs_len:first + seq_len, ped_cols[decoded]],
+        last_tick=int(frames[obs_len - 1] // FRAME_STEP),
+    )
+
+
+def windows(recordings: list[Recording], obs_len: int = 8, pred_len: int = 12, min_obs: int = 2,
+            eval_obs_len: int | None = None) -> list[Window]:
+    """Standard sliding windows (stride 1 over each file's unique frames).
+
+    ``eval_obs_len`` < obs_len keeps the standard windows and targets (chosen with obs_len
+    observed frames) but shows the model only the last ``eval_obs_len`` of them: ADE/FDE by
+    observed length on the same agents.
+    """
+    out = []
+    for rec in recordings:
+        for first in range(len(rec.frames) - obs_len - pred_len + 1):
+            w = make_window(rec, first, obs_len, pred_len, min_obs)
+            if w is None:
+                continue
+            if eval_obs_len is not None and eval_obs_len < obs_len:
+                w = truncate_history(w, eval_obs_len, min_obs)
+            out.append(w)
+    return out
+
+
+def truncate_history(w: Window, keep: int, min_obs: int = 2) -> Window:
+    """The same decision tick with only the last ``keep`` observed ticks."""
+    cut = w.obs_len - keep
+    observed = w.observed[cut:]
+    ped_cols = np.flatnonzero(observed.any(axis=0))
+    run = _run_length_at_end(observed[:, ped_cols])
+    decoded = np.flatnonzero(run >= min_obs)
+    # Agents decoded before stay decoded (they were observed at the last tick for >= min_obs
+    # ticks, and keep >= min_obs), so the targets and their futures carry over in order.
+    old_pos = {int(p): i for i, p in enumerate(w.agents)}
+    new_to_old_ped = ped_cols
+    order = [old_pos[int(new_to_old_ped[d])] for d in decoded]
+    return Window(
+        recording=w.recording,
+        first_frame=w.first_frame + cut * FRAME_STEP,
+        obs=w.obs[cut:, ped_cols],
+        observed=observed[:, ped_cols],
+        ped_ids=w.ped_ids[ped_cols],
+        agents=decoded,
+        agent_start=keep - np.minimum(run[decoded], keep),
+        target=w.target[order],
+        future=w.future[:, order],
+        last_tick=w.last_tick,
+    )
+
+
+def training_windows(recordings: list[Recording], obs_len: int, pred_len: int,
+                     min_obs: int = 2) -> list[Window]:
+    """Windows for one observed length: targets are present in all obs_len + pred_len frames."""
+    return windows(recordings, obs_len=obs_len, pred_len=pred_len, min_obs=min_obs)

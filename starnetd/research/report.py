@@ -1,0 +1,249 @@
+"""EVALUATION.md: every number with the command that reproduces it.
+
+``starnetd report`` runs each evaluation through the same ``run_evaluation`` that
+``starnetd eval`` calls, stores the raw results in ``results/evaluation.json`` and renders the
+tables from that file only.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from starnetd.research import data
+from starnetd.research.docs import replace_block
+from starnetd.research.evaluate import run_evaluation
+
+log = logging.getLogger(__name__)
+
+# StarNet, Table 2 of the paper, as printed (ADE, FDE). Its horizon is most likely 8 steps:
+# shared/notes/accuracy-anchors.md, caveat C1.
+PAPER_STARNET = {"eth": (0.31, 0.54), "hotel": (0.46, 0.91), "univ": (0.21, 0.40),
+                 "zara1": (0.25, 0.47), "zara2": (0.26, 0.53)}
+
+COLUMNS = (("lstm", "LSTM (ours)"), ("cvm", "CVM"), ("cvm-s", "CVM-S"),
+           ("starnet", "StarNet (ours)"))
+
+
+def _source(column: str, dataset: str) -> dict:
+    if column in ("cvm", "cvm-s"):
+        return {"baseline": column}
+    return {"model_path": f"models/{column}-{dataset}.pt"}
+
+
+def command(column: str, dataset: str, pred_len: int, obs_len: int = 8,
+            rotation_deg: float = 0.0, streaming: bool = False) -> str:
+    src = _source(column, dataset)
+    what = f"--baseline {src['baseline']}" if "baseline" in src else f"--model {src['model_path']}"
+    extra = (f" --obs-len {obs_len}" if obs_len != 8 else "") + \
+            (f" --rotate {rotation_deg:g}" if rotation_deg else "") + \
+            (" --streaming" if streaming else "")
+    return (f"starnetd eval {what} --dataset {dataset} --samples 20 --pred-len {pred_len}"
+            f" --seed 0{extra} --json")
+
+
+def plan() -> list[dict]:
+    cells = []
+    for pred_len in (12, 8):
+        for column, _ in COLUMNS:
+            for ds in data.DATASETS:
+                cells.append({"column": column, "dataset": ds, "pred_len": pred_len})
+    for obs_len in (2, 4):
+        for ds in data.DATASETS:
+            cells.append({"column": "starnet", "dataset": ds, "pred_len": 12, "obs_len": obs_len})
+    for rot in (90.0, 217.0):
+        for ds in data.DATASETS:
+            cells.append({"column": "starnet", "dataset": ds, "pred_len": 12, "rotation_deg": rot})
+    return cells
+
+
+def _key(cell: dict) -> str:
+    return "|".join(f"{k}={cell.get(k, d)}" for k, d in
+                    (("column", ""), ("dataset", ""), ("pred_len", 12), ("obs_len", 8),
+                     ("rotation_deg", 0.0)))
+
+
+def run_report(results_path: Path, out_md: Path, data_root=None, only_missing: bool = True,
+               progress: bool = True, columns=None, datasets=None,
+               readme: Path = Path("README.md")) -> None:
+    """columns / datasets: run only those cells (None = all); the others are kept as they are."""
+    results = json.loads(results_path.read_text()) if results_path.exists() else {}
+    for cell in plan():
+        key = _key(cell)
+        if (columns and cell["column"] not in columns) or \
+                (datasets and cell["dataset"] not in datasets):
+            continue
+        src = _source(cell["column"], cell["dataset"])
+        digest = None
+        if "model_path" in src:
+            if not Path(src["model_path"]).exists():
+                log.warning("%s: %s does not exist yet; its cell stays empty", key,
+                            src["model_path"])
+                results.pop(key, None)
+                continue
+            digest = hashlib.sha256(Path(src["model_path"]).read_bytes()).hexdigest()
+        # A cell is current when it was computed from the checkpoint now on disk.
+        if only_missing and key in results and results[key].get("model_sha256") == digest:
+            continue
+        t0 = time.monotonic()
+        r = run_evaluation(dataset=cell["dataset"], data_root=data_root,
+                           pred_len=cell["pred_len"], obs_len=cell.get("obs_len", 8),
+                           rotation_deg=cell.get("rotation_deg", 0.0), **src)
+        r["seconds"] = time.monotonic() - t0
+        r["command"] = command(**cell)
+        r["model_sha256"] = digest
+        results[key] = r
+        results_path.parent.mkdir(parents=True, exist_ok=True)
+        results_path.write_text(json.dumps(results, indent=1, sort_keys=True))
+        log.info("%s: ADE %.3f FDE %.3f (%.0f s)", key, r["ade"], r["fde"], r["seconds"])
+    out_md.write_text(render(results))
+    replace_block(readme, "accuracy", readme_summary(results))
+    runs = training_runs()
+    if runs:
+        replace_block(readme, "training", training_table(runs))
+
+
+def _cell(results: dict, **cell) -> dict | None:
+    return results.get(_key(cell))
+
+
+def _fmt(r: dict | None, metric: str) -> str:
+    return "–" if r is None else f"{r[metric]:.2f}"
+
+
+def render(results: dict) -> str:
+    out = ["# Evaluation", "",
+           "Generated by `starnetd report` from `results/evaluation.json`; every cell is one "
+           "`starnetd eval` run, listed under each table. Best-of-20, seed 0, Social-GAN "
+           "leave-one-out splits, 8 observed steps of 0.4 s; minimum over samples per target "
+           "pedestrian, min-ADE and min-FDE taken independently (the Social-STGCNN convention; "
+           "the Social-GAN joint variant is the last table). Averages are unweighted over the "
+           "five sets. Test agents: 181 / 1053 / 24334 / 2253 / 5833 at 12 steps.", ""]
+    for pred_len in (12, 8):
+        out += [f"## Prediction horizon {pred_len} steps ({pred_len * 0.4:.1f} s)", ""]
+        out += horizon_table(results, pred_len)
+        out += ["", "The paper's StarNet column is the same in both tables: the paper prints one "
+                "set of numbers, most likely at 8 steps (shared/notes/accuracy-anchors.md, C1).",
+                "", "<details><summary>Commands</summary>", ""]
+        for c, _ in COLUMNS:
+            for ds in data.DATASETS:
+                out.append(f"    {command(c, ds, pred_len)}")
+        out += ["", "</details>", ""]
+
+    out += ["## StarNet by observed length (12 steps)", "",
+            "Same windows and targets; the model sees only the last N observed steps.", "",
+            "| observed steps | " + " | ".join(data.DATASETS) + " | average |",
+            "|---|" + "---|" * (len(data.DATASETS) + 1)]
+    for obs_len in (2, 4, 8):
+        cells = [_cell(results, column="starnet", dataset=ds, pred_len=12, obs_len=obs_len)
+                 for ds in data.DATASETS]
+        out.append(_pair_row(str(obs_len), cells))
+    out += ["", "Commands: `" + command("starnet", "<set>", 12, obs_len=2) + "` (and 4).", ""]
+
+    out += ["## Rotation invariance (learned), 12 steps", "",
+            "Every test scene rotated about the world origin before prediction.", "",
+            "| rotation | " + " | ".join(data.DATASETS) + " | average |",
+            "|---|" + "---|" * (len(data.DATASETS) + 1)]
+    for rot in (0.0, 90.0, 217.0):
+        cells = [_cell(results, column="starnet", dataset=ds, pred_len=12, rotation_deg=rot)
+                 for ds in data.DATASETS]
+        out.append(_pair_row(f"{rot:g}°", cells))
+    out += ["", "Commands: `" + command("starnet", "<set>", 12, rotation_deg=90) + "` (and 217).",
+            ""]
+
+    out += ["## Social-GAN joint (scene-level) best-of-20, 12 steps", "",
+            "| dataset | " + " | ".join(name for _, name in COLUMNS) + " |",
+            "|---|" + "---|" * len(COLUMNS)]
+    for ds in data.DATASETS:
+        cells = [_cell(results, column=c, dataset=ds, pred_len=12) for c, _ in COLUMNS]
+        out.append(f"| {ds} | " + " | ".join(
+            "–" if r is None else f"{r['ade_joint']:.2f} / {r['fde_joint']:.2f}" for r in cells) + " |")
+    out.append("")
+    return "\n".join(out)
+
+
+def horizon_table(results: dict, pred_len: int) -> list[str]:
+    """Table 2's shape: ADE and FDE rows per set plus the average, one column per method."""
+    head = [name for _, name in COLUMNS] + ["StarNet (paper, Table 2)"]
+    out = ["| metric | dataset | " + " | ".join(head) + " |", "|---|---|" + "---|" * len(head)]
+    for metric in ("ade", "fde"):
+        sums = {c: [] for c, _ in COLUMNS}
+        for ds in data.DATASETS:
+            row = []
+            for c, _ in COLUMNS:
+                r = _cell(results, column=c, dataset=ds, pred_len=pred_len)
+                row.append(_fmt(r, metric))
+                if r is not None:
+                    sums[c].append(r[metric])
+            paper = PAPER_STARNET[ds][0 if metric == "ade" else 1]
+            out.append(f"| {metric.upper()} | {ds} | " + " | ".join(row) + f" | {paper:.2f} |")
+        avg = [f"**{np.mean(v):.2f}**" if len(v) == 5 else "–" for v in sums.values()]
+        paper_avg = np.mean([v[0 if metric == "ade" else 1] for v in PAPER_STARNET.values()])
+        out.append(f"| {metric.upper()} | **average** | " + " | ".join(avg) +
+                   f" | **{paper_avg:.2f}** |")
+    return out
+
+
+def readme_summary(results: dict) -> str:
+    """The README's accuracy block: both horizons, pointing at EVALUATION.md for commands."""
+    out = []
+    for pred_len in (12, 8):
+        out += [f"Best-of-20 at {pred_len} steps ({pred_len * 0.4:.1f} s):", ""]
+        out += horizon_table(results, pred_len) + [""]
+    out.append("Every cell is one `starnetd eval ... --json` run, listed in "
+               "[EVALUATION.md](EVALUATION.md) with by-observed-length, rotation and Social-GAN "
+               "joint tables; `starnetd report` reruns them and rewrites this block.")
+    return "\n".join(out)
+
+
+def training_runs(logs: Path = Path("models/training-logs")) -> list[dict]:
+    """The closing summary (a JSON object) of each training log written by
+    scripts/train_all.sh; a run that was resumed has one summary per session, the last counts."""
+    runs = []
+    for log_path in sorted(logs.glob("*.log")):
+        text = log_path.read_text()
+        start = text.rfind("\n{\n")
+        if start < 0:
+            continue
+        try:
+            summary = json.loads(text[start:])
+        except json.JSONDecodeError:
+            continue
+        runs.append({"name": log_path.stem, **summary})
+    return runs
+
+
+def training_table(runs: list[dict], models: Path = Path("models")) -> str:
+    """One row per shipped checkpoint: from its training log where we have it, else from the
+    metadata the checkpoint itself stores (epoch and validation metrics, no timing)."""
+    from starnetd.model.checkpoint import read_checkpoint
+
+    by_name = {r["name"]: r for r in runs}
+    out = ["| checkpoint | epochs run | s / epoch | best epoch | val ADE | val FDE |",
+           "|---|---|---|---|---|---|"]
+    for path in sorted(models.glob("*.pt")):
+        r = by_name.get(path.stem)
+        if r is not None:
+            val = r.get("best_val") or {}
+            out.append(f"| {path} | {r['epochs']} | {r['seconds_per_epoch']:.0f} | "
+                       f"{r['best_epoch']} | {val['ade']:.3f} | {val['fde']:.3f} |")
+        else:
+            meta = read_checkpoint(path)
+            val = meta.get("val_metrics") or {}
+            out.append(f"| {path} | – | – (log lost) | {meta.get('epoch', '–')} | "
+                       f"{val.get('ade', float('nan')):.3f} | {val.get('fde', float('nan')):.3f} |")
+    return "\n".join(out)
+
+
+def _pair_row(label: str, cells: list) -> str:
+    vals = [("–" if r is None else f"{r['ade']:.2f} / {r['fde']:.2f}") for r in cells]
+    if all(r is not None for r in cells):
+        avg = f"{np.mean([r['ade'] for r in cells]):.2f} / {np.mean([r['fde'] for r in cells]):.2f}"
+    else:
+        avg = "–"
+    return f"| {label} | " + " | ".join(vals) + f" | {avg} |"

@@ -1,0 +1,142 @@
+"""Zenoh plumbing: bytes in, bytes out. Knows keys and QoS, never an LSTM.
+
+Pitfalls this module is shaped by (shared/notes/zenoh.md): callbacks only hand bytes over
+(a slow callback stalls every subscription of the session); publishers and liveliness tokens are
+undeclared when their Python object dies, so they are kept referenced here; every session is
+closed; queryables declared on ``starnet/pred/**`` receive every daemon's questions, so we reply
+only on keys we own and never with errors for keys we don't.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from typing import Callable
+
+import zenoh
+
+from starnetd.config import KeysConfig, ZenohConfig
+
+log = logging.getLogger(__name__)
+
+MSGPACK = zenoh.Encoding("application/msgpack")
+JSON = zenoh.Encoding("application/json")
+
+
+class TransportError(RuntimeError):
+    """The Zenoh session could not be configured or opened (bad endpoint, port in use...)."""
+
+
+def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
+    """A zenoh.Config from our flags; a --zenoh-config file is the base, flags override it."""
+    try:
+        conf = zenoh.Config.from_file(zc.config_file) if zc.config_file else zenoh.Config()
+        conf.insert_json5("mode", json.dumps(zc.mode))
+        if zc.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(zc.connect)))
+        if zc.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(zc.listen)))
+        if not zc.config_file or not zc.multicast_scouting:
+            conf.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast_scouting))
+    except zenoh.ZError as exc:
+        raise TransportError(f"zenoh configuration rejected: {exc}") from exc
+    return conf
+
+
+def open_session(zc: ZenohConfig) -> zenoh.Session:
+    zenoh.init_log_from_env_or("error")
+    try:
+        return zenoh.open(zenoh_config(zc))
+    except zenoh.ZError as exc:
+        endpoints = ", ".join(zc.listen + zc.connect) or "default endpoints"
+        raise TransportError(f"cannot open a zenoh {zc.mode} session on {endpoints}: {exc}") from exc
+
+
+class DaemonTransport:
+    """The daemon's session and declarations.
+
+    on_detection(scene, payload) is called on a Zenoh thread: it must only enqueue.
+    latest_predictions(scene_filter, params) -> [(scene, payload)] answers `get`.
+    status() -> bytes (JSON) answers the status queryable.
+    """
+
+    def __init__(self, zc: ZenohConfig, keys: KeysConfig, instance: str):
+        self.zc, self.keys, self.instance = zc, keys, instance
+        self.session: zenoh.Session | None = None
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._declared: list = []          # subscribers, queryables, the token: kept alive here
+
+    def open(self, on_detection: Callable[[str, bytes], None],
+             answer_predictions: Callable[[Callable[[str], bool], dict], list[tuple[str, bytes]]],
+             status: Callable[[], bytes]) -> None:
+        self.session = open_session(self.zc)
+        keys = self.keys
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                on_detection(keys.scene_of_detection(str(sample.key_expr)),
+                             sample.payload.to_bytes())
+
+        pred_prefix = self.keys.predictions
+
+        def on_prediction_query(query: zenoh.Query) -> None:
+            asked = query.key_expr
+
+            def wanted(scene: str) -> bool:
+                return asked.intersects(zenoh.KeyExpr(keys.prediction_key(scene)))
+
+            try:
+                params = dict(query.parameters)      # zenoh.Parameters iterates (key, value)
+                for scene, payload in answer_predictions(wanted, params):
+                    query.reply(keys.prediction_key(scene), payload, encoding=MSGPACK)
+            except Exception:  # zenoh would swallow it and the asker would see no reply
+                log.exception("answering prediction query %s", query.selector)
+
+        status_key = keys.status_key(self.instance)
+
+        def on_status_query(query: zenoh.Query) -> None:
+            query.reply(status_key, status(), encoding=JSON)
+
+        s = self.session
+        try:
+            self._declared += [
+                s.declare_subscriber(self.keys.detections,
+                                     zenoh.handlers.Callback(on_sample, indirect=False)),
+                s.declare_queryable(f"{pred_prefix}/**", on_prediction_query, complete=False),
+                s.declare_queryable(status_key, on_status_query, complete=True),
+                s.liveliness().declare_token(keys.alive_key(self.instance)),
+            ]
+        except zenoh.ZError as exc:
+            self.close()
+            raise TransportError(f"zenoh declaration failed: {exc}") from exc
+        log.info("zenoh %s session %s; subscribed %s; predictions on %s/<scene>; alive %s/%s",
+                 self.zc.mode, s.zid(), self.keys.detections, pred_prefix, self.keys.alive,
+                 self.instance)
+
+    def publish(self, scene: str, payload: bytes) -> None:
+        pub = self._publishers.get(scene)
+        if pub is None:
+            # DROP: a slow or hung robot must not throttle the daemon or the other robots.
+            pub = self.session.declare_publisher(
+                self.keys.prediction_key(scene), encoding=MSGPACK,
+                congestion_control=zenoh.CongestionControl.DROP)
+            self._publishers[scene] = pub
+        pub.put(payload)
+
+    def forget_scene(self, scene: str) -> None:
+        pub = self._publishers.pop(scene, None)
+        if pub is not None:
+            pub.undeclare()
+
+    def close(self) -> None:
+        """Withdraw the token first (watchers see us gone at once), then close the session."""
+        for decl in reversed(self._declared):
+            try:
+                decl.undeclare()
+            except zenoh.ZError:
+                pass
+        self._declared.clear()
+        self._publishers.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None

@@ -1,0 +1,130 @@
+"""End-to-end figures through a real daemon subprocess over Zenoh on loopback TCP.
+
+Latency = detection ``put`` to prediction received, both on this process's monotonic clock.
+Capacity = the most tracks (in scenes of 100) the daemon keeps current at 2.5 Hz: no skipped
+decodes, every tick predicted, p99 latency under one tick; for a given split of the cores into
+workers x torch threads.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from starnetd.tools.loopback import loopback_endpoint
+from starnetd.tools.sim import WalkerScene
+from starnetd.config import ZenohConfig
+from starnetd.wire.messages import decode_predictions, encode_detections
+from starnetd.serve.transport import open_session
+
+PROJECT = Path(__file__).resolve().parents[2]
+
+
+def _model_path() -> str:
+    for name in ("best.pt", "starnet-zara1.pt"):
+        if (PROJECT / "models" / name).exists():
+            return str(PROJECT / "models" / name)
+    raise FileNotFoundError("no model in models/")
+
+
+class DaemonProcess:
+    def __init__(self, threads: int = 1, workers: int = 1):
+        self.endpoint = loopback_endpoint()
+        cfg = PROJECT / "runs" / "bench-daemon.toml"
+        cfg.parent.mkdir(exist_ok=True)
+        cfg.write_text(f"torch_threads = {threads}\nworkers = {workers}\n"
+                       "[engine]\nmax_tracks = 2000\n")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "starnetd.cli", "--log-level", "warning", "run", "--model",
+             _model_path(), "--listen", self.endpoint, "--instance", "bench", "--config", str(cfg)],
+            cwd=PROJECT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        self.session = open_session(ZenohConfig(connect=(self.endpoint,), listen=("tcp/127.0.0.1:0",)))
+        deadline = time.monotonic() + 60
+        while not any(r.ok for r in self.session.liveliness().get("starnet/alive/bench", timeout=1)):
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                raise RuntimeError("benchmark daemon did not start")
+            time.sleep(0.2)
+
+    def status(self) -> dict:
+        for r in self.session.get("starnet/status/bench", timeout=3):
+            if r.ok:
+                return json.loads(r.ok.payload.to_string())
+        raise RuntimeError("no status")
+
+    def close(self) -> None:
+        self.session.close()
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+def _run_case(d: DaemonProcess, tag: str, scenes: int, per_scene: int, ticks: int,
+              rate_hz: float = 2.5, drain_s: float = 1.5) -> dict:
+    sent: dict[tuple[str, int], int] = {}
+    latencies: list[float] = []
+    received: set = set()
+    lock = threading.Lock()
+
+    def on_sample(sample):
+        now = time.monotonic_ns()
+        p = decode_predictions(sample.payload.to_bytes())
+        with lock:
+            t0 = sent.get((p["scene"], p["tick"]))
+            if t0 is not None:
+                latencies.append((now - t0) / 1e6)
+                received.add((p["scene"], p["tick"]))
+
+    sub = d.session.declare_subscriber(f"starnet/pred/{tag}/**", on_sample)
+    pubs = [d.session.declare_publisher(f"starnet/det/{tag}/s{i}") for i in range(scenes)]
+    worlds = [WalkerScene(per_scene, seed=i) for i in range(scenes)]
+    start = time.monotonic()
+    for k in range(ticks):
+        for i, (pub, world) in enumerate(zip(pubs, worlds)):
+            stamp, dets = world.frame(k)
+            payload = encode_detections(stamp, [t[0] for t in dets], np.array([t[1:] for t in dets]))
+            with lock:
+                sent[(f"{tag}/s{i}", k)] = time.monotonic_ns()
+            pub.put(payload)
+        delay = start + (k + 1) / rate_hz - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+    time.sleep(drain_s)          # the last predictions are still on their way
+    sub.undeclare()
+    for pub in pubs:
+        pub.undeclare()
+    expected = scenes * (ticks - 1)        # the first tick of a track has one observation
+    arr = np.array(latencies) if latencies else np.array([np.inf])
+    return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99)),
+            "received": len(received), "expected": expected}
+
+
+def e2e_latency(d: DaemonProcess, quick: bool = False) -> dict:
+    ticks, drain_s = (6, 1.0) if quick else (30, 1.5)
+    out = {}
+    for n in (10, 100, 500):
+        out[f"1 scene x {n} tracks"] = _run_case(d, f"lat{n}", 1, n, ticks, drain_s=drain_s)
+    out["20 scenes x 25 tracks"] = _run_case(d, "lat20x25", 20, 25, ticks, drain_s=drain_s)
+    return out
+
+
+def capacity_tracks(d: DaemonProcess, quick: bool = False, per_scene: int = 100) -> int:
+    ticks, drain_s = (6, 1.0) if quick else (15, 1.5)
+    best = 0
+    for total in (500, 750, 1000, 1250, 1500, 2000, 2500, 3000, 4000):
+        before = d.status()["skipped_decodes"]
+        r = _run_case(d, f"cap{total}", total // per_scene, per_scene, ticks, drain_s=drain_s)
+        skipped = d.status()["skipped_decodes"] - before
+        if skipped or r["received"] < r["expected"] or r["p99"] > 400.0:
+            break
+        best = total
+    return best

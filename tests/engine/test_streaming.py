@@ -1,0 +1,281 @@
+"""The streaming engine against the batch model, and its track table under abuse."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from starnetd.research import data
+from starnetd.research.batch import collate
+from starnetd.config import EngineConfig
+from starnetd.engine.noise import sample_noise
+from starnetd.model.fused import select_rollout
+from starnetd.research.evaluate import replay_recording, run_evaluation, streamed_samples
+from starnetd.engine.streaming import REJECT_REASONS, SceneEngine
+
+
+def _batch_samples(model, w, samples=20, pred_len=12, seed=0):
+    b = collate([w])
+    with torch.no_grad():
+        z = sample_noise(seed, b.agent_key, b.agent_tick, samples, model.cfg.noise_dim)
+        return model(b, z, pred_len, rollout=select_rollout(model, fused=True)).numpy()
+
+
+@pytest.mark.slow
+def test_replay_equals_batch_model_on_every_zara1_target(zara1_model, zara1_test):
+    preds = replay_recording(SceneEngine(zara1_model, EngineConfig(max_tracks=500)), zara1_test[0])
+    windows = data.windows(zara1_test)
+    worst = 0.0
+    for w in windows:
+        offline = _batch_samples(zara1_model, w)
+        streamed = streamed_samples(preds, w)          # raises if the decoded sets differ
+        worst = max(worst, float(np.abs(offline - streamed)[:, :, w.target].max()))
+    assert worst < 1e-5, worst
+
+
+@pytest.mark.slow
+def test_eval_streaming_prints_the_same_metrics(data_root):
+    kw = dict(dataset="zara1", model_path="models/starnet-zara1.pt", data_root=data_root)
+    batch = run_evaluation(**kw)
+    stream = run_evaluation(streaming=True, **kw)
+    assert (batch["windows"], batch["agents"]) == (stream["windows"], stream["agents"]) == (602, 2253)
+    for key in ("ade", "fde", "ade_joint", "fde_joint"):
+        assert stream[key] == pytest.approx(batch[key], abs=1e-6), key
+
+
+@pytest.mark.slow
+def test_replay_equals_batch_model_on_hotel(zara1_model, data_root):
+    recs = data.load_split(data_root, "hotel", "test")
+    preds = replay_recording(SceneEngine(zara1_model, EngineConfig(max_tracks=500)), recs[0])
+    for w in data.windows(recs)[::3]:
+        diff = np.abs(_batch_samples(zara1_model, w) - streamed_samples(preds, w))
+        assert diff[:, :, w.target].max() < 1e-5
+
+
+def _upsampled_frames(rec: data.Recording, per_tick: int, jitter_s: float = 0.0, seed: int = 0):
+    """The 2.5 Hz file resampled at per_tick frames per tick by linear interpolation."""
+    rng = np.random.default_rng(seed)
+    stamps = rec.timestamps_s()
+    frames = []
+    for f in range(len(rec.frames)):
+        cur = {int(rec.ped_ids[c]): rec.positions[f, c].astype(np.float64)
+               for c in np.flatnonzero(rec.present[f])}
+        if f > 0 and rec.frames[f] - rec.frames[f - 1] == data.FRAME_STEP:
+            prev = {int(rec.ped_ids[c]): rec.positions[f - 1, c].astype(np.float64)
+                    for c in np.flatnonzero(rec.present[f - 1])}
+            for i in range(1, per_tick):
+                w = i / per_tick + rng.uniform(-jitter_s, jitter_s) / data.DT_S
+                t = stamps[f - 1] + w * data.DT_S
+                frames.append((t, [(k, *(prev[k] + w * (cur[k] - prev[k]))) for k in prev if k in cur]))
+        w = 0.0
+        if jitter_s and f > 0:
+            # jitter the on-tick frame too: then the tick itself is interpolated
+            w = rng.uniform(0, jitter_s)
+            nxt = f + 1 < len(rec.frames) and rec.frames[f + 1] - rec.frames[f] == data.FRAME_STEP
+            if nxt and w > 0:
+                after = {int(rec.ped_ids[c]): rec.positions[f + 1, c].astype(np.float64)
+                         for c in np.flatnonzero(rec.present[f + 1])}
+                frames.append((stamps[f] + w, [(k, *(cur[k] + w / data.DT_S * (after[k] - cur[k])))
+                                               for k in cur if k in after]))
+                continue
+        frames.append((stamps[f], [(k, *v) for k, v in cur.items()]))
+    return frames
+
+
+def _run(engine, frames):
+    out = {}
+    for t, dets in frames:
+        r = engine.push(float(t), dets)
+        assert r.accepted, r.detail
+        for p in r.predictions:
+            out[p.scene_tick] = p
+    return out
+
+
+def _compare(a, b, tol):
+    assert set(a) == set(b)
+    for tick in a:
+        pa, pb = a[tick], b[tick]
+        assert sorted(pa.track_ids) == sorted(pb.track_ids), tick
+        order = [pb.track_ids.index(t) for t in pa.track_ids]
+        assert np.abs(pa.samples - pb.samples[:, :, order]).max() <= tol, tick
+
+
+@pytest.mark.slow
+def test_ten_hertz_input_gives_the_same_predictions(random_model, zara1_test):
+    # The first 300 frames (2 minutes, a few dozen people entering and leaving) are enough.
+    full = zara1_test[0]
+    rec = data.Recording(full.name, full.frames[:300], full.ped_ids, full.positions[:300],
+                         full.present[:300])
+    cfg = EngineConfig(samples=4, max_tracks=500)
+    base = _run(SceneEngine(random_model, cfg), _upsampled_frames(rec, 1))
+    fast = _run(SceneEngine(random_model, cfg), _upsampled_frames(rec, 4))
+    _compare(base, fast, 1e-5)
+
+
+def test_jittered_frames_are_resampled_at_tick_times(random_model):
+    # Walkers on straight lines: any frame lies on the path, so interpolating jittered 15 Hz
+    # frames at tick times must recover the 2.5 Hz on-tick positions.
+    rng = np.random.default_rng(1)
+    v = rng.uniform(-1.5, 1.5, (6, 2))
+    x0 = rng.uniform(0, 10, (6, 2))
+
+    def frame(t):
+        return [(i, *(x0[i] + v[i] * t)) for i in range(6)]
+
+    ticks = [(0.4 * k, frame(0.4 * k)) for k in range(30)]
+    stamps = np.arange(0, 0.4 * 29, 1 / 15) + rng.uniform(-0.02, 0.02, len(np.arange(0, 0.4 * 29, 1 / 15)))
+    stamps = np.concatenate([[0.0], np.sort(stamps[1:])])
+    jittered = [(t, frame(t)) for t in stamps]
+    cfg = EngineConfig(samples=4, max_gap_ticks=2)
+    base = _run(SceneEngine(random_model, cfg), ticks)
+    fast = _run(SceneEngine(random_model, cfg), jittered)
+    common = sorted(set(base) & set(fast))
+    assert len(common) >= 25
+    _compare({t: base[t] for t in common}, {t: fast[t] for t in common}, 1e-4)
+
+
+def test_noise_does_not_depend_on_track_order(random_model):
+    frames = [(0.4 * k, [(i, 0.5 * i + 0.3 * k, 0.1 * i * k) for i in range(6)]) for k in range(5)]
+    rev = [(t, dets[::-1]) for t, dets in frames]
+    cfg = EngineConfig(samples=3)
+    _compare(_run(SceneEngine(random_model, cfg), frames), _run(SceneEngine(random_model, cfg), rev),
+             1e-5)
+
+
+def _walkers(ticks, ids, dt=0.4):
+    return [(dt * k, [(i, 0.4 * k + i, 0.2 * i) for i in ids]) for k in range(ticks)]
+
+
+def test_bad_frames_are_rejected_counted_and_harmless(random_model):
+    cfg = EngineConfig(samples=2, max_tracks=4)
+    good = _walkers(6, [1, 2, 3])
+    clean = _run(SceneEngine(random_model, cfg), good)
+    engine = SceneEngine(random_model, cfg)
+    bad = {
+        "non_finite": [(1, math.nan, 0.0)],
+        "absurd_coordinate": [(1, 1e9, 0.0)],
+        "duplicate_id": [(1, 0.0, 0.0), (1, 1.0, 1.0)],
+        "bad_track_id": [(1.5, 0.0, 0.0)],
+        "too_many_tracks": [(i, 0.0, 0.0) for i in range(10, 15)],
+    }
+    out = {}
+    for k, (t, dets) in enumerate(good):
+        if k == 3:
+            for reason, dets_bad in bad.items():
+                r = engine.push(t + 0.01, dets_bad)
+                assert not r.accepted and r.reason == reason and r.detail
+            assert engine.push(float("nan"), []).reason == "bad_timestamp"
+        r = engine.push(t, dets)
+        assert r.accepted
+        if k == 4:
+            assert engine.push(t, dets).reason == "stale_timestamp"      # repeated
+            assert engine.push(t - 0.2, dets).reason == "stale_timestamp"  # backwards
+        for p in r.predictions:
+            out[p.scene_tick] = p
+    _compare(clean, out, 0.0)
+    c = engine.counters
+    assert c["rejected"] == len(bad) + 3 and c["frames"] == c["accepted"] + c["rejected"]
+    for reason in REJECT_REASONS:
+        assert c[f"rejected_{reason}"] >= 1, reason
+
+
+def test_a_jump_back_resets_the_scene(random_model):
+    engine = SceneEngine(random_model, EngineConfig(samples=2, reset_backward_s=5.0))
+    _run(engine, _walkers(20, [1, 2]))                 # up to 7.6 s
+    assert engine.push(4.0, [(1, 0.0, 0.0)]).reason == "stale_timestamp"  # 3.6 s back
+    r = engine.push(0.0, [(1, 0.0, 0.0)])
+    assert r.accepted and engine.counters["scene_resets"] == 1
+    assert list(engine.tracks) == [1] and engine.tracks[1].first_tick == 0
+
+
+def test_gaps_are_bridged_then_restart_then_time_out(random_model):
+    cfg = EngineConfig(samples=2, max_gap_ticks=2, track_timeout_s=2.0)
+    engine = SceneEngine(random_model, cfg)
+    frames = _walkers(4, [1, 2])
+    frames += [(0.4 * 4, [(1, 1.6, 0.0)])]                                    # 2 missing
+    frames += [(0.4 * 5, [(1, 2.0, 0.0), (2, 2.0 + 1, 0.2)])]                # 2 back: bridged
+    _run(engine, frames)
+    assert engine.counters["ticks_bridged"] == 1
+    assert engine.tracks[2].first_tick == 0                                  # same run
+    r = engine.push(0.4 * 6, [(1, 2.4, 0.0), (2, 3.4, 0.2)])
+    p = r.predictions[0]
+    assert dict(zip(p.track_ids, p.history_len))[2] == 7                     # 0..6 bridged
+    # track 2 missing for 3 ticks (> max_gap_ticks): its history restarts
+    for k in (7, 8, 9):
+        engine.push(0.4 * k, [(1, 0.4 * k, 0.0)])
+    engine.push(0.4 * 10, [(1, 4.0, 0.0), (2, 5.0, 0.2)])
+    assert engine.tracks[2].first_tick == 10 and engine.counters["tracks_restarted"] == 1
+    # unseen beyond the timeout: dropped and its slot freed
+    for k in range(11, 18):
+        engine.push(0.4 * k, [(1, 0.4 * k, 0.0)])
+    assert 2 not in engine.tracks and engine.counters["tracks_timed_out"] >= 1
+    assert len(engine._free_slots) == cfg.max_tracks - 1
+
+
+def _assert_consistent(engine):
+    slots = [t.slot for t in engine.tracks.values()]
+    assert len(set(slots)) == len(slots)
+    assert not set(slots) & set(engine._free_slots)
+    assert len(slots) + len(engine._free_slots) == engine.cfg.max_tracks
+    c = engine.counters
+    assert c["frames"] == c["accepted"] + c["rejected"]
+    for t in engine.tracks.values():
+        assert t.first_tick <= t.last_tick + 1
+
+
+event = st.one_of(
+    st.tuples(st.just("frame"), st.floats(0.05, 1.5),
+              st.lists(st.tuples(st.integers(0, 12), st.floats(-20, 20), st.floats(-20, 20)),
+                       max_size=10, unique_by=lambda d: d[0])),
+    st.tuples(st.just("bad"), st.floats(-1.0, 1.0),
+              st.sampled_from([[(1, math.nan, 0.0)], [(1, 0.0, math.inf)], [(2, 0, 0), (2, 1, 1)],
+                               [(None, 0, 0)], [("x", 1e12, 0)], "garbage", [(1, 2)]])),
+    st.tuples(st.just("back"), st.floats(0.0, 30.0), st.just([])),
+)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(event, min_size=1, max_size=40))
+def test_random_streams_never_raise_and_keep_the_table_consistent(random_model, events):
+    engine = SceneEngine(random_model, EngineConfig(samples=2, pred_len=3, max_tracks=8))
+    t = 0.0
+    for kind, dt, dets in events:
+        if kind == "back":
+            t = max(0.0, t - dt)
+        else:
+            t += dt if kind == "frame" else 0.0
+        r = engine.push(t, dets)
+        assert r.accepted or r.reason in REJECT_REASONS
+        for p in r.predictions:
+            assert np.isfinite(p.samples).all()
+            assert (p.history_len >= 2).all() and (p.history_len <= 8).all()
+            assert len(set(p.track_ids)) == len(p.track_ids)
+        _assert_consistent(engine)
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096
+
+
+@pytest.mark.slow
+def test_memory_stays_bounded_with_100k_ids(random_model):
+    cfg = EngineConfig(samples=1, pred_len=1, max_tracks=500, track_timeout_s=0.8)
+    engine = SceneEngine(random_model, cfg)
+    per_frame, life, total = 100, 2, 100_000
+    for k in range(total // per_frame + life):
+        ids = [j for j in range((k - life + 1) * per_frame, (k + 1) * per_frame) if 0 <= j < total]
+        r = engine.push(0.4 * k, [(j, 0.1 * j % 50, 0.4 * k % 50) for j in ids])
+        assert r.accepted, r.detail
+        if k == 100:
+            rss_warm = _rss_bytes()
+        assert len(engine.tracks) <= (life + 2) * per_frame   # live + lingering until timeout
+    assert engine.counters["tracks_started"] == total
+    assert _rss_bytes() - rss_warm < 20 * 2**20                  # no growth with ids churned
+    for k in range(1, 5):                                         # everyone times out
+        engine.push(0.4 * (total // per_frame + life + k), [])
+    assert not engine.tracks and len(engine._free_slots) == cfg.max_tracks

@@ -1,0 +1,127 @@
+import numpy as np
+import pytest
+import torch
+
+from starnetd.research import data
+from starnetd.research.batch import collate
+from starnetd.model.checkpoint import CheckpointError, load_model, save_model
+from starnetd.config import ModelConfig
+from starnetd.engine.noise import sample_noise
+from starnetd.model.starnet import CrowdLayout, StarNet
+
+
+def _predict(model, b, samples=4, pred_len=12, seed=0):
+    z = sample_noise(seed, b.agent_key, b.agent_tick, samples, model.cfg.noise_dim)
+    with torch.no_grad():
+        return model(b, z, pred_len)
+
+
+def test_shapes_and_parameter_count(random_model, zara1_test):
+    b = collate(data.windows(zara1_test)[:7])
+    out = _predict(random_model, b, samples=5, pred_len=12)
+    assert out.shape == (5, 12, b.agent_ped.shape[0], 2)
+    assert torch.isfinite(out).all()
+    # Table 1's shapes with torch LSTM cells (two bias vectors each); see model.py.
+    assert random_model.count_parameters() == 88_834
+    assert StarNet(ModelConfig(interaction=False)).count_parameters() == 69_890
+
+
+def test_absent_pedestrian_never_changes_the_pooled_max(random_model):
+    pos = torch.tensor([[0.0, 0.0], [1.0, 2.0], [1e4, -1e4]])
+    valid = torch.tensor([True, True, False])
+    pooled = random_model.crowd_max(pos, CrowdLayout.single(3), valid)
+    alone = random_model.crowd_max(pos[:2], CrowdLayout.single(2))
+    assert torch.equal(pooled, alone)
+    # and an empty crowd pools to zeros, not -inf
+    empty = random_model.crowd_max(pos, CrowdLayout.single(3), torch.zeros(3, dtype=torch.bool))
+    assert torch.equal(empty, torch.zeros_like(empty))
+
+
+def test_absent_pedestrian_in_a_window_does_not_change_predictions(random_model, zara1_test):
+    w = next(w for w in data.windows(zara1_test) if (~w.observed).any())
+    b = collate([w])
+    ref = _predict(random_model, b)
+    b.obs[~b.observed] = 1e3        # garbage where nobody was observed
+    assert torch.equal(_predict(random_model, b), ref)
+
+
+def test_translating_a_scene_translates_its_predictions(random_model, zara1_test):
+    b = collate(data.windows(zara1_test)[10:20])
+    ref = _predict(random_model, b)
+    shift = torch.tensor([7.5, -3.25])
+    b.obs = b.obs + shift * b.observed.unsqueeze(-1)
+    moved = _predict(random_model, b)
+    torch.testing.assert_close(moved, ref + shift, atol=2e-5, rtol=0)
+
+
+def test_batch_composition_does_not_change_a_window(random_model, zara1_test):
+    ws = data.windows(zara1_test)[40:52]
+    together = _predict(random_model, collate(ws))
+    b0 = collate(ws[:1])
+    alone = _predict(random_model, b0)
+    torch.testing.assert_close(together[:, :, :b0.agent_ped.shape[0]], alone, atol=1e-5, rtol=0)
+
+
+def test_checkpoint_round_trip_with_weights_only(tmp_path, random_model, zara1_test):
+    path = tmp_path / "m.pt"
+    save_model(path, random_model, dt_s=0.4, obs_len=8, pred_len=12, min_obs=2,
+               train_sets=["zara1"], val_metrics={"ade": 1.0})
+    model, meta = load_model(path)
+    assert meta["dt_s"] == 0.4 and meta["obs_len"] == 8 and meta["parameters"] == 88_834
+    b = collate(data.windows(zara1_test)[:3])
+    assert torch.equal(_predict(model, b), _predict(random_model, b))
+    raw = torch.load(path, weights_only=True)      # plain tensors and primitives only
+    assert raw["format"] == "starnetd-checkpoint/1"
+
+
+def test_unsafe_or_foreign_checkpoints_are_refused(tmp_path):
+    class Evil:
+        def __reduce__(self):
+            return (print, ("pwned",))
+    bad = tmp_path / "evil.pt"
+    torch.save({"format": "starnetd-checkpoint/1", "x": Evil()}, bad)
+    with pytest.raises(CheckpointError, match="cannot be loaded safely"):
+        load_model(bad)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(2)}, other)
+    with pytest.raises(CheckpointError, match="not a starnetd"):
+        load_model(other)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_model(tmp_path / "missing.pt")
+
+
+def test_short_training_lowers_the_loss(zara1_test):
+    from starnetd.research.batch import rotation_matrices
+    from starnetd.research.train import variety_loss
+    torch.manual_seed(0)
+    model = StarNet()
+    optim = torch.optim.Adam(model.parameters(), lr=3e-3)
+    ws = data.windows(zara1_test)[:48]
+    rng = np.random.default_rng(0)
+    losses = []
+    for step in range(30):
+        group = [ws[i] for i in rng.choice(len(ws), 16, replace=False)]
+        b = collate(group, rotation_matrices(rng.uniform(0, 2 * np.pi, len(group))))
+        loss = variety_loss(model(b, torch.randn(4, b.agent_ped.shape[0], 8), 12), b, "agent")
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+        losses.append(loss.item())
+    assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5])
+
+
+@pytest.mark.slow
+def test_rotation_invariance_is_learned(data_root):
+    """Measured, not built in: rotated test scenes score like the unrotated ones.
+
+    Reference (zara1, K=20): seed-to-seed spread of the unrotated figures is about 0.006 ADE and
+    0.012 FDE (seeds 0-3); rotations of 90 and 217 degrees moved them by up to 0.008 / 0.024.
+    The bounds below are a few times that spread (the invariance is learned, so approximate).
+    """
+    from starnetd.research.evaluate import run_evaluation
+    kw = dict(dataset="zara1", model_path="models/starnet-zara1.pt", data_root=data_root)
+    ref = run_evaluation(**kw)
+    for deg in (90.0, 217.0):
+        rot = run_evaluation(rotation_deg=deg, **kw)
+        assert abs(rot["ade"] - ref["ade"]) < 0.02, (deg, rot["ade"], ref["ade"])
+        assert abs(rot["fde"] - ref["fde"]) < 0.04, (deg, rot["fde"], ref["fde"])

@@ -1,0 +1,355 @@
+"""The daemon as a subprocess over real Zenoh sessions on loopback TCP (multicast off)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+import zenoh
+
+from starnetd.research import data
+from starnetd.config import KeysConfig, ZenohConfig
+from starnetd.serve.daemon import worker_of
+from starnetd.research.evaluate import ErrorSums, run_evaluation
+from starnetd.research.batch import collate
+from starnetd.wire.messages import decode_predictions, encode_detections
+from starnetd.tools.commands import replay
+from starnetd.tools.loopback import free_port, loopback_endpoint
+
+PROJECT = Path(__file__).resolve().parents[2]
+MODEL = PROJECT / "models" / "starnet-zara1.pt"
+pytestmark = pytest.mark.slow
+REPLAY_SPEED = float(os.environ.get("STARNETD_TEST_REPLAY_SPEED", "10"))
+
+
+def client_config(endpoint: str, mode: str = "peer") -> ZenohConfig:
+    listen = () if mode == "client" else ("tcp/127.0.0.1:0",)
+    return ZenohConfig(mode=mode, connect=(endpoint,), listen=listen)
+
+
+def open_client(endpoint: str, mode: str = "peer") -> zenoh.Session:
+    from starnetd.serve.transport import open_session
+    return open_session(client_config(endpoint, mode))
+
+
+def start_daemon(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "starnetd.cli", "--log-level", "info", "run",
+                             *args], cwd=PROJECT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def wait_alive(session: zenoh.Session, instance: str, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if any(r.ok for r in session.liveliness().get(f"starnet/alive/{instance}", timeout=1.0)):
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"{instance} never became alive")
+
+
+def get_status(session: zenoh.Session, instance: str) -> dict:
+    for r in session.get(f"starnet/status/{instance}", timeout=3.0):
+        if r.ok:
+            return json.loads(r.ok.payload.to_string())
+    raise AssertionError("no status reply")
+
+
+class Collector:
+    """A plain subscriber, as a robot would have one; callbacks only store."""
+
+    def __init__(self, session: zenoh.Session, keyexpr: str):
+        self.messages: list[dict] = []
+        self.event = threading.Event()
+
+        def on_sample(sample):
+            self.messages.append(decode_predictions(sample.payload.to_bytes()))
+            self.event.set()
+
+        self.sub = session.declare_subscriber(keyexpr, on_sample)
+
+    def wait_for(self, predicate, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if predicate(self.messages):
+                return True
+            self.event.wait(0.1)
+            self.event.clear()
+        return predicate(self.messages)
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    """Two workers of one torch thread each: the tests below send scenes owned by each."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    config = tmp_path_factory.mktemp("t1") / "starnetd.toml"
+    config.write_text("workers = 2\ntorch_threads = 1\n")
+    proc = start_daemon("--model", str(MODEL), "--listen", endpoint, "--instance", "t1",
+                        "--config", str(config))
+    session = open_client(endpoint)
+    try:
+        wait_alive(session, "t1")
+        yield proc, endpoint, session
+    finally:
+        session.close()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(10)
+
+
+def test_replayed_zara1_over_zenoh_scores_like_eval_streaming(daemon, data_root):
+    proc, endpoint, session = daemon
+    collector = Collector(session, "starnet/pred/zara1")
+    path = data_root / "zara1" / "test" / "crowds_zara01.txt"
+    rec = data.read_recording(path)
+    # REPLAY_SPEED x real time (2.5 frames/s at 1x): fast, yet the daemon keeps up (checked).
+    replay(client_config(endpoint), KeysConfig(), str(path), "zara1", speed=REPLAY_SPEED, rate_hz=None,
+           stop=threading.Event())
+    windows = data.windows([rec])
+    last_tick = max(w.last_tick for w in windows)
+    assert collector.wait_for(lambda m: any(p["tick"] >= last_tick for p in m), 30)
+    by_tick = {p["tick"]: p for p in collector.messages}
+    deadline = time.monotonic() + 5
+    while (status := get_status(session, "t1"))["frames_accepted"] < len(rec.frames):
+        assert time.monotonic() < deadline, status
+        time.sleep(0.2)
+    assert status["skipped_decodes"] == 0 and status["frames_rejected"] == 0, status
+    sums = ErrorSums()
+    for w in windows:
+        p = by_tick[w.last_tick]
+        col = {tid: i for i, tid in enumerate(p["ids"])}
+        want = [int(t) for t in w.ped_ids[w.agents]]
+        # [N, K, T, 2] on the wire -> [K, T, A, 2] in the window's agent order
+        samples = p["trajectories"][[col[t] for t in want]].transpose(1, 2, 0, 3)
+        sums.add(torch.from_numpy(np.ascontiguousarray(samples)), collate([w]))
+    over_zenoh = sums.result()
+    offline = run_evaluation("zara1", model_path=MODEL, data_root=data_root, streaming=True)
+    assert (over_zenoh["windows"], over_zenoh["agents"]) == (offline["windows"], offline["agents"])
+    for key in ("ade", "fde", "ade_joint", "fde_joint"):
+        assert over_zenoh[key] == pytest.approx(offline[key], abs=1e-6), key
+
+    # query: the latest prediction of the scene, whole, as summary, or one track
+    latest = [decode_predictions(r.ok.payload.to_bytes())
+              for r in session.get("starnet/pred/**", timeout=3.0) if r.ok]
+    assert [p["tick"] for p in latest if p["scene"] == "zara1"] == [max(by_tick)]
+    summary = [decode_predictions(r.ok.payload.to_bytes())
+               for r in session.get("starnet/pred/zara1?summary=true", timeout=3.0) if r.ok]
+    assert len(summary) == 1 and summary[0]["summary"] and summary[0]["trajectories"] is None
+    assert summary[0]["mean"].shape == (len(by_tick[max(by_tick)]["ids"]), 12, 2)
+    one_id = by_tick[max(by_tick)]["ids"][0]
+    one = [decode_predictions(r.ok.payload.to_bytes())
+           for r in session.get(f"starnet/pred/zara1?track={one_id}", timeout=3.0) if r.ok]
+    assert len(one) == 1 and list(one[0]["ids"]) == [one_id]
+
+
+def test_malformed_payloads_are_counted_while_a_good_scene_flows(daemon):
+    proc, endpoint, session = daemon
+    collector = Collector(session, "starnet/pred/good")
+    bad_payloads = {
+        "not_msgpack": b"\xc1\xff garbage",
+        "unknown_version": msgpack.packb({"schema": "starnet.detections", "version": 99,
+                                          "stamp_s": 0.0, "ids": [], "xy": []}),
+        "wrong_type": msgpack.packb({"schema": "starnet.detections", "version": 1,
+                                     "stamp_s": "noon", "ids": [], "xy": []}),
+        "missing_field": msgpack.packb({"schema": "starnet.detections", "version": 1}),
+        "non_finite": encode_detections(1.0, [1], np.array([[np.nan, 0.0]]), binary=False),
+        "too_large": b"\x00" * (2 << 20),
+    }
+    # the good and the bad scene are owned by different workers
+    assert {worker_of("good", 2), worker_of("bad", 2)} == {0, 1}
+    status_before = get_status(session, "t1")
+    assert status_before["workers"] == 2
+    before = status_before["rejected_by_reason"]
+    for k in range(30):
+        stamp = 0.4 * k
+        session.put("starnet/det/good", encode_detections(
+            stamp, [1, 2, 3], np.array([[0.4 * k, 0.0], [0.0, 0.3 * k], [5.0 - 0.2 * k, 5.0]])))
+        if k % 5 == 2:
+            for payload in bad_payloads.values():
+                # BLOCK: with the default DROP, a burst of 2 MiB puts can be thinned in this
+                # session's own queue before it reaches the daemon.
+                session.put("starnet/det/bad", payload,
+                            congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(0.02)
+    assert collector.wait_for(lambda m: any(p["tick"] == 29 for p in m), 15)
+    assert proc.poll() is None
+    ticks = sorted(p["tick"] for p in collector.messages)
+    time.sleep(0.5)
+    status = get_status(session, "t1")
+    after = status["rejected_by_reason"]
+    # Every tick with 2 observations is predicted, or (on a busy machine, where a newer frame of
+    # the scene was already waiting) counted as a skipped decode: nothing goes missing silently.
+    skipped = status["skipped_decodes"] - status_before["skipped_decodes"]
+    assert len(set(ticks)) == len(ticks) and set(ticks) <= set(range(1, 30)), ticks
+    assert len(ticks) + skipped == 29, (ticks, skipped)
+    for reason in bad_payloads:
+        assert after.get(reason, 0) - before.get(reason, 0) == 6, (reason, after)
+
+
+def test_sigterm_withdraws_the_token_and_exits_quickly(tmp_path):
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    proc = start_daemon("--model", str(MODEL), "--listen", endpoint, "--instance", "t2")
+    session = open_client(endpoint)
+    try:
+        wait_alive(session, "t2")
+        gone = threading.Event()
+
+        def on_token(sample):
+            if sample.kind == zenoh.SampleKind.DELETE:
+                gone.set()
+
+        lsub = session.liveliness().declare_subscriber("starnet/alive/t2", on_token)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(5) == 0
+        assert time.monotonic() - t0 < 2.0
+        assert gone.wait(2.0)
+        lsub.undeclare()
+    finally:
+        session.close()
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_daemon_survives_a_router_restart():
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+
+    def start_router():
+        return subprocess.Popen([sys.executable, "-m", "starnetd.cli", "router", "--listen",
+                                 endpoint], cwd=PROJECT, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+
+    router = start_router()
+    time.sleep(1.5)
+    proc = start_daemon("--model", str(MODEL), "--mode", "client", "--connect", endpoint,
+                        "--instance", "t3")
+    session = None
+    try:
+        session = open_client(endpoint, mode="client")
+        wait_alive(session, "t3")
+        collector = Collector(session, "starnet/pred/r")
+        k = 0
+
+        def publish_until(tick_wanted, timeout_s):
+            nonlocal k
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                session.put("starnet/det/r", encode_detections(
+                    0.4 * k, [1, 2], np.array([[0.1 * k, 0.0], [0.0, 0.1 * k]])))
+                k += 1
+                if any(p["tick"] >= tick_wanted for p in collector.messages):
+                    return True
+                time.sleep(0.05)
+            return False
+
+        assert publish_until(3, 20)
+        router.send_signal(signal.SIGKILL)
+        router.wait(5)
+        time.sleep(1.0)
+        router = start_router()
+        resumed_from = k
+        assert publish_until(resumed_from + 3, 30), "no predictions after the router came back"
+        assert proc.poll() is None
+    finally:
+        if session is not None:
+            session.close()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(10)
+        router.send_signal(signal.SIGTERM)
+        router.wait(10)
+
+
+@pytest.mark.parametrize("case,code", [("missing_model", 3), ("unsafe_model", 3),
+                                        ("bad_config", 2), ("port_in_use", 4)])
+def test_failed_start_exits_with_a_distinct_code(tmp_path, case, code):
+    args = ["--model", str(MODEL), "--listen", loopback_endpoint()]
+    blocker = None
+    if case == "missing_model":
+        args[1] = str(tmp_path / "nope.pt")
+    elif case == "unsafe_model":
+        class Evil:
+            def __reduce__(self):
+                return (os.system, ("echo pwned",))
+        torch.save({"format": "starnetd-checkpoint/1", "x": Evil()}, tmp_path / "evil.pt")
+        args[1] = str(tmp_path / "evil.pt")
+    elif case == "bad_config":
+        (tmp_path / "c.toml").write_text("no_such_key = 1\n")
+        args += ["--config", str(tmp_path / "c.toml")]
+    elif case == "port_in_use":
+        blocker = socket.socket()
+        blocker.bind(("127.0.0.1", 0))
+        blocker.listen()
+        args[3] = f"tcp/127.0.0.1:{blocker.getsockname()[1]}"
+    proc = start_daemon(*args)
+    out, _ = proc.communicate(timeout=60)
+    if blocker:
+        blocker.close()
+    assert proc.returncode == code, out
+    assert "pwned" not in out
+    errors = [line for line in out.splitlines() if " ERROR " in line]
+    assert len(errors) == 1, out
+
+
+class RecordingTransport:
+    """The daemon's transport seam without a network: what would be published is kept."""
+
+    instance = "unit"
+
+    def __init__(self):
+        self.published: list[str] = []
+
+    def open(self, *callbacks) -> None:
+        pass
+
+    def publish(self, scene: str, payload: bytes) -> None:
+        self.published.append(scene)
+
+    def forget_scene(self, scene: str) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def test_workers_own_their_scenes_and_share_the_scene_limit():
+    """Scenes hashed to two workers, max_scenes counted across both; the status merges them."""
+    from starnetd.model.checkpoint import load_model
+    from starnetd.config import DaemonConfig
+    from starnetd.serve.daemon import Daemon
+    model, meta = load_model(MODEL)
+    cfg = DaemonConfig(model_path=str(MODEL), workers=2, max_scenes=3)
+    transport = RecordingTransport()
+    daemon = Daemon(cfg, model, meta, transport)
+    scenes = [f"s{i}" for i in range(6)]
+    assert {worker_of(s, 2) for s in scenes} == {0, 1}
+    daemon.start()
+    try:
+        for k in range(4):
+            for scene in scenes:
+                xy = np.array([[0.4 * k, 0.0], [1.0, 0.3 * k]])
+                daemon._on_detection(scene, encode_detections(0.4 * k, [1, 2], xy))
+        deadline = time.monotonic() + 20
+        while (status := daemon.status())["frames_received"] < 24 or \
+                status["frames_accepted"] + status["frames_rejected"] < 24:
+            assert time.monotonic() < deadline, status
+            time.sleep(0.05)
+    finally:
+        daemon.stop(2.0)
+    assert status["workers"] == 2 and status["scenes"] == 3 and status["frames_received"] == 24
+    assert status["rejected_by_reason"] == {"too_many_scenes": 12}
+    assert status["frames_accepted"] == 12 and status["tracks"] == 6
+    admitted = {s for s in scenes if s in daemon.latest}
+    assert len(admitted) == 3 and set(transport.published) == admitted

@@ -1,0 +1,348 @@
+"""The wire format: round trips, one crafted payload per reject reason, and the JSON Schemas."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import jsonschema
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from starnetd.wire.messages import (DETECTIONS_SCHEMA, PREDICTIONS_SCHEMA, REJECT_REASONS, VERSION,
+                               MessageError, decode_detections, decode_predictions,
+                               encode_detections, encode_full_and_summary, encode_predictions,
+                               summarize)
+
+SCHEMAS = Path(__file__).resolve().parents[2] / "schemas"
+FLOAT_FIELDS = ("xy", "position", "mean", "cov", "trajectories")
+FAST = settings(deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def _pack(**fields) -> bytes:
+    return msgpack.packb(fields, use_bin_type=True)
+
+
+def _det(**override) -> bytes:
+    """A valid two-track detection map with some fields replaced (None deletes)."""
+    m = {"schema": DETECTIONS_SCHEMA, "version": 1, "stamp_s": 12.5, "ids": [1, "b"],
+         "xy": [0.0, 1.0, 2.0, 3.0]}
+    m.update(override)
+    return _pack(**{k: v for k, v in m.items() if v is not None})
+
+
+def _prediction_inputs(N=3, K=4, T=5, seed=0):
+    rng = np.random.default_rng(seed)
+    return dict(scene="site-a/cam3", tick=31, stamp_s=31 * 0.4, dt_s=0.4, model_id="starnet-test",
+                ids=list(range(100, 100 + N - 1)) + ["s"] if N else [],
+                history_len=rng.integers(2, 9, size=N), positions=rng.normal(size=(N, 2)),
+                samples=rng.normal(size=(K, T, N, 2)).astype(np.float32))
+
+
+def _as_json(payload: bytes) -> dict:
+    """The raw map with every bin float field turned into a list of numbers."""
+    m = msgpack.unpackb(payload, raw=False)
+    for name in FLOAT_FIELDS:
+        if isinstance(m.get(name), bytes):
+            m[name] = np.frombuffer(m[name], dtype="<f4").astype(float).tolist()
+    return m
+
+
+def _validator(name: str) -> jsonschema.Draft202012Validator:
+    schema = json.loads((SCHEMAS / name).read_text())
+    jsonschema.Draft202012Validator.check_schema(schema)
+    return jsonschema.Draft202012Validator(schema)
+
+
+# ---- detections round trips ---------------------------------------------------------------
+
+@pytest.mark.parametrize("binary", [True, False])
+def test_detections_round_trip(binary):
+    xy = np.array([[1.25, -2.5], [0.1, 3.0], [1e3, -7.7]])
+    payload = encode_detections(4.8, [7, "ped-2", np.int64(9)], xy, frame="map", seq=12,
+                                source="cam3", binary=binary)
+    det = decode_detections(payload)
+    assert det.stamp_s == 4.8 and det.ids == [7, "ped-2", 9]
+    assert (det.frame, det.seq, det.source) == ("map", 12, "cam3")
+    expected = xy.astype(np.float32).astype(np.float64) if binary else xy
+    np.testing.assert_array_equal(det.xy, expected)
+    assert det.xy.dtype == np.float64 and det.xy.shape == (3, 2)
+    tracks = det.tracks()
+    assert tracks[1] == ("ped-2", float(expected[1, 0]), float(expected[1, 1]))
+    assert all(type(v) is float for _, x, y in tracks for v in (x, y))
+    assert isinstance(msgpack.unpackb(payload)["xy"], bytes if binary else list)
+
+
+def test_empty_frame_and_unknown_keys_ignored():
+    m = {**msgpack.unpackb(_det(ids=[], xy=b"")), "future_field": {"a": [1]}, 7: None}
+    det = decode_detections(msgpack.packb(m, use_bin_type=True))
+    assert det.ids == [] and det.xy.shape == (0, 2) and det.tracks() == []
+    assert decode_detections(encode_detections(1, [], np.zeros((0, 2)))).ids == []
+
+
+track_ids = st.one_of(st.integers(-(1 << 63), (1 << 63) - 1), st.text(min_size=1, max_size=16))
+
+
+@FAST
+@given(st.data(), st.booleans())
+def test_random_detections_round_trip_exactly(data, binary):
+    ids = data.draw(st.lists(track_ids, max_size=30))
+    width = 32 if binary else 64
+    coord = st.floats(allow_nan=False, allow_infinity=False, width=width)
+    xy = np.array(data.draw(st.lists(st.tuples(coord, coord), min_size=len(ids),
+                                     max_size=len(ids))), dtype=np.float64).reshape(-1, 2)
+    stamp = data.draw(st.one_of(st.floats(allow_nan=False, allow_infinity=False),
+                                st.integers(-(1 << 53), 1 << 53)))
+    det = decode_detections(encode_detections(stamp, ids, xy, binary=binary))
+    assert det.ids == ids and det.stamp_s == float(stamp)
+    np.testing.assert_array_equal(det.xy, xy)  # width 32: exactly representable in float32
+
+
+@FAST
+@given(st.binary(max_size=200))
+def test_garbage_bytes_raise_only_message_error(payload):
+    try:
+        decode_detections(payload)
+    except MessageError as exc:
+        assert exc.reason in REJECT_REASONS
+
+
+wire_ints = st.integers(-(1 << 63), (1 << 64) - 1)  # what msgpack can carry
+leaves = st.one_of(st.none(), st.booleans(), wire_ints,
+                   st.floats(), st.text(max_size=8), st.binary(max_size=24))
+values = st.recursive(leaves, lambda inner: st.one_of(
+    st.lists(inner, max_size=6), st.dictionaries(st.one_of(st.text(max_size=6), wire_ints),
+                                                  inner, max_size=4)), max_leaves=20)
+field_names = st.sampled_from(["schema", "version", "stamp_s", "ids", "xy", "frame", "seq",
+                               "source", "scene", "tick", "dt_s", "pred_len", "samples", "model",
+                               "history_len", "position", "mean", "cov", "trajectories",
+                               "summary"])
+
+
+@FAST
+@given(st.one_of(values, st.dictionaries(field_names, values, max_size=8)), st.booleans(),
+       st.sampled_from([decode_detections, decode_predictions]))
+def test_random_msgpack_objects_raise_only_message_error(obj, with_header, decode):
+    if with_header and isinstance(obj, dict):  # get past the schema check to the fields
+        obj = {**obj, "version": 1,
+               "schema": DETECTIONS_SCHEMA if decode is decode_detections else PREDICTIONS_SCHEMA}
+    try:
+        decode(msgpack.packb(obj, use_bin_type=True))
+    except MessageError as exc:
+        assert exc.reason in REJECT_REASONS
+
+
+# ---- every reject reason ------------------------------------------------------------------
+
+REJECTS = [
+    ("too_large", _det(), {"max_bytes": 10}, "payload"),
+    ("not_msgpack", b"\xc1", {}, "payload"),
+    ("not_msgpack", _det()[:-3], {}, "payload"),
+    ("not_a_map", msgpack.packb([1, 2, 3]), {}, "payload"),
+    ("unknown_schema", _det(schema=None), {}, "schema"),
+    ("unknown_schema", _det(schema=PREDICTIONS_SCHEMA), {}, "schema"),
+    ("unknown_version", _det(version=2), {}, "version"),
+    ("missing_field", _det(version=None), {}, "version"),
+    ("missing_field", _det(stamp_s=None), {}, "stamp_s"),
+    ("missing_field", _det(ids=None), {}, "ids"),
+    ("missing_field", _det(xy=None), {}, "xy"),
+    ("wrong_type", _det(version="1"), {}, "version"),
+    ("wrong_type", _det(stamp_s="12.5"), {}, "stamp_s"),
+    ("wrong_type", _det(stamp_s=True), {}, "stamp_s"),
+    ("wrong_type", _det(ids="ab"), {}, "ids"),
+    ("wrong_type", _det(ids=[1, True]), {}, "ids[1]"),
+    ("wrong_type", _det(ids=[1, ""]), {}, "ids[1]"),
+    ("wrong_type", _det(ids=["é" * 33, 2]), {}, "ids[0]"),
+    ("wrong_type", _det(ids=[1 << 63, 2]), {}, "ids[0]"),
+    ("wrong_type", _det(xy="0 1 2 3"), {}, "xy"),
+    ("wrong_type", _det(xy=[0.0, 1.0, None, 3.0]), {}, "xy[2]"),
+    ("wrong_type", _det(frame=3), {}, "frame"),
+    ("wrong_type", _det(seq=1.5), {}, "seq"),
+    ("wrong_type", _det(source=b"cam"), {}, "source"),
+    ("bad_length", _det(xy=[0.0, 1.0, 2.0]), {}, "xy"),
+    ("bad_length", _det(xy=np.zeros(3, "<f4").tobytes()), {}, "xy"),
+    ("non_finite", _det(stamp_s=math.nan), {}, "stamp_s"),
+    ("non_finite", _det(xy=[0.0, 1.0, math.inf, 3.0]), {}, "xy[2]"),
+    ("non_finite", _det(xy=np.array([0, 1, 2, np.nan], "<f4").tobytes()), {}, "xy[3]"),
+    ("too_many_tracks", _det(), {"max_tracks": 1}, "ids"),
+]
+
+
+@pytest.mark.parametrize("reason, payload, limits, field", REJECTS)
+def test_each_reject_reason_names_the_field(reason, payload, limits, field):
+    with pytest.raises(MessageError) as info:
+        decode_detections(payload, **limits)
+    assert info.value.reason == reason
+    assert field in str(info.value)
+
+
+def test_reject_reasons_are_all_produced():
+    produced = {r[0] for r in REJECTS} | {"bad_value"}  # bad_value: predictions, below
+    assert produced == set(REJECT_REASONS)
+
+
+def test_messages_name_versions_and_truncate_values():
+    with pytest.raises(MessageError, match=r"reads version\(s\) 1") as info:
+        decode_detections(_det(version=7))
+    assert "7" in str(info.value)
+    with pytest.raises(MessageError) as info:
+        decode_detections(_det(frame=list(range(1000))))
+    assert "..." in str(info.value) and len(str(info.value)) < 200
+
+
+@pytest.mark.parametrize("override, reason, field", [
+    ({"dt_s": 0.0}, "bad_value", "dt_s"),
+    ({"pred_len": 0}, "bad_value", "pred_len"),
+    ({"summary": 1}, "wrong_type", "summary"),
+    ({"summary": False}, "missing_field", "trajectories"),
+    ({"history_len": [2]}, "bad_length", "history_len"),
+    ({"mean": b"\0" * 8}, "bad_length", "mean"),
+    ({"scene": 3}, "wrong_type", "scene"),
+    ({"version": 0}, "unknown_version", "version"),
+])
+def test_prediction_rejects(override, reason, field):
+    m = msgpack.unpackb(encode_predictions(**_prediction_inputs(), summary=True), raw=False)
+    m.update(override)
+    with pytest.raises(MessageError) as info:
+        decode_predictions(msgpack.packb(m, use_bin_type=True))
+    assert info.value.reason == reason and field in str(info.value)
+
+
+def test_encoders_refuse_bad_arguments():
+    with pytest.raises(MessageError, match="xy") as info:
+        encode_detections(1.0, [1, 2], np.zeros((3, 2)))
+    assert info.value.reason == "bad_length"
+    with pytest.raises(MessageError, match="ids") as info:
+        encode_detections(1.0, [1.5], [[0.0, 0.0]])
+    assert info.value.reason == "wrong_type"
+    with pytest.raises(MessageError, match="stamp_s"):
+        encode_detections("now", [1], [[0.0, 0.0]])
+    with pytest.raises(MessageError, match="samples"):
+        encode_predictions(**{**_prediction_inputs(), "samples": np.zeros((4, 5, 2, 2))})
+    with pytest.raises(MessageError) as info:
+        encode_predictions(**_prediction_inputs(), track=999)
+    assert info.value.reason == "unknown_track" and "999" in str(info.value)
+
+
+@pytest.mark.parametrize("stamp_s, xy, binary, field", [
+    (1.0, [[1e39, 0.0]], True, "xy[0]"),          # overflows float32 on the way out
+    (math.inf, [[0.0, 0.0]], False, "stamp_s"),
+    (1.0, [[0.0, math.nan]], False, "xy[1]"),
+])
+def test_encoder_passes_values_through_for_the_decoder_to_refuse(stamp_s, xy, binary, field):
+    payload = encode_detections(stamp_s, [1], xy, binary=binary)
+    with pytest.raises(MessageError) as info:
+        decode_detections(payload)
+    assert info.value.reason == "non_finite" and field in str(info.value)
+
+
+# ---- predictions --------------------------------------------------------------------------
+
+def test_summary_equals_numpy_mean_and_cov():
+    inputs = _prediction_inputs(N=3, K=20, T=6)
+    samples = inputs["samples"].astype(np.float64)
+    mean, cov = summarize(samples)
+    assert mean.shape == (3, 6, 2) and cov.shape == (3, 6, 3)
+    decoded = decode_predictions(encode_predictions(**inputs, summary=True))
+    assert decoded["summary"] and decoded["trajectories"] is None
+    for n in range(3):
+        for t in range(6):
+            ref = np.cov(samples[:, t, n, :].T, bias=True)              # [2, 2], divided by K
+            np.testing.assert_allclose(mean[n, t], samples[:, t, n].mean(axis=0), atol=1e-12)
+            np.testing.assert_allclose(cov[n, t], [ref[0, 0], ref[0, 1], ref[1, 1]], atol=1e-12)
+            np.testing.assert_allclose(decoded["cov"][n, t], cov[n, t], rtol=1e-6, atol=1e-7)
+            np.testing.assert_allclose(decoded["mean"][n, t], mean[n, t], rtol=1e-6, atol=1e-7)
+
+
+def test_large_messages_round_trip():
+    rng = np.random.default_rng(1)
+    ids = list(range(500))
+    xy = rng.uniform(-50, 50, size=(500, 2))
+    det = decode_detections(encode_detections(3.2, ids, xy))
+    assert det.ids == ids
+    np.testing.assert_array_equal(det.xy, xy.astype(np.float32))
+
+    inputs = _prediction_inputs(N=100, K=20, T=12)
+    d = decode_predictions(encode_predictions(**inputs))
+    assert (d["scene"], d["tick"], d["pred_len"], d["samples"]) == ("site-a/cam3", 31, 12, 20)
+    assert d["ids"] == inputs["ids"] and d["model"] == "starnet-test" and not d["summary"]
+    np.testing.assert_array_equal(d["history_len"], inputs["history_len"])
+    np.testing.assert_array_equal(d["position"], inputs["positions"].astype(np.float32))
+    assert d["trajectories"].shape == (100, 20, 12, 2)
+    np.testing.assert_array_equal(d["trajectories"], inputs["samples"].transpose(2, 0, 1, 3))
+    np.testing.assert_array_equal(d["trajectories"][7], inputs["samples"][:, :, 7])
+    mean, cov = summarize(inputs["samples"])
+    np.testing.assert_allclose(d["mean"], mean, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(d["cov"], cov, rtol=1e-5, atol=1e-6)
+
+
+def test_track_selection_keeps_one_track():
+    inputs = _prediction_inputs(N=5, K=3, T=4)
+    d = decode_predictions(encode_predictions(**inputs, track="s"))
+    assert d["ids"] == ["s"] and d["trajectories"].shape == (1, 3, 4, 2)
+    np.testing.assert_array_equal(d["trajectories"][0], inputs["samples"][:, :, 4])
+    np.testing.assert_array_equal(d["history_len"], inputs["history_len"][4:])
+
+
+# ---- schemas and examples -----------------------------------------------------------------
+
+def test_examples_validate_and_decode():
+    det_json = json.loads((SCHEMAS / "examples/detections.v1.json").read_text())
+    _validator("detections.v1.schema.json").validate(det_json)
+    det = decode_detections(msgpack.packb(det_json))
+    assert det.ids == det_json["ids"] and det.xy.shape == (len(det_json["ids"]), 2)
+
+    pred_json = json.loads((SCHEMAS / "examples/predictions.v1.summary.json").read_text())
+    _validator("predictions.v1.schema.json").validate(pred_json)
+    d = decode_predictions(msgpack.packb(pred_json))
+    N, T = len(pred_json["ids"]), pred_json["pred_len"]
+    assert d["summary"] and d["mean"].shape == (N, T, 2) and d["cov"].shape == (N, T, 3)
+    assert (d["cov"][..., 0] >= 0).all() and (d["cov"][..., 2] >= 0).all()
+
+
+@pytest.mark.parametrize("summary", [True, False])
+def test_encoded_messages_validate_and_list_form_decodes(summary):
+    det_payload = encode_detections(1.5, [3, "x"], [[1.0, 2.0], [3.0, 4.0]], seq=4)
+    _validator("detections.v1.schema.json").validate(_as_json(det_payload))
+
+    payload = encode_predictions(**_prediction_inputs(), summary=summary)
+    as_json = _as_json(payload)
+    _validator("predictions.v1.schema.json").validate(as_json)
+    # The number-array form of every float field decodes to the same arrays as the bin form.
+    from_lists = decode_predictions(msgpack.packb(as_json))
+    from_bin = decode_predictions(payload)
+    for name in ("position", "mean", "cov", "trajectories"):
+        if from_bin[name] is None:
+            assert from_lists[name] is None
+        else:
+            np.testing.assert_array_equal(from_lists[name], from_bin[name])
+
+
+def test_schema_requires_trajectories_unless_summary():
+    as_json = _as_json(encode_predictions(**_prediction_inputs(), summary=False))
+    del as_json["trajectories"]
+    with pytest.raises(jsonschema.ValidationError):
+        _validator("predictions.v1.schema.json").validate(as_json)
+    as_json["summary"] = True
+    _validator("predictions.v1.schema.json").validate(as_json)
+
+
+def test_version_constant_matches_schemas():
+    for name in ("detections.v1.schema.json", "predictions.v1.schema.json"):
+        assert json.loads((SCHEMAS / name).read_text())["properties"]["version"]["const"] == VERSION
+
+
+def test_messages_does_not_import_torch():
+    code = "import sys, starnetd.wire.messages; assert 'torch' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def test_full_and_summary_together_are_the_two_single_encodings():
+    kw = _prediction_inputs(N=4, K=6, T=3, seed=5)
+    full, summary = encode_full_and_summary(**kw)
+    assert full == encode_predictions(**kw, summary=False)
+    assert summary == encode_predictions(**kw, summary=True)
