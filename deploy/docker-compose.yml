@@ -48,7 +48,7 @@ services:
       - ./zenoh-client.json5:/etc/starnetd/zenoh-client.json5:ro
     # Exit codes 2 (config) and 3 (model) repeat on every restart, and compose cannot exclude
     # exit codes the way RestartPreventExitStatus does. So the retries are capped; 4 (router
-    # unreachable) usually clears within them.
+    # unreachable) and 5 (a worker died or stalled) usually clear within them.
     restart: "on-failure:5"
     healthcheck:
       # Exits 0 when at least one starnetd instance answers its status query.

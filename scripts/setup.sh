@@ -15,5 +15,5 @@ if ! python -c "import torch" 2>/dev/null; then
     pip install -q torch==2.13.0
   fi
 fi
-pip install -q -e ".[test]"
+pip install -q -e ".[test,lint]"
 python -c "import torch, zenoh, starnetd; print('starnetd', starnetd.__version__, '| torch', torch.__version__)"

@@ -12,87 +12,196 @@ import click
 
 from starnetd import __version__
 
-DATASETS = ["eth", "hotel", "univ", "zara1", "zara2"]   # data.DATASETS, without importing numpy
+DATASETS = ["eth", "hotel", "univ", "zara1", "zara2"]  # data.DATASETS, without importing numpy
 
 log = logging.getLogger("starnetd")
 
-DATA_ROOT_HELP = "ETH/UCY root (<set>/<split>/*.txt); default $STARNET_DATA, else ../shared/data/eth_ucy"
+DATA_ROOT_HELP = (
+    "ETH/UCY root (<set>/<split>/*.txt); default $STARNET_DATA, else ../shared/data/eth_ucy"
+)
 
 
 def _setup_logging(level: str) -> None:
-    logging.basicConfig(level=getattr(logging, level.upper()), stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=getattr(logging, level.upper()),
+        stream=sys.stderr,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
 
 
 @click.group()
 @click.version_option(__version__)
-@click.option("--log-level", default="info", show_default=True,
-              type=click.Choice(["debug", "info", "warning", "error"]), help="Logging level.")
+@click.option(
+    "--log-level",
+    default="info",
+    show_default=True,
+    type=click.Choice(["debug", "info", "warning", "error"]),
+    help="Logging level.",
+)
 def main(log_level: str) -> None:
     """starnetd: StarNet pedestrian trajectory prediction (ETH/UCY) and its streaming engine."""
     _setup_logging(log_level)
 
 
 @main.command()
-@click.option("--test-set", type=click.Choice([*DATASETS, "all"]),
-              required=True, help="Leave-one-out fold to train (its <set>/train split), or 'all' "
-              "for the deployment model (every set's train split).")
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True,
-              help="Where the best-validation checkpoint is written.")
-@click.option("--run-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Resume state (last.pt); default runs/<out stem>.")
+@click.option(
+    "--test-set",
+    type=click.Choice([*DATASETS, "all"]),
+    required=True,
+    help="Leave-one-out fold to train (its <set>/train split), or 'all' "
+    "for the deployment model (every set's train split).",
+)
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="Where the best-validation checkpoint is written.",
+)
+@click.option(
+    "--run-dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="Resume state (last.pt); default runs/<out stem>.",
+)
 @click.option("--data-root", default=None, help=DATA_ROOT_HELP)
 @click.option("--no-interaction", is_flag=True, help="Train the plain LSTM baseline (no hub).")
 @click.option("--max-epochs", default=60, show_default=True, type=click.IntRange(1))
-@click.option("--patience", default=8, show_default=True, type=click.IntRange(1),
-              help="Epochs without a better validation ADE before stopping.")
-@click.option("--max-minutes", default=120.0, show_default=True, type=click.FloatRange(0.1),
-              help="Wall-clock budget; the run stops after the epoch that passes it.")
+@click.option(
+    "--patience",
+    default=8,
+    show_default=True,
+    type=click.IntRange(1),
+    help="Epochs without a better validation ADE before stopping.",
+)
+@click.option(
+    "--max-minutes",
+    default=120.0,
+    show_default=True,
+    type=click.FloatRange(0.1),
+    help="Wall-clock budget; the run stops after the epoch that passes it.",
+)
 @click.option("--batch-windows", default=64, show_default=True, type=click.IntRange(1))
-@click.option("--samples", default=20, show_default=True, type=click.IntRange(1),
-              help="K of the best-of-K loss.")
-@click.option("--loss", type=click.Choice(["agent", "scene"]), default="agent", show_default=True,
-              help="agent: per-pedestrian best-of-K ADE; scene: eq. 10 as printed.")
+@click.option(
+    "--samples",
+    default=20,
+    show_default=True,
+    type=click.IntRange(1),
+    help="K of the best-of-K loss.",
+)
+@click.option(
+    "--loss",
+    type=click.Choice(["agent", "scene"]),
+    default="agent",
+    show_default=True,
+    help="agent: per-pedestrian best-of-K ADE; scene: eq. 10 as printed.",
+)
 @click.option("--lr", default=1e-3, show_default=True, type=float)
 @click.option("--threads", default=2, show_default=True, type=click.IntRange(1))
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def train(test_set, out, run_dir, data_root, no_interaction, max_epochs, patience, max_minutes,
-          batch_windows, samples, loss, lr, threads, seed, progress) -> None:
+def train(
+    test_set,
+    out,
+    run_dir,
+    data_root,
+    no_interaction,
+    max_epochs,
+    patience,
+    max_minutes,
+    batch_windows,
+    samples,
+    loss,
+    lr,
+    threads,
+    seed,
+    progress,
+) -> None:
     """Train StarNet (or the LSTM baseline) on one leave-one-out fold; resumable."""
-    from starnetd.research.train import fold_config, train as run_training
+    from starnetd.research.train import fold_config
+    from starnetd.research.train import train as run_training
 
-    cfg = fold_config(None if test_set == "all" else test_set, max_epochs=max_epochs,
-                      patience=patience, max_minutes=max_minutes, batch_windows=batch_windows,
-                      samples=samples, loss=loss, lr=lr, threads=threads, seed=seed,
-                      model={"interaction": not no_interaction})
-    result = run_training(cfg, data_root, out, run_dir or Path("runs") / out.stem,
-                          progress=progress)
+    cfg = fold_config(
+        None if test_set == "all" else test_set,
+        max_epochs=max_epochs,
+        patience=patience,
+        max_minutes=max_minutes,
+        batch_windows=batch_windows,
+        samples=samples,
+        loss=loss,
+        lr=lr,
+        threads=threads,
+        seed=seed,
+        model={"interaction": not no_interaction},
+    )
+    result = run_training(
+        cfg, data_root, out, run_dir or Path("runs") / out.stem, progress=progress
+    )
     click.echo(json.dumps(result, indent=2))
 
 
 @main.command("eval")
-@click.option("--model", "model_path", type=click.Path(dir_okay=False, path_type=Path),
-              default=None, help="Checkpoint to evaluate (or use --baseline).")
-@click.option("--baseline", type=click.Choice(["cvm", "cvm-s"]), default=None,
-              help="Evaluate a constant-velocity baseline instead of a model.")
-@click.option("--dataset", type=click.Choice(DATASETS),
-              required=True, help="Test set (its <set>/test split).")
+@click.option(
+    "--model",
+    "model_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Checkpoint to evaluate (or use --baseline).",
+)
+@click.option(
+    "--baseline",
+    type=click.Choice(["cvm", "cvm-s"]),
+    default=None,
+    help="Evaluate a constant-velocity baseline instead of a model.",
+)
+@click.option(
+    "--dataset", type=click.Choice(DATASETS), required=True, help="Test set (its <set>/test split)."
+)
 @click.option("--data-root", default=None, help=DATA_ROOT_HELP)
 @click.option("--samples", default=20, show_default=True, type=click.IntRange(1), help="K.")
-@click.option("--pred-len", default=12, show_default=True, type=click.IntRange(1),
-              help="Predicted steps of 0.4 s (12 standard; 8 = the horizon of the paper's Table 2).")
-@click.option("--obs-len", default=8, show_default=True, type=click.IntRange(2, 8),
-              help="Observed ticks shown to the model (same windows and targets as 8).")
+@click.option(
+    "--pred-len",
+    default=12,
+    show_default=True,
+    type=click.IntRange(1),
+    help="Predicted steps of 0.4 s (12 standard; 8 = the horizon of the paper's Table 2).",
+)
+@click.option(
+    "--obs-len",
+    default=8,
+    show_default=True,
+    type=click.IntRange(2, 8),
+    help="Observed ticks shown to the model (same windows and targets as 8).",
+)
 @click.option("--seed", default=0, show_default=True, type=int, help="Noise seed.")
-@click.option("--streaming", is_flag=True,
-              help="Replay each test file frame by frame through the streaming engine.")
-@click.option("--rotate", "rotation_deg", default=0.0, show_default=True, type=float,
-              help="Rotate every test scene by this many degrees first (invariance check).")
+@click.option(
+    "--streaming",
+    is_flag=True,
+    help="Replay each test file frame by frame through the streaming engine.",
+)
+@click.option(
+    "--rotate",
+    "rotation_deg",
+    default=0.0,
+    show_default=True,
+    type=float,
+    help="Rotate every test scene by this many degrees first (invariance check).",
+)
 @click.option("--threads", default=2, show_default=True, type=click.IntRange(1))
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def eval_command(model_path, baseline, dataset, data_root, samples, pred_len, obs_len, seed,
-                 streaming, rotation_deg, threads, as_json) -> None:
+def eval_command(
+    model_path,
+    baseline,
+    dataset,
+    data_root,
+    samples,
+    pred_len,
+    obs_len,
+    seed,
+    streaming,
+    rotation_deg,
+    threads,
+    as_json,
+) -> None:
     """Best-of-K ADE/FDE (per agent and Social-GAN joint) on a test set."""
     import torch
 
@@ -105,10 +214,19 @@ def eval_command(model_path, baseline, dataset, data_root, samples, pred_len, ob
     if streaming and (rotation_deg or obs_len != 8):
         raise click.UsageError("--streaming replays the files as they are: drop --rotate/--obs-len")
     torch.set_num_threads(threads)
-    result = run_evaluation(dataset=dataset, model_path=model_path, baseline=baseline,
-                            data_root=data_root, samples=samples, pred_len=pred_len,
-                            obs_len=obs_len, seed=seed, streaming=streaming,
-                            rotation_deg=rotation_deg, progress=not as_json)
+    result = run_evaluation(
+        dataset=dataset,
+        model_path=model_path,
+        baseline=baseline,
+        data_root=data_root,
+        samples=samples,
+        pred_len=pred_len,
+        obs_len=obs_len,
+        seed=seed,
+        streaming=streaming,
+        rotation_deg=rotation_deg,
+        progress=not as_json,
+    )
     if as_json:
         click.echo(json.dumps(result))
     else:
@@ -116,28 +234,48 @@ def eval_command(model_path, baseline, dataset, data_root, samples, pred_len, ob
 
 
 def format_result(r: dict) -> str:
-    lines = [f"{r['model']} on {r['dataset']} (pred_len {r['pred_len']}, obs_len {r['obs_len']}, "
-             f"K={r['samples']}, seed {r['seed']}{', streaming' if r['streaming'] else ''})",
-             f"  windows {r['windows']}, target agents {r['agents']}",
-             f"  {'':12}{'ADE':>8}{'FDE':>8}",
-             f"  {'per agent':12}{r['ade']:8.4f}{r['fde']:8.4f}",
-             f"  {'joint':12}{r['ade_joint']:8.4f}{r['fde_joint']:8.4f}"]
+    lines = [
+        f"{r['model']} on {r['dataset']} (pred_len {r['pred_len']}, obs_len {r['obs_len']}, "
+        f"K={r['samples']}, seed {r['seed']}{', streaming' if r['streaming'] else ''})",
+        f"  windows {r['windows']}, target agents {r['agents']}",
+        f"  {'':12}{'ADE':>8}{'FDE':>8}",
+        f"  {'per agent':12}{r['ade']:8.4f}{r['fde']:8.4f}",
+        f"  {'joint':12}{r['ade_joint']:8.4f}{r['fde_joint']:8.4f}",
+    ]
     return "\n".join(lines)
 
 
 @main.command()
-@click.option("--results", default="results/evaluation.json", show_default=True,
-              type=click.Path(dir_okay=False, path_type=Path), help="Raw results (kept, resumable).")
-@click.option("--out", default="EVALUATION.md", show_default=True,
-              type=click.Path(dir_okay=False, path_type=Path))
+@click.option(
+    "--results",
+    default="results/evaluation.json",
+    show_default=True,
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Raw results (kept, resumable).",
+)
+@click.option(
+    "--out",
+    default="EVALUATION.md",
+    show_default=True,
+    type=click.Path(dir_okay=False, path_type=Path),
+)
 @click.option("--data-root", default=None, help=DATA_ROOT_HELP)
 @click.option("--rerun", is_flag=True, help="Re-run every cell, not only the missing ones.")
 @click.option("--threads", default=2, show_default=True, type=click.IntRange(1))
-@click.option("--column", "columns", multiple=True,
-              type=click.Choice(["lstm", "cvm", "cvm-s", "starnet"]),
-              help="Only these columns (repeatable); default all.")
-@click.option("--dataset", "datasets", multiple=True, type=click.Choice(DATASETS),
-              help="Only these test sets (repeatable); default all.")
+@click.option(
+    "--column",
+    "columns",
+    multiple=True,
+    type=click.Choice(["lstm", "cvm", "cvm-s", "starnet"]),
+    help="Only these columns (repeatable); default all.",
+)
+@click.option(
+    "--dataset",
+    "datasets",
+    multiple=True,
+    type=click.Choice(DATASETS),
+    help="Only these test sets (repeatable); default all.",
+)
 def report(results, out, data_root, rerun, threads, columns, datasets) -> None:
     """Run every evaluation of EVALUATION.md and render it (accuracy tables with commands).
 
@@ -146,9 +284,16 @@ def report(results, out, data_root, rerun, threads, columns, datasets) -> None:
     import torch
 
     from starnetd.research.report import run_report
+
     torch.set_num_threads(threads)
-    run_report(results, out, data_root=data_root, only_missing=not rerun,
-               columns=set(columns), datasets=set(datasets))
+    run_report(
+        results,
+        out,
+        data_root=data_root,
+        only_missing=not rerun,
+        columns=set(columns),
+        datasets=set(datasets),
+    )
     click.echo(f"wrote {out}")
 
 
@@ -157,68 +302,161 @@ def report(results, out, data_root, rerun, threads, columns, datasets) -> None:
 @click.option("--threads", default=2, show_default=True, type=click.IntRange(1))
 @click.option("--no-zenoh", is_flag=True, help="Skip the end-to-end and capacity runs.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-@click.option("--write", "write_md", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write this Markdown file (BENCHMARKS.md) from the figures.")
+@click.option(
+    "--write",
+    "write_md",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Also write this Markdown file (BENCHMARKS.md) from the figures.",
+)
 def bench(quick, threads, no_zenoh, as_json, write_md) -> None:
     """Per-tick cost vs this machine's compute floor and a pairwise baseline; Zenoh latency."""
     from starnetd.tools.bench import format_table, run_bench
-    result = run_bench(quick=quick, threads=threads, with_zenoh=not no_zenoh,
-                       progress=lambda msg: log.info("%s", msg))
+
+    result = run_bench(
+        quick=quick,
+        threads=threads,
+        with_zenoh=not no_zenoh,
+        progress=lambda msg: log.info("%s", msg),
+    )
     if write_md:
-        cmd = "starnetd bench" + (" --quick" if quick else "") + f" --threads {threads}" + \
-            (" --no-zenoh" if no_zenoh else "") + f" --write {write_md}"
+        cmd = (
+            "starnetd bench"
+            + (" --quick" if quick else "")
+            + f" --threads {threads}"
+            + (" --no-zenoh" if no_zenoh else "")
+            + f" --write {write_md}"
+        )
         from starnetd.research.docs import replace_block
-        write_md.write_text(f"# Benchmarks\n\nGenerated by `{cmd}` on this machine "
-                            f"({os.cpu_count()} CPUs).\n\n{format_table(result)}\n\n"
-                            f"Raw figures:\n\n```json\n{json.dumps(result, indent=1)}\n```\n")
-        replace_block(Path("README.md"), "benchmarks",
-                      f"Measured by `{cmd}` ({os.cpu_count()} CPUs; full figures in "
-                      f"[{write_md}]({write_md})):\n\n{format_table(result)}")
+
+        write_md.write_text(
+            f"# Benchmarks\n\nGenerated by `{cmd}` on this machine "
+            f"({os.cpu_count()} CPUs).\n\n{format_table(result)}\n\n"
+            f"Raw figures:\n\n```json\n{json.dumps(result, indent=1)}\n```\n"
+        )
+        replace_block(
+            Path("README.md"),
+            "benchmarks",
+            f"Measured by `{cmd}` ({os.cpu_count()} CPUs; full figures in "
+            f"[{write_md}]({write_md})):\n\n{format_table(result)}",
+        )
     click.echo(json.dumps(result) if as_json else format_table(result))
 
 
 @main.command()
+@click.option(
+    "--messages", default=20_000, show_default=True, type=click.IntRange(1), help="Hostile ones."
+)
+@click.option("--seed", default=0, show_default=True, type=int, help="Seed of the fuzzer.")
 @click.option("--model", "model_path", default="models/best.pt", show_default=True)
-@click.option("--duration", "duration_s", default=20.0, show_default=True,
-              type=click.FloatRange(min=1.0), help="Seconds to run before stopping by itself.")
-@click.option("--rate", "rate_hz", default=10.0, show_default=True, type=click.FloatRange(min=0.5),
-              help="Detection frames per second published by the simulated tracker.")
-@click.option("--out", "out_png", default="demo.png", show_default=True,
-              help="PNG of observed, predicted (samples) and actual trajectories.")
-@click.option("--record", default=None, help="Also record every message to this file "
-              "(for `starnetd plot --stream`).")
-@click.option("--data-root", default=None,
-              help="Replay a real ETH/UCY test file instead of the simulated crowd, and report "
-              "live ADE/FDE.")
-@click.option("--dataset", default="zara1", show_default=True,
-              type=click.Choice(DATASETS))
-@click.option("--speed", default=4.0, show_default=True, type=click.FloatRange(min=0.1),
-              help="Replay speed factor (with --data-root).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def soak(messages, seed, model_path, as_json) -> None:
+    """Hostile messages through a real daemon while a good scene streams (issue 11).
+
+    Exits 1 when the daemon died or did not account for every message.
+    """
+    from starnetd.tools.soak import SoakConfig, format_summary, run_soak
+
+    result = run_soak(
+        SoakConfig(messages=messages, seed=seed, model_path=model_path),
+        progress=lambda msg: log.info("%s", msg),
+    )
+    click.echo(json.dumps(result) if as_json else format_summary(result))
+    checks = result["targets"]
+    sys.exit(0 if checks["alive"] and checks["accepted + rejected = messages"] else 1)
+
+
+@main.command()
+@click.option("--model", "model_path", default="models/best.pt", show_default=True)
+@click.option(
+    "--duration",
+    "duration_s",
+    default=20.0,
+    show_default=True,
+    type=click.FloatRange(min=1.0),
+    help="Seconds to run before stopping by itself.",
+)
+@click.option(
+    "--rate",
+    "rate_hz",
+    default=10.0,
+    show_default=True,
+    type=click.FloatRange(min=0.5),
+    help="Detection frames per second published by the simulated tracker.",
+)
+@click.option(
+    "--out",
+    "out_png",
+    default="demo.png",
+    show_default=True,
+    help="PNG of observed, predicted (samples) and actual trajectories.",
+)
+@click.option(
+    "--record",
+    default=None,
+    help="Also record every message to this file (for `starnetd plot --stream`).",
+)
+@click.option(
+    "--data-root",
+    default=None,
+    help="Replay a real ETH/UCY test file instead of the simulated crowd, and report live ADE/FDE.",
+)
+@click.option("--dataset", default="zara1", show_default=True, type=click.Choice(DATASETS))
+@click.option(
+    "--speed",
+    default=4.0,
+    show_default=True,
+    type=click.FloatRange(min=0.1),
+    help="Replay speed factor (with --data-root).",
+)
 @click.option("--seed", default=0, show_default=True, type=int)
 def demo(model_path, duration_s, rate_hz, out_png, record, data_root, dataset, speed, seed) -> None:
     """Daemon, simulated crowd and a robot on loopback: a first look, then a PNG."""
     from starnetd.model.checkpoint import CheckpointError
     from starnetd.tools.demo import run_demo
+
     try:
-        result = run_demo(model_path=model_path, duration_s=duration_s, rate_hz=rate_hz,
-                          out_png=out_png, record=record, data_root=data_root, dataset=dataset,
-                          speed=speed, seed=seed, echo=click.echo)
+        result = run_demo(
+            model_path=model_path,
+            duration_s=duration_s,
+            rate_hz=rate_hz,
+            out_png=out_png,
+            record=record,
+            data_root=data_root,
+            dataset=dataset,
+            speed=speed,
+            seed=seed,
+            echo=click.echo,
+        )
     except CheckpointError as exc:
-        raise click.BadParameter(str(exc), param_hint="--model")
+        raise click.BadParameter(str(exc), param_hint="--model") from exc
     click.echo(json.dumps({k: v for k, v in result.items() if not isinstance(v, (list, dict))}))
 
 
 @main.command()
 @click.option("--out", "out_png", default="window.png", show_default=True)
-@click.option("--model", "model_path", default="models/starnet-zara1.pt", show_default=True,
-              help="Model for a dataset window.")
-@click.option("--dataset", default="zara1", show_default=True,
-              type=click.Choice(DATASETS))
-@click.option("--index", default=0, show_default=True, type=click.IntRange(0),
-              help="Which standard test window.")
+@click.option(
+    "--model",
+    "model_path",
+    default="models/starnet-zara1.pt",
+    show_default=True,
+    help="Model for a dataset window.",
+)
+@click.option("--dataset", default="zara1", show_default=True, type=click.Choice(DATASETS))
+@click.option(
+    "--index",
+    default=0,
+    show_default=True,
+    type=click.IntRange(0),
+    help="Which standard test window.",
+)
 @click.option("--data-root", default=None, help=DATA_ROOT_HELP)
-@click.option("--stream", "stream_file", default=None,
-              help="Render from a recorded stream (starnetd demo --record) instead.")
+@click.option(
+    "--stream",
+    "stream_file",
+    default=None,
+    help="Render from a recorded stream (starnetd demo --record) instead.",
+)
 @click.option("--scene", default="demo/plaza", show_default=True, help="Scene in the stream.")
 @click.option("--tick", default=None, type=int, help="Tick in the stream [default: late].")
 @click.option("--samples", default=20, show_default=True, type=click.IntRange(1))
@@ -226,24 +464,45 @@ def demo(model_path, duration_s, rate_hz, out_png, record, data_root, dataset, s
 def plot(out_png, model_path, dataset, index, data_root, stream_file, scene, tick, samples, seed):
     """Figure-3-style PNG of a dataset window or of a recorded prediction stream."""
     from starnetd.tools.plot import plot_recording, plot_window
+
     if stream_file:
         path = plot_recording(out_png, stream_file, scene, tick=tick)
     else:
-        path = plot_window(out_png, model_path, dataset, data_root, index, samples=samples,
-                           seed=seed)
+        path = plot_window(
+            out_png, model_path, dataset, data_root, index, samples=samples, seed=seed
+        )
     click.echo(f"wrote {path}")
 
 
 def zenoh_options(f):
     """--mode/--connect/--listen/--zenoh-config, as in Zenoh's own tools."""
-    f = click.option("--zenoh-config", type=click.Path(exists=True, dir_okay=False), default=None,
-                     help="Zenoh JSON5 config file; the flags below override it.")(f)
-    f = click.option("--listen", "-l", multiple=True, metavar="ENDPOINT",
-                     help="Endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable).")(f)
-    f = click.option("--connect", "-e", multiple=True, metavar="ENDPOINT",
-                     help="Endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).")(f)
-    f = click.option("--mode", "-m", type=click.Choice(["peer", "client", "router"]), default=None,
-                     help="Zenoh session mode [default: peer, or the config file's].")(f)
+    f = click.option(
+        "--zenoh-config",
+        type=click.Path(exists=True, dir_okay=False),
+        default=None,
+        help="Zenoh JSON5 config file; the flags below override it.",
+    )(f)
+    f = click.option(
+        "--listen",
+        "-l",
+        multiple=True,
+        metavar="ENDPOINT",
+        help="Endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable).",
+    )(f)
+    f = click.option(
+        "--connect",
+        "-e",
+        multiple=True,
+        metavar="ENDPOINT",
+        help="Endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).",
+    )(f)
+    f = click.option(
+        "--mode",
+        "-m",
+        type=click.Choice(["peer", "client", "router"]),
+        default=None,
+        help="Zenoh session mode [default: peer, or the config file's].",
+    )(f)
     return f
 
 
@@ -251,49 +510,108 @@ def _zenoh_config(base, mode, connect, listen, zenoh_config):
     from dataclasses import replace
 
     from starnetd.config import ZenohConfig
+
     base = base or ZenohConfig()
-    return replace(base, mode=mode or base.mode, connect=tuple(connect) or base.connect,
-                   listen=tuple(listen) or base.listen,
-                   config_file=zenoh_config or base.config_file)
+    return replace(
+        base,
+        mode=mode or base.mode,
+        connect=tuple(connect) or base.connect,
+        listen=tuple(listen) or base.listen,
+        config_file=zenoh_config or base.config_file,
+    )
 
 
 @main.command()
-@click.option("--model", "model_path", default=None, metavar="FILE",
-              help="Checkpoint to serve [default: the config's model_path, models/best.pt].")
-@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
-              help="starnetd TOML config (see deploy/starnetd.toml).")
+@click.option(
+    "--model",
+    "model_path",
+    default=None,
+    metavar="FILE",
+    help="Checkpoint to serve [default: the config's model_path, models/best.pt].",
+)
+@click.option(
+    "--config",
+    "config_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="starnetd TOML config (see deploy/starnetd.toml).",
+)
 @click.option("--instance", default=None, help="Instance name [default: <hostname>-<pid>].")
 @click.option("--samples", default=None, type=click.IntRange(1), help="K samples per track.")
 @click.option("--seed", default=None, type=int, help="Noise seed.")
 @zenoh_options
-def run(model_path, config_path, instance, samples, seed, mode, connect, listen,
-        zenoh_config) -> None:
+def run(
+    model_path, config_path, instance, samples, seed, mode, connect, listen, zenoh_config
+) -> None:
     """Run the prediction daemon: subscribe to detections, publish predictions."""
     from dataclasses import replace
 
     from starnetd.config import ConfigError, load_daemon_config
-    from starnetd.serve.daemon import EXIT_CONFIG, run as run_daemon
+    from starnetd.serve.daemon import EXIT_CONFIG, check_scene_patterns
+    from starnetd.serve.daemon import run as run_daemon
 
     try:
         cfg = load_daemon_config(config_path)
+        engine = replace(
+            cfg.engine,
+            samples=samples or cfg.engine.samples,
+            seed=cfg.engine.seed if seed is None else seed,
+        )
+        cfg = replace(
+            cfg,
+            model_path=model_path or cfg.model_path,
+            instance=instance or cfg.instance,
+            engine=engine,
+            zenoh=_zenoh_config(cfg.zenoh, mode, connect, listen, zenoh_config),
+        )
+        check_scene_patterns(cfg)
     except ConfigError as exc:
         log.error("%s", exc)
         sys.exit(EXIT_CONFIG)
-    engine = replace(cfg.engine, samples=samples or cfg.engine.samples,
-                     seed=cfg.engine.seed if seed is None else seed)
-    cfg = replace(cfg, model_path=model_path or cfg.model_path, instance=instance or cfg.instance,
-                  engine=engine,
-                  zenoh=_zenoh_config(cfg.zenoh, mode, connect, listen, zenoh_config))
     sys.exit(run_daemon(cfg))
+
+
+@main.group()
+def config() -> None:
+    """Daemon configuration files: check one before deploying it."""
+
+
+@config.command("check")
+@click.argument("file", type=click.Path(dir_okay=False))
+def config_check(file) -> None:
+    """Validate a starnetd TOML config and print the effective config (every key, defaults
+    filled in) as TOML; exit 2 naming the key, the value and what was expected if it is bad."""
+    from starnetd.config import ConfigError, load_daemon_config, to_toml
+    from starnetd.serve.daemon import EXIT_CONFIG, check_scene_patterns
+
+    try:
+        cfg = load_daemon_config(file)
+        check_scene_patterns(cfg)
+    except ConfigError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(EXIT_CONFIG)
+    click.echo(
+        "# effective config; [engine] dt_s, obs_len and pred_len are the checkpoint's at run time"
+    )
+    click.echo(to_toml(cfg), nl=False)
 
 
 @main.command()
 @click.argument("file", type=click.Path(exists=True, dir_okay=False))
 @click.option("--scene", required=True, help="Scene name: frames go to starnet/det/<scene>.")
-@click.option("--speed", default="1.0", show_default=True,
-              help="Playback speed factor, or 'max' for as fast as possible.")
-@click.option("--rate", "rate_hz", default=None, type=click.FloatRange(min=0.1),
-              help="Publish at this rate (Hz), upsampling the 2.5 Hz file by interpolation.")
+@click.option(
+    "--speed",
+    default="1.0",
+    show_default=True,
+    help="Playback speed factor, or 'max' for as fast as possible.",
+)
+@click.option(
+    "--rate",
+    "rate_hz",
+    default=None,
+    type=click.FloatRange(min=0.1),
+    help="Publish at this rate (Hz), upsampling the 2.5 Hz file by interpolation.",
+)
 @zenoh_options
 def replay(file, scene, speed, rate_hz, mode, connect, listen, zenoh_config) -> None:
     """Publish an ETH/UCY-format file (frame ped x y) as detection frames."""
@@ -306,11 +624,19 @@ def replay(file, scene, speed, rate_hz, mode, connect, listen, zenoh_config) -> 
         try:
             factor = float(speed)
         except ValueError:
-            raise click.BadParameter(f"{speed!r} is neither a number nor 'max'", param_hint="--speed")
+            raise click.BadParameter(
+                f"{speed!r} is neither a number nor 'max'", param_hint="--speed"
+            ) from None
         if factor <= 0:
             raise click.BadParameter("must be > 0", param_hint="--speed")
-    run_replay(_zenoh_config(None, mode, connect, listen, zenoh_config), KeysConfig(), file, scene,
-               factor, rate_hz)
+    run_replay(
+        _zenoh_config(None, mode, connect, listen, zenoh_config),
+        KeysConfig(),
+        file,
+        scene,
+        factor,
+        rate_hz,
+    )
 
 
 @main.command()
@@ -320,20 +646,36 @@ def replay(file, scene, speed, rate_hz, mode, connect, listen, zenoh_config) -> 
 def watch(keyexpr, duration, mode, connect, listen, zenoh_config) -> None:
     """Live one-line-per-scene summary of published predictions."""
     from starnetd.tools.commands import watch as run_watch
-    run_watch(_zenoh_config(None, mode, connect, listen, zenoh_config), keyexpr, click.echo,
-              duration_s=duration)
+
+    run_watch(
+        _zenoh_config(None, mode, connect, listen, zenoh_config),
+        keyexpr,
+        click.echo,
+        duration_s=duration,
+    )
 
 
 @main.command()
 @click.argument("keyexpr", default="starnet/pred/**")
 @click.option("--track", default=None, help="Only this track id.")
 @click.option("--summary", is_flag=True, help="Mean and covariance only, no samples.")
+@click.option(
+    "--full", is_flag=True, help="With samples even for a wildcard (which gets summaries)."
+)
 @click.option("--timeout", default=2.0, show_default=True, type=float)
 @zenoh_options
-def query(keyexpr, track, summary, timeout, mode, connect, listen, zenoh_config) -> None:
+def query(keyexpr, track, summary, full, timeout, mode, connect, listen, zenoh_config) -> None:
     """Latest predictions of every matching scene, as JSON (one object per line)."""
     from starnetd.tools.commands import query as run_query
-    params = [p for p in (f"track={track}" if track else "", "summary=true" if summary else "") if p]
+
+    if summary and full:
+        raise click.UsageError("--summary and --full exclude each other")
+    flags = (
+        f"track={track}" if track else "",
+        "summary=true" if summary else "",
+        "full=true" if full else "",
+    )
+    params = [p for p in flags if p]
     selector = keyexpr + ("?" + ";".join(params) if params else "")
     for p in run_query(_zenoh_config(None, mode, connect, listen, zenoh_config), selector, timeout):
         click.echo(json.dumps({k: v.tolist() if hasattr(v, "tolist") else v for k, v in p.items()}))
@@ -347,18 +689,28 @@ def status(as_json, timeout, mode, connect, listen, zenoh_config) -> None:
     """Status of every live starnetd instance; exits 1 when none answers."""
     from starnetd.config import KeysConfig
     from starnetd.tools.commands import status as run_status
-    found = run_status(_zenoh_config(None, mode, connect, listen, zenoh_config), KeysConfig(),
-                       timeout)
+
+    found = run_status(
+        _zenoh_config(None, mode, connect, listen, zenoh_config), KeysConfig(), timeout
+    )
     if as_json:
         click.echo(json.dumps(found))
     else:
         for s in found:
             lat = {k: "–" if v is None else f"{v:.1f}" for k, v in s["tick_latency_ms"].items()}
-            click.echo(f"{s['instance']}: model {s['model']}, up {s['uptime_s']:.0f} s, "
-                       f"scenes {s['scenes']}, tracks {s['tracks']}, ticks {s['ticks']}, "
-                       f"frames {s['frames_received']} ({s['frames_rejected']} rejected), "
-                       f"skipped decodes {s['skipped_decodes']}, latency p50 {lat['p50']} ms "
-                       f"p99 {lat['p99']} ms")
+            click.echo(
+                f"{s['instance']}: model {s['model']}, up {s['uptime_s']:.0f} s, "
+                f"scenes {s['scenes']}, tracks {s['tracks']}, ticks {s['ticks']}, "
+                f"frames {s['frames_received']} ({s['frames_rejected']} rejected), "
+                f"skipped decodes {s['skipped_decodes']}, latency p50 {lat['p50']} ms "
+                f"p99 {lat['p99']} ms, internal errors {s.get('internal_errors', 0)}"
+            )
+            for w in s.get("worker_status", []):
+                click.echo(
+                    f"  worker {w['index']}: {'alive' if w['alive'] else 'DEAD'}, last progress "
+                    f"{w['last_progress_age_s']:.1f} s ago, scenes {w['scenes']}, inbox "
+                    f"{w['inbox_depth']}"
+                )
     sys.exit(0 if found else 1)
 
 
@@ -366,8 +718,9 @@ def status(as_json, timeout, mode, connect, listen, zenoh_config) -> None:
 @zenoh_options
 def router(mode, connect, listen, zenoh_config) -> None:
     """A Zenoh router in-process (for tests, the demo and small sites)."""
-    from starnetd.tools.commands import router as run_router
     from starnetd.serve.transport import TransportError
+    from starnetd.tools.commands import router as run_router
+
     try:
         run_router(_zenoh_config(None, "router", connect, listen, zenoh_config))
     except TransportError as exc:

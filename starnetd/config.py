@@ -1,8 +1,93 @@
-"""Configuration as frozen dataclasses, one per concern (stdlib only)."""
+"""Configuration as frozen dataclasses, one per concern (stdlib only), validated when built.
+
+Every field's type comes from its annotation and its range from ``field(metadata=...)``
+(``min``/``max``: inclusive bounds, ``above``: a strict lower bound, ``choices``). Building a
+config with a wrong value raises ``ConfigError`` naming the key, the value and what was
+expected, whether it came from a TOML file, a flag or code (``dataclasses.replace`` builds anew).
+"""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+import math
+import types
+import typing
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+
+
+class ConfigError(ValueError):
+    """A config file or flag names an unknown key or a value of the wrong type or range."""
+
+
+def _range(default, **limits):
+    """A field with a default and the limits ``_validate`` checks."""
+    if isinstance(default, (list, tuple)):
+        return field(default_factory=lambda: tuple(default), metadata=limits)
+    return field(default=default, metadata=limits)
+
+
+def _expected(hint, limits: dict) -> str:
+    names = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}
+    what = names.get(hint, str(hint))
+    if typing.get_origin(hint) is tuple:
+        what = "a list of strings"
+    elif typing.get_origin(hint) in (typing.Union, types.UnionType):
+        what = "a string or nothing"
+    bounds = []
+    if "above" in limits:
+        bounds.append(f"> {limits['above']}")
+    if "min" in limits:
+        bounds.append(f">= {limits['min']}")
+    if "max" in limits:
+        bounds.append(f"<= {limits['max']}")
+    if "choices" in limits:
+        return "one of " + ", ".join(repr(c) for c in limits["choices"])
+    return what + (" " + " and ".join(bounds) if bounds else "")
+
+
+def _check_value(name: str, value, hint, limits: dict):
+    """-> the value (ints widened to float, lists to tuples) or raise ConfigError."""
+    ok = True
+    if hint is bool:
+        ok = isinstance(value, bool)
+    elif hint is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif hint is float:
+        ok = (
+            isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        )
+        value = float(value) if ok else value
+    elif hint is str:
+        ok = isinstance(value, str)
+    elif typing.get_origin(hint) is tuple:
+        ok = isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value)
+        value = tuple(value) if ok else value
+    elif str in typing.get_args(hint) and type(None) in typing.get_args(hint):
+        ok = value is None or isinstance(value, str)
+    if ok and isinstance(value, (int, float)) and not isinstance(value, bool):
+        ok = (
+            ("min" not in limits or value >= limits["min"])
+            and ("max" not in limits or value <= limits["max"])
+            and ("above" not in limits or value > limits["above"])
+        )
+    if ok and "choices" in limits:
+        ok = value in limits["choices"]
+    if not ok:
+        raise ConfigError(f"{name} = {value!r}: expected {_expected(hint, limits)}")
+    return value
+
+
+def _validate(obj) -> None:
+    """Type- and range-check every field of a config dataclass (in its __post_init__)."""
+    hints = typing.get_type_hints(type(obj))
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        if is_dataclass(hints[f.name]):
+            if not isinstance(value, hints[f.name]):
+                raise ConfigError(f"{f.name}: expected a [{f.name}] table, got {value!r}")
+            continue
+        checked = _check_value(f.name, value, hints[f.name], dict(f.metadata))
+        if checked is not value:
+            object.__setattr__(obj, f.name, checked)  # frozen: normalise in place, once
 
 
 @dataclass(frozen=True)
@@ -13,18 +98,21 @@ class ModelConfig:
     agent normalised by its own first observed position, r = 1.
     """
 
-    crowd_embed: int = 64       # W1: 2 -> 64, no bias; max-pooled over the crowd
-    hub_hidden: int = 32        # W3: hub LSTM 64 -> 32
-    host_hidden: int = 64       # W6 / W7: encoder and decoder LSTMs
-    noise_dim: int = 8          # z ~ N(0, I)
+    crowd_embed: int = _range(64, min=1)  # W1: 2 -> 64, no bias; max-pooled over the crowd
+    hub_hidden: int = _range(32, min=1)  # W3: hub LSTM 64 -> 32
+    host_hidden: int = _range(64, min=1)  # W6 / W7: encoder and decoder LSTMs
+    noise_dim: int = _range(8, min=1)  # z ~ N(0, I)
     interaction: bool = True
 
+    def __post_init__(self):
+        _validate(self)
+
     @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
+    def from_dict(cls, d: dict) -> ModelConfig:
         names = {f.name for f in fields(cls)}
         unknown = set(d) - names
         if unknown:
-            raise ValueError(f"unknown model config keys: {sorted(unknown)}")
+            raise ConfigError(f"unknown model config keys: {sorted(unknown)}")
         return cls(**d)
 
     def to_dict(self) -> dict:
@@ -37,15 +125,15 @@ class TrainConfig:
     # folder holds the other four sets); all five is the deployment model.
     datasets: tuple[str, ...] = ("eth", "hotel", "univ", "zara1", "zara2")
     obs_len: int = 8
-    min_obs: int = 2            # shortest history trained on (variable obs length 2..obs_len)
+    min_obs: int = 2  # shortest history trained on (variable obs length 2..obs_len)
     pred_len: int = 12
-    samples: int = 20           # K of the variety loss
-    loss: str = "agent"         # "agent": per-agent best-of-K ADE; "scene": eq. 10 as printed
+    samples: int = 20  # K of the variety loss
+    loss: str = "agent"  # "agent": per-agent best-of-K ADE; "scene": eq. 10 as printed
     batch_windows: int = 64
     lr: float = 1e-3
     grad_clip: float = 1.0
     max_epochs: int = 60
-    patience: int = 8           # epochs without a better validation ADE before stopping
+    patience: int = 8  # epochs without a better validation ADE before stopping
     max_minutes: float = 120.0  # wall-clock budget; the run stops cleanly and can be resumed
     val_every: int = 1
     seed: int = 0
@@ -53,52 +141,76 @@ class TrainConfig:
     full_history_fraction: float = 0.5  # share of batches at obs_len; the rest draw 2..obs_len-1
     model: ModelConfig = field(default_factory=ModelConfig)
 
+    def __post_init__(self):
+        _validate(self)
+
 
 @dataclass(frozen=True)
 class EngineConfig:
     """One scene's streaming engine. dt_s / obs_len / pred_len come from the checkpoint."""
 
-    dt_s: float = 0.4
-    obs_len: int = 8
-    pred_len: int = 12
-    samples: int = 20
-    min_obs: int = 2             # observations before a track gets predictions
-    track_timeout_s: float = 2.0  # unseen this long: the track is dropped and its state freed
-    max_gap_ticks: int = 2       # missed ticks bridged by interpolation; longer restarts its history
-    max_tracks: int = 1000       # live tracks per scene; a frame that would exceed it is rejected
-    max_abs_coord_m: float = 1.0e5  # |x| or |y| beyond this is rejected as absurd
-    reset_backward_s: float = 10.0  # a timestamp this far back resets the scene (a replay restart)
+    dt_s: float = _range(0.4, above=0)
+    obs_len: int = _range(8, min=2)
+    pred_len: int = _range(12, min=1)
+    samples: int = _range(20, min=1)
+    min_obs: int = _range(2, min=2)  # observations before a track gets predictions
+    # unseen this long: the track is dropped and its state freed
+    track_timeout_s: float = _range(2.0, above=0)
+    # missed ticks bridged by interpolation; longer restarts its history
+    max_gap_ticks: int = _range(2, min=0)
+    # live tracks per scene; a frame that would exceed it is rejected
+    max_tracks: int = _range(1000, min=1)
+    max_abs_coord_m: float = _range(1.0e5, above=0)  # |x| or |y| beyond this is absurd
+    # a timestamp this far back resets the scene (a replay restart)
+    reset_backward_s: float = _range(10.0, above=0)
+    # a timestamp this far ahead of the scene's clock is rejected (future_timestamp) ...
+    max_forward_jump_s: float = _range(60.0, above=0)
+    # ... unless this many such frames in a row agree with each other: a tracker restarted
+    # with a new clock, so the scene resets to it. One spoofed frame cannot black a scene out.
+    future_confirm_frames: int = _range(3, min=1)
     seed: int = 0
-    tick_tolerance_s: float = 1e-4  # a frame this close to a tick time is taken as on the tick
+    # a frame this close to a tick time is taken as on the tick
+    tick_tolerance_s: float = _range(1e-4, min=0)
 
     def __post_init__(self):
-        if self.dt_s <= 0 or self.obs_len < 2 or self.pred_len < 1 or self.samples < 1:
-            raise ValueError(f"invalid engine config {self}")
+        _validate(self)
         if not 2 <= self.min_obs <= self.obs_len:
-            raise ValueError(f"min_obs must be in [2, obs_len], got {self.min_obs}")
-        if self.max_gap_ticks < 0 or self.track_timeout_s <= 0 or self.max_tracks < 1:
-            raise ValueError(f"invalid engine config {self}")
+            raise ConfigError(
+                f"min_obs = {self.min_obs}: expected 2 <= min_obs <= obs_len ({self.obs_len})"
+            )
 
 
 @dataclass(frozen=True)
 class ZenohConfig:
     """How the daemon and the tools reach Zenoh (mirrors Zenoh's own tools' flags)."""
 
-    mode: str = "peer"                       # peer | client | router
-    connect: tuple[str, ...] = ()            # e.g. ("tcp/10.0.0.5:7447",)
-    listen: tuple[str, ...] = ()             # e.g. ("tcp/127.0.0.1:7447",); () = zenoh default
-    config_file: str | None = None           # a Zenoh JSON5 config; the fields above override it
-    multicast_scouting: bool = False         # off by default: explicit endpoints are reliable
+    mode: str = _range("peer", choices=("peer", "client", "router"))
+    connect: tuple[str, ...] = ()  # e.g. ("tcp/10.0.0.5:7447",)
+    listen: tuple[str, ...] = ()  # e.g. ("tcp/127.0.0.1:7447",); () = zenoh default
+    config_file: str | None = None  # a Zenoh JSON5 config; the fields above override it
+    multicast_scouting: bool = False  # off by default: explicit endpoints are reliable
+
+    def __post_init__(self):
+        _validate(self)
 
 
 @dataclass(frozen=True)
 class KeysConfig:
     """The key space, and the one place that turns scenes and instances into keys and back."""
 
-    detections: str = "starnet/det/**"       # subscribed; the rest of the key is the scene
-    predictions: str = "starnet/pred"        # published as <predictions>/<scene>
-    alive: str = "starnet/alive"             # liveliness token <alive>/<instance>
-    status: str = "starnet/status"           # status queryable <status>/<instance>
+    detections: str = "starnet/det/**"  # subscribed; the rest of the key is the scene
+    predictions: str = "starnet/pred"  # published as <predictions>/<scene>
+    alive: str = "starnet/alive"  # liveliness token <alive>/<instance>
+    status: str = "starnet/status"  # status queryable <status>/<instance>
+
+    def __post_init__(self):
+        _validate(self)
+        for f in fields(self):
+            key = getattr(self, f.name)
+            if not key or key.startswith("/") or key.endswith("/"):
+                raise ConfigError(
+                    f"{f.name} = {key!r}: expected a key expression without leading or trailing '/'"
+                )
 
     @property
     def detections_prefix(self) -> str:
@@ -139,54 +251,76 @@ def literal_prefix(keyexpr: str) -> str:
 
 def strip_prefix(key: str, prefix: str) -> str:
     """``starnet/det/site-a/cam3`` with prefix ``starnet/det`` -> ``site-a/cam3``."""
-    return key[len(prefix) + 1:] if key.startswith(prefix + "/") else key
+    return key[len(prefix) + 1 :] if key.startswith(prefix + "/") else key
 
 
 @dataclass(frozen=True)
 class DaemonConfig:
     model_path: str = "models/best.pt"
-    instance: str = ""                       # "" = <hostname>-<pid>
+    instance: str = ""  # "" = <hostname>-<pid>
     engine: EngineConfig = field(default_factory=EngineConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     keys: KeysConfig = field(default_factory=KeysConfig)
-    max_message_bytes: int = 1 << 20         # larger detection payloads are rejected
-    max_scenes: int = 256                    # new scenes beyond this are rejected
-    inbox_frames: int = 4096                 # frames waiting for the workers, all scenes together
-    scene_idle_s: float = 60.0               # a scene with no frames this long is forgotten
-    log_every_s: float = 10.0                # rate limit of per-reason rejection log lines
-    shutdown_timeout_s: float = 2.0
+    # larger detection payloads are rejected in the Zenoh callback, before they are copied
+    max_message_bytes: int = _range(1 << 20, min=64)
+    # scenes held at once (split evenly between the workers); a new scene beyond them evicts
+    # the scene that has been idle longest
+    max_scenes: int = _range(256, min=1)
+    # frames and bytes waiting for the workers, all scenes together (split between them)
+    inbox_frames: int = _range(4096, min=1)
+    inbox_bytes: int = _range(64 << 20, min=1 << 16)
+    scene_idle_s: float = _range(60.0, above=0)  # a scene with no frames this long is forgotten
+    # key expressions a scene name must match (e.g. "site-a/**"); empty: every scene
+    allowed_scenes: tuple[str, ...] = ()
+    # frames per second one scene may send (a burst of one second's worth is allowed); 0: off
+    max_scene_rate_hz: float = _range(100.0, min=0)
+    # Replays and tests: every frame decoded and a full inbox blocks Zenoh's delivery (so the
+    # publisher, with BLOCK congestion control) instead of refusing frames; no rate limit. A
+    # live tracker wants the default: stay current, skip stale decodes, never stall the bus.
+    lossless: bool = False
+    log_every_s: float = _range(10.0, above=0)  # rate limit of per-reason log lines
+    shutdown_timeout_s: float = _range(2.0, above=0)
+    # a worker with work that makes no progress this long: the daemon withdraws its token and
+    # exits with EXIT_WORKER, for systemd or compose to restart it
+    stall_timeout_s: float = _range(30.0, above=0)
+    # a prediction query's reply: at most this many scenes and bytes (then an error reply says so)
+    max_query_scenes: int = _range(64, min=1)
+    max_query_bytes: int = _range(16 << 20, min=1 << 10)
     # Intra-op threads of each worker. 1 by default: at tens of tracks a step is too small to
     # split, and spinning OpenMP threads on a busy host cost far more than they give.
-    torch_threads: int = 1
+    torch_threads: int = _range(1, min=1)
     # Inference workers, each owning the scenes hashed to it (daemon.worker_of): a slow scene
     # delays only the scenes of its own worker. workers x torch_threads should not exceed the
     # cores. Which split of the cores sustains more tracks is measured by `starnetd bench`
     # (capacity_by_split); on our 2-core machine the two splits tied.
-    workers: int = 1
+    workers: int = _range(1, min=1)
 
     def __post_init__(self):
-        if self.workers < 1 or self.torch_threads < 1 or self.inbox_frames < self.workers:
-            raise ValueError(f"need workers >= 1, torch_threads >= 1 and inbox_frames >= workers; "
-                             f"got {self.workers}, {self.torch_threads}, {self.inbox_frames}")
-
-
-class ConfigError(ValueError):
-    """A config file or flag names an unknown key or a value of the wrong type."""
+        _validate(self)
+        if self.inbox_frames < self.workers or self.max_scenes < self.workers:
+            raise ConfigError(
+                f"inbox_frames = {self.inbox_frames}, max_scenes = "
+                f"{self.max_scenes}: expected each >= workers ({self.workers})"
+            )
+        for pattern in self.allowed_scenes:
+            if not pattern or pattern.startswith("/") or pattern.endswith("/"):
+                raise ConfigError(f"allowed_scenes: {pattern!r} is not a key expression")
 
 
 def _build(cls, values: dict, where: str):
     known = {f.name: f for f in fields(cls)}
     unknown = sorted(set(values) - set(known))
     if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; "
-                          f"known: {', '.join(sorted(known))}")
+        raise ConfigError(
+            f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}"
+        )
     kwargs = {}
     for name, value in values.items():
         sub = _SECTIONS.get((cls, name))
         if sub is not None:
             if not isinstance(value, dict):
-                raise ConfigError(f"{where}.{name}: expected a table, got {value!r}")
-            value = _build(sub, value, f"{where}.{name}")
+                raise ConfigError(f"{where}: {name} = {value!r}: expected a [{name}] table")
+            value = _build(sub, value, f"{where} [{name}]")
         elif isinstance(value, list):
             value = tuple(value)
         kwargs[name] = value
@@ -196,8 +330,11 @@ def _build(cls, values: dict, where: str):
         raise ConfigError(f"{where}: {exc}") from exc
 
 
-_SECTIONS = {(DaemonConfig, "engine"): EngineConfig, (DaemonConfig, "zenoh"): ZenohConfig,
-             (DaemonConfig, "keys"): KeysConfig}
+_SECTIONS = {
+    (DaemonConfig, "engine"): EngineConfig,
+    (DaemonConfig, "zenoh"): ZenohConfig,
+    (DaemonConfig, "keys"): KeysConfig,
+}
 
 
 def load_daemon_config(path: str | None = None) -> DaemonConfig:
@@ -205,6 +342,7 @@ def load_daemon_config(path: str | None = None) -> DaemonConfig:
     if not path:
         return DaemonConfig()
     import tomllib
+
     try:
         with open(path, "rb") as f:
             values = tomllib.load(f)
@@ -213,3 +351,30 @@ def load_daemon_config(path: str | None = None) -> DaemonConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {path!r}: {exc}") from exc
     return _build(DaemonConfig, values, str(path))
+
+
+def to_toml(cfg: DaemonConfig) -> str:
+    """The config as a TOML document that ``load_daemon_config`` reads back to the same value."""
+
+    def value(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(v)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return "[" + ", ".join(value(x) for x in v) + "]"
+
+    top, tables = [], []
+    for f in fields(cfg):
+        v = getattr(cfg, f.name)
+        if is_dataclass(v):
+            rows = [
+                f"{g.name} = {value(getattr(v, g.name))}"
+                for g in fields(v)
+                if getattr(v, g.name) is not None
+            ]
+            tables.append(f"\n[{f.name}]\n" + "\n".join(rows))
+        elif v is not None:
+            top.append(f"{f.name} = {value(v)}")
+    return "\n".join(top) + "\n" + "\n".join(tables) + "\n"

@@ -3,9 +3,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from starnetd.research import data
 from starnetd.model.checkpoint import load_model
 from starnetd.model.starnet import StarNet
+from starnetd.research import data
 
 PROJECT = Path(__file__).resolve().parent.parent
 MODELS = PROJECT / "models"
@@ -31,5 +31,5 @@ def random_model() -> StarNet:
 
 @pytest.fixture(scope="session")
 def zara1_model():
-    model, meta = load_model(MODELS / "starnet-zara1.pt")
+    model, _ = load_model(MODELS / "starnet-zara1.pt")
     return model

@@ -1,43 +1,85 @@
 """The command line contract other tools depend on."""
 
-import re
 import json
+import re
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
 
 from starnetd.cli import main
 
+
 def test_eval_json_contract_for_a_baseline(data_root):
-    r = CliRunner().invoke(main, ["eval", "--baseline", "cvm-s", "--dataset", "zara1",
-                                  "--samples", "20", "--pred-len", "12", "--data-root",
-                                  str(data_root), "--json"])
+    r = CliRunner().invoke(
+        main,
+        [
+            "eval",
+            "--baseline",
+            "cvm-s",
+            "--dataset",
+            "zara1",
+            "--samples",
+            "20",
+            "--pred-len",
+            "12",
+            "--data-root",
+            str(data_root),
+            "--json",
+        ],
+    )
     assert r.exit_code == 0, r.output
     out = json.loads(r.output.strip().splitlines()[-1])
-    for key in ("dataset", "model", "pred_len", "samples", "windows", "agents", "ade", "fde",
-                "ade_joint", "fde_joint"):
+    for key in (
+        "dataset",
+        "model",
+        "pred_len",
+        "samples",
+        "windows",
+        "agents",
+        "ade",
+        "fde",
+        "ade_joint",
+        "fde_joint",
+    ):
         assert key in out
     assert (out["windows"], out["agents"]) == (602, 2253)
-    assert out["ade_joint"] >= out["ade"]          # a joint minimum can't beat per-agent minima
+    assert out["ade_joint"] >= out["ade"]  # a joint minimum can't beat per-agent minima
 
 
 def test_eval_json_contract_for_a_model(data_root):
-    r = CliRunner().invoke(main, ["eval", "--model", "models/starnet-zara1.pt", "--dataset",
-                                  "eth", "--pred-len", "8", "--data-root", str(data_root), "--json"])
+    r = CliRunner().invoke(
+        main,
+        [
+            "eval",
+            "--model",
+            "models/starnet-zara1.pt",
+            "--dataset",
+            "eth",
+            "--pred-len",
+            "8",
+            "--data-root",
+            str(data_root),
+            "--json",
+        ],
+    )
     assert r.exit_code == 0, r.output
     out = json.loads(r.output.strip().splitlines()[-1])
-    assert out["pred_len"] == 8 and out["agents"] == 614 and out["model"].endswith("starnet-zara1.pt")
+    assert (
+        out["pred_len"] == 8 and out["agents"] == 614 and out["model"].endswith("starnet-zara1.pt")
+    )
 
 
-@pytest.mark.parametrize("args,needle", [
-    (["eval", "--dataset", "zara1"], "exactly one of --model or --baseline"),
-    (["eval", "--baseline", "cvm", "--dataset", "mars"], "mars"),
-    (["eval", "--baseline", "cvm", "--dataset", "zara1", "--streaming"], "--streaming"),
-    (["replay", "nofile.txt", "--scene", "x"], "nofile.txt"),
-])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["eval", "--dataset", "zara1"], "exactly one of --model or --baseline"),
+        (["eval", "--baseline", "cvm", "--dataset", "mars"], "mars"),
+        (["eval", "--baseline", "cvm", "--dataset", "zara1", "--streaming"], "--streaming"),
+        (["replay", "nofile.txt", "--scene", "x"], "nofile.txt"),
+    ],
+)
 def test_errors_name_the_offending_flag_or_value(args, needle):
     r = CliRunner().invoke(main, args)
     assert r.exit_code == 2 and needle in r.output, r.output
@@ -52,6 +94,7 @@ def test_every_command_has_help_with_defaults():
 
 
 def test_console_script_is_installed():
-    out = subprocess.run([sys.executable, "-m", "starnetd.cli", "--version"], capture_output=True,
-                         text=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "starnetd.cli", "--version"], capture_output=True, text=True
+    )
     assert out.returncode == 0 and "version" in out.stdout

@@ -32,7 +32,7 @@ def _splitmix64(x: np.ndarray) -> np.ndarray:
     return z
 
 
-def track_key(track_id: int | str) -> int:
+def track_key(track_id: int | float | str) -> int:
     """Stable 64-bit key of a track id; ``7`` and ``"7"`` give the same key."""
     if isinstance(track_id, float) and track_id.is_integer():
         track_id = int(track_id)
@@ -40,8 +40,9 @@ def track_key(track_id: int | str) -> int:
     return int.from_bytes(digest, "little")
 
 
-def standard_normal(seed: int, keys: np.ndarray, ticks: np.ndarray, samples: int,
-                    dim: int) -> np.ndarray:
+def standard_normal(
+    seed: int, keys: np.ndarray, ticks: np.ndarray, samples: int, dim: int
+) -> np.ndarray:
     """[samples, A, dim] float32 N(0, 1) draws; row a depends only on (seed, keys[a], ticks[a]).
 
     keys: [A] uint64 track keys; ticks: [A] int tick indices.
@@ -60,7 +61,8 @@ def standard_normal(seed: int, keys: np.ndarray, ticks: np.ndarray, samples: int
     return normal.reshape(samples, dim, -1).transpose(0, 2, 1).astype(np.float32)
 
 
-def sample_noise(seed: int, keys: np.ndarray, ticks: np.ndarray, samples: int,
-                 dim: int) -> torch.Tensor:
+def sample_noise(
+    seed: int, keys: np.ndarray, ticks: np.ndarray, samples: int, dim: int
+) -> torch.Tensor:
     """[K, A, dim] latent noise of StarNet, keyed by (seed, track, tick)."""
     return torch.from_numpy(standard_normal(seed, keys, ticks, samples, dim))

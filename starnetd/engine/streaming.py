@@ -10,7 +10,7 @@ frames around it (for tracks in both, when they are at most max_gap_ticks + 1 ti
 State, so that a tick costs one batched encoder call and one batched decoder rollout:
 * per scene, ``obs_len`` staggered *hub streams* in a ring: the stream in slot ``s % obs_len``
   started at tick s, is centred on the centroid of everyone observed at tick s, and lives
-  obs_len ticks (model.py explains why this is StarNet's causal normalisation);
+  obs_len ticks (model/starnet.py explains why this is StarNet's causal normalisation);
 * per track, one encoder state per live stream (``[obs_len, hidden]``): the row of stream s has
   consumed the track's observations from tick s on. A track whose history at tick T is L ticks
   long (L <= obs_len) is decoded from the row of stream T - L + 1: exactly the batch model's
@@ -36,15 +36,23 @@ import numpy as np
 import torch
 
 from starnetd.config import EngineConfig
-from starnetd.model.starnet import CrowdLayout, StarNet
 from starnetd.engine.noise import sample_noise, track_key
 from starnetd.model.fused import select_rollout
+from starnetd.model.starnet import CrowdLayout, StarNet
 
 log = logging.getLogger(__name__)
 
 # Why a frame was rejected; every rejection is counted under one of these.
-REJECT_REASONS = ("bad_timestamp", "stale_timestamp", "bad_track_id", "duplicate_id",
-                  "non_finite", "absurd_coordinate", "too_many_tracks")
+REJECT_REASONS = (
+    "bad_timestamp",
+    "stale_timestamp",
+    "future_timestamp",
+    "bad_track_id",
+    "duplicate_id",
+    "non_finite",
+    "absurd_coordinate",
+    "too_many_tracks",
+)
 
 
 @dataclass
@@ -77,9 +85,9 @@ class _Track:
     track_id: object
     key: int
     slot: int
-    first_tick: int          # first tick of the current run of observations
-    last_tick: int           # last tick it was observed (or bridged)
-    last_pos: np.ndarray     # [2] float32 position at last_tick
+    first_tick: int  # first tick of the current run of observations
+    last_tick: int  # last tick it was observed (or bridged)
+    last_pos: np.ndarray  # [2] float32 position at last_tick
 
 
 class SceneEngine:
@@ -113,11 +121,12 @@ class SceneEngine:
         self._hub_h = torch.zeros(L, dim.hub_hidden)
         self._hub_c = torch.zeros(L, dim.hub_hidden)
         self._origin = torch.zeros(L, 2)
-        self._stream_start = [-(10 ** 12)] * L
-        self._r_hist = torch.zeros(L, L, dim.crowd_embed)   # [tick slot, stream slot, E]
+        self._stream_start = [-(10**12)] * L
+        self._r_hist = torch.zeros(L, L, dim.crowd_embed)  # [tick slot, stream slot, E]
         self._next_tick: int | None = None
         self._last_stamp: float | None = None
         self._prev_frame: dict[object, tuple[float, float]] = {}
+        self._future_stamps: list[float] = []  # a run of frames far ahead of the clock
 
     @property
     def next_tick(self) -> int | None:
@@ -135,8 +144,12 @@ class SceneEngine:
         self.counters["frames"] += 1
         frame, reason, detail = self._validate(stamp_s, detections)
         if reason == "reset":
-            log.info("scene reset: timestamp %.3f s is %.1f s before the last one", stamp_s,
-                     self._last_stamp - stamp_s)
+            assert self._last_stamp is not None  # a reset is a jump from the last stamp
+            log.info(
+                "scene reset: timestamp %.3f s, the last one was %.3f s",
+                stamp_s,
+                self._last_stamp,
+            )
             self.counters["scene_resets"] += 1
             self.reset()
             reason = None
@@ -162,22 +175,60 @@ class SceneEngine:
 
     def _validate(self, stamp_s, detections):
         cfg = self.cfg
-        if not isinstance(stamp_s, (int, float)) or isinstance(stamp_s, bool) \
-                or not math.isfinite(stamp_s):
+        if (
+            not isinstance(stamp_s, (int, float))
+            or isinstance(stamp_s, bool)
+            or not math.isfinite(stamp_s)
+        ):
             return None, "bad_timestamp", f"timestamp {stamp_s!r} is not a finite number"
+        if self._last_stamp is not None and stamp_s - self._last_stamp > cfg.max_forward_jump_s:
+            return self._future_frame(stamp_s, detections)
+        self._future_stamps.clear()
         if self._last_stamp is not None and stamp_s <= self._last_stamp:
             if self._last_stamp - stamp_s > cfg.reset_backward_s:
-                return self._validate_detections(detections)[0], "reset", None
-            return None, "stale_timestamp", (f"timestamp {stamp_s} is not after the last "
-                                             f"accepted one ({self._last_stamp})")
+                return self._reset_to(detections)
+            return (
+                None,
+                "stale_timestamp",
+                (f"timestamp {stamp_s} is not after the last accepted one ({self._last_stamp})"),
+            )
         frame, reason, detail = self._validate_detections(detections)
         if reason is None:
             new = sum(1 for tid in frame if tid not in self.tracks)
             live = len(self.tracks) - self._expired_count(stamp_s)
             if len(frame) > cfg.max_tracks or live + new > cfg.max_tracks:
-                return None, "too_many_tracks", (f"{len(frame)} detections, {new} new, would "
-                                                 f"exceed max_tracks={cfg.max_tracks}")
+                return (
+                    None,
+                    "too_many_tracks",
+                    (
+                        f"{len(frame)} detections, {new} new, would "
+                        f"exceed max_tracks={cfg.max_tracks}"
+                    ),
+                )
         return frame, reason, detail
+
+    def _reset_to(self, detections):
+        """A frame that restarts the scene's clock, if its detections are valid."""
+        frame, reason, detail = self._validate_detections(detections)
+        return (frame, "reset", None) if reason is None else (None, reason, detail)
+
+    def _future_frame(self, stamp_s: float, detections):
+        """A frame far ahead of the scene's clock: rejected, unless future_confirm_frames of
+        them in a row agree with each other (a tracker restarted with a new clock)."""
+        cfg = self.cfg
+        run = self._future_stamps
+        if run and not 0 < stamp_s - run[-1] <= cfg.max_forward_jump_s:
+            run.clear()
+        run.append(stamp_s)
+        if len(run) >= cfg.future_confirm_frames:
+            run.clear()
+            return self._reset_to(detections)
+        return (
+            None,
+            "future_timestamp",
+            f"timestamp {stamp_s} is more than max_forward_jump_s={cfg.max_forward_jump_s} "
+            f"after the scene's clock ({self._last_stamp})",
+        )
 
     def _validate_detections(self, detections):
         frame: dict[object, tuple[float, float]] = {}
@@ -192,12 +243,19 @@ class SceneEngine:
             try:
                 x, y = float(x), float(y)
             except (TypeError, ValueError):
-                return None, "non_finite", f"track {tid!r}: coordinates {x!r}, {y!r} are not numbers"
+                return (
+                    None,
+                    "non_finite",
+                    f"track {tid!r}: coordinates {x!r}, {y!r} are not numbers",
+                )
             if not (math.isfinite(x) and math.isfinite(y)):
                 return None, "non_finite", f"track {tid!r}: coordinates ({x}, {y}) are not finite"
             if abs(x) > limit or abs(y) > limit:
-                return None, "absurd_coordinate", (f"track {tid!r}: ({x}, {y}) is beyond "
-                                                   f"max_abs_coord_m={limit}")
+                return (
+                    None,
+                    "absurd_coordinate",
+                    (f"track {tid!r}: ({x}, {y}) is beyond max_abs_coord_m={limit}"),
+                )
             if tid in frame:
                 return None, "duplicate_id", f"track id {tid!r} appears twice in one frame"
             frame[tid] = (x, y)
@@ -233,8 +291,11 @@ class SceneEngine:
                 observed = frame
             elif prev_stamp is not None and stamp_s - prev_stamp <= bridge_s + tol:
                 w = (tick_s - prev_stamp) / (stamp_s - prev_stamp)
-                observed = {tid: (px + w * (frame[tid][0] - px), py + w * (frame[tid][1] - py))
-                            for tid, (px, py) in prev.items() if tid in frame}
+                observed = {
+                    tid: (px + w * (frame[tid][0] - px), py + w * (frame[tid][1] - py))
+                    for tid, (px, py) in prev.items()
+                    if tid in frame
+                }
             else:
                 observed = {}
             self._next_tick += 1
@@ -248,8 +309,8 @@ class SceneEngine:
         self._expire(T)
         ids = list(observed)
         pos = torch.tensor([observed[i] for i in ids], dtype=torch.float32).reshape(-1, 2)
-        pos_np = pos.numpy()                                                      # [N, 2] view
-        tracks = [self._resolve(tid, T, p) for tid, p in zip(ids, pos_np)]
+        pos_np = pos.numpy()  # [N, 2] view
+        tracks = [self._resolve(tid, T, p) for tid, p in zip(ids, pos_np, strict=True)]
         for i, track in enumerate(tracks):
             if T - track.last_tick > 1:
                 self._catch_up(track, pos[i], T)
@@ -260,31 +321,33 @@ class SceneEngine:
         self._hub_h[j_new] = 0
         self._hub_c[j_new] = 0
         self._origin[j_new] = pos.sum(0) / max(len(ids), 1)
-        crowd = model.crowd_max(pos, CrowdLayout.single(len(ids)))                # [1, E]
+        crowd = model.crowd_max(pos, CrowdLayout.single(len(ids)))  # [1, E]
         pooled = model.centre_pooled(crowd, torch.zeros(L, dtype=torch.long), self._origin)
         r, (self._hub_h, self._hub_c) = model.hub_step(pooled, (self._hub_h, self._hub_c))
-        self._r_hist[T % L] = r                                                   # [L, E]
+        self._r_hist[T % L] = r  # [L, E]
 
         if not ids:
             return None
         slots = torch.tensor([t.slot for t in tracks])
         n = len(ids)
-        h, c = self._enc_h[slots], self._enc_c[slots]                             # [N, L, Hd]
+        h, c = self._enc_h[slots], self._enc_c[slots]  # [N, L, Hd]
         h[:, j_new] = 0
         c[:, j_new] = 0
-        last_pos = torch.from_numpy(np.stack([t.last_pos for t in tracks]))       # [N, 2]
-        started = torch.tensor([s < T for s in self._stream_start])               # [L]
-        dp = torch.where(started.view(1, L, 1), (pos - last_pos).unsqueeze(1),
-                         torch.zeros(1, 1, 2))                                    # [N, L, 2]
-        rel = pos.unsqueeze(1) - self._origin.unsqueeze(0)                        # [N, L, 2]
-        q = model.host_input(r.unsqueeze(0).expand(n, L, -1).reshape(n * L, -1),
-                             rel.reshape(n * L, 2))                               # [N*L, E]
+        last_pos = torch.from_numpy(np.stack([t.last_pos for t in tracks]))  # [N, 2]
+        started = torch.tensor([s < T for s in self._stream_start])  # [L]
+        dp = torch.where(
+            started.view(1, L, 1), (pos - last_pos).unsqueeze(1), torch.zeros(1, 1, 2)
+        )  # [N, L, 2]
+        rel = pos.unsqueeze(1) - self._origin.unsqueeze(0)  # [N, L, 2]
+        q = model.host_input(
+            r.unsqueeze(0).expand(n, L, -1).reshape(n * L, -1), rel.reshape(n * L, 2)
+        )  # [N*L, E]
         dp = dp.expand(n, L, 2).reshape(n * L, 2)
         h, c = model.encode_step(q, dp, (h.reshape(n * L, -1), c.reshape(n * L, -1)))
         self._enc_h[slots] = h.view(n, L, -1)
         self._enc_c[slots] = c.view(n, L, -1)
 
-        for track, p in zip(tracks, pos_np):
+        for track, p in zip(tracks, pos_np, strict=True):
             track.last_tick = T
             track.last_pos = p.copy()
         history = np.array([min(T - t.first_tick + 1, L) for t in tracks])
@@ -295,22 +358,33 @@ class SceneEngine:
             self.counters["skipped_decodes"] += 1
             return None
         self.counters["decodes"] += 1
-        start = T - history[decoded] + 1                                          # [D]
-        row = torch.from_numpy(decoded * L + start % L)                           # into N*L
+        start = T - history[decoded] + 1  # [D]
+        row = torch.from_numpy(decoded * L + start % L)  # into N*L
         used, agent_stream = np.unique(start % L, return_inverse=True)
         used_t = torch.from_numpy(used)
         keys = np.array([tracks[i].key for i in decoded], dtype=np.uint64)
-        z = sample_noise(cfg.seed, keys, np.full(len(decoded), T), cfg.samples,
-                         model.cfg.noise_dim)
+        z = sample_noise(cfg.seed, keys, np.full(len(decoded), T), cfg.samples, model.cfg.noise_dim)
         samples = select_rollout(model, self.fused)(
-            (h[row], c[row]), q[row], dp[row], pos[torch.from_numpy(decoded)],
-            (self._hub_h[used_t], self._hub_c[used_t]), self._origin[used_t],
-            torch.from_numpy(agent_stream), torch.zeros(len(used), dtype=torch.long),
-            CrowdLayout.single(len(decoded)), z, cfg.pred_len)
+            (h[row], c[row]),
+            q[row],
+            dp[row],
+            pos[torch.from_numpy(decoded)],
+            (self._hub_h[used_t], self._hub_c[used_t]),
+            self._origin[used_t],
+            torch.from_numpy(agent_stream),
+            torch.zeros(len(used), dtype=torch.long),
+            CrowdLayout.single(len(decoded)),
+            z,
+            cfg.pred_len,
+        )
         return TickPrediction(
-            scene_tick=T, stamp_s=T * cfg.dt_s, track_ids=[ids[i] for i in decoded],
-            positions=pos[torch.from_numpy(decoded)].numpy(), history_len=history[decoded],
-            samples=samples.numpy())
+            scene_tick=T,
+            stamp_s=T * cfg.dt_s,
+            track_ids=[ids[i] for i in decoded],
+            positions=pos[torch.from_numpy(decoded)].numpy(),
+            history_len=history[decoded],
+            samples=samples.numpy(),
+        )
 
     # ---- track table ---------------------------------------------------------------------
 
@@ -338,15 +412,14 @@ class SceneEngine:
         model, L = self.model, self.cfg.obs_len
         p_old = torch.from_numpy(track.last_pos)
         t0, span = track.last_tick, T - track.last_tick
-        h, c = self._enc_h[track.slot], self._enc_c[track.slot]                   # [L, Hd]
+        h, c = self._enc_h[track.slot], self._enc_c[track.slot]  # [L, Hd]
         prev = p_old
         for t in range(t0 + 1, T):
             p = p_old + (p_new - p_old) * ((t - t0) / span)
             h[t % L] = 0
             c[t % L] = 0
-            starts = torch.tensor([t - ((t - j) % L) for j in range(L)])          # start per slot
-            dp = torch.where((starts < t).unsqueeze(1), (p - prev).unsqueeze(0),
-                             torch.zeros(1, 2))
+            starts = torch.tensor([t - ((t - j) % L) for j in range(L)])  # start per slot
+            dp = torch.where((starts < t).unsqueeze(1), (p - prev).unsqueeze(0), torch.zeros(1, 2))
             origin = self._origin_at(starts)
             q = model.host_input(self._r_hist[t % L], p.unsqueeze(0) - origin)
             h, c = model.encode_step(q, dp, (h, c))

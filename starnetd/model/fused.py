@@ -15,11 +15,19 @@ non-default ModelConfig sizes.
 from __future__ import annotations
 
 import os
+import weakref
 
 import torch
 from torch import nn
 
-from starnetd.model.starnet import CrowdLayout, Rollout, StarNet, State, max_by_group, sample_offsets
+from starnetd.model.starnet import (
+    CrowdLayout,
+    Rollout,
+    StarNet,
+    State,
+    max_by_group,
+    sample_offsets,
+)
 
 # Set to 1 to decode through StarNet.rollout everywhere (slow; for debugging).
 REFERENCE_ENV = "STARNETD_REFERENCE_ROLLOUT"
@@ -37,15 +45,20 @@ def select_rollout(model: StarNet, fused: bool) -> Rollout:
     return model.rollout
 
 
-def fused_rollout(model: StarNet) -> "FusedRollout":
+def fused_rollout(model: StarNet) -> FusedRollout:
     """The inference layout of the model's current weights, rebuilt whenever a weight changes
     (an optimiser step or load_state_dict bumps the parameters' versions)."""
     version = tuple((p.data_ptr(), p._version) for p in model.parameters())
-    cached = getattr(model, "_fused", None)
+    cached = _LAYOUTS.get(model)
     if cached is None or cached[0] != version:
-        cached = (version, FusedRollout(model))
-        model._fused = cached
+        cached = _LAYOUTS[model] = (version, FusedRollout(model))
     return cached[1]
+
+
+# model -> (parameter versions, layout); weak, so a dropped model takes its layout with it
+_LAYOUTS: weakref.WeakKeyDictionary[StarNet, tuple[tuple, FusedRollout]] = (
+    weakref.WeakKeyDictionary()
+)
 
 
 # Most rows of one decoder chunk. Samples are independent during a rollout, so it can run a
@@ -82,40 +95,52 @@ class _InferenceCell:
         """before: a linear layer whose output is the cell's whole input (the hub's W2),
         folded into the input weights: W_ih (W x + b) = (W_ih W) x + W_ih b."""
         hd = cell.hidden_size
-        order = torch.cat([torch.arange(0, 2 * hd), torch.arange(3 * hd, 4 * hd),
-                           torch.arange(2 * hd, 3 * hd)])
+        order = torch.cat(
+            [torch.arange(0, 2 * hd), torch.arange(3 * hd, 4 * hd), torch.arange(2 * hd, 3 * hd)]
+        )
         w_ih, w_hh = cell.weight_ih.detach()[order], cell.weight_hh.detach()[order]
         bias = (cell.bias_ih + cell.bias_hh).detach()[order]
         if before is not None:
             bias = bias + w_ih @ before.bias.detach()
             w_ih = w_ih @ before.weight.detach()
         doubled_g = torch.ones(4 * hd, 1)
-        doubled_g[3 * hd:] = 2.0
+        doubled_g[3 * hd :] = 2.0
         w_ih, w_hh, bias = w_ih * doubled_g, w_hh * doubled_g, bias * doubled_g[:, 0]
         varying = w_ih.shape[1] - constant
         self.hidden = hd
         self.weight_t = torch.cat([w_ih[:, :varying], w_hh], 1).t().contiguous()  # [In+Hd, 4Hd]
-        self.constant_t = w_ih[:, varying:].t().contiguous()                       # [C, 4Hd]
-        self.bias = bias.contiguous()                                              # [4Hd]
+        self.constant_t = w_ih[:, varying:].t().contiguous()  # [C, 4Hd]
+        self.bias = bias.contiguous()  # [4Hd]
 
-    def run(self, xh: torch.Tensor, c: torch.Tensor, base: torch.Tensor | None = None,
-            weight_t: torch.Tensor | None = None) -> "_CellRun":
+    def run(
+        self,
+        xh: torch.Tensor,
+        c: torch.Tensor,
+        base: torch.Tensor | None = None,
+        weight_t: torch.Tensor | None = None,
+    ) -> _CellRun:
         """Buffers for stepping R rows: xh [R, In+Hd] holds (input, h), c [R, Hd]; weight_t
         replaces the cell's own [In+Hd, 4Hd] layout (the decoder's folded one)."""
-        return _CellRun(self.hidden, self.weight_t if weight_t is None else weight_t, xh, c,
-                        self.bias if base is None else base)
+        return _CellRun(
+            self.hidden,
+            self.weight_t if weight_t is None else weight_t,
+            xh,
+            c,
+            self.bias if base is None else base,
+        )
 
 
 class _CellRun:
     """One cell stepping the same R rows repeatedly, every view made once."""
 
-    def __init__(self, hd: int, weight_t: torch.Tensor, xh: torch.Tensor, c: torch.Tensor,
-                 base: torch.Tensor):
+    def __init__(
+        self, hd: int, weight_t: torch.Tensor, xh: torch.Tensor, c: torch.Tensor, base: torch.Tensor
+    ):
         rows = xh.shape[0]
         self.weight_t, self.xh, self.c, self.base = weight_t, xh, c, base
-        self.h = xh[:, xh.shape[1] - hd:]                                          # [R, Hd]
-        self.gates = xh.new_empty(rows, 4 * hd)                                    # i f o | g
-        self.i, self.f, self.o, self.g = (self.gates[:, k * hd:(k + 1) * hd] for k in range(4))
+        self.h = xh[:, xh.shape[1] - hd :]  # [R, Hd]
+        self.gates = xh.new_empty(rows, 4 * hd)  # i f o | g
+        self.i, self.f, self.o, self.g = (self.gates[:, k * hd : (k + 1) * hd] for k in range(4))
         self.scratch = xh.new_empty(rows, hd)
 
     def step(self) -> torch.Tensor:
@@ -129,7 +154,7 @@ class _CellRun:
 
     def activate(self) -> torch.Tensor:
         """The step after its gate pre-activations are in ``gates``."""
-        self.gates.sigmoid_()                     # i, f, o and s = sigmoid(2 g')
+        self.gates.sigmoid_()  # i, f, o and s = sigmoid(2 g')
         # c = f c + i tanh(g') = f c + 2 i s - i
         self.c.mul_(self.f).addcmul_(self.i, self.g, value=2.0).sub_(self.i)
         # h = o tanh(c) = 2 o sigmoid(2 c) - o; x + x rather than 2 * x: a Python scalar
@@ -147,22 +172,28 @@ def _folded(product: torch.Tensor) -> torch.Tensor:
 def _check_model(model: StarNet) -> None:
     linear = [model.host_embed] + ([model.crowd_embed] if model.cfg.interaction else [])
     if any(layer.bias is not None for layer in linear):
-        raise FusedUnsupported("the fused rollout folds W5 (and W1) as linear maps: they must "
-                               "have no bias")
+        raise FusedUnsupported(
+            "the fused rollout folds W5 (and W1) as linear maps: they must have no bias"
+        )
     for name, p in model.named_parameters():
         if p.dtype != torch.float32 or p.device.type != "cpu":
-            raise FusedUnsupported(f"the fused rollout runs float32 on the CPU; parameter "
-                                   f"{name} is {p.dtype} on {p.device}")
+            raise FusedUnsupported(
+                f"the fused rollout runs float32 on the CPU; parameter "
+                f"{name} is {p.dtype} on {p.device}"
+            )
 
 
 def _check_inputs(q: torch.Tensor, z: torch.Tensor) -> None:
     if torch.is_grad_enabled() and (q.requires_grad or z.requires_grad):
-        raise FusedUnsupported("the fused rollout writes its buffers in place and has no "
-                               "backward: train through StarNet.rollout")
+        raise FusedUnsupported(
+            "the fused rollout writes its buffers in place and has no "
+            "backward: train through StarNet.rollout"
+        )
     for name, x in (("q", q), ("z", z)):
         if x.dtype != torch.float32 or x.device.type != "cpu":
-            raise FusedUnsupported(f"the fused rollout runs float32 on the CPU; {name} is "
-                                   f"{x.dtype} on {x.device}")
+            raise FusedUnsupported(
+                f"the fused rollout runs float32 on the CPU; {name} is {x.dtype} on {x.device}"
+            )
 
 
 class FusedRollout:
@@ -194,29 +225,41 @@ class FusedRollout:
 
         e, hd = model.cfg.crowd_embed, model.cfg.host_hidden
         self.decoder = _InferenceCell(model.decoder, constant=model.cfg.noise_dim)
-        self.head_t, self.head_b = t(model.head), model.head.bias.detach()        # [Hd, 2]
-        self.head_w = model.head.weight.detach().contiguous()                    # [2, Hd]
-        self.head_b_col = self.head_b.unsqueeze(1).contiguous()                  # [2, 1]
-        full = self.decoder.weight_t.double()                                     # [E+2+Hd, 4Hd]
-        w_q, w_dp, w_h = full[:e], full[e:e + 2], full[e + 2:]
-        self.step_t = _folded(w_h + self.head_t.double() @ w_dp)                  # [Hd, 4Hd]
-        self.step_shift = _folded(self.head_b.double() @ w_dp)                    # [4Hd]
-        self.step_bias = self.decoder.bias + self.step_shift                      # [4Hd]
-        w5 = model.host_embed.weight.detach().double()                            # [E, 2]
+        self.head_t, self.head_b = t(model.head), model.head.bias.detach()  # [Hd, 2]
+        self.head_w = model.head.weight.detach().contiguous()  # [2, Hd]
+        self.head_b_col = self.head_b.unsqueeze(1).contiguous()  # [2, 1]
+        full = self.decoder.weight_t.double()  # [E+2+Hd, 4Hd]
+        w_q, w_dp, w_h = full[:e], full[e : e + 2], full[e + 2 :]
+        self.step_t = _folded(w_h + self.head_t.double() @ w_dp)  # [Hd, 4Hd]
+        self.step_shift = _folded(self.head_b.double() @ w_dp)  # [4Hd]
+        self.step_bias = self.decoder.bias + self.step_shift  # [4Hd]
+        w5 = model.host_embed.weight.detach().double()  # [E, 2]
         # B_c[e, g] = W5[e, c] W_q[g, e], both coordinates side by side: [E, 2 * 4Hd]
-        per_coord = torch.cat([w5[:, c:c + 1] * w_q for c in range(2)], dim=1)
+        per_coord = torch.cat([w5[:, c : c + 1] * w_q for c in range(2)], dim=1)
         self.interaction = model.cfg.interaction
         if self.interaction:
-            self.crowd_embed_t = t(model.crowd_embed)                             # [2, E]
-            self.hub = _InferenceCell(model.hub_lstm, before=model.hub_embed)     # W2 folded in
-            w4 = model.hub_out.weight.detach().double()                           # [E, Hh]
-            self.stream_gates_t = _folded(w4.t() @ per_coord)                     # [Hh, 8Hd]
+            self.crowd_embed_t = t(model.crowd_embed)  # [2, E]
+            self.hub = _InferenceCell(model.hub_lstm, before=model.hub_embed)  # W2 folded in
+            w4 = model.hub_out.weight.detach().double()  # [E, Hh]
+            self.stream_gates_t = _folded(w4.t() @ per_coord)  # [Hh, 8Hd]
             self.stream_gates_b = _folded(model.hub_out.bias.detach().double() @ per_coord)
         else:
-            self.constant_gates = _folded(per_coord.sum(0).view(2, 4 * hd))       # [2, 4Hd]
+            self.constant_gates = _folded(per_coord.sum(0).view(2, 4 * hd))  # [2, 4Hd]
 
-    def rollout(self, enc_state: State, q, dp, pos, hub_state, origin, agent_stream,
-                stream_group, crowd, z, pred_len: int) -> torch.Tensor:
+    def rollout(
+        self,
+        enc_state: State,
+        q,
+        dp,
+        pos,
+        hub_state,
+        origin,
+        agent_stream,
+        stream_group,
+        crowd,
+        z,
+        pred_len: int,
+    ) -> torch.Tensor:
         """Arguments as ``StarNet.rollout``; -> [K, pred_len, A, 2] world positions."""
         _check_inputs(q, z)
         samples, agents = z.shape[:2]
@@ -226,49 +269,66 @@ class FusedRollout:
         chunk = chunk_samples(samples, agents)
         for k0 in range(0, samples, chunk):
             k1 = min(samples, k0 + chunk)
-            self._chunk(enc_state, q, dp, pos, hub_state, origin, agent_stream, stream_group,
-                        crowd, z[k0:k1], out[:, k0:k1])
+            self._chunk(
+                enc_state,
+                q,
+                dp,
+                pos,
+                hub_state,
+                origin,
+                agent_stream,
+                stream_group,
+                crowd,
+                z[k0:k1],
+                out[:, k0:k1],
+            )
         return out.transpose(0, 1)
 
-    def _crowd_max(self, pos: torch.Tensor, crowd: "CrowdLayout") -> torch.Tensor:
+    def _crowd_max(self, pos: torch.Tensor, crowd: CrowdLayout) -> torch.Tensor:
         """As StarNet.crowd_max without a validity mask (every crowd of a rollout has a decoded
         member, so none is empty): pos [S, A, 2] -> [S, G, E]."""
         return max_by_group(torch.matmul(pos, self.crowd_embed_t), crowd)
 
-    def _chunk(self, enc_state, q, dp, pos, hub_state, origin, agent_stream, stream_group,
-               crowd, z, out) -> None:
+    def _chunk(
+        self, enc_state, q, dp, pos, hub_state, origin, agent_stream, stream_group, crowd, z, out
+    ) -> None:
         """z [S, A, Z]; writes out [pred_len, S, A, 2]."""
         samples, agents = z.shape[:2]
         rows, e, hd = samples * agents, q.shape[1], self.decoder.hidden
         streams = origin.shape[0]
         # Step 1 reads the observed q, dp and the encoder's h: the same for every sample, so
         # its share of the gates is one GEMM over the agents, broadcast to the samples.
-        first_in = torch.cat([q, dp, enc_state[0]], dim=1)        # [A, q | dp | h]
+        first_in = torch.cat([q, dp, enc_state[0]], dim=1)  # [A, q | dp | h]
         # less the folded dp's bias: base carries it for steps 2.., and step 1 has its own dp
-        first = torch.addmm(-self.step_shift, first_in, self.decoder.weight_t)   # [A, 4Hd]
-        h = q.new_empty(rows, hd)                                 # sample-major rows
+        first = torch.addmm(-self.step_shift, first_in, self.decoder.weight_t)  # [A, 4Hd]
+        h = q.new_empty(rows, hd)  # sample-major rows
         # [R, 4Hd]: the noise's share, both biases and the folded dp's bias, once per rollout
         base = torch.addmm(self.step_bias, z.reshape(rows, -1), self.decoder.constant_t)
-        decoder = self.decoder.run(h, enc_state[1].repeat(samples, 1), base=base,
-                                   weight_t=self.step_t)
-        torch.add(base.view(samples, agents, -1), first, out=decoder.gates.view(samples, agents, -1))
-        row_origin = origin[agent_stream].repeat(samples, 1)      # [R, 2]
-        u = q.new_empty(rows, 2)                                  # p - origin of its stream
+        decoder = self.decoder.run(
+            h, enc_state[1].repeat(samples, 1), base=base, weight_t=self.step_t
+        )
+        torch.add(
+            base.view(samples, agents, -1), first, out=decoder.gates.view(samples, agents, -1)
+        )
+        row_origin = origin[agent_stream].repeat(samples, 1)  # [R, 2]
+        u = q.new_empty(rows, 2)  # p - origin of its stream
         if hub_state is not None:
             hh = self.hub.hidden
-            hub_xh = q.new_empty(samples, streams, e + hh)        # [S, H, pooled | h]
+            hub_xh = q.new_empty(samples, streams, e + hh)  # [S, H, pooled | h]
             hub_xh[:, :, e:] = hub_state[0]
-            pooled_in = hub_xh[:, :, :e]                          # [S, H, E]
-            hub = self.hub.run(hub_xh.view(samples * streams, e + hh),
-                               hub_state[1].repeat(samples, 1))
-            crowd_origin = origin @ self.crowd_embed_t            # [H, E] = W1 c (eq. 1 + 4)
+            pooled_in = hub_xh[:, :, :e]  # [S, H, E]
+            hub = self.hub.run(
+                hub_xh.view(samples * streams, e + hh), hub_state[1].repeat(samples, 1)
+            )
+            crowd_origin = origin @ self.crowd_embed_t  # [H, E] = W1 c (eq. 1 + 4)
             stream_term = _StreamTerm(agent_stream, streams, samples, 4 * hd)
-        dp_t = q.new_empty(2, rows)                               # head output, transposed
-        p = pos.repeat(samples, 1)                                # [R, 2]
+        stream_gates = q.new_empty(0)  # [S*H, 8Hd] once the hub has stepped (steps 2..)
+        dp_t = q.new_empty(2, rows)  # head output, transposed
+        p = pos.repeat(samples, 1)  # [R, 2]
         positions = [out[j].view(rows, 2) for j in range(out.shape[0])]
         for j, out_j in enumerate(positions):
             if j > 0:
-                gates = decoder.multiply()                        # base + h W_step
+                gates = decoder.multiply()  # base + h W_step
                 if hub_state is None:
                     gates.addmm_(u, self.constant_gates)
                 else:
@@ -282,12 +342,16 @@ class FusedRollout:
             torch.sub(p, row_origin, out=u)
             if hub_state is None:
                 continue
-            crowd_max = self._crowd_max(p.view(samples, agents, 2), crowd)        # [S, G, E]
-            per_stream = crowd_max.expand(-1, streams, -1) if crowd.groups == 1 else \
-                torch.index_select(crowd_max, 1, stream_group)                    # [S, H, E]
+            crowd_max = self._crowd_max(p.view(samples, agents, 2), crowd)  # [S, G, E]
+            per_stream = (
+                crowd_max.expand(-1, streams, -1)
+                if crowd.groups == 1
+                else torch.index_select(crowd_max, 1, stream_group)
+            )  # [S, H, E]
             torch.sub(per_stream, crowd_origin, out=pooled_in)
-            stream_gates = torch.addmm(self.stream_gates_b, hub.step(),
-                                       self.stream_gates_t)                       # [S*H, 8Hd]
+            stream_gates = torch.addmm(
+                self.stream_gates_b, hub.step(), self.stream_gates_t
+            )  # [S*H, 8Hd]
 
 
 # A sample reading at most this many hub streams adds its rows' stream terms with one batched
@@ -306,11 +370,11 @@ class _StreamTerm:
         self.by_one_hot = streams <= ONE_HOT_STREAMS
         if self.by_one_hot:
             self.one_hot = torch.zeros(agents, streams, 1)
-            self.one_hot[torch.arange(agents), agent_stream] = 1.0            # [A, H, 1]
-            self.scaled = torch.empty(samples, agents, streams, 2)            # [S, A, H, 2]
+            self.one_hot[torch.arange(agents), agent_stream] = 1.0  # [A, H, 1]
+            self.scaled = torch.empty(samples, agents, streams, 2)  # [S, A, H, 2]
         else:
             self.row_stream = sample_offsets(agent_stream, streams, samples)  # [R] into S*H
-            self.row_gates = torch.empty(samples * agents, 2 * width)          # [R, G_x | G_y]
+            self.row_gates = torch.empty(samples * agents, 2 * width)  # [R, G_x | G_y]
 
     def add_to(self, gates: torch.Tensor, u: torch.Tensor, stream_gates: torch.Tensor) -> None:
         """gates [R, W] += per row; u [R, 2]; stream_gates [S*H, 2W] = (G_x | G_y) per stream."""
@@ -318,8 +382,11 @@ class _StreamTerm:
         if self.by_one_hot:
             # [S, A, 2H] (one-hot x u, index 2 stream + coordinate) @ [S, 2H, W]
             torch.mul(self.one_hot, u.view(s, a, 1, 2), out=self.scaled)
-            gates.view(s, a, w).baddbmm_(self.scaled.view(s, a, 2 * h),
-                                         stream_gates.view(s, 2 * h, w))
+            gates.view(s, a, w).baddbmm_(
+                self.scaled.view(s, a, 2 * h), stream_gates.view(s, 2 * h, w)
+            )
         else:
             torch.index_select(stream_gates, 0, self.row_stream, out=self.row_gates)
-            gates.addcmul_(self.row_gates[:, :w], u[:, :1]).addcmul_(self.row_gates[:, w:], u[:, 1:])
+            gates.addcmul_(self.row_gates[:, :w], u[:, :1]).addcmul_(
+                self.row_gates[:, w:], u[:, 1:]
+            )

@@ -31,8 +31,9 @@ Choices where the paper is ambiguous (also in README "Model"):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -61,37 +62,39 @@ class StarNet(nn.Module):
         super().__init__()
         self.cfg = cfg = cfg or ModelConfig()
         e = cfg.crowd_embed
-        self.host_embed = nn.Linear(2, e, bias=False)                        # W5
-        self.encoder = nn.LSTMCell(e + 2, cfg.host_hidden)                   # W6
-        self.decoder = nn.LSTMCell(e + 2 + cfg.noise_dim, cfg.host_hidden)   # W7
-        self.head = nn.Linear(cfg.host_hidden, 2)                            # W8
+        self.host_embed = nn.Linear(2, e, bias=False)  # W5
+        self.encoder = nn.LSTMCell(e + 2, cfg.host_hidden)  # W6
+        self.decoder = nn.LSTMCell(e + 2 + cfg.noise_dim, cfg.host_hidden)  # W7
+        self.head = nn.Linear(cfg.host_hidden, 2)  # W8
         if cfg.interaction:
-            self.crowd_embed = nn.Linear(2, e, bias=False)                   # W1
-            self.hub_embed = nn.Linear(e, e)                                 # W2
-            self.hub_lstm = nn.LSTMCell(e, cfg.hub_hidden)                   # W3
-            self.hub_out = nn.Linear(cfg.hub_hidden, e)                      # W4
+            self.crowd_embed = nn.Linear(2, e, bias=False)  # W1
+            self.hub_embed = nn.Linear(e, e)  # W2
+            self.hub_lstm = nn.LSTMCell(e, cfg.hub_hidden)  # W3
+            self.hub_out = nn.Linear(cfg.hub_hidden, e)  # W4
 
     def count_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
     # ---- step functions (shared with the streaming engine) ---------------------------------
 
-    def crowd_max(self, pos: torch.Tensor, layout: "CrowdLayout",
-                  valid: torch.Tensor | None = None) -> torch.Tensor:
+    def crowd_max(
+        self, pos: torch.Tensor, layout: CrowdLayout, valid: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Max-pool of W1 p over each crowd (eq. 3-4, before centring).
 
         pos [..., M, 2]; layout places member m at (group, slot); valid [..., M] bool or None
         -> [..., G, E]. A crowd with nobody valid pools to zeros; no decoded agent ever reads
         one (every agent is observed at each tick of its own stream).
         """
-        emb = self.crowd_embed(pos)                                          # [..., M, E]
+        emb = self.crowd_embed(pos)  # [..., M, E]
         if valid is not None:
             emb = emb.masked_fill(~valid.unsqueeze(-1), -math.inf)
-        pooled = max_by_group(emb, layout)                                  # [..., G, E]
+        pooled = max_by_group(emb, layout)  # [..., G, E]
         return torch.where(torch.isfinite(pooled), pooled, torch.zeros_like(pooled))
 
-    def centre_pooled(self, crowd: torch.Tensor, stream_group: torch.Tensor,
-                      origin: torch.Tensor) -> torch.Tensor:
+    def centre_pooled(
+        self, crowd: torch.Tensor, stream_group: torch.Tensor, origin: torch.Tensor
+    ) -> torch.Tensor:
         """Eq. 1 + 4: max_i W1 (p_i - c) = max_i W1 p_i - W1 c, W1 being linear without bias.
 
         crowd [..., G, E], stream_group [H], origin [H, 2] -> [..., H, E]
@@ -112,16 +115,27 @@ class StarNet(nn.Module):
         """Eq. 7: q [A, E], dp [A, 2] (0 at an agent's first tick) -> ([A, Hd], [A, Hd])."""
         return self.encoder(torch.cat([q, dp], dim=1), state)
 
-    def decode_step(self, q: torch.Tensor, dp: torch.Tensor, z: torch.Tensor,
-                    state: State) -> tuple[torch.Tensor, State]:
+    def decode_step(
+        self, q: torch.Tensor, dp: torch.Tensor, z: torch.Tensor, state: State
+    ) -> tuple[torch.Tensor, State]:
         """Eq. 8: -> predicted displacement [R, 2], new state."""
         h, c = self.decoder(torch.cat([q, dp, z], dim=1), state)
         return self.head(h), (h, c)
 
-    def rollout(self, enc_state: State, q: torch.Tensor, dp: torch.Tensor, pos: torch.Tensor,
-                hub_state: State | None, origin: torch.Tensor, agent_stream: torch.Tensor,
-                stream_group: torch.Tensor, crowd: "CrowdLayout", z: torch.Tensor,
-                pred_len: int) -> torch.Tensor:
+    def rollout(
+        self,
+        enc_state: State,
+        q: torch.Tensor,
+        dp: torch.Tensor,
+        pos: torch.Tensor,
+        hub_state: State | None,
+        origin: torch.Tensor,
+        agent_stream: torch.Tensor,
+        stream_group: torch.Tensor,
+        crowd: CrowdLayout | None,
+        z: torch.Tensor,
+        pred_len: int,
+    ) -> torch.Tensor:
         """Decode K samples for every agent, the hub following each sample's predicted crowd.
 
         The reference: the step functions, differentiable (training). ``fused.FusedRollout``
@@ -140,9 +154,9 @@ class StarNet(nn.Module):
         streams = origin.shape[0]
         state = (_expand_samples(enc_state[0], samples), _expand_samples(enc_state[1], samples))
         q, dp, pos = (_expand_samples(x, samples) for x in (q, dp, pos))  # [K*A, .]
-        z = z.reshape(samples * agents, -1)                                 # [K*A, Z]
-        stream_k = sample_offsets(agent_stream, streams, samples)          # [K*A]
-        agent_origin = _expand_samples(origin[agent_stream], samples)       # [K*A, 2]
+        z = z.reshape(samples * agents, -1)  # [K*A, Z]
+        stream_k = sample_offsets(agent_stream, streams, samples)  # [K*A]
+        agent_origin = _expand_samples(origin[agent_stream], samples)  # [K*A, 2]
         hub = None
         if hub_state is not None:
             hub = (_expand_samples(hub_state[0], samples), _expand_samples(hub_state[1], samples))
@@ -155,8 +169,10 @@ class StarNet(nn.Module):
                 break
             r = None
             if hub is not None:
-                pooled = self.centre_pooled(self.crowd_max(pos.view(samples, agents, 2), crowd),
-                                            stream_group, origin)                # [K, H, E]
+                assert crowd is not None, "a hub state comes with its crowd layout"
+                pooled = self.centre_pooled(
+                    self.crowd_max(pos.view(samples, agents, 2), crowd), stream_group, origin
+                )  # [K, H, E]
                 r_stream, hub = self.hub_step(pooled.reshape(samples * streams, -1), hub)
                 r = r_stream[stream_k]
             q = self.host_input(r, pos - agent_origin)
@@ -166,19 +182,20 @@ class StarNet(nn.Module):
 
     # ---- batch forward ---------------------------------------------------------------------
 
-    def forward(self, batch, z: torch.Tensor, pred_len: int,
-                rollout: "Rollout | None" = None) -> torch.Tensor:
+    def forward(
+        self, batch, z: torch.Tensor, pred_len: int, rollout: Rollout | None = None
+    ) -> torch.Tensor:
         """batch: SceneBatch; z [K, A, Z] -> [K, pred_len, A, 2] world positions.
 
         rollout: the decoder to run, with ``StarNet.rollout``'s signature; None = the reference
         (``fused.select_rollout`` gives the inference one).
         """
         enc = self.encode(batch)
-        return (rollout or self.rollout)(*enc, z=z, pred_len=pred_len)
+        return (rollout or self.rollout)(*enc, z, pred_len)
 
-    def encode(self, batch):
+    def encode(self, batch) -> Encoded:
         """Run the observed ticks; returns the arguments of ``rollout`` except z and pred_len."""
-        obs, observed = batch.obs, batch.observed                  # [L, P, 2], [L, P]
+        obs, observed = batch.obs, batch.observed  # [L, P, 2], [L, P]
         length = obs.shape[0]
         agent_ped, agent_start = batch.agent_ped, batch.agent_start
         agents = agent_ped.shape[0]
@@ -188,22 +205,28 @@ class StarNet(nn.Module):
             keys, agent_stream = torch.unique(stream_key, return_inverse=True)
             stream_window, stream_start = keys // length, keys % length
             streams = keys.shape[0]
-            origin = _centroids(obs, observed, batch.ped_window,
-                                batch.num_windows)[stream_window, stream_start]   # [H, 2]
+            origin = _centroids(obs, observed, batch.ped_window, batch.num_windows)[
+                stream_window, stream_start
+            ]  # [H, 2]
             crowd = CrowdLayout.of(batch.agent_window, batch.num_windows)
-            context = self.crowd_max(obs, CrowdLayout.of(batch.ped_window, batch.num_windows),
-                                     observed)                                   # [L, B, E]
-            pooled = self.centre_pooled(context, stream_window, origin)          # [L, H, E]
-            hub = (obs.new_zeros(streams, self.cfg.hub_hidden),
-                   obs.new_zeros(streams, self.cfg.hub_hidden))
+            context = self.crowd_max(
+                obs, CrowdLayout.of(batch.ped_window, batch.num_windows), observed
+            )  # [L, B, E]
+            pooled = self.centre_pooled(context, stream_window, origin)  # [L, H, E]
+            hub = (
+                obs.new_zeros(streams, self.cfg.hub_hidden),
+                obs.new_zeros(streams, self.cfg.hub_hidden),
+            )
         else:
             agent_stream = torch.arange(agents)
-            origin = obs[agent_start, agent_ped]                   # each agent's first position
+            origin = obs[agent_start, agent_ped]  # each agent's first position
             stream_window, crowd = torch.zeros(0, dtype=torch.long), None
             hub = None
 
-        enc = (obs.new_zeros(agents, self.cfg.host_hidden),
-               obs.new_zeros(agents, self.cfg.host_hidden))
+        enc = (
+            obs.new_zeros(agents, self.cfg.host_hidden),
+            obs.new_zeros(agents, self.cfg.host_hidden),
+        )
         agent_origin = origin[agent_stream]
         for t in range(length):
             r = None
@@ -220,10 +243,24 @@ class StarNet(nn.Module):
             new_enc = self.encode_step(q, dp, enc)
             live = (agent_start <= t).unsqueeze(1)
             enc = (torch.where(live, new_enc[0], enc[0]), torch.where(live, new_enc[1], enc[1]))
-        return enc, q, dp, pos, hub, origin, agent_stream, stream_window, crowd
+        return Encoded(enc, q, dp, pos, hub, origin, agent_stream, stream_window, crowd)
 
 
-def max_by_group(emb: torch.Tensor, layout: "CrowdLayout") -> torch.Tensor:
+class Encoded(NamedTuple):
+    """What the observed ticks leave for the decoder: ``rollout``'s leading arguments."""
+
+    enc_state: State  # ([A, Hd], [A, Hd])
+    q: torch.Tensor  # [A, E] last observed host input
+    dp: torch.Tensor  # [A, 2] last observed displacement
+    pos: torch.Tensor  # [A, 2] last observed world position
+    hub_state: State | None  # ([H, Hh], [H, Hh]); None without interaction
+    origin: torch.Tensor  # [H, 2] world origin of each stream (of each agent without a hub)
+    agent_stream: torch.Tensor  # [A] long
+    stream_group: torch.Tensor  # [H] long: the window of each stream
+    crowd: CrowdLayout | None  # which agents make up each window's decoded crowd
+
+
+def max_by_group(emb: torch.Tensor, layout: CrowdLayout) -> torch.Tensor:
     """emb [..., M, E] -> [..., G, E]: the max over each group's members, -inf for an empty one."""
     if layout.groups == 1 and emb.shape[-2] > 0:
         return emb.amax(dim=-2, keepdim=True)
@@ -234,11 +271,12 @@ def max_by_group(emb: torch.Tensor, layout: "CrowdLayout") -> torch.Tensor:
     return dense.amax(dim=-2)
 
 
-def _centroids(obs: torch.Tensor, observed: torch.Tensor, ped_window: torch.Tensor,
-               num_windows: int) -> torch.Tensor:
+def _centroids(
+    obs: torch.Tensor, observed: torch.Tensor, ped_window: torch.Tensor, num_windows: int
+) -> torch.Tensor:
     """Centroid of the observed pedestrians of each window at each tick: [B, L, 2]."""
     length = obs.shape[0]
-    weight = observed.to(obs.dtype)                                    # [L, P]
+    weight = observed.to(obs.dtype)  # [L, P]
     sums = obs.new_zeros(num_windows, length, 2)
     counts = obs.new_zeros(num_windows, length)
     sums.index_add_(0, ped_window, (obs * weight.unsqueeze(2)).transpose(0, 1))
@@ -250,21 +288,24 @@ def _centroids(obs: torch.Tensor, observed: torch.Tensor, ped_window: torch.Tens
 class CrowdLayout:
     """Member m of a flat list belongs to crowd ``group[m]`` at position ``slot[m]``."""
 
-    group: torch.Tensor     # [M] long
-    slot: torch.Tensor      # [M] long
+    group: torch.Tensor  # [M] long
+    slot: torch.Tensor  # [M] long
     groups: int
     width: int
 
     @staticmethod
-    def of(member_group: torch.Tensor, groups: int) -> "CrowdLayout":
+    def of(member_group: torch.Tensor, groups: int) -> CrowdLayout:
         """From [M] non-decreasing group ids (members of a group are contiguous)."""
         counts = torch.bincount(member_group, minlength=groups)
         first = torch.cumsum(counts, 0) - counts
         slot = torch.arange(member_group.shape[0]) - first[member_group]
-        return CrowdLayout(member_group, slot, groups, max(1, int(counts.max()) if len(counts) else 1))
+        return CrowdLayout(
+            member_group, slot, groups, max(1, int(counts.max()) if len(counts) else 1)
+        )
 
     @staticmethod
-    def single(members: int) -> "CrowdLayout":
+    def single(members: int) -> CrowdLayout:
         """Everyone in one crowd (one scene in the streaming engine)."""
-        return CrowdLayout(torch.zeros(members, dtype=torch.long), torch.arange(members), 1,
-                           max(1, members))
+        return CrowdLayout(
+            torch.zeros(members, dtype=torch.long), torch.arange(members), 1, max(1, members)
+        )

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from starnetd.research.data import Window
 from starnetd.engine.noise import track_key
+from starnetd.research.data import Window
 
 
 @dataclass

@@ -49,7 +49,8 @@ def resolve_data_root(data_root: str | os.PathLike | None) -> Path:
     if not (root / "zara1" / "test").is_dir():
         raise DataError(
             f"data root {str(root)!r} does not hold the ETH/UCY layout (<set>/<split>/*.txt); "
-            "pass --data-root or set STARNET_DATA")
+            "pass --data-root or set STARNET_DATA"
+        )
     return root
 
 
@@ -160,18 +161,24 @@ def _run_length_at_end(present: np.ndarray) -> np.ndarray:
     return length
 
 
-def make_window(rec: Recording, first: int, obs_len: int, pred_len: int, min_obs: int = 2,
-                require_targets: int = 2) -> Window | None:
+def make_window(
+    rec: Recording,
+    first: int,
+    obs_len: int,
+    pred_len: int,
+    min_obs: int = 2,
+    require_targets: int = 2,
+) -> Window | None:
     """The window whose observed part starts at frame index ``first``, or None if it is not kept.
 
     Kept when at least ``require_targets`` pedestrians are present in all obs_len + pred_len
     frames and those frames are consecutive annotation steps (no frame-id jump).
     """
     seq_len = obs_len + pred_len
-    frames = rec.frames[first:first + seq_len]
+    frames = rec.frames[first : first + seq_len]
     if len(frames) < seq_len:
         return None
-    present = rec.present[first:first + seq_len]
+    present = rec.present[first : first + seq_len]
     full = present.all(axis=0)
     if full.sum() < require_targets:
         return None
@@ -188,19 +195,24 @@ def make_window(rec: Recording, first: int, obs_len: int, pred_len: int, min_obs
     return Window(
         recording=rec.name,
         first_frame=int(frames[0]),
-        obs=rec.positions[first:first + obs_len, ped_cols],
+        obs=rec.positions[first : first + obs_len, ped_cols],
         observed=obs_present[:, ped_cols],
         ped_ids=rec.ped_ids[ped_cols],
         agents=decoded,
         agent_start=start,
         target=full[ped_cols][decoded],
-        future=rec.positions[first + obs_len:first + seq_len, ped_cols[decoded]],
+        future=rec.positions[first + obs_len : first + seq_len, ped_cols[decoded]],
         last_tick=int(frames[obs_len - 1] // FRAME_STEP),
     )
 
 
-def windows(recordings: list[Recording], obs_len: int = 8, pred_len: int = 12, min_obs: int = 2,
-            eval_obs_len: int | None = None) -> list[Window]:
+def windows(
+    recordings: list[Recording],
+    obs_len: int = 8,
+    pred_len: int = 12,
+    min_obs: int = 2,
+    eval_obs_len: int | None = None,
+) -> list[Window]:
     """Standard sliding windows (stride 1 over each file's unique frames).
 
     ``eval_obs_len`` < obs_len keeps the standard windows and targets (chosen with obs_len
@@ -245,7 +257,8 @@ def truncate_history(w: Window, keep: int, min_obs: int = 2) -> Window:
     )
 
 
-def training_windows(recordings: list[Recording], obs_len: int, pred_len: int,
-                     min_obs: int = 2) -> list[Window]:
+def training_windows(
+    recordings: list[Recording], obs_len: int, pred_len: int, min_obs: int = 2
+) -> list[Window]:
     """Windows for one observed length: targets are present in all obs_len + pred_len frames."""
     return windows(recordings, obs_len=obs_len, pred_len=pred_len, min_obs=min_obs)

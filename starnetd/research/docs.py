@@ -18,5 +18,5 @@ def replace_block(path: Path, name: str, body: str) -> bool:
     i, j = text.find(begin), text.find(end)
     if i < 0 or j < i:
         return False
-    path.write_text(text[:i + len(begin)] + "\n" + body.strip("\n") + "\n" + text[j:])
+    path.write_text(text[: i + len(begin)] + "\n" + body.strip("\n") + "\n" + text[j:])
     return True

@@ -10,19 +10,21 @@ Two conventions (shared/data/eth_ucy README, caveat 3):
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from starnetd.research import data
-from starnetd.research.batch import SceneBatch, collate, rotation_matrices
 from starnetd.engine.noise import sample_noise
 from starnetd.model.fused import select_rollout
+from starnetd.research import data
+from starnetd.research.batch import SceneBatch, collate, rotation_matrices
 
-Predictor = Callable[[SceneBatch, int, int], torch.Tensor]  # (batch, samples, pred_len) -> [K,T,A,2]
+Predictor = Callable[
+    [SceneBatch, int, int], torch.Tensor
+]  # (batch, samples, pred_len) -> [K,T,A,2]
 
 
 @dataclass
@@ -40,41 +42,58 @@ class ErrorSums:
         """pred [K, T, A, 2] world positions for the batch's agents."""
         pred_len = pred.shape[1]
         tgt = batch.target
-        gt = batch.future[:pred_len, tgt]                             # [T, At, 2]
+        gt = batch.future[:pred_len, tgt]  # [T, At, 2]
         err = torch.linalg.vector_norm(pred[:, :, tgt] - gt, dim=-1).double()  # [K, T, At]
-        ade_k, fde_k = err.mean(1), err[:, -1]                        # [K, At]
+        ade_k, fde_k = err.mean(1), err[:, -1]  # [K, At]
         self.ade += float(ade_k.min(0).values.sum())
         self.fde += float(fde_k.min(0).values.sum())
         window = batch.agent_window[tgt]
         for sums, name in ((ade_k, "ade_joint"), (fde_k, "fde_joint")):
             per_window = sums.new_zeros(sums.shape[0], batch.num_windows)
-            per_window.index_add_(1, window, sums)                    # [K, B]
+            per_window.index_add_(1, window, sums)  # [K, B]
             setattr(self, name, getattr(self, name) + float(per_window.min(0).values.sum()))
         self.windows += batch.num_windows
         self.agents += int(tgt.sum())
 
     def result(self) -> dict:
         n = max(self.agents, 1)
-        return {"windows": self.windows, "agents": self.agents, "ade": self.ade / n,
-                "fde": self.fde / n, "ade_joint": self.ade_joint / n, "fde_joint": self.fde_joint / n}
+        return {
+            "windows": self.windows,
+            "agents": self.agents,
+            "ade": self.ade / n,
+            "fde": self.fde / n,
+            "ade_joint": self.ade_joint / n,
+            "fde_joint": self.fde_joint / n,
+        }
 
 
 def chunks(items: list, size: int):
     for i in range(0, len(items), size):
-        yield items[i:i + size]
+        yield items[i : i + size]
 
 
-def evaluate_windows(windows: list[data.Window], predict: Predictor, samples: int, pred_len: int,
-                     batch_windows: int = 128, progress: bool = False, desc: str = "",
-                     rotation_deg: float = 0.0) -> dict:
+def evaluate_windows(
+    windows: list[data.Window],
+    predict: Predictor,
+    samples: int,
+    pred_len: int,
+    batch_windows: int = 128,
+    progress: bool = False,
+    desc: str = "",
+    rotation_deg: float = 0.0,
+) -> dict:
     """Score ``predict`` on windows; ``rotation_deg`` rotates every scene about the world origin
     first (to measure the rotation invariance StarNet learns from random rotations)."""
     sums = ErrorSums()
-    rot = rotation_matrices(np.full(batch_windows, np.deg2rad(rotation_deg))) if rotation_deg else None
+    rot = (
+        rotation_matrices(np.full(batch_windows, np.deg2rad(rotation_deg)))
+        if rotation_deg
+        else None
+    )
     bar = tqdm(total=len(windows), desc=desc, unit="win", disable=not progress, leave=False)
     with torch.no_grad():
         for group in chunks(windows, batch_windows):
-            b = collate(group, None if rot is None else rot[:len(group)])
+            b = collate(group, None if rot is None else rot[: len(group)])
             sums.add(predict(b, samples, pred_len), b)
             bar.update(len(group))
     bar.close()
@@ -84,14 +103,17 @@ def evaluate_windows(windows: list[data.Window], predict: Predictor, samples: in
 def model_predictor(model, seed: int, fused: bool = True) -> Predictor:
     """A Predictor running the model, decoding through the fused inference path unless
     ``fused=False`` (the reference step functions)."""
+
     def predict(b: SceneBatch, samples: int, pred_len: int) -> torch.Tensor:
         z = sample_noise(seed, b.agent_key, b.agent_tick, samples, model.cfg.noise_dim)
         return model(b, z, pred_len, rollout=select_rollout(model, fused))
+
     return predict
 
 
-def test_windows(root, dataset: str, pred_len: int = 12, obs_len: int = 8,
-                 eval_obs_len: int | None = None) -> list[data.Window]:
+def test_windows(
+    root, dataset: str, pred_len: int = 12, obs_len: int = 8, eval_obs_len: int | None = None
+) -> list[data.Window]:
     recs = data.load_split(root, dataset, "test")
     return data.windows(recs, obs_len=obs_len, pred_len=pred_len, eval_obs_len=eval_obs_len)
 
@@ -102,8 +124,10 @@ def replay_recording(engine, rec: data.Recording) -> dict[int, object]:
     out = {}
     for f in range(len(rec.frames)):
         cols = np.flatnonzero(rec.present[f])
-        dets = [(int(rec.ped_ids[c]), float(rec.positions[f, c, 0]), float(rec.positions[f, c, 1]))
-                for c in cols]
+        dets = [
+            (int(rec.ped_ids[c]), float(rec.positions[f, c, 0]), float(rec.positions[f, c, 1]))
+            for c in cols
+        ]
         result = engine.push(float(stamps[f]), dets)
         if not result.accepted:
             raise RuntimeError(f"{rec.name}: frame {rec.frames[f]} rejected: {result.detail}")
@@ -112,8 +136,13 @@ def replay_recording(engine, rec: data.Recording) -> dict[int, object]:
     return out
 
 
-def evaluate_streaming(model, recordings: list[data.Recording], windows: list[data.Window],
-                       engine_cfg, progress: bool = False) -> dict:
+def evaluate_streaming(
+    model,
+    recordings: list[data.Recording],
+    windows: list[data.Window],
+    engine_cfg,
+    progress: bool = False,
+) -> dict:
     """Score the streaming engine's predictions at each standard window's decision tick.
 
     Raises if the engine decoded a different set of pedestrians than the window says: that
@@ -125,8 +154,7 @@ def evaluate_streaming(model, recordings: list[data.Recording], windows: list[da
     for w in windows:
         by_rec.setdefault(w.recording, []).append(w)
     sums = ErrorSums()
-    bar = tqdm(total=len(windows), desc="streaming", unit="win", disable=not progress,
-               leave=False)
+    bar = tqdm(total=len(windows), desc="streaming", unit="win", disable=not progress, leave=False)
     for rec in recordings:
         preds = replay_recording(SceneEngine(model, engine_cfg), rec)
         for w in by_rec.get(rec.name, []):
@@ -142,30 +170,48 @@ def streamed_samples(preds: dict, w: data.Window) -> np.ndarray:
     want = [int(p) for p in w.ped_ids[w.agents]]
     if pred is None or sorted(pred.track_ids) != sorted(want):
         got = None if pred is None else sorted(pred.track_ids)
-        raise RuntimeError(f"{w.recording} tick {w.last_tick}: streaming decoded {got}, "
-                           f"the window decodes {sorted(want)}")
+        raise RuntimeError(
+            f"{w.recording} tick {w.last_tick}: streaming decoded {got}, "
+            f"the window decodes {sorted(want)}"
+        )
     column = {tid: i for i, tid in enumerate(pred.track_ids)}
     return pred.samples[:, :, [column[t] for t in want]]
 
 
-def run_evaluation(dataset: str, model_path=None, baseline: str | None = None, data_root=None,
-                   samples: int = 20, pred_len: int = 12, obs_len: int = 8, seed: int = 0,
-                   streaming: bool = False, rotation_deg: float = 0.0,
-                   progress: bool = False) -> dict:
+def run_evaluation(
+    dataset: str,
+    model_path=None,
+    baseline: str | None = None,
+    data_root=None,
+    samples: int = 20,
+    pred_len: int = 12,
+    obs_len: int = 8,
+    seed: int = 0,
+    streaming: bool = False,
+    rotation_deg: float = 0.0,
+    progress: bool = False,
+) -> dict:
     """One evaluation as the CLI prints it (the JSON contract of ``starnetd eval``)."""
-    from starnetd.research.baselines import predict_baseline
-    from starnetd.model.checkpoint import load_model
     from starnetd.config import EngineConfig
+    from starnetd.model.checkpoint import load_model
+    from starnetd.research.baselines import predict_baseline
 
     root = data.resolve_data_root(data_root)
     recordings = data.load_split(root, dataset, "test")
-    windows = data.windows(recordings, obs_len=8, pred_len=pred_len,
-                           eval_obs_len=obs_len if obs_len < 8 else None)
+    windows = data.windows(
+        recordings, obs_len=8, pred_len=pred_len, eval_obs_len=obs_len if obs_len < 8 else None
+    )
     if baseline:
         name = baseline
-        metrics = evaluate_windows(windows, lambda b, k, t: predict_baseline(baseline, b, k, t, seed),
-                                   samples, pred_len, progress=progress, desc=name,
-                                   rotation_deg=rotation_deg)
+        metrics = evaluate_windows(
+            windows,
+            lambda b, k, t: predict_baseline(baseline, b, k, t, seed),
+            samples,
+            pred_len,
+            progress=progress,
+            desc=name,
+            rotation_deg=rotation_deg,
+        )
     else:
         model, meta = load_model(model_path)
         name = str(model_path)
@@ -174,12 +220,33 @@ def run_evaluation(dataset: str, model_path=None, baseline: str | None = None, d
                 raise ValueError("--rotate is for batch evaluation; drop --streaming")
             if obs_len != meta["obs_len"]:
                 raise ValueError("--streaming uses the checkpoint's obs_len; drop --obs-len")
-            cfg = EngineConfig(dt_s=meta["dt_s"], obs_len=meta["obs_len"], pred_len=pred_len,
-                               samples=samples, seed=seed, max_tracks=10_000)
+            cfg = EngineConfig(
+                dt_s=meta["dt_s"],
+                obs_len=meta["obs_len"],
+                pred_len=pred_len,
+                samples=samples,
+                seed=seed,
+                max_tracks=10_000,
+            )
             metrics = evaluate_streaming(model, recordings, windows, cfg, progress=progress)
         else:
-            metrics = evaluate_windows(windows, model_predictor(model, seed), samples, pred_len,
-                                       progress=progress, desc=dataset, rotation_deg=rotation_deg)
-    return {"dataset": dataset, "model": name, "pred_len": pred_len, "obs_len": obs_len,
-            "samples": samples, "seed": seed, "streaming": streaming,
-            "rotation_deg": rotation_deg, **metrics}
+            metrics = evaluate_windows(
+                windows,
+                model_predictor(model, seed),
+                samples,
+                pred_len,
+                progress=progress,
+                desc=dataset,
+                rotation_deg=rotation_deg,
+            )
+    return {
+        "dataset": dataset,
+        "model": name,
+        "pred_len": pred_len,
+        "obs_len": obs_len,
+        "samples": samples,
+        "seed": seed,
+        "streaming": streaming,
+        "rotation_deg": rotation_deg,
+        **metrics,
+    }

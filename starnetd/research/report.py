@@ -23,11 +23,20 @@ log = logging.getLogger(__name__)
 
 # StarNet, Table 2 of the paper, as printed (ADE, FDE). Its horizon is most likely 8 steps:
 # shared/notes/accuracy-anchors.md, caveat C1.
-PAPER_STARNET = {"eth": (0.31, 0.54), "hotel": (0.46, 0.91), "univ": (0.21, 0.40),
-                 "zara1": (0.25, 0.47), "zara2": (0.26, 0.53)}
+PAPER_STARNET = {
+    "eth": (0.31, 0.54),
+    "hotel": (0.46, 0.91),
+    "univ": (0.21, 0.40),
+    "zara1": (0.25, 0.47),
+    "zara2": (0.26, 0.53),
+}
 
-COLUMNS = (("lstm", "LSTM (ours)"), ("cvm", "CVM"), ("cvm-s", "CVM-S"),
-           ("starnet", "StarNet (ours)"))
+COLUMNS = (
+    ("lstm", "LSTM (ours)"),
+    ("cvm", "CVM"),
+    ("cvm-s", "CVM-S"),
+    ("starnet", "StarNet (ours)"),
+)
 
 
 def _source(column: str, dataset: str) -> dict:
@@ -36,15 +45,25 @@ def _source(column: str, dataset: str) -> dict:
     return {"model_path": f"models/{column}-{dataset}.pt"}
 
 
-def command(column: str, dataset: str, pred_len: int, obs_len: int = 8,
-            rotation_deg: float = 0.0, streaming: bool = False) -> str:
+def command(
+    column: str,
+    dataset: str,
+    pred_len: int,
+    obs_len: int = 8,
+    rotation_deg: float = 0.0,
+    streaming: bool = False,
+) -> str:
     src = _source(column, dataset)
     what = f"--baseline {src['baseline']}" if "baseline" in src else f"--model {src['model_path']}"
-    extra = (f" --obs-len {obs_len}" if obs_len != 8 else "") + \
-            (f" --rotate {rotation_deg:g}" if rotation_deg else "") + \
-            (" --streaming" if streaming else "")
-    return (f"starnetd eval {what} --dataset {dataset} --samples 20 --pred-len {pred_len}"
-            f" --seed 0{extra} --json")
+    extra = (
+        (f" --obs-len {obs_len}" if obs_len != 8 else "")
+        + (f" --rotate {rotation_deg:g}" if rotation_deg else "")
+        + (" --streaming" if streaming else "")
+    )
+    return (
+        f"starnetd eval {what} --dataset {dataset} --samples 20 --pred-len {pred_len}"
+        f" --seed 0{extra} --json"
+    )
 
 
 def plan() -> list[dict]:
@@ -63,27 +82,43 @@ def plan() -> list[dict]:
 
 
 def _key(cell: dict) -> str:
-    return "|".join(f"{k}={cell.get(k, d)}" for k, d in
-                    (("column", ""), ("dataset", ""), ("pred_len", 12), ("obs_len", 8),
-                     ("rotation_deg", 0.0)))
+    return "|".join(
+        f"{k}={cell.get(k, d)}"
+        for k, d in (
+            ("column", ""),
+            ("dataset", ""),
+            ("pred_len", 12),
+            ("obs_len", 8),
+            ("rotation_deg", 0.0),
+        )
+    )
 
 
-def run_report(results_path: Path, out_md: Path, data_root=None, only_missing: bool = True,
-               progress: bool = True, columns=None, datasets=None,
-               readme: Path = Path("README.md")) -> None:
+def run_report(
+    results_path: Path,
+    out_md: Path,
+    data_root=None,
+    only_missing: bool = True,
+    progress: bool = True,
+    columns=None,
+    datasets=None,
+    readme: Path = Path("README.md"),
+) -> None:
     """columns / datasets: run only those cells (None = all); the others are kept as they are."""
     results = json.loads(results_path.read_text()) if results_path.exists() else {}
     for cell in plan():
         key = _key(cell)
-        if (columns and cell["column"] not in columns) or \
-                (datasets and cell["dataset"] not in datasets):
+        if (columns and cell["column"] not in columns) or (
+            datasets and cell["dataset"] not in datasets
+        ):
             continue
         src = _source(cell["column"], cell["dataset"])
         digest = None
         if "model_path" in src:
             if not Path(src["model_path"]).exists():
-                log.warning("%s: %s does not exist yet; its cell stays empty", key,
-                            src["model_path"])
+                log.warning(
+                    "%s: %s does not exist yet; its cell stays empty", key, src["model_path"]
+                )
                 results.pop(key, None)
                 continue
             digest = hashlib.sha256(Path(src["model_path"]).read_bytes()).hexdigest()
@@ -91,9 +126,14 @@ def run_report(results_path: Path, out_md: Path, data_root=None, only_missing: b
         if only_missing and key in results and results[key].get("model_sha256") == digest:
             continue
         t0 = time.monotonic()
-        r = run_evaluation(dataset=cell["dataset"], data_root=data_root,
-                           pred_len=cell["pred_len"], obs_len=cell.get("obs_len", 8),
-                           rotation_deg=cell.get("rotation_deg", 0.0), **src)
+        r = run_evaluation(
+            dataset=cell["dataset"],
+            data_root=data_root,
+            pred_len=cell["pred_len"],
+            obs_len=cell.get("obs_len", 8),
+            rotation_deg=cell.get("rotation_deg", 0.0),
+            **src,
+        )
         r["seconds"] = time.monotonic() - t0
         r["command"] = command(**cell)
         r["model_sha256"] = digest
@@ -117,52 +157,84 @@ def _fmt(r: dict | None, metric: str) -> str:
 
 
 def render(results: dict) -> str:
-    out = ["# Evaluation", "",
-           "Generated by `starnetd report` from `results/evaluation.json`; every cell is one "
-           "`starnetd eval` run, listed under each table. Best-of-20, seed 0, Social-GAN "
-           "leave-one-out splits, 8 observed steps of 0.4 s; minimum over samples per target "
-           "pedestrian, min-ADE and min-FDE taken independently (the Social-STGCNN convention; "
-           "the Social-GAN joint variant is the last table). Averages are unweighted over the "
-           "five sets. Test agents: 181 / 1053 / 24334 / 2253 / 5833 at 12 steps.", ""]
+    out = [
+        "# Evaluation",
+        "",
+        "Generated by `starnetd report` from `results/evaluation.json`; every cell is one "
+        "`starnetd eval` run, listed under each table. Best-of-20, seed 0, Social-GAN "
+        "leave-one-out splits, 8 observed steps of 0.4 s; minimum over samples per target "
+        "pedestrian, min-ADE and min-FDE taken independently (the Social-STGCNN convention; "
+        "the Social-GAN joint variant is the last table). Averages are unweighted over the "
+        "five sets. Test agents: 181 / 1053 / 24334 / 2253 / 5833 at 12 steps.",
+        "",
+    ]
     for pred_len in (12, 8):
         out += [f"## Prediction horizon {pred_len} steps ({pred_len * 0.4:.1f} s)", ""]
         out += horizon_table(results, pred_len)
-        out += ["", "The paper's StarNet column is the same in both tables: the paper prints one "
-                "set of numbers, most likely at 8 steps (shared/notes/accuracy-anchors.md, C1).",
-                "", "<details><summary>Commands</summary>", ""]
+        out += [
+            "",
+            "The paper's StarNet column is the same in both tables: the paper prints one "
+            "set of numbers, most likely at 8 steps (shared/notes/accuracy-anchors.md, C1).",
+            "",
+            "<details><summary>Commands</summary>",
+            "",
+        ]
         for c, _ in COLUMNS:
             for ds in data.DATASETS:
                 out.append(f"    {command(c, ds, pred_len)}")
         out += ["", "</details>", ""]
 
-    out += ["## StarNet by observed length (12 steps)", "",
-            "Same windows and targets; the model sees only the last N observed steps.", "",
-            "| observed steps | " + " | ".join(data.DATASETS) + " | average |",
-            "|---|" + "---|" * (len(data.DATASETS) + 1)]
+    out += [
+        "## StarNet by observed length (12 steps)",
+        "",
+        "Same windows and targets; the model sees only the last N observed steps.",
+        "",
+        "| observed steps | " + " | ".join(data.DATASETS) + " | average |",
+        "|---|" + "---|" * (len(data.DATASETS) + 1),
+    ]
     for obs_len in (2, 4, 8):
-        cells = [_cell(results, column="starnet", dataset=ds, pred_len=12, obs_len=obs_len)
-                 for ds in data.DATASETS]
+        cells = [
+            _cell(results, column="starnet", dataset=ds, pred_len=12, obs_len=obs_len)
+            for ds in data.DATASETS
+        ]
         out.append(_pair_row(str(obs_len), cells))
     out += ["", "Commands: `" + command("starnet", "<set>", 12, obs_len=2) + "` (and 4).", ""]
 
-    out += ["## Rotation invariance (learned), 12 steps", "",
-            "Every test scene rotated about the world origin before prediction.", "",
-            "| rotation | " + " | ".join(data.DATASETS) + " | average |",
-            "|---|" + "---|" * (len(data.DATASETS) + 1)]
+    out += [
+        "## Rotation invariance (learned), 12 steps",
+        "",
+        "Every test scene rotated about the world origin before prediction.",
+        "",
+        "| rotation | " + " | ".join(data.DATASETS) + " | average |",
+        "|---|" + "---|" * (len(data.DATASETS) + 1),
+    ]
     for rot in (0.0, 90.0, 217.0):
-        cells = [_cell(results, column="starnet", dataset=ds, pred_len=12, rotation_deg=rot)
-                 for ds in data.DATASETS]
+        cells = [
+            _cell(results, column="starnet", dataset=ds, pred_len=12, rotation_deg=rot)
+            for ds in data.DATASETS
+        ]
         out.append(_pair_row(f"{rot:g}°", cells))
-    out += ["", "Commands: `" + command("starnet", "<set>", 12, rotation_deg=90) + "` (and 217).",
-            ""]
+    out += [
+        "",
+        "Commands: `" + command("starnet", "<set>", 12, rotation_deg=90) + "` (and 217).",
+        "",
+    ]
 
-    out += ["## Social-GAN joint (scene-level) best-of-20, 12 steps", "",
-            "| dataset | " + " | ".join(name for _, name in COLUMNS) + " |",
-            "|---|" + "---|" * len(COLUMNS)]
+    out += [
+        "## Social-GAN joint (scene-level) best-of-20, 12 steps",
+        "",
+        "| dataset | " + " | ".join(name for _, name in COLUMNS) + " |",
+        "|---|" + "---|" * len(COLUMNS),
+    ]
     for ds in data.DATASETS:
         cells = [_cell(results, column=c, dataset=ds, pred_len=12) for c, _ in COLUMNS]
-        out.append(f"| {ds} | " + " | ".join(
-            "–" if r is None else f"{r['ade_joint']:.2f} / {r['fde_joint']:.2f}" for r in cells) + " |")
+        out.append(
+            f"| {ds} | "
+            + " | ".join(
+                "–" if r is None else f"{r['ade_joint']:.2f} / {r['fde_joint']:.2f}" for r in cells
+            )
+            + " |"
+        )
     out.append("")
     return "\n".join(out)
 
@@ -184,8 +256,9 @@ def horizon_table(results: dict, pred_len: int) -> list[str]:
             out.append(f"| {metric.upper()} | {ds} | " + " | ".join(row) + f" | {paper:.2f} |")
         avg = [f"**{np.mean(v):.2f}**" if len(v) == 5 else "–" for v in sums.values()]
         paper_avg = np.mean([v[0 if metric == "ade" else 1] for v in PAPER_STARNET.values()])
-        out.append(f"| {metric.upper()} | **average** | " + " | ".join(avg) +
-                   f" | **{paper_avg:.2f}** |")
+        out.append(
+            f"| {metric.upper()} | **average** | " + " | ".join(avg) + f" | **{paper_avg:.2f}** |"
+        )
     return out
 
 
@@ -194,10 +267,12 @@ def readme_summary(results: dict) -> str:
     out = []
     for pred_len in (12, 8):
         out += [f"Best-of-20 at {pred_len} steps ({pred_len * 0.4:.1f} s):", ""]
-        out += horizon_table(results, pred_len) + [""]
-    out.append("Every cell is one `starnetd eval ... --json` run, listed in "
-               "[EVALUATION.md](EVALUATION.md) with by-observed-length, rotation and Social-GAN "
-               "joint tables; `starnetd report` reruns them and rewrites this block.")
+        out += [*horizon_table(results, pred_len), ""]
+    out.append(
+        "Every cell is one `starnetd eval ... --json` run, listed in "
+        "[EVALUATION.md](EVALUATION.md) with by-observed-length, rotation and Social-GAN "
+        "joint tables; `starnetd report` reruns them and rewrites this block."
+    )
     return "\n".join(out)
 
 
@@ -224,19 +299,25 @@ def training_table(runs: list[dict], models: Path = Path("models")) -> str:
     from starnetd.model.checkpoint import read_checkpoint
 
     by_name = {r["name"]: r for r in runs}
-    out = ["| checkpoint | epochs run | s / epoch | best epoch | val ADE | val FDE |",
-           "|---|---|---|---|---|---|"]
+    out = [
+        "| checkpoint | epochs run | s / epoch | best epoch | val ADE | val FDE |",
+        "|---|---|---|---|---|---|",
+    ]
     for path in sorted(models.glob("*.pt")):
         r = by_name.get(path.stem)
         if r is not None:
             val = r.get("best_val") or {}
-            out.append(f"| {path} | {r['epochs']} | {r['seconds_per_epoch']:.0f} | "
-                       f"{r['best_epoch']} | {val['ade']:.3f} | {val['fde']:.3f} |")
+            out.append(
+                f"| {path} | {r['epochs']} | {r['seconds_per_epoch']:.0f} | "
+                f"{r['best_epoch']} | {val['ade']:.3f} | {val['fde']:.3f} |"
+            )
         else:
             meta = read_checkpoint(path)
             val = meta.get("val_metrics") or {}
-            out.append(f"| {path} | – | – (log lost) | {meta.get('epoch', '–')} | "
-                       f"{val.get('ade', float('nan')):.3f} | {val.get('fde', float('nan')):.3f} |")
+            out.append(
+                f"| {path} | – | – (log lost) | {meta.get('epoch', '–')} | "
+                f"{val.get('ade', float('nan')):.3f} | {val.get('fde', float('nan')):.3f} |"
+            )
     return "\n".join(out)
 
 

@@ -17,12 +17,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from starnetd.config import ModelConfig, TrainConfig
+from starnetd.model.checkpoint import save_model
+from starnetd.model.starnet import StarNet
 from starnetd.research import data
 from starnetd.research.batch import collate, rotation_matrices
-from starnetd.model.checkpoint import save_model
-from starnetd.config import ModelConfig, TrainConfig
 from starnetd.research.evaluate import evaluate_windows, model_predictor
-from starnetd.model.starnet import StarNet
 
 log = logging.getLogger(__name__)
 
@@ -35,14 +35,14 @@ def variety_loss(pred: torch.Tensor, batch, mode: str) -> torch.Tensor:
     """
     tgt = batch.target
     pred_len = pred.shape[1]
-    diff = pred[:, :, tgt] - batch.future[:pred_len, tgt]                 # [K, T, At, 2]
+    diff = pred[:, :, tgt] - batch.future[:pred_len, tgt]  # [K, T, At, 2]
     if mode == "agent":
-        ade = torch.linalg.vector_norm(diff, dim=-1).mean(1)              # [K, At]
+        ade = torch.linalg.vector_norm(diff, dim=-1).mean(1)  # [K, At]
         return ade.min(0).values.mean()
     if mode == "scene":
-        sq = diff.pow(2).sum(-1).sum(1)                                   # [K, At]
+        sq = diff.pow(2).sum(-1).sum(1)  # [K, At]
         per_window = sq.new_zeros(sq.shape[0], batch.num_windows)
-        per_window.index_add_(1, batch.agent_window[tgt], sq)             # [K, B]
+        per_window.index_add_(1, batch.agent_window[tgt], sq)  # [K, B]
         return per_window.min(0).values.sum() / (tgt.sum() * pred_len)
     raise ValueError(f"unknown loss {mode!r}; expected 'agent' or 'scene'")
 
@@ -57,32 +57,45 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
     root = data.resolve_data_root(data_root)
     train_recs = _load_windows(root, cfg, "train")
     val_recs = _load_windows(root, cfg, "val")
-    by_len = {n: data.training_windows(train_recs, n, cfg.pred_len, cfg.min_obs)
-              for n in range(cfg.min_obs, cfg.obs_len + 1)}
+    by_len = {
+        n: data.training_windows(train_recs, n, cfg.pred_len, cfg.min_obs)
+        for n in range(cfg.min_obs, cfg.obs_len + 1)
+    }
     val_windows = data.windows(val_recs, cfg.obs_len, cfg.pred_len, cfg.min_obs)
-    log.info("train windows by obs_len: %s; val windows: %d",
-             {n: len(w) for n, w in by_len.items()}, len(val_windows))
+    log.info(
+        "train windows by obs_len: %s; val windows: %d",
+        {n: len(w) for n, w in by_len.items()},
+        len(val_windows),
+    )
 
     torch.manual_seed(cfg.seed)
     model = StarNet(cfg.model)
     optim = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
-    state = {"epoch": 0, "best_ade": math.inf, "best_epoch": -1, "history": [],
-             "seconds": 0.0, "bad_epochs": 0}
+    state = {
+        "epoch": 0,
+        "best_ade": math.inf,
+        "best_epoch": -1,
+        "history": [],
+        "seconds": 0.0,
+        "bad_epochs": 0,
+    }
     run_dir.mkdir(parents=True, exist_ok=True)
     last = run_dir / "last.pt"
     if last.is_file():
         saved = torch.load(last, map_location="cpu", weights_only=True)
         if _identity(saved["train_config"]) != _identity(_config_dict(cfg)):
-            raise ValueError(f"{last} was written with another training config; "
-                             "use a new --run-dir or delete it")
+            raise ValueError(
+                f"{last} was written with another training config; use a new --run-dir or delete it"
+            )
         model.load_state_dict(saved["model"])
         optim.load_state_dict(saved["optim"])
         torch.set_rng_state(saved["torch_rng"])
         rng.bit_generator.state = saved["numpy_rng"]
         state = saved["state"]
-        log.info("resumed %s at epoch %d (best val ADE %.4f)", last, state["epoch"],
-                 state["best_ade"])
+        log.info(
+            "resumed %s at epoch %d (best val ADE %.4f)", last, state["epoch"], state["best_ade"]
+        )
     log.info("model: %d parameters", model.count_parameters())
 
     started = time.monotonic()
@@ -91,23 +104,33 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
     batches_per_epoch = max(1, len(full_len) // cfg.batch_windows)
     while state["epoch"] < cfg.max_epochs and state["bad_epochs"] < cfg.patience:
         if spent_before + time.monotonic() - started > cfg.max_minutes * 60:
-            log.info("time budget of %.0f min spent; stopping (resume with the same command)",
-                     cfg.max_minutes)
+            log.info(
+                "time budget of %.0f min spent; stopping (resume with the same command)",
+                cfg.max_minutes,
+            )
             break
         epoch_start = time.monotonic()
         model.train()
         orders = {n: rng.permutation(len(w)) for n, w in by_len.items()}
         cursor = {n: 0 for n in by_len}
-        bar = tqdm(range(batches_per_epoch), desc=f"epoch {state['epoch'] + 1}",
-                   disable=not progress, leave=False, unit="batch")
+        bar = tqdm(
+            range(batches_per_epoch),
+            desc=f"epoch {state['epoch'] + 1}",
+            disable=not progress,
+            leave=False,
+            unit="batch",
+        )
         running = 0.0
         for i in bar:
-            n = cfg.obs_len if rng.random() < cfg.full_history_fraction else \
-                int(rng.integers(cfg.min_obs, cfg.obs_len))
+            n = (
+                cfg.obs_len
+                if rng.random() < cfg.full_history_fraction
+                else int(rng.integers(cfg.min_obs, cfg.obs_len))
+            )
             pool = by_len[n]
             if cursor[n] + cfg.batch_windows > len(pool):
                 orders[n], cursor[n] = rng.permutation(len(pool)), 0
-            idx = orders[n][cursor[n]:cursor[n] + cfg.batch_windows]
+            idx = orders[n][cursor[n] : cursor[n] + cfg.batch_windows]
             cursor[n] += len(idx)
             group = [pool[j] for j in idx]
             batch = collate(group, rotation_matrices(rng.uniform(0, 2 * np.pi, len(group))))
@@ -122,11 +145,19 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
         bar.close()
         state["epoch"] += 1
         model.eval()
-        val = evaluate_windows(val_windows, model_predictor(model, seed=0), cfg.samples,
-                               cfg.pred_len, progress=False)
+        val = evaluate_windows(
+            val_windows, model_predictor(model, seed=0), cfg.samples, cfg.pred_len, progress=False
+        )
         epoch_s = time.monotonic() - epoch_start
-        state["history"].append({"epoch": state["epoch"], "loss": running, "val_ade": val["ade"],
-                                 "val_fde": val["fde"], "seconds": epoch_s})
+        state["history"].append(
+            {
+                "epoch": state["epoch"],
+                "loss": running,
+                "val_ade": val["ade"],
+                "val_fde": val["fde"],
+                "seconds": epoch_s,
+            }
+        )
         improved = val["ade"] < state["best_ade"]
         if improved:
             state.update(best_ade=val["ade"], best_epoch=state["epoch"], bad_epochs=0)
@@ -134,22 +165,50 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
         else:
             state["bad_epochs"] += 1
         state["seconds"] = spent_before + time.monotonic() - started
-        log.info("epoch %d: loss %.4f, val ADE %.4f FDE %.4f (%s), %.1f s", state["epoch"],
-                 running, val["ade"], val["fde"], "best" if improved else
-                 f"{state['bad_epochs']} without gain", epoch_s)
+        log.info(
+            "epoch %d: loss %.4f, val ADE %.4f FDE %.4f (%s), %.1f s",
+            state["epoch"],
+            running,
+            val["ade"],
+            val["fde"],
+            "best" if improved else f"{state['bad_epochs']} without gain",
+            epoch_s,
+        )
         if improved:
-            save_model(out, model, dt_s=data.DT_S, obs_len=cfg.obs_len, pred_len=cfg.pred_len,
-                       min_obs=cfg.min_obs, train_sets=list(cfg.datasets),
-                       train_files=sorted(r.name for r in train_recs), val_metrics=val,
-                       epoch=state["epoch"], train_config=_config_dict(cfg))
-        torch.save({"model": model.state_dict(), "optim": optim.state_dict(),
-                    "torch_rng": torch.get_rng_state(), "numpy_rng": rng.bit_generator.state,
-                    "state": state, "train_config": _config_dict(cfg)}, last.with_suffix(".tmp"))
+            save_model(
+                out,
+                model,
+                dt_s=data.DT_S,
+                obs_len=cfg.obs_len,
+                pred_len=cfg.pred_len,
+                min_obs=cfg.min_obs,
+                train_sets=list(cfg.datasets),
+                train_files=sorted(r.name for r in train_recs),
+                val_metrics=val,
+                epoch=state["epoch"],
+                train_config=_config_dict(cfg),
+            )
+        torch.save(
+            {
+                "model": model.state_dict(),
+                "optim": optim.state_dict(),
+                "torch_rng": torch.get_rng_state(),
+                "numpy_rng": rng.bit_generator.state,
+                "state": state,
+                "train_config": _config_dict(cfg),
+            },
+            last.with_suffix(".tmp"),
+        )
         last.with_suffix(".tmp").replace(last)
-    return {"best_epoch": state["best_epoch"], "best_val": state.get("best_val"),
-            "epochs": state["epoch"], "seconds": state["seconds"],
-            "seconds_per_epoch": float(np.mean([h["seconds"] for h in state["history"]]))
-            if state["history"] else None}
+    return {
+        "best_epoch": state["best_epoch"],
+        "best_val": state.get("best_val"),
+        "epochs": state["epoch"],
+        "seconds": state["seconds"],
+        "seconds_per_epoch": float(np.mean([h["seconds"] for h in state["history"]]))
+        if state["history"]
+        else None,
+    }
 
 
 # Budget knobs may change between resumes; everything else defines the run.

@@ -1,12 +1,20 @@
 """The daemon: Zenoh detections in, one streaming engine per scene, predictions out.
 
-Threads: Zenoh's receive thread only appends (scene, bytes) to the bounded inbox of the worker
-that owns the scene (a fixed hash of its name); each of ``workers`` worker threads decodes,
-steps its own scenes' engines and publishes; the main thread waits for a signal. Under
-overload a worker stays current: every frame still advances its scene's encoders (encoder
-steps are never skipped), but a frame whose scene already has a newer frame waiting is not
-decoded (counted as a skipped decode), so the newest tick is the one predicted. torch ops
-release the GIL, so workers with one intra-op thread each run on separate cores.
+Threads: Zenoh's receive thread checks a frame's size, scene and rate (admission.py) and only
+then copies it into the bounded inbox of the worker that owns the scene (a fixed hash of its
+name); each of ``workers`` worker threads decodes, steps its own scenes' engines and publishes;
+the main thread waits for a signal and supervises the workers. Under overload a worker stays
+current: every frame still advances its scene's encoders (encoder steps are never skipped), but
+a frame whose scene already has a newer frame waiting is not decoded (counted as a skipped
+decode), so the newest tick is the one predicted. In ``lossless`` mode (replays, tests) every
+frame is decoded and a full inbox blocks Zenoh's delivery instead. torch ops release the GIL, so
+workers with one intra-op thread each run on separate cores.
+
+Supervision (crash-only): an exception in a worker's loop is counted and logged (rate-limited)
+and the worker goes on. A worker thread that dies anyway, or that has work and makes no progress
+for ``stall_timeout_s``, makes the daemon withdraw its liveliness token and exit with
+EXIT_WORKER, for systemd or compose to restart it: a daemon that answers status but no longer
+predicts is worse than one that is visibly gone.
 """
 
 from __future__ import annotations
@@ -20,49 +28,66 @@ import socket
 import threading
 import time
 import zlib
-from collections import Counter, deque
+from collections import Counter, OrderedDict, deque
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from starnetd.model.checkpoint import CheckpointError, load_model
 from starnetd.config import DaemonConfig
-from starnetd.wire.messages import (MessageError, decode_detections, encode_full_and_summary,
-                       encode_predictions)
 from starnetd.engine.streaming import SceneEngine, TickPrediction
+from starnetd.model.checkpoint import CheckpointError, load_model
+from starnetd.serve.admission import Admission
 from starnetd.serve.transport import DaemonTransport, TransportError
+from starnetd.wire.messages import (
+    MessageError,
+    decode_detections,
+    encode_full_and_summary,
+    encode_predictions,
+)
 
 log = logging.getLogger(__name__)
 
-EXIT_OK, EXIT_CONFIG, EXIT_MODEL, EXIT_TRANSPORT = 0, 2, 3, 4
+# Exit codes (README "Commands"; deploy/starnetd.service restarts on 4 and 5, not on 2 or 3).
+EXIT_OK, EXIT_CONFIG, EXIT_MODEL, EXIT_TRANSPORT, EXIT_WORKER = 0, 2, 3, 4, 5
 
 
 class Inbox:
-    """Bounded FIFO of (scene, payload, received_ns) shared by all scenes.
+    """Bounded FIFO of (scene, payload, received_ns), in frames and in bytes.
 
-    ``put`` never blocks (it runs on a Zenoh thread): when full, the frame is refused and the
-    caller counts it.
+    ``put`` runs on a Zenoh thread. When full it refuses the frame (counted by reason), or, with
+    ``block``, waits for room, which holds Zenoh's delivery and so, through BLOCK congestion
+    control, the publisher: backpressure instead of loss.
     """
 
-    def __init__(self, capacity: int):
-        self.capacity = capacity
-        self.received = 0
-        self.refused = 0
+    def __init__(self, frames: int, max_bytes: int, block: bool, stopping: threading.Event):
+        self.capacity, self.max_bytes, self.block = frames, max_bytes, block
+        self._stopping = stopping
+        self.queued_bytes = 0
+        self.refused: Counter = Counter()
         self._items: deque = deque()
         self._pending: Counter = Counter()
         self._cond = threading.Condition()
 
+    def _full(self, size: int) -> str | None:
+        if len(self._items) >= self.capacity:
+            return "inbox_full"
+        if self._items and self.queued_bytes + size > self.max_bytes:
+            return "inbox_bytes_full"
+        return None
+
     def put(self, scene: str, payload: bytes) -> bool:
         with self._cond:
-            self.received += 1
-            if len(self._items) >= self.capacity:
-                self.refused += 1
-                return False
+            while (reason := self._full(len(payload))) is not None:
+                if not self.block or self._stopping.is_set():
+                    self.refused[reason] += 1
+                    return False
+                self._cond.wait(0.1)
             self._items.append((scene, payload, time.monotonic_ns()))
+            self.queued_bytes += len(payload)
             self._pending[scene] += 1
-            self._cond.notify()
+            self._cond.notify_all()
             return True
 
     def get(self, timeout_s: float):
@@ -73,10 +98,12 @@ class Inbox:
             if not self._items:
                 return None
             scene, payload, received = self._items.popleft()
+            self.queued_bytes -= len(payload)
             self._pending[scene] -= 1
             newer = self._pending[scene] > 0
             if not newer:
                 del self._pending[scene]
+            self._cond.notify_all()  # a blocked put may go on
             return scene, payload, received, newer
 
     def __len__(self) -> int:
@@ -110,8 +137,31 @@ class LatencyWindow:
         """Of the values of one or more windows, concatenated."""
         if not len(arr):
             return {"p50": None, "p99": None, "n": 0}
-        return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99)),
-                "n": len(arr)}
+        return {
+            "p50": float(np.percentile(arr, 50)),
+            "p99": float(np.percentile(arr, 99)),
+            "n": len(arr),
+        }
+
+
+class RateLimitedLog:
+    """At most one line per key every ``every_s``, saying how many were held back meanwhile."""
+
+    def __init__(self, every_s: float, clock=time.monotonic):
+        self.every_s, self._clock = every_s, clock
+        self._at: dict[str, float] = {}
+        self._missed: Counter = Counter()
+        self._lock = threading.Lock()
+
+    def __call__(self, key: str, emit, msg: str, *args) -> None:
+        now = self._clock()
+        with self._lock:
+            if now - self._at.get(key, -1e18) < self.every_s:
+                self._missed[key] += 1
+                return
+            self._at[key] = now
+            missed = self._missed.pop(key, 0)
+        emit(msg + (f" [+{missed} more since the last such line]" if missed else ""), *args)
 
 
 def model_id(path: str) -> str:
@@ -125,104 +175,159 @@ def worker_of(scene: str, workers: int) -> int:
     return zlib.crc32(scene.encode()) % workers
 
 
+def scene_shares(max_scenes: int, workers: int) -> list[int]:
+    """max_scenes split between the workers (the first ones take the remainder)."""
+    return [max_scenes // workers + (i < max_scenes % workers) for i in range(workers)]
+
+
 class _SceneWorker:
     """One thread and the engines of the scenes it owns; nothing here is touched by another
     worker. What others read (the status) is ``part``, an immutable snapshot it replaces."""
 
-    def __init__(self, daemon: "Daemon", index: int, inbox_frames: int):
-        self.daemon = daemon
-        self.inbox = Inbox(inbox_frames)
-        self.engines: dict[str, SceneEngine] = {}
+    def __init__(
+        self, daemon: Daemon, index: int, inbox_frames: int, inbox_bytes: int, max_scenes: int
+    ):
+        cfg = daemon.cfg
+        self.daemon, self.index, self.max_scenes = daemon, index, max_scenes
+        self.inbox = Inbox(inbox_frames, inbox_bytes, cfg.lossless, daemon.stopping)
+        # least recently active first: the end of the order is the scene that sent last
+        self.engines: OrderedDict[str, SceneEngine] = OrderedDict()
         self._last_frame_at: dict[str, float] = {}
-        self.counters: Counter = Counter()       # worker-level; engine counters are summed in
-        self._retired: Counter = Counter()       # counters of scenes forgotten when idle
+        self.counters: Counter = Counter()  # worker-level; engine counters are summed in
+        self._retired: Counter = Counter()  # counters of scenes forgotten or evicted
         self.latency = LatencyWindow()
-        self._log_at: dict[str, float] = {}
-        self._log_missed: Counter = Counter()
+        self._log = daemon.log_limited
         self._refusals_logged = 0
+        self._idle_every_s = min(1.0, cfg.scene_idle_s / 4)
+        self._next_idle_check = 0.0
         self._part_at = 0.0
+        self.progress_at = time.monotonic()
+        self.busy = False
         self.part = self._make_part()
-        self.thread = threading.Thread(target=self._work, name=f"starnetd-worker-{index}",
-                                       daemon=True)
+        self.thread = threading.Thread(
+            target=self._work, name=f"starnetd-worker-{index}", daemon=True
+        )
 
     def _work(self) -> None:
         while not self.daemon.stopping.is_set():
-            item = self.inbox.get(0.1)
-            if self.inbox.refused > self._refusals_logged:
-                self._reject("inbox_full", "*", f"{self.inbox.refused - self._refusals_logged} "
-                             "frames refused: the worker is behind", already_counted=True)
-                self._refusals_logged = self.inbox.refused
-            if item is None:
-                self._forget_idle_scenes()
-                self._refresh_part(force=True)
-                continue
             try:
-                self._handle(*item)
+                self._step()
             except Exception:  # a bug must not kill the worker: log it, count it, go on
-                log.exception("internal error while handling a frame of scene %r", item[0])
                 self.counters["internal_errors"] += 1
-            self._refresh_part()
+                self._log(
+                    "internal_error", log.exception, "internal error in worker %d", self.index
+                )
+            finally:
+                self.busy = False
+                self.progress_at = time.monotonic()
+
+    def _step(self) -> None:
+        item = self.inbox.get(0.1)
+        refused = sum(self.inbox.refused.values())
+        if refused > self._refusals_logged:
+            self._log(
+                "inbox_full",
+                log.warning,
+                "%d frames refused by worker %d: it is behind",
+                refused - self._refusals_logged,
+                self.index,
+            )
+            self._refusals_logged = refused
+        if item is not None:
+            self.busy = True
+            self._handle(*item)
+        now = time.monotonic()
+        if now >= self._next_idle_check:  # on a timer, whatever the load
+            self._forget_idle_scenes(now)
+            self._next_idle_check = now + self._idle_every_s
+        self._refresh_part(force=item is None)
 
     def _handle(self, scene: str, payload: bytes, received_ns: int, newer_waiting: bool) -> None:
         daemon = self.daemon
-        if not scene:
-            return self._reject("bad_scene", scene, "empty scene name")
         try:
-            det = decode_detections(payload, max_bytes=daemon.cfg.max_message_bytes,
-                                    max_tracks=daemon.engine_cfg.max_tracks)
+            det = decode_detections(
+                payload,
+                max_bytes=daemon.cfg.max_message_bytes,
+                max_tracks=daemon.engine_cfg.max_tracks,
+            )
         except MessageError as exc:
             return self._reject(exc.reason, scene, str(exc))
         engine = self.engines.get(scene)
         if engine is None:
-            if not daemon.admit_scene():
-                return self._reject("too_many_scenes", scene,
-                                    f"max_scenes={daemon.cfg.max_scenes} reached")
+            if len(self.engines) >= self.max_scenes:
+                self._evict_longest_idle(scene)
             engine = self.engines[scene] = SceneEngine(daemon.model, daemon.engine_cfg)
             log.info("new scene %r", scene)
+        self.engines.move_to_end(scene)
         self._last_frame_at[scene] = time.monotonic()
-        result = engine.push(det.stamp_s, det.tracks(), decode="none" if newer_waiting else "last")
+        if daemon.cfg.lossless:
+            decode = "all"
+        else:
+            decode = "none" if newer_waiting else "last"
+        result = engine.push(det.stamp_s, det.tracks(), decode=decode)
         if not result.accepted:
-            return self._reject(result.reason, scene, result.detail, already_counted=True)
+            return self._reject(
+                result.reason or "rejected", scene, result.detail, already_counted=True
+            )
         for pred in result.predictions:
             full, summary = encode_full_and_summary(**daemon.message_fields(scene, pred))
             daemon.transport.publish(scene, full)
             daemon.latest[scene] = Latest(full, summary, pred)
             self.latency.add((time.monotonic_ns() - received_ns) / 1e6)
 
-    def _reject(self, reason: str, scene: str, detail: str | None,
-                already_counted: bool = False) -> None:
+    def _reject(
+        self, reason: str, scene: str, detail: str | None, already_counted: bool = False
+    ) -> None:
         if not already_counted:
             self.counters[f"rejected_{reason}"] += 1
             self.counters["rejected"] += 1
-        now = time.monotonic()
-        if now - self._log_at.get(reason, -1e9) >= self.daemon.cfg.log_every_s:
-            missed = self._log_missed.pop(reason, 0)
-            log.warning("rejected a frame of scene %r (%s): %s%s", scene, reason, detail,
-                        f" [+{missed} more since the last such line]" if missed else "")
-            self._log_at[reason] = now
-        else:
-            self._log_missed[reason] += 1
+        self._log(
+            reason, log.warning, "rejected a frame of scene %r (%s): %s", scene, reason, detail
+        )
 
-    def _forget_idle_scenes(self) -> None:
-        now = time.monotonic()
-        for scene, at in list(self._last_frame_at.items()):
-            if now - at > self.daemon.cfg.scene_idle_s:
-                self._retired.update(self.engines.pop(scene).counters)
-                self._last_frame_at.pop(scene)
-                self.daemon.latest.pop(scene, None)
-                self.daemon.transport.forget_scene(scene)
-                self.daemon.release_scene()
-                log.info("scene %r idle for %.0f s: forgotten", scene, self.daemon.cfg.scene_idle_s)
+    def _forget(self, scene: str) -> None:
+        self._retired.update(self.engines.pop(scene).counters)
+        self._last_frame_at.pop(scene)
+        self.daemon.latest.pop(scene, None)
+        self.daemon.transport.forget_scene(scene)
+
+    def _evict_longest_idle(self, newcomer: str) -> None:
+        victim = next(iter(self.engines))
+        idle_s = time.monotonic() - self._last_frame_at[victim]
+        self._forget(victim)
+        self.counters["scenes_evicted"] += 1
+        self._log(
+            "scenes_evicted",
+            log.warning,
+            "max_scenes reached: scene %r (idle %.1f s) evicted for %r",
+            victim,
+            idle_s,
+            newcomer,
+        )
+
+    def _forget_idle_scenes(self, now: float) -> None:
+        idle_s = self.daemon.cfg.scene_idle_s
+        while self.engines:
+            scene = next(iter(self.engines))  # the least recently active
+            if now - self._last_frame_at[scene] <= idle_s:
+                return
+            self._forget(scene)
+            self.counters["scenes_forgotten"] += 1
+            log.info("scene %r idle for %.0f s: forgotten", scene, idle_s)
 
     def _make_part(self) -> dict:
         engines = Counter(self._retired)
         for engine in self.engines.values():
             engines.update(engine.counters)
-        return {"counters": self.counters + engines, "refused": self.inbox.refused,
-                "received": self.inbox.received, "depth": len(self.inbox),
-                "scenes": len(self.engines),
-                "tracks": sum(len(e.tracks) for e in self.engines.values()),
-                "latency_ms": self.latency.values()}
+        return {
+            "counters": self.counters + engines,
+            "refused": Counter(self.inbox.refused),
+            "depth": len(self.inbox),
+            "queued_bytes": self.inbox.queued_bytes,
+            "scenes": len(self.engines),
+            "tracks": sum(len(e.tracks) for e in self.engines.values()),
+            "latency_ms": self.latency.values(),
+        }
 
     def _refresh_part(self, force: bool = False) -> None:
         """At most every 0.2 s: status queries read parts that old at worst."""
@@ -232,6 +337,15 @@ class _SceneWorker:
             self._part_at = now
             self.daemon.refresh_status()
 
+    def health(self, now: float) -> str | None:
+        """Why this worker can no longer be trusted, or None."""
+        if not self.thread.is_alive():
+            return f"worker {self.index} died"
+        stalled_s = now - self.progress_at
+        if (self.busy or len(self.inbox)) and stalled_s > self.daemon.cfg.stall_timeout_s:
+            return f"worker {self.index} has work and made no progress for {stalled_s:.1f} s"
+        return None
+
 
 class Daemon:
     def __init__(self, cfg: DaemonConfig, model, meta: dict, transport: DaemonTransport):
@@ -239,16 +353,22 @@ class Daemon:
         self.model = model
         self.meta = meta
         self.model_id = model_id(cfg.model_path)
-        self.engine_cfg = replace(cfg.engine, dt_s=meta["dt_s"], obs_len=meta["obs_len"],
-                                  pred_len=meta["pred_len"])
+        self.engine_cfg = replace(
+            cfg.engine, dt_s=meta["dt_s"], obs_len=meta["obs_len"], pred_len=meta["pred_len"]
+        )
         self.transport = transport
-        self.latest: dict[str, Latest] = {}      # written by the scene's owner, read by queries
+        self.latest: dict[str, Latest] = {}  # written by the scene's owner, read by queries
         self.stopping = threading.Event()
-        self._scenes = 0                         # engines across workers, for max_scenes
-        self._scenes_lock = threading.Lock()
+        self.admission = Admission(cfg)
+        self.log_limited = RateLimitedLog(cfg.log_every_s)
+        self._queries: Counter = Counter()  # on Zenoh threads: under _queries_lock
+        self._queries_lock = threading.Lock()
         self._started = time.monotonic()
-        self.workers = [_SceneWorker(self, i, cfg.inbox_frames // cfg.workers)
-                        for i in range(cfg.workers)]
+        n = cfg.workers
+        self.workers = [
+            _SceneWorker(self, i, cfg.inbox_frames // n, cfg.inbox_bytes // n, share)
+            for i, share in enumerate(scene_shares(cfg.max_scenes, n))
+        ]
         self._snapshot = json.dumps(self.status()).encode()
 
     # ---- lifecycle -----------------------------------------------------------------------
@@ -260,73 +380,126 @@ class Daemon:
             worker.thread.start()
 
     def stop(self, timeout_s: float) -> None:
+        """Workers first (they may still publish), then the token and the session."""
         self.stopping.set()
         deadline = time.monotonic() + timeout_s
         for worker in self.workers:
             worker.thread.join(max(0.0, deadline - time.monotonic()))
         self.transport.close()
 
-    # ---- Zenoh threads: hand over only -----------------------------------------------------
+    def abort(self, timeout_s: float) -> None:
+        """The token first (watchers see us gone at once, even if a worker hangs), then the
+        workers, each given what is left of timeout_s."""
+        self.transport.close()
+        self.stopping.set()
+        deadline = time.monotonic() + timeout_s
+        for worker in self.workers:
+            worker.thread.join(max(0.0, deadline - time.monotonic()))
 
-    def _on_detection(self, scene: str, payload: bytes) -> None:
-        # Zenoh's thread: enqueue or count a refusal (the inbox counts), nothing else.
-        self.workers[worker_of(scene, len(self.workers))].inbox.put(scene, payload)
+    def health(self) -> str | None:
+        """None while every worker lives and keeps up with its work."""
+        now = time.monotonic()
+        return next((p for w in self.workers if (p := w.health(now)) is not None), None)
 
-    def _answer_predictions(self, wanted, params: dict) -> list[tuple[str, bytes]]:
-        summary = params.get("summary", "false").lower() in ("1", "true", "yes")
+    # ---- Zenoh threads: decide and hand over only ------------------------------------------
+
+    def _on_detection(self, scene: str, size: int, read) -> None:
+        reason = self.admission.check(scene, size)
+        if reason is not None:
+            self.log_limited(
+                reason,
+                log.warning,
+                "refused a frame of scene %r (%s, %d bytes)",
+                scene,
+                reason,
+                size,
+            )
+            return
+        self.workers[worker_of(scene, len(self.workers))].inbox.put(scene, read())
+
+    def _answer_predictions(self, wanted, params: dict, wildcard: bool):
+        """-> ([(scene, payload)], note). A wildcard query gets summaries unless ``full=true``;
+        a reply holds at most max_query_scenes scenes and max_query_bytes bytes, and the note
+        says when it was cut."""
+        cfg = self.cfg
+        full = _is_true(params.get("full"))
+        summary = _is_true(params["summary"]) if "summary" in params else wildcard and not full
         track = params.get("track")
-        out = []
-        for scene, latest in list(self.latest.items()):
-            if not wanted(scene):
+        scenes = sorted(s for s in list(self.latest) if wanted(s))
+        out: list[tuple[str, bytes]] = []
+        size = matched = 0
+        for scene in scenes:
+            latest = self.latest.get(scene)
+            if latest is None:  # forgotten meanwhile
                 continue
             if track is None:
-                out.append((scene, latest.summary if summary else latest.full))
-                continue
-            ids = [str(t) for t in latest.pred.track_ids]
-            if track in ids:
-                out.append((scene, encode_predictions(
-                    **self.message_fields(scene, latest.pred), summary=summary,
-                    track=latest.pred.track_ids[ids.index(track)])))
-        return out
+                payload = latest.summary if summary else latest.full
+            else:
+                ids = [str(t) for t in latest.pred.track_ids]
+                if track not in ids:
+                    continue
+                payload = encode_predictions(
+                    **self.message_fields(scene, latest.pred),
+                    summary=summary,
+                    track=latest.pred.track_ids[ids.index(track)],
+                )
+            matched += 1
+            if len(out) < cfg.max_query_scenes and size + len(payload) <= cfg.max_query_bytes:
+                out.append((scene, payload))
+                size += len(payload)
+        note = None
+        if len(out) < matched:
+            note = (
+                f"reply cut to {len(out)} of {matched} scenes (max_query_scenes="
+                f"{cfg.max_query_scenes}, max_query_bytes={cfg.max_query_bytes}): narrow "
+                "the key expression, or ask for summaries"
+            )
+        with self._queries_lock:
+            self._queries["answered"] += 1
+            self._queries["cut"] += note is not None
+        return out, note
 
     # ---- shared by the workers -----------------------------------------------------------
 
-    def admit_scene(self) -> bool:
-        """Count one more engine, unless max_scenes are already running (across workers)."""
-        with self._scenes_lock:
-            if self._scenes >= self.cfg.max_scenes:
-                return False
-            self._scenes += 1
-            return True
-
-    def release_scene(self) -> None:
-        with self._scenes_lock:
-            self._scenes -= 1
-
     def message_fields(self, scene: str, pred: TickPrediction) -> dict:
-        return dict(scene=scene, tick=pred.scene_tick, stamp_s=pred.stamp_s,
-                    dt_s=self.engine_cfg.dt_s, model_id=self.model_id, ids=pred.track_ids,
-                    history_len=pred.history_len, positions=pred.positions, samples=pred.samples)
+        return dict(
+            scene=scene,
+            tick=pred.scene_tick,
+            stamp_s=pred.stamp_s,
+            dt_s=self.engine_cfg.dt_s,
+            model_id=self.model_id,
+            ids=pred.track_ids,
+            history_len=pred.history_len,
+            positions=pred.positions,
+            samples=pred.samples,
+        )
 
     # ---- status --------------------------------------------------------------------------
 
     def status(self) -> dict:
         """Merged from the workers' latest parts (each at most 0.2 s old)."""
         parts = [w.part for w in self.workers]
-        counters = sum((p["counters"] for p in parts), Counter())
-        rejected = {k[len("rejected_"):]: v for k, v in counters.items()
-                    if k.startswith("rejected_")}
-        refused = sum(p["refused"] for p in parts)
-        if refused:
-            rejected["inbox_full"] = refused
+        counters: Counter = sum((p["counters"] for p in parts), Counter())
+        arrived, refused = self.admission.snapshot()
+        for p in parts:
+            refused.update(p["refused"])
+        rejected = {
+            k[len("rejected_") :]: v for k, v in counters.items() if k.startswith("rejected_")
+        }
+        for reason, n in refused.items():
+            rejected[reason] = rejected.get(reason, 0) + n
         latency = LatencyWindow.percentiles_of(np.concatenate([p["latency_ms"] for p in parts]))
+        now = time.monotonic()
+        with self._queries_lock:
+            queries = dict(self._queries)
         return {
             "instance": self.transport.instance,
             "model": self.model_id,
             "parameters": self.meta.get("parameters"),
-            "uptime_s": time.monotonic() - self._started,
+            "uptime_s": now - self._started,
             "workers": len(self.workers),
-            "frames_received": sum(p["received"] for p in parts),
+            "lossless": self.cfg.lossless,
+            "frames_received": arrived,
             "frames_accepted": counters["accepted"],
             "frames_rejected": sum(rejected.values()),
             "rejected_by_reason": rejected,
@@ -334,10 +507,27 @@ class Daemon:
             "decodes": counters["decodes"],
             "skipped_decodes": counters["skipped_decodes"],
             "scenes": sum(p["scenes"] for p in parts),
+            "scenes_forgotten": counters["scenes_forgotten"],
+            "scenes_evicted": counters["scenes_evicted"],
             "tracks": sum(p["tracks"] for p in parts),
             "tick_latency_ms": latency,
-            "inbox": {"depth": sum(p["depth"] for p in parts),
-                      "capacity": sum(w.inbox.capacity for w in self.workers)},
+            "inbox": {
+                "depth": sum(p["depth"] for p in parts),
+                "capacity": sum(w.inbox.capacity for w in self.workers),
+                "bytes": sum(p["queued_bytes"] for p in parts),
+                "capacity_bytes": sum(w.inbox.max_bytes for w in self.workers),
+            },
+            "worker_status": [
+                {
+                    "index": w.index,
+                    "alive": w.thread.is_alive(),
+                    "last_progress_age_s": round(now - w.progress_at, 3),
+                    "scenes": p["scenes"],
+                    "inbox_depth": p["depth"],
+                }
+                for w, p in zip(self.workers, parts, strict=True)
+            ],
+            "queries": {"answered": queries.get("answered", 0), "cut": queries.get("cut", 0)},
             "internal_errors": counters["internal_errors"],
         }
 
@@ -346,24 +536,57 @@ class Daemon:
         self._snapshot = json.dumps(self.status()).encode()
 
     def _status_bytes(self) -> bytes:
+        # Fresh (the parts it merges are immutable), so that a hung worker's progress age
+        # grows in what the asker sees.
+        self._snapshot = json.dumps(self.status()).encode()
         return self._snapshot
+
+
+def check_scene_patterns(cfg: DaemonConfig) -> None:
+    """Raise ConfigError unless every allowed_scenes pattern is a Zenoh key expression."""
+    Admission(cfg)
+
+
+def _is_true(value: str | None) -> bool:
+    return value is not None and value.lower() in ("", "1", "true", "yes")
 
 
 def default_instance() -> str:
     return f"{socket.gethostname()}-{os.getpid()}"
 
 
+def supervise(daemon: Daemon, stop: threading.Event, poll_s: float = 0.2) -> int:
+    """Until ``stop`` is set (-> EXIT_OK after a clean stop) or a worker dies or stalls
+    (-> EXIT_WORKER, the token withdrawn first)."""
+    while not stop.wait(poll_s):
+        problem = daemon.health()
+        if problem is not None:
+            log.critical(
+                "%s: withdrawing the liveliness token, exiting with %d", problem, EXIT_WORKER
+            )
+            daemon.abort(daemon.cfg.shutdown_timeout_s)
+            return EXIT_WORKER
+    daemon.stop(daemon.cfg.shutdown_timeout_s)
+    return EXIT_OK
+
+
 def run(cfg: DaemonConfig) -> int:
-    """Run until SIGINT/SIGTERM; -> exit code (EXIT_*)."""
+    """Run until SIGINT/SIGTERM or a failed worker; -> exit code (EXIT_*)."""
     try:
         model, meta = load_model(cfg.model_path)
     except CheckpointError as exc:
         log.error("%s", exc)
         return EXIT_MODEL
     instance = cfg.instance or default_instance()
-    log.info("model %s: %d parameters, dt %.2f s, obs_len %d, pred_len %d, trained on %s",
-             cfg.model_path, meta["parameters"], meta["dt_s"], meta["obs_len"], meta["pred_len"],
-             ",".join(meta.get("train_sets", [])))
+    log.info(
+        "model %s: %d parameters, dt %.2f s, obs_len %d, pred_len %d, trained on %s",
+        cfg.model_path,
+        meta["parameters"],
+        meta["dt_s"],
+        meta["obs_len"],
+        meta["pred_len"],
+        ",".join(meta.get("train_sets", [])),
+    )
     transport = DaemonTransport(cfg.zenoh, cfg.keys, instance)
     daemon = Daemon(cfg, model, meta, transport)
     stop = threading.Event()
@@ -383,13 +606,16 @@ def run(cfg: DaemonConfig) -> int:
             log.error("%s", exc)
             transport.close()
             return EXIT_TRANSPORT
-        log.info("running as %s (samples %d, seed %d)", instance, daemon.engine_cfg.samples,
-                 daemon.engine_cfg.seed)
-        while not stop.wait(0.2):
-            pass
-        daemon.stop(cfg.shutdown_timeout_s)
-        log.info("stopped")
-        return EXIT_OK
+        log.info(
+            "running as %s (samples %d, seed %d%s)",
+            instance,
+            daemon.engine_cfg.samples,
+            daemon.engine_cfg.seed,
+            ", lossless" if cfg.lossless else "",
+        )
+        code = supervise(daemon, stop)
+        log.info("stopped" if code == EXIT_OK else "aborted")
+        return code
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)

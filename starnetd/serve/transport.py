@@ -9,9 +9,10 @@ only on keys we own and never with errors for keys we don't.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
-from typing import Callable
+from collections.abc import Callable
 
 import zenoh
 
@@ -21,6 +22,10 @@ log = logging.getLogger(__name__)
 
 MSGPACK = zenoh.Encoding("application/msgpack")
 JSON = zenoh.Encoding("application/json")
+
+
+# The selector parameters a prediction query may carry (schemas/README.md); others are ignored.
+QUERY_PARAMETERS = ("summary", "full", "track")
 
 
 class TransportError(RuntimeError):
@@ -49,14 +54,18 @@ def open_session(zc: ZenohConfig) -> zenoh.Session:
         return zenoh.open(zenoh_config(zc))
     except zenoh.ZError as exc:
         endpoints = ", ".join(zc.listen + zc.connect) or "default endpoints"
-        raise TransportError(f"cannot open a zenoh {zc.mode} session on {endpoints}: {exc}") from exc
+        raise TransportError(
+            f"cannot open a zenoh {zc.mode} session on {endpoints}: {exc}"
+        ) from exc
 
 
 class DaemonTransport:
     """The daemon's session and declarations.
 
-    on_detection(scene, payload) is called on a Zenoh thread: it must only enqueue.
-    latest_predictions(scene_filter, params) -> [(scene, payload)] answers `get`.
+    on_detection(scene, size, read) is called on a Zenoh thread: it decides on the payload's
+    size before ``read()`` copies it out of Zenoh's buffer, and must only enqueue.
+    answer_predictions(scene_filter, params, wildcard) -> ([(scene, payload)], note) answers
+    `get`; a note (the reply was capped) goes back as an error reply beside the data.
     status() -> bytes (JSON) answers the status queryable.
     """
 
@@ -64,18 +73,25 @@ class DaemonTransport:
         self.zc, self.keys, self.instance = zc, keys, instance
         self.session: zenoh.Session | None = None
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._declared: list = []          # subscribers, queryables, the token: kept alive here
+        self._declared: list = []  # subscribers, queryables, the token: kept alive here
 
-    def open(self, on_detection: Callable[[str, bytes], None],
-             answer_predictions: Callable[[Callable[[str], bool], dict], list[tuple[str, bytes]]],
-             status: Callable[[], bytes]) -> None:
+    def open(
+        self,
+        on_detection: Callable[[str, int, Callable[[], bytes]], None],
+        answer_predictions: Callable[
+            [Callable[[str], bool], dict, bool], tuple[list[tuple[str, bytes]], str | None]
+        ],
+        status: Callable[[], bytes],
+    ) -> None:
         self.session = open_session(self.zc)
         keys = self.keys
 
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind == zenoh.SampleKind.PUT:
-                on_detection(keys.scene_of_detection(str(sample.key_expr)),
-                             sample.payload.to_bytes())
+                payload = sample.payload
+                on_detection(
+                    keys.scene_of_detection(str(sample.key_expr)), len(payload), payload.to_bytes
+                )
 
         pred_prefix = self.keys.predictions
 
@@ -86,9 +102,14 @@ class DaemonTransport:
                 return asked.intersects(zenoh.KeyExpr(keys.prediction_key(scene)))
 
             try:
-                params = dict(query.parameters)      # zenoh.Parameters iterates (key, value)
-                for scene, payload in answer_predictions(wanted, params):
+                params = {
+                    k: v for k in QUERY_PARAMETERS if (v := query.parameters.get(k)) is not None
+                }
+                replies, note = answer_predictions(wanted, params, "*" in str(asked))
+                for scene, payload in replies:
                     query.reply(keys.prediction_key(scene), payload, encoding=MSGPACK)
+                if note is not None:
+                    query.reply_err(json.dumps({"error": note}), encoding=JSON)
             except Exception:  # zenoh would swallow it and the asker would see no reply
                 log.exception("answering prediction query %s", query.selector)
 
@@ -100,8 +121,9 @@ class DaemonTransport:
         s = self.session
         try:
             self._declared += [
-                s.declare_subscriber(self.keys.detections,
-                                     zenoh.handlers.Callback(on_sample, indirect=False)),
+                s.declare_subscriber(
+                    self.keys.detections, zenoh.handlers.Callback(on_sample, indirect=False)
+                ),
                 s.declare_queryable(f"{pred_prefix}/**", on_prediction_query, complete=False),
                 s.declare_queryable(status_key, on_status_query, complete=True),
                 s.liveliness().declare_token(keys.alive_key(self.instance)),
@@ -109,17 +131,27 @@ class DaemonTransport:
         except zenoh.ZError as exc:
             self.close()
             raise TransportError(f"zenoh declaration failed: {exc}") from exc
-        log.info("zenoh %s session %s; subscribed %s; predictions on %s/<scene>; alive %s/%s",
-                 self.zc.mode, s.zid(), self.keys.detections, pred_prefix, self.keys.alive,
-                 self.instance)
+        log.info(
+            "zenoh %s session %s; subscribed %s; predictions on %s/<scene>; alive %s/%s",
+            self.zc.mode,
+            s.zid(),
+            self.keys.detections,
+            pred_prefix,
+            self.keys.alive,
+            self.instance,
+        )
 
     def publish(self, scene: str, payload: bytes) -> None:
         pub = self._publishers.get(scene)
         if pub is None:
+            if self.session is None:
+                raise TransportError("publish before open() or after close()")
             # DROP: a slow or hung robot must not throttle the daemon or the other robots.
             pub = self.session.declare_publisher(
-                self.keys.prediction_key(scene), encoding=MSGPACK,
-                congestion_control=zenoh.CongestionControl.DROP)
+                self.keys.prediction_key(scene),
+                encoding=MSGPACK,
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
             self._publishers[scene] = pub
         pub.put(payload)
 
@@ -131,10 +163,8 @@ class DaemonTransport:
     def close(self) -> None:
         """Withdraw the token first (watchers see us gone at once), then close the session."""
         for decl in reversed(self._declared):
-            try:
+            with contextlib.suppress(zenoh.ZError):  # already gone with the session
                 decl.undeclare()
-            except zenoh.ZError:
-                pass
         self._declared.clear()
         self._publishers.clear()
         if self.session is not None:

@@ -5,7 +5,7 @@ jitter; the cost of a tick does not depend on what the people do, only on how ma
 
 * floor: FLOPs of the gate matmuls of one tick (hub, encoder rows, decoder rollout) of the model
   as written, divided by the GEMM throughput measured here, now, at exactly those shapes;
-* fused: the FLOPs FusedRollout actually performs (model.py: dp and q folded out of the
+* fused: the FLOPs FusedRollout actually performs (model/fused.py: dp and q folded out of the
   decoder's GEMM, step 1 once per agent), under half the floor's, so a tick below the floor
   is possible in principle;
 * GEMM+σ: the part of a rollout no arrangement avoids with torch's kernels (its h GEMMs and
@@ -22,6 +22,7 @@ jitter; the cost of a tick does not depend on what the people do, only on how ma
 
 from __future__ import annotations
 
+import functools
 import gc
 import logging
 import statistics
@@ -35,9 +36,9 @@ import torch
 from torch import nn
 
 from starnetd.config import EngineConfig, ModelConfig
+from starnetd.engine.streaming import SceneEngine
 from starnetd.model.fused import chunk_samples
 from starnetd.model.starnet import StarNet
-from starnetd.engine.streaming import SceneEngine
 from starnetd.tools.sim import WalkerScene
 
 log = logging.getLogger(__name__)
@@ -52,19 +53,24 @@ def tick_flops(cfg: ModelConfig, n: int, samples: int, pred_len: int, obs_len: i
     return 2.0 * (hub + enc + dec)
 
 
-def fused_tick_flops(cfg: ModelConfig, n: int, samples: int, pred_len: int, obs_len: int,
-                     streams: int = 1) -> float:
-    """Multiply-adds x 2 that FusedRollout actually performs for one tick (model.py: step 1 once
-    per agent, then dp and q folded out of the per-row GEMM), with ``streams`` hub
+def fused_tick_flops(
+    cfg: ModelConfig, n: int, samples: int, pred_len: int, obs_len: int, streams: int = 1
+) -> float:
+    """Multiply-adds x 2 that FusedRollout actually performs for one tick (model/fused.py: step
+    1 once per agent, then dp and q folded out of the per-row GEMM), with ``streams`` hub
     streams read per sample (1 in the benchmark's steady state: every track has a full history)."""
     e, hh, hd, zd = cfg.crowd_embed, cfg.hub_hidden, cfg.host_hidden, cfg.noise_dim
     rows = samples * n
     enc = n * obs_len * 4 * hd * (e + 2 + hd)
     hub = obs_len * 4 * hh * (e + hh) + samples * (pred_len - 1) * streams * (
-        4 * hh * (e + hh) + 8 * hd * hh)                       # hub LSTM + its gate vectors
+        4 * hh * (e + hh) + 8 * hd * hh
+    )  # hub LSTM + its gate vectors
     # noise share per row once; step 1 per agent (its inputs are the same for every sample)
-    dec = rows * 4 * hd * zd + n * 4 * hd * (e + 2 + hd) + \
-        (pred_len - 1) * rows * 4 * hd * (hd + 2 * streams)
+    dec = (
+        rows * 4 * hd * zd
+        + n * 4 * hd * (e + 2 + hd)
+        + (pred_len - 1) * rows * 4 * hd * (hd + 2 * streams)
+    )
     return 2.0 * (enc + hub + dec)
 
 
@@ -88,10 +94,15 @@ def gemm_gflops(rows: int, inner: int, cols: int, repeats: int = 30) -> float:
 def floor_ms(cfg: ModelConfig, n: int, samples: int, pred_len: int, obs_len: int) -> float:
     """Gate FLOPs of a tick at the GEMM throughput measured at the tick's own shapes."""
     e, hd, zd = cfg.crowd_embed, cfg.host_hidden, cfg.noise_dim
-    enc_s = (n * obs_len * 4 * hd * (e + 2 + hd) * 2) / (gemm_gflops(n * obs_len, e + 2 + hd, 4 * hd) * 1e9)
+    enc_s = (n * obs_len * 4 * hd * (e + 2 + hd) * 2) / (
+        gemm_gflops(n * obs_len, e + 2 + hd, 4 * hd) * 1e9
+    )
     dec_rows = samples * n
-    dec_s = pred_len * (dec_rows * 4 * hd * (e + 2 + zd + hd) * 2) / \
-        (gemm_gflops(dec_rows, e + 2 + zd + hd, 4 * hd) * 1e9)
+    dec_s = (
+        pred_len
+        * (dec_rows * 4 * hd * (e + 2 + zd + hd) * 2)
+        / (gemm_gflops(dec_rows, e + 2 + zd + hd, 4 * hd) * 1e9)
+    )
     return 1e3 * (enc_s + dec_s)
 
 
@@ -106,8 +117,11 @@ def kernel_bound_ms(cfg: ModelConfig, n: int, samples: int, pred_len: int) -> fl
     def step_us(rows: int) -> float:
         h, w, base = torch.randn(rows, hd), torch.randn(hd, 4 * hd), torch.randn(rows, 4 * hd)
         gates, c = torch.empty(rows, 4 * hd), torch.randn(rows, hd)
-        return (_median_us(lambda: torch.addmm(base, h, w, out=gates))
-                + _median_us(lambda: gates.sigmoid_()) + _median_us(lambda: c.sigmoid_()))
+        return (
+            _median_us(lambda: torch.addmm(base, h, w, out=gates))
+            + _median_us(lambda: gates.sigmoid_())
+            + _median_us(lambda: c.sigmoid_())
+        )
 
     timed = {k: step_us(k * n) for k in set(chunk_sizes)}
     return 1e-3 * pred_len * sum(timed[k] for k in chunk_sizes)
@@ -119,13 +133,16 @@ def int8_step_gemm_us(cfg: ModelConfig, rows: int = 2000) -> dict:
     hd = cfg.host_hidden
     w, b = torch.randn(4 * hd, hd), torch.randn(4 * hd)
     h, out = torch.rand(rows, hd) * 2 - 1, torch.empty(rows, 4 * hd)
-    with warnings.catch_warnings():   # torch deprecates quantized tensors; timed, not used
+    with warnings.catch_warnings():  # torch deprecates quantized tensors; timed, not used
         warnings.simplefilter("ignore", UserWarning)
         qw = torch.quantize_per_tensor(w, 0.05, 0, torch.qint8)
     packed = torch.ops.quantized.linear_prepack(qw, b)
     w_t = w.t().contiguous()
-    return {"rows": rows, "float32_us": _median_us(lambda: torch.addmm(b, h, w_t, out=out)),
-            "int8_dynamic_us": _median_us(lambda: torch.ops.quantized.linear_dynamic(h, packed, True))}
+    return {
+        "rows": rows,
+        "float32_us": _median_us(lambda: torch.addmm(b, h, w_t, out=out)),
+        "int8_dynamic_us": _median_us(lambda: torch.ops.quantized.linear_dynamic(h, packed, True)),
+    }
 
 
 def _timed_push(scene: WalkerScene, engine: SceneEngine, k: int):
@@ -136,14 +153,19 @@ def _timed_push(scene: WalkerScene, engine: SceneEngine, k: int):
     return time.perf_counter() - t, result
 
 
-def engine_ticks_ms(model: StarNet, sizes, samples: int = 20, warm: int = 10,
-                    measured: int = 20, seed: int = 0) -> dict:
+def engine_ticks_ms(
+    model: StarNet, sizes, samples: int = 20, warm: int = 10, measured: int = 20, seed: int = 0
+) -> dict:
     """Median steady-state tick of one scene of each size, {N: ms}. The sizes take one tick
     each in turn, so that the machine's drift falls on every size alike (ratios between sizes,
     like cost(1000) / cost(100), are what the targets compare)."""
-    runs = {n: (WalkerScene(n, seed), SceneEngine(model, EngineConfig(samples=samples,
-                                                                      max_tracks=max(n, 1))))
-            for n in sizes}
+    runs = {
+        n: (
+            WalkerScene(n, seed),
+            SceneEngine(model, EngineConfig(samples=samples, max_tracks=max(n, 1))),
+        )
+        for n in sizes
+    }
     times: dict = {n: [] for n in sizes}
     for k in range(warm + measured):
         for n, (scene, engine) in runs.items():
@@ -153,20 +175,24 @@ def engine_ticks_ms(model: StarNet, sizes, samples: int = 20, warm: int = 10,
     return {n: 1e3 * statistics.median(t[warm:]) for n, t in times.items()}
 
 
-def engine_tick_ms(model: StarNet, n: int, samples: int = 20, warm: int = 10, measured: int = 20,
-                   seed: int = 0) -> float:
+def engine_tick_ms(
+    model: StarNet, n: int, samples: int = 20, warm: int = 10, measured: int = 20, seed: int = 0
+) -> float:
     return engine_ticks_ms(model, [n], samples, warm, measured, seed)[n]
 
 
-def flat_over_time(model: StarNet, n: int, long_tick: int, samples: int = 20,
-                   measured: int = 10) -> tuple[float, float]:
+def flat_over_time(
+    model: StarNet, n: int, long_tick: int, samples: int = 20, measured: int = 10
+) -> tuple[float, float]:
     """Median tick cost around tick 10 of a scene and around tick ``long_tick`` of the same
     scene run that long (encoder-only ticks in between, which leave the state exactly as
     decoded ticks would). The two are measured tick by tick in turn, so that the machine's own
     drift (we have seen +-15 % within minutes) falls on both alike."""
+
     def engine() -> tuple[WalkerScene, SceneEngine]:
-        return WalkerScene(n, seed=1), SceneEngine(model, EngineConfig(samples=samples,
-                                                                       max_tracks=max(n, 1)))
+        return WalkerScene(n, seed=1), SceneEngine(
+            model, EngineConfig(samples=samples, max_tracks=max(n, 1))
+        )
 
     long_scene, long_lived = engine()
     for k in range(long_tick):
@@ -203,14 +229,15 @@ class PairwisePooling(nn.Module):
     def __init__(self, hidden: int = 64, embed: int = 16, mlp: int = 512, bottleneck: int = 8):
         super().__init__()
         self.embed = nn.Linear(2, embed)
-        self.mlp = nn.Sequential(nn.Linear(embed + hidden, mlp), nn.ReLU(),
-                                 nn.Linear(mlp, bottleneck), nn.ReLU())
+        self.mlp = nn.Sequential(
+            nn.Linear(embed + hidden, mlp), nn.ReLU(), nn.Linear(mlp, bottleneck), nn.ReLU()
+        )
 
     def forward(self, pos: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         """pos [S, N, 2], h [S, N, H] -> [S, N, bottleneck]."""
-        rel = pos.unsqueeze(1) - pos.unsqueeze(2)                        # [S, N, N, 2]
-        hidden = h.unsqueeze(1).expand(-1, h.shape[1], -1, -1)           # [S, N, N, H]
-        feats = self.mlp(torch.cat([self.embed(rel), hidden], dim=-1))   # [S, N, N, b]
+        rel = pos.unsqueeze(1) - pos.unsqueeze(2)  # [S, N, N, 2]
+        hidden = h.unsqueeze(1).expand(-1, h.shape[1], -1, -1)  # [S, N, N, H]
+        feats = self.mlp(torch.cat([self.embed(rel), hidden], dim=-1))  # [S, N, N, b]
         return feats.amax(dim=2)
 
 
@@ -259,8 +286,12 @@ def pairwise_tick_ms(n: int, samples: int = 20, pred_len: int = 12, steps: int =
 
 def codec_us(repeats: int = 200) -> dict:
     """Median microseconds to encode / decode wire messages (messages.py)."""
-    from starnetd.wire.messages import (decode_detections, decode_predictions, encode_detections,
-                           encode_predictions)
+    from starnetd.wire.messages import (
+        decode_detections,
+        decode_predictions,
+        encode_detections,
+        encode_predictions,
+    )
 
     def median_us(fn) -> float:
         return _median_us(fn, repeats)
@@ -270,53 +301,86 @@ def codec_us(repeats: int = 200) -> dict:
     for n in (100, 500):
         ids, xy = list(range(n)), rng.uniform(0, 30, (n, 2))
         payload = encode_detections(12.4, ids, xy)
-        out[f"detections_{n}"] = {"bytes": len(payload),
-                                  "encode_us": median_us(lambda: encode_detections(12.4, ids, xy)),
-                                  "decode_us": median_us(lambda: decode_detections(payload))}
+        out[f"detections_{n}"] = {
+            "bytes": len(payload),
+            "encode_us": median_us(functools.partial(encode_detections, 12.4, ids, xy)),
+            "decode_us": median_us(functools.partial(decode_detections, payload)),
+        }
     n, k, t = 100, 20, 12
-    kw = dict(scene="s", tick=31, stamp_s=12.4, dt_s=0.4, model_id="m", ids=list(range(n)),
-              history_len=np.full(n, 8), positions=rng.uniform(0, 30, (n, 2)),
-              samples=rng.uniform(0, 30, (k, t, n, 2)).astype(np.float32))
+    kw = dict(
+        scene="s",
+        tick=31,
+        stamp_s=12.4,
+        dt_s=0.4,
+        model_id="m",
+        ids=list(range(n)),
+        history_len=np.full(n, 8),
+        positions=rng.uniform(0, 30, (n, 2)),
+        samples=rng.uniform(0, 30, (k, t, n, 2)).astype(np.float32),
+    )
     payload = encode_predictions(**kw)
-    out["predictions_100_k20"] = {"bytes": len(payload),
-                                  "encode_us": median_us(lambda: encode_predictions(**kw)),
-                                  "decode_us": median_us(lambda: decode_predictions(payload))}
+    out["predictions_100_k20"] = {
+        "bytes": len(payload),
+        "encode_us": median_us(lambda: encode_predictions(**kw)),
+        "decode_us": median_us(lambda: decode_predictions(payload)),
+    }
     return out
 
 
-def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
-              progress=lambda msg: None) -> dict:
+def run_bench(
+    quick: bool = False, threads: int = 2, with_zenoh: bool = True, progress=lambda msg: None
+) -> dict:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     model = StarNet().eval()
     cfg = EngineConfig()
     sizes = [1, 10, 50, 100, 200, 500] if quick else [1, 10, 50, 100, 200, 500, 1000]
-    out: dict = {"threads": threads, "samples": cfg.samples, "pred_len": cfg.pred_len,
-                 "dt_s": cfg.dt_s,
-                 "obs_len": cfg.obs_len, "torch": torch.__version__, "python": sys.version.split()[0],
-                 "floor_ms": {}, "tick_ms": {}, "pairwise_ms": {}, "gflop_per_tick": {},
-                 "fused_gflop_per_tick": {}, "kernel_bound_ms": {}}
+    out: dict = {
+        "threads": threads,
+        "samples": cfg.samples,
+        "pred_len": cfg.pred_len,
+        "dt_s": cfg.dt_s,
+        "obs_len": cfg.obs_len,
+        "torch": torch.__version__,
+        "python": sys.version.split()[0],
+        "floor_ms": {},
+        "tick_ms": {},
+        "pairwise_ms": {},
+        "gflop_per_tick": {},
+        "fused_gflop_per_tick": {},
+        "kernel_bound_ms": {},
+    }
     for n in sizes:
         progress(f"N={n}: floor")
-        out["gflop_per_tick"][n] = tick_flops(model.cfg, n, cfg.samples, cfg.pred_len, cfg.obs_len) / 1e9
-        out["fused_gflop_per_tick"][n] = fused_tick_flops(model.cfg, n, cfg.samples, cfg.pred_len,
-                                                          cfg.obs_len) / 1e9
+        out["gflop_per_tick"][n] = (
+            tick_flops(model.cfg, n, cfg.samples, cfg.pred_len, cfg.obs_len) / 1e9
+        )
+        out["fused_gflop_per_tick"][n] = (
+            fused_tick_flops(model.cfg, n, cfg.samples, cfg.pred_len, cfg.obs_len) / 1e9
+        )
         out["kernel_bound_ms"][n] = kernel_bound_ms(model.cfg, n, cfg.samples, cfg.pred_len)
         out["floor_ms"][n] = floor_ms(model.cfg, n, cfg.samples, cfg.pred_len, cfg.obs_len)
     progress(f"ticks of N = {sizes}, in turn")
-    out["tick_ms"] = engine_ticks_ms(model, sizes, warm=5 if quick else 10,
-                                     measured=5 if quick else 20)
+    out["tick_ms"] = engine_ticks_ms(
+        model, sizes, warm=5 if quick else 10, measured=5 if quick else 20
+    )
     long_tick = 500 if quick else 10_000
     out["flat"] = {"long_tick": long_tick}
-    for n in ([10, 100] if quick else [1, 10, 100, 500]):
+    for n in [10, 100] if quick else [1, 10, 100, 500]:
         progress(f"N={n}: tick 10 vs tick {long_tick}")
-        out["flat"][n] = dict(zip(("tick_10_ms", f"tick_{long_tick}_ms"),
-                                  flat_over_time(model, n, long_tick, measured=20)))
+        out["flat"][n] = dict(
+            zip(
+                ("tick_10_ms", f"tick_{long_tick}_ms"),
+                flat_over_time(model, n, long_tick, measured=20),
+                strict=True,
+            )
+        )
     out["memory_per_track"] = memory_per_track_bytes(model)
     out["step_gemm_precision_us"] = int8_step_gemm_us(model.cfg)
     out["codec_us"] = codec_us()
     if with_zenoh:
         from starnetd.tools.bench_zenoh import DaemonProcess, capacity_tracks, e2e_latency
+
         # Both splits of the cores into workers x torch threads (DaemonConfig.workers); the
         # better one is the capacity. --quick measures the default split only. The first
         # daemon also gives the end-to-end latencies.
@@ -336,7 +400,7 @@ def run_bench(quick: bool = False, threads: int = 2, with_zenoh: bool = True,
     # Last: at N = 500 the pairwise model allocates ~10 GB per step, and the machine is slower
     # for a while after that (measured: small-N ticks twice as slow), which must not touch
     # the figures above.
-    for n in ([10, 50, 100, 200] if quick else [10, 50, 100, 200, 500]):
+    for n in [10, 50, 100, 200] if quick else [10, 50, 100, 200, 500]:
         progress(f"N={n}: pairwise baseline")
         out["pairwise_ms"][n] = pairwise_tick_ms(n, steps=1 if (quick and n >= 200) else 3)
     return out
@@ -346,40 +410,69 @@ def target_lines(r: dict) -> list[str]:
     """Issue 6's targets, each with the figure of this run that decides it."""
     tick, floor = r["tick_ms"], r["floor_ms"]
     bound = r.get("kernel_bound_ms", {})
-    checks = []       # one Markdown list line per target
+    checks = []  # one Markdown list line per target
 
     def add(target: str, measured: str, met: bool, context: str = "") -> None:
-        checks.append(f"- {target}: {measured}: {'met' if met else 'not met'}"
-                      + (f" ({context})" if context and not met else ""))
+        checks.append(
+            f"- {target}: {measured}: {'met' if met else 'not met'}"
+            + (f" ({context})" if context and not met else "")
+        )
 
     if 100 in tick:
-        add("N = 100, tick ≤ 2 × floor", f"{tick[100] / floor[100]:.2f} ×",
-            tick[100] <= 2 * floor[100])
+        add(
+            "N = 100, tick ≤ 2 × floor",
+            f"{tick[100] / floor[100]:.2f} ×",
+            tick[100] <= 2 * floor[100],
+        )
     if 500 in tick:
-        add("N = 500, tick ≤ 1.6 × floor", f"{tick[500] / floor[500]:.2f} ×",
-            tick[500] <= 1.6 * floor[500])
+        add(
+            "N = 500, tick ≤ 1.6 × floor",
+            f"{tick[500] / floor[500]:.2f} ×",
+            tick[500] <= 1.6 * floor[500],
+        )
     if 10 in tick:
-        why = f"GEMM+σ alone is {bound[10]:.2f} ms, the floor {floor[10]:.2f} ms" if 10 in bound else ""
+        why = (
+            f"GEMM+σ alone is {bound[10]:.2f} ms, the floor {floor[10]:.2f} ms"
+            if 10 in bound
+            else ""
+        )
         add("N = 10, tick ≤ 2 ms", f"{tick[10]:.2f} ms", tick[10] <= 2.0, why)
     if 100 in tick and 1000 in tick:
-        add("cost(1000) / cost(100) ≤ 11", f"{tick[1000] / tick[100]:.2f}",
-            tick[1000] <= 11 * tick[100])
+        add(
+            "cost(1000) / cost(100) ≤ 11",
+            f"{tick[1000] / tick[100]:.2f}",
+            tick[1000] <= 11 * tick[100],
+        )
     if 200 in r["pairwise_ms"] and 200 in tick:
         ratio = r["pairwise_ms"][200] / tick[200]
         add("≥ 20 × faster than pairwise at N = 200", f"{ratio:.0f} ×", ratio >= 20)
     if "capacity_tracks" in r:
-        budget = 1e3 * r.get("dt_s", 0.4) / 30   # ms per scene of 100 for 3,000 tracks
-        why = (f"3,000 tracks in scenes of 100 need the N = 100 GEMM+σ alone under "
-               f"{budget:.1f} ms; it is {bound[100]:.1f} ms") if 100 in bound else ""
-        add("capacity ≥ 3,000 tracks at 2.5 Hz", f"{r['capacity_tracks']} tracks",
-            r["capacity_tracks"] >= 3000, why)
+        budget = 1e3 * r.get("dt_s", 0.4) / 30  # ms per scene of 100 for 3,000 tracks
+        why = (
+            (
+                f"3,000 tracks in scenes of 100 need the N = 100 GEMM+σ alone under "
+                f"{budget:.1f} ms; it is {bound[100]:.1f} ms"
+            )
+            if 100 in bound
+            else ""
+        )
+        add(
+            "capacity ≥ 3,000 tracks at 2.5 Hz",
+            f"{r['capacity_tracks']} tracks",
+            r["capacity_tracks"] >= 3000,
+            why,
+        )
     return checks
 
 
 def format_table(r: dict) -> str:
-    lines = [f"threads {r['threads']}, K={r['samples']}, pred_len {r['pred_len']}, torch {r['torch']}",
-             "", "| N | GFLOP/tick | fused GFLOP/tick | floor ms | GEMM+σ ms | tick ms | "
-             "tick / floor | pairwise ms | pairwise / tick |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"threads {r['threads']}, K={r['samples']}, pred_len {r['pred_len']}, torch {r['torch']}",
+        "",
+        "| N | GFLOP/tick | fused GFLOP/tick | floor ms | GEMM+σ ms | tick ms | "
+        "tick / floor | pairwise ms | pairwise / tick |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
 
     def cell(key: str, n: int, fmt: str) -> str:
         value = r.get(key, {}).get(n)
@@ -388,10 +481,12 @@ def format_table(r: dict) -> str:
     for n in r["tick_ms"]:
         pw = r["pairwise_ms"].get(n)
         tick, floor = r["tick_ms"][n], r["floor_ms"][n]
-        lines.append(f"| {n} | {r['gflop_per_tick'][n]:.3f} | {cell('fused_gflop_per_tick', n, '.3f')} | "
-                     f"{floor:.2f} | {cell('kernel_bound_ms', n, '.2f')} | {tick:.2f} | "
-                     f"{tick / floor:.2f} | {'' if pw is None else f'{pw:.1f}'} | "
-                     f"{'' if pw is None else f'{pw / tick:.1f}x'} |")
+        lines.append(
+            f"| {n} | {r['gflop_per_tick'][n]:.3f} | {cell('fused_gflop_per_tick', n, '.3f')} | "
+            f"{floor:.2f} | {cell('kernel_bound_ms', n, '.2f')} | {tick:.2f} | "
+            f"{tick / floor:.2f} | {'' if pw is None else f'{pw:.1f}'} | "
+            f"{'' if pw is None else f'{pw / tick:.1f}x'} |"
+        )
     flat = r["flat"]
     lt = flat["long_tick"]
     lines += ["", f"| N | tick 10 ms | tick {lt} ms |", "|---|---|---|"]
@@ -399,12 +494,19 @@ def format_table(r: dict) -> str:
         if n != "long_tick":
             lines.append(f"| {n} | {v['tick_10_ms']:.2f} | {v[f'tick_{lt}_ms']:.2f} |")
     m = r["memory_per_track"]
-    lines += ["", f"memory per track: {m['total_bytes'] / 1024:.1f} KiB "
-              f"({m['state_bytes'] / 1024:.1f} KiB LSTM state, {m['python_bytes'] / 1024:.1f} KiB record)"]
+    lines += [
+        "",
+        f"memory per track: {m['total_bytes'] / 1024:.1f} KiB "
+        f"({m['state_bytes'] / 1024:.1f} KiB LSTM state, "
+        f"{m['python_bytes'] / 1024:.1f} KiB record)",
+    ]
     if "step_gemm_precision_us" in r:
         p = r["step_gemm_precision_us"]
-        lines += ["", f"decoder step GEMM at {p['rows']} rows: float32 {p['float32_us']:.0f} µs, "
-                  f"int8 (fbgemm dynamic quantisation) {p['int8_dynamic_us']:.0f} µs"]
+        lines += [
+            "",
+            f"decoder step GEMM at {p['rows']} rows: float32 {p['float32_us']:.0f} µs, "
+            f"int8 (fbgemm dynamic quantisation) {p['int8_dynamic_us']:.0f} µs",
+        ]
     lines += ["", "| message | bytes | encode µs | decode µs |", "|---|---|---|---|"]
     for name, v in r["codec_us"].items():
         lines.append(f"| {name} | {v['bytes']} | {v['encode_us']:.0f} | {v['decode_us']:.0f} |")
@@ -412,9 +514,14 @@ def format_table(r: dict) -> str:
         lines += ["", "| end-to-end case | p50 ms | p99 ms |", "|---|---|---|"]
         for case, v in r["e2e_ms"].items():
             lines.append(f"| {case} | {v['p50']:.1f} | {v['p99']:.1f} |")
-        splits = ", ".join(f"{split.replace('x', ' worker(s) x ')} thread(s): {tracks}"
-                           for split, tracks in r.get("capacity_by_split", {}).items())
-        lines += ["", f"capacity at 2.5 Hz: {r['capacity_tracks']} tracks"
-                  + (f" (scenes of 100; {splits})" if splits else "")]
-    lines += ["", "Targets (issue 6), from the figures above:", ""] + target_lines(r)
+        splits = ", ".join(
+            f"{split.replace('x', ' worker(s) x ')} thread(s): {tracks}"
+            for split, tracks in r.get("capacity_by_split", {}).items()
+        )
+        lines += [
+            "",
+            f"capacity at 2.5 Hz: {r['capacity_tracks']} tracks"
+            + (f" (scenes of 100; {splits})" if splits else ""),
+        ]
+    lines += ["", "Targets (issue 6), from the figures above:", "", *target_lines(r)]
     return "\n".join(lines)

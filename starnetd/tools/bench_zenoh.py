@@ -9,7 +9,6 @@ workers x torch threads.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -19,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
+from starnetd.config import ZenohConfig
+from starnetd.serve.transport import open_session
 from starnetd.tools.loopback import loopback_endpoint
 from starnetd.tools.sim import WalkerScene
-from starnetd.config import ZenohConfig
 from starnetd.wire.messages import decode_predictions, encode_detections
-from starnetd.serve.transport import open_session
 
 PROJECT = Path(__file__).resolve().parents[2]
 
@@ -40,15 +39,37 @@ class DaemonProcess:
         self.endpoint = loopback_endpoint()
         cfg = PROJECT / "runs" / "bench-daemon.toml"
         cfg.parent.mkdir(exist_ok=True)
-        cfg.write_text(f"torch_threads = {threads}\nworkers = {workers}\n"
-                       "[engine]\nmax_tracks = 2000\n")
+        cfg.write_text(
+            f"torch_threads = {threads}\nworkers = {workers}\n[engine]\nmax_tracks = 2000\n"
+        )
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "starnetd.cli", "--log-level", "warning", "run", "--model",
-             _model_path(), "--listen", self.endpoint, "--instance", "bench", "--config", str(cfg)],
-            cwd=PROJECT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        self.session = open_session(ZenohConfig(connect=(self.endpoint,), listen=("tcp/127.0.0.1:0",)))
+            [
+                sys.executable,
+                "-m",
+                "starnetd.cli",
+                "--log-level",
+                "warning",
+                "run",
+                "--model",
+                _model_path(),
+                "--listen",
+                self.endpoint,
+                "--instance",
+                "bench",
+                "--config",
+                str(cfg),
+            ],
+            cwd=PROJECT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        self.session = open_session(
+            ZenohConfig(connect=(self.endpoint,), listen=("tcp/127.0.0.1:0",))
+        )
         deadline = time.monotonic() + 60
-        while not any(r.ok for r in self.session.liveliness().get("starnet/alive/bench", timeout=1)):
+        while not any(
+            r.ok for r in self.session.liveliness().get("starnet/alive/bench", timeout=1)
+        ):
             if time.monotonic() > deadline or self.proc.poll() is not None:
                 raise RuntimeError("benchmark daemon did not start")
             time.sleep(0.2)
@@ -68,8 +89,15 @@ class DaemonProcess:
             self.proc.kill()
 
 
-def _run_case(d: DaemonProcess, tag: str, scenes: int, per_scene: int, ticks: int,
-              rate_hz: float = 2.5, drain_s: float = 1.5) -> dict:
+def _run_case(
+    d: DaemonProcess,
+    tag: str,
+    scenes: int,
+    per_scene: int,
+    ticks: int,
+    rate_hz: float = 2.5,
+    drain_s: float = 1.5,
+) -> dict:
     sent: dict[tuple[str, int], int] = {}
     latencies: list[float] = []
     received: set = set()
@@ -89,23 +117,29 @@ def _run_case(d: DaemonProcess, tag: str, scenes: int, per_scene: int, ticks: in
     worlds = [WalkerScene(per_scene, seed=i) for i in range(scenes)]
     start = time.monotonic()
     for k in range(ticks):
-        for i, (pub, world) in enumerate(zip(pubs, worlds)):
+        for i, (pub, world) in enumerate(zip(pubs, worlds, strict=True)):
             stamp, dets = world.frame(k)
-            payload = encode_detections(stamp, [t[0] for t in dets], np.array([t[1:] for t in dets]))
+            payload = encode_detections(
+                stamp, [t[0] for t in dets], np.array([t[1:] for t in dets])
+            )
             with lock:
                 sent[(f"{tag}/s{i}", k)] = time.monotonic_ns()
             pub.put(payload)
         delay = start + (k + 1) / rate_hz - time.monotonic()
         if delay > 0:
             time.sleep(delay)
-    time.sleep(drain_s)          # the last predictions are still on their way
+    time.sleep(drain_s)  # the last predictions are still on their way
     sub.undeclare()
     for pub in pubs:
         pub.undeclare()
-    expected = scenes * (ticks - 1)        # the first tick of a track has one observation
+    expected = scenes * (ticks - 1)  # the first tick of a track has one observation
     arr = np.array(latencies) if latencies else np.array([np.inf])
-    return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99)),
-            "received": len(received), "expected": expected}
+    return {
+        "p50": float(np.percentile(arr, 50)),
+        "p99": float(np.percentile(arr, 99)),
+        "received": len(received),
+        "expected": expected,
+    }
 
 
 def e2e_latency(d: DaemonProcess, quick: bool = False) -> dict:

@@ -12,10 +12,10 @@ import time
 import numpy as np
 import zenoh
 
-from starnetd.research import data
 from starnetd.config import KeysConfig, ZenohConfig
-from starnetd.wire.messages import MessageError, decode_predictions, encode_detections
+from starnetd.research import data
 from starnetd.serve.transport import open_session
+from starnetd.wire.messages import MessageError, decode_predictions, encode_detections
 
 log = logging.getLogger(__name__)
 
@@ -45,13 +45,22 @@ def replay_frames(rec: data.Recording, rate_hz: float | None = None):
             both = np.flatnonzero(rec.present[f - 1] & rec.present[f])
             for i in range(1, per_tick):
                 w = i / per_tick
-                xy = rec.positions[f - 1, both] + w * (rec.positions[f, both] - rec.positions[f - 1, both])
+                xy = rec.positions[f - 1, both] + w * (
+                    rec.positions[f, both] - rec.positions[f - 1, both]
+                )
                 yield stamps[f - 1] + w * data.DT_S, rec.ped_ids[both].tolist(), xy
         yield float(stamps[f]), rec.ped_ids[cols].tolist(), rec.positions[f, cols]
 
 
-def replay(zc: ZenohConfig, keys: KeysConfig, path: str, scene: str, speed: float | None,
-           rate_hz: float | None, stop: threading.Event | None = None) -> int:
+def replay(
+    zc: ZenohConfig,
+    keys: KeysConfig,
+    path: str,
+    scene: str,
+    speed: float | None,
+    rate_hz: float | None,
+    stop: threading.Event | None = None,
+) -> int:
     """Publish a recording as detection frames; speed None = as fast as possible."""
     rec = data.read_recording(path)
     stop = stop or _stop_event()
@@ -60,9 +69,11 @@ def replay(zc: ZenohConfig, keys: KeysConfig, path: str, scene: str, speed: floa
     try:
         # BLOCK: a replay is a recording, so it is paced by the daemon rather than thinned by
         # Zenoh's default DROP (which loses frames in the publisher's queue under load).
-        pub = session.declare_publisher(keys.detection_key(scene),
-                                        encoding=zenoh.Encoding("application/msgpack"),
-                                        congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = session.declare_publisher(
+            keys.detection_key(scene),
+            encoding=zenoh.Encoding("application/msgpack"),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
         t0_wall, t0_data = time.monotonic(), None
         for stamp, ids, xy in replay_frames(rec, rate_hz):
             if stop.is_set():
@@ -105,8 +116,11 @@ def status(zc: ZenohConfig, keys: KeysConfig, timeout_s: float = 2.0) -> list[di
     session = open_session(zc)
     out = []
     try:
-        alive = [str(r.ok.key_expr) for r in
-                 session.liveliness().get(f"{keys.alive}/**", timeout=timeout_s) if r.ok]
+        alive = [
+            str(r.ok.key_expr)
+            for r in session.liveliness().get(f"{keys.alive}/**", timeout=timeout_s)
+            if r.ok
+        ]
         for key in alive:
             instance = keys.instance_of_alive(key)
             for reply in session.get(keys.status_key(instance), timeout=timeout_s):
@@ -117,12 +131,18 @@ def status(zc: ZenohConfig, keys: KeysConfig, timeout_s: float = 2.0) -> list[di
     return out
 
 
-def watch(zc: ZenohConfig, keyexpr: str, echo, stop: threading.Event | None = None,
-          duration_s: float | None = None) -> None:
+def watch(
+    zc: ZenohConfig,
+    keyexpr: str,
+    echo,
+    stop: threading.Event | None = None,
+    duration_s: float | None = None,
+) -> None:
     """One line per scene each time it publishes: tick, tracks, mean spread at the horizon."""
     stop = stop or _stop_event()
     session = open_session(zc)
     try:
+
         def on_sample(sample):
             try:
                 p = decode_predictions(sample.payload.to_bytes())
@@ -131,8 +151,10 @@ def watch(zc: ZenohConfig, keyexpr: str, echo, stop: threading.Event | None = No
                 return
             n = len(p["ids"])
             spread = float(np.sqrt(p["cov"][:, -1, 0] + p["cov"][:, -1, 2]).mean()) if n else 0.0
-            echo(f"{p['scene']:<24} tick {p['tick']:>7}  tracks {n:>4}  "
-                 f"horizon {p['pred_len'] * p['dt_s']:.1f} s  spread@end {spread:5.2f} m")
+            echo(
+                f"{p['scene']:<24} tick {p['tick']:>7}  tracks {n:>4}  "
+                f"horizon {p['pred_len'] * p['dt_s']:.1f} s  spread@end {spread:5.2f} m"
+            )
 
         sub = session.declare_subscriber(keyexpr, on_sample)
         stop.wait(duration_s)

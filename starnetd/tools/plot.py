@@ -25,8 +25,9 @@ from starnetd.tools.recording import GroundTruth, complete_futures, future_stamp
 from starnetd.wire.messages import decode_detections, decode_predictions
 
 
-def pick_prediction(predictions: list[dict], truth: GroundTruth,
-                    tail_fraction: float = 1 / 3) -> dict | None:
+def pick_prediction(
+    predictions: list[dict], truth: GroundTruth, tail_fraction: float = 1 / 3
+) -> dict | None:
     """A prediction near the end worth drawing.
 
     Among the last ``tail_fraction`` of ticks, the one with the most tracks whose whole future
@@ -37,9 +38,10 @@ def pick_prediction(predictions: list[dict], truth: GroundTruth,
     if not predictions:
         return None
     ordered = sorted(predictions, key=lambda p: p["tick"])
-    scored = [(complete_futures(p, truth), len(p["ids"]), p["tick"], i)
-              for i, p in enumerate(ordered)]
-    tail = scored[int(len(scored) * (1 - tail_fraction)):] or scored[-1:]
+    scored = [
+        (complete_futures(p, truth), len(p["ids"]), p["tick"], i) for i, p in enumerate(ordered)
+    ]
+    tail = scored[int(len(scored) * (1 - tail_fraction)) :] or scored[-1:]
     best_all, best_tail = max(scored), max(tail)
     chosen = best_tail if best_tail[0] >= max(1, math.ceil(0.75 * best_all[0])) else best_all
     return ordered[chosen[3]]
@@ -60,7 +62,7 @@ def prediction_views(p: dict, truth: GroundTruth, max_tracks: int = 12):
         h = int(p["history_len"][i])
         past = truth.path(tid, [(tick - h + 1 + k) * dt for k in range(h)])
         if len(past) == 0:
-            past = p["position"][i:i + 1]
+            past = p["position"][i : i + 1]
         rows.append((tid, past, p["trajectories"][i], truth.path(tid, stamps, prefix=True)))
     rows.sort(key=lambda r: (-len(r[3]), -len(r[1])))
     rows = rows[:max_tracks]
@@ -72,18 +74,26 @@ def prediction_views(p: dict, truth: GroundTruth, max_tracks: int = 12):
 
 # ---- drawing ------------------------------------------------------------------------------
 
-def plot_scene(path, observed: dict, samples: dict, actual: dict | None = None, title: str = "",
-               *, bounds: tuple[float, float, float, float] | None = None) -> Path:
+
+def plot_scene(
+    path,
+    observed: dict,
+    samples: dict,
+    actual: dict | None = None,
+    title: str = "",
+    *,
+    bounds: tuple[float, float, float, float] | None = None,
+) -> Path:
     """Write one scene as a PNG; -> the path.
 
     observed: {track_id: [L, 2]} metres; samples: {track_id: [K, T, 2]}; actual: {track_id:
     [T', 2]} or None when the future is unknown (T' < T: known only that far). bounds (x0, y0,
     x1, y1) draws the plaza's outline. Samples and futures start at the last observed point.
     """
+    import matplotlib
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
     from matplotlib.patches import Rectangle
-    import matplotlib
 
     actual = actual or {}
     ids = sorted(set(observed) | set(samples), key=str)
@@ -98,7 +108,7 @@ def plot_scene(path, observed: dict, samples: dict, actual: dict | None = None, 
         past = np.asarray(observed.get(tid, np.zeros((0, 2))), dtype=np.float64).reshape(-1, 2)
         anchor = past[-1:] if len(past) else np.zeros((0, 2))
         if tid in samples:
-            s = np.asarray(samples[tid], dtype=np.float64)                   # [K, T, 2]
+            s = np.asarray(samples[tid], dtype=np.float64)  # [K, T, 2]
             k_max = max(k_max, s.shape[0])
             alpha = float(np.clip(6.0 / max(s.shape[0], 1), 0.15, 0.5))
             for traj in s:
@@ -110,20 +120,43 @@ def plot_scene(path, observed: dict, samples: dict, actual: dict | None = None, 
             ax.plot(line[1:, 0], line[1:, 1], "^", color=colour, ms=4, mfc="white", zorder=4)
         if len(past):
             ax.plot(past[:, 0], past[:, 1], "-o", color=colour, lw=2.0, ms=3.5, zorder=5)
-            ax.annotate(str(tid), past[-1], textcoords="offset points", xytext=(4, 4),
-                        fontsize=7, color=colour, zorder=6)
+            ax.annotate(
+                str(tid),
+                past[-1],
+                textcoords="offset points",
+                xytext=(4, 4),
+                fontsize=7,
+                color=colour,
+                zorder=6,
+            )
     if bounds is not None:
         x0, y0, x1, y1 = bounds
         ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ec="0.6", lw=1.0))
     if not ids:
-        ax.text(0.5, 0.5, "no predicted tracks", transform=ax.transAxes, ha="center",
-                color="0.4")
+        ax.text(0.5, 0.5, "no predicted tracks", transform=ax.transAxes, ha="center", color="0.4")
     grey = "0.25"
-    handles = [Line2D([], [], color=grey, marker="o", ms=3.5, lw=2.0, label="observed"),
-               Line2D([], [], color=grey, lw=0.8, alpha=0.5,
-                      label=f"predicted ({k_max} samples)" if k_max else "predicted"),
-               Line2D([], [], color=grey, ls="--", marker="^", mfc="white", ms=4, lw=1.4,
-                      label="actual future")]
+    handles = [
+        Line2D([], [], color=grey, marker="o", ms=3.5, lw=2.0, label="observed"),
+        Line2D(
+            [],
+            [],
+            color=grey,
+            lw=0.8,
+            alpha=0.5,
+            label=f"predicted ({k_max} samples)" if k_max else "predicted",
+        ),
+        Line2D(
+            [],
+            [],
+            color=grey,
+            ls="--",
+            marker="^",
+            mfc="white",
+            ms=4,
+            lw=1.4,
+            label="actual future",
+        ),
+    ]
     ax.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.85)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
@@ -138,48 +171,57 @@ def plot_scene(path, observed: dict, samples: dict, actual: dict | None = None, 
     return path
 
 
-def plot_window(path, model_path, dataset: str, data_root, index: int, samples: int = 20,
-                seed: int = 0) -> Path:
+def plot_window(
+    path, model_path, dataset: str, data_root, index: int, samples: int = 20, seed: int = 0
+) -> Path:
     """A standard ETH/UCY test window (``starnetd eval``'s windows, in order) through a
     checkpoint: observed ticks, K samples and the ground-truth future of every decoded agent."""
     import torch
 
+    from starnetd.engine.noise import sample_noise
+    from starnetd.model.checkpoint import load_model
+    from starnetd.model.fused import select_rollout
     from starnetd.research import data
     from starnetd.research.batch import collate
-    from starnetd.model.checkpoint import load_model
-    from starnetd.engine.noise import sample_noise
-    from starnetd.model.fused import select_rollout
 
     model, meta = load_model(model_path)
     root = data.resolve_data_root(data_root)
-    windows = data.windows(data.load_split(root, dataset, "test"), obs_len=meta["obs_len"],
-                           pred_len=meta["pred_len"])
+    windows = data.windows(
+        data.load_split(root, dataset, "test"), obs_len=meta["obs_len"], pred_len=meta["pred_len"]
+    )
     if not 0 <= index < len(windows):
-        raise IndexError(f"index: {dataset} has {len(windows)} test windows "
-                         f"(0..{len(windows) - 1}), got {index}")
+        raise IndexError(
+            f"index: {dataset} has {len(windows)} test windows (0..{len(windows) - 1}), got {index}"
+        )
     w = windows[index]
     batch = collate([w])
     z = sample_noise(seed, batch.agent_key, batch.agent_tick, samples, model.cfg.noise_dim)
     with torch.no_grad():
-        pred = model(batch, z, meta["pred_len"], rollout=select_rollout(model, True)).numpy()                 # [K, T, A, 2]
+        pred = model(
+            batch, z, meta["pred_len"], rollout=select_rollout(model, True)
+        ).numpy()  # [K, T, A, 2]
     observed, predicted, actual = {}, {}, {}
-    for a, (col, start) in enumerate(zip(w.agents, w.agent_start)):
+    for a, (col, start) in enumerate(zip(w.agents, w.agent_start, strict=True)):
         tid = int(w.ped_ids[col])
         past = w.obs[start:, col]
         observed[tid] = past[~np.isnan(past[:, 0])]
         predicted[tid] = pred[:, :, a]
         future = w.future[:, a]
         known = np.isnan(future[:, 0])
-        actual[tid] = future[:np.argmax(known)] if known.any() else future
-    title = (f"{dataset} test window {index}/{len(windows)}: {w.recording}, frames "
-             f"{w.first_frame}-{w.first_frame + (w.obs_len - 1) * data.FRAME_STEP} observed, "
-             f"tick {w.last_tick} ({Path(model_path).name}, K={samples})")
+        actual[tid] = future[: np.argmax(known)] if known.any() else future
+    title = (
+        f"{dataset} test window {index}/{len(windows)}: {w.recording}, frames "
+        f"{w.first_frame}-{w.first_frame + (w.obs_len - 1) * data.FRAME_STEP} observed, "
+        f"tick {w.last_tick} ({Path(model_path).name}, K={samples})"
+    )
     return plot_scene(path, observed, predicted, actual, title)
 
 
-def plot_recording(path, stream_file, scene: str, tick: int | None = None,
-                   keys: KeysConfig = KeysConfig()) -> Path:
+def plot_recording(
+    path, stream_file, scene: str, tick: int | None = None, keys: KeysConfig | None = None
+) -> Path:
     """One tick of one scene from a recording (tick None: one near the end with known futures)."""
+    keys = keys or KeysConfig()
     det_key, pred_key = keys.detection_key(scene), keys.prediction_key(scene)
     truth, predictions = GroundTruth(), []
     for key, payload in read_recording(stream_file):
@@ -191,17 +233,22 @@ def plot_recording(path, stream_file, scene: str, tick: int | None = None,
             if p["trajectories"] is not None:
                 predictions.append(p)
     if not predictions:
-        raise ValueError(f"{os.fspath(stream_file)}: no predictions of scene {scene!r} "
-                         f"(on {pred_key})")
+        raise ValueError(
+            f"{os.fspath(stream_file)}: no predictions of scene {scene!r} (on {pred_key})"
+        )
     if tick is None:
         p = pick_prediction(predictions, truth)
     else:
         p = next((q for q in predictions if q["tick"] == tick), None)
         if p is None:
             ticks = sorted(q["tick"] for q in predictions)
-            raise ValueError(f"tick: {tick} is not in the recording of scene {scene!r} "
-                             f"(ticks {ticks[0]}..{ticks[-1]})")
+            raise ValueError(
+                f"tick: {tick} is not in the recording of scene {scene!r} "
+                f"(ticks {ticks[0]}..{ticks[-1]})"
+            )
     observed, samples, actual = prediction_views(p, truth)
-    title = (f"scene {scene}, tick {p['tick']} (t = {p['stamp_s']:.1f} s), {len(p['ids'])} "
-             f"tracks, model {p['model']}")
+    title = (
+        f"scene {scene}, tick {p['tick']} (t = {p['stamp_s']:.1f} s), {len(p['ids'])} "
+        f"tracks, model {p['model']}"
+    )
     return plot_scene(path, observed, samples, actual, title)

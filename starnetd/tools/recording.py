@@ -20,10 +20,14 @@ def read_recording(stream_file) -> list[tuple[str, bytes]]:
     out = []
     with open(stream_file, "rb") as f:
         for i, entry in enumerate(msgpack.Unpacker(f, raw=False)):
-            if not isinstance(entry, dict) or not isinstance(entry.get("key"), str) \
-                    or not isinstance(entry.get("payload"), bytes):
-                raise ValueError(f"{os.fspath(stream_file)}: entry {i} is not "
-                                 '{"key": str, "payload": bytes}')
+            if (
+                not isinstance(entry, dict)
+                or not isinstance(entry.get("key"), str)
+                or not isinstance(entry.get("payload"), bytes)
+            ):
+                raise ValueError(
+                    f'{os.fspath(stream_file)}: entry {i} is not {{"key": str, "payload": bytes}}'
+                )
             out.append((entry["key"], entry["payload"]))
     return out
 
@@ -54,7 +58,9 @@ class GroundTruth:
 
     def add(self, stamp_s: float, ids, xy) -> None:
         """ids [N]; xy [N, 2] metres."""
-        self._frames[self._key(stamp_s)] = dict(zip(ids, np.asarray(xy, dtype=np.float64)))
+        self._frames[self._key(stamp_s)] = dict(
+            zip(ids, np.asarray(xy, dtype=np.float64), strict=True)
+        )
 
     def __len__(self) -> int:
         return len(self._frames)

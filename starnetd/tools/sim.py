@@ -31,33 +31,34 @@ class SimConfig:
     width_m: float = 16.0
     height_m: float = 12.0
     walls: bool = True
-    groups: int = 4                          # groups on the plaza at once (refilled as they leave)
-    group_size: tuple[int, int] = (2, 5)     # inclusive range
-    speed_mps: float = 1.3                   # preferred speed, mean ...
-    speed_sd_mps: float = 0.2                # ... and spread between people
-    relax_s: float = 0.5                     # tau
-    repulsion_m2ps2: float = 2.1             # A: strength of the potential (HM95's V0)
-    repulsion_range_m: float = 0.3           # B: its range (HM95's sigma)
-    body_radius_m: float = 0.2               # b is measured from the bodies' edges
-    step_ahead_s: float = 2.0                # the ellipse stretches (v_j - v_i) * this ahead of j
-    view_half_angle_deg: float = 100.0       # people outside the field of view ...
-    anisotropy: float = 0.5                  # ... push this much less (HM95's c)
-    wall_repulsion_m2ps2: float = 10.0       # HM95's U0
-    wall_range_m: float = 0.2                # HM95's R
+    groups: int = 4  # groups on the plaza at once (refilled as they leave)
+    group_size: tuple[int, int] = (2, 5)  # inclusive range
+    speed_mps: float = 1.3  # preferred speed, mean ...
+    speed_sd_mps: float = 0.2  # ... and spread between people
+    relax_s: float = 0.5  # tau
+    repulsion_m2ps2: float = 2.1  # A: strength of the potential (HM95's V0)
+    repulsion_range_m: float = 0.3  # B: its range (HM95's sigma)
+    body_radius_m: float = 0.2  # b is measured from the bodies' edges
+    step_ahead_s: float = 2.0  # the ellipse stretches (v_j - v_i) * this ahead of j
+    view_half_angle_deg: float = 100.0  # people outside the field of view ...
+    anisotropy: float = 0.5  # ... push this much less (HM95's c)
+    wall_repulsion_m2ps2: float = 10.0  # HM95's U0
+    wall_range_m: float = 0.2  # HM95's R
     noise_mps2: float = 0.1
-    spacing_m: float = 0.9                   # between group members when they enter
-    entry_margin_m: float = 0.6              # how far inside the edge people appear
-    goal_radius_m: float = 0.6               # this close to the goal counts as arrived
-    spawn_gap_s: float = 1.5                 # at least this long between two entering groups
-    max_life_s: float = 60.0                 # someone still walking after this is removed (stuck)
-    warmup_s: float = 4.0                    # simulated before the first frame: a busy plaza at t=0
-    step_s: float = 0.05                     # internal integration step
+    spacing_m: float = 0.9  # between group members when they enter
+    entry_margin_m: float = 0.6  # how far inside the edge people appear
+    goal_radius_m: float = 0.6  # this close to the goal counts as arrived
+    spawn_gap_s: float = 1.5  # at least this long between two entering groups
+    max_life_s: float = 60.0  # someone still walking after this is removed (stuck)
+    warmup_s: float = 4.0  # simulated before the first frame: a busy plaza at t=0
+    step_s: float = 0.05  # internal integration step
 
     def __post_init__(self):
         lo, hi = self.group_size
         if not 1 <= lo <= hi:
-            raise ValueError(f"group_size must be (lo, hi) with 1 <= lo <= hi, "
-                             f"got {self.group_size}")
+            raise ValueError(
+                f"group_size must be (lo, hi) with 1 <= lo <= hi, got {self.group_size}"
+            )
         if self.width_m < 4 or self.height_m < 4 or self.step_s <= 0 or self.groups < 1:
             raise ValueError(f"invalid sim config {self}")
 
@@ -66,7 +67,7 @@ class SimConfig:
 class Person:
     track_id: int
     group: int
-    goal: np.ndarray                         # [2] m
+    goal: np.ndarray  # [2] m
     speed_mps: float
     born_s: float
 
@@ -74,9 +75,9 @@ class Person:
 @dataclass
 class SimStats:
     spawned: int = 0
-    reached: int = 0                         # left through their goal
-    removed: int = 0                         # stuck past max_life_s
-    min_distance_m: float = float("inf")     # closest approach of two people, over all steps
+    reached: int = 0  # left through their goal
+    removed: int = 0  # stuck past max_life_s
+    min_distance_m: float = float("inf")  # closest approach of two people, over all steps
 
 
 class Crowd:
@@ -86,9 +87,9 @@ class Crowd:
         self.cfg = cfg or SimConfig()
         self.rng = np.random.default_rng(seed)
         self.people: list[Person] = []
-        self.pos = np.zeros((0, 2))           # [N, 2] m, rows in the order of self.people
-        self.vel = np.zeros((0, 2))           # [N, 2] m/s
-        self.steps = 0                        # internal steps taken; time = steps * step_s
+        self.pos = np.zeros((0, 2))  # [N, 2] m, rows in the order of self.people
+        self.vel = np.zeros((0, 2))  # [N, 2] m/s
+        self.steps = 0  # internal steps taken; time = steps * step_s
         self._warmup_steps = round(self.cfg.warmup_s / self.cfg.step_s)
         self.stats = SimStats()
         self._next_id = 1
@@ -117,9 +118,10 @@ class Crowd:
         per_frame = 1.0 / (rate_hz * self.cfg.step_s)
         steps = round(per_frame)
         if rate_hz <= 0 or steps < 1 or abs(per_frame - steps) > 1e-6:
-            raise ValueError(f"rate_hz={rate_hz}: a frame must be a whole number of "
-                             f"{self.cfg.step_s} s steps")
-        for _ in range(int(round(duration_s * rate_hz))):
+            raise ValueError(
+                f"rate_hz={rate_hz}: a frame must be a whole number of {self.cfg.step_s} s steps"
+            )
+        for _ in range(round(duration_s * rate_hz)):
             yield self.snapshot()
             for _ in range(steps):
                 self.step()
@@ -168,22 +170,27 @@ class Crowd:
         (A / B) exp((2 r - b) / B) grad b.
         """
         cfg = self.cfg
-        r = self.pos[:, None] - self.pos[None]                           # [N, N, 2] from j to i
-        s = (self.vel[None] - self.vel[:, None]) * cfg.step_ahead_s     # [N, N, 2] v_j - v_i
-        s_len = np.linalg.norm(s, axis=-1)                               # [N, N]
+        r = self.pos[:, None] - self.pos[None]  # [N, N, 2] from j to i
+        s = (self.vel[None] - self.vel[:, None]) * cfg.step_ahead_s  # [N, N, 2] v_j - v_i
+        s_len = np.linalg.norm(s, axis=-1)  # [N, N]
         rs = r - s
         d, d_s = np.linalg.norm(r, axis=-1), np.linalg.norm(rs, axis=-1)  # [N, N]
         others = ~np.eye(len(d), dtype=bool)
-        b = 0.5 * np.sqrt(np.maximum((d + d_s) ** 2 - s_len ** 2, 0.0))   # semi-minor axis
+        b = 0.5 * np.sqrt(np.maximum((d + d_s) ** 2 - s_len**2, 0.0))  # semi-minor axis
         b = np.maximum(b, 1e-3)
         grad_b = ((d + d_s) / (4 * b))[..., None] * (
-            r / np.maximum(d, 1e-9)[..., None] + rs / np.maximum(d_s, 1e-9)[..., None])
-        magnitude = cfg.repulsion_m2ps2 / cfg.repulsion_range_m * np.exp(
-            (2 * cfg.body_radius_m - b) / cfg.repulsion_range_m)
+            r / np.maximum(d, 1e-9)[..., None] + rs / np.maximum(d_s, 1e-9)[..., None]
+        )
+        magnitude = (
+            cfg.repulsion_m2ps2
+            / cfg.repulsion_range_m
+            * np.exp((2 * cfg.body_radius_m - b) / cfg.repulsion_range_m)
+        )
         magnitude = np.where(others, magnitude, 0.0)
         cos_phi = np.einsum("ik,ijk->ij", e, -r / np.maximum(d, 1e-9)[..., None])  # j ahead: > 0
-        weight = np.where(cos_phi >= np.cos(np.deg2rad(cfg.view_half_angle_deg)), 1.0,
-                          cfg.anisotropy)
+        weight = np.where(
+            cos_phi >= np.cos(np.deg2rad(cfg.view_half_angle_deg)), 1.0, cfg.anisotropy
+        )
         return ((magnitude * weight)[..., None] * grad_b).sum(axis=1)
 
     def _wall_force(self) -> np.ndarray:
@@ -204,7 +211,7 @@ class Crowd:
         cfg = self.cfg
         while self._groups_on_plaza() < cfg.groups and self.time_s >= self._next_spawn_s:
             if not self._try_spawn_group():
-                return                       # the entries are crowded: try again next step
+                return  # the entries are crowded: try again next step
             # The initial groups all enter at once; later ones one at a time.
             if self.time_s > 0:
                 self._next_spawn_s = self.time_s + cfg.spawn_gap_s
@@ -215,16 +222,20 @@ class Crowd:
         for _ in range(tries):
             side = _SIDES[int(rng.integers(len(_SIDES)))]
             start, goal, direction = self._entry(side, size)
-            if len(self.pos) and np.min(np.linalg.norm(
-                    start[:, None] - self.pos[None], axis=-1)) < 2 * cfg.spacing_m:
+            if (
+                len(self.pos)
+                and np.min(np.linalg.norm(start[:, None] - self.pos[None], axis=-1))
+                < 2 * cfg.spacing_m
+            ):
                 continue
             speed = rng.normal(cfg.speed_mps, cfg.speed_sd_mps)
             speeds = np.clip(speed + rng.normal(0.0, 0.05, size), 0.7, 2.0)
             group = self._next_group
             self._next_group += 1
             for k in range(size):
-                self.people.append(Person(self._next_id, group, goal[k], float(speeds[k]),
-                                          self.time_s))
+                self.people.append(
+                    Person(self._next_id, group, goal[k], float(speeds[k]), self.time_s)
+                )
                 self._next_id += 1
             self.pos = np.concatenate([self.pos, start])
             self.vel = np.concatenate([self.vel, 0.8 * speeds[:, None] * direction[None]])
@@ -241,23 +252,24 @@ class Crowd:
         cfg, rng = self.cfg, self.rng
         along_len = cfg.height_m if side in ("west", "east") else cfg.width_m
         across_len = cfg.width_m if side in ("west", "east") else cfg.height_m
-        row = np.arange(size) // 3                                       # 0 = front row
+        row = np.arange(size) // 3  # 0 = front row
         col = np.arange(size) % 3 - (np.minimum(size - 3 * row, 3) - 1) / 2
         half = cfg.spacing_m * 1.5 + 1.0
         lateral_start = rng.uniform(half, along_len - half)
-        lateral_goal = np.clip(lateral_start + rng.uniform(-0.35, 0.35) * along_len, half,
-                               along_len - half)
+        lateral_goal = np.clip(
+            lateral_start + rng.uniform(-0.35, 0.35) * along_len, half, along_len - half
+        )
         lateral = col * cfg.spacing_m
         depth_start = cfg.entry_margin_m + (row.max() - row) * cfg.spacing_m
         depth_goal = across_len - cfg.entry_margin_m - 0.4 - row * cfg.spacing_m
-        start = np.stack([depth_start, lateral_start + lateral], axis=1)   # (across, along)
+        start = np.stack([depth_start, lateral_start + lateral], axis=1)  # (across, along)
         goal = np.stack([depth_goal, lateral_goal + lateral], axis=1)
         direction = np.array([1.0, 0.0])
-        if side in ("east", "north"):                                    # mirrored across
+        if side in ("east", "north"):  # mirrored across
             start[:, 0] = across_len - start[:, 0]
             goal[:, 0] = across_len - goal[:, 0]
             direction = -direction
-        if side in ("south", "north"):                                   # swap to (x, y)
+        if side in ("south", "north"):  # swap to (x, y)
             start, goal, direction = start[:, ::-1], goal[:, ::-1], direction[::-1]
         return np.ascontiguousarray(start), np.ascontiguousarray(goal), direction.copy()
 
@@ -273,7 +285,7 @@ class Crowd:
         keep = ~(arrived | stuck)
         if keep.all():
             return
-        self.people = [p for p, k in zip(self.people, keep) if k]
+        self.people = [p for p, k in zip(self.people, keep, strict=True) if k]
         self.pos, self.vel = self.pos[keep], self.vel[keep]
 
 

@@ -29,9 +29,19 @@ VERSION = 1
 SUPPORTED_VERSIONS = (1,)
 
 # Why a payload was refused; the daemon counts rejections under these names.
-REJECT_REASONS = ("too_large", "not_msgpack", "not_a_map", "unknown_schema", "unknown_version",
-                  "missing_field", "wrong_type", "bad_length", "non_finite", "too_many_tracks",
-                  "bad_value")
+REJECT_REASONS = (
+    "too_large",
+    "not_msgpack",
+    "not_a_map",
+    "unknown_schema",
+    "unknown_version",
+    "missing_field",
+    "wrong_type",
+    "bad_length",
+    "non_finite",
+    "too_many_tracks",
+    "bad_value",
+)
 # Raised by encode_predictions for a query about a track the tick does not hold.
 UNKNOWN_TRACK = "unknown_track"
 
@@ -69,13 +79,13 @@ class Detections:
 
     def tracks(self) -> list[tuple]:
         """-> [(track_id, x, y), ...] with Python floats: what SceneEngine.push takes."""
-        return [(tid, x, y) for tid, (x, y) in zip(self.ids, self.xy.tolist())]
+        return [(tid, x, y) for tid, (x, y) in zip(self.ids, self.xy.tolist(), strict=True)]
 
 
 # ---- detections ---------------------------------------------------------------------------
 
-def encode_detections(stamp_s, ids, xy, *, frame=None, seq=None, source=None,
-                      binary=True) -> bytes:
+
+def encode_detections(stamp_s, ids, xy, *, frame=None, seq=None, source=None, binary=True) -> bytes:
     """ids: [N] int | str; xy: [N, 2] metres -> msgpack bytes.
 
     binary=True sends xy as float32 bin (8N bytes); False as 2N msgpack floats (float64, exact).
@@ -84,45 +94,77 @@ def encode_detections(stamp_s, ids, xy, *, frame=None, seq=None, source=None,
     """
     ids = _wire_ids(ids)
     xy = _as_rows(xy, len(ids), 2, "xy")
-    message = {"schema": DETECTIONS_SCHEMA, "version": VERSION,
-               "stamp_s": _number_arg(stamp_s, "stamp_s"), "ids": ids,
-               "xy": _f32_bin(xy) if binary else xy.reshape(-1).tolist()}
+    message = {
+        "schema": DETECTIONS_SCHEMA,
+        "version": VERSION,
+        "stamp_s": _number_arg(stamp_s, "stamp_s"),
+        "ids": ids,
+        "xy": _f32_bin(xy) if binary else xy.reshape(-1).tolist(),
+    }
     for name, value, kind in (("frame", frame, str), ("seq", seq, int), ("source", source, str)):
         if value is not None:
             if not isinstance(value, kind) or isinstance(value, bool):
-                raise MessageError("wrong_type", f"{name}: expected {kind.__name__}, got "
-                                   f"{_show(value)}", field=name)
+                raise MessageError(
+                    "wrong_type",
+                    f"{name}: expected {kind.__name__}, got {_show(value)}",
+                    field=name,
+                )
             message[name] = value
     return msgpack.packb(message, use_bin_type=True)
 
 
-def decode_detections(payload: bytes, *, max_bytes: int = 1 << 20,
-                      max_tracks: int = 10_000) -> Detections:
+def decode_detections(
+    payload: bytes, *, max_bytes: int = 1 << 20, max_tracks: int = 10_000
+) -> Detections:
     """msgpack bytes -> Detections (xy [N, 2] float64); raises MessageError."""
     m = _unpack(payload, max_bytes, DETECTIONS_SCHEMA)
     _require(m, "stamp_s", "ids", "xy")
     stamp_s = _number(m, "stamp_s")
     ids = _ids(m, max_tracks)
     xy = _floats(m, "xy", (len(ids), 2), "2 per id")
-    return Detections(stamp_s=stamp_s, ids=ids, xy=xy, frame=_optional(m, "frame", str),
-                      seq=_optional(m, "seq", int), source=_optional(m, "source", str))
+    return Detections(
+        stamp_s=stamp_s,
+        ids=ids,
+        xy=xy,
+        frame=_optional(m, "frame", str),
+        seq=_optional(m, "seq", int),
+        source=_optional(m, "source", str),
+    )
 
 
 # ---- predictions --------------------------------------------------------------------------
 
+
 def summarize(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """samples [K, T, N, 2] -> mean [N, T, 2], cov [N, T, 3] as (xx, xy, yy), divided by K."""
     s = np.asarray(samples, dtype=np.float64)
-    mean = s.mean(axis=0)                                                  # [T, N, 2]
-    d = s - mean                                                           # [K, T, N, 2]
-    cov = np.stack([(d[..., 0] * d[..., 0]).mean(axis=0),
-                    (d[..., 0] * d[..., 1]).mean(axis=0),
-                    (d[..., 1] * d[..., 1]).mean(axis=0)], axis=-1)        # [T, N, 3]
+    mean = s.mean(axis=0)  # [T, N, 2]
+    d = s - mean  # [K, T, N, 2]
+    cov = np.stack(
+        [
+            (d[..., 0] * d[..., 0]).mean(axis=0),
+            (d[..., 0] * d[..., 1]).mean(axis=0),
+            (d[..., 1] * d[..., 1]).mean(axis=0),
+        ],
+        axis=-1,
+    )  # [T, N, 3]
     return mean.transpose(1, 0, 2), cov.transpose(1, 0, 2)
 
 
-def encode_predictions(*, scene, tick, stamp_s, dt_s, model_id, ids, history_len, positions,
-                       samples, summary=False, track=None) -> bytes:
+def encode_predictions(
+    *,
+    scene,
+    tick,
+    stamp_s,
+    dt_s,
+    model_id,
+    ids,
+    history_len,
+    positions,
+    samples,
+    summary=False,
+    track=None,
+) -> bytes:
     """One tick of one scene -> msgpack bytes.
 
     ids: [N]; history_len: [N] observed ticks used; positions: [N, 2] last observed position;
@@ -131,49 +173,71 @@ def encode_predictions(*, scene, tick, stamp_s, dt_s, model_id, ids, history_len
     ==, so the caller turns a selector's "7" into 7 where the ids are ints); absent ->
     MessageError("unknown_track").
     """
-    message, samples = _prediction_message(scene, tick, stamp_s, dt_s, model_id, ids,
-                                           history_len, positions, samples, track)
+    message, samples = _prediction_message(
+        scene, tick, stamp_s, dt_s, model_id, ids, history_len, positions, samples, track
+    )
     return _pack_prediction(message, samples, summary)
 
 
-def encode_full_and_summary(*, scene, tick, stamp_s, dt_s, model_id, ids, history_len,
-                            positions, samples) -> tuple[bytes, bytes]:
+def encode_full_and_summary(
+    *, scene, tick, stamp_s, dt_s, model_id, ids, history_len, positions, samples
+) -> tuple[bytes, bytes]:
     """Both forms of one tick's message, the mean and covariance computed once."""
-    message, samples = _prediction_message(scene, tick, stamp_s, dt_s, model_id, ids,
-                                           history_len, positions, samples, None)
+    message, samples = _prediction_message(
+        scene, tick, stamp_s, dt_s, model_id, ids, history_len, positions, samples, None
+    )
     return _pack_prediction(message, samples, False), _pack_prediction(message, samples, True)
 
 
-def _prediction_message(scene, tick, stamp_s, dt_s, model_id, ids, history_len, positions,
-                        samples, track) -> tuple[dict, np.ndarray]:
+def _prediction_message(
+    scene, tick, stamp_s, dt_s, model_id, ids, history_len, positions, samples, track
+) -> tuple[dict, np.ndarray]:
     """Checked fields of a predictions message but ``summary`` and ``trajectories``."""
     ids = _wire_ids(ids)
     samples = np.asarray(samples)
     if samples.ndim != 4 or samples.shape[2] != len(ids) or samples.shape[3] != 2:
-        raise MessageError("bad_length", f"samples: expected shape [K, T, {len(ids)}, 2], got "
-                           f"{list(samples.shape)}", field="samples")
+        raise MessageError(
+            "bad_length",
+            f"samples: expected shape [K, T, {len(ids)}, 2], got {list(samples.shape)}",
+            field="samples",
+        )
     positions = _as_rows(positions, len(ids), 2, "positions")
     history_len = np.asarray(history_len).reshape(-1)
     if len(history_len) != len(ids):
-        raise MessageError("bad_length", f"history_len: {len(history_len)} values for "
-                           f"{len(ids)} ids", field="history_len")
+        raise MessageError(
+            "bad_length",
+            f"history_len: {len(history_len)} values for {len(ids)} ids",
+            field="history_len",
+        )
     if track is not None:
         index = next((i for i, tid in enumerate(ids) if tid == track), None)
         if index is None:
-            raise MessageError(UNKNOWN_TRACK, f"track: {_show(track)} is not predicted at "
-                               f"tick {tick} of scene {_show(scene)}", field="track")
+            raise MessageError(
+                UNKNOWN_TRACK,
+                f"track: {_show(track)} is not predicted at tick {tick} of scene {_show(scene)}",
+                field="track",
+            )
         keep = slice(index, index + 1)
         ids, positions, history_len = ids[keep], positions[keep], history_len[keep]
         samples = samples[:, :, keep]
     mean, cov = summarize(samples)
     K, T = samples.shape[:2]
-    message = {"schema": PREDICTIONS_SCHEMA, "version": VERSION, "scene": str(scene),
-               "tick": int(tick), "stamp_s": _number_arg(stamp_s, "stamp_s"),
-               "dt_s": _number_arg(dt_s, "dt_s"), "pred_len": int(T), "samples": int(K),
-               "model": str(model_id), "ids": ids,
-               "history_len": [int(h) for h in history_len.tolist()],
-               "position": _f32_bin(positions), "mean": _f32_bin(mean),
-               "cov": _f32_bin(cov)}
+    message = {
+        "schema": PREDICTIONS_SCHEMA,
+        "version": VERSION,
+        "scene": str(scene),
+        "tick": int(tick),
+        "stamp_s": _number_arg(stamp_s, "stamp_s"),
+        "dt_s": _number_arg(dt_s, "dt_s"),
+        "pred_len": int(T),
+        "samples": int(K),
+        "model": str(model_id),
+        "ids": ids,
+        "history_len": [int(h) for h in history_len.tolist()],
+        "position": _f32_bin(positions),
+        "mean": _f32_bin(mean),
+        "cov": _f32_bin(cov),
+    }
     return message, samples
 
 
@@ -184,8 +248,9 @@ def _pack_prediction(message: dict, samples: np.ndarray, summary: bool) -> bytes
     return msgpack.packb(message, use_bin_type=True)
 
 
-def decode_predictions(payload: bytes, *, max_bytes: int = 1 << 26,
-                       max_tracks: int = 10_000) -> dict:
+def decode_predictions(
+    payload: bytes, *, max_bytes: int = 1 << 26, max_tracks: int = 10_000
+) -> dict:
     """msgpack bytes -> dict of the message's fields; raises MessageError.
 
     Arrays are float64 numpy: position [N, 2], mean [N, T, 2], cov [N, T, 3], trajectories
@@ -193,41 +258,75 @@ def decode_predictions(payload: bytes, *, max_bytes: int = 1 << 26,
     (tick + j + 1) * dt_s.
     """
     m = _unpack(payload, max_bytes, PREDICTIONS_SCHEMA)
-    _require(m, "scene", "tick", "stamp_s", "dt_s", "pred_len", "samples", "model", "ids",
-             "history_len", "position", "mean", "cov")
-    out = {"schema": PREDICTIONS_SCHEMA, "version": m["version"], "scene": _typed(m, "scene", str),
-           "tick": _typed(m, "tick", int), "stamp_s": _number(m, "stamp_s"),
-           "dt_s": _number(m, "dt_s"), "model": _typed(m, "model", str)}
+    _require(
+        m,
+        "scene",
+        "tick",
+        "stamp_s",
+        "dt_s",
+        "pred_len",
+        "samples",
+        "model",
+        "ids",
+        "history_len",
+        "position",
+        "mean",
+        "cov",
+    )
+    out = {
+        "schema": PREDICTIONS_SCHEMA,
+        "version": m["version"],
+        "scene": _typed(m, "scene", str),
+        "tick": _typed(m, "tick", int),
+        "stamp_s": _number(m, "stamp_s"),
+        "dt_s": _number(m, "dt_s"),
+        "model": _typed(m, "model", str),
+    }
     if out["dt_s"] <= 0:
         raise MessageError("bad_value", f"dt_s: must be > 0, got {_show(m['dt_s'])}", field="dt_s")
     T, K = _count(m, "pred_len"), _count(m, "samples")
     ids = _ids(m, max_tracks)
     history = m["history_len"]
     if not isinstance(history, list):
-        raise MessageError("wrong_type", f"history_len: expected an array of ints, got "
-                           f"{_show(history)}", field="history_len")
+        raise MessageError(
+            "wrong_type",
+            f"history_len: expected an array of ints, got {_show(history)}",
+            field="history_len",
+        )
     if len(history) != len(ids):
-        raise MessageError("bad_length", f"history_len: {len(history)} values for {len(ids)} ids",
-                           field="history_len")
+        raise MessageError(
+            "bad_length",
+            f"history_len: {len(history)} values for {len(ids)} ids",
+            field="history_len",
+        )
     for i, h in enumerate(history):
         if type(h) is not int:
-            raise MessageError("wrong_type", f"history_len[{i}]: expected an int, got "
-                               f"{_show(h)}", field="history_len")
+            raise MessageError(
+                "wrong_type",
+                f"history_len[{i}]: expected an int, got {_show(h)}",
+                field="history_len",
+            )
     summary = _optional(m, "summary", bool) or False
     N = len(ids)
-    out.update(pred_len=T, samples=K, ids=ids, history_len=np.array(history, dtype=np.int64),
-               position=_floats(m, "position", (N, 2), "2 per id"),
-               mean=_floats(m, "mean", (N, T, 2), "2 per id and step"),
-               cov=_floats(m, "cov", (N, T, 3), "3 per id and step"),
-               trajectories=None, summary=summary)
+    out.update(
+        pred_len=T,
+        samples=K,
+        ids=ids,
+        history_len=np.array(history, dtype=np.int64),
+        position=_floats(m, "position", (N, 2), "2 per id"),
+        mean=_floats(m, "mean", (N, T, 2), "2 per id and step"),
+        cov=_floats(m, "cov", (N, T, 3), "3 per id and step"),
+        trajectories=None,
+        summary=summary,
+    )
     if not summary:
         _require(m, "trajectories")
-        out["trajectories"] = _floats(m, "trajectories", (N, K, T, 2),
-                                      "2 per id, sample and step")
+        out["trajectories"] = _floats(m, "trajectories", (N, K, T, 2), "2 per id, sample and step")
     return out
 
 
 # ---- decoding helpers ---------------------------------------------------------------------
+
 
 def _unpack(payload, max_bytes: int, schema: str) -> dict:
     """Size limit, msgpack, map, schema and version checks common to both messages."""
@@ -239,22 +338,30 @@ def _unpack(payload, max_bytes: int, schema: str) -> dict:
     try:
         # Limits default to the payload size, so a forged length cannot make it allocate more.
         m = msgpack.unpackb(payload, raw=False, strict_map_key=False)
-    except Exception as exc:  # noqa: BLE001 - any failure of the parser means "not msgpack"
-        raise MessageError("not_msgpack", f"payload: {type(exc).__name__}: "
-                           f"{_truncate(str(exc))}") from None
+    except Exception as exc:
+        raise MessageError(
+            "not_msgpack", f"payload: {type(exc).__name__}: {_truncate(str(exc))}"
+        ) from None
     if not isinstance(m, dict):
-        raise MessageError("not_a_map", f"payload: expected a msgpack map, got "
-                           f"{type(m).__name__} {_show(m)}")
+        raise MessageError(
+            "not_a_map", f"payload: expected a msgpack map, got {type(m).__name__} {_show(m)}"
+        )
     if type(m.get("schema")) is not str or m["schema"] != schema:
-        raise MessageError("unknown_schema", f"schema: expected {schema!r}, got "
-                           f"{_show(m.get('schema'))}", field="schema")
+        raise MessageError(
+            "unknown_schema",
+            f"schema: expected {schema!r}, got {_show(m.get('schema'))}",
+            field="schema",
+        )
     _require(m, "version")
     version = _typed(m, "version", int)
     if version not in SUPPORTED_VERSIONS:
         supported = ", ".join(str(v) for v in SUPPORTED_VERSIONS)
-        raise MessageError("unknown_version", f"version: {version} of {schema} is not "
-                           f"supported; this decoder reads version(s) {supported}",
-                           field="version")
+        raise MessageError(
+            "unknown_version",
+            f"version: {version} of {schema} is not "
+            f"supported; this decoder reads version(s) {supported}",
+            field="version",
+        )
     return m
 
 
@@ -267,8 +374,9 @@ def _require(m: dict, *names: str) -> None:
 def _typed(m: dict, name: str, kind: type):
     value = m[name]
     if type(value) is not kind:  # exact: a msgpack bool is not an int here
-        raise MessageError("wrong_type", f"{name}: expected {kind.__name__}, got "
-                           f"{_show(value)}", field=name)
+        raise MessageError(
+            "wrong_type", f"{name}: expected {kind.__name__}, got {_show(value)}", field=name
+        )
     return value
 
 
@@ -279,8 +387,9 @@ def _optional(m: dict, name: str, kind: type):
 def _number(m: dict, name: str) -> float:
     value = m[name]
     if type(value) not in (int, float):
-        raise MessageError("wrong_type", f"{name}: expected a number, got {_show(value)}",
-                           field=name)
+        raise MessageError(
+            "wrong_type", f"{name}: expected a number, got {_show(value)}", field=name
+        )
     value = float(value)
     if not math.isfinite(value):
         raise MessageError("non_finite", f"{name}: must be finite, got {value}", field=name)
@@ -297,16 +406,23 @@ def _count(m: dict, name: str) -> int:
 def _ids(m: dict, max_tracks: int) -> list:
     ids = m["ids"]
     if not isinstance(ids, list):
-        raise MessageError("wrong_type", f"ids: expected an array of track ids, got "
-                           f"{_show(ids)}", field="ids")
+        raise MessageError(
+            "wrong_type", f"ids: expected an array of track ids, got {_show(ids)}", field="ids"
+        )
     if len(ids) > max_tracks:
-        raise MessageError("too_many_tracks", f"ids: {len(ids)} tracks exceeds "
-                           f"max_tracks={max_tracks}", field="ids")
+        raise MessageError(
+            "too_many_tracks",
+            f"ids: {len(ids)} tracks exceeds max_tracks={max_tracks}",
+            field="ids",
+        )
     for i, tid in enumerate(ids):
         if not _valid_id(tid):
-            raise MessageError("wrong_type", f"ids[{i}]: a track id is an int64 or a non-empty "
-                               f"str of <= {MAX_ID_BYTES} utf-8 bytes, got {_show(tid)}",
-                               field="ids")
+            raise MessageError(
+                "wrong_type",
+                f"ids[{i}]: a track id is an int64 or a non-empty "
+                f"str of <= {MAX_ID_BYTES} utf-8 bytes, got {_show(tid)}",
+                field="ids",
+            )
     return ids
 
 
@@ -321,29 +437,39 @@ def _floats(m: dict, name: str, shape: tuple, per: str) -> np.ndarray:
     value, count = m[name], math.prod(shape)
     if isinstance(value, bytes):
         if len(value) != 4 * count:
-            raise MessageError("bad_length", f"{name}: {len(value)} bytes, expected {4 * count} "
-                               f"(float32, {per})", field=name)
+            raise MessageError(
+                "bad_length",
+                f"{name}: {len(value)} bytes, expected {4 * count} (float32, {per})",
+                field=name,
+            )
         array = np.frombuffer(value, dtype=_F32).astype(np.float64)
     elif isinstance(value, list):
         if len(value) != count:
-            raise MessageError("bad_length", f"{name}: {len(value)} numbers, expected {count} "
-                               f"({per})", field=name)
+            raise MessageError(
+                "bad_length", f"{name}: {len(value)} numbers, expected {count} ({per})", field=name
+            )
         for i, v in enumerate(value):
             if type(v) not in (int, float):
-                raise MessageError("wrong_type", f"{name}[{i}]: expected a number, got "
-                                   f"{_show(v)}", field=name)
+                raise MessageError(
+                    "wrong_type", f"{name}[{i}]: expected a number, got {_show(v)}", field=name
+                )
         array = np.array(value, dtype=np.float64)
     else:
-        raise MessageError("wrong_type", f"{name}: expected float32 bin or an array of numbers, "
-                           f"got {_show(value)}", field=name)
+        raise MessageError(
+            "wrong_type",
+            f"{name}: expected float32 bin or an array of numbers, got {_show(value)}",
+            field=name,
+        )
     bad = np.flatnonzero(~np.isfinite(array))
     if len(bad):
-        raise MessageError("non_finite", f"{name}[{bad[0]}]: must be finite, got "
-                           f"{array[bad[0]]}", field=name)
+        raise MessageError(
+            "non_finite", f"{name}[{bad[0]}]: must be finite, got {array[bad[0]]}", field=name
+        )
     return array.reshape(shape)
 
 
 # ---- encoding helpers ---------------------------------------------------------------------
+
 
 def _wire_ids(ids) -> list:
     """Track ids as msgpack-ready Python ints and strs (numpy scalars converted)."""
@@ -354,9 +480,12 @@ def _wire_ids(ids) -> list:
         elif isinstance(tid, str):
             tid = str(tid)
         if not _valid_id(tid):
-            raise MessageError("wrong_type", f"ids[{i}]: a track id is an int64 or a non-empty "
-                               f"str of <= {MAX_ID_BYTES} utf-8 bytes, got {_show(tid)}",
-                               field="ids")
+            raise MessageError(
+                "wrong_type",
+                f"ids[{i}]: a track id is an int64 or a non-empty "
+                f"str of <= {MAX_ID_BYTES} utf-8 bytes, got {_show(tid)}",
+                field="ids",
+            )
         out.append(tid)
     return out
 
@@ -366,8 +495,11 @@ def _as_rows(values, n: int, width: int, name: str) -> np.ndarray:
     if array.size == 0 and n == 0:
         return array.reshape(0, width)
     if array.shape != (n, width):
-        raise MessageError("bad_length", f"{name}: expected shape [{n}, {width}], got "
-                           f"{list(array.shape)}", field=name)
+        raise MessageError(
+            "bad_length",
+            f"{name}: expected shape [{n}, {width}], got {list(array.shape)}",
+            field=name,
+        )
     return array
 
 
@@ -378,8 +510,9 @@ def _f32_bin(array: np.ndarray) -> bytes:
 
 def _number_arg(value, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise MessageError("wrong_type", f"{name}: expected a number, got {_show(value)}",
-                           field=name)
+        raise MessageError(
+            "wrong_type", f"{name}: expected a number, got {_show(value)}", field=name
+        )
     return float(value)
 
 
@@ -388,4 +521,4 @@ def _show(value) -> str:
 
 
 def _truncate(text: str) -> str:
-    return text if len(text) <= _SHOW_CHARS else text[:_SHOW_CHARS - 3] + "..."
+    return text if len(text) <= _SHOW_CHARS else text[: _SHOW_CHARS - 3] + "..."

@@ -8,13 +8,13 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from starnetd.research import data
-from starnetd.research.batch import collate
 from starnetd.config import EngineConfig
 from starnetd.engine.noise import sample_noise
-from starnetd.model.fused import select_rollout
-from starnetd.research.evaluate import replay_recording, run_evaluation, streamed_samples
 from starnetd.engine.streaming import REJECT_REASONS, SceneEngine
+from starnetd.model.fused import select_rollout
+from starnetd.research import data
+from starnetd.research.batch import collate
+from starnetd.research.evaluate import replay_recording, run_evaluation, streamed_samples
 
 
 def _batch_samples(model, w, samples=20, pred_len=12, seed=0):
@@ -31,7 +31,7 @@ def test_replay_equals_batch_model_on_every_zara1_target(zara1_model, zara1_test
     worst = 0.0
     for w in windows:
         offline = _batch_samples(zara1_model, w)
-        streamed = streamed_samples(preds, w)          # raises if the decoded sets differ
+        streamed = streamed_samples(preds, w)  # raises if the decoded sets differ
         worst = max(worst, float(np.abs(offline - streamed)[:, :, w.target].max()))
     assert worst < 1e-5, worst
 
@@ -41,7 +41,9 @@ def test_eval_streaming_prints_the_same_metrics(data_root):
     kw = dict(dataset="zara1", model_path="models/starnet-zara1.pt", data_root=data_root)
     batch = run_evaluation(**kw)
     stream = run_evaluation(streaming=True, **kw)
-    assert (batch["windows"], batch["agents"]) == (stream["windows"], stream["agents"]) == (602, 2253)
+    assert (
+        (batch["windows"], batch["agents"]) == (stream["windows"], stream["agents"]) == (602, 2253)
+    )
     for key in ("ade", "fde", "ade_joint", "fde_joint"):
         assert stream[key] == pytest.approx(batch[key], abs=1e-6), key
 
@@ -61,25 +63,41 @@ def _upsampled_frames(rec: data.Recording, per_tick: int, jitter_s: float = 0.0,
     stamps = rec.timestamps_s()
     frames = []
     for f in range(len(rec.frames)):
-        cur = {int(rec.ped_ids[c]): rec.positions[f, c].astype(np.float64)
-               for c in np.flatnonzero(rec.present[f])}
+        cur = {
+            int(rec.ped_ids[c]): rec.positions[f, c].astype(np.float64)
+            for c in np.flatnonzero(rec.present[f])
+        }
         if f > 0 and rec.frames[f] - rec.frames[f - 1] == data.FRAME_STEP:
-            prev = {int(rec.ped_ids[c]): rec.positions[f - 1, c].astype(np.float64)
-                    for c in np.flatnonzero(rec.present[f - 1])}
+            prev = {
+                int(rec.ped_ids[c]): rec.positions[f - 1, c].astype(np.float64)
+                for c in np.flatnonzero(rec.present[f - 1])
+            }
             for i in range(1, per_tick):
                 w = i / per_tick + rng.uniform(-jitter_s, jitter_s) / data.DT_S
                 t = stamps[f - 1] + w * data.DT_S
-                frames.append((t, [(k, *(prev[k] + w * (cur[k] - prev[k]))) for k in prev if k in cur]))
+                frames.append(
+                    (t, [(k, *(prev[k] + w * (cur[k] - prev[k]))) for k in prev if k in cur])
+                )
         w = 0.0
         if jitter_s and f > 0:
             # jitter the on-tick frame too: then the tick itself is interpolated
             w = rng.uniform(0, jitter_s)
             nxt = f + 1 < len(rec.frames) and rec.frames[f + 1] - rec.frames[f] == data.FRAME_STEP
             if nxt and w > 0:
-                after = {int(rec.ped_ids[c]): rec.positions[f + 1, c].astype(np.float64)
-                         for c in np.flatnonzero(rec.present[f + 1])}
-                frames.append((stamps[f] + w, [(k, *(cur[k] + w / data.DT_S * (after[k] - cur[k])))
-                                               for k in cur if k in after]))
+                after = {
+                    int(rec.ped_ids[c]): rec.positions[f + 1, c].astype(np.float64)
+                    for c in np.flatnonzero(rec.present[f + 1])
+                }
+                frames.append(
+                    (
+                        stamps[f] + w,
+                        [
+                            (k, *(cur[k] + w / data.DT_S * (after[k] - cur[k])))
+                            for k in cur
+                            if k in after
+                        ],
+                    )
+                )
                 continue
         frames.append((stamps[f], [(k, *v) for k, v in cur.items()]))
     return frames
@@ -108,8 +126,9 @@ def _compare(a, b, tol):
 def test_ten_hertz_input_gives_the_same_predictions(random_model, zara1_test):
     # The first 300 frames (2 minutes, a few dozen people entering and leaving) are enough.
     full = zara1_test[0]
-    rec = data.Recording(full.name, full.frames[:300], full.ped_ids, full.positions[:300],
-                         full.present[:300])
+    rec = data.Recording(
+        full.name, full.frames[:300], full.ped_ids, full.positions[:300], full.present[:300]
+    )
     cfg = EngineConfig(samples=4, max_tracks=500)
     base = _run(SceneEngine(random_model, cfg), _upsampled_frames(rec, 1))
     fast = _run(SceneEngine(random_model, cfg), _upsampled_frames(rec, 4))
@@ -127,7 +146,9 @@ def test_jittered_frames_are_resampled_at_tick_times(random_model):
         return [(i, *(x0[i] + v[i] * t)) for i in range(6)]
 
     ticks = [(0.4 * k, frame(0.4 * k)) for k in range(30)]
-    stamps = np.arange(0, 0.4 * 29, 1 / 15) + rng.uniform(-0.02, 0.02, len(np.arange(0, 0.4 * 29, 1 / 15)))
+    stamps = np.arange(0, 0.4 * 29, 1 / 15) + rng.uniform(
+        -0.02, 0.02, len(np.arange(0, 0.4 * 29, 1 / 15))
+    )
     stamps = np.concatenate([[0.0], np.sort(stamps[1:])])
     jittered = [(t, frame(t)) for t in stamps]
     cfg = EngineConfig(samples=4, max_gap_ticks=2)
@@ -142,8 +163,11 @@ def test_noise_does_not_depend_on_track_order(random_model):
     frames = [(0.4 * k, [(i, 0.5 * i + 0.3 * k, 0.1 * i * k) for i in range(6)]) for k in range(5)]
     rev = [(t, dets[::-1]) for t, dets in frames]
     cfg = EngineConfig(samples=3)
-    _compare(_run(SceneEngine(random_model, cfg), frames), _run(SceneEngine(random_model, cfg), rev),
-             1e-5)
+    _compare(
+        _run(SceneEngine(random_model, cfg), frames),
+        _run(SceneEngine(random_model, cfg), rev),
+        1e-5,
+    )
 
 
 def _walkers(ticks, ids, dt=0.4):
@@ -169,41 +193,60 @@ def test_bad_frames_are_rejected_counted_and_harmless(random_model):
                 r = engine.push(t + 0.01, dets_bad)
                 assert not r.accepted and r.reason == reason and r.detail
             assert engine.push(float("nan"), []).reason == "bad_timestamp"
+            assert engine.push(t + 1e4, dets).reason == "future_timestamp"  # one spoofed frame
         r = engine.push(t, dets)
         assert r.accepted
         if k == 4:
-            assert engine.push(t, dets).reason == "stale_timestamp"      # repeated
+            assert engine.push(t, dets).reason == "stale_timestamp"  # repeated
             assert engine.push(t - 0.2, dets).reason == "stale_timestamp"  # backwards
         for p in r.predictions:
             out[p.scene_tick] = p
     _compare(clean, out, 0.0)
     c = engine.counters
-    assert c["rejected"] == len(bad) + 3 and c["frames"] == c["accepted"] + c["rejected"]
+    assert c["rejected"] == len(bad) + 4 and c["frames"] == c["accepted"] + c["rejected"]
     for reason in REJECT_REASONS:
         assert c[f"rejected_{reason}"] >= 1, reason
 
 
 def test_a_jump_back_resets_the_scene(random_model):
     engine = SceneEngine(random_model, EngineConfig(samples=2, reset_backward_s=5.0))
-    _run(engine, _walkers(20, [1, 2]))                 # up to 7.6 s
+    _run(engine, _walkers(20, [1, 2]))  # up to 7.6 s
     assert engine.push(4.0, [(1, 0.0, 0.0)]).reason == "stale_timestamp"  # 3.6 s back
     r = engine.push(0.0, [(1, 0.0, 0.0)])
     assert r.accepted and engine.counters["scene_resets"] == 1
     assert list(engine.tracks) == [1] and engine.tracks[1].first_tick == 0
 
 
+def test_a_clock_far_ahead_is_refused_until_frames_confirm_it(random_model):
+    cfg = EngineConfig(samples=2, max_forward_jump_s=30.0, future_confirm_frames=3)
+    engine = SceneEngine(random_model, cfg)
+    _run(engine, _walkers(5, [1, 2]))  # up to 1.6 s
+    dets = [(1, 0.0, 0.0), (2, 1.0, 0.0)]
+    # scattered far-future stamps never agree with each other: each is refused
+    for stamp in (5e3, 9e5, 2e3):
+        assert engine.push(stamp, dets).reason == "future_timestamp"
+    assert engine.push(2.0, dets).accepted  # the real clock goes on, the scene unharmed
+    assert engine.counters["scene_resets"] == 0 and set(engine.tracks) == {1, 2}
+    # a tracker restarted with a new clock: three frames in a row, 0.4 s apart
+    assert engine.push(1000.0, dets).reason == "future_timestamp"
+    assert engine.push(1000.4, dets).reason == "future_timestamp"
+    r = engine.push(1000.8, dets)
+    assert r.accepted and engine.counters["scene_resets"] == 1
+    assert engine.push(1001.2, dets).accepted
+
+
 def test_gaps_are_bridged_then_restart_then_time_out(random_model):
     cfg = EngineConfig(samples=2, max_gap_ticks=2, track_timeout_s=2.0)
     engine = SceneEngine(random_model, cfg)
     frames = _walkers(4, [1, 2])
-    frames += [(0.4 * 4, [(1, 1.6, 0.0)])]                                    # 2 missing
-    frames += [(0.4 * 5, [(1, 2.0, 0.0), (2, 2.0 + 1, 0.2)])]                # 2 back: bridged
+    frames += [(0.4 * 4, [(1, 1.6, 0.0)])]  # 2 missing
+    frames += [(0.4 * 5, [(1, 2.0, 0.0), (2, 2.0 + 1, 0.2)])]  # 2 back: bridged
     _run(engine, frames)
     assert engine.counters["ticks_bridged"] == 1
-    assert engine.tracks[2].first_tick == 0                                  # same run
+    assert engine.tracks[2].first_tick == 0  # same run
     r = engine.push(0.4 * 6, [(1, 2.4, 0.0), (2, 3.4, 0.2)])
     p = r.predictions[0]
-    assert dict(zip(p.track_ids, p.history_len))[2] == 7                     # 0..6 bridged
+    assert dict(zip(p.track_ids, p.history_len, strict=True))[2] == 7  # 0..6 bridged
     # track 2 missing for 3 ticks (> max_gap_ticks): its history restarts
     for k in (7, 8, 9):
         engine.push(0.4 * k, [(1, 0.4 * k, 0.0)])
@@ -228,12 +271,30 @@ def _assert_consistent(engine):
 
 
 event = st.one_of(
-    st.tuples(st.just("frame"), st.floats(0.05, 1.5),
-              st.lists(st.tuples(st.integers(0, 12), st.floats(-20, 20), st.floats(-20, 20)),
-                       max_size=10, unique_by=lambda d: d[0])),
-    st.tuples(st.just("bad"), st.floats(-1.0, 1.0),
-              st.sampled_from([[(1, math.nan, 0.0)], [(1, 0.0, math.inf)], [(2, 0, 0), (2, 1, 1)],
-                               [(None, 0, 0)], [("x", 1e12, 0)], "garbage", [(1, 2)]])),
+    st.tuples(
+        st.just("frame"),
+        st.floats(0.05, 1.5),
+        st.lists(
+            st.tuples(st.integers(0, 12), st.floats(-20, 20), st.floats(-20, 20)),
+            max_size=10,
+            unique_by=lambda d: d[0],
+        ),
+    ),
+    st.tuples(
+        st.just("bad"),
+        st.floats(-1.0, 1.0),
+        st.sampled_from(
+            [
+                [(1, math.nan, 0.0)],
+                [(1, 0.0, math.inf)],
+                [(2, 0, 0), (2, 1, 1)],
+                [(None, 0, 0)],
+                [("x", 1e12, 0)],
+                "garbage",
+                [(1, 2)],
+            ]
+        ),
+    ),
     st.tuples(st.just("back"), st.floats(0.0, 30.0), st.just([])),
 )
 
@@ -273,9 +334,9 @@ def test_memory_stays_bounded_with_100k_ids(random_model):
         assert r.accepted, r.detail
         if k == 100:
             rss_warm = _rss_bytes()
-        assert len(engine.tracks) <= (life + 2) * per_frame   # live + lingering until timeout
+        assert len(engine.tracks) <= (life + 2) * per_frame  # live + lingering until timeout
     assert engine.counters["tracks_started"] == total
-    assert _rss_bytes() - rss_warm < 20 * 2**20                  # no growth with ids churned
-    for k in range(1, 5):                                         # everyone times out
+    assert _rss_bytes() - rss_warm < 20 * 2**20  # no growth with ids churned
+    for k in range(1, 5):  # everyone times out
         engine.push(0.4 * (total // per_frame + life + k), [])
     assert not engine.tracks and len(engine._free_slots) == cfg.max_tracks

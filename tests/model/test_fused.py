@@ -9,8 +9,13 @@ from starnetd.config import ModelConfig
 from starnetd.engine.noise import sample_noise
 from starnetd.model import fused as fused_module
 from starnetd.model.checkpoint import load_model
-from starnetd.model.fused import (REFERENCE_ENV, FusedRollout, FusedUnsupported, fused_rollout,
-                                  select_rollout)
+from starnetd.model.fused import (
+    REFERENCE_ENV,
+    FusedRollout,
+    FusedUnsupported,
+    fused_rollout,
+    select_rollout,
+)
 from starnetd.model.starnet import StarNet
 from starnetd.research import data
 from starnetd.research.batch import collate
@@ -27,10 +32,13 @@ def _both(model, b, samples=6, pred_len=12, seed=0):
     return fused, reference
 
 
-@pytest.mark.parametrize("chunk_rows,one_hot_streams,interaction",
-                         [(1024, 8, True), (7, 8, True), (1024, 1000, True), (1024, 8, False)])
+@pytest.mark.parametrize(
+    "chunk_rows,one_hot_streams,interaction",
+    [(1024, 8, True), (7, 8, True), (1024, 1000, True), (1024, 8, False)],
+)
 def test_fused_matches_the_reference_however_it_is_chunked(
-        zara1_test, monkeypatch, chunk_rows, one_hot_streams, interaction):
+    zara1_test, monkeypatch, chunk_rows, one_hot_streams, interaction
+):
     """Whatever the sample chunking and whichever way the per-stream gate terms are added
     (gathered for these 15 windows' streams, or by one-hot rows when the limit is raised)."""
     monkeypatch.setattr(fused_module, "ROLLOUT_CHUNK_ROWS", chunk_rows)
@@ -41,8 +49,7 @@ def test_fused_matches_the_reference_however_it_is_chunked(
     torch.testing.assert_close(fused, reference, atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("name", ["best.pt", "starnet-zara1.pt", "starnet-eth.pt",
-                                  "lstm-zara1.pt"])
+@pytest.mark.parametrize("name", ["best.pt", "starnet-zara1.pt", "starnet-eth.pt", "lstm-zara1.pt"])
 def test_fused_matches_the_reference_on_the_shipped_checkpoints(zara1_test, name):
     model, _ = load_model(MODELS / name)
     fused, reference = _both(model, collate(data.windows(zara1_test)[:40]), samples=20)
@@ -52,11 +59,14 @@ def test_fused_matches_the_reference_on_the_shipped_checkpoints(zara1_test, name
     assert float((fused - reference).abs().max()) < 5e-5
 
 
-@pytest.mark.parametrize("cfg", [
-    ModelConfig(crowd_embed=32, hub_hidden=16, host_hidden=48, noise_dim=4),
-    ModelConfig(crowd_embed=96, hub_hidden=40, host_hidden=80, noise_dim=12),
-    ModelConfig(crowd_embed=16, hub_hidden=8, host_hidden=24, noise_dim=2, interaction=False),
-])
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        ModelConfig(crowd_embed=32, hub_hidden=16, host_hidden=48, noise_dim=4),
+        ModelConfig(crowd_embed=96, hub_hidden=40, host_hidden=80, noise_dim=12),
+        ModelConfig(crowd_embed=16, hub_hidden=8, host_hidden=24, noise_dim=2, interaction=False),
+    ],
+)
 def test_fused_matches_the_reference_at_other_sizes(zara1_test, cfg):
     torch.manual_seed(3)
     model = StarNet(cfg).eval()
@@ -71,7 +81,7 @@ def test_fused_layout_follows_weight_updates(zara1_test):
     b = collate(data.windows(zara1_test)[:3])
     before, _ = _both(model, b)
     with torch.no_grad():
-        model.head.bias.add_(1.0)               # an optimiser step is also in place
+        model.head.bias.add_(1.0)  # an optimiser step is also in place
     after, reference = _both(model, b)
     torch.testing.assert_close(after[:, 0], before[:, 0] + 1.0, atol=1e-5, rtol=0)
     torch.testing.assert_close(after, reference, atol=1e-5, rtol=0)
@@ -90,11 +100,11 @@ def test_its_assumptions_are_checked(zara1_test):
     model = StarNet()
     z = sample_noise(0, b.agent_key, b.agent_tick, 2, model.cfg.noise_dim)
     with pytest.raises(FusedUnsupported, match="no backward"):
-        model(b, z, 12, rollout=select_rollout(model, fused=True))     # autograd on
+        model(b, z, 12, rollout=select_rollout(model, fused=True))  # autograd on
     with pytest.raises(FusedUnsupported, match="float32"), torch.no_grad():
         model(b, z.double(), 12, rollout=select_rollout(model, fused=True))
     biased = StarNet()
-    biased.host_embed = torch.nn.Linear(2, biased.cfg.crowd_embed)       # W5 with a bias
+    biased.host_embed = torch.nn.Linear(2, biased.cfg.crowd_embed)  # W5 with a bias
     with pytest.raises(FusedUnsupported, match="no bias"):
         FusedRollout(biased)
     with pytest.raises(FusedUnsupported, match="float64"):

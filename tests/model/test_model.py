@@ -2,12 +2,12 @@ import numpy as np
 import pytest
 import torch
 
-from starnetd.research import data
-from starnetd.research.batch import collate
-from starnetd.model.checkpoint import CheckpointError, load_model, save_model
 from starnetd.config import ModelConfig
 from starnetd.engine.noise import sample_noise
+from starnetd.model.checkpoint import CheckpointError, load_model, save_model
 from starnetd.model.starnet import CrowdLayout, StarNet
+from starnetd.research import data
+from starnetd.research.batch import collate
 
 
 def _predict(model, b, samples=4, pred_len=12, seed=0):
@@ -41,7 +41,7 @@ def test_absent_pedestrian_in_a_window_does_not_change_predictions(random_model,
     w = next(w for w in data.windows(zara1_test) if (~w.observed).any())
     b = collate([w])
     ref = _predict(random_model, b)
-    b.obs[~b.observed] = 1e3        # garbage where nobody was observed
+    b.obs[~b.observed] = 1e3  # garbage where nobody was observed
     assert torch.equal(_predict(random_model, b), ref)
 
 
@@ -59,18 +59,26 @@ def test_batch_composition_does_not_change_a_window(random_model, zara1_test):
     together = _predict(random_model, collate(ws))
     b0 = collate(ws[:1])
     alone = _predict(random_model, b0)
-    torch.testing.assert_close(together[:, :, :b0.agent_ped.shape[0]], alone, atol=1e-5, rtol=0)
+    torch.testing.assert_close(together[:, :, : b0.agent_ped.shape[0]], alone, atol=1e-5, rtol=0)
 
 
 def test_checkpoint_round_trip_with_weights_only(tmp_path, random_model, zara1_test):
     path = tmp_path / "m.pt"
-    save_model(path, random_model, dt_s=0.4, obs_len=8, pred_len=12, min_obs=2,
-               train_sets=["zara1"], val_metrics={"ade": 1.0})
+    save_model(
+        path,
+        random_model,
+        dt_s=0.4,
+        obs_len=8,
+        pred_len=12,
+        min_obs=2,
+        train_sets=["zara1"],
+        val_metrics={"ade": 1.0},
+    )
     model, meta = load_model(path)
     assert meta["dt_s"] == 0.4 and meta["obs_len"] == 8 and meta["parameters"] == 88_834
     b = collate(data.windows(zara1_test)[:3])
     assert torch.equal(_predict(model, b), _predict(random_model, b))
-    raw = torch.load(path, weights_only=True)      # plain tensors and primitives only
+    raw = torch.load(path, weights_only=True)  # plain tensors and primitives only
     assert raw["format"] == "starnetd-checkpoint/1"
 
 
@@ -78,6 +86,7 @@ def test_unsafe_or_foreign_checkpoints_are_refused(tmp_path):
     class Evil:
         def __reduce__(self):
             return (print, ("pwned",))
+
     bad = tmp_path / "evil.pt"
     torch.save({"format": "starnetd-checkpoint/1", "x": Evil()}, bad)
     with pytest.raises(CheckpointError, match="cannot be loaded safely"):
@@ -93,13 +102,14 @@ def test_unsafe_or_foreign_checkpoints_are_refused(tmp_path):
 def test_short_training_lowers_the_loss(zara1_test):
     from starnetd.research.batch import rotation_matrices
     from starnetd.research.train import variety_loss
+
     torch.manual_seed(0)
     model = StarNet()
     optim = torch.optim.Adam(model.parameters(), lr=3e-3)
     ws = data.windows(zara1_test)[:48]
     rng = np.random.default_rng(0)
     losses = []
-    for step in range(30):
+    for _ in range(30):
         group = [ws[i] for i in rng.choice(len(ws), 16, replace=False)]
         b = collate(group, rotation_matrices(rng.uniform(0, 2 * np.pi, len(group))))
         loss = variety_loss(model(b, torch.randn(4, b.agent_ped.shape[0], 8), 12), b, "agent")
@@ -119,9 +129,77 @@ def test_rotation_invariance_is_learned(data_root):
     The bounds below are a few times that spread (the invariance is learned, so approximate).
     """
     from starnetd.research.evaluate import run_evaluation
+
     kw = dict(dataset="zara1", model_path="models/starnet-zara1.pt", data_root=data_root)
     ref = run_evaluation(**kw)
     for deg in (90.0, 217.0):
         rot = run_evaluation(rotation_deg=deg, **kw)
         assert abs(rot["ade"] - ref["ade"]) < 0.02, (deg, rot["ade"], ref["ade"])
         assert abs(rot["fde"] - ref["fde"]) < 0.04, (deg, rot["fde"], ref["fde"])
+
+
+def _saved(tmp_path, model, name="m.pt", **overrides) -> dict:
+    """A valid checkpoint's payload, to be broken by a test and saved again."""
+    path = tmp_path / name
+    save_model(path, model, dt_s=0.4, obs_len=8, pred_len=12, min_obs=2)
+    payload = torch.load(path, weights_only=True)
+    payload.update(overrides)
+    return payload
+
+
+def _break(payload: dict, how: str) -> dict:
+    state = payload["state_dict"]
+    if how == "wrong_shapes":
+        state["head.weight"] = torch.zeros(3, 64)
+    elif how == "wrong_dtype":
+        state["head.weight"] = state["head.weight"].double()
+    elif how == "missing_weight":
+        del state["encoder.weight_ih"]
+    elif how == "extra_weight":
+        state["stray.weight"] = torch.zeros(2)
+    elif how == "missing_metadata":
+        del payload["dt_s"]
+    elif how == "bad_metadata":
+        payload["obs_len"] = "eight"
+    elif how == "bad_model_config":
+        payload["model_config"] = {**payload["model_config"], "host_hidden": -4}
+    elif how == "unknown_model_config":
+        payload["model_config"] = {**payload["model_config"], "depth": 3}
+    elif how == "model_config_disagrees":
+        payload["model_config"] = {**payload["model_config"], "host_hidden": 32}
+    elif how == "parameter_count":
+        payload["parameters"] = 1
+    return payload
+
+
+@pytest.mark.parametrize(
+    "how,needle",
+    [
+        ("wrong_shapes", "does not fit"),
+        ("wrong_dtype", "float64"),
+        ("missing_weight", "does not fit"),
+        ("extra_weight", "does not fit"),
+        ("missing_metadata", "'dt_s'"),
+        ("bad_metadata", "'obs_len'"),
+        ("bad_model_config", "host_hidden"),
+        ("unknown_model_config", "depth"),
+        ("model_config_disagrees", "does not fit"),
+        ("parameter_count", "parameters"),
+    ],
+)
+def test_every_broken_checkpoint_is_a_checkpoint_error(tmp_path, random_model, how, needle):
+    path = tmp_path / f"{how}.pt"
+    torch.save(_break(_saved(tmp_path, random_model), how), path)
+    with pytest.raises(CheckpointError, match=needle):
+        load_model(path)
+
+
+def test_a_truncated_checkpoint_is_a_checkpoint_error(tmp_path, random_model):
+    path = tmp_path / "whole.pt"
+    save_model(path, random_model, dt_s=0.4, obs_len=8, pred_len=12)
+    data_bytes = path.read_bytes()
+    for keep in (0, 100, len(data_bytes) // 2, len(data_bytes) - 10):
+        cut = tmp_path / f"cut{keep}.pt"
+        cut.write_bytes(data_bytes[:keep])
+        with pytest.raises(CheckpointError, match="cannot be loaded safely"):
+            load_model(cut)

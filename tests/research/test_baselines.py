@@ -6,14 +6,34 @@ from starnetd.research.evaluate import evaluate_windows
 
 # shared/notes/accuracy-anchors.md, "CVM / CVM-S, SGAN protocol (ours)": ADE, FDE per set.
 ANCHORS = {
-    (12, "cvm"): {"eth": (1.00, 2.23), "hotel": (0.32, 0.62), "univ": (0.52, 1.17),
-                  "zara1": (0.43, 0.96), "zara2": (0.33, 0.73)},
-    (12, "cvm-s"): {"eth": (0.86, 1.89), "hotel": (0.25, 0.46), "univ": (0.39, 0.82),
-                    "zara1": (0.31, 0.62), "zara2": (0.23, 0.48)},
-    (8, "cvm"): {"eth": (0.67, 1.36), "hotel": (0.26, 0.48), "univ": (0.31, 0.67),
-                 "zara1": (0.25, 0.54), "zara2": (0.21, 0.45)},
-    (8, "cvm-s"): {"eth": (0.52, 0.98), "hotel": (0.18, 0.32), "univ": (0.23, 0.45),
-                   "zara1": (0.18, 0.34), "zara2": (0.14, 0.29)},
+    (12, "cvm"): {
+        "eth": (1.00, 2.23),
+        "hotel": (0.32, 0.62),
+        "univ": (0.52, 1.17),
+        "zara1": (0.43, 0.96),
+        "zara2": (0.33, 0.73),
+    },
+    (12, "cvm-s"): {
+        "eth": (0.86, 1.89),
+        "hotel": (0.25, 0.46),
+        "univ": (0.39, 0.82),
+        "zara1": (0.31, 0.62),
+        "zara2": (0.23, 0.48),
+    },
+    (8, "cvm"): {
+        "eth": (0.67, 1.36),
+        "hotel": (0.26, 0.48),
+        "univ": (0.31, 0.67),
+        "zara1": (0.25, 0.54),
+        "zara2": (0.21, 0.45),
+    },
+    (8, "cvm-s"): {
+        "eth": (0.52, 0.98),
+        "hotel": (0.18, 0.32),
+        "univ": (0.23, 0.45),
+        "zara1": (0.18, 0.34),
+        "zara2": (0.14, 0.29),
+    },
 }
 
 
@@ -21,14 +41,16 @@ ANCHORS = {
 def test_baselines_match_reference_figures(data_root, pred_len, name):
     for dataset, (ade, fde) in ANCHORS[(pred_len, name)].items():
         windows = data.windows(data.load_split(data_root, dataset, "test"), pred_len=pred_len)
-        r = evaluate_windows(windows, lambda b, k, t: predict_baseline(name, b, k, t, 0), 20,
-                             pred_len)
+        r = evaluate_windows(
+            windows, lambda b, k, t: predict_baseline(name, b, k, t, 0), 20, pred_len
+        )
         assert r["ade"] == pytest.approx(ade, abs=0.01), (dataset, r)
         assert r["fde"] == pytest.approx(fde, abs=0.01), (dataset, r)
 
 
 def test_cvm_is_deterministic_and_cvm_s_is_not(zara1_test):
     from starnetd.research.batch import collate
+
     b = collate(data.windows(zara1_test)[:5])
     cvm = predict_baseline("cvm", b, 3, 12, 0)
     assert (cvm[0] == cvm[2]).all()

@@ -18,16 +18,16 @@ def test_standard_test_counts(data_root, dataset):
 def test_decoded_agents_follow_the_streaming_rule(zara1_test):
     rec = zara1_test[0]
     for w in data.windows(zara1_test)[::25]:
-        assert w.observed[-1, w.agents].all()              # observed at the decision tick
+        assert w.observed[-1, w.agents].all()  # observed at the decision tick
         run = 8 - w.agent_start
         assert (run >= 2).all()
-        for a, start in zip(w.agents, w.agent_start):
-            assert w.observed[start:, a].all()               # contiguous up to the tick
+        for a, start in zip(w.agents, w.agent_start, strict=True):
+            assert w.observed[start:, a].all()  # contiguous up to the tick
             if start > 0:
-                assert not w.observed[start - 1, a]          # and not longer
+                assert not w.observed[start - 1, a]  # and not longer
         # targets are exactly the agents present in all 20 frames
         first = int(np.searchsorted(rec.frames, w.first_frame))
-        full = rec.present[first:first + 20].all(0)
+        full = rec.present[first : first + 20].all(0)
         full_ids = set(rec.ped_ids[full].tolist())
         assert set(w.ped_ids[w.agents][w.target].tolist()) == full_ids
         assert (w.agent_start[w.target] == 0).all()
@@ -45,7 +45,7 @@ def test_truncated_history_keeps_agents_and_targets(zara1_test):
     full = data.windows(zara1_test)
     short = data.windows(zara1_test, eval_obs_len=3)
     assert len(full) == len(short)
-    for a, b in zip(full[::30], short[::30]):
+    for a, b in zip(full[::30], short[::30], strict=True):
         assert b.obs_len == 3 and a.last_tick == b.last_tick
         np.testing.assert_array_equal(a.ped_ids[a.agents], b.ped_ids[b.agents])
         np.testing.assert_array_equal(a.target, b.target)

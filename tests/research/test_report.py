@@ -10,8 +10,11 @@ def test_replace_block_rewrites_only_between_its_markers(tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text("intro\n<!-- BEGIN accuracy -->\nold\n<!-- END accuracy -->\noutro\n")
     assert replace_block(readme, "accuracy", "| new |")
-    assert readme.read_text() == "intro\n<!-- BEGIN accuracy -->\n| new |\n<!-- END accuracy -->\noutro\n"
-    assert not replace_block(readme, "benchmarks", "x")          # no markers: untouched
+    assert (
+        readme.read_text()
+        == "intro\n<!-- BEGIN accuracy -->\n| new |\n<!-- END accuracy -->\noutro\n"
+    )
+    assert not replace_block(readme, "benchmarks", "x")  # no markers: untouched
     assert "x" not in readme.read_text()
 
 
@@ -20,8 +23,14 @@ def test_report_reruns_a_cell_whose_checkpoint_changed(tmp_path, data_root, monk
 
     def fake_evaluation(**kw):
         calls.append(kw)
-        return {"ade": 0.5, "fde": 1.0, "ade_joint": 0.6, "fde_joint": 1.2, "windows": 1,
-                "agents": 2}
+        return {
+            "ade": 0.5,
+            "fde": 1.0,
+            "ade_joint": 0.6,
+            "fde_joint": 1.2,
+            "windows": 1,
+            "agents": 2,
+        }
 
     monkeypatch.setattr(report, "run_evaluation", fake_evaluation)
     monkeypatch.chdir(tmp_path)
@@ -33,12 +42,12 @@ def test_report_reruns_a_cell_whose_checkpoint_changed(tmp_path, data_root, monk
 
     report.run_report(results, md, **run)
     first = len(calls)
-    assert first == 6                          # 12 and 8 steps, obs 2 and 4, two rotations
+    assert first == 6  # 12 and 8 steps, obs 2 and 4, two rotations
     report.run_report(results, md, **run)
-    assert len(calls) == first                 # nothing changed: nothing re-run
+    assert len(calls) == first  # nothing changed: nothing re-run
     ckpt.write_bytes(b"second")
     report.run_report(results, md, **run)
-    assert len(calls) == 2 * first             # a new checkpoint: its cells are re-run
+    assert len(calls) == 2 * first  # a new checkpoint: its cells are re-run
     stored = json.loads(results.read_text())
     assert all(r["model_sha256"] for r in stored.values())
     assert "| ADE | eth | – | – | – | 0.50 |" in md.read_text()

@@ -18,14 +18,14 @@ import pytest
 import torch
 import zenoh
 
-from starnetd.research import data
 from starnetd.config import KeysConfig, ZenohConfig
-from starnetd.serve.daemon import worker_of
-from starnetd.research.evaluate import ErrorSums, run_evaluation
+from starnetd.research import data
 from starnetd.research.batch import collate
-from starnetd.wire.messages import decode_predictions, encode_detections
+from starnetd.research.evaluate import ErrorSums, run_evaluation
+from starnetd.serve.daemon import worker_of
 from starnetd.tools.commands import replay
 from starnetd.tools.loopback import free_port, loopback_endpoint
+from starnetd.wire.messages import decode_predictions, encode_detections
 
 PROJECT = Path(__file__).resolve().parents[2]
 MODEL = PROJECT / "models" / "starnet-zara1.pt"
@@ -40,13 +40,18 @@ def client_config(endpoint: str, mode: str = "peer") -> ZenohConfig:
 
 def open_client(endpoint: str, mode: str = "peer") -> zenoh.Session:
     from starnetd.serve.transport import open_session
+
     return open_session(client_config(endpoint, mode))
 
 
 def start_daemon(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "starnetd.cli", "--log-level", "info", "run",
-                             *args], cwd=PROJECT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "starnetd.cli", "--log-level", "info", "run", *args],
+        cwd=PROJECT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
 
 
 def wait_alive(session: zenoh.Session, instance: str, timeout_s: float = 60.0) -> None:
@@ -90,13 +95,17 @@ class Collector:
 
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory):
-    """Two workers of one torch thread each: the tests below send scenes owned by each."""
+    """Two workers of one torch thread each, lossless: the tests below send scenes owned by
+    each and count exactly."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     config = tmp_path_factory.mktemp("t1") / "starnetd.toml"
-    config.write_text("workers = 2\ntorch_threads = 1\n")
-    proc = start_daemon("--model", str(MODEL), "--listen", endpoint, "--instance", "t1",
-                        "--config", str(config))
+    # lossless: every frame decoded and none refused, whatever the machine's speed
+    # scene_idle_s: the scenes must outlive the tests' slowest offline step on a busy machine
+    config.write_text("workers = 2\ntorch_threads = 1\nlossless = true\nscene_idle_s = 3600\n")
+    proc = start_daemon(
+        "--model", str(MODEL), "--listen", endpoint, "--instance", "t1", "--config", str(config)
+    )
     session = open_client(endpoint)
     try:
         wait_alive(session, "t1")
@@ -109,18 +118,25 @@ def daemon(tmp_path_factory):
 
 
 def test_replayed_zara1_over_zenoh_scores_like_eval_streaming(daemon, data_root):
-    proc, endpoint, session = daemon
+    _, endpoint, session = daemon
     collector = Collector(session, "starnet/pred/zara1")
     path = data_root / "zara1" / "test" / "crowds_zara01.txt"
     rec = data.read_recording(path)
     # REPLAY_SPEED x real time (2.5 frames/s at 1x): fast, yet the daemon keeps up (checked).
-    replay(client_config(endpoint), KeysConfig(), str(path), "zara1", speed=REPLAY_SPEED, rate_hz=None,
-           stop=threading.Event())
+    replay(
+        client_config(endpoint),
+        KeysConfig(),
+        str(path),
+        "zara1",
+        speed=REPLAY_SPEED,
+        rate_hz=None,
+        stop=threading.Event(),
+    )
     windows = data.windows([rec])
     last_tick = max(w.last_tick for w in windows)
-    assert collector.wait_for(lambda m: any(p["tick"] >= last_tick for p in m), 30)
+    assert collector.wait_for(lambda m: any(p["tick"] >= last_tick for p in m), 120)
     by_tick = {p["tick"]: p for p in collector.messages}
-    deadline = time.monotonic() + 5
+    deadline = time.monotonic() + 60
     while (status := get_status(session, "t1"))["frames_accepted"] < len(rec.frames):
         assert time.monotonic() < deadline, status
         time.sleep(0.2)
@@ -134,34 +150,54 @@ def test_replayed_zara1_over_zenoh_scores_like_eval_streaming(daemon, data_root)
         samples = p["trajectories"][[col[t] for t in want]].transpose(1, 2, 0, 3)
         sums.add(torch.from_numpy(np.ascontiguousarray(samples)), collate([w]))
     over_zenoh = sums.result()
+
+    # query: the latest prediction of the scene, whole, as summary, or one track; a wildcard
+    # gets summaries unless it asks for samples
+    def ask(selector: str) -> list[dict]:
+        return [
+            decode_predictions(r.ok.payload.to_bytes())
+            for r in session.get(selector, timeout=3.0)
+            if r.ok
+        ]
+
+    latest = [p for p in ask("starnet/pred/**") if p["scene"] == "zara1"]
+    assert [p["tick"] for p in latest] == [max(by_tick)] and latest[0]["summary"]
+    full = [p for p in ask("starnet/pred/**?full=true") if p["scene"] == "zara1"]
+    assert len(full) == 1 and full[0]["trajectories"].shape[1] == 20
+    exact = ask("starnet/pred/zara1")
+    assert len(exact) == 1 and exact[0]["trajectories"] is not None
+    summary = [
+        decode_predictions(r.ok.payload.to_bytes())
+        for r in session.get("starnet/pred/zara1?summary=true", timeout=3.0)
+        if r.ok
+    ]
+    assert len(summary) == 1 and summary[0]["summary"] and summary[0]["trajectories"] is None
+    assert summary[0]["mean"].shape == (len(by_tick[max(by_tick)]["ids"]), 12, 2)
+    one_id = by_tick[max(by_tick)]["ids"][0]
+    one = [
+        decode_predictions(r.ok.payload.to_bytes())
+        for r in session.get(f"starnet/pred/zara1?track={one_id}", timeout=3.0)
+        if r.ok
+    ]
+    assert len(one) == 1 and list(one[0]["ids"]) == [one_id]
+
     offline = run_evaluation("zara1", model_path=MODEL, data_root=data_root, streaming=True)
     assert (over_zenoh["windows"], over_zenoh["agents"]) == (offline["windows"], offline["agents"])
     for key in ("ade", "fde", "ade_joint", "fde_joint"):
         assert over_zenoh[key] == pytest.approx(offline[key], abs=1e-6), key
 
-    # query: the latest prediction of the scene, whole, as summary, or one track
-    latest = [decode_predictions(r.ok.payload.to_bytes())
-              for r in session.get("starnet/pred/**", timeout=3.0) if r.ok]
-    assert [p["tick"] for p in latest if p["scene"] == "zara1"] == [max(by_tick)]
-    summary = [decode_predictions(r.ok.payload.to_bytes())
-               for r in session.get("starnet/pred/zara1?summary=true", timeout=3.0) if r.ok]
-    assert len(summary) == 1 and summary[0]["summary"] and summary[0]["trajectories"] is None
-    assert summary[0]["mean"].shape == (len(by_tick[max(by_tick)]["ids"]), 12, 2)
-    one_id = by_tick[max(by_tick)]["ids"][0]
-    one = [decode_predictions(r.ok.payload.to_bytes())
-           for r in session.get(f"starnet/pred/zara1?track={one_id}", timeout=3.0) if r.ok]
-    assert len(one) == 1 and list(one[0]["ids"]) == [one_id]
-
 
 def test_malformed_payloads_are_counted_while_a_good_scene_flows(daemon):
-    proc, endpoint, session = daemon
+    proc, _, session = daemon
     collector = Collector(session, "starnet/pred/good")
     bad_payloads = {
         "not_msgpack": b"\xc1\xff garbage",
-        "unknown_version": msgpack.packb({"schema": "starnet.detections", "version": 99,
-                                          "stamp_s": 0.0, "ids": [], "xy": []}),
-        "wrong_type": msgpack.packb({"schema": "starnet.detections", "version": 1,
-                                     "stamp_s": "noon", "ids": [], "xy": []}),
+        "unknown_version": msgpack.packb(
+            {"schema": "starnet.detections", "version": 99, "stamp_s": 0.0, "ids": [], "xy": []}
+        ),
+        "wrong_type": msgpack.packb(
+            {"schema": "starnet.detections", "version": 1, "stamp_s": "noon", "ids": [], "xy": []}
+        ),
         "missing_field": msgpack.packb({"schema": "starnet.detections", "version": 1}),
         "non_finite": encode_detections(1.0, [1], np.array([[np.nan, 0.0]]), binary=False),
         "too_large": b"\x00" * (2 << 20),
@@ -173,28 +209,39 @@ def test_malformed_payloads_are_counted_while_a_good_scene_flows(daemon):
     before = status_before["rejected_by_reason"]
     for k in range(30):
         stamp = 0.4 * k
-        session.put("starnet/det/good", encode_detections(
-            stamp, [1, 2, 3], np.array([[0.4 * k, 0.0], [0.0, 0.3 * k], [5.0 - 0.2 * k, 5.0]])))
+        session.put(
+            "starnet/det/good",
+            encode_detections(
+                stamp, [1, 2, 3], np.array([[0.4 * k, 0.0], [0.0, 0.3 * k], [5.0 - 0.2 * k, 5.0]])
+            ),
+        )
         if k % 5 == 2:
             for payload in bad_payloads.values():
                 # BLOCK: with the default DROP, a burst of 2 MiB puts can be thinned in this
                 # session's own queue before it reaches the daemon.
-                session.put("starnet/det/bad", payload,
-                            congestion_control=zenoh.CongestionControl.BLOCK)
+                session.put(
+                    "starnet/det/bad", payload, congestion_control=zenoh.CongestionControl.BLOCK
+                )
         time.sleep(0.02)
-    assert collector.wait_for(lambda m: any(p["tick"] == 29 for p in m), 15)
+    assert collector.wait_for(lambda m: any(p["tick"] == 29 for p in m), 60)
     assert proc.poll() is None
     ticks = sorted(p["tick"] for p in collector.messages)
-    time.sleep(0.5)
-    status = get_status(session, "t1")
+
+    def counted(status) -> bool:
+        after = status["rejected_by_reason"]
+        return all(after.get(r, 0) - before.get(r, 0) >= 6 for r in bad_payloads)
+
+    deadline = time.monotonic() + 60
+    while not counted(status := get_status(session, "t1")):
+        assert time.monotonic() < deadline, status
+        time.sleep(0.1)
     after = status["rejected_by_reason"]
-    # Every tick with 2 observations is predicted, or (on a busy machine, where a newer frame of
-    # the scene was already waiting) counted as a skipped decode: nothing goes missing silently.
-    skipped = status["skipped_decodes"] - status_before["skipped_decodes"]
-    assert len(set(ticks)) == len(ticks) and set(ticks) <= set(range(1, 30)), ticks
-    assert len(ticks) + skipped == 29, (ticks, skipped)
+    # Lossless: every tick with 2 observations is predicted, once.
+    assert status["skipped_decodes"] == status_before["skipped_decodes"]
+    assert ticks == list(range(1, 30)), ticks
     for reason in bad_payloads:
         assert after.get(reason, 0) - before.get(reason, 0) == 6, (reason, after)
+    assert status["internal_errors"] == 0
 
 
 def test_sigterm_withdraws_the_token_and_exits_quickly(tmp_path):
@@ -228,14 +275,18 @@ def test_daemon_survives_a_router_restart():
     endpoint = f"tcp/127.0.0.1:{port}"
 
     def start_router():
-        return subprocess.Popen([sys.executable, "-m", "starnetd.cli", "router", "--listen",
-                                 endpoint], cwd=PROJECT, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL)
+        return subprocess.Popen(
+            [sys.executable, "-m", "starnetd.cli", "router", "--listen", endpoint],
+            cwd=PROJECT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
 
     router = start_router()
     time.sleep(1.5)
-    proc = start_daemon("--model", str(MODEL), "--mode", "client", "--connect", endpoint,
-                        "--instance", "t3")
+    proc = start_daemon(
+        "--model", str(MODEL), "--mode", "client", "--connect", endpoint, "--instance", "t3"
+    )
     session = None
     try:
         session = open_client(endpoint, mode="client")
@@ -247,8 +298,10 @@ def test_daemon_survives_a_router_restart():
             nonlocal k
             deadline = time.monotonic() + timeout_s
             while time.monotonic() < deadline:
-                session.put("starnet/det/r", encode_detections(
-                    0.4 * k, [1, 2], np.array([[0.1 * k, 0.0], [0.0, 0.1 * k]])))
+                session.put(
+                    "starnet/det/r",
+                    encode_detections(0.4 * k, [1, 2], np.array([[0.1 * k, 0.0], [0.0, 0.1 * k]])),
+                )
                 k += 1
                 if any(p["tick"] >= tick_wanted for p in collector.messages):
                     return True
@@ -272,19 +325,38 @@ def test_daemon_survives_a_router_restart():
         router.wait(10)
 
 
-@pytest.mark.parametrize("case,code", [("missing_model", 3), ("unsafe_model", 3),
-                                        ("bad_config", 2), ("port_in_use", 4)])
+@pytest.mark.parametrize(
+    "case,code",
+    [
+        ("missing_model", 3),
+        ("unsafe_model", 3),
+        ("wrong_shapes", 3),
+        ("bad_config", 2),
+        ("bad_value", 2),
+        ("port_in_use", 4),
+    ],
+)
 def test_failed_start_exits_with_a_distinct_code(tmp_path, case, code):
     args = ["--model", str(MODEL), "--listen", loopback_endpoint()]
     blocker = None
     if case == "missing_model":
         args[1] = str(tmp_path / "nope.pt")
     elif case == "unsafe_model":
+
         class Evil:
             def __reduce__(self):
                 return (os.system, ("echo pwned",))
+
         torch.save({"format": "starnetd-checkpoint/1", "x": Evil()}, tmp_path / "evil.pt")
         args[1] = str(tmp_path / "evil.pt")
+    elif case == "wrong_shapes":
+        payload = torch.load(MODEL, weights_only=True)
+        payload["state_dict"]["head.weight"] = torch.zeros(3, 64)
+        torch.save(payload, tmp_path / "shapes.pt")
+        args[1] = str(tmp_path / "shapes.pt")
+    elif case == "bad_value":
+        (tmp_path / "c.toml").write_text('scene_idle_s = "60"\n')
+        args += ["--config", str(tmp_path / "c.toml")]
     elif case == "bad_config":
         (tmp_path / "c.toml").write_text("no_such_key = 1\n")
         args += ["--config", str(tmp_path / "c.toml")]
@@ -301,55 +373,3 @@ def test_failed_start_exits_with_a_distinct_code(tmp_path, case, code):
     assert "pwned" not in out
     errors = [line for line in out.splitlines() if " ERROR " in line]
     assert len(errors) == 1, out
-
-
-class RecordingTransport:
-    """The daemon's transport seam without a network: what would be published is kept."""
-
-    instance = "unit"
-
-    def __init__(self):
-        self.published: list[str] = []
-
-    def open(self, *callbacks) -> None:
-        pass
-
-    def publish(self, scene: str, payload: bytes) -> None:
-        self.published.append(scene)
-
-    def forget_scene(self, scene: str) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-def test_workers_own_their_scenes_and_share_the_scene_limit():
-    """Scenes hashed to two workers, max_scenes counted across both; the status merges them."""
-    from starnetd.model.checkpoint import load_model
-    from starnetd.config import DaemonConfig
-    from starnetd.serve.daemon import Daemon
-    model, meta = load_model(MODEL)
-    cfg = DaemonConfig(model_path=str(MODEL), workers=2, max_scenes=3)
-    transport = RecordingTransport()
-    daemon = Daemon(cfg, model, meta, transport)
-    scenes = [f"s{i}" for i in range(6)]
-    assert {worker_of(s, 2) for s in scenes} == {0, 1}
-    daemon.start()
-    try:
-        for k in range(4):
-            for scene in scenes:
-                xy = np.array([[0.4 * k, 0.0], [1.0, 0.3 * k]])
-                daemon._on_detection(scene, encode_detections(0.4 * k, [1, 2], xy))
-        deadline = time.monotonic() + 20
-        while (status := daemon.status())["frames_received"] < 24 or \
-                status["frames_accepted"] + status["frames_rejected"] < 24:
-            assert time.monotonic() < deadline, status
-            time.sleep(0.05)
-    finally:
-        daemon.stop(2.0)
-    assert status["workers"] == 2 and status["scenes"] == 3 and status["frames_received"] == 24
-    assert status["rejected_by_reason"] == {"too_many_scenes": 12}
-    assert status["frames_accepted"] == 12 and status["tracks"] == 6
-    admitted = {s for s in scenes if s in daemon.latest}
-    assert len(admitted) == 3 and set(transport.published) == admitted

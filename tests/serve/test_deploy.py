@@ -17,8 +17,7 @@ import pytest
 import yaml
 import zenoh
 
-from starnetd.config import (DaemonConfig, EngineConfig, KeysConfig, ZenohConfig,
-                             load_daemon_config)
+from starnetd.config import DaemonConfig, EngineConfig, KeysConfig, ZenohConfig, load_daemon_config
 
 PROJECT = Path(__file__).resolve().parents[2]
 DEPLOY = PROJECT / "deploy"
@@ -30,7 +29,7 @@ RUN_OPTIONS = {"--model", "--config", "--mode", "--connect", "--listen", "--zeno
 ROUTER_OPTIONS = {"--listen", "--zenoh-config"}
 STATUS_OPTIONS = {"--json", "--connect", "--mode", "--listen", "--zenoh-config"}
 COMMAND_OPTIONS = {"run": RUN_OPTIONS, "router": ROUTER_OPTIONS, "status": STATUS_OPTIONS}
-EXIT_CONFIG, EXIT_MODEL = 2, 3          # the daemon's exit codes that a restart can't fix
+EXIT_CONFIG, EXIT_MODEL = 2, 3  # the daemon's exit codes that a restart can't fix
 # Taken from the checkpoint at run time: the example config must not set them.
 FROM_CHECKPOINT = {"dt_s", "obs_len", "pred_len"}
 
@@ -48,8 +47,9 @@ def enable(text: str, names: set[str]) -> str:
         m = OPTIONAL.match(line)
         if m:
             kind, name = m[1], m[2]
-            assert (active is None) == (kind == "BEGIN") and (kind == "BEGIN" or active == name), \
+            assert (active is None) == (kind == "BEGIN") and (kind == "BEGIN" or active == name), (
                 f"line {n}: unbalanced {line.strip()!r}"
+            )
             active = name if kind == "BEGIN" else None
         elif active in names:
             assert re.match(r"\s*//", line), f"line {n}: not commented inside {active}: {line!r}"
@@ -61,7 +61,7 @@ def enable(text: str, names: set[str]) -> str:
 
 def load_json5(name: str, sections: set[str] = frozenset()) -> dict:
     text = enable((DEPLOY / name).read_text(), set(sections))
-    zenoh.Config.from_json5(text)       # Zenoh's schema: unknown keys and values raise ZError
+    zenoh.Config.from_json5(text)  # Zenoh's schema: unknown keys and values raise ZError
     return json5.loads(text)
 
 
@@ -86,6 +86,7 @@ def check_command(argv: list[str]) -> dict[str, list[str]]:
 
 
 # --- Zenoh JSON5 -----------------------------------------------------------------------------
+
 
 def test_router_config_as_shipped_is_plain_tcp_router():
     conf = load_json5("zenoh-router.json5")
@@ -117,14 +118,23 @@ def test_router_optional_sections_parse_and_have_1x_keys():
         assert set(policy["subjects"]) <= subjects and set(policy["rules"]) <= set(rules), policy
 
     def allowed(subject: str, message: str, key: str, flow: str) -> bool:
-        return any(p_rule in rules
-                   and message in rules[p_rule]["messages"] and key in rules[p_rule]["key_exprs"]
-                   and flow in rules[p_rule]["flows"] and rules[p_rule]["permission"] == "allow"
-                   for policy in acl["policies"] if subject in policy["subjects"]
-                   for p_rule in policy["rules"])
+        return any(
+            p_rule in rules
+            and message in rules[p_rule]["messages"]
+            and key in rules[p_rule]["key_exprs"]
+            and flow in rules[p_rule]["flows"]
+            and rules[p_rule]["permission"] == "allow"
+            for policy in acl["policies"]
+            if subject in policy["subjects"]
+            for p_rule in policy["rules"]
+        )
 
-    det, pred, status, alive = ("starnet/det/**", "starnet/pred/**", "starnet/status/**",
-                                "starnet/alive/**")
+    det, pred, status, alive = (
+        "starnet/det/**",
+        "starnet/pred/**",
+        "starnet/status/**",
+        "starnet/alive/**",
+    )
     assert allowed("trackers", "put", det, "ingress")
     assert allowed("starnetd", "declare_subscriber", det, "ingress")
     assert allowed("starnetd", "put", det, "egress")
@@ -149,7 +159,7 @@ def test_client_config_connects_to_the_compose_router():
     conf = load_json5("zenoh-client.json5")
     assert conf["mode"] == "client"
     assert conf["connect"]["endpoints"] == ["tcp/router:7447"]
-    assert conf["connect"]["timeout_ms"] > 0       # 0 = fail at once when the router is late
+    assert conf["connect"]["timeout_ms"] > 0  # 0 = fail at once when the router is late
     assert conf["scouting"]["multicast"]["enabled"] is False
     assert "listen" not in conf
 
@@ -162,18 +172,24 @@ def test_client_optional_sections_match_the_router():
     conf = load_json5("zenoh-client.json5", {"usrpwd", "tls"})
     router = load_json5("zenoh-router.json5", {"usrpwd", "tls", "access_control"})
     usrpwd = conf["transport"]["auth"]["usrpwd"]
-    assert usrpwd["user"] in {u for s in router["access_control"]["subjects"]
-                              if s["id"] == "starnetd" for u in s["usernames"]}
+    assert usrpwd["user"] in {
+        u
+        for s in router["access_control"]["subjects"]
+        if s["id"] == "starnetd"
+        for u in s["usernames"]
+    }
     tls = conf["transport"]["link"]["tls"]
     assert {"root_ca_certificate", "connect_certificate", "connect_private_key"} <= set(tls)
     # A client that doesn't set enable_mtls sends no certificate to an mTLS router.
     assert tls["enable_mtls"] is True
     tls_port = {e.rsplit(":", 1)[1] for e in router["listen"]["endpoints"] if e.startswith("tls/")}
-    assert {e.rsplit(":", 1)[1] for e in conf["connect"]["endpoints"]
-            if e.startswith("tls/")} == tls_port
+    assert {
+        e.rsplit(":", 1)[1] for e in conf["connect"]["endpoints"] if e.startswith("tls/")
+    } == tls_port
 
 
 # --- starnetd TOML ---------------------------------------------------------------------------
+
 
 def test_example_toml_loads_and_sets_every_key_but_the_checkpoints():
     import tomllib
@@ -184,9 +200,11 @@ def test_example_toml_loads_and_sets_every_key_but_the_checkpoints():
     tables = {"engine": EngineConfig, "zenoh": ZenohConfig, "keys": KeysConfig}
     assert set(raw) == {f.name for f in fields(DaemonConfig)}
     for table, cls in tables.items():
-        expected = {f.name for f in fields(cls)} - (FROM_CHECKPOINT if cls is EngineConfig else set())
+        expected = {f.name for f in fields(cls)} - (
+            FROM_CHECKPOINT if cls is EngineConfig else set()
+        )
         assert set(raw[table]) == expected, table
-    assert config.shutdown_timeout_s < 5        # below the unit's TimeoutStopSec
+    assert config.shutdown_timeout_s < 5  # below the unit's TimeoutStopSec
     zenoh_conf = load_json5("zenoh-client.json5")
     assert config.zenoh.mode == zenoh_conf["mode"]
     assert list(config.zenoh.connect) == zenoh_conf["connect"]["endpoints"]
@@ -195,10 +213,11 @@ def test_example_toml_loads_and_sets_every_key_but_the_checkpoints():
 
 # --- systemd ---------------------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def unit() -> configparser.ConfigParser:
     parser = configparser.ConfigParser(strict=False, interpolation=None)
-    parser.optionxform = str                     # systemd keys are case-sensitive
+    parser.optionxform = str  # systemd keys are case-sensitive
     parser.read_string((DEPLOY / "starnetd.service").read_text())
     return parser
 
@@ -206,16 +225,23 @@ def unit() -> configparser.ConfigParser:
 def test_unit_runs_as_its_own_user_hardened(unit):
     service = unit["Service"]
     assert service.get("User") == "starnetd" or service.get("DynamicUser") == "yes"
-    for key, value in {"NoNewPrivileges": "yes", "ProtectSystem": "strict", "ProtectHome": "yes",
-                       "PrivateTmp": "yes", "PrivateDevices": "yes", "KillSignal": "SIGTERM",
-                       "TimeoutStopSec": "5", "Restart": "on-failure"}.items():
+    for key, value in {
+        "NoNewPrivileges": "yes",
+        "ProtectSystem": "strict",
+        "ProtectHome": "yes",
+        "PrivateTmp": "yes",
+        "PrivateDevices": "yes",
+        "KillSignal": "SIGTERM",
+        "TimeoutStopSec": "5",
+        "Restart": "on-failure",
+    }.items():
         assert service.get(key) == value, key
     assert int(service["RestartSec"]) > 0
     assert set(service["RestartPreventExitStatus"].split()) == {str(EXIT_CONFIG), str(EXIT_MODEL)}
     assert "network-online.target" in unit["Unit"]["After"].split()
     assert "network-online.target" in unit["Unit"]["Wants"].split()
     assert unit["Install"]["WantedBy"] == "multi-user.target"
-    assert "MemoryDenyWriteExecute" not in service   # oneDNN's JIT needs W+X memory
+    assert "MemoryDenyWriteExecute" not in service  # oneDNN's JIT needs W+X memory
 
 
 def test_unit_execstart_uses_real_run_options(unit):
@@ -225,26 +251,33 @@ def test_unit_execstart_uses_real_run_options(unit):
     assert flags["--config"] == ["/etc/starnetd/starnetd.toml"]
     assert flags["--model"] == ["/opt/starnetd/models/best.pt"]
     assert flags["--zenoh-config"] == ["/etc/starnetd/zenoh-client.json5"]
-    assert load_daemon_config(str(DEPLOY / "starnetd.toml")).zenoh.config_file == \
-        flags["--zenoh-config"][0]
+    assert (
+        load_daemon_config(str(DEPLOY / "starnetd.toml")).zenoh.config_file
+        == flags["--zenoh-config"][0]
+    )
 
 
 # --- Docker ----------------------------------------------------------------------------------
 
+
 def dockerfile_instructions() -> list[tuple[str, str]]:
     text = re.sub(r"\\\n", " ", (DEPLOY / "Dockerfile").read_text())
-    return [(line.split(None, 1)[0].upper(), line.split(None, 1)[1].strip())
-            for line in text.splitlines()
-            if line.strip() and not line.lstrip().startswith("#")]
+    return [
+        (line.split(None, 1)[0].upper(), line.split(None, 1)[1].strip())
+        for line in text.splitlines()
+        if line.strip() and not line.lstrip().startswith("#")
+    ]
 
 
 def test_dockerfile_slim_cpu_torch_first_non_root():
     instructions = dockerfile_instructions()
     assert instructions[0] == ("FROM", "python:3.11-slim")
     runs = [(i, args) for i, (op, args) in enumerate(instructions) if op == "RUN"]
-    torch_at = next(i for i, args in runs
-                    if "torch==2.13.0" in args
-                    and "--index-url https://download.pytorch.org/whl/cpu" in args)
+    torch_at = next(
+        i
+        for i, args in runs
+        if "torch==2.13.0" in args and "--index-url https://download.pytorch.org/whl/cpu" in args
+    )
     install_at = next(i for i, args in runs if re.search(r"pip install \.(\s|$)", args))
     assert torch_at < install_at
     users = [args for op, args in instructions if op == "USER"]
@@ -261,14 +294,16 @@ def test_dockerfile_copy_sources_exist_and_cmd_is_valid():
     assert {"pyproject.toml", "README.md", "starnetd/", "models/"} <= set(sources)
     for src in sources:
         path = PROJECT / src
-        assert path.is_dir() if src.endswith("/") else path.is_file(), \
+        assert path.is_dir() if src.endswith("/") else path.is_file(), (
             f"COPY source {src} missing from the repository"
+        )
     cmd = json.loads(dict(instructions)["CMD"])
     flags = check_command(cmd)
     assert flags["--model"] == ["/app/models/best.pt"]
 
 
 # --- compose ---------------------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def compose() -> dict:

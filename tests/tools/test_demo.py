@@ -24,10 +24,13 @@ def test_crowd_is_deterministic_for_a_seed():
     _, b = run_crowd(3, 20.0)
     _, c = run_crowd(4, 20.0)
     assert len(a) == len(b) == 200
-    for (sa, ia, xa), (sb, ib, xb) in zip(a, b):
+    for (sa, ia, xa), (sb, ib, xb) in zip(a, b, strict=True):
         assert sa == sb and ia == ib
         np.testing.assert_array_equal(xa, xb)
-    assert any(ia != ic or not np.array_equal(xa, xc) for (_, ia, xa), (_, ic, xc) in zip(a, c))
+    assert any(
+        ia != ic or not np.array_equal(xa, xc)
+        for (_, ia, xa), (_, ic, xc) in zip(a, c, strict=True)
+    )
 
 
 def test_frames_are_stamped_at_the_rate_and_ids_churn():
@@ -36,10 +39,10 @@ def test_frames_are_stamped_at_the_rate_and_ids_churn():
     np.testing.assert_allclose(np.diff(stamps), 0.1, atol=1e-9)
     assert stamps[0] == 0.0
     seen = set().union(*(ids for _, ids, _ in frames))
-    assert len(seen) > 3 * max(len(ids) for _, ids, _ in frames)   # people leave, others come
+    assert len(seen) > 3 * max(len(ids) for _, ids, _ in frames)  # people leave, others come
     for _, ids, xy in frames:
         assert xy.shape == (len(ids), 2) and len(set(ids)) == len(ids)
-        assert ((xy > 0) & (xy < [16.0, 12.0])).all()                   # the walls hold
+        assert ((xy > 0) & (xy < [16.0, 12.0])).all()  # the walls hold
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -64,14 +67,16 @@ def test_plot_scene_writes_a_png_with_something_drawn(tmp_path):
     rng = np.random.default_rng(0)
     t = np.arange(8)[:, None] * 0.4
     observed = {1: np.hstack([t, 0.1 * t]), 2: np.hstack([5 - t, 2 + 0 * t])}
-    samples = {tid: past[-1] + np.cumsum(rng.normal([0.4, 0.0], 0.1, (20, 12, 2)), axis=1)
-               for tid, past in observed.items()}
+    samples = {
+        tid: past[-1] + np.cumsum(rng.normal([0.4, 0.0], 0.1, (20, 12, 2)), axis=1)
+        for tid, past in observed.items()
+    }
     actual = {1: observed[1][-1] + np.arange(1, 13)[:, None] * [0.4, 0.04]}
     path = plot_scene(tmp_path / "scene.png", observed, samples, actual, "scene test, tick 7")
     assert path.stat().st_size > 10_000
     pixels = matplotlib.image.imread(path)
     assert pixels.ndim == 3 and pixels.shape[0] > 200
-    assert np.ptp(pixels[..., :3].reshape(-1, 3), axis=0).max() > 0.5   # not one colour
+    assert np.ptp(pixels[..., :3].reshape(-1, 3), axis=0).max() > 0.5  # not one colour
     # Coloured (non-grey) pixels: the trajectories, not only axes and text.
     rgb = pixels[..., :3]
     assert ((rgb.max(axis=-1) - rgb.min(axis=-1)) > 0.3).mean() > 0.001
@@ -86,15 +91,20 @@ def test_run_demo_end_to_end(tmp_path):
     if not model.exists():
         model = MODELS / "starnet-zara1.pt"
     lines = []
-    result = run_demo(model_path=model, duration_s=6.0, rate_hz=10.0,
-                      out_png=tmp_path / "demo.png", record=tmp_path / "demo.rec",
-                      echo=lines.append)
+    result = run_demo(
+        model_path=model,
+        duration_s=6.0,
+        rate_hz=10.0,
+        out_png=tmp_path / "demo.png",
+        record=tmp_path / "demo.rec",
+        echo=lines.append,
+    )
     assert result["ticks"] > 0
     assert result["frames_sent"] == 60
     assert result["frames_rejected"] == 0 and result["status"]["frames_rejected"] == 0, result
     assert result["status"]["frames_received"] == 60
     assert result["tracks_seen"] > 0
     assert Path(result["png"]).stat().st_size > 10_000
-    assert 5 <= len(lines) <= 15                  # a line a second, not a line a frame
+    assert 5 <= len(lines) <= 15  # a line a second, not a line a frame
     again = plot_recording(tmp_path / "again.png", tmp_path / "demo.rec", result["scene"])
     assert again.stat().st_size > 10_000

@@ -13,10 +13,19 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from starnetd.wire.messages import (DETECTIONS_SCHEMA, PREDICTIONS_SCHEMA, REJECT_REASONS, VERSION,
-                               MessageError, decode_detections, decode_predictions,
-                               encode_detections, encode_full_and_summary, encode_predictions,
-                               summarize)
+from starnetd.wire.messages import (
+    DETECTIONS_SCHEMA,
+    PREDICTIONS_SCHEMA,
+    REJECT_REASONS,
+    VERSION,
+    MessageError,
+    decode_detections,
+    decode_predictions,
+    encode_detections,
+    encode_full_and_summary,
+    encode_predictions,
+    summarize,
+)
 
 SCHEMAS = Path(__file__).resolve().parents[2] / "schemas"
 FLOAT_FIELDS = ("xy", "position", "mean", "cov", "trajectories")
@@ -29,18 +38,30 @@ def _pack(**fields) -> bytes:
 
 def _det(**override) -> bytes:
     """A valid two-track detection map with some fields replaced (None deletes)."""
-    m = {"schema": DETECTIONS_SCHEMA, "version": 1, "stamp_s": 12.5, "ids": [1, "b"],
-         "xy": [0.0, 1.0, 2.0, 3.0]}
+    m = {
+        "schema": DETECTIONS_SCHEMA,
+        "version": 1,
+        "stamp_s": 12.5,
+        "ids": [1, "b"],
+        "xy": [0.0, 1.0, 2.0, 3.0],
+    }
     m.update(override)
     return _pack(**{k: v for k, v in m.items() if v is not None})
 
 
 def _prediction_inputs(N=3, K=4, T=5, seed=0):
     rng = np.random.default_rng(seed)
-    return dict(scene="site-a/cam3", tick=31, stamp_s=31 * 0.4, dt_s=0.4, model_id="starnet-test",
-                ids=list(range(100, 100 + N - 1)) + ["s"] if N else [],
-                history_len=rng.integers(2, 9, size=N), positions=rng.normal(size=(N, 2)),
-                samples=rng.normal(size=(K, T, N, 2)).astype(np.float32))
+    return dict(
+        scene="site-a/cam3",
+        tick=31,
+        stamp_s=31 * 0.4,
+        dt_s=0.4,
+        model_id="starnet-test",
+        ids=[*range(100, 100 + N - 1), "s"] if N else [],
+        history_len=rng.integers(2, 9, size=N),
+        positions=rng.normal(size=(N, 2)),
+        samples=rng.normal(size=(K, T, N, 2)).astype(np.float32),
+    )
 
 
 def _as_json(payload: bytes) -> dict:
@@ -60,11 +81,13 @@ def _validator(name: str) -> jsonschema.Draft202012Validator:
 
 # ---- detections round trips ---------------------------------------------------------------
 
+
 @pytest.mark.parametrize("binary", [True, False])
 def test_detections_round_trip(binary):
     xy = np.array([[1.25, -2.5], [0.1, 3.0], [1e3, -7.7]])
-    payload = encode_detections(4.8, [7, "ped-2", np.int64(9)], xy, frame="map", seq=12,
-                                source="cam3", binary=binary)
+    payload = encode_detections(
+        4.8, [7, "ped-2", np.int64(9)], xy, frame="map", seq=12, source="cam3", binary=binary
+    )
     det = decode_detections(payload)
     assert det.stamp_s == 4.8 and det.ids == [7, "ped-2", 9]
     assert (det.frame, det.seq, det.source) == ("map", 12, "cam3")
@@ -93,10 +116,15 @@ def test_random_detections_round_trip_exactly(data, binary):
     ids = data.draw(st.lists(track_ids, max_size=30))
     width = 32 if binary else 64
     coord = st.floats(allow_nan=False, allow_infinity=False, width=width)
-    xy = np.array(data.draw(st.lists(st.tuples(coord, coord), min_size=len(ids),
-                                     max_size=len(ids))), dtype=np.float64).reshape(-1, 2)
-    stamp = data.draw(st.one_of(st.floats(allow_nan=False, allow_infinity=False),
-                                st.integers(-(1 << 53), 1 << 53)))
+    xy = np.array(
+        data.draw(st.lists(st.tuples(coord, coord), min_size=len(ids), max_size=len(ids))),
+        dtype=np.float64,
+    ).reshape(-1, 2)
+    stamp = data.draw(
+        st.one_of(
+            st.floats(allow_nan=False, allow_infinity=False), st.integers(-(1 << 53), 1 << 53)
+        )
+    )
     det = decode_detections(encode_detections(stamp, ids, xy, binary=binary))
     assert det.ids == ids and det.stamp_s == float(stamp)
     np.testing.assert_array_equal(det.xy, xy)  # width 32: exactly representable in float32
@@ -112,24 +140,56 @@ def test_garbage_bytes_raise_only_message_error(payload):
 
 
 wire_ints = st.integers(-(1 << 63), (1 << 64) - 1)  # what msgpack can carry
-leaves = st.one_of(st.none(), st.booleans(), wire_ints,
-                   st.floats(), st.text(max_size=8), st.binary(max_size=24))
-values = st.recursive(leaves, lambda inner: st.one_of(
-    st.lists(inner, max_size=6), st.dictionaries(st.one_of(st.text(max_size=6), wire_ints),
-                                                  inner, max_size=4)), max_leaves=20)
-field_names = st.sampled_from(["schema", "version", "stamp_s", "ids", "xy", "frame", "seq",
-                               "source", "scene", "tick", "dt_s", "pred_len", "samples", "model",
-                               "history_len", "position", "mean", "cov", "trajectories",
-                               "summary"])
+leaves = st.one_of(
+    st.none(), st.booleans(), wire_ints, st.floats(), st.text(max_size=8), st.binary(max_size=24)
+)
+values = st.recursive(
+    leaves,
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=6),
+        st.dictionaries(st.one_of(st.text(max_size=6), wire_ints), inner, max_size=4),
+    ),
+    max_leaves=20,
+)
+field_names = st.sampled_from(
+    [
+        "schema",
+        "version",
+        "stamp_s",
+        "ids",
+        "xy",
+        "frame",
+        "seq",
+        "source",
+        "scene",
+        "tick",
+        "dt_s",
+        "pred_len",
+        "samples",
+        "model",
+        "history_len",
+        "position",
+        "mean",
+        "cov",
+        "trajectories",
+        "summary",
+    ]
+)
 
 
 @FAST
-@given(st.one_of(values, st.dictionaries(field_names, values, max_size=8)), st.booleans(),
-       st.sampled_from([decode_detections, decode_predictions]))
+@given(
+    st.one_of(values, st.dictionaries(field_names, values, max_size=8)),
+    st.booleans(),
+    st.sampled_from([decode_detections, decode_predictions]),
+)
 def test_random_msgpack_objects_raise_only_message_error(obj, with_header, decode):
     if with_header and isinstance(obj, dict):  # get past the schema check to the fields
-        obj = {**obj, "version": 1,
-               "schema": DETECTIONS_SCHEMA if decode is decode_detections else PREDICTIONS_SCHEMA}
+        obj = {
+            **obj,
+            "version": 1,
+            "schema": DETECTIONS_SCHEMA if decode is decode_detections else PREDICTIONS_SCHEMA,
+        }
     try:
         decode(msgpack.packb(obj, use_bin_type=True))
     except MessageError as exc:
@@ -194,16 +254,19 @@ def test_messages_name_versions_and_truncate_values():
     assert "..." in str(info.value) and len(str(info.value)) < 200
 
 
-@pytest.mark.parametrize("override, reason, field", [
-    ({"dt_s": 0.0}, "bad_value", "dt_s"),
-    ({"pred_len": 0}, "bad_value", "pred_len"),
-    ({"summary": 1}, "wrong_type", "summary"),
-    ({"summary": False}, "missing_field", "trajectories"),
-    ({"history_len": [2]}, "bad_length", "history_len"),
-    ({"mean": b"\0" * 8}, "bad_length", "mean"),
-    ({"scene": 3}, "wrong_type", "scene"),
-    ({"version": 0}, "unknown_version", "version"),
-])
+@pytest.mark.parametrize(
+    "override, reason, field",
+    [
+        ({"dt_s": 0.0}, "bad_value", "dt_s"),
+        ({"pred_len": 0}, "bad_value", "pred_len"),
+        ({"summary": 1}, "wrong_type", "summary"),
+        ({"summary": False}, "missing_field", "trajectories"),
+        ({"history_len": [2]}, "bad_length", "history_len"),
+        ({"mean": b"\0" * 8}, "bad_length", "mean"),
+        ({"scene": 3}, "wrong_type", "scene"),
+        ({"version": 0}, "unknown_version", "version"),
+    ],
+)
 def test_prediction_rejects(override, reason, field):
     m = msgpack.unpackb(encode_predictions(**_prediction_inputs(), summary=True), raw=False)
     m.update(override)
@@ -228,11 +291,14 @@ def test_encoders_refuse_bad_arguments():
     assert info.value.reason == "unknown_track" and "999" in str(info.value)
 
 
-@pytest.mark.parametrize("stamp_s, xy, binary, field", [
-    (1.0, [[1e39, 0.0]], True, "xy[0]"),          # overflows float32 on the way out
-    (math.inf, [[0.0, 0.0]], False, "stamp_s"),
-    (1.0, [[0.0, math.nan]], False, "xy[1]"),
-])
+@pytest.mark.parametrize(
+    "stamp_s, xy, binary, field",
+    [
+        (1.0, [[1e39, 0.0]], True, "xy[0]"),  # overflows float32 on the way out
+        (math.inf, [[0.0, 0.0]], False, "stamp_s"),
+        (1.0, [[0.0, math.nan]], False, "xy[1]"),
+    ],
+)
 def test_encoder_passes_values_through_for_the_decoder_to_refuse(stamp_s, xy, binary, field):
     payload = encode_detections(stamp_s, [1], xy, binary=binary)
     with pytest.raises(MessageError) as info:
@@ -241,6 +307,7 @@ def test_encoder_passes_values_through_for_the_decoder_to_refuse(stamp_s, xy, bi
 
 
 # ---- predictions --------------------------------------------------------------------------
+
 
 def test_summary_equals_numpy_mean_and_cov():
     inputs = _prediction_inputs(N=3, K=20, T=6)
@@ -251,7 +318,7 @@ def test_summary_equals_numpy_mean_and_cov():
     assert decoded["summary"] and decoded["trajectories"] is None
     for n in range(3):
         for t in range(6):
-            ref = np.cov(samples[:, t, n, :].T, bias=True)              # [2, 2], divided by K
+            ref = np.cov(samples[:, t, n, :].T, bias=True)  # [2, 2], divided by K
             np.testing.assert_allclose(mean[n, t], samples[:, t, n].mean(axis=0), atol=1e-12)
             np.testing.assert_allclose(cov[n, t], [ref[0, 0], ref[0, 1], ref[1, 1]], atol=1e-12)
             np.testing.assert_allclose(decoded["cov"][n, t], cov[n, t], rtol=1e-6, atol=1e-7)
@@ -289,6 +356,7 @@ def test_track_selection_keeps_one_track():
 
 
 # ---- schemas and examples -----------------------------------------------------------------
+
 
 def test_examples_validate_and_decode():
     det_json = json.loads((SCHEMAS / "examples/detections.v1.json").read_text())

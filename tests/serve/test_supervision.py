@@ -1,0 +1,268 @@
+"""The daemon in-process, without a network: supervision, resource bounds, queries (issue 11)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from starnetd.config import DaemonConfig
+from starnetd.engine.streaming import SceneEngine
+from starnetd.model.checkpoint import load_model
+from starnetd.serve.admission import Admission
+from starnetd.serve.daemon import (
+    EXIT_OK,
+    EXIT_WORKER,
+    Daemon,
+    Inbox,
+    scene_shares,
+    supervise,
+    worker_of,
+)
+from starnetd.wire.messages import decode_predictions, encode_detections
+
+MODEL = Path(__file__).resolve().parents[2] / "models" / "starnet-zara1.pt"
+
+
+class RecordingTransport:
+    """The daemon's transport seam without a network: what would be published is kept."""
+
+    instance = "unit"
+
+    def __init__(self):
+        self.published: list[str] = []
+        self.closed_at: float | None = None
+
+    def open(self, *callbacks) -> None:
+        pass
+
+    def publish(self, scene: str, payload: bytes) -> None:
+        self.published.append(scene)
+
+    def forget_scene(self, scene: str) -> None:
+        pass
+
+    def close(self) -> None:
+        self.closed_at = self.closed_at or time.monotonic()
+
+
+@pytest.fixture(scope="module")
+def model_and_meta():
+    return load_model(MODEL)
+
+
+def make_daemon(model_and_meta, **cfg) -> tuple[Daemon, RecordingTransport]:
+    """Lossless unless told otherwise: every frame decoded, so counts do not depend on speed."""
+    cfg.setdefault("lossless", True)
+    model, meta = model_and_meta
+    transport = RecordingTransport()
+    return Daemon(DaemonConfig(model_path=str(MODEL), **cfg), model, meta, transport), transport
+
+
+def put(daemon: Daemon, scene: str, k: int, ids=(1, 2)) -> None:
+    """Frame k of a small scene, as Zenoh's thread would hand it over."""
+    xy = np.array([[0.4 * k + i, 0.3 * k] for i, _ in enumerate(ids)])
+    payload = encode_detections(0.4 * k, list(ids), xy)
+    daemon._on_detection(scene, len(payload), lambda: payload)
+
+
+def wait_until(predicate, timeout_s: float = 30.0, what: str = ""):
+    deadline = time.monotonic() + timeout_s
+    while not (result := predicate()):
+        assert time.monotonic() < deadline, what or predicate
+        time.sleep(0.02)
+    return result
+
+
+def settled(daemon: Daemon, frames: int):
+    """The status once every one of ``frames`` is accepted or rejected (or None)."""
+    status = daemon.status()
+    done = status["frames_accepted"] + status["frames_rejected"]
+    return status if done >= frames and status["inbox"]["depth"] == 0 else None
+
+
+def test_scenes_are_shared_out_and_a_full_worker_evicts_its_longest_idle_scene(model_and_meta):
+    assert scene_shares(5, 2) == [3, 2] and scene_shares(4, 4) == [1, 1, 1, 1]
+    daemon, transport = make_daemon(model_and_meta, workers=2, max_scenes=4)
+    scenes = [f"s{i}" for i in range(8)]
+    owner = {s: worker_of(s, 2) for s in scenes}
+    assert set(owner.values()) == {0, 1}
+    daemon.start()
+    try:
+        for scene in scenes:  # one scene after the other, three frames each
+            for k in range(3):
+                put(daemon, scene, k)
+        status = wait_until(lambda: settled(daemon, 24))
+    finally:
+        daemon.stop(2.0)
+    # every frame accepted: newcomers evict instead of being refused
+    assert status["frames_received"] == 24 and status["frames_accepted"] == 24
+    assert status["frames_rejected"] == 0 and status["scenes"] == 4
+    assert status["scenes_evicted"] == 4 and set(transport.published) == set(scenes)
+    for w in (0, 1):
+        mine = [s for s in scenes if owner[s] == w]
+        # each worker holds 2 scenes: the two it heard from last
+        assert {s for s in daemon.latest if owner[s] == w} == set(mine[-2:])
+
+
+def test_an_exception_in_a_worker_is_counted_and_the_worker_goes_on(model_and_meta, monkeypatch):
+    daemon, transport = make_daemon(model_and_meta)
+    real_push = SceneEngine.push
+    calls = {"n": 0}
+
+    def flaky_push(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise RuntimeError("injected fault")
+        return real_push(self, *args, **kwargs)
+
+    monkeypatch.setattr(SceneEngine, "push", flaky_push)
+    daemon.start()
+    try:
+        for k in range(6):
+            put(daemon, "a", k)
+        status = wait_until(
+            lambda: (
+                daemon.status()["internal_errors"] == 1
+                and len(transport.published) >= 3
+                and daemon.status()
+            )
+        )
+        assert daemon.health() is None and status["worker_status"][0]["alive"]
+    finally:
+        daemon.stop(2.0)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_a_dead_worker_withdraws_the_token_and_exits_with_exit_worker(model_and_meta, monkeypatch):
+    daemon, transport = make_daemon(model_and_meta)
+
+    def fatal(self, *args, **kwargs):
+        raise SystemExit("not an Exception: the loop cannot catch it")
+
+    monkeypatch.setattr(SceneEngine, "push", fatal)
+    daemon.start()
+    put(daemon, "a", 0)
+    code = supervise(daemon, threading.Event(), poll_s=0.05)
+    assert code == EXIT_WORKER and transport.closed_at is not None
+    assert daemon.health() == "worker 0 died"
+
+
+def test_a_stalled_worker_withdraws_the_token_and_exits_with_exit_worker(
+    model_and_meta, monkeypatch
+):
+    daemon, transport = make_daemon(model_and_meta, stall_timeout_s=0.5)
+    release = threading.Event()
+
+    def hang(self, *args, **kwargs):
+        release.wait(30)
+        raise RuntimeError("released")
+
+    monkeypatch.setattr(SceneEngine, "push", hang)
+    daemon.start()
+    put(daemon, "a", 0)
+    wait_until(lambda: daemon.status()["worker_status"][0]["last_progress_age_s"] > 0.3)
+    t0 = time.monotonic()
+    code = supervise(daemon, threading.Event(), poll_s=0.05)
+    release.set()
+    assert code == EXIT_WORKER and transport.closed_at is not None
+    assert transport.closed_at - t0 < 10
+    assert "made no progress" in (daemon.health() or "made no progress")
+
+
+def test_supervise_returns_ok_on_stop(model_and_meta):
+    daemon, _ = make_daemon(model_and_meta)
+    daemon.start()
+    stop = threading.Event()
+    threading.Timer(0.3, stop.set).start()
+    assert supervise(daemon, stop, poll_s=0.05) == EXIT_OK
+
+
+def test_idle_scenes_are_forgotten_on_a_timer_while_another_scene_streams(model_and_meta):
+    daemon, _ = make_daemon(model_and_meta, scene_idle_s=0.5)
+    daemon.start()
+    try:
+        put(daemon, "once", 0)
+        wait_until(lambda: daemon.status()["scenes"] == 1)
+        k = 0
+        deadline = time.monotonic() + 30
+        # the busy scene's inbox never stays empty for long: eviction must not wait for it
+        while daemon.status()["scenes_forgotten"] == 0:
+            assert time.monotonic() < deadline, daemon.status()
+            put(daemon, "busy", k)
+            k += 1
+            time.sleep(0.02)
+        assert "once" not in daemon.latest and daemon.status()["scenes"] == 1
+    finally:
+        daemon.stop(2.0)
+
+
+def test_the_inbox_is_bounded_in_frames_and_in_bytes_and_can_apply_backpressure():
+    stopping = threading.Event()
+    inbox = Inbox(frames=3, max_bytes=100, block=False, stopping=stopping)
+    assert inbox.put("a", b"x" * 60) and not inbox.put("a", b"x" * 60)  # 120 bytes > 100
+    assert inbox.put("a", b"x" * 10) and inbox.put("b", b"x" * 10)
+    assert not inbox.put("b", b"x")  # 4 frames > 3
+    assert inbox.refused == {"inbox_bytes_full": 1, "inbox_full": 1}
+    assert inbox.get(0.1)[:2] == ("a", b"x" * 60)
+    big = Inbox(frames=1, max_bytes=100, block=False, stopping=stopping)
+    assert big.put("a", b"x" * 500)  # one frame over the byte limit is let in when alone
+
+    blocking = Inbox(frames=1, max_bytes=100, block=True, stopping=stopping)
+    assert blocking.put("a", b"1")
+    done = threading.Event()
+    threading.Thread(target=lambda: (blocking.put("a", b"2"), done.set()), daemon=True).start()
+    assert not done.wait(0.3)  # held while full: backpressure, nothing refused
+    assert blocking.get(1.0)[1] == b"1"
+    assert done.wait(10) and blocking.get(1.0)[1] == b"2" and not blocking.refused
+
+
+def test_admission_checks_size_scene_and_rate_before_the_payload_is_copied():
+    now = [0.0]
+    cfg = DaemonConfig(max_message_bytes=100, allowed_scenes=("site-a/**",), max_scene_rate_hz=2.0)
+    gate = Admission(cfg, clock=lambda: now[0])
+    assert gate.check("site-a/cam1", 500) == "too_large"
+    assert gate.check("site-b/cam1", 10) == "scene_not_allowed"
+    assert gate.check("", 10) == "bad_scene"
+    assert [gate.check("site-a/cam1", 10) for _ in range(3)] == [None, None, "rate_limited"]
+    now[0] += 0.5  # one more token
+    assert gate.check("site-a/cam1", 10) is None and gate.check("site-a/cam1", 10)
+    arrived, rejected = gate.snapshot()
+    assert arrived == 8 and sum(rejected.values()) == 5
+
+    daemon_reads = []
+    daemon, _ = make_daemon(
+        (None, {"dt_s": 0.4, "obs_len": 8, "pred_len": 12}), max_message_bytes=100
+    )
+    daemon._on_detection("a", 10_000, lambda: daemon_reads.append(1) or b"")
+    assert not daemon_reads and daemon.status()["rejected_by_reason"] == {"too_large": 1}
+    assert Admission(DaemonConfig(lossless=True)).rate_hz == 0.0
+
+
+def test_queries_answer_summaries_to_wildcards_and_are_capped(model_and_meta):
+    daemon, _ = make_daemon(model_and_meta, max_query_scenes=3)
+    scenes = [f"q{i}" for i in range(5)]
+    daemon.start()
+    try:
+        for k in range(3):
+            for scene in scenes:
+                put(daemon, scene, k)
+        wait_until(lambda: len(daemon.latest) == 5 and settled(daemon, 15))
+    finally:
+        daemon.stop(2.0)
+    every = lambda scene: True  # noqa: E731
+    replies, note = daemon._answer_predictions(every, {}, wildcard=True)
+    assert [s for s, _ in replies] == ["q0", "q1", "q2"] and "3 of 5" in note
+    assert all(decode_predictions(p)["summary"] for _, p in replies)
+    replies, _ = daemon._answer_predictions(every, {"full": "true"}, wildcard=True)
+    assert not any(decode_predictions(p)["summary"] for _, p in replies)
+    one, note = daemon._answer_predictions(lambda s: s == "q4", {}, wildcard=False)
+    assert note is None and not decode_predictions(one[0][1])["summary"]  # exact key: full
+    size = len(daemon.latest["q0"].summary)
+    daemon.cfg = DaemonConfig(model_path=str(MODEL), max_query_bytes=max(1024, 2 * size))
+    replies, note = daemon._answer_predictions(every, {}, wildcard=True)
+    assert len(replies) == 2 and "max_query_bytes" in note
+    assert daemon.status()["queries"] == {"answered": 4, "cut": 3}

@@ -1,0 +1,111 @@
+"""Config validation at load: every key type- and range-checked, errors that name the key."""
+
+import tomllib
+from dataclasses import fields, is_dataclass
+
+import pytest
+from click.testing import CliRunner
+
+from starnetd.cli import main
+from starnetd.config import (
+    ConfigError,
+    DaemonConfig,
+    EngineConfig,
+    KeysConfig,
+    ModelConfig,
+    ZenohConfig,
+    load_daemon_config,
+    to_toml,
+)
+
+SECTIONS = {"engine": EngineConfig, "zenoh": ZenohConfig, "keys": KeysConfig}
+
+
+def _keys():
+    """(section or None, field) for every key a daemon config file may hold."""
+    for f in fields(DaemonConfig):
+        if f.name in SECTIONS:
+            yield from ((f.name, g) for g in fields(SECTIONS[f.name]))
+        else:
+            yield None, f
+
+
+def _write(tmp_path, section, name, value_toml: str):
+    text = (
+        f"{name} = {value_toml}\n" if section is None else f"[{section}]\n{name} = {value_toml}\n"
+    )
+    path = tmp_path / "c.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("section,f", list(_keys()), ids=lambda x: getattr(x, "name", x))
+def test_every_key_rejects_a_value_of_the_wrong_type(tmp_path, section, f):
+    # a table is the wrong type for every key; a string for every non-string one
+    wrong = "{ a = 1 }" if f.type in ("str", "str | None", "tuple[str, ...]") else '"60"'
+    path = _write(tmp_path, section, f.name, wrong)
+    with pytest.raises(ConfigError) as err:
+        load_daemon_config(str(path))
+    message = str(err.value)
+    assert f.name in message and "expected" in message and str(path) in message, message
+    if section:
+        assert f"[{section}]" in message, message
+
+
+@pytest.mark.parametrize(
+    "section,name,value,needle",
+    [
+        (None, "max_message_bytes", "-1", ">= 64"),
+        (None, "scene_idle_s", "0", "> 0"),
+        (None, "max_scenes", "0", ">= 1"),
+        (None, "workers", "0", ">= 1"),
+        (None, "max_scene_rate_hz", "-5.0", ">= 0"),
+        (None, "stall_timeout_s", "nan", "number"),
+        ("engine", "min_obs", "1", ">= 2"),
+        ("engine", "min_obs", "9", "obs_len"),
+        ("engine", "dt_s", "-0.4", "> 0"),
+        ("zenoh", "mode", '"peers"', "one of 'peer', 'client', 'router'"),
+        ("keys", "predictions", '"starnet/pred/"', "trailing"),
+        (None, "allowed_scenes", '["a/**", ""]', "not a key expression"),
+    ],
+)
+def test_out_of_range_values_are_refused_with_what_was_expected(
+    tmp_path, section, name, value, needle
+):
+    with pytest.raises(ConfigError, match=name) as err:
+        load_daemon_config(str(_write(tmp_path, section, name, value)))
+    assert needle in str(err.value), err.value
+
+
+def test_values_set_in_code_are_checked_too():
+    with pytest.raises(ConfigError, match="scene_idle_s = '60'"):
+        DaemonConfig(scene_idle_s="60")
+    with pytest.raises(ConfigError, match="hub_hidden"):
+        ModelConfig(hub_hidden=0)
+    assert DaemonConfig(scene_idle_s=3).scene_idle_s == 3.0  # ints widen to floats
+
+
+def test_the_effective_config_round_trips_through_toml(tmp_path):
+    cfg = load_daemon_config("deploy/starnetd.toml")
+    again = tomllib.loads(to_toml(cfg))
+    path = tmp_path / "again.toml"
+    path.write_text(to_toml(cfg))
+    assert load_daemon_config(str(path)) == cfg
+    assert set(again) == {f.name for f in fields(DaemonConfig)} - {
+        f.name for f in fields(DaemonConfig) if getattr(cfg, f.name) is None
+    }
+    assert all(is_dataclass(getattr(cfg, s)) for s in SECTIONS)
+
+
+def test_config_check_prints_the_effective_config_or_exits_2(tmp_path):
+    good = tmp_path / "good.toml"
+    good.write_text("workers = 2\n[engine]\nsamples = 5\n")
+    r = CliRunner().invoke(main, ["config", "check", str(good)])
+    assert r.exit_code == 0, r.output
+    printed = tmp_path / "printed.toml"
+    printed.write_text(r.output)
+    cfg = load_daemon_config(str(printed))
+    assert cfg.workers == 2 and cfg.engine.samples == 5 and cfg.scene_idle_s == 60.0
+    bad = _write(tmp_path, None, "scene_idle_s", '"60"')
+    r = CliRunner().invoke(main, ["config", "check", str(bad)])
+    assert r.exit_code == 2 and "scene_idle_s = '60': expected a number > 0" in r.output
