@@ -186,6 +186,14 @@ def train(
     type=float,
     help="Rotate every test scene by this many degrees first (invariance check).",
 )
+@click.option(
+    "--dilate",
+    default=1.0,
+    show_default=True,
+    type=click.FloatRange(min=0.0, min_open=True),
+    help="Spread each test file's people apart by this factor first, each one's own motion "
+    "unchanged (transfer test; research/data.py dilate).",
+)
 @click.option("--threads", default=2, show_default=True, type=click.IntRange(1))
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def eval_command(
@@ -199,6 +207,7 @@ def eval_command(
     seed,
     streaming,
     rotation_deg,
+    dilate,
     threads,
     as_json,
 ) -> None:
@@ -226,6 +235,7 @@ def eval_command(
         streaming=streaming,
         rotation_deg=rotation_deg,
         progress=not as_json,
+        dilate=dilate,
     )
     if as_json:
         click.echo(json.dumps(result))

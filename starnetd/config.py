@@ -40,7 +40,8 @@ def _expected(hint, limits: dict) -> str:
     if "max" in limits:
         bounds.append(f"<= {limits['max']}")
     if "choices" in limits:
-        return "one of " + ", ".join(repr(c) for c in limits["choices"])
+        named = ", ".join(repr(c) for c in limits["choices"] if c is not None)
+        return f"one of {named}" + (" (or unset)" if None in limits["choices"] else "")
     return what + (" " + " and ".join(bounds) if bounds else "")
 
 
@@ -184,7 +185,8 @@ class EngineConfig:
 class ZenohConfig:
     """How the daemon and the tools reach Zenoh (mirrors Zenoh's own tools' flags)."""
 
-    mode: str = _range("peer", choices=("peer", "client", "router"))
+    # None: the config_file's mode, else peer (so a client JSON5 file stays a client)
+    mode: str | None = _range(None, choices=(None, "peer", "client", "router"))
     connect: tuple[str, ...] = ()  # e.g. ("tcp/10.0.0.5:7447",)
     listen: tuple[str, ...] = ()  # e.g. ("tcp/127.0.0.1:7447",); () = zenoh default
     config_file: str | None = None  # a Zenoh JSON5 config; the fields above override it

@@ -14,7 +14,7 @@ streaming engine applies at every tick, so that offline evaluation and streaming
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -96,6 +96,25 @@ def read_recording(path: str | os.PathLike) -> Recording:
     if present.sum() != len(raw):
         raise DataError(f"{path}: duplicate (frame, ped_id) rows")
     return Recording(path.stem, frames, ped_ids, positions, present)
+
+
+def dilate(rec: Recording, s: float) -> Recording:
+    """The transfer test (issue 12): spread the people of a recording apart by a factor ``s``.
+
+    Every pedestrian's whole track is translated by ``(s - 1) * (first - mean)``, where ``first``
+    is its first annotated position in the file and ``mean`` the mean of all annotated positions
+    of the file. Each person's own motion (every displacement) is unchanged, so a model that
+    reads only its own track (CVM, the no-interaction LSTM) scores the same at every s; only
+    where the others are changes. s = 1 returns the recording itself.
+    """
+    if s == 1:
+        return rec
+    pos = rec.positions.astype(np.float64)  # [F, P, 2], NaN where absent
+    mean = np.nanmean(pos.reshape(-1, 2), axis=0)  # [2]
+    first_frame = rec.present.argmax(axis=0)  # [P]
+    first = pos[first_frame, np.arange(len(rec.ped_ids))]  # [P, 2]
+    moved = pos + ((s - 1.0) * (first - mean))[None]  # [F, P, 2]; NaN stays NaN
+    return replace(rec, positions=moved.astype(np.float32))
 
 
 def split_files(root: Path, dataset: str, split: str) -> list[Path]:

@@ -190,14 +190,19 @@ def run_evaluation(
     streaming: bool = False,
     rotation_deg: float = 0.0,
     progress: bool = False,
+    dilate: float = 1.0,
 ) -> dict:
-    """One evaluation as the CLI prints it (the JSON contract of ``starnetd eval``)."""
+    """One evaluation as the CLI prints it (the JSON contract of ``starnetd eval``).
+
+    ``dilate`` = s applies ``data.dilate`` to every test recording first (the transfer test:
+    people spread apart, each one's own motion unchanged); streaming replays the dilated files.
+    """
     from starnetd.config import EngineConfig
     from starnetd.model.checkpoint import load_model
     from starnetd.research.baselines import predict_baseline
 
     root = data.resolve_data_root(data_root)
-    recordings = data.load_split(root, dataset, "test")
+    recordings = [data.dilate(r, dilate) for r in data.load_split(root, dataset, "test")]
     windows = data.windows(
         recordings, obs_len=8, pred_len=pred_len, eval_obs_len=obs_len if obs_len < 8 else None
     )
@@ -248,5 +253,6 @@ def run_evaluation(
         "seed": seed,
         "streaming": streaming,
         "rotation_deg": rotation_deg,
+        "dilate": dilate,
         **metrics,
     }

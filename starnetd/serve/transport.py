@@ -36,7 +36,8 @@ def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
     """A zenoh.Config from our flags; a --zenoh-config file is the base, flags override it."""
     try:
         conf = zenoh.Config.from_file(zc.config_file) if zc.config_file else zenoh.Config()
-        conf.insert_json5("mode", json.dumps(zc.mode))
+        if zc.mode is not None or not zc.config_file:
+            conf.insert_json5("mode", json.dumps(zc.mode or "peer"))
         if zc.connect:
             conf.insert_json5("connect/endpoints", json.dumps(list(zc.connect)))
         if zc.listen:
@@ -55,7 +56,7 @@ def open_session(zc: ZenohConfig) -> zenoh.Session:
     except zenoh.ZError as exc:
         endpoints = ", ".join(zc.listen + zc.connect) or "default endpoints"
         raise TransportError(
-            f"cannot open a zenoh {zc.mode} session on {endpoints}: {exc}"
+            f"cannot open a zenoh {zc.mode or 'configured'} session on {endpoints}: {exc}"
         ) from exc
 
 
@@ -133,7 +134,7 @@ class DaemonTransport:
             raise TransportError(f"zenoh declaration failed: {exc}") from exc
         log.info(
             "zenoh %s session %s; subscribed %s; predictions on %s/<scene>; alive %s/%s",
-            self.zc.mode,
+            self.zc.mode or "configured",
             s.zid(),
             self.keys.detections,
             pred_prefix,

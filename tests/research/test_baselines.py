@@ -56,3 +56,15 @@ def test_cvm_is_deterministic_and_cvm_s_is_not(zara1_test):
     assert (cvm[0] == cvm[2]).all()
     cvms = predict_baseline("cvm-s", b, 3, 12, 0)
     assert not (cvms[0] == cvms[2]).all()
+
+
+def test_dilation_leaves_cvm_unchanged(data_root):
+    """CVM reads only a person's own track: spreading the crowd cannot move its figures."""
+    from starnetd.research.evaluate import run_evaluation
+
+    ref = run_evaluation("zara1", baseline="cvm", data_root=data_root)
+    for s in (2.0, 8.0):
+        wide = run_evaluation("zara1", baseline="cvm", data_root=data_root, dilate=s)
+        assert (wide["windows"], wide["agents"]) == (ref["windows"], ref["agents"])
+        for key in ("ade", "fde", "ade_joint", "fde_joint"):
+            assert wide[key] == pytest.approx(ref[key], abs=1e-4), (s, key)

@@ -56,3 +56,19 @@ def test_truncated_history_keeps_agents_and_targets(zara1_test):
 def test_bad_data_root_names_the_path(tmp_path):
     with pytest.raises(data.DataError, match=str(tmp_path)):
         data.resolve_data_root(tmp_path)
+
+
+def test_dilate_keeps_each_persons_motion_and_spreads_the_crowd(zara1_test):
+    rec = zara1_test[0]
+    wide = data.dilate(rec, 4.0)
+    assert data.dilate(rec, 1.0) is rec
+    assert np.array_equal(np.isnan(wide.positions), np.isnan(rec.positions))
+    # displacements of every person, frame to frame, are unchanged
+    np.testing.assert_allclose(
+        np.diff(wide.positions, axis=0), np.diff(rec.positions, axis=0), atol=1e-3, equal_nan=True
+    )
+    first = rec.present.argmax(axis=0)
+    starts = rec.positions[first, np.arange(len(rec.ped_ids))]
+    wide_starts = wide.positions[first, np.arange(len(rec.ped_ids))]
+    mean = np.nanmean(rec.positions.reshape(-1, 2), axis=0)
+    np.testing.assert_allclose(wide_starts - mean, 4.0 * (starts - mean), atol=1e-3)

@@ -8,8 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
-from starnetd.config import DaemonConfig
+from starnetd.config import DaemonConfig, ZenohConfig
 from starnetd.engine.streaming import SceneEngine
 from starnetd.model.checkpoint import load_model
 from starnetd.serve.admission import Admission
@@ -22,6 +23,8 @@ from starnetd.serve.daemon import (
     supervise,
     worker_of,
 )
+from starnetd.serve.transport import DaemonTransport, open_session
+from starnetd.tools.loopback import loopback_endpoint
 from starnetd.wire.messages import decode_predictions, encode_detections
 
 MODEL = Path(__file__).resolve().parents[2] / "models" / "starnet-zara1.pt"
@@ -154,23 +157,44 @@ def test_a_dead_worker_withdraws_the_token_and_exits_with_exit_worker(model_and_
 def test_a_stalled_worker_withdraws_the_token_and_exits_with_exit_worker(
     model_and_meta, monkeypatch
 ):
-    daemon, transport = make_daemon(model_and_meta, stall_timeout_s=0.5)
+    """Over real Zenoh: a second session watches the token go when the worker hangs."""
+    endpoint = loopback_endpoint()
+    model, meta = model_and_meta
+    cfg = DaemonConfig(
+        model_path=str(MODEL),
+        stall_timeout_s=0.5,
+        instance="stall",
+        zenoh=ZenohConfig(listen=(endpoint,)),
+    )
+    daemon = Daemon(cfg, model, meta, DaemonTransport(cfg.zenoh, cfg.keys, "stall"))
     release = threading.Event()
 
     def hang(self, *args, **kwargs):
-        release.wait(30)
+        release.wait(60)
         raise RuntimeError("released")
 
     monkeypatch.setattr(SceneEngine, "push", hang)
+    watcher = open_session(ZenohConfig(connect=(endpoint,), listen=("tcp/127.0.0.1:0",)))
+    alive, gone = threading.Event(), threading.Event()
+
+    def on_token(sample):
+        (gone if sample.kind == zenoh.SampleKind.DELETE else alive).set()
+
     daemon.start()
-    put(daemon, "a", 0)
-    wait_until(lambda: daemon.status()["worker_status"][0]["last_progress_age_s"] > 0.3)
-    t0 = time.monotonic()
-    code = supervise(daemon, threading.Event(), poll_s=0.05)
-    release.set()
-    assert code == EXIT_WORKER and transport.closed_at is not None
-    assert transport.closed_at - t0 < 10
-    assert "made no progress" in (daemon.health() or "made no progress")
+    try:
+        sub = watcher.liveliness().declare_subscriber("starnet/alive/stall", on_token, history=True)
+        assert alive.wait(30)
+        put(daemon, "a", 0)
+        wait_until(lambda: daemon.status()["worker_status"][0]["last_progress_age_s"] > 0.3)
+        code = supervise(daemon, threading.Event(), poll_s=0.05)
+        assert code == EXIT_WORKER
+        assert gone.wait(10), "the liveliness token was not withdrawn"
+        assert "made no progress" in (daemon.health() or "")
+        sub.undeclare()
+    finally:
+        release.set()
+        watcher.close()
+        daemon.transport.close()
 
 
 def test_supervise_returns_ok_on_stop(model_and_meta):
