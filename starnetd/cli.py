@@ -557,7 +557,7 @@ def run(
     from dataclasses import replace
 
     from starnetd.config import ConfigError, load_daemon_config
-    from starnetd.serve.daemon import EXIT_CONFIG, check_scene_patterns
+    from starnetd.serve.daemon import EXIT_CONFIG, check_config
     from starnetd.serve.daemon import run as run_daemon
 
     try:
@@ -574,7 +574,7 @@ def run(
             engine=engine,
             zenoh=_zenoh_config(cfg.zenoh, mode, connect, listen, zenoh_config),
         )
-        check_scene_patterns(cfg)
+        check_config(cfg)
     except ConfigError as exc:
         log.error("%s", exc)
         sys.exit(EXIT_CONFIG)
@@ -592,11 +592,11 @@ def config_check(file) -> None:
     """Validate a starnetd TOML config and print the effective config (every key, defaults
     filled in) as TOML; exit 2 naming the key, the value and what was expected if it is bad."""
     from starnetd.config import ConfigError, load_daemon_config, to_toml
-    from starnetd.serve.daemon import EXIT_CONFIG, check_scene_patterns
+    from starnetd.serve.daemon import EXIT_CONFIG, check_config
 
     try:
         cfg = load_daemon_config(file)
-        check_scene_patterns(cfg)
+        check_config(cfg)
     except ConfigError as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(EXIT_CONFIG)

@@ -99,10 +99,12 @@ class ModelConfig:
     agent normalised by its own first observed position, r = 1.
     """
 
-    crowd_embed: int = _range(64, min=1)  # W1: 2 -> 64, no bias; max-pooled over the crowd
-    hub_hidden: int = _range(32, min=1)  # W3: hub LSTM 64 -> 32
-    host_hidden: int = _range(64, min=1)  # W6 / W7: encoder and decoder LSTMs
-    noise_dim: int = _range(8, min=1)  # z ~ N(0, I)
+    crowd_embed: int = _range(
+        64, min=1, max=4096
+    )  # W1: 2 -> 64, no bias; max-pooled over the crowd
+    hub_hidden: int = _range(32, min=1, max=4096)  # W3: hub LSTM 64 -> 32
+    host_hidden: int = _range(64, min=1, max=4096)  # W6 / W7: encoder and decoder LSTMs
+    noise_dim: int = _range(8, min=1, max=4096)  # z ~ N(0, I)
     interaction: bool = True
 
     def __post_init__(self):
@@ -151,24 +153,25 @@ class EngineConfig:
     """One scene's streaming engine. dt_s / obs_len / pred_len come from the checkpoint."""
 
     dt_s: float = _range(0.4, above=0)
-    obs_len: int = _range(8, min=2)
-    pred_len: int = _range(12, min=1)
-    samples: int = _range(20, min=1)
+    obs_len: int = _range(8, min=2, max=1000)
+    pred_len: int = _range(12, min=1, max=1000)
+    samples: int = _range(20, min=1, max=1000)
     min_obs: int = _range(2, min=2)  # observations before a track gets predictions
     # unseen this long: the track is dropped and its state freed
     track_timeout_s: float = _range(2.0, above=0)
     # missed ticks bridged by interpolation; longer restarts its history
     max_gap_ticks: int = _range(2, min=0)
     # live tracks per scene; a frame that would exceed it is rejected
-    max_tracks: int = _range(1000, min=1)
+    max_tracks: int = _range(1000, min=1, max=100_000)
     max_abs_coord_m: float = _range(1.0e5, above=0)  # |x| or |y| beyond this is absurd
-    # a timestamp this far back resets the scene (a replay restart)
+    # a timestamp this far back may restart the scene's clock (a replay restarting; see below)
     reset_backward_s: float = _range(10.0, above=0)
     # a timestamp this far ahead of the scene's clock is rejected (future_timestamp) ...
     max_forward_jump_s: float = _range(60.0, above=0)
-    # ... unless this many such frames in a row agree with each other: a tracker restarted
-    # with a new clock, so the scene resets to it. One spoofed frame cannot black a scene out.
-    future_confirm_frames: int = _range(3, min=1)
+    # ... and one more than reset_backward_s behind it (stale_timestamp), unless this many such
+    # frames in a row agree with each other: a tracker or a replay restarted with a new clock,
+    # and the scene resets to it. One spoofed frame can neither reset nor black out a scene.
+    jump_confirm_frames: int = _range(3, min=1)
     seed: int = 0
     # a frame this close to a tick time is taken as on the tick
     tick_tolerance_s: float = _range(1e-4, min=0)
@@ -178,6 +181,10 @@ class EngineConfig:
         if not 2 <= self.min_obs <= self.obs_len:
             raise ConfigError(
                 f"min_obs = {self.min_obs}: expected 2 <= min_obs <= obs_len ({self.obs_len})"
+            )
+        if self.tick_tolerance_s >= self.dt_s / 2:
+            raise ConfigError(
+                f"tick_tolerance_s = {self.tick_tolerance_s}: expected < dt_s / 2 ({self.dt_s / 2})"
             )
 
 
@@ -284,7 +291,7 @@ class DaemonConfig:
     shutdown_timeout_s: float = _range(2.0, above=0)
     # a worker with work that makes no progress this long: the daemon withdraws its token and
     # exits with EXIT_WORKER, for systemd or compose to restart it
-    stall_timeout_s: float = _range(30.0, above=0)
+    stall_timeout_s: float = _range(30.0, min=0.5)
     # a prediction query's reply: at most this many scenes and bytes (then an error reply says so)
     max_query_scenes: int = _range(64, min=1)
     max_query_bytes: int = _range(16 << 20, min=1 << 10)

@@ -42,6 +42,10 @@ from starnetd.model.starnet import CrowdLayout, StarNet
 
 log = logging.getLogger(__name__)
 
+# |timestamp| beyond this (about 3,000 years) is no clock: rejected as bad_timestamp before any
+# arithmetic on it can overflow.
+MAX_ABS_STAMP_S = 1e11
+
 # Why a frame was rejected; every rejection is counted under one of these.
 REJECT_REASONS = (
     "bad_timestamp",
@@ -126,7 +130,7 @@ class SceneEngine:
         self._next_tick: int | None = None
         self._last_stamp: float | None = None
         self._prev_frame: dict[object, tuple[float, float]] = {}
-        self._future_stamps: list[float] = []  # a run of frames far ahead of the clock
+        self._jump_stamps: list[float] = []  # a run of frames far from the scene's clock
 
     @property
     def next_tick(self) -> int | None:
@@ -158,6 +162,7 @@ class SceneEngine:
             self.counters["rejected"] += 1
             return FrameResult(False, reason, detail)
         self.counters["accepted"] += 1
+        self._jump_stamps.clear()
         predictions = []
         with torch.inference_mode():
             last = math.floor((stamp_s + self.cfg.tick_tolerance_s) / self.cfg.dt_s)
@@ -179,14 +184,27 @@ class SceneEngine:
             not isinstance(stamp_s, (int, float))
             or isinstance(stamp_s, bool)
             or not math.isfinite(stamp_s)
+            or abs(stamp_s) > MAX_ABS_STAMP_S
         ):
-            return None, "bad_timestamp", f"timestamp {stamp_s!r} is not a finite number"
-        if self._last_stamp is not None and stamp_s - self._last_stamp > cfg.max_forward_jump_s:
-            return self._future_frame(stamp_s, detections)
-        self._future_stamps.clear()
-        if self._last_stamp is not None and stamp_s <= self._last_stamp:
-            if self._last_stamp - stamp_s > cfg.reset_backward_s:
-                return self._reset_to(detections)
+            return None, "bad_timestamp", f"timestamp {stamp_s!r} is not a finite number of s"
+        last = self._last_stamp
+        if last is not None and stamp_s - last > cfg.max_forward_jump_s:
+            return self._clock_jump(
+                stamp_s,
+                detections,
+                "future_timestamp",
+                f"timestamp {stamp_s} is more than max_forward_jump_s={cfg.max_forward_jump_s} "
+                f"after the scene's clock ({last})",
+            )
+        if last is not None and stamp_s <= last:
+            if last - stamp_s > cfg.reset_backward_s:
+                return self._clock_jump(
+                    stamp_s,
+                    detections,
+                    "stale_timestamp",
+                    f"timestamp {stamp_s} is more than reset_backward_s={cfg.reset_backward_s} "
+                    f"before the scene's clock ({last})",
+                )
             return (
                 None,
                 "stale_timestamp",
@@ -207,28 +225,26 @@ class SceneEngine:
                 )
         return frame, reason, detail
 
-    def _reset_to(self, detections):
-        """A frame that restarts the scene's clock, if its detections are valid."""
-        frame, reason, detail = self._validate_detections(detections)
-        return (frame, "reset", None) if reason is None else (None, reason, detail)
-
-    def _future_frame(self, stamp_s: float, detections):
-        """A frame far ahead of the scene's clock: rejected, unless future_confirm_frames of
-        them in a row agree with each other (a tracker restarted with a new clock)."""
+    def _clock_jump(self, stamp_s: float, detections, reason: str, detail: str):
+        """A frame far ahead of or behind the scene's clock: rejected, unless it completes a run
+        of jump_confirm_frames such frames that agree with each other (each a little after the
+        one before): a tracker or a replay restarted with a new clock, and the scene resets to
+        it. One spoofed frame, or scattered ones, can neither reset a scene nor black it out:
+        any accepted frame ends the run."""
         cfg = self.cfg
-        run = self._future_stamps
+        run = self._jump_stamps
         if run and not 0 < stamp_s - run[-1] <= cfg.max_forward_jump_s:
             run.clear()
         run.append(stamp_s)
-        if len(run) >= cfg.future_confirm_frames:
-            run.clear()
-            return self._reset_to(detections)
-        return (
-            None,
-            "future_timestamp",
-            f"timestamp {stamp_s} is more than max_forward_jump_s={cfg.max_forward_jump_s} "
-            f"after the scene's clock ({self._last_stamp})",
-        )
+        if len(run) < cfg.jump_confirm_frames:
+            return None, reason, detail
+        frame, bad, bad_detail = self._validate_detections(detections)
+        if bad is not None:
+            return None, bad, bad_detail
+        if len(frame) > cfg.max_tracks:
+            return None, "too_many_tracks", f"{len(frame)} detections > max_tracks={cfg.max_tracks}"
+        run.clear()
+        return frame, "reset", None
 
     def _validate_detections(self, detections):
         frame: dict[object, tuple[float, float]] = {}

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import hashlib
+import io
 import os
 from pathlib import Path
 
 import torch
 
-from starnetd.config import ModelConfig
+from starnetd.config import ConfigError, EngineConfig, ModelConfig
 from starnetd.model.starnet import StarNet
 
 FORMAT = "starnetd-checkpoint/1"
@@ -47,13 +49,17 @@ REQUIRED_META = {
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict:
-    """The checkpoint's payload; raises CheckpointError for anything but a well-formed one."""
+    """The checkpoint's payload, plus ``sha256`` of the bytes read; raises CheckpointError for
+    anything but a well-formed one."""
     path = Path(path)
     name = repr(str(path))
-    if not path.is_file():
-        raise CheckpointError(f"model file {name} does not exist")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        raw = path.read_bytes()  # once: what is hashed is what is loaded
+    except OSError as exc:
+        reason = "does not exist" if not path.exists() else f"cannot be read: {exc.strerror}"
+        raise CheckpointError(f"model file {name} {reason}") from exc
+    try:
+        payload = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
     except Exception as exc:  # unpickling refused, truncated or corrupt file: say which
         raise CheckpointError(f"model file {name} cannot be loaded safely: {exc}") from exc
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
@@ -76,15 +82,22 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
                 f"expected {'a positive ' if kind in (int, float) else 'a '}"
                 f"{kind.__name__}"
             )
+    try:  # the engine runs at the checkpoint's time base: it must be one the engine accepts
+        EngineConfig(dt_s=payload["dt_s"], obs_len=payload["obs_len"], pred_len=payload["pred_len"])
+    except ConfigError as exc:
+        raise CheckpointError(f"model file {name}: metadata: {exc}") from exc
+    if not isinstance(payload.get("train_sets", []), list):
+        raise CheckpointError(f"model file {name}: metadata 'train_sets' is not a list")
+    payload["sha256"] = hashlib.sha256(raw).hexdigest()
     return payload
 
 
 def load_model(path: str | os.PathLike) -> tuple[StarNet, dict]:
-    """-> (model in eval mode, checkpoint metadata without the weights).
+    """-> (model in eval mode, checkpoint metadata without the weights, with ``sha256``).
 
-    Every way a file can fail (missing, truncated, pickled objects, foreign format, missing
-    metadata, an invalid model config, missing or extra weights, wrong shapes, a dtype other
-    than float32) is a CheckpointError, so the daemon exits with EXIT_MODEL and is not
+    Every way a file can fail (missing, truncated, pickled objects, foreign format, missing or
+    invalid metadata, an invalid model config, missing or extra weights, wrong shapes, a dtype
+    other than float32) is a CheckpointError, so the daemon exits with EXIT_MODEL and is not
     restarted into the same failure.
     """
     payload = read_checkpoint(path)
@@ -93,15 +106,17 @@ def load_model(path: str | os.PathLike) -> tuple[StarNet, dict]:
         cfg = ModelConfig.from_dict(payload["model_config"])
     except (TypeError, ValueError) as exc:  # ConfigError is a ValueError
         raise CheckpointError(f"model file {name}: model_config: {exc}") from exc
-    model = StarNet(cfg)
     state = payload["state_dict"]
     for key, tensor in state.items():
+        if not isinstance(key, str):
+            raise CheckpointError(f"model file {name}: weight name {key!r} is not a string")
         if not isinstance(tensor, torch.Tensor) or tensor.dtype != torch.float32:
             what = tensor.dtype if isinstance(tensor, torch.Tensor) else type(tensor).__name__
             raise CheckpointError(f"model file {name}: weight {key!r} is {what}; expected float32")
+    model = StarNet(cfg)  # ModelConfig bounds the sizes: this allocation is small
     try:
         model.load_state_dict(state)  # strict: missing, unexpected and misshapen keys all fail
-    except RuntimeError as exc:
+    except (RuntimeError, TypeError, ValueError) as exc:
         raise CheckpointError(f"model file {name} does not fit {cfg}: {exc}") from exc
     if payload["parameters"] != model.count_parameters():
         raise CheckpointError(

@@ -17,7 +17,7 @@ import zenoh
 from starnetd.config import ConfigError, DaemonConfig
 
 # Why a frame was refused before it was queued.
-ADMISSION_REASONS = ("bad_scene", "too_large", "scene_not_allowed", "rate_limited")
+ADMISSION_REASONS = ("bad_scene", "too_large", "scene_not_allowed", "rate_limited", "not_a_put")
 
 
 class Admission:
@@ -48,6 +48,13 @@ class Admission:
                 reason = "rate_limited"
             if reason is not None:
                 self.rejected[reason] += 1
+        return reason
+
+    def refuse(self, reason: str) -> str:
+        """Count a sample refused for a reason of the caller's (e.g. not_a_put)."""
+        with self._lock:
+            self.arrived += 1
+            self.rejected[reason] += 1
         return reason
 
     def _reason(self, scene: str, size: int) -> str | None:

@@ -19,7 +19,6 @@ predicts is worse than one that is visibly gone.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -35,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from starnetd.config import DaemonConfig
+from starnetd.config import ConfigError, DaemonConfig
 from starnetd.engine.streaming import SceneEngine, TickPrediction
 from starnetd.model.checkpoint import CheckpointError, load_model
 from starnetd.serve.admission import Admission
@@ -48,6 +47,9 @@ from starnetd.wire.messages import (
 )
 
 log = logging.getLogger(__name__)
+
+# A worker whose every step raises (e.g. it can no longer publish) is as good as dead.
+FAILURES_IN_A_ROW = 50
 
 # Exit codes (README "Commands"; deploy/starnetd.service restarts on 4 and 5, not on 2 or 3).
 EXIT_OK, EXIT_CONFIG, EXIT_MODEL, EXIT_TRANSPORT, EXIT_WORKER = 0, 2, 3, 4, 5
@@ -164,9 +166,9 @@ class RateLimitedLog:
         emit(msg + (f" [+{missed} more since the last such line]" if missed else ""), *args)
 
 
-def model_id(path: str) -> str:
-    digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
-    return f"{Path(path).stem}-{digest}"
+def model_id(path: str, sha256: str) -> str:
+    """``<file stem>-<first 12 hex digits of the loaded bytes' sha256>``."""
+    return f"{Path(path).stem}-{sha256[:12]}"
 
 
 def worker_of(scene: str, workers: int) -> int:
@@ -203,6 +205,7 @@ class _SceneWorker:
         self._part_at = 0.0
         self.progress_at = time.monotonic()
         self.busy = False
+        self.failures_in_a_row = 0
         self.part = self._make_part()
         self.thread = threading.Thread(
             target=self._work, name=f"starnetd-worker-{index}", daemon=True
@@ -212,8 +215,13 @@ class _SceneWorker:
         while not self.daemon.stopping.is_set():
             try:
                 self._step()
+                self.failures_in_a_row = 0
             except Exception:  # a bug must not kill the worker: log it, count it, go on
                 self.counters["internal_errors"] += 1
+                self.failures_in_a_row += 1
+                if self.busy:  # the frame it was handling is accounted for as rejected
+                    self.counters["rejected_internal_error"] += 1
+                    self.counters["rejected"] += 1
                 self._log(
                     "internal_error", log.exception, "internal error in worker %d", self.index
                 )
@@ -253,22 +261,33 @@ class _SceneWorker:
         except MessageError as exc:
             return self._reject(exc.reason, scene, str(exc))
         engine = self.engines.get(scene)
+        new = engine is None
         if engine is None:
-            if len(self.engines) >= self.max_scenes:
-                self._evict_longest_idle(scene)
-            engine = self.engines[scene] = SceneEngine(daemon.model, daemon.engine_cfg)
-            log.info("new scene %r", scene)
-        self.engines.move_to_end(scene)
-        self._last_frame_at[scene] = time.monotonic()
+            # Admitted only once its first frame is accepted: junk under new names evicts no one.
+            if len(self.engines) >= self.max_scenes and not self._evict_longest_idle(scene):
+                return self._reject(
+                    "too_many_scenes",
+                    scene,
+                    f"{self.max_scenes} scenes of worker {self.index} are all active",
+                )
+            engine = SceneEngine(daemon.model, daemon.engine_cfg, fused=True)
         if daemon.cfg.lossless:
             decode = "all"
         else:
             decode = "none" if newer_waiting else "last"
         result = engine.push(det.stamp_s, det.tracks(), decode=decode)
+        if new:
+            if not result.accepted:
+                self._retired.update(engine.counters)  # the rejection still counts
+            else:
+                self.engines[scene] = engine
+                log.info("new scene %r", scene)
         if not result.accepted:
             return self._reject(
                 result.reason or "rejected", scene, result.detail, already_counted=True
             )
+        self.engines.move_to_end(scene)
+        self._last_frame_at[scene] = time.monotonic()
         for pred in result.predictions:
             full, summary = encode_full_and_summary(**daemon.message_fields(scene, pred))
             daemon.transport.publish(scene, full)
@@ -291,9 +310,13 @@ class _SceneWorker:
         self.daemon.latest.pop(scene, None)
         self.daemon.transport.forget_scene(scene)
 
-    def _evict_longest_idle(self, newcomer: str) -> None:
+    def _evict_longest_idle(self, newcomer: str) -> bool:
+        """Make room by forgetting the scene idle longest, unless even that one is active (it
+        sent within track_timeout_s: its tracks are alive); -> whether room was made."""
         victim = next(iter(self.engines))
         idle_s = time.monotonic() - self._last_frame_at[victim]
+        if idle_s < self.daemon.engine_cfg.track_timeout_s:
+            return False
         self._forget(victim)
         self.counters["scenes_evicted"] += 1
         self._log(
@@ -304,6 +327,7 @@ class _SceneWorker:
             idle_s,
             newcomer,
         )
+        return True
 
     def _forget_idle_scenes(self, now: float) -> None:
         idle_s = self.daemon.cfg.scene_idle_s
@@ -335,7 +359,6 @@ class _SceneWorker:
         if force or now - self._part_at >= 0.2:
             self.part = self._make_part()
             self._part_at = now
-            self.daemon.refresh_status()
 
     def health(self, now: float) -> str | None:
         """Why this worker can no longer be trusted, or None."""
@@ -344,6 +367,8 @@ class _SceneWorker:
         stalled_s = now - self.progress_at
         if (self.busy or len(self.inbox)) and stalled_s > self.daemon.cfg.stall_timeout_s:
             return f"worker {self.index} has work and made no progress for {stalled_s:.1f} s"
+        if self.failures_in_a_row >= FAILURES_IN_A_ROW:
+            return f"worker {self.index} failed its last {self.failures_in_a_row} steps"
         return None
 
 
@@ -352,7 +377,7 @@ class Daemon:
         self.cfg = cfg
         self.model = model
         self.meta = meta
-        self.model_id = model_id(cfg.model_path)
+        self.model_id = model_id(cfg.model_path, meta.get("sha256", "0" * 12))
         self.engine_cfg = replace(
             cfg.engine, dt_s=meta["dt_s"], obs_len=meta["obs_len"], pred_len=meta["pred_len"]
         )
@@ -388,10 +413,10 @@ class Daemon:
         self.transport.close()
 
     def abort(self, timeout_s: float) -> None:
-        """The token first (watchers see us gone at once, even if a worker hangs), then the
-        workers, each given what is left of timeout_s."""
-        self.transport.close()
+        """The token before the workers (watchers see us gone at once, even if a worker hangs);
+        ``stopping`` before both, so that a lossless put blocking a Zenoh thread lets go."""
         self.stopping.set()
+        self.transport.close()
         deadline = time.monotonic() + timeout_s
         for worker in self.workers:
             worker.thread.join(max(0.0, deadline - time.monotonic()))
@@ -404,7 +429,10 @@ class Daemon:
     # ---- Zenoh threads: decide and hand over only ------------------------------------------
 
     def _on_detection(self, scene: str, size: int, read) -> None:
-        reason = self.admission.check(scene, size)
+        """read None: a sample that carries no frame (a DELETE), refused as not_a_put."""
+        reason = self.admission.check(scene, size) if read is not None else None
+        if read is None:
+            reason = self.admission.refuse("not_a_put")
         if reason is not None:
             self.log_limited(
                 reason,
@@ -531,10 +559,6 @@ class Daemon:
             "internal_errors": counters["internal_errors"],
         }
 
-    def refresh_status(self) -> None:
-        # Any worker may rebuild it; each reads only the others' immutable parts.
-        self._snapshot = json.dumps(self.status()).encode()
-
     def _status_bytes(self) -> bytes:
         # Fresh (the parts it merges are immutable), so that a hung worker's progress age
         # grows in what the asker sees.
@@ -542,8 +566,33 @@ class Daemon:
         return self._snapshot
 
 
-def check_scene_patterns(cfg: DaemonConfig) -> None:
-    """Raise ConfigError unless every allowed_scenes pattern is a Zenoh key expression."""
+def check_config(cfg: DaemonConfig) -> None:
+    """What config.py (stdlib only) cannot check: every key, the instance name and every
+    allowed_scenes pattern must make Zenoh key expressions; else ConfigError (exit 2, where a
+    failed declaration would exit 4 and be restarted into the same failure)."""
+    import zenoh
+
+    instance = cfg.instance or "instance"
+    keys = cfg.keys
+    for name, key in (
+        ("keys.detections", keys.detections),
+        ("keys.predictions", keys.prediction_key("scene")),
+        ("keys.alive", keys.alive_key(instance)),
+        ("keys.status", keys.status_key(instance)),
+        ("instance", keys.alive_key(instance)),
+    ):
+        try:
+            zenoh.KeyExpr(key)
+        except zenoh.ZError as exc:
+            raise ConfigError(f"{name}: {key!r} is not a Zenoh key expression: {exc}") from exc
+    for name, key in (
+        ("keys.predictions", keys.predictions),
+        ("keys.alive", keys.alive),
+        ("keys.status", keys.status),
+        ("instance", cfg.instance),
+    ):
+        if "*" in key or "$" in key:
+            raise ConfigError(f"{name} = {key!r}: expected no wildcard (it names keys we own)")
     Admission(cfg)
 
 
@@ -585,10 +634,14 @@ def run(cfg: DaemonConfig) -> int:
         meta["dt_s"],
         meta["obs_len"],
         meta["pred_len"],
-        ",".join(meta.get("train_sets", [])),
+        ",".join(str(s) for s in meta.get("train_sets", [])),
     )
     transport = DaemonTransport(cfg.zenoh, cfg.keys, instance)
-    daemon = Daemon(cfg, model, meta, transport)
+    try:
+        daemon = Daemon(cfg, model, meta, transport)
+    except ConfigError as exc:  # the config's engine keys against the checkpoint's time base
+        log.error("config and model %s do not fit: %s", cfg.model_path, exc)
+        return EXIT_CONFIG
     stop = threading.Event()
 
     def on_signal(signum, _frame):

@@ -64,7 +64,8 @@ class DaemonTransport:
     """The daemon's session and declarations.
 
     on_detection(scene, size, read) is called on a Zenoh thread: it decides on the payload's
-    size before ``read()`` copies it out of Zenoh's buffer, and must only enqueue.
+    size before ``read()`` copies it out of Zenoh's buffer, and must only enqueue; read is None
+    for a sample that is not a PUT.
     answer_predictions(scene_filter, params, wildcard) -> ([(scene, payload)], note) answers
     `get`; a note (the reply was capped) goes back as an error reply beside the data.
     status() -> bytes (JSON) answers the status queryable.
@@ -78,7 +79,7 @@ class DaemonTransport:
 
     def open(
         self,
-        on_detection: Callable[[str, int, Callable[[], bytes]], None],
+        on_detection: Callable[[str, int, Callable[[], bytes] | None], None],
         answer_predictions: Callable[
             [Callable[[str], bool], dict, bool], tuple[list[tuple[str, bytes]], str | None]
         ],
@@ -88,11 +89,11 @@ class DaemonTransport:
         keys = self.keys
 
         def on_sample(sample: zenoh.Sample) -> None:
+            scene = keys.scene_of_detection(str(sample.key_expr))
             if sample.kind == zenoh.SampleKind.PUT:
-                payload = sample.payload
-                on_detection(
-                    keys.scene_of_detection(str(sample.key_expr)), len(payload), payload.to_bytes
-                )
+                on_detection(scene, len(sample.payload), sample.payload.to_bytes)
+            else:  # a DELETE carries no frame: counted, never silently dropped
+                on_detection(scene, 0, None)
 
         pred_prefix = self.keys.predictions
 

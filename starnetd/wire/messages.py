@@ -18,6 +18,7 @@ numpy and msgpack only: trackers, tools and tests import this without torch.
 from __future__ import annotations
 
 import math
+import reprlib
 from dataclasses import dataclass
 
 import msgpack
@@ -516,8 +517,14 @@ def _number_arg(value, name: str) -> float:
     return float(value)
 
 
+# Depth- and size-limited: a payload nested a thousand levels deep gets past msgpack (its limit
+# is on bytes), and a plain repr of it would raise RecursionError instead of a MessageError.
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxdict, _REPR.maxstring, _REPR.maxother = 3, 8, 8, 40, 40
+
+
 def _show(value) -> str:
-    return _truncate(repr(value))
+    return _truncate(_REPR.repr(value))
 
 
 def _truncate(text: str) -> str:

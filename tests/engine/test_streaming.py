@@ -208,17 +208,25 @@ def test_bad_frames_are_rejected_counted_and_harmless(random_model):
         assert c[f"rejected_{reason}"] >= 1, reason
 
 
-def test_a_jump_back_resets_the_scene(random_model):
-    engine = SceneEngine(random_model, EngineConfig(samples=2, reset_backward_s=5.0))
+def test_a_jump_back_resets_the_scene_once_frames_confirm_it(random_model):
+    cfg = EngineConfig(samples=2, reset_backward_s=5.0, jump_confirm_frames=3)
+    engine = SceneEngine(random_model, cfg)
     _run(engine, _walkers(20, [1, 2]))  # up to 7.6 s
     assert engine.push(4.0, [(1, 0.0, 0.0)]).reason == "stale_timestamp"  # 3.6 s back
-    r = engine.push(0.0, [(1, 0.0, 0.0)])
+    # one spoofed frame far back: refused, the scene unharmed, and the real clock goes on
+    assert engine.push(0.0, [(1, 0.0, 0.0)]).reason == "stale_timestamp"
+    assert engine.push(8.0, [(1, 3.2, 0.0), (2, 4.2, 0.4)]).accepted
+    assert engine.counters["scene_resets"] == 0 and set(engine.tracks) == {1, 2}
+    # a replay restarting: three frames in a row, 0.4 s apart, far back
+    assert engine.push(0.0, [(1, 0.0, 0.0)]).reason == "stale_timestamp"
+    assert engine.push(0.4, [(1, 0.1, 0.0)]).reason == "stale_timestamp"
+    r = engine.push(0.8, [(1, 0.2, 0.0)])
     assert r.accepted and engine.counters["scene_resets"] == 1
-    assert list(engine.tracks) == [1] and engine.tracks[1].first_tick == 0
+    assert list(engine.tracks) == [1] and engine.tracks[1].first_tick == 2
 
 
 def test_a_clock_far_ahead_is_refused_until_frames_confirm_it(random_model):
-    cfg = EngineConfig(samples=2, max_forward_jump_s=30.0, future_confirm_frames=3)
+    cfg = EngineConfig(samples=2, max_forward_jump_s=30.0, jump_confirm_frames=3)
     engine = SceneEngine(random_model, cfg)
     _run(engine, _walkers(5, [1, 2]))  # up to 1.6 s
     dets = [(1, 0.0, 0.0), (2, 1.0, 0.0)]
@@ -227,12 +235,17 @@ def test_a_clock_far_ahead_is_refused_until_frames_confirm_it(random_model):
         assert engine.push(stamp, dets).reason == "future_timestamp"
     assert engine.push(2.0, dets).accepted  # the real clock goes on, the scene unharmed
     assert engine.counters["scene_resets"] == 0 and set(engine.tracks) == {1, 2}
-    # a tracker restarted with a new clock: three frames in a row, 0.4 s apart
+    # a stale frame between two future ones does not end their run; an accepted frame does
     assert engine.push(1000.0, dets).reason == "future_timestamp"
+    assert engine.push(1.0, dets).reason == "stale_timestamp"
     assert engine.push(1000.4, dets).reason == "future_timestamp"
-    r = engine.push(1000.8, dets)
+    assert engine.push(2.4, dets).accepted
+    assert engine.push(1000.8, dets).reason == "future_timestamp"  # a new run starts
+    assert engine.push(1001.2, dets).reason == "future_timestamp"
+    r = engine.push(1001.6, dets)
     assert r.accepted and engine.counters["scene_resets"] == 1
-    assert engine.push(1001.2, dets).accepted
+    assert engine.push(1002.0, dets).accepted
+    assert engine.push(1e300, dets).reason == "bad_timestamp"  # no clock at all
 
 
 def test_gaps_are_bridged_then_restart_then_time_out(random_model):

@@ -169,6 +169,14 @@ def _break(payload: dict, how: str) -> dict:
         payload["model_config"] = {**payload["model_config"], "host_hidden": 32}
     elif how == "parameter_count":
         payload["parameters"] = 1
+    elif how == "infinite_dt":
+        payload["dt_s"] = float("inf")
+    elif how == "short_history":
+        payload["obs_len"] = 1
+    elif how == "weight_name":
+        state[7] = torch.zeros(2)
+    elif how == "train_sets":
+        payload["train_sets"] = 5
     return payload
 
 
@@ -185,6 +193,10 @@ def _break(payload: dict, how: str) -> dict:
         ("unknown_model_config", "depth"),
         ("model_config_disagrees", "does not fit"),
         ("parameter_count", "parameters"),
+        ("infinite_dt", "dt_s"),
+        ("short_history", "obs_len"),
+        ("weight_name", "not a string"),
+        ("train_sets", "train_sets"),
     ],
 )
 def test_every_broken_checkpoint_is_a_checkpoint_error(tmp_path, random_model, how, needle):

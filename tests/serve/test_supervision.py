@@ -87,28 +87,41 @@ def settled(daemon: Daemon, frames: int):
     return status if done >= frames and status["inbox"]["depth"] == 0 else None
 
 
-def test_scenes_are_shared_out_and_a_full_worker_evicts_its_longest_idle_scene(model_and_meta):
+def names_owned(worker: int, workers: int, count: int, prefix: str) -> list[str]:
+    names = (f"{prefix}{i}" for i in range(10_000))
+    return [n for n in names if worker_of(n, workers) == worker][:count]
+
+
+def test_a_full_worker_evicts_its_longest_idle_scene_but_never_an_active_one(model_and_meta):
+    """max_scenes 4 over 2 workers: 2 each. Newcomers evict scenes idle longer than
+    track_timeout_s; while every held scene is active, a flood of new names is refused."""
     assert scene_shares(5, 2) == [3, 2] and scene_shares(4, 4) == [1, 1, 1, 1]
     daemon, transport = make_daemon(model_and_meta, workers=2, max_scenes=4)
-    scenes = [f"s{i}" for i in range(8)]
-    owner = {s: worker_of(s, 2) for s in scenes}
-    assert set(owner.values()) == {0, 1}
+    timeout_s = daemon.engine_cfg.track_timeout_s
+    old = names_owned(0, 2, 2, "old") + names_owned(1, 2, 2, "old")
+    new = names_owned(0, 2, 2, "new") + names_owned(1, 2, 2, "new")
+    flood = names_owned(0, 2, 3, "flood") + names_owned(1, 2, 3, "flood")
     daemon.start()
     try:
-        for scene in scenes:  # one scene after the other, three frames each
+        for scene in old:
             for k in range(3):
                 put(daemon, scene, k)
-        status = wait_until(lambda: settled(daemon, 24))
+        wait_until(lambda: settled(daemon, 12))
+        quiet_from = time.monotonic()
+        # the behaviour is time-based: the old scenes must have been idle track_timeout_s
+        wait_until(lambda: time.monotonic() - quiet_from > timeout_s + 0.1)
+        for scene in new:
+            for k in range(3):
+                put(daemon, scene, k)
+        for scene in flood:  # right after: every held scene is active
+            put(daemon, scene, 0)
+        status = wait_until(lambda: settled(daemon, 12 + 12 + 6))
     finally:
         daemon.stop(2.0)
-    # every frame accepted: newcomers evict instead of being refused
-    assert status["frames_received"] == 24 and status["frames_accepted"] == 24
-    assert status["frames_rejected"] == 0 and status["scenes"] == 4
-    assert status["scenes_evicted"] == 4 and set(transport.published) == set(scenes)
-    for w in (0, 1):
-        mine = [s for s in scenes if owner[s] == w]
-        # each worker holds 2 scenes: the two it heard from last
-        assert {s for s in daemon.latest if owner[s] == w} == set(mine[-2:])
+    assert status["frames_received"] == 30 and status["frames_accepted"] == 24
+    assert status["rejected_by_reason"] == {"too_many_scenes": 6}
+    assert status["scenes"] == 4 and status["scenes_evicted"] == 4
+    assert set(daemon.latest) == set(new) and set(transport.published) == set(old + new)
 
 
 def test_an_exception_in_a_worker_is_counted_and_the_worker_goes_on(model_and_meta, monkeypatch):
@@ -135,6 +148,9 @@ def test_an_exception_in_a_worker_is_counted_and_the_worker_goes_on(model_and_me
             )
         )
         assert daemon.health() is None and status["worker_status"][0]["alive"]
+        # the frame it failed on is accounted for
+        assert status["rejected_by_reason"] == {"internal_error": 1}
+        assert status["frames_accepted"] + status["frames_rejected"] == 6
     finally:
         daemon.stop(2.0)
 

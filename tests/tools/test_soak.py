@@ -1,0 +1,37 @@
+"""A short soak (issue 11): 20,000 hostile messages through a real daemon while a good scene
+streams. The full-size figures are `starnetd soak --messages 1000000` (BENCHMARKS.md)."""
+
+from __future__ import annotations
+
+import pytest
+
+from starnetd.tools.soak import CATEGORIES, SoakConfig, run_soak
+
+pytestmark = pytest.mark.slow
+
+
+def test_a_short_soak_keeps_the_daemon_alive_and_accounts_for_every_message():
+    r = run_soak(SoakConfig(messages=20_000, seed=0), progress=lambda msg: None)
+    shown = ("died", "daemon_exceptions", "rejected", "good_ticks_missed")
+    diagnosis = {k: r.get(k) for k in shown}
+
+    assert r["alive"], diagnosis
+    assert r["hostile"] == 20_000
+    assert set(CATEGORIES) <= set(r["sent_by_category"])
+    # Nothing lost on the way (everything was published with BLOCK) or inside the daemon.
+    assert r["frames_received"] == r["messages"], diagnosis
+    assert r["internal_errors"] == 0, diagnosis
+    assert r["accepted"] + r["rejected_total"] == r["messages"], diagnosis
+    assert r["accepted"] > r["good_frames"] and len(r["rejected"]) >= 8, diagnosis
+
+    # A run this short has 20-100 good ticks, so 99 % would mean none missed. The daemon
+    # misses one by design when a frame waits longer than a tick (0.4 s) behind others: it
+    # then predicts the newer frame. A stall that long happens on a loaded 2-core CI box with
+    # the pacing's backlog of ~50 ms, rarely; so one missed tick is allowed, 1 % beyond 100.
+    missed = r["good_ticks_expected"] - r["good_ticks_predicted"]
+    assert r["good_ticks_expected"] >= 10, r
+    assert missed <= max(1, r["good_ticks_expected"] // 100), diagnosis
+
+    # Generous: the scene table's steady state is reached in the warm-up; what a run this
+    # short adds is allocator noise (a few MB here), not a leak.
+    assert r["rss_growth_mb"] is not None and r["rss_growth_mb"] <= 50.0, r
