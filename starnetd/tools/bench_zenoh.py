@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from starnetd.config import ZenohConfig
 from starnetd.serve.transport import open_session
@@ -34,6 +35,47 @@ def _model_path() -> str:
     raise FileNotFoundError("no model in models/")
 
 
+def spawn_daemon(
+    model_path: str,
+    endpoint: str,
+    config: Path,
+    stdout=subprocess.DEVNULL,
+    instance: str | None = None,
+) -> subprocess.Popen:
+    """``starnetd run`` as a subprocess listening on ``endpoint`` with a TOML config file (the
+    bench and the soak each write their own)."""
+    args = [
+        sys.executable,
+        "-m",
+        "starnetd.cli",
+        "--log-level",
+        "warning",
+        "run",
+        "--model",
+        model_path,
+        "--listen",
+        endpoint,
+        "--config",
+        str(config),
+    ]
+    if instance is not None:
+        args += ["--instance", instance]
+    return subprocess.Popen(args, cwd=PROJECT, stdout=stdout, stderr=subprocess.STDOUT)
+
+
+def wait_alive(
+    session: zenoh.Session, instance: str, proc: subprocess.Popen, timeout_s: float = 60.0
+) -> bool:
+    """Poll the liveliness token until it is there (True) or the process ended or the deadline
+    passed (False)."""
+    deadline = time.monotonic() + timeout_s
+    while not any(r.ok for r in session.liveliness().get(f"starnet/alive/{instance}", timeout=1)):
+        if time.monotonic() > deadline or proc.poll() is not None:
+            return False
+        time.sleep(0.2)
+    return True
+
+
 class DaemonProcess:
     def __init__(self, threads: int = 1, workers: int = 1):
         self.endpoint = loopback_endpoint()
@@ -42,37 +84,12 @@ class DaemonProcess:
         cfg.write_text(
             f"torch_threads = {threads}\nworkers = {workers}\n[engine]\nmax_tracks = 2000\n"
         )
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "starnetd.cli",
-                "--log-level",
-                "warning",
-                "run",
-                "--model",
-                _model_path(),
-                "--listen",
-                self.endpoint,
-                "--instance",
-                "bench",
-                "--config",
-                str(cfg),
-            ],
-            cwd=PROJECT,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
+        self.proc = spawn_daemon(_model_path(), self.endpoint, cfg, instance="bench")
         self.session = open_session(
             ZenohConfig(connect=(self.endpoint,), listen=("tcp/127.0.0.1:0",))
         )
-        deadline = time.monotonic() + 60
-        while not any(
-            r.ok for r in self.session.liveliness().get("starnet/alive/bench", timeout=1)
-        ):
-            if time.monotonic() > deadline or self.proc.poll() is not None:
-                raise RuntimeError("benchmark daemon did not start")
-            time.sleep(0.2)
+        if not wait_alive(self.session, "bench", self.proc):
+            raise RuntimeError("benchmark daemon did not start")
 
     def status(self) -> dict:
         for r in self.session.get("starnet/status/bench", timeout=3):

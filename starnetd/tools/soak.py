@@ -36,7 +36,6 @@ import os
 import random
 import signal
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -51,6 +50,7 @@ import zenoh
 
 from starnetd.config import ZenohConfig
 from starnetd.serve.transport import open_session
+from starnetd.tools.bench_zenoh import spawn_daemon, wait_alive
 from starnetd.tools.loopback import loopback_endpoint
 from starnetd.wire.messages import DETECTIONS_SCHEMA, decode_predictions
 
@@ -134,37 +134,14 @@ class SoakDaemon:
         config.write_text(daemon_toml())
         self.log_path = workdir / "daemon.log"
         self._log = self.log_path.open("w")
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "starnetd.cli",
-                "--log-level",
-                "warning",
-                "run",
-                "--model",
-                model_path,
-                "--listen",
-                self.endpoint,
-                "--config",
-                str(config),
-            ],
-            cwd=PROJECT,
-            stdout=self._log,
-            stderr=subprocess.STDOUT,
-        )
+        self.proc = spawn_daemon(model_path, self.endpoint, config, stdout=self._log)
 
     def connect(self) -> zenoh.Session:
         return open_session(ZenohConfig(connect=(self.endpoint,), listen=("tcp/127.0.0.1:0",)))
 
     def wait_alive(self, session: zenoh.Session, timeout_s: float = 90.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not any(
-            r.ok for r in session.liveliness().get(f"starnet/alive/{INSTANCE}", timeout=1.0)
-        ):
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the soak daemon did not start:\n{self.log_tail()}")
-            time.sleep(0.2)
+        if not wait_alive(session, INSTANCE, self.proc, timeout_s):
+            raise RuntimeError(f"the soak daemon did not start:\n{self.log_tail()}")
 
     def status(self, session: zenoh.Session, timeout_s: float = 3.0) -> dict | None:
         """The daemon's status, or None if it does not answer."""

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
@@ -17,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 import zenoh
+from zenoh_helpers import get_status  # tests/serve is on sys.path (prepend mode)
 
 from starnetd.config import KeysConfig, ZenohConfig
 from starnetd.research import data
@@ -61,13 +61,6 @@ def wait_alive(session: zenoh.Session, instance: str, timeout_s: float = 60.0) -
             return
         time.sleep(0.2)
     raise AssertionError(f"{instance} never became alive")
-
-
-def get_status(session: zenoh.Session, instance: str) -> dict:
-    for r in session.get(f"starnet/status/{instance}", timeout=3.0):
-        if r.ok:
-            return json.loads(r.ok.payload.to_string())
-    raise AssertionError("no status reply")
 
 
 class Collector:

@@ -48,6 +48,7 @@ import pytest
 import trustme
 import zenoh
 from test_deploy import load_json5  # pytest (prepend mode) puts tests/serve on sys.path
+from zenoh_helpers import get_status  # tests/serve is on sys.path (prepend mode)
 
 from starnetd.config import ZenohConfig
 from starnetd.serve.transport import TransportError, open_session, zenoh_config
@@ -221,13 +222,6 @@ def wait_alive(stack: Stack, session: zenoh.Session) -> None:
             return
         time.sleep(0.2)
     raise AssertionError(f"{stack.instance} never became alive\n{stack.log_tail()}")
-
-
-def get_status(session: zenoh.Session, instance: str) -> dict:
-    for r in session.get(f"starnet/status/{instance}", timeout=3.0):
-        if r.ok:
-            return json.loads(r.ok.payload.to_string())
-    raise AssertionError("no status reply")
 
 
 def settled_frames(session: zenoh.Session, instance: str, timeout_s: float = 10.0) -> int:
