@@ -109,3 +109,18 @@ def test_config_check_prints_the_effective_config_or_exits_2(tmp_path):
     bad = _write(tmp_path, None, "scene_idle_s", '"60"')
     r = CliRunner().invoke(main, ["config", "check", str(bad)])
     assert r.exit_code == 2 and "scene_idle_s = '60': expected a number > 0" in r.output
+
+
+@pytest.mark.parametrize(
+    "text,needle",
+    [
+        ('instance = "a/*"\n', "expected no wildcard"),
+        ('[keys]\npredictions = "starnet//pred"\n', "not a Zenoh key expression"),
+        ('allowed_scenes = ["site-a//cam"]\n', "allowed_scenes"),
+    ],
+)
+def test_config_check_refuses_what_zenoh_would_refuse_later(tmp_path, text, needle):
+    path = tmp_path / "c.toml"
+    path.write_text(text)
+    r = CliRunner().invoke(main, ["config", "check", str(path)])
+    assert r.exit_code == 2 and needle in r.output, r.output

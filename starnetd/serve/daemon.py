@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import zenoh
 
 from starnetd.config import ConfigError, DaemonConfig
 from starnetd.engine.streaming import SceneEngine, TickPrediction
@@ -430,9 +431,10 @@ class Daemon:
 
     def _on_detection(self, scene: str, size: int, read) -> None:
         """read None: a sample that carries no frame (a DELETE), refused as not_a_put."""
-        reason = self.admission.check(scene, size) if read is not None else None
         if read is None:
-            reason = self.admission.refuse("not_a_put")
+            reason: str | None = self.admission.refuse("not_a_put")
+        else:
+            reason = self.admission.check(scene, size)
         if reason is not None:
             self.log_limited(
                 reason,
@@ -570,8 +572,6 @@ def check_config(cfg: DaemonConfig) -> None:
     """What config.py (stdlib only) cannot check: every key, the instance name and every
     allowed_scenes pattern must make Zenoh key expressions; else ConfigError (exit 2, where a
     failed declaration would exit 4 and be restarted into the same failure)."""
-    import zenoh
-
     instance = cfg.instance or "instance"
     keys = cfg.keys
     for name, key in (
