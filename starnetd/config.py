@@ -20,8 +20,6 @@ class ConfigError(ValueError):
 
 def _range(default, **limits):
     """A field with a default and the limits ``_validate`` checks."""
-    if isinstance(default, (list, tuple)):
-        return field(default_factory=lambda: tuple(default), metadata=limits)
     return field(default=default, metadata=limits)
 
 

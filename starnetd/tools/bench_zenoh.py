@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from starnetd.config import ZenohConfig
+from starnetd.config import KeysConfig, ZenohConfig
 from starnetd.serve.transport import open_session
 from starnetd.tools.loopback import loopback_endpoint
 from starnetd.tools.sim import WalkerScene
@@ -69,11 +69,20 @@ def wait_alive(
     """Poll the liveliness token until it is there (True) or the process ended or the deadline
     passed (False)."""
     deadline = time.monotonic() + timeout_s
-    while not any(r.ok for r in session.liveliness().get(f"starnet/alive/{instance}", timeout=1)):
+    key = KeysConfig().alive_key(instance)
+    while not any(r.ok for r in session.liveliness().get(key, timeout=1)):
         if time.monotonic() > deadline or proc.poll() is not None:
             return False
         time.sleep(0.2)
     return True
+
+
+def daemon_status(session: zenoh.Session, instance: str, timeout_s: float = 3.0) -> dict | None:
+    """The status JSON of one daemon, or None if it does not answer."""
+    for r in session.get(KeysConfig().status_key(instance), timeout=timeout_s):
+        if r.ok:
+            return json.loads(r.ok.payload.to_string())
+    return None
 
 
 class DaemonProcess:
@@ -92,10 +101,10 @@ class DaemonProcess:
             raise RuntimeError("benchmark daemon did not start")
 
     def status(self) -> dict:
-        for r in self.session.get("starnet/status/bench", timeout=3):
-            if r.ok:
-                return json.loads(r.ok.payload.to_string())
-        raise RuntimeError("no status")
+        status = daemon_status(self.session, "bench")
+        if status is None:
+            raise RuntimeError("no status")
+        return status
 
     def close(self) -> None:
         self.session.close()

@@ -29,7 +29,6 @@ filling the scene table so the steady state is reached) and once at the end.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -50,7 +49,7 @@ import zenoh
 
 from starnetd.config import ZenohConfig
 from starnetd.serve.transport import open_session
-from starnetd.tools.bench_zenoh import spawn_daemon, wait_alive
+from starnetd.tools.bench_zenoh import daemon_status, spawn_daemon, wait_alive
 from starnetd.tools.loopback import loopback_endpoint
 from starnetd.wire.messages import DETECTIONS_SCHEMA, decode_predictions
 
@@ -145,10 +144,7 @@ class SoakDaemon:
 
     def status(self, session: zenoh.Session, timeout_s: float = 3.0) -> dict | None:
         """The daemon's status, or None if it does not answer."""
-        for r in session.get(f"starnet/status/{INSTANCE}", timeout=timeout_s):
-            if r.ok:
-                return json.loads(r.ok.payload.to_string())
-        return None
+        return daemon_status(session, INSTANCE, timeout_s)
 
     def rss_mb(self) -> dict:
         """VmRSS and VmHWM (peak) of the daemon process, MiB."""

@@ -30,6 +30,7 @@ from starnetd.wire.messages import decode_predictions, encode_detections
 PROJECT = Path(__file__).resolve().parents[2]
 MODEL = PROJECT / "models" / "starnet-zara1.pt"
 pytestmark = pytest.mark.slow
+ROUTER_OUTAGE_S = 1.0
 REPLAY_SPEED = float(os.environ.get("STARNETD_TEST_REPLAY_SPEED", "10"))
 
 
@@ -275,8 +276,17 @@ def test_daemon_survives_a_router_restart():
             stderr=subprocess.DEVNULL,
         )
 
+    def wait_listening(timeout_s: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with socket.socket() as probe:
+                if probe.connect_ex(("127.0.0.1", port)) == 0:
+                    return
+            assert time.monotonic() < deadline and router.poll() is None, "router not listening"
+            time.sleep(0.1)
+
     router = start_router()
-    time.sleep(1.5)
+    wait_listening()
     proc = start_daemon(
         "--model", str(MODEL), "--mode", "client", "--connect", endpoint, "--instance", "t3"
     )
@@ -304,7 +314,7 @@ def test_daemon_survives_a_router_restart():
         assert publish_until(3, 20)
         router.send_signal(signal.SIGKILL)
         router.wait(5)
-        time.sleep(1.0)
+        time.sleep(ROUTER_OUTAGE_S)  # the outage being tested, not a wait for a condition
         router = start_router()
         resumed_from = k
         assert publish_until(resumed_from + 3, 30), "no predictions after the router came back"
