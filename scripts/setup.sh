@@ -15,5 +15,13 @@ if ! python -c "import torch" 2>/dev/null; then
     pip install -q torch==2.13.0
   fi
 fi
-pip install -q -e ".[test,lint]"
+pip install -q -e ".[test,lint,ros2,ros2-test]"
+# The dashboard's browser test drives a real headless Chromium (Debian packages).
+if ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null; then
+  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null
+  else
+    echo "setup: the dashboard test needs chromium and chromedriver (apt-get install chromium chromium-driver)" >&2
+  fi
+fi
 python -c "import torch, zenoh, starnetd; print('starnetd', starnetd.__version__, '| torch', torch.__version__)"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -323,10 +324,53 @@ SOAK_SECTION = "## Soak"
     default=None,
     help="Also write this Markdown file (BENCHMARKS.md) from the figures.",
 )
-def bench(quick, threads, no_zenoh, as_json, write_md) -> None:
+@click.option(
+    "--tiers",
+    "tiers_only",
+    is_flag=True,
+    help="Only the prediction tiers: bytes per tick, codec µs, the compact tier's error "
+    "(with --write: README.md's tiers table alone).",
+)
+@click.option(
+    "--dashboard",
+    "dashboard_only",
+    is_flag=True,
+    help="Only the dashboard: 20 scenes x 50 tracks at 2.5 Hz through `starnetd dashboard` "
+    "(with --write: README.md's dashboard table alone).",
+)
+def bench(quick, threads, no_zenoh, as_json, write_md, tiers_only, dashboard_only) -> None:
     """Per-tick cost vs this machine's compute floor and a pairwise baseline; Zenoh latency."""
-    from starnetd.tools.bench import format_table, run_bench
+    from starnetd.research.docs import replace_block
+    from starnetd.tools.bench import format_table, format_tiers, run_bench, tier_figures
 
+    if dashboard_only:
+        from starnetd.tools.bench_dashboard import dashboard_figures, format_dashboard
+
+        figures = dashboard_figures()
+        if write_md:
+            replace_block(
+                Path("README.md"),
+                "dashboard",
+                f"Measured by `starnetd bench --dashboard --write {write_md}`:\n\n"
+                + format_dashboard(figures),
+            )
+        click.echo(json.dumps(figures) if as_json else format_dashboard(figures))
+        return
+
+    if tiers_only:
+        import torch
+
+        torch.set_num_threads(threads)
+        tiers = tier_figures()
+        if write_md:
+            replace_block(
+                Path("README.md"),
+                "tiers",
+                f"Measured by `starnetd bench --tiers --write {write_md}`:\n\n"
+                + format_tiers(tiers),
+            )
+        click.echo(json.dumps(tiers) if as_json else format_tiers(tiers))
+        return
     result = run_bench(
         quick=quick,
         threads=threads,
@@ -341,8 +385,6 @@ def bench(quick, threads, no_zenoh, as_json, write_md) -> None:
             + (" --no-zenoh" if no_zenoh else "")
             + f" --write {write_md}"
         )
-        from starnetd.research.docs import replace_block
-
         # sections other commands wrote (## Soak, by `starnetd soak`) are kept
         old = write_md.read_text() if write_md.exists() else ""
         kept = old[old.index(SOAK_SECTION) :] if SOAK_SECTION in old else ""
@@ -428,7 +470,18 @@ def soak(messages, seed, model_path, as_json) -> None:
     help="Replay speed factor (with --data-root).",
 )
 @click.option("--seed", default=0, show_default=True, type=int)
-def demo(model_path, duration_s, rate_hz, out_png, record, data_root, dataset, speed, seed) -> None:
+@click.option(
+    "--dashboard",
+    "dashboard_at",
+    default=None,
+    is_flag=False,
+    flag_value="127.0.0.1:8080",
+    metavar="HOST:PORT",
+    help="Serve the fleet dashboard on the demo (alone: 127.0.0.1:8080); open it in a browser.",
+)
+def demo(
+    model_path, duration_s, rate_hz, out_png, record, data_root, dataset, speed, seed, dashboard_at
+) -> None:
     """Daemon, simulated crowd and a robot on loopback: a first look, then a PNG."""
     from starnetd.model.checkpoint import CheckpointError
     from starnetd.tools.demo import run_demo
@@ -445,6 +498,7 @@ def demo(model_path, duration_s, rate_hz, out_png, record, data_root, dataset, s
             speed=speed,
             seed=seed,
             echo=click.echo,
+            dashboard=dashboard_at,
         )
     except CheckpointError as exc:
         raise click.BadParameter(str(exc), param_hint="--model") from exc
@@ -657,46 +711,60 @@ def replay(file, scene, speed, rate_hz, mode, connect, listen, zenoh_config) -> 
     )
 
 
+_TIER_OPTION = click.option(
+    "--tier",
+    type=click.Choice(["full", "compact", "summary"]),
+    default=None,
+    help="full: float32 samples; compact: float16 offsets; summary: mean and covariance only.",
+)
+
+
 @main.command()
-@click.argument("keyexpr", default="starnet/pred/**")
+@click.argument("scene", default="**")
+@_TIER_OPTION
 @click.option("--duration", default=None, type=float, help="Stop after this many seconds.")
 @zenoh_options
-def watch(keyexpr, duration, mode, connect, listen, zenoh_config) -> None:
-    """Live one-line-per-scene summary of published predictions."""
+def watch(scene, tier, duration, mode, connect, listen, zenoh_config) -> None:
+    """Live one-line-per-scene summary of published predictions (SCENE: a name or a key
+    expression such as site-a/**; summaries unless --tier says otherwise)."""
+    from starnetd.config import KeysConfig
     from starnetd.tools.commands import watch as run_watch
 
     run_watch(
         _zenoh_config(None, mode, connect, listen, zenoh_config),
-        keyexpr,
+        KeysConfig(),
+        scene,
+        tier or "summary",
         click.echo,
         duration_s=duration,
     )
 
 
 @main.command()
-@click.argument("keyexpr", default="starnet/pred/**")
+@click.argument("scene", default="**")
 @click.option("--track", default=None, help="Only this track id.")
-@click.option("--summary", is_flag=True, help="Mean and covariance only, no samples.")
-@click.option(
-    "--full", is_flag=True, help="With samples even for a wildcard (which gets summaries)."
-)
+@_TIER_OPTION
 @click.option("--timeout", default=2.0, show_default=True, type=float)
 @zenoh_options
-def query(keyexpr, track, summary, full, timeout, mode, connect, listen, zenoh_config) -> None:
-    """Latest predictions of every matching scene, as JSON (one object per line)."""
+def query(scene, track, tier, timeout, mode, connect, listen, zenoh_config) -> None:
+    """Latest predictions of every matching scene, as JSON (one object per line). A wildcard
+    gets summaries and one scene the full message, unless --tier says otherwise."""
+    from starnetd.config import KeysConfig
     from starnetd.tools.commands import query as run_query
 
-    if summary and full:
-        raise click.UsageError("--summary and --full exclude each other")
-    flags = (
-        f"track={track}" if track else "",
-        "summary=true" if summary else "",
-        "full=true" if full else "",
+    found = run_query(
+        _zenoh_config(None, mode, connect, listen, zenoh_config),
+        KeysConfig(),
+        scene,
+        track,
+        tier,
+        timeout,
     )
-    params = [p for p in flags if p]
-    selector = keyexpr + ("?" + ";".join(params) if params else "")
-    for p in run_query(_zenoh_config(None, mode, connect, listen, zenoh_config), selector, timeout):
-        click.echo(json.dumps({k: v.tolist() if hasattr(v, "tolist") else v for k, v in p.items()}))
+    for p in found:
+        fields = dataclasses.asdict(p)
+        click.echo(
+            json.dumps({k: v.tolist() if hasattr(v, "tolist") else v for k, v in fields.items()})
+        )
 
 
 @main.command()
@@ -733,10 +801,54 @@ def status(as_json, timeout, mode, connect, listen, zenoh_config) -> None:
 
 
 @main.command()
+@click.option(
+    "--http",
+    "http_at",
+    default="127.0.0.1:8080",
+    show_default=True,
+    metavar="HOST:PORT",
+    help="Where the page is served (0 as the port: a free one).",
+)
+@click.option("--max-fps", default=5.0, show_default=True, type=click.FloatRange(min=0.2))
+@zenoh_options
+def dashboard(http_at, max_fps, mode, connect, listen, zenoh_config) -> None:
+    """A live web page for a fleet: instances, their status, the scenes, and one scene drawn
+    (?scene=NAME in the URL; the busiest scene when none is named)."""
+    from starnetd.client import Client
+    from starnetd.config import KeysConfig
+    from starnetd.dashboard import Dashboard, DashboardConfig
+    from starnetd.session import TransportError
+    from starnetd.tools.commands import wait_for_signal
+
+    host, _, port = http_at.rpartition(":")
+    if not port.isdigit():
+        raise click.BadParameter(f"{http_at!r}: expected HOST:PORT", param_hint="--http")
+    try:
+        client = Client(
+            zenoh_config=_zenoh_config(None, mode, connect, listen, zenoh_config),
+            keys=KeysConfig(),
+        )
+    except TransportError as exc:
+        log.error("%s", exc)
+        sys.exit(4)
+    try:
+        with Dashboard(
+            client, host or "127.0.0.1", int(port), DashboardConfig(max_fps=max_fps)
+        ) as board:
+            click.echo(f"starnetd dashboard on {board.url}")
+            wait_for_signal()
+    except OSError as exc:
+        log.error("cannot serve on %s: %s", http_at, exc)
+        sys.exit(2)
+    finally:
+        client.close()
+
+
+@main.command()
 @zenoh_options
 def router(mode, connect, listen, zenoh_config) -> None:
     """A Zenoh router in-process (for tests, the demo and small sites)."""
-    from starnetd.serve.transport import TransportError
+    from starnetd.session import TransportError
     from starnetd.tools.commands import router as run_router
 
     try:

@@ -201,12 +201,18 @@ class ZenohConfig:
         _validate(self)
 
 
+# The tiers of predictions, each on its own key (wire.messages.TIERS, schemas/README.md).
+PREDICTION_TIERS = ("full", "compact", "summary")
+
+
 @dataclass(frozen=True)
 class KeysConfig:
     """The key space, and the one place that turns scenes and instances into keys and back."""
 
     detections: str = "starnet/det/**"  # subscribed; the rest of the key is the scene
-    predictions: str = "starnet/pred"  # published as <predictions>/<scene>
+    predictions: str = "starnet/pred"  # full tier, published as <predictions>/<scene>
+    compact: str = "starnet/compact"  # samples as float16 offsets, <compact>/<scene>
+    summaries: str = "starnet/summary"  # mean and covariance only, <summaries>/<scene>
     alive: str = "starnet/alive"  # liveliness token <alive>/<instance>
     status: str = "starnet/status"  # status queryable <status>/<instance>
 
@@ -218,6 +224,11 @@ class KeysConfig:
                 raise ConfigError(
                     f"{f.name} = {key!r}: expected a key expression without leading or trailing '/'"
                 )
+        tiers = [self.predictions, self.compact, self.summaries]
+        if len(set(tiers)) < len(tiers):
+            raise ConfigError(
+                f"predictions, compact, summaries = {tiers}: expected three distinct keys"
+            )
 
     @property
     def detections_prefix(self) -> str:
@@ -230,6 +241,18 @@ class KeysConfig:
     def prediction_key(self, scene: str) -> str:
         return f"{self.predictions}/{scene}"
 
+    def tier_prefix(self, tier: str) -> str:
+        """The key prefix of a prediction tier: "full", "compact" or "summary"."""
+        try:
+            return {"full": self.predictions, "compact": self.compact, "summary": self.summaries}[
+                tier
+            ]
+        except KeyError:
+            raise ValueError(f"tier must be one of {PREDICTION_TIERS}, got {tier!r}") from None
+
+    def tier_key(self, tier: str, scene: str) -> str:
+        return f"{self.tier_prefix(tier)}/{scene}"
+
     def alive_key(self, instance: str) -> str:
         return f"{self.alive}/{instance}"
 
@@ -239,8 +262,8 @@ class KeysConfig:
     def scene_of_detection(self, key: str) -> str:
         return strip_prefix(key, self.detections_prefix)
 
-    def scene_of_prediction(self, key: str) -> str:
-        return strip_prefix(key, self.predictions)
+    def scene_of_prediction(self, key: str, tier: str = "full") -> str:
+        return strip_prefix(key, self.tier_prefix(tier))
 
     def instance_of_alive(self, key: str) -> str:
         return strip_prefix(key, self.alive)
@@ -261,6 +284,100 @@ def strip_prefix(key: str, prefix: str) -> str:
     return key[len(prefix) + 1 :] if key.startswith(prefix + "/") else key
 
 
+def _ros_name_error(name: str, *, absolute_ok: bool, relative_ok: bool) -> str | None:
+    """Why ``name`` is not a ROS 2 name (design.ros2.org "Topic and Service names"), or None.
+
+    Tokens are ASCII letters, digits and '_', not starting with a digit, with no '__'; '/'
+    separates tokens; a "{scene}" placeholder counts as a token.
+    """
+    if not name:
+        return "is empty"
+    if name.startswith("/") and not absolute_ok:
+        return "must be relative (no leading '/')"
+    if not name.startswith("/") and not relative_ok:
+        return "must be absolute (start with '/')"
+    if name == "/":
+        return None
+    if name.endswith("/") or "//" in name:
+        return "has an empty token ('//' or a trailing '/')"
+    for token in name.strip("/").split("/"):
+        token = token.replace("{scene}", "scene")
+        if token[0].isdigit() or "__" in token:
+            return f"token {token!r} starts with a digit or holds '__'"
+        if not all(c.isascii() and (c.isalnum() or c == "_") for c in token):
+            return f"token {token!r} holds a character other than A-Z, a-z, 0-9 and '_'"
+    return None
+
+
+@dataclass(frozen=True)
+class Ros2Config:
+    """Speaking ROS 2 through rmw_zenoh (starnetd/ros2; deploy/ros2.md says how to deploy it).
+
+    Topic templates hold ``{scene}``, replaced by the scene's ROS name: ``scene_topics``
+    entries ``"<scene>=<ros name>"`` first, else the scene with every character ROS names do
+    not allow turned into '_' (``site-a/cam3`` -> ``site_a/cam3``). A template without a
+    leading '/' is relative to ``namespace``, as in ROS.
+    """
+
+    enabled: bool = False
+    # which rmw_zenoh the robot runs: it decides the type hash in keys and tokens
+    # (humble: "TypeHashNotSupported"; jazzy: RIHS01 hashes)
+    distro: str = _range("jazzy", choices=("humble", "jazzy"))
+    domain_id: int = _range(0, min=0, max=232)  # ROS_DOMAIN_ID of the robot
+    namespace: str = "/"  # the node's namespace, e.g. "/robot1"
+    node_name: str = "starnetd"
+    enclave: str = "/"  # SROS enclave; "/" = none
+    frame_id: str = "map"  # header.frame_id when the detections name no frame
+    markers_topic: str = "starnet/{scene}/markers"  # visualization_msgs/MarkerArray, for RViz
+    # trajectory_msgs/MultiDOFJointTrajectory, for planners (mean paths, one joint per track)
+    planner_topic: str = "starnet/{scene}/predicted_paths"
+    people_topic: str = "starnet/{scene}/people"  # tf2_msgs/TFMessage in, one per tracked person
+    people_scenes: tuple[str, ...] = ()  # scenes whose people_topic is subscribed
+    scene_topics: tuple[str, ...] = ()  # "<scene>=<ros name>" overrides, e.g. "site-a/cam3=lab"
+    # markers expire this long after RViz receives them: longer than a tick, so they do not
+    # flicker, short enough that a track the daemon dropped disappears by itself
+    marker_lifetime_s: float = _range(1.0, above=0)
+    samples_drawn: int = _range(5, min=0, max=100)  # sample paths drawn per track (<= K)
+    qos_depth: int = _range(10, min=1, max=10_000)  # KEEP_LAST depth advertised in the tokens
+    # Jazzy <= 0.2.3 and Humble <= 0.1.1 of rmw_zenoh used a string-keyed attachment; later
+    # releases (rmw_zenoh PR #601, April 2025) use the 33-byte positional one
+    legacy_attachment: bool = False
+
+    def __post_init__(self):
+        _validate(self)
+        checks = [
+            ("namespace", self.namespace, True, False),
+            ("enclave", self.enclave, True, False),
+        ]
+        checks += [("node_name", self.node_name, False, True)]
+        checks += [
+            (f.name, getattr(self, f.name), True, True)
+            for f in fields(self)
+            if f.name.endswith("_topic")
+        ]
+        for name, value, absolute_ok, relative_ok in checks:
+            why = _ros_name_error(value, absolute_ok=absolute_ok, relative_ok=relative_ok)
+            if why is None and name == "node_name" and "/" in value:
+                why = "must be one token (no '/')"
+            if why is None and name.endswith("_topic") and value.count("{scene}") != 1:
+                why = "must hold {scene} once (each scene gets its own topic)"
+            if why is not None:
+                raise ConfigError(f"{name} = {value!r}: {why}")
+        for entry in self.scene_topics:
+            scene, sep, ros_name = entry.partition("=")
+            why = _ros_name_error(ros_name, absolute_ok=False, relative_ok=True) if sep else None
+            if not sep or not scene or why is not None:
+                raise ConfigError(
+                    f"scene_topics: {entry!r}: expected '<scene>=<relative ROS name>'"
+                    + (f" (the name {why})" if why else "")
+                )
+
+    @property
+    def scene_names(self) -> dict[str, str]:
+        """``scene_topics`` as {scene: ROS name}."""
+        return dict(entry.split("=", 1) for entry in self.scene_topics)
+
+
 @dataclass(frozen=True)
 class DaemonConfig:
     model_path: str = "models/best.pt"
@@ -268,6 +385,7 @@ class DaemonConfig:
     engine: EngineConfig = field(default_factory=EngineConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     keys: KeysConfig = field(default_factory=KeysConfig)
+    ros2: Ros2Config = field(default_factory=Ros2Config)  # off unless [ros2] enabled = true
     # larger detection payloads are rejected in the Zenoh callback, before they are copied
     max_message_bytes: int = _range(1 << 20, min=64)
     # scenes held at once (split evenly between the workers); a new scene beyond them evicts
@@ -301,9 +419,21 @@ class DaemonConfig:
     # cores. Which split of the cores sustains more tracks is measured by `starnetd bench`
     # (capacity_by_split); on our 2-core machine the two splits tied.
     workers: int = _range(1, min=1)
+    # Prediction tiers offered, each on its own key; a tier is encoded only on ticks when
+    # someone subscribes to it (publisher matching status). Queries answer from any tier.
+    tiers: tuple[str, ...] = PREDICTION_TIERS
+    # A new publisher learns of its subscribers asynchronously: this long after it is declared,
+    # a tier is published even though no subscriber seems to match (a scene's first ticks).
+    matching_warmup_s: float = _range(2.0, min=0)
 
     def __post_init__(self):
         _validate(self)
+        unknown = [t for t in self.tiers if t not in PREDICTION_TIERS]
+        if unknown or not self.tiers:
+            raise ConfigError(
+                f"tiers = {list(self.tiers)!r}: expected a non-empty list of "
+                f"{', '.join(PREDICTION_TIERS)}"
+            )
         if self.inbox_frames < self.workers or self.max_scenes < self.workers:
             raise ConfigError(
                 f"inbox_frames = {self.inbox_frames}, max_scenes = "
@@ -341,11 +471,12 @@ _SECTIONS = {
     (DaemonConfig, "engine"): EngineConfig,
     (DaemonConfig, "zenoh"): ZenohConfig,
     (DaemonConfig, "keys"): KeysConfig,
+    (DaemonConfig, "ros2"): Ros2Config,
 }
 
 
 def load_daemon_config(path: str | None = None) -> DaemonConfig:
-    """DaemonConfig from a TOML file (top-level keys, [engine], [zenoh], [keys] tables)."""
+    """DaemonConfig from a TOML file (top-level keys, [engine], [zenoh], [keys], [ros2])."""
     if not path:
         return DaemonConfig()
     import tomllib

@@ -24,7 +24,7 @@ def _lint_imports(root: Path) -> subprocess.CompletedProcess:
 def test_the_import_contracts_are_kept():
     out = _lint_imports(PROJECT)
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "0 broken" in out.stdout and "6 kept" in out.stdout, out.stdout
+    assert "0 broken" in out.stdout and "7 kept" in out.stdout, out.stdout
 
 
 def test_the_contracts_catch_a_circle_and_a_torch_import(tmp_path):

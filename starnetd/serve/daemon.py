@@ -28,23 +28,26 @@ import threading
 import time
 import zlib
 from collections import Counter, OrderedDict, deque
-from dataclasses import dataclass, replace
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 import zenoh
 
-from starnetd.config import ConfigError, DaemonConfig
+from starnetd.config import PREDICTION_TIERS, ConfigError, DaemonConfig
 from starnetd.engine.streaming import SceneEngine, TickPrediction
 from starnetd.model.checkpoint import CheckpointError, load_model
 from starnetd.serve.admission import Admission
+from starnetd.serve.ros2_side import Ros2Side
 from starnetd.serve.transport import DaemonTransport, TransportError
 from starnetd.wire.messages import (
+    Detections,
     MessageError,
     decode_detections,
-    encode_full_and_summary,
     encode_predictions,
+    encode_tiers,
 )
 
 log = logging.getLogger(__name__)
@@ -80,46 +83,53 @@ class Inbox:
             return "inbox_bytes_full"
         return None
 
-    def put(self, scene: str, payload: bytes) -> bool:
+    def put(self, scene: str, payload: bytes, codec: str = "msgpack") -> bool:
+        """codec: how the worker decodes the payload ("msgpack" detections, "cdr" people)."""
         with self._cond:
             while (reason := self._full(len(payload))) is not None:
                 if not self.block or self._stopping.is_set():
                     self.refused[reason] += 1
                     return False
                 self._cond.wait(0.1)
-            self._items.append((scene, payload, time.monotonic_ns()))
+            self._items.append((scene, payload, time.monotonic_ns(), codec))
             self.queued_bytes += len(payload)
             self._pending[scene] += 1
             self._cond.notify_all()
             return True
 
     def get(self, timeout_s: float):
-        """-> (scene, payload, received_ns, newer_waiting) or None after timeout."""
+        """-> (scene, payload, received_ns, newer_waiting, codec) or None after timeout."""
         with self._cond:
             if not self._items and not self._cond.wait(timeout_s):
                 return None
             if not self._items:
                 return None
-            scene, payload, received = self._items.popleft()
+            scene, payload, received, codec = self._items.popleft()
             self.queued_bytes -= len(payload)
             self._pending[scene] -= 1
             newer = self._pending[scene] > 0
             if not newer:
                 del self._pending[scene]
             self._cond.notify_all()  # a blocked put may go on
-            return scene, payload, received, newer
+            return scene, payload, received, newer, codec
 
     def __len__(self) -> int:
         return len(self._items)
 
 
-@dataclass(frozen=True)
 class Latest:
-    """The last prediction of a scene, pre-encoded for the common queries."""
+    """The last prediction of a scene: the tiers published with it, and any other tier encoded
+    once, when a query first asks for it (two queries racing encode the same bytes twice)."""
 
-    full: bytes
-    summary: bytes
-    pred: TickPrediction
+    def __init__(self, fields: dict, pred: TickPrediction, encoded: dict[str, bytes]):
+        self.fields, self.pred = fields, pred
+        self._encoded = dict(encoded)
+
+    def payload(self, tier: str) -> bytes:
+        payload = self._encoded.get(tier)
+        if payload is None:
+            payload = self._encoded[tier] = encode_predictions(**self.fields, tier=tier)
+        return payload
 
 
 class LatencyWindow:
@@ -251,10 +261,12 @@ class _SceneWorker:
             self._next_idle_check = now + self._idle_every_s
         self._refresh_part(force=item is None)
 
-    def _handle(self, scene: str, payload: bytes, received_ns: int, newer_waiting: bool) -> None:
+    def _handle(
+        self, scene: str, payload: bytes, received_ns: int, newer_waiting: bool, codec: str
+    ) -> None:
         daemon = self.daemon
         try:
-            det = decode_detections(
+            det = daemon.decoders[codec](
                 payload,
                 max_bytes=daemon.cfg.max_message_bytes,
                 max_tracks=daemon.engine_cfg.max_tracks,
@@ -289,10 +301,19 @@ class _SceneWorker:
             )
         self.engines.move_to_end(scene)
         self._last_frame_at[scene] = time.monotonic()
+        transport = daemon.transport
         for pred in result.predictions:
-            full, summary = encode_full_and_summary(**daemon.message_fields(scene, pred))
-            daemon.transport.publish(scene, full)
-            daemon.latest[scene] = Latest(full, summary, pred)
+            fields = daemon.message_fields(scene, pred)
+            tiers = transport.wanted_tiers(scene, daemon.cfg.tiers)
+            encoded = encode_tiers(tiers, **fields) if tiers else {}
+            for tier, payload in encoded.items():
+                transport.publish(scene, payload, tier)
+                self.counters[f"published_{tier}"] += 1
+            if not encoded:
+                self.counters["published_none"] += 1  # nobody subscribed: nothing encoded
+            if daemon.ros2 is not None:
+                daemon.ros2.offer(scene, fields, det.frame)
+            daemon.latest[scene] = Latest(fields, pred, encoded)
             self.latency.add((time.monotonic_ns() - received_ns) / 1e6)
 
     def _reject(
@@ -310,6 +331,8 @@ class _SceneWorker:
         self._last_frame_at.pop(scene)
         self.daemon.latest.pop(scene, None)
         self.daemon.transport.forget_scene(scene)
+        if self.daemon.ros2 is not None:
+            self.daemon.ros2.forget_scene(scene)
 
     def _evict_longest_idle(self, newcomer: str) -> bool:
         """Make room by forgetting the scene idle longest, unless even that one is active (it
@@ -383,6 +406,9 @@ class Daemon:
             cfg.engine, dt_s=meta["dt_s"], obs_len=meta["obs_len"], pred_len=meta["pred_len"]
         )
         self.transport = transport
+        self.ros2: Ros2Side | None = None  # when [ros2] is enabled, from start()
+        # how a worker decodes a payload, by the codec its inbox entry names
+        self.decoders: dict[str, Callable[..., Detections]] = {"msgpack": decode_detections}
         self.latest: dict[str, Latest] = {}  # written by the scene's owner, read by queries
         self.stopping = threading.Event()
         self.admission = Admission(cfg)
@@ -402,8 +428,21 @@ class Daemon:
     def start(self) -> None:
         torch.set_num_threads(self.cfg.torch_threads)
         self.transport.open(self._on_detection, self._answer_predictions, self._status_bytes)
+        if self.cfg.ros2.enabled:
+            self._start_ros2()
         for worker in self.workers:
             worker.thread.start()
+
+    def _start_ros2(self) -> None:
+        from starnetd.ros2 import decode_people
+
+        distro = self.cfg.ros2.distro
+        self.decoders["cdr"] = lambda payload, **limits: decode_people(
+            payload, distro=distro, **limits
+        )
+        assert self.transport.session is not None  # open() succeeded
+        self.ros2 = Ros2Side(self.transport.session, self.cfg.ros2, self.cfg.matching_warmup_s)
+        self.ros2.start(lambda scene, size, read: self._on_detection(scene, size, read, "cdr"))
 
     def stop(self, timeout_s: float) -> None:
         """Workers first (they may still publish), then the token and the session."""
@@ -411,12 +450,18 @@ class Daemon:
         deadline = time.monotonic() + timeout_s
         for worker in self.workers:
             worker.thread.join(max(0.0, deadline - time.monotonic()))
+        self._close_ros2()
         self.transport.close()
+
+    def _close_ros2(self) -> None:
+        if self.ros2 is not None:
+            self.ros2.close()
 
     def abort(self, timeout_s: float) -> None:
         """The token before the workers (watchers see us gone at once, even if a worker hangs);
         ``stopping`` before both, so that a lossless put blocking a Zenoh thread lets go."""
         self.stopping.set()
+        self._close_ros2()
         self.transport.close()
         deadline = time.monotonic() + timeout_s
         for worker in self.workers:
@@ -429,8 +474,9 @@ class Daemon:
 
     # ---- Zenoh threads: decide and hand over only ------------------------------------------
 
-    def _on_detection(self, scene: str, size: int, read) -> None:
-        """read None: a sample that carries no frame (a DELETE), refused as not_a_put."""
+    def _on_detection(self, scene: str, size: int, read, codec: str = "msgpack") -> None:
+        """read None: a sample that carries no frame (a DELETE), refused as not_a_put. codec:
+        "msgpack" (starnet/det) or "cdr" (a ROS 2 people topic)."""
         if read is None:
             reason: str | None = self.admission.refuse("not_a_put")
         else:
@@ -445,7 +491,7 @@ class Daemon:
                 size,
             )
             return
-        self.workers[worker_of(scene, len(self.workers))].inbox.put(scene, read())
+        self.workers[worker_of(scene, len(self.workers))].inbox.put(scene, read(), codec)
 
     def _answer_predictions(self, wanted, params: dict, wildcard: bool):
         """-> ([(scene, payload)], note). A wildcard query gets summaries unless ``full=true``;
@@ -454,6 +500,12 @@ class Daemon:
         cfg = self.cfg
         full = _is_true(params.get("full"))
         summary = _is_true(params["summary"]) if "summary" in params else wildcard and not full
+        tier = params.get("tier") or ("summary" if summary else "full")
+        if tier not in PREDICTION_TIERS:
+            with self._queries_lock:
+                self._queries["answered"] += 1
+                self._queries["bad"] += 1
+            return [], f"tier={tier!r}: expected one of {', '.join(PREDICTION_TIERS)}"
         track = params.get("track")
         scenes = sorted(s for s in list(self.latest) if wanted(s))
         out: list[tuple[str, bytes]] = []
@@ -463,15 +515,13 @@ class Daemon:
             if latest is None:  # forgotten meanwhile
                 continue
             if track is None:
-                payload = latest.summary if summary else latest.full
+                payload = latest.payload(tier)
             else:
                 ids = [str(t) for t in latest.pred.track_ids]
                 if track not in ids:
                     continue
                 payload = encode_predictions(
-                    **self.message_fields(scene, latest.pred),
-                    summary=summary,
-                    track=latest.pred.track_ids[ids.index(track)],
+                    **latest.fields, tier=tier, track=latest.pred.track_ids[ids.index(track)]
                 )
             matched += 1
             if len(out) < cfg.max_query_scenes and size + len(payload) <= cfg.max_query_bytes:
@@ -502,6 +552,7 @@ class Daemon:
             history_len=pred.history_len,
             positions=pred.positions,
             samples=pred.samples,
+            instance=self.transport.instance,
         )
 
     # ---- status --------------------------------------------------------------------------
@@ -557,8 +608,15 @@ class Daemon:
                 }
                 for w, p in zip(self.workers, parts, strict=True)
             ],
-            "queries": {"answered": queries.get("answered", 0), "cut": queries.get("cut", 0)},
+            "queries": {
+                "answered": queries.get("answered", 0),
+                "cut": queries.get("cut", 0),
+                "bad": queries.get("bad", 0),
+            },
+            # ticks published per tier; "none": a tick nobody subscribed to (nothing encoded)
+            "published": {t: counters[f"published_{t}"] for t in (*PREDICTION_TIERS, "none")},
             "internal_errors": counters["internal_errors"],
+            "ros2": None if self.ros2 is None else self.ros2.status(),
         }
 
     def _status_bytes(self) -> bytes:
@@ -577,6 +635,8 @@ def check_config(cfg: DaemonConfig) -> None:
     for name, key in (
         ("keys.detections", keys.detections),
         ("keys.predictions", keys.prediction_key("scene")),
+        ("keys.compact", keys.tier_key("compact", "scene")),
+        ("keys.summaries", keys.tier_key("summary", "scene")),
         ("keys.alive", keys.alive_key(instance)),
         ("keys.status", keys.status_key(instance)),
         ("instance", keys.alive_key(instance)),
@@ -587,6 +647,8 @@ def check_config(cfg: DaemonConfig) -> None:
             raise ConfigError(f"{name}: {key!r} is not a Zenoh key expression: {exc}") from exc
     for name, key in (
         ("keys.predictions", keys.predictions),
+        ("keys.compact", keys.compact),
+        ("keys.summaries", keys.summaries),
         ("keys.alive", keys.alive),
         ("keys.status", keys.status),
         ("instance", cfg.instance),
@@ -594,6 +656,13 @@ def check_config(cfg: DaemonConfig) -> None:
         if "*" in key or "$" in key:
             raise ConfigError(f"{name} = {key!r}: expected no wildcard (it names keys we own)")
     Admission(cfg)
+    if cfg.ros2.enabled:
+        try:
+            import starnetd.ros2  # noqa: F401  (rosbags, xxhash: the optional extra)
+        except ImportError as exc:
+            raise ConfigError(
+                f"[ros2] enabled = true needs the ros2 extra (pip install 'starnetd[ros2]'): {exc}"
+            ) from exc
 
 
 def _is_true(value: str | None) -> bool:
@@ -636,7 +705,7 @@ def run(cfg: DaemonConfig) -> int:
         meta["pred_len"],
         ",".join(str(s) for s in meta.get("train_sets", [])),
     )
-    transport = DaemonTransport(cfg.zenoh, cfg.keys, instance)
+    transport = DaemonTransport(cfg.zenoh, cfg.keys, instance, cfg.matching_warmup_s)
     try:
         daemon = Daemon(cfg, model, meta, transport)
     except ConfigError as exc:  # the config's engine keys against the checkpoint's time base

@@ -17,47 +17,12 @@ from collections.abc import Callable
 import zenoh
 
 from starnetd.config import KeysConfig, ZenohConfig
+from starnetd.session import JSON, MSGPACK, Demand, TransportError, open_session
 
 log = logging.getLogger(__name__)
 
-MSGPACK = zenoh.Encoding("application/msgpack")
-JSON = zenoh.Encoding("application/json")
-
-
 # The selector parameters a prediction query may carry (schemas/README.md); others are ignored.
-QUERY_PARAMETERS = ("summary", "full", "track")
-
-
-class TransportError(RuntimeError):
-    """The Zenoh session could not be configured or opened (bad endpoint, port in use...)."""
-
-
-def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
-    """A zenoh.Config from our flags; a --zenoh-config file is the base, flags override it."""
-    try:
-        conf = zenoh.Config.from_file(zc.config_file) if zc.config_file else zenoh.Config()
-        if zc.mode is not None or not zc.config_file:
-            conf.insert_json5("mode", json.dumps(zc.mode or "peer"))
-        if zc.connect:
-            conf.insert_json5("connect/endpoints", json.dumps(list(zc.connect)))
-        if zc.listen:
-            conf.insert_json5("listen/endpoints", json.dumps(list(zc.listen)))
-        if not zc.config_file or not zc.multicast_scouting:
-            conf.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast_scouting))
-    except zenoh.ZError as exc:
-        raise TransportError(f"zenoh configuration rejected: {exc}") from exc
-    return conf
-
-
-def open_session(zc: ZenohConfig) -> zenoh.Session:
-    zenoh.init_log_from_env_or("error")
-    try:
-        return zenoh.open(zenoh_config(zc))
-    except zenoh.ZError as exc:
-        endpoints = ", ".join(zc.listen + zc.connect) or "default endpoints"
-        raise TransportError(
-            f"cannot open a zenoh {zc.mode or 'configured'} session on {endpoints}: {exc}"
-        ) from exc
+QUERY_PARAMETERS = ("summary", "full", "track", "tier")
 
 
 class DaemonTransport:
@@ -71,10 +36,14 @@ class DaemonTransport:
     status() -> bytes (JSON) answers the status queryable.
     """
 
-    def __init__(self, zc: ZenohConfig, keys: KeysConfig, instance: str):
+    def __init__(
+        self, zc: ZenohConfig, keys: KeysConfig, instance: str, matching_warmup_s: float = 2.0
+    ):
         self.zc, self.keys, self.instance = zc, keys, instance
+        self.matching_warmup_s = matching_warmup_s
+        self._demand: dict[tuple[str, str], Demand] = {}
         self.session: zenoh.Session | None = None
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publishers: dict[tuple[str, str], zenoh.Publisher] = {}  # (tier, scene)
         self._declared: list = []  # subscribers, queryables, the token: kept alive here
 
     def open(
@@ -143,24 +112,35 @@ class DaemonTransport:
             self.instance,
         )
 
-    def publish(self, scene: str, payload: bytes) -> None:
-        pub = self._publishers.get(scene)
+    def _publisher(self, tier: str, scene: str) -> zenoh.Publisher:
+        pub = self._publishers.get((tier, scene))
         if pub is None:
             if self.session is None:
                 raise TransportError("publish before open() or after close()")
             # DROP: a slow or hung robot must not throttle the daemon or the other robots.
             pub = self.session.declare_publisher(
-                self.keys.prediction_key(scene),
+                self.keys.tier_key(tier, scene),
                 encoding=MSGPACK,
                 congestion_control=zenoh.CongestionControl.DROP,
             )
-            self._publishers[scene] = pub
-        pub.put(payload)
+            self._publishers[(tier, scene)] = pub
+            self._demand[(tier, scene)] = Demand(pub, self.matching_warmup_s)
+        return pub
+
+    def wanted_tiers(self, scene: str, tiers: tuple[str, ...]) -> tuple[str, ...]:
+        """The tiers of a scene that someone wants now (session.Demand): the others go
+        unencoded."""
+        for tier in tiers:
+            self._publisher(tier, scene)
+        return tuple(t for t in tiers if self._demand[(t, scene)])
+
+    def publish(self, scene: str, payload: bytes, tier: str = "full") -> None:
+        self._publisher(tier, scene).put(payload)
 
     def forget_scene(self, scene: str) -> None:
-        pub = self._publishers.pop(scene, None)
-        if pub is not None:
-            pub.undeclare()
+        for key in [k for k in self._publishers if k[1] == scene]:
+            self._publishers.pop(key).undeclare()
+            del self._demand[key]
 
     def close(self) -> None:
         """Withdraw the token first (watchers see us gone at once), then close the session."""

@@ -25,6 +25,7 @@ from __future__ import annotations
 import functools
 import gc
 import logging
+import os
 import statistics
 import sys
 import time
@@ -327,6 +328,108 @@ def codec_us(repeats: int = 200) -> dict:
     return out
 
 
+def cpu_info() -> dict:
+    """What the figures ran on: the CPU model, torch's kernel capability and the flags that
+    change which kernels are fast (AMX, AVX-512 BF16)."""
+    flags: set[str] = set()
+    model = "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and model == "unknown CPU":
+                    model = value.strip()
+                elif key.strip() == "flags" and not flags:
+                    flags = set(value.split())
+    except OSError:
+        pass
+    return {
+        "model": model,
+        "capability": torch.backends.cpu.get_cpu_capability(),
+        "amx": any(f.startswith("amx") for f in flags),
+        "avx512_bf16": "avx512_bf16" in flags,
+        "cores": os.cpu_count(),
+    }
+
+
+def cpu_line(info: dict) -> str:
+    extras = [name for name in ("amx", "avx512_bf16") if info.get(name)]
+    return f"CPU: {info['model']}, {info['cores']} cores, torch capability {info['capability']}" + (
+        f" + {', '.join(extras)}" if extras else ", no AMX, no AVX-512 BF16"
+    )
+
+
+def tier_figures(model_path: str = "models/best.pt", n: int = 100, repeats: int = 50) -> dict:
+    """Bytes per tick of each prediction tier for one scene of n walkers, predicted by the
+    shipped model (K = 20, T = 12): median encode and decode µs, and the compact tier's
+    largest error against the float32 samples, in metres."""
+    from starnetd.model.checkpoint import load_model
+    from starnetd.wire.messages import TIERS, decode_predictions, encode_predictions
+
+    model, meta = load_model(model_path)
+    engine = SceneEngine(model, EngineConfig(samples=20, max_tracks=n))
+    scene = WalkerScene(n, seed=3)
+    for k in range(meta["obs_len"] + 1):
+        result = engine.push(*scene.frame(k))
+    pred = result.predictions[-1]
+    fields = dict(
+        scene="bench",
+        tick=pred.scene_tick,
+        stamp_s=pred.stamp_s,
+        dt_s=meta["dt_s"],
+        model_id="bench",
+        ids=pred.track_ids,
+        history_len=pred.history_len,
+        positions=pred.positions,
+        samples=pred.samples,
+    )
+    out: dict = {
+        "tracks": len(pred.track_ids),
+        "samples": int(pred.samples.shape[0]),
+        "cpu": cpu_info(),
+    }
+    exact = pred.samples.astype(np.float64).transpose(2, 0, 1, 3)  # [N, K, T, 2]
+    for tier in TIERS:
+        payload = encode_predictions(**fields, tier=tier)
+        out[tier] = {
+            "bytes": len(payload),
+            "encode_us": _median_us(lambda t=tier: encode_predictions(**fields, tier=t), repeats),
+            "decode_us": _median_us(lambda b=payload: decode_predictions(b), repeats),
+        }
+        decoded = decode_predictions(payload)
+        if decoded.samples is not None:
+            error = np.abs(decoded.samples - exact)
+            out[tier]["max_error_m"] = float(error.max())
+            out[tier]["max_offset_m"] = float(
+                np.abs(exact - pred.positions[:, None, None, :]).max()
+            )
+    return out
+
+
+def format_tiers(r: dict) -> str:
+    lines = [
+        f"{r['tracks']} tracks, K = {r['samples']}, T = 12, the shipped model's predictions of "
+        f"walkers; {cpu_line(r['cpu'])}",
+        "",
+        "| tier | bytes per tick | KB/s per scene at 2.5 Hz | encode µs | decode µs "
+        "| largest error |",
+        "|---|---|---|---|---|---|",
+    ]
+    for tier in ("full", "compact", "summary"):
+        v = r[tier]
+        if "max_error_m" in v:
+            error = f"{100 * v['max_error_m']:.2f} cm (offsets up to {v['max_offset_m']:.1f} m)"
+        else:
+            error = "no samples" if tier == "summary" else "0 (float32)"
+        if tier == "full":
+            error = "float32, as computed"
+        lines.append(
+            f"| {tier} | {v['bytes']:,} | {v['bytes'] * 2.5 / 1000:.0f} | {v['encode_us']:.0f} | "
+            f"{v['decode_us']:.0f} | {error} |"
+        )
+    return "\n".join(lines)
+
+
 def run_bench(
     quick: bool = False, threads: int = 2, with_zenoh: bool = True, progress=lambda msg: None
 ) -> dict:
@@ -336,6 +439,7 @@ def run_bench(
     cfg = EngineConfig()
     sizes = [1, 10, 50, 100, 200, 500] if quick else [1, 10, 50, 100, 200, 500, 1000]
     out: dict = {
+        "cpu": cpu_info(),
         "threads": threads,
         "samples": cfg.samples,
         "pred_len": cfg.pred_len,
@@ -378,6 +482,7 @@ def run_bench(
     out["memory_per_track"] = memory_per_track_bytes(model)
     out["step_gemm_precision_us"] = int8_step_gemm_us(model.cfg)
     out["codec_us"] = codec_us()
+    out["tiers"] = tier_figures()
     if with_zenoh:
         from starnetd.tools.bench_zenoh import DaemonProcess, capacity_tracks, e2e_latency
 
@@ -467,6 +572,8 @@ def target_lines(r: dict) -> list[str]:
 
 def format_table(r: dict) -> str:
     lines = [
+        cpu_line(r["cpu"]) if "cpu" in r else "CPU: not recorded",
+        "",
         f"threads {r['threads']}, K={r['samples']}, pred_len {r['pred_len']}, torch {r['torch']}",
         "",
         "| N | GFLOP/tick | fused GFLOP/tick | floor ms | GEMM+σ ms | tick ms | "
@@ -507,6 +614,8 @@ def format_table(r: dict) -> str:
             f"decoder step GEMM at {p['rows']} rows: float32 {p['float32_us']:.0f} µs, "
             f"int8 (fbgemm dynamic quantisation) {p['int8_dynamic_us']:.0f} µs",
         ]
+    if "tiers" in r:
+        lines += ["", format_tiers(r["tiers"])]
     lines += ["", "| message | bytes | encode µs | decode µs |", "|---|---|---|---|"]
     for name, v in r["codec_us"].items():
         lines.append(f"| {name} | {v['bytes']} | {v['encode_us']:.0f} | {v['decode_us']:.0f} |")

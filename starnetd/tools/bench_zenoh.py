@@ -20,7 +20,7 @@ import numpy as np
 import zenoh
 
 from starnetd.config import KeysConfig, ZenohConfig
-from starnetd.serve.transport import open_session
+from starnetd.session import open_session
 from starnetd.tools.loopback import loopback_endpoint
 from starnetd.tools.sim import WalkerScene
 from starnetd.wire.messages import decode_predictions, encode_detections
@@ -133,10 +133,10 @@ def _run_case(
         now = time.monotonic_ns()
         p = decode_predictions(sample.payload.to_bytes())
         with lock:
-            t0 = sent.get((p["scene"], p["tick"]))
+            t0 = sent.get((p.scene, p.tick))
             if t0 is not None:
                 latencies.append((now - t0) / 1e6)
-                received.add((p["scene"], p["tick"]))
+                received.add((p.scene, p.tick))
 
     sub = d.session.declare_subscriber(f"starnet/pred/{tag}/**", on_sample)
     pubs = [d.session.declare_publisher(f"starnet/det/{tag}/s{i}") for i in range(scenes)]

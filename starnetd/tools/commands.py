@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import signal
 import sys
@@ -10,12 +9,11 @@ import threading
 import time
 
 import numpy as np
-import zenoh
 
+from starnetd.client import Client, Predictions
 from starnetd.config import KeysConfig, ZenohConfig
 from starnetd.research import data
-from starnetd.serve.transport import open_session
-from starnetd.wire.messages import MessageError, decode_predictions, encode_detections
+from starnetd.session import open_session
 
 log = logging.getLogger(__name__)
 
@@ -33,6 +31,11 @@ def _stop_event() -> threading.Event:
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, on_signal)
     return stop
+
+
+def wait_for_signal() -> None:
+    """Block until SIGINT or SIGTERM (a second one exits at once)."""
+    _stop_event().wait()
 
 
 def replay_frames(rec: data.Recording, rate_hz: float | None = None):
@@ -64,16 +67,10 @@ def replay(
     """Publish a recording as detection frames; speed None = as fast as possible."""
     rec = data.read_recording(path)
     stop = stop or _stop_event()
-    session = open_session(zc)
-    sent = 0
-    try:
-        # BLOCK: a replay is a recording, so it is paced by the daemon rather than thinned by
+    with Client(zenoh_config=zc, keys=keys) as client:
+        # block: a replay is a recording, so it is paced by the daemon rather than thinned by
         # Zenoh's default DROP (which loses frames in the publisher's queue under load).
-        pub = session.declare_publisher(
-            keys.detection_key(scene),
-            encoding=zenoh.Encoding("application/msgpack"),
-            congestion_control=zenoh.CongestionControl.BLOCK,
-        )
+        pub = client.publisher(scene, block=True)
         t0_wall, t0_data = time.monotonic(), None
         for stamp, ids, xy in replay_frames(rec, rate_hz):
             if stop.is_set():
@@ -83,84 +80,55 @@ def replay(
                 delay = t0_wall + (stamp - t0_data) / speed - time.monotonic()
                 if delay > 0 and stop.wait(delay):
                     break
-            pub.put(encode_detections(stamp, ids, xy, seq=sent))
-            sent += 1
+            pub.put(stamp, ids, xy)
         # close() drops what is still queued (shared/notes/zenoh.md, E4): let the tail drain.
         time.sleep(DRAIN_S)
-        log.info("replayed %d frames of %s as scene %r", sent, path, scene)
-    finally:
-        session.close()
-    return sent
+        log.info("replayed %d frames of %s as scene %r", pub.sent, path, scene)
+        return pub.sent
 
 
-def query(zc: ZenohConfig, keyexpr: str, timeout_s: float = 2.0) -> list[dict]:
-    """Latest predictions of every matching scene, decoded."""
-    session = open_session(zc)
-    out = []
-    try:
-        for reply in session.get(keyexpr, timeout=timeout_s):
-            if reply.ok is None:
-                log.warning("error reply: %s", reply.err.payload.to_string())
-                continue
-            try:
-                out.append(decode_predictions(reply.ok.payload.to_bytes()))
-            except MessageError as exc:
-                log.warning("undecodable reply on %s: %s", reply.ok.key_expr, exc)
-    finally:
-        session.close()
-    return out
+def query(
+    zc: ZenohConfig, keys: KeysConfig, scene: str, track, tier: str | None, timeout_s: float = 2.0
+) -> list[Predictions]:
+    """Latest predictions of every matching scene, decoded; the daemons' notes are logged."""
+    with Client(zenoh_config=zc, keys=keys) as client:
+        reply = client.latest(scene, track=track, tier=tier, timeout_s=timeout_s)
+    for note in reply.notes:
+        log.warning("%s", note)
+    return reply.predictions
 
 
 def status(zc: ZenohConfig, keys: KeysConfig, timeout_s: float = 2.0) -> list[dict]:
-    """The status of every live instance (found through liveliness tokens)."""
-    session = open_session(zc)
-    out = []
-    try:
-        alive = [
-            str(r.ok.key_expr)
-            for r in session.liveliness().get(f"{keys.alive}/**", timeout=timeout_s)
-            if r.ok
-        ]
-        for key in alive:
-            instance = keys.instance_of_alive(key)
-            for reply in session.get(keys.status_key(instance), timeout=timeout_s):
-                if reply.ok is not None:
-                    out.append(json.loads(reply.ok.payload.to_string()))
-    finally:
-        session.close()
-    return out
+    """The status of every live instance."""
+    with Client(zenoh_config=zc, keys=keys) as client:
+        return client.status(timeout_s=timeout_s)
 
 
 def watch(
     zc: ZenohConfig,
-    keyexpr: str,
+    keys: KeysConfig,
+    scene: str,
+    tier: str,
     echo,
     stop: threading.Event | None = None,
     duration_s: float | None = None,
 ) -> None:
     """One line per scene each time it publishes: tick, tracks, mean spread at the horizon."""
     stop = stop or _stop_event()
-    session = open_session(zc)
-    try:
 
-        def on_sample(sample):
-            try:
-                p = decode_predictions(sample.payload.to_bytes())
-            except MessageError as exc:
-                echo(f"{sample.key_expr}: undecodable ({exc.reason})")
-                return
-            n = len(p["ids"])
-            spread = float(np.sqrt(p["cov"][:, -1, 0] + p["cov"][:, -1, 2]).mean()) if n else 0.0
-            echo(
-                f"{p['scene']:<24} tick {p['tick']:>7}  tracks {n:>4}  "
-                f"horizon {p['pred_len'] * p['dt_s']:.1f} s  spread@end {spread:5.2f} m"
-            )
+    def show(p: Predictions) -> None:
+        n = len(p.ids)
+        spread = float(np.sqrt(p.cov[:, -1, 0] + p.cov[:, -1, 2]).mean()) if n else 0.0
+        echo(
+            f"{p.scene:<24} tick {p.tick:>7}  tracks {n:>4}  "
+            f"horizon {p.pred_len * p.dt_s:.1f} s  spread@end {spread:5.2f} m"
+        )
 
-        sub = session.declare_subscriber(keyexpr, on_sample)
+    with Client(zenoh_config=zc, keys=keys) as client:
+        sub = client.subscribe(scene, tier=tier, callback=show)
         stop.wait(duration_s)
-        sub.undeclare()
-    finally:
-        session.close()
+        if sub.undecodable:
+            echo(f"{sub.undecodable} undecodable messages (last: {sub.last_error})")
 
 
 def router(zc: ZenohConfig, stop: threading.Event | None = None) -> None:

@@ -23,17 +23,18 @@ from pathlib import Path
 
 import numpy as np
 
+from starnetd.client import Client
 from starnetd.config import DaemonConfig, EngineConfig, ZenohConfig
+from starnetd.dashboard import Dashboard
 from starnetd.model.checkpoint import load_model
 from starnetd.research import data
 from starnetd.serve.daemon import Daemon
-from starnetd.serve.transport import MSGPACK, DaemonTransport, open_session
+from starnetd.serve.transport import DaemonTransport
 from starnetd.tools.commands import replay_frames
 from starnetd.tools.loopback import loopback_endpoint
 from starnetd.tools.plot import pick_prediction, plot_scene, prediction_views
 from starnetd.tools.recording import GroundTruth, complete_futures, future_stamps, write_recording
 from starnetd.tools.sim import Crowd, SimConfig
-from starnetd.wire.messages import MessageError, decode_predictions, encode_detections
 
 log = logging.getLogger(__name__)
 
@@ -44,26 +45,22 @@ BAR_WIDTH = 24
 
 
 class Robot:
-    """A prediction subscriber as a robot would hold one: the callback only decodes and stores
-    (Zenoh's thread must not block); the main loop drains ``inbox``."""
+    """A robot, as the client library gives it one: a subscription to the full tier of every
+    scene (latest wins per scene: a tick replaced before it was read counts as ``dropped``),
+    and when recording, the raw samples tapped on Zenoh's thread."""
 
-    def __init__(self, session, keyexpr: str, record: bool):
-        self.inbox: deque = deque()  # decoded messages, appended on Zenoh's thread
+    def __init__(self, client: Client, record: bool):
         self.raw: list = []  # (received_ns, key, payload) when recording
-        self.undecodable = 0
+        tap = (
+            (lambda key, payload: self.raw.append((time.monotonic_ns(), key, payload)))
+            if (record)
+            else None
+        )
+        self.sub = client.subscribe("**", tier="full", tap=tap)
 
-        def on_sample(sample) -> None:
-            payload = sample.payload.to_bytes()
-            try:
-                p = decode_predictions(payload)
-            except MessageError:
-                self.undecodable += 1
-                return
-            self.inbox.append(p)
-            if record:
-                self.raw.append((time.monotonic_ns(), str(sample.key_expr), payload))
-
-        self.sub = session.declare_subscriber(keyexpr, on_sample)  # kept: GC would undeclare
+    @property
+    def undecodable(self) -> int:
+        return self.sub.undecodable
 
 
 class LiveErrors:
@@ -84,11 +81,11 @@ class LiveErrors:
     def add(self, p: dict) -> None:
         stamps = future_stamps(p)
         counted = False
-        for i, tid in enumerate(p["ids"]):
+        for i, tid in enumerate(p.ids):
             future = self.truth.path(tid, stamps, prefix=True)  # [<=T, 2]
             if len(future) < len(stamps):
                 continue
-            err = np.linalg.norm(p["trajectories"][i] - future[None], axis=-1)  # [K, T]
+            err = np.linalg.norm(p.samples[i] - future[None], axis=-1)  # [K, T]
             self._ade += float(err.mean(axis=1).min())
             self._fde += float(err[:, -1].min())
             self.pairs += 1
@@ -150,13 +147,12 @@ class Received:
     seen_ids: set = field(default_factory=set)
 
     def drain(self, robot: Robot) -> None:
-        while robot.inbox:
-            p = robot.inbox.popleft()
-            if p["scene"] != self.scene:
+        while (p := robot.sub.get(0)) is not None:
+            if p.scene != self.scene:
                 continue
             self.count += 1
-            self.last_tracks = len(p["ids"])
-            self.seen_ids.update(p["ids"])
+            self.last_tracks = len(p.ids)
+            self.seen_ids.update(p.ids)
             self.recent.append(p)
             if self.live_errors is not None:
                 self.live_errors.add(p)
@@ -182,6 +178,7 @@ def run_demo(
     speed: float = 4.0,
     seed: int = 0,
     echo=print,
+    dashboard: str | None = None,
 ) -> dict:
     """Run the demo for duration_s of wall time; -> what it measured.
 
@@ -189,6 +186,7 @@ def run_demo(
     With data_root: the first test file of dataset, upsampled to rate_hz and published at speed
     x real time, plus live ADE/FDE. record: write every detection sent and prediction received
     to this file (recording.py has the format; ``plot_recording`` draws it again).
+    dashboard: "HOST:PORT" to serve the fleet dashboard on while the demo runs.
     """
     if duration_s <= 0 or rate_hz <= 0 or speed <= 0:
         raise ValueError(
@@ -203,7 +201,9 @@ def run_demo(
         engine=EngineConfig(seed=seed),
         zenoh=ZenohConfig(mode="peer", listen=(endpoint,)),
     )
-    daemon = Daemon(cfg, model, meta, DaemonTransport(cfg.zenoh, cfg.keys, INSTANCE))
+    daemon = Daemon(
+        cfg, model, meta, DaemonTransport(cfg.zenoh, cfg.keys, INSTANCE, cfg.matching_warmup_s)
+    )
     echo(
         f"starnetd demo: {source.what}; model {Path(model_path).name} (dt {meta['dt_s']} s, "
         f"horizon {meta['pred_len'] * meta['dt_s']:.1f} s); daemon on {endpoint}; {duration_s:g} s"
@@ -211,7 +211,16 @@ def run_demo(
     received = Received(source.scene, source.live_errors)
     sent = Sent()
     robot, status, elapsed = _run_live(
-        daemon, cfg, endpoint, source, duration_s, record is not None, received, sent, echo
+        daemon,
+        cfg,
+        endpoint,
+        source,
+        duration_s,
+        record is not None,
+        received,
+        sent,
+        echo,
+        dashboard,
     )
     if source.crowd is not None:
         # Keep simulating (unpublished) for one horizon so the last ticks have a known future.
@@ -266,7 +275,9 @@ def _source(
     )
 
 
-def _run_live(daemon, cfg, endpoint, source, duration_s, record, received, sent, echo):
+def _run_live(
+    daemon, cfg, endpoint, source, duration_s, record, received, sent, echo, dashboard=None
+):
     """Phase 2: the daemon, a robot and a tracker on loopback until the frames are sent and
     the last predictions are in; -> (robot, final status, elapsed s)."""
     client = ZenohConfig(
@@ -276,15 +287,19 @@ def _run_live(daemon, cfg, endpoint, source, duration_s, record, received, sent,
     try:
         daemon.start()
         started = True
-        robot_session = open_session(client)
-        sessions.append(robot_session)
-        robot = Robot(robot_session, f"{cfg.keys.predictions}/**", record)
-        tracker = open_session(client)
+        robot_client = Client(zenoh_config=client, keys=cfg.keys)
+        sessions.append(robot_client)
+        if dashboard is not None:
+            host, _, port = dashboard.rpartition(":")
+            board = Dashboard(robot_client, host or "127.0.0.1", int(port)).start()
+            sessions.append(board)  # closed in reverse: the board before its client
+            echo(f"dashboard on {board.url}")
+        robot = Robot(robot_client, record)
+        tracker = Client(zenoh_config=client, keys=cfg.keys)
         sessions.append(tracker)
-        det_key = cfg.keys.detection_key(source.scene)
-        pub = tracker.declare_publisher(det_key, encoding=MSGPACK)  # kept referenced
+        pub = tracker.publisher(source.scene)
         t0 = time.monotonic()
-        _publish(pub, det_key, source, duration_s, t0, record, robot, received, sent, daemon, echo)
+        _publish(pub, source, duration_s, t0, record, robot, received, sent, daemon, echo)
         _settle(daemon, robot, received, sent)
         elapsed = time.monotonic() - t0
         status = daemon.status()
@@ -308,7 +323,7 @@ def _run_live(daemon, cfg, endpoint, source, duration_s, record, received, sent,
     return robot, status, elapsed
 
 
-def _publish(pub, det_key, source, duration_s, t0, record, robot, received, sent, daemon, echo):
+def _publish(pub, source, duration_s, t0, record, robot, received, sent, daemon, echo):
     """Each frame at its due time (stamp / speed after the first), a summary line a second."""
     next_summary = t0 + 1.0
     stamp0 = None
@@ -337,12 +352,9 @@ def _publish(pub, det_key, source, duration_s, t0, record, robot, received, sent
             if now >= due:
                 break
             time.sleep(min(due, next_summary) - now)
-        payload = encode_detections(
-            stamp, ids, xy, seq=sent.frames, source=f"starnetd-demo-{source.kind}"
-        )
-        pub.put(payload)
+        payload = pub.put(stamp, ids, xy, seq=sent.frames, source=f"starnetd-demo-{source.kind}")
         if record:
-            sent.log.append((time.monotonic_ns(), det_key, payload))
+            sent.log.append((time.monotonic_ns(), pub.key, payload))
         sent.frames += 1
         sent.ids.update(ids)
 
@@ -354,7 +366,7 @@ def _settle(daemon, robot, received, sent) -> None:
         received.drain(robot)
         st = daemon.status()
         latest = daemon.latest.get(received.scene)
-        newest = max((p["tick"] for p in received.recent), default=None)
+        newest = max((p.tick for p in received.recent), default=None)
         if (
             st["frames_received"] >= sent.frames
             and st["inbox"]["depth"] == 0
@@ -384,6 +396,7 @@ def _report(daemon, model_path, seed, source, received, sent, robot, status, ela
         "rejected_by_reason": status["rejected_by_reason"],
         "skipped_decodes": status["skipped_decodes"],
         "undecodable": robot.undecodable,
+        "dropped_by_robot": robot.sub.dropped,
         "status": status,
         "png": None,
         "plot_tick": None,
@@ -420,13 +433,13 @@ def _draw(result, source, received, out_png, echo) -> None:
         return
     observed, samples, actual = prediction_views(chosen, source.truth)
     title = (
-        f"starnetd demo: {source.what}\nscene {source.scene}, tick {chosen['tick']} "
-        f"(t = {chosen['stamp_s']:.1f} s), {len(chosen['ids'])} tracks, "
-        f"K = {chosen['samples']}, horizon {chosen['pred_len'] * chosen['dt_s']:.1f} s"
+        f"starnetd demo: {source.what}\nscene {source.scene}, tick {chosen.tick} "
+        f"(t = {chosen.stamp_s:.1f} s), {len(chosen.ids)} tracks, "
+        f"K = {chosen.num_samples}, horizon {chosen.pred_len * chosen.dt_s:.1f} s"
     )
     png = plot_scene(out_png, observed, samples, actual, title, bounds=source.bounds)
-    result.update(png=str(png), plot_tick=chosen["tick"])
+    result.update(png=str(png), plot_tick=chosen.tick)
     echo(
-        f"wrote {png}: tick {chosen['tick']}, {len(observed)} tracks drawn, "
+        f"wrote {png}: tick {chosen.tick}, {len(observed)} tracks drawn, "
         f"{complete_futures(chosen, source.truth)} with their whole future known"
     )

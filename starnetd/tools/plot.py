@@ -22,7 +22,7 @@ import numpy as np
 
 from starnetd.config import KeysConfig
 from starnetd.tools.recording import GroundTruth, complete_futures, future_stamps, read_recording
-from starnetd.wire.messages import decode_detections, decode_predictions
+from starnetd.wire.messages import Predictions, decode_detections, decode_predictions
 
 
 def pick_prediction(
@@ -37,33 +37,31 @@ def pick_prediction(
     """
     if not predictions:
         return None
-    ordered = sorted(predictions, key=lambda p: p["tick"])
-    scored = [
-        (complete_futures(p, truth), len(p["ids"]), p["tick"], i) for i, p in enumerate(ordered)
-    ]
+    ordered = sorted(predictions, key=lambda p: p.tick)
+    scored = [(complete_futures(p, truth), len(p.ids), p.tick, i) for i, p in enumerate(ordered)]
     tail = scored[int(len(scored) * (1 - tail_fraction)) :] or scored[-1:]
     best_all, best_tail = max(scored), max(tail)
     chosen = best_tail if best_tail[0] >= max(1, math.ceil(0.75 * best_all[0])) else best_all
     return ordered[chosen[3]]
 
 
-def prediction_views(p: dict, truth: GroundTruth, max_tracks: int = 12):
+def prediction_views(p: Predictions, truth: GroundTruth, max_tracks: int = 12):
     """A decoded prediction (with trajectories) -> (observed, samples, actual) for plot_scene.
 
     observed[id] [L, 2]: the track at the history_len ticks the model used; samples[id] [K, T, 2];
     actual[id] [<=T, 2]: its known future. At most max_tracks tracks, those with the longest
     known future and history first, so a busy scene stays readable.
     """
-    if p.get("trajectories") is None:
-        raise ValueError(f"prediction of tick {p['tick']} is a summary: it has no samples")
-    dt, tick, stamps = p["dt_s"], p["tick"], future_stamps(p)
+    if p.samples is None:
+        raise ValueError(f"prediction of tick {p.tick} is a summary: it has no samples")
+    dt, tick, stamps = p.dt_s, p.tick, future_stamps(p)
     rows = []
-    for i, tid in enumerate(p["ids"]):
-        h = int(p["history_len"][i])
+    for i, tid in enumerate(p.ids):
+        h = int(p.history_len[i])
         past = truth.path(tid, [(tick - h + 1 + k) * dt for k in range(h)])
         if len(past) == 0:
-            past = p["position"][i : i + 1]
-        rows.append((tid, past, p["trajectories"][i], truth.path(tid, stamps, prefix=True)))
+            past = p.positions[i : i + 1]
+        rows.append((tid, past, p.samples[i], truth.path(tid, stamps, prefix=True)))
     rows.sort(key=lambda r: (-len(r[3]), -len(r[1])))
     rows = rows[:max_tracks]
     observed = {tid: past for tid, past, _, _ in rows}
@@ -230,7 +228,7 @@ def plot_recording(
             truth.add(det.stamp_s, det.ids, det.xy)
         elif key == pred_key:
             p = decode_predictions(payload)
-            if p["trajectories"] is not None:
+            if p.samples is not None:
                 predictions.append(p)
     if not predictions:
         raise ValueError(
@@ -239,16 +237,16 @@ def plot_recording(
     if tick is None:
         p = pick_prediction(predictions, truth)
     else:
-        p = next((q for q in predictions if q["tick"] == tick), None)
+        p = next((q for q in predictions if q.tick == tick), None)
         if p is None:
-            ticks = sorted(q["tick"] for q in predictions)
+            ticks = sorted(q.tick for q in predictions)
             raise ValueError(
                 f"tick: {tick} is not in the recording of scene {scene!r} "
                 f"(ticks {ticks[0]}..{ticks[-1]})"
             )
     observed, samples, actual = prediction_views(p, truth)
     title = (
-        f"scene {scene}, tick {p['tick']} (t = {p['stamp_s']:.1f} s), {len(p['ids'])} "
-        f"tracks, model {p['model']}"
+        f"scene {scene}, tick {p.tick} (t = {p.stamp_s:.1f} s), {len(p.ids)} "
+        f"tracks, model {p.model}"
     )
     return plot_scene(path, observed, samples, actual, title)

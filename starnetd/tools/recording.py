@@ -14,6 +14,8 @@ import os
 import msgpack
 import numpy as np
 
+from starnetd.wire.messages import Predictions
+
 
 def read_recording(stream_file) -> list[tuple[str, bytes]]:
     """[(key, payload)] of a recording, in file order."""
@@ -79,12 +81,12 @@ class GroundTruth:
         return np.array(out, dtype=np.float64).reshape(-1, 2)
 
 
-def future_stamps(p: dict) -> list[float]:
+def future_stamps(p: Predictions) -> list[float]:
     """The stamps of a decoded prediction's steps: step j is at (tick + j + 1) * dt_s."""
-    return [(p["tick"] + j + 1) * p["dt_s"] for j in range(p["pred_len"])]
+    return [(p.tick + j + 1) * p.dt_s for j in range(p.pred_len)]
 
 
-def complete_futures(p: dict, truth: GroundTruth) -> int:
+def complete_futures(p: Predictions, truth: GroundTruth) -> int:
     """How many of a prediction's tracks are known at every one of its future steps."""
     stamps = future_stamps(p)
-    return sum(len(truth.path(tid, stamps, prefix=True)) == len(stamps) for tid in p["ids"])
+    return sum(len(truth.path(tid, stamps, prefix=True)) == len(stamps) for tid in p.ids)

@@ -48,7 +48,7 @@ import numpy as np
 import zenoh
 
 from starnetd.config import ZenohConfig
-from starnetd.serve.transport import open_session
+from starnetd.session import open_session
 from starnetd.tools.bench_zenoh import daemon_status, spawn_daemon, wait_alive
 from starnetd.tools.loopback import loopback_endpoint
 from starnetd.wire.messages import DETECTIONS_SCHEMA, decode_predictions
@@ -545,7 +545,7 @@ class GoodStream:
     def _on_prediction(self, sample: zenoh.Sample) -> None:
         now = time.monotonic_ns()
         try:
-            tick = decode_predictions(sample.payload.to_bytes())["tick"]
+            tick = decode_predictions(sample.payload.to_bytes()).tick
         except Exception:
             self.bad_predictions += 1
             return
@@ -647,7 +647,7 @@ class _Pacer:
     def _on_prediction(self, sample: zenoh.Sample) -> None:
         scene = str(sample.key_expr).removeprefix("starnet/pred/")
         try:
-            tick = decode_predictions(sample.payload.to_bytes())["tick"]
+            tick = decode_predictions(sample.payload.to_bytes()).tick
         except Exception:
             return
         with self._cond:

@@ -8,7 +8,8 @@ message names the field and the bad value. Nothing else escapes it, whatever the
 Forward compatibility: decoders ignore keys they do not know, so a v1 reader accepts a v1 message
 with extra fields; a change a v1 reader would misread gets a new ``version``.
 
-Float arrays travel as msgpack bin (little-endian float32, row-major) because packing 100 tracks
+Float arrays travel as msgpack bin (little-endian float32, row-major; the compact tier's
+offsets float16) because packing 100 tracks
 x 20 samples x 12 steps as msgpack floats costs a Python call per number; a flat array of numbers
 is accepted everywhere too, for hand-written producers and the JSON examples.
 
@@ -135,24 +136,103 @@ def decode_detections(
 
 # ---- predictions --------------------------------------------------------------------------
 
+# What a prediction message carries besides ids, positions and the summary (schemas/README.md):
+# "full" the samples as float32, "compact" as float16 offsets from each track's last position,
+# "summary" none. Each tier is published on a key of its own (config.KeysConfig.tier_key).
+TIERS = ("full", "compact", "summary")
+_F16 = np.dtype("<f2")
 
-def summarize(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """samples [K, T, N, 2] -> mean [N, T, 2], cov [N, T, 3] as (xx, xy, yy), divided by K."""
+
+@dataclass(frozen=True)
+class Predictions:
+    """One tick of one scene, decoded.
+
+    ids: [N]; history_len: [N] int64 observed ticks used; positions: [N, 2] last observed
+    position; mean: [N, T, 2]; cov: [N, T, 3] as (xx, xy, yy); samples: [N, K, T, 2] or None
+    (a summary); weights: [N, K] (each row sums to 1) or None (equal weights). Step j of track i
+    is at (tick + j + 1) * dt_s. Arrays are float64. tier: which tier the message was.
+    """
+
+    scene: str
+    tick: int
+    stamp_s: float
+    dt_s: float
+    pred_len: int
+    num_samples: int
+    model: str
+    ids: list
+    history_len: np.ndarray
+    positions: np.ndarray
+    mean: np.ndarray
+    cov: np.ndarray
+    samples: np.ndarray | None
+    weights: np.ndarray | None
+    tier: str
+    instance: str | None = None
+    version: int = VERSION
+
+    @property
+    def summary(self) -> bool:
+        return self.samples is None
+
+    def step_stamps(self) -> np.ndarray:
+        """[T] the time of each predicted step, on the scene's clock (tick k at k * dt_s)."""
+        return (self.tick + 1 + np.arange(self.pred_len)) * self.dt_s
+
+    def index_of(self, track) -> int:
+        """The row of a track id; KeyError if this tick does not hold it."""
+        for i, tid in enumerate(self.ids):
+            if tid == track:
+                return i
+        raise KeyError(track)
+
+
+def summarize(
+    samples: np.ndarray, weights: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """samples [K, T, N, 2], weights [N, K] or None (1/K each) -> mean [N, T, 2], cov [N, T, 3]
+    as (xx, xy, yy): the (weighted) mean and the covariance about it, normalised by the weights'
+    sum (by K without weights)."""
     s = np.asarray(samples, dtype=np.float64)
-    mean = s.mean(axis=0)  # [T, N, 2]
-    d = s - mean  # [K, T, N, 2]
-    cov = np.stack(
-        [
-            (d[..., 0] * d[..., 0]).mean(axis=0),
-            (d[..., 0] * d[..., 1]).mean(axis=0),
-            (d[..., 1] * d[..., 1]).mean(axis=0),
-        ],
-        axis=-1,
-    )  # [T, N, 3]
+    if weights is None:
+        mean = s.mean(axis=0)  # [T, N, 2]
+        d = s - mean  # [K, T, N, 2]
+        dx, dy = d[..., 0], d[..., 1]  # [K, T, N]
+        cov = np.stack([(dx * dx).mean(axis=0), (dx * dy).mean(axis=0), (dy * dy).mean(axis=0)], -1)
+    else:
+        w = np.asarray(weights, dtype=np.float64).T  # [N, K] -> [K, N]
+        w = (w / w.sum(axis=0, keepdims=True))[:, None, :]  # [K, 1, N], each track's sum 1
+        mean = (w[..., None] * s).sum(axis=0)  # [T, N, 2]
+        d = s - mean
+        dx, dy = d[..., 0], d[..., 1]
+        cov = np.stack(
+            [(w * dx * dx).sum(axis=0), (w * dx * dy).sum(axis=0), (w * dy * dy).sum(axis=0)], -1
+        )  # [T, N, 3]
     return mean.transpose(1, 0, 2), cov.transpose(1, 0, 2)
 
 
-def encode_predictions(
+def encode_predictions(*, tier: str = "full", track=None, **fields) -> bytes:
+    """One tick of one scene -> msgpack bytes of one tier.
+
+    fields (keywords): scene, tick, stamp_s, dt_s, model_id; ids: [N]; history_len: [N]
+    observed ticks used; positions: [N, 2] last observed position; samples: [K, T, N, 2], the
+    engine's layout, sent as trajectories [N, K, T, 2] (one track's samples contiguous);
+    optional weights: [N, K] and instance. track: keep only the track with this id (compared
+    with ==, so the caller turns a selector's "7" into 7 where the ids are ints); absent ->
+    MessageError("unknown_track").
+    """
+    message, samples = _prediction_message(track=track, **fields)
+    return _pack_prediction(message, samples, tier)
+
+
+def encode_tiers(tiers, **fields) -> dict[str, bytes]:
+    """-> {tier: bytes} for each of ``tiers`` (fields as encode_predictions'), the mean and
+    covariance computed once."""
+    message, samples = _prediction_message(**fields)
+    return {tier: _pack_prediction(message, samples, tier) for tier in tiers}
+
+
+def _prediction_message(
     *,
     scene,
     tick,
@@ -163,37 +243,11 @@ def encode_predictions(
     history_len,
     positions,
     samples,
-    summary=False,
+    weights=None,
+    instance=None,
     track=None,
-) -> bytes:
-    """One tick of one scene -> msgpack bytes.
-
-    ids: [N]; history_len: [N] observed ticks used; positions: [N, 2] last observed position;
-    samples: [K, T, N, 2], the engine's layout, sent as trajectories [N, K, T, 2] (one track's
-    samples contiguous) unless summary. track: keep only the track with this id (compared with
-    ==, so the caller turns a selector's "7" into 7 where the ids are ints); absent ->
-    MessageError("unknown_track").
-    """
-    message, samples = _prediction_message(
-        scene, tick, stamp_s, dt_s, model_id, ids, history_len, positions, samples, track
-    )
-    return _pack_prediction(message, samples, summary)
-
-
-def encode_full_and_summary(
-    *, scene, tick, stamp_s, dt_s, model_id, ids, history_len, positions, samples
-) -> tuple[bytes, bytes]:
-    """Both forms of one tick's message, the mean and covariance computed once."""
-    message, samples = _prediction_message(
-        scene, tick, stamp_s, dt_s, model_id, ids, history_len, positions, samples, None
-    )
-    return _pack_prediction(message, samples, False), _pack_prediction(message, samples, True)
-
-
-def _prediction_message(
-    scene, tick, stamp_s, dt_s, model_id, ids, history_len, positions, samples, track
 ) -> tuple[dict, np.ndarray]:
-    """Checked fields of a predictions message but ``summary`` and ``trajectories``."""
+    """Checked fields of a predictions message but ``summary`` and the samples."""
     ids = _wire_ids(ids)
     samples = np.asarray(samples)
     if samples.ndim != 4 or samples.shape[2] != len(ids) or samples.shape[3] != 2:
@@ -210,6 +264,8 @@ def _prediction_message(
             f"history_len: {len(history_len)} values for {len(ids)} ids",
             field="history_len",
         )
+    if weights is not None:
+        weights = _as_rows(weights, len(ids), samples.shape[0], "weights")
     if track is not None:
         index = next((i for i, tid in enumerate(ids) if tid == track), None)
         if index is None:
@@ -221,7 +277,8 @@ def _prediction_message(
         keep = slice(index, index + 1)
         ids, positions, history_len = ids[keep], positions[keep], history_len[keep]
         samples = samples[:, :, keep]
-    mean, cov = summarize(samples)
+        weights = None if weights is None else weights[keep]
+    mean, cov = summarize(samples, weights)
     K, T = samples.shape[:2]
     message = {
         "schema": PREDICTIONS_SCHEMA,
@@ -239,25 +296,36 @@ def _prediction_message(
         "mean": _f32_bin(mean),
         "cov": _f32_bin(cov),
     }
+    if weights is not None:
+        message["weights"] = _f32_bin(weights)
+    if instance is not None:
+        message["instance"] = str(instance)
+    message["_positions"] = positions
     return message, samples
 
 
-def _pack_prediction(message: dict, samples: np.ndarray, summary: bool) -> bytes:
-    message = dict(message, summary=bool(summary))
-    if not summary:
+def _pack_prediction(message: dict, samples: np.ndarray, tier: str) -> bytes:
+    """A v1 reader takes a compact message for a summary (summary is true, and it ignores
+    ``trajectories_f16``); a reader that knows the compact tier gets the samples back."""
+    if tier not in TIERS:
+        raise ValueError(f"tier must be one of {TIERS}, got {tier!r}")
+    positions = message["_positions"]
+    message = {k: v for k, v in message.items() if k != "_positions"}
+    message["summary"] = tier != "full"
+    if tier == "full":
         message["trajectories"] = _f32_bin(samples.transpose(2, 0, 1, 3))
+    elif tier == "compact":
+        # [N, K, T, 2] offsets from each track's last position, in float32 before float16
+        offsets = samples.transpose(2, 0, 1, 3) - positions.astype(_F32)[:, None, None, :]
+        with np.errstate(over="ignore"):  # beyond 65504 m: inf, which decoders refuse
+            message["trajectories_f16"] = offsets.astype(_F16).tobytes()
     return msgpack.packb(message, use_bin_type=True)
 
 
 def decode_predictions(
     payload: bytes, *, max_bytes: int = 1 << 26, max_tracks: int = 10_000
-) -> dict:
-    """msgpack bytes -> dict of the message's fields; raises MessageError.
-
-    Arrays are float64 numpy: position [N, 2], mean [N, T, 2], cov [N, T, 3], trajectories
-    [N, K, T, 2] (None in a summary); history_len is an int64 array [N]. Step j of track i is at
-    (tick + j + 1) * dt_s.
-    """
+) -> Predictions:
+    """msgpack bytes of any tier -> Predictions (float64 arrays); raises MessageError."""
     m = _unpack(payload, max_bytes, PREDICTIONS_SCHEMA)
     _require(
         m,
@@ -274,16 +342,10 @@ def decode_predictions(
         "mean",
         "cov",
     )
-    out = {
-        "schema": PREDICTIONS_SCHEMA,
-        "version": m["version"],
-        "scene": _typed(m, "scene", str),
-        "tick": _typed(m, "tick", int),
-        "stamp_s": _number(m, "stamp_s"),
-        "dt_s": _number(m, "dt_s"),
-        "model": _typed(m, "model", str),
-    }
-    if out["dt_s"] <= 0:
+    scene, tick = _typed(m, "scene", str), _typed(m, "tick", int)
+    stamp_s, dt_s = _number(m, "stamp_s"), _number(m, "dt_s")
+    model = _typed(m, "model", str)
+    if dt_s <= 0:
         raise MessageError("bad_value", f"dt_s: must be > 0, got {_show(m['dt_s'])}", field="dt_s")
     T, K = _count(m, "pred_len"), _count(m, "samples")
     ids = _ids(m, max_tracks)
@@ -309,21 +371,41 @@ def decode_predictions(
             )
     summary = _optional(m, "summary", bool) or False
     N = len(ids)
-    out.update(
-        pred_len=T,
-        samples=K,
-        ids=ids,
-        history_len=np.array(history, dtype=np.int64),
-        position=_floats(m, "position", (N, 2), "2 per id"),
-        mean=_floats(m, "mean", (N, T, 2), "2 per id and step"),
-        cov=_floats(m, "cov", (N, T, 3), "3 per id and step"),
-        trajectories=None,
-        summary=summary,
-    )
+    positions = _floats(m, "position", (N, 2), "2 per id")
+    samples, tier = None, "summary"
     if not summary:
         _require(m, "trajectories")
-        out["trajectories"] = _floats(m, "trajectories", (N, K, T, 2), "2 per id, sample and step")
-    return out
+        samples = _floats(m, "trajectories", (N, K, T, 2), "2 per id, sample and step")
+        tier = "full"
+    elif m.get("trajectories_f16") is not None:
+        offsets = _floats(
+            m, "trajectories_f16", (N, K, T, 2), "2 per id, sample and step", dtype=_F16
+        )
+        samples, tier = positions[:, None, None, :] + offsets, "compact"
+    weights = None
+    if m.get("weights") is not None:
+        weights = _floats(m, "weights", (N, K), "K per id")
+        if (weights < 0).any():
+            raise MessageError("bad_value", "weights: must be >= 0", field="weights")
+    return Predictions(
+        scene=scene,
+        tick=tick,
+        stamp_s=stamp_s,
+        dt_s=dt_s,
+        pred_len=T,
+        num_samples=K,
+        model=model,
+        ids=ids,
+        history_len=np.array(history, dtype=np.int64),
+        positions=positions,
+        mean=_floats(m, "mean", (N, T, 2), "2 per id and step"),
+        cov=_floats(m, "cov", (N, T, 3), "3 per id and step"),
+        samples=samples,
+        weights=weights,
+        tier=tier,
+        instance=_optional(m, "instance", str),
+        version=m["version"],
+    )
 
 
 # ---- decoding helpers ---------------------------------------------------------------------
@@ -433,17 +515,19 @@ def _valid_id(tid) -> bool:
     return type(tid) is str and 0 < len(tid.encode("utf-8", "surrogatepass")) <= MAX_ID_BYTES
 
 
-def _floats(m: dict, name: str, shape: tuple, per: str) -> np.ndarray:
-    """A bin of little-endian float32 or a flat array of numbers -> float64 array of shape."""
+def _floats(m: dict, name: str, shape: tuple, per: str, dtype: np.dtype = _F32) -> np.ndarray:
+    """A bin of little-endian floats (float32, or dtype) or a flat array of numbers -> float64
+    array of shape."""
     value, count = m[name], math.prod(shape)
     if isinstance(value, bytes):
-        if len(value) != 4 * count:
+        size = dtype.itemsize
+        if len(value) != size * count:
             raise MessageError(
                 "bad_length",
-                f"{name}: {len(value)} bytes, expected {4 * count} (float32, {per})",
+                f"{name}: {len(value)} bytes, expected {size * count} (float{8 * size}, {per})",
                 field=name,
             )
-        array = np.frombuffer(value, dtype=_F32).astype(np.float64)
+        array = np.frombuffer(value, dtype=dtype).astype(np.float64)
     elif isinstance(value, list):
         if len(value) != count:
             raise MessageError(

@@ -40,7 +40,7 @@ def client_config(endpoint: str, mode: str = "peer") -> ZenohConfig:
 
 
 def open_client(endpoint: str, mode: str = "peer") -> zenoh.Session:
-    from starnetd.serve.transport import open_session
+    from starnetd.session import open_session
 
     return open_session(client_config(endpoint, mode))
 
@@ -128,8 +128,8 @@ def test_replayed_zara1_over_zenoh_scores_like_eval_streaming(daemon, data_root)
     )
     windows = data.windows([rec])
     last_tick = max(w.last_tick for w in windows)
-    assert collector.wait_for(lambda m: any(p["tick"] >= last_tick for p in m), 120)
-    by_tick = {p["tick"]: p for p in collector.messages}
+    assert collector.wait_for(lambda m: any(p.tick >= last_tick for p in m), 120)
+    by_tick = {p.tick: p for p in collector.messages}
     deadline = time.monotonic() + 60
     while (status := get_status(session, "t1"))["frames_accepted"] < len(rec.frames):
         assert time.monotonic() < deadline, status
@@ -138,10 +138,10 @@ def test_replayed_zara1_over_zenoh_scores_like_eval_streaming(daemon, data_root)
     sums = ErrorSums()
     for w in windows:
         p = by_tick[w.last_tick]
-        col = {tid: i for i, tid in enumerate(p["ids"])}
+        col = {tid: i for i, tid in enumerate(p.ids)}
         want = [int(t) for t in w.ped_ids[w.agents]]
         # [N, K, T, 2] on the wire -> [K, T, A, 2] in the window's agent order
-        samples = p["trajectories"][[col[t] for t in want]].transpose(1, 2, 0, 3)
+        samples = p.samples[[col[t] for t in want]].transpose(1, 2, 0, 3)
         sums.add(torch.from_numpy(np.ascontiguousarray(samples)), collate([w]))
     over_zenoh = sums.result()
 
@@ -154,26 +154,26 @@ def test_replayed_zara1_over_zenoh_scores_like_eval_streaming(daemon, data_root)
             if r.ok
         ]
 
-    latest = [p for p in ask("starnet/pred/**") if p["scene"] == "zara1"]
-    assert [p["tick"] for p in latest] == [max(by_tick)] and latest[0]["summary"]
-    full = [p for p in ask("starnet/pred/**?full=true") if p["scene"] == "zara1"]
-    assert len(full) == 1 and full[0]["trajectories"].shape[1] == 20
+    latest = [p for p in ask("starnet/pred/**") if p.scene == "zara1"]
+    assert [p.tick for p in latest] == [max(by_tick)] and latest[0].summary
+    full = [p for p in ask("starnet/pred/**?full=true") if p.scene == "zara1"]
+    assert len(full) == 1 and full[0].samples.shape[1] == 20
     exact = ask("starnet/pred/zara1")
-    assert len(exact) == 1 and exact[0]["trajectories"] is not None
+    assert len(exact) == 1 and exact[0].samples is not None
     summary = [
         decode_predictions(r.ok.payload.to_bytes())
         for r in session.get("starnet/pred/zara1?summary=true", timeout=3.0)
         if r.ok
     ]
-    assert len(summary) == 1 and summary[0]["summary"] and summary[0]["trajectories"] is None
-    assert summary[0]["mean"].shape == (len(by_tick[max(by_tick)]["ids"]), 12, 2)
-    one_id = by_tick[max(by_tick)]["ids"][0]
+    assert len(summary) == 1 and summary[0].summary and summary[0].samples is None
+    assert summary[0].mean.shape == (len(by_tick[max(by_tick)].ids), 12, 2)
+    one_id = by_tick[max(by_tick)].ids[0]
     one = [
         decode_predictions(r.ok.payload.to_bytes())
         for r in session.get(f"starnet/pred/zara1?track={one_id}", timeout=3.0)
         if r.ok
     ]
-    assert len(one) == 1 and list(one[0]["ids"]) == [one_id]
+    assert len(one) == 1 and list(one[0].ids) == [one_id]
 
     offline = run_evaluation("zara1", model_path=MODEL, data_root=data_root, streaming=True)
     assert (over_zenoh["windows"], over_zenoh["agents"]) == (offline["windows"], offline["agents"])
@@ -217,9 +217,9 @@ def test_malformed_payloads_are_counted_while_a_good_scene_flows(daemon):
                     "starnet/det/bad", payload, congestion_control=zenoh.CongestionControl.BLOCK
                 )
         time.sleep(0.02)
-    assert collector.wait_for(lambda m: any(p["tick"] == 29 for p in m), 60)
+    assert collector.wait_for(lambda m: any(p.tick == 29 for p in m), 60)
     assert proc.poll() is None
-    ticks = sorted(p["tick"] for p in collector.messages)
+    ticks = sorted(p.tick for p in collector.messages)
 
     def counted(status) -> bool:
         after = status["rejected_by_reason"]
@@ -306,7 +306,7 @@ def test_daemon_survives_a_router_restart():
                     encode_detections(0.4 * k, [1, 2], np.array([[0.1 * k, 0.0], [0.0, 0.1 * k]])),
                 )
                 k += 1
-                if any(p["tick"] >= tick_wanted for p in collector.messages):
+                if any(p.tick >= tick_wanted for p in collector.messages):
                     return True
                 time.sleep(0.05)
             return False

@@ -17,7 +17,14 @@ import pytest
 import yaml
 import zenoh
 
-from starnetd.config import DaemonConfig, EngineConfig, KeysConfig, ZenohConfig, load_daemon_config
+from starnetd.config import (
+    DaemonConfig,
+    EngineConfig,
+    KeysConfig,
+    Ros2Config,
+    ZenohConfig,
+    load_daemon_config,
+)
 
 PROJECT = Path(__file__).resolve().parents[2]
 DEPLOY = PROJECT / "deploy"
@@ -138,15 +145,20 @@ def test_router_optional_sections_parse_and_have_1x_keys():
     assert allowed("trackers", "put", det, "ingress")
     assert allowed("starnetd", "declare_subscriber", det, "ingress")
     assert allowed("starnetd", "put", det, "egress")
-    assert allowed("starnetd", "put", pred, "ingress")
+    tiers = (pred, "starnet/compact/**", "starnet/summary/**")
+    for tier in tiers:
+        assert allowed("starnetd", "put", tier, "ingress")
+        assert allowed("starnetd", "declare_subscriber", tier, "egress")  # matching status
     for key in (pred, status):
         assert allowed("starnetd", "declare_queryable", key, "ingress")
         assert allowed("starnetd", "query", key, "egress")
         assert allowed("starnetd", "reply", key, "ingress")
     assert allowed("starnetd", "liveliness_token", alive, "ingress")
     for consumer in ("robots", "dashboards"):
-        assert allowed(consumer, "declare_subscriber", pred, "ingress")
-        assert allowed(consumer, "put", pred, "egress")
+        for tier in tiers:
+            assert allowed(consumer, "declare_subscriber", tier, "ingress")
+            assert allowed(consumer, "put", tier, "egress")
+            assert not allowed(consumer, "put", tier, "ingress")
         assert allowed(consumer, "query", pred, "ingress")
         assert allowed(consumer, "reply", pred, "egress")
         # Only starnetd may publish predictions; nobody else may publish detections.
@@ -197,7 +209,7 @@ def test_example_toml_loads_and_sets_every_key_but_the_checkpoints():
     config = load_daemon_config(str(DEPLOY / "starnetd.toml"))
     assert isinstance(config, DaemonConfig)
     raw = tomllib.loads((DEPLOY / "starnetd.toml").read_text())
-    tables = {"engine": EngineConfig, "zenoh": ZenohConfig, "keys": KeysConfig}
+    tables = {"engine": EngineConfig, "zenoh": ZenohConfig, "keys": KeysConfig, "ros2": Ros2Config}
     assert set(raw) == {f.name for f in fields(DaemonConfig)}
     for table, cls in tables.items():
         expected = {f.name for f in fields(cls)} - (

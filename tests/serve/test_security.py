@@ -51,7 +51,7 @@ from test_deploy import load_json5  # pytest (prepend mode) puts tests/serve on 
 from zenoh_helpers import get_status  # tests/serve is on sys.path (prepend mode)
 
 from starnetd.config import ZenohConfig
-from starnetd.serve.transport import TransportError, open_session, zenoh_config
+from starnetd.session import TransportError, open_session, zenoh_config
 from starnetd.tools.loopback import free_port
 from starnetd.wire.messages import MessageError, decode_predictions, encode_detections
 
@@ -263,7 +263,7 @@ class Collector:
         self.sub = session.declare_subscriber(keyexpr, on_sample)
 
     def of(self, scene: str) -> list[dict]:
-        return [m for m in self.messages if m is not None and m["scene"] == scene]
+        return [m for m in self.messages if m is not None and m.scene == scene]
 
 
 def frame(k: int) -> bytes:
@@ -414,18 +414,18 @@ def test_acl_tracker_with_credentials_feeds_the_daemon_and_the_robot_gets_predic
     sent = publish_until(stack, tracker, "ok", lambda: len(got.of("ok")) >= 2)
 
     p = got.of("ok")[-1]
-    assert sorted(p["ids"]) == [1, 2, 3] and p["mean"].shape == (3, 12, 2)
-    assert {m["tick"] for m in got.of("ok")} <= set(range(1, sent))
+    assert sorted(p.ids) == [1, 2, 3] and p.mean.shape == (3, 12, 2)
+    assert {m.tick for m in got.of("ok")} <= set(range(1, sent))
     # The robot may also get the latest prediction, with a get or a Querier (which asks only
     # once the router has told it of the daemon's queryable).
     latest = [decode_predictions(r.payload.to_bytes()) for r in replies(robot, f"{PRED}/ok")]
-    assert [m["scene"] for m in latest] == ["ok"]
+    assert [m.scene for m in latest] == ["ok"]
     querier = robot.declare_querier(f"{PRED}/ok", timeout=2.0)
     deadline = time.monotonic() + 5
     while not (asked := [r.ok for r in querier.get() if r.ok is not None]):
         assert time.monotonic() < deadline, "the robot's querier got no reply"
         time.sleep(0.2)
-    assert decode_predictions(asked[0].payload.to_bytes())["scene"] == "ok"
+    assert decode_predictions(asked[0].payload.to_bytes()).scene == "ok"
     querier.undeclare()
     deadline = time.monotonic() + 5
     while get_status(dashboard, stack.instance)["frames_received"] < before + sent:
@@ -535,7 +535,7 @@ def test_tls_daemon_gets_detections_and_serves_predictions_over_tls(stack, dashb
     before = get_status(dashboard, stack.instance)["frames_received"]
     got = Collector(robot, f"{PRED}/tls")
     sent = publish_until(stack, tracker, "tls", lambda: len(got.of("tls")) >= 2)
-    assert sorted(got.of("tls")[-1]["ids"]) == [1, 2, 3]
+    assert sorted(got.of("tls")[-1].ids) == [1, 2, 3]
     deadline = time.monotonic() + 5
     while get_status(dashboard, stack.instance)["frames_received"] < before + sent:
         assert time.monotonic() < deadline, "the daemon did not count the tracker's frames"

@@ -13,6 +13,7 @@ import zenoh
 from starnetd.config import DaemonConfig, ZenohConfig
 from starnetd.engine.streaming import SceneEngine
 from starnetd.model.checkpoint import load_model
+from starnetd.serve import daemon as daemon_module
 from starnetd.serve.admission import Admission
 from starnetd.serve.daemon import (
     EXIT_OK,
@@ -23,7 +24,8 @@ from starnetd.serve.daemon import (
     supervise,
     worker_of,
 )
-from starnetd.serve.transport import DaemonTransport, open_session
+from starnetd.serve.transport import DaemonTransport
+from starnetd.session import open_session
 from starnetd.tools.loopback import loopback_endpoint
 from starnetd.wire.messages import decode_predictions, encode_detections
 
@@ -36,14 +38,19 @@ class RecordingTransport:
     instance = "unit"
 
     def __init__(self):
-        self.published: list[str] = []
+        self.published: list[str] = []  # scenes, one per full-tier message
+        self.subscribed = {"full"}  # the tiers someone subscribes to
         self.closed_at: float | None = None
 
     def open(self, *callbacks) -> None:
         pass
 
-    def publish(self, scene: str, payload: bytes) -> None:
-        self.published.append(scene)
+    def wanted_tiers(self, scene: str, tiers: tuple[str, ...]) -> tuple[str, ...]:
+        return tuple(t for t in tiers if t in self.subscribed)
+
+    def publish(self, scene: str, payload: bytes, tier: str = "full") -> None:
+        if tier == "full":
+            self.published.append(scene)
 
     def forget_scene(self, scene: str) -> None:
         pass
@@ -296,13 +303,47 @@ def test_queries_answer_summaries_to_wildcards_and_are_capped(model_and_meta):
     every = lambda scene: True  # noqa: E731
     replies, note = daemon._answer_predictions(every, {}, wildcard=True)
     assert [s for s, _ in replies] == ["q0", "q1", "q2"] and "3 of 5" in note
-    assert all(decode_predictions(p)["summary"] for _, p in replies)
+    assert all(decode_predictions(p).summary for _, p in replies)
     replies, _ = daemon._answer_predictions(every, {"full": "true"}, wildcard=True)
-    assert not any(decode_predictions(p)["summary"] for _, p in replies)
+    assert not any(decode_predictions(p).summary for _, p in replies)
+    replies, _ = daemon._answer_predictions(every, {"tier": "compact"}, wildcard=True)
+    assert {decode_predictions(p).tier for _, p in replies} == {"compact"}
     one, note = daemon._answer_predictions(lambda s: s == "q4", {}, wildcard=False)
-    assert note is None and not decode_predictions(one[0][1])["summary"]  # exact key: full
-    size = len(daemon.latest["q0"].summary)
+    assert note is None and not decode_predictions(one[0][1]).summary  # exact key: full
+    size = len(daemon.latest["q0"].payload("summary"))
     daemon.cfg = DaemonConfig(model_path=str(MODEL), max_query_bytes=max(1024, 2 * size))
     replies, note = daemon._answer_predictions(every, {}, wildcard=True)
     assert len(replies) == 2 and "max_query_bytes" in note
-    assert daemon.status()["queries"] == {"answered": 4, "cut": 3}
+    replies, note = daemon._answer_predictions(every, {"tier": "f16"}, wildcard=True)
+    assert replies == [] and "tier='f16'" in note
+    assert daemon.status()["queries"] == {"answered": 6, "cut": 4, "bad": 1}
+
+
+def test_a_tier_nobody_subscribes_to_is_not_encoded(model_and_meta, monkeypatch):
+    daemon, transport = make_daemon(model_and_meta)
+    transport.subscribed = {"summary"}
+    encoded: list[tuple] = []
+    real = daemon_module.encode_tiers
+    monkeypatch.setattr(
+        daemon_module,
+        "encode_tiers",
+        lambda tiers, **kw: encoded.append(tiers) or real(tiers, **kw),
+    )
+    daemon.start()
+    try:
+        for k in range(3):
+            put(daemon, "a", k)
+        wait_until(lambda: settled(daemon, 3) and daemon.status()["ticks"] >= 2)
+        transport.subscribed = set()
+        put(daemon, "a", 3)
+        wait_until(lambda: settled(daemon, 4))
+    finally:
+        daemon.stop(2.0)
+    status = daemon.status()
+    assert encoded and all(tiers == ("summary",) for tiers in encoded)
+    # frames 1 and 2 predicted with a summary subscriber, frame 3 with none (lossless: each
+    # frame is decoded)
+    assert status["published"] == {"full": 0, "compact": 0, "summary": 2, "none": 1}
+    assert len(encoded) == 2 and transport.published == []
+    # a query still gets the full message of a tick that was never published in full
+    assert decode_predictions(daemon.latest["a"].payload("full")).tier == "full"

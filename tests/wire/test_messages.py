@@ -17,18 +17,20 @@ from starnetd.wire.messages import (
     DETECTIONS_SCHEMA,
     PREDICTIONS_SCHEMA,
     REJECT_REASONS,
+    TIERS,
     VERSION,
     MessageError,
     decode_detections,
     decode_predictions,
     encode_detections,
-    encode_full_and_summary,
     encode_predictions,
+    encode_tiers,
     summarize,
 )
 
 SCHEMAS = Path(__file__).resolve().parents[2] / "schemas"
-FLOAT_FIELDS = ("xy", "position", "mean", "cov", "trajectories")
+FLOAT_FIELDS = {"xy": "<f4", "position": "<f4", "mean": "<f4", "cov": "<f4"}
+FLOAT_FIELDS.update(trajectories="<f4", weights="<f4", trajectories_f16="<f2")
 FAST = settings(deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -67,9 +69,9 @@ def _prediction_inputs(N=3, K=4, T=5, seed=0):
 def _as_json(payload: bytes) -> dict:
     """The raw map with every bin float field turned into a list of numbers."""
     m = msgpack.unpackb(payload, raw=False)
-    for name in FLOAT_FIELDS:
+    for name, dtype in FLOAT_FIELDS.items():
         if isinstance(m.get(name), bytes):
-            m[name] = np.frombuffer(m[name], dtype="<f4").astype(float).tolist()
+            m[name] = np.frombuffer(m[name], dtype=dtype).astype(float).tolist()
     return m
 
 
@@ -268,7 +270,7 @@ def test_messages_name_versions_and_truncate_values():
     ],
 )
 def test_prediction_rejects(override, reason, field):
-    m = msgpack.unpackb(encode_predictions(**_prediction_inputs(), summary=True), raw=False)
+    m = msgpack.unpackb(encode_predictions(**_prediction_inputs(), tier="summary"), raw=False)
     m.update(override)
     with pytest.raises(MessageError) as info:
         decode_predictions(msgpack.packb(m, use_bin_type=True))
@@ -314,15 +316,15 @@ def test_summary_equals_numpy_mean_and_cov():
     samples = inputs["samples"].astype(np.float64)
     mean, cov = summarize(samples)
     assert mean.shape == (3, 6, 2) and cov.shape == (3, 6, 3)
-    decoded = decode_predictions(encode_predictions(**inputs, summary=True))
-    assert decoded["summary"] and decoded["trajectories"] is None
+    decoded = decode_predictions(encode_predictions(**inputs, tier="summary"))
+    assert decoded.summary and decoded.samples is None
     for n in range(3):
         for t in range(6):
             ref = np.cov(samples[:, t, n, :].T, bias=True)  # [2, 2], divided by K
             np.testing.assert_allclose(mean[n, t], samples[:, t, n].mean(axis=0), atol=1e-12)
             np.testing.assert_allclose(cov[n, t], [ref[0, 0], ref[0, 1], ref[1, 1]], atol=1e-12)
-            np.testing.assert_allclose(decoded["cov"][n, t], cov[n, t], rtol=1e-6, atol=1e-7)
-            np.testing.assert_allclose(decoded["mean"][n, t], mean[n, t], rtol=1e-6, atol=1e-7)
+            np.testing.assert_allclose(decoded.cov[n, t], cov[n, t], rtol=1e-6, atol=1e-7)
+            np.testing.assert_allclose(decoded.mean[n, t], mean[n, t], rtol=1e-6, atol=1e-7)
 
 
 def test_large_messages_round_trip():
@@ -335,24 +337,24 @@ def test_large_messages_round_trip():
 
     inputs = _prediction_inputs(N=100, K=20, T=12)
     d = decode_predictions(encode_predictions(**inputs))
-    assert (d["scene"], d["tick"], d["pred_len"], d["samples"]) == ("site-a/cam3", 31, 12, 20)
-    assert d["ids"] == inputs["ids"] and d["model"] == "starnet-test" and not d["summary"]
-    np.testing.assert_array_equal(d["history_len"], inputs["history_len"])
-    np.testing.assert_array_equal(d["position"], inputs["positions"].astype(np.float32))
-    assert d["trajectories"].shape == (100, 20, 12, 2)
-    np.testing.assert_array_equal(d["trajectories"], inputs["samples"].transpose(2, 0, 1, 3))
-    np.testing.assert_array_equal(d["trajectories"][7], inputs["samples"][:, :, 7])
+    assert (d.scene, d.tick, d.pred_len, d.num_samples) == ("site-a/cam3", 31, 12, 20)
+    assert d.ids == inputs["ids"] and d.model == "starnet-test" and not d.summary
+    np.testing.assert_array_equal(d.history_len, inputs["history_len"])
+    np.testing.assert_array_equal(d.positions, inputs["positions"].astype(np.float32))
+    assert d.samples.shape == (100, 20, 12, 2)
+    np.testing.assert_array_equal(d.samples, inputs["samples"].transpose(2, 0, 1, 3))
+    np.testing.assert_array_equal(d.samples[7], inputs["samples"][:, :, 7])
     mean, cov = summarize(inputs["samples"])
-    np.testing.assert_allclose(d["mean"], mean, rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(d["cov"], cov, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(d.mean, mean, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(d.cov, cov, rtol=1e-5, atol=1e-6)
 
 
 def test_track_selection_keeps_one_track():
     inputs = _prediction_inputs(N=5, K=3, T=4)
     d = decode_predictions(encode_predictions(**inputs, track="s"))
-    assert d["ids"] == ["s"] and d["trajectories"].shape == (1, 3, 4, 2)
-    np.testing.assert_array_equal(d["trajectories"][0], inputs["samples"][:, :, 4])
-    np.testing.assert_array_equal(d["history_len"], inputs["history_len"][4:])
+    assert d.ids == ["s"] and d.samples.shape == (1, 3, 4, 2)
+    np.testing.assert_array_equal(d.samples[0], inputs["samples"][:, :, 4])
+    np.testing.assert_array_equal(d.history_len, inputs["history_len"][4:])
 
 
 # ---- schemas and examples -----------------------------------------------------------------
@@ -368,30 +370,30 @@ def test_examples_validate_and_decode():
     _validator("predictions.v1.schema.json").validate(pred_json)
     d = decode_predictions(msgpack.packb(pred_json))
     N, T = len(pred_json["ids"]), pred_json["pred_len"]
-    assert d["summary"] and d["mean"].shape == (N, T, 2) and d["cov"].shape == (N, T, 3)
-    assert (d["cov"][..., 0] >= 0).all() and (d["cov"][..., 2] >= 0).all()
+    assert d.summary and d.mean.shape == (N, T, 2) and d.cov.shape == (N, T, 3)
+    assert (d.cov[..., 0] >= 0).all() and (d.cov[..., 2] >= 0).all()
 
 
-@pytest.mark.parametrize("summary", [True, False])
-def test_encoded_messages_validate_and_list_form_decodes(summary):
+@pytest.mark.parametrize("tier", TIERS)
+def test_encoded_messages_validate_and_list_form_decodes(tier):
     det_payload = encode_detections(1.5, [3, "x"], [[1.0, 2.0], [3.0, 4.0]], seq=4)
     _validator("detections.v1.schema.json").validate(_as_json(det_payload))
 
-    payload = encode_predictions(**_prediction_inputs(), summary=summary)
+    payload = encode_predictions(**_prediction_inputs(), tier=tier)
     as_json = _as_json(payload)
     _validator("predictions.v1.schema.json").validate(as_json)
     # The number-array form of every float field decodes to the same arrays as the bin form.
     from_lists = decode_predictions(msgpack.packb(as_json))
     from_bin = decode_predictions(payload)
-    for name in ("position", "mean", "cov", "trajectories"):
-        if from_bin[name] is None:
-            assert from_lists[name] is None
+    for name in ("positions", "mean", "cov", "samples"):
+        if getattr(from_bin, name) is None:
+            assert getattr(from_lists, name) is None
         else:
-            np.testing.assert_array_equal(from_lists[name], from_bin[name])
+            np.testing.assert_array_equal(getattr(from_lists, name), getattr(from_bin, name))
 
 
 def test_schema_requires_trajectories_unless_summary():
-    as_json = _as_json(encode_predictions(**_prediction_inputs(), summary=False))
+    as_json = _as_json(encode_predictions(**_prediction_inputs(), tier="full"))
     del as_json["trajectories"]
     with pytest.raises(jsonschema.ValidationError):
         _validator("predictions.v1.schema.json").validate(as_json)
@@ -409,8 +411,58 @@ def test_messages_does_not_import_torch():
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
-def test_full_and_summary_together_are_the_two_single_encodings():
+def test_tiers_together_are_the_single_encodings():
     kw = _prediction_inputs(N=4, K=6, T=3, seed=5)
-    full, summary = encode_full_and_summary(**kw)
-    assert full == encode_predictions(**kw, summary=False)
-    assert summary == encode_predictions(**kw, summary=True)
+    together = encode_tiers(TIERS, **kw)
+    assert together == {tier: encode_predictions(**kw, tier=tier) for tier in TIERS}
+    assert len(together["summary"]) < len(together["compact"]) < len(together["full"])
+
+
+def test_compact_tier_keeps_centimetres_and_a_v1_reader_takes_it_for_a_summary():
+    kw = _prediction_inputs(N=30, K=20, T=12, seed=2)
+    # a scene 500 m from its origin, samples up to ~20 m from the last position
+    kw["positions"] = kw["positions"] + 500.0
+    kw["samples"] = kw["positions"].T[None, None].transpose(0, 1, 3, 2) + kw["samples"] * 5
+    payload = encode_predictions(**kw, tier="compact")
+    d = decode_predictions(payload)
+    assert d.tier == "compact" and not d.summary and d.samples.shape == (30, 20, 12, 2)
+    offsets = kw["samples"].transpose(2, 0, 1, 3) - kw["positions"][:, None, None, :]
+    assert np.abs(offsets).max() > 8  # the test covers float16's 1/128 m spacing above 8 m
+    error = np.abs(d.samples - kw["samples"].transpose(2, 0, 1, 3)).max()
+    assert error < 0.01, error  # float16 offsets: cm resolution below 16 m from the position
+    full = decode_predictions(encode_predictions(**kw, tier="full"))
+    np.testing.assert_array_equal(d.mean, full.mean)  # the summary is computed before f16
+    # What a v1 reader that knows nothing of the compact tier sees: a valid summary.
+    m = msgpack.unpackb(payload, raw=False)
+    assert m["summary"] is True and "trajectories" not in m
+    _validator("predictions.v1.schema.json").validate(_as_json(payload))
+
+
+def test_weights_travel_and_weight_the_summary():
+    kw = _prediction_inputs(N=3, K=4, T=2, seed=1)
+    rng = np.random.default_rng(0)
+    weights = rng.random((3, 4))
+    weights /= weights.sum(axis=1, keepdims=True)
+    d = decode_predictions(encode_predictions(**kw, weights=weights))
+    np.testing.assert_allclose(d.weights, weights, rtol=1e-6)
+    s = kw["samples"].astype(np.float64)  # [K, T, N, 2]
+    for n in range(3):
+        mean = np.einsum("k,ktd->td", weights[n], s[:, :, n])
+        np.testing.assert_allclose(d.mean[n], mean, rtol=1e-5, atol=1e-6)
+        dx = s[:, :, n] - mean  # [K, T, 2]
+        xy = np.einsum("k,kt,kt->t", weights[n], dx[..., 0], dx[..., 1])
+        np.testing.assert_allclose(d.cov[n, :, 1], xy, rtol=1e-4, atol=1e-6)
+    assert decode_predictions(encode_predictions(**kw)).weights is None
+    m = msgpack.unpackb(encode_predictions(**kw, weights=weights), raw=False)
+    m["weights"] = np.full((3, 4), -0.25, "<f4").tobytes()
+    with pytest.raises(MessageError) as info:
+        decode_predictions(msgpack.packb(m, use_bin_type=True))
+    assert info.value.reason == "bad_value" and info.value.field == "weights"
+
+
+def test_instance_is_optional_and_step_stamps_follow_the_ticks():
+    kw = _prediction_inputs(N=2, K=3, T=4, seed=3)
+    d = decode_predictions(encode_predictions(**kw, instance="node-a"))
+    assert d.instance == "node-a" and decode_predictions(encode_predictions(**kw)).instance is None
+    np.testing.assert_allclose(d.step_stamps(), (d.tick + 1 + np.arange(4)) * d.dt_s)
+    assert d.index_of(d.ids[1]) == 1

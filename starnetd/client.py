@@ -1,0 +1,326 @@
+"""The client library: what a robot, a tracker or a dashboard needs to talk to starnetd.
+
+    from starnetd.client import Client
+
+    with Client(connect=["tcp/10.0.0.5:7447"]) as client:
+        for p in client.subscribe("site-a/cam3", tier="summary"):
+            print(p.tick, p.ids, p.mean[:, -1])  # each track's mean position at the horizon
+
+Predictions arrive as ``Predictions`` (starnetd.wire.messages: numpy arrays, one decoder for
+the whole project). A subscription keeps the latest message of each scene until it is read:
+a consumer that falls behind skips stale ticks (counted in ``dropped``) instead of reading
+older and older ones, and the Zenoh thread never waits for it. Imports no torch.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
+from typing import NamedTuple
+
+import zenoh
+
+from starnetd.config import PREDICTION_TIERS, KeysConfig, ZenohConfig
+from starnetd.session import MSGPACK, open_session
+from starnetd.wire.messages import (
+    MessageError,
+    Predictions,
+    decode_predictions,
+    encode_detections,
+)
+
+__all__ = [
+    "Client",
+    "DetectionPublisher",
+    "LatestReply",
+    "MessageError",
+    "Predictions",
+    "Subscription",
+]
+
+log = logging.getLogger(__name__)
+
+
+class LatestReply(NamedTuple):
+    """What a query for the latest predictions got: the scenes, and the daemons' notes (e.g.
+    that a reply was cut to its size limit)."""
+
+    predictions: list[Predictions]
+    notes: list[str]
+
+
+class Subscription:
+    """Predictions of the scenes a key expression matches, latest wins per scene.
+
+    Iterate it (blocks until the next message or ``close()``) or call ``get(timeout_s)``.
+    Counters: ``received`` samples, ``dropped`` (replaced by a newer tick of the same scene
+    before they were read), ``undecodable`` (``last_error`` says why).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keyexpr: str,
+        tap: Callable[[str, bytes], None] | None = None,
+    ):
+        self.keyexpr = keyexpr
+        self._tap = tap
+        self.received = self.dropped = self.undecodable = 0
+        self.last_error: MessageError | None = None
+        self._waiting: OrderedDict[str, bytes] = OrderedDict()  # key -> payload, oldest first
+        self._cond = threading.Condition()
+        self._closed = False
+        self._sub = session.declare_subscriber(
+            keyexpr, zenoh.handlers.Callback(self._on_sample, indirect=False)
+        )
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:  # a Zenoh thread: hand over only
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        if self._tap is not None:
+            self._tap(key, payload)
+        with self._cond:
+            self.received += 1
+            if key in self._waiting:
+                self.dropped += 1
+                del self._waiting[key]  # re-queued at the end: other scenes go first
+            self._waiting[key] = payload
+            self._cond.notify()
+
+    @property
+    def pending(self) -> int:
+        """Scenes with a message waiting to be read."""
+        return len(self._waiting)
+
+    def get(self, timeout_s: float | None = None) -> Predictions | None:
+        """The oldest waiting scene's latest message; None on timeout or once closed."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            with self._cond:
+                while not self._waiting and not self._closed:
+                    left = None if deadline is None else deadline - time.monotonic()
+                    if left is not None and left <= 0:
+                        return None
+                    self._cond.wait(left)
+                if not self._waiting:
+                    return None
+                _, payload = self._waiting.popitem(last=False)
+            try:
+                return decode_predictions(payload)
+            except MessageError as exc:
+                with self._cond:
+                    self.undecodable += 1
+                    self.last_error = exc
+                log.warning("undecodable prediction on %s: %s", self.keyexpr, exc)
+
+    def __iter__(self) -> Iterator[Predictions]:
+        while (p := self.get()) is not None:
+            yield p
+
+    def close(self) -> None:
+        with self._cond:
+            if self._closed:
+                return
+            self._closed = True
+            self._cond.notify_all()
+        with contextlib.suppress(zenoh.ZError):  # the session may be closed already
+            self._sub.undeclare()
+
+    def __enter__(self) -> Subscription:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class DetectionPublisher:
+    """Tracker frames of one scene on ``starnet/det/<scene>``, with the QoS the daemon expects
+    (schemas/README.md): reliable, congestion control DROP, so a slow daemon loses frames
+    instead of stalling the tracker. ``block=True`` for replays, which the daemon paces."""
+
+    def __init__(self, session: zenoh.Session, key: str, block: bool = False):
+        self.key = key
+        self.sent = 0
+        self._pub = session.declare_publisher(
+            key,
+            encoding=MSGPACK,
+            reliability=zenoh.Reliability.RELIABLE,
+            congestion_control=(
+                zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+            ),
+        )
+
+    def put(
+        self,
+        stamp_s: float,
+        ids,
+        xy,
+        *,
+        frame: str | None = None,
+        seq: int | None = None,
+        source: str | None = None,
+    ) -> bytes:
+        """ids: [N] int | str; xy: [N, 2] metres in the scene frame; seq defaults to a count.
+        -> the payload sent."""
+        payload = encode_detections(
+            stamp_s, ids, xy, frame=frame, seq=self.sent if seq is None else seq, source=source
+        )
+        self._pub.put(payload)
+        self.sent += 1
+        return payload
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._pub.undeclare()
+
+
+class Client:
+    """One Zenoh session and the keys of a starnetd deployment.
+
+    Client(connect=[...]) opens a client-mode session to a router or a daemon listening there;
+    Client(zenoh=ZenohConfig(...)) takes the tools' flags; Client(session=s) borrows an open
+    session (and leaves it open on close).
+    """
+
+    def __init__(
+        self,
+        connect: tuple[str, ...] | list[str] = (),
+        *,
+        zenoh_config: ZenohConfig | None = None,
+        keys: KeysConfig | None = None,
+        session: zenoh.Session | None = None,
+    ):
+        self.keys = keys or KeysConfig()
+        self._owned = session is None
+        if session is None:
+            zc = zenoh_config or ZenohConfig(mode="client" if connect else None)
+            if connect:
+                zc = ZenohConfig(**{**zc.__dict__, "connect": tuple(connect)})
+            session = open_session(zc)
+        self.session = session
+        self._closers: list[Callable[[], None]] = []
+
+    # ---- predictions -------------------------------------------------------------------
+
+    def subscribe(
+        self,
+        scene: str = "**",
+        *,
+        tier: str = "full",
+        callback: Callable[[Predictions], None] | None = None,
+        tap: Callable[[str, bytes], None] | None = None,
+    ) -> Subscription:
+        """Predictions of ``scene`` (a name or a key expression such as ``site-a/**``).
+
+        tier: "full" (float32 samples), "compact" (float16 offsets, ~half the bytes) or
+        "summary" (mean and covariance only, no samples). With a callback, a thread of this
+        client calls it for each message (never a Zenoh thread: a slow callback skips ticks,
+        it does not stall the session); without one, iterate the subscription. tap(key,
+        payload) sees every sample's bytes on Zenoh's thread, before the queue: it must only
+        store (the demo's recording).
+        """
+        if tier not in PREDICTION_TIERS:
+            raise ValueError(f"tier must be one of {PREDICTION_TIERS}, got {tier!r}")
+        sub = Subscription(self.session, self.keys.tier_key(tier, scene), tap)
+        self._closers.append(sub.close)
+        if callback is not None:
+            threading.Thread(
+                target=_deliver, args=(sub, callback), name=f"starnetd-client {scene}", daemon=True
+            ).start()
+        return sub
+
+    def latest(
+        self,
+        scene: str = "**",
+        *,
+        track=None,
+        tier: str | None = None,
+        timeout_s: float = 2.0,
+    ) -> LatestReply:
+        """The latest predictions of each matching scene (the daemons' queryable).
+
+        tier None: the daemon's default (summaries for a wildcard, the full message for one
+        scene); track: that track only.
+        """
+        params = {}
+        if tier is not None:
+            if tier not in PREDICTION_TIERS:
+                raise ValueError(f"tier must be one of {PREDICTION_TIERS}, got {tier!r}")
+            params["tier"] = tier
+        if track is not None:
+            params["track"] = str(track)
+        selector = self.keys.prediction_key(scene)
+        if params:
+            selector += "?" + ";".join(f"{k}={v}" for k, v in params.items())
+        out, notes = [], []
+        for reply in self.session.get(selector, timeout=timeout_s):
+            if reply.ok is None:
+                if reply.err is not None:
+                    notes.append(_error_text(reply.err.payload.to_string()))
+                continue
+            try:
+                out.append(decode_predictions(reply.ok.payload.to_bytes()))
+            except MessageError as exc:
+                notes.append(f"undecodable reply on {reply.ok.key_expr}: {exc}")
+        return LatestReply(sorted(out, key=lambda p: p.scene), notes)
+
+    # ---- detections --------------------------------------------------------------------
+
+    def publisher(self, scene: str, *, block: bool = False) -> DetectionPublisher:
+        pub = DetectionPublisher(self.session, self.keys.detection_key(scene), block=block)
+        self._closers.append(pub.close)
+        return pub
+
+    # ---- the fleet ---------------------------------------------------------------------
+
+    def instances(self, timeout_s: float = 2.0) -> list[str]:
+        """Live daemons, from their liveliness tokens."""
+        return sorted(
+            self.keys.instance_of_alive(str(r.ok.key_expr))
+            for r in self.session.liveliness().get(f"{self.keys.alive}/**", timeout=timeout_s)
+            if r.ok is not None
+        )
+
+    def status(self, instance: str = "**", timeout_s: float = 2.0) -> list[dict]:
+        """The status (JSON, README "Status") of each live daemon, or of one."""
+        out = []
+        for reply in self.session.get(self.keys.status_key(instance), timeout=timeout_s):
+            if reply.ok is not None:
+                with contextlib.suppress(ValueError):
+                    out.append(json.loads(reply.ok.payload.to_string()))
+        return sorted(out, key=lambda s: str(s.get("instance")))
+
+    # ---- lifecycle ---------------------------------------------------------------------
+
+    def close(self) -> None:
+        for close in reversed(self._closers):
+            close()
+        self._closers.clear()
+        if self._owned:
+            self.session.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _deliver(sub: Subscription, callback: Callable[[Predictions], None]) -> None:
+    for p in sub:
+        try:
+            callback(p)
+        except Exception:  # the consumer's bug: log it, keep delivering
+            log.exception("prediction callback failed on %s", p.scene)
+
+
+def _error_text(text: str) -> str:
+    with contextlib.suppress(ValueError, TypeError, AttributeError):
+        return str(json.loads(text)["error"])
+    return text

@@ -1,0 +1,334 @@
+"""A live fleet dashboard: one web page, fed by one Zenoh subscriber, over Server-Sent Events.
+
+Zenoh's own web routes (the REST plugin) live only inside zenohd, which no Python package ships,
+so the page is served here, by the standard library's ThreadingHTTPServer (one thread per
+browser; a page, two JSON routes and an event stream need no framework).
+
+Data flow: one subscription to the compact tier of every scene (float16 samples: half the bytes
+of the full tier; the client library's latest-wins queue, so a burst never builds a backlog)
+-> ``Hub.scenes`` (the newest tick of each scene, turned into a small JSON-ready view: tracks,
+mean paths, a few samples, 2σ ellipses) and a poller of the fleet (liveliness + each
+instance's status) -> each browser's stream thread, which wakes on a change and sends the
+newest view of its scene and of the fleet, at most ``max_fps`` a second: a slow browser skips
+frames (its slot is the latest view, never a queue) and never slows the others.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from importlib import resources
+from urllib.parse import parse_qs, urlparse
+
+import numpy as np
+
+from starnetd.client import Client, Predictions
+
+log = logging.getLogger(__name__)
+
+HEARTBEAT_S = 5.0  # an SSE comment this often: proxies keep the stream, browsers see it alive
+SCENE_STALE_S = 30.0  # a scene silent this long leaves the list
+
+
+@dataclass(frozen=True)
+class DashboardConfig:
+    max_fps: float = 5.0  # events per second per browser, at most
+    samples_drawn: int = 5  # of the K samples per track
+    ellipse_steps: tuple[int, ...] = (3, 7, 11)  # 0-based prediction steps with a 2σ ellipse
+    fleet_every_s: float = 1.0  # how often instances and their status are polled
+
+
+def scene_view(p: Predictions, cfg: DashboardConfig) -> dict:
+    """The JSON the page draws for one tick, rounded to centimetres.
+
+    Per track: id, position, mean path [T, 2], ``samples_drawn`` sampled paths, and 2σ
+    ellipses (centre, semi-axes, angle) at ``ellipse_steps``.
+    """
+    tracks = []
+    steps = [s for s in cfg.ellipse_steps if s < p.pred_len]
+    cov = p.cov[:, steps]  # [N, S, 3] (xx, xy, yy)
+    # eigen-decomposition of each 2x2 covariance, in closed form: [N, S]
+    half_trace = (cov[..., 0] + cov[..., 2]) / 2
+    root = np.sqrt(((cov[..., 0] - cov[..., 2]) / 2) ** 2 + cov[..., 1] ** 2)
+    major = 2 * np.sqrt(np.maximum(half_trace + root, 0))
+    minor = 2 * np.sqrt(np.maximum(half_trace - root, 0))
+    angle = 0.5 * np.arctan2(2 * cov[..., 1], cov[..., 0] - cov[..., 2])
+    for i, tid in enumerate(p.ids):
+        track = {
+            "id": tid,
+            "xy": _r(p.positions[i]),
+            "mean": _r(p.mean[i]),
+            "ellipses": [
+                [*_r(p.mean[i, s]), _r(major[i, j]), _r(minor[i, j]), round(float(angle[i, j]), 3)]
+                for j, s in enumerate(steps)
+            ],
+        }
+        if p.samples is not None:
+            track["samples"] = _r(p.samples[i, : cfg.samples_drawn])
+        tracks.append(track)
+    return {
+        "scene": p.scene,
+        "tick": p.tick,
+        "stamp_s": p.stamp_s,
+        "instance": p.instance,
+        "model": p.model,
+        "samples": p.num_samples,
+        "tracks": tracks,
+    }
+
+
+def _r(a):
+    return np.round(np.asarray(a, dtype=np.float64), 2).tolist()
+
+
+class Hub:
+    """The newest view of every scene and of the fleet; browsers wait on ``changed``."""
+
+    def __init__(self, client: Client, cfg: DashboardConfig):
+        self.client, self.cfg = client, cfg
+        self.changed = threading.Condition()
+        self.version = 0  # bumped on every change, under ``changed``
+        self.scenes: dict[str, dict] = {}  # scene -> {"view", "at", "ticks", "rate_hz"}
+        self.fleet: dict = {"instances": [], "at": None}
+        self.received = 0
+        self.stopping = threading.Event()
+        self._sub = client.subscribe("**", tier="compact")
+        self._threads = [
+            threading.Thread(target=self._follow_predictions, name="dashboard-preds", daemon=True),
+            threading.Thread(target=self._follow_fleet, name="dashboard-fleet", daemon=True),
+        ]
+
+    def start(self) -> None:
+        for t in self._threads:
+            t.start()
+
+    def stop(self) -> None:
+        self.stopping.set()
+        self._sub.close()
+        for t in self._threads:
+            t.join(5)
+
+    @property
+    def dropped(self) -> int:
+        """Ticks replaced by a newer one of the same scene before the hub read them."""
+        return self._sub.dropped
+
+    def _follow_predictions(self) -> None:
+        while not self.stopping.is_set():
+            p = self._sub.get(0.5)
+            if p is None:
+                continue
+            try:
+                view = scene_view(p, self.cfg)
+            except Exception:  # a view bug must not end the page's feed
+                log.exception("cannot draw scene %r tick %d", p.scene, p.tick)
+                continue
+            now = time.monotonic()
+            with self.changed:
+                entry = self.scenes.get(p.scene)
+                if entry is None:
+                    entry = self.scenes[p.scene] = {"first_at": now, "ticks": 0}
+                entry.update(view=view, at=now, ticks=entry["ticks"] + 1)
+                span = now - entry["first_at"]
+                entry["rate_hz"] = (entry["ticks"] - 1) / span if span > 0 else 0.0
+                self.received += 1
+                self.version += 1
+                self.changed.notify_all()
+
+    def _follow_fleet(self) -> None:
+        while not self.stopping.is_set():
+            try:
+                alive = self.client.instances(timeout_s=1.0)
+                status = {s.get("instance"): s for s in self.client.status(timeout_s=1.0)}
+            except Exception:
+                log.exception("polling the fleet")
+                alive, status = [], {}
+            instances = [_instance_row(name, status.get(name)) for name in alive]
+            with self.changed:
+                self.fleet = {"instances": instances, "at": time.time()}
+                now = time.monotonic()
+                for scene in [s for s, e in self.scenes.items() if now - e["at"] > SCENE_STALE_S]:
+                    del self.scenes[scene]
+                self.version += 1
+                self.changed.notify_all()
+            self.stopping.wait(self.cfg.fleet_every_s)
+
+    # ---- read by the browsers' threads, under ``changed`` --------------------------------
+
+    def scene_list(self) -> list[dict]:
+        now = time.monotonic()
+        return [
+            {
+                "scene": name,
+                "tracks": len(e["view"]["tracks"]),
+                "tick": e["view"]["tick"],
+                "instance": e["view"]["instance"],
+                "rate_hz": round(e["rate_hz"], 2),
+                "age_s": round(now - e["at"], 1),
+            }
+            for name, e in sorted(self.scenes.items())
+        ]
+
+    def chosen(self, wanted: str | None) -> str | None:
+        """The scene a browser shows: the one named, else the busiest (most tracks)."""
+        if wanted:
+            return wanted
+        if not self.scenes:
+            return None
+        return max(self.scenes, key=lambda s: (len(self.scenes[s]["view"]["tracks"]), s))
+
+
+def _instance_row(name: str, status: dict | None) -> dict:
+    if status is None:
+        return {"instance": name, "status": None}
+    lat = status.get("tick_latency_ms") or {}
+    return {
+        "instance": name,
+        "status": "ok",
+        "model": status.get("model"),
+        "uptime_s": round(status.get("uptime_s", 0.0), 1),
+        "scenes": status.get("scenes"),
+        "tracks": status.get("tracks"),
+        "ticks": status.get("ticks"),
+        "latency_p50_ms": lat.get("p50"),
+        "latency_p99_ms": lat.get("p99"),
+        "frames_received": status.get("frames_received"),
+        "frames_rejected": status.get("frames_rejected"),
+        "rejected_by_reason": status.get("rejected_by_reason", {}),
+        "internal_errors": status.get("internal_errors", 0),
+    }
+
+
+class _Handler(BaseHTTPRequestHandler):
+    hub: Hub  # set on the subclass made by serve()
+    page: bytes
+
+    def log_message(self, fmt, *args) -> None:  # through logging, not stderr
+        log.debug("%s %s", self.address_string(), fmt % args)
+
+    def do_GET(self) -> None:
+        url = urlparse(self.path)
+        named = parse_qs(url.query).get("scene")
+        scene = named[0] if named else None
+        if url.path in ("/", "/index.html"):
+            self._send(HTTPStatus.OK, "text/html; charset=utf-8", self.page)
+        elif url.path == "/events":
+            self._stream(scene)
+        elif url.path == "/api/fleet":
+            with self.hub.changed:
+                body = {**self.hub.fleet, "scenes": self.hub.scene_list()}
+                body["hub"] = {"received": self.hub.received, "skipped": self.hub.dropped}
+            self._json(body)
+        elif url.path == "/api/scene":
+            with self.hub.changed:
+                name = self.hub.chosen(scene)
+                entry = self.hub.scenes.get(name) if name else None
+                view = entry["view"] if entry else None
+            self._json(view, HTTPStatus.OK if view else HTTPStatus.NOT_FOUND)
+        elif url.path == "/healthz":
+            self._send(HTTPStatus.OK, "text/plain", b"ok\n")
+        else:
+            self._send(HTTPStatus.NOT_FOUND, "text/plain", b"not found\n")
+
+    def _send(self, code: HTTPStatus, kind: str, body: bytes) -> None:
+        self.send_response(code)
+        self.send_header("Content-Type", kind)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-store")
+        self.end_headers()
+        self.wfile.write(body)
+
+    def _json(self, body, code: HTTPStatus = HTTPStatus.OK) -> None:
+        self._send(code, "application/json", json.dumps(body).encode())
+
+    def _stream(self, wanted: str | None) -> None:
+        """Server-Sent Events: ``fleet`` and ``scene`` events, the newest only, at most
+        max_fps a second; a comment every HEARTBEAT_S. Ends when the browser goes."""
+        hub = self.hub
+        self.send_response(HTTPStatus.OK)
+        self.send_header("Content-Type", "text/event-stream")
+        self.send_header("Cache-Control", "no-store")
+        self.end_headers()
+        seen_version, sent_tick, sent_fleet_at = -1, None, None
+        period = 1.0 / hub.cfg.max_fps
+        last_write = time.monotonic()
+        try:
+            while not hub.stopping.is_set():
+                with hub.changed:
+                    if hub.version == seen_version:
+                        hub.changed.wait(HEARTBEAT_S)
+                    seen_version = hub.version
+                    fleet = None
+                    if hub.fleet["at"] != sent_fleet_at:
+                        fleet = {**hub.fleet, "scenes": hub.scene_list()}
+                        sent_fleet_at = hub.fleet["at"]
+                    name = hub.chosen(wanted)
+                    entry = hub.scenes.get(name) if name else None
+                    view = None
+                    if entry is not None and (name, entry["view"]["tick"]) != sent_tick:
+                        view = entry["view"]
+                        sent_tick = (name, view["tick"])
+                chunks = []
+                if fleet is not None:
+                    chunks.append(_event("fleet", fleet))
+                if view is not None:
+                    chunks.append(_event("scene", view))
+                if chunks:
+                    self.wfile.write(b"".join(chunks))
+                    self.wfile.flush()
+                    last_write = time.monotonic()
+                    time.sleep(period)  # the rate cap: what changes meanwhile is coalesced
+                elif time.monotonic() - last_write >= HEARTBEAT_S:
+                    self.wfile.write(b": heartbeat\n\n")
+                    self.wfile.flush()
+                    last_write = time.monotonic()
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # the browser left
+
+
+def _event(name: str, body) -> bytes:
+    return f"event: {name}\ndata: {json.dumps(body, separators=(',', ':'))}\n\n".encode()
+
+
+class Dashboard:
+    """The hub and the HTTP server; ``url`` once started."""
+
+    def __init__(self, client: Client, host: str, port: int, cfg: DashboardConfig | None = None):
+        self.hub = Hub(client, cfg or DashboardConfig())
+        page = resources.files("starnetd.dashboard").joinpath("index.html").read_bytes()
+        handler = type("Handler", (_Handler,), {"hub": self.hub, "page": page})
+        self.httpd = ThreadingHTTPServer((host, port), handler)
+        self.httpd.daemon_threads = True
+        self._thread = threading.Thread(
+            target=self.httpd.serve_forever, name="dashboard-http", daemon=True
+        )
+
+    @property
+    def url(self) -> str:
+        host, port = self.httpd.server_address[:2]
+        return f"http://{host!s}:{port}/"
+
+    def start(self) -> Dashboard:
+        self.hub.start()
+        self._thread.start()
+        log.info("dashboard on %s", self.url)
+        return self
+
+    def stop(self) -> None:
+        self.hub.stop()
+        self.httpd.shutdown()
+        self.httpd.server_close()
+        self._thread.join(5)
+
+    close = stop  # like the clients it is closed with
+
+    def __enter__(self) -> Dashboard:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

@@ -1,0 +1,62 @@
+"""Zenoh sessions from our flags, for the daemon, the client library and the tools alike."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import zenoh
+
+from starnetd.config import ZenohConfig
+
+MSGPACK = zenoh.Encoding("application/msgpack")
+JSON = zenoh.Encoding("application/json")
+
+
+class TransportError(RuntimeError):
+    """The Zenoh session could not be configured or opened (bad endpoint, port in use...)."""
+
+
+def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
+    """A zenoh.Config from our flags; a --zenoh-config file is the base, flags override it."""
+    try:
+        conf = zenoh.Config.from_file(zc.config_file) if zc.config_file else zenoh.Config()
+        if zc.mode is not None or not zc.config_file:
+            conf.insert_json5("mode", json.dumps(zc.mode or "peer"))
+        if zc.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(zc.connect)))
+        if zc.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(zc.listen)))
+        if not zc.config_file or not zc.multicast_scouting:
+            conf.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast_scouting))
+    except zenoh.ZError as exc:
+        raise TransportError(f"zenoh configuration rejected: {exc}") from exc
+    return conf
+
+
+def open_session(zc: ZenohConfig) -> zenoh.Session:
+    zenoh.init_log_from_env_or("error")
+    try:
+        return zenoh.open(zenoh_config(zc))
+    except zenoh.ZError as exc:
+        endpoints = ", ".join(zc.listen + zc.connect) or "default endpoints"
+        raise TransportError(
+            f"cannot open a zenoh {zc.mode or 'configured'} session on {endpoints}: {exc}"
+        ) from exc
+
+
+class Demand:
+    """Whether anyone wants what a publisher would send: a subscriber matches it (Zenoh's
+    matching status), or it was declared less than ``warmup_s`` ago. A publisher learns of the
+    subscribers that match it asynchronously (in client mode, from the router, after its
+    declaration), so a fresh "no" is not trusted: a scene's first ticks reach the subscribers
+    that were already there."""
+
+    def __init__(self, publisher: zenoh.Publisher, warmup_s: float):
+        self.publisher = publisher
+        self._trusted_from = time.monotonic() + warmup_s
+
+    def __bool__(self) -> bool:
+        # zenoh 1.10's stubs type matching_status as a bool; at run time it is a MatchingStatus
+        status: zenoh.MatchingStatus = self.publisher.matching_status  # type: ignore[assignment]
+        return status.matching or time.monotonic() < self._trusted_from

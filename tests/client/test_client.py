@@ -1,0 +1,201 @@
+"""The client library against a daemon over real Zenoh sessions on loopback (multicast off)."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from starnetd.client import Client
+from starnetd.config import DaemonConfig, ZenohConfig
+from starnetd.model.checkpoint import load_model
+from starnetd.serve.daemon import Daemon
+from starnetd.serve.transport import DaemonTransport
+from starnetd.tools.loopback import loopback_endpoint
+
+PROJECT = Path(__file__).resolve().parents[2]
+MODEL = PROJECT / "models" / "starnet-zara1.pt"
+WARMUP_S = 0.5  # the daemon's matching_warmup_s: after it, an unwatched tier goes unencoded
+
+
+@pytest.fixture(scope="module")
+def daemon():
+    """An in-process daemon, lossless (every frame decoded), listening on a free port."""
+    endpoint = loopback_endpoint()
+    model, meta = load_model(MODEL)
+    cfg = DaemonConfig(
+        model_path=str(MODEL),
+        instance="client-test",
+        lossless=True,
+        scene_idle_s=3600,
+        matching_warmup_s=WARMUP_S,
+        zenoh=ZenohConfig(listen=(endpoint,)),
+    )
+    d = Daemon(
+        cfg, model, meta, DaemonTransport(cfg.zenoh, cfg.keys, cfg.instance, cfg.matching_warmup_s)
+    )
+    d.start()
+    try:
+        yield d, endpoint
+    finally:
+        d.stop(2.0)
+
+
+def walkers(k: int, n: int = 5) -> tuple[list[int], np.ndarray]:
+    """Frame k of n people walking in parallel lines at 1 m/s."""
+    return list(range(n)), np.array([[0.4 * k, 1.5 * i] for i in range(n)])
+
+
+def feed_until(pub, condition, start: int = 0, timeout_s: float = 60.0) -> int:
+    """Publish frame after frame (0.4 s of scene time each, as fast as the condition is not
+    met) until condition() holds; -> frames sent. DROP publishers lose frames until the
+    daemon's subscription is known, hence the loop instead of a fixed count."""
+    deadline = time.monotonic() + timeout_s
+    k = start
+    while not condition():
+        assert time.monotonic() < deadline, "condition not met in time"
+        pub.put(0.4 * k, *walkers(k))
+        k += 1
+        time.sleep(0.02)
+    return k
+
+
+def test_tiers_over_zenoh_match_the_full_message_and_unwanted_tiers_are_not_encoded(daemon):
+    _, endpoint = daemon
+    with Client(connect=[endpoint]) as client:
+        compact = client.subscribe("tiers", tier="compact")
+        summary = client.subscribe("tiers", tier="summary")
+        got: dict[str, dict[int, object]] = {"compact": {}, "summary": {}}
+        lock = threading.Lock()
+
+        def drain() -> bool:
+            for tier, sub in (("compact", compact), ("summary", summary)):
+                while (p := sub.get(0)) is not None:
+                    with lock:
+                        got[tier][p.tick] = p
+            return len(set(got["compact"]) & set(got["summary"])) >= 3
+
+        pub = client.publisher("tiers")
+        sent = feed_until(pub, drain)
+        # Past the warm-up of the scene's publishers, the full tier (nobody subscribes to it)
+        # is no longer encoded while the other two go on. With the feed paused, the warm-up
+        # over and the daemon idle, its status counts every message it has encoded.
+        time.sleep(WARMUP_S)  # not a wait for a result: the daemon's rule is about age
+        before = _settled(client)["published"]
+        sent = feed_until(pub, lambda: _published(client)["summary"] >= before["summary"] + 3, sent)
+        after = _published(client)
+        assert after["full"] == before["full"], (before, after)
+        assert after["compact"] >= before["compact"] + 3, (before, after)
+        # the full message of the latest tick (encoded for the query) against what came
+        deadline = time.monotonic() + 30
+        while True:
+            drain()
+            reply = client.latest("tiers", tier="full")
+            assert reply.notes == [] and len(reply.predictions) == 1
+            full = reply.predictions[0]
+            if full.tick in got["compact"] and full.tick in got["summary"]:
+                break
+            assert time.monotonic() < deadline, (full.tick, sorted(got["compact"]))
+        c, s = got["compact"][full.tick], got["summary"][full.tick]
+        assert (c.tier, s.tier, full.tier) == ("compact", "summary", "full")
+        assert c.ids == s.ids == full.ids == list(range(5)) and s.samples is None
+        assert c.instance == "client-test" and c.step_stamps()[0] == pytest.approx(
+            (full.tick + 1) * 0.4
+        )
+        assert np.abs(c.samples - full.samples).max() < 0.01  # float16 offsets: cm kept
+        np.testing.assert_allclose(s.mean, full.mean, atol=1e-6)
+        np.testing.assert_allclose(s.cov, full.cov, atol=1e-6)
+        one = client.latest("tiers", track=3).predictions
+        assert len(one) == 1 and one[0].ids == [3] and one[0].tier == "full"
+        assert sent > 0
+
+
+def test_a_slow_reader_gets_the_latest_tick_and_the_skipped_ones_are_counted(daemon):
+    _, endpoint = daemon
+    with Client(connect=[endpoint]) as client:
+        sub = client.subscribe("slow", tier="summary")
+        pub = client.publisher("slow")
+        # nothing is read while ten predictions arrive
+        feed_until(pub, lambda: sub.received >= 10)
+        first = sub.get(5.0)
+        # ten consecutive ticks (lossless daemon) arrived unread: the one read is the newest of
+        # them or later, and every message is either read, dropped (counted) or still waiting
+        assert first is not None and first.tick >= 10, first
+        with sub._cond:
+            assert sub.pending <= 1  # one scene: one slot
+            assert sub.received == sub.dropped + 1 + sub.pending
+        with pytest.raises(ValueError, match="tier"):
+            client.subscribe("slow", tier="f16")
+
+
+def test_callback_delivery_runs_off_the_zenoh_thread_and_survives_a_failing_callback(daemon):
+    _, endpoint = daemon
+    seen: list[tuple[int, str]] = []
+
+    def on_prediction(p) -> None:
+        seen.append((p.tick, threading.current_thread().name))
+        if len(seen) == 1:
+            raise RuntimeError("a consumer bug")
+
+    with Client(connect=[endpoint]) as client:
+        client.subscribe("callback", tier="summary", callback=on_prediction)
+        feed_until(client.publisher("callback"), lambda: len(seen) >= 3)
+    assert all(name.startswith("starnetd-client") for _, name in seen)
+    ticks = [t for t, _ in seen]
+    assert ticks == sorted(ticks)
+
+
+def test_the_readme_robot_example_runs_as_written(daemon):
+    """The README's client example, verbatim, against the daemon while a tracker feeds it."""
+    _, endpoint = daemon
+    readme = (PROJECT / "README.md").read_text()
+    block = re.search(r"<!-- robot-example -->\n```python\n(.*?)```", readme, re.S)
+    assert block, "README lost its robot example"
+    code = block.group(1)
+    assert len(code.strip().splitlines()) <= 12
+    env = dict(os.environ, STARNETD_CONNECT=endpoint)
+    robot = subprocess.Popen(
+        [sys.executable, "-c", code],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=PROJECT,
+    )
+    try:
+        with Client(connect=[endpoint]) as tracker:
+            feed_until(tracker.publisher("readme"), lambda: robot.poll() is not None, 0, 120)
+        out = robot.communicate(timeout=30)[0]
+    finally:
+        if robot.poll() is None:
+            robot.kill()
+    assert robot.returncode == 0, out
+    lines = [line for line in out.splitlines() if line.startswith("readme tick")]
+    assert len(lines) >= 3, out
+
+
+def _published(client: Client) -> dict:
+    return client.status("client-test")[0]["published"]
+
+
+def _settled(client: Client, timeout_s: float = 30.0) -> dict:
+    """The status once every frame received is handled and two polls agree (an idle worker
+    refreshes its snapshot every 0.1 s)."""
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while True:
+        status = client.status("client-test")[0]
+        done = status["frames_accepted"] + status["frames_rejected"]
+        idle = status["inbox"]["depth"] == 0 and done == status["frames_received"]
+        if idle and last is not None and last == (done, status["published"]):
+            return status
+        last = (done, status["published"]) if idle else None
+        assert time.monotonic() < deadline, status
+        time.sleep(0.15)

@@ -1,0 +1,196 @@
+"""The dashboard: its drawing maths, and the page in a real headless Chromium against a running
+daemon fed by the simulator (two scenes, so that "the busiest when none is named" is tested).
+
+STARNETD_SCREENSHOT=PATH also writes the screenshot there (the README's picture comes from
+`STARNETD_SCREENSHOT=docs/dashboard.png pytest tests/dashboard`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from selenium import webdriver
+from selenium.webdriver.chrome.service import Service
+from selenium.webdriver.common.by import By
+from selenium.webdriver.support.ui import WebDriverWait
+
+from starnetd.client import Client
+from starnetd.config import DaemonConfig, ZenohConfig
+from starnetd.dashboard import Dashboard, DashboardConfig
+from starnetd.dashboard.server import scene_view
+from starnetd.model.checkpoint import load_model
+from starnetd.serve.daemon import Daemon
+from starnetd.serve.transport import DaemonTransport
+from starnetd.tools.loopback import loopback_endpoint
+from starnetd.tools.sim import Crowd, SimConfig
+from starnetd.wire.messages import decode_predictions, encode_predictions
+
+PROJECT = Path(__file__).resolve().parents[2]
+MODEL = PROJECT / "models" / "starnet-zara1.pt"
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+
+
+def test_scene_view_ellipses_are_the_2_sigma_axes_of_each_covariance():
+    rng = np.random.default_rng(0)
+    K, T, N = 50, 12, 3
+    samples = rng.normal(size=(K, T, N, 2)) * [0.5, 0.2] + rng.normal(size=(1, T, N, 2))
+    p = decode_predictions(
+        encode_predictions(
+            scene="s",
+            tick=3,
+            stamp_s=1.2,
+            dt_s=0.4,
+            model_id="m",
+            ids=[1, 2, "c"],
+            history_len=[2, 3, 8],
+            positions=rng.normal(size=(N, 2)),
+            samples=samples,
+            tier="compact",
+        )
+    )
+    view = scene_view(p, DashboardConfig(samples_drawn=4, ellipse_steps=(0, 11, 40)))
+    assert [t["id"] for t in view["tracks"]] == [1, 2, "c"]
+    for i, track in enumerate(view["tracks"]):
+        assert len(track["samples"]) == 4 and len(track["mean"]) == T
+        assert len(track["ellipses"]) == 2  # step 40 is beyond the horizon
+        for (cx, cy, major, minor, angle), step in zip(track["ellipses"], (0, 11), strict=True):
+            xx, xy, yy = p.cov[i, step]
+            values, vectors = np.linalg.eigh([[xx, xy], [xy, yy]])
+            assert (cx, cy) == pytest.approx(p.mean[i, step], abs=0.006)
+            assert major == pytest.approx(2 * np.sqrt(values[1]), abs=0.006)
+            assert minor == pytest.approx(2 * np.sqrt(values[0]), abs=0.006)
+            # the major axis's direction, up to its sign
+            direction = np.array([np.cos(angle), np.sin(angle)])
+            assert abs(direction @ vectors[:, 1]) == pytest.approx(1, abs=1e-3)
+
+
+@pytest.fixture(scope="module")
+def fleet():
+    """A daemon, a tracker streaming two simulated plazas (one busier), and the dashboard."""
+    endpoint = loopback_endpoint()
+    model, meta = load_model(MODEL)
+    cfg = DaemonConfig(
+        model_path=str(MODEL),
+        instance="dash-test",
+        zenoh=ZenohConfig(listen=(endpoint,)),
+    )
+    daemon = Daemon(cfg, model, meta, DaemonTransport(cfg.zenoh, cfg.keys, cfg.instance))
+    daemon.start()
+    stop = threading.Event()
+    tracker = Client(connect=[endpoint])
+    crowds = {
+        "plaza/busy": Crowd(SimConfig(groups=8), seed=1),
+        "plaza/quiet": Crowd(SimConfig(groups=1, group_size=(2, 2)), seed=2),
+    }
+
+    def stream() -> None:  # 5 Hz of scene time, in real time: what a tracker would send
+        pubs = {scene: tracker.publisher(scene) for scene in crowds}
+        frames = {scene: crowd.frames(3600, 5.0) for scene, crowd in crowds.items()}
+        t0 = time.monotonic()
+        for k in range(100_000):
+            if stop.wait(max(0.0, t0 + k * 0.2 - time.monotonic())):
+                return
+            for scene, pub in pubs.items():
+                pub.put(*next(frames[scene]))
+
+    feeder = threading.Thread(target=stream, daemon=True)
+    feeder.start()
+    viewer = Client(connect=[endpoint])
+    board = Dashboard(viewer, "127.0.0.1", 0, DashboardConfig(max_fps=5)).start()
+    try:
+        yield board
+    finally:
+        stop.set()
+        feeder.join(5)
+        board.stop()
+        viewer.close()
+        tracker.close()
+        daemon.stop(2.0)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for flag in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu"):
+        options.add_argument(flag)
+    options.add_argument("--window-size=1280,800")
+    # An explicit driver: Selenium Manager would try to download one (no internet here).
+    driver = webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=options)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+def _drawn_pixels(driver) -> int:
+    """Canvas pixels that are neither the background nor the grid."""
+    return driver.execute_script(
+        """
+        const c = document.getElementById('view');
+        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+        let n = 0;
+        for (let i = 0; i < d.length; i += 4) {
+          if (d[i] + d[i + 1] + d[i + 2] > 150) n++;
+        }
+        return n;
+        """
+    )
+
+
+@pytest.mark.slow
+def test_the_page_draws_the_busiest_scene_and_a_named_one_in_chromium(fleet, browser, tmp_path):
+    wait = WebDriverWait(browser, 60, poll_frequency=0.2)
+    browser.get(fleet.url)
+    # no scene named: the busiest (the plaza with eight groups) is drawn, with its tracks
+    wait.until(lambda d: d.find_element(By.ID, "scene-name").text == "plaza/busy")
+    wait.until(lambda d: int(d.find_element(By.ID, "drawn-tracks").text) >= 4)
+    wait.until(lambda d: "dash-test" in d.find_element(By.ID, "instances").text)
+    wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, "#scenes tr")) == 2)
+    drawn = int(browser.find_element(By.ID, "drawn-tracks").text)
+    with urllib.request.urlopen(fleet.url + "api/scene?scene=plaza/busy", timeout=10) as r:
+        tracks = len(json.load(r)["tracks"])
+    assert abs(drawn - tracks) <= 4  # people come and go between the two reads
+    assert _drawn_pixels(browser) > 500  # paths, ellipses and labels, not a blank canvas
+    # it stays live: later ticks replace the drawing (8 later: the tracks have a full history)
+    tick = int(browser.find_element(By.TAG_NAME, "body").get_attribute("data-tick"))
+    wait.until(
+        lambda d: int(d.find_element(By.TAG_NAME, "body").get_attribute("data-tick")) >= tick + 8
+    )
+    shot = tmp_path / "dashboard.png"
+    assert browser.save_screenshot(str(shot)) and shot.stat().st_size > 10_000
+    if os.environ.get("STARNETD_SCREENSHOT"):
+        shutil.copy(shot, os.environ["STARNETD_SCREENSHOT"])
+    # a named scene is shown whatever its size
+    browser.get(fleet.url + "?scene=plaza/quiet")
+    wait.until(lambda d: d.find_element(By.ID, "scene-name").text == "plaza/quiet")
+    wait.until(lambda d: int(d.find_element(By.ID, "drawn-tracks").text) >= 1)
+    assert "busiest" not in browser.find_element(By.ID, "scene-detail").text
+
+
+def test_json_routes_and_unknown_paths(fleet):
+    deadline = time.monotonic() + 60
+    while True:
+        with urllib.request.urlopen(fleet.url + "api/fleet", timeout=10) as r:
+            body = json.load(r)
+        if len(body["scenes"]) == 2 and body["instances"]:
+            break
+        assert time.monotonic() < deadline, body
+        time.sleep(0.2)
+    assert body["instances"][0]["instance"] == "dash-test"
+    assert {s["scene"] for s in body["scenes"]} == {"plaza/busy", "plaza/quiet"}
+    with pytest.raises(urllib.error.HTTPError) as info:
+        urllib.request.urlopen(fleet.url + "api/scene?scene=nowhere", timeout=10)
+    assert info.value.code == 404
+    with pytest.raises(urllib.error.HTTPError) as info:
+        urllib.request.urlopen(fleet.url + "nothing-here", timeout=10)
+    assert info.value.code == 404
