@@ -31,6 +31,7 @@ from collections import Counter, OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -60,7 +61,8 @@ EXIT_OK, EXIT_CONFIG, EXIT_MODEL, EXIT_TRANSPORT, EXIT_WORKER = 0, 2, 3, 4, 5
 
 
 class Inbox:
-    """Bounded FIFO of (scene, payload, received_ns), in frames and in bytes.
+    """Bounded FIFO of frames (scene, payload, when it arrived and was queued, codec), in frames
+    and in bytes.
 
     ``put`` runs on a Zenoh thread. When full it refuses the frame (counted by reason), or, with
     ``block``, waits for room, which holds Zenoh's delivery and so, through BLOCK congestion
@@ -83,35 +85,40 @@ class Inbox:
             return "inbox_bytes_full"
         return None
 
-    def put(self, scene: str, payload: bytes, codec: str = "msgpack") -> bool:
-        """codec: how the worker decodes the payload ("msgpack" detections, "cdr" people)."""
+    def put(
+        self, scene: str, payload: bytes, codec: str = "msgpack", arrived_ns: int | None = None
+    ) -> bool:
+        """codec: how the worker decodes the payload ("msgpack" detections, "cdr" people);
+        arrived_ns: when Zenoh's callback got it (monotonic), for the latency breakdown."""
         with self._cond:
             while (reason := self._full(len(payload))) is not None:
                 if not self.block or self._stopping.is_set():
                     self.refused[reason] += 1
                     return False
                 self._cond.wait(0.1)
-            self._items.append((scene, payload, time.monotonic_ns(), codec))
+            now = time.monotonic_ns()
+            self._items.append(Frame(scene, payload, arrived_ns or now, now, codec))
             self.queued_bytes += len(payload)
             self._pending[scene] += 1
             self._cond.notify_all()
             return True
 
     def get(self, timeout_s: float):
-        """-> (scene, payload, received_ns, newer_waiting, codec) or None after timeout."""
+        """-> (the oldest Frame, whether a newer frame of its scene waits) or None after
+        timeout."""
         with self._cond:
             if not self._items and not self._cond.wait(timeout_s):
                 return None
             if not self._items:
                 return None
-            scene, payload, received, codec = self._items.popleft()
-            self.queued_bytes -= len(payload)
-            self._pending[scene] -= 1
-            newer = self._pending[scene] > 0
+            frame = self._items.popleft()
+            self.queued_bytes -= len(frame.payload)
+            self._pending[frame.scene] -= 1
+            newer = self._pending[frame.scene] > 0
             if not newer:
-                del self._pending[scene]
+                del self._pending[frame.scene]
             self._cond.notify_all()  # a blocked put may go on
-            return scene, payload, received, newer, codec
+            return frame, newer
 
     def __len__(self) -> int:
         return len(self._items)
@@ -132,8 +139,23 @@ class Latest:
         return payload
 
 
+class Frame(NamedTuple):
+    scene: str
+    payload: bytes
+    arrived_ns: int  # Zenoh's callback got it
+    queued_ns: int  # admitted and in the inbox
+    codec: str
+
+
+# The stages of a frame's way through the daemon, timed by the worker (status "stages_ms"):
+# callback (admission and the copy out of Zenoh's buffer), inbox (waiting for the worker),
+# decode, tick (SceneEngine.push: resampling, hub, encoder, decoder), encode (the tiers'
+# msgpack), publish (Zenoh puts), total (callback to the last put of the frame).
+STAGES = ("callback", "inbox", "decode", "tick", "encode", "publish", "total")
+
+
 class LatencyWindow:
-    """Percentiles over the most recent tick latencies (frame received -> published)."""
+    """Percentiles over the most recent latencies of one kind."""
 
     def __init__(self, size: int = 2048):
         self._ms: deque = deque(maxlen=size)
@@ -208,7 +230,8 @@ class _SceneWorker:
         self._last_frame_at: dict[str, float] = {}
         self.counters: Counter = Counter()  # worker-level; engine counters are summed in
         self._retired: Counter = Counter()  # counters of scenes forgotten or evicted
-        self.latency = LatencyWindow()
+        self.latency = LatencyWindow()  # frame arrived -> its predictions published
+        self.stages = {stage: LatencyWindow() for stage in STAGES}
         self._log = daemon.log_limited
         self._refusals_logged = 0
         self._idle_every_s = min(1.0, cfg.scene_idle_s / 4)
@@ -261,18 +284,18 @@ class _SceneWorker:
             self._next_idle_check = now + self._idle_every_s
         self._refresh_part(force=item is None)
 
-    def _handle(
-        self, scene: str, payload: bytes, received_ns: int, newer_waiting: bool, codec: str
-    ) -> None:
-        daemon = self.daemon
+    def _handle(self, frame: Frame, newer_waiting: bool) -> None:
+        daemon, scene = self.daemon, frame.scene
+        clock = [frame.arrived_ns, frame.queued_ns, time.monotonic_ns()]  # stage boundaries
         try:
-            det = daemon.decoders[codec](
-                payload,
+            det = daemon.decoders[frame.codec](
+                frame.payload,
                 max_bytes=daemon.cfg.max_message_bytes,
                 max_tracks=daemon.engine_cfg.max_tracks,
             )
         except MessageError as exc:
             return self._reject(exc.reason, scene, str(exc))
+        clock.append(time.monotonic_ns())
         engine = self.engines.get(scene)
         new = engine is None
         if engine is None:
@@ -289,6 +312,7 @@ class _SceneWorker:
         else:
             decode = "none" if newer_waiting else "last"
         result = engine.push(det.stamp_s, det.tracks(), decode=decode)
+        clock.append(time.monotonic_ns())
         if new:
             if not result.accepted:
                 self._retired.update(engine.counters)  # the rejection still counts
@@ -302,10 +326,13 @@ class _SceneWorker:
         self.engines.move_to_end(scene)
         self._last_frame_at[scene] = time.monotonic()
         transport = daemon.transport
+        encode_ns = publish_ns = 0
         for pred in result.predictions:
+            t0 = time.monotonic_ns()
             fields = daemon.message_fields(scene, pred)
             tiers = transport.wanted_tiers(scene, daemon.cfg.tiers)
             encoded = encode_tiers(tiers, **fields) if tiers else {}
+            t1 = time.monotonic_ns()
             for tier, payload in encoded.items():
                 transport.publish(scene, payload, tier)
                 self.counters[f"published_{tier}"] += 1
@@ -314,7 +341,25 @@ class _SceneWorker:
             if daemon.ros2 is not None:
                 daemon.ros2.offer(scene, fields, det.frame)
             daemon.latest[scene] = Latest(fields, pred, encoded)
-            self.latency.add((time.monotonic_ns() - received_ns) / 1e6)
+            done = time.monotonic_ns()
+            encode_ns, publish_ns = encode_ns + t1 - t0, publish_ns + done - t1
+            self.latency.add((done - frame.arrived_ns) / 1e6)
+        if result.predictions:
+            self._time_stages(clock, encode_ns, publish_ns)
+
+    def _time_stages(self, clock: list[int], encode_ns: int, publish_ns: int) -> None:
+        """clock: arrived, queued, dequeued, decoded, ticked (monotonic ns)."""
+        arrived, queued, dequeued, decoded, ticked = clock
+        for stage, ns in (
+            ("callback", queued - arrived),
+            ("inbox", dequeued - queued),
+            ("decode", decoded - dequeued),
+            ("tick", ticked - decoded),
+            ("encode", encode_ns),
+            ("publish", publish_ns),
+            ("total", ticked + encode_ns + publish_ns - arrived),
+        ):
+            self.stages[stage].add(ns / 1e6)
 
     def _reject(
         self, reason: str, scene: str, detail: str | None, already_counted: bool = False
@@ -375,6 +420,7 @@ class _SceneWorker:
             "scenes": len(self.engines),
             "tracks": sum(len(e.tracks) for e in self.engines.values()),
             "latency_ms": self.latency.values(),
+            "stages_ms": {stage: w.values() for stage, w in self.stages.items()},
         }
 
     def _refresh_part(self, force: bool = False) -> None:
@@ -477,6 +523,7 @@ class Daemon:
     def _on_detection(self, scene: str, size: int, read, codec: str = "msgpack") -> None:
         """read None: a sample that carries no frame (a DELETE), refused as not_a_put. codec:
         "msgpack" (starnet/det) or "cdr" (a ROS 2 people topic)."""
+        arrived_ns = time.monotonic_ns()
         if read is None:
             reason: str | None = self.admission.refuse("not_a_put")
         else:
@@ -491,7 +538,8 @@ class Daemon:
                 size,
             )
             return
-        self.workers[worker_of(scene, len(self.workers))].inbox.put(scene, read(), codec)
+        worker = self.workers[worker_of(scene, len(self.workers))]
+        worker.inbox.put(scene, read(), codec, arrived_ns)
 
     def _answer_predictions(self, wanted, params: dict, wildcard: bool):
         """-> ([(scene, payload)], note). A wildcard query gets summaries unless ``full=true``;
@@ -592,6 +640,13 @@ class Daemon:
             "scenes_evicted": counters["scenes_evicted"],
             "tracks": sum(p["tracks"] for p in parts),
             "tick_latency_ms": latency,
+            # where a predicted frame's time goes (STAGES), over each worker's last 2048
+            "stages_ms": {
+                stage: LatencyWindow.percentiles_of(
+                    np.concatenate([p["stages_ms"][stage] for p in parts])
+                )
+                for stage in STAGES
+            },
             "inbox": {
                 "depth": sum(p["depth"] for p in parts),
                 "capacity": sum(w.inbox.capacity for w in self.workers),

@@ -168,12 +168,22 @@ def _run_case(
     }
 
 
-def e2e_latency(d: DaemonProcess, quick: bool = False) -> dict:
-    ticks, drain_s = (6, 1.0) if quick else (30, 1.5)
+def e2e_latency(threads: int, workers: int = 1, quick: bool = False) -> dict:
+    """Detection put -> prediction received, per case, each case on a daemon of its own so
+    that its status's stage breakdown (where the daemon's part of the time goes) is that
+    case's alone. At least 100 ticks per case (30 with quick)."""
+    ticks, drain_s = (30, 1.0) if quick else (100, 1.5)
     out = {}
-    for n in (10, 100, 500):
-        out[f"1 scene x {n} tracks"] = _run_case(d, f"lat{n}", 1, n, ticks, drain_s=drain_s)
-    out["20 scenes x 25 tracks"] = _run_case(d, "lat20x25", 20, 25, ticks, drain_s=drain_s)
+    cases = [(f"1 scene x {n} tracks", f"lat{n}", 1, n) for n in (10, 100, 500)]
+    cases.append(("20 scenes x 25 tracks", "lat20x25", 20, 25))
+    for name, tag, scenes, per_scene in cases:
+        d = DaemonProcess(threads, workers)
+        try:
+            r = _run_case(d, tag, scenes, per_scene, ticks, drain_s=drain_s)
+            r["stages_ms"] = d.status()["stages_ms"]
+            out[name] = r
+        finally:
+            d.close()
     return out
 
 

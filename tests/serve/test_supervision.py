@@ -18,6 +18,7 @@ from starnetd.serve.admission import Admission
 from starnetd.serve.daemon import (
     EXIT_OK,
     EXIT_WORKER,
+    STAGES,
     Daemon,
     Inbox,
     scene_shares,
@@ -254,7 +255,7 @@ def test_the_inbox_is_bounded_in_frames_and_in_bytes_and_can_apply_backpressure(
     assert inbox.put("a", b"x" * 10) and inbox.put("b", b"x" * 10)
     assert not inbox.put("b", b"x")  # 4 frames > 3
     assert inbox.refused == {"inbox_bytes_full": 1, "inbox_full": 1}
-    assert inbox.get(0.1)[:2] == ("a", b"x" * 60)
+    assert inbox.get(0.1)[0][:2] == ("a", b"x" * 60)
     big = Inbox(frames=1, max_bytes=100, block=False, stopping=stopping)
     assert big.put("a", b"x" * 500)  # one frame over the byte limit is let in when alone
 
@@ -263,8 +264,8 @@ def test_the_inbox_is_bounded_in_frames_and_in_bytes_and_can_apply_backpressure(
     done = threading.Event()
     threading.Thread(target=lambda: (blocking.put("a", b"2"), done.set()), daemon=True).start()
     assert not done.wait(0.3)  # held while full: backpressure, nothing refused
-    assert blocking.get(1.0)[1] == b"1"
-    assert done.wait(10) and blocking.get(1.0)[1] == b"2" and not blocking.refused
+    assert blocking.get(1.0)[0].payload == b"1"
+    assert done.wait(10) and blocking.get(1.0)[0].payload == b"2" and not blocking.refused
 
 
 def test_admission_checks_size_scene_and_rate_before_the_payload_is_copied():
@@ -347,3 +348,20 @@ def test_a_tier_nobody_subscribes_to_is_not_encoded(model_and_meta, monkeypatch)
     assert len(encoded) == 2 and transport.published == []
     # a query still gets the full message of a tick that was never published in full
     assert decode_predictions(daemon.latest["a"].payload("full")).tier == "full"
+
+
+def test_the_status_breaks_each_predicted_frame_into_stages(model_and_meta):
+    daemon, _ = make_daemon(model_and_meta)
+    daemon.start()
+    try:
+        for k in range(5):
+            put(daemon, "a", k)
+        wait_until(lambda: settled(daemon, 5))
+    finally:
+        daemon.stop(2.0)
+    stages = daemon.status()["stages_ms"]
+    assert list(stages) == list(STAGES)
+    assert {s["n"] for s in stages.values()} == {4}  # frames 1..4 were predicted
+    # the stages are consecutive pieces of the total
+    parts = sum(stages[s]["p50"] for s in STAGES if s != "total")
+    assert stages["tick"]["p50"] <= stages["total"]["p50"] and parts > 0
