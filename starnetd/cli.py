@@ -611,9 +611,31 @@ def _zenoh_config(base, mode, connect, listen, zenoh_config):
 @click.option("--instance", default=None, help="Instance name [default: <hostname>-<pid>].")
 @click.option("--samples", default=None, type=click.IntRange(1), help="K samples per track.")
 @click.option("--seed", default=None, type=int, help="Noise seed.")
+@click.option(
+    "--fleet",
+    "fleet_name",
+    default=None,
+    help="Share the scenes with the other daemons of this fleet name (config [fleet] name).",
+)
+@click.option(
+    "--fleet-weight",
+    default=None,
+    type=click.FloatRange(min=0, min_open=True),
+    help="This member's share of the scenes, relative to the others' [default: 1].",
+)
 @zenoh_options
 def run(
-    model_path, config_path, instance, samples, seed, mode, connect, listen, zenoh_config
+    model_path,
+    config_path,
+    instance,
+    samples,
+    seed,
+    fleet_name,
+    fleet_weight,
+    mode,
+    connect,
+    listen,
+    zenoh_config,
 ) -> None:
     """Run the prediction daemon: subscribe to detections, publish predictions."""
     from dataclasses import replace
@@ -629,12 +651,18 @@ def run(
             samples=samples or cfg.engine.samples,
             seed=cfg.engine.seed if seed is None else seed,
         )
+        fleet = replace(
+            cfg.fleet,
+            name=cfg.fleet.name if fleet_name is None else fleet_name,
+            weight=fleet_weight or cfg.fleet.weight,
+        )
         cfg = replace(
             cfg,
             model_path=model_path or cfg.model_path,
             instance=instance or cfg.instance,
             engine=engine,
             zenoh=_zenoh_config(cfg.zenoh, mode, connect, listen, zenoh_config),
+            fleet=fleet,
         )
         check_config(cfg)
     except ConfigError as exc:
@@ -797,6 +825,17 @@ def status(as_json, timeout, mode, connect, listen, zenoh_config) -> None:
                     f"{w['last_progress_age_s']:.1f} s ago, scenes {w['scenes']}, inbox "
                     f"{w['inbox_depth']}"
                 )
+            if s.get("fleet"):
+                f = s["fleet"]
+                served = f["served_scenes"]
+                click.echo(
+                    f"  fleet {f['name']} (epoch {f['epoch']}, {len(f['members'])} members, "
+                    f"weight {f['weight']:g}): serves {len(served)} scenes, "
+                    f"{sum(served.values())} tracks; standby {f['standby_scenes']} scenes; "
+                    f"taken over {f['scenes_taken_over']}, handed over {f['scenes_handed_over']}"
+                )
+                for scene, tracks in served.items():
+                    click.echo(f"    {scene}: {tracks} tracks")
     sys.exit(0 if found else 1)
 
 

@@ -214,6 +214,7 @@ class KeysConfig:
     compact: str = "starnet/compact"  # samples as float16 offsets, <compact>/<scene>
     summaries: str = "starnet/summary"  # mean and covariance only, <summaries>/<scene>
     alive: str = "starnet/alive"  # liveliness token <alive>/<instance>
+    fleet: str = "starnet/fleet"  # members' tokens <fleet>/<name>/<instance>/<weight>
     status: str = "starnet/status"  # status queryable <status>/<instance>
 
     def __post_init__(self):
@@ -379,6 +380,23 @@ class Ros2Config:
 
 
 @dataclass(frozen=True)
+class FleetConfig:
+    """Daemons started with the same fleet name share the scenes (serve/fleet.py)."""
+
+    name: str = ""  # "" = no fleet: this daemon serves every scene it receives
+    weight: float = _range(1.0, above=0)  # this member's share of the scenes, relative
+    # a member that loses a scene serves it until the new owner took it, at most this long
+    handover_timeout_s: float = _range(2.0, above=0)
+
+    def __post_init__(self):
+        _validate(self)
+        if self.name and not all(c.isalnum() or c in "-_." for c in self.name):
+            raise ConfigError(
+                f"name = {self.name!r}: expected letters, digits, '-', '_' or '.' (one key chunk)"
+            )
+
+
+@dataclass(frozen=True)
 class DaemonConfig:
     model_path: str = "models/best.pt"
     instance: str = ""  # "" = <hostname>-<pid>
@@ -386,6 +404,7 @@ class DaemonConfig:
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     keys: KeysConfig = field(default_factory=KeysConfig)
     ros2: Ros2Config = field(default_factory=Ros2Config)  # off unless [ros2] enabled = true
+    fleet: FleetConfig = field(default_factory=FleetConfig)  # off unless [fleet] name is set
     # larger detection payloads are rejected in the Zenoh callback, before they are copied
     max_message_bytes: int = _range(1 << 20, min=64)
     # scenes held at once (split evenly between the workers); a new scene beyond them evicts
@@ -472,11 +491,13 @@ _SECTIONS = {
     (DaemonConfig, "zenoh"): ZenohConfig,
     (DaemonConfig, "keys"): KeysConfig,
     (DaemonConfig, "ros2"): Ros2Config,
+    (DaemonConfig, "fleet"): FleetConfig,
 }
 
 
 def load_daemon_config(path: str | None = None) -> DaemonConfig:
-    """DaemonConfig from a TOML file (top-level keys, [engine], [zenoh], [keys], [ros2])."""
+    """DaemonConfig from a TOML file (top-level keys and its tables: [engine], [zenoh],
+    [keys], [ros2], [fleet])."""
     if not path:
         return DaemonConfig()
     import tomllib

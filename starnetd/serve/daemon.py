@@ -41,6 +41,7 @@ from starnetd.config import PREDICTION_TIERS, ConfigError, DaemonConfig
 from starnetd.engine.streaming import SceneEngine, TickPrediction
 from starnetd.model.checkpoint import CheckpointError, load_model
 from starnetd.serve.admission import Admission
+from starnetd.serve.fleet import Fleet, StandbyFrames, replay
 from starnetd.serve.ros2_side import Ros2Side
 from starnetd.serve.transport import DaemonTransport, TransportError
 from starnetd.wire.messages import (
@@ -232,6 +233,13 @@ class _SceneWorker:
         self._retired: Counter = Counter()  # counters of scenes forgotten or evicted
         self.latency = LatencyWindow()  # frame arrived -> its predictions published
         self.stages = {stage: LatencyWindow() for stage in STAGES}
+        # fleet mode: every scene's recent frames, for a takeover; scenes being handed over
+        # (-> when that began); scenes taken over, to announce at their first published tick
+        ec = daemon.engine_cfg
+        window_s = (ec.obs_len + ec.max_gap_ticks + 2) * ec.dt_s
+        self.standby = StandbyFrames(window_s, max_scenes)
+        self._handing_over: dict[str, float] = {}
+        self._to_announce: set[str] = set()
         self._log = daemon.log_limited
         self._refusals_logged = 0
         self._idle_every_s = min(1.0, cfg.scene_idle_s / 4)
@@ -296,6 +304,8 @@ class _SceneWorker:
         except MessageError as exc:
             return self._reject(exc.reason, scene, str(exc))
         clock.append(time.monotonic_ns())
+        if daemon.fleet is not None and not self._serves(scene, det):
+            return
         engine = self.engines.get(scene)
         new = engine is None
         if engine is None:
@@ -307,6 +317,8 @@ class _SceneWorker:
                     f"{self.max_scenes} scenes of worker {self.index} are all active",
                 )
             engine = SceneEngine(daemon.model, daemon.engine_cfg, fused=True)
+            if daemon.fleet is not None:
+                self._rebuild(scene, engine, det.stamp_s)
         if daemon.cfg.lossless:
             decode = "all"
         else:
@@ -346,6 +358,50 @@ class _SceneWorker:
             self.latency.add((done - frame.arrived_ns) / 1e6)
         if result.predictions:
             self._time_stages(clock, encode_ns, publish_ns)
+            if scene in self._to_announce and daemon.fleet is not None:
+                daemon.fleet.announce_took(scene, result.predictions[0].scene_tick)
+                self._to_announce.discard(scene)
+
+    # ---- fleet mode ----------------------------------------------------------------------
+
+    def _serves(self, scene: str, det: Detections) -> bool:
+        """Whether this member handles the frame (else it is only kept for a takeover): the
+        scene is ours, or it was ours and its new owner has not taken it yet."""
+        fleet = self.daemon.fleet
+        assert fleet is not None
+        now = time.monotonic()
+        self.standby.add(scene, det, now)
+        if fleet.owns(scene):
+            self._handing_over.pop(scene, None)
+            return True
+        if scene not in self.engines:
+            self.counters["frames_standby"] += 1
+            return False
+        started = self._handing_over.setdefault(scene, now)
+        taken = fleet.taken_since(scene, started)
+        if taken is None and now - started < self.daemon.cfg.fleet.handover_timeout_s:
+            return True  # serve on until the new owner has published
+        self._handing_over.pop(scene)
+        self._forget(scene)
+        self.counters["scenes_handed_over"] += 1
+        self.counters["frames_standby"] += 1
+        log.info(
+            "scene %r handed over to %s (%s)",
+            scene,
+            fleet.owner_of(scene),
+            "taken" if taken is not None else "timed out",
+        )
+        return False
+
+    def _rebuild(self, scene: str, engine: SceneEngine, stamp_s: float) -> None:
+        """A scene we take: replay its recent frames (fleet.replay), so the hub and encoder
+        state is what its previous owner had."""
+        frames = self.standby.before(scene, stamp_s)
+        replay(engine, frames)
+        self._to_announce.add(scene)
+        if frames:
+            self.counters["scenes_taken_over"] += 1
+            log.info("scene %r taken over (%d frames replayed)", scene, len(frames))
 
     def _time_stages(self, clock: list[int], encode_ns: int, publish_ns: int) -> None:
         """clock: arrived, queued, dequeued, decoded, ticked (monotonic ns)."""
@@ -400,6 +456,7 @@ class _SceneWorker:
 
     def _forget_idle_scenes(self, now: float) -> None:
         idle_s = self.daemon.cfg.scene_idle_s
+        self.standby.forget_idle(now, idle_s)
         while self.engines:
             scene = next(iter(self.engines))  # the least recently active
             if now - self._last_frame_at[scene] <= idle_s:
@@ -419,6 +476,8 @@ class _SceneWorker:
             "queued_bytes": self.inbox.queued_bytes,
             "scenes": len(self.engines),
             "tracks": sum(len(e.tracks) for e in self.engines.values()),
+            "served": {scene: len(e.tracks) for scene, e in self.engines.items()},
+            "standby_scenes": len(self.standby),
             "latency_ms": self.latency.values(),
             "stages_ms": {stage: w.values() for stage, w in self.stages.items()},
         }
@@ -453,6 +512,7 @@ class Daemon:
         )
         self.transport = transport
         self.ros2: Ros2Side | None = None  # when [ros2] is enabled, from start()
+        self.fleet: Fleet | None = None  # when [fleet] name is set, from start()
         # how a worker decodes a payload, by the codec its inbox entry names
         self.decoders: dict[str, Callable[..., Detections]] = {"msgpack": decode_detections}
         self.latest: dict[str, Latest] = {}  # written by the scene's owner, read by queries
@@ -474,6 +534,12 @@ class Daemon:
     def start(self) -> None:
         torch.set_num_threads(self.cfg.torch_threads)
         self.transport.open(self._on_detection, self._answer_predictions, self._status_bytes)
+        if self.cfg.fleet.name:
+            assert self.transport.session is not None  # open() succeeded
+            self.fleet = Fleet(
+                self.transport.session, self.cfg.keys, self.cfg.fleet, self.transport.instance
+            )
+            self.fleet.join()  # before the workers: the first frames go to their owners
         if self.cfg.ros2.enabled:
             self._start_ros2()
         for worker in self.workers:
@@ -491,7 +557,14 @@ class Daemon:
         self.ros2.start(lambda scene, size, read: self._on_detection(scene, size, read, "cdr"))
 
     def stop(self, timeout_s: float) -> None:
-        """Workers first (they may still publish), then the token and the session."""
+        """In a fleet, leave first and serve until our scenes are taken (or the handover
+        times out); then the workers (they may still publish), the token and the session."""
+        if self.fleet is not None:
+            self.fleet.leave()
+            deadline = time.monotonic() + self.cfg.fleet.handover_timeout_s + 0.5
+            while any(w.engines for w in self.workers) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            self.fleet.close()
         self.stopping.set()
         deadline = time.monotonic() + timeout_s
         for worker in self.workers:
@@ -555,7 +628,10 @@ class Daemon:
                 self._queries["bad"] += 1
             return [], f"tier={tier!r}: expected one of {', '.join(PREDICTION_TIERS)}"
         track = params.get("track")
-        scenes = sorted(s for s in list(self.latest) if wanted(s))
+        fleet = self.fleet
+        scenes = sorted(
+            s for s in list(self.latest) if wanted(s) and (fleet is None or fleet.owns(s))
+        )
         out: list[tuple[str, bytes]] = []
         size = matched = 0
         for scene in scenes:
@@ -672,6 +748,26 @@ class Daemon:
             "published": {t: counters[f"published_{t}"] for t in (*PREDICTION_TIERS, "none")},
             "internal_errors": counters["internal_errors"],
             "ros2": None if self.ros2 is None else self.ros2.status(),
+            "fleet": None if self.fleet is None else self._fleet_status(parts, counters),
+        }
+
+    def _fleet_status(self, parts: list[dict], counters: Counter) -> dict:
+        fleet = self.fleet
+        assert fleet is not None
+        served: dict[str, int] = {}
+        for p in parts:
+            served.update(p["served"])
+        return {
+            "name": self.cfg.fleet.name,
+            "weight": self.cfg.fleet.weight,
+            "epoch": fleet.epoch,
+            "membership_changes": fleet.changes,
+            "members": fleet.members(),
+            "served_scenes": dict(sorted(served.items())),  # scene -> tracks
+            "standby_scenes": sum(p["standby_scenes"] for p in parts),
+            "frames_standby": counters["frames_standby"],
+            "scenes_taken_over": counters["scenes_taken_over"],
+            "scenes_handed_over": counters["scenes_handed_over"],
         }
 
     def _status_bytes(self) -> bytes:
@@ -711,6 +807,10 @@ def check_config(cfg: DaemonConfig) -> None:
         if "*" in key or "$" in key:
             raise ConfigError(f"{name} = {key!r}: expected no wildcard (it names keys we own)")
     Admission(cfg)
+    if cfg.fleet.name and ("/" in instance or instance == "took"):
+        raise ConfigError(
+            f"instance = {instance!r}: a fleet member's name is one key chunk, not 'took'"
+        )
     if cfg.ros2.enabled:
         try:
             import starnetd.ros2  # noqa: F401  (rosbags, xxhash: the optional extra)

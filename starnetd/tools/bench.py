@@ -10,18 +10,27 @@ jitter; the cost of a tick does not depend on what the people do, only on how ma
   is possible in principle;
 * GEMM+σ: the part of a rollout no arrangement avoids with torch's kernels (its h GEMMs and
   gate sigmoids), timed at the tick's shapes;
-* tick: the streaming engine's push of one frame, steady state, every size in turn;
+* tick: the streaming engine's push of one frame, steady state, each size alone (its own
+  warm-up and measured ticks, one size after the other): what one scene of N costs;
+* tick, sizes interleaved: the same with the sizes taking one tick each in turn, so that the
+  machine's drift falls on every size alike; each size then finds its caches evicted by the
+  others, so it reads higher than one scene alone (kept beside it to show that effect);
 * flat: the same at tick 10 and at tick ``long_tick`` of one long scene (encoder-only ticks in
   between, which leave the state exactly as decoded ticks would), measured in turn;
-* pairwise: a Social-GAN-style pooling model of the same LSTM sizes whose decoder pools over
-  all pairs at every step (2 -> 16 embedding, MLP to 512, bottleneck 8, max over neighbours),
-  random weights: only its cost matters;
+* Social GAN as published: the generator of its released pretrained models (social_gan.py:
+  pool once after encoding; embedding 16, hidden 32, bottleneck 8, mlp 64, the pool's 512-wide
+  hidden layer), K = 20 as 20 scenes in one call, random weights: only its cost matters;
+* pairwise pooling at every decoder step: a heavier variant, not Social GAN as published, of
+  StarNet's LSTM sizes (64) whose decoder pools over all pairs at every step (2 -> 16
+  embedding, MLP to 512, bottleneck 8, max over neighbours), random weights; the issue 6
+  target "20 x faster than pairwise" is against this one;
 * memory per track: preallocated state per slot plus the track's Python record;
 * e2e / capacity: through the daemon over Zenoh on loopback (bench_zenoh.py).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import gc
 import logging
@@ -41,6 +50,16 @@ from starnetd.engine.streaming import SceneEngine
 from starnetd.model.fused import chunk_samples
 from starnetd.model.starnet import StarNet
 from starnetd.tools.sim import WalkerScene
+from starnetd.tools.social_gan import SocialGanConfig, SocialGanGenerator
+
+# What run_bench times: a tick's cost does not depend on the weights. The tiers, which report
+# prediction errors, use a trained checkpoint and name it themselves.
+BENCH_MODEL = "random-init StarNet, default ModelConfig (timing only)"
+SOCIAL_GAN_LABEL = (
+    "Social GAN (as published: pool once after encoding; embedding 16, hidden 32, "
+    "bottleneck 8, mlp 64, pool MLP 48 → 512 → 8)"
+)
+PAIRWISE_LABEL = "pairwise pooling at every decoder step (heavier than Social GAN)"
 
 log = logging.getLogger(__name__)
 
@@ -155,11 +174,20 @@ def _timed_push(scene: WalkerScene, engine: SceneEngine, k: int):
 
 
 def engine_ticks_ms(
-    model: StarNet, sizes, samples: int = 20, warm: int = 10, measured: int = 20, seed: int = 0
+    model: StarNet,
+    sizes,
+    samples: int = 20,
+    warm: int = 10,
+    measured: int = 20,
+    seed: int = 0,
+    interleaved: bool = False,
 ) -> dict:
-    """Median steady-state tick of one scene of each size, {N: ms}. The sizes take one tick
-    each in turn, so that the machine's drift falls on every size alike (ratios between sizes,
-    like cost(1000) / cost(100), are what the targets compare)."""
+    """Median steady-state tick of one scene of each size, {N: ms}.
+
+    By default each size runs alone, its warm-up and measured ticks before the next size
+    starts: what one scene of N costs. ``interleaved`` has the sizes take one tick each in
+    turn instead, so that the machine's drift falls on every size alike, at the price of each
+    tick finding its caches evicted by the other sizes' (a higher figure than alone)."""
     runs = {
         n: (
             WalkerScene(n, seed),
@@ -168,11 +196,21 @@ def engine_ticks_ms(
         for n in sizes
     }
     times: dict = {n: [] for n in sizes}
-    for k in range(warm + measured):
-        for n, (scene, engine) in runs.items():
-            seconds, r = _timed_push(scene, engine, k)
-            times[n].append(seconds)
-            assert r.accepted and (k < 2 or r.predictions), r.detail
+
+    def tick(n: int, k: int) -> None:
+        scene, engine = runs[n]
+        seconds, r = _timed_push(scene, engine, k)
+        times[n].append(seconds)
+        assert r.accepted and (k < 2 or r.predictions), r.detail
+
+    if interleaved:
+        for k in range(warm + measured):
+            for n in sizes:
+                tick(n, k)
+    else:
+        for n in sizes:
+            for k in range(warm + measured):
+                tick(n, k)
     return {n: 1e3 * statistics.median(t[warm:]) for n, t in times.items()}
 
 
@@ -225,7 +263,8 @@ def memory_per_track_bytes(model: StarNet, n: int = 500) -> dict:
 
 
 class PairwisePooling(nn.Module):
-    """Social-GAN-style pooling over all pairs (Gupta et al. 2018, PoolHiddenNet), per sample."""
+    """PoolHiddenNet-style pooling over all pairs (Gupta et al. 2018), per sample; here used at
+    every decoder step, heavier than Social GAN as published (social_gan.py)."""
 
     def __init__(self, hidden: int = 64, embed: int = 16, mlp: int = 512, bottleneck: int = 8):
         super().__init__()
@@ -243,7 +282,8 @@ class PairwisePooling(nn.Module):
 
 
 class PairwiseModel(nn.Module):
-    """Same encoder/decoder sizes as StarNet; the hub replaced by pairwise pooling."""
+    """Same encoder/decoder sizes as StarNet; the hub replaced by pairwise pooling at every
+    decoder step (the "pairwise" of issue 6's target; heavier than Social GAN as published)."""
 
     def __init__(self, hidden: int = 64, noise: int = 8, bottleneck: int = 8):
         super().__init__()
@@ -283,6 +323,30 @@ def pairwise_tick_ms(n: int, samples: int = 20, pred_len: int = 12, steps: int =
             p, d, hs, cs = model.decode_step(p, d, z, hs, cs, samples, n)
             times.append(time.perf_counter() - t)
     return 1e3 * (enc + pred_len * statistics.median(times))
+
+
+def social_gan_ms(
+    n: int, samples: int = 20, calls: int = 3, warm: int = 1, cfg: SocialGanConfig | None = None
+) -> float:
+    """Median ms of one Social GAN generator call (social_gan.py) predicting ``samples``
+    futures of a scene of n walkers, as ``samples`` scenes in one call, float32, no_grad, at
+    torch's current thread count."""
+    torch.manual_seed(0)
+    model = SocialGanGenerator(cfg).eval()
+    scene = WalkerScene(n)
+    obs_traj = torch.tensor(
+        [[d[1:] for d in scene.frame(k)[1]] for k in range(model.cfg.obs_len)],
+        dtype=torch.float32,
+    )  # [obs_len, N, 2]
+    noise = torch.randn(samples, model.cfg.noise_dim)
+    times = []
+    with torch.no_grad():
+        for i in range(warm + calls):
+            t = time.perf_counter()
+            model(obs_traj, samples, noise)
+            if i >= warm:
+                times.append(time.perf_counter() - t)
+    return 1e3 * statistics.median(times)
 
 
 def codec_us(repeats: int = 200) -> dict:
@@ -384,6 +448,7 @@ def tier_figures(model_path: str = "models/best.pt", n: int = 100, repeats: int 
         samples=pred.samples,
     )
     out: dict = {
+        "model": model_path,
         "tracks": len(pred.track_ids),
         "samples": int(pred.samples.shape[0]),
         "cpu": cpu_info(),
@@ -408,8 +473,8 @@ def tier_figures(model_path: str = "models/best.pt", n: int = 100, repeats: int 
 
 def format_tiers(r: dict) -> str:
     lines = [
-        f"{r['tracks']} tracks, K = {r['samples']}, T = 12, the shipped model's predictions of "
-        f"walkers; {cpu_line(r['cpu'])}",
+        f"{r['tracks']} tracks, K = {r['samples']}, T = 12, the shipped model's "
+        f"({r.get('model', 'models/best.pt')}) predictions of walkers; {cpu_line(r['cpu'])}",
         "",
         "| tier | bytes per tick | KB/s per scene at 2.5 Hz | encode µs | decode µs "
         "| largest error |",
@@ -440,6 +505,7 @@ def run_bench(
     sizes = [1, 10, 50, 100, 200, 500] if quick else [1, 10, 50, 100, 200, 500, 1000]
     out: dict = {
         "cpu": cpu_info(),
+        "model": BENCH_MODEL,
         "threads": threads,
         "samples": cfg.samples,
         "pred_len": cfg.pred_len,
@@ -449,6 +515,8 @@ def run_bench(
         "python": sys.version.split()[0],
         "floor_ms": {},
         "tick_ms": {},
+        "tick_interleaved_ms": {},
+        "social_gan_ms": {},
         "pairwise_ms": {},
         "gflop_per_tick": {},
         "fused_gflop_per_tick": {},
@@ -464,10 +532,11 @@ def run_bench(
         )
         out["kernel_bound_ms"][n] = kernel_bound_ms(model.cfg, n, cfg.samples, cfg.pred_len)
         out["floor_ms"][n] = floor_ms(model.cfg, n, cfg.samples, cfg.pred_len, cfg.obs_len)
-    progress(f"ticks of N = {sizes}, in turn")
-    out["tick_ms"] = engine_ticks_ms(
-        model, sizes, warm=5 if quick else 10, measured=5 if quick else 20
-    )
+    ticks = dict(warm=5 if quick else 10, measured=5 if quick else 20)
+    progress(f"ticks of N = {sizes}, each size alone")
+    out["tick_ms"] = engine_ticks_ms(model, sizes, **ticks)
+    progress(f"ticks of N = {sizes}, interleaved")
+    out["tick_interleaved_ms"] = engine_ticks_ms(model, sizes, **ticks, interleaved=True)
     long_tick = 500 if quick else 10_000
     out["flat"] = {"long_tick": long_tick}
     for n in [10, 100] if quick else [1, 10, 100, 500]:
@@ -491,17 +560,25 @@ def run_bench(
         # daemon also gives the end-to-end latencies.
         out["capacity_by_split"] = {}
         splits = ((1, threads), (threads, 1)) if threads > 1 and not quick else ((1, threads),)
+        progress("end-to-end latency over Zenoh, with the daemon's stage breakdown")
+        out["e2e_ms"] = e2e_latency(threads, 1, quick=quick)
         for workers, per_worker in splits:
             daemon = DaemonProcess(per_worker, workers)
             try:
-                if "e2e_ms" not in out:
-                    progress("end-to-end latency over Zenoh")
-                    out["e2e_ms"] = e2e_latency(daemon, quick=quick)
                 progress(f"capacity at 2.5 Hz: {workers} worker(s) x {per_worker} torch thread(s)")
                 out["capacity_by_split"][f"{workers}x{per_worker}"] = capacity_tracks(daemon, quick)
             finally:
                 daemon.close()
         out["capacity_tracks"] = max(out["capacity_by_split"].values())
+    # Social GAN at N = 500 is seconds of compute a call (its pool goes through in 8 MB chunks,
+    # so little memory): after the daemon's figures, before the pairwise model's 10 GB steps.
+    out["social_gan_config"] = dataclasses.asdict(SocialGanConfig())
+    for n in (10, 100, 200, 500):
+        progress(f"N={n}: Social GAN as published")
+        # at N = 500 the smaller sizes' calls have warmed the same kernels and chunk shapes,
+        # and a call takes seconds: one measured call (--quick) or two, no warm-up
+        calls = (1 if quick else 2) if n >= 500 else 3
+        out["social_gan_ms"][n] = social_gan_ms(n, calls=calls, warm=0 if n >= 500 else 1)
     # Last: at N = 500 the pairwise model allocates ~10 GB per step, and the machine is slower
     # for a while after that (measured: small-N ticks twice as slow), which must not touch
     # the figures above.
@@ -548,9 +625,13 @@ def target_lines(r: dict) -> list[str]:
             f"{tick[1000] / tick[100]:.2f}",
             tick[1000] <= 11 * tick[100],
         )
-    if 200 in r["pairwise_ms"] and 200 in tick:
+    if 200 in r.get("pairwise_ms", {}) and 200 in tick:
         ratio = r["pairwise_ms"][200] / tick[200]
-        add("≥ 20 × faster than pairwise at N = 200", f"{ratio:.0f} ×", ratio >= 20)
+        add(
+            "≥ 20 × faster than pairwise at N = 200 (pooling at every decoder step)",
+            f"{ratio:.0f} ×",
+            ratio >= 20,
+        )
     if "capacity_tracks" in r:
         budget = 1e3 * r.get("dt_s", 0.4) / 30  # ms per scene of 100 for 3,000 tracks
         why = (
@@ -570,15 +651,57 @@ def target_lines(r: dict) -> list[str]:
     return checks
 
 
+def social_gan_lines(r: dict) -> list[str]:
+    """Social GAN as published against our tick, one line per size: information, not a target
+    (issue 6's target is against the heavier per-step pairwise model)."""
+    tick, sgan = r["tick_ms"], r.get("social_gan_ms", {})
+    ratios = [f"N = {n}: {sgan[n] / tick[n]:.1f} ×" for n in sgan if n in tick]
+    if not ratios:
+        return []
+    return [f"- {SOCIAL_GAN_LABEL} / tick, for information (not a target): " + ", ".join(ratios)]
+
+
+def format_baselines(r: dict) -> list[str]:
+    """The baselines' ms per call (K samples of one scene) and their ratio to our tick, one row
+    per model, one column per size timed."""
+    tick = r["tick_ms"]
+    rows = [
+        (label, ms)
+        for label, ms in (
+            (SOCIAL_GAN_LABEL, r.get("social_gan_ms", {})),
+            (PAIRWISE_LABEL, r.get("pairwise_ms", {})),
+        )
+        if any(n in tick for n in ms)
+    ]
+    sizes = sorted({n for _, ms in rows for n in ms if n in tick})
+    if not sizes:
+        return []
+    lines = [
+        f"Baselines, K = {r['samples']} samples of one scene, the same threads, random weights "
+        "(only their cost matters): ms per call (× our tick)",
+        "",
+        "| model | " + " | ".join(f"N = {n}" for n in sizes) + " |",
+        "|---|" + "---|" * len(sizes),
+        "| StarNet tick (this table's `tick ms`) | "
+        + " | ".join(f"{tick[n]:.2f}" for n in sizes)
+        + " |",
+    ]
+    for label, ms in rows:
+        cells = [f"{ms[n]:.1f} ({ms[n] / tick[n]:.1f}×)" if n in ms else "" for n in sizes]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def format_table(r: dict) -> str:
     lines = [
         cpu_line(r["cpu"]) if "cpu" in r else "CPU: not recorded",
+        f"model: {r.get('model', 'not recorded')}",
         "",
         f"threads {r['threads']}, K={r['samples']}, pred_len {r['pred_len']}, torch {r['torch']}",
         "",
         "| N | GFLOP/tick | fused GFLOP/tick | floor ms | GEMM+σ ms | tick ms | "
-        "tick / floor | pairwise ms | pairwise / tick |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "tick / floor | tick ms, sizes interleaved |",
+        "|---|---|---|---|---|---|---|---|",
     ]
 
     def cell(key: str, n: int, fmt: str) -> str:
@@ -586,14 +709,20 @@ def format_table(r: dict) -> str:
         return "" if value is None else format(value, fmt)
 
     for n in r["tick_ms"]:
-        pw = r["pairwise_ms"].get(n)
         tick, floor = r["tick_ms"][n], r["floor_ms"][n]
         lines.append(
             f"| {n} | {r['gflop_per_tick'][n]:.3f} | {cell('fused_gflop_per_tick', n, '.3f')} | "
             f"{floor:.2f} | {cell('kernel_bound_ms', n, '.2f')} | {tick:.2f} | "
-            f"{tick / floor:.2f} | {'' if pw is None else f'{pw:.1f}'} | "
-            f"{'' if pw is None else f'{pw / tick:.1f}x'} |"
+            f"{tick / floor:.2f} | {cell('tick_interleaved_ms', n, '.2f')} |"
         )
+    lines += [
+        "",
+        "`tick ms`: each size alone, its own warm-up and measured ticks; `sizes interleaved`: "
+        "the sizes one tick each in turn, each finding its caches evicted by the others'.",
+    ]
+    baselines = format_baselines(r)
+    if baselines:
+        lines += ["", *baselines]
     flat = r["flat"]
     lt = flat["long_tick"]
     lines += ["", f"| N | tick 10 ms | tick {lt} ms |", "|---|---|---|"]
@@ -620,9 +749,30 @@ def format_table(r: dict) -> str:
     for name, v in r["codec_us"].items():
         lines.append(f"| {name} | {v['bytes']} | {v['encode_us']:.0f} | {v['decode_us']:.0f} |")
     if "e2e_ms" in r:
-        lines += ["", "| end-to-end case | p50 ms | p99 ms |", "|---|---|---|"]
+        stage_names = ("inbox", "decode", "tick", "encode", "publish", "total")
+        lines += [
+            "",
+            "End to end (detection put -> prediction received) and the daemon's stages "
+            "(status `stages_ms`), p50 / p99 ms:",
+            "",
+            "| case | end to end | " + " | ".join(stage_names) + " | e2e - daemon total |",
+            "|---|---|" + "---|" * len(stage_names) + "---|",
+        ]
         for case, v in r["e2e_ms"].items():
-            lines.append(f"| {case} | {v['p50']:.1f} | {v['p99']:.1f} |")
+            stages = v.get("stages_ms", {})
+            cells = [
+                f"{stages[s]['p50']:.1f} / {stages[s]['p99']:.1f}"
+                if stages.get(s, {}).get("p50") is not None
+                else ""
+                for s in stage_names
+            ]
+            total = stages.get("total", {}).get("p50")
+            rest = "" if total is None else f"{v['p50'] - total:.1f}"
+            lines.append(
+                f"| {case} | {v['p50']:.1f} / {v['p99']:.1f} | "
+                + " | ".join(cells)
+                + f" | {rest} |"
+            )
         splits = ", ".join(
             f"{split.replace('x', ' worker(s) x ')} thread(s): {tracks}"
             for split, tracks in r.get("capacity_by_split", {}).items()
@@ -632,5 +782,11 @@ def format_table(r: dict) -> str:
             f"capacity at 2.5 Hz: {r['capacity_tracks']} tracks"
             + (f" (scenes of 100; {splits})" if splits else ""),
         ]
-    lines += ["", "Targets (issue 6), from the figures above:", "", *target_lines(r)]
+    lines += [
+        "",
+        "Targets (issue 6), from the figures above:",
+        "",
+        *target_lines(r),
+        *social_gan_lines(r),
+    ]
     return "\n".join(lines)

@@ -20,6 +20,7 @@ import zenoh
 from starnetd.config import (
     DaemonConfig,
     EngineConfig,
+    FleetConfig,
     KeysConfig,
     Ros2Config,
     ZenohConfig,
@@ -209,7 +210,13 @@ def test_example_toml_loads_and_sets_every_key_but_the_checkpoints():
     config = load_daemon_config(str(DEPLOY / "starnetd.toml"))
     assert isinstance(config, DaemonConfig)
     raw = tomllib.loads((DEPLOY / "starnetd.toml").read_text())
-    tables = {"engine": EngineConfig, "zenoh": ZenohConfig, "keys": KeysConfig, "ros2": Ros2Config}
+    tables = {
+        "engine": EngineConfig,
+        "zenoh": ZenohConfig,
+        "keys": KeysConfig,
+        "ros2": Ros2Config,
+        "fleet": FleetConfig,
+    }
     assert set(raw) == {f.name for f in fields(DaemonConfig)}
     for table, cls in tables.items():
         expected = {f.name for f in fields(cls)} - (
@@ -217,6 +224,8 @@ def test_example_toml_loads_and_sets_every_key_but_the_checkpoints():
         )
         assert set(raw[table]) == expected, table
     assert config.shutdown_timeout_s < 5  # below the unit's TimeoutStopSec
+    # a fleet member first serves until its scenes are taken (Daemon.stop), then stops
+    assert config.fleet.handover_timeout_s + 0.5 + config.shutdown_timeout_s < 5
     zenoh_conf = load_json5("zenoh-client.json5")
     assert config.zenoh.mode == zenoh_conf["mode"]
     assert list(config.zenoh.connect) == zenoh_conf["connect"]["endpoints"]

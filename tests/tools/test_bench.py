@@ -5,6 +5,12 @@ import torch
 from starnetd.config import ModelConfig
 from starnetd.model.starnet import StarNet
 from starnetd.tools import bench
+from starnetd.tools.social_gan import (
+    PoolHiddenNet,
+    SocialGanConfig,
+    SocialGanGenerator,
+    social_gan_flops,
+)
 
 
 def test_tick_flops_counts_the_gate_matmuls():
@@ -33,6 +39,12 @@ def test_engine_and_pairwise_tick_run_and_scale(tmp_path):
     torch.manual_seed(0)
     model = StarNet().eval()
     assert bench.engine_tick_ms(model, 5, samples=4, warm=3, measured=3) > 0
+    for interleaved in (False, True):
+        ticks = bench.engine_ticks_ms(
+            model, [2, 5], samples=2, warm=3, measured=2, interleaved=interleaved
+        )
+        assert set(ticks) == {2, 5} and min(ticks.values()) > 0
+    assert bench.social_gan_ms(5, samples=2, calls=1) > 0
     assert bench.pairwise_tick_ms(5, samples=2, pred_len=2, steps=1) > 0
     assert bench.floor_ms(model.cfg, 5, 4, 12, 8) > 0
     assert bench.kernel_bound_ms(model.cfg, 5, 4, 12) > 0
@@ -56,12 +68,27 @@ def test_table_renders_every_measured_size():
         "fused_gflop_per_tick": {1: 0.05, 10: 0.1},
         "kernel_bound_ms": {10: 1.5},
         "pairwise_ms": {10: 80.0},
+        "tick_interleaved_ms": {1: 2.5, 10: 5.0},
+        "social_gan_ms": {10: 6.0},
+        "model": bench.BENCH_MODEL,
+        "cpu": {"model": "Test CPU", "capability": "AVX2", "cores": 2},
         "flat": {"long_tick": 100, 10: {"tick_10_ms": 4.0, "tick_100_ms": 4.1}},
         "memory_per_track": {"total_bytes": 4096, "state_bytes": 4096, "python_bytes": 0},
         "codec_us": {"detections_100": {"bytes": 10, "encode_us": 1, "decode_us": 1}},
     }
     table = bench.format_table(r)
-    assert "| 10 | 0.200 | 0.100 | 2.00 | 1.50 | 4.00 | 2.00 | 80.0 | 20.0x |" in table
+    assert "| 10 | 0.200 | 0.100 | 2.00 | 1.50 | 4.00 | 2.00 | 5.00 |" in table
+    assert "| 1 | 0.100 | 0.050 | 1.00 |  | 2.00 | 2.00 | 2.50 |" in table
+    # every table names the CPU and the model it timed
+    assert "CPU: Test CPU, 2 cores, torch capability AVX2" in table
+    assert "model: random-init StarNet, default ModelConfig (timing only)" in table
+    assert "| model | N = 10 |" in table
+    assert "| StarNet tick (this table's `tick ms`) | 4.00 |" in table
+    assert f"| {bench.SOCIAL_GAN_LABEL} | 6.0 (1.5×) |" in table
+    assert f"| {bench.PAIRWISE_LABEL} | 80.0 (20.0×) |" in table
+    assert f"- {bench.SOCIAL_GAN_LABEL} / tick, for information (not a target): N = 10: 1.5 ×" in (
+        table
+    )
     assert "| 10 | 4.00 | 4.10 |" in table
     assert (
         "- N = 10, tick ≤ 2 ms: 4.00 ms: not met (GEMM+σ alone is 1.50 ms, the floor 2.00 ms)"
@@ -84,12 +111,76 @@ def test_table_renders_every_measured_size():
         floor_ms={10: 2.0, 100: 2.0, 1000: 20.0},
         gflop_per_tick={10: 0.2, 100: 2.0, 1000: 20.0},
         capacity_tracks=3000,
+        pairwise_ms={200: 100.0},
+        social_gan_ms={},
     )
+    r["tick_ms"][200], r["floor_ms"][200], r["gflop_per_tick"][200] = 4.0, 3.0, 4.0
     table = bench.format_table(r)
+    assert "Social GAN (as published" not in table  # not timed: no row, no ratio line
+    assert f"| {bench.PAIRWISE_LABEL} | 100.0 (25.0×) |" in table
     for line in (
+        "- ≥ 20 × faster than pairwise at N = 200 (pooling at every decoder step): 25 ×: met",
         "- N = 100, tick ≤ 2 × floor: 1.50 ×: met",
         "- N = 10, tick ≤ 2 ms: 1.90 ms: met",
         "- cost(1000) / cost(100) ≤ 11: 10.00: met",
         "- capacity ≥ 3,000 tracks at 2.5 Hz: 3000 tracks: met",
     ):
         assert line in table, line
+
+
+def test_social_gan_predicts_k_futures_of_every_person():
+    torch.manual_seed(0)
+    cfg = SocialGanConfig(pred_len=5)
+    model = SocialGanGenerator(cfg).eval()
+    obs_traj = torch.cumsum(torch.randn(cfg.obs_len, 6, 2), dim=0)  # [obs_len, N, 2]
+    with torch.no_grad():
+        pred = model(obs_traj, samples=3)
+    assert pred.shape == (3, 5, 6, 2)  # [K, T, N, 2]
+    assert torch.isfinite(pred).all()
+    # the K samples differ only by their noise: one vector per sample, shared by the scene
+    noise = torch.randn(1, cfg.noise_dim)
+    with torch.no_grad():
+        same = model(obs_traj, samples=2, noise=noise.repeat(2, 1))
+    torch.testing.assert_close(same[0], same[1])
+
+
+def test_social_gan_is_equivariant_to_the_order_of_people():
+    torch.manual_seed(1)
+    cfg = SocialGanConfig(pred_len=4)
+    model = SocialGanGenerator(cfg).eval()
+    obs_traj = torch.cumsum(torch.randn(cfg.obs_len, 7, 2), dim=0)
+    perm = torch.randperm(7)
+    noise = torch.randn(2, cfg.noise_dim)
+    with torch.no_grad():
+        pred = model(obs_traj, samples=2, noise=noise)
+        pred_perm = model(obs_traj[:, perm], samples=2, noise=noise)
+    torch.testing.assert_close(pred_perm, pred[:, :, perm])
+    # and the pool alone, in every chunking of its pairs (whole scenes, rows of one scene)
+    h, pos = torch.randn(3, 7, cfg.encoder_h_dim), torch.randn(3, 7, 2)
+    pool = PoolHiddenNet(cfg).eval()
+    with torch.no_grad():
+        pooled = pool(h, pos)
+        for max_pairs in (1, 10, 49, 100):
+            pool.max_pairs = max_pairs
+            torch.testing.assert_close(pool(h, pos), pooled)
+            torch.testing.assert_close(pool(h[:, perm], pos[:, perm]), pooled[:, perm])
+
+
+def test_social_gan_pools_over_all_pairs_once():
+    """Its cost grows with N^2: the pool's MLP sees K * N^2 pairs, once per call."""
+    cfg = SocialGanConfig(pred_len=3)
+    model = SocialGanGenerator(cfg).eval()
+    seen = []
+    model.pool_net.mlp_pre_pool[0].register_forward_hook(
+        lambda module, args, out: seen.append(args[0].shape[:-1].numel())
+    )
+    for n in (4, 8, 16):
+        seen.clear()
+        with torch.no_grad():
+            model(torch.randn(cfg.obs_len, n, 2), samples=5)
+        assert sum(seen) == 5 * n * n
+    flops = [social_gan_flops(cfg, n, 20) for n in (100, 200)]
+    assert flops[1]["pool"] == 4 * flops[0]["pool"]
+    assert flops[1]["rest"] == 2 * flops[0]["rest"]
+    # at N = 100 the pool is nearly all of it: 48 * 512 + 512 * 8 multiply-adds per pair
+    assert flops[0]["pool"] > 20 * flops[0]["rest"]

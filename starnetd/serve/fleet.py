@@ -1,0 +1,254 @@
+"""A fleet of daemons sharing the scenes (``run --fleet NAME``): membership, ownership, handover.
+
+Zenoh does the distributed part. Each member holds a liveliness token
+``<fleet>/<name>/<instance>/<weight>`` and watches the others' (a liveliness subscriber with
+history), so every member knows the same set of members a moment after it changes, with no
+coordinator. A scene's owner is chosen by weighted rendezvous (highest random weight) hashing of
+(scene, member): deterministic, and when a member comes or goes only the scenes it wins or held
+move (each member's share is about its weight over the total).
+
+Every member receives every scene's frames. A member that does not own a scene only keeps its
+recent frames (``StandbyFrames``, no LSTM work); when it becomes the owner it rebuilds the hub
+and encoder state by replaying those frames through a fresh engine without decoding, and
+publishes from the next tick. Noise is keyed by (seed, track, tick), so its predictions are
+those the previous owner would have published.
+
+Handover without a gap: the member that loses a scene keeps serving it until the new owner
+says it took it (a small message on ``<fleet>/<name>/took/<scene>`` after its first published
+tick) or ``handover_timeout_s`` passed (the new owner never came); at most one tick is then
+published by both. A member leaving on SIGTERM withdraws its token first and serves until its
+scenes are taken.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import math
+import threading
+import time
+from collections import OrderedDict, deque
+
+import zenoh
+
+from starnetd.config import FleetConfig, KeysConfig
+from starnetd.wire.messages import Detections
+
+log = logging.getLogger(__name__)
+
+
+def _unit_hash(scene: str, instance: str) -> float:
+    """A uniform number in (0, 1) from (scene, instance), the same on every machine."""
+    digest = hashlib.blake2b(f"{scene}\x00{instance}".encode(), digest_size=8).digest()
+    return (int.from_bytes(digest, "big") + 0.5) / 2**64
+
+
+def rendezvous_owner(scene: str, members: dict[str, float]) -> str | None:
+    """The member with the highest weighted score -w / ln(h(scene, member)) (weighted
+    rendezvous hashing: member i wins a share w_i / sum(w) of the scenes); None if none."""
+    best, best_score = None, -math.inf
+    for instance in sorted(members):
+        score = -members[instance] / math.log(_unit_hash(scene, instance))
+        if score > best_score:
+            best, best_score = instance, score
+    return best
+
+
+def membership_epoch(members: dict[str, float]) -> str:
+    """A short name of a membership, equal on every member that sees the same members."""
+    text = ",".join(f"{m}={w:g}" for m, w in sorted(members.items()))
+    return hashlib.blake2b(text.encode(), digest_size=4).hexdigest()
+
+
+class StandbyFrames:
+    """The recent decoded frames of each scene, for a takeover's replay: those within
+    ``window_s`` of the scene's newest frame, for at most ``max_scenes`` scenes (the one heard
+    from longest ago goes first)."""
+
+    def __init__(self, window_s: float, max_scenes: int):
+        self.window_s, self.max_scenes = window_s, max_scenes
+        self._frames: OrderedDict[str, deque[Detections]] = OrderedDict()
+        self._seen: dict[str, float] = {}
+
+    def add(self, scene: str, det: Detections, now: float) -> None:
+        frames = self._frames.get(scene)
+        if frames is None:
+            frames = self._frames[scene] = deque()
+            while len(self._frames) > self.max_scenes:
+                self.forget(next(iter(self._frames)))
+        self._frames.move_to_end(scene)
+        self._seen[scene] = now
+        if frames and det.stamp_s < frames[-1].stamp_s - self.window_s:
+            frames.clear()  # the scene's clock restarted: the old frames are another stream
+        frames.append(det)
+        while frames and frames[0].stamp_s < det.stamp_s - self.window_s:
+            frames.popleft()
+
+    def before(self, scene: str, stamp_s: float) -> list[Detections]:
+        """The kept frames older than stamp_s (the frame being handled is not replayed)."""
+        return [d for d in self._frames.get(scene, ()) if d.stamp_s < stamp_s]
+
+    def forget(self, scene: str) -> None:
+        self._frames.pop(scene, None)
+        self._seen.pop(scene, None)
+
+    def forget_idle(self, now: float, idle_s: float) -> None:
+        while self._frames:
+            scene = next(iter(self._frames))  # heard from longest ago
+            if now - self._seen[scene] <= idle_s:
+                return
+            self.forget(scene)
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+
+def replay(engine, frames: list[Detections]) -> None:
+    """Bring a fresh SceneEngine to the state its scene's owner has: the frames, in order,
+    without decoding (the state is a function of the last obs_len ticks and their gaps, which
+    StandbyFrames' window covers). The replayed frames were counted when they arrived, so the
+    replay's own counters are dropped."""
+    for det in frames:
+        engine.push(det.stamp_s, det.tracks(), decode="none")
+    engine.counters.clear()
+
+
+class Fleet:
+    """This member's view of the fleet; thread-safe (Zenoh threads write, workers read)."""
+
+    def __init__(self, session: zenoh.Session, keys: KeysConfig, cfg: FleetConfig, instance: str):
+        self.cfg, self.instance = cfg, instance
+        self.prefix = f"{keys.fleet}/{cfg.name}"
+        self._session = session
+        self._lock = threading.Lock()
+        self._members: dict[str, float] = {}
+        self._owners: dict[str, str | None] = {}  # cache for the current membership
+        self._took: dict[str, tuple[str, int, float]] = {}  # scene -> (instance, tick, when)
+        self.changes = 0
+        self._token: zenoh.LivelinessToken | None = None
+        self._declared: list = []
+
+    # ---- lifecycle -----------------------------------------------------------------------
+
+    def join(self) -> None:
+        """Declare the token, watch the others' (history: those already there), listen for
+        takeovers, and wait for the current members so that the first frames are owned right."""
+        s = self._session
+        self._declared.append(
+            s.liveliness().declare_subscriber(f"{self.prefix}/*/*", self._on_token, history=True)
+        )
+        self._declared.append(s.declare_subscriber(f"{self.prefix}/took/**", self._on_took))
+        self._token = s.liveliness().declare_token(self._member_key(self.instance))
+        deadline = time.monotonic() + 5.0
+        for reply in s.liveliness().get(f"{self.prefix}/*/*", timeout=2.0):
+            if reply.ok is not None:
+                self._on_token(reply.ok)
+        while self.instance not in self.members() and time.monotonic() < deadline:
+            time.sleep(0.01)  # our own token, seen through the subscriber
+        log.info("fleet %s: members %s", self.cfg.name, self.members())
+
+    def leave(self) -> None:
+        """Withdraw the token: the others take our scenes over (we serve until they have)."""
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+            self._set(self.instance, None)
+
+    def close(self) -> None:
+        self.leave()
+        for decl in reversed(self._declared):
+            with contextlib.suppress(zenoh.ZError):  # gone with the session
+                decl.undeclare()
+        self._declared.clear()
+
+    # ---- membership ----------------------------------------------------------------------
+
+    def _member_key(self, instance: str) -> str:
+        return f"{self.prefix}/{instance}/{self.cfg.weight:g}"
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        rest = str(sample.key_expr)[len(self.prefix) + 1 :]
+        instance, _, weight = rest.rpartition("/")
+        if instance == "took" or not instance:
+            return
+        try:
+            w = float(weight)
+        except ValueError:
+            log.warning("fleet %s: member token %s has no weight", self.cfg.name, sample.key_expr)
+            return
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self._set(instance, None)
+        elif w > 0 and math.isfinite(w):
+            self._set(instance, w)
+
+    def _set(self, instance: str, weight: float | None) -> None:
+        with self._lock:
+            before = dict(self._members)
+            if weight is None:
+                self._members.pop(instance, None)
+            else:
+                self._members[instance] = weight
+            if self._members != before:
+                self._owners = {}
+                self.changes += 1
+                log.info(
+                    "fleet %s: %s %s (epoch %s, %d members)",
+                    self.cfg.name,
+                    instance,
+                    "left" if weight is None else "joined",
+                    membership_epoch(self._members),
+                    len(self._members),
+                )
+
+    def members(self) -> dict[str, float]:
+        with self._lock:
+            return dict(self._members)
+
+    def owner_of(self, scene: str) -> str | None:
+        with self._lock:
+            owner = self._owners.get(scene, "")
+            if owner == "":
+                owner = self._owners[scene] = rendezvous_owner(scene, self._members)
+            return owner
+
+    def owns(self, scene: str) -> bool:
+        return self.owner_of(scene) == self.instance
+
+    @property
+    def epoch(self) -> str:
+        with self._lock:
+            return membership_epoch(self._members)
+
+    # ---- handover ------------------------------------------------------------------------
+
+    def announce_took(self, scene: str, tick: int) -> None:
+        """We published our first tick of a scene that may have had another owner."""
+        self._session.put(
+            f"{self.prefix}/took/{scene}",
+            json.dumps({"scene": scene, "instance": self.instance, "tick": tick}),
+        )
+
+    def _on_took(self, sample: zenoh.Sample) -> None:
+        try:
+            m = json.loads(sample.payload.to_string())
+            scene, instance, tick = str(m["scene"]), str(m["instance"]), int(m["tick"])
+        except (ValueError, KeyError, TypeError):
+            log.warning(
+                "fleet %s: malformed takeover message on %s", self.cfg.name, sample.key_expr
+            )
+            return
+        if instance != self.instance:
+            with self._lock:
+                self._took[scene] = (instance, tick, time.monotonic())
+
+    def taken_since(self, scene: str, since: float) -> int | None:
+        """The tick from which the scene's current owner serves it, if it said so after
+        ``since`` (monotonic); else None."""
+        owner = self.owner_of(scene)
+        with self._lock:
+            took = self._took.get(scene)
+        if took is None or took[0] != owner or took[2] < since:
+            return None
+        return took[1]
