@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import signal
 import socket
@@ -378,8 +379,10 @@ class _SceneWorker:
             self.counters["frames_standby"] += 1
             return False
         started = self._handing_over.setdefault(scene, now)
-        taken = fleet.taken_since(scene, started)
-        if taken is None and now - started < self.daemon.cfg.fleet.handover_timeout_s:
+        dt_s = self.daemon.engine_cfg.dt_s
+        timeout_s = self.daemon.cfg.fleet.handover_timeout_s
+        taken = fleet.taken(scene, round(det.stamp_s / dt_s), math.ceil(2 * timeout_s / dt_s))
+        if taken is None and now - started < timeout_s:
             return True  # serve on until the new owner has published
         self._handing_over.pop(scene)
         self._forget(scene)
@@ -478,6 +481,7 @@ class _SceneWorker:
             "tracks": sum(len(e.tracks) for e in self.engines.values()),
             "served": {scene: len(e.tracks) for scene, e in self.engines.items()},
             "standby_scenes": len(self.standby),
+            "standby_whole": self.standby.whole(),
             "latency_ms": self.latency.values(),
             "stages_ms": {stage: w.values() for stage, w in self.stages.items()},
         }
@@ -539,7 +543,13 @@ class Daemon:
             self.fleet = Fleet(
                 self.transport.session, self.cfg.keys, self.cfg.fleet, self.transport.instance
             )
-            self.fleet.join()  # before the workers: the first frames go to their owners
+            self.fleet.watch()  # before the workers: the first frames go to their owners
+            if not self.fleet.members():
+                self.fleet.declare()  # the first member: nobody to take scenes from
+            else:  # a running fleet: declare once every scene's standby window is whole
+                threading.Thread(
+                    target=self._join_fleet_when_warm, name="starnetd-fleet-join", daemon=True
+                ).start()
         if self.cfg.ros2.enabled:
             self._start_ros2()
         for worker in self.workers:
@@ -571,6 +581,20 @@ class Daemon:
             worker.thread.join(max(0.0, deadline - time.monotonic()))
         self._close_ros2()
         self.transport.close()
+
+    def _join_fleet_when_warm(self) -> None:
+        """Declare our fleet token once the workers' standby frames cover every scene's window
+        (at the earliest one window after the start, at the latest three: a scene that went
+        quiet must not keep us out)."""
+        assert self.fleet is not None
+        window_s = self.workers[0].standby.window_s
+        started = time.monotonic()
+        while not self.stopping.wait(0.1):
+            waited = time.monotonic() - started
+            whole = all(w.part["standby_whole"] for w in self.workers)
+            if waited >= window_s and (whole or waited >= 3 * window_s):
+                self.fleet.declare()
+                return
 
     def _close_ros2(self) -> None:
         if self.ros2 is not None:

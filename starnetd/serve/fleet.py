@@ -17,7 +17,9 @@ Handover without a gap: the member that loses a scene keeps serving it until the
 says it took it (a small message on ``<fleet>/<name>/took/<scene>`` after its first published
 tick) or ``handover_timeout_s`` passed (the new owner never came); at most one tick is then
 published by both. A member leaving on SIGTERM withdraws its token first and serves until its
-scenes are taken.
+scenes are taken. A member that joins a running fleet first keeps every scene's frames until
+each scene's standby window is whole, and only then declares its token: a scene it takes is
+rebuilt from a full window, never from the few frames it has seen since it started.
 """
 
 from __future__ import annotations
@@ -71,17 +73,20 @@ class StandbyFrames:
         self.window_s, self.max_scenes = window_s, max_scenes
         self._frames: OrderedDict[str, deque[Detections]] = OrderedDict()
         self._seen: dict[str, float] = {}
+        self._first: dict[str, float] = {}  # the stamp since which a scene is kept whole
 
     def add(self, scene: str, det: Detections, now: float) -> None:
         frames = self._frames.get(scene)
         if frames is None:
             frames = self._frames[scene] = deque()
+            self._first[scene] = det.stamp_s
             while len(self._frames) > self.max_scenes:
                 self.forget(next(iter(self._frames)))
         self._frames.move_to_end(scene)
         self._seen[scene] = now
         if frames and det.stamp_s < frames[-1].stamp_s - self.window_s:
             frames.clear()  # the scene's clock restarted: the old frames are another stream
+            self._first[scene] = det.stamp_s
         frames.append(det)
         while frames and frames[0].stamp_s < det.stamp_s - self.window_s:
             frames.popleft()
@@ -93,6 +98,15 @@ class StandbyFrames:
     def forget(self, scene: str) -> None:
         self._frames.pop(scene, None)
         self._seen.pop(scene, None)
+        self._first.pop(scene, None)
+
+    def whole(self) -> bool:
+        """Whether every scene's window is complete: kept since at least window_s before its
+        newest frame (a member that joined only now has not seen enough of them yet)."""
+        return all(
+            frames[-1].stamp_s - self._first[scene] >= self.window_s
+            for scene, frames in self._frames.items()
+        )
 
     def forget_idle(self, now: float, idle_s: float) -> None:
         while self._frames:
@@ -128,32 +142,42 @@ class Fleet:
         self._took: dict[str, tuple[str, int, float]] = {}  # scene -> (instance, tick, when)
         self.changes = 0
         self._token: zenoh.LivelinessToken | None = None
+        self._left = False
         self._declared: list = []
 
     # ---- lifecycle -----------------------------------------------------------------------
 
-    def join(self) -> None:
-        """Declare the token, watch the others' (history: those already there), listen for
-        takeovers, and wait for the current members so that the first frames are owned right."""
+    def watch(self) -> None:
+        """Watch the members' tokens (history: those already there) and the takeovers, and
+        wait for the current members. Until ``declare``, this member owns nothing: it only
+        keeps every scene's frames."""
         s = self._session
         self._declared.append(
             s.liveliness().declare_subscriber(f"{self.prefix}/*/*", self._on_token, history=True)
         )
         self._declared.append(s.declare_subscriber(f"{self.prefix}/took/**", self._on_took))
-        self._token = s.liveliness().declare_token(self._member_key(self.instance))
-        deadline = time.monotonic() + 5.0
         for reply in s.liveliness().get(f"{self.prefix}/*/*", timeout=2.0):
             if reply.ok is not None:
                 self._on_token(reply.ok)
+
+    def declare(self) -> None:
+        """Become a member: the token (the others hand over our share), seen by us too."""
+        with self._lock:
+            if self._left:
+                return
+            self._token = self._session.liveliness().declare_token(self._member_key(self.instance))
+        deadline = time.monotonic() + 5.0
         while self.instance not in self.members() and time.monotonic() < deadline:
             time.sleep(0.01)  # our own token, seen through the subscriber
-        log.info("fleet %s: members %s", self.cfg.name, self.members())
+        log.info("fleet %s: joined; members %s", self.cfg.name, self.members())
 
     def leave(self) -> None:
         """Withdraw the token: the others take our scenes over (we serve until they have)."""
-        if self._token is not None:
-            self._token.undeclare()
-            self._token = None
+        with self._lock:
+            self._left = True
+            token, self._token = self._token, None
+        if token is not None:
+            token.undeclare()
             self._set(self.instance, None)
 
     def close(self) -> None:
@@ -243,12 +267,14 @@ class Fleet:
             with self._lock:
                 self._took[scene] = (instance, tick, time.monotonic())
 
-    def taken_since(self, scene: str, since: float) -> int | None:
-        """The tick from which the scene's current owner serves it, if it said so after
-        ``since`` (monotonic); else None."""
+    def taken(self, scene: str, tick: int, recent_ticks: int) -> int | None:
+        """The tick from which the scene's current owner said it serves the scene, if that
+        tick is within ``recent_ticks`` of ``tick`` (an older message is from an earlier
+        ownership of the same member); else None. A takeover message may arrive before the
+        member that loses the scene has noticed, so its time of arrival does not count."""
         owner = self.owner_of(scene)
         with self._lock:
             took = self._took.get(scene)
-        if took is None or took[0] != owner or took[2] < since:
+        if took is None or took[0] != owner or took[1] < tick - recent_ticks:
             return None
         return took[1]

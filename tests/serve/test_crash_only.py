@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -27,9 +26,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from zenoh_helpers import open_client, start, stop  # tests/serve is on sys.path (prepend mode)
 
-from starnetd.config import EngineConfig, ZenohConfig
-from starnetd.session import TransportError, open_session
+from starnetd.config import EngineConfig
 from starnetd.tools.loopback import loopback_endpoint
 from starnetd.wire.messages import decode_predictions, encode_detections
 
@@ -42,41 +41,9 @@ DT_S = 0.4
 pytestmark = pytest.mark.slow
 
 
-def start(args: list[str], log: Path) -> subprocess.Popen:
-    with log.open("w") as out:  # the child keeps its own descriptor
-        return subprocess.Popen(
-            [sys.executable, "-m", "starnetd.cli", "--log-level", "info", *args],
-            cwd=PROJECT,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
-
-
 def start_daemon(endpoint: str, log: Path) -> subprocess.Popen:
     args = ["--model", str(MODEL), "--mode", "client", "--connect", endpoint]
     return start(["run", *args, "--instance", INSTANCE], log)
-
-
-def open_client(endpoint: str, router: subprocess.Popen, timeout_s: float = 30.0):
-    """A client session of the router, once the router accepts connections."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            return open_session(ZenohConfig(mode="client", connect=(endpoint,)))
-        except TransportError:
-            if router.poll() is not None or time.monotonic() > deadline:
-                raise
-            time.sleep(0.2)
-
-
-def stop(proc: subprocess.Popen | None) -> None:
-    if proc is not None and proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
 
 
 class Stream:

@@ -3,8 +3,18 @@
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import zenoh
+
+from starnetd.config import ZenohConfig
+from starnetd.session import TransportError, open_session
+
+PROJECT = Path(__file__).resolve().parents[2]
 
 
 def get_status(session: zenoh.Session, instance: str, timeout_s: float = 3.0) -> dict:
@@ -13,3 +23,35 @@ def get_status(session: zenoh.Session, instance: str, timeout_s: float = 3.0) ->
         if r.ok:
             return json.loads(r.ok.payload.to_string())
     raise AssertionError(f"no status reply from {instance}")
+
+
+def start(args: list[str], log: Path) -> subprocess.Popen:
+    with log.open("w") as out:  # the child keeps its own descriptor
+        return subprocess.Popen(
+            [sys.executable, "-m", "starnetd.cli", "--log-level", "info", *args],
+            cwd=PROJECT,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+
+
+def open_client(endpoint: str, router: subprocess.Popen, timeout_s: float = 30.0):
+    """A client session of the router, once the router accepts connections."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return open_session(ZenohConfig(mode="client", connect=(endpoint,)))
+        except TransportError:
+            if router.poll() is not None or time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+def stop(proc: subprocess.Popen | None) -> None:
+    if proc is not None and proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)

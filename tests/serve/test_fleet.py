@@ -1,0 +1,107 @@
+"""Fleet mode's parts without a network: ownership by weighted rendezvous hashing, the standby
+frames, and the takeover replay (exact to 1e-5 against an engine that saw everything)."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from starnetd.config import EngineConfig
+from starnetd.engine.streaming import SceneEngine
+from starnetd.model.checkpoint import load_model
+from starnetd.research import data
+from starnetd.serve.fleet import StandbyFrames, membership_epoch, rendezvous_owner, replay
+from starnetd.tools.commands import replay_frames
+from starnetd.wire.messages import Detections
+
+MODEL = Path(__file__).resolve().parents[2] / "models" / "starnet-zara1.pt"
+SCENES = [f"site-{i // 10}/cam{i % 10}" for i in range(3000)]
+
+
+def owners(members: dict[str, float]) -> dict[str, str | None]:
+    return {scene: rendezvous_owner(scene, members) for scene in SCENES}
+
+
+def test_rendezvous_shares_follow_the_weights_and_are_the_same_everywhere():
+    members = {"a": 1.0, "b": 1.0, "c": 2.0}
+    got = owners(members)
+    assert got == owners(dict(reversed(list(members.items()))))  # order of discovery is moot
+    share = Counter(got.values())
+    assert set(share) == {"a", "b", "c"}
+    for member, weight in members.items():  # 3,000 scenes: within 4 % of the weight's share
+        assert share[member] / len(SCENES) == pytest.approx(weight / 4, abs=0.04), share
+    assert rendezvous_owner("x", {}) is None
+
+
+def test_only_the_scenes_of_a_member_that_comes_or_goes_move():
+    before = owners({"a": 1.0, "b": 1.0, "c": 1.0})
+    gone = owners({"a": 1.0, "b": 1.0})  # c left
+    moved = [s for s in SCENES if before[s] != gone[s]]
+    assert moved and all(before[s] == "c" for s in moved)
+    joined = owners({"a": 1.0, "b": 1.0, "c": 1.0, "d": 1.0})
+    moved = [s for s in SCENES if before[s] != joined[s]]
+    assert moved and all(joined[s] == "d" for s in moved)
+    assert len(moved) / len(SCENES) == pytest.approx(0.25, abs=0.04)
+
+
+def test_the_epoch_names_a_membership():
+    assert membership_epoch({"a": 1.0, "b": 2.0}) == membership_epoch({"b": 2.0, "a": 1.0})
+    assert membership_epoch({"a": 1.0}) != membership_epoch({"a": 1.0, "b": 2.0})
+    assert membership_epoch({"a": 1.0}) != membership_epoch({"a": 2.0})
+
+
+def det(stamp: float, ids=(1,)) -> Detections:
+    return Detections(stamp_s=stamp, ids=list(ids), xy=np.zeros((len(ids), 2)))
+
+
+def test_standby_frames_keep_a_window_per_scene_and_forget_idle_ones():
+    frames = StandbyFrames(window_s=4.0, max_scenes=2)
+    for k in range(20):
+        frames.add("a", det(0.4 * k), now=k)
+        assert frames.whole() == (0.4 * k >= 4.0)  # kept since a whole window
+    kept = [d.stamp_s for d in frames.before("a", 100.0)]
+    assert kept[0] >= 0.4 * 19 - 4.0 and kept[-1] == pytest.approx(0.4 * 19)
+    assert [d.stamp_s for d in frames.before("a", 0.4 * 19)] == kept[:-1]  # older than the stamp
+    frames.add("a", det(1.0), now=20)  # the clock went back: another stream
+    assert [d.stamp_s for d in frames.before("a", 100.0)] == [1.0]
+    frames.add("b", det(0.0), now=21)
+    frames.add("c", det(0.0), now=22)  # a third scene: the one heard from longest ago goes
+    assert len(frames) == 2 and frames.before("a", 100.0) == []
+    frames.forget_idle(now=30, idle_s=8.5)  # b was last heard at 21
+    assert len(frames) == 1 and frames.before("c", 100.0)
+
+
+@pytest.mark.parametrize("takeover_frame", [9, 23, 61])
+def test_a_takeover_replay_predicts_what_the_previous_owner_would_have(data_root, takeover_frame):
+    """The owner saw every frame; the new owner only the standby window before the takeover
+    frame. From that frame on, their predictions are the same (noise keyed by track and
+    tick), on a real recording with people coming, going and missing frames."""
+    model, meta = load_model(MODEL)
+    cfg = EngineConfig(dt_s=meta["dt_s"], obs_len=meta["obs_len"], pred_len=meta["pred_len"])
+    rec = data.read_recording(data_root / "zara1" / "test" / "crowds_zara01.txt")
+    frames = [
+        Detections(stamp_s=stamp, ids=list(ids), xy=np.asarray(xy))
+        for stamp, ids, xy in replay_frames(rec)
+    ][: takeover_frame + 10]
+    owner = SceneEngine(model, cfg)
+    standby = StandbyFrames((cfg.obs_len + cfg.max_gap_ticks + 2) * cfg.dt_s, max_scenes=1)
+    for k, d in enumerate(frames[:takeover_frame]):
+        # undecoded: decoding reads the state and leaves it as it was (tests/engine)
+        owner.push(d.stamp_s, d.tracks(), decode="none")
+        standby.add("zara1", d, now=k)
+    taker = SceneEngine(model, cfg)
+    replay(taker, standby.before("zara1", frames[takeover_frame].stamp_s))
+    assert sum(taker.counters.values()) == 0  # counted once, when they arrived
+    compared = 0
+    for d in frames[takeover_frame:]:
+        a, b = owner.push(d.stamp_s, d.tracks()), taker.push(d.stamp_s, d.tracks())
+        assert len(a.predictions) == len(b.predictions)
+        for pa, pb in zip(a.predictions, b.predictions, strict=True):
+            assert pa.scene_tick == pb.scene_tick and list(pa.track_ids) == list(pb.track_ids)
+            np.testing.assert_array_equal(pa.history_len, pb.history_len)
+            np.testing.assert_allclose(pb.samples, pa.samples, atol=1e-5, rtol=0)
+            compared += len(pa.track_ids)
+    assert compared > 20
