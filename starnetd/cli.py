@@ -338,10 +338,33 @@ SOAK_SECTION = "## Soak"
     help="Only the dashboard: 20 scenes x 50 tracks at 2.5 Hz through `starnetd dashboard` "
     "(with --write: README.md's dashboard table alone).",
 )
-def bench(quick, threads, no_zenoh, as_json, write_md, tiers_only, dashboard_only) -> None:
+@click.option(
+    "--fleet",
+    "fleet_only",
+    is_flag=True,
+    help="Only the fleet: capacity of 1 instance x N threads vs N instances x 1 thread, and "
+    "the failover gap over 10 kills (with --write: README.md's fleet table alone).",
+)
+def bench(
+    quick, threads, no_zenoh, as_json, write_md, tiers_only, dashboard_only, fleet_only
+) -> None:
     """Per-tick cost vs this machine's compute floor and a pairwise baseline; Zenoh latency."""
     from starnetd.research.docs import replace_block
     from starnetd.tools.bench import format_table, format_tiers, run_bench, tier_figures
+
+    if fleet_only:
+        from starnetd.tools.bench_fleet import fleet_figures, format_fleet
+
+        figures = fleet_figures(threads, quick)
+        if write_md:
+            replace_block(
+                Path("README.md"),
+                "fleet",
+                f"Measured by `starnetd bench --fleet{' --quick' if quick else ''} "
+                f"--write {write_md}`:\n\n" + format_fleet(figures),
+            )
+        click.echo(json.dumps(figures) if as_json else format_fleet(figures))
+        return
 
     if dashboard_only:
         from starnetd.tools.bench_dashboard import dashboard_figures, format_dashboard

@@ -89,6 +89,39 @@ def _validate(obj) -> None:
             object.__setattr__(obj, f.name, checked)  # frozen: normalise in place, once
 
 
+def parse_overrides(cls, pairs) -> dict:
+    """Command-line ``KEY=VALUE`` strings -> {key: value} for the config dataclass ``cls``, each
+    value read as its field's type (true/false, an integer, a number, a string; a list of
+    strings comma-separated). Unknown keys and unreadable values raise ConfigError; ranges are
+    checked when the config is built from the result."""
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in fields(cls) if not is_dataclass(hints[f.name])}
+    out: dict = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        key = key.strip()
+        if not sep or key not in known:
+            raise ConfigError(
+                f"{pair!r}: expected KEY=VALUE with KEY one of {', '.join(sorted(known))}"
+            )
+        hint, value = hints[key], text.strip()
+        try:
+            if hint is bool:
+                value = {"true": True, "false": False}[value.lower()]
+            elif hint is int:
+                value = int(value)
+            elif hint is float:
+                value = float(value)
+            elif typing.get_origin(hint) is tuple:
+                value = tuple(v.strip() for v in value.split(",") if v.strip())
+        except (KeyError, ValueError):
+            raise ConfigError(
+                f"{key} = {text!r}: expected {_expected(hint, {})}"
+            ) from None
+        out[key] = value
+    return out
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """StarNet sizes; defaults are the paper's Table 1.
@@ -104,9 +137,26 @@ class ModelConfig:
     host_hidden: int = _range(64, min=1, max=4096)  # W6 / W7: encoder and decoder LSTMs
     noise_dim: int = _range(8, min=1, max=4096)  # z ~ N(0, I)
     interaction: bool = True
+    # Transfer (issue 12; model/starnet.py explains each). The defaults are the model above.
+    # host_frame: the host's position u is relative to its hub stream's centroid ("stream",
+    # eq. 1) or to the agent's own first observed position ("agent", as the LSTM baseline).
+    host_frame: str = _range("stream", choices=("stream", "agent"))
+    # hub_input: the hub reads the centred crowd max-pool x as is ("linear") or as
+    # bump(x) = x exp((1 - x^2) / 2) ("bump": bounded, 0 for a lone person and far crowds).
+    hub_input: str = _range("linear", choices=("linear", "bump"))
+    # agent_feature: "none", the host reads q = r * W5 u (eq. 6); "bump", the per-agent fading
+    # interaction q = W5 u + Wm (bump(max_i W1' p_i - W1' p_a) * r'); "bump-gated", the same
+    # feature also scaled by a Gaussian fade in the crowd's distance (untrained so far).
+    agent_feature: str = _range("none", choices=("none", "bump", "bump-gated"))
+    agent_embed: int = _range(32, min=1, max=4096)  # F: W1' 2 -> F and the hub's message r'
 
     def __post_init__(self):
         _validate(self)
+        if self.agent_feature != "none" and not (self.interaction and self.host_frame == "agent"):
+            raise ConfigError(
+                f"agent_feature = {self.agent_feature!r}: expected interaction = true and "
+                f"host_frame = 'agent' (got {self.interaction}, {self.host_frame!r})"
+            )
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
@@ -140,6 +190,15 @@ class TrainConfig:
     seed: int = 0
     threads: int = 2
     full_history_fraction: float = 0.5  # share of batches at obs_len; the rest draw 2..obs_len-1
+    # Dilation augmentation (research/data.py dilate_window): with probability dilate_prob a
+    # training window is spread apart by s, log-uniform in [1, dilate_max]. A no-op for the
+    # LSTM baseline (each person's own motion is unchanged). 0 draws nothing from the RNG.
+    dilate_prob: float = _range(0.0, min=0.0, max=1.0)
+    dilate_max: float = _range(1.0, min=1.0, max=1000.0)
+    # agent_feature models: with this probability a training window's per-agent features are
+    # 0 (its agents predicted by the host alone). Drawn from a generator of its own (seed + 1),
+    # so the data order stays that of the same-seed run without it.
+    interaction_dropout: float = _range(0.0, min=0.0, max=1.0)
     model: ModelConfig = field(default_factory=ModelConfig)
 
     def __post_init__(self):

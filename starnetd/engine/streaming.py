@@ -20,6 +20,9 @@ State, so that a tick costs one batched encoder call and one batched decoder rol
   through the missed ticks on positions interpolated between its last and new position, reading
   the hub outputs recorded at those ticks (the hub itself did not see it then: context is what
   was observed). A longer gap restarts its history; track_timeout_s without a sighting frees it.
+* host_frame "agent": each row also keeps its host origin, the track's position at the row's
+  first tick. agent_feature models also keep max_i W1' p_i of the last obs_len ticks (for
+  bridging) and compute each track's feature once per tick, shared by its rows.
 
 Noise is keyed by (seed, track id, tick) (noise.py), so it does not depend on track order, on
 the other tracks, or on whether the tick was computed here or offline.
@@ -38,7 +41,7 @@ import torch
 from starnetd.config import EngineConfig
 from starnetd.engine.noise import sample_noise, track_key
 from starnetd.model.fused import select_rollout
-from starnetd.model.starnet import CrowdLayout, StarNet
+from starnetd.model.starnet import CrowdLayout, StarNet, max_by_group
 
 log = logging.getLogger(__name__)
 
@@ -111,6 +114,9 @@ class SceneEngine:
         cap, L = cfg.max_tracks, cfg.obs_len
         self._enc_h = torch.zeros(cap, L, model.cfg.host_hidden)
         self._enc_c = torch.zeros(cap, L, model.cfg.host_hidden)
+        # host_frame "agent": each row's host origin (the track's position at the row's start)
+        self._agent_frame = model.cfg.host_frame == "agent"
+        self._enc_o = torch.zeros(cap if self._agent_frame else 0, L, 2)
         self._free_slots = list(range(cap - 1, -1, -1))
         self.reset()
 
@@ -126,7 +132,10 @@ class SceneEngine:
         self._hub_c = torch.zeros(L, dim.hub_hidden)
         self._origin = torch.zeros(L, 2)
         self._stream_start = [-(10**12)] * L
-        self._r_hist = torch.zeros(L, L, dim.crowd_embed)  # [tick slot, stream slot, E]
+        width = dim.agent_embed if self.model.per_agent else dim.crowd_embed
+        self._r_hist = torch.zeros(L, L, width)  # [tick slot, stream slot, E (F: r')]
+        # agent_feature: max_i W1' p_i at each of the last L ticks, for bridged tracks
+        self._agent_crowd = torch.zeros(L, dim.agent_embed if self.model.per_agent else 0)
         self._next_tick: int | None = None
         self._last_stamp: float | None = None
         self._prev_frame: dict[object, tuple[float, float]] = {}
@@ -341,6 +350,10 @@ class SceneEngine:
         pooled = model.centre_pooled(crowd, torch.zeros(L, dtype=torch.long), self._origin)
         r, (self._hub_h, self._hub_c) = model.hub_step(pooled, (self._hub_h, self._hub_c))
         self._r_hist[T % L] = r  # [L, E]
+        if model.per_agent:  # max_i W1' p_i, -inf at a tick where nobody was observed
+            self._agent_crowd[T % L] = max_by_group(
+                model.agent_embed(pos), CrowdLayout.single(len(ids))
+            )[0]  # [F]
 
         if not ids:
             return None
@@ -349,14 +362,26 @@ class SceneEngine:
         h, c = self._enc_h[slots], self._enc_c[slots]  # [N, L, Hd]
         h[:, j_new] = 0
         c[:, j_new] = 0
+        if self._agent_frame:
+            o = self._enc_o[slots]  # [N, L, 2]
+            o[:, j_new] = pos
+            self._enc_o[slots] = o
+        else:
+            o = self._origin.unsqueeze(0).expand(n, L, 2)
         last_pos = torch.from_numpy(np.stack([t.last_pos for t in tracks]))  # [N, 2]
         started = torch.tensor([s < T for s in self._stream_start])  # [L]
         dp = torch.where(
             started.view(1, L, 1), (pos - last_pos).unsqueeze(1), torch.zeros(1, 1, 2)
         )  # [N, L, 2]
-        rel = pos.unsqueeze(1) - self._origin.unsqueeze(0)  # [N, L, 2]
+        rel = pos.unsqueeze(1) - o  # [N, L, 2]
+        feature = None
+        if model.per_agent:  # once per track, the same for all its rows: [N*L, F]
+            feature = model.agent_feature(
+                self._agent_crowd[T % L].unsqueeze(0), torch.zeros(n, dtype=torch.long), pos
+            )
+            feature = feature.unsqueeze(1).expand(n, L, -1).reshape(n * L, -1)
         q = model.host_input(
-            r.unsqueeze(0).expand(n, L, -1).reshape(n * L, -1), rel.reshape(n * L, 2)
+            r.unsqueeze(0).expand(n, L, -1).reshape(n * L, -1), rel.reshape(n * L, 2), feature
         )  # [N*L, E]
         dp = dp.expand(n, L, 2).reshape(n * L, 2)
         h, c = model.encode_step(q, dp, (h.reshape(n * L, -1), c.reshape(n * L, -1)))
@@ -392,6 +417,7 @@ class SceneEngine:
             CrowdLayout.single(len(decoded)),
             z,
             cfg.pred_len,
+            host_origin=o.reshape(n * L, 2)[row] if self._agent_frame else None,
         )
         return TickPrediction(
             scene_tick=T,
@@ -429,6 +455,7 @@ class SceneEngine:
         p_old = torch.from_numpy(track.last_pos)
         t0, span = track.last_tick, T - track.last_tick
         h, c = self._enc_h[track.slot], self._enc_c[track.slot]  # [L, Hd]
+        o = self._enc_o[track.slot] if self._agent_frame else None  # [L, 2]
         prev = p_old
         for t in range(t0 + 1, T):
             p = p_old + (p_new - p_old) * ((t - t0) / span)
@@ -436,11 +463,25 @@ class SceneEngine:
             c[t % L] = 0
             starts = torch.tensor([t - ((t - j) % L) for j in range(L)])  # start per slot
             dp = torch.where((starts < t).unsqueeze(1), (p - prev).unsqueeze(0), torch.zeros(1, 2))
-            origin = self._origin_at(starts)
-            q = model.host_input(self._r_hist[t % L], p.unsqueeze(0) - origin)
+            if o is not None:
+                o[t % L] = p  # the row starting at t
+                origin = o
+            else:
+                origin = self._origin_at(starts)
+            feature = None
+            if model.per_agent:
+                # the bridged track counts in its own crowd, as an observed one does: alone at
+                # t (or beyond everyone) it reads 0, the lone-agent feature
+                crowd = torch.maximum(self._agent_crowd[t % L], model.agent_embed(p))  # [F]
+                feature = model.agent_feature(
+                    crowd.unsqueeze(0), torch.zeros(1, dtype=torch.long), p.unsqueeze(0)
+                ).expand(L, -1)  # [L, F]
+            q = model.host_input(self._r_hist[t % L], p.unsqueeze(0) - origin, feature)
             h, c = model.encode_step(q, dp, (h, c))
             prev = p
         self._enc_h[track.slot], self._enc_c[track.slot] = h, c
+        if o is not None:
+            self._enc_o[track.slot] = o
         track.last_pos = prev.numpy().copy()
         track.last_tick = T - 1
         self.counters["ticks_bridged"] += span - 1

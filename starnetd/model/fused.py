@@ -21,10 +21,13 @@ import torch
 from torch import nn
 
 from starnetd.model.starnet import (
+    BUMP_CLAMP,
     CrowdLayout,
     Rollout,
     StarNet,
     State,
+    bump,
+    gaussian_fade,
     max_by_group,
     sample_offsets,
 )
@@ -171,9 +174,11 @@ def _folded(product: torch.Tensor) -> torch.Tensor:
 
 def _check_model(model: StarNet) -> None:
     linear = [model.host_embed] + ([model.crowd_embed] if model.cfg.interaction else [])
+    if model.per_agent:
+        linear += [model.agent_embed, model.agent_out]
     if any(layer.bias is not None for layer in linear):
         raise FusedUnsupported(
-            "the fused rollout folds W5 (and W1) as linear maps: they must have no bias"
+            "the fused rollout folds W5 (and W1, W1', Wm) as linear maps: they must have no bias"
         )
     for name, p in model.named_parameters():
         if p.dtype != torch.float32 or p.device.type != "cpu":
@@ -183,7 +188,12 @@ def _check_model(model: StarNet) -> None:
             )
 
 
-def _check_inputs(q: torch.Tensor, z: torch.Tensor) -> None:
+def _check_inputs(q: torch.Tensor, z: torch.Tensor, feature_keep: torch.Tensor | None) -> None:
+    if feature_keep is not None:
+        raise FusedUnsupported(
+            "interaction dropout (feature_keep) is a training option: train through "
+            "StarNet.rollout"
+        )
     if torch.is_grad_enabled() and (q.requires_grad or z.requires_grad):
         raise FusedUnsupported(
             "the fused rollout writes its buffers in place and has no "
@@ -210,6 +220,9 @@ class FusedRollout:
       each row then adds its stream's two gate vectors scaled by its own u (two fused
       multiply-adds per gate). Without interaction r = 1 and G is a constant.
     * the noise's share of the gates is computed once; the hub's W2 is folded into its LSTM.
+    * with an agent_feature, q = W5 u + Wm (f * r') is per row, not per stream: each row's
+      [u | f * r'] multiplies [W_q W5 ; W_q Wm]^T in one GEMM with K = 2 + F, and f is one
+      [S, G, F] max-pool and one subtraction per step (linear in the agents).
 
     So the per-row GEMM of a step has K = host_hidden (64) instead of E + 2 + Hd (130): about
     half the multiplications of the model as written. The first step, whose q, dp and h are
@@ -237,7 +250,19 @@ class FusedRollout:
         # B_c[e, g] = W5[e, c] W_q[g, e], both coordinates side by side: [E, 2 * 4Hd]
         per_coord = torch.cat([w5[:, c : c + 1] * w_q for c in range(2)], dim=1)
         self.interaction = model.cfg.interaction
-        if self.interaction:
+        self.bump = model.cfg.hub_input == "bump"
+        self.per_agent = model.per_agent
+        self.gated = model.cfg.agent_feature == "bump-gated"
+        if self.per_agent:
+            self.crowd_embed_t = t(model.crowd_embed)  # [2, E]
+            self.hub = _InferenceCell(model.hub_lstm, before=model.hub_embed)  # W2 folded in
+            self.hub_out_t, self.hub_out_b = t(model.hub_out), model.hub_out.bias.detach()
+            self.agent_embed_t = t(model.agent_embed)  # [2, F]
+            wm = model.agent_out.weight.detach().double()  # [E, F]
+            self.agent_gates_t = _folded(
+                torch.cat([per_coord.sum(0).view(2, 4 * hd), wm.t() @ w_q])
+            )  # [2 + F, 4Hd]: [u | f * r'] @ [[W_q W5]^T ; (W_q Wm)^T]
+        elif self.interaction:
             self.crowd_embed_t = t(model.crowd_embed)  # [2, E]
             self.hub = _InferenceCell(model.hub_lstm, before=model.hub_embed)  # W2 folded in
             w4 = model.hub_out.weight.detach().double()  # [E, Hh]
@@ -259,9 +284,14 @@ class FusedRollout:
         crowd,
         z,
         pred_len: int,
+        *,
+        host_origin: torch.Tensor | None = None,
+        feature_keep: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Arguments as ``StarNet.rollout``; -> [K, pred_len, A, 2] world positions."""
-        _check_inputs(q, z)
+        _check_inputs(q, z, feature_keep)
+        if host_origin is None:
+            host_origin = origin[agent_stream]
         samples, agents = z.shape[:2]
         out = pos.new_empty(pred_len, samples, agents, 2)
         if agents == 0:
@@ -281,6 +311,7 @@ class FusedRollout:
                 crowd,
                 z[k0:k1],
                 out[:, k0:k1],
+                host_origin,
             )
         return out.transpose(0, 1)
 
@@ -290,7 +321,19 @@ class FusedRollout:
         return max_by_group(torch.matmul(pos, self.crowd_embed_t), crowd)
 
     def _chunk(
-        self, enc_state, q, dp, pos, hub_state, origin, agent_stream, stream_group, crowd, z, out
+        self,
+        enc_state,
+        q,
+        dp,
+        pos,
+        hub_state,
+        origin,
+        agent_stream,
+        stream_group,
+        crowd,
+        z,
+        out,
+        host_origin,
     ) -> None:
         """z [S, A, Z]; writes out [pred_len, S, A, 2]."""
         samples, agents = z.shape[:2]
@@ -310,8 +353,12 @@ class FusedRollout:
         torch.add(
             base.view(samples, agents, -1), first, out=decoder.gates.view(samples, agents, -1)
         )
-        row_origin = origin[agent_stream].repeat(samples, 1)  # [R, 2]
-        u = q.new_empty(rows, 2)  # p - origin of its stream
+        row_origin = host_origin.repeat(samples, 1)  # [R, 2]
+        if self.per_agent:  # [u | f * r'] side by side, one GEMM operand
+            u_msg = q.new_empty(rows, 2 + self.agent_embed_t.shape[1])
+            u = u_msg[:, :2]
+        else:
+            u = q.new_empty(rows, 2)  # p - its host origin
         if hub_state is not None:
             hh = self.hub.hidden
             hub_xh = q.new_empty(samples, streams, e + hh)  # [S, H, pooled | h]
@@ -321,7 +368,11 @@ class FusedRollout:
                 hub_xh.view(samples * streams, e + hh), hub_state[1].repeat(samples, 1)
             )
             crowd_origin = origin @ self.crowd_embed_t  # [H, E] = W1 c (eq. 1 + 4)
-            stream_term = _StreamTerm(agent_stream, streams, samples, 4 * hd)
+            bump_scratch = q.new_empty(samples, streams, e) if self.bump else q.new_empty(0)
+            if self.per_agent:
+                row_stream = sample_offsets(agent_stream, streams, samples)  # [R] into S*H
+            else:
+                stream_term = _StreamTerm(agent_stream, streams, samples, 4 * hd)
         stream_gates = q.new_empty(0)  # [S*H, 8Hd] once the hub has stepped (steps 2..)
         dp_t = q.new_empty(2, rows)  # head output, transposed
         p = pos.repeat(samples, 1)  # [R, 2]
@@ -331,6 +382,8 @@ class FusedRollout:
                 gates = decoder.multiply()  # base + h W_step
                 if hub_state is None:
                     gates.addmm_(u, self.constant_gates)
+                elif self.per_agent:
+                    gates.addmm_(u_msg, self.agent_gates_t)
                 else:
                     stream_term.add_to(gates, u, stream_gates)
             decoder.activate()
@@ -349,6 +402,19 @@ class FusedRollout:
                 else torch.index_select(crowd_max, 1, stream_group)
             )  # [S, H, E]
             torch.sub(per_stream, crowd_origin, out=pooled_in)
+            if self.bump:  # pooled_in = bump(pooled_in), in place
+                pooled_in.clamp_(-BUMP_CLAMP, BUMP_CLAMP)
+                torch.mul(pooled_in, pooled_in, out=bump_scratch)
+                bump_scratch.mul_(-0.5).add_(0.5).exp_()
+                pooled_in.mul_(bump_scratch)
+            if self.per_agent:
+                r_msg = torch.addmm(self.hub_out_b, hub.step(), self.hub_out_t)  # [S*H, F]
+                own = torch.matmul(p.view(samples, agents, 2), self.agent_embed_t)  # [S, A, F]
+                crowd_f = max_by_group(own, crowd)  # [S, G, F]
+                d = (crowd_f if crowd.groups == 1 else crowd_f[:, crowd.group]) - own
+                feature = bump(d) * gaussian_fade(d) if self.gated else bump(d)  # [S, A, F]
+                torch.mul(feature.view(rows, -1), r_msg[row_stream], out=u_msg[:, 2:])
+                continue
             stream_gates = torch.addmm(
                 self.stream_gates_b, hub.step(), self.stream_gates_t
             )  # [S*H, 8Hd]

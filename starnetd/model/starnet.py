@@ -24,6 +24,22 @@ Choices where the paper is ambiguous (also in README "Model"):
   stream's frame, and continues from its state at the last observed tick.
 * Biases. W1 and W5 have none (the max-pool of W1 p is then the crowd's support function, and a
   zero displacement embeds to zero); W2, W4, W8 and the LSTM cells have torch's usual biases.
+* Transfer (issue 12; ModelConfig.host_frame / hub_input, opt-in, defaults = the above).
+  host_frame "agent": the host's u in q = r * W5 u is the agent's position relative to its own
+  first observed position (as in the LSTM baseline), not to its stream's centroid, so u no
+  longer depends on where the others are. hub_input "bump": the hub reads bump(x) of the
+  centred max-pool x (``bump``): bounded, 0 for a lone person and -> 0 as the crowd spreads
+  apart, so a far crowd drives the hub towards its lone-person input, never to values it was
+  not trained on. The hub still steps once per stream and tick; the cost stays linear in N.
+* Per-agent fading interaction (ModelConfig.agent_feature "bump", with host_frame "agent").
+  The host reads q_a = W5 u_a + Wm (f_a * r'_s): r'_s = W4 h_hub + b4 the hub's message of a's
+  stream (F = agent_embed wide) and f_a = bump(max_i W1' p_i - W1' p_a) = bump(max_i W1' (p_i -
+  p_a)), one max-pool per crowd and one subtraction per agent (O(N)). f_a = 0 for a lone agent
+  (its own term is the max) and -> 0 as the others move away, so an agent far from everyone
+  reads exactly the LSTM's q = W5 u. Wm starts at 0 and the interaction modules are drawn from
+  a forked RNG: at step 0 the model *is* the same-seed LSTM (same host weights, same torch RNG
+  after construction). "bump-gated" also scales f_a by exp(-mean_e d_a[e]^2 / 2), a Gaussian
+  fade (bump alone fades as 1/D along directions nearly perpendicular to a far neighbour).
 * Parameter count. Table 1's shapes with standard LSTM cells give 88,834 parameters, not the
   31.90K printed; ``count_parameters`` reports what we actually build.
 """
@@ -42,7 +58,8 @@ from starnetd.config import ModelConfig
 
 State = tuple[torch.Tensor, torch.Tensor]
 # A decoder with StarNet.rollout's signature: (enc_state, q, dp, pos, hub_state, origin,
-# agent_stream, stream_group, crowd, z, pred_len) -> [K, pred_len, A, 2]
+# agent_stream, stream_group, crowd, z, pred_len, *, host_origin=None, feature_keep=None)
+# -> [K, pred_len, A, 2]
 Rollout = Callable[..., torch.Tensor]
 
 
@@ -66,11 +83,29 @@ class StarNet(nn.Module):
         self.encoder = nn.LSTMCell(e + 2, cfg.host_hidden)  # W6
         self.decoder = nn.LSTMCell(e + 2 + cfg.noise_dim, cfg.host_hidden)  # W7
         self.head = nn.Linear(cfg.host_hidden, 2)  # W8
-        if cfg.interaction:
+        # agent_feature: q = W5 u + Wm (f * r') instead of q = r * W5 u (module docstring)
+        self.per_agent = cfg.interaction and cfg.agent_feature != "none"
+        if self.per_agent:
+            # Drawn from a forked RNG: the host (W5..W8) and the torch RNG after construction
+            # are those of the same-seed LSTM baseline, and with Wm = 0 the model starts as it.
+            with torch.random.fork_rng():
+                self.crowd_embed = nn.Linear(2, e, bias=False)  # W1
+                self.hub_embed = nn.Linear(e, e)  # W2
+                self.hub_lstm = nn.LSTMCell(e, cfg.hub_hidden)  # W3
+                self.hub_out = nn.Linear(cfg.hub_hidden, cfg.agent_embed)  # W4: r'
+                self.agent_embed = nn.Linear(2, cfg.agent_embed, bias=False)  # W1'
+                self.agent_out = nn.Linear(cfg.agent_embed, e, bias=False)  # Wm
+                nn.init.zeros_(self.agent_out.weight)
+        elif cfg.interaction:
             self.crowd_embed = nn.Linear(2, e, bias=False)  # W1
             self.hub_embed = nn.Linear(e, e)  # W2
             self.hub_lstm = nn.LSTMCell(e, cfg.hub_hidden)  # W3
             self.hub_out = nn.Linear(cfg.hub_hidden, e)  # W4
+            if cfg.host_frame == "agent":
+                # r starts near 1, not near 0: q = r * W5 u then starts as the LSTM's W5 u,
+                # the hub modulating it (an initialisation only)
+                with torch.no_grad():
+                    self.hub_out.bias.add_(1.0)
 
     def count_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
@@ -78,15 +113,20 @@ class StarNet(nn.Module):
     # ---- step functions (shared with the streaming engine) ---------------------------------
 
     def crowd_max(
-        self, pos: torch.Tensor, layout: CrowdLayout, valid: torch.Tensor | None = None
+        self,
+        pos: torch.Tensor,
+        layout: CrowdLayout,
+        valid: torch.Tensor | None = None,
+        embed: nn.Linear | None = None,
     ) -> torch.Tensor:
         """Max-pool of W1 p over each crowd (eq. 3-4, before centring).
 
         pos [..., M, 2]; layout places member m at (group, slot); valid [..., M] bool or None
         -> [..., G, E]. A crowd with nobody valid pools to zeros; no decoded agent ever reads
-        one (every agent is observed at each tick of its own stream).
+        one (every agent is observed at each tick of its own stream). embed: another linear
+        map in place of W1 (the per-agent feature's W1', -> [..., G, F]).
         """
-        emb = self.crowd_embed(pos)  # [..., M, E]
+        emb = (self.crowd_embed if embed is None else embed)(pos)  # [..., M, E]
         if valid is not None:
             emb = emb.masked_fill(~valid.unsqueeze(-1), -math.inf)
         pooled = max_by_group(emb, layout)  # [..., G, E]
@@ -102,14 +142,42 @@ class StarNet(nn.Module):
         return crowd[..., stream_group, :] - self.crowd_embed(origin)
 
     def hub_step(self, pooled: torch.Tensor, state: State | None) -> tuple[torch.Tensor, State]:
-        """pooled [H, E], state ([H, Hh], [H, Hh]) -> r [H, E], new state."""
+        """pooled [H, E] (centred), state ([H, Hh], [H, Hh]) -> r [H, E], new state.
+
+        With hub_input "bump" the hub reads bump(pooled); with an agent_feature r is the
+        message r' [H, F]."""
+        if self.cfg.hub_input == "bump":
+            pooled = bump(pooled)
         h, c = self.hub_lstm(self.hub_embed(pooled), state)
         return self.hub_out(h), (h, c)
 
-    def host_input(self, r: torch.Tensor | None, rel_pos: torch.Tensor) -> torch.Tensor:
-        """q = r * W5 p (eq. 6). r [A, E] or None (no interaction), rel_pos [A, 2] -> [A, E]."""
+    def host_input(
+        self, r: torch.Tensor | None, rel_pos: torch.Tensor, feature: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """q = r * W5 p (eq. 6). r [A, E] or None (no interaction), rel_pos [A, 2] -> [A, E].
+
+        With an agent_feature: q = W5 p + Wm (feature * r), r [A, F] the hub's message r',
+        feature [A, F] (``agent_feature``)."""
         emb = self.host_embed(rel_pos)
-        return emb if r is None else r * emb
+        if r is None:
+            return emb
+        if self.per_agent:
+            assert feature is not None, "an agent_feature model reads each agent's feature"
+            return emb + self.agent_out(feature * r)
+        return r * emb
+
+    def agent_feature(
+        self, crowd: torch.Tensor, agent_group: torch.Tensor, pos: torch.Tensor
+    ) -> torch.Tensor:
+        """f_a = bump(max_i W1' p_i - W1' p_a): how far the crowd extends beyond agent a along
+        each direction of W1', faded; 0 for a lone agent (the max is its own term).
+
+        crowd [..., G, F] (``crowd_max`` with embed=agent_embed), agent_group [A] its crowd,
+        pos [..., A, 2] -> [..., A, F]"""
+        d = crowd[..., agent_group, :] - self.agent_embed(pos)
+        if self.cfg.agent_feature == "bump-gated":
+            return bump(d) * gaussian_fade(d)
+        return bump(d)
 
     def encode_step(self, q: torch.Tensor, dp: torch.Tensor, state: State | None) -> State:
         """Eq. 7: q [A, E], dp [A, 2] (0 at an agent's first tick) -> ([A, Hd], [A, Hd])."""
@@ -135,6 +203,9 @@ class StarNet(nn.Module):
         crowd: CrowdLayout | None,
         z: torch.Tensor,
         pred_len: int,
+        *,
+        host_origin: torch.Tensor | None = None,
+        feature_keep: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Decode K samples for every agent, the hub following each sample's predicted crowd.
 
@@ -148,6 +219,9 @@ class StarNet(nn.Module):
         stream_group: [H] the crowd (window / scene) of each stream
         crowd:      which agents make up each crowd (window or scene)
         z:          [K, A, Z] latent noise
+        host_origin: [A, 2] world origin of each agent's host position u = p - host_origin;
+                    None = its stream's origin (host_frame "stream")
+        feature_keep: [A] float, 0 silences an agent's feature (interaction dropout, training)
         returns     [K, pred_len, A, 2] world positions
         """
         samples, agents = z.shape[:2]
@@ -156,7 +230,10 @@ class StarNet(nn.Module):
         q, dp, pos = (_expand_samples(x, samples) for x in (q, dp, pos))  # [K*A, .]
         z = z.reshape(samples * agents, -1)  # [K*A, Z]
         stream_k = sample_offsets(agent_stream, streams, samples)  # [K*A]
-        agent_origin = _expand_samples(origin[agent_stream], samples)  # [K*A, 2]
+        if host_origin is None:
+            host_origin = origin[agent_stream]
+        agent_origin = _expand_samples(host_origin, samples)  # [K*A, 2]
+        keep = None if feature_keep is None else _expand_samples(feature_keep, samples)
         hub = None
         if hub_state is not None:
             hub = (_expand_samples(hub_state[0], samples), _expand_samples(hub_state[1], samples))
@@ -175,7 +252,16 @@ class StarNet(nn.Module):
                 )  # [K, H, E]
                 r_stream, hub = self.hub_step(pooled.reshape(samples * streams, -1), hub)
                 r = r_stream[stream_k]
-            q = self.host_input(r, pos - agent_origin)
+            feature = None
+            if self.per_agent:
+                assert crowd is not None
+                kpos = pos.view(samples, agents, 2)
+                feature = self.agent_feature(
+                    self.crowd_max(kpos, crowd, embed=self.agent_embed), crowd.group, kpos
+                ).reshape(samples * agents, -1)  # [K*A, F]
+                if keep is not None:
+                    feature = feature * keep.unsqueeze(1)
+            q = self.host_input(r, pos - agent_origin, feature)
             dp = step
         # pred_len x [K*A, 2] -> [pred_len, K, A, 2] -> [K, pred_len, A, 2]
         return torch.stack(out).reshape(pred_len, samples, agents, 2).transpose(0, 1)
@@ -190,12 +276,15 @@ class StarNet(nn.Module):
         rollout: the decoder to run, with ``StarNet.rollout``'s signature; None = the reference
         (``fused.select_rollout`` gives the inference one).
         """
-        enc = self.encode(batch)
-        return (rollout or self.rollout)(*enc, z, pred_len)
+        return self.encode(batch).decode(rollout or self.rollout, z, pred_len)
 
     def encode(self, batch) -> Encoded:
-        """Run the observed ticks; returns the arguments of ``rollout`` except z and pred_len."""
+        """Run the observed ticks; returns the arguments of ``rollout`` except z and pred_len.
+
+        batch.feature_keep [A] (optional, training only): interaction dropout's 0 / 1 per agent.
+        """
         obs, observed = batch.obs, batch.observed  # [L, P, 2], [L, P]
+        feature_keep = getattr(batch, "feature_keep", None)
         length = obs.shape[0]
         agent_ped, agent_start = batch.agent_ped, batch.agent_start
         agents = agent_ped.shape[0]
@@ -213,6 +302,13 @@ class StarNet(nn.Module):
                 obs, CrowdLayout.of(batch.ped_window, batch.num_windows), observed
             )  # [L, B, E]
             pooled = self.centre_pooled(context, stream_window, origin)  # [L, H, E]
+            if self.per_agent:
+                agent_context = self.crowd_max(
+                    obs,
+                    CrowdLayout.of(batch.ped_window, batch.num_windows),
+                    observed,
+                    embed=self.agent_embed,
+                )  # [L, B, F]
             hub = (
                 obs.new_zeros(streams, self.cfg.hub_hidden),
                 obs.new_zeros(streams, self.cfg.hub_hidden),
@@ -227,7 +323,10 @@ class StarNet(nn.Module):
             obs.new_zeros(agents, self.cfg.host_hidden),
             obs.new_zeros(agents, self.cfg.host_hidden),
         )
-        agent_origin = origin[agent_stream]
+        if self.cfg.interaction and self.cfg.host_frame == "agent":
+            agent_origin = obs[agent_start, agent_ped]  # each agent's first position
+        else:
+            agent_origin = origin[agent_stream]  # its stream's (without a hub: its own first)
         for t in range(length):
             r = None
             if hub is not None:
@@ -239,11 +338,28 @@ class StarNet(nn.Module):
             started = agent_start < t
             prev = obs[t - 1, agent_ped] if t > 0 else pos
             dp = torch.where(started.unsqueeze(1), pos - prev, torch.zeros_like(pos))
-            q = self.host_input(r, pos - agent_origin)
+            feature = None
+            if self.per_agent:
+                feature = self.agent_feature(agent_context[t], batch.agent_window, pos)  # [A, F]
+                if feature_keep is not None:
+                    feature = feature * feature_keep.unsqueeze(1)
+            q = self.host_input(r, pos - agent_origin, feature)
             new_enc = self.encode_step(q, dp, enc)
             live = (agent_start <= t).unsqueeze(1)
             enc = (torch.where(live, new_enc[0], enc[0]), torch.where(live, new_enc[1], enc[1]))
-        return Encoded(enc, q, dp, pos, hub, origin, agent_stream, stream_window, crowd)
+        return Encoded(
+            enc,
+            q,
+            dp,
+            pos,
+            hub,
+            origin,
+            agent_stream,
+            stream_window,
+            crowd,
+            agent_origin,
+            feature_keep,
+        )
 
 
 class Encoded(NamedTuple):
@@ -258,6 +374,35 @@ class Encoded(NamedTuple):
     agent_stream: torch.Tensor  # [A] long
     stream_group: torch.Tensor  # [H] long: the window of each stream
     crowd: CrowdLayout | None  # which agents make up each window's decoded crowd
+    host_origin: torch.Tensor  # [A, 2] world origin of each agent's host position u
+    feature_keep: torch.Tensor | None  # [A] interaction dropout (training), else None
+
+    def decode(self, rollout: Rollout, z: torch.Tensor, pred_len: int) -> torch.Tensor:
+        """Run a decoder with ``StarNet.rollout``'s signature on these leftovers."""
+        *leading, host_origin, feature_keep = self
+        return rollout(
+            *leading, z, pred_len, host_origin=host_origin, feature_keep=feature_keep
+        )
+
+
+def bump(x: torch.Tensor) -> torch.Tensor:
+    """x exp((1 - x^2) / 2): odd, |bump| <= 1 (at |x| = 1), bump(0) = 0, -> 0 as |x| -> inf.
+
+    A lone person (x = 0) and a crowd spread far apart (|x| -> inf) give the same input, 0.
+    x is clamped to [-BUMP_CLAMP, BUMP_CLAMP] first (bump(9) = 9 e^-40, 4e-17): the exp of a far
+    crowd's very negative arguments otherwise runs through float32 denormals, measured 20x
+    slower (exp12: 4 ms per 64k elements, most of a per-agent tick)."""
+    x = x.clamp(-BUMP_CLAMP, BUMP_CLAMP)
+    return x * torch.exp(0.5 - 0.5 * x * x)
+
+
+BUMP_CLAMP = 9.0
+
+
+def gaussian_fade(d: torch.Tensor) -> torch.Tensor:
+    """agent_feature "bump-gated": exp(-mean_e d[e]^2 / 2) per agent, d [..., F] -> [..., 1]
+    (the exponent clamped at -40, as bump's, to stay out of float32 denormals)."""
+    return torch.exp((-0.5 * (d * d).mean(-1, keepdim=True)).clamp(min=-40.0))
 
 
 def max_by_group(emb: torch.Tensor, layout: CrowdLayout) -> torch.Tensor:

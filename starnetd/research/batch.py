@@ -24,6 +24,8 @@ class SceneBatch:
     future:       [pred_len, A, 2] float32 (0 where absent)
     future_valid: [pred_len, A] bool
     agent_key:    [A] uint64 numpy, noise keys; agent_tick: [A] int64 numpy
+    feature_keep: [A] float32 or None: interaction dropout (training), 0 silences an agent's
+                  per-agent feature (ModelConfig.agent_feature)
     """
 
     obs: torch.Tensor
@@ -38,6 +40,7 @@ class SceneBatch:
     agent_key: np.ndarray
     agent_tick: np.ndarray
     num_windows: int
+    feature_keep: torch.Tensor | None = None
 
     @property
     def obs_len(self) -> int:

@@ -117,6 +117,18 @@ def dilate(rec: Recording, s: float) -> Recording:
     return replace(rec, positions=moved.astype(np.float32))
 
 
+def dilate_window(w: Window, s: float) -> Window:
+    """``dilate`` for one training window (augmentation): every pedestrian is translated by
+    (s - 1) * (its first observed position in the window - the mean of those first positions).
+    Observed and future positions move together, so each person's own motion is kept."""
+    if s == 1:
+        return w
+    first_tick = w.observed.argmax(axis=0)  # [P]
+    first = w.obs[first_tick, np.arange(w.obs.shape[1])].astype(np.float64)  # [P, 2]
+    shift = ((s - 1.0) * (first - first.mean(axis=0))).astype(np.float32)  # [P, 2]
+    return replace(w, obs=w.obs + shift[None], future=w.future + shift[w.agents][None])
+
+
 def split_files(root: Path, dataset: str, split: str) -> list[Path]:
     if dataset not in DATASETS:
         raise DataError(f"unknown dataset {dataset!r}; expected one of {', '.join(DATASETS)}")

@@ -72,6 +72,7 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
     model = StarNet(cfg.model)
     optim = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
+    drop_rng = np.random.default_rng(cfg.seed + 1)  # interaction dropout only
     state = {
         "epoch": 0,
         "best_ade": math.inf,
@@ -92,6 +93,8 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
         optim.load_state_dict(saved["optim"])
         torch.set_rng_state(saved["torch_rng"])
         rng.bit_generator.state = saved["numpy_rng"]
+        if "drop_rng" in saved:  # absent from runs written before interaction dropout
+            drop_rng.bit_generator.state = saved["drop_rng"]
         state = saved["state"]
         log.info(
             "resumed %s at epoch %d (best val ADE %.4f)", last, state["epoch"], state["best_ade"]
@@ -103,10 +106,15 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
     full_len = by_len[cfg.obs_len]
     batches_per_epoch = max(1, len(full_len) // cfg.batch_windows)
     while state["epoch"] < cfg.max_epochs and state["bad_epochs"] < cfg.patience:
-        if spent_before + time.monotonic() - started > cfg.max_minutes * 60:
+        spent = spent_before + time.monotonic() - started
+        typical = np.mean([h["seconds"] for h in state["history"]]) if state["history"] else 0.0
+        if spent + typical > cfg.max_minutes * 60:
+            # stop before an epoch that would end past the budget (at its typical length)
             log.info(
-                "time budget of %.0f min spent; stopping (resume with the same command)",
+                "time budget of %.1f min spent, or the next epoch (about %.0f s) would pass "
+                "it; stopping (resume with the same command)",
                 cfg.max_minutes,
+                typical,
             )
             break
         epoch_start = time.monotonic()
@@ -133,7 +141,17 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
             idx = orders[n][cursor[n] : cursor[n] + cfg.batch_windows]
             cursor[n] += len(idx)
             group = [pool[j] for j in idx]
+            if cfg.dilate_prob > 0 and cfg.dilate_max > 1:
+                spread = rng.random(len(group)) < cfg.dilate_prob
+                factor = np.exp(rng.uniform(0, np.log(cfg.dilate_max), len(group)))
+                group = [
+                    data.dilate_window(w, f) if d else w
+                    for w, f, d in zip(group, factor, spread, strict=True)
+                ]
             batch = collate(group, rotation_matrices(rng.uniform(0, 2 * np.pi, len(group))))
+            if cfg.interaction_dropout > 0:
+                keep = drop_rng.random(len(group)) >= cfg.interaction_dropout  # per window
+                batch.feature_keep = torch.from_numpy(keep.astype(np.float32))[batch.agent_window]
             z = torch.randn(cfg.samples, batch.agent_ped.shape[0], cfg.model.noise_dim)
             loss = variety_loss(model(batch, z, cfg.pred_len), batch, cfg.loss)
             optim.zero_grad()
@@ -194,6 +212,7 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
                 "optim": optim.state_dict(),
                 "torch_rng": torch.get_rng_state(),
                 "numpy_rng": rng.bit_generator.state,
+                "drop_rng": drop_rng.bit_generator.state,
                 "state": state,
                 "train_config": _config_dict(cfg),
             },
@@ -216,7 +235,12 @@ _BUDGET_KEYS = ("max_epochs", "patience", "max_minutes", "threads")
 
 
 def _identity(config: dict) -> dict:
-    return {k: v for k, v in config.items() if k not in _BUDGET_KEYS}
+    """The keys that define a run. A key missing from a config written before it existed
+    reads as its default, so such a run resumes under a config that leaves it there."""
+    defaults = _config_dict(TrainConfig())
+    full = {**defaults, **config}
+    full["model"] = {**defaults["model"], **config.get("model", {})}
+    return {k: v for k, v in full.items() if k not in _BUDGET_KEYS}
 
 
 def _config_dict(cfg: TrainConfig) -> dict:

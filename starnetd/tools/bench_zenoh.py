@@ -20,7 +20,7 @@ import numpy as np
 import zenoh
 
 from starnetd.config import KeysConfig, ZenohConfig
-from starnetd.session import open_session
+from starnetd.session import Demand, open_session
 from starnetd.tools.loopback import loopback_endpoint
 from starnetd.tools.sim import WalkerScene
 from starnetd.wire.messages import decode_predictions, encode_detections
@@ -140,6 +140,11 @@ def _run_case(
 
     sub = d.session.declare_subscriber(f"starnet/pred/{tag}/**", on_sample)
     pubs = [d.session.declare_publisher(f"starnet/det/{tag}/s{i}") for i in range(scenes)]
+    # A publisher sends nothing until it knows of a subscriber (through a router that takes a
+    # moment): the first frames would be lost and the case judged on them.
+    deadline = time.monotonic() + 10.0
+    while not all(Demand(pub, 0.0) for pub in pubs) and time.monotonic() < deadline:
+        time.sleep(0.01)
     worlds = [WalkerScene(per_scene, seed=i) for i in range(scenes)]
     start = time.monotonic()
     for k in range(ticks):

@@ -17,6 +17,7 @@ import pytest
 import yaml
 import zenoh
 
+from starnetd.cli import main as cli_main
 from starnetd.config import (
     DaemonConfig,
     EngineConfig,
@@ -33,10 +34,11 @@ DEPLOY = PROJECT / "deploy"
 # Options of the starnetd commands, kept in sync by hand with the CLI contract (to be wired to
 # the click commands in starnetd.cli). --log-level is an option of the group
 # (`starnetd --log-level debug run ...`), not of run, so it is not listed here.
-RUN_OPTIONS = {"--model", "--config", "--mode", "--connect", "--listen", "--zenoh-config"}
-ROUTER_OPTIONS = {"--listen", "--zenoh-config"}
-STATUS_OPTIONS = {"--json", "--connect", "--mode", "--listen", "--zenoh-config"}
-COMMAND_OPTIONS = {"run": RUN_OPTIONS, "router": ROUTER_OPTIONS, "status": STATUS_OPTIONS}
+# The options each command really has, from the CLI itself.
+COMMAND_OPTIONS = {
+    name: {opt for param in cli_main.commands[name].params for opt in param.opts}
+    for name in ("run", "router", "status")
+}
 EXIT_CONFIG, EXIT_MODEL = 2, 3  # the daemon's exit codes that a restart can't fix
 # Taken from the checkpoint at run time: the example config must not set them.
 FROM_CHECKPOINT = {"dt_s", "obs_len", "pred_len"}
@@ -363,3 +365,25 @@ def test_compose_healthcheck_is_starnetd_status(compose):
     flags = check_command(test[2:])
     assert "--json" in flags
     assert flags["--connect"] == ["tcp/router:7447"] and flags["--mode"] == ["client"]
+
+
+def test_fleet_compose_runs_three_members_of_one_fleet_through_the_router(compose):
+    fleet = yaml.safe_load((DEPLOY / "docker-compose.fleet.yml").read_text())
+    services = fleet["services"]
+    members = {name: s for name, s in services.items() if name != "router"}
+    assert set(services) == {"router", *members} and len(members) == 3
+    assert services["router"]["command"] == compose["services"]["router"]["command"]
+    instances, fleets = set(), set()
+    for name, service in members.items():
+        flags = check_command(service["command"])
+        assert flags["--mode"] == ["client"] and flags["--connect"] == ["tcp/router:7447"]
+        fleets.update(flags["--fleet"])
+        instances.update(flags["--instance"])
+        assert service["depends_on"]["router"]["condition"] == "service_healthy"
+        for volume in service["volumes"]:
+            assert (DEPLOY / volume.split(":")[0]).exists(), f"{name}: mounts missing {volume}"
+        # SIGTERM hands the scenes over first (Daemon.stop): compose must wait for that
+        config = load_daemon_config(str(DEPLOY / "starnetd.toml"))
+        grace = float(service["stop_grace_period"].removesuffix("s"))
+        assert config.fleet.handover_timeout_s + 0.5 + config.shutdown_timeout_s < grace
+    assert len(fleets) == 1 and len(instances) == 3

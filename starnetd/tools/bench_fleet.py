@@ -1,0 +1,240 @@
+"""Fleet figures (``starnetd bench --fleet``), through a ``starnetd router`` on loopback with
+every daemon in client mode, as deployed (deploy/docker-compose.yml).
+
+* Capacity at 2.5 Hz (scenes of 100 walkers, as bench_zenoh.capacity_tracks judges it: every
+  tick predicted, no skipped decode on any member, p99 under 400 ms) of one daemon with two
+  torch threads, and of a fleet of two daemons with one thread each, on this machine's cores.
+* The failover gap: a fleet of two streams ``scenes`` scenes; one member is killed (SIGKILL),
+  and for every scene it served, the time from the kill to that scene's next prediction (from
+  the member that takes it over) is measured; the killed member is restarted and rejoins
+  before the next kill. p50 and p99 over every affected scene of every kill.
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from starnetd.config import ZenohConfig
+from starnetd.session import TransportError, open_session
+from starnetd.tools.bench_zenoh import _model_path, _run_case, daemon_status, wait_alive
+from starnetd.tools.loopback import loopback_endpoint
+from starnetd.tools.sim import WalkerScene
+from starnetd.wire.messages import decode_predictions, encode_detections
+
+PROJECT = Path(__file__).resolve().parents[2]
+FLEET = "bench"
+
+
+class _Bus:
+    """A router subprocess and a client session of it (what _run_case needs: ``session``)."""
+
+    def __init__(self):
+        self.endpoint = loopback_endpoint()
+        self.router = subprocess.Popen(
+            [sys.executable, "-m", "starnetd.cli", "router", "--listen", self.endpoint],
+            cwd=PROJECT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                self.session = open_session(ZenohConfig(mode="client", connect=(self.endpoint,)))
+                break
+            except TransportError:
+                if time.monotonic() > deadline or self.router.poll() is not None:
+                    raise
+                time.sleep(0.2)
+        self.members: dict[str, subprocess.Popen] = {}
+
+    def start_member(self, name: str, threads: int, fleet: bool = True) -> None:
+        config = PROJECT / "runs" / f"bench-fleet-{name}.toml"
+        config.parent.mkdir(exist_ok=True)
+        config.write_text(f"torch_threads = {threads}\n[engine]\nmax_tracks = 2000\n")
+        args = [sys.executable, "-m", "starnetd.cli", "--log-level", "warning", "run"]
+        args += ["--model", _model_path(), "--config", str(config), "--instance", name]
+        args += ["--mode", "client", "--connect", self.endpoint]
+        if fleet:
+            args += ["--fleet", FLEET]
+        self.members[name] = proc = subprocess.Popen(
+            args, cwd=PROJECT, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT
+        )
+        if not wait_alive(self.session, name, proc):
+            raise RuntimeError(f"fleet member {name} did not start")
+
+    def status(self, name: str) -> dict:
+        status = daemon_status(self.session, name)
+        if status is None:
+            raise RuntimeError(f"no status from {name}")
+        return status
+
+    def wait_formed(self, names: set[str], timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            seen = [daemon_status(self.session, n) for n in names]
+            if all(s and set(s["fleet"]["members"]) == names for s in seen):
+                return
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the fleet did not form as {sorted(names)}")
+            time.sleep(0.2)
+
+    def close(self) -> None:
+        self.session.close()
+        for proc in [*self.members.values(), self.router]:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+
+
+def _capacity(bus: _Bus, names: list[str], quick: bool, per_scene: int = 100) -> int:
+    ticks, drain_s = (6, 1.0) if quick else (15, 1.5)
+    best = 0
+    for total in (500, 750, 1000, 1250, 1500, 2000, 2500, 3000, 4000):
+        before = sum(bus.status(n)["skipped_decodes"] for n in names)
+        r = _run_case(bus, f"cap{total}", total // per_scene, per_scene, ticks, drain_s=drain_s)
+        skipped = sum(bus.status(n)["skipped_decodes"] for n in names) - before
+        if skipped or r["received"] < r["expected"] or r["p99"] > 400.0:
+            break
+        best = total
+    return best
+
+
+def capacity_by_layout(threads: int = 2, quick: bool = False) -> dict:
+    """{"1 instance x 2 threads": tracks, "2 instances x 1 thread": tracks}."""
+    out = {}
+    for label, members, per in (
+        (f"1 instance x {threads} threads", 1, threads),
+        (f"{threads} instances x 1 thread", threads, 1),
+    ):
+        bus = _Bus()
+        try:
+            names = [f"cap{i}" for i in range(members)]
+            for name in names:
+                bus.start_member(name, per, fleet=members > 1)
+            if members > 1:
+                bus.wait_formed(set(names))
+            out[label] = _capacity(bus, names, quick)
+        finally:
+            bus.close()
+    return out
+
+
+class _Stream:
+    """``scenes`` scenes of ``tracks`` walkers at 2.5 Hz; every prediction's arrival kept."""
+
+    def __init__(self, bus: _Bus, scenes: int, tracks: int):
+        self.arrivals: dict[str, list[tuple[float, str | None]]] = {}
+        self._lock = threading.Lock()
+        self.stopped = threading.Event()
+        self.names = [f"failover/s{i}" for i in range(scenes)]
+        self.worlds = [WalkerScene(tracks, seed=i) for i in range(scenes)]
+        self.pubs = [bus.session.declare_publisher(f"starnet/det/{n}") for n in self.names]
+
+        def on_sample(sample) -> None:
+            p = decode_predictions(sample.payload.to_bytes())
+            with self._lock:
+                self.arrivals.setdefault(p.scene, []).append((time.monotonic(), p.instance))
+
+        self.sub = bus.session.declare_subscriber("starnet/pred/failover/**", on_sample)
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        start = time.monotonic()
+        k = 0
+        while not self.stopped.wait(max(0.0, start + k * 0.4 - time.monotonic())):
+            for pub, world in zip(self.pubs, self.worlds, strict=True):
+                stamp, dets = world.frame(k)
+                pub.put(
+                    encode_detections(stamp, [t[0] for t in dets], np.array([t[1:] for t in dets]))
+                )
+            k += 1
+
+    def first_after(self, scene: str, when: float, by: str) -> float | None:
+        with self._lock:
+            return next((t for t, i in self.arrivals.get(scene, []) if t > when and i == by), None)
+
+    def stop(self) -> None:
+        self.stopped.set()
+        self.thread.join(5)
+        self.sub.undeclare()
+
+
+def failover_gaps(kills: int = 10, scenes: int = 8, tracks: int = 20) -> dict:
+    """Kill -> the next prediction of each scene the killed member served, in ms."""
+    bus = _Bus()
+    gaps_ms: list[float] = []
+    try:
+        names = {"a", "b"}
+        for name in sorted(names):
+            bus.start_member(name, 1)
+        bus.wait_formed(names)
+        stream = _Stream(bus, scenes, tracks)
+        try:
+            time.sleep(3.0)  # every scene predicted a few ticks
+            for k in range(kills):
+                victim, survivor = ("a", "b") if k % 2 == 0 else ("b", "a")
+                served = list(bus.status(victim)["fleet"]["served_scenes"])
+                killed_at = time.monotonic()
+                bus.members[victim].send_signal(signal.SIGKILL)
+                bus.members[victim].wait(10)
+                deadline = killed_at + 10.0
+                for scene in served:
+                    while (t := stream.first_after(scene, killed_at, survivor)) is None:
+                        if time.monotonic() > deadline:
+                            raise RuntimeError(f"{scene} not taken over after a kill")
+                        time.sleep(0.01)
+                    gaps_ms.append(1e3 * (t - killed_at))
+                bus.start_member(victim, 1)
+                bus.wait_formed(names)
+                time.sleep(1.0)
+        finally:
+            stream.stop()
+    finally:
+        bus.close()
+    arr = np.asarray(gaps_ms)
+    return {
+        "kills": kills,
+        "scenes": scenes,
+        "tracks_per_scene": tracks,
+        "affected": len(gaps_ms),
+        "p50_ms": float(np.percentile(arr, 50)),
+        "p99_ms": float(np.percentile(arr, 99)),
+        "max_ms": float(arr.max()),
+    }
+
+
+def fleet_figures(threads: int = 2, quick: bool = False) -> dict:
+    return {
+        "capacity_tracks": capacity_by_layout(threads, quick),
+        "failover": failover_gaps(kills=4 if quick else 10),
+    }
+
+
+def format_fleet(r: dict) -> str:
+    from starnetd.tools.bench import cpu_info, cpu_line
+
+    cap, f = r["capacity_tracks"], r["failover"]
+    lines = [
+        cpu_line(cpu_info()) + "; every daemon a client of one `starnetd router`",
+        "",
+        "| layout | tracks kept current at 2.5 Hz (scenes of 100) |",
+        "|---|---|",
+        *(f"| {layout} | {tracks} |" for layout, tracks in cap.items()),
+        "",
+        f"Failover: {f['kills']} kills (SIGKILL) of one of two members, {f['scenes']} scenes of "
+        f"{f['tracks_per_scene']} walkers at 2.5 Hz; kill -> next prediction of each of the "
+        f"killed member's scenes ({f['affected']} in all): p50 {f['p50_ms']:.0f} ms, "
+        f"p99 {f['p99_ms']:.0f} ms, max {f['max_ms']:.0f} ms (a tick is 400 ms).",
+    ]
+    return "\n".join(lines)

@@ -1,0 +1,109 @@
+"""A fleet in peer mode on one host (no router): two in-process daemons, each listening on its
+own loopback port, the second connecting to the first; the tracker and the robot connect to
+the first only (gossip introduces the rest). The scenes are shared out, and a member that
+stops hands its scenes over with no tick missing."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import defaultdict
+
+import pytest
+
+from starnetd.client import Client
+from starnetd.config import DaemonConfig, FleetConfig, ZenohConfig
+from starnetd.model.checkpoint import load_model
+from starnetd.serve.daemon import Daemon
+from starnetd.serve.transport import DaemonTransport
+from starnetd.tools.loopback import loopback_endpoint
+from starnetd.tools.sim import Crowd, SimConfig
+
+MODEL = "models/starnet-zara1.pt"
+SCENES = [f"peers/plaza{i}" for i in range(6)]
+pytestmark = pytest.mark.slow
+
+
+def member(name: str, listen: str, connect: tuple[str, ...], model_and_meta) -> Daemon:
+    model, meta = model_and_meta
+    cfg = DaemonConfig(
+        model_path=MODEL,
+        instance=name,
+        lossless=True,
+        fleet=FleetConfig(name="peers"),
+        zenoh=ZenohConfig(mode="peer", listen=(listen,), connect=connect),
+    )
+    return Daemon(cfg, model, meta, DaemonTransport(cfg.zenoh, cfg.keys, name))
+
+
+def test_peers_share_the_scenes_and_hand_them_over_on_stop():
+    model_and_meta = load_model(MODEL)
+    ep1, ep2 = loopback_endpoint(), loopback_endpoint()
+    p1 = member("p1", ep1, (), model_and_meta)
+    p2 = member("p2", ep2, (ep1,), model_and_meta)
+    p1.start()
+    p2.start()
+    stopped, got = threading.Event(), defaultdict(set)  # (scene, tick) -> instances
+    lock = threading.Lock()
+    client = Client(zenoh_config=ZenohConfig(mode="peer", connect=(ep1,)))
+
+    def on_prediction(p) -> None:
+        with lock:
+            got[(p.scene, p.tick)].add(p.instance)
+
+    def stream() -> None:  # 2.5 Hz of scene time, in real time
+        pubs = {s: client.publisher(s, block=True) for s in SCENES}
+        crowds = {
+            s: Crowd(SimConfig(groups=2), seed=i).frames(600, 2.5) for i, s in enumerate(SCENES)
+        }
+        t0 = time.monotonic()
+        for k in range(1500):
+            if stopped.wait(max(0.0, t0 + 0.4 * k - time.monotonic())):
+                return
+            for s, pub in pubs.items():
+                pub.put(*next(crowds[s]))
+
+    feeder = threading.Thread(target=stream, daemon=True)
+    try:
+        client.subscribe("peers/**", tier="summary", callback=on_prediction)
+        deadline = time.monotonic() + 60
+        while not all(set(d.fleet.members()) == {"p1", "p2"} for d in (p1, p2)):
+            assert time.monotonic() < deadline, "the peers never saw each other"
+            time.sleep(0.05)
+        feeder.start()
+
+        def ticks_of(scene: str) -> list[int]:
+            with lock:
+                return sorted(t for (s, t) in got if s == scene)
+
+        def every_scene(n: int, after: dict | None = None) -> bool:
+            return all(
+                len([t for t in ticks_of(s) if t > (after or {}).get(s, -1)]) >= n for s in SCENES
+            )
+
+        while not every_scene(5):
+            assert time.monotonic() < deadline, dict(got)
+            time.sleep(0.05)
+        served = {d.transport.instance: d.status()["fleet"]["served_scenes"] for d in (p1, p2)}
+        assert set(served["p1"]) | set(served["p2"]) == set(SCENES)
+        assert not set(served["p1"]) & set(served["p2"]) and served["p1"] and served["p2"]
+        stop_at = {s: ticks_of(s)[-1] for s in SCENES}
+        p1.stop(2.0)  # leaves, serves until p2 took its scenes, then stops
+        deadline = time.monotonic() + 30
+        while not every_scene(5, stop_at):
+            assert time.monotonic() < deadline, dict(got)
+            time.sleep(0.05)
+    finally:
+        stopped.set()
+        if feeder.is_alive():
+            feeder.join(5)
+        client.close()
+        p1.stop(2.0)
+        p2.stop(2.0)
+    for s in SCENES:  # no tick missing across the handover, and at most one published twice
+        ticks = ticks_of(s)
+        first = min(t for t in ticks if t > stop_at[s] - 5)
+        run = [t for t in ticks if t >= first]
+        assert run == list(range(first, run[-1] + 1)), (s, run)
+        assert sum(len(v) > 1 for (sc, _), v in got.items() if sc == s) <= 1, s
+    assert all(v <= {"p1", "p2"} for v in got.values())
