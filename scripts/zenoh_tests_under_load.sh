@@ -7,7 +7,7 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 runs=${1:-5}
 command -v stress >/dev/null || { apt-get update -qq && apt-get install -y -qq stress; }
-tests=(tests/serve tests/tools/test_demo.py tests/tools/test_soak.py)
+tests=(tests/serve tests/client tests/dashboard tests/ros2 tests/tools/test_demo.py tests/tools/test_soak.py)
 stress --cpu "$(nproc)" --timeout 7200 >/dev/null 2>&1 &
 stress_pid=$!
 trap 'kill $stress_pid 2>/dev/null' EXIT

@@ -100,6 +100,21 @@ def main(log_level: str) -> None:
 @click.option("--threads", default=2, show_default=True, type=click.IntRange(1))
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--progress/--no-progress", default=True, show_default=True)
+@click.option(
+    "--model-config",
+    "model_options",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Set a ModelConfig key (config.py), e.g. host_frame=agent; repeatable.",
+)
+@click.option(
+    "--train-config",
+    "train_options",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Set a TrainConfig key (config.py), e.g. dilate_prob=0.5; repeatable; wins over "
+    "the flags above.",
+)
 def train(
     test_set,
     out,
@@ -116,24 +131,37 @@ def train(
     threads,
     seed,
     progress,
+    model_options,
+    train_options,
 ) -> None:
     """Train StarNet (or the LSTM baseline) on one leave-one-out fold; resumable."""
+    from starnetd.config import ConfigError, ModelConfig, TrainConfig, parse_overrides
     from starnetd.research.train import fold_config
     from starnetd.research.train import train as run_training
 
-    cfg = fold_config(
-        None if test_set == "all" else test_set,
-        max_epochs=max_epochs,
-        patience=patience,
-        max_minutes=max_minutes,
-        batch_windows=batch_windows,
-        samples=samples,
-        loss=loss,
-        lr=lr,
-        threads=threads,
-        seed=seed,
-        model={"interaction": not no_interaction},
-    )
+    try:
+        model_keys = parse_overrides(ModelConfig, model_options)
+        train_keys = parse_overrides(TrainConfig, train_options)
+        if "datasets" in train_keys:
+            raise ConfigError("datasets: chosen by --test-set")
+        cfg = fold_config(
+            None if test_set == "all" else test_set,
+            **{
+                "max_epochs": max_epochs,
+                "patience": patience,
+                "max_minutes": max_minutes,
+                "batch_windows": batch_windows,
+                "samples": samples,
+                "loss": loss,
+                "lr": lr,
+                "threads": threads,
+                "seed": seed,
+                **train_keys,
+            },
+            model={"interaction": not no_interaction, **model_keys},
+        )
+    except ConfigError as exc:
+        raise click.UsageError(str(exc)) from exc
     result = run_training(
         cfg, data_root, out, run_dir or Path("runs") / out.stem, progress=progress
     )

@@ -115,9 +115,7 @@ def parse_overrides(cls, pairs) -> dict:
             elif typing.get_origin(hint) is tuple:
                 value = tuple(v.strip() for v in value.split(",") if v.strip())
         except (KeyError, ValueError):
-            raise ConfigError(
-                f"{key} = {text!r}: expected {_expected(hint, {})}"
-            ) from None
+            raise ConfigError(f"{key} = {text!r}: expected {_expected(hint, {})}") from None
         out[key] = value
     return out
 
@@ -203,6 +201,11 @@ class TrainConfig:
 
     def __post_init__(self):
         _validate(self)
+        if self.interaction_dropout > 0 and self.model.agent_feature == "none":
+            raise ConfigError(
+                f"interaction_dropout = {self.interaction_dropout}: expected 0 for a model "
+                "without an agent_feature (it silences that feature)"
+            )
 
 
 @dataclass(frozen=True)

@@ -191,8 +191,7 @@ def _check_model(model: StarNet) -> None:
 def _check_inputs(q: torch.Tensor, z: torch.Tensor, feature_keep: torch.Tensor | None) -> None:
     if feature_keep is not None:
         raise FusedUnsupported(
-            "interaction dropout (feature_keep) is a training option: train through "
-            "StarNet.rollout"
+            "interaction dropout (feature_keep) is a training option: train through StarNet.rollout"
         )
     if torch.is_grad_enabled() and (q.requires_grad or z.requires_grad):
         raise FusedUnsupported(

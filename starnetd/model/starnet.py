@@ -380,9 +380,7 @@ class Encoded(NamedTuple):
     def decode(self, rollout: Rollout, z: torch.Tensor, pred_len: int) -> torch.Tensor:
         """Run a decoder with ``StarNet.rollout``'s signature on these leftovers."""
         *leading, host_origin, feature_keep = self
-        return rollout(
-            *leading, z, pred_len, host_origin=host_origin, feature_keep=feature_keep
-        )
+        return rollout(*leading, z, pred_len, host_origin=host_origin, feature_keep=feature_keep)
 
 
 def bump(x: torch.Tensor) -> torch.Tensor:

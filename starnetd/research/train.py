@@ -107,7 +107,7 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
     batches_per_epoch = max(1, len(full_len) // cfg.batch_windows)
     while state["epoch"] < cfg.max_epochs and state["bad_epochs"] < cfg.patience:
         spent = spent_before + time.monotonic() - started
-        typical = np.mean([h["seconds"] for h in state["history"]]) if state["history"] else 0.0
+        typical = float(np.mean([h["seconds"] for h in state["history"]] or [0.0]))
         if spent + typical > cfg.max_minutes * 60:
             # stop before an epoch that would end past the budget (at its typical length)
             log.info(
@@ -255,8 +255,5 @@ def fold_config(test_set: str | None, **overrides) -> TrainConfig:
     test_set None = every set's train split (the deployment model, ``best.pt``).
     """
     datasets = (test_set,) if test_set else data.DATASETS
-    model_overrides = overrides.pop("model", None)
-    cfg = replace(TrainConfig(), datasets=tuple(datasets), **overrides)
-    if model_overrides:
-        cfg = replace(cfg, model=ModelConfig(**model_overrides))
-    return cfg
+    model = ModelConfig(**overrides.pop("model", None) or {})  # first: TrainConfig checks it
+    return replace(TrainConfig(), datasets=tuple(datasets), model=model, **overrides)

@@ -241,6 +241,7 @@ class _SceneWorker:
         self.standby = StandbyFrames(window_s, max_scenes)
         self._handing_over: dict[str, float] = {}
         self._to_announce: set[str] = set()
+        self.replay_ms = LatencyWindow(256)  # a takeover's replay of the standby frames
         self._log = daemon.log_limited
         self._refusals_logged = 0
         self._idle_every_s = min(1.0, cfg.scene_idle_s / 4)
@@ -400,11 +401,14 @@ class _SceneWorker:
         """A scene we take: replay its recent frames (fleet.replay), so the hub and encoder
         state is what its previous owner had."""
         frames = self.standby.before(scene, stamp_s)
+        started = time.monotonic_ns()
         replay(engine, frames)
         self._to_announce.add(scene)
         if frames:
+            ms = (time.monotonic_ns() - started) / 1e6
+            self.replay_ms.add(ms)
             self.counters["scenes_taken_over"] += 1
-            log.info("scene %r taken over (%d frames replayed)", scene, len(frames))
+            log.info("scene %r taken over (%d frames replayed in %.1f ms)", scene, len(frames), ms)
 
     def _time_stages(self, clock: list[int], encode_ns: int, publish_ns: int) -> None:
         """clock: arrived, queued, dequeued, decoded, ticked (monotonic ns)."""
@@ -482,6 +486,7 @@ class _SceneWorker:
             "served": {scene: len(e.tracks) for scene, e in self.engines.items()},
             "standby_scenes": len(self.standby),
             "standby_whole": self.standby.whole(),
+            "replay_ms": self.replay_ms.values(),
             "latency_ms": self.latency.values(),
             "stages_ms": {stage: w.values() for stage, w in self.stages.items()},
         }
@@ -792,6 +797,9 @@ class Daemon:
             "frames_standby": counters["frames_standby"],
             "scenes_taken_over": counters["scenes_taken_over"],
             "scenes_handed_over": counters["scenes_handed_over"],
+            "takeover_replay_ms": LatencyWindow.percentiles_of(
+                np.concatenate([p["replay_ms"] for p in parts])
+            ),
         }
 
     def _status_bytes(self) -> bytes:

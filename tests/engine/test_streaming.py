@@ -353,3 +353,56 @@ def test_memory_stays_bounded_with_100k_ids(random_model):
     for k in range(1, 5):  # everyone times out
         engine.push(0.4 * (total // per_frame + life + k), [])
     assert not engine.tracks and len(engine._free_slots) == cfg.max_tracks
+
+
+# ---- transfer variants (issue 12) ------------------------------------------------------------
+
+
+def _variant(seed: int, **kw):
+    from starnetd.config import ModelConfig
+    from starnetd.model.starnet import StarNet
+
+    torch.manual_seed(seed)
+    model = StarNet(ModelConfig(**kw)).eval()
+    if model.per_agent:  # Wm starts at 0: give the feature a say
+        with torch.no_grad():
+            model.agent_out.weight.normal_(0, 0.3)
+    return model
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "kw,every",
+    [
+        (dict(host_frame="agent", hub_input="bump", agent_feature="bump"), 1),
+        (dict(host_frame="agent", hub_input="bump"), 5),
+        (dict(host_frame="agent", hub_input="bump", agent_feature="bump-gated"), 9),
+    ],
+)
+def test_replay_equals_batch_for_the_transfer_variants(zara1_test, kw, every):
+    model = _variant(7, **kw)
+    preds = replay_recording(SceneEngine(model, EngineConfig(max_tracks=500)), zara1_test[0])
+    worst = 0.0
+    for w in data.windows(zara1_test)[::every]:
+        diff = np.abs(_batch_samples(model, w) - streamed_samples(preds, w))
+        worst = max(worst, float(diff[:, :, w.target].max()))
+    assert worst < 1e-5, worst
+
+
+def test_a_bridged_gap_reads_as_the_interpolated_positions_for_a_per_agent_model():
+    """With the hub blind (W1 = 0) a lone walker missing for a tick is predicted exactly as if
+    it had been seen at the interpolated position: the bridged rows get their host origins and
+    their (lone: 0) feature as observed rows do."""
+    model = _variant(9, host_frame="agent", hub_input="bump", agent_feature="bump")
+    with torch.no_grad():
+        model.crowd_embed.weight.zero_()
+    cfg = EngineConfig(samples=3, max_gap_ticks=2)
+    path = [(0.4 * k, [(1, 0.3 * k, 0.5 - 0.1 * k)]) for k in range(12)]  # on a line
+    gap = [(t, [] if k in (4, 5) else dets) for k, (t, dets) in enumerate(path)]  # unseen
+    seen = _run(SceneEngine(model, cfg), path)
+    bridged_engine = SceneEngine(model, cfg)
+    bridged = _run(bridged_engine, gap)
+    assert bridged_engine.counters["ticks_bridged"] == 2
+    assert set(bridged) == set(seen) - {4, 5}
+    for tick in bridged:
+        assert np.abs(bridged[tick].samples - seen[tick].samples).max() < 1e-5, tick

@@ -109,3 +109,41 @@ def test_its_assumptions_are_checked(zara1_test):
         FusedRollout(biased)
     with pytest.raises(FusedUnsupported, match="float64"):
         FusedRollout(StarNet().double())
+
+
+VARIANTS = {
+    "agent-linear": ModelConfig(host_frame="agent"),
+    "agent-bump": ModelConfig(host_frame="agent", hub_input="bump"),
+    "stream-bump": ModelConfig(hub_input="bump"),
+    "per-agent": ModelConfig(host_frame="agent", hub_input="bump", agent_feature="bump"),
+    "per-agent-linear-hub": ModelConfig(host_frame="agent", agent_feature="bump"),
+    "bump-gated": ModelConfig(
+        host_frame="agent", hub_input="bump", agent_feature="bump-gated", agent_embed=8
+    ),
+}
+
+
+@pytest.mark.parametrize("chunk_rows,one_hot_streams", [(1024, 8), (7, 1000)])
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_fused_matches_the_reference_for_the_transfer_variants(
+    zara1_test, monkeypatch, chunk_rows, one_hot_streams, variant
+):
+    monkeypatch.setattr(fused_module, "ROLLOUT_CHUNK_ROWS", chunk_rows)
+    monkeypatch.setattr(fused_module, "ONE_HOT_STREAMS", one_hot_streams)
+    torch.manual_seed(2)
+    model = StarNet(VARIANTS[variant]).eval()
+    if model.per_agent:  # Wm starts at 0: give the feature a say
+        with torch.no_grad():
+            model.agent_out.weight.normal_(0, 0.3)
+    fused, reference = _both(model, collate(data.windows(zara1_test)[30:45]))
+    torch.testing.assert_close(fused, reference, atol=1e-5, rtol=0)
+
+
+def test_interaction_dropout_is_refused_by_the_fused_rollout(zara1_test):
+    torch.manual_seed(0)
+    model = StarNet(VARIANTS["per-agent"]).eval()
+    b = collate(data.windows(zara1_test)[:2])
+    b.feature_keep = torch.ones(b.agent_ped.shape[0])
+    z = sample_noise(0, b.agent_key, b.agent_tick, 2, model.cfg.noise_dim)
+    with pytest.raises(FusedUnsupported, match="interaction dropout"), torch.no_grad():
+        model(b, z, 12, rollout=select_rollout(model, fused=True))

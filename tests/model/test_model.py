@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -215,3 +217,107 @@ def test_a_truncated_checkpoint_is_a_checkpoint_error(tmp_path, random_model):
         cut.write_bytes(data_bytes[:keep])
         with pytest.raises(CheckpointError, match="cannot be loaded safely"):
             load_model(cut)
+
+
+# ---- transfer variants (issue 12): host_frame, hub_input, agent_feature ----------------------
+
+PER_AGENT = ModelConfig(host_frame="agent", hub_input="bump", agent_feature="bump")
+
+
+def test_the_shipped_checkpoints_read_as_the_default_variant():
+    models = Path(__file__).resolve().parents[2] / "models"
+    for name in ("best.pt", "starnet-zara1.pt", "lstm-zara1.pt"):
+        model, meta = load_model(models / name)
+        assert "host_frame" not in meta["model_config"]  # written before the keys existed
+        assert (model.cfg.host_frame, model.cfg.hub_input) == ("stream", "linear")
+        assert model.cfg.agent_feature == "none" and not model.per_agent
+
+
+def test_a_variant_round_trips_through_its_checkpoint(tmp_path, zara1_test):
+    torch.manual_seed(4)
+    model = StarNet(PER_AGENT).eval()
+    with torch.no_grad():
+        model.agent_out.weight.normal_(0, 0.3)
+    path = tmp_path / "v.pt"
+    save_model(path, model, dt_s=0.4, obs_len=8, pred_len=12)
+    loaded, meta = load_model(path)
+    assert meta["model_config"]["agent_feature"] == "bump" and loaded.cfg == PER_AGENT
+    b = collate(data.windows(zara1_test)[:3])
+    assert torch.equal(_predict(loaded, b), _predict(model, b))
+
+
+def test_variant_keys_are_validated():
+    with pytest.raises(ValueError, match="hub_input = 'cubic': expected one of 'linear', 'bump'"):
+        ModelConfig(hub_input="cubic")
+    with pytest.raises(ValueError, match="agent_feature = 'bump': expected interaction = true"):
+        ModelConfig(agent_feature="bump")  # host_frame "stream"
+    with pytest.raises(ValueError, match="expected interaction = true"):
+        ModelConfig(host_frame="agent", agent_feature="bump", interaction=False)
+
+
+def test_parse_overrides_reads_each_key_as_its_type():
+    from starnetd.config import ConfigError, TrainConfig, parse_overrides
+
+    got = parse_overrides(ModelConfig, ["host_frame=agent", "agent_embed=8", "interaction=false"])
+    assert got == {"host_frame": "agent", "agent_embed": 8, "interaction": False}
+    assert parse_overrides(TrainConfig, ["dilate_max=8"]) == {"dilate_max": 8.0}
+    with pytest.raises(ConfigError, match="agent_embed = 'x': expected an integer"):
+        parse_overrides(ModelConfig, ["agent_embed=x"])
+    with pytest.raises(ConfigError, match="KEY one of"):
+        parse_overrides(TrainConfig, ["model=x"])  # a table, not a key
+
+
+def test_agent_frame_bump_model_is_exactly_local_when_far_apart(zara1_test):
+    """hub_input "bump", host_frame "agent": a window spread apart by a huge factor predicts as
+    the same model whose hub reads 0 (a lone person's input) at every tick."""
+    torch.manual_seed(3)
+    model = StarNet(ModelConfig(host_frame="agent", hub_input="bump")).eval()
+    b = collate([data.dilate_window(data.windows(zara1_test)[40], 100.0)])
+    far = _predict(model, b)
+    with torch.no_grad():
+        model.crowd_embed.weight.zero_()  # every pooled input 0, whatever the positions
+    torch.testing.assert_close(far, _predict(model, b), atol=1e-4, rtol=0)
+
+
+def test_per_agent_feature_model_starts_as_the_same_seed_lstm(zara1_test):
+    """Same host weights, same torch RNG after construction, Wm = 0: the same predictions."""
+    torch.manual_seed(5)
+    lstm = StarNet(ModelConfig(interaction=False)).eval()
+    after_lstm = torch.get_rng_state()
+    torch.manual_seed(5)
+    model = StarNet(PER_AGENT).eval()
+    assert torch.equal(after_lstm, torch.get_rng_state())
+    b = collate(data.windows(zara1_test)[30:40])
+    torch.testing.assert_close(_predict(model, b), _predict(lstm, b), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("kind", ["bump", "bump-gated"])
+def test_per_agent_feature_is_zero_for_a_lone_agent_and_fades_with_distance(kind):
+    torch.manual_seed(6)
+    model = StarNet(ModelConfig(host_frame="agent", agent_feature=kind))
+
+    @torch.no_grad()
+    def feature(pos):
+        crowd = model.crowd_max(pos, CrowdLayout.single(len(pos)), embed=model.agent_embed)
+        return model.agent_feature(crowd, torch.zeros(len(pos), dtype=torch.long), pos)
+
+    assert torch.equal(feature(torch.tensor([[3.0, -2.0]])), torch.zeros(1, 32))
+    size = [float(feature(torch.tensor([[0.0, 0.0], [d, d]])).abs().max()) for d in (1, 10, 1e3)]
+    assert size[0] > 0.1 and size[2] < 1e-3, size
+
+
+def test_interaction_dropout_reads_the_host_alone(zara1_test):
+    """feature_keep = 0 for every agent predicts as the same model with Wm = 0."""
+    torch.manual_seed(8)
+    model = StarNet(PER_AGENT).eval()
+    with torch.no_grad():
+        model.agent_out.weight.normal_(0, 0.3)
+    b = collate(data.windows(zara1_test)[30:34])
+    full = _predict(model, b)
+    b.feature_keep = torch.zeros(b.agent_ped.shape[0])
+    dropped = _predict(model, b)  # the reference rollout: dropout is for training
+    b.feature_keep = None
+    with torch.no_grad():
+        model.agent_out.weight.zero_()
+    torch.testing.assert_close(dropped, _predict(model, b), atol=1e-6, rtol=0)
+    assert float((dropped - full).abs().max()) > 1e-3

@@ -72,3 +72,24 @@ def test_dilate_keeps_each_persons_motion_and_spreads_the_crowd(zara1_test):
     wide_starts = wide.positions[first, np.arange(len(rec.ped_ids))]
     mean = np.nanmean(rec.positions.reshape(-1, 2), axis=0)
     np.testing.assert_allclose(wide_starts - mean, 4.0 * (starts - mean), atol=1e-3)
+
+
+def test_dilate_window_keeps_each_persons_motion(zara1_test):
+    w = data.windows(zara1_test)[40]
+    wide = data.dilate_window(w, 4.0)
+    assert data.dilate_window(w, 1.0) is w
+    for a, b in ((w.obs, wide.obs), (w.future, wide.future)):
+        np.testing.assert_allclose(np.diff(b, axis=0), np.diff(a, axis=0), atol=1e-3)
+    first = w.observed.argmax(axis=0)
+    cols = np.arange(w.obs.shape[1])
+    starts, wide_starts = w.obs[first, cols], wide.obs[first, cols]
+    np.testing.assert_allclose(
+        wide_starts - starts.mean(0), 4.0 * (starts - starts.mean(0)), atol=1e-3
+    )
+    # each agent's future moves with its own observed track
+    tgt = w.target  # present at every future step
+    np.testing.assert_allclose(
+        (wide.future - w.future)[:, tgt],
+        (wide.obs - w.obs)[-1:, w.agents[tgt]].repeat(w.future.shape[0], 0),
+        atol=1e-4,
+    )

@@ -87,6 +87,11 @@ def test_peers_share_the_scenes_and_hand_them_over_on_stop():
         served = {d.transport.instance: d.status()["fleet"]["served_scenes"] for d in (p1, p2)}
         assert set(served["p1"]) | set(served["p2"]) == set(SCENES)
         assert not set(served["p1"]) & set(served["p2"]) and served["p1"] and served["p2"]
+        # the latest predictions: each scene answered once, by the member that serves it
+        reply = client.latest("peers/**")
+        assert sorted(p.scene for p in reply.predictions) == sorted(SCENES), reply
+        for p in reply.predictions:
+            assert p.scene in served[p.instance]
         stop_at = {s: ticks_of(s)[-1] for s in SCENES}
         p1.stop(2.0)  # leaves, serves until p2 took its scenes, then stops
         deadline = time.monotonic() + 30

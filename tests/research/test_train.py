@@ -1,0 +1,143 @@
+"""Training from the command line: a few batches of the per-agent variant, resumed, evaluated."""
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+from starnetd.cli import main
+from starnetd.config import ModelConfig, TrainConfig
+from starnetd.model.checkpoint import load_model
+from starnetd.research.train import _config_dict, _identity, fold_config
+
+VARIANT = [
+    "--model-config",
+    "host_frame=agent",
+    "--model-config",
+    "hub_input=bump",
+    "--model-config",
+    "agent_feature=bump",
+    "--model-config",
+    "agent_embed=16",
+    "--train-config",
+    "dilate_prob=0.5",
+    "--train-config",
+    "dilate_max=8",
+    "--train-config",
+    "interaction_dropout=0.3",
+]
+
+
+@pytest.fixture
+def tiny_root(tmp_path, data_root) -> Path:
+    """A zara1 fold of one 500-line slice (42 windows) as train, val and test split."""
+    lines = (data_root / "zara1" / "train" / "crowds_zara03_train.txt").read_text().splitlines()
+    for split in ("train", "val", "test"):
+        (tmp_path / "zara1" / split).mkdir(parents=True)
+        (tmp_path / "zara1" / split / "slice.txt").write_text("\n".join(lines[:500]) + "\n")
+    return tmp_path
+
+
+@pytest.fixture
+def restore_threads():
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+def _cli(*args) -> dict:
+    result = CliRunner().invoke(main, [*args], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    return json.loads(result.stdout)  # the logs go to stderr
+
+
+@pytest.mark.slow
+def test_the_variant_trains_checkpoints_resumes_and_evaluates(tiny_root, restore_threads):
+    out, run_dir = tiny_root / "variant.pt", tiny_root / "run"
+    train = [
+        "train",
+        "--test-set",
+        "zara1",
+        "--data-root",
+        str(tiny_root),
+        "--out",
+        str(out),
+        "--run-dir",
+        str(run_dir),
+        "--batch-windows",
+        "16",
+        "--samples",
+        "4",
+        "--threads",
+        "1",
+        "--no-progress",
+        *VARIANT,
+    ]
+    first = _cli(*train, "--max-epochs", "1")
+    assert first["epochs"] == 1 and first["best_epoch"] == 1
+    model, meta = load_model(out)  # weights_only, the variant rebuilt from its meta
+    assert model.cfg == ModelConfig(
+        host_frame="agent", hub_input="bump", agent_feature="bump", agent_embed=16
+    )
+    assert meta["train_config"]["interaction_dropout"] == 0.3
+    assert meta["train_config"]["dilate_max"] == 8.0
+    assert float(model.agent_out.weight.detach().abs().max()) > 0  # Wm starts at 0: trained
+
+    second = _cli(*train, "--max-epochs", "2")  # resumes at epoch 1
+    assert second["epochs"] == 2
+
+    # budget stop: a run whose next epoch would pass the budget stops before it
+    saved = torch.load(run_dir / "last.pt", weights_only=True)
+    saved["state"]["seconds"] = 0.0
+    for h in saved["state"]["history"]:
+        h["seconds"] = 1e4  # "an epoch takes 3 hours"
+    torch.save(saved, run_dir / "last.pt")
+    third = _cli(*train, "--max-epochs", "3", "--max-minutes", "1")
+    assert third["epochs"] == 2
+
+    evaluate = ["eval", "--model", str(out), "--dataset", "zara1", "--data-root", str(tiny_root)]
+    evaluate += ["--samples", "4", "--threads", "1", "--json"]
+    batch = _cli(*evaluate)
+    stream = _cli(*evaluate, "--streaming")
+    assert batch["agents"] == stream["agents"] > 0
+    for key in ("ade", "fde", "ade_joint", "fde_joint"):
+        assert stream[key] == pytest.approx(batch[key], abs=1e-6), key
+
+
+def test_a_bad_model_config_flag_is_a_usage_error(tiny_root):
+    for flag, message in [
+        ("host_frame=sideways", "host_frame = 'sideways': expected one of 'stream', 'agent'"),
+        ("agent_embed=wide", "agent_embed = 'wide': expected an integer"),
+        ("colour=red", "expected KEY=VALUE with KEY one of"),
+        ("agent_feature=bump", "expected interaction = true and host_frame = 'agent'"),
+    ]:
+        result = CliRunner().invoke(
+            main,
+            [
+                *("train", "--test-set", "zara1", "--out", str(tiny_root / "x.pt")),
+                *("--data-root", str(tiny_root), "--model-config", flag),
+            ],
+        )
+        assert result.exit_code == 2 and message in result.output, (flag, result.output)
+
+
+def test_a_run_written_before_the_new_keys_resumes_under_their_defaults():
+    old = _config_dict(fold_config("zara1"))
+    for key in ("dilate_prob", "dilate_max", "interaction_dropout"):
+        del old[key]
+    for key in ("host_frame", "hub_input", "agent_feature", "agent_embed"):
+        del old["model"][key]
+    assert _identity(old) == _identity(_config_dict(fold_config("zara1", max_epochs=3)))
+    variant = fold_config("zara1", model={"host_frame": "agent"})
+    assert _identity(old) != _identity(_config_dict(variant))
+
+
+def test_dilation_and_dropout_keys_are_validated():
+    assert TrainConfig().dilate_prob == 0.0 and TrainConfig().interaction_dropout == 0.0
+    with pytest.raises(ValueError, match=re.escape("dilate_max = 0.5: expected a number >= 1.0")):
+        TrainConfig(dilate_max=0.5)
+    with pytest.raises(ValueError, match=r"interaction_dropout = 0\.3: expected 0 for a model"):
+        TrainConfig(interaction_dropout=0.3)
