@@ -40,6 +40,8 @@ from starnetd.wire.messages import Detections
 
 log = logging.getLogger(__name__)
 
+MAX_TAKEOVERS_KEPT = 10_000  # the latest takeover message of this many scenes
+
 
 def _unit_hash(scene: str, instance: str) -> float:
     """A uniform number in (0, 1) from (scene, instance), the same on every machine."""
@@ -138,7 +140,6 @@ class Fleet:
         self._session = session
         self._lock = threading.Lock()
         self._members: dict[str, float] = {}
-        self._owners: dict[str, str | None] = {}  # cache for the current membership
         self._took: dict[str, tuple[str, int, float]] = {}  # scene -> (instance, tick, when)
         self.changes = 0
         self._token: zenoh.LivelinessToken | None = None
@@ -215,7 +216,6 @@ class Fleet:
             else:
                 self._members[instance] = weight
             if self._members != before:
-                self._owners = {}
                 self.changes += 1
                 log.info(
                     "fleet %s: %s %s (epoch %s, %d members)",
@@ -231,11 +231,11 @@ class Fleet:
             return dict(self._members)
 
     def owner_of(self, scene: str) -> str | None:
+        # Not cached: a hash per member per frame costs microseconds, and a cache keyed by
+        # scene names would grow with every name a sender makes up.
         with self._lock:
-            owner = self._owners.get(scene, "")
-            if owner == "":
-                owner = self._owners[scene] = rendezvous_owner(scene, self._members)
-            return owner
+            members = dict(self._members)
+        return rendezvous_owner(scene, members)
 
     def owns(self, scene: str) -> bool:
         return self.owner_of(scene) == self.instance
@@ -265,7 +265,10 @@ class Fleet:
             return
         if instance != self.instance:
             with self._lock:
+                self._took.pop(scene, None)
                 self._took[scene] = (instance, tick, time.monotonic())
+                while len(self._took) > MAX_TAKEOVERS_KEPT:  # bounded, whoever sends them
+                    del self._took[next(iter(self._took))]
 
     def taken(self, scene: str, tick: int, recent_ticks: int) -> int | None:
         """The tick from which the scene's current owner said it serves the scene, if that
