@@ -84,7 +84,10 @@ class Subscription:
             return
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
         if self._tap is not None:
-            self._tap(key, payload)
+            try:
+                self._tap(key, payload)
+            except Exception:  # the caller's bug must not escape into Zenoh's thread
+                log.exception("subscription tap failed on %s", key)
         with self._cond:
             self.received += 1
             if key in self._waiting:
@@ -293,7 +296,9 @@ class Client:
         for reply in self.session.get(self.keys.status_key(instance), timeout=timeout_s):
             if reply.ok is not None:
                 with contextlib.suppress(ValueError):
-                    out.append(json.loads(reply.ok.payload.to_string()))
+                    status = json.loads(reply.ok.payload.to_string())
+                    if isinstance(status, dict):
+                        out.append(status)
         return sorted(out, key=lambda s: str(s.get("instance")))
 
     # ---- lifecycle ---------------------------------------------------------------------

@@ -446,9 +446,14 @@ class FleetConfig:
     """Daemons started with the same fleet name share the scenes (serve/fleet.py)."""
 
     name: str = ""  # "" = no fleet: this daemon serves every scene it receives
-    weight: float = _range(1.0, above=0)  # this member's share of the scenes, relative
+    weight: float = _range(1.0, min=1e-3, max=1e3)  # this member's share, relative
     # a member that loses a scene serves it until the new owner took it, at most this long
-    handover_timeout_s: float = _range(2.0, above=0)
+    # (a member that stops waits this long first: keep it + shutdown_timeout_s + 0.5 below the
+    # service manager's stop timeout, 5 s in deploy/starnetd.service)
+    handover_timeout_s: float = _range(2.0, above=0, max=10.0)
+    # scenes whose recent frames a member keeps for a takeover (all the fleet's scenes reach
+    # every member, so this is the fleet's size, not one member's max_scenes)
+    standby_scenes: int = _range(4096, min=1)
 
     def __post_init__(self):
         _validate(self)

@@ -142,13 +142,13 @@ class Hub:
 
     def _follow_fleet(self) -> None:
         while not self.stopping.is_set():
-            try:
+            try:  # a daemon answering nonsense must not end this thread
                 alive = self.client.instances(timeout_s=1.0)
                 status = {s.get("instance"): s for s in self.client.status(timeout_s=1.0)}
+                instances = [_instance_row(name, status.get(name)) for name in alive]
             except Exception:
                 log.exception("polling the fleet")
-                alive, status = [], {}
-            instances = [_instance_row(name, status.get(name)) for name in alive]
+                instances = []
             with self.changed:
                 self.fleet = {"instances": instances, "at": time.time()}
                 now = time.monotonic()
@@ -207,6 +207,7 @@ def _instance_row(name: str, status: dict | None) -> dict:
 class _Handler(BaseHTTPRequestHandler):
     hub: Hub  # set on the subclass made by serve()
     page: bytes
+    timeout = 30  # a browser that stops reading frees its thread (socket timeout)
 
     def log_message(self, fmt, *args) -> None:  # through logging, not stderr
         log.debug("%s %s", self.address_string(), fmt % args)
@@ -287,8 +288,8 @@ class _Handler(BaseHTTPRequestHandler):
                     self.wfile.write(b": heartbeat\n\n")
                     self.wfile.flush()
                     last_write = time.monotonic()
-        except (BrokenPipeError, ConnectionResetError):
-            pass  # the browser left
+        except OSError:
+            pass  # the browser left, or stopped reading (timeout)
 
 
 def _event(name: str, body) -> bytes:

@@ -238,7 +238,15 @@ class _SceneWorker:
         # (-> when that began); scenes taken over, to announce at their first published tick
         ec = daemon.engine_cfg
         window_s = (ec.obs_len + ec.max_gap_ticks + 2) * ec.dt_s
-        self.standby = StandbyFrames(window_s, max_scenes)
+        fleet_share = scene_shares(cfg.fleet.standby_scenes, cfg.workers)[index]
+        rate = cfg.max_scene_rate_hz or 100.0
+        self.standby = StandbyFrames(
+            window_s,
+            max(1, fleet_share),
+            max_frames=math.ceil(window_s * max(rate, 1 / ec.dt_s)) + 1,
+            max_forward_jump_s=ec.max_forward_jump_s,
+            confirm=ec.jump_confirm_frames,
+        )
         self._handing_over: dict[str, float] = {}
         self._to_announce: set[str] = set()
         self.replay_ms = LatencyWindow(256)  # a takeover's replay of the standby frames
@@ -332,6 +340,8 @@ class _SceneWorker:
                 self._retired.update(engine.counters)  # the rejection still counts
             else:
                 self.engines[scene] = engine
+                if daemon.fleet is not None:
+                    self._to_announce.add(scene)  # announced at its first published tick
                 log.info("new scene %r", scene)
         if not result.accepted:
             return self._reject(
@@ -382,9 +392,12 @@ class _SceneWorker:
         started = self._handing_over.setdefault(scene, now)
         dt_s = self.daemon.engine_cfg.dt_s
         timeout_s = self.daemon.cfg.fleet.handover_timeout_s
-        taken = fleet.taken(scene, round(det.stamp_s / dt_s), math.ceil(2 * timeout_s / dt_s))
+        tick = round(det.stamp_s / dt_s)
+        taken = fleet.taken(scene, tick, math.ceil(2 * timeout_s / dt_s))
         if taken is None and now - started < timeout_s:
             return True  # serve on until the new owner has published
+        if taken is not None and tick < taken:
+            return True  # behind the new owner: serve up to the tick it starts from
         self._handing_over.pop(scene)
         self._forget(scene)
         self.counters["scenes_handed_over"] += 1
@@ -403,7 +416,6 @@ class _SceneWorker:
         frames = self.standby.before(scene, stamp_s)
         started = time.monotonic_ns()
         replay(engine, frames)
-        self._to_announce.add(scene)
         if frames:
             ms = (time.monotonic_ns() - started) / 1e6
             self.replay_ms.add(ms)
@@ -437,6 +449,8 @@ class _SceneWorker:
     def _forget(self, scene: str) -> None:
         self._retired.update(self.engines.pop(scene).counters)
         self._last_frame_at.pop(scene)
+        self._to_announce.discard(scene)
+        self._handing_over.pop(scene, None)
         self.daemon.latest.pop(scene, None)
         self.daemon.transport.forget_scene(scene)
         if self.daemon.ros2 is not None:
@@ -657,10 +671,9 @@ class Daemon:
                 self._queries["bad"] += 1
             return [], f"tier={tier!r}: expected one of {', '.join(PREDICTION_TIERS)}"
         track = params.get("track")
-        fleet = self.fleet
-        scenes = sorted(
-            s for s in list(self.latest) if wanted(s) and (fleet is None or fleet.owns(s))
-        )
+        # In a fleet, each scene is answered by its owner, or (during a handover, until the new
+        # owner has published) by the member still serving it: once, and never by nobody.
+        scenes = sorted(s for s in list(self.latest) if wanted(s) and self._answers_for(s))
         out: list[tuple[str, bytes]] = []
         size = matched = 0
         for scene in scenes:
@@ -691,6 +704,16 @@ class Daemon:
             self._queries["answered"] += 1
             self._queries["cut"] += note is not None
         return out, note
+
+    def _answers_for(self, scene: str) -> bool:
+        fleet, latest = self.fleet, self.latest.get(scene)
+        if fleet is None or fleet.owns(scene):
+            return True
+        if latest is None:
+            return False
+        dt_s, timeout_s = self.engine_cfg.dt_s, self.cfg.fleet.handover_timeout_s
+        recent = math.ceil(2 * timeout_s / dt_s)
+        return fleet.taken(scene, latest.pred.scene_tick, recent) is None
 
     # ---- shared by the workers -----------------------------------------------------------
 
@@ -822,6 +845,7 @@ def check_config(cfg: DaemonConfig) -> None:
         ("keys.summaries", keys.tier_key("summary", "scene")),
         ("keys.alive", keys.alive_key(instance)),
         ("keys.status", keys.status_key(instance)),
+        ("keys.fleet", f"{keys.fleet}/{cfg.fleet.name or 'fleet'}/{instance}/1"),
         ("instance", keys.alive_key(instance)),
     ):
         try:
@@ -834,6 +858,7 @@ def check_config(cfg: DaemonConfig) -> None:
         ("keys.summaries", keys.summaries),
         ("keys.alive", keys.alive),
         ("keys.status", keys.status),
+        ("keys.fleet", keys.fleet),
         ("instance", cfg.instance),
     ):
         if "*" in key or "$" in key:

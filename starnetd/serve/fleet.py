@@ -41,6 +41,8 @@ from starnetd.wire.messages import Detections
 log = logging.getLogger(__name__)
 
 MAX_TAKEOVERS_KEPT = 10_000  # the latest takeover message of this many scenes
+MAX_NAME_CHARS = 256
+MIN_WEIGHT, MAX_WEIGHT = 1e-3, 1e3  # a member's weight, as FleetConfig allows it
 
 
 def _unit_hash(scene: str, instance: str) -> float:
@@ -68,11 +70,24 @@ def membership_epoch(members: dict[str, float]) -> str:
 
 class StandbyFrames:
     """The recent decoded frames of each scene, for a takeover's replay: those within
-    ``window_s`` of the scene's newest frame, for at most ``max_scenes`` scenes (the one heard
-    from longest ago goes first)."""
+    ``window_s`` of the scene's newest frame (at most ``max_frames`` of them), for at most
+    ``max_scenes`` scenes (the one heard from longest ago goes first).
 
-    def __init__(self, window_s: float, max_scenes: int):
-        self.window_s, self.max_scenes = window_s, max_scenes
+    Kept as the engine would take them: a frame not newer than the last, or one jump more than
+    ``max_forward_jump_s`` ahead, is not kept; a clock that went back restarts the window only
+    after ``confirm`` frames in a row agree (one spoofed frame wipes nothing)."""
+
+    def __init__(
+        self,
+        window_s: float,
+        max_scenes: int,
+        max_frames: int = 512,
+        max_forward_jump_s: float = 60.0,
+        confirm: int = 3,
+    ):
+        self.window_s, self.max_scenes, self.max_frames = window_s, max_scenes, max_frames
+        self.max_forward_jump_s, self.confirm = max_forward_jump_s, confirm
+        self._behind: dict[str, list[Detections]] = {}  # frames of a clock that went back
         self._frames: OrderedDict[str, deque[Detections]] = OrderedDict()
         self._seen: dict[str, float] = {}
         self._first: dict[str, float] = {}  # the stamp since which a scene is kept whole
@@ -80,15 +95,27 @@ class StandbyFrames:
     def add(self, scene: str, det: Detections, now: float) -> None:
         frames = self._frames.get(scene)
         if frames is None:
-            frames = self._frames[scene] = deque()
+            frames = self._frames[scene] = deque(maxlen=self.max_frames)
             self._first[scene] = det.stamp_s
             while len(self._frames) > self.max_scenes:
                 self.forget(next(iter(self._frames)))
         self._frames.move_to_end(scene)
         self._seen[scene] = now
-        if frames and det.stamp_s < frames[-1].stamp_s - self.window_s:
+        if frames and det.stamp_s <= frames[-1].stamp_s:
+            behind = self._behind.setdefault(scene, [])
+            if behind and det.stamp_s <= behind[-1].stamp_s:
+                behind.clear()
+            behind.append(det)
+            if len(behind) < self.confirm:
+                return  # stale, or a restarted clock not yet confirmed
             frames.clear()  # the scene's clock restarted: the old frames are another stream
-            self._first[scene] = det.stamp_s
+            frames.extend(behind)
+            self._first[scene] = behind[0].stamp_s
+            self._behind.pop(scene)
+            return
+        self._behind.pop(scene, None)
+        if frames and det.stamp_s > frames[-1].stamp_s + self.max_forward_jump_s:
+            return  # the engine refuses it too (future_timestamp)
         frames.append(det)
         while frames and frames[0].stamp_s < det.stamp_s - self.window_s:
             frames.popleft()
@@ -101,6 +128,7 @@ class StandbyFrames:
         self._frames.pop(scene, None)
         self._seen.pop(scene, None)
         self._first.pop(scene, None)
+        self._behind.pop(scene, None)
 
     def whole(self) -> bool:
         """Whether every scene's window is complete: kept since at least window_s before its
@@ -144,6 +172,7 @@ class Fleet:
         self.changes = 0
         self._token: zenoh.LivelinessToken | None = None
         self._left = False
+        self._heard: set[str] = set()  # instances the token subscriber has reported
         self._declared: list = []
 
     # ---- lifecycle -----------------------------------------------------------------------
@@ -159,7 +188,9 @@ class Fleet:
         self._declared.append(s.declare_subscriber(f"{self.prefix}/took/**", self._on_took))
         for reply in s.liveliness().get(f"{self.prefix}/*/*", timeout=2.0):
             if reply.ok is not None:
-                self._on_token(reply.ok)
+                # a reply may be older than what the subscriber has already said (a member
+                # that left meanwhile): it only fills in members the subscriber has not seen
+                self._on_token(reply.ok, from_query=True)
 
     def declare(self) -> None:
         """Become a member: the token (the others hand over our share), seen by us too."""
@@ -193,20 +224,26 @@ class Fleet:
     def _member_key(self, instance: str) -> str:
         return f"{self.prefix}/{instance}/{self.cfg.weight:g}"
 
-    def _on_token(self, sample: zenoh.Sample) -> None:
+    def _on_token(self, sample: zenoh.Sample, from_query: bool = False) -> None:
         rest = str(sample.key_expr)[len(self.prefix) + 1 :]
         instance, _, weight = rest.rpartition("/")
-        if instance == "took" or not instance:
+        if instance == "took" or not instance or len(instance) > MAX_NAME_CHARS:
             return
+        with self._lock:
+            if from_query and instance in self._heard:
+                return
+            if not from_query:
+                self._heard.add(instance)
         try:
             w = float(weight)
         except ValueError:
-            log.warning("fleet %s: member token %s has no weight", self.cfg.name, sample.key_expr)
-            return
+            w = math.nan
         if sample.kind == zenoh.SampleKind.DELETE:
             self._set(instance, None)
-        elif w > 0 and math.isfinite(w):
+        elif MIN_WEIGHT <= w <= MAX_WEIGHT:
             self._set(instance, w)
+        else:
+            log.warning("fleet %s: member token %s: weight out of range", self.cfg.name, rest)
 
     def _set(self, instance: str, weight: float | None) -> None:
         with self._lock:
@@ -255,10 +292,13 @@ class Fleet:
         )
 
     def _on_took(self, sample: zenoh.Sample) -> None:
-        try:
+        scene = str(sample.key_expr)[len(self.prefix) + len("/took/") :]
+        try:  # anything goes wrong here stays here: this is a Zenoh thread
+            if len(sample.payload) > 1024 or len(scene) > 1024:
+                raise ValueError("too large")
             m = json.loads(sample.payload.to_string())
-            scene, instance, tick = str(m["scene"]), str(m["instance"]), int(m["tick"])
-        except (ValueError, KeyError, TypeError):
+            instance, tick = str(m["instance"]), int(m["tick"])
+        except Exception:
             log.warning(
                 "fleet %s: malformed takeover message on %s", self.cfg.name, sample.key_expr
             )
@@ -272,12 +312,13 @@ class Fleet:
 
     def taken(self, scene: str, tick: int, recent_ticks: int) -> int | None:
         """The tick from which the scene's current owner said it serves the scene, if that
-        tick is within ``recent_ticks`` of ``tick`` (an older message is from an earlier
-        ownership of the same member); else None. A takeover message may arrive before the
+        tick is within ``recent_ticks`` of ``tick`` either way (an older message is from an
+        earlier ownership of the same member, a far newer one is not to be believed); else
+        None. A takeover message may arrive before the
         member that loses the scene has noticed, so its time of arrival does not count."""
         owner = self.owner_of(scene)
         with self._lock:
             took = self._took.get(scene)
-        if took is None or took[0] != owner or took[1] < tick - recent_ticks:
+        if took is None or took[0] != owner or abs(took[1] - tick) > recent_ticks:
             return None
         return took[1]

@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import zenoh
 
-from starnetd.config import KeysConfig, ZenohConfig
+from starnetd.config import PREDICTION_TIERS, KeysConfig, ZenohConfig
 from starnetd.session import JSON, MSGPACK, Demand, TransportError, open_session
 
 log = logging.getLogger(__name__)
@@ -138,9 +138,12 @@ class DaemonTransport:
         self._publisher(tier, scene).put(payload)
 
     def forget_scene(self, scene: str) -> None:
-        for key in [k for k in self._publishers if k[1] == scene]:
-            self._publishers.pop(key).undeclare()
-            del self._demand[key]
+        # the tiers by name: other workers add publishers to the dict meanwhile
+        for tier in PREDICTION_TIERS:
+            pub = self._publishers.pop((tier, scene), None)
+            self._demand.pop((tier, scene), None)
+            if pub is not None:
+                pub.undeclare()
 
     def close(self) -> None:
         """Withdraw the token first (watchers see us gone at once), then close the session."""

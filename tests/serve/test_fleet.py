@@ -65,8 +65,14 @@ def test_standby_frames_keep_a_window_per_scene_and_forget_idle_ones():
     kept = [d.stamp_s for d in frames.before("a", 100.0)]
     assert kept[0] >= 0.4 * 19 - 4.0 and kept[-1] == pytest.approx(0.4 * 19)
     assert [d.stamp_s for d in frames.before("a", 0.4 * 19)] == kept[:-1]  # older than the stamp
-    frames.add("a", det(1.0), now=20)  # the clock went back: another stream
-    assert [d.stamp_s for d in frames.before("a", 100.0)] == [1.0]
+    frames.add("a", det(1.0), now=20)  # one frame from the past: kept out, nothing wiped
+    assert [d.stamp_s for d in frames.before("a", 100.0)] == kept
+    frames.add("a", det(0.4 * 19), now=20)  # not newer: kept out
+    frames.add("a", det(1e4), now=20)  # far ahead (> max_forward_jump_s): kept out
+    assert [d.stamp_s for d in frames.before("a", 100.0)] == kept
+    for k in range(3):  # a restarted clock, confirmed by three frames in a row
+        frames.add("a", det(1.0 + 0.4 * k), now=20)
+    assert [d.stamp_s for d in frames.before("a", 100.0)] == pytest.approx([1.0, 1.4, 1.8])
     frames.add("b", det(0.0), now=21)
     frames.add("c", det(0.0), now=22)  # a third scene: the one heard from longest ago goes
     assert len(frames) == 2 and frames.before("a", 100.0) == []

@@ -297,9 +297,11 @@ def test_a_fleet_shares_scenes_takes_over_without_gaps_and_survives_its_router(t
     for s, r in report.items():
         assert r["kill"] <= (1 if s in victims else 0), summary
         assert r["join"] == 0 and r["leave"] == 0, summary
-    # a handover may publish one tick twice (the join and the leave may each move a scene;
-    # a killed member publishes nothing more)
-    assert all(n <= 2 for n in duplicates.values()), summary
+    # Ticks published twice are measured and printed (an idle machine: 0 or 1 per scene; under
+    # `stress`, up to 3). What the design bounds: the member losing a scene stops at the new
+    # owner's first tick once it hears of it, and at handover_timeout_s (2 s, 5 ticks) at the
+    # latest; the join and the leave may each move a scene, a killed member publishes nothing.
+    assert all(n <= 2 * (5 + 1) for n in duplicates.values()), summary
     # within 2 s of the router being back (the status poll that sees it adds up to ~0.5 s)
     assert reformed_at - back_at < 2.5, summary
     assert resumed_at - back_at < 2.0, summary
