@@ -380,48 +380,30 @@ def bench(
     from starnetd.research.docs import replace_block
     from starnetd.tools.bench import format_table, format_tiers, run_bench, tier_figures
 
+    def one_part(block: str, flag: str, figures: dict, render) -> None:
+        """A part measured alone: its README block (with --write), then JSON or the table."""
+        if write_md:
+            replace_block(
+                Path("README.md"),
+                block,
+                f"Measured by `starnetd bench {flag} --write {write_md}`:\n\n" + render(figures),
+            )
+        click.echo(json.dumps(figures) if as_json else render(figures))
+
     if fleet_only:
         from starnetd.tools.bench_fleet import fleet_figures, format_fleet
 
-        figures = fleet_figures(threads, quick)
-        if write_md:
-            replace_block(
-                Path("README.md"),
-                "fleet",
-                f"Measured by `starnetd bench --fleet{' --quick' if quick else ''} "
-                f"--write {write_md}`:\n\n" + format_fleet(figures),
-            )
-        click.echo(json.dumps(figures) if as_json else format_fleet(figures))
-        return
-
+        flag = "--fleet --quick" if quick else "--fleet"
+        return one_part("fleet", flag, fleet_figures(threads, quick), format_fleet)
     if dashboard_only:
         from starnetd.tools.bench_dashboard import dashboard_figures, format_dashboard
 
-        figures = dashboard_figures()
-        if write_md:
-            replace_block(
-                Path("README.md"),
-                "dashboard",
-                f"Measured by `starnetd bench --dashboard --write {write_md}`:\n\n"
-                + format_dashboard(figures),
-            )
-        click.echo(json.dumps(figures) if as_json else format_dashboard(figures))
-        return
-
+        return one_part("dashboard", "--dashboard", dashboard_figures(), format_dashboard)
     if tiers_only:
         import torch
 
         torch.set_num_threads(threads)
-        tiers = tier_figures()
-        if write_md:
-            replace_block(
-                Path("README.md"),
-                "tiers",
-                f"Measured by `starnetd bench --tiers --write {write_md}`:\n\n"
-                + format_tiers(tiers),
-            )
-        click.echo(json.dumps(tiers) if as_json else format_tiers(tiers))
-        return
+        return one_part("tiers", "--tiers", tier_figures(), format_tiers)
     result = run_bench(
         quick=quick,
         threads=threads,
