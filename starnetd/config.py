@@ -197,6 +197,15 @@ class TrainConfig:
     # 0 (its agents predicted by the host alone). Drawn from a generator of its own (seed + 1),
     # so the data order stays that of the same-seed run without it.
     interaction_dropout: float = _range(0.0, min=0.0, max=1.0)
+    # Learning-rate schedule: lr * lr_decay ** (epoch // lr_decay_every); 0 = constant lr.
+    # A function of the epoch alone, so a resumed run continues on the same schedule.
+    lr_decay_every: int = _range(0, min=0, max=10_000)
+    lr_decay: float = _range(0.5, above=0, max=1.0)
+    # Two-stage training (research/train.py): start from the weights of this checkpoint that
+    # the model shares (by name and shape; e.g. a no-interaction LSTM's host) and, with
+    # freeze_init, train only the others. "" = random initialisation.
+    init_from: str = ""
+    freeze_init: bool = False
     model: ModelConfig = field(default_factory=ModelConfig)
 
     def __post_init__(self):
@@ -206,6 +215,8 @@ class TrainConfig:
                 f"interaction_dropout = {self.interaction_dropout}: expected 0 for a model "
                 "without an agent_feature (it silences that feature)"
             )
+        if self.freeze_init and not self.init_from:
+            raise ConfigError("freeze_init = true: expected init_from (a checkpoint to freeze)")
 
 
 @dataclass(frozen=True)

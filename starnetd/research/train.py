@@ -18,7 +18,7 @@ import torch
 from tqdm import tqdm
 
 from starnetd.config import ModelConfig, TrainConfig
-from starnetd.model.checkpoint import save_model
+from starnetd.model.checkpoint import load_model, save_model
 from starnetd.model.starnet import StarNet
 from starnetd.research import data
 from starnetd.research.batch import collate, rotation_matrices
@@ -70,7 +70,9 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
 
     torch.manual_seed(cfg.seed)
     model = StarNet(cfg.model)
-    optim = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    if cfg.init_from:
+        _init_from(model, Path(cfg.init_from), freeze=cfg.freeze_init)
+    optim = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
     drop_rng = np.random.default_rng(cfg.seed + 1)  # interaction dropout only
     state = {
@@ -101,13 +103,46 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
         )
     log.info("model: %d parameters", model.count_parameters())
 
+    def save_best(val: dict) -> None:
+        save_model(
+            out,
+            model,
+            dt_s=data.DT_S,
+            obs_len=cfg.obs_len,
+            pred_len=cfg.pred_len,
+            min_obs=cfg.min_obs,
+            train_sets=list(cfg.datasets),
+            train_files=sorted(r.name for r in train_recs),
+            val_metrics=val,
+            epoch=state["epoch"],
+            train_config=_config_dict(cfg),
+        )
+
+    def validate() -> dict:
+        model.eval()
+        return evaluate_windows(
+            val_windows, model_predictor(model, seed=0), cfg.samples, cfg.pred_len, progress=False
+        )
+
+    if cfg.init_from and not state["history"]:
+        # The initial model is a candidate too: stage two ends no worse on validation than
+        # the model it started from (with freeze_init and a zero-initialised interaction
+        # that is exactly the init checkpoint's model).
+        val = validate()
+        state.update(best_ade=val["ade"], best_epoch=0, best_val=val)
+        state["history"].append(
+            {"epoch": 0, "loss": None, "val_ade": val["ade"], "val_fde": val["fde"], "seconds": 0}
+        )
+        log.info("epoch 0 (from %s): val ADE %.4f FDE %.4f", cfg.init_from, val["ade"], val["fde"])
+        save_best(val)
+
     started = time.monotonic()
     spent_before = state["seconds"]
     full_len = by_len[cfg.obs_len]
     batches_per_epoch = max(1, len(full_len) // cfg.batch_windows)
     while state["epoch"] < cfg.max_epochs and state["bad_epochs"] < cfg.patience:
         spent = spent_before + time.monotonic() - started
-        typical = float(np.mean([h["seconds"] for h in state["history"]] or [0.0]))
+        typical = float(np.mean([h["seconds"] for h in state["history"] if h["epoch"]] or [0.0]))
         if spent + typical > cfg.max_minutes * 60:
             # stop before an epoch that would end past the budget (at its typical length)
             log.info(
@@ -118,6 +153,8 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
             )
             break
         epoch_start = time.monotonic()
+        for group in optim.param_groups:
+            group["lr"] = learning_rate(cfg, state["epoch"])
         model.train()
         orders = {n: rng.permutation(len(w)) for n, w in by_len.items()}
         cursor = {n: 0 for n in by_len}
@@ -162,10 +199,7 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
             bar.set_postfix(loss=f"{running:.4f}")
         bar.close()
         state["epoch"] += 1
-        model.eval()
-        val = evaluate_windows(
-            val_windows, model_predictor(model, seed=0), cfg.samples, cfg.pred_len, progress=False
-        )
+        val = validate()
         epoch_s = time.monotonic() - epoch_start
         state["history"].append(
             {
@@ -174,6 +208,7 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
                 "val_ade": val["ade"],
                 "val_fde": val["fde"],
                 "seconds": epoch_s,
+                "lr": learning_rate(cfg, state["epoch"] - 1),
             }
         )
         improved = val["ade"] < state["best_ade"]
@@ -193,19 +228,7 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
             epoch_s,
         )
         if improved:
-            save_model(
-                out,
-                model,
-                dt_s=data.DT_S,
-                obs_len=cfg.obs_len,
-                pred_len=cfg.pred_len,
-                min_obs=cfg.min_obs,
-                train_sets=list(cfg.datasets),
-                train_files=sorted(r.name for r in train_recs),
-                val_metrics=val,
-                epoch=state["epoch"],
-                train_config=_config_dict(cfg),
-            )
+            save_best(val)
         torch.save(
             {
                 "model": model.state_dict(),
@@ -224,10 +247,45 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
         "best_val": state.get("best_val"),
         "epochs": state["epoch"],
         "seconds": state["seconds"],
-        "seconds_per_epoch": float(np.mean([h["seconds"] for h in state["history"]]))
-        if state["history"]
+        "seconds_per_epoch": float(np.mean(trained))
+        if (trained := [h["seconds"] for h in state["history"] if h["epoch"]])
         else None,
     }
+
+
+def learning_rate(cfg: TrainConfig, epoch: int) -> float:
+    """The step schedule: lr halved (lr_decay) every lr_decay_every epochs, counted from 0."""
+    if not cfg.lr_decay_every:
+        return cfg.lr
+    return cfg.lr * cfg.lr_decay ** (epoch // cfg.lr_decay_every)
+
+
+def _init_from(model: StarNet, path: Path, freeze: bool) -> None:
+    """Copy every parameter of the checkpoint at ``path`` into ``model`` (a no-interaction
+    LSTM's are exactly StarNet's host); with ``freeze`` those are not trained. The checkpoint
+    must be a part of the model: a parameter it has that the model lacks, or of another shape,
+    is an error, not a silently partial start."""
+    source, _ = load_model(path)
+    theirs = source.state_dict()
+    mine = dict(model.named_parameters())
+    foreign = sorted(
+        f"{n} {tuple(p.shape)}"
+        for n, p in theirs.items()
+        if n not in mine or mine[n].shape != p.shape
+    )
+    if foreign:
+        raise ValueError(f"{path}: not a part of this model: {', '.join(foreign)}")
+    with torch.no_grad():
+        for name, value in theirs.items():
+            mine[name].copy_(value)
+            mine[name].requires_grad_(not freeze)
+    log.info(
+        "initialised %d of %d parameter tensors from %s%s",
+        len(theirs),
+        len(mine),
+        path,
+        " (frozen)" if freeze else "",
+    )
 
 
 # Budget knobs may change between resumes; everything else defines the run.

@@ -141,3 +141,62 @@ def test_dilation_and_dropout_keys_are_validated():
         TrainConfig(dilate_max=0.5)
     with pytest.raises(ValueError, match=r"interaction_dropout = 0\.3: expected 0 for a model"):
         TrainConfig(interaction_dropout=0.3)
+
+
+@pytest.mark.slow
+def test_stage_two_starts_from_the_lstm_keeps_its_host_and_never_ends_worse(
+    tiny_root, restore_threads
+):
+    """Two-stage training: an LSTM, then the per-agent model from it with the host frozen."""
+    common = [
+        *("train", "--test-set", "zara1", "--data-root", str(tiny_root)),
+        *("--batch-windows", "16", "--samples", "4", "--threads", "1", "--no-progress"),
+    ]
+    lstm = tiny_root / "lstm.pt"
+    _cli(
+        *common,
+        "--out",
+        str(lstm),
+        "--run-dir",
+        str(tiny_root / "a"),
+        "--no-interaction",
+        "--max-epochs",
+        "1",
+    )
+    star = tiny_root / "star.pt"
+    stage_two = [
+        *common,
+        *("--out", str(star), "--run-dir", str(tiny_root / "b"), "--max-epochs", "2"),
+        *VARIANT[:8],  # the per-agent model, no dropout
+        *("--train-config", f"init_from={lstm}", "--train-config", "freeze_init=true"),
+        *("--train-config", "lr_decay_every=1", "--train-config", "lr_decay=0.5"),
+    ]
+    result = _cli(*stage_two)
+    assert result["epochs"] == 2
+    saved = torch.load(tiny_root / "b" / "last.pt", weights_only=True)
+    history = saved["state"]["history"]
+    assert [h["epoch"] for h in history] == [0, 1, 2]
+    assert [h["lr"] for h in history[1:]] == [1e-3, 5e-4]  # the step schedule
+    source, _ = load_model(lstm)
+    # the best model is never worse on validation than the LSTM it started from
+    assert result["best_val"]["ade"] <= history[0]["val_ade"]
+    model, meta = load_model(star)
+    assert meta["train_config"]["init_from"] == str(lstm)
+    for name, param in source.state_dict().items():  # the host did not move
+        assert torch.equal(model.state_dict()[name], param), name
+    trained = saved["model"]["agent_out.weight"]
+    assert float(trained.abs().max()) > 0  # Wm started at 0 and was trained
+
+
+def test_init_from_a_checkpoint_that_is_not_a_part_of_the_model_is_an_error(tmp_path):
+    from starnetd.model.checkpoint import save_model
+    from starnetd.model.starnet import StarNet
+    from starnetd.research.train import _init_from
+
+    other = tmp_path / "wide.pt"
+    narrow = StarNet(ModelConfig(interaction=False, host_hidden=8, crowd_embed=4))
+    save_model(other, narrow, dt_s=0.4, obs_len=8, pred_len=12, min_obs=2)
+    with pytest.raises(ValueError, match=r"not a part of this model: decoder.bias_hh \(32,\), "):
+        _init_from(StarNet(ModelConfig()), other, freeze=True)
+    with pytest.raises(ValueError, match="freeze_init = true: expected init_from"):
+        TrainConfig(freeze_init=True)

@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Issue 12's recipe, per leave-one-out fold, about 60 minutes of one core:
+#   stage one, the no-interaction LSTM (the baseline column), lr halved every 8 epochs;
+#   stage two, the per-agent StarNet started from that LSTM with its host frozen: only the hub
+#   and the fading interaction are trained (with dilation augmentation), and the LSTM itself is
+#   the epoch-0 candidate, so on validation stage two never ends worse than stage one, and a
+#   person far from everyone is predicted by exactly the LSTM.
+# Usage: scripts/train_two_stage.sh SET [SET ...]   (one lane, one thread; run two for 2 cores)
+# Resumable: re-running the same command continues each stage where it stopped (runs/<name>/).
+# Checkpoints go to $OUT_DIR (default runs/two-stage; copy them to models/ once all five are
+# done), logs beside them. Checkpoints are selected on validation ADE only.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+starnetd=.venv/bin/starnetd
+out_dir=${OUT_DIR:-runs/two-stage}
+lstm_minutes=${LSTM_MINUTES:-25}
+starnet_minutes=${STARNET_MINUTES:-35}
+mkdir -p "$out_dir"
+
+stage() {  # name test-set minutes [train flags]
+  local name=$1 set=$2 minutes=$3; shift 3
+  "$starnetd" --log-level info train --test-set "$set" --out "$out_dir/$name.pt" \
+    --run-dir "$out_dir/$name" --threads 1 --no-progress --max-minutes "$minutes" "$@" \
+    >>"$out_dir/$name.log" 2>&1
+}
+
+for set in "$@"; do
+  stage "lstm-$set" "$set" "$lstm_minutes" --no-interaction --max-epochs 40 --patience 8 \
+    --train-config lr_decay_every=8 || exit 1
+  stage "starnet-$set" "$set" "$starnet_minutes" --max-epochs 20 --patience 6 \
+    --model-config host_frame=agent --model-config hub_input=bump \
+    --model-config agent_feature=bump \
+    --train-config "init_from=$out_dir/lstm-$set.pt" --train-config freeze_init=true \
+    --train-config dilate_prob=0.5 --train-config dilate_max=8 \
+    --train-config lr_decay_every=4 || exit 1
+done
