@@ -145,6 +145,11 @@ class SceneEngine:
     def next_tick(self) -> int | None:
         return self._next_tick
 
+    @property
+    def last_stamp_s(self) -> float | None:
+        """The stamp of the last accepted frame."""
+        return self._last_stamp
+
     def push(self, stamp_s: float, detections, decode: str = "all") -> FrameResult:
         """Take one frame; returns whether it was accepted and the predictions it triggered.
 

@@ -42,7 +42,7 @@ from starnetd.config import PREDICTION_TIERS, ConfigError, DaemonConfig
 from starnetd.engine.streaming import SceneEngine, TickPrediction
 from starnetd.model.checkpoint import CheckpointError, load_model
 from starnetd.serve.admission import Admission
-from starnetd.serve.fleet import Fleet, StandbyFrames, replay
+from starnetd.serve.fleet import HANDOVER_KINDS, Fleet, StandbyFrames, replay
 from starnetd.serve.ros2_side import Ros2Side
 from starnetd.serve.transport import DaemonTransport, TransportError
 from starnetd.wire.messages import (
@@ -248,6 +248,7 @@ class _SceneWorker:
             confirm=ec.jump_confirm_frames,
         )
         self._handing_over: dict[str, float] = {}
+        self._awaiting: dict[str, tuple[str, float]] = {}  # scene -> (its owner, since when)
         self._to_announce: set[str] = set()
         self.replay_ms = LatencyWindow(256)  # a takeover's replay of the standby frames
         self._log = daemon.log_limited
@@ -314,8 +315,11 @@ class _SceneWorker:
         except MessageError as exc:
             return self._reject(exc.reason, scene, str(exc))
         clock.append(time.monotonic_ns())
-        if daemon.fleet is not None and not self._serves(scene, det):
-            return
+        released_at = None  # fleet: the stamp up to which a live member served this scene
+        if daemon.fleet is not None:
+            serves, released_at = self._serves(scene, det)
+            if not serves:
+                return
         engine = self.engines.get(scene)
         new = engine is None
         if engine is None:
@@ -328,7 +332,7 @@ class _SceneWorker:
                 )
             engine = SceneEngine(daemon.model, daemon.engine_cfg, fused=True)
             if daemon.fleet is not None:
-                self._rebuild(scene, engine, det.stamp_s)
+                self._rebuild(scene, engine, det, released_at)
         if daemon.cfg.lossless:
             decode = "all"
         else:
@@ -340,7 +344,7 @@ class _SceneWorker:
                 self._retired.update(engine.counters)  # the rejection still counts
             else:
                 self.engines[scene] = engine
-                if daemon.fleet is not None:
+                if daemon.fleet is not None and released_at is None:
                     self._to_announce.add(scene)  # announced at its first published tick
                 log.info("new scene %r", scene)
         if not result.accepted:
@@ -349,9 +353,18 @@ class _SceneWorker:
             )
         self.engines.move_to_end(scene)
         self._last_frame_at[scene] = time.monotonic()
-        transport = daemon.transport
+        encode_ns, publish_ns = self._publish(scene, result.predictions, det, frame.arrived_ns)
+        if result.predictions:
+            self._time_stages(clock, encode_ns, publish_ns)
+            if scene in self._to_announce and daemon.fleet is not None:
+                daemon.fleet.announce_took(scene, result.predictions[0].scene_tick)
+                self._to_announce.discard(scene)
+
+    def _publish(self, scene: str, predictions, det: Detections, arrived_ns: int | None):
+        """Encode and publish each tick's predictions; -> (encode ns, publish ns)."""
+        daemon, transport = self.daemon, self.daemon.transport
         encode_ns = publish_ns = 0
-        for pred in result.predictions:
+        for pred in predictions:
             t0 = time.monotonic_ns()
             fields = daemon.message_fields(scene, pred)
             tiers = transport.wanted_tiers(scene, daemon.cfg.tiers)
@@ -367,53 +380,89 @@ class _SceneWorker:
             daemon.latest[scene] = Latest(fields, pred, encoded)
             done = time.monotonic_ns()
             encode_ns, publish_ns = encode_ns + t1 - t0, publish_ns + done - t1
-            self.latency.add((done - frame.arrived_ns) / 1e6)
-        if result.predictions:
-            self._time_stages(clock, encode_ns, publish_ns)
-            if scene in self._to_announce and daemon.fleet is not None:
-                daemon.fleet.announce_took(scene, result.predictions[0].scene_tick)
-                self._to_announce.discard(scene)
+            if arrived_ns is not None:  # a caught-up tick's frame came long ago
+                self.latency.add((done - arrived_ns) / 1e6)
+        return encode_ns, publish_ns
 
     # ---- fleet mode ----------------------------------------------------------------------
 
-    def _serves(self, scene: str, det: Detections) -> bool:
-        """Whether this member handles the frame (else it is only kept for a takeover): the
-        scene is ours, or it was ours and its new owner has not taken it yet."""
+    def _serves(self, scene: str, det: Detections) -> tuple[bool, float | None]:
+        """Whether this member handles the frame (else it is only kept for a takeover), and,
+        for a scene released to us by a live member, the stamp up to which it served it."""
         fleet = self.daemon.fleet
         assert fleet is not None
         now = time.monotonic()
-        self.standby.add(scene, det, now)
-        if fleet.owns(scene):
+        owner = fleet.owner_of(scene)
+        self.standby.add(scene, det, now, owner)
+        if owner == fleet.instance:
             self._handing_over.pop(scene, None)
-            return True
+            if scene in self.engines:
+                return True, None
+            return self._takes(scene, det, now)
         if scene not in self.engines:
             self.counters["frames_standby"] += 1
-            return False
+            return False, None
+        if not fleet.leaving:
+            # A live member lost the scene: a newcomer won it and waits for our word.
+            engine = self.engines[scene]
+            assert engine.last_stamp_s is not None  # an engine is kept once a frame is accepted
+            fleet.announce_released(scene, engine.next_tick, engine.last_stamp_s)
+            return self._hand_over(scene, owner, "released")
+        # Leaving: the others take our scenes at once (they cannot tell us from a dead
+        # member); serve on until the new owner has published, or the timeout.
         started = self._handing_over.setdefault(scene, now)
         dt_s = self.daemon.engine_cfg.dt_s
         timeout_s = self.daemon.cfg.fleet.handover_timeout_s
         tick = round(det.stamp_s / dt_s)
         taken = fleet.taken(scene, tick, math.ceil(2 * timeout_s / dt_s))
         if taken is None and now - started < timeout_s:
-            return True  # serve on until the new owner has published
+            return True, None  # serve on until the new owner has published
         if taken is not None and tick < taken:
-            return True  # behind the new owner: serve up to the tick it starts from
-        self._handing_over.pop(scene)
+            return True, None  # behind the new owner: serve up to the tick it starts from
+        return self._hand_over(scene, owner, "taken" if taken is not None else "timed out")
+
+    def _hand_over(self, scene: str, owner: str | None, how: str) -> tuple[bool, None]:
         self._forget(scene)
         self.counters["scenes_handed_over"] += 1
         self.counters["frames_standby"] += 1
-        log.info(
-            "scene %r handed over to %s (%s)",
-            scene,
-            fleet.owner_of(scene),
-            "taken" if taken is not None else "timed out",
-        )
-        return False
+        log.info("scene %r handed over to %s (%s)", scene, owner, how)
+        return False, None
 
-    def _rebuild(self, scene: str, engine: SceneEngine, stamp_s: float) -> None:
+    def _takes(self, scene: str, det: Detections, now: float) -> tuple[bool, float | None]:
+        """A scene that just became ours. Won from a live member (we joined): wait, keeping
+        frames, until it says up to which frame it served the scene, or the handover timeout.
+        Else (a new scene, or its owner left or died): take it now."""
+        fleet = self.daemon.fleet
+        assert fleet is not None
+        previous, since = self._awaiting.get(scene, (self.standby.owner_before(scene), now))
+        if previous in (None, fleet.instance) or previous not in fleet.members():
+            self._awaiting.pop(scene, None)
+            return True, None
+        released_at = fleet.released(scene, previous)
+        oldest = self.standby.oldest(scene)
+        # (a release older than every kept frame is from an earlier handover: not ours; one
+        # at or after this frame: the member served it, we start at the next)
+        if released_at is not None and oldest is not None and oldest <= released_at < det.stamp_s:
+            self._awaiting.pop(scene, None)
+            fleet.forget_released(scene)
+            return True, released_at
+        if now - since >= self.daemon.cfg.fleet.handover_timeout_s:
+            self._awaiting.pop(scene, None)
+            self.counters["release_timeouts"] += 1
+            log.warning("scene %r: %s did not release it in time; taken", scene, previous)
+            return True, None
+        self._awaiting[scene] = (previous, since)
+        self.counters["frames_standby"] += 1
+        return False, None
+
+    def _rebuild(
+        self, scene: str, engine: SceneEngine, det: Detections, released_at: float | None
+    ) -> None:
         """A scene we take: replay its recent frames (fleet.replay), so the hub and encoder
-        state is what its previous owner had."""
-        frames = self.standby.before(scene, stamp_s)
+        state is what its previous owner had. Released by a live member at ``released_at``:
+        replay up to that frame, then publish the frames kept since (they are ours, and late)."""
+        upto = det.stamp_s if released_at is None else math.nextafter(released_at, math.inf)
+        frames = self.standby.before(scene, upto)
         started = time.monotonic_ns()
         replay(engine, frames)
         if frames:
@@ -421,6 +470,14 @@ class _SceneWorker:
             self.replay_ms.add(ms)
             self.counters["scenes_taken_over"] += 1
             log.info("scene %r taken over (%d frames replayed in %.1f ms)", scene, len(frames), ms)
+        if released_at is None:
+            return
+        late = self.standby.between(scene, released_at, det.stamp_s)
+        for kept in late:
+            result = engine.push(kept.stamp_s, kept.tracks(), decode="last")
+            self._publish(scene, result.predictions, kept, None)
+            self.counters["ticks_caught_up"] += len(result.predictions)
+        engine.counters.clear()  # the kept frames were counted when they came
 
     def _time_stages(self, clock: list[int], encode_ns: int, publish_ns: int) -> None:
         """clock: arrived, queued, dequeued, decoded, ticked (monotonic ns)."""
@@ -478,6 +535,8 @@ class _SceneWorker:
     def _forget_idle_scenes(self, now: float) -> None:
         idle_s = self.daemon.cfg.scene_idle_s
         self.standby.forget_idle(now, idle_s)
+        for scene in [s for s in self._awaiting if self.standby.oldest(s) is None]:
+            del self._awaiting[scene]  # forgotten while waiting for its release
         while self.engines:
             scene = next(iter(self.engines))  # the least recently active
             if now - self._last_frame_at[scene] <= idle_s:
@@ -563,12 +622,14 @@ class Daemon:
                 self.transport.session, self.cfg.keys, self.cfg.fleet, self.transport.instance
             )
             self.fleet.watch()  # before the workers: the first frames go to their owners
-            if not self.fleet.members():
-                self.fleet.declare()  # the first member: nobody to take scenes from
-            else:  # a running fleet: declare once every scene's standby window is whole
-                threading.Thread(
-                    target=self._join_fleet_when_warm, name="starnetd-fleet-join", daemon=True
-                ).start()
+            # Declare once every scene's standby window is whole, even when no member was
+            # seen: under load a client's first liveliness query can come back empty while
+            # members exist (measured: a member saw the fleet's three 10 ms after its query
+            # had returned nothing, declared itself the first and took scenes it had no frames
+            # of). The first member of a fleet thus serves one window after its start.
+            threading.Thread(
+                target=self._join_fleet_when_warm, name="starnetd-fleet-join", daemon=True
+            ).start()
         if self.cfg.ros2.enabled:
             self._start_ros2()
         for worker in self.workers:
@@ -820,6 +881,9 @@ class Daemon:
             "frames_standby": counters["frames_standby"],
             "scenes_taken_over": counters["scenes_taken_over"],
             "scenes_handed_over": counters["scenes_handed_over"],
+            # published late on a takeover from a live member (kept while it released them)
+            "ticks_caught_up": counters["ticks_caught_up"],
+            "release_timeouts": counters["release_timeouts"],  # taken without its release
             "takeover_replay_ms": LatencyWindow.percentiles_of(
                 np.concatenate([p["replay_ms"] for p in parts])
             ),
@@ -864,9 +928,10 @@ def check_config(cfg: DaemonConfig) -> None:
         if "*" in key or "$" in key:
             raise ConfigError(f"{name} = {key!r}: expected no wildcard (it names keys we own)")
     Admission(cfg)
-    if cfg.fleet.name and ("/" in instance or instance == "took"):
+    if cfg.fleet.name and ("/" in instance or instance in HANDOVER_KINDS):
         raise ConfigError(
-            f"instance = {instance!r}: a fleet member's name is one key chunk, not 'took'"
+            f"instance = {instance!r}: a fleet member's name is one key chunk, not one of "
+            f"{', '.join(HANDOVER_KINDS)}"
         )
     if cfg.ros2.enabled:
         try:

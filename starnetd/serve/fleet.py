@@ -13,18 +13,27 @@ and encoder state by replaying those frames through a fresh engine without decod
 publishes from the next tick. Noise is keyed by (seed, track, tick), so its predictions are
 those the previous owner would have published.
 
-Handover without a gap: the member that loses a scene keeps serving it until the new owner
-says it took it (a small message on ``<fleet>/<name>/took/<scene>`` after its first published
-tick) or ``handover_timeout_s`` passed (the new owner never came); at most one tick is then
-published by both. A member leaving on SIGTERM withdraws its token first and serves until its
-scenes are taken. A member that joins a running fleet first keeps every scene's frames until
-each scene's standby window is whole, and only then declares its token: a scene it takes is
-rebuilt from a full window, never from the few frames it has seen since it started.
+Handover without a gap, and without a tick published twice where both members live:
+- A member that joins wins some scenes from live members. Each of those stops at the first
+  frame after it sees the newcomer, says up to which frame it served the scene (a small message
+  on ``<fleet>/<name>/released/<scene>``) and forgets it. The newcomer waits for that message
+  (at most ``handover_timeout_s``), rebuilds the state from its standby frames up to that frame
+  and publishes every later frame it has kept at once: a tick or two late, none missing, none
+  published by both.
+- A member leaving on SIGTERM withdraws its token first and serves until its scenes are taken:
+  the others cannot tell a leaver from a dead member, so they take its scenes at once and say
+  so (``<fleet>/<name>/took/<scene>``, after their first published tick); a tick may then be
+  published by both, none is missing. A dead member's scenes are taken at once.
+A member first keeps every scene's frames until each scene's standby window is whole, and only
+then declares its token (also when it sees no other member: that may be a slow discovery): a
+scene it takes is rebuilt from a full window, never from the few frames it has seen since it
+started.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import logging
@@ -40,7 +49,8 @@ from starnetd.wire.messages import Detections
 
 log = logging.getLogger(__name__)
 
-MAX_TAKEOVERS_KEPT = 10_000  # the latest takeover message of this many scenes
+MAX_TAKEOVERS_KEPT = 10_000  # the latest handover messages of this many scenes
+HANDOVER_KINDS = ("took", "released")  # key chunks after the fleet name; not member names
 MAX_NAME_CHARS = 256
 MIN_WEIGHT, MAX_WEIGHT = 1e-3, 1e3  # a member's weight, as FleetConfig allows it
 
@@ -91,8 +101,11 @@ class StandbyFrames:
         self._frames: OrderedDict[str, deque[Detections]] = OrderedDict()
         self._seen: dict[str, float] = {}
         self._first: dict[str, float] = {}  # the stamp since which a scene is kept whole
+        self._owner: dict[str, str | None] = {}  # the owner as of each scene's last frame
+        self._previous_owner: dict[str, str | None] = {}  # ... as of the frame before it
 
-    def add(self, scene: str, det: Detections, now: float) -> None:
+    def add(self, scene: str, det: Detections, now: float, owner: str | None = None) -> None:
+        """Keep a frame; ``owner``: who owned the scene when it came (see ``owner_before``)."""
         frames = self._frames.get(scene)
         if frames is None:
             frames = self._frames[scene] = deque(maxlen=self.max_frames)
@@ -101,6 +114,8 @@ class StandbyFrames:
                 self.forget(next(iter(self._frames)))
         self._frames.move_to_end(scene)
         self._seen[scene] = now
+        self._previous_owner[scene] = self._owner.get(scene)
+        self._owner[scene] = owner
         if frames and det.stamp_s <= frames[-1].stamp_s:
             behind = self._behind.setdefault(scene, [])
             if behind and det.stamp_s <= behind[-1].stamp_s:
@@ -124,7 +139,21 @@ class StandbyFrames:
         """The kept frames older than stamp_s (the frame being handled is not replayed)."""
         return [d for d in self._frames.get(scene, ()) if d.stamp_s < stamp_s]
 
+    def between(self, scene: str, after_s: float, before_s: float) -> list[Detections]:
+        """The kept frames with after_s < stamp < before_s."""
+        return [d for d in self._frames.get(scene, ()) if after_s < d.stamp_s < before_s]
+
+    def owner_before(self, scene: str) -> str | None:
+        """The owner of the scene (as this member saw it) when its previous frame came."""
+        return self._previous_owner.get(scene)
+
+    def oldest(self, scene: str) -> float | None:
+        frames = self._frames.get(scene)
+        return frames[0].stamp_s if frames else None
+
     def forget(self, scene: str) -> None:
+        self._owner.pop(scene, None)
+        self._previous_owner.pop(scene, None)
         self._frames.pop(scene, None)
         self._seen.pop(scene, None)
         self._first.pop(scene, None)
@@ -168,7 +197,10 @@ class Fleet:
         self._session = session
         self._lock = threading.Lock()
         self._members: dict[str, float] = {}
-        self._took: dict[str, tuple[str, int, float]] = {}  # scene -> (instance, tick, when)
+        # the latest message of each kind: scene -> (instance, tick, stamp_s)
+        self._heard_of: dict[str, OrderedDict[str, tuple[str, int | None, float | None]]] = {
+            kind: OrderedDict() for kind in HANDOVER_KINDS
+        }
         self.changes = 0
         self._token: zenoh.LivelinessToken | None = None
         self._left = False
@@ -185,7 +217,12 @@ class Fleet:
         self._declared.append(
             s.liveliness().declare_subscriber(f"{self.prefix}/*/*", self._on_token, history=True)
         )
-        self._declared.append(s.declare_subscriber(f"{self.prefix}/took/**", self._on_took))
+        for kind in HANDOVER_KINDS:
+            self._declared.append(
+                s.declare_subscriber(
+                    f"{self.prefix}/{kind}/**", functools.partial(self._on_handover, kind)
+                )
+            )
         for reply in s.liveliness().get(f"{self.prefix}/*/*", timeout=2.0):
             if reply.ok is not None:
                 # a reply may be older than what the subscriber has already said (a member
@@ -227,7 +264,7 @@ class Fleet:
     def _on_token(self, sample: zenoh.Sample, from_query: bool = False) -> None:
         rest = str(sample.key_expr)[len(self.prefix) + 1 :]
         instance, _, weight = rest.rpartition("/")
-        if instance == "took" or not instance or len(instance) > MAX_NAME_CHARS:
+        if instance in HANDOVER_KINDS or not instance or len(instance) > MAX_NAME_CHARS:
             return
         with self._lock:
             if from_query and instance in self._heard:
@@ -284,31 +321,60 @@ class Fleet:
 
     # ---- handover ------------------------------------------------------------------------
 
+    @property
+    def leaving(self) -> bool:
+        with self._lock:
+            return self._left
+
     def announce_took(self, scene: str, tick: int) -> None:
         """We published our first tick of a scene that may have had another owner."""
-        self._session.put(
-            f"{self.prefix}/took/{scene}",
-            json.dumps({"scene": scene, "instance": self.instance, "tick": tick}),
-        )
+        self._announce("took", scene, tick, None)
 
-    def _on_took(self, sample: zenoh.Sample) -> None:
-        scene = str(sample.key_expr)[len(self.prefix) + len("/took/") :]
+    def announce_released(self, scene: str, tick: int | None, stamp_s: float) -> None:
+        """We lost the scene to a newcomer and served it up to the frame at stamp_s."""
+        self._announce("released", scene, tick, stamp_s)
+
+    def _announce(self, kind: str, scene: str, tick, stamp_s) -> None:
+        message = {"scene": scene, "instance": self.instance, "tick": tick, "stamp_s": stamp_s}
+        self._session.put(f"{self.prefix}/{kind}/{scene}", json.dumps(message))
+
+    def _on_handover(self, kind: str, sample: zenoh.Sample) -> None:
+        scene = str(sample.key_expr)[len(self.prefix) + len(kind) + 2 :]
         try:  # anything goes wrong here stays here: this is a Zenoh thread
             if len(sample.payload) > 1024 or len(scene) > 1024:
                 raise ValueError("too large")
             m = json.loads(sample.payload.to_string())
-            instance, tick = str(m["instance"]), int(m["tick"])
+            instance = str(m["instance"])
+            tick = None if m["tick"] is None else int(m["tick"])
+            stamp_s = None if m.get("stamp_s") is None else float(m["stamp_s"])
+            if kind == "took" and tick is None:
+                raise ValueError("no tick")
         except Exception:
             log.warning(
-                "fleet %s: malformed takeover message on %s", self.cfg.name, sample.key_expr
+                "fleet %s: malformed %s message on %s", self.cfg.name, kind, sample.key_expr
             )
             return
         if instance != self.instance:
             with self._lock:
-                self._took.pop(scene, None)
-                self._took[scene] = (instance, tick, time.monotonic())
-                while len(self._took) > MAX_TAKEOVERS_KEPT:  # bounded, whoever sends them
-                    del self._took[next(iter(self._took))]
+                heard = self._heard_of[kind]
+                heard.pop(scene, None)
+                heard[scene] = (instance, tick, stamp_s)
+                while len(heard) > MAX_TAKEOVERS_KEPT:  # bounded, whoever sends them
+                    heard.popitem(last=False)
+
+    def released(self, scene: str, by: str) -> float | None:
+        """The stamp of the last frame ``by`` served of ``scene`` before releasing it to us,
+        or None if it has not said so."""
+        with self._lock:
+            message = self._heard_of["released"].get(scene)
+        if message is None or message[0] != by or message[2] is None:
+            return None
+        return message[2]
+
+    def forget_released(self, scene: str) -> None:
+        """A release is used once: a later ownership of the scene waits for its own."""
+        with self._lock:
+            self._heard_of["released"].pop(scene, None)
 
     def taken(self, scene: str, tick: int, recent_ticks: int) -> int | None:
         """The tick from which the scene's current owner said it serves the scene, if that
@@ -318,7 +384,7 @@ class Fleet:
         member that loses the scene has noticed, so its time of arrival does not count."""
         owner = self.owner_of(scene)
         with self._lock:
-            took = self._took.get(scene)
-        if took is None or took[0] != owner or abs(took[1] - tick) > recent_ticks:
+            took = self._heard_of["took"].get(scene)
+        if took is None or took[0] != owner or took[1] is None:
             return None
-        return took[1]
+        return took[1] if abs(took[1] - tick) <= recent_ticks else None

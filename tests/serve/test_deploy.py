@@ -157,6 +157,19 @@ def test_router_optional_sections_parse_and_have_1x_keys():
         assert allowed("starnetd", "query", key, "egress")
         assert allowed("starnetd", "reply", key, "ingress")
     assert allowed("starnetd", "liveliness_token", alive, "ingress")
+    fleet = "starnet/fleet/**"  # members' tokens, watches and handover messages
+    for message, flow in [
+        ("liveliness_token", "ingress"),
+        ("declare_liveliness_subscriber", "ingress"),
+        ("liveliness_query", "ingress"),
+        ("liveliness_token", "egress"),
+        ("reply", "egress"),
+        ("put", "ingress"),
+        ("put", "egress"),
+    ]:
+        assert allowed("starnetd", message, fleet, flow), (message, flow)
+        for other in ("trackers", "robots", "dashboards"):
+            assert not allowed(other, message, fleet, flow), (other, message, flow)
     for consumer in ("robots", "dashboards"):
         for tier in tiers:
             assert allowed(consumer, "declare_subscriber", tier, "ingress")

@@ -111,3 +111,22 @@ def test_a_takeover_replay_predicts_what_the_previous_owner_would_have(data_root
             np.testing.assert_allclose(pb.samples, pa.samples, atol=1e-5, rtol=0)
             compared += len(pa.track_ids)
     assert compared > 20
+
+
+def test_standby_frames_remember_the_owner_as_of_the_frame_before():
+    """A newcomer's first frame as owner asks who owned the scene one frame earlier: that
+    member is alive (we joined) and will release it, or gone (we take it at once)."""
+    standby = StandbyFrames(window_s=10.0, max_scenes=4)
+    frame = [Detections(stamp_s=0.4 * k, ids=[1], xy=np.zeros((1, 2))) for k in range(5)]
+    standby.add("s", frame[0], now=0, owner=None)  # before we knew any member
+    standby.add("s", frame[1], now=1, owner="m1")
+    standby.add("s", frame[2], now=2, owner="m4")  # m4 (we) joined
+    assert standby.owner_before("s") == "m1"
+    standby.add("s", frame[3], now=3, owner="m4")
+    assert standby.owner_before("s") == "m4"
+    # released at frame 1: replay frames 0 and 1, publish frame 2 late, then handle frame 3
+    assert [d.stamp_s for d in standby.before("s", np.nextafter(0.4, 1))] == [0.0, 0.4]
+    assert [d.stamp_s for d in standby.between("s", 0.4, frame[3].stamp_s)] == [0.8]
+    assert standby.oldest("s") == 0.0
+    standby.forget("s")
+    assert standby.owner_before("s") is None and standby.oldest("s") is None

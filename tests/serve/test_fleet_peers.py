@@ -1,7 +1,8 @@
 """A fleet in peer mode on one host (no router): two in-process daemons, each listening on its
 own loopback port, the second connecting to the first; the tracker and the robot connect to
-the first only (gossip introduces the rest). The scenes are shared out, and a member that
-stops hands its scenes over with no tick missing."""
+the first only (gossip introduces the rest). A member that joins takes its share from the
+running one with no tick missing and none published twice; a member that stops hands its
+scenes over with no tick missing."""
 
 from __future__ import annotations
 
@@ -36,13 +37,12 @@ def member(name: str, listen: str, connect: tuple[str, ...], model_and_meta) -> 
     return Daemon(cfg, model, meta, DaemonTransport(cfg.zenoh, cfg.keys, name))
 
 
-def test_peers_share_the_scenes_and_hand_them_over_on_stop():
+def test_peers_share_the_scenes_take_them_on_join_and_hand_them_over_on_stop():
     model_and_meta = load_model(MODEL)
     ep1, ep2 = loopback_endpoint(), loopback_endpoint()
     p1 = member("p1", ep1, (), model_and_meta)
     p2 = member("p2", ep2, (ep1,), model_and_meta)
     p1.start()
-    p2.start()
     stopped, got = threading.Event(), defaultdict(set)  # (scene, tick) -> instances
     lock = threading.Lock()
     client = Client(zenoh_config=ZenohConfig(mode="peer", connect=(ep1,)))
@@ -66,10 +66,6 @@ def test_peers_share_the_scenes_and_hand_them_over_on_stop():
     feeder = threading.Thread(target=stream, daemon=True)
     try:
         client.subscribe("peers/**", tier="summary", callback=on_prediction)
-        deadline = time.monotonic() + 60
-        while not all(set(d.fleet.members()) == {"p1", "p2"} for d in (p1, p2)):
-            assert time.monotonic() < deadline, "the peers never saw each other"
-            time.sleep(0.05)
         feeder.start()
 
         def ticks_of(scene: str) -> list[int]:
@@ -81,9 +77,24 @@ def test_peers_share_the_scenes_and_hand_them_over_on_stop():
                 len([t for t in ticks_of(s) if t > (after or {}).get(s, -1)]) >= n for s in SCENES
             )
 
-        while not every_scene(5):
+        deadline = time.monotonic() + 60
+        while not every_scene(3):
             assert time.monotonic() < deadline, dict(got)
             time.sleep(0.05)
+        join_at = {s: ticks_of(s)[-1] for s in SCENES}
+        p2.start()  # keeps frames until its standby window is whole, then joins
+        while not all(set(d.fleet.members()) == {"p1", "p2"} for d in (p1, p2)):
+            assert time.monotonic() < deadline, "the peers never saw each other"
+            time.sleep(0.05)
+        joined_at = {s: ticks_of(s)[-1] for s in SCENES}
+        while not every_scene(5, joined_at):
+            assert time.monotonic() < deadline, dict(got)
+            time.sleep(0.05)
+        with lock:
+            twice_on_join = {sc: t for (sc, t), v in got.items() if len(v) > 1}
+        assert not twice_on_join, twice_on_join  # both alive: one stops, then the other starts
+        joined = p2.status()["fleet"]
+        assert joined["release_timeouts"] == 0 and joined["scenes_taken_over"] > 0, joined
         served = {d.transport.instance: d.status()["fleet"]["served_scenes"] for d in (p1, p2)}
         assert set(served["p1"]) | set(served["p2"]) == set(SCENES)
         assert not set(served["p1"]) & set(served["p2"]) and served["p1"] and served["p2"]
@@ -105,6 +116,12 @@ def test_peers_share_the_scenes_and_hand_them_over_on_stop():
         client.close()
         p1.stop(2.0)
         p2.stop(2.0)
+    moved = [s for s in SCENES if s in served["p2"]]
+    late = joined["ticks_caught_up"]
+    print(f"join: {len(moved)} scenes moved, {late} ticks published late by the newcomer")
+    for s in SCENES:  # no tick missing across the join
+        run = [t for t in ticks_of(s) if join_at[s] <= t <= stop_at[s]]
+        assert run == list(range(join_at[s], stop_at[s] + 1)), (s, run)
     for s in SCENES:  # no tick missing across the handover, and at most one published twice
         ticks = ticks_of(s)
         first = min(t for t in ticks if t > stop_at[s] - 5)

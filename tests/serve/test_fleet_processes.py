@@ -287,21 +287,27 @@ def test_a_fleet_shares_scenes_takes_over_without_gaps_and_survives_its_router(t
         }
     # scene -> ticks published by two members, before the router went down (while it is away
     # and until the members see each other again, each serves every scene: nobody receives)
-    duplicates = defaultdict(int)
+    duplicates = {"join": defaultdict(int), "leave": defaultdict(int)}
     for (s, _), v in watcher.got.items():
-        duplicates[s] += len({i for i, at, _ in v if at < down_at}) > 1
+        twice = len({i for i, at, _ in v if at < down_at}) > 1
+        if twice:  # when the first of them came
+            duplicates["join" if min(at for _, at, _ in v) < left_at else "leave"][s] += 1
     timing = {"re-formed after": reformed_at - back_at, "resumed after": resumed_at - back_at}
     summary = json.dumps(
-        {"missing": report, "duplicated ticks": dict(duplicates), "router back": timing}, indent=1
+        {"missing": report, "duplicated ticks": duplicates, "router back": timing}, indent=1
     )
+    print(summary)
     for s, r in report.items():
         assert r["kill"] <= (1 if s in victims else 0), summary
         assert r["join"] == 0 and r["leave"] == 0, summary
-    # Ticks published twice are measured and printed (an idle machine: 0 or 1 per scene; under
-    # `stress`, up to 3). What the design bounds: the member losing a scene stops at the new
-    # owner's first tick once it hears of it, and at handover_timeout_s (2 s, 5 ticks) at the
-    # latest; the join and the leave may each move a scene, a killed member publishes nothing.
-    assert all(n <= 2 * (5 + 1) for n in duplicates.values()), summary
+    # A join moves scenes between live members: the one losing a scene stops, says so, and
+    # only then the newcomer publishes (before the kill, m2 joined nothing: formed at start).
+    assert not duplicates["join"], summary
+    # A leaver's scenes are taken at once (a leaver looks like a dead member) while it serves
+    # on until it hears so: ticks published twice are measured and printed (idle: 0 or 1 per
+    # scene; under `stress`, up to 3). The design bounds them by handover_timeout_s (2 s, 5
+    # ticks): the leaver stops at the latest then.
+    assert all(n <= 5 + 1 for n in duplicates["leave"].values()), summary
     # within 2 s of the router being back (the status poll that sees it adds up to ~0.5 s)
     assert reformed_at - back_at < 2.5, summary
     assert resumed_at - back_at < 2.0, summary

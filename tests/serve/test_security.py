@@ -558,3 +558,58 @@ def test_tls_client_without_the_ca_cannot_connect(stack, sessions):
     # control: the same config with the CA and a certificate connects to the router
     zc = stack.config("refused-tls", "robot", tls=True, refusable=True, ca="ca.pem", cert="robot")
     assert sessions(zc).info.routers_zid()
+
+
+# --- a fleet behind the ACL router ------------------------------------------------------------
+
+
+def test_acl_fleet_members_find_each_other_and_hand_scenes_over(stack, dashboard, sessions):
+    """Two members as the starnetd user (TLS): the fleet rules let their tokens, liveliness
+    watches and handover messages through. The second joins the running first and takes its
+    share by release (none timed out), so each scene ends up served by exactly one member."""
+    from starnetd.serve.fleet import rendezvous_owner
+
+    scenes = [f"scene{i}" for i in range(6)]
+    owners = {s: rendezvous_owner(s, {"f1": 1.0, "f2": 1.0}) for s in scenes}
+    assert set(owners.values()) == {"f1", "f2"}  # the hash is fixed: both win some
+    member = [
+        *("--log-level", "info", "run", "--model", str(MODEL), "--mode", "client"),
+        *("--connect", stack.tls, "--zenoh-config", str(stack.tmp / "starnetd.json5")),
+        *("--fleet", "acl"),
+    ]
+    tracker = sessions(stack.config("tracker", "tracker"))
+    pubs = {s: tracker.declare_publisher(f"{DET}/{s}") for s in scenes}
+    k = 0
+
+    def feed_until(done: Callable[[], bool], what: str) -> None:
+        nonlocal k
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not done():
+            assert time.monotonic() < deadline, f"{what}\n{stack.log_tail()}"
+            stack.assert_running()
+            for pub in pubs.values():
+                pub.put(frame(k))
+            k += 1
+            time.sleep(0.1)
+
+    def fleet_of(instance: str) -> dict | None:
+        with contextlib.suppress(AssertionError):
+            return get_status(dashboard, instance, timeout_s=1.0)["fleet"]
+        return None
+
+    def serves(instance: str, wanted: set[str]):
+        return lambda: (f := fleet_of(instance)) is not None and set(f["served_scenes"]) == wanted
+
+    stack.spawn("f1", *member, "--instance", "f1")
+    feed_until(serves("f1", set(scenes)), "f1 never served every scene")
+    stack.spawn("f2", *member, "--instance", "f2")
+    mine = {s for s, o in owners.items() if o == "f2"}
+    feed_until(
+        lambda: serves("f2", mine)() and serves("f1", set(scenes) - mine)(),
+        "the scenes were not shared out",
+    )
+    joined = fleet_of("f2")
+    assert joined is not None and set(joined["members"]) == {"f1", "f2"}, joined
+    assert joined["release_timeouts"] == 0 and joined["scenes_taken_over"] == len(mine), joined
+    for pub in pubs.values():
+        pub.undeclare()
