@@ -12,6 +12,7 @@ from pathlib import Path
 import click
 
 from starnetd import __version__
+from starnetd.config import NOISE_KINDS  # stdlib only: the CLI starts without numpy or torch
 
 DATASETS = ["eth", "hotel", "univ", "zara1", "zara2"]  # data.DATASETS, without importing numpy
 
@@ -223,6 +224,13 @@ def train(
     help="Spread each test file's people apart by this factor first, each one's own motion "
     "unchanged (transfer test; research/data.py dilate).",
 )
+@click.option(
+    "--noise",
+    type=click.Choice(NOISE_KINDS),
+    default="gaussian",
+    show_default=True,
+    help="Latent noise: i.i.d. draws or quasi-random (engine/noise.py); a model only.",
+)
 @click.option("--threads", default=2, show_default=True, type=click.IntRange(1))
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def eval_command(
@@ -237,6 +245,7 @@ def eval_command(
     streaming,
     rotation_deg,
     dilate,
+    noise,
     threads,
     as_json,
 ) -> None:
@@ -247,6 +256,8 @@ def eval_command(
 
     if (model_path is None) == (baseline is None):
         raise click.UsageError("give exactly one of --model or --baseline")
+    if noise != "gaussian" and baseline:
+        raise click.UsageError("--noise is a model's latent noise; a baseline has its own")
     if streaming and baseline:
         raise click.UsageError("--streaming runs a model; baselines have no streaming engine")
     if streaming and (rotation_deg or obs_len != 8):
@@ -265,6 +276,7 @@ def eval_command(
         rotation_deg=rotation_deg,
         progress=not as_json,
         dilate=dilate,
+        noise=noise,
     )
     if as_json:
         click.echo(json.dumps(result))

@@ -219,6 +219,10 @@ class TrainConfig:
             raise ConfigError("freeze_init = true: expected init_from (a checkpoint to freeze)")
 
 
+# Latent noise of the engine and of evaluation (engine/noise.py explains both).
+NOISE_KINDS = ("gaussian", "sobol")
+
+
 @dataclass(frozen=True)
 class EngineConfig:
     """One scene's streaming engine. dt_s / obs_len / pred_len come from the checkpoint."""
@@ -244,6 +248,8 @@ class EngineConfig:
     # and the scene resets to it. One spoofed frame can neither reset nor black out a scene.
     jump_confirm_frames: int = _range(3, min=1)
     seed: int = 0
+    # latent noise (engine/noise.py): "gaussian" i.i.d. draws, "sobol" quasi-random
+    noise: str = _range("gaussian", choices=NOISE_KINDS)
     # a frame this close to a tick time is taken as on the tick
     tick_tolerance_s: float = _range(1e-4, min=0)
 

@@ -5,14 +5,23 @@ the same pedestrian at the same tick, whatever order tracks are listed in and wh
 the batch. A stateful generator cannot give that; a hash of (seed, track key, tick, index) can.
 splitmix64 is the mixing function (Steele et al., 2014): cheap, vectorised in numpy, and good
 enough for latent noise.
+
+Two kinds (``NOISES``): "gaussian", i.i.d. draws; "sobol", quasi-random: the first K points of
+one scrambled Sobol sequence in [0, 1)^dim, shifted modulo 1 by a uniform vector keyed by
+(seed, track, tick) (a Cranley-Patterson rotation) and mapped through the inverse normal CDF.
+Each track's K samples then cover the latent space more evenly than K independent draws (the
+idea of NPSN, Bae et al. 2022, without its learned sampler), and stay keyed the same way.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 
 import numpy as np
 import torch
+
+from starnetd.config import NOISE_KINDS
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -40,6 +49,38 @@ def track_key(track_id: int | float | str) -> int:
     return int.from_bytes(digest, "little")
 
 
+NOISES = NOISE_KINDS
+
+
+def _keyed_uniform(seed: int, keys: np.ndarray, ticks: np.ndarray, n: int) -> np.ndarray:
+    """[n, A] float64 uniforms in (0, 1); column a depends only on (seed, keys[a], ticks[a])."""
+    keys = np.asarray(keys, dtype=np.uint64)
+    ticks = np.asarray(ticks, dtype=np.int64).astype(np.uint64)
+    base = _splitmix64(_splitmix64(keys ^ np.uint64(seed & 0xFFFFFFFFFFFFFFFF)) ^ ticks)  # [A]
+    counters = np.arange(n, dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        bits = _splitmix64(base[None, :] + counters[:, None] * _GOLDEN)  # [n, A]
+    return ((bits >> np.uint64(11)).astype(np.float64) + 0.5) * (1.0 / (1 << 53))
+
+
+@functools.lru_cache(maxsize=16)
+def _sobol_points(samples: int, dim: int) -> np.ndarray:
+    """[samples, dim] float64: the first points of one fixed scrambled Sobol sequence."""
+    engine = torch.quasirandom.SobolEngine(dim, scramble=True, seed=0)
+    return engine.draw(samples, dtype=torch.float64).numpy()
+
+
+def quasi_normal(
+    seed: int, keys: np.ndarray, ticks: np.ndarray, samples: int, dim: int
+) -> np.ndarray:
+    """[samples, A, dim] float32: the "sobol" kind of the module docstring, keyed as
+    ``standard_normal``."""
+    shift = _keyed_uniform(seed, keys, ticks, dim).T  # [A, dim]
+    u = np.mod(_sobol_points(samples, dim)[:, None, :] + shift[None], 1.0)  # [samples, A, dim]
+    u = np.clip(u, 1e-12, 1.0 - 1e-12)  # a point at exactly 0 would map to -inf
+    return torch.special.ndtri(torch.from_numpy(u)).numpy().astype(np.float32)
+
+
 def standard_normal(
     seed: int, keys: np.ndarray, ticks: np.ndarray, samples: int, dim: int
 ) -> np.ndarray:
@@ -47,14 +88,8 @@ def standard_normal(
 
     keys: [A] uint64 track keys; ticks: [A] int tick indices.
     """
-    keys = np.asarray(keys, dtype=np.uint64)
-    ticks = np.asarray(ticks, dtype=np.int64).astype(np.uint64)
-    base = _splitmix64(_splitmix64(keys ^ np.uint64(seed & 0xFFFFFFFFFFFFFFFF)) ^ ticks)  # [A]
     n = samples * dim
-    counters = np.arange(2 * n, dtype=np.uint64)  # two uniforms per normal (Box-Muller)
-    with np.errstate(over="ignore"):
-        bits = _splitmix64(base[None, :] + counters[:, None] * _GOLDEN)  # [2n, A]
-    uniform = ((bits >> np.uint64(11)).astype(np.float64) + 0.5) * (1.0 / (1 << 53))  # (0, 1)
+    uniform = _keyed_uniform(seed, keys, ticks, 2 * n)  # two uniforms per normal (Box-Muller)
     u1, u2 = uniform[:n], uniform[n:]
     normal = np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)  # [n, A]
     # [samples * dim, A] -> [samples, dim, A] -> [samples, A, dim]
@@ -62,7 +97,11 @@ def standard_normal(
 
 
 def sample_noise(
-    seed: int, keys: np.ndarray, ticks: np.ndarray, samples: int, dim: int
+    seed: int, keys: np.ndarray, ticks: np.ndarray, samples: int, dim: int, kind: str = "gaussian"
 ) -> torch.Tensor:
-    """[K, A, dim] latent noise of StarNet, keyed by (seed, track, tick)."""
-    return torch.from_numpy(standard_normal(seed, keys, ticks, samples, dim))
+    """[K, A, dim] latent noise of StarNet, keyed by (seed, track, tick); kind: NOISES."""
+    if kind == "gaussian":
+        return torch.from_numpy(standard_normal(seed, keys, ticks, samples, dim))
+    if kind == "sobol":
+        return torch.from_numpy(quasi_normal(seed, keys, ticks, samples, dim))
+    raise ValueError(f"noise kind must be one of {NOISES}, got {kind!r}")

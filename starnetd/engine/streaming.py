@@ -409,7 +409,9 @@ class SceneEngine:
         used, agent_stream = np.unique(start % L, return_inverse=True)
         used_t = torch.from_numpy(used)
         keys = np.array([tracks[i].key for i in decoded], dtype=np.uint64)
-        z = sample_noise(cfg.seed, keys, np.full(len(decoded), T), cfg.samples, model.cfg.noise_dim)
+        z = sample_noise(
+            cfg.seed, keys, np.full(len(decoded), T), cfg.samples, model.cfg.noise_dim, cfg.noise
+        )
         samples = select_rollout(model, self.fused)(
             (h[row], c[row]),
             q[row],

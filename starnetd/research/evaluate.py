@@ -100,12 +100,12 @@ def evaluate_windows(
     return sums.result()
 
 
-def model_predictor(model, seed: int, fused: bool = True) -> Predictor:
+def model_predictor(model, seed: int, fused: bool = True, noise: str = "gaussian") -> Predictor:
     """A Predictor running the model, decoding through the fused inference path unless
-    ``fused=False`` (the reference step functions)."""
+    ``fused=False`` (the reference step functions); noise: engine/noise.py NOISES."""
 
     def predict(b: SceneBatch, samples: int, pred_len: int) -> torch.Tensor:
-        z = sample_noise(seed, b.agent_key, b.agent_tick, samples, model.cfg.noise_dim)
+        z = sample_noise(seed, b.agent_key, b.agent_tick, samples, model.cfg.noise_dim, noise)
         return model(b, z, pred_len, rollout=select_rollout(model, fused))
 
     return predict
@@ -191,6 +191,7 @@ def run_evaluation(
     rotation_deg: float = 0.0,
     progress: bool = False,
     dilate: float = 1.0,
+    noise: str = "gaussian",
 ) -> dict:
     """One evaluation as the CLI prints it (the JSON contract of ``starnetd eval``).
 
@@ -231,13 +232,14 @@ def run_evaluation(
                 pred_len=pred_len,
                 samples=samples,
                 seed=seed,
+                noise=noise,
                 max_tracks=10_000,
             )
             metrics = evaluate_streaming(model, recordings, windows, cfg, progress=progress)
         else:
             metrics = evaluate_windows(
                 windows,
-                model_predictor(model, seed),
+                model_predictor(model, seed, noise=noise),
                 samples,
                 pred_len,
                 progress=progress,
@@ -254,5 +256,6 @@ def run_evaluation(
         "streaming": streaming,
         "rotation_deg": rotation_deg,
         "dilate": dilate,
+        "noise": noise,
         **metrics,
     }

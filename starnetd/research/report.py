@@ -52,6 +52,9 @@ def command(
     obs_len: int = 8,
     rotation_deg: float = 0.0,
     streaming: bool = False,
+    dilate: float = 1.0,
+    samples: int = 20,
+    noise: str = "gaussian",
 ) -> str:
     src = _source(column, dataset)
     what = f"--baseline {src['baseline']}" if "baseline" in src else f"--model {src['model_path']}"
@@ -59,9 +62,11 @@ def command(
         (f" --obs-len {obs_len}" if obs_len != 8 else "")
         + (f" --rotate {rotation_deg:g}" if rotation_deg else "")
         + (" --streaming" if streaming else "")
+        + (f" --dilate {dilate:g}" if dilate != 1.0 else "")
+        + (f" --noise {noise}" if noise != "gaussian" else "")
     )
     return (
-        f"starnetd eval {what} --dataset {dataset} --samples 20 --pred-len {pred_len}"
+        f"starnetd eval {what} --dataset {dataset} --samples {samples} --pred-len {pred_len}"
         f" --seed 0{extra} --json"
     )
 
@@ -78,11 +83,33 @@ def plan() -> list[dict]:
     for rot in (90.0, 217.0):
         for ds in data.DATASETS:
             cells.append({"column": "starnet", "dataset": ds, "pred_len": 12, "rotation_deg": rot})
+    for s in DILATIONS[1:]:
+        for column in ("starnet", "lstm"):
+            for ds in data.DATASETS:
+                cells.append({"column": column, "dataset": ds, "pred_len": 12, "dilate": s})
+    for n in COVERAGE_SAMPLES:
+        for noise in ("gaussian", "sobol"):
+            if (n, noise) != (20, "gaussian"):  # that one is the first table's cell
+                for ds in data.DATASETS:
+                    cell = {"column": "starnet", "dataset": ds, "pred_len": 12}
+                    cells.append({**cell, "samples": n, "noise": noise})
     return cells
 
 
+# Coverage (issue 12): best-of-N as N grows; a curve still falling at 200 says the 20 outputs
+# miss where people go (coverage), not that the model cannot predict it.
+COVERAGE_SAMPLES = (20, 50, 100, 200)
+
+
+# The transfer test (issue 12): every person's track moved away from the recording's mean
+# position by (s - 1) (first position - mean); each one's own motion unchanged.
+DILATIONS = (1.0, 2.0, 4.0, 8.0)
+# "StarNet is no worse than its no-interaction LSTM": within this much, ADE and FDE (m).
+TRANSFER_TOLERANCE_M = 0.005
+
+
 def _key(cell: dict) -> str:
-    return "|".join(
+    key = "|".join(
         f"{k}={cell.get(k, d)}"
         for k, d in (
             ("column", ""),
@@ -92,6 +119,13 @@ def _key(cell: dict) -> str:
             ("rotation_deg", 0.0),
         )
     )
+    # keys of the options added later only where they differ from the default, so that the
+    # results written before them keep their keys
+    for name, default in (("dilate", 1.0), ("samples", 20), ("noise", "gaussian")):
+        value = cell.get(name, default)
+        if value != default:
+            key += f"|{name}={float(value) if name == 'dilate' else value}"
+    return key
 
 
 def run_report(
@@ -132,6 +166,9 @@ def run_report(
             pred_len=cell["pred_len"],
             obs_len=cell.get("obs_len", 8),
             rotation_deg=cell.get("rotation_deg", 0.0),
+            dilate=cell.get("dilate", 1.0),
+            samples=cell.get("samples", 20),
+            noise=cell.get("noise", "gaussian"),
             **src,
         )
         r["seconds"] = time.monotonic() - t0
@@ -220,6 +257,9 @@ def render(results: dict) -> str:
         "",
     ]
 
+    out += transfer_table(results)
+    out += coverage_table(results)
+
     out += [
         "## Social-GAN joint (scene-level) best-of-20, 12 steps",
         "",
@@ -237,6 +277,77 @@ def render(results: dict) -> str:
         )
     out.append("")
     return "\n".join(out)
+
+
+def transfer_table(results: dict) -> list[str]:
+    """StarNet against its no-interaction LSTM on dilated test sets (issue 12's done-when:
+    no worse at every s and on every set, ADE and FDE within TRANSFER_TOLERANCE_M)."""
+    out = [
+        "## Transfer: people spread apart (dilation), 12 steps",
+        "",
+        "Every test track moved away from its recording's mean position by (s − 1) · (its first "
+        "position − that mean): each person's own motion is unchanged, so CVM and the "
+        "no-interaction LSTM score the same at every s (tests hold both to that); only what "
+        "StarNet reads of where the others are changes. ETH/UCY crowds stand within 6–8 m of "
+        "their centre; s = 8 is a plaza or a station hall. 'holds': StarNet no worse than the "
+        f"LSTM by more than {TRANSFER_TOLERANCE_M} m in ADE and in FDE.",
+        "",
+        "| s | dataset | StarNet (ours) | LSTM (ours) | StarNet − LSTM | holds |",
+        "|---|---|---|---|---|---|",
+    ]
+    for s in DILATIONS:
+        for ds in data.DATASETS:
+            star, lstm = (
+                _cell(results, column=c, dataset=ds, pred_len=12, dilate=s)
+                for c in ("starnet", "lstm")
+            )
+            if star is None or lstm is None:
+                out.append(f"| {s:g} | {ds} | {_pair(star)} | {_pair(lstm)} | – | – |")
+                continue
+            d_ade, d_fde = star["ade"] - lstm["ade"], star["fde"] - lstm["fde"]
+            holds = max(d_ade, d_fde) <= TRANSFER_TOLERANCE_M
+            out.append(
+                f"| {s:g} | {ds} | {_pair(star)} | {_pair(lstm)} | "
+                f"{d_ade:+.3f} / {d_fde:+.3f} | {'yes' if holds else '**no**'} |"
+            )
+    out += [
+        "",
+        "Commands: `" + command("starnet", "<set>", 12, dilate=4) + "` (s = 2, 4, 8; and the "
+        "same with `models/lstm-<set>.pt`); s = 1 is the first table's cell.",
+        "",
+    ]
+    return out
+
+
+def coverage_table(results: dict) -> list[str]:
+    out = [
+        "## Coverage: best-of-N as N grows, 12 steps",
+        "",
+        "The StarNet column's models with N samples instead of 20, i.i.d. Gaussian noise and "
+        "quasi-random noise (`--noise sobol`: one scrambled Sobol sequence, shifted per track "
+        "and tick; engine/noise.py). A curve still falling at N = 200 means the model can "
+        "predict where people go but its 20 outputs do not cover it.",
+        "",
+        "| N | noise | " + " | ".join(data.DATASETS) + " | average |",
+        "|---|---|" + "---|" * (len(data.DATASETS) + 1),
+    ]
+    for n in COVERAGE_SAMPLES:
+        for noise in ("gaussian", "sobol"):
+            cells = [
+                _cell(results, column="starnet", dataset=ds, pred_len=12, samples=n, noise=noise)
+                for ds in data.DATASETS
+            ]
+            out.append(_pair_row(f"{n} | {noise}", cells))
+    out += [
+        "",
+        "Commands: `" + command("starnet", "<set>", 12, samples=200, noise="sobol") + "`.",
+        "",
+    ]
+    return out
+
+
+def _pair(r: dict | None) -> str:
+    return "–" if r is None else f"{r['ade']:.3f} / {r['fde']:.3f}"
 
 
 def horizon_table(results: dict, pred_len: int) -> list[str]:

@@ -37,8 +37,11 @@ def test_replay_equals_batch_model_on_every_zara1_target(zara1_model, zara1_test
 
 
 @pytest.mark.slow
-def test_eval_streaming_prints_the_same_metrics(data_root):
-    kw = dict(dataset="zara1", model_path="models/starnet-zara1.pt", data_root=data_root)
+@pytest.mark.parametrize("noise", ["gaussian", "sobol"])
+def test_eval_streaming_prints_the_same_metrics(data_root, noise):
+    kw = dict(
+        dataset="zara1", model_path="models/starnet-zara1.pt", data_root=data_root, noise=noise
+    )
     batch = run_evaluation(**kw)
     stream = run_evaluation(streaming=True, **kw)
     assert (

@@ -42,7 +42,12 @@ def test_report_reruns_a_cell_whose_checkpoint_changed(tmp_path, data_root, monk
 
     report.run_report(results, md, **run)
     first = len(calls)
-    assert first == 6  # 12 and 8 steps, obs 2 and 4, two rotations
+    # 12 and 8 steps, obs 2 and 4, two rotations, dilations 2, 4, 8, and 7 (N, noise) pairs
+    assert first == 16
+    assert sorted(c["dilate"] for c in calls) == [1.0] * 13 + [2.0, 4.0, 8.0]
+    assert sorted((c["samples"], c["noise"]) for c in calls if c["samples"] != 20) == sorted(
+        (n, k) for n in (50, 100, 200) for k in ("gaussian", "sobol")
+    )
     report.run_report(results, md, **run)
     assert len(calls) == first  # nothing changed: nothing re-run
     ckpt.write_bytes(b"second")
@@ -51,3 +56,22 @@ def test_report_reruns_a_cell_whose_checkpoint_changed(tmp_path, data_root, monk
     stored = json.loads(results.read_text())
     assert all(r["model_sha256"] for r in stored.values())
     assert "| ADE | eth | – | – | – | 0.50 |" in md.read_text()
+
+
+def test_the_transfer_table_says_where_starnet_is_worse_than_its_lstm():
+    def cell(ade, fde):
+        return {"ade": ade, "fde": fde}
+
+    results = {}
+    for s in report.DILATIONS:
+        for ds in ("eth", "zara1"):
+            results[report._key({"column": "lstm", "dataset": ds, "dilate": s})] = cell(0.3, 0.5)
+            star = (0.28, 0.5049) if ds == "eth" else (0.29, 0.5 + 0.01 * s)
+            results[report._key({"column": "starnet", "dataset": ds, "dilate": s})] = cell(*star)
+    assert report._key({"column": "lstm", "dataset": "eth"}) == report._key(
+        {"column": "lstm", "dataset": "eth", "dilate": 1.0}
+    )  # s = 1 is the plain cell: results written before dilation keep their keys
+    rows = report.transfer_table(results)
+    assert "| 8 | eth | 0.280 / 0.505 | 0.300 / 0.500 | -0.020 / +0.005 | yes |" in rows
+    assert "| 1 | zara1 | 0.290 / 0.510 | 0.300 / 0.500 | -0.010 / +0.010 | **no** |" in rows
+    assert "| 2 | hotel | – | – | – | – |" in rows
