@@ -231,6 +231,14 @@ def train(
     show_default=True,
     help="Latent noise: i.i.d. draws or quasi-random (engine/noise.py); a model only.",
 )
+@click.option(
+    "--decoder-gemm",
+    type=click.Choice(["float32", "bfloat16", "auto"]),
+    default="float32",
+    show_default=True,
+    help="dtype of the decoder's step GEMM (EngineConfig.decoder_gemm); auto: bfloat16 on a "
+    "CPU with AMX or AVX-512 BF16.",
+)
 @click.option("--threads", default=2, show_default=True, type=click.IntRange(1))
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def eval_command(
@@ -246,6 +254,7 @@ def eval_command(
     rotation_deg,
     dilate,
     noise,
+    decoder_gemm,
     threads,
     as_json,
 ) -> None:
@@ -277,6 +286,7 @@ def eval_command(
         progress=not as_json,
         dilate=dilate,
         noise=noise,
+        decoder_gemm=decoder_gemm,
     )
     if as_json:
         click.echo(json.dumps(result))

@@ -250,6 +250,9 @@ class EngineConfig:
     seed: int = 0
     # latent noise (engine/noise.py): "gaussian" i.i.d. draws, "sobol" quasi-random
     noise: str = _range("gaussian", choices=NOISE_KINDS)
+    # the decoder's step GEMM: "auto" = bfloat16 on a CPU with AMX or AVX-512 BF16 (about
+    # 3.5x faster there; engine/cpu.py), else float32; or either one forced
+    decoder_gemm: str = _range("auto", choices=("auto", "float32", "bfloat16"))
     # a frame this close to a tick time is taken as on the tick
     tick_tolerance_s: float = _range(1e-4, min=0)
 

@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from starnetd.config import EngineConfig
+from starnetd.engine.cpu import resolve_gemm_dtype
 from starnetd.engine.noise import sample_noise, track_key
 from starnetd.model.fused import select_rollout
 from starnetd.model.starnet import CrowdLayout, StarNet, max_by_group
@@ -108,6 +109,9 @@ class SceneEngine:
         self.model = model.eval()
         self.cfg = cfg
         self.fused = fused
+        if not fused and cfg.decoder_gemm == "bfloat16":
+            raise ValueError("decoder_gemm = 'bfloat16' is an option of the fused decoder")
+        self.step_dtype = resolve_gemm_dtype(cfg.decoder_gemm) if fused else torch.float32
         self.counters: Counter = Counter()
         self._dim = model.cfg
         self._timeout_ticks = max(1, math.ceil(cfg.track_timeout_s / cfg.dt_s - 1e-9))
@@ -412,7 +416,7 @@ class SceneEngine:
         z = sample_noise(
             cfg.seed, keys, np.full(len(decoded), T), cfg.samples, model.cfg.noise_dim, cfg.noise
         )
-        samples = select_rollout(model, self.fused)(
+        samples = select_rollout(model, self.fused, self.step_dtype)(
             (h[row], c[row]),
             q[row],
             dp[row],

@@ -40,28 +40,33 @@ class FusedUnsupported(ValueError):
     """The model or the inputs break an assumption of the fused layout."""
 
 
-def select_rollout(model: StarNet, fused: bool) -> Rollout:
+def select_rollout(model: StarNet, fused: bool, step_dtype: torch.dtype = torch.float32) -> Rollout:
     """The decoder to run: ``FusedRollout`` of the model's current weights when ``fused`` (and
-    the environment does not force the reference), else ``StarNet.rollout``."""
+    the environment does not force the reference), else ``StarNet.rollout``. step_dtype: of
+    the fused decoder's step GEMM (bfloat16 where the CPU is fast at it: engine/cpu.py)."""
     if fused and os.environ.get(REFERENCE_ENV, "") not in ("1", "true", "yes"):
-        return fused_rollout(model).rollout
+        return fused_rollout(model, step_dtype).rollout
+    if step_dtype != torch.float32:
+        raise FusedUnsupported(f"a {step_dtype} step GEMM is a fused rollout's option")
     return model.rollout
 
 
-def fused_rollout(model: StarNet) -> FusedRollout:
+def fused_rollout(model: StarNet, step_dtype: torch.dtype = torch.float32) -> FusedRollout:
     """The inference layout of the model's current weights, rebuilt whenever a weight changes
     (an optimiser step or load_state_dict bumps the parameters' versions)."""
     version = tuple((p.data_ptr(), p._version) for p in model.parameters())
     cached = _LAYOUTS.get(model)
     if cached is None or cached[0] != version:
-        cached = _LAYOUTS[model] = (version, FusedRollout(model))
-    return cached[1]
+        cached = _LAYOUTS[model] = (version, {})
+    layouts = cached[1]
+    if step_dtype not in layouts:
+        layouts[step_dtype] = FusedRollout(model, step_dtype)
+    return layouts[step_dtype]
 
 
-# model -> (parameter versions, layout); weak, so a dropped model takes its layout with it
-_LAYOUTS: weakref.WeakKeyDictionary[StarNet, tuple[tuple, FusedRollout]] = (
-    weakref.WeakKeyDictionary()
-)
+# model -> (parameter versions, {step dtype: layout}); weak, so a dropped model takes its
+# layouts with it
+_LAYOUTS: weakref.WeakKeyDictionary[StarNet, tuple[tuple, dict]] = weakref.WeakKeyDictionary()
 
 
 # Most rows of one decoder chunk. Samples are independent during a rollout, so it can run a
@@ -121,15 +126,18 @@ class _InferenceCell:
         c: torch.Tensor,
         base: torch.Tensor | None = None,
         weight_t: torch.Tensor | None = None,
+        weight_low: torch.Tensor | None = None,
     ) -> _CellRun:
         """Buffers for stepping R rows: xh [R, In+Hd] holds (input, h), c [R, Hd]; weight_t
-        replaces the cell's own [In+Hd, 4Hd] layout (the decoder's folded one)."""
+        replaces the cell's own [In+Hd, 4Hd] layout (the decoder's folded one); weight_low:
+        the same in a lower precision, for the step GEMM to run in."""
         return _CellRun(
             self.hidden,
             self.weight_t if weight_t is None else weight_t,
             xh,
             c,
             self.bias if base is None else base,
+            weight_low,
         )
 
 
@@ -137,10 +145,20 @@ class _CellRun:
     """One cell stepping the same R rows repeatedly, every view made once."""
 
     def __init__(
-        self, hd: int, weight_t: torch.Tensor, xh: torch.Tensor, c: torch.Tensor, base: torch.Tensor
+        self,
+        hd: int,
+        weight_t: torch.Tensor,
+        xh: torch.Tensor,
+        c: torch.Tensor,
+        base: torch.Tensor,
+        weight_low: torch.Tensor | None = None,
     ):
         rows = xh.shape[0]
         self.weight_t, self.xh, self.c, self.base = weight_t, xh, c, base
+        self.weight_low = weight_low
+        if weight_low is not None:  # the GEMM's operands and product in weight_low's dtype
+            self.xh_low = xh.new_empty(xh.shape, dtype=weight_low.dtype)
+            self.gates_low = xh.new_empty(rows, 4 * hd, dtype=weight_low.dtype)
         self.h = xh[:, xh.shape[1] - hd :]  # [R, Hd]
         self.gates = xh.new_empty(rows, 4 * hd)  # i f o | g
         self.i, self.f, self.o, self.g = (self.gates[:, k * hd : (k + 1) * hd] for k in range(4))
@@ -153,7 +171,13 @@ class _CellRun:
 
     def multiply(self) -> torch.Tensor:
         """gates = base + xh W: the step's GEMM, before anything else is added to the gates."""
-        return torch.addmm(self.base, self.xh, self.weight_t, out=self.gates)
+        if self.weight_low is None:
+            return torch.addmm(self.base, self.xh, self.weight_t, out=self.gates)
+        # bfloat16 GEMM (AMX / AVX-512 BF16), its product widened to float32 as base is added:
+        # the nonlinearities and the cell state stay float32
+        self.xh_low.copy_(self.xh)
+        torch.mm(self.xh_low, self.weight_low, out=self.gates_low)
+        return torch.add(self.base, self.gates_low, out=self.gates)
 
     def activate(self) -> torch.Tensor:
         """The step after its gate pre-activations are in ``gates``."""
@@ -229,7 +253,7 @@ class FusedRollout:
     Sample chunks are sized to stay in cache.
     """
 
-    def __init__(self, model: StarNet):
+    def __init__(self, model: StarNet, step_dtype: torch.dtype = torch.float32):
         _check_model(model)
 
         def t(linear: nn.Linear) -> torch.Tensor:
@@ -245,6 +269,9 @@ class FusedRollout:
         self.step_t = _folded(w_h + self.head_t.double() @ w_dp)  # [Hd, 4Hd]
         self.step_shift = _folded(self.head_b.double() @ w_dp)  # [4Hd]
         self.step_bias = self.decoder.bias + self.step_shift  # [4Hd]
+        # the step GEMM's weights in step_dtype (None: float32, the default path)
+        self.step_dtype = step_dtype
+        self.step_low = None if step_dtype == torch.float32 else self.step_t.to(step_dtype)
         w5 = model.host_embed.weight.detach().double()  # [E, 2]
         # B_c[e, g] = W5[e, c] W_q[g, e], both coordinates side by side: [E, 2 * 4Hd]
         per_coord = torch.cat([w5[:, c : c + 1] * w_q for c in range(2)], dim=1)
@@ -347,7 +374,11 @@ class FusedRollout:
         # [R, 4Hd]: the noise's share, both biases and the folded dp's bias, once per rollout
         base = torch.addmm(self.step_bias, z.reshape(rows, -1), self.decoder.constant_t)
         decoder = self.decoder.run(
-            h, enc_state[1].repeat(samples, 1), base=base, weight_t=self.step_t
+            h,
+            enc_state[1].repeat(samples, 1),
+            base=base,
+            weight_t=self.step_t,
+            weight_low=self.step_low,
         )
         torch.add(
             base.view(samples, agents, -1), first, out=decoder.gates.view(samples, agents, -1)

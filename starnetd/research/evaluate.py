@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from starnetd.engine.cpu import resolve_gemm_dtype
 from starnetd.engine.noise import sample_noise
 from starnetd.model.fused import select_rollout
 from starnetd.research import data
@@ -100,13 +101,17 @@ def evaluate_windows(
     return sums.result()
 
 
-def model_predictor(model, seed: int, fused: bool = True, noise: str = "gaussian") -> Predictor:
+def model_predictor(
+    model, seed: int, fused: bool = True, noise: str = "gaussian", decoder_gemm: str = "float32"
+) -> Predictor:
     """A Predictor running the model, decoding through the fused inference path unless
-    ``fused=False`` (the reference step functions); noise: engine/noise.py NOISES."""
+    ``fused=False`` (the reference step functions); noise: engine/noise.py NOISES;
+    decoder_gemm: as EngineConfig's (evaluation is float32 unless asked)."""
+    step_dtype = resolve_gemm_dtype(decoder_gemm)
 
     def predict(b: SceneBatch, samples: int, pred_len: int) -> torch.Tensor:
         z = sample_noise(seed, b.agent_key, b.agent_tick, samples, model.cfg.noise_dim, noise)
-        return model(b, z, pred_len, rollout=select_rollout(model, fused))
+        return model(b, z, pred_len, rollout=select_rollout(model, fused, step_dtype))
 
     return predict
 
@@ -192,6 +197,7 @@ def run_evaluation(
     progress: bool = False,
     dilate: float = 1.0,
     noise: str = "gaussian",
+    decoder_gemm: str = "float32",
 ) -> dict:
     """One evaluation as the CLI prints it (the JSON contract of ``starnetd eval``).
 
@@ -233,13 +239,14 @@ def run_evaluation(
                 samples=samples,
                 seed=seed,
                 noise=noise,
+                decoder_gemm=decoder_gemm,
                 max_tracks=10_000,
             )
             metrics = evaluate_streaming(model, recordings, windows, cfg, progress=progress)
         else:
             metrics = evaluate_windows(
                 windows,
-                model_predictor(model, seed, noise=noise),
+                model_predictor(model, seed, noise=noise, decoder_gemm=decoder_gemm),
                 samples,
                 pred_len,
                 progress=progress,
@@ -257,5 +264,6 @@ def run_evaluation(
         "rotation_deg": rotation_deg,
         "dilate": dilate,
         "noise": noise,
+        "decoder_gemm": decoder_gemm,
         **metrics,
     }

@@ -55,6 +55,7 @@ def command(
     dilate: float = 1.0,
     samples: int = 20,
     noise: str = "gaussian",
+    decoder_gemm: str = "float32",
 ) -> str:
     src = _source(column, dataset)
     what = f"--baseline {src['baseline']}" if "baseline" in src else f"--model {src['model_path']}"
@@ -64,6 +65,7 @@ def command(
         + (" --streaming" if streaming else "")
         + (f" --dilate {dilate:g}" if dilate != 1.0 else "")
         + (f" --noise {noise}" if noise != "gaussian" else "")
+        + (f" --decoder-gemm {decoder_gemm}" if decoder_gemm != "float32" else "")
     )
     return (
         f"starnetd eval {what} --dataset {dataset} --samples {samples} --pred-len {pred_len}"
@@ -93,6 +95,10 @@ def plan() -> list[dict]:
                 for ds in data.DATASETS:
                     cell = {"column": "starnet", "dataset": ds, "pred_len": 12}
                     cells.append({**cell, "samples": n, "noise": noise})
+    for ds in data.DATASETS:  # issue 16: does accuracy hold with the step GEMM in bfloat16?
+        cells.append(
+            {"column": "starnet", "dataset": ds, "pred_len": 12, "decoder_gemm": "bfloat16"}
+        )
     return cells
 
 
@@ -121,7 +127,12 @@ def _key(cell: dict) -> str:
     )
     # keys of the options added later only where they differ from the default, so that the
     # results written before them keep their keys
-    for name, default in (("dilate", 1.0), ("samples", 20), ("noise", "gaussian")):
+    for name, default in (
+        ("dilate", 1.0),
+        ("samples", 20),
+        ("noise", "gaussian"),
+        ("decoder_gemm", "float32"),
+    ):
         value = cell.get(name, default)
         if value != default:
             key += f"|{name}={float(value) if name == 'dilate' else value}"
@@ -169,6 +180,7 @@ def run_report(
             dilate=cell.get("dilate", 1.0),
             samples=cell.get("samples", 20),
             noise=cell.get("noise", "gaussian"),
+            decoder_gemm=cell.get("decoder_gemm", "float32"),
             **src,
         )
         r["seconds"] = time.monotonic() - t0
@@ -259,6 +271,7 @@ def render(results: dict) -> str:
 
     out += transfer_table(results)
     out += coverage_table(results)
+    out += bfloat16_table(results)
 
     out += [
         "## Social-GAN joint (scene-level) best-of-20, 12 steps",
@@ -341,6 +354,43 @@ def coverage_table(results: dict) -> list[str]:
     out += [
         "",
         "Commands: `" + command("starnet", "<set>", 12, samples=200, noise="sobol") + "`.",
+        "",
+    ]
+    return out
+
+
+def bfloat16_table(results: dict) -> list[str]:
+    """The decoder's step GEMM in bfloat16 (EngineConfig.decoder_gemm; "auto" picks it on a
+    CPU with AMX or AVX-512 BF16) against float32: issue 16 asks for 0.003 m at most."""
+    out = [
+        "## The decoder's step GEMM in bfloat16, 12 steps",
+        "",
+        "Same models, the decoder's step GEMM in bfloat16 (the state and the nonlinearities "
+        'stay float32). The daemon\'s `decoder_gemm = "auto"` uses it only on a CPU with AMX '
+        "or AVX-512 BF16, where that GEMM is about 3.5x faster; elsewhere bfloat16 is "
+        "emulated (slower) but computes the same numbers, so this table can be made anywhere.",
+        "",
+        "| step GEMM | " + " | ".join(data.DATASETS) + " | average |",
+        "|---|" + "---|" * (len(data.DATASETS) + 1),
+    ]
+    rows = {}
+    for gemm in ("float32", "bfloat16"):
+        rows[gemm] = [
+            _cell(results, column="starnet", dataset=ds, pred_len=12, decoder_gemm=gemm)
+            for ds in data.DATASETS
+        ]
+        out.append(_pair_row(gemm, rows[gemm], digits=3))
+    if all(r is not None for r in rows["float32"] + rows["bfloat16"]):
+        worst = max(
+            abs(
+                np.mean([r[m] for r in rows["bfloat16"]]) - np.mean([r[m] for r in rows["float32"]])
+            )
+            for m in ("ade", "fde")
+        )
+        out += ["", f"Five-set average moved by at most {worst:.4f} m (ADE or FDE)."]
+    out += [
+        "",
+        "Commands: `" + command("starnet", "<set>", 12, decoder_gemm="bfloat16") + "`.",
         "",
     ]
     return out
@@ -432,10 +482,11 @@ def training_table(runs: list[dict], models: Path = Path("models")) -> str:
     return "\n".join(out)
 
 
-def _pair_row(label: str, cells: list) -> str:
-    vals = [("–" if r is None else f"{r['ade']:.2f} / {r['fde']:.2f}") for r in cells]
+def _pair_row(label: str, cells: list, digits: int = 2) -> str:
+    vals = [("–" if r is None else f"{r['ade']:.{digits}f} / {r['fde']:.{digits}f}") for r in cells]
     if all(r is not None for r in cells):
-        avg = f"{np.mean([r['ade'] for r in cells]):.2f} / {np.mean([r['fde'] for r in cells]):.2f}"
+        ade, fde = np.mean([r["ade"] for r in cells]), np.mean([r["fde"] for r in cells])
+        avg = f"{ade:.{digits}f} / {fde:.{digits}f}"
     else:
         avg = "–"
     return f"| {label} | " + " | ".join(vals) + f" | {avg} |"

@@ -39,6 +39,7 @@ import torch
 import zenoh
 
 from starnetd.config import PREDICTION_TIERS, ConfigError, DaemonConfig
+from starnetd.engine.cpu import cpu_info, resolve_gemm_dtype
 from starnetd.engine.streaming import SceneEngine, TickPrediction
 from starnetd.model.checkpoint import CheckpointError, load_model
 from starnetd.serve.admission import Admission
@@ -814,6 +815,14 @@ class Daemon:
             "instance": self.transport.instance,
             "model": self.model_id,
             "parameters": self.meta.get("parameters"),
+            # the decoder's step GEMM as the engines run it, and the CPU that decided "auto"
+            "decoder_gemm": {
+                "setting": self.engine_cfg.decoder_gemm,
+                "dtype": str(resolve_gemm_dtype(self.engine_cfg.decoder_gemm)).removeprefix(
+                    "torch."
+                ),
+                "cpu": cpu_info(),
+            },
             "uptime_s": now - self._started,
             "workers": len(self.workers),
             "lossless": self.cfg.lossless,

@@ -34,7 +34,6 @@ import dataclasses
 import functools
 import gc
 import logging
-import os
 import statistics
 import sys
 import time
@@ -46,6 +45,7 @@ import torch
 from torch import nn
 
 from starnetd.config import EngineConfig, ModelConfig
+from starnetd.engine.cpu import cpu_info, resolve_gemm_dtype
 from starnetd.engine.streaming import SceneEngine
 from starnetd.model.fused import chunk_samples
 from starnetd.model.starnet import StarNet
@@ -148,8 +148,10 @@ def kernel_bound_ms(cfg: ModelConfig, n: int, samples: int, pred_len: int) -> fl
 
 
 def int8_step_gemm_us(cfg: ModelConfig, rows: int = 2000) -> dict:
-    """The decoder's per-step GEMM ([rows, Hd] x [Hd, 4Hd]) in float32 and as fbgemm's int8
-    dynamically quantised linear: whether lower precision would pay here at all."""
+    """The decoder's per-step GEMM ([rows, Hd] x [Hd, 4Hd]) in float32, in bfloat16 as the
+    fused decoder runs it with decoder_gemm = "bfloat16" (h cast, GEMM, product added to the
+    float32 base) and as fbgemm's int8 dynamically quantised linear: whether lower precision
+    pays on this CPU at all, and which one "auto" picked."""
     hd = cfg.host_hidden
     w, b = torch.randn(4 * hd, hd), torch.randn(4 * hd)
     h, out = torch.rand(rows, hd) * 2 - 1, torch.empty(rows, 4 * hd)
@@ -158,10 +160,20 @@ def int8_step_gemm_us(cfg: ModelConfig, rows: int = 2000) -> dict:
         qw = torch.quantize_per_tensor(w, 0.05, 0, torch.qint8)
     packed = torch.ops.quantized.linear_prepack(qw, b)
     w_t = w.t().contiguous()
+    w_low, h_low = w_t.to(torch.bfloat16), torch.empty(rows, hd, dtype=torch.bfloat16)
+    gates_low, base = torch.empty(rows, 4 * hd, dtype=torch.bfloat16), out.clone()
+
+    def bfloat16_step():
+        h_low.copy_(h)
+        torch.mm(h_low, w_low, out=gates_low)
+        torch.add(base, gates_low, out=out)
+
     return {
         "rows": rows,
         "float32_us": _median_us(lambda: torch.addmm(b, h, w_t, out=out)),
+        "bfloat16_us": _median_us(bfloat16_step),
         "int8_dynamic_us": _median_us(lambda: torch.ops.quantized.linear_dynamic(h, packed, True)),
+        "auto": str(resolve_gemm_dtype("auto")).removeprefix("torch."),
     }
 
 
@@ -392,30 +404,6 @@ def codec_us(repeats: int = 200) -> dict:
     return out
 
 
-def cpu_info() -> dict:
-    """What the figures ran on: the CPU model, torch's kernel capability and the flags that
-    change which kernels are fast (AMX, AVX-512 BF16)."""
-    flags: set[str] = set()
-    model = "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                key, _, value = line.partition(":")
-                if key.strip() == "model name" and model == "unknown CPU":
-                    model = value.strip()
-                elif key.strip() == "flags" and not flags:
-                    flags = set(value.split())
-    except OSError:
-        pass
-    return {
-        "model": model,
-        "capability": torch.backends.cpu.get_cpu_capability(),
-        "amx": any(f.startswith("amx") for f in flags),
-        "avx512_bf16": "avx512_bf16" in flags,
-        "cores": os.cpu_count(),
-    }
-
-
 def cpu_line(info: dict) -> str:
     extras = [name for name in ("amx", "avx512_bf16") if info.get(name)]
     return f"CPU: {info['model']}, {info['cores']} cores, torch capability {info['capability']}" + (
@@ -506,6 +494,8 @@ def run_bench(
     out: dict = {
         "cpu": cpu_info(),
         "model": BENCH_MODEL,
+        # what the engines' step GEMM ran in (EngineConfig.decoder_gemm, "auto" by default)
+        "decoder_gemm": str(resolve_gemm_dtype(cfg.decoder_gemm)).removeprefix("torch."),
         "threads": threads,
         "samples": cfg.samples,
         "pred_len": cfg.pred_len,
@@ -697,7 +687,8 @@ def format_table(r: dict) -> str:
         cpu_line(r["cpu"]) if "cpu" in r else "CPU: not recorded",
         f"model: {r.get('model', 'not recorded')}",
         "",
-        f"threads {r['threads']}, K={r['samples']}, pred_len {r['pred_len']}, torch {r['torch']}",
+        f"threads {r['threads']}, K={r['samples']}, pred_len {r['pred_len']}, torch {r['torch']}, "
+        f"decoder step GEMM {r.get('decoder_gemm', 'float32')}",
         "",
         "| N | GFLOP/tick | fused GFLOP/tick | floor ms | GEMM+σ ms | tick ms | "
         "tick / floor | tick ms, sizes interleaved |",
@@ -741,7 +732,9 @@ def format_table(r: dict) -> str:
         lines += [
             "",
             f"decoder step GEMM at {p['rows']} rows: float32 {p['float32_us']:.0f} µs, "
-            f"int8 (fbgemm dynamic quantisation) {p['int8_dynamic_us']:.0f} µs",
+            f"bfloat16 {p['bfloat16_us']:.0f} µs (cast and widening included), "
+            f"int8 (fbgemm dynamic quantisation) {p['int8_dynamic_us']:.0f} µs; "
+            f'decoder_gemm "auto" runs {p["auto"]} on this CPU',
         ]
     if "tiers" in r:
         lines += ["", format_tiers(r["tiers"])]

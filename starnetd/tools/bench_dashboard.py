@@ -176,7 +176,8 @@ def _connect(zc: ZenohConfig) -> Client:
 
 
 def format_dashboard(r: dict) -> str:
-    from starnetd.tools.bench import cpu_info, cpu_line
+    from starnetd.engine.cpu import cpu_info
+    from starnetd.tools.bench import cpu_line
 
     return (
         f"{r['scenes']} scenes x {r['tracks']} tracks at {r['rate_hz']} Hz for {r['duration_s']} s "

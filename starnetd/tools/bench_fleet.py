@@ -222,7 +222,8 @@ def fleet_figures(threads: int = 2, quick: bool = False) -> dict:
 
 
 def format_fleet(r: dict) -> str:
-    from starnetd.tools.bench import cpu_info, cpu_line
+    from starnetd.engine.cpu import cpu_info
+    from starnetd.tools.bench import cpu_line
 
     cap, f = r["capacity_tracks"], r["failover"]
     lines = [

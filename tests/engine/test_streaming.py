@@ -16,6 +16,9 @@ from starnetd.research import data
 from starnetd.research.batch import collate
 from starnetd.research.evaluate import replay_recording, run_evaluation, streamed_samples
 
+# against the batch model (float32): on a CPU with AMX or AVX-512 BF16 "auto" would be bfloat16
+FLOAT32 = "float32"
+
 
 def _batch_samples(model, w, samples=20, pred_len=12, seed=0):
     b = collate([w])
@@ -26,7 +29,9 @@ def _batch_samples(model, w, samples=20, pred_len=12, seed=0):
 
 @pytest.mark.slow
 def test_replay_equals_batch_model_on_every_zara1_target(zara1_model, zara1_test):
-    preds = replay_recording(SceneEngine(zara1_model, EngineConfig(max_tracks=500)), zara1_test[0])
+    preds = replay_recording(
+        SceneEngine(zara1_model, EngineConfig(max_tracks=500, decoder_gemm=FLOAT32)), zara1_test[0]
+    )
     windows = data.windows(zara1_test)
     worst = 0.0
     for w in windows:
@@ -54,7 +59,9 @@ def test_eval_streaming_prints_the_same_metrics(data_root, noise):
 @pytest.mark.slow
 def test_replay_equals_batch_model_on_hotel(zara1_model, data_root):
     recs = data.load_split(data_root, "hotel", "test")
-    preds = replay_recording(SceneEngine(zara1_model, EngineConfig(max_tracks=500)), recs[0])
+    preds = replay_recording(
+        SceneEngine(zara1_model, EngineConfig(max_tracks=500, decoder_gemm=FLOAT32)), recs[0]
+    )
     for w in data.windows(recs)[::3]:
         diff = np.abs(_batch_samples(zara1_model, w) - streamed_samples(preds, w))
         assert diff[:, :, w.target].max() < 1e-5
@@ -384,7 +391,9 @@ def _variant(seed: int, **kw):
 )
 def test_replay_equals_batch_for_the_transfer_variants(zara1_test, kw, every):
     model = _variant(7, **kw)
-    preds = replay_recording(SceneEngine(model, EngineConfig(max_tracks=500)), zara1_test[0])
+    preds = replay_recording(
+        SceneEngine(model, EngineConfig(max_tracks=500, decoder_gemm=FLOAT32)), zara1_test[0]
+    )
     worst = 0.0
     for w in data.windows(zara1_test)[::every]:
         diff = np.abs(_batch_samples(model, w) - streamed_samples(preds, w))

@@ -147,3 +147,22 @@ def test_interaction_dropout_is_refused_by_the_fused_rollout(zara1_test):
     z = sample_noise(0, b.agent_key, b.agent_tick, 2, model.cfg.noise_dim)
     with pytest.raises(FusedUnsupported, match="interaction dropout"), torch.no_grad():
         model(b, z, 12, rollout=select_rollout(model, fused=True))
+
+
+@pytest.mark.parametrize("name", ["best.pt", "starnet-zara1.pt"])
+def test_a_bfloat16_step_gemm_stays_within_centimetres_of_float32(zara1_test, name):
+    """bfloat16 is emulated on a CPU without AMX / AVX-512 BF16, with the same rounding: the
+    path is checked on every machine, its speed only where it is fast (starnetd bench)."""
+    model, _ = load_model(MODELS / name)
+    b = collate(data.windows(zara1_test)[:40])
+    z = sample_noise(0, b.agent_key, b.agent_tick, 20, model.cfg.noise_dim)
+    with torch.no_grad():
+        exact = model(b, z, 12, rollout=select_rollout(model, True))
+        low = model(b, z, 12, rollout=select_rollout(model, True, torch.bfloat16))
+    assert fused_rollout(model, torch.bfloat16).step_low.dtype == torch.bfloat16
+    error = (low - exact).norm(dim=-1)  # [K, T, A] metres
+    assert float(error.max()) > 0  # it did run in bfloat16
+    # measured: mean 1.2-1.5 mm, worst 1.3 cm after 12 steps (4.8 s)
+    assert float(error.mean()) < 0.01 and float(error.max()) < 0.1, (error.mean(), error.max())
+    with pytest.raises(FusedUnsupported, match="a fused rollout's option"):
+        select_rollout(model, False, torch.bfloat16)

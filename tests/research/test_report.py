@@ -42,9 +42,11 @@ def test_report_reruns_a_cell_whose_checkpoint_changed(tmp_path, data_root, monk
 
     report.run_report(results, md, **run)
     first = len(calls)
-    # 12 and 8 steps, obs 2 and 4, two rotations, dilations 2, 4, 8, and 7 (N, noise) pairs
-    assert first == 16
-    assert sorted(c["dilate"] for c in calls) == [1.0] * 13 + [2.0, 4.0, 8.0]
+    # 12 and 8 steps, obs 2 and 4, two rotations, dilations 2, 4, 8, 7 (N, noise) pairs and
+    # the bfloat16 step GEMM
+    assert first == 17
+    assert sorted(c["dilate"] for c in calls) == [1.0] * 14 + [2.0, 4.0, 8.0]
+    assert [c["decoder_gemm"] for c in calls].count("bfloat16") == 1
     assert sorted((c["samples"], c["noise"]) for c in calls if c["samples"] != 20) == sorted(
         (n, k) for n in (50, 100, 200) for k in ("gaussian", "sobol")
     )

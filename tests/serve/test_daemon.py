@@ -175,7 +175,14 @@ def test_replayed_zara1_over_zenoh_scores_like_eval_streaming(daemon, data_root)
     ]
     assert len(one) == 1 and list(one[0].ids) == [one_id]
 
-    offline = run_evaluation("zara1", model_path=MODEL, data_root=data_root, streaming=True)
+    # the decoder GEMM the daemon chose ("auto": bfloat16 on a CPU with AMX or AVX-512 BF16)
+    gemm = status["decoder_gemm"]
+    assert gemm["setting"] == "auto" and gemm["dtype"] == (
+        "bfloat16" if gemm["cpu"]["amx"] or gemm["cpu"]["avx512_bf16"] else "float32"
+    ), gemm
+    offline = run_evaluation(
+        "zara1", model_path=MODEL, data_root=data_root, streaming=True, decoder_gemm=gemm["dtype"]
+    )
     assert (over_zenoh["windows"], over_zenoh["agents"]) == (offline["windows"], offline["agents"])
     for key in ("ade", "fde", "ade_joint", "fde_joint"):
         assert over_zenoh[key] == pytest.approx(offline[key], abs=1e-6), key

@@ -1,0 +1,56 @@
+"""The CPU we run on, and what it makes fast: which dtype the decoder's step GEMM uses.
+
+On a CPU with AMX or AVX-512 BF16 the decoder's [rows, 64] x [64, 256] step GEMM runs about
+3.5x faster in bfloat16 than in float32 (measured on such a machine: 81 vs 286 µs at 2000
+rows; issue 16); elsewhere bfloat16 is emulated and slower. ``EngineConfig.decoder_gemm``
+"auto" picks bfloat16 only where the instructions are there.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import torch
+
+GEMM_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_info() -> dict:
+    """The CPU model, torch's kernel capability and the flags that change which kernels are
+    fast (AMX, AVX-512 BF16), from /proc/cpuinfo where there is one."""
+    flags: set[str] = set()
+    model = "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and model == "unknown CPU":
+                    model = value.strip()
+                elif key.strip() == "flags" and not flags:
+                    flags = set(value.split())
+    except OSError:
+        pass
+    return {
+        "model": model,
+        "capability": torch.backends.cpu.get_cpu_capability(),
+        "amx": any(f.startswith("amx") for f in flags),
+        "avx512_bf16": "avx512_bf16" in flags,
+        "cores": os.cpu_count(),
+    }
+
+
+def bf16_is_fast(info: dict) -> bool:
+    return bool(info.get("amx") or info.get("avx512_bf16"))
+
+
+def resolve_gemm_dtype(name: str, info: dict | None = None) -> torch.dtype:
+    """ "auto" -> bfloat16 where the CPU has the instructions for it, else float32."""
+    if name == "auto":
+        fast = bf16_is_fast(cpu_info() if info is None else info)
+        return torch.bfloat16 if fast else torch.float32
+    try:
+        return GEMM_DTYPES[name]
+    except KeyError:
+        raise ValueError(f"decoder_gemm must be 'auto' or one of {sorted(GEMM_DTYPES)}") from None
