@@ -192,14 +192,23 @@ def summarize(
 ) -> tuple[np.ndarray, np.ndarray]:
     """samples [K, T, N, 2], weights [N, K] or None (1/K each) -> mean [N, T, 2], cov [N, T, 3]
     as (xx, xy, yy): the (weighted) mean and the covariance about it, normalised by the weights'
-    sum (by K without weights)."""
-    s = np.asarray(samples, dtype=np.float64)
+    sum (by K without weights).
+
+    Unweighted float32 samples (the engine's) are summarised in float32: about the mean the
+    products lose nothing the float32 wire keeps (measured: 2e-7 m^2 from float64 at 200 m from
+    the origin), in half the time of float64 (the encode of a tick is on the latency path)."""
     if weights is None:
+        s = np.asarray(samples)
+        if s.dtype != np.float32:
+            s = s.astype(np.float64)
         mean = s.mean(axis=0)  # [T, N, 2]
         d = s - mean  # [K, T, N, 2]
-        dx, dy = d[..., 0], d[..., 1]  # [K, T, N]
-        cov = np.stack([(dx * dx).mean(axis=0), (dx * dy).mean(axis=0), (dy * dy).mean(axis=0)], -1)
+        squares = np.square(d).mean(axis=0)  # [T, N, 2]: xx, yy
+        cov = np.empty((*mean.shape[:2], 3), dtype=s.dtype)  # [T, N, 3]
+        cov[..., 0], cov[..., 2] = squares[..., 0], squares[..., 1]
+        cov[..., 1] = (d[..., 0] * d[..., 1]).mean(axis=0)
     else:
+        s = np.asarray(samples, dtype=np.float64)
         w = np.asarray(weights, dtype=np.float64).T  # [N, K] -> [K, N]
         w = (w / w.sum(axis=0, keepdims=True))[:, None, :]  # [K, 1, N], each track's sum 1
         mean = (w[..., None] * s).sum(axis=0)  # [T, N, 2]
@@ -313,10 +322,10 @@ def _pack_prediction(message: dict, samples: np.ndarray, tier: str) -> bytes:
     message = {k: v for k, v in message.items() if k != "_positions"}
     message["summary"] = tier != "full"
     if tier == "full":
-        message["trajectories"] = _f32_bin(samples.transpose(2, 0, 1, 3))
+        message["trajectories"] = _track_major(samples).tobytes()
     elif tier == "compact":
         # [N, K, T, 2] offsets from each track's last position, in float32 before float16
-        offsets = samples.transpose(2, 0, 1, 3) - positions.astype(_F32)[:, None, None, :]
+        offsets = _track_major(samples) - positions.astype(_F32)[:, None, None, :]
         with np.errstate(over="ignore"):  # beyond 65504 m: inf, which decoders refuse
             message["trajectories_f16"] = offsets.astype(_F16).tobytes()
     return msgpack.packb(message, use_bin_type=True)
@@ -586,6 +595,17 @@ def _as_rows(values, n: int, width: int, name: str) -> np.ndarray:
             field=name,
         )
     return array
+
+
+def _track_major(samples: np.ndarray) -> np.ndarray:
+    """[K, T, N, 2] -> float32 [N, K, T, 2], C-contiguous (one track's samples together). An
+    (x, y) pair moves as one 8-byte item: numpy's copy of that [K*T, N] transpose took 16 µs
+    against 180 µs for the 4-D float transpose (K = 20, T = 12, N = 100)."""
+    with np.errstate(over="ignore"):  # a value beyond float32 becomes inf; decoders refuse it
+        s = np.ascontiguousarray(samples, dtype=_F32)
+    k, t, n, _ = s.shape
+    pairs = s.view(np.int64).reshape(k * t, n)  # [K*T, N] of (x, y)
+    return pairs.T.copy().view(_F32).reshape(n, k, t, 2)
 
 
 def _f32_bin(array: np.ndarray) -> bytes:
