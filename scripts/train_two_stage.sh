@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 12's recipe, per leave-one-out fold, about 60 minutes of one core:
+# Issue 12's recipe, per leave-one-out fold, at most 60 CPU-minutes of one core:
 #   stage one, the no-interaction LSTM (the baseline column), lr halved every 8 epochs;
 #   stage two, the per-agent StarNet started from that LSTM with its host frozen: only the hub
 #   and the fading interaction are trained (with dilation augmentation), and the LSTM itself is

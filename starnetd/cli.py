@@ -80,7 +80,8 @@ def main(log_level: str) -> None:
     default=120.0,
     show_default=True,
     type=click.FloatRange(0.1),
-    help="Wall-clock budget; the run stops after the epoch that passes it.",
+    help="CPU-time budget (all threads; counted across resumes): the run stops before an "
+    "epoch that would pass it.",
 )
 @click.option("--batch-windows", default=64, show_default=True, type=click.IntRange(1))
 @click.option(

@@ -183,7 +183,9 @@ class TrainConfig:
     grad_clip: float = 1.0
     max_epochs: int = 60
     patience: int = 8  # epochs without a better validation ADE before stopping
-    max_minutes: float = 120.0  # wall-clock budget; the run stops cleanly and can be resumed
+    # CPU budget (process time, all threads: 2 threads spend it twice as fast); the run stops
+    # cleanly before an epoch that would pass it, and can be resumed
+    max_minutes: float = 120.0
     val_every: int = 1
     seed: int = 0
     threads: int = 2

@@ -136,23 +136,31 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
         log.info("epoch 0 (from %s): val ADE %.4f FDE %.4f", cfg.init_from, val["ade"], val["fde"])
         save_best(val)
 
-    started = time.monotonic()
+    # The budget is CPU time (this process, all its threads), not wall time: a run sharing the
+    # machine with others gets the same work done, only later. Runs written before count their
+    # wall seconds as CPU seconds.
+    started, cpu_started = time.monotonic(), time.process_time()
     spent_before = state["seconds"]
+    cpu_before = state.get("cpu_seconds", state["seconds"])
     full_len = by_len[cfg.obs_len]
     batches_per_epoch = max(1, len(full_len) // cfg.batch_windows)
     while state["epoch"] < cfg.max_epochs and state["bad_epochs"] < cfg.patience:
-        spent = spent_before + time.monotonic() - started
-        typical = float(np.mean([h["seconds"] for h in state["history"] if h["epoch"]] or [0.0]))
+        spent = cpu_before + time.process_time() - cpu_started
+        typical = float(
+            np.mean([h.get("cpu_seconds", h["seconds"]) for h in state["history"] if h["epoch"]])
+            if any(h["epoch"] for h in state["history"])
+            else 0.0
+        )
         if spent + typical > cfg.max_minutes * 60:
             # stop before an epoch that would end past the budget (at its typical length)
             log.info(
-                "time budget of %.1f min spent, or the next epoch (about %.0f s) would pass "
-                "it; stopping (resume with the same command)",
+                "CPU budget of %.1f min spent, or the next epoch (about %.0f CPU s) would "
+                "pass it; stopping (resume with the same command)",
                 cfg.max_minutes,
                 typical,
             )
             break
-        epoch_start = time.monotonic()
+        epoch_start, epoch_cpu = time.monotonic(), time.process_time()
         for group in optim.param_groups:
             group["lr"] = learning_rate(cfg, state["epoch"])
         model.train()
@@ -200,7 +208,7 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
         bar.close()
         state["epoch"] += 1
         val = validate()
-        epoch_s = time.monotonic() - epoch_start
+        epoch_s, epoch_cpu_s = time.monotonic() - epoch_start, time.process_time() - epoch_cpu
         state["history"].append(
             {
                 "epoch": state["epoch"],
@@ -208,6 +216,7 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
                 "val_ade": val["ade"],
                 "val_fde": val["fde"],
                 "seconds": epoch_s,
+                "cpu_seconds": epoch_cpu_s,
                 "lr": learning_rate(cfg, state["epoch"] - 1),
             }
         )
@@ -218,6 +227,7 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
         else:
             state["bad_epochs"] += 1
         state["seconds"] = spent_before + time.monotonic() - started
+        state["cpu_seconds"] = cpu_before + time.process_time() - cpu_started
         log.info(
             "epoch %d: loss %.4f, val ADE %.4f FDE %.4f (%s), %.1f s",
             state["epoch"],
@@ -247,6 +257,7 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
         "best_val": state.get("best_val"),
         "epochs": state["epoch"],
         "seconds": state["seconds"],
+        "cpu_seconds": state.get("cpu_seconds", state["seconds"]),
         "seconds_per_epoch": float(np.mean(trained))
         if (trained := [h["seconds"] for h in state["history"] if h["epoch"]])
         else None,

@@ -91,9 +91,9 @@ def test_the_variant_trains_checkpoints_resumes_and_evaluates(tiny_root, restore
 
     # budget stop: a run whose next epoch would pass the budget stops before it
     saved = torch.load(run_dir / "last.pt", weights_only=True)
-    saved["state"]["seconds"] = 0.0
+    saved["state"]["seconds"] = saved["state"]["cpu_seconds"] = 0.0
     for h in saved["state"]["history"]:
-        h["seconds"] = 1e4  # "an epoch takes 3 hours"
+        h["cpu_seconds"] = 1e4  # "an epoch takes 3 CPU hours" (the budget is CPU time)
     torch.save(saved, run_dir / "last.pt")
     third = _cli(*train, "--max-epochs", "3", "--max-minutes", "1")
     assert third["epochs"] == 2
