@@ -199,6 +199,11 @@ class TrainConfig:
     # 0 (its agents predicted by the host alone). Drawn from a generator of its own (seed + 1),
     # so the data order stays that of the same-seed run without it.
     interaction_dropout: float = _range(0.0, min=0.0, max=1.0)
+    # Speed-scaling augmentation (research/data.py scale_window): with probability scale_prob
+    # a training window is scaled by f, log-uniform in [1 / scale_max, scale_max] (speeds and
+    # distances alike). 0 draws nothing from the RNG (earlier runs stay as they were).
+    scale_prob: float = _range(0.0, min=0.0, max=1.0)
+    scale_max: float = _range(1.0, min=1.0, max=10.0)
     # Learning-rate schedule: lr * lr_decay ** (epoch // lr_decay_every); 0 = constant lr.
     # A function of the epoch alone, so a resumed run continues on the same schedule.
     lr_decay_every: int = _range(0, min=0, max=10_000)

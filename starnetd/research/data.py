@@ -129,6 +129,21 @@ def dilate_window(w: Window, s: float) -> Window:
     return replace(w, obs=w.obs + shift[None], future=w.future + shift[w.agents][None])
 
 
+def scale_window(w: Window, f: float) -> Window:
+    """Speed-scaling augmentation (issue 12, eth): the whole window, observed and future,
+    scaled by ``f`` about the mean of its observed positions. Every speed and every distance is
+    multiplied by f, so a model sees walkers f times as fast on the same time step (eth's
+    annotations are about 0.67 s apart, not 0.4 s: its people look 1.6 times faster)."""
+    if f == 1:
+        return w
+    centre = np.nanmean(w.obs.reshape(-1, 2).astype(np.float64), axis=0)  # [2]
+
+    def scaled(x: np.ndarray) -> np.ndarray:
+        return (centre + f * (x - centre)).astype(np.float32)
+
+    return replace(w, obs=scaled(w.obs), future=scaled(w.future))
+
+
 def split_files(root: Path, dataset: str, split: str) -> list[Path]:
     if dataset not in DATASETS:
         raise DataError(f"unknown dataset {dataset!r}; expected one of {', '.join(DATASETS)}")

@@ -95,12 +95,31 @@ def plan() -> list[dict]:
                 for ds in data.DATASETS:
                     cell = {"column": "starnet", "dataset": ds, "pred_len": 12}
                     cells.append({**cell, "samples": n, "noise": noise})
+    for row, _ in ABLATION_ROWS:  # scripts/ablate_issue12.sh's checkpoints, where they exist
+        for ds in ABLATION_SETS:
+            for noise in ("gaussian", "sobol"):
+                cells.append(
+                    {"column": f"ablation/{row}", "dataset": ds, "pred_len": 12, "noise": noise}
+                )
     for ds in data.DATASETS:  # issue 16: does accuracy hold with the step GEMM in bfloat16?
         cells.append(
             {"column": "starnet", "dataset": ds, "pred_len": 12, "decoder_gemm": "bfloat16"}
         )
     return cells
 
+
+# scripts/ablate_issue12.sh: (row, what it is); every row the same CPU budget per fold.
+ABLATION_ROWS = (
+    ("lstm", "LSTM, constant lr"),
+    ("lstm-schedule", "LSTM, lr halved every 8 epochs"),
+    ("lstm-schedule-speed", "LSTM, schedule + speed scaling"),
+    ("starnet-onestage", "StarNet per-agent, one stage (all weights), schedule + dilation"),
+    ("stage1", "two-stage, stage one alone (the LSTM it starts from)"),
+    ("twostage", "two-stage: interaction on the frozen stage-one host, dilation"),
+    ("twostage-nodilation", "two-stage without dilation augmentation"),
+    ("twostage-speed", "two-stage, speed scaling in both stages"),
+)
+ABLATION_SETS = ("zara1", "eth")
 
 # Coverage (issue 12): best-of-N as N grows; a curve still falling at 200 says the 20 outputs
 # miss where people go (coverage), not that the model cannot predict it.
@@ -272,6 +291,7 @@ def render(results: dict) -> str:
     out += transfer_table(results)
     out += coverage_table(results)
     out += bfloat16_table(results)
+    out += ablation_table(results)
 
     out += [
         "## Social-GAN joint (scene-level) best-of-20, 12 steps",
@@ -356,6 +376,41 @@ def coverage_table(results: dict) -> list[str]:
         "Commands: `" + command("starnet", "<set>", 12, samples=200, noise="sobol") + "`.",
         "",
     ]
+    return out
+
+
+def ablation_table(results: dict) -> list[str]:
+    out = [
+        "## Ablation (issue 12), 12 steps",
+        "",
+        "`scripts/ablate_issue12.sh`: every row trained with the same CPU budget per fold "
+        "(a two-stage row splits it 25 : 35 between its stages), selected on validation ADE; "
+        "ADE / FDE with i.i.d. and with quasi-random (`--noise sobol`) noise.",
+        "",
+        "| row | " + " | ".join(f"{ds} | {ds} sobol" for ds in ABLATION_SETS) + " |",
+        "|---|" + "---|" * (2 * len(ABLATION_SETS)),
+    ]
+    for row, what in ABLATION_ROWS:
+        cells = [
+            _pair(_cell(results, column=f"ablation/{row}", dataset=ds, pred_len=12, noise=noise))
+            for ds in ABLATION_SETS
+            for noise in ("gaussian", "sobol")
+        ]
+        out.append(f"| {what} | " + " | ".join(cells) + " |")
+    for ds in ABLATION_SETS:  # the issue's bar: the interaction buys 5 % of FDE or more
+        star, host = (
+            _cell(results, column=f"ablation/{c}", dataset=ds, pred_len=12)
+            for c in ("twostage", "stage1")
+        )
+        if star is not None and host is not None:
+            gain = 1 - star["fde"] / host["fde"]
+            verdict = "meets" if gain >= 0.05 else "does **not** meet"
+            out += [
+                "",
+                f"{ds}: the interaction lowers FDE by {100 * gain:.1f} % against its "
+                f"own host: it {verdict} the issue's 5 %.",
+            ]
+    out += ["", "Commands: `" + command("ablation/twostage", "<set>", 12) + "`.", ""]
     return out
 
 

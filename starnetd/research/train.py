@@ -193,6 +193,15 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
                     data.dilate_window(w, f) if d else w
                     for w, f, d in zip(group, factor, spread, strict=True)
                 ]
+            if cfg.scale_prob > 0 and cfg.scale_max > 1:
+                scaled = rng.random(len(group)) < cfg.scale_prob
+                factor = np.exp(
+                    rng.uniform(-np.log(cfg.scale_max), np.log(cfg.scale_max), len(group))
+                )
+                group = [
+                    data.scale_window(w, f) if d else w
+                    for w, f, d in zip(group, factor, scaled, strict=True)
+                ]
             batch = collate(group, rotation_matrices(rng.uniform(0, 2 * np.pi, len(group))))
             if cfg.interaction_dropout > 0:
                 keep = drop_rng.random(len(group)) >= cfg.interaction_dropout  # per window

@@ -93,3 +93,17 @@ def test_dilate_window_keeps_each_persons_motion(zara1_test):
         (wide.obs - w.obs)[-1:, w.agents[tgt]].repeat(w.future.shape[0], 0),
         atol=1e-4,
     )
+
+
+def test_scale_window_scales_every_speed_and_distance(zara1_test):
+    w = data.windows(zara1_test)[40]
+    fast = data.scale_window(w, 1.6)
+    assert data.scale_window(w, 1.0) is w
+    for a, b in ((w.obs, fast.obs), (w.future, fast.future)):
+        np.testing.assert_allclose(np.diff(b, axis=0), 1.6 * np.diff(a, axis=0), atol=1e-3)
+    # distances between people scale too, about the observed mean (which stays put)
+    np.testing.assert_allclose(
+        np.nanmean(fast.obs.reshape(-1, 2), 0), np.nanmean(w.obs.reshape(-1, 2), 0), atol=1e-3
+    )
+    assert np.array_equal(np.isnan(fast.obs), np.isnan(w.obs))
+    assert np.array_equal(np.isnan(fast.future), np.isnan(w.future))

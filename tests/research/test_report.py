@@ -77,3 +77,19 @@ def test_the_transfer_table_says_where_starnet_is_worse_than_its_lstm():
     assert "| 8 | eth | 0.280 / 0.505 | 0.300 / 0.500 | -0.020 / +0.005 | yes |" in rows
     assert "| 1 | zara1 | 0.290 / 0.510 | 0.300 / 0.500 | -0.010 / +0.010 | **no** |" in rows
     assert "| 2 | hotel | – | – | – | – |" in rows
+
+
+def test_the_ablation_table_says_whether_the_interaction_buys_five_percent():
+    results = {
+        report._key({"column": "ablation/stage1", "dataset": "zara1"}): {"ade": 0.3, "fde": 0.5},
+        report._key({"column": "ablation/twostage", "dataset": "zara1"}): {
+            "ade": 0.29,
+            "fde": 0.49,
+        },
+        report._key({"column": "ablation/stage1", "dataset": "eth"}): {"ade": 0.6, "fde": 1.0},
+        report._key({"column": "ablation/twostage", "dataset": "eth"}): {"ade": 0.5, "fde": 0.9},
+    }
+    text = "\n".join(report.ablation_table(results))
+    assert "zara1: the interaction lowers FDE by 2.0 %" in text and "does **not** meet" in text
+    assert "eth: the interaction lowers FDE by 10.0 % against its own host: it meets" in text
+    assert "| LSTM, constant lr | – | – | – | – |" in text

@@ -28,6 +28,10 @@ VARIANT = [
     "dilate_max=8",
     "--train-config",
     "interaction_dropout=0.3",
+    "--train-config",
+    "scale_prob=0.5",
+    "--train-config",
+    "scale_max=1.6",
 ]
 
 
@@ -84,6 +88,7 @@ def test_the_variant_trains_checkpoints_resumes_and_evaluates(tiny_root, restore
     )
     assert meta["train_config"]["interaction_dropout"] == 0.3
     assert meta["train_config"]["dilate_max"] == 8.0
+    assert meta["train_config"]["scale_max"] == 1.6
     assert float(model.agent_out.weight.detach().abs().max()) > 0  # Wm starts at 0: trained
 
     second = _cli(*train, "--max-epochs", "2")  # resumes at epoch 1
