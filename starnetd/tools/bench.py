@@ -777,9 +777,86 @@ def format_table(r: dict) -> str:
         ]
     lines += [
         "",
-        "Targets (issue 6), from the figures above:",
+        f"Targets (issue 16, for this CPU kind: {cpu_kind(r.get('cpu', {}))}), from the figures "
+        "above:",
+        "",
+        *latency_target_lines(r),
+        "",
+        "Targets kept from issue 6:",
         "",
         *target_lines(r),
         *social_gan_lines(r),
     ]
     return "\n".join(lines)
+
+
+# Issue 16's per-kind tick / floor targets: a CPU with bfloat16 GEMMs (AMX, AVX-512 BF16) has
+# its own; on any other the ratios measured on the AVX2 machine the fused path was tuned on.
+FLOOR_TARGETS = {
+    "bf16": {100: 1.5, 500: 1.3},
+    "float32": {100: 1.36, 500: 1.22},
+}
+
+
+def cpu_kind(info: dict) -> str:
+    return (
+        "bf16 (AMX or AVX-512 BF16)"
+        if info.get("amx") or info.get("avx512_bf16")
+        else "float32 only (AVX2 or AVX-512 without BF16)"
+    )
+
+
+def latency_target_lines(r: dict) -> list[str]:
+    """Issue 16's targets, each with the figure of this run that decides it; the tick / floor
+    and capacity targets are those of this run's CPU kind (FLOOR_TARGETS)."""
+    tick, floor = r["tick_ms"], r["floor_ms"]
+    bound = r.get("kernel_bound_ms", {})
+    info = r.get("cpu", {})
+    kind = "bf16" if info.get("amx") or info.get("avx512_bf16") else "float32"
+    out = []
+
+    def add(target: str, measured: str, met: bool) -> None:
+        out.append(f"- {target}: {measured}: {'met' if met else 'not met'}")
+
+    for case in ("1 scene x 10 tracks", "1 scene x 100 tracks"):
+        e2e = r.get("e2e_ms", {}).get(case)
+        daemon_tick = (e2e or {}).get("stages_ms", {}).get("tick", {})
+        if e2e and daemon_tick.get("p50") is not None:
+            over50, over99 = e2e["p50"] - daemon_tick["p50"], e2e["p99"] - daemon_tick["p99"]
+            add(
+                f"{case}: end to end p50 ≤ tick + 2 ms, p99 ≤ tick + 5 ms (the daemon's own tick)",
+                f"tick + {over50:.1f} ms, tick + {over99:.1f} ms",
+                over50 <= 2.0 and over99 <= 5.0,
+            )
+    if 10 in tick and 10 in bound:
+        add(
+            "N = 10, tick ≤ 1.5 × kernel bound (GEMM+σ)",
+            f"{tick[10] / bound[10]:.2f} ×",
+            tick[10] <= 1.5 * bound[10],
+        )
+    if 1 in tick:
+        add("N = 1, tick ≤ 2 ms", f"{tick[1]:.2f} ms", tick[1] <= 2.0)
+    for n, ratio in FLOOR_TARGETS[kind].items():
+        if n in tick:
+            add(
+                f"N = {n}, tick ≤ {ratio} × floor ({kind} CPU kind)",
+                f"{tick[n] / floor[n]:.2f} ×",
+                tick[n] <= ratio * floor[n],
+            )
+    if kind == "bf16" and "capacity_tracks" in r:
+        add(
+            "capacity ≥ 3,000 tracks at 2.5 Hz on 2 cores (bf16 CPU kind)",
+            f"{r['capacity_tracks']} tracks",
+            r["capacity_tracks"] >= 3000,
+        )
+    flat = r.get("flat", {})
+    long_tick = flat.get("long_tick")
+    rows = [(n, v) for n, v in flat.items() if n != "long_tick"]
+    if long_tick and rows:
+        worst = max(v[f"tick_{long_tick}_ms"] / v["tick_10_ms"] for _, v in rows)
+        add(
+            f"flat tick over {long_tick} ticks (within 10 %)",
+            f"{worst:.2f} × at worst",
+            worst <= 1.1,
+        )
+    return out

@@ -184,3 +184,45 @@ def test_social_gan_pools_over_all_pairs_once():
     assert flops[1]["rest"] == 2 * flops[0]["rest"]
     # at N = 100 the pool is nearly all of it: 48 * 512 + 512 * 8 multiply-adds per pair
     assert flops[0]["pool"] > 20 * flops[0]["rest"]
+
+
+def test_issue_16_targets_are_those_of_the_cpu_kind_and_use_the_daemons_own_tick():
+    base = {
+        "tick_ms": {1: 1.5, 10: 3.0, 100: 14.0, 500: 60.0},
+        "floor_ms": {1: 1.0, 10: 2.0, 100: 10.0, 500: 50.0},
+        "kernel_bound_ms": {10: 2.5},
+        "flat": {"long_tick": 100, 10: {"tick_10_ms": 3.0, "tick_100_ms": 3.1}},
+        "e2e_ms": {
+            "1 scene x 10 tracks": {
+                "p50": 6.5,
+                "p99": 12.0,
+                "stages_ms": {"tick": {"p50": 5.0, "p99": 8.0}},
+            },
+            "1 scene x 100 tracks": {  # 3 ms above its tick at p50: not met
+                "p50": 20.0,
+                "p99": 25.0,
+                "stages_ms": {"tick": {"p50": 17.0, "p99": 22.0}},
+            },
+        },
+        "capacity_tracks": 2000,
+    }
+    avx2 = bench.latency_target_lines({**base, "cpu": {"amx": False, "avx512_bf16": False}})
+    amx = bench.latency_target_lines({**base, "cpu": {"amx": True, "avx512_bf16": True}})
+    for lines in (avx2, amx):
+        assert any(
+            line.startswith("- 1 scene x 10 tracks: end to end")
+            and "tick + 1.5 ms, tick + 4.0 ms: met" in line
+            for line in lines
+        ), lines
+        assert any("1 scene x 100 tracks" in line and line.endswith("not met") for line in lines)
+        assert "- N = 10, tick ≤ 1.5 × kernel bound (GEMM+σ): 1.20 ×: met" in lines
+        assert "- N = 1, tick ≤ 2 ms: 1.50 ms: met" in lines
+        assert "- flat tick over 100 ticks (within 10 %): 1.03 × at worst: met" in lines
+    # 1.4 x floor at N = 100: within bf16's 1.5, beyond float32's 1.36
+    assert "- N = 100, tick ≤ 1.5 × floor (bf16 CPU kind): 1.40 ×: met" in amx
+    assert "- N = 100, tick ≤ 1.36 × floor (float32 CPU kind): 1.40 ×: not met" in avx2
+    assert (
+        "- capacity ≥ 3,000 tracks at 2.5 Hz on 2 cores (bf16 CPU kind): 2000 tracks: not met"
+        in amx
+    )
+    assert not any("capacity" in line for line in avx2)
