@@ -17,6 +17,12 @@ class TransportError(RuntimeError):
     """The Zenoh session could not be configured or opened (bad endpoint, port in use...)."""
 
 
+# A lost router is retried every 0.25 s, growing to 1 s (Zenoh's default: 1 s doubling to 4 s):
+# measured under `stress`, a fleet's predictions came back 2.75 s after its router did with
+# the default, against the 2 s that a fleet promises (tests/serve/test_fleet_processes.py).
+RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 1.5}
+
+
 def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
     """A zenoh.Config from our flags; a --zenoh-config file is the base, flags override it."""
     try:
@@ -29,6 +35,8 @@ def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
             conf.insert_json5("listen/endpoints", json.dumps(list(zc.listen)))
         if not zc.config_file or not zc.multicast_scouting:
             conf.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast_scouting))
+        if not zc.config_file:  # a file says its own (deploy/zenoh-client.json5: the same)
+            conf.insert_json5("connect/retry", json.dumps(RECONNECT))
     except zenoh.ZError as exc:
         raise TransportError(f"zenoh configuration rejected: {exc}") from exc
     return conf

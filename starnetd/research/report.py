@@ -486,8 +486,9 @@ def readme_summary(results: dict) -> str:
         out += [*horizon_table(results, pred_len), ""]
     out.append(
         "Every cell is one `starnetd eval ... --json` run, listed in "
-        "[EVALUATION.md](EVALUATION.md) with by-observed-length, rotation and Social-GAN "
-        "joint tables; `starnetd report` reruns them and rewrites this block."
+        "[EVALUATION.md](EVALUATION.md) with by-observed-length, rotation, transfer "
+        "(dilation), coverage (best-of-N, quasi-random noise), bfloat16, ablation and "
+        "Social-GAN joint tables; `starnetd report` reruns them and rewrites this block."
     )
     return "\n".join(out)
 

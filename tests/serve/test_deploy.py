@@ -17,6 +17,7 @@ import pytest
 import yaml
 import zenoh
 
+from starnetd import session
 from starnetd.cli import main as cli_main
 from starnetd.config import (
     DaemonConfig,
@@ -188,6 +189,7 @@ def test_client_config_connects_to_the_compose_router():
     assert conf["mode"] == "client"
     assert conf["connect"]["endpoints"] == ["tcp/router:7447"]
     assert conf["connect"]["timeout_ms"] > 0  # 0 = fail at once when the router is late
+    assert conf["connect"]["retry"] == session.RECONNECT  # the flags-only sessions retry alike
     assert conf["scouting"]["multicast"]["enabled"] is False
     assert "listen" not in conf
 

@@ -287,11 +287,14 @@ def test_a_fleet_shares_scenes_takes_over_without_gaps_and_survives_its_router(t
         }
     # scene -> ticks published by two members, before the router went down (while it is away
     # and until the members see each other again, each serves every scene: nobody receives)
-    duplicates = {"join": defaultdict(int), "leave": defaultdict(int)}
+    duplicates = {"kill": defaultdict(int), "join": defaultdict(int), "leave": defaultdict(int)}
     for (s, _), v in watcher.got.items():
-        twice = len({i for i, at, _ in v if at < down_at}) > 1
-        if twice:  # when the first of them came
-            duplicates["join" if min(at for _, at, _ in v) < left_at else "leave"][s] += 1
+        if len({i for i, at, _ in v if at < down_at}) > 1:
+            # by its last copy: a taker that is behind may repeat a tick the member it takes
+            # from had published just before it was killed or left
+            last = max(at for _, at, _ in v if at < down_at)
+            phase = "kill" if last < joined_from else "join" if last < left_at else "leave"
+            duplicates[phase][s] += 1
     timing = {"re-formed after": reformed_at - back_at, "resumed after": resumed_at - back_at}
     summary = json.dumps(
         {"missing": report, "duplicated ticks": duplicates, "router back": timing}, indent=1
@@ -301,7 +304,9 @@ def test_a_fleet_shares_scenes_takes_over_without_gaps_and_survives_its_router(t
         assert r["kill"] <= (1 if s in victims else 0), summary
         assert r["join"] == 0 and r["leave"] == 0, summary
     # A join moves scenes between live members: the one losing a scene stops, says so, and
-    # only then the newcomer publishes (before the kill, m2 joined nothing: formed at start).
+    # only then the newcomer publishes. (A kill's duplicates, the dead member's last tick
+    # published again by a taker that was behind, are printed only: nothing bounds them but
+    # the taker's backlog.)
     assert not duplicates["join"], summary
     # A leaver's scenes are taken at once (a leaver looks like a dead member) while it serves
     # on until it hears so: ticks published twice are measured and printed (idle: 0 or 1 per
