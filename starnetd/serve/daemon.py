@@ -345,8 +345,12 @@ class _SceneWorker:
                 self._retired.update(engine.counters)  # the rejection still counts
             else:
                 self.engines[scene] = engine
-                if daemon.fleet is not None and released_at is None:
-                    self._to_announce.add(scene)  # announced at its first published tick
+                if daemon.fleet is not None:
+                    self._awaiting.pop(scene, None)
+                    if released_at is None:
+                        self._to_announce.add(scene)  # announced at its first published tick
+                    else:
+                        daemon.fleet.forget_released(scene)  # used: a later wait needs its own
                 log.info("new scene %r", scene)
         if not result.accepted:
             return self._reject(
@@ -400,14 +404,15 @@ class _SceneWorker:
             if scene in self.engines:
                 return True, None
             return self._takes(scene, det, now)
+        self._awaiting.pop(scene, None)  # (it was ours to wait for; no longer)
         if scene not in self.engines:
             self.counters["frames_standby"] += 1
             return False, None
-        if not fleet.leaving:
+        if not fleet.leaving and owner is not None:
             # A live member lost the scene: a newcomer won it and waits for our word.
             engine = self.engines[scene]
             assert engine.last_stamp_s is not None  # an engine is kept once a frame is accepted
-            fleet.announce_released(scene, engine.next_tick, engine.last_stamp_s)
+            fleet.announce_released(scene, engine.next_tick, engine.last_stamp_s, owner)
             return self._hand_over(scene, owner, "released")
         # Leaving: the others take our scenes at once (they cannot tell us from a dead
         # member); serve on until the new owner has published, or the timeout.
@@ -435,20 +440,22 @@ class _SceneWorker:
         Else (a new scene, or its owner left or died): take it now."""
         fleet = self.daemon.fleet
         assert fleet is not None
+        # (the wait ends in _handle, once the scene's engine is admitted)
         previous, since = self._awaiting.get(scene, (self.standby.owner_before(scene), now))
-        if previous in (None, fleet.instance) or previous not in fleet.members():
-            self._awaiting.pop(scene, None)
-            return True, None
+        if previous in (None, fleet.instance):
+            return True, None  # a scene nobody served (as far as we saw)
         released_at = fleet.released(scene, previous)
-        oldest = self.standby.oldest(scene)
-        # (a release older than every kept frame is from an earlier handover: not ours; one
-        # at or after this frame: the member served it, we start at the next)
-        if released_at is not None and oldest is not None and oldest <= released_at < det.stamp_s:
-            self._awaiting.pop(scene, None)
-            fleet.forget_released(scene)
-            return True, released_at
+        if released_at is not None:
+            if released_at < det.stamp_s:
+                return True, released_at
+            # it served this frame too (we are behind it): we start at the next; no timeout,
+            # it did release
+            self._awaiting[scene] = (previous, since)
+            self.counters["frames_standby"] += 1
+            return False, None
+        if previous not in fleet.members():
+            return True, None  # it left or died without a word: take at once
         if now - since >= self.daemon.cfg.fleet.handover_timeout_s:
-            self._awaiting.pop(scene, None)
             self.counters["release_timeouts"] += 1
             log.warning("scene %r: %s did not release it in time; taken", scene, previous)
             return True, None
@@ -466,16 +473,19 @@ class _SceneWorker:
         frames = self.standby.before(scene, upto)
         started = time.monotonic_ns()
         replay(engine, frames)
-        if frames:
+        if frames or released_at is not None:
             ms = (time.monotonic_ns() - started) / 1e6
             self.replay_ms.add(ms)
             self.counters["scenes_taken_over"] += 1
             log.info("scene %r taken over (%d frames replayed in %.1f ms)", scene, len(frames), ms)
         if released_at is None:
             return
+        # (a release older than every kept frame: the scene paused longer than the window,
+        # which its state forgets; the kept frames alone rebuild it)
         late = self.standby.between(scene, released_at, det.stamp_s)
+        decode = "all" if self.daemon.cfg.lossless else "last"
         for kept in late:
-            result = engine.push(kept.stamp_s, kept.tracks(), decode="last")
+            result = engine.push(kept.stamp_s, kept.tracks(), decode=decode)
             self._publish(scene, result.predictions, kept, None)
             self.counters["ticks_caught_up"] += len(result.predictions)
         engine.counters.clear()  # the kept frames were counted when they came
@@ -733,8 +743,10 @@ class Daemon:
                 self._queries["bad"] += 1
             return [], f"tier={tier!r}: expected one of {', '.join(PREDICTION_TIERS)}"
         track = params.get("track")
-        # In a fleet, each scene is answered by its owner, or (during a handover, until the new
-        # owner has published) by the member still serving it: once, and never by nobody.
+        # In a fleet, each scene is answered once: by its owner, or (while a leaver serves on
+        # until the new owner has published) by the member still serving it. On a join the
+        # member that released a scene no longer answers for it and the newcomer does from its
+        # first published tick: for that moment (a tick at most) a query finds the scene nowhere.
         scenes = sorted(s for s in list(self.latest) if wanted(s) and self._answers_for(s))
         out: list[tuple[str, bytes]] = []
         size = matched = 0

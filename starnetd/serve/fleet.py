@@ -161,8 +161,9 @@ class StandbyFrames:
 
     def whole(self) -> bool:
         """Whether every scene's window is complete: kept since at least window_s before its
-        newest frame (a member that joined only now has not seen enough of them yet)."""
-        return all(
+        newest frame (a member that joined only now has not seen enough of them yet). False
+        while nothing is kept: no frame yet may be a subscription still on its way."""
+        return bool(self._frames) and all(
             frames[-1].stamp_s - self._first[scene] >= self.window_s
             for scene, frames in self._frames.items()
         )
@@ -198,12 +199,14 @@ class Fleet:
         self._lock = threading.Lock()
         self._members: dict[str, float] = {}
         # the latest message of each kind: scene -> (instance, tick, stamp_s)
-        self._heard_of: dict[str, OrderedDict[str, tuple[str, int | None, float | None]]] = {
+        # kind -> scene -> (instance, tick, stamp_s, when it came)
+        self._heard_of: dict[str, OrderedDict[str, tuple[str, int | None, float | None, float]]] = {
             kind: OrderedDict() for kind in HANDOVER_KINDS
         }
         self.changes = 0
         self._token: zenoh.LivelinessToken | None = None
         self._left = False
+        self._declared_at: float | None = None  # a release older than our token is not ours
         self._heard: set[str] = set()  # instances the token subscriber has reported
         self._declared: list = []
 
@@ -234,6 +237,7 @@ class Fleet:
         with self._lock:
             if self._left:
                 return
+            self._declared_at = time.monotonic()
             self._token = self._session.liveliness().declare_token(self._member_key(self.instance))
         deadline = time.monotonic() + 5.0
         while self.instance not in self.members() and time.monotonic() < deadline:
@@ -328,15 +332,24 @@ class Fleet:
 
     def announce_took(self, scene: str, tick: int) -> None:
         """We published our first tick of a scene that may have had another owner."""
-        self._announce("took", scene, tick, None)
+        self._announce("took", scene, tick, None, None)
 
-    def announce_released(self, scene: str, tick: int | None, stamp_s: float) -> None:
-        """We lost the scene to a newcomer and served it up to the frame at stamp_s."""
-        self._announce("released", scene, tick, stamp_s)
+    def announce_released(self, scene: str, tick: int | None, stamp_s: float, to: str) -> None:
+        """We lost the scene to ``to`` (a newcomer) and served it up to the frame at stamp_s."""
+        self._announce("released", scene, tick, stamp_s, to)
 
-    def _announce(self, kind: str, scene: str, tick, stamp_s) -> None:
+    def _announce(self, kind: str, scene: str, tick, stamp_s, to) -> None:
         message = {"scene": scene, "instance": self.instance, "tick": tick, "stamp_s": stamp_s}
-        self._session.put(f"{self.prefix}/{kind}/{scene}", json.dumps(message))
+        if to is not None:
+            message["to"] = to
+        # BLOCK, not Zenoh's default DROP: a lost handover message costs a scene its ticks
+        # until handover_timeout_s
+        self._session.put(
+            f"{self.prefix}/{kind}/{scene}",
+            json.dumps(message),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.INTERACTIVE_HIGH,
+        )
 
     def _on_handover(self, kind: str, sample: zenoh.Sample) -> None:
         scene = str(sample.key_expr)[len(self.prefix) + len(kind) + 2 :]
@@ -345,6 +358,7 @@ class Fleet:
                 raise ValueError("too large")
             m = json.loads(sample.payload.to_string())
             instance = str(m["instance"])
+            to = None if m.get("to") is None else str(m["to"])
             tick = None if m["tick"] is None else int(m["tick"])
             stamp_s = None if m.get("stamp_s") is None else float(m["stamp_s"])
             if kind == "took" and tick is None:
@@ -354,20 +368,25 @@ class Fleet:
                 "fleet %s: malformed %s message on %s", self.cfg.name, kind, sample.key_expr
             )
             return
+        if kind == "released" and to != self.instance:
+            return  # released to another newcomer (two joined at once): not ours to wait for
         if instance != self.instance:
             with self._lock:
                 heard = self._heard_of[kind]
                 heard.pop(scene, None)
-                heard[scene] = (instance, tick, stamp_s)
+                heard[scene] = (instance, tick, stamp_s, time.monotonic())
                 while len(heard) > MAX_TAKEOVERS_KEPT:  # bounded, whoever sends them
                     heard.popitem(last=False)
 
     def released(self, scene: str, by: str) -> float | None:
         """The stamp of the last frame ``by`` served of ``scene`` before releasing it to us,
-        or None if it has not said so."""
+        or None if it has not said so since we declared our token (an older message was for
+        an earlier membership)."""
         with self._lock:
-            message = self._heard_of["released"].get(scene)
+            message, declared_at = self._heard_of["released"].get(scene), self._declared_at
         if message is None or message[0] != by or message[2] is None:
+            return None
+        if declared_at is None or message[3] < declared_at:
             return None
         return message[2]
 

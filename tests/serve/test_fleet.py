@@ -1,19 +1,28 @@
 """Fleet mode's parts without a network: ownership by weighted rendezvous hashing, the standby
-frames, and the takeover replay (exact to 1e-5 against an engine that saw everything)."""
+frames, the takeover replay (exact to 1e-5 against an engine that saw everything) and which
+handover messages count."""
 
 from __future__ import annotations
 
+import json
+import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from starnetd.config import EngineConfig
+from starnetd.config import EngineConfig, FleetConfig, KeysConfig
 from starnetd.engine.streaming import SceneEngine
 from starnetd.model.checkpoint import load_model
 from starnetd.research import data
-from starnetd.serve.fleet import StandbyFrames, membership_epoch, rendezvous_owner, replay
+from starnetd.serve.fleet import (
+    Fleet,
+    StandbyFrames,
+    membership_epoch,
+    rendezvous_owner,
+    replay,
+)
 from starnetd.tools.commands import replay_frames
 from starnetd.wire.messages import Detections
 
@@ -117,6 +126,7 @@ def test_standby_frames_remember_the_owner_as_of_the_frame_before():
     """A newcomer's first frame as owner asks who owned the scene one frame earlier: that
     member is alive (we joined) and will release it, or gone (we take it at once)."""
     standby = StandbyFrames(window_s=10.0, max_scenes=4)
+    assert not standby.whole()  # nothing kept yet: the subscription may be on its way
     frame = [Detections(stamp_s=0.4 * k, ids=[1], xy=np.zeros((1, 2))) for k in range(5)]
     standby.add("s", frame[0], now=0, owner=None)  # before we knew any member
     standby.add("s", frame[1], now=1, owner="m1")
@@ -130,3 +140,40 @@ def test_standby_frames_remember_the_owner_as_of_the_frame_before():
     assert standby.oldest("s") == 0.0
     standby.forget("s")
     assert standby.owner_before("s") is None and standby.oldest("s") is None
+
+
+class _Payload:
+    def __init__(self, text: str):
+        self.text = text
+
+    def __len__(self) -> int:
+        return len(self.text)
+
+    def to_string(self) -> str:
+        return self.text
+
+
+class _Sample:
+    def __init__(self, key: str, message: dict):
+        self.key_expr, self.payload = key, _Payload(json.dumps(message))
+
+
+def test_a_release_counts_only_if_addressed_to_us_and_sent_after_we_joined():
+    fleet = Fleet(None, KeysConfig(), FleetConfig(name="f"), "m4")  # no session: not opened
+    key = f"{fleet.prefix}/released/s"
+
+    def release(to: str, stamp: float, by: str = "m1") -> None:
+        message = {"scene": "s", "instance": by, "tick": 1, "stamp_s": stamp, "to": to}
+        fleet._on_handover("released", _Sample(key, message))
+
+    release("m4", 1.0)
+    assert fleet.released("s", "m1") is None  # heard before we declared: an older membership
+    fleet._declared_at = time.monotonic()
+    release("m5", 2.0)  # released to another newcomer: not ours
+    assert fleet.released("s", "m1") is None
+    release("m4", 3.0)
+    assert fleet.released("s", "m1") == 3.0 and fleet.released("s", "m2") is None
+    fleet.forget_released("s")
+    assert fleet.released("s", "m1") is None
+    fleet._on_handover("released", _Sample(key, {"instance": "m1"}))  # malformed: ignored
+    assert fleet.released("s", "m1") is None
