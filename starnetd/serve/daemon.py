@@ -569,7 +569,8 @@ class _SceneWorker:
             "tracks": sum(len(e.tracks) for e in self.engines.values()),
             "served": {scene: len(e.tracks) for scene, e in self.engines.items()},
             "standby_scenes": len(self.standby),
-            "standby_whole": self.standby.whole(),
+            # scenes quiet for a window do not count: they cannot fill theirs
+            "standby_whole": self.standby.whole(time.monotonic(), self.standby.window_s),
             "replay_ms": self.replay_ms.values(),
             "latency_ms": self.latency.values(),
             "stages_ms": {stage: w.values() for stage, w in self.stages.items()},
@@ -674,16 +675,31 @@ class Daemon:
         self.transport.close()
 
     def _join_fleet_when_warm(self) -> None:
-        """Declare our fleet token once the workers' standby frames cover every scene's window
-        (at the earliest one window after the start, at the latest three: a scene that went
-        quiet must not keep us out)."""
+        """Declare our fleet token once the workers' standby frames cover the window of every
+        scene that sends (one window after the start at the earliest). With no frame at all
+        after three windows there is nothing to take over: declare. Measured under `stress`:
+        a member's first frames came so late that a three-window cap declared it with five
+        of a scene's twelve frames kept, and its first two takeover ticks were wrong by up
+        to 0.6 m; so a member that is receiving waits for whole windows, ten at most (a
+        warning: some scene keeps restarting its window)."""
         assert self.fleet is not None
         window_s = self.workers[0].standby.window_s
         started = time.monotonic()
         while not self.stopping.wait(0.1):
             waited = time.monotonic() - started
+            kept = sum(w.part["standby_scenes"] for w in self.workers)
             whole = all(w.part["standby_whole"] for w in self.workers)
-            if waited >= window_s and (whole or waited >= 3 * window_s):
+            receiving_and_warm = waited >= window_s and kept and whole
+            if receiving_and_warm or (waited >= 3 * window_s and not kept):
+                self.fleet.declare()
+                return
+            if waited >= 10 * window_s:
+                log.warning(
+                    "fleet %s: joining with some scenes' standby windows incomplete after "
+                    "%.0f s: their first ticks may differ from the previous owner's",
+                    self.cfg.fleet.name,
+                    waited,
+                )
                 self.fleet.declare()
                 return
 

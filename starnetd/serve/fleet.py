@@ -159,13 +159,15 @@ class StandbyFrames:
         self._first.pop(scene, None)
         self._behind.pop(scene, None)
 
-    def whole(self) -> bool:
+    def whole(self, now: float | None = None, quiet_s: float | None = None) -> bool:
         """Whether every scene's window is complete: kept since at least window_s before its
-        newest frame (a member that joined only now has not seen enough of them yet). False
-        while nothing is kept: no frame yet may be a subscription still on its way."""
-        return bool(self._frames) and all(
+        newest frame (a member that joined only now has not seen enough of them yet). With
+        ``now`` and ``quiet_s``, a scene not heard from for quiet_s does not count (it went
+        quiet before its window filled). True when nothing is kept."""
+        return all(
             frames[-1].stamp_s - self._first[scene] >= self.window_s
             for scene, frames in self._frames.items()
+            if now is None or quiet_s is None or now - self._seen[scene] <= quiet_s
         )
 
     def forget_idle(self, now: float, idle_s: float) -> None:

@@ -85,6 +85,7 @@ def test_standby_frames_keep_a_window_per_scene_and_forget_idle_ones():
     frames.add("b", det(0.0), now=21)
     frames.add("c", det(0.0), now=22)  # a third scene: the one heard from longest ago goes
     assert len(frames) == 2 and frames.before("a", 100.0) == []
+    assert not frames.whole() and frames.whole(now=30, quiet_s=5)  # b, c: quiet since 21, 22
     frames.forget_idle(now=30, idle_s=8.5)  # b was last heard at 21
     assert len(frames) == 1 and frames.before("c", 100.0)
 
@@ -126,7 +127,7 @@ def test_standby_frames_remember_the_owner_as_of_the_frame_before():
     """A newcomer's first frame as owner asks who owned the scene one frame earlier: that
     member is alive (we joined) and will release it, or gone (we take it at once)."""
     standby = StandbyFrames(window_s=10.0, max_scenes=4)
-    assert not standby.whole()  # nothing kept yet: the subscription may be on its way
+    assert standby.whole()  # nothing kept: the daemon tells that from a whole window
     frame = [Detections(stamp_s=0.4 * k, ids=[1], xy=np.zeros((1, 2))) for k in range(5)]
     standby.add("s", frame[0], now=0, owner=None)  # before we knew any member
     standby.add("s", frame[1], now=1, owner="m1")
