@@ -238,7 +238,11 @@ class _SceneWorker:
         # fleet mode: every scene's recent frames, for a takeover; scenes being handed over
         # (-> when that began); scenes taken over, to announce at their first published tick
         ec = daemon.engine_cfg
-        window_s = (ec.obs_len + ec.max_gap_ticks + 2) * ec.dt_s
+        # a tick's state depends on this much of the past; the standby keeps more, so that a
+        # newcomer can publish the frames it kept while it waited for a release (up to twice
+        # handover_timeout_s of them) exactly as the member it takes the scene from would have
+        history_s = (ec.obs_len + ec.max_gap_ticks + 2) * ec.dt_s
+        window_s = history_s + 2 * cfg.fleet.handover_timeout_s
         fleet_share = scene_shares(cfg.fleet.standby_scenes, cfg.workers)[index]
         rate = cfg.max_scene_rate_hz or 100.0
         self.standby = StandbyFrames(
@@ -247,6 +251,7 @@ class _SceneWorker:
             max_frames=math.ceil(window_s * max(rate, 1 / ec.dt_s)) + 1,
             max_forward_jump_s=ec.max_forward_jump_s,
             confirm=ec.jump_confirm_frames,
+            history_s=history_s,
         )
         self._handing_over: dict[str, float] = {}
         self._awaiting: dict[str, tuple[str, float]] = {}  # scene -> (its owner, since when)
@@ -484,10 +489,19 @@ class _SceneWorker:
         # which its state forgets; the kept frames alone rebuild it)
         late = self.standby.between(scene, released_at, det.stamp_s)
         decode = "all" if self.daemon.cfg.lossless else "last"
+        # a kept frame with less than history_s of kept frames before it would be predicted
+        # from a short history (the member we take from was that far behind us): not
+        # published, counted
+        oldest = self.standby.oldest(scene)
+        exact_from = -math.inf if oldest is None else oldest + self.standby.history_s - 1e-6
         for kept in late:
-            result = engine.push(kept.stamp_s, kept.tracks(), decode=decode)
-            self._publish(scene, result.predictions, kept, None)
-            self.counters["ticks_caught_up"] += len(result.predictions)
+            exact = kept.stamp_s >= exact_from
+            result = engine.push(kept.stamp_s, kept.tracks(), decode=decode if exact else "none")
+            if exact:
+                self._publish(scene, result.predictions, kept, None)
+                self.counters["ticks_caught_up"] += len(result.predictions)
+            else:
+                self.counters["ticks_not_caught_up"] += 1
         engine.counters.clear()  # the kept frames were counted when they came
 
     def _time_stages(self, clock: list[int], encode_ns: int, publish_ns: int) -> None:
@@ -921,6 +935,8 @@ class Daemon:
             # published late on a takeover from a live member (kept while it released them)
             "ticks_caught_up": counters["ticks_caught_up"],
             "release_timeouts": counters["release_timeouts"],  # taken without its release
+            # kept frames too far behind to be predicted exactly on a takeover: not published
+            "ticks_not_caught_up": counters["ticks_not_caught_up"],
             "takeover_replay_ms": LatencyWindow.percentiles_of(
                 np.concatenate([p["replay_ms"] for p in parts])
             ),

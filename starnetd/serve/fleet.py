@@ -94,8 +94,13 @@ class StandbyFrames:
         max_frames: int = 512,
         max_forward_jump_s: float = 60.0,
         confirm: int = 3,
+        history_s: float | None = None,
     ):
+        """history_s: what one tick's state depends on (window_s by default); a window longer
+        than that lets a newcomer publish, exactly, ticks it kept while it waited for a
+        release (each needs history_s of frames before it)."""
         self.window_s, self.max_scenes, self.max_frames = window_s, max_scenes, max_frames
+        self.history_s = window_s if history_s is None else history_s
         self.max_forward_jump_s, self.confirm = max_forward_jump_s, confirm
         self._behind: dict[str, list[Detections]] = {}  # frames of a clock that went back
         self._frames: OrderedDict[str, deque[Detections]] = OrderedDict()

@@ -178,3 +178,46 @@ def test_a_release_counts_only_if_addressed_to_us_and_sent_after_we_joined():
     assert fleet.released("s", "m1") is None
     fleet._on_handover("released", _Sample(key, {"instance": "m1"}))  # malformed: ignored
     assert fleet.released("s", "m1") is None
+
+
+def test_frames_kept_while_waiting_for_a_release_are_exact_given_a_history_before_them():
+    """A newcomer behind which the releasing member lags publishes the frames it kept since
+    the release: each one exact when history_s of kept frames precede it (the daemon keeps
+    history_s + 2 handover timeouts and publishes only those), wrong when fewer do."""
+    from starnetd.tools.sim import Crowd, SimConfig
+
+    model, _ = load_model(MODEL)
+    cfg = EngineConfig(dt_s=0.4, obs_len=8, pred_len=12, samples=4, decoder_gemm="float32")
+    history_s = (cfg.obs_len + cfg.max_gap_ticks + 2) * cfg.dt_s
+    frames = [
+        Detections(stamp_s=s, ids=list(ids), xy=np.asarray(xy, dtype=np.float64))
+        for s, ids, xy in Crowd(SimConfig(groups=2), seed=0).frames(24.0, 2.5)
+    ]
+    reference, owner = {}, SceneEngine(model, cfg)
+    for f in frames:
+        reference.update((p.scene_tick, p) for p in owner.push(f.stamp_s, f.tracks()).predictions)
+
+    def errors(window_s: float, late: int) -> list[tuple[bool, float]]:
+        """(exact by the daemon's rule, largest error) of each late frame's ticks."""
+        d = 40  # the takeover frame; the release came `late` frames before it
+        standby = StandbyFrames(window_s, max_scenes=1, history_s=history_s)
+        for k, f in enumerate(frames[: d + 1]):
+            standby.add("s", f, now=k)
+        released_at = frames[d - late - 1].stamp_s
+        taker = SceneEngine(model, cfg)
+        replay(taker, standby.before("s", np.nextafter(released_at, np.inf)))
+        exact_from = standby.oldest("s") + history_s - 1e-6
+        out = []
+        for f in standby.between("s", released_at, frames[d].stamp_s):
+            for p in taker.push(f.stamp_s, f.tracks()).predictions:
+                error = np.abs(p.samples - reference[p.scene_tick].samples).max()
+                out.append((f.stamp_s >= exact_from, float(error)))
+        return out
+
+    long_window = history_s + 2 * 2.0  # what the daemon keeps (handover_timeout_s = 2)
+    for late in (0, 1, 3, 6):
+        measured = errors(long_window, late)
+        assert len(measured) == late and all(ok and e < 1e-5 for ok, e in measured), measured
+    short = errors(history_s, 6)  # the window alone: the first late ticks lack history
+    assert not short[0][0] and short[0][1] > 1e-3, short  # ruled out, and rightly: wrong
+    assert all(e < 1e-5 for ok, e in short if ok), short
