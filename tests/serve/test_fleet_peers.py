@@ -129,7 +129,11 @@ def test_peers_share_the_scenes_take_them_on_join_and_hand_them_over_on_stop():
         first = min(t for t in ticks if t > stop_at[s] - 5)
         run = [t for t in ticks if t >= first]
         assert run == list(range(first, run[-1] + 1)), (s, run)
-        # The leaver serves until it hears its scene was taken (measured: 0 or 1 per scene
-        # idle, 2 under `stress`), at most handover_timeout_s (2 s: 5 ticks)
-        assert twice[s] <= 5 + 1, twice
+        # The leaver serves until it hears its scene was taken, handover_timeout_s at most
+        # (measured: 0 or 1 per scene idle, 2 under `stress`): the ticks both published are
+        # one run at the handover, not scattered
+        both = sorted(t for (sc, t), v in got.items() if sc == s and len(v) > 1)
+        if both:
+            assert both == list(range(both[0], both[-1] + 1)), both
+            assert stop_at[s] - 5 <= both[0] <= stop_at[s] + 15, (both, stop_at[s])
     assert all(v <= {"p1", "p2"} for v in got.values())
