@@ -155,7 +155,11 @@ def test_replayed_zara1_over_zenoh_scores_like_eval_streaming(daemon, data_root)
         ]
 
     latest = [p for p in ask("starnet/pred/**") if p.scene == "zara1"]
-    assert [p.tick for p in latest] == [max(by_tick)] and latest[0].summary
+    assert len(latest) == 1 and latest[0].summary, latest
+    # every frame is handled, so that is the last tick published; our subscriber, which may
+    # still be receiving the last ones (seen under `stress`), gets it and none later
+    assert collector.wait_for(lambda m: any(p.tick == latest[0].tick for p in m), 30)
+    assert latest[0].tick == max(p.tick for p in collector.messages)
     full = [p for p in ask("starnet/pred/**?full=true") if p.scene == "zara1"]
     assert len(full) == 1 and full[0].samples.shape[1] == 20
     exact = ask("starnet/pred/zara1")
