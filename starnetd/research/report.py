@@ -451,8 +451,9 @@ def bfloat16_table(results: dict) -> list[str]:
     return out
 
 
-def _pair(r: dict | None) -> str:
-    return "–" if r is None else f"{r['ade']:.3f} / {r['fde']:.3f}"
+def _pair(r: dict | None, digits: int = 3) -> str:
+    """ "ADE / FDE" of one result, "–" where it was not computed."""
+    return "–" if r is None else f"{r['ade']:.{digits}f} / {r['fde']:.{digits}f}"
 
 
 def horizon_table(results: dict, pred_len: int) -> list[str]:
@@ -539,10 +540,10 @@ def training_table(runs: list[dict], models: Path = Path("models")) -> str:
 
 
 def _pair_row(label: str, cells: list, digits: int = 2) -> str:
-    vals = [("–" if r is None else f"{r['ade']:.{digits}f} / {r['fde']:.{digits}f}") for r in cells]
+    vals = [_pair(r, digits) for r in cells]
     if all(r is not None for r in cells):
-        ade, fde = np.mean([r["ade"] for r in cells]), np.mean([r["fde"] for r in cells])
-        avg = f"{ade:.{digits}f} / {fde:.{digits}f}"
+        mean = {m: np.mean([r[m] for r in cells]) for m in ("ade", "fde")}
+        avg = _pair(mean, digits)
     else:
         avg = "–"
     return f"| {label} | " + " | ".join(vals) + f" | {avg} |"
