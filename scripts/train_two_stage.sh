@@ -15,6 +15,10 @@ starnetd=.venv/bin/starnetd
 out_dir=${OUT_DIR:-runs/two-stage}
 lstm_minutes=${LSTM_MINUTES:-25}
 starnet_minutes=${STARNET_MINUTES:-35}
+# HYPOTHESES=K: both stages predict K learned hypotheses with weights (ModelConfig.hypotheses)
+hypotheses=${HYPOTHESES:-0}
+model_flags=()
+[ "$hypotheses" -gt 0 ] && model_flags=(--model-config "hypotheses=$hypotheses" --samples "$hypotheses")
 mkdir -p "$out_dir"
 
 stage() {  # name test-set minutes [train flags]

@@ -147,6 +147,10 @@ class ModelConfig:
     # feature also scaled by a Gaussian fade in the crowd's distance (untrained so far).
     agent_feature: str = _range("none", choices=("none", "bump", "bump-gated"))
     agent_embed: int = _range(32, min=1, max=4096)  # F: W1' 2 -> F and the hub's message r'
+    # Coverage (issue 12): 0 = the decoder reads latent noise z ~ N(0, I) (the paper); K > 0 =
+    # it reads one of K learned hypothesis codes instead (z_k, trained winner-takes-all), and a
+    # weight head gives each agent a probability per hypothesis. Samples are then the K codes.
+    hypotheses: int = _range(0, min=0, max=1024)
 
     def __post_init__(self):
         _validate(self)
@@ -213,6 +217,10 @@ class TrainConfig:
     # freeze_init, train only the others. "" = random initialisation.
     init_from: str = ""
     freeze_init: bool = False
+    # Learned hypotheses (ModelConfig.hypotheses): the winner-takes-all loss gives this share
+    # of its weight to the mean over all K hypotheses ("relaxed" WTA), so a code that never
+    # wins early still learns to move towards the data instead of staying where it was drawn.
+    hypothesis_relax: float = _range(0.05, min=0.0, max=1.0)
     model: ModelConfig = field(default_factory=ModelConfig)
 
     def __post_init__(self):
@@ -224,6 +232,12 @@ class TrainConfig:
             )
         if self.freeze_init and not self.init_from:
             raise ConfigError("freeze_init = true: expected init_from (a checkpoint to freeze)")
+        if self.model.hypotheses and self.samples != self.model.hypotheses:
+            raise ConfigError(
+                f"samples = {self.samples}: a model with {self.model.hypotheses} learned "
+                "hypotheses is trained and validated on all of them; expected samples = "
+                f"{self.model.hypotheses}"
+            )
 
 
 # Latent noise of the engine and of evaluation (engine/noise.py explains both).

@@ -105,3 +105,18 @@ def sample_noise(
     if kind == "sobol":
         return torch.from_numpy(quasi_normal(seed, keys, ticks, samples, dim))
     raise ValueError(f"noise kind must be one of {NOISES}, got {kind!r}")
+
+
+def decoder_latent(
+    model, seed: int, keys: np.ndarray, ticks: np.ndarray, samples: int, kind: str = "gaussian"
+) -> torch.Tensor:
+    """The decoder's z [K, A, Z] for one decode: a model with learned hypotheses
+    (ModelConfig.hypotheses) reads its K codes, whatever the keys; any other, keyed noise."""
+    if model.cfg.hypotheses:
+        if samples != model.cfg.hypotheses:
+            raise ValueError(
+                f"samples = {samples}: this model predicts its {model.cfg.hypotheses} learned "
+                f"hypotheses; set samples = {model.cfg.hypotheses}"
+            )
+        return model.hypothesis_latent(len(keys)).detach()
+    return sample_noise(seed, keys, ticks, samples, model.cfg.noise_dim, kind)

@@ -40,7 +40,7 @@ import torch
 
 from starnetd.config import EngineConfig
 from starnetd.engine.cpu import resolve_gemm_dtype
-from starnetd.engine.noise import sample_noise, track_key
+from starnetd.engine.noise import decoder_latent, track_key
 from starnetd.model.fused import select_rollout
 from starnetd.model.starnet import CrowdLayout, StarNet, max_by_group
 
@@ -70,6 +70,8 @@ class TickPrediction:
     positions:   [N, 2] observed position at the tick
     history_len: [N] observed ticks the prediction used (<= obs_len)
     samples:     [K, pred_len, N, 2] predicted world positions, step j at (tick + j + 1) * dt
+    weights:     [N, K] each sample's probability (rows sum to 1) for a model with learned
+                 hypotheses (ModelConfig.hypotheses), else None (every sample weighs 1 / K)
     """
 
     scene_tick: int
@@ -78,6 +80,7 @@ class TickPrediction:
     positions: np.ndarray
     history_len: np.ndarray
     samples: np.ndarray
+    weights: np.ndarray | None = None
 
 
 @dataclass
@@ -413,9 +416,7 @@ class SceneEngine:
         used, agent_stream = np.unique(start % L, return_inverse=True)
         used_t = torch.from_numpy(used)
         keys = np.array([tracks[i].key for i in decoded], dtype=np.uint64)
-        z = sample_noise(
-            cfg.seed, keys, np.full(len(decoded), T), cfg.samples, model.cfg.noise_dim, cfg.noise
-        )
+        z = decoder_latent(model, cfg.seed, keys, np.full(len(decoded), T), cfg.samples, cfg.noise)
         samples = select_rollout(model, self.fused, self.step_dtype)(
             (h[row], c[row]),
             q[row],
@@ -430,6 +431,7 @@ class SceneEngine:
             cfg.pred_len,
             host_origin=o.reshape(n * L, 2)[row] if self._agent_frame else None,
         )
+        weights = model.hypothesis_weights(h[row]).numpy() if model.cfg.hypotheses else None
         return TickPrediction(
             scene_tick=T,
             stamp_s=T * cfg.dt_s,
@@ -437,6 +439,7 @@ class SceneEngine:
             positions=pos[torch.from_numpy(decoded)].numpy(),
             history_len=history[decoded],
             samples=samples.numpy(),
+            weights=weights,
         )
 
     # ---- track table ---------------------------------------------------------------------

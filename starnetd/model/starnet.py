@@ -83,6 +83,16 @@ class StarNet(nn.Module):
         self.encoder = nn.LSTMCell(e + 2, cfg.host_hidden)  # W6
         self.decoder = nn.LSTMCell(e + 2 + cfg.noise_dim, cfg.host_hidden)  # W7
         self.head = nn.Linear(cfg.host_hidden, 2)  # W8
+        if cfg.hypotheses:
+            # Part of the host (drawn before the interaction modules, as W5..W8 are): a
+            # no-interaction model and its StarNet share them, and two-stage training freezes
+            # them with the host.
+            self.codes = nn.Parameter(torch.randn(cfg.hypotheses, cfg.noise_dim))  # [K, Z]
+            self.weight_head = nn.Sequential(
+                nn.Linear(cfg.host_hidden, cfg.host_hidden),
+                nn.ReLU(),
+                nn.Linear(cfg.host_hidden, cfg.hypotheses),
+            )
         # agent_feature: q = W5 u + Wm (f * r') instead of q = r * W5 u (module docstring)
         self.per_agent = cfg.interaction and cfg.agent_feature != "none"
         if self.per_agent:
@@ -109,6 +119,23 @@ class StarNet(nn.Module):
 
     def count_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
+
+    # ---- learned hypotheses (ModelConfig.hypotheses) ----------------------------------------
+
+    def hypothesis_latent(self, agents: int) -> torch.Tensor:
+        """The decoder's z for K learned hypotheses: code k for every agent, [K, A, Z]."""
+        return self.codes.unsqueeze(1).expand(-1, agents, -1)
+
+    def hypothesis_logits(self, enc_h: torch.Tensor) -> torch.Tensor:
+        """enc_h [A, Hd] encoder hidden state at the last observed tick -> [A, K] logits.
+
+        The head reads a detached state: its loss ranks the hypotheses and never bends the
+        trajectories the winner-takes-all loss trains."""
+        return self.weight_head(enc_h.detach())
+
+    def hypothesis_weights(self, enc_h: torch.Tensor) -> torch.Tensor:
+        """[A, Hd] -> [A, K]: each agent's probability of each hypothesis (rows sum to 1)."""
+        return torch.softmax(self.hypothesis_logits(enc_h), dim=-1)
 
     # ---- step functions (shared with the streaming engine) ---------------------------------
 

@@ -18,7 +18,7 @@ import torch
 from tqdm import tqdm
 
 from starnetd.engine.cpu import resolve_gemm_dtype
-from starnetd.engine.noise import sample_noise
+from starnetd.engine.noise import decoder_latent
 from starnetd.model.fused import select_rollout
 from starnetd.research import data
 from starnetd.research.batch import SceneBatch, collate, rotation_matrices
@@ -110,7 +110,7 @@ def model_predictor(
     step_dtype = resolve_gemm_dtype(decoder_gemm)
 
     def predict(b: SceneBatch, samples: int, pred_len: int) -> torch.Tensor:
-        z = sample_noise(seed, b.agent_key, b.agent_tick, samples, model.cfg.noise_dim, noise)
+        z = decoder_latent(model, seed, b.agent_key, b.agent_tick, samples, noise)
         return model(b, z, pred_len, rollout=select_rollout(model, fused, step_dtype))
 
     return predict

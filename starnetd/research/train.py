@@ -47,6 +47,25 @@ def variety_loss(pred: torch.Tensor, batch, mode: str) -> torch.Tensor:
     raise ValueError(f"unknown loss {mode!r}; expected 'agent' or 'scene'")
 
 
+def hypothesis_loss(
+    pred: torch.Tensor, logits: torch.Tensor, batch, relax: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Relaxed winner-takes-all over K learned hypotheses, and their weights' cross-entropy.
+
+    pred [K, T, A, 2], logits [A, K] (``StarNet.hypothesis_logits``). Per target agent the
+    winner is the hypothesis of least ADE; it gets (1 - relax) of the trajectory loss, the
+    mean over all K the rest. The weight head learns to give the winner the most probability
+    (its input is detached: this term trains the head alone). -> (trajectory, ranking); the
+    loss trained is their sum.
+    """
+    tgt = batch.target
+    diff = pred[:, :, tgt] - batch.future[: pred.shape[1], tgt]  # [K, T, At, 2]
+    ade = torch.linalg.vector_norm(diff, dim=-1).mean(1)  # [K, At]
+    best, winner = ade.min(0)  # [At], [At]
+    trajectory = (1 - relax) * best.mean() + relax * ade.mean()
+    return trajectory, torch.nn.functional.cross_entropy(logits[tgt], winner)
+
+
 def _load_windows(root: Path, cfg: TrainConfig, split: str) -> list[data.Recording]:
     return data.load_split(root, list(cfg.datasets), split)
 
@@ -206,8 +225,15 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
             if cfg.interaction_dropout > 0:
                 keep = drop_rng.random(len(group)) >= cfg.interaction_dropout  # per window
                 batch.feature_keep = torch.from_numpy(keep.astype(np.float32))[batch.agent_window]
-            z = torch.randn(cfg.samples, batch.agent_ped.shape[0], cfg.model.noise_dim)
-            loss = variety_loss(model(batch, z, cfg.pred_len), batch, cfg.loss)
+            agents = batch.agent_ped.shape[0]
+            if cfg.model.hypotheses:
+                encoded = model.encode(batch)
+                pred = encoded.decode(model.rollout, model.hypothesis_latent(agents), cfg.pred_len)
+                logits = model.hypothesis_logits(encoded.enc_state[0])
+                loss = sum(hypothesis_loss(pred, logits, batch, cfg.hypothesis_relax))
+            else:
+                z = torch.randn(cfg.samples, agents, cfg.model.noise_dim)
+                loss = variety_loss(model(batch, z, cfg.pred_len), batch, cfg.loss)
             optim.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)

@@ -618,6 +618,12 @@ class Daemon:
         self.engine_cfg = replace(
             cfg.engine, dt_s=meta["dt_s"], obs_len=meta["obs_len"], pred_len=meta["pred_len"]
         )
+        hypotheses = model.cfg.hypotheses
+        if hypotheses and self.engine_cfg.samples != hypotheses:
+            raise ConfigError(
+                f"[engine] samples = {self.engine_cfg.samples}: the model predicts its "
+                f"{hypotheses} learned hypotheses (with weights); set samples = {hypotheses}"
+            )
         self.transport = transport
         self.ros2: Ros2Side | None = None  # when [ros2] is enabled, from start()
         self.fleet: Fleet | None = None  # when [fleet] name is set, from start()
@@ -832,6 +838,7 @@ class Daemon:
             history_len=pred.history_len,
             positions=pred.positions,
             samples=pred.samples,
+            weights=pred.weights,
             instance=self.transport.instance,
         )
 

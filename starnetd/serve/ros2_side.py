@@ -73,7 +73,8 @@ class Ros2Side:
                 self.node.forget_scene(scene)
             for scene, (fields, frame) in work:
                 try:
-                    mean, _ = summarize(fields["samples"])
+                    weights = fields.get("weights")  # [N, K] or None
+                    mean, _ = summarize(fields["samples"], weights)
                     self.node.publish(
                         scene,
                         fields["ids"],
@@ -82,6 +83,7 @@ class Ros2Side:
                         mean,
                         fields["stamp_s"],
                         fields["dt_s"],
+                        weights=None if weights is None else weights.T,  # [K, N]
                         frame_id=frame,
                     )
                     outcome = "published"

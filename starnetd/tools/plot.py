@@ -176,7 +176,7 @@ def plot_window(
     checkpoint: observed ticks, K samples and the ground-truth future of every decoded agent."""
     import torch
 
-    from starnetd.engine.noise import sample_noise
+    from starnetd.engine.noise import decoder_latent
     from starnetd.model.checkpoint import load_model
     from starnetd.model.fused import select_rollout
     from starnetd.research import data
@@ -193,7 +193,7 @@ def plot_window(
         )
     w = windows[index]
     batch = collate([w])
-    z = sample_noise(seed, batch.agent_key, batch.agent_tick, samples, model.cfg.noise_dim)
+    z = decoder_latent(model, seed, batch.agent_key, batch.agent_tick, samples)
     with torch.no_grad():
         pred = model(
             batch, z, meta["pred_len"], rollout=select_rollout(model, True)

@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from starnetd.config import EngineConfig
-from starnetd.engine.noise import sample_noise
+from starnetd.engine.noise import decoder_latent
 from starnetd.engine.streaming import REJECT_REASONS, SceneEngine
 from starnetd.model.fused import select_rollout
 from starnetd.research import data
@@ -23,7 +23,7 @@ FLOAT32 = "float32"
 def _batch_samples(model, w, samples=20, pred_len=12, seed=0):
     b = collate([w])
     with torch.no_grad():
-        z = sample_noise(seed, b.agent_key, b.agent_tick, samples, model.cfg.noise_dim)
+        z = decoder_latent(model, seed, b.agent_key, b.agent_tick, samples)
         return model(b, z, pred_len, rollout=select_rollout(model, fused=True)).numpy()
 
 
@@ -399,6 +399,32 @@ def test_replay_equals_batch_for_the_transfer_variants(zara1_test, kw, every):
         diff = np.abs(_batch_samples(model, w) - streamed_samples(preds, w))
         worst = max(worst, float(diff[:, :, w.target].max()))
     assert worst < 1e-5, worst
+
+
+@pytest.mark.slow
+def test_replay_equals_batch_with_learned_hypotheses_and_their_weights(zara1_test):
+    """Issue 12: a model with K learned hypotheses streams the batch model's K trajectories
+    and its weights [N, K] (non-negative, rows summing to 1) to 1e-5."""
+    model = _variant(11, host_frame="agent", hub_input="bump", agent_feature="bump", hypotheses=20)
+    with torch.no_grad():  # an untrained head gives nearly flat weights: make them differ
+        model.weight_head[-1].weight.normal_(0, 1.0)
+    preds = replay_recording(
+        SceneEngine(model, EngineConfig(max_tracks=500, decoder_gemm=FLOAT32)), zara1_test[0]
+    )
+    worst_samples = worst_weights = 0.0
+    for w in data.windows(zara1_test)[::4]:
+        diff = np.abs(_batch_samples(model, w) - streamed_samples(preds, w))
+        worst_samples = max(worst_samples, float(diff[:, :, w.target].max()))
+        with torch.no_grad():
+            batch_weights = model.hypothesis_weights(model.encode(collate([w])).enc_state[0])
+        pred = preds[w.last_tick]
+        column = {tid: i for i, tid in enumerate(pred.track_ids)}
+        streamed = pred.weights[[column[int(p)] for p in w.ped_ids[w.agents]]]  # [A, K]
+        assert streamed.min() >= 0 and np.allclose(streamed.sum(1), 1, atol=1e-6)
+        worst_weights = max(worst_weights, float(np.abs(batch_weights.numpy() - streamed).max()))
+    assert worst_samples < 1e-5, worst_samples
+    assert worst_weights < 1e-5, worst_weights
+    assert float(pred.weights.max()) > 2 / 20  # the weights are not all 1 / K
 
 
 def test_a_bridged_gap_reads_as_the_interpolated_positions_for_a_per_agent_model():

@@ -101,12 +101,11 @@ def test_unsafe_or_foreign_checkpoints_are_refused(tmp_path):
         load_model(tmp_path / "missing.pt")
 
 
-def test_short_training_lowers_the_loss(zara1_test):
+def _short_training(model, zara1_test, losses_of) -> np.ndarray:
+    """30 Adam steps on 16 of zara1's first 48 test windows, randomly rotated;
+    losses_of(model, batch) -> the loss terms summed into the step. -> [30, terms]."""
     from starnetd.research.batch import rotation_matrices
-    from starnetd.research.train import variety_loss
 
-    torch.manual_seed(0)
-    model = StarNet()
     optim = torch.optim.Adam(model.parameters(), lr=3e-3)
     ws = data.windows(zara1_test)[:48]
     rng = np.random.default_rng(0)
@@ -114,11 +113,23 @@ def test_short_training_lowers_the_loss(zara1_test):
     for _ in range(30):
         group = [ws[i] for i in rng.choice(len(ws), 16, replace=False)]
         b = collate(group, rotation_matrices(rng.uniform(0, 2 * np.pi, len(group))))
-        loss = variety_loss(model(b, torch.randn(4, b.agent_ped.shape[0], 8), 12), b, "agent")
+        terms = losses_of(model, b)
         optim.zero_grad()
-        loss.backward()
+        sum(terms).backward()
         optim.step()
-        losses.append(loss.item())
+        losses.append([t.item() for t in terms])
+    return np.array(losses)
+
+
+def test_short_training_lowers_the_loss(zara1_test):
+    from starnetd.research.train import variety_loss
+
+    torch.manual_seed(0)
+    losses = _short_training(
+        StarNet(),
+        zara1_test,
+        lambda m, b: [variety_loss(m(b, torch.randn(4, b.agent_ped.shape[0], 8), 12), b, "agent")],
+    )[:, 0]
     assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5])
 
 
@@ -321,3 +332,65 @@ def test_interaction_dropout_reads_the_host_alone(zara1_test):
         model.agent_out.weight.zero_()
     torch.testing.assert_close(dropped, _predict(model, b), atol=1e-6, rtol=0)
     assert float((dropped - full).abs().max()) > 1e-3
+
+
+# ---- learned hypotheses (issue 12: coverage) --------------------------------------------------
+
+
+def test_learned_hypotheses_decode_their_codes_with_weights_that_are_a_distribution(
+    zara1_test,
+):
+    from starnetd.engine.noise import decoder_latent
+
+    torch.manual_seed(12)
+    model = StarNet(ModelConfig(hypotheses=6, host_frame="agent", agent_feature="bump")).eval()
+    with torch.no_grad():
+        model.weight_head[-1].weight.normal_(0, 2.0)
+    b = collate(data.windows(zara1_test)[30:40])
+    agents = b.agent_ped.shape[0]
+    z = decoder_latent(model, 0, b.agent_key, b.agent_tick, 6)
+    assert z.shape == (6, agents, model.cfg.noise_dim)
+    assert torch.equal(z[:, 0], model.codes.detach()) and torch.equal(z[:, -1], z[:, 0])
+    with torch.no_grad():
+        encoded = model.encode(b)
+        weights = model.hypothesis_weights(encoded.enc_state[0])  # [A, K]
+        pred = encoded.decode(model.rollout, z, 12)
+    assert weights.shape == (agents, 6) and float(weights.min()) >= 0
+    torch.testing.assert_close(weights.sum(1), torch.ones(agents), atol=1e-6, rtol=0)
+    assert float(weights.max()) > 0.5  # not 1 / K: the head decides
+    # K codes, K different trajectories for every agent
+    spread = (pred[1:] - pred[:1]).abs().amax(dim=(1, 3))  # [K-1, A]
+    assert float(spread.min()) > 1e-4
+    with pytest.raises(ValueError, match="learned hypotheses; set samples = 6"):
+        decoder_latent(model, 0, b.agent_key, b.agent_tick, 20)
+
+
+def test_the_lstm_with_hypotheses_is_still_exactly_dilation_invariant(zara1_test):
+    """Learned hypotheses do not read positions: the no-interaction path stays local."""
+    torch.manual_seed(13)
+    model = StarNet(ModelConfig(interaction=False, hypotheses=5)).eval()
+    rec = zara1_test[0]
+    near = collate(data.windows([rec])[20:30])
+    far = collate(data.windows([data.dilate(rec, 8.0)])[20:30])
+    shift = (far.obs[-1] - near.obs[-1])[near.agent_ped]  # [A, 2] each agent's translation
+    with torch.no_grad():
+        a, b = (model(x, model.hypothesis_latent(x.agent_ped.shape[0]), 12) for x in (near, far))
+        wa, wb = (model.hypothesis_weights(model.encode(x).enc_state[0]) for x in (near, far))
+    torch.testing.assert_close(b - shift, a, atol=2e-4, rtol=0)
+    torch.testing.assert_close(wb, wa, atol=1e-5, rtol=0)
+
+
+def test_short_training_of_the_hypothesis_loss_lowers_it(zara1_test):
+    from starnetd.research.train import hypothesis_loss
+
+    def losses_of(model, b):
+        encoded = model.encode(b)
+        pred = encoded.decode(model.rollout, model.hypothesis_latent(b.agent_ped.shape[0]), 12)
+        return hypothesis_loss(pred, model.hypothesis_logits(encoded.enc_state[0]), b, 0.05)
+
+    torch.manual_seed(0)
+    model = StarNet(ModelConfig(hypotheses=4))
+    trajectory, ranking = _short_training(model, zara1_test, losses_of).T
+    total = trajectory + ranking
+    assert np.mean(total[-5:]) < 0.85 * np.mean(total[:5]), (trajectory, ranking)
+    assert np.mean(trajectory[-5:]) < 0.75 * np.mean(trajectory[:5]), trajectory

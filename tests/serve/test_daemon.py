@@ -249,6 +249,71 @@ def test_malformed_payloads_are_counted_while_a_good_scene_flows(daemon):
     assert status["internal_errors"] == 0
 
 
+def _hypothesis_checkpoint(path: Path, hypotheses: int = 20) -> Path:
+    """An untrained per-agent model with K learned hypotheses and a head that does decide."""
+    from starnetd.config import ModelConfig
+    from starnetd.model.checkpoint import save_model
+    from starnetd.model.starnet import StarNet
+
+    torch.manual_seed(3)
+    cfg = ModelConfig(host_frame="agent", agent_feature="bump", hypotheses=hypotheses)
+    model = StarNet(cfg)
+    with torch.no_grad():
+        model.weight_head[-1].weight.normal_(0, 1.0)
+    save_model(path, model, dt_s=0.4, obs_len=8, pred_len=12, min_obs=2)
+    return path
+
+
+def test_predictions_of_a_model_with_learned_hypotheses_carry_its_weights(tmp_path):
+    """Issue 12: `weights` [N, K] on the wire, the summary's mean weighted by them, and both
+    what the engine computes offline from the same frames."""
+    from starnetd.config import EngineConfig
+    from starnetd.engine.streaming import SceneEngine
+    from starnetd.model.checkpoint import load_model
+
+    model_path = _hypothesis_checkpoint(tmp_path / "hypotheses.pt")
+    endpoint = loopback_endpoint()
+    config = tmp_path / "starnetd.toml"
+    config.write_text("lossless = true\nscene_idle_s = 3600\n")
+    proc = start_daemon(
+        "--model", str(model_path), "--listen", endpoint, "--instance", "h1", "--config",
+        str(config),
+    )  # fmt: skip
+    session = open_client(endpoint)
+    frames = [
+        (0.4 * k, [1, 2, 3], np.array([[0.4 * k, 0.0], [0.0, 0.3 * k], [5.0 - 0.2 * k, 5.0]]))
+        for k in range(12)
+    ]
+    try:
+        wait_alive(session, "h1")
+        collector = Collector(session, "starnet/pred/hyp")
+        for stamp, ids, xy in frames:
+            session.put("starnet/det/hyp", encode_detections(stamp, ids, xy))
+            time.sleep(0.02)
+        assert collector.wait_for(lambda m: any(p.tick == 11 for p in m), 60)
+    finally:
+        session.close()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(10)
+    model, _ = load_model(model_path)
+    engine = SceneEngine(model, EngineConfig(decoder_gemm="float32"))
+    offline = {}
+    for stamp, ids, xy in frames:
+        for pred in engine.push(stamp, list(zip(ids, *xy.T, strict=True))).predictions:
+            offline[pred.scene_tick] = pred
+    got = {p.tick: p for p in collector.messages}
+    assert sorted(got) == sorted(offline) == list(range(1, 12))
+    for tick, msg in got.items():
+        assert msg.weights.shape == (3, 20) and float(msg.weights.min()) >= 0
+        np.testing.assert_allclose(msg.weights.sum(1), 1, atol=1e-6)
+        np.testing.assert_allclose(msg.weights, offline[tick].weights, atol=1e-5)
+        traj = msg.samples  # [N, K, T, 2]
+        np.testing.assert_allclose(traj.transpose(1, 2, 0, 3), offline[tick].samples, atol=1e-5)
+        weighted = (msg.weights[:, :, None, None] * traj).sum(1)  # [N, T, 2]
+        np.testing.assert_allclose(msg.mean, weighted, atol=1e-4)
+        assert np.abs(msg.mean - traj.mean(1)).max() > 1e-3  # the weights did weigh
+
+
 def test_sigterm_withdraws_the_token_and_exits_quickly(tmp_path):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -348,6 +413,7 @@ def test_daemon_survives_a_router_restart():
         ("bad_config", 2),
         ("bad_value", 2),
         ("port_in_use", 4),
+        ("samples_not_hypotheses", 2),
     ],
 )
 def test_failed_start_exits_with_a_distinct_code(tmp_path, case, code):
@@ -373,6 +439,10 @@ def test_failed_start_exits_with_a_distinct_code(tmp_path, case, code):
         args += ["--config", str(tmp_path / "c.toml")]
     elif case == "bad_config":
         (tmp_path / "c.toml").write_text("no_such_key = 1\n")
+        args += ["--config", str(tmp_path / "c.toml")]
+    elif case == "samples_not_hypotheses":
+        args[1] = str(_hypothesis_checkpoint(tmp_path / "k20.pt"))
+        (tmp_path / "c.toml").write_text("[engine]\nsamples = 5\n")
         args += ["--config", str(tmp_path / "c.toml")]
     elif case == "port_in_use":
         blocker = socket.socket()
