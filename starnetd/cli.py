@@ -304,6 +304,8 @@ def format_result(r: dict) -> str:
         f"  {'per agent':12}{r['ade']:8.4f}{r['fde']:8.4f}",
         f"  {'joint':12}{r['ade_joint']:8.4f}{r['fde_joint']:8.4f}",
     ]
+    if "ade_top1" in r:
+        lines.append(f"  {'most likely':12}{r['ade_top1']:8.4f}{r['fde_top1']:8.4f}")
     return "\n".join(lines)
 
 

@@ -6,6 +6,9 @@ Two conventions (shared/data/eth_ucy README, caveat 3):
   code).
 * ``ade_joint``/``fde_joint``: per window, the sample with the smallest error summed over that
   window's targets (Social-GAN ``evaluate_model.py``), summed over windows, divided by targets.
+* ``ade_top1``/``fde_top1``, for a model that weights its samples (learned hypotheses): the
+  error of each target's most probable sample alone, what a planner reading only the top
+  hypothesis would get.
 """
 
 from __future__ import annotations
@@ -23,9 +26,8 @@ from starnetd.model.fused import select_rollout
 from starnetd.research import data
 from starnetd.research.batch import SceneBatch, collate, rotation_matrices
 
-Predictor = Callable[
-    [SceneBatch, int, int], torch.Tensor
-]  # (batch, samples, pred_len) -> [K,T,A,2]
+# (batch, samples, pred_len) -> [K, T, A, 2], or with weights: ([K, T, A, 2], [A, K])
+Predictor = Callable[[SceneBatch, int, int], torch.Tensor | tuple[torch.Tensor, torch.Tensor]]
 
 
 @dataclass
@@ -38,9 +40,14 @@ class ErrorSums:
     fde: float = 0.0
     ade_joint: float = 0.0
     fde_joint: float = 0.0
+    weighted_agents: int = 0
+    ade_top1: float = 0.0
+    fde_top1: float = 0.0
 
-    def add(self, pred: torch.Tensor, batch: SceneBatch) -> None:
-        """pred [K, T, A, 2] world positions for the batch's agents."""
+    def add(
+        self, pred: torch.Tensor, batch: SceneBatch, weights: torch.Tensor | None = None
+    ) -> None:
+        """pred [K, T, A, 2] world positions for the batch's agents; weights [A, K] or None."""
         pred_len = pred.shape[1]
         tgt = batch.target
         gt = batch.future[:pred_len, tgt]  # [T, At, 2]
@@ -55,10 +62,15 @@ class ErrorSums:
             setattr(self, name, getattr(self, name) + float(per_window.min(0).values.sum()))
         self.windows += batch.num_windows
         self.agents += int(tgt.sum())
+        if weights is not None:
+            top = weights[tgt].argmax(1).unsqueeze(0)  # [1, At]
+            self.ade_top1 += float(ade_k.gather(0, top).sum())
+            self.fde_top1 += float(fde_k.gather(0, top).sum())
+            self.weighted_agents += int(tgt.sum())
 
     def result(self) -> dict:
         n = max(self.agents, 1)
-        return {
+        out = {
             "windows": self.windows,
             "agents": self.agents,
             "ade": self.ade / n,
@@ -66,6 +78,10 @@ class ErrorSums:
             "ade_joint": self.ade_joint / n,
             "fde_joint": self.fde_joint / n,
         }
+        if self.weighted_agents:
+            out["ade_top1"] = self.ade_top1 / self.weighted_agents
+            out["fde_top1"] = self.fde_top1 / self.weighted_agents
+        return out
 
 
 def chunks(items: list, size: int):
@@ -95,7 +111,9 @@ def evaluate_windows(
     with torch.no_grad():
         for group in chunks(windows, batch_windows):
             b = collate(group, None if rot is None else rot[: len(group)])
-            sums.add(predict(b, samples, pred_len), b)
+            out = predict(b, samples, pred_len)
+            pred, weights = out if isinstance(out, tuple) else (out, None)
+            sums.add(pred, b, weights)
             bar.update(len(group))
     bar.close()
     return sums.result()
@@ -109,9 +127,13 @@ def model_predictor(
     decoder_gemm: as EngineConfig's (evaluation is float32 unless asked)."""
     step_dtype = resolve_gemm_dtype(decoder_gemm)
 
-    def predict(b: SceneBatch, samples: int, pred_len: int) -> torch.Tensor:
+    def predict(b: SceneBatch, samples: int, pred_len: int):
         z = decoder_latent(model, seed, b.agent_key, b.agent_tick, samples, noise)
-        return model(b, z, pred_len, rollout=select_rollout(model, fused, step_dtype))
+        encoded = model.encode(b)
+        pred = encoded.decode(select_rollout(model, fused, step_dtype), z, pred_len)
+        if not model.cfg.hypotheses:
+            return pred
+        return pred, model.hypothesis_weights(encoded.enc_state[0])
 
     return predict
 
@@ -163,7 +185,9 @@ def evaluate_streaming(
     for rec in recordings:
         preds = replay_recording(SceneEngine(model, engine_cfg), rec)
         for w in by_rec.get(rec.name, []):
-            sums.add(torch.from_numpy(streamed_samples(preds, w)), collate([w]))
+            samples = torch.from_numpy(streamed_samples(preds, w))  # checks who is decoded
+            weights = streamed_weights(preds, w)
+            sums.add(samples, collate([w]), None if weights is None else torch.from_numpy(weights))
             bar.update(1)
     bar.close()
     return sums.result()
@@ -179,8 +203,18 @@ def streamed_samples(preds: dict, w: data.Window) -> np.ndarray:
             f"{w.recording} tick {w.last_tick}: streaming decoded {got}, "
             f"the window decodes {sorted(want)}"
         )
+    return pred.samples[:, :, _columns(pred, w)]
+
+
+def streamed_weights(preds: dict, w: data.Window) -> np.ndarray | None:
+    """[A, K] weights of the window's agents (``streamed_samples``'s order), or None."""
+    pred = preds[w.last_tick]
+    return None if pred.weights is None else pred.weights[_columns(pred, w)]
+
+
+def _columns(pred, w: data.Window) -> list[int]:
     column = {tid: i for i, tid in enumerate(pred.track_ids)}
-    return pred.samples[:, :, [column[t] for t in want]]
+    return [column[int(p)] for p in w.ped_ids[w.agents]]
 
 
 def run_evaluation(

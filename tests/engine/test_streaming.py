@@ -14,7 +14,12 @@ from starnetd.engine.streaming import REJECT_REASONS, SceneEngine
 from starnetd.model.fused import select_rollout
 from starnetd.research import data
 from starnetd.research.batch import collate
-from starnetd.research.evaluate import replay_recording, run_evaluation, streamed_samples
+from starnetd.research.evaluate import (
+    replay_recording,
+    run_evaluation,
+    streamed_samples,
+    streamed_weights,
+)
 
 # against the batch model (float32): on a CPU with AMX or AVX-512 BF16 "auto" would be bfloat16
 FLOAT32 = "float32"
@@ -417,14 +422,12 @@ def test_replay_equals_batch_with_learned_hypotheses_and_their_weights(zara1_tes
         worst_samples = max(worst_samples, float(diff[:, :, w.target].max()))
         with torch.no_grad():
             batch_weights = model.hypothesis_weights(model.encode(collate([w])).enc_state[0])
-        pred = preds[w.last_tick]
-        column = {tid: i for i, tid in enumerate(pred.track_ids)}
-        streamed = pred.weights[[column[int(p)] for p in w.ped_ids[w.agents]]]  # [A, K]
+        streamed = streamed_weights(preds, w)  # [A, K]
         assert streamed.min() >= 0 and np.allclose(streamed.sum(1), 1, atol=1e-6)
         worst_weights = max(worst_weights, float(np.abs(batch_weights.numpy() - streamed).max()))
     assert worst_samples < 1e-5, worst_samples
     assert worst_weights < 1e-5, worst_weights
-    assert float(pred.weights.max()) > 2 / 20  # the weights are not all 1 / K
+    assert float(streamed.max()) > 2 / 20  # the weights are not all 1 / K
 
 
 def test_a_bridged_gap_reads_as_the_interpolated_positions_for_a_per_agent_model():

@@ -68,3 +68,27 @@ def test_dilation_leaves_cvm_unchanged(data_root):
         assert (wide["windows"], wide["agents"]) == (ref["windows"], ref["agents"])
         for key in ("ade", "fde", "ade_joint", "fde_joint"):
             assert wide[key] == pytest.approx(ref[key], abs=1e-4), (s, key)
+
+
+def test_the_most_likely_sample_is_scored_alone():
+    """ErrorSums' top-1 metric: each target's highest-weight sample, not its best one."""
+    import torch
+
+    from starnetd.research.batch import collate
+    from starnetd.research.evaluate import ErrorSums
+
+    w = data.windows(data.load_split(data.resolve_data_root(None), "zara1", "test"))[5]
+    b = collate([w])
+    truth = b.future[:12].unsqueeze(0)  # [1, T, A, 2]
+    pred = torch.cat([truth, truth + 1.0, truth + 3.0])  # errors 0, sqrt 2, 3 sqrt 2
+    agents = b.agent_ped.shape[0]
+    weights = torch.tensor([0.2, 0.7, 0.1]).expand(agents, 3)
+    sums = ErrorSums()
+    sums.add(pred, b, weights)
+    r = sums.result()
+    assert r["ade"] == pytest.approx(0.0, abs=1e-6)
+    assert r["ade_top1"] == pytest.approx(2**0.5, abs=1e-5)
+    assert r["fde_top1"] == pytest.approx(2**0.5, abs=1e-5)
+    plain = ErrorSums()
+    plain.add(pred, b)
+    assert "ade_top1" not in plain.result()

@@ -112,6 +112,28 @@ def test_the_variant_trains_checkpoints_resumes_and_evaluates(tiny_root, restore
         assert stream[key] == pytest.approx(batch[key], abs=1e-6), key
 
 
+@pytest.mark.slow
+def test_learned_hypotheses_train_and_evaluate_with_their_most_likely_one(
+    tiny_root, restore_threads
+):
+    out = tiny_root / "hypotheses.pt"
+    _cli(
+        *("train", "--test-set", "zara1", "--data-root", str(tiny_root), "--out", str(out)),
+        *("--run-dir", str(tiny_root / "run"), "--batch-windows", "16", "--samples", "4"),
+        *("--threads", "1", "--no-progress", "--max-epochs", "1"),
+        *("--model-config", "interaction=false", "--model-config", "hypotheses=4"),
+    )
+    model, _ = load_model(out)
+    assert model.cfg.hypotheses == 4 and model.codes.shape == (4, model.cfg.noise_dim)
+    evaluate = ["eval", "--model", str(out), "--dataset", "zara1", "--data-root", str(tiny_root)]
+    evaluate += ["--samples", "4", "--threads", "1", "--json"]
+    batch = _cli(*evaluate)
+    # the most likely hypothesis alone can't beat the best of all four
+    assert batch["ade_top1"] >= batch["ade"] and batch["fde_top1"] >= batch["fde"]
+    result = CliRunner().invoke(main, [*evaluate[:-3], "--samples", "20"])
+    assert result.exit_code != 0 and "set samples = 4" in str(result.exception), result.output
+
+
 def test_a_bad_model_config_flag_is_a_usage_error(tiny_root):
     for flag, message in [
         ("host_frame=sideways", "host_frame = 'sideways': expected one of 'stream', 'agent'"),
