@@ -398,8 +398,24 @@ SOAK_SECTION = "## Soak"
     help="Only the fleet: capacity of 1 instance x N threads vs N instances x 1 thread, and "
     "the failover gap over 10 kills (with --write: README.md's fleet table alone).",
 )
+@click.option(
+    "--checkpoint",
+    "checkpoints",
+    multiple=True,
+    type=click.Path(exists=True, dir_okay=False),
+    help="Only the per-tick cost of these checkpoints side by side (give two or more, the "
+    "reference first; with --write: README.md's checkpoints table alone).",
+)
 def bench(
-    quick, threads, no_zenoh, as_json, write_md, tiers_only, dashboard_only, fleet_only
+    quick,
+    threads,
+    no_zenoh,
+    as_json,
+    write_md,
+    tiers_only,
+    dashboard_only,
+    fleet_only,
+    checkpoints,
 ) -> None:
     """Per-tick cost vs this machine's compute floor and a pairwise baseline; Zenoh latency."""
     from starnetd.research.docs import replace_block
@@ -415,6 +431,14 @@ def bench(
             )
         click.echo(json.dumps(figures) if as_json else render(figures))
 
+    if checkpoints:
+        from starnetd.tools.bench import checkpoint_figures, format_checkpoints
+
+        if len(checkpoints) < 2:
+            raise click.UsageError("--checkpoint: give two or more (the reference first)")
+        flag = " ".join(f"--checkpoint {c}" for c in checkpoints)
+        figures = checkpoint_figures(checkpoints, measured=10 if quick else 40, threads=threads)
+        return one_part("checkpoints", flag, figures, format_checkpoints)
     if fleet_only:
         from starnetd.tools.bench_fleet import fleet_figures, format_fleet
 

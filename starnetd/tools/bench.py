@@ -226,6 +226,68 @@ def engine_ticks_ms(
     return {n: 1e3 * statistics.median(t[warm:]) for n, t in times.items()}
 
 
+def checkpoint_figures(
+    paths, sizes=(10, 50, 100, 200), warm: int = 10, measured: int = 40, threads: int = 2
+) -> dict:
+    """Issue 12's cost bar: the median steady-state tick of each checkpoint at each size, the
+    checkpoints taking one tick each in turn (the machine's drift falls on all alike), each
+    with its own samples (20, or its K learned hypotheses). The first path is the reference:
+    ``ratio`` is each one's tick over the first's."""
+    from starnetd.model.checkpoint import load_model
+
+    torch.set_num_threads(threads)
+    runs = {}
+    for path in paths:
+        model, _ = load_model(path)
+        samples = model.cfg.hypotheses or 20
+        for n in sizes:
+            engine = SceneEngine(model, EngineConfig(samples=samples, max_tracks=n))
+            runs[path, n] = (WalkerScene(n, seed=0), engine, [])
+    for k in range(warm + measured):
+        for scene, engine, times in runs.values():
+            seconds, result = _timed_push(scene, engine, k)
+            assert result.accepted and (k < 2 or result.predictions), result.detail
+            times.append(seconds)
+    tick = {
+        str(path): {n: 1e3 * statistics.median(runs[path, n][2][warm:]) for n in sizes}
+        for path in paths
+    }
+    first = tick[str(paths[0])]
+    return {
+        "cpu": cpu_info(),
+        "threads": threads,
+        "tick_ms": tick,
+        "ratio": {p: {n: t[n] / first[n] for n in sizes} for p, t in tick.items()},
+    }
+
+
+def format_checkpoints(r: dict) -> str:
+    paths = list(r["tick_ms"])
+    sizes = list(r["tick_ms"][paths[0]])
+    lines = [
+        f"Median tick, one scene of N walkers, {r['threads']} threads, checkpoints in turn; "
+        f"{cpu_line(r['cpu'])}",
+        "",
+        "| checkpoint | " + " | ".join(f"N = {n}" for n in sizes) + " |",
+        "|---|" + "---|" * len(sizes),
+    ]
+    for p in paths:
+        cells = [
+            f"{r['tick_ms'][p][n]:.2f} ms"
+            + ("" if p == paths[0] else f" ({r['ratio'][p][n]:.2f} ×)")
+            for n in sizes
+        ]
+        lines.append(f"| `{p}` | " + " | ".join(cells) + " |")
+    if 100 in sizes:
+        for p in paths[1:]:
+            ratio = r["ratio"][p][100]
+            lines.append(
+                f"\nN = 100: `{p}` costs {ratio:.2f} × `{paths[0]}`: "
+                f"{'within' if ratio <= 1.25 else '**beyond**'} issue 12's 1.25 ×."
+            )
+    return "\n".join(lines)
+
+
 def engine_tick_ms(
     model: StarNet, n: int, samples: int = 20, warm: int = 10, measured: int = 20, seed: int = 0
 ) -> float:

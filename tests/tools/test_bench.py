@@ -226,3 +226,22 @@ def test_issue_16_targets_are_those_of_the_cpu_kind_and_use_the_daemons_own_tick
         in amx
     )
     assert not any("capacity" in line for line in avx2)
+
+
+def test_checkpoints_are_timed_side_by_side_with_their_own_samples(tmp_path):
+    """`starnetd bench --checkpoint A --checkpoint B`: both run, each with its own K, and the
+    table states the issue-12 verdict at N = 100 (the figures are the bench's, not checked)."""
+    from starnetd.config import ModelConfig
+    from starnetd.model.checkpoint import save_model
+    from starnetd.model.starnet import StarNet
+    from starnetd.tools.bench import checkpoint_figures, format_checkpoints
+
+    new = tmp_path / "hypotheses.pt"
+    model = StarNet(ModelConfig(host_frame="agent", agent_feature="bump", hypotheses=6))
+    save_model(new, model, dt_s=0.4, obs_len=8, pred_len=12, min_obs=2)
+    old = "models/starnet-zara1.pt"
+    r = checkpoint_figures([old, str(new)], sizes=(5, 100), warm=2, measured=2, threads=1)
+    assert set(r["tick_ms"]) == {old, str(new)} and r["ratio"][old] == {5: 1.0, 100: 1.0}
+    assert all(t > 0 for t in r["tick_ms"][str(new)].values())
+    table = format_checkpoints(r)
+    assert f"N = 100: `{new}` costs" in table and "issue 12's 1.25 ×" in table
