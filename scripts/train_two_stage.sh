@@ -24,8 +24,8 @@ mkdir -p "$out_dir"
 stage() {  # name test-set minutes [train flags]
   local name=$1 set=$2 minutes=$3; shift 3
   "$starnetd" --log-level info train --test-set "$set" --out "$out_dir/$name.pt" \
-    --run-dir "$out_dir/$name" --threads 1 --no-progress --max-minutes "$minutes" "$@" \
-    >>"$out_dir/$name.log" 2>&1
+    --run-dir "$out_dir/$name" --threads 1 --no-progress --max-minutes "$minutes" \
+    "${model_flags[@]}" "$@" >>"$out_dir/$name.log" 2>&1
 }
 
 for set in "$@"; do
