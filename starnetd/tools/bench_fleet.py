@@ -8,10 +8,15 @@ every daemon in client mode, as deployed (deploy/docker-compose.yml).
   and for every scene it served, the time from the kill to that scene's next prediction (from
   the member that takes it over) is measured; the killed member is restarted and rejoins
   before the next kill. p50 and p99 over every affected scene of every kill.
+* The router restart: the same fleet of two streams through a router that is killed (SIGKILL)
+  and restarted on its port; from the moment the port accepts connections again to the next
+  prediction of every scene (issue 13: within 2 s). p50 and p99 over every scene of every
+  restart.
 """
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import subprocess
 import sys
@@ -24,7 +29,7 @@ import numpy as np
 from starnetd.config import ZenohConfig
 from starnetd.session import TransportError, open_session
 from starnetd.tools.bench_zenoh import _model_path, _run_case, daemon_status, wait_alive
-from starnetd.tools.loopback import loopback_endpoint
+from starnetd.tools.loopback import loopback_endpoint, wait_port
 from starnetd.tools.sim import WalkerScene
 from starnetd.wire.messages import decode_predictions, encode_detections
 
@@ -37,12 +42,7 @@ class _Bus:
 
     def __init__(self):
         self.endpoint = loopback_endpoint()
-        self.router = subprocess.Popen(
-            [sys.executable, "-m", "starnetd.cli", "router", "--listen", self.endpoint],
-            cwd=PROJECT,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
+        self.router = self._start_router()
         deadline = time.monotonic() + 30
         while True:
             try:
@@ -53,6 +53,21 @@ class _Bus:
                     raise
                 time.sleep(0.2)
         self.members: dict[str, subprocess.Popen] = {}
+
+    def _start_router(self) -> subprocess.Popen:
+        return subprocess.Popen(
+            [sys.executable, "-m", "starnetd.cli", "router", "--listen", self.endpoint],
+            cwd=PROJECT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+
+    def restart_router(self, timeout_s: float = 30.0) -> float:
+        """SIGKILL the router, start it again on its port; -> when the port accepts again."""
+        self.router.send_signal(signal.SIGKILL)
+        self.router.wait(10)
+        self.router = self._start_router()
+        return wait_port(int(self.endpoint.rsplit(":", 1)[1]), self.router, timeout_s)
 
     def start_member(self, name: str, threads: int, fleet: bool = True) -> None:
         config = PROJECT / "runs" / f"bench-fleet-{name}.toml"
@@ -160,9 +175,17 @@ class _Stream:
                 )
             k += 1
 
-    def first_after(self, scene: str, when: float, by: str) -> float | None:
+    def first_after(self, scene: str, when: float, by: str | None = None) -> float | None:
+        """The first arrival of a prediction of scene after ``when`` (by that member only)."""
         with self._lock:
-            return next((t for t, i in self.arrivals.get(scene, []) if t > when and i == by), None)
+            return next(
+                (
+                    t
+                    for t, i in self.arrivals.get(scene, [])
+                    if t > when and (by is None or i == by)
+                ),
+                None,
+            )
 
     def stop(self) -> None:
         self.stopped.set()
@@ -170,54 +193,84 @@ class _Stream:
         self.sub.undeclare()
 
 
-def failover_gaps(kills: int = 10, scenes: int = 8, tracks: int = 20) -> dict:
-    """Kill -> the next prediction of each scene the killed member served, in ms."""
+@contextlib.contextmanager
+def _two_members_streaming(scenes: int, tracks: int):
+    """A router, a fleet of two members ("a", "b", one thread each) and a _Stream of scenes
+    through it, every scene predicted a few ticks; -> (bus, stream), all closed after."""
     bus = _Bus()
-    gaps_ms: list[float] = []
     try:
-        names = {"a", "b"}
-        for name in sorted(names):
+        for name in ("a", "b"):
             bus.start_member(name, 1)
-        bus.wait_formed(names)
+        bus.wait_formed({"a", "b"})
         stream = _Stream(bus, scenes, tracks)
         try:
-            time.sleep(3.0)  # every scene predicted a few ticks
-            for k in range(kills):
-                victim, survivor = ("a", "b") if k % 2 == 0 else ("b", "a")
-                served = list(bus.status(victim)["fleet"]["served_scenes"])
-                killed_at = time.monotonic()
-                bus.members[victim].send_signal(signal.SIGKILL)
-                bus.members[victim].wait(10)
-                deadline = killed_at + 10.0
-                for scene in served:
-                    while (t := stream.first_after(scene, killed_at, survivor)) is None:
-                        if time.monotonic() > deadline:
-                            raise RuntimeError(f"{scene} not taken over after a kill")
-                        time.sleep(0.01)
-                    gaps_ms.append(1e3 * (t - killed_at))
-                bus.start_member(victim, 1)
-                bus.wait_formed(names)
-                time.sleep(1.0)
+            time.sleep(3.0)
+            yield bus, stream
         finally:
             stream.stop()
     finally:
         bus.close()
+
+
+def _wait_next(stream: _Stream, scene: str, after: float, by=None, timeout_s=10.0) -> float:
+    """-> ms from ``after`` to the first prediction of scene since (by that member only)."""
+    deadline = after + timeout_s
+    while (t := stream.first_after(scene, after, by)) is None:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"{scene} not predicted {timeout_s:.0f} s after the event")
+        time.sleep(0.01)
+    return 1e3 * (t - after)
+
+
+def _spread(gaps_ms: list[float]) -> dict:
     arr = np.asarray(gaps_ms)
     return {
-        "kills": kills,
-        "scenes": scenes,
-        "tracks_per_scene": tracks,
-        "affected": len(gaps_ms),
         "p50_ms": float(np.percentile(arr, 50)),
         "p99_ms": float(np.percentile(arr, 99)),
         "max_ms": float(arr.max()),
     }
 
 
+def failover_gaps(kills: int = 10, scenes: int = 8, tracks: int = 20) -> dict:
+    """Kill -> the next prediction of each scene the killed member served, in ms."""
+    gaps_ms: list[float] = []
+    with _two_members_streaming(scenes, tracks) as (bus, stream):
+        for k in range(kills):
+            victim, survivor = ("a", "b") if k % 2 == 0 else ("b", "a")
+            served = list(bus.status(victim)["fleet"]["served_scenes"])
+            killed_at = time.monotonic()
+            bus.members[victim].send_signal(signal.SIGKILL)
+            bus.members[victim].wait(10)
+            gaps_ms += [_wait_next(stream, scene, killed_at, survivor) for scene in served]
+            bus.start_member(victim, 1)
+            bus.wait_formed({"a", "b"})
+            time.sleep(1.0)
+    return {
+        "kills": kills,
+        "scenes": scenes,
+        "tracks_per_scene": tracks,
+        "affected": len(gaps_ms),
+        **_spread(gaps_ms),
+    }
+
+
+def router_restart_gaps(restarts: int = 5, scenes: int = 8, tracks: int = 20) -> dict:
+    """Router back (its port accepts) -> the next prediction of every scene, in ms."""
+    gaps_ms: list[float] = []
+    with _two_members_streaming(scenes, tracks) as (bus, stream):
+        for _ in range(restarts):
+            back_at = bus.restart_router()
+            gaps_ms += [_wait_next(stream, s, back_at, timeout_s=30.0) for s in stream.names]
+            bus.wait_formed({"a", "b"})
+            time.sleep(2.0)
+    return {"restarts": restarts, "scenes": scenes, **_spread(gaps_ms)}
+
+
 def fleet_figures(threads: int = 2, quick: bool = False) -> dict:
     return {
         "capacity_tracks": capacity_by_layout(threads, quick),
         "failover": failover_gaps(kills=4 if quick else 10),
+        "router_restart": router_restart_gaps(restarts=2 if quick else 5),
     }
 
 
@@ -238,4 +291,13 @@ def format_fleet(r: dict) -> str:
         f"killed member's scenes ({f['affected']} in all): p50 {f['p50_ms']:.0f} ms, "
         f"p99 {f['p99_ms']:.0f} ms, max {f['max_ms']:.0f} ms (a tick is 400 ms).",
     ]
+    if (rr := r.get("router_restart")) is not None:
+        lines += [
+            "",
+            f"Router restart: the router killed (SIGKILL) and restarted {rr['restarts']} times "
+            f"under the same fleet and scenes; router back (its port accepts) -> next "
+            f"prediction of each of the {rr['scenes']} scenes: p50 {rr['p50_ms']:.0f} ms, "
+            f"p99 {rr['p99_ms']:.0f} ms, max {rr['max_ms']:.0f} ms (issue 13: within 2 s: "
+            f"{'met' if rr['max_ms'] <= 2000 else 'not met'}).",
+        ]
     return "\n".join(lines)

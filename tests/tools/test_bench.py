@@ -1,5 +1,6 @@
 """The benchmark's arithmetic and pieces (its figures are printed by `starnetd bench`)."""
 
+import pytest
 import torch
 
 from starnetd.config import ModelConfig
@@ -245,3 +246,19 @@ def test_checkpoints_are_timed_side_by_side_with_their_own_samples(tmp_path):
     assert all(t > 0 for t in r["tick_ms"][str(new)].values())
     table = format_checkpoints(r)
     assert f"N = 100: `{new}` costs" in table and "issue 12's 1.25 ×" in table
+
+
+@pytest.mark.slow
+def test_fleet_bench_measures_a_router_restart():
+    """`starnetd bench --fleet`'s router-restart part, once, small: every scene is predicted
+    again after the router is back (the figures are the bench's, not checked)."""
+    from starnetd.tools.bench_fleet import format_fleet, router_restart_gaps
+
+    restart = router_restart_gaps(restarts=1, scenes=3, tracks=5)
+    assert restart["restarts"] == 1 and restart["max_ms"] > 0
+    failover = {"kills": 0, "scenes": 0, "tracks_per_scene": 0, "affected": 0}
+    failover.update(p50_ms=0.0, p99_ms=0.0, max_ms=0.0)
+    text = format_fleet(
+        {"capacity_tracks": {"1 x 2": 1}, "failover": failover, "router_restart": restart}
+    )
+    assert "Router restart: the router killed (SIGKILL) and restarted 1 times" in text
