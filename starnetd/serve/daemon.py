@@ -38,7 +38,7 @@ import numpy as np
 import torch
 import zenoh
 
-from starnetd.config import PREDICTION_TIERS, ConfigError, DaemonConfig
+from starnetd.config import PREDICTION_TIERS, ConfigError, DaemonConfig, EngineConfig
 from starnetd.engine.cpu import cpu_info, resolve_gemm_dtype
 from starnetd.engine.streaming import SceneEngine, TickPrediction
 from starnetd.model.checkpoint import CheckpointError, load_model
@@ -618,12 +618,6 @@ class Daemon:
         self.engine_cfg = replace(
             cfg.engine, dt_s=meta["dt_s"], obs_len=meta["obs_len"], pred_len=meta["pred_len"]
         )
-        hypotheses = model.cfg.hypotheses
-        if hypotheses and self.engine_cfg.samples != hypotheses:
-            raise ConfigError(
-                f"[engine] samples = {self.engine_cfg.samples}: the model predicts its "
-                f"{hypotheses} learned hypotheses (with weights); set samples = {hypotheses}"
-            )
         self.transport = transport
         self.ros2: Ros2Side | None = None  # when [ros2] is enabled, from start()
         self.fleet: Fleet | None = None  # when [fleet] name is set, from start()
@@ -1025,6 +1019,16 @@ def supervise(daemon: Daemon, stop: threading.Event, poll_s: float = 0.2) -> int
     return EXIT_OK
 
 
+def check_samples(model, engine: EngineConfig) -> None:
+    """A model with K learned hypotheses predicts those K: [engine] samples must be K."""
+    hypotheses = model.cfg.hypotheses
+    if hypotheses and engine.samples != hypotheses:
+        raise ConfigError(
+            f"[engine] samples = {engine.samples}: the model predicts its {hypotheses} "
+            f"learned hypotheses (with weights); set samples = {hypotheses}"
+        )
+
+
 def run(cfg: DaemonConfig) -> int:
     """Run until SIGINT/SIGTERM or a failed worker; -> exit code (EXIT_*)."""
     try:
@@ -1044,8 +1048,9 @@ def run(cfg: DaemonConfig) -> int:
     )
     transport = DaemonTransport(cfg.zenoh, cfg.keys, instance, cfg.matching_warmup_s)
     try:
+        check_samples(model, cfg.engine)
         daemon = Daemon(cfg, model, meta, transport)
-    except ConfigError as exc:  # the config's engine keys against the checkpoint's time base
+    except ConfigError as exc:  # the config's engine keys against the checkpoint
         log.error("config and model %s do not fit: %s", cfg.model_path, exc)
         return EXIT_CONFIG
     stop = threading.Event()
