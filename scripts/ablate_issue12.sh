@@ -48,5 +48,12 @@ for set in "${@:-zara1 eth}"; do
     train twostage-speed "$s" "$stage_two" "${peragent[@]}" --train-config lr_decay_every=4 \
       --train-config "init_from=$out/stage1-speed-$s.pt" --train-config freeze_init=true \
       "${dilation[@]}" "${speed[@]}" || exit 1
+    # the recipe with 20 learned hypotheses (winner-takes-all) in place of latent noise
+    hyp=(--model-config hypotheses=20)
+    train stage1-hypotheses "$s" "$stage_one" --no-interaction "${schedule[@]}" "${hyp[@]}" \
+      || exit 1
+    train twostage-hypotheses "$s" "$stage_two" "${peragent[@]}" "${hyp[@]}" \
+      --train-config lr_decay_every=4 --train-config "init_from=$out/stage1-hypotheses-$s.pt" \
+      --train-config freeze_init=true "${dilation[@]}" || exit 1
   done
 done

@@ -36,7 +36,11 @@ COLUMNS = (
     ("cvm", "CVM"),
     ("cvm-s", "CVM-S"),
     ("starnet", "StarNet (ours)"),
+    ("noise/starnet", "StarNet, latent noise (models/noise/)"),
 )
+# The StarNet models that sample latent noise (models/noise/, the ones shipped before the
+# learned hypotheses): the coverage curve is theirs, a hypotheses model predicts its K only.
+NOISE_COLUMN = "noise/starnet"
 
 
 def _source(column: str, dataset: str) -> dict:
@@ -93,7 +97,7 @@ def plan() -> list[dict]:
         for noise in ("gaussian", "sobol"):
             if (n, noise) != (20, "gaussian"):  # that one is the first table's cell
                 for ds in data.DATASETS:
-                    cell = {"column": "starnet", "dataset": ds, "pred_len": 12}
+                    cell = {"column": NOISE_COLUMN, "dataset": ds, "pred_len": 12}
                     cells.append({**cell, "samples": n, "noise": noise})
     for row, _ in ABLATION_ROWS:  # scripts/ablate_issue12.sh's checkpoints, where they exist
         for ds in ABLATION_SETS:
@@ -118,6 +122,8 @@ ABLATION_ROWS = (
     ("twostage", "two-stage: interaction on the frozen stage-one host, dilation"),
     ("twostage-nodilation", "two-stage without dilation augmentation"),
     ("twostage-speed", "two-stage, speed scaling in both stages"),
+    ("stage1-hypotheses", "two-stage, stage one alone, 20 learned hypotheses"),
+    ("twostage-hypotheses", "two-stage, 20 learned hypotheses in both stages, dilation"),
 )
 ABLATION_SETS = ("zara1", "eth")
 
@@ -290,6 +296,7 @@ def render(results: dict) -> str:
 
     out += transfer_table(results)
     out += coverage_table(results)
+    out += hypotheses_table(results)
     out += bfloat16_table(results)
     out += ablation_table(results)
 
@@ -356,10 +363,12 @@ def coverage_table(results: dict) -> list[str]:
     out = [
         "## Coverage: best-of-N as N grows, 12 steps",
         "",
-        "The StarNet column's models with N samples instead of 20, i.i.d. Gaussian noise and "
-        "quasi-random noise (`--noise sobol`: one scrambled Sobol sequence, shifted per track "
-        "and tick; engine/noise.py). A curve still falling at N = 200 means the model can "
-        "predict where people go but its 20 outputs do not cover it.",
+        "The latent-noise StarNet models (`models/noise/`) with N samples instead of 20, "
+        "i.i.d. Gaussian noise and quasi-random noise (`--noise sobol`: one scrambled Sobol "
+        "sequence, shifted per track and tick; engine/noise.py). A curve still falling at "
+        "N = 200 means the model can predict where people go but its 20 outputs do not cover "
+        "it. The last row is the StarNet column: 20 learned hypotheses, trained "
+        "winner-takes-all (model/starnet.py), in place of 20 draws.",
         "",
         "| N | noise | " + " | ".join(data.DATASETS) + " | average |",
         "|---|---|" + "---|" * (len(data.DATASETS) + 1),
@@ -367,16 +376,46 @@ def coverage_table(results: dict) -> list[str]:
     for n in COVERAGE_SAMPLES:
         for noise in ("gaussian", "sobol"):
             cells = [
-                _cell(results, column="starnet", dataset=ds, pred_len=12, samples=n, noise=noise)
+                _cell(results, column=NOISE_COLUMN, dataset=ds, pred_len=12, samples=n, noise=noise)
                 for ds in data.DATASETS
             ]
             out.append(_pair_row(f"{n} | {noise}", cells))
+    # a cell with ade_top1 is a weighted (learned-hypotheses) model's
+    learned = [_cell(results, column="starnet", dataset=ds, pred_len=12) for ds in data.DATASETS]
+    learned = [r if r is not None and "ade_top1" in r else None for r in learned]
+    out.append(_pair_row("20 | learned hypotheses", learned))
     out += [
         "",
-        "Commands: `" + command("starnet", "<set>", 12, samples=200, noise="sobol") + "`.",
+        "Commands: `" + command(NOISE_COLUMN, "<set>", 12, samples=200, noise="sobol") + "`.",
         "",
     ]
     return out
+
+
+def hypotheses_table(results: dict) -> list[str]:
+    """A model with learned hypotheses weights them: best-of-20 against its most probable
+    hypothesis alone (what a planner reading only the top one gets), where measured."""
+    cells = [_cell(results, column="starnet", dataset=ds, pred_len=12) for ds in data.DATASETS]
+    if not any(r is not None and "ade_top1" in r for r in cells):
+        return []
+    top1 = [
+        None if r is None or "ade_top1" not in r else {"ade": r["ade_top1"], "fde": r["fde_top1"]}
+        for r in cells
+    ]
+    return [
+        "## Learned hypotheses: the best of 20 and the most probable one, 12 steps",
+        "",
+        "The StarNet column's weights (`weights` [N, K] on the wire) rank its 20 hypotheses; "
+        "'most probable' scores each target's highest-weight hypothesis alone.",
+        "",
+        "| hypotheses scored | " + " | ".join(data.DATASETS) + " | average |",
+        "|---|" + "---|" * (len(data.DATASETS) + 1),
+        _pair_row("best of 20", cells),
+        _pair_row("most probable", top1),
+        "",
+        "Commands: the first table's (`--json` prints `ade_top1`, `fde_top1`).",
+        "",
+    ]
 
 
 def ablation_table(results: dict) -> list[str]:

@@ -34,30 +34,35 @@ def test_report_reruns_a_cell_whose_checkpoint_changed(tmp_path, data_root, monk
 
     monkeypatch.setattr(report, "run_evaluation", fake_evaluation)
     monkeypatch.chdir(tmp_path)
-    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "noise").mkdir(parents=True)
     ckpt = tmp_path / "models" / "starnet-eth.pt"
     ckpt.write_bytes(b"first")
+    (tmp_path / "models" / "noise" / "starnet-eth.pt").write_bytes(b"noise")
     results, md = tmp_path / "results.json", tmp_path / "EVALUATION.md"
-    run = dict(data_root=data_root, columns={"starnet"}, datasets={"eth"}, readme=tmp_path / "R.md")
+    columns = {"starnet", "noise/starnet"}
+    run = dict(data_root=data_root, columns=columns, datasets={"eth"}, readme=tmp_path / "R.md")
 
     report.run_report(results, md, **run)
     first = len(calls)
-    # 12 and 8 steps, obs 2 and 4, two rotations, dilations 2, 4, 8, 7 (N, noise) pairs and
-    # the bfloat16 step GEMM
-    assert first == 17
-    assert sorted(c["dilate"] for c in calls) == [1.0] * 14 + [2.0, 4.0, 8.0]
-    assert [c["decoder_gemm"] for c in calls].count("bfloat16") == 1
-    assert sorted((c["samples"], c["noise"]) for c in calls if c["samples"] != 20) == sorted(
+    starnet = [c for c in calls if c["model_path"] == "models/starnet-eth.pt"]
+    noise = [c for c in calls if c["model_path"] == "models/noise/starnet-eth.pt"]
+    # StarNet: 12 and 8 steps, obs 2 and 4, two rotations, dilations 2, 4, 8 and the
+    # bfloat16 step GEMM; the latent-noise model: 12 and 8 steps and 7 (N, noise) pairs
+    assert (len(starnet), len(noise), first) == (10, 9, 19)
+    assert sorted(c["dilate"] for c in starnet) == [1.0] * 7 + [2.0, 4.0, 8.0]
+    assert [c["decoder_gemm"] for c in starnet].count("bfloat16") == 1
+    assert all(c["samples"] == 20 for c in starnet)  # a hypotheses model predicts its 20
+    assert sorted((c["samples"], c["noise"]) for c in noise if c["samples"] != 20) == sorted(
         (n, k) for n in (50, 100, 200) for k in ("gaussian", "sobol")
     )
     report.run_report(results, md, **run)
     assert len(calls) == first  # nothing changed: nothing re-run
     ckpt.write_bytes(b"second")
     report.run_report(results, md, **run)
-    assert len(calls) == 2 * first  # a new checkpoint: its cells are re-run
+    assert len(calls) == first + len(starnet)  # a new checkpoint: its cells are re-run
     stored = json.loads(results.read_text())
     assert all(r["model_sha256"] for r in stored.values())
-    assert "| ADE | eth | – | – | – | 0.50 |" in md.read_text()
+    assert "| ADE | eth | – | – | – | 0.50 | 0.50 |" in md.read_text()
 
 
 def test_the_transfer_table_says_where_starnet_is_worse_than_its_lstm():
@@ -93,3 +98,16 @@ def test_the_ablation_table_says_whether_the_interaction_buys_five_percent():
     assert "zara1: the interaction lowers FDE by 2.0 %" in text and "does **not** meet" in text
     assert "eth: the interaction lowers FDE by 10.0 % against its own host: it meets" in text
     assert "| LSTM, constant lr | – | – | – | – |" in text
+
+
+def test_the_hypotheses_table_scores_the_most_probable_one_where_measured():
+    assert report.hypotheses_table({}) == []  # latent-noise models: no weights, no table
+    results = {}
+    for i, ds in enumerate(report.data.DATASETS):
+        r = {"ade": 0.2 + 0.01 * i, "fde": 0.4, "ade_top1": 0.5, "fde_top1": 1.0 + 0.1 * i}
+        results[report._key({"column": "starnet", "dataset": ds, "pred_len": 12})] = r
+    rows = report.hypotheses_table(results)
+    best = " | ".join(f"0.{20 + i} / 0.40" for i in range(5))
+    top1 = " | ".join(f"0.50 / {1 + 0.1 * i:.2f}" for i in range(5))
+    assert f"| best of 20 | {best} | 0.22 / 0.40 |" in rows
+    assert f"| most probable | {top1} | 0.50 / 1.20 |" in rows
