@@ -188,7 +188,12 @@ def train(
     "--dataset", type=click.Choice(DATASETS), required=True, help="Test set (its <set>/test split)."
 )
 @click.option("--data-root", default=None, help=DATA_ROOT_HELP)
-@click.option("--samples", default=20, show_default=True, type=click.IntRange(1), help="K.")
+@click.option(
+    "--samples",
+    default=None,
+    type=click.IntRange(1),
+    help="K (default: 20, or the model's K learned hypotheses).",
+)
 @click.option(
     "--pred-len",
     default=12,
@@ -613,7 +618,12 @@ def demo(
 )
 @click.option("--scene", default="demo/plaza", show_default=True, help="Scene in the stream.")
 @click.option("--tick", default=None, type=int, help="Tick in the stream [default: late].")
-@click.option("--samples", default=20, show_default=True, type=click.IntRange(1))
+@click.option(
+    "--samples",
+    default=None,
+    type=click.IntRange(1),
+    help="K (default: 20, or the model's K learned hypotheses).",
+)
 @click.option("--seed", default=0, show_default=True, type=int)
 def plot(out_png, model_path, dataset, index, data_root, stream_file, scene, tick, samples, seed):
     """Figure-3-style PNG of a dataset window or of a recorded prediction stream."""

@@ -151,6 +151,13 @@ class ModelConfig:
     # it reads one of K learned hypothesis codes instead (z_k, trained winner-takes-all), and a
     # weight head gives each agent a probability per hypothesis. Samples are then the K codes.
     hypotheses: int = _range(0, min=0, max=1024)
+    # The decoder's frame (issue 12, eth): "world", it reads and predicts displacements in
+    # metres, world axes; "heading", in each agent's frame at the decision tick: x along its
+    # last observed displacement, one unit = that displacement's length (at least
+    # frame_min_speed metres per tick). Walking on at the same speed is then (1, 0) at every
+    # step whatever the person's direction and speed (model/starnet.py decoder_frame).
+    decoder_frame: str = _range("world", choices=("world", "heading"))
+    frame_min_speed: float = _range(0.1, above=0.0, max=10.0)
 
     def __post_init__(self):
         _validate(self)
@@ -229,6 +236,11 @@ class TrainConfig:
             raise ConfigError(
                 f"interaction_dropout = {self.interaction_dropout}: expected 0 for a model "
                 "without an agent_feature (it silences that feature)"
+            )
+        if self.model.hypotheses and self.loss != "agent":
+            raise ConfigError(
+                f"loss = {self.loss!r}: learned hypotheses are trained on the per-agent "
+                "winner (loss = 'agent')"
             )
         if self.freeze_init and not self.init_from:
             raise ConfigError("freeze_init = true: expected init_from (a checkpoint to freeze)")

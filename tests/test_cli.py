@@ -90,7 +90,8 @@ def test_every_command_has_help_with_defaults():
         r = CliRunner().invoke(main, [name, "--help"])
         assert r.exit_code == 0 and cmd.help and len(cmd.help) > 20, name
     r = CliRunner().invoke(main, ["eval", "--help"])
-    assert re.search(r"\[default:\s+20[;\]]", r.output), r.output
+    assert "(default: 20, or the model's K learned hypotheses)" in " ".join(r.output.split())
+    assert re.search(r"\[default:\s+0[;\]]", r.output), r.output  # --seed
 
 
 def test_console_script_is_installed():

@@ -46,8 +46,9 @@ class DashboardConfig:
 def scene_view(p: Predictions, cfg: DashboardConfig) -> dict:
     """The JSON the page draws for one tick, rounded to centimetres.
 
-    Per track: id, position, mean path [T, 2], ``samples_drawn`` sampled paths, and 2σ
-    ellipses (centre, semi-axes, angle) at ``ellipse_steps``.
+    Per track: id, position, mean path [T, 2], ``samples_drawn`` sampled paths (the most
+    probable ones where the samples are weighted), and 2σ ellipses (centre, semi-axes, angle)
+    at ``ellipse_steps``.
     """
     tracks = []
     steps = [s for s in cfg.ellipse_steps if s < p.pred_len]
@@ -69,7 +70,13 @@ def scene_view(p: Predictions, cfg: DashboardConfig) -> dict:
             ],
         }
         if p.samples is not None:
-            track["samples"] = _r(p.samples[i, : cfg.samples_drawn])
+            # weighted samples (learned hypotheses): the most probable ones
+            drawn = (
+                slice(cfg.samples_drawn)
+                if p.weights is None
+                else np.argsort(-p.weights[i], kind="stable")[: cfg.samples_drawn]
+            )
+            track["samples"] = _r(p.samples[i, drawn])
         tracks.append(track)
     return {
         "scene": p.scene,

@@ -107,12 +107,22 @@ def sample_noise(
     raise ValueError(f"noise kind must be one of {NOISES}, got {kind!r}")
 
 
+def model_samples(model, requested: int | None = None) -> int:
+    """Samples per track for a model: its K learned hypotheses, else ``requested`` (20 if
+    None)."""
+    return model.cfg.hypotheses or requested or 20
+
+
 def decoder_latent(
     model, seed: int, keys: np.ndarray, ticks: np.ndarray, samples: int, kind: str = "gaussian"
 ) -> torch.Tensor:
     """The decoder's z [K, A, Z] for one decode: a model with learned hypotheses
     (ModelConfig.hypotheses) reads its K codes, whatever the keys; any other, keyed noise."""
     if model.cfg.hypotheses:
+        if kind != "gaussian":
+            raise ValueError(
+                f"noise = {kind!r}: this model decodes its learned hypotheses, not noise"
+            )
         if samples != model.cfg.hypotheses:
             raise ValueError(
                 f"samples = {samples}: this model predicts its {model.cfg.hypotheses} learned "

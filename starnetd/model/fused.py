@@ -27,9 +27,12 @@ from starnetd.model.starnet import (
     StarNet,
     State,
     bump,
+    from_frame,
     gaussian_fade,
+    heading_frame,
     max_by_group,
     sample_offsets,
+    to_frame,
 )
 
 # Set to 1 to decode through StarNet.rollout everywhere (slow; for debugging).
@@ -279,6 +282,8 @@ class FusedRollout:
         self.bump = model.cfg.hub_input == "bump"
         self.per_agent = model.per_agent
         self.gated = model.cfg.agent_feature == "bump-gated"
+        self.heading_frame = model.cfg.decoder_frame == "heading"
+        self.frame_min_speed = model.cfg.frame_min_speed
         if self.per_agent:
             self.crowd_embed_t = t(model.crowd_embed)  # [2, E]
             self.hub = _InferenceCell(model.hub_lstm, before=model.hub_embed)  # W2 folded in
@@ -365,6 +370,14 @@ class FusedRollout:
         samples, agents = z.shape[:2]
         rows, e, hd = samples * agents, q.shape[1], self.decoder.hidden
         streams = origin.shape[0]
+        # decoder_frame "heading": the decoder's dp inputs and outputs are in each agent's
+        # frame (model/starnet.py heading_frame); the head's output stays the next dp input,
+        # so the fold above holds, and each step maps it to the world once
+        frame = None
+        if self.heading_frame:
+            frame = heading_frame(dp, self.frame_min_speed)  # [A, 2]
+            dp = to_frame(dp, frame)
+            frame = frame.repeat(samples, 1)  # [R, 2]
         # Step 1 reads the observed q, dp and the encoder's h: the same for every sample, so
         # its share of the gates is one GEMM over the agents, broadcast to the samples.
         first_in = torch.cat([q, dp, enc_state[0]], dim=1)  # [A, q | dp | h]
@@ -419,7 +432,7 @@ class FusedRollout:
             decoder.activate()
             # W8 h as [2, Hd] @ h^T: measured twice as fast here as h @ W8^T's 2-column output
             step = torch.addmm(self.head_b_col, self.head_w, h.t(), out=dp_t).t()  # [R, 2]
-            p = torch.add(p, step, out=out_j)
+            p = torch.add(p, step if frame is None else from_frame(step, frame), out=out_j)
             if j + 1 == len(positions):
                 break
             torch.sub(p, row_origin, out=u)

@@ -40,6 +40,20 @@ Choices where the paper is ambiguous (also in README "Model"):
   a forked RNG: at step 0 the model *is* the same-seed LSTM (same host weights, same torch RNG
   after construction). "bump-gated" also scales f_a by exp(-mean_e d_a[e]^2 / 2), a Gaussian
   fade (bump alone fades as 1/D along directions nearly perpendicular to a far neighbour).
+* Learned hypotheses (ModelConfig.hypotheses = K). The decoder's z is one of K learned codes
+  instead of a noise draw, so every agent gets the same K hypotheses, each a trajectory of its
+  own; a weight head (an MLP on the encoder's detached hidden state at the decision tick) gives
+  each agent a probability per hypothesis. Trained winner-takes-all (research/train.py).
+  The codes and the head are part of the host: a no-interaction model shares them.
+* Decoder frame (ModelConfig.decoder_frame "heading"). The decoder reads and predicts each
+  agent's displacements in its frame at the decision tick: rotated so that its last observed
+  displacement dp^T points along x, scaled so that dp^T has length 1 (a person slower than
+  frame_min_speed per tick is scaled by that instead; one standing still keeps its dp's
+  direction, or x when dp^T = 0). Its first input is then (1, 0) for anyone walking, and
+  predicting "on at the same speed" is the same output for a slow walker heading north and a
+  fast one heading west: speed and heading no longer have to be learned from the data's
+  speeds and from random rotations. The encoder, the hub and the positions stay in the world
+  frame; only the decoder's dp inputs and outputs are mapped (two 2-D products per step).
 * Parameter count. Table 1's shapes with standard LSTM cells give 88,834 parameters, not the
   31.90K printed; ``count_parameters`` reports what we actually build.
 """
@@ -253,6 +267,10 @@ class StarNet(nn.Module):
         """
         samples, agents = z.shape[:2]
         streams = origin.shape[0]
+        frame = None
+        if self.cfg.decoder_frame == "heading":
+            frame = heading_frame(dp, self.cfg.frame_min_speed)  # [A, 2]
+            dp = to_frame(dp, frame)
         state = (_expand_samples(enc_state[0], samples), _expand_samples(enc_state[1], samples))
         q, dp, pos = (_expand_samples(x, samples) for x in (q, dp, pos))  # [K*A, .]
         z = z.reshape(samples * agents, -1)  # [K*A, Z]
@@ -264,10 +282,12 @@ class StarNet(nn.Module):
         hub = None
         if hub_state is not None:
             hub = (_expand_samples(hub_state[0], samples), _expand_samples(hub_state[1], samples))
+        if frame is not None:
+            frame = _expand_samples(frame, samples)  # [K*A, 2]
         out = []
         for j in range(pred_len):
-            step, state = self.decode_step(q, dp, z, state)
-            pos = pos + step
+            step, state = self.decode_step(q, dp, z, state)  # in the decoder's frame
+            pos = pos + (step if frame is None else from_frame(step, frame))
             out.append(pos)
             if j + 1 == pred_len:
                 break
@@ -408,6 +428,28 @@ class Encoded(NamedTuple):
         """Run a decoder with ``StarNet.rollout``'s signature on these leftovers."""
         *leading, host_origin, feature_keep = self
         return rollout(*leading, z, pred_len, host_origin=host_origin, feature_keep=feature_keep)
+
+
+def heading_frame(dp: torch.Tensor, min_speed: float) -> torch.Tensor:
+    """ModelConfig.decoder_frame "heading": each agent's frame as f = v (cos a, sin a), a the
+    direction of its last displacement dp [A, 2] (x where dp = 0) and v = max(|dp|,
+    min_speed) the length of one unit of the frame. -> [A, 2]"""
+    speed = torch.linalg.vector_norm(dp, dim=-1, keepdim=True)  # [A, 1]
+    unit = torch.where(speed > 1e-9, dp / speed.clamp(min=1e-9), torch.tensor([1.0, 0.0]))
+    return unit * speed.clamp(min=min_speed)
+
+
+def to_frame(x: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
+    """World vectors x [R, 2] into the frames f [R, 2]: R(a)^T x / v = (f . x, f x x) / v^2."""
+    fx, fy = frame[:, :1], frame[:, 1:]
+    scale = (fx * fx + fy * fy).reciprocal()
+    return torch.cat([fx * x[:, :1] + fy * x[:, 1:], fx * x[:, 1:] - fy * x[:, :1]], 1) * scale
+
+
+def from_frame(s: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
+    """Frame vectors s [R, 2] back to the world: v R(a) s, the inverse of ``to_frame``."""
+    fx, fy = frame[:, :1], frame[:, 1:]
+    return torch.cat([fx * s[:, :1] - fy * s[:, 1:], fy * s[:, :1] + fx * s[:, 1:]], 1)
 
 
 def bump(x: torch.Tensor) -> torch.Tensor:

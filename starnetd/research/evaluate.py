@@ -21,7 +21,7 @@ import torch
 from tqdm import tqdm
 
 from starnetd.engine.cpu import resolve_gemm_dtype
-from starnetd.engine.noise import decoder_latent
+from starnetd.engine.noise import decoder_latent, model_samples
 from starnetd.model.fused import select_rollout
 from starnetd.research import data
 from starnetd.research.batch import SceneBatch, collate, rotation_matrices
@@ -222,7 +222,7 @@ def run_evaluation(
     model_path=None,
     baseline: str | None = None,
     data_root=None,
-    samples: int = 20,
+    samples: int | None = None,
     pred_len: int = 12,
     obs_len: int = 8,
     seed: int = 0,
@@ -237,6 +237,7 @@ def run_evaluation(
 
     ``dilate`` = s applies ``data.dilate`` to every test recording first (the transfer test:
     people spread apart, each one's own motion unchanged); streaming replays the dilated files.
+    ``samples`` None: 20, or the model's K learned hypotheses.
     """
     from starnetd.config import EngineConfig
     from starnetd.model.checkpoint import load_model
@@ -249,6 +250,7 @@ def run_evaluation(
     )
     if baseline:
         name = baseline
+        samples = samples or 20
         metrics = evaluate_windows(
             windows,
             lambda b, k, t: predict_baseline(baseline, b, k, t, seed),
@@ -261,6 +263,7 @@ def run_evaluation(
     else:
         model, meta = load_model(model_path)
         name = str(model_path)
+        samples = model_samples(model, samples)
         if streaming:
             if rotation_deg:
                 raise ValueError("--rotate is for batch evaluation; drop --streaming")

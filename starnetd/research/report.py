@@ -101,7 +101,7 @@ def plan() -> list[dict]:
                     cells.append({**cell, "samples": n, "noise": noise})
     for row, _ in ABLATION_ROWS:  # scripts/ablate_issue12.sh's checkpoints, where they exist
         for ds in ABLATION_SETS:
-            for noise in ("gaussian", "sobol"):
+            for noise in _ablation_noises(row):
                 cells.append(
                     {"column": f"ablation/{row}", "dataset": ds, "pred_len": 12, "noise": noise}
                 )
@@ -126,6 +126,12 @@ ABLATION_ROWS = (
     ("twostage-hypotheses", "two-stage, 20 learned hypotheses in both stages, dilation"),
 )
 ABLATION_SETS = ("zara1", "eth")
+
+
+def _ablation_noises(row: str) -> tuple[str, ...]:
+    """A learned-hypotheses row decodes its codes: there is no noise to vary."""
+    return ("gaussian",) if "hypotheses" in row else ("gaussian", "sobol")
+
 
 # Coverage (issue 12): best-of-N as N grows; a curve still falling at 200 says the 20 outputs
 # miss where people go (coverage), not that the model cannot predict it.
@@ -432,6 +438,8 @@ def ablation_table(results: dict) -> list[str]:
     for row, what in ABLATION_ROWS:
         cells = [
             _pair(_cell(results, column=f"ablation/{row}", dataset=ds, pred_len=12, noise=noise))
+            if noise in _ablation_noises(row)
+            else "(no noise)"
             for ds in ABLATION_SETS
             for noise in ("gaussian", "sobol")
         ]

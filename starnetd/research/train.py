@@ -1,4 +1,6 @@
-"""Training with the variety (best-of-K) loss, random rotations and early stopping on val ADE.
+"""Training with the variety (best-of-K) loss, random rotations and early stopping on val ADE;
+a model with learned hypotheses trains them winner-takes-all and their weights
+(``hypothesis_loss``).
 
 Resumable: every epoch writes ``<run_dir>/last.pt`` (model, optimiser, RNG states, history), so a
 session stopped at any moment loses at most one epoch; the best-validation model is written to
@@ -55,8 +57,8 @@ def hypothesis_loss(
     pred [K, T, A, 2], logits [A, K] (``StarNet.hypothesis_logits``). Per target agent the
     winner is the hypothesis of least ADE; it gets (1 - relax) of the trajectory loss, the
     mean over all K the rest. The weight head learns to give the winner the most probability
-    (its input is detached: this term trains the head alone). -> (trajectory, ranking); the
-    loss trained is their sum.
+    (its input is detached, and train() clips its gradients apart: this term trains the head
+    alone). -> (trajectory, ranking); the loss trained is their sum.
     """
     tgt = batch.target
     diff = pred[:, :, tgt] - batch.future[: pred.shape[1], tgt]  # [K, T, At, 2]
@@ -92,6 +94,15 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
     if cfg.init_from:
         _init_from(model, Path(cfg.init_from), freeze=cfg.freeze_init)
     optim = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
+    trained = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    clip_groups = [
+        group
+        for group in (
+            [p for n, p in trained if not n.startswith(WEIGHT_HEAD)],
+            [p for n, p in trained if n.startswith(WEIGHT_HEAD)],
+        )
+        if group
+    ]
     rng = np.random.default_rng(cfg.seed)
     drop_rng = np.random.default_rng(cfg.seed + 1)  # interaction dropout only
     state = {
@@ -236,7 +247,10 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
                 loss = variety_loss(model(batch, z, cfg.pred_len), batch, cfg.loss)
             optim.zero_grad()
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            # apart: the weights' cross-entropy (log K at first) must not shrink the
+            # trajectories' step through a shared norm
+            for group in clip_groups:
+                torch.nn.utils.clip_grad_norm_(group, cfg.grad_clip)
             optim.step()
             running = 0.98 * running + 0.02 * loss.item() if i else loss.item()
             bar.set_postfix(loss=f"{running:.4f}")
@@ -253,6 +267,8 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
                 "seconds": epoch_s,
                 "cpu_seconds": epoch_cpu_s,
                 "lr": learning_rate(cfg, state["epoch"] - 1),
+                # the most probable hypothesis alone (learned hypotheses): is the head learning?
+                **{k: val[k] for k in ("ade_top1", "fde_top1") if k in val},
             }
         )
         improved = val["ade"] < state["best_ade"]
@@ -308,7 +324,9 @@ def learning_rate(cfg: TrainConfig, epoch: int) -> float:
 
 def _init_from(model: StarNet, path: Path, freeze: bool) -> None:
     """Copy every parameter of the checkpoint at ``path`` into ``model`` (a no-interaction
-    LSTM's are exactly StarNet's host); with ``freeze`` those are not trained. The checkpoint
+    LSTM's are exactly StarNet's host); with ``freeze`` those are not trained, but for the
+    hypotheses' weight head: the interaction changes the encoder states it reads and which
+    hypothesis wins, and it bends no trajectory (its input is detached). The checkpoint
     must be a part of the model: a parameter it has that the model lacks, or of another shape,
     is an error, not a silently partial start."""
     source, _ = load_model(path)
@@ -324,7 +342,7 @@ def _init_from(model: StarNet, path: Path, freeze: bool) -> None:
     with torch.no_grad():
         for name, value in theirs.items():
             mine[name].copy_(value)
-            mine[name].requires_grad_(not freeze)
+            mine[name].requires_grad_(not freeze or name.startswith(WEIGHT_HEAD))
     log.info(
         "initialised %d of %d parameter tensors from %s%s",
         len(theirs),
@@ -332,6 +350,9 @@ def _init_from(model: StarNet, path: Path, freeze: bool) -> None:
         path,
         " (frozen)" if freeze else "",
     )
+
+
+WEIGHT_HEAD = "weight_head."
 
 
 # Budget knobs may change between resumes; everything else defines the run.

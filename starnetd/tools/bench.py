@@ -230,40 +230,42 @@ def checkpoint_figures(
     paths, sizes=(10, 50, 100, 200), warm: int = 10, measured: int = 40, threads: int = 2
 ) -> dict:
     """Issue 12's cost bar: the median steady-state tick of each checkpoint at each size, the
-    checkpoints taking one tick each in turn (the machine's drift falls on all alike), each
+    checkpoints taking one tick each in turn (the machine's drift falls on all alike, and each
+    tick finds its caches evicted by the others': higher figures than one scene alone), each
     with its own samples (20, or its K learned hypotheses). The first path is the reference:
-    ``ratio`` is each one's tick over the first's."""
+    ``ratio`` is each one's tick over the first's. Checkpoints of the streaming engine only
+    (with a hub), at the engine's obs_len and pred_len."""
     from starnetd.model.checkpoint import load_model
 
     torch.set_num_threads(threads)
+    from starnetd.engine.noise import model_samples
+
     runs = {}
-    for path in paths:
+    for i, path in enumerate(paths):  # by position: the same path twice is a noise check
         model, _ = load_model(path)
-        samples = model.cfg.hypotheses or 20
         for n in sizes:
-            engine = SceneEngine(model, EngineConfig(samples=samples, max_tracks=n))
-            runs[path, n] = (WalkerScene(n, seed=0), engine, [])
+            engine = SceneEngine(model, EngineConfig(samples=model_samples(model), max_tracks=n))
+            runs[i, n] = (WalkerScene(n, seed=0), engine, [])
     for k in range(warm + measured):
         for scene, engine, times in runs.values():
             seconds, result = _timed_push(scene, engine, k)
             assert result.accepted and (k < 2 or result.predictions), result.detail
             times.append(seconds)
-    tick = {
-        str(path): {n: 1e3 * statistics.median(runs[path, n][2][warm:]) for n in sizes}
-        for path in paths
-    }
-    first = tick[str(paths[0])]
+    tick = [
+        {n: 1e3 * statistics.median(runs[i, n][2][warm:]) for n in sizes} for i in range(len(paths))
+    ]
     return {
         "cpu": cpu_info(),
         "threads": threads,
+        "checkpoints": [str(p) for p in paths],
         "tick_ms": tick,
-        "ratio": {p: {n: t[n] / first[n] for n in sizes} for p, t in tick.items()},
+        "ratio": [{n: t[n] / tick[0][n] for n in sizes} for t in tick],
     }
 
 
 def format_checkpoints(r: dict) -> str:
-    paths = list(r["tick_ms"])
-    sizes = list(r["tick_ms"][paths[0]])
+    paths = r["checkpoints"]
+    sizes = list(r["tick_ms"][0])
     lines = [
         f"Median tick, one scene of N walkers, {r['threads']} threads, checkpoints in turn; "
         f"{cpu_line(r['cpu'])}",
@@ -271,16 +273,15 @@ def format_checkpoints(r: dict) -> str:
         "| checkpoint | " + " | ".join(f"N = {n}" for n in sizes) + " |",
         "|---|" + "---|" * len(sizes),
     ]
-    for p in paths:
+    for i, p in enumerate(paths):
         cells = [
-            f"{r['tick_ms'][p][n]:.2f} ms"
-            + ("" if p == paths[0] else f" ({r['ratio'][p][n]:.2f} ×)")
+            f"{r['tick_ms'][i][n]:.2f} ms" + ("" if i == 0 else f" ({r['ratio'][i][n]:.2f} ×)")
             for n in sizes
         ]
         lines.append(f"| `{p}` | " + " | ".join(cells) + " |")
     if 100 in sizes:
-        for p in paths[1:]:
-            ratio = r["ratio"][p][100]
+        for i, p in enumerate(paths[1:], start=1):
+            ratio = r["ratio"][i][100]
             lines.append(
                 f"\nN = 100: `{p}` costs {ratio:.2f} × `{paths[0]}`: "
                 f"{'within' if ratio <= 1.25 else '**beyond**'} issue 12's 1.25 ×."
@@ -477,11 +478,12 @@ def tier_figures(model_path: str = "models/best.pt", n: int = 100, repeats: int 
     """Bytes per tick of each prediction tier for one scene of n walkers, predicted by the
     shipped model (K = 20, T = 12): median encode and decode µs, and the compact tier's
     largest error against the float32 samples, in metres."""
+    from starnetd.engine.noise import model_samples
     from starnetd.model.checkpoint import load_model
     from starnetd.wire.messages import TIERS, decode_predictions, encode_predictions
 
     model, meta = load_model(model_path)
-    engine = SceneEngine(model, EngineConfig(samples=20, max_tracks=n))
+    engine = SceneEngine(model, EngineConfig(samples=model_samples(model), max_tracks=n))
     scene = WalkerScene(n, seed=3)
     for k in range(meta["obs_len"] + 1):
         result = engine.push(*scene.frame(k))
@@ -496,6 +498,7 @@ def tier_figures(model_path: str = "models/best.pt", n: int = 100, repeats: int 
         history_len=pred.history_len,
         positions=pred.positions,
         samples=pred.samples,
+        weights=pred.weights,  # [N, K] for a model with learned hypotheses: on the wire too
     )
     out: dict = {
         "model": model_path,

@@ -26,6 +26,7 @@ import numpy as np
 from starnetd.client import Client
 from starnetd.config import DaemonConfig, EngineConfig, ZenohConfig
 from starnetd.dashboard import Dashboard
+from starnetd.engine.noise import model_samples
 from starnetd.model.checkpoint import load_model
 from starnetd.research import data
 from starnetd.serve.daemon import Daemon
@@ -198,7 +199,7 @@ def run_demo(
     cfg = DaemonConfig(
         model_path=str(model_path),
         instance=INSTANCE,
-        engine=EngineConfig(seed=seed),
+        engine=EngineConfig(seed=seed, samples=model_samples(model)),
         zenoh=ZenohConfig(mode="peer", listen=(endpoint,)),
     )
     daemon = Daemon(

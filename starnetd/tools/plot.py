@@ -170,13 +170,19 @@ def plot_scene(
 
 
 def plot_window(
-    path, model_path, dataset: str, data_root, index: int, samples: int = 20, seed: int = 0
+    path,
+    model_path,
+    dataset: str,
+    data_root,
+    index: int,
+    samples: int | None = None,
+    seed: int = 0,
 ) -> Path:
     """A standard ETH/UCY test window (``starnetd eval``'s windows, in order) through a
     checkpoint: observed ticks, K samples and the ground-truth future of every decoded agent."""
     import torch
 
-    from starnetd.engine.noise import decoder_latent
+    from starnetd.engine.noise import decoder_latent, model_samples
     from starnetd.model.checkpoint import load_model
     from starnetd.model.fused import select_rollout
     from starnetd.research import data
@@ -193,6 +199,7 @@ def plot_window(
         )
     w = windows[index]
     batch = collate([w])
+    samples = model_samples(model, samples)  # None: 20, or the model's K hypotheses
     z = decoder_latent(model, seed, batch.agent_key, batch.agent_tick, samples)
     with torch.no_grad():
         pred = model(

@@ -39,6 +39,23 @@ CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
 
 
+def test_scene_view_draws_the_most_probable_of_weighted_samples():
+    K, T, N = 6, 12, 2
+    samples = np.arange(K, dtype=np.float32).reshape(K, 1, 1, 1) * np.ones((K, T, N, 2))
+    weights = np.array([[0.1, 0.05, 0.4, 0.05, 0.3, 0.1], [1, 0, 0, 0, 0, 0]])
+    fields = dict(scene="s", tick=3, stamp_s=1.2, dt_s=0.4, model_id="m", ids=[1, 2])
+    p = decode_predictions(
+        encode_predictions(
+            **fields, history_len=[8, 8], positions=np.zeros((N, 2)), samples=samples,
+            weights=weights,
+        )
+    )  # fmt: skip
+    view = scene_view(p, DashboardConfig(samples_drawn=3))
+    # sample k is the constant path k: which were drawn, most probable first
+    assert [s[0][0] for s in view["tracks"][0]["samples"]] == [2, 4, 0]
+    assert [s[0][0] for s in view["tracks"][1]["samples"]] == [0, 1, 2]
+
+
 def test_scene_view_ellipses_are_the_2_sigma_axes_of_each_covariance():
     rng = np.random.default_rng(0)
     K, T, N = 50, 12, 3

@@ -408,9 +408,12 @@ def test_replay_equals_batch_for_the_transfer_variants(zara1_test, kw, every):
 
 @pytest.mark.slow
 def test_replay_equals_batch_with_learned_hypotheses_and_their_weights(zara1_test):
-    """Issue 12: a model with K learned hypotheses streams the batch model's K trajectories
-    and its weights [N, K] (non-negative, rows summing to 1) to 1e-5."""
-    model = _variant(11, host_frame="agent", hub_input="bump", agent_feature="bump", hypotheses=20)
+    """Issue 12: a model with K learned hypotheses, decoding in the heading frame, streams the
+    batch model's K trajectories and its weights [N, K] (non-negative, rows summing to 1) to
+    1e-5."""
+    model = _variant(
+        11, host_frame="agent", agent_feature="bump", hypotheses=20, decoder_frame="heading"
+    )
     with torch.no_grad():  # an untrained head gives nearly flat weights: make them differ
         model.weight_head[-1].weight.normal_(0, 1.0)
     preds = replay_recording(
@@ -424,10 +427,10 @@ def test_replay_equals_batch_with_learned_hypotheses_and_their_weights(zara1_tes
             batch_weights = model.hypothesis_weights(model.encode(collate([w])).enc_state[0])
         streamed = streamed_weights(preds, w)  # [A, K]
         assert streamed.min() >= 0 and np.allclose(streamed.sum(1), 1, atol=1e-6)
+        assert float(streamed.max()) > 2 / 20  # the head decides: not all 1 / K
         worst_weights = max(worst_weights, float(np.abs(batch_weights.numpy() - streamed).max()))
     assert worst_samples < 1e-5, worst_samples
     assert worst_weights < 1e-5, worst_weights
-    assert float(streamed.max()) > 2 / 20  # the weights are not all 1 / K
 
 
 def test_a_bridged_gap_reads_as_the_interpolated_positions_for_a_per_agent_model():

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from starnetd.config import ModelConfig
-from starnetd.engine.noise import sample_noise
+from starnetd.engine.noise import decoder_latent, sample_noise
 from starnetd.model import fused as fused_module
 from starnetd.model.checkpoint import load_model
 from starnetd.model.fused import (
@@ -25,7 +25,7 @@ MODELS = Path(__file__).resolve().parents[2] / "models"
 
 def _both(model, b, samples=6, pred_len=12, seed=0):
     """-> (fused, reference) predictions [K, T, A, 2] of the same batch and noise."""
-    z = sample_noise(seed, b.agent_key, b.agent_tick, samples, model.cfg.noise_dim)
+    z = decoder_latent(model, seed, b.agent_key, b.agent_tick, samples)
     with torch.no_grad():
         fused = model(b, z, pred_len, rollout=select_rollout(model, fused=True))
         reference = model(b, z, pred_len, rollout=select_rollout(model, fused=False))
@@ -119,6 +119,11 @@ VARIANTS = {
     "per-agent-linear-hub": ModelConfig(host_frame="agent", agent_feature="bump"),
     "bump-gated": ModelConfig(
         host_frame="agent", hub_input="bump", agent_feature="bump-gated", agent_embed=8
+    ),
+    "heading-lstm": ModelConfig(interaction=False, decoder_frame="heading"),
+    "heading-stream": ModelConfig(decoder_frame="heading", frame_min_speed=0.3),
+    "heading-per-agent-hypotheses": ModelConfig(
+        host_frame="agent", agent_feature="bump", decoder_frame="heading", hypotheses=6
     ),
 }
 

@@ -394,3 +394,38 @@ def test_short_training_of_the_hypothesis_loss_lowers_it(zara1_test):
     total = trajectory + ranking
     assert np.mean(total[-5:]) < 0.85 * np.mean(total[:5]), (trajectory, ranking)
     assert np.mean(trajectory[-5:]) < 0.75 * np.mean(trajectory[:5]), trajectory
+
+
+# ---- the heading decoder frame (issue 12: eth) -----------------------------------------------
+
+
+def test_the_heading_frame_maps_each_last_displacement_to_one_along_x():
+    from starnetd.model.starnet import from_frame, heading_frame, to_frame
+
+    dp = torch.tensor([[0.3, 0.4], [-2.0, 0.0], [0.0, 0.01], [0.0, 0.0]])
+    frame = heading_frame(dp, min_speed=0.1)
+    expected = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.1, 0.0], [0.0, 0.0]])
+    torch.testing.assert_close(to_frame(dp, frame), expected, atol=1e-6, rtol=0)
+    x = torch.randn(4, 2)
+    torch.testing.assert_close(from_frame(to_frame(x, frame), frame), x, atol=1e-5, rtol=0)
+    assert torch.equal(frame[3], torch.tensor([0.1, 0.0]))  # standing still: x, min speed
+
+
+def test_a_heading_frame_decoder_that_always_says_one_along_x_is_constant_velocity(zara1_test):
+    """The frame's point: "walk on as now" is one output for every heading and speed."""
+    torch.manual_seed(14)
+    model = StarNet(ModelConfig(interaction=False, decoder_frame="heading")).eval()
+    with torch.no_grad():
+        model.head.weight.zero_()
+        model.head.bias.copy_(torch.tensor([1.0, 0.0]))
+    b = collate(data.windows(zara1_test)[40:60])
+    pred = _predict(model, b)  # [K, T, A, 2]
+    last = b.obs[-1, b.agent_ped]  # [A, 2]
+    dp = last - b.obs[-2, b.agent_ped]
+    steps = torch.arange(1, 13, dtype=torch.float32).view(1, 12, 1, 1)
+    cvm = last + steps * dp  # [1, T, A, 2]
+    walking = torch.linalg.vector_norm(dp, dim=-1) >= model.cfg.frame_min_speed
+    assert int(walking.sum()) > 20
+    torch.testing.assert_close(
+        pred[:, :, walking], cvm[:, :, walking].expand_as(pred[:, :, walking]), atol=1e-4, rtol=0
+    )

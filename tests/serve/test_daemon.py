@@ -274,7 +274,8 @@ def test_predictions_of_a_model_with_learned_hypotheses_carry_its_weights(tmp_pa
     model_path = _hypothesis_checkpoint(tmp_path / "hypotheses.pt")
     endpoint = loopback_endpoint()
     config = tmp_path / "starnetd.toml"
-    config.write_text("lossless = true\nscene_idle_s = 3600\n")
+    # float32: compared with an offline float32 engine (on an AMX CPU "auto" is bfloat16)
+    config.write_text('lossless = true\nscene_idle_s = 3600\n[engine]\ndecoder_gemm = "float32"\n')
     proc = start_daemon(
         "--model", str(model_path), "--listen", endpoint, "--instance", "h1", "--config",
         str(config),

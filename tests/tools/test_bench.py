@@ -242,8 +242,8 @@ def test_checkpoints_are_timed_side_by_side_with_their_own_samples(tmp_path):
     save_model(new, model, dt_s=0.4, obs_len=8, pred_len=12, min_obs=2)
     old = "models/starnet-zara1.pt"
     r = checkpoint_figures([old, str(new)], sizes=(5, 100), warm=2, measured=2, threads=1)
-    assert set(r["tick_ms"]) == {old, str(new)} and r["ratio"][old] == {5: 1.0, 100: 1.0}
-    assert all(t > 0 for t in r["tick_ms"][str(new)].values())
+    assert r["checkpoints"] == [old, str(new)] and r["ratio"][0] == {5: 1.0, 100: 1.0}
+    assert all(t > 0 for t in r["tick_ms"][1].values())
     table = format_checkpoints(r)
     assert f"N = 100: `{new}` costs" in table and "issue 12's 1.25 ×" in table
 
