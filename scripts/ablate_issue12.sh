@@ -55,5 +55,11 @@ for set in "${@:-zara1 eth}"; do
     train twostage-hypotheses "$s" "$stage_two" "${peragent[@]}" "${hyp[@]}" \
       --train-config lr_decay_every=4 --train-config "init_from=$out/stage1-hypotheses-$s.pt" \
       --train-config freeze_init=true "${dilation[@]}" || exit 1
+    # and with the heading / speed decoder frame (eth's case: ModelConfig.decoder_frame)
+    heading=(--model-config decoder_frame=heading)
+    train stage1-hypotheses-heading "$s" "$stage_one" --no-interaction "${schedule[@]}" \
+      "${hyp[@]}" "${heading[@]}" || exit 1
+    train stage1-hypotheses-heading-speed "$s" "$stage_one" --no-interaction "${schedule[@]}" \
+      "${hyp[@]}" "${heading[@]}" "${speed[@]}" || exit 1
   done
 done

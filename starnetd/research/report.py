@@ -124,6 +124,11 @@ ABLATION_ROWS = (
     ("twostage-speed", "two-stage, speed scaling in both stages"),
     ("stage1-hypotheses", "two-stage, stage one alone, 20 learned hypotheses"),
     ("twostage-hypotheses", "two-stage, 20 learned hypotheses in both stages, dilation"),
+    ("stage1-hypotheses-heading", "stage one, 20 hypotheses, heading / speed decoder frame"),
+    (
+        "stage1-hypotheses-heading-speed",
+        "stage one, 20 hypotheses, heading / speed decoder frame, speed scaling",
+    ),
 )
 ABLATION_SETS = ("zara1", "eth")
 
