@@ -1,0 +1,66 @@
+"""The daemon's ROS 2 side hands each tick to its node with the weights in the node's layout."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+
+import numpy as np
+
+from starnetd.config import Ros2Config
+from starnetd.serve.ros2_side import Ros2Side
+from starnetd.wire.messages import summarize
+
+
+class RecordingNode:
+    """Stands in for starnetd.ros2.Ros2Node: keeps what publish() was given."""
+
+    node_fqn = "/recording"
+
+    def __init__(self):
+        self.published: list[tuple] = []
+
+    def publish(self, scene, ids, positions, samples, mean, stamp_s, dt_s, **kw):
+        self.published.append((scene, samples, mean, kw))
+
+    def forget_scene(self, scene):
+        pass
+
+    def close(self):
+        pass
+
+
+def side_with(node: RecordingNode) -> Ros2Side:
+    """A Ros2Side whose node is ``node`` (its __init__ opens rmw_zenoh endpoints)."""
+    side = Ros2Side.__new__(Ros2Side)
+    side.cfg, side.node, side.counters = Ros2Config(), node, Counter()
+    side._waiting, side._forget, side._cond, side._stopping = {}, set(), threading.Condition(), False
+    side._thread = threading.Thread(target=side._work, daemon=True)
+    side._thread.start()
+    return side
+
+
+def test_weighted_samples_reach_the_node_as_k_by_n_with_a_weighted_mean():
+    rng = np.random.default_rng(0)
+    K, T, N = 5, 12, 3
+    samples = rng.normal(size=(K, T, N, 2)).astype(np.float32)
+    weights = rng.dirichlet(np.ones(K), size=N)  # [N, K], as on the wire
+    fields = dict(ids=[1, 2, 3], positions=np.zeros((N, 2)), samples=samples, weights=weights)
+    fields.update(stamp_s=1.2, dt_s=0.4)
+    node = RecordingNode()
+    side = side_with(node)
+    try:
+        side.offer("s", fields, None)
+        deadline = time.monotonic() + 30
+        while not node.published:
+            assert time.monotonic() < deadline, side.counters
+            time.sleep(0.01)
+    finally:
+        side.close()
+    scene, got_samples, mean, kw = node.published[0]
+    assert scene == "s" and got_samples is samples
+    np.testing.assert_array_equal(kw["weights"], weights.T)  # [K, N], the node's layout
+    np.testing.assert_allclose(mean, summarize(samples, weights)[0], atol=1e-6)
+    assert np.abs(mean - summarize(samples)[0]).max() > 1e-3  # the weights did weigh
+    assert side.counters["published"] == 1
