@@ -35,7 +35,8 @@ def side_with(node: RecordingNode) -> Ros2Side:
     """A Ros2Side whose node is ``node`` (its __init__ opens rmw_zenoh endpoints)."""
     side = Ros2Side.__new__(Ros2Side)
     side.cfg, side.node, side.counters = Ros2Config(), node, Counter()
-    side._waiting, side._forget, side._cond, side._stopping = {}, set(), threading.Condition(), False
+    side._waiting, side._forget, side._stopping = {}, set(), False
+    side._cond = threading.Condition()
     side._thread = threading.Thread(target=side._work, daemon=True)
     side._thread.start()
     return side
