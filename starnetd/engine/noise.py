@@ -108,9 +108,12 @@ def sample_noise(
 
 
 def model_samples(model, requested: int | None = None) -> int:
-    """Samples per track for a model: its K learned hypotheses, else ``requested`` (20 if
-    None)."""
-    return model.cfg.hypotheses or requested or 20
+    """Samples per track: ``requested``, or when None the model's K learned hypotheses (20
+    for a model that samples noise). A request a hypotheses model cannot meet fails later, in
+    ``decoder_latent``, with the reason."""
+    if requested is not None:
+        return requested
+    return model.cfg.hypotheses or 20
 
 
 def decoder_latent(

@@ -46,3 +46,13 @@ def test_sobol_noise_covers_each_dimension_more_evenly_than_iid_draws():
     ks_iid, ks_quasi = _ks(iid).mean(), _ks(quasi).mean()
     assert ks_quasi < 0.5 * ks_iid, (ks_quasi, ks_iid)
     assert np.isfinite(quasi).all()
+
+
+def test_samples_default_to_the_models_hypotheses_and_a_request_is_kept():
+    from starnetd.config import ModelConfig
+    from starnetd.engine.noise import model_samples
+    from starnetd.model.starnet import StarNet
+
+    hypotheses, noise = StarNet(ModelConfig(hypotheses=6)), StarNet(ModelConfig())
+    assert (model_samples(hypotheses), model_samples(noise)) == (6, 20)
+    assert (model_samples(hypotheses, 20), model_samples(noise, 50)) == (20, 50)
