@@ -19,6 +19,10 @@ starnet_minutes=${STARNET_MINUTES:-35}
 hypotheses=${HYPOTHESES:-0}
 model_flags=()
 [ "$hypotheses" -gt 0 ] && model_flags=(--model-config "hypotheses=$hypotheses" --samples "$hypotheses")
+# HEADING=1: both stages decode in the heading / speed frame (ModelConfig.decoder_frame);
+# SPEED=1: both stages train with speed-scaling augmentation (scale_prob 0.5, scale_max 1.6)
+[ "${HEADING:-0}" = 1 ] && model_flags+=(--model-config decoder_frame=heading)
+[ "${SPEED:-0}" = 1 ] && model_flags+=(--train-config scale_prob=0.5 --train-config scale_max=1.6)
 mkdir -p "$out_dir"
 
 stage() {  # name test-set minutes [train flags]
