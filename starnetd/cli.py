@@ -18,6 +18,13 @@ DATASETS = ["eth", "hotel", "univ", "zara1", "zara2"]  # data.DATASETS, without 
 
 log = logging.getLogger("starnetd")
 
+# eval and plot: a hypotheses model predicts its own K (engine/noise.py model_samples)
+SAMPLES_OPTION = click.option(
+    "--samples",
+    default=None,
+    type=click.IntRange(1),
+    help="K (default: 20, or the model's K learned hypotheses).",
+)
 DATA_ROOT_HELP = (
     "ETH/UCY root (<set>/<split>/*.txt); default $STARNET_DATA, else ../shared/data/eth_ucy"
 )
@@ -188,12 +195,7 @@ def train(
     "--dataset", type=click.Choice(DATASETS), required=True, help="Test set (its <set>/test split)."
 )
 @click.option("--data-root", default=None, help=DATA_ROOT_HELP)
-@click.option(
-    "--samples",
-    default=None,
-    type=click.IntRange(1),
-    help="K (default: 20, or the model's K learned hypotheses).",
-)
+@SAMPLES_OPTION
 @click.option(
     "--pred-len",
     default=12,
@@ -618,12 +620,7 @@ def demo(
 )
 @click.option("--scene", default="demo/plaza", show_default=True, help="Scene in the stream.")
 @click.option("--tick", default=None, type=int, help="Tick in the stream [default: late].")
-@click.option(
-    "--samples",
-    default=None,
-    type=click.IntRange(1),
-    help="K (default: 20, or the model's K learned hypotheses).",
-)
+@SAMPLES_OPTION
 @click.option("--seed", default=0, show_default=True, type=int)
 def plot(out_png, model_path, dataset, index, data_root, stream_file, scene, tick, samples, seed):
     """Figure-3-style PNG of a dataset window or of a recorded prediction stream."""

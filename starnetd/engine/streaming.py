@@ -418,8 +418,9 @@ class SceneEngine:
         used_t = torch.from_numpy(used)
         keys = np.array([tracks[i].key for i in decoded], dtype=np.uint64)
         z = decoder_latent(model, cfg.seed, keys, np.full(len(decoded), T), cfg.samples, cfg.noise)
+        h_row = h[row]  # [D, Hd]: the rollout's and the weight head's
         samples = select_rollout(model, self.fused, self.step_dtype)(
-            (h[row], c[row]),
+            (h_row, c[row]),
             q[row],
             dp[row],
             pos[torch.from_numpy(decoded)],
@@ -432,7 +433,7 @@ class SceneEngine:
             cfg.pred_len,
             host_origin=o.reshape(n * L, 2)[row] if self._agent_frame else None,
         )
-        weights = model.hypothesis_weights(h[row]).numpy() if model.cfg.hypotheses else None
+        weights = model.hypothesis_weights(h_row).numpy() if model.cfg.hypotheses else None
         return TickPrediction(
             scene_tick=T,
             stamp_s=T * cfg.dt_s,
