@@ -194,30 +194,35 @@ def summarize(
     as (xx, xy, yy): the (weighted) mean and the covariance about it, normalised by the weights'
     sum (by K without weights).
 
-    Unweighted float32 samples (the engine's) are summarised in float32: about the mean the
-    products lose nothing the float32 wire keeps (measured: 2e-7 m^2 from float64 at 200 m from
-    the origin), in half the time of float64 (the encode of a tick is on the latency path)."""
+    float32 samples (the engine's) are summarised in float32, as offsets from the first sample:
+    offsets of a few metres keep digits that sums of positions 200 m from the origin lose
+    (measured: mean within 8e-6 m and covariance within 6e-7 m^2 of float64 there, against
+    4e-5 m for float32 sums of positions), in a third of the time of float64 (the encode of a
+    tick is on the latency path)."""
+    s = np.asarray(samples)
+    dtype = np.float32 if s.dtype == np.float32 else np.float64
+    s = s.astype(dtype, copy=False)
+    ref = s[0]  # [T, N, 2]
+    d = s - ref  # [K, T, N, 2]
     if weights is None:
-        s = np.asarray(samples)
-        if s.dtype != np.float32:
-            s = s.astype(np.float64)
-        mean = s.mean(axis=0)  # [T, N, 2]
-        d = s - mean  # [K, T, N, 2]
+        offset = d.mean(axis=0)  # [T, N, 2]
+        d -= offset
         squares = np.square(d).mean(axis=0)  # [T, N, 2]: xx, yy
-        cov = np.empty((*mean.shape[:2], 3), dtype=s.dtype)  # [T, N, 3]
-        cov[..., 0], cov[..., 2] = squares[..., 0], squares[..., 1]
-        cov[..., 1] = (d[..., 0] * d[..., 1]).mean(axis=0)
+        cross = (d[..., 0] * d[..., 1]).mean(axis=0)  # [T, N]
     else:
-        s = np.asarray(samples, dtype=np.float64)
-        w = np.asarray(weights, dtype=np.float64).T  # [N, K] -> [K, N]
-        w = (w / w.sum(axis=0, keepdims=True))[:, None, :]  # [K, 1, N], each track's sum 1
-        mean = (w[..., None] * s).sum(axis=0)  # [T, N, 2]
-        d = s - mean
-        dx, dy = d[..., 0], d[..., 1]
-        cov = np.stack(
-            [(w * dx * dx).sum(axis=0), (w * dx * dy).sum(axis=0), (w * dy * dy).sum(axis=0)], -1
-        )  # [T, N, 3]
-    return mean.transpose(1, 0, 2), cov.transpose(1, 0, 2)
+        w = np.asarray(weights, dtype=np.float64)  # [N, K]
+        w = (w / w.sum(axis=1, keepdims=True)).astype(dtype)  # each track's sum 1
+        # [K, 1, N, 2], each weight for x and y: contiguous, so numpy's loops run over N * 2
+        # (a [K, 1, N, 1] operand took about 6 times as long)
+        w = np.repeat(w.T, 2, axis=1).reshape(s.shape[0], 1, s.shape[2], 2)
+        offset = (w * d).sum(axis=0)
+        d -= offset
+        weighted = w * d
+        squares = (weighted * d).sum(axis=0)
+        cross = (weighted[..., 0] * d[..., 1]).sum(axis=0)
+    cov = np.empty((*offset.shape[:2], 3), dtype=dtype)  # [T, N, 3]
+    cov[..., 0], cov[..., 1], cov[..., 2] = squares[..., 0], cross, squares[..., 1]
+    return (ref + offset).transpose(1, 0, 2), cov.transpose(1, 0, 2)
 
 
 def encode_predictions(*, tier: str = "full", track=None, **fields) -> bytes:

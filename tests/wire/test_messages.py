@@ -323,8 +323,9 @@ def test_summary_equals_numpy_mean_and_cov():
             ref = np.cov(samples[:, t, n, :].T, bias=True)  # [2, 2], divided by K
             np.testing.assert_allclose(mean[n, t], samples[:, t, n].mean(axis=0), atol=1e-12)
             np.testing.assert_allclose(cov[n, t], [ref[0, 0], ref[0, 1], ref[1, 1]], atol=1e-12)
-            np.testing.assert_allclose(decoded.cov[n, t], cov[n, t], rtol=1e-6, atol=1e-7)
-            np.testing.assert_allclose(decoded.mean[n, t], mean[n, t], rtol=1e-6, atol=1e-7)
+            # the encoder summarises the float32 samples in float32: a few float32 ulps
+            np.testing.assert_allclose(decoded.cov[n, t], cov[n, t], rtol=1e-6, atol=5e-7)
+            np.testing.assert_allclose(decoded.mean[n, t], mean[n, t], rtol=1e-6, atol=5e-7)
 
 
 def test_large_messages_round_trip():
@@ -458,6 +459,21 @@ def test_weights_travel_and_weight_the_summary():
     with pytest.raises(MessageError) as info:
         decode_predictions(msgpack.packb(m, use_bin_type=True))
     assert info.value.reason == "bad_value" and info.value.field == "weights"
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_float32_summary_keeps_its_digits_far_from_the_origin(weighted):
+    """The engine's float32 samples are summarised in float32; 200 m from the origin (a float32
+    ulp there is 1.5e-5 m) the mean and covariance stay within a float32 rounding of the float64
+    summary, where sums of positions there lose about 4e-5 m."""
+    rng = np.random.default_rng(5)
+    samples = (rng.normal(size=(20, 12, 50, 2)) + [200.0, -150.0]).astype(np.float32)
+    weights = rng.random((50, 20)) if weighted else None
+    mean, cov = summarize(samples, weights)
+    assert mean.dtype == cov.dtype == np.float32
+    mean64, cov64 = summarize(samples.astype(np.float64), weights)
+    assert np.abs(mean - mean64).max() < 1.6e-5
+    assert np.abs(cov - cov64).max() < 2e-6
 
 
 def test_instance_is_optional_and_step_stamps_follow_the_ticks():
