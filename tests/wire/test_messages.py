@@ -467,7 +467,8 @@ def test_float32_summary_keeps_its_digits_far_from_the_origin(weighted):
     ulp there is 1.5e-5 m) the mean and covariance stay within a float32 rounding of the float64
     summary, where sums of positions there lose about 4e-5 m."""
     rng = np.random.default_rng(5)
-    samples = (rng.normal(size=(20, 12, 50, 2)) + [200.0, -150.0]).astype(np.float32)
+    centre = np.array([200.0, -150.0])
+    samples = (rng.normal(size=(20, 12, 50, 2)) + centre).astype(np.float32)
     weights = rng.random((50, 20)) if weighted else None
     mean, cov = summarize(samples, weights)
     assert mean.dtype == cov.dtype == np.float32
