@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import reprlib
+import threading
 from dataclasses import dataclass
 
 import msgpack
@@ -112,7 +113,7 @@ def encode_detections(stamp_s, ids, xy, *, frame=None, seq=None, source=None, bi
                     field=name,
                 )
             message[name] = value
-    return msgpack.packb(message, use_bin_type=True)
+    return _packb(message)
 
 
 def decode_detections(
@@ -333,7 +334,7 @@ def _pack_prediction(message: dict, samples: np.ndarray, tier: str) -> bytes:
         offsets = _track_major(samples) - positions.astype(_F32)[:, None, None, :]
         with np.errstate(over="ignore"):  # beyond 65504 m: inf, which decoders refuse
             message["trajectories_f16"] = offsets.astype(_F16).tobytes()
-    return msgpack.packb(message, use_bin_type=True)
+    return _packb(message)
 
 
 def decode_predictions(
@@ -611,6 +612,20 @@ def _track_major(samples: np.ndarray) -> np.ndarray:
     k, t, n, _ = s.shape
     pairs = s.view(np.int64).reshape(k * t, n)  # [K*T, N] of (x, y)
     return pairs.T.copy().view(_F32).reshape(n, k, t, 2)
+
+
+# One msgpack Packer per thread, kept: a new one (msgpack.packb) grows its buffer from a few
+# KiB to the message's size by reallocation, measured 440 us for the 200 KB full tier of 100
+# tracks against 46 us with a kept Packer, whose buffer keeps its size between messages.
+# Per thread because a Packer is one buffer: the daemon's workers encode at once.
+_PACKERS = threading.local()
+
+
+def _packb(message: dict) -> bytes:
+    packer = getattr(_PACKERS, "packer", None)
+    if packer is None:
+        packer = _PACKERS.packer = msgpack.Packer(use_bin_type=True)
+    return packer.pack(message)
 
 
 def _f32_bin(array: np.ndarray) -> bytes:
