@@ -19,6 +19,7 @@ predicts is worse than one that is visibly gone.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -1070,6 +1071,13 @@ def run(cfg: DaemonConfig) -> int:
             log.error("%s", exc)
             transport.close()
             return EXIT_TRANSPORT
+        # The start-up's objects (torch, numpy, Zenoh, the model: over 150,000) live as long
+        # as the process; frozen, the collector no longer walks them. Measured in the bench's
+        # end-to-end case before this: a full collection in the middle of the run paused the
+        # worker for 100-300 ms.
+        gc.collect()
+        gc.freeze()
+        log.debug("%d start-up objects frozen out of garbage collection", gc.get_freeze_count())
         log.info(
             "running as %s (samples %d, seed %d%s)",
             instance,
