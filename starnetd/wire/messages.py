@@ -206,10 +206,16 @@ def summarize(
     ref = s[0]  # [T, N, 2]
     d = s - ref  # [K, T, N, 2]
     if weights is None:
-        offset = d.mean(axis=0)  # [T, N, 2]
+        # sums scaled in place rather than ndarray.mean, whose Python-level wrapper was a
+        # third of this function's time at 10 tracks
+        share = 1.0 / max(len(s), 1)
+        offset = np.add.reduce(d, axis=0)  # [T, N, 2]
+        offset *= share
         d -= offset
-        squares = np.square(d).mean(axis=0)  # [T, N, 2]: xx, yy
-        cross = (d[..., 0] * d[..., 1]).mean(axis=0)  # [T, N]
+        squares = np.add.reduce(np.square(d), axis=0)  # [T, N, 2]: xx, yy
+        squares *= share
+        cross = np.add.reduce(d[..., 0] * d[..., 1], axis=0)  # [T, N]
+        cross *= share
     else:
         w = np.asarray(weights, dtype=np.float64)  # [N, K]
         w = (w / w.sum(axis=1, keepdims=True)).astype(dtype)  # each track's sum 1
@@ -629,8 +635,11 @@ def _packb(message: dict) -> bytes:
 
 
 def _f32_bin(array: np.ndarray) -> bytes:
+    array = np.asarray(array)
+    if array.dtype == _F32:  # nothing to convert (the summaries of float32 samples)
+        return array.tobytes()  # C order, also when transposed
     with np.errstate(over="ignore"):  # a value beyond float32 becomes inf; decoders refuse it
-        return np.asarray(array).astype(_F32).tobytes()  # C order, also when transposed
+        return array.astype(_F32).tobytes()
 
 
 def _number_arg(value, name: str) -> float:
