@@ -1,36 +1,38 @@
 #!/usr/bin/env bash
-# Trains every shipped checkpoint: two lanes of one thread each, so both cores are busy.
-# Each command is resumable (runs/<name>/last.pt): re-running this script after an interruption
-# continues where it stopped. Logs go to models/training-logs/ (time per epoch is in them).
+# Trains every shipped checkpoint with issue 12's recipe, then copies them into models/.
+#
+# The recipe is scripts/train_two_stage.sh with 20 learned hypotheses, the heading / speed
+# decoder frame and speed scaling, per fold 20 CPU-minutes of one thread for stage one (the
+# no-interaction LSTM: the baseline column) and 15 for stage two (StarNet on the frozen LSTM).
+# Two lanes of one thread each, so both cores are busy, into runs/recipe/; resumable: re-running
+# continues each stage where it stopped. Checkpoints are selected on validation ADE only.
+# Then models/starnet-<set>.pt, models/lstm-<set>.pt and models/best.pt (StarNet trained on the
+# train splits of all five sets), with their logs in models/training-logs/ (per-epoch loss,
+# validation ADE / FDE and seconds; `starnetd report` tabulates them in the README).
+# Usage: scripts/train_all.sh          train both lanes, then ship
+#        scripts/train_all.sh ship     only copy finished runs into models/
 set -uo pipefail
 cd "$(dirname "$0")/.."
-starnetd=.venv/bin/starnetd
-logs=models/training-logs
-mkdir -p "$logs"
-starnet_minutes=${STARNET_MINUTES:-30}
-lstm_minutes=${LSTM_MINUTES:-16}
+export HYPOTHESES=${HYPOTHESES:-20} HEADING=${HEADING:-1} SPEED=${SPEED:-1}
+export LSTM_MINUTES=${LSTM_MINUTES:-20} STARNET_MINUTES=${STARNET_MINUTES:-15}
+export OUT_DIR=${OUT_DIR:-runs/recipe}
+sets=(eth hotel univ zara1 zara2)
 
-train() {  # name test-set minutes [extra flags]
-  local name=$1 set=$2 minutes=$3; shift 3
-  "$starnetd" --log-level info train --test-set "$set" --out "models/$name.pt" --threads 1 \
-    --no-progress --max-minutes "$minutes" "$@" >>"$logs/$name.log" 2>&1
+ship() {
+  local logs=models/training-logs
+  mkdir -p "$logs"
+  for set in "${sets[@]}"; do
+    for kind in lstm starnet; do
+      cp "$OUT_DIR/$kind-$set.pt" models/ && cp "$OUT_DIR/$kind-$set.log" "$logs/" || return 1
+    done
+  done
+  cp "$OUT_DIR/starnet-all.pt" models/best.pt && cp "$OUT_DIR/starnet-all.log" "$logs/best.log"
 }
 
-lane_a() {
-  train starnet-univ univ "$starnet_minutes"
-  train starnet-hotel hotel "$starnet_minutes"
-  train lstm-eth eth "$lstm_minutes" --no-interaction
-  train lstm-hotel hotel "$lstm_minutes" --no-interaction
-}
-lane_b() {
-  train best all "$starnet_minutes"
-  train starnet-zara2 zara2 "$starnet_minutes"
-  train lstm-univ univ "$lstm_minutes" --no-interaction
-  train lstm-zara1 zara1 "$lstm_minutes" --no-interaction
-  train lstm-zara2 zara2 "$lstm_minutes" --no-interaction
-}
-case "${1:-all}" in
-  a) lane_a ;;
-  b) lane_b ;;
-  all) lane_a & lane_b & wait ;;
-esac
+if [ "${1:-}" != ship ]; then
+  scripts/train_two_stage.sh zara1 hotel univ & lane_a=$!
+  scripts/train_two_stage.sh eth zara2 all & lane_b=$!
+  wait "$lane_a" || exit 1
+  wait "$lane_b" || exit 1
+fi
+ship

@@ -252,6 +252,15 @@ def render(results: dict) -> str:
         "the Social-GAN joint variant is the last table). Averages are unweighted over the "
         "five sets. Test agents: 181 / 1053 / 24334 / 2253 / 5833 at 12 steps.",
         "",
+        "Selection: every checkpoint is the epoch with the best ADE on its fold's validation "
+        "windows (the train sets' val splits); the test sets are read by this report only. No "
+        "per-test-set factor exists. The recipe's components (learned hypotheses, the heading "
+        "/ speed decoder frame, speed scaling, dilation) are the ones issue 12 named before "
+        "any was trained; its CPU budgets are within the issue's 60 minutes per fold. One "
+        "disclosure: the eth ablation rows' test figures (the Ablation table) "
+        "were seen before the shipped recipe was started, and speed scaling, which they favour, "
+        "is in it although validation does not separate the two rows.",
+        "",
     ]
     for pred_len in (12, 8):
         out += [f"## Prediction horizon {pred_len} steps ({pred_len * 0.4:.1f} s)", ""]
