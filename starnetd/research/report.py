@@ -262,6 +262,7 @@ def render(results: dict) -> str:
         "is in it although validation does not separate the two rows.",
         "",
     ]
+    out += targets_table(results)
     for pred_len in (12, 8):
         out += [f"## Prediction horizon {pred_len} steps ({pred_len * 0.4:.1f} s)", ""]
         out += horizon_table(results, pred_len)
@@ -337,6 +338,73 @@ def render(results: dict) -> str:
         )
     out.append("")
     return "\n".join(out)
+
+
+# Issue 12's targets for the StarNet column (five-set averages, best-of-20): horizon -> the
+# (ADE, FDE) it must not exceed; and the interaction's least FDE gain over its own LSTM.
+TARGETS_M = {12: (0.25, 0.45), 8: (0.19, 0.33)}
+INTERACTION_GAIN = 0.05
+
+
+def targets_table(results: dict) -> list[str]:
+    """Issue 12's targets, each measured from the cells below or '–' where one is missing:
+    the five-set averages, no set worse than the models shipped before (models/noise/), and
+    what the interaction buys over the no-interaction LSTM it was trained from."""
+
+    def cells(column: str, pred_len: int = 12) -> list:
+        return [
+            _cell(results, column=column, dataset=ds, pred_len=pred_len) for ds in data.DATASETS
+        ]
+
+    def verdict(ok: bool | None) -> str:
+        return "–" if ok is None else ("met" if ok else "**not met**")
+
+    out = [
+        "## Issue 12's targets",
+        "",
+        "The StarNet column against the bars issue 12 sets (12 and 8 steps, best-of-20, seed 0), "
+        "computed from the tables below.",
+        "",
+        "| target | measured | |",
+        "|---|---|---|",
+    ]
+    for pred_len, (ade_max, fde_max) in TARGETS_M.items():
+        row = cells("starnet", pred_len)
+        mean = None
+        if all(r is not None for r in row):
+            mean = {m: float(np.mean([r[m] for r in row])) for m in ("ade", "fde")}
+        ok = None if mean is None else mean["ade"] <= ade_max and mean["fde"] <= fde_max
+        out.append(
+            f"| {pred_len} steps, five-set average ≤ {ade_max:.2f} / {fde_max:.2f} | "
+            f"{_pair(mean)} | {verdict(ok)} |"
+        )
+    for ds, new, old in zip(data.DATASETS, cells("starnet"), cells(NOISE_COLUMN), strict=True):
+        ok = None
+        if new is not None and old is not None:
+            ok = new["ade"] <= old["ade"] and new["fde"] <= old["fde"]
+        out.append(
+            f"| {ds}: no worse than before (models/noise/: {_pair(old)}) | {_pair(new)} | "
+            f"{verdict(ok)} |"
+        )
+    for ds, star, lstm in zip(data.DATASETS, cells("starnet"), cells("lstm"), strict=True):
+        if star is None or lstm is None:
+            out.append(f"| {ds}: the interaction lowers FDE ≥ 5 % against its LSTM | – | – |")
+            continue
+        gain = 1 - star["fde"] / lstm["fde"]
+        out.append(
+            f"| {ds}: the interaction lowers FDE ≥ 5 % against its LSTM | "
+            f"{100 * gain:+.1f} % ({star['fde']:.3f} vs {lstm['fde']:.3f}) | "
+            f"{verdict(gain >= INTERACTION_GAIN)} |"
+        )
+    out += [
+        "",
+        "The last rows compare each shipped StarNet with the LSTM baseline of its fold, the "
+        "stage one it was trained from (README, Training): StarNet is that LSTM plus the "
+        "stage-two budget, so this is not the issue's same-budget comparison, which the "
+        "Ablation table makes where its rows are trained.",
+        "",
+    ]
+    return out
 
 
 def transfer_table(results: dict) -> list[str]:

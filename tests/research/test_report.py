@@ -111,3 +111,28 @@ def test_the_hypotheses_table_scores_the_most_probable_one_where_measured():
     top1 = " | ".join(f"0.50 / {1 + 0.1 * i:.2f}" for i in range(5))
     assert f"| best of 20 | {best} | 0.22 / 0.40 |" in rows
     assert f"| most probable | {top1} | 0.50 / 1.20 |" in rows
+
+
+def test_the_targets_table_judges_every_bar_from_the_cells():
+    def put(results, column, ds, ade, fde, pred_len=12):
+        key = report._key({"column": column, "dataset": ds, "pred_len": pred_len})
+        results[key] = {"ade": ade, "fde": fde}
+
+    results: dict = {}
+    sets = ("eth", "hotel", "univ", "zara1", "zara2")
+    for ds in sets:
+        put(results, "starnet", ds, 0.24, 0.44)  # the 12-step average: 0.24 / 0.44, met
+        put(results, "noise/starnet", ds, 0.25, 0.44 if ds != "hotel" else 0.43)
+        put(results, "lstm", ds, 0.26, 0.50 if ds != "zara2" else 0.45)
+    for ds in sets[:4]:  # one 8-step cell missing: that bar is not judged
+        put(results, "starnet", ds, 0.18, 0.30, pred_len=8)
+    rows = {line.split(" | ")[0][2:]: line for line in report.targets_table(results)}
+    assert rows["12 steps, five-set average ≤ 0.25 / 0.45"].endswith("| 0.240 / 0.440 | met |")
+    assert rows["8 steps, five-set average ≤ 0.19 / 0.33"].endswith("| – | – |")
+    assert rows["eth: no worse than before (models/noise/: 0.250 / 0.440)"].endswith("| met |")
+    assert rows["hotel: no worse than before (models/noise/: 0.250 / 0.430)"].endswith(
+        "| **not met** |"
+    )
+    gain = "the interaction lowers FDE ≥ 5 % against its LSTM"
+    assert rows[f"eth: {gain}"].endswith("| +12.0 % (0.440 vs 0.500) | met |")
+    assert rows[f"zara2: {gain}"].endswith("| +2.2 % (0.440 vs 0.450) | **not met** |")
