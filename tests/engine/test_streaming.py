@@ -47,11 +47,13 @@ def test_replay_equals_batch_model_on_every_zara1_target(zara1_model, zara1_test
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("noise", ["gaussian", "sobol"])
-def test_eval_streaming_prints_the_same_metrics(data_root, noise):
-    kw = dict(
-        dataset="zara1", model_path="models/starnet-zara1.pt", data_root=data_root, noise=noise
-    )
+@pytest.mark.parametrize(
+    "model_path, noise",
+    # the shipped model decodes its learned hypotheses; quasi-random noise needs a noise model
+    [("models/starnet-zara1.pt", "gaussian"), ("models/noise/starnet-zara1.pt", "sobol")],
+)
+def test_eval_streaming_prints_the_same_metrics(data_root, model_path, noise):
+    kw = dict(dataset="zara1", model_path=model_path, data_root=data_root, noise=noise)
     batch = run_evaluation(**kw)
     stream = run_evaluation(streaming=True, **kw)
     assert (

@@ -235,13 +235,27 @@ def test_a_truncated_checkpoint_is_a_checkpoint_error(tmp_path, random_model):
 PER_AGENT = ModelConfig(host_frame="agent", hub_input="bump", agent_feature="bump")
 
 
-def test_the_shipped_checkpoints_read_as_the_default_variant():
-    models = Path(__file__).resolve().parents[2] / "models"
-    for name in ("best.pt", "starnet-zara1.pt", "lstm-zara1.pt"):
+def test_checkpoints_written_before_the_variants_read_as_the_default_variant():
+    models = Path(__file__).resolve().parents[2] / "models" / "noise"  # the previous shipped
+    for name in ("starnet-zara1.pt", "starnet-eth.pt"):
         model, meta = load_model(models / name)
         assert "host_frame" not in meta["model_config"]  # written before the keys existed
         assert (model.cfg.host_frame, model.cfg.hub_input) == ("stream", "linear")
         assert model.cfg.agent_feature == "none" and not model.per_agent
+
+
+def test_the_shipped_checkpoints_are_the_recipe():
+    """models/ as scripts/train_all.sh ships it: every StarNet the per-agent variant and every
+    LSTM baseline its no-interaction host, both with 20 hypotheses in the heading frame."""
+    models = Path(__file__).resolve().parents[2] / "models"
+    for path in [models / "best.pt", *sorted(models.glob("starnet-*.pt"))]:
+        cfg = load_model(path)[0].cfg
+        assert (cfg.interaction, cfg.host_frame, cfg.agent_feature) == (True, "agent", "bump")
+        assert (cfg.hypotheses, cfg.decoder_frame) == (20, "heading"), path
+    for path in sorted(models.glob("lstm-*.pt")):
+        cfg = load_model(path)[0].cfg
+        assert not cfg.interaction and (cfg.hypotheses, cfg.decoder_frame) == (20, "heading")
+    assert len(list(models.glob("starnet-*.pt"))) == len(list(models.glob("lstm-*.pt"))) == 5
 
 
 def test_a_variant_round_trips_through_its_checkpoint(tmp_path, zara1_test):

@@ -17,6 +17,7 @@ from starnetd.ros2 import cdr, naming
 from starnetd.serve.daemon import Daemon
 from starnetd.serve.transport import DaemonTransport
 from starnetd.tools.loopback import free_port
+from starnetd.wire.messages import summarize
 
 pytestmark = pytest.mark.slow
 MODEL = "models/starnet-zara1.pt"
@@ -137,8 +138,10 @@ def test_people_in_on_ros2_predictions_out_on_markers_and_planner_topics(stack):
         # the current position is the tracker's at the tick (linear motion: exact resampling)
         x, y = where(name, t)
         assert (transform.translation.x, transform.translation.y) == pytest.approx((x, y), abs=1e-4)
-    # the predicted mean is the daemon's, for the tick the message carries
-    mean = np.asarray(latest.fields["samples"], dtype=np.float64).mean(axis=0)  # [T, N, 2]
+    # the predicted mean is the daemon's (weighted by the hypotheses' weights, where the model
+    # has them), for the tick the message carries
+    samples = np.asarray(latest.fields["samples"], dtype=np.float64)  # [K, T, N, 2]
+    mean = summarize(samples, latest.fields["weights"])[0].transpose(1, 0, 2)  # [T, N, 2]
     ids = [str(i) for i in latest.fields["ids"]]
     for name, transform in zip(planner.joint_names, planner.points[-1].transforms, strict=True):
         i = ids.index(name)

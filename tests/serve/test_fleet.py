@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from starnetd.config import EngineConfig, FleetConfig, KeysConfig
+from starnetd.engine.noise import model_samples
 from starnetd.engine.streaming import SceneEngine
 from starnetd.model.checkpoint import load_model
 from starnetd.research import data
@@ -187,7 +188,9 @@ def test_frames_kept_while_waiting_for_a_release_are_exact_given_a_history_befor
     from starnetd.tools.sim import Crowd, SimConfig
 
     model, _ = load_model(MODEL)
-    cfg = EngineConfig(dt_s=0.4, obs_len=8, pred_len=12, samples=4, decoder_gemm="float32")
+    cfg = EngineConfig(
+        dt_s=0.4, obs_len=8, pred_len=12, samples=model_samples(model), decoder_gemm="float32"
+    )
     history_s = (cfg.obs_len + cfg.max_gap_ticks + 2) * cfg.dt_s
     frames = [
         Detections(stamp_s=s, ids=list(ids), xy=np.asarray(xy, dtype=np.float64))
