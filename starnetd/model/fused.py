@@ -26,8 +26,6 @@ from starnetd.model.starnet import (
     Rollout,
     StarNet,
     State,
-    bump,
-    from_frame,
     gaussian_fade,
     heading_frame,
     max_by_group,
@@ -90,12 +88,11 @@ def chunk_samples(samples: int, agents: int) -> int:
 class _InferenceCell:
     """An nn.LSTMCell's weights laid out for inference: one addmm per step over a [x | h] buffer.
 
-    Gates are reordered from torch's (i, f, g, o) to (i, f, o, g), and the g rows are doubled so
-    that one sigmoid over the whole gate buffer gives i, f, o and sigmoid(2 g'), from which
-    tanh(g') = 2 sigmoid(2 g') - 1; tanh(c) is computed the same way. Why: per element, torch's
-    CPU tanh costs about twice its sigmoid here (measured: 4.9 vs 2.2 ns), and the gate
-    nonlinearities are the largest cost of a step after the GEMM. The identity is exact in real
-    arithmetic; in float32 it differs from tanh by about 1e-7 absolute.
+    Gates are reordered from torch's (i, f, g, o) to (i, f, o, g): one sigmoid over the
+    leading three quarters, one tanh over the last. (An earlier layout doubled the g rows to get
+    tanh as 2 sigmoid(2 x) - 1, tanh costing twice a sigmoid per element; its three extra
+    elementwise passes cost more than that saved: measured on an AVX-512 Xeon, one activation
+    of 20 / 200 / 2000 rows, 1 thread, 113 / 261 / 2232 us against 103 / 250 / 2075 us.)
 
     Inputs listed in ``constant`` (trailing columns of the cell's input that do not change during
     a rollout, like the noise z) get weights of their own (``constant_t``), so that their share
@@ -114,9 +111,6 @@ class _InferenceCell:
         if before is not None:
             bias = bias + w_ih @ before.bias.detach()
             w_ih = w_ih @ before.weight.detach()
-        doubled_g = torch.ones(4 * hd, 1)
-        doubled_g[3 * hd :] = 2.0
-        w_ih, w_hh, bias = w_ih * doubled_g, w_hh * doubled_g, bias * doubled_g[:, 0]
         varying = w_ih.shape[1] - constant
         self.hidden = hd
         self.weight_t = torch.cat([w_ih[:, :varying], w_hh], 1).t().contiguous()  # [In+Hd, 4Hd]
@@ -166,6 +160,7 @@ class _CellRun:
         self.gates = xh.new_empty(rows, 4 * hd)  # i f o | g
         self.i, self.f, self.o, self.g = (self.gates[:, k * hd : (k + 1) * hd] for k in range(4))
         self.scratch = xh.new_empty(rows, hd)
+        self.ifo = self.gates[:, : 3 * hd]  # the sigmoid's share
 
     def step(self) -> torch.Tensor:
         """Reads xh, updates c and the h part of xh in place; returns h [R, Hd]."""
@@ -184,14 +179,11 @@ class _CellRun:
 
     def activate(self) -> torch.Tensor:
         """The step after its gate pre-activations are in ``gates``."""
-        self.gates.sigmoid_()  # i, f, o and s = sigmoid(2 g')
-        # c = f c + i tanh(g') = f c + 2 i s - i
-        self.c.mul_(self.f).addcmul_(self.i, self.g, value=2.0).sub_(self.i)
-        # h = o tanh(c) = 2 o sigmoid(2 c) - o; x + x rather than 2 * x: a Python scalar
-        # operand costs a tensor conversion per call, a fifth of these small ops' time
-        torch.add(self.c, self.c, out=self.scratch).sigmoid_()
-        h = torch.mul(self.o, self.scratch, out=self.h)
-        return h.add_(h).sub_(self.o)
+        self.ifo.sigmoid_()
+        self.g.tanh_()
+        self.c.mul_(self.f).addcmul_(self.i, self.g)  # c = f c + i g
+        torch.tanh(self.c, out=self.scratch)
+        return torch.mul(self.o, self.scratch, out=self.h)  # h = o tanh(c)
 
 
 def _folded(product: torch.Tensor) -> torch.Tensor:
@@ -247,11 +239,12 @@ class FusedRollout:
       multiply-adds per gate). Without interaction r = 1 and G is a constant.
     * the noise's share of the gates is computed once; the hub's W2 is folded into its LSTM.
     * with an agent_feature, q = W5 u + Wm (f * r') is per row, not per stream: each row's
-      [u | f * r'] multiplies [W_q W5 ; W_q Wm]^T in one GEMM with K = 2 + F, and f is one
-      [S, G, F] max-pool and one subtraction per step (linear in the agents).
+      [u | f * r'] multiplies [W_q W5 ; W_q Wm]^T, and f is one [S, G, F] max-pool and one
+      subtraction per step (linear in the agents). That per-row term (u alone without
+      interaction) shares the step's GEMM: its operand is [u term | h], K = 2 + F + Hd.
 
-    So the per-row GEMM of a step has K = host_hidden (64) instead of E + 2 + Hd (130): about
-    half the multiplications of the model as written. The first step, whose q, dp and h are
+    So the per-row GEMM of a step has K = host_hidden (64, plus the per-row term's 2 or
+    2 + F) instead of E + 2 + Hd (130). The first step, whose q, dp and h are
     observed and so the same for every sample, multiplies the unfolded weights once per agent.
     Sample chunks are sized to stay in cache.
     """
@@ -265,8 +258,12 @@ class FusedRollout:
         e, hd = model.cfg.crowd_embed, model.cfg.host_hidden
         self.decoder = _InferenceCell(model.decoder, constant=model.cfg.noise_dim)
         self.head_t, self.head_b = t(model.head), model.head.bias.detach()  # [Hd, 2]
-        self.head_w = model.head.weight.detach().contiguous()  # [2, Hd]
-        self.head_b_col = self.head_b.unsqueeze(1).contiguous()  # [2, 1]
+        # decoder_frame "heading": the head's columns and the same swapped, [Hd, 4]: one GEMM
+        # gives s and (s_y, s_x), from which the world step v R(a) s is two multiplies
+        # (``_chunk``), where from_frame takes ten small ops
+        swap = torch.tensor([1, 0])
+        self.head_t_swapped = torch.cat([self.head_t, self.head_t[:, swap]], 1).contiguous()
+        self.head_b_swapped = torch.cat([self.head_b, self.head_b[swap]]).contiguous()
         full = self.decoder.weight_t.double()  # [E+2+Hd, 4Hd]
         w_q, w_dp, w_h = full[:e], full[e : e + 2], full[e + 2 :]
         self.step_t = _folded(w_h + self.head_t.double() @ w_dp)  # [Hd, 4Hd]
@@ -284,13 +281,17 @@ class FusedRollout:
         self.gated = model.cfg.agent_feature == "bump-gated"
         self.heading_frame = model.cfg.decoder_frame == "heading"
         self.frame_min_speed = model.cfg.frame_min_speed
+        # the gates' per-row u term's weights (u, or [u | f * r']); None: per stream instead
+        self.row_gates_t: torch.Tensor | None = None
         if self.per_agent:
             self.crowd_embed_t = t(model.crowd_embed)  # [2, E]
             self.hub = _InferenceCell(model.hub_lstm, before=model.hub_embed)  # W2 folded in
             self.hub_out_t, self.hub_out_b = t(model.hub_out), model.hub_out.bias.detach()
             self.agent_embed_t = t(model.agent_embed)  # [2, F]
+            # W1 p and W1' p of every row in one product, pooled in one max: [2, E + F]
+            self.both_embed_t = torch.cat([self.crowd_embed_t, self.agent_embed_t], 1)
             wm = model.agent_out.weight.detach().double()  # [E, F]
-            self.agent_gates_t = _folded(
+            self.row_gates_t = _folded(
                 torch.cat([per_coord.sum(0).view(2, 4 * hd), wm.t() @ w_q])
             )  # [2 + F, 4Hd]: [u | f * r'] @ [[W_q W5]^T ; (W_q Wm)^T]
         elif self.interaction:
@@ -300,7 +301,16 @@ class FusedRollout:
             self.stream_gates_t = _folded(w4.t() @ per_coord)  # [Hh, 8Hd]
             self.stream_gates_b = _folded(model.hub_out.bias.detach().double() @ per_coord)
         else:
-            self.constant_gates = _folded(per_coord.sum(0).view(2, 4 * hd))  # [2, 4Hd]
+            self.row_gates_t = _folded(per_coord.sum(0).view(2, 4 * hd))  # [2, 4Hd]
+        # The per-row u term's weights stacked on the step GEMM's, so that one GEMM over
+        # [u term | h] multiplies both. Not in a lower-precision step GEMM: u carries
+        # positions, which bfloat16 rounds by centimetres (the bf16 test).
+        self.row_width = 0 if self.row_gates_t is None else self.row_gates_t.shape[0]
+        self.step_rows_t = (
+            None
+            if self.row_gates_t is None
+            else torch.cat([self.row_gates_t, self.step_t]).contiguous()
+        )
 
     def rollout(
         self,
@@ -377,31 +387,39 @@ class FusedRollout:
         if self.heading_frame:
             frame = heading_frame(dp, self.frame_min_speed)  # [A, 2]
             dp = to_frame(dp, frame)
-            frame = frame.repeat(samples, 1)  # [R, 2]
+            frame = frame.repeat(samples, 1)  # [R, 2] = (f_x, f_y)
+            frame_x = frame[:, :1]  # [R, 1]
+            frame_perp = torch.cat([-frame[:, 1:], frame[:, 1:]], 1)  # [R, 2] = (-f_y, f_y)
+            world_step = q.new_empty(rows, 2)
         # Step 1 reads the observed q, dp and the encoder's h: the same for every sample, so
         # its share of the gates is one GEMM over the agents, broadcast to the samples.
         first_in = torch.cat([q, dp, enc_state[0]], dim=1)  # [A, q | dp | h]
         # less the folded dp's bias: base carries it for steps 2.., and step 1 has its own dp
         first = torch.addmm(-self.step_shift, first_in, self.decoder.weight_t)  # [A, 4Hd]
-        h = q.new_empty(rows, hd)  # sample-major rows
         # [R, 4Hd]: the noise's share, both biases and the folded dp's bias, once per rollout
         base = torch.addmm(self.step_bias, z.reshape(rows, -1), self.decoder.constant_t)
+        # The u term (u = p - its host origin, with an agent feature [u | f * r']) either
+        # shares the step GEMM, as the leading columns of its operand [u term | h], or (a
+        # stream term, a lower-precision step GEMM) has a buffer of its own.
+        rows_folded = self.step_rows_t is not None and self.step_low is None
+        if rows_folded:
+            xh = q.new_empty(rows, self.row_width + hd)  # sample-major rows
+            u_msg, h = xh[:, : self.row_width], xh[:, self.row_width :]
+        else:
+            xh = h = q.new_empty(rows, hd)
+            u_msg = q.new_empty(rows, max(2, self.row_width))
+        u = u_msg[:, :2]  # [R, 2]
         decoder = self.decoder.run(
-            h,
+            xh,
             enc_state[1].repeat(samples, 1),
             base=base,
-            weight_t=self.step_t,
+            weight_t=self.step_rows_t if rows_folded else self.step_t,
             weight_low=self.step_low,
         )
         torch.add(
             base.view(samples, agents, -1), first, out=decoder.gates.view(samples, agents, -1)
         )
         row_origin = host_origin.repeat(samples, 1)  # [R, 2]
-        if self.per_agent:  # [u | f * r'] side by side, one GEMM operand
-            u_msg = q.new_empty(rows, 2 + self.agent_embed_t.shape[1])
-            u = u_msg[:, :2]
-        else:
-            u = q.new_empty(rows, 2)  # p - its host origin
         if hub_state is not None:
             hh = self.hub.hidden
             hub_xh = q.new_empty(samples, streams, e + hh)  # [S, H, pooled | h]
@@ -414,53 +432,85 @@ class FusedRollout:
             bump_scratch = q.new_empty(samples, streams, e) if self.bump else q.new_empty(0)
             if self.per_agent:
                 row_stream = sample_offsets(agent_stream, streams, samples)  # [R] into S*H
+                width = self.agent_embed_t.shape[1]
+                d = q.new_empty(samples, agents, width)  # [S, A, F]: the crowd beyond each row
+                d_scratch = torch.empty_like(d)
             else:
                 stream_term = _StreamTerm(agent_stream, streams, samples, 4 * hd)
         stream_gates = q.new_empty(0)  # [S*H, 8Hd] once the hub has stepped (steps 2..)
-        dp_t = q.new_empty(2, rows)  # head output, transposed
+        # head output s [R, 2], with a heading frame also (s_y, s_x): [R, 4]
+        head_t, head_b = (
+            (self.head_t, self.head_b)
+            if frame is None
+            else (self.head_t_swapped, self.head_b_swapped)
+        )
+        head_out = q.new_empty(rows, head_t.shape[1])
+        step, step_swapped = head_out[:, :2], head_out[:, 2:]  # [R, 2] each
         p = pos.repeat(samples, 1)  # [R, 2]
         positions = [out[j].view(rows, 2) for j in range(out.shape[0])]
         for j, out_j in enumerate(positions):
             if j > 0:
-                gates = decoder.multiply()  # base + h W_step
-                if hub_state is None:
-                    gates.addmm_(u, self.constant_gates)
-                elif self.per_agent:
-                    gates.addmm_(u_msg, self.agent_gates_t)
-                else:
+                gates = decoder.multiply()  # base + [u term |] h W_step
+                if rows_folded:
+                    pass  # the u term was in the GEMM
+                elif self.row_gates_t is None:
                     stream_term.add_to(gates, u, stream_gates)
+                else:
+                    gates.addmm_(u_msg, self.row_gates_t)
             decoder.activate()
-            # W8 h as [2, Hd] @ h^T: measured twice as fast here as h @ W8^T's 2-column output
-            step = torch.addmm(self.head_b_col, self.head_w, h.t(), out=dp_t).t()  # [R, 2]
-            p = torch.add(p, step if frame is None else from_frame(step, frame), out=out_j)
+            # h W8^T: measured on an AVX-512 Xeon twice as fast as W8 h^T's [2 or 4, R] (122
+            # vs 248 us at 2000 rows; the reverse of what an AVX2 machine measured once)
+            torch.addmm(head_b, h, head_t, out=head_out)
+            if frame is None:
+                p = torch.add(p, step, out=out_j)
+            else:  # v R(a) s = f_x (s_x, s_y) + (-f_y s_y, f_y s_x), as from_frame
+                torch.mul(step, frame_x, out=world_step).addcmul_(step_swapped, frame_perp)
+                p = torch.add(p, world_step, out=out_j)
             if j + 1 == len(positions):
                 break
             torch.sub(p, row_origin, out=u)
             if hub_state is None:
                 continue
-            crowd_max = self._crowd_max(p.view(samples, agents, 2), crowd)  # [S, G, E]
+            if self.per_agent:
+                both = torch.matmul(p.view(samples, agents, 2), self.both_embed_t)  # [S, A, E+F]
+                both_max = max_by_group(both, crowd)  # [S, G, E + F]
+                crowd_max, crowd_f, own = both_max[..., :e], both_max[..., e:], both[..., e:]
+            else:
+                crowd_max = self._crowd_max(p.view(samples, agents, 2), crowd)  # [S, G, E]
             per_stream = (
                 crowd_max.expand(-1, streams, -1)
                 if crowd.groups == 1
                 else torch.index_select(crowd_max, 1, stream_group)
             )  # [S, H, E]
             torch.sub(per_stream, crowd_origin, out=pooled_in)
-            if self.bump:  # pooled_in = bump(pooled_in), in place
-                pooled_in.clamp_(-BUMP_CLAMP, BUMP_CLAMP)
-                torch.mul(pooled_in, pooled_in, out=bump_scratch)
-                bump_scratch.mul_(-0.5).add_(0.5).exp_()
-                pooled_in.mul_(bump_scratch)
+            if self.bump:
+                bump_(pooled_in, bump_scratch)
             if self.per_agent:
                 r_msg = torch.addmm(self.hub_out_b, hub.step(), self.hub_out_t)  # [S*H, F]
-                own = torch.matmul(p.view(samples, agents, 2), self.agent_embed_t)  # [S, A, F]
-                crowd_f = max_by_group(own, crowd)  # [S, G, F]
-                d = (crowd_f if crowd.groups == 1 else crowd_f[:, crowd.group]) - own
-                feature = bump(d) * gaussian_fade(d) if self.gated else bump(d)  # [S, A, F]
-                torch.mul(feature.view(rows, -1), r_msg[row_stream], out=u_msg[:, 2:])
+                torch.sub(crowd_f if crowd.groups == 1 else crowd_f[:, crowd.group], own, out=d)
+                fade = gaussian_fade(d) if self.gated else None  # [S, A, 1], of d unclamped
+                bump_(d, d_scratch)  # the feature f = bump(d) (* fade)
+                if fade is not None:
+                    d.mul_(fade)
+                # index_select: a quarter of the time of r_msg[row_stream] at 2000 rows
+                torch.mul(
+                    d.view(rows, -1), torch.index_select(r_msg, 0, row_stream), out=u_msg[:, 2:]
+                )
                 continue
             stream_gates = torch.addmm(
                 self.stream_gates_b, hub.step(), self.stream_gates_t
             )  # [S*H, 8Hd]
+
+
+# 0.5 as a tensor: a Python scalar operand costs a tensor conversion per call
+_HALF = torch.tensor(0.5)
+
+
+def bump_(x: torch.Tensor, scratch: torch.Tensor) -> torch.Tensor:
+    """x = starnet.bump(x) in place, two ops fewer; scratch: a buffer of x's shape."""
+    x.clamp_(-BUMP_CLAMP, BUMP_CLAMP)
+    torch.addcmul(_HALF, x, x, value=-0.5, out=scratch).exp_()  # exp((1 - x^2) / 2)
+    return x.mul_(scratch)
 
 
 # A sample reading at most this many hub streams adds its rows' stream terms with one batched
