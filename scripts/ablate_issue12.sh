@@ -5,6 +5,7 @@
 # finds (EVALUATION.md, "Ablation"), with i.i.d. and quasi-random noise. Resumable: re-run the
 # same command (runs/ablation/<row>-<set>/). Selected on validation ADE only.
 # Usage: scripts/ablate_issue12.sh [SET ...]   (default: zara1 eth; one lane, one thread)
+# ROWS="stage1 stage1-hypotheses" trains only those rows (in the order below).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 starnetd=.venv/bin/starnetd
@@ -14,6 +15,7 @@ mkdir -p "$out" runs/ablation
 
 train() {  # row set minutes [train flags]
   local row=$1 set=$2 budget=$3; shift 3
+  if [[ -n "${ROWS:-}" && " $ROWS " != *" $row "* ]]; then return 0; fi
   "$starnetd" --log-level info train --test-set "$set" --out "$out/$row-$set.pt" \
     --run-dir "runs/ablation/$row-$set" --threads 1 --no-progress --max-minutes "$budget" \
     --max-epochs 200 --patience 8 "$@" >>"runs/ablation/$row-$set.log" 2>&1
