@@ -269,6 +269,7 @@ class FusedRollout:
         self.step_t = _folded(w_h + self.head_t.double() @ w_dp)  # [Hd, 4Hd]
         self.step_shift = _folded(self.head_b.double() @ w_dp)  # [4Hd]
         self.step_bias = self.decoder.bias + self.step_shift  # [4Hd]
+        self.first_shift = -self.step_shift  # step 1's: its dp is observed, not folded
         # the step GEMM's weights in step_dtype (None: float32, the default path)
         self.step_dtype = step_dtype
         self.step_low = None if step_dtype == torch.float32 else self.step_t.to(step_dtype)
@@ -395,7 +396,7 @@ class FusedRollout:
         # its share of the gates is one GEMM over the agents, broadcast to the samples.
         first_in = torch.cat([q, dp, enc_state[0]], dim=1)  # [A, q | dp | h]
         # less the folded dp's bias: base carries it for steps 2.., and step 1 has its own dp
-        first = torch.addmm(-self.step_shift, first_in, self.decoder.weight_t)  # [A, 4Hd]
+        first = torch.addmm(self.first_shift, first_in, self.decoder.weight_t)  # [A, 4Hd]
         # [R, 4Hd]: the noise's share, both biases and the folded dp's bias, once per rollout
         base = torch.addmm(self.step_bias, z.reshape(rows, -1), self.decoder.constant_t)
         # The u term (u = p - its host origin, with an agent feature [u | f * r']) either
@@ -431,10 +432,10 @@ class FusedRollout:
             crowd_origin = origin @ self.crowd_embed_t  # [H, E] = W1 c (eq. 1 + 4)
             bump_scratch = q.new_empty(samples, streams, e) if self.bump else q.new_empty(0)
             if self.per_agent:
-                row_stream = sample_offsets(agent_stream, streams, samples)  # [R] into S*H
-                width = self.agent_embed_t.shape[1]
-                d = q.new_empty(samples, agents, width)  # [S, A, F]: the crowd beyond each row
-                d_scratch = torch.empty_like(d)
+                agent_term = _AgentTerm(
+                    self, crowd, stream_group, agent_stream, samples, streams, u_msg[:, 2:]
+                )
+                r_msg = q.new_empty(samples * streams, self.hub_out_t.shape[1])  # [S*H, F]
             else:
                 stream_term = _StreamTerm(agent_stream, streams, samples, 4 * hd)
         stream_gates = q.new_empty(0)  # [S*H, 8Hd] once the hub has stepped (steps 2..)
@@ -472,34 +473,84 @@ class FusedRollout:
             if hub_state is None:
                 continue
             if self.per_agent:
-                both = torch.matmul(p.view(samples, agents, 2), self.both_embed_t)  # [S, A, E+F]
-                both_max = max_by_group(both, crowd)  # [S, G, E + F]
-                crowd_max, crowd_f, own = both_max[..., :e], both_max[..., e:], both[..., e:]
+                per_stream, crowd_f = agent_term.pool(p)
             else:
                 crowd_max = self._crowd_max(p.view(samples, agents, 2), crowd)  # [S, G, E]
-            per_stream = (
-                crowd_max.expand(-1, streams, -1)
-                if crowd.groups == 1
-                else torch.index_select(crowd_max, 1, stream_group)
-            )  # [S, H, E]
+                per_stream = (
+                    crowd_max.expand(-1, streams, -1)
+                    if crowd.groups == 1
+                    else torch.index_select(crowd_max, 1, stream_group)
+                )  # [S, H, E]
             torch.sub(per_stream, crowd_origin, out=pooled_in)
             if self.bump:
                 bump_(pooled_in, bump_scratch)
             if self.per_agent:
-                r_msg = torch.addmm(self.hub_out_b, hub.step(), self.hub_out_t)  # [S*H, F]
-                torch.sub(crowd_f if crowd.groups == 1 else crowd_f[:, crowd.group], own, out=d)
-                fade = gaussian_fade(d) if self.gated else None  # [S, A, 1], of d unclamped
-                bump_(d, d_scratch)  # the feature f = bump(d) (* fade)
-                if fade is not None:
-                    d.mul_(fade)
-                # index_select: a quarter of the time of r_msg[row_stream] at 2000 rows
-                torch.mul(
-                    d.view(rows, -1), torch.index_select(r_msg, 0, row_stream), out=u_msg[:, 2:]
-                )
+                torch.addmm(self.hub_out_b, hub.step(), self.hub_out_t, out=r_msg)
+                agent_term.feature(crowd_f, r_msg)
                 continue
             stream_gates = torch.addmm(
                 self.stream_gates_b, hub.step(), self.stream_gates_t
             )  # [S*H, 8Hd]
+
+
+class _AgentTerm:
+    """FusedRollout's per-step crowd work with an agent_feature: from the rows' positions p,
+    one product gives W1 p (the hub's crowd) and W1' p (the feature's) and one max pools both;
+    then f = bump(max_i W1' p_i - W1' p_a) (* fade) times each row's r' goes into the step
+    GEMM's operand. Buffers and views are made once per rollout: at a few agents a step's
+    cost is its op count, views included."""
+
+    def __init__(
+        self,
+        fused: FusedRollout,
+        crowd: CrowdLayout,
+        stream_group: torch.Tensor,
+        agent_stream: torch.Tensor,
+        samples: int,
+        streams: int,
+        feature_out: torch.Tensor,
+    ):
+        """feature_out [R, F]: where f * r' goes (the step GEMM operand's columns)."""
+        e, width = fused.crowd_embed_t.shape[1], fused.agent_embed_t.shape[1]
+        agents = agent_stream.shape[0]
+        rows = samples * agents
+        self.embed_t, self.gated, self.e = fused.both_embed_t, fused.gated, e
+        self.crowd, self.stream_group, self.feature_out = crowd, stream_group, feature_out
+        self.both = feature_out.new_empty(samples, agents, e + width)  # [S, A, W1 p | W1' p]
+        self.both_rows = self.both.view(rows, e + width)
+        self.own = self.both[..., e:]  # [S, A, F]
+        if crowd.groups == 1:  # the streaming engine's one scene: the max into a buffer
+            self.both_max = feature_out.new_empty(samples, 1, e + width)
+            self.per_stream = self.both_max[..., :e].expand(-1, streams, -1)  # [S, H, E]
+            self.crowd_f = self.both_max[..., e:]  # [S, 1, F]
+        self.d = feature_out.new_empty(samples, agents, width)  # the crowd beyond each row
+        self.d_rows = self.d.view(rows, width)
+        self.scratch = torch.empty_like(self.d)
+        self.row_stream = sample_offsets(agent_stream, streams, samples)  # [R] into S*H
+        self.r_rows = feature_out.new_empty(rows, width)  # each row's r'
+
+    def pool(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """p [R, 2] -> (max_i W1 p_i per stream [S, H, E], max_i W1' p_i per row's crowd)."""
+        torch.mm(p, self.embed_t, out=self.both_rows)
+        if self.crowd.groups == 1:
+            torch.amax(self.both, dim=1, keepdim=True, out=self.both_max)
+            return self.per_stream, self.crowd_f
+        both_max = max_by_group(self.both, self.crowd)  # [S, G, E + F]
+        return (
+            torch.index_select(both_max[..., : self.e], 1, self.stream_group),
+            both_max[..., self.e :][:, self.crowd.group],
+        )
+
+    def feature(self, crowd_f: torch.Tensor, r_msg: torch.Tensor) -> None:
+        """feature_out = f * r', r_msg [S*H, F] the hub's message of each stream."""
+        torch.sub(crowd_f, self.own, out=self.d)
+        fade = gaussian_fade(self.d) if self.gated else None  # [S, A, 1], of d unclamped
+        bump_(self.d, self.scratch)
+        if fade is not None:
+            self.d.mul_(fade)
+        # index_select: a quarter of the time of r_msg[row_stream] at 2000 rows
+        torch.index_select(r_msg, 0, self.row_stream, out=self.r_rows)
+        torch.mul(self.d_rows, self.r_rows, out=self.feature_out)
 
 
 # 0.5 as a tensor: a Python scalar operand costs a tensor conversion per call

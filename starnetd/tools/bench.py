@@ -39,6 +39,7 @@ import sys
 import time
 import tracemalloc
 import warnings
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -55,6 +56,7 @@ from starnetd.tools.social_gan import SocialGanConfig, SocialGanGenerator
 # What run_bench times: a tick's cost does not depend on the weights. The tiers, which report
 # prediction errors, use a trained checkpoint and name it themselves.
 BENCH_MODEL = "random-init StarNet, default ModelConfig (timing only)"
+SHIPPED_MODEL = "models/best.pt"  # timed beside it: what `starnetd run` serves by default
 SOCIAL_GAN_LABEL = (
     "Social GAN (as published: pool once after encoding; embedding 16, hidden 32, "
     "bottleneck 8, mlp 64, pool MLP 48 → 512 → 8)"
@@ -224,6 +226,21 @@ def engine_ticks_ms(
             for k in range(warm + measured):
                 tick(n, k)
     return {n: 1e3 * statistics.median(t[warm:]) for n, t in times.items()}
+
+
+def engine_ticks_rounds(
+    model: StarNet, sizes, rounds: int, samples: int = 20, warm: int = 10, measured: int = 20
+) -> tuple[dict, dict]:
+    """``engine_ticks_ms`` (each size alone) in ``rounds`` passes over the sizes, each pass
+    with engines of its own -> ({N: median of the passes' medians}, {N: [lowest, highest]}).
+    On a shared VM one pass has differed from the next by a third; the spread shows it."""
+    passes = [
+        engine_ticks_ms(model, sizes, samples, warm=warm, measured=measured) for _ in range(rounds)
+    ]
+    return (
+        {n: statistics.median(p[n] for p in passes) for n in sizes},
+        {n: [min(p[n] for p in passes), max(p[n] for p in passes)] for n in sizes},
+    )
 
 
 def checkpoint_figures(
@@ -588,8 +605,19 @@ def run_bench(
         out["kernel_bound_ms"][n] = kernel_bound_ms(model.cfg, n, cfg.samples, cfg.pred_len)
         out["floor_ms"][n] = floor_ms(model.cfg, n, cfg.samples, cfg.pred_len, cfg.obs_len)
     ticks = dict(warm=5 if quick else 10, measured=5 if quick else 20)
-    progress(f"ticks of N = {sizes}, each size alone")
-    out["tick_ms"] = engine_ticks_ms(model, sizes, **ticks)
+    rounds = 1 if quick else 3
+    progress(f"ticks of N = {sizes}, each size alone, {rounds} round(s)")
+    out["tick_ms"], out["tick_spread_ms"] = engine_ticks_rounds(model, sizes, rounds, **ticks)
+    if Path(SHIPPED_MODEL).exists():  # what a daemon runs, with its own K
+        from starnetd.engine.noise import model_samples
+        from starnetd.model.checkpoint import load_model
+
+        shipped, _ = load_model(SHIPPED_MODEL)
+        progress(f"ticks of N = {sizes} with {SHIPPED_MODEL}, each size alone")
+        out["shipped_model"] = SHIPPED_MODEL
+        out["tick_shipped_ms"], _ = engine_ticks_rounds(
+            shipped, sizes, rounds, samples=model_samples(shipped), **ticks
+        )
     progress(f"ticks of N = {sizes}, interleaved")
     out["tick_interleaved_ms"] = engine_ticks_ms(model, sizes, **ticks, interleaved=True)
     long_tick = 500 if quick else 10_000
@@ -756,25 +784,34 @@ def format_table(r: dict) -> str:
         f"decoder step GEMM {r.get('decoder_gemm', 'float32')}",
         "",
         "| N | GFLOP/tick | fused GFLOP/tick | floor ms | GEMM+σ ms | tick ms | "
-        "tick / floor | tick ms, sizes interleaved |",
-        "|---|---|---|---|---|---|---|---|",
+        "tick / floor | tick ms, sizes interleaved | tick ms, rounds' lowest – highest | "
+        f"tick ms, {r.get('shipped_model', 'shipped model')} |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def cell(key: str, n: int, fmt: str) -> str:
         value = r.get(key, {}).get(n)
         return "" if value is None else format(value, fmt)
 
+    def spread(n: int) -> str:
+        lo_hi = r.get("tick_spread_ms", {}).get(n)
+        return "" if lo_hi is None else f"{lo_hi[0]:.2f} – {lo_hi[1]:.2f}"
+
     for n in r["tick_ms"]:
         tick, floor = r["tick_ms"][n], r["floor_ms"][n]
         lines.append(
             f"| {n} | {r['gflop_per_tick'][n]:.3f} | {cell('fused_gflop_per_tick', n, '.3f')} | "
             f"{floor:.2f} | {cell('kernel_bound_ms', n, '.2f')} | {tick:.2f} | "
-            f"{tick / floor:.2f} | {cell('tick_interleaved_ms', n, '.2f')} |"
+            f"{tick / floor:.2f} | {cell('tick_interleaved_ms', n, '.2f')} | "
+            f"{spread(n)} | {cell('tick_shipped_ms', n, '.2f')} |"
         )
     lines += [
         "",
-        "`tick ms`: each size alone, its own warm-up and measured ticks; `sizes interleaved`: "
-        "the sizes one tick each in turn, each finding its caches evicted by the others'.",
+        "`tick ms`: each size alone, its own warm-up and measured ticks (the median of the "
+        "rounds' medians; `lowest – highest`: of the rounds); `sizes interleaved`: the sizes one "
+        "tick each in turn, each finding its caches evicted by the others'. The shipped "
+        "model's column: the same ticks with the checkpoint `starnetd run` serves by default "
+        "(its own K; the targets below read the default-config column).",
     ]
     baselines = format_baselines(r)
     if baselines:

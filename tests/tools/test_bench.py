@@ -45,6 +45,9 @@ def test_engine_and_pairwise_tick_run_and_scale(tmp_path):
             model, [2, 5], samples=2, warm=3, measured=2, interleaved=interleaved
         )
         assert set(ticks) == {2, 5} and min(ticks.values()) > 0
+    median, spread = bench.engine_ticks_rounds(model, [2, 5], 3, samples=2, warm=2, measured=2)
+    assert set(median) == set(spread) == {2, 5}
+    assert all(0 < spread[n][0] <= median[n] <= spread[n][1] for n in (2, 5))
     assert bench.social_gan_ms(5, samples=2, calls=1) > 0
     assert bench.pairwise_tick_ms(5, samples=2, pred_len=2, steps=1) > 0
     assert bench.floor_ms(model.cfg, 5, 4, 12, 8) > 0
@@ -70,6 +73,9 @@ def test_table_renders_every_measured_size():
         "kernel_bound_ms": {10: 1.5},
         "pairwise_ms": {10: 80.0},
         "tick_interleaved_ms": {1: 2.5, 10: 5.0},
+        "tick_spread_ms": {10: [3.5, 4.5]},
+        "shipped_model": "models/best.pt",
+        "tick_shipped_ms": {10: 6.25},
         "social_gan_ms": {10: 6.0},
         "model": bench.BENCH_MODEL,
         "cpu": {"model": "Test CPU", "capability": "AVX2", "cores": 2},
@@ -78,8 +84,9 @@ def test_table_renders_every_measured_size():
         "codec_us": {"detections_100": {"bytes": 10, "encode_us": 1, "decode_us": 1}},
     }
     table = bench.format_table(r)
-    assert "| 10 | 0.200 | 0.100 | 2.00 | 1.50 | 4.00 | 2.00 | 5.00 |" in table
-    assert "| 1 | 0.100 | 0.050 | 1.00 |  | 2.00 | 2.00 | 2.50 |" in table
+    assert "| 10 | 0.200 | 0.100 | 2.00 | 1.50 | 4.00 | 2.00 | 5.00 | 3.50 – 4.50 | 6.25 |" in table
+    assert "| 1 | 0.100 | 0.050 | 1.00 |  | 2.00 | 2.00 | 2.50 |  |  |" in table
+    assert "| tick ms, models/best.pt |" in table
     # every table names the CPU and the model it timed
     assert "CPU: Test CPU, 2 cores, torch capability AVX2" in table
     assert "model: random-init StarNet, default ModelConfig (timing only)" in table
