@@ -195,7 +195,8 @@ def e2e_latency(threads: int, workers: int = 1, quick: bool = False) -> dict:
 def capacity_tracks(d: DaemonProcess, quick: bool = False, per_scene: int = 100) -> int:
     ticks, drain_s = (6, 1.0) if quick else (15, 1.5)
     best = 0
-    for total in (500, 750, 1000, 1250, 1500, 2000, 2500, 3000, 4000):
+    # from one scene up: 0 then says that not even one scene of per_scene tracks kept up
+    for total in (100, 200, 300, 500, 750, 1000, 1250, 1500, 2000, 2500, 3000, 4000):
         before = d.status()["skipped_decodes"]
         r = _run_case(d, f"cap{total}", total // per_scene, per_scene, ticks, drain_s=drain_s)
         skipped = d.status()["skipped_decodes"] - before
