@@ -5,7 +5,8 @@
 # finds (EVALUATION.md, "Ablation"), with i.i.d. and quasi-random noise. Resumable: re-run the
 # same command (runs/ablation/<row>-<set>/). Selected on validation ADE only.
 # Usage: scripts/ablate_issue12.sh [SET ...]   (default: zara1 eth; one lane, one thread)
-# ROWS="stage1 stage1-hypotheses" trains only those rows (in the order below).
+# ROWS="stage1 stage1-hypotheses" trains only those rows (in the order below); a twostage row
+# starts from its stage-one row's checkpoint, which must then exist.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 starnetd=.venv/bin/starnetd
