@@ -228,7 +228,8 @@ class FusedRollout:
     """``StarNet.rollout`` without autograd, for evaluation and the streaming engine.
 
     The same function as the step functions (equal to float rounding; a test holds them to 1e-5),
-    with its algebra rearranged so that a decoder step after the first multiplies only h:
+    with its algebra rearranged so that a decoder step after the first multiplies only h (and,
+    where there is one, the small per-row u term below):
 
     * dp = W8 h + b8 is the previous step's head output, so its gate term W_dp dp folds into
       the recurrent weights: (W_hh + W_dp W8) h + W_dp b8;
@@ -241,7 +242,8 @@ class FusedRollout:
     * with an agent_feature, q = W5 u + Wm (f * r') is per row, not per stream: each row's
       [u | f * r'] multiplies [W_q W5 ; W_q Wm]^T, and f is one [S, G, F] max-pool and one
       subtraction per step (linear in the agents). That per-row term (u alone without
-      interaction) shares the step's GEMM: its operand is [u term | h], K = 2 + F + Hd.
+      interaction) shares the step's GEMM in float32: its operand is [u term | h],
+      K = 2 + F + Hd (a bfloat16 step GEMM multiplies h alone and adds the u term apart).
 
     So the per-row GEMM of a step has K = host_hidden (64, plus the per-row term's 2 or
     2 + F) instead of E + 2 + Hd (130). The first step, whose q, dp and h are
@@ -332,6 +334,11 @@ class FusedRollout:
     ) -> torch.Tensor:
         """Arguments as ``StarNet.rollout``; -> [K, pred_len, A, 2] world positions."""
         _check_inputs(q, z, feature_keep)
+        if (hub_state is None) != (not self.interaction):
+            raise FusedUnsupported(
+                "a hub state comes with an interaction model, and only with one "
+                f"(interaction = {self.interaction}, hub_state given: {hub_state is not None})"
+            )
         if host_origin is None:
             host_origin = origin[agent_stream]
         samples, agents = z.shape[:2]

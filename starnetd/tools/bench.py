@@ -129,10 +129,11 @@ def floor_ms(cfg: ModelConfig, n: int, samples: int, pred_len: int, obs_len: int
 
 
 def kernel_bound_ms(cfg: ModelConfig, n: int, samples: int, pred_len: int) -> float:
-    """What the fused rollout cannot avoid with torch's kernels: per decoder step and sample
-    chunk, its h GEMM ([rows, Hd] x [Hd, 4Hd] plus the per-row base) and the five sigmoids per
-    hidden unit (gates and tanh(c)), timed here at the chunks' shapes; the encoder, the hub and
-    every smaller op are left out, so a tick can only be slower."""
+    """A lower bound of the fused rollout with torch's kernels: per decoder step and sample
+    chunk, its h GEMM ([rows, Hd] x [Hd, 4Hd] plus the per-row base) and five sigmoids per
+    hidden unit (as many nonlinearities as the gates and tanh(c) need; the rollout runs three
+    sigmoids and two tanh), timed here at the chunks' shapes; the encoder, the hub, a per-row
+    u term and every smaller op are left out, so a tick can only be slower."""
     hd, per_chunk = cfg.host_hidden, chunk_samples(samples, n)
     chunk_sizes = [min(per_chunk, samples - k0) for k0 in range(0, samples, per_chunk)]
 

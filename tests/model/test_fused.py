@@ -128,10 +128,13 @@ VARIANTS = {
 }
 
 
+# 15 windows: crowds of many groups (evaluation); one window: a single crowd, the streaming
+# engine's case (its own code path in _AgentTerm)
+@pytest.mark.parametrize("windows", [slice(30, 45), slice(40, 41)], ids=["windows", "one"])
 @pytest.mark.parametrize("chunk_rows,one_hot_streams", [(1024, 8), (7, 1000)])
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_fused_matches_the_reference_for_the_transfer_variants(
-    zara1_test, monkeypatch, chunk_rows, one_hot_streams, variant
+    zara1_test, monkeypatch, chunk_rows, one_hot_streams, variant, windows
 ):
     monkeypatch.setattr(fused_module, "ROLLOUT_CHUNK_ROWS", chunk_rows)
     monkeypatch.setattr(fused_module, "ONE_HOT_STREAMS", one_hot_streams)
@@ -140,7 +143,10 @@ def test_fused_matches_the_reference_for_the_transfer_variants(
     if model.per_agent:  # Wm starts at 0: give the feature a say
         with torch.no_grad():
             model.agent_out.weight.normal_(0, 0.3)
-    fused, reference = _both(model, collate(data.windows(zara1_test)[30:45]))
+    b = collate(data.windows(zara1_test)[windows])
+    assert b.num_windows == windows.stop - windows.start
+    fused, reference = _both(model, b)
+    assert fused.shape[2] > 1  # a crowd, not a lone agent, in the one window too
     torch.testing.assert_close(fused, reference, atol=1e-5, rtol=0)
 
 
