@@ -459,11 +459,9 @@ class FusedRollout:
         for j, out_j in enumerate(positions):
             if j > 0:
                 gates = decoder.multiply()  # base + [u term |] h W_step
-                if rows_folded:
-                    pass  # the u term was in the GEMM
-                elif self.row_gates_t is None:
+                if self.row_gates_t is None:
                     stream_term.add_to(gates, u, stream_gates)
-                else:
+                elif not rows_folded:  # folded, the u term was in the GEMM
                     gates.addmm_(u_msg, self.row_gates_t)
             decoder.activate()
             # h W8^T: measured on an AVX-512 Xeon twice as fast as W8 h^T's [2 or 4, R] (122
