@@ -64,5 +64,14 @@ for set in "${@:-zara1 eth}"; do
       "${hyp[@]}" "${heading[@]}" || exit 1
     train stage1-hypotheses-heading-speed "$s" "$stage_one" --no-interaction "${schedule[@]}" \
       "${hyp[@]}" "${heading[@]}" "${speed[@]}" || exit 1
+    # the shipped recipe at the same total budget: its interaction on the frozen stage one
+    # above (stage two), against the same no-interaction model given the whole budget
+    recipe=("${hyp[@]}" "${heading[@]}" "${speed[@]}")
+    train twostage-hypotheses-heading-speed "$s" "$stage_two" "${peragent[@]}" "${recipe[@]}" \
+      --train-config lr_decay_every=4 --train-config freeze_init=true \
+      --train-config "init_from=$out/stage1-hypotheses-heading-speed-$s.pt" \
+      "${dilation[@]}" || exit 1
+    train lstm-hypotheses-heading-speed "$s" "$minutes" --no-interaction "${schedule[@]}" \
+      "${recipe[@]}" || exit 1
   done
 done

@@ -129,6 +129,19 @@ ABLATION_ROWS = (
         "stage1-hypotheses-heading-speed",
         "stage one, 20 hypotheses, heading / speed decoder frame, speed scaling",
     ),
+    (
+        "twostage-hypotheses-heading-speed",
+        "the shipped recipe: interaction on the frozen stage one above, dilation",
+    ),
+    (
+        "lstm-hypotheses-heading-speed",
+        "the recipe's stage one given the whole budget (no interaction)",
+    ),
+)
+# (StarNet row, its no-interaction row at the same budget): the 5 % bar
+ABLATION_GAINS = (
+    ("twostage", "stage1"),
+    ("twostage-hypotheses-heading-speed", "lstm-hypotheses-heading-speed"),
 )
 ABLATION_SETS = ("zara1", "eth")
 
@@ -526,19 +539,20 @@ def ablation_table(results: dict) -> list[str]:
             for noise in ("gaussian", "sobol")
         ]
         out.append(f"| {what} | " + " | ".join(cells) + " |")
-    for ds in ABLATION_SETS:  # the bar: the interaction buys 5 % of FDE or more
-        star, host = (
-            _cell(results, column=f"ablation/{c}", dataset=ds, pred_len=12)
-            for c in ("twostage", "stage1")
-        )
-        if star is not None and host is not None:
-            gain = 1 - star["fde"] / host["fde"]
-            verdict = "meets" if gain >= 0.05 else "does **not** meet"
-            out += [
-                "",
-                f"{ds}: the interaction lowers FDE by {100 * gain:.1f} % against its "
-                f"own host: it {verdict} the issue's 5 %.",
-            ]
+    for star_row, host_row in ABLATION_GAINS:  # the bar: 5 % of FDE or more
+        for ds in ABLATION_SETS:
+            star, host = (
+                _cell(results, column=f"ablation/{row}", dataset=ds, pred_len=12)
+                for row in (star_row, host_row)
+            )
+            if star is not None and host is not None:
+                gain = 1 - star["fde"] / host["fde"]
+                verdict = "meets" if gain >= 0.05 else "does **not** meet"
+                out += [
+                    "",
+                    f"{ds}, {star_row} against {host_row}: the interaction lowers FDE by "
+                    f"{100 * gain:.1f} %: it {verdict} the issue's 5 %.",
+                ]
     out += ["", "Commands: `" + command("ablation/twostage", "<set>", 12) + "`.", ""]
     return out
 

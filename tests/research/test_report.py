@@ -95,8 +95,12 @@ def test_the_ablation_table_says_whether_the_interaction_buys_five_percent():
         report._key({"column": "ablation/twostage", "dataset": "eth"}): {"ade": 0.5, "fde": 0.9},
     }
     text = "\n".join(report.ablation_table(results))
-    assert "zara1: the interaction lowers FDE by 2.0 %" in text and "does **not** meet" in text
-    assert "eth: the interaction lowers FDE by 10.0 % against its own host: it meets" in text
+    assert (
+        "zara1, twostage against stage1: the interaction lowers FDE by 2.0 %: it does **not**"
+        in text
+    )
+    assert "eth, twostage against stage1: the interaction lowers FDE by 10.0 %: it meets" in text
+    assert "lstm-hypotheses-heading-speed:" not in text  # neither of that pair is trained here
     assert "| LSTM, constant lr | – | – | – | – |" in text
 
 
