@@ -24,4 +24,15 @@ if ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null; the
     echo "setup: the dashboard test needs chromium and chromedriver (apt-get install chromium chromium-driver)" >&2
   fi
 fi
+# The decoder's native kernels (starnetd/model/native) are compiled on the machine that runs
+# them: g++ and ninja (torch.utils.cpp_extension).
+if ! command -v g++ >/dev/null || ! command -v ninja >/dev/null; then
+  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq g++ ninja-build >/dev/null
+  else
+    echo "setup: the native decoder kernels need g++ and ninja (apt-get install g++ ninja-build)" >&2
+  fi
+fi
+# Build them now, once for this CPU (about a minute), not inside the first test or daemon start.
+python -c "from starnetd.model import native; print('native decoder kernels:', native.describe('auto'))"
 python -c "import torch, zenoh, starnetd; print('starnetd', starnetd.__version__, '| torch', torch.__version__)"

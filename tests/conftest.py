@@ -33,3 +33,12 @@ def random_model() -> StarNet:
 def zara1_model():
     model, _ = load_model(MODELS / "starnet-zara1.pt")
     return model
+
+
+@pytest.fixture(scope="session")
+def native_kernels():
+    """The fused decoder's native kernels, built for this CPU (a minute the first time on a
+    machine, cached after). No skip: setup.sh installs the compiler; a failed build fails."""
+    from starnetd.model import native
+
+    return native.load()

@@ -42,6 +42,7 @@ import torch
 from starnetd.config import EngineConfig
 from starnetd.engine.cpu import resolve_gemm_dtype
 from starnetd.engine.noise import decoder_latent, track_key
+from starnetd.model import native
 from starnetd.model.fused import select_rollout
 from starnetd.model.starnet import CrowdLayout, StarNet, max_by_group
 
@@ -116,6 +117,9 @@ class SceneEngine:
         if not fused and cfg.decoder_gemm == "bfloat16":
             raise ValueError("decoder_gemm = 'bfloat16' is an option of the fused decoder")
         self.step_dtype = resolve_gemm_dtype(cfg.decoder_gemm) if fused else torch.float32
+        if not fused and cfg.decoder_kernels == "native":
+            raise ValueError("decoder_kernels = 'native' is an option of the fused decoder")
+        self.kernels = native.resolve(cfg.decoder_kernels) if fused else None
         self.counters: Counter = Counter()
         self._dim = model.cfg
         self._timeout_ticks = max(1, math.ceil(cfg.track_timeout_s / cfg.dt_s - 1e-9))
@@ -419,7 +423,7 @@ class SceneEngine:
         keys = np.array([tracks[i].key for i in decoded], dtype=np.uint64)
         z = decoder_latent(model, cfg.seed, keys, np.full(len(decoded), T), cfg.samples, cfg.noise)
         h_row = h[row]  # [D, Hd]: the rollout's and the weight head's
-        samples = select_rollout(model, self.fused, self.step_dtype)(
+        samples = select_rollout(model, self.fused, self.step_dtype, self.kernels)(
             (h_row, c[row]),
             q[row],
             dp[row],

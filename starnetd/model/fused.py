@@ -14,8 +14,10 @@ non-default ModelConfig sizes.
 
 from __future__ import annotations
 
+import functools
 import os
 import weakref
+from types import ModuleType
 
 import torch
 from torch import nn
@@ -41,33 +43,51 @@ class FusedUnsupported(ValueError):
     """The model or the inputs break an assumption of the fused layout."""
 
 
-def select_rollout(model: StarNet, fused: bool, step_dtype: torch.dtype = torch.float32) -> Rollout:
+def select_rollout(
+    model: StarNet,
+    fused: bool,
+    step_dtype: torch.dtype = torch.float32,
+    kernels: ModuleType | None = None,
+) -> Rollout:
     """The decoder to run: ``FusedRollout`` of the model's current weights when ``fused`` (and
     the environment does not force the reference), else ``StarNet.rollout``. step_dtype: of
-    the fused decoder's step GEMM (bfloat16 where the CPU is fast at it: engine/cpu.py)."""
+    the fused decoder's step GEMM (bfloat16 where the CPU is fast at it: engine/cpu.py);
+    kernels: model/native's module, to run the decoder's steps (None: ATen ops from Python)."""
     if fused and os.environ.get(REFERENCE_ENV, "") not in ("1", "true", "yes"):
-        return fused_rollout(model, step_dtype).rollout
-    if step_dtype != torch.float32:
-        raise FusedUnsupported(f"a {step_dtype} step GEMM is a fused rollout's option")
+        return fused_rollout(model, step_dtype, kernels).rollout
+    if step_dtype != torch.float32 or kernels is not None:
+        raise FusedUnsupported(
+            "a low-precision step GEMM and native kernels are a fused rollout's options"
+        )
     return model.rollout
 
 
-def fused_rollout(model: StarNet, step_dtype: torch.dtype = torch.float32) -> FusedRollout:
+def fused_rollout(
+    model: StarNet, step_dtype: torch.dtype = torch.float32, kernels: ModuleType | None = None
+) -> FusedRollout:
     """The inference layout of the model's current weights, rebuilt whenever a weight changes
-    (an optimiser step or load_state_dict bumps the parameters' versions)."""
-    version = tuple((p.data_ptr(), p._version) for p in model.parameters())
+    (an optimiser step or load_state_dict bumps the parameters' versions; ``.data =`` moves
+    their storage). The parameters are listed once per model: walking the modules for them
+    took 0.2 ms a tick, a tenth of the small-crowd target; a submodule replaced after the
+    first call is not seen (nothing in starnetd does that: weights change in place)."""
+    params = _PARAMETERS.get(model)
+    if params is None:
+        params = _PARAMETERS[model] = list(model.parameters())
+    version = tuple((p.data_ptr(), p._version) for p in params)
     cached = _LAYOUTS.get(model)
     if cached is None or cached[0] != version:
         cached = _LAYOUTS[model] = (version, {})
     layouts = cached[1]
-    if step_dtype not in layouts:
-        layouts[step_dtype] = FusedRollout(model, step_dtype)
-    return layouts[step_dtype]
+    key = (step_dtype, kernels)
+    if key not in layouts:
+        layouts[key] = FusedRollout(model, step_dtype, kernels)
+    return layouts[key]
 
 
-# model -> (parameter versions, {step dtype: layout}); weak, so a dropped model takes its
-# layouts with it
+# model -> (parameter versions, {(step dtype, kernels): layout}); weak, so a dropped model
+# takes its layouts with it
 _LAYOUTS: weakref.WeakKeyDictionary[StarNet, tuple[tuple, dict]] = weakref.WeakKeyDictionary()
+_PARAMETERS: weakref.WeakKeyDictionary[StarNet, list[nn.Parameter]] = weakref.WeakKeyDictionary()
 
 
 # Most rows of one decoder chunk. Samples are independent during a rollout, so it can run a
@@ -156,11 +176,17 @@ class _CellRun:
         if weight_low is not None:  # the GEMM's operands and product in weight_low's dtype
             self.xh_low = xh.new_empty(xh.shape, dtype=weight_low.dtype)
             self.gates_low = xh.new_empty(rows, 4 * hd, dtype=weight_low.dtype)
+        self.hidden = hd
         self.h = xh[:, xh.shape[1] - hd :]  # [R, Hd]
         self.gates = xh.new_empty(rows, 4 * hd)  # i f o | g
-        self.i, self.f, self.o, self.g = (self.gates[:, k * hd : (k + 1) * hd] for k in range(4))
-        self.scratch = xh.new_empty(rows, hd)
-        self.ifo = self.gates[:, : 3 * hd]  # the sigmoid's share
+
+    @functools.cached_property
+    def _parts(self) -> tuple[torch.Tensor, ...]:
+        """(i, f, o, g, the sigmoid's share i f o, a scratch [R, Hd]): views of the gates made
+        on the first ``activate`` (a native decode never makes them: 7 ops fewer)."""
+        hd = self.hidden
+        i, f, o, g = (self.gates[:, k * hd : (k + 1) * hd] for k in range(4))
+        return i, f, o, g, self.gates[:, : 3 * hd], self.xh.new_empty(self.h.shape)
 
     def step(self) -> torch.Tensor:
         """Reads xh, updates c and the h part of xh in place; returns h [R, Hd]."""
@@ -179,11 +205,12 @@ class _CellRun:
 
     def activate(self) -> torch.Tensor:
         """The step after its gate pre-activations are in ``gates``."""
-        self.ifo.sigmoid_()
-        self.g.tanh_()
-        self.c.mul_(self.f).addcmul_(self.i, self.g)  # c = f c + i g
-        torch.tanh(self.c, out=self.scratch)
-        return torch.mul(self.o, self.scratch, out=self.h)  # h = o tanh(c)
+        i, f, o, g, ifo, scratch = self._parts
+        ifo.sigmoid_()
+        g.tanh_()
+        self.c.mul_(f).addcmul_(i, g)  # c = f c + i g
+        torch.tanh(self.c, out=scratch)
+        return torch.mul(o, scratch, out=self.h)  # h = o tanh(c)
 
 
 def _folded(product: torch.Tensor) -> torch.Tensor:
@@ -251,8 +278,17 @@ class FusedRollout:
     Sample chunks are sized to stay in cache.
     """
 
-    def __init__(self, model: StarNet, step_dtype: torch.dtype = torch.float32):
+    def __init__(
+        self,
+        model: StarNet,
+        step_dtype: torch.dtype = torch.float32,
+        kernels: ModuleType | None = None,
+    ):
+        """kernels: model/native's module, whose ``decode`` runs every step after the first in
+        one call (the same stages; the elementwise ones as raw loops); None: the loop below,
+        ATen ops from Python."""
         _check_model(model)
+        self.kernels = kernels
 
         def t(linear: nn.Linear) -> torch.Tensor:
             return linear.weight.detach().t().contiguous()
@@ -260,6 +296,7 @@ class FusedRollout:
         e, hd = model.cfg.crowd_embed, model.cfg.host_hidden
         self.decoder = _InferenceCell(model.decoder, constant=model.cfg.noise_dim)
         self.head_t, self.head_b = t(model.head), model.head.bias.detach()  # [Hd, 2]
+        self.head_w = model.head.weight.detach().contiguous()  # [2, Hd]: the native kernel's
         # decoder_frame "heading": the head's columns and the same swapped, [Hd, 4]: one GEMM
         # gives s and (s_y, s_x), from which the world step v R(a) s is two multiplies
         # (``_chunk``), where from_frame takes ten small ops
@@ -369,6 +406,80 @@ class FusedRollout:
         member, so none is empty): pos [S, A, 2] -> [S, G, E]."""
         return max_by_group(torch.matmul(pos, self.crowd_embed_t), crowd)
 
+    def _decode_native(
+        self,
+        decoder: _CellRun,
+        u_msg: torch.Tensor,
+        row_terms: torch.Tensor | None,
+        frame: torch.Tensor | None,
+        p0: torch.Tensor,
+        out: torch.Tensor,
+        row_origin: torch.Tensor,
+        hub_parts: tuple | None,
+    ) -> None:
+        """``_chunk``'s loop as model/native's ``decode``: out [T, S, A, 2]; hub_parts: (the
+        hub's _CellRun, its operand [S, H, E + Hh], crowd_origin [H, E], the crowd layout,
+        stream_group [H], agent_stream [A]), None without interaction."""
+        assert self.kernels is not None
+        steps, samples, agents = out.shape[:3]
+        rows = samples * agents
+        none = u_msg.new_empty(0)  # the hub's arguments of a model without one
+        hub_w, hub_b, hub_xh, hub_c, hub_gates = None, none, none, none, none
+        pool_t = agent_group = stream_group = crowd_origin = crowd_max = none
+        msg_w, msg_b, r_msg, row_stream = none, none, none, none
+        if hub_parts is not None:
+            hub, hub_operand, crowd_origin, crowd, stream_group, agent_stream = hub_parts
+            streams = hub_operand.shape[1]
+            hub_w, hub_b, hub_c, hub_gates = hub.weight_t, hub.base, hub.c, hub.gates
+            hub_xh = hub_operand.view(samples * streams, -1)
+            # each crowd's max of W1 p (and W1' p): [S, G, E (+ F)]
+            pool_t = self.both_embed_t if self.per_agent else self.crowd_embed_t
+            crowd_max = u_msg.new_empty(samples, crowd.groups, pool_t.shape[1])
+            agent_group, stream_group = crowd.group.contiguous(), stream_group.contiguous()
+            row_stream = sample_offsets(agent_stream, streams, samples)  # [R] into S*H
+            if self.per_agent:  # the hub's message r' [S*H, F]
+                msg_w, msg_b = self.hub_out_t, self.hub_out_b
+            else:  # the stream gates (G_x | G_y) [S*H, 8Hd]
+                msg_w, msg_b = self.stream_gates_t, self.stream_gates_b
+            r_msg = u_msg.new_empty(samples * streams, msg_w.shape[1])
+        self.kernels.decode(
+            decoder.xh,
+            decoder.c,
+            decoder.gates,
+            decoder.base,
+            decoder.weight_t,
+            decoder.weight_low,
+            row_terms,
+            u_msg,
+            u_msg[:, :2],
+            self.head_w,
+            self.head_b,
+            frame,
+            p0,
+            out.view(steps, rows, 2),
+            row_origin,
+            hub_w,
+            hub_b,
+            hub_xh,
+            hub_c,
+            hub_gates,
+            pool_t,
+            agent_group,
+            stream_group,
+            crowd_origin,
+            crowd_max,
+            self.bump,
+            self.per_agent,
+            msg_w,
+            msg_b,
+            r_msg,
+            self.agent_embed_t if self.per_agent else none,
+            u_msg[:, 2:] if self.per_agent else none,
+            self.gated,
+            row_stream,
+            BUMP_CLAMP,
+        )
+
     def _chunk(
         self,
         enc_state,
@@ -392,7 +503,10 @@ class FusedRollout:
         # frame (model/starnet.py heading_frame); the head's output stays the next dp input,
         # so the fold above holds, and each step maps it to the world once
         frame = None
-        if self.heading_frame:
+        kernels = self.kernels
+        if self.heading_frame and kernels is not None:  # the frame [R, 2], dp in it [A, 2]
+            frame, dp = kernels.heading_frame(dp.contiguous(), self.frame_min_speed, samples)
+        elif self.heading_frame:
             frame = heading_frame(dp, self.frame_min_speed)  # [A, 2]
             dp = to_frame(dp, frame)
             frame = frame.repeat(samples, 1)  # [R, 2] = (f_x, f_y)
@@ -437,6 +551,23 @@ class FusedRollout:
                 hub_xh.view(samples * streams, e + hh), hub_state[1].repeat(samples, 1)
             )
             crowd_origin = origin @ self.crowd_embed_t  # [H, E] = W1 c (eq. 1 + 4)
+        if self.kernels is not None:  # steps 1.. in one native call; step 1's gates are set
+            row_terms = None if rows_folded else self.row_gates_t
+            native_hub = None
+            if hub_state is not None:
+                native_hub = (hub, hub_xh, crowd_origin, crowd, stream_group, agent_stream)
+            self._decode_native(
+                decoder,
+                u_msg,
+                row_terms,
+                frame,
+                pos.repeat(samples, 1),
+                out,
+                row_origin,
+                native_hub,
+            )
+            return
+        if hub_state is not None:
             bump_scratch = q.new_empty(samples, streams, e) if self.bump else q.new_empty(0)
             if self.per_agent:
                 agent_term = _AgentTerm(

@@ -42,6 +42,7 @@ import zenoh
 from starnetd.config import PREDICTION_TIERS, ConfigError, DaemonConfig, EngineConfig
 from starnetd.engine.cpu import cpu_info, resolve_gemm_dtype
 from starnetd.engine.streaming import SceneEngine, TickPrediction
+from starnetd.model import native
 from starnetd.model.checkpoint import CheckpointError, load_model
 from starnetd.serve.admission import Admission
 from starnetd.serve.fleet import HANDOVER_KINDS, Fleet, StandbyFrames, replay
@@ -867,6 +868,8 @@ class Daemon:
                 ),
                 "cpu": cpu_info(),
             },
+            # the decoder's elementwise stages: native kernels built for this CPU, or ATen
+            "decoder_kernels": native.describe(self.engine_cfg.decoder_kernels),
             "uptime_s": now - self._started,
             "workers": len(self.workers),
             "lossless": self.cfg.lossless,

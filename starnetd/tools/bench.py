@@ -48,6 +48,7 @@ from torch import nn
 from starnetd.config import EngineConfig, ModelConfig
 from starnetd.engine.cpu import cpu_info, resolve_gemm_dtype
 from starnetd.engine.streaming import SceneEngine
+from starnetd.model import native
 from starnetd.model.fused import chunk_samples
 from starnetd.model.starnet import StarNet
 from starnetd.tools.sim import WalkerScene
@@ -196,8 +197,10 @@ def engine_ticks_ms(
     measured: int = 20,
     seed: int = 0,
     interleaved: bool = False,
+    kernels: str = "auto",
 ) -> dict:
-    """Median steady-state tick of one scene of each size, {N: ms}.
+    """Median steady-state tick of one scene of each size, {N: ms}; kernels: the engines'
+    EngineConfig.decoder_kernels.
 
     By default each size runs alone, its warm-up and measured ticks before the next size
     starts: what one scene of N costs. ``interleaved`` has the sizes take one tick each in
@@ -206,7 +209,10 @@ def engine_ticks_ms(
     runs = {
         n: (
             WalkerScene(n, seed),
-            SceneEngine(model, EngineConfig(samples=samples, max_tracks=max(n, 1))),
+            SceneEngine(
+                model,
+                EngineConfig(samples=samples, max_tracks=max(n, 1), decoder_kernels=kernels),
+            ),
         )
         for n in sizes
     }
@@ -230,13 +236,20 @@ def engine_ticks_ms(
 
 
 def engine_ticks_rounds(
-    model: StarNet, sizes, rounds: int, samples: int = 20, warm: int = 10, measured: int = 20
+    model: StarNet,
+    sizes,
+    rounds: int,
+    samples: int = 20,
+    warm: int = 10,
+    measured: int = 20,
+    kernels: str = "auto",
 ) -> tuple[dict, dict]:
     """``engine_ticks_ms`` (each size alone) in ``rounds`` passes over the sizes, each pass
     with engines of its own -> ({N: median of the passes' medians}, {N: [lowest, highest]}).
     On a shared VM one pass has differed from the next by a third; the spread shows it."""
     passes = [
-        engine_ticks_ms(model, sizes, samples, warm=warm, measured=measured) for _ in range(rounds)
+        engine_ticks_ms(model, sizes, samples, warm=warm, measured=measured, kernels=kernels)
+        for _ in range(rounds)
     ]
     return (
         {n: statistics.median(p[n] for p in passes) for n in sizes},
@@ -579,6 +592,8 @@ def run_bench(
         "model": BENCH_MODEL,
         # what the engines' step GEMM ran in (EngineConfig.decoder_gemm, "auto" by default)
         "decoder_gemm": str(resolve_gemm_dtype(cfg.decoder_gemm)).removeprefix("torch."),
+        # and what ran its elementwise stages (EngineConfig.decoder_kernels, "auto")
+        "decoder_kernels": native.describe(cfg.decoder_kernels),
         "threads": threads,
         "samples": cfg.samples,
         "pred_len": cfg.pred_len,
@@ -609,6 +624,9 @@ def run_bench(
     rounds = 1 if quick else 3
     progress(f"ticks of N = {sizes}, each size alone, {rounds} round(s)")
     out["tick_ms"], out["tick_spread_ms"] = engine_ticks_rounds(model, sizes, rounds, **ticks)
+    if out["decoder_kernels"]["running"] == "native":  # the same ticks on the ATen path
+        progress(f"ticks of N = {sizes}, decoder_kernels = 'aten', each size alone")
+        out["tick_aten_ms"], _ = engine_ticks_rounds(model, sizes, rounds, kernels="aten", **ticks)
     if Path(SHIPPED_MODEL).exists():  # what a daemon runs, with its own K
         from starnetd.engine.noise import model_samples
         from starnetd.model.checkpoint import load_model
@@ -776,18 +794,28 @@ def format_baselines(r: dict) -> list[str]:
     return lines
 
 
+def kernels_line(described: dict | None) -> str:
+    """native.describe's dict in words: which path ran the decoder's steps."""
+    if not described:
+        return "not recorded"
+    if described["running"] == "native":
+        return f"native ({described['build']}, built for this CPU)"
+    return f"aten ({described.get('unavailable', '')})"
+
+
 def format_table(r: dict) -> str:
     lines = [
         cpu_line(r["cpu"]) if "cpu" in r else "CPU: not recorded",
         f"model: {r.get('model', 'not recorded')}",
         "",
         f"threads {r['threads']}, K={r['samples']}, pred_len {r['pred_len']}, torch {r['torch']}, "
-        f"decoder step GEMM {r.get('decoder_gemm', 'float32')}",
+        f"decoder step GEMM {r.get('decoder_gemm', 'float32')}, decoder kernels "
+        f"{kernels_line(r.get('decoder_kernels'))}",
         "",
         "| N | GFLOP/tick | fused GFLOP/tick | floor ms | GEMM+σ ms | tick ms | "
         "tick / floor | tick ms, sizes interleaved | tick ms, rounds' lowest – highest | "
-        f"tick ms, {r.get('shipped_model', 'shipped model')} |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        f"tick ms, {r.get('shipped_model', 'shipped model')} | tick ms, ATen decoder steps |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def cell(key: str, n: int, fmt: str) -> str:
@@ -804,7 +832,8 @@ def format_table(r: dict) -> str:
             f"| {n} | {r['gflop_per_tick'][n]:.3f} | {cell('fused_gflop_per_tick', n, '.3f')} | "
             f"{floor:.2f} | {cell('kernel_bound_ms', n, '.2f')} | {tick:.2f} | "
             f"{tick / floor:.2f} | {cell('tick_interleaved_ms', n, '.2f')} | "
-            f"{spread(n)} | {cell('tick_shipped_ms', n, '.2f')} |"
+            f"{spread(n)} | {cell('tick_shipped_ms', n, '.2f')} | "
+            f"{cell('tick_aten_ms', n, '.2f')} |"
         )
     lines += [
         "",
@@ -812,7 +841,9 @@ def format_table(r: dict) -> str:
         "rounds' medians; `lowest – highest`: of the rounds); `sizes interleaved`: the sizes one "
         "tick each in turn, each finding its caches evicted by the others'. The shipped "
         "model's column: the same ticks with the checkpoint `starnetd run` serves by default "
-        "(its own K; the targets below read the default-config column).",
+        "(its own K; the targets below read the default-config column). `ATen decoder "
+        'steps`: the default config with `decoder_kernels = "aten"` (the decoder\'s steps '
+        "as torch ops from Python, where the native kernels run them in one call).",
     ]
     baselines = format_baselines(r)
     if baselines:

@@ -23,11 +23,18 @@ from starnetd.research.batch import collate
 MODELS = Path(__file__).resolve().parents[2] / "models"
 
 
-def _both(model, b, samples=6, pred_len=12, seed=0):
-    """-> (fused, reference) predictions [K, T, A, 2] of the same batch and noise."""
+@pytest.fixture(params=["aten", "native"])
+def kernels(request):
+    """Each fused test on both paths of the elementwise stages: ATen ops and model/native."""
+    return request.getfixturevalue("native_kernels") if request.param == "native" else None
+
+
+def _both(model, b, samples=6, pred_len=12, seed=0, kernels=None):
+    """-> (fused, reference) predictions [K, T, A, 2] of the same batch and noise; kernels:
+    the fused decoder's native module (None: its ATen path)."""
     z = decoder_latent(model, seed, b.agent_key, b.agent_tick, samples)
     with torch.no_grad():
-        fused = model(b, z, pred_len, rollout=select_rollout(model, fused=True))
+        fused = model(b, z, pred_len, rollout=select_rollout(model, True, kernels=kernels))
         reference = model(b, z, pred_len, rollout=select_rollout(model, fused=False))
     return fused, reference
 
@@ -37,7 +44,7 @@ def _both(model, b, samples=6, pred_len=12, seed=0):
     [(1024, 8, True), (7, 8, True), (1024, 1000, True), (1024, 8, False)],
 )
 def test_fused_matches_the_reference_however_it_is_chunked(
-    zara1_test, monkeypatch, chunk_rows, one_hot_streams, interaction
+    zara1_test, monkeypatch, chunk_rows, one_hot_streams, interaction, kernels
 ):
     """Whatever the sample chunking and whichever way the per-stream gate terms are added
     (gathered for these 15 windows' streams, or by one-hot rows when the limit is raised)."""
@@ -45,14 +52,15 @@ def test_fused_matches_the_reference_however_it_is_chunked(
     monkeypatch.setattr(fused_module, "ONE_HOT_STREAMS", one_hot_streams)
     torch.manual_seed(2)
     model = StarNet(ModelConfig(interaction=interaction)).eval()
-    fused, reference = _both(model, collate(data.windows(zara1_test)[30:45]))
+    fused, reference = _both(model, collate(data.windows(zara1_test)[30:45]), kernels=kernels)
     torch.testing.assert_close(fused, reference, atol=1e-5, rtol=0)
 
 
 @pytest.mark.parametrize("name", ["best.pt", "starnet-zara1.pt", "starnet-eth.pt", "lstm-zara1.pt"])
-def test_fused_matches_the_reference_on_the_shipped_checkpoints(zara1_test, name):
+def test_fused_matches_the_reference_on_the_shipped_checkpoints(zara1_test, name, kernels):
     model, _ = load_model(MODELS / name)
-    fused, reference = _both(model, collate(data.windows(zara1_test)[:40]), samples=20)
+    b = collate(data.windows(zara1_test)[:40])
+    fused, reference = _both(model, b, samples=20, kernels=kernels)
     torch.testing.assert_close(fused, reference, atol=1e-4, rtol=0)
     # trained weights: the distance is float rounding, the same order as the reference's own
     # distance from float64 (measured 4e-6 to 1.2e-5 m); 1e-4 leaves room, 1 cm would be a bug
@@ -67,10 +75,11 @@ def test_fused_matches_the_reference_on_the_shipped_checkpoints(zara1_test, name
         ModelConfig(crowd_embed=16, hub_hidden=8, host_hidden=24, noise_dim=2, interaction=False),
     ],
 )
-def test_fused_matches_the_reference_at_other_sizes(zara1_test, cfg):
+def test_fused_matches_the_reference_at_other_sizes(zara1_test, cfg, kernels):
     torch.manual_seed(3)
     model = StarNet(cfg).eval()
-    fused, reference = _both(model, collate(data.windows(zara1_test)[50:60]), pred_len=8)
+    b = collate(data.windows(zara1_test)[50:60])
+    fused, reference = _both(model, b, pred_len=8, kernels=kernels)
     assert fused.shape == (6, 8, reference.shape[2], 2)
     torch.testing.assert_close(fused, reference, atol=1e-5, rtol=0)
 
@@ -134,7 +143,7 @@ VARIANTS = {
 @pytest.mark.parametrize("chunk_rows,one_hot_streams", [(1024, 8), (7, 1000)])
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_fused_matches_the_reference_for_the_transfer_variants(
-    zara1_test, monkeypatch, chunk_rows, one_hot_streams, variant, windows
+    zara1_test, monkeypatch, chunk_rows, one_hot_streams, variant, windows, kernels
 ):
     monkeypatch.setattr(fused_module, "ROLLOUT_CHUNK_ROWS", chunk_rows)
     monkeypatch.setattr(fused_module, "ONE_HOT_STREAMS", one_hot_streams)
@@ -145,7 +154,7 @@ def test_fused_matches_the_reference_for_the_transfer_variants(
             model.agent_out.weight.normal_(0, 0.3)
     b = collate(data.windows(zara1_test)[windows])
     assert b.num_windows == windows.stop - windows.start
-    fused, reference = _both(model, b)
+    fused, reference = _both(model, b, kernels=kernels)
     assert fused.shape[2] > 1  # a crowd, not a lone agent, in the one window too
     torch.testing.assert_close(fused, reference, atol=1e-5, rtol=0)
 
@@ -161,7 +170,7 @@ def test_interaction_dropout_is_refused_by_the_fused_rollout(zara1_test):
 
 
 @pytest.mark.parametrize("name", ["best.pt", "starnet-zara1.pt"])
-def test_a_bfloat16_step_gemm_stays_within_centimetres_of_float32(zara1_test, name):
+def test_a_bfloat16_step_gemm_stays_within_centimetres_of_float32(zara1_test, name, kernels):
     """bfloat16 is emulated on a CPU without AMX / AVX-512 BF16, with the same rounding: the
     path is checked on every machine, its speed only where it is fast (starnetd bench)."""
     model, _ = load_model(MODELS / name)
@@ -169,7 +178,7 @@ def test_a_bfloat16_step_gemm_stays_within_centimetres_of_float32(zara1_test, na
     z = sample_noise(0, b.agent_key, b.agent_tick, 20, model.cfg.noise_dim)
     with torch.no_grad():
         exact = model(b, z, 12, rollout=select_rollout(model, True))
-        low = model(b, z, 12, rollout=select_rollout(model, True, torch.bfloat16))
+        low = model(b, z, 12, rollout=select_rollout(model, True, torch.bfloat16, kernels))
     assert fused_rollout(model, torch.bfloat16).step_low.dtype == torch.bfloat16
     error = (low - exact).norm(dim=-1)  # [K, T, A] metres
     assert float(error.max()) > 0  # it did run in bfloat16
@@ -177,3 +186,6 @@ def test_a_bfloat16_step_gemm_stays_within_centimetres_of_float32(zara1_test, na
     assert float(error.mean()) < 0.01 and float(error.max()) < 0.1, (error.mean(), error.max())
     with pytest.raises(FusedUnsupported, match="a fused rollout's option"):
         select_rollout(model, False, torch.bfloat16)
+    if kernels is not None:
+        with pytest.raises(FusedUnsupported, match="a fused rollout's option"):
+            select_rollout(model, False, kernels=kernels)

@@ -184,6 +184,9 @@ def test_replayed_zara1_over_zenoh_scores_like_eval_streaming(daemon, data_root)
     assert gemm["setting"] == "auto" and gemm["dtype"] == (
         "bfloat16" if gemm["cpu"]["amx"] or gemm["cpu"]["avx512_bf16"] else "float32"
     ), gemm
+    # and what ran the decoder's steps: the kernels built for this CPU ("auto"; setup builds them)
+    assert status["decoder_kernels"]["setting"] == "auto"
+    assert status["decoder_kernels"]["running"] == "native", status["decoder_kernels"]
     offline = run_evaluation(
         "zara1", model_path=MODEL, data_root=data_root, streaming=True, decoder_gemm=gemm["dtype"]
     )

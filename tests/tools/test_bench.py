@@ -76,6 +76,8 @@ def test_table_renders_every_measured_size():
         "tick_spread_ms": {10: [3.5, 4.5]},
         "shipped_model": "models/best.pt",
         "tick_shipped_ms": {10: 6.25},
+        "tick_aten_ms": {10: 5.5},
+        "decoder_kernels": {"setting": "auto", "running": "native", "build": "starnetd_x"},
         "social_gan_ms": {10: 6.0},
         "model": bench.BENCH_MODEL,
         "cpu": {"model": "Test CPU", "capability": "AVX2", "cores": 2},
@@ -84,8 +86,12 @@ def test_table_renders_every_measured_size():
         "codec_us": {"detections_100": {"bytes": 10, "encode_us": 1, "decode_us": 1}},
     }
     table = bench.format_table(r)
-    assert "| 10 | 0.200 | 0.100 | 2.00 | 1.50 | 4.00 | 2.00 | 5.00 | 3.50 – 4.50 | 6.25 |" in table
-    assert "| 1 | 0.100 | 0.050 | 1.00 |  | 2.00 | 2.00 | 2.50 |  |  |" in table
+    assert (
+        "| 10 | 0.200 | 0.100 | 2.00 | 1.50 | 4.00 | 2.00 | 5.00 | 3.50 – 4.50 | 6.25 | 5.50 |"
+        in table
+    )
+    assert "| 1 | 0.100 | 0.050 | 1.00 |  | 2.00 | 2.00 | 2.50 |  |  |  |" in table
+    assert "decoder kernels native (starnetd_x, built for this CPU)" in table
     assert "| tick ms, models/best.pt |" in table
     # every table names the CPU and the model it timed
     assert "CPU: Test CPU, 2 cores, torch capability AVX2" in table

@@ -1,0 +1,459 @@
+// The fused decoder's elementwise work, one pass per step stage (model/native.py builds this
+// file for the CPU it runs on; model/fused.py calls it).
+//
+// Why: at a few agents a decoder step is ~30 small ATen ops of ~10 us each whatever their size,
+// so the small-crowd tick is dispatcher cost, not arithmetic (issue 16). Each function here
+// does one stage of a step (a cell's nonlinearities and update, the head and the world step,
+// the crowd's max-pool, the per-agent feature, the stream term) over raw rows: one call where
+// the Python path makes four to ten. The GEMMs stay in ATen (MKL / oneDNN do them better).
+//
+// float32, rows split over torch's intra-op threads (at::parallel_for). The loops are written
+// to be vectorised by the compiler for whatever -march the build names; exp is a polynomial
+// (Cephes' expf: relative error ~2e-7 over the clamped range) so that it vectorises too.
+
+#include <torch/extension.h>
+
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <cmath>
+#include <tuple>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <vector>
+
+namespace {
+
+// rows per parallel task: below this many a call runs on one thread (a small crowd's step
+// costs less than waking the pool)
+constexpr int64_t kGrainElements = 1 << 15;
+
+inline float exp_approx(float x) {
+  // clamped so that 2^n stays a normal float; exp(-87.3) ~ 1e-38 is 0 for every use here
+  x = x > 88.3f ? 88.3f : x;
+  x = x < -87.3f ? -87.3f : x;
+  // n = round(x log2 e) by the 1.5 * 2^23 trick (with floorf GCC 12 left the loop scalar here)
+  const float n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
+  float r = x - n * 0.693359375f;
+  r = r + n * 2.12194440e-4f;  // ln 2 in two parts: the reduction adds no rounding of note
+  float p = 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  p = p * r * r + r + 1.0f;
+  const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, sizeof(scale));
+  return p * scale;
+}
+
+inline float sigmoid(float x) { return 1.0f / (1.0f + exp_approx(-x)); }
+
+inline float tanh_approx(float x) { return 1.0f - 2.0f / (exp_approx(2.0f * x) + 1.0f); }
+
+// starnet.bump: x exp((1 - x^2) / 2), x clamped to +-limit first
+inline float bump(float x, float limit) {
+  x = x > limit ? limit : x;
+  x = x < -limit ? -limit : x;
+  return x * exp_approx(0.5f - 0.5f * x * x);
+}
+
+void check_f32(const torch::Tensor& t, const char* name, int64_t dims) {
+  TORCH_CHECK(t.scalar_type() == torch::kFloat32 && t.device().is_cpu(), name,
+              ": expected a float32 CPU tensor, got ", t.scalar_type(), " on ", t.device());
+  TORCH_CHECK(t.dim() == dims, name, ": expected ", dims, " dimensions, got ", t.sizes());
+  TORCH_CHECK(t.stride(dims - 1) == 1, name, ": its last dimension must be contiguous");
+}
+
+// an index tensor: contiguous int64, every entry in [0, size) (checked once, so that the
+// loops read memory they own)
+void check_index(const torch::Tensor& t, const char* name, int64_t size) {
+  TORCH_CHECK(t.scalar_type() == torch::kInt64 && t.device().is_cpu() && t.dim() == 1 &&
+                  t.is_contiguous(),
+              name, ": expected a contiguous int64 CPU vector, got ", t.scalar_type(), " ",
+              t.sizes());
+  const int64_t* p = t.data_ptr<int64_t>();
+  for (int64_t k = 0; k < t.numel(); ++k) {  // a raw loop: an ATen min / max is two more ops
+    TORCH_CHECK(p[k] >= 0 && p[k] < size, name, "[", k, "] = ", p[k], ", expected [0, ", size,
+                ")");
+  }
+}
+
+int64_t grain_rows(int64_t width) { return std::max<int64_t>(1, kGrainElements / std::max<int64_t>(width, 1)); }
+
+// An LSTM cell's step after its GEMM: gates [R, 4H] (i, f, o, g: the fused layout's order),
+// c [R, H] updated in place, h [R, H] (any row stride: the step GEMM operand's columns) =
+// o tanh(c), c = f c + i g. The gates are read, not written.
+void lstm_activate(const torch::Tensor& gates, torch::Tensor c, torch::Tensor h) {
+  check_f32(gates, "gates", 2);
+  check_f32(c, "c", 2);
+  check_f32(h, "h", 2);
+  const int64_t rows = gates.size(0), hd = c.size(1);
+  TORCH_CHECK(gates.size(1) == 4 * hd && c.size(0) == rows && h.size(0) == rows && h.size(1) == hd,
+              "lstm_activate: gates ", gates.sizes(), ", c ", c.sizes(), ", h ", h.sizes());
+  const float* gp = gates.data_ptr<float>();
+  float* cp = c.data_ptr<float>();
+  float* hp = h.data_ptr<float>();
+  const int64_t gs = gates.stride(0), cs = c.stride(0), hs = h.stride(0);
+  at::parallel_for(0, rows, grain_rows(4 * hd), [&](int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r) {
+      const float* __restrict g = gp + r * gs;
+      float* __restrict cr = cp + r * cs;
+      float* __restrict hr = hp + r * hs;
+      for (int64_t j = 0; j < hd; ++j) {
+        const float i = sigmoid(g[j]), f = sigmoid(g[hd + j]), o = sigmoid(g[2 * hd + j]);
+        const float cell = f * cr[j] + i * tanh_approx(g[3 * hd + j]);
+        cr[j] = cell;
+        hr[j] = o * tanh_approx(cell);
+      }
+    }
+  });
+}
+
+// The head and the world step: s = h W8^T + b8 [R, 2] (head_w = W8 [2, Hd]); the step in the world is s itself or,
+// with a heading frame f = (f_x, f_y) per row, v R(a) s = (f_x s_x - f_y s_y, f_y s_x + f_x s_y);
+// p_out = p_in + step; u (if defined) = p_out - origin. h [R, Hd] any row stride; frame,
+// p_in, p_out, origin [R, 2]; u [R, 2] any row stride.
+void head_step(const torch::Tensor& h, const torch::Tensor& head_w, const torch::Tensor& head_b,
+               const c10::optional<torch::Tensor>& frame, const torch::Tensor& p_in,
+               torch::Tensor p_out, const c10::optional<torch::Tensor>& u,
+               const torch::Tensor& origin) {
+  check_f32(h, "h", 2);
+  TORCH_CHECK(head_w.is_contiguous() && head_w.size(0) == 2 && head_w.size(1) == h.size(1),
+              "head_w: expected a contiguous [2, ", h.size(1), "], got ", head_w.sizes());
+  const int64_t rows = h.size(0), hd = h.size(1);
+  for (const torch::Tensor* t :
+       std::initializer_list<const torch::Tensor*>{&p_in, &p_out, &origin}) {
+    check_f32(*t, "p / origin", 2);
+    TORCH_CHECK(t->size(0) == rows && t->size(1) == 2 && t->is_contiguous(),
+                "head_step: expected contiguous [", rows, ", 2] positions, got ", t->sizes());
+  }
+  if (frame) {
+    TORCH_CHECK(frame->is_contiguous() && frame->size(0) == rows && frame->size(1) == 2,
+                "frame: expected a contiguous [", rows, ", 2]");
+  }
+  if (u) {
+    check_f32(*u, "u", 2);
+    TORCH_CHECK(u->size(0) == rows && u->size(1) == 2, "u: expected [", rows, ", 2]");
+  }
+  const float* hp = h.data_ptr<float>();
+  const float* w0 = head_w.data_ptr<float>();
+  const float* w1 = w0 + hd;
+  TORCH_CHECK(head_b.is_contiguous() && head_b.numel() == 2 &&
+                  head_b.scalar_type() == torch::kFloat32, "head_b: expected float32 [2]");
+  const float b0 = head_b.data_ptr<float>()[0], b1 = head_b.data_ptr<float>()[1];
+  const float* fp = frame ? frame->data_ptr<float>() : nullptr;
+  const float* pin = p_in.data_ptr<float>();
+  float* pout = p_out.data_ptr<float>();
+  float* up = u ? u->data_ptr<float>() : nullptr;
+  const int64_t us = u ? u->stride(0) : 0;
+  const float* op = origin.data_ptr<float>();
+  const int64_t hs = h.stride(0);
+  at::parallel_for(0, rows, grain_rows(2 * hd), [&](int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r) {
+      const float* __restrict hr = hp + r * hs;
+      float s0 = b0, s1 = b1;
+#pragma omp simd reduction(+ : s0, s1)  // -fopenmp-simd: a vector sum without -ffast-math
+      for (int64_t k = 0; k < hd; ++k) {
+        s0 += hr[k] * w0[k];
+        s1 += hr[k] * w1[k];
+      }
+      float w0 = s0, w1 = s1;
+      if (fp != nullptr) {
+        const float fx = fp[2 * r], fy = fp[2 * r + 1];
+        w0 = fx * s0 - fy * s1;
+        w1 = fy * s0 + fx * s1;
+      }
+      const float x = pin[2 * r] + w0, y = pin[2 * r + 1] + w1;
+      pout[2 * r] = x;
+      pout[2 * r + 1] = y;
+      if (up != nullptr) {
+        up[r * us] = x - op[2 * r];
+        up[r * us + 1] = y - op[2 * r + 1];
+      }
+    }
+  });
+}
+
+// The crowd max-pool for the hub: for each sample s and crowd g, m = max over g's agents a of
+// p_a W [W = E (+ F)], p [S * A, 2] sample-major, embed_t [2, W], agent_group [A] (-> 0..G-1);
+// m goes to both_max [S, G, W]; each hub stream h reads x = m[stream_group[h], :E] -
+// crowd_origin[h] ([H, E]), as bump(x) where `use_bump`: pooled [S, H, E] (any stride over S
+// and H: the hub operand's columns). Every crowd has a member (a rollout decodes them all).
+void crowd_pool(const torch::Tensor& p, const torch::Tensor& embed_t,
+                const torch::Tensor& agent_group, const torch::Tensor& stream_group,
+                const torch::Tensor& crowd_origin, torch::Tensor pooled, torch::Tensor both_max,
+                bool use_bump, double bump_limit) {
+  check_f32(p, "p", 2);
+  check_f32(crowd_origin, "crowd_origin", 2);
+  check_f32(pooled, "pooled", 3);
+  check_f32(both_max, "both_max", 3);
+  check_index(agent_group, "agent_group", both_max.size(1));
+  check_index(stream_group, "stream_group", both_max.size(1));
+  TORCH_CHECK(embed_t.is_contiguous() && embed_t.size(0) == 2, "embed_t: expected [2, W]");
+  TORCH_CHECK(p.is_contiguous() && p.size(1) == 2, "p: expected a contiguous [R, 2]");
+  const int64_t samples = pooled.size(0), streams = pooled.size(1), e = pooled.size(2);
+  const int64_t width = embed_t.size(1), rows = p.size(0), groups = both_max.size(1);
+  const int64_t agents = agent_group.size(0);
+  TORCH_CHECK(rows == samples * agents && stream_group.size(0) == streams,
+              "crowd_pool: ", rows, " rows for ", samples, " samples of ", agents,
+              " agents; ", stream_group.size(0), " stream groups for ", streams, " streams");
+  TORCH_CHECK(both_max.size(0) == samples && both_max.size(2) == width && width >= e &&
+                  both_max.is_contiguous(),
+              "both_max: expected a contiguous [", samples, ", G, ", width, "]");
+  TORCH_CHECK(crowd_origin.size(0) == streams && crowd_origin.size(1) == e &&
+                  crowd_origin.is_contiguous(),
+              "crowd_origin: expected [", streams, ", ", e, "]");
+  const float* pp = p.data_ptr<float>();
+  const float* w = embed_t.data_ptr<float>();
+  const int64_t* ag = agent_group.data_ptr<int64_t>();
+  const int64_t* sg = stream_group.data_ptr<int64_t>();
+  const float* co = crowd_origin.data_ptr<float>();
+  float* out = pooled.data_ptr<float>();
+  float* mp = both_max.data_ptr<float>();
+  const int64_t ss = pooled.stride(0), hs = pooled.stride(1);
+  const float limit = static_cast<float>(bump_limit);
+  at::parallel_for(0, samples, grain_rows(agents * width), [&](int64_t begin, int64_t end) {
+    for (int64_t s = begin; s < end; ++s) {
+      float* ms = mp + s * groups * width;
+      std::fill(ms, ms + groups * width, -std::numeric_limits<float>::infinity());
+      const float* ps = pp + s * agents * 2;
+      for (int64_t a = 0; a < agents; ++a) {
+        const float x = ps[2 * a], y = ps[2 * a + 1];
+        float* __restrict m = ms + ag[a] * width;
+        for (int64_t k = 0; k < width; ++k) m[k] = std::max(m[k], x * w[k] + y * w[width + k]);
+      }
+      for (int64_t h = 0; h < streams; ++h) {
+        const float* __restrict m = ms + sg[h] * width;
+        float* __restrict dst = out + s * ss + h * hs;
+        const float* __restrict c = co + h * e;
+        if (use_bump) {
+          for (int64_t k = 0; k < e; ++k) dst[k] = bump(m[k] - c[k], limit);
+        } else {
+          for (int64_t k = 0; k < e; ++k) dst[k] = m[k] - c[k];
+        }
+      }
+    }
+  });
+}
+
+// The per-agent interaction's operand columns: for row r (sample s, agent a, stream
+// row_stream[r] into r_msg), d = crowd_f - p_r W1' [F], crowd_f = both_max[s, agent_group[a],
+// offset:]; fade = exp(max(-mean(d^2) / 2, -40)) if `gated` (of d unclamped), d = bump(d)
+// (* fade); out[r] = d * r_msg[row_stream[r]]. p [R, 2]; agent_embed_t [2, F]; r_msg
+// [S * H, F]; out [R, F] any row stride.
+void agent_feature(const torch::Tensor& p, const torch::Tensor& agent_embed_t,
+                   const torch::Tensor& both_max, int64_t offset,
+                   const torch::Tensor& agent_group, const torch::Tensor& r_msg,
+                   const torch::Tensor& row_stream, torch::Tensor out, bool gated,
+                   double bump_limit) {
+  check_f32(p, "p", 2);
+  check_f32(both_max, "both_max", 3);
+  check_f32(r_msg, "r_msg", 2);
+  check_f32(out, "out", 2);
+  check_index(agent_group, "agent_group", both_max.size(1));
+  check_index(row_stream, "row_stream", r_msg.size(0));
+  TORCH_CHECK(agent_embed_t.is_contiguous() && agent_embed_t.size(0) == 2,
+              "agent_embed_t: expected [2, F]");
+  const int64_t rows = p.size(0), width = agent_embed_t.size(1), samples = both_max.size(0);
+  const int64_t agents = agent_group.size(0), groups = both_max.size(1);
+  TORCH_CHECK(out.size(0) == rows && out.size(1) == width && r_msg.size(1) == width &&
+                  r_msg.is_contiguous() && row_stream.size(0) == rows &&
+                  both_max.size(2) == offset + width && both_max.is_contiguous() &&
+                  rows == samples * agents,
+              "agent_feature: shapes p ", p.sizes(), ", out ", out.sizes(), ", r_msg ",
+              r_msg.sizes(), ", both_max ", both_max.sizes());
+  const float* pp = p.data_ptr<float>();
+  const float* w = agent_embed_t.data_ptr<float>();
+  const float* mp = both_max.data_ptr<float>();
+  const int64_t* ag = agent_group.data_ptr<int64_t>();
+  const float* rm = r_msg.data_ptr<float>();
+  const int64_t* rs = row_stream.data_ptr<int64_t>();
+  float* op = out.data_ptr<float>();
+  const int64_t os = out.stride(0), bw = offset + width;
+  const float limit = static_cast<float>(bump_limit);
+  at::parallel_for(0, rows, grain_rows(2 * width), [&](int64_t begin, int64_t end) {
+    std::vector<float> d(width);
+    for (int64_t r = begin; r < end; ++r) {
+      const int64_t s = r / agents, a = r - s * agents;
+      const float* __restrict cf = mp + (s * groups + ag[a]) * bw + offset;
+      const float* __restrict msg = rm + rs[r] * width;
+      float* __restrict dst = op + r * os;
+      const float x = pp[2 * r], y = pp[2 * r + 1];
+      float sq = 0.0f;
+#pragma omp simd reduction(+ : sq)
+      for (int64_t k = 0; k < width; ++k) {
+        d[k] = cf[k] - (x * w[k] + y * w[width + k]);
+        sq += d[k] * d[k];
+      }
+      float fade = 1.0f;
+      if (gated) {
+        const float exponent = -0.5f * sq / static_cast<float>(width);
+        fade = exp_approx(exponent < -40.0f ? -40.0f : exponent);
+      }
+      for (int64_t k = 0; k < width; ++k) dst[k] = bump(d[k], limit) * fade * msg[k];
+    }
+  });
+}
+
+// The stream term of the default (non per-agent) interaction: gates [R, W] += u_x G_x + u_y
+// G_y, (G_x | G_y) = stream_gates[row_stream[r]] [S * H, 2W]; u [R, 2] any row stride.
+void stream_term(torch::Tensor gates, const torch::Tensor& u, const torch::Tensor& stream_gates,
+                 const torch::Tensor& row_stream) {
+  check_f32(gates, "gates", 2);
+  check_f32(u, "u", 2);
+  check_f32(stream_gates, "stream_gates", 2);
+  check_index(row_stream, "row_stream", stream_gates.size(0));
+  const int64_t rows = gates.size(0), width = gates.size(1);
+  TORCH_CHECK(stream_gates.size(1) == 2 * width && stream_gates.is_contiguous() &&
+                  u.size(0) == rows && row_stream.size(0) == rows,
+              "stream_term: gates ", gates.sizes(), ", stream_gates ", stream_gates.sizes());
+  float* gp = gates.data_ptr<float>();
+  const float* up = u.data_ptr<float>();
+  const float* sg = stream_gates.data_ptr<float>();
+  const int64_t* rs = row_stream.data_ptr<int64_t>();
+  const int64_t gs = gates.stride(0), us = u.stride(0);
+  at::parallel_for(0, rows, grain_rows(2 * width), [&](int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r) {
+      const int64_t stream = rs[r];
+      const float ux = up[r * us], uy = up[r * us + 1];
+      const float* __restrict gx = sg + stream * 2 * width;
+      const float* __restrict gy = gx + width;
+      float* __restrict g = gp + r * gs;
+      for (int64_t k = 0; k < width; ++k) g[k] += ux * gx[k] + uy * gy[k];
+    }
+  });
+}
+
+// decoder_frame "heading" (starnet.heading_frame and to_frame): for each agent's last
+// displacement dp [A, 2], its frame f = v (cos a, sin a), a its direction ((1, 0) where dp =
+// 0), v = max(|dp|, min_speed); -> (f repeated for `samples` sample-major rows [S * A, 2],
+// dp in its frame (f . dp, f x dp) / v^2 [A, 2]).
+std::tuple<torch::Tensor, torch::Tensor> heading_frame(const torch::Tensor& dp,
+                                                       double min_speed, int64_t samples) {
+  check_f32(dp, "dp", 2);
+  TORCH_CHECK(dp.is_contiguous() && dp.size(1) == 2, "dp: expected a contiguous [A, 2]");
+  const int64_t agents = dp.size(0);
+  torch::Tensor frame = at::empty({samples * agents, 2}, dp.options());
+  torch::Tensor local = at::empty({agents, 2}, dp.options());
+  const float* d = dp.data_ptr<float>();
+  float* f = frame.data_ptr<float>();
+  float* l = local.data_ptr<float>();
+  const float floor_speed = static_cast<float>(min_speed);
+  for (int64_t a = 0; a < agents; ++a) {
+    const float x = d[2 * a], y = d[2 * a + 1];
+    const float speed = std::sqrt(x * x + y * y);
+    float ux = 1.0f, uy = 0.0f;
+    if (speed > 1e-9f) {
+      ux = x / speed;
+      uy = y / speed;
+    }
+    const float v = std::max(speed, floor_speed);
+    const float fx = ux * v, fy = uy * v;
+    const float scale = 1.0f / (fx * fx + fy * fy);
+    l[2 * a] = (fx * x + fy * y) * scale;
+    l[2 * a + 1] = (fx * y - fy * x) * scale;
+    for (int64_t s = 0; s < samples; ++s) {
+      f[2 * (s * agents + a)] = fx;
+      f[2 * (s * agents + a) + 1] = fy;
+    }
+  }
+  return {frame, local};
+}
+
+// A whole rollout's steps 1..T after the first step's gates (FusedRollout._chunk's loop, the
+// same stages in the same order): one call per rollout chunk, so that a small crowd's 30-odd
+// ops a step cost C++ calls, not Python ones. The GEMMs are ATen's (at::addmm_out).
+//
+// Decoder: xh [R, U + Hd] = (u term | h) the step GEMM's operand, c [R, Hd], gates [R, 4Hd]
+// holding step 1's pre-activations, base [R, 4Hd], step_w [U + Hd, 4Hd]; step_low (optional):
+// step_w in a low precision, the GEMM then multiplying h alone (xh = h) with row_gates_t
+// (optional) [U, 4Hd] adding u_msg [R, U] apart. u [R, 2] (a view of xh or u_msg) gets
+// p - row_origin after every step but the last. Head: head_w [2, Hd], head_b [2], frame
+// (optional) [R, 2]; p0 [R, 2] the last observed positions; out [T, R, 2] the predictions.
+// Hub (hub_w defined): hub_xh [S * H, E + Hh] (pooled | h), hub_c [S * H, Hh], hub_gates
+// [S * H, 4Hh], hub_w, hub_b; pool_t [2, E (+ F)], agent_group [A], stream_group [H],
+// crowd_origin [H, E], crowd_max [S, G, E (+ F)], use_bump. Then either per agent (msg_w
+// [Hh, F], msg_b [F], r_msg [S * H, F], agent_embed_t [2, F], feature_out [R, F], gated) or
+// by stream (msg_w [Hh, 8Hd], msg_b [8Hd], r_msg = the stream gates [S * H, 8Hd], added to
+// the gates each step); row_stream [R] each row's index into S * H.
+void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch::Tensor& base,
+            const torch::Tensor& step_w, const c10::optional<torch::Tensor>& step_low,
+            const c10::optional<torch::Tensor>& row_gates_t, const torch::Tensor& u_msg,
+            torch::Tensor u, const torch::Tensor& head_w, const torch::Tensor& head_b,
+            const c10::optional<torch::Tensor>& frame, const torch::Tensor& p0,
+            torch::Tensor out, const torch::Tensor& row_origin,
+            const c10::optional<torch::Tensor>& hub_w, const torch::Tensor& hub_b,
+            torch::Tensor hub_xh, torch::Tensor hub_c, torch::Tensor hub_gates,
+            const torch::Tensor& pool_t, const torch::Tensor& agent_group,
+            const torch::Tensor& stream_group, const torch::Tensor& crowd_origin,
+            torch::Tensor crowd_max, bool use_bump, bool per_agent, const torch::Tensor& msg_w,
+            const torch::Tensor& msg_b, torch::Tensor r_msg,
+            const torch::Tensor& agent_embed_t, torch::Tensor feature_out, bool gated,
+            const torch::Tensor& row_stream, double bump_limit) {
+  check_f32(out, "out", 3);
+  const int64_t steps = out.size(0), hd = c.size(1);
+  const bool has_hub = hub_w.has_value();
+  const torch::Tensor h = xh.narrow(1, xh.size(1) - hd, hd);
+  torch::Tensor xh_low, gates_low;
+  if (step_low) {
+    xh_low = at::empty_like(xh, step_low->options());
+    gates_low = at::empty_like(gates, step_low->options());
+  }
+  torch::Tensor hub_h, pooled;
+  if (has_hub) {
+    const int64_t hh = hub_c.size(1), e = hub_xh.size(1) - hh;
+    const int64_t samples = crowd_max.size(0), streams = crowd_origin.size(0);
+    hub_h = hub_xh.narrow(1, e, hh);
+    pooled = hub_xh.view({samples, streams, e + hh}).narrow(2, 0, e);
+  }
+  torch::Tensor p = p0;
+  for (int64_t j = 0; j < steps; ++j) {
+    const bool last = j + 1 == steps;
+    if (j > 0) {
+      if (step_low) {  // the GEMM's operand and product in low precision, widened as base is added
+        xh_low.copy_(xh);
+        at::mm_out(gates_low, xh_low, *step_low);
+        at::add_out(gates, base, gates_low);
+      } else {
+        at::addmm_out(gates, base, xh, step_w);
+      }
+      if (has_hub && !per_agent) {
+        stream_term(gates, u, r_msg, row_stream);
+      } else if (row_gates_t) {
+        gates.addmm_(u_msg, *row_gates_t);
+      }
+    }
+    lstm_activate(gates, c, h);
+    torch::Tensor p_next = out.select(0, j);
+    head_step(h, head_w, head_b, frame, p, p_next,
+              last ? c10::optional<torch::Tensor>() : c10::optional<torch::Tensor>(u),
+              row_origin);
+    p = p_next;
+    if (last || !has_hub) continue;
+    crowd_pool(p, pool_t, agent_group, stream_group, crowd_origin, pooled, crowd_max, use_bump,
+               bump_limit);
+    at::addmm_out(hub_gates, hub_b, hub_xh, *hub_w);
+    lstm_activate(hub_gates, hub_c, hub_h);
+    at::addmm_out(r_msg, msg_b, hub_h, msg_w);
+    if (per_agent) {
+      agent_feature(p, agent_embed_t, crowd_max, crowd_origin.size(1), agent_group, r_msg,
+                    row_stream, feature_out, gated, bump_limit);
+    }
+  }
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("lstm_activate", &lstm_activate, "an LSTM cell's nonlinearities and update, in place");
+  m.def("head_step", &head_step, "the head, the world step and the next u");
+  m.def("crowd_pool", &crowd_pool, "one scene's crowd max-pool, centred (and bumped) per stream");
+  m.def("agent_feature", &agent_feature, "the per-agent interaction's operand columns");
+  m.def("stream_term", &stream_term, "the stream term added to the gates");
+  m.def("heading_frame", &heading_frame, "each agent's heading frame and dp in it");
+  m.def("decode", &decode, "a rollout's steps after the first one's gates");
+}

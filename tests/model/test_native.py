@@ -1,0 +1,98 @@
+"""model/native: the fused decoder's kernels built for this CPU (the rollout itself is held to
+the reference by test_fused.py on both paths); here their edges: bad arguments, the fallback."""
+
+import numpy as np
+import pytest
+import torch
+
+from starnetd.config import EngineConfig
+from starnetd.engine.streaming import SceneEngine
+from starnetd.model import native
+from starnetd.tools.sim import WalkerScene
+
+
+def test_the_cell_activation_matches_torch_over_the_whole_range(native_kernels):
+    torch.manual_seed(0)
+    rows, hd = 37, 24  # not a multiple of any vector width
+    gates = torch.randn(rows, 4 * hd) * 30  # saturated gates too: |x| up to ~100
+    gates[0, :] = torch.tensor([-200.0, 200.0]).repeat(2 * hd)  # beyond the exp's clamp
+    c0 = torch.randn(rows, hd) * 3
+    operand = torch.zeros(rows, 5 + hd)  # h is a strided view, as in the step GEMM's operand
+    c = c0.clone()
+    native_kernels.lstm_activate(gates, c, operand[:, 5:])
+    i, f, o = (gates[:, k * hd : (k + 1) * hd].sigmoid() for k in range(3))
+    c_ref = f * c0 + i * gates[:, 3 * hd :].tanh()
+    torch.testing.assert_close(c, c_ref, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(operand[:, 5:], o * c_ref.tanh(), atol=1e-6, rtol=1e-6)
+    assert not operand[:, :5].any()  # the columns beside h untouched
+
+
+def test_bad_arguments_are_refused_with_a_reason(native_kernels):
+    rows, width, streams = 8, 4, 2
+    p = torch.zeros(rows, 2)
+    crowd_max = torch.zeros(1, 1, 3 + width)
+    r_msg = torch.zeros(streams, width)
+    group = torch.zeros(rows, dtype=torch.long)
+    out = torch.empty(rows, width)
+
+    def feature(row_stream, gated=False):
+        native_kernels.agent_feature(
+            p, torch.zeros(2, width), crowd_max, 3, group, r_msg, row_stream, out, gated, 9.0
+        )
+
+    feature(torch.zeros(rows, dtype=torch.long))  # well formed
+    with pytest.raises(RuntimeError, match=r"row_stream\[3\] = 2, expected \[0, 2\)"):
+        feature(torch.tensor([0, 1, 0, 2, 0, 1, 0, 1]))
+    with pytest.raises(RuntimeError, match="row_stream: expected a contiguous int64"):
+        feature(torch.zeros(rows, dtype=torch.int32))
+    with pytest.raises(RuntimeError, match="gates: expected a float32 CPU tensor"):
+        native_kernels.lstm_activate(torch.zeros(2, 8, dtype=torch.float64), p, p)
+    with pytest.raises(RuntimeError, match="lstm_activate: gates"):
+        native_kernels.lstm_activate(torch.zeros(rows, 12), torch.zeros(rows, 2), p)
+
+
+def test_a_build_is_keyed_by_the_cpu_it_was_made_for():
+    avx2, avx512 = "flags : fpu sse2 avx2 fma", "flags : fpu sse2 avx2 fma avx512f amx_tile"
+    assert native.build_digest(avx2) != native.build_digest(avx512)
+    assert native.build_digest(avx2) == native.build_digest(avx2)
+    assert native.build_digest() == native.build_digest(native.cpu_flags())
+
+
+def test_auto_falls_back_to_aten_where_nothing_builds(monkeypatch, zara1_model):
+    monkeypatch.setattr(native, "_build", lambda: native.NativeUnavailable("no g++ here"))
+    assert native.resolve("auto") is None and native.resolve("aten") is None
+    with pytest.raises(native.NativeUnavailable, match="no g\\+\\+ here"):
+        native.resolve("native")
+    assert native.describe("auto") == {
+        "setting": "auto",
+        "running": "aten",
+        "unavailable": "no g++ here",
+    }
+    assert SceneEngine(zara1_model, EngineConfig()).kernels is None
+    with pytest.raises(native.NativeUnavailable):
+        SceneEngine(zara1_model, EngineConfig(decoder_kernels="native"))
+    with pytest.raises(ValueError, match="decoder_kernels must be one of"):
+        native.resolve("fast")
+
+
+def test_the_engine_predicts_the_same_on_either_path(zara1_model, native_kernels):
+    """Both fused paths against the reference step functions on a synthetic crowd 20 m from
+    the origin, where float32 steps are ~2e-6 m: measured, both paths' worst point is 1.2e-4
+    m from the reference (the same point), their mean 1.5e-7 (ATen) and 2.2e-7 (native)."""
+
+    def predictions(kernels: str, fused: bool = True):
+        cfg = EngineConfig(decoder_kernels=kernels, decoder_gemm="float32")
+        engine = SceneEngine(zara1_model, cfg, fused=fused)
+        scene, out = WalkerScene(30, seed=3), []
+        for k in range(12):
+            out += [p.samples for p in engine.push(*scene.frame(k)).predictions]
+        return engine.kernels, np.stack(out)
+
+    (_, reference), (aten_module, aten) = predictions("aten", fused=False), predictions("aten")
+    native_module, fast = predictions("native")
+    assert aten_module is None and native_module is native_kernels
+    assert native.describe("auto")["running"] == "native"
+    assert reference.shape == fast.shape and reference.shape[0] >= 10
+    for path in (aten, fast):
+        error = np.abs(path - reference)
+        assert error.max() < 3e-4 and error.mean() < 1e-6, (error.max(), error.mean())
