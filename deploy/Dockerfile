@@ -29,6 +29,12 @@ COPY models/ models/
 # Default configs. Compose mounts its own copies over them.
 COPY deploy/starnetd.toml deploy/zenoh-client.json5 /etc/starnetd/
 
+# The decoder's native kernels (starnetd/model/native) need g++ and ninja at run time to build
+# for the host's CPU; this slim image has neither, so it runs the ATen path (status:
+# decoder_kernels.running = "aten", with the reason). For the native path, add
+# `RUN apt-get update && apt-get install -y --no-install-recommends g++ ninja-build` and
+# `ENV STARNETD_NATIVE_DIR=/tmp/starnetd-native` (a writable folder; the first start builds).
+
 # A non-root user, with fixed ids so that mounted secrets can be chowned to it on the host.
 RUN groupadd --system --gid 10001 starnetd \
     && useradd --system --uid 10001 --gid starnetd --no-create-home \

@@ -1040,6 +1040,16 @@ def run(cfg: DaemonConfig) -> int:
     except CheckpointError as exc:
         log.error("%s", exc)
         return EXIT_MODEL
+    # The decoder's native kernels, built now if this CPU has no build yet (about a minute),
+    # before any worker starts: a build inside a worker's first tick would trip the stall
+    # supervisor, and a status query would wait on it.
+    try:
+        kernels = native.resolve(cfg.engine.decoder_kernels)
+    except native.NativeUnavailable as exc:
+        log.error("decoder_kernels = 'native': %s", exc)
+        return EXIT_CONFIG
+    log.info("decoder kernels: %s", native.describe(cfg.engine.decoder_kernels))
+    del kernels  # cached: every SceneEngine gets the same module
     instance = cfg.instance or default_instance()
     log.info(
         "model %s: %d parameters, dt %.2f s, obs_len %d, pred_len %d, trained on %s",

@@ -186,6 +186,11 @@ def test_a_bfloat16_step_gemm_stays_within_centimetres_of_float32(zara1_test, na
     assert float(error.mean()) < 0.01 and float(error.max()) < 0.1, (error.mean(), error.max())
     with pytest.raises(FusedUnsupported, match="a fused rollout's option"):
         select_rollout(model, False, torch.bfloat16)
-    if kernels is not None:
+    if kernels is not None:  # the same bfloat16 GEMMs as the ATen path: held to it tightly
+        with torch.no_grad():
+            aten_low = model(b, z, 12, rollout=select_rollout(model, True, torch.bfloat16))
+        apart = (low - aten_low).norm(dim=-1)
+        # measured: mean 6e-7 m, worst 5e-4 (one bfloat16 rounding flipped and carried)
+        assert float(apart.mean()) < 1e-5 and float(apart.max()) < 5e-3, apart.max()
         with pytest.raises(FusedUnsupported, match="a fused rollout's option"):
             select_rollout(model, False, kernels=kernels)

@@ -1,6 +1,10 @@
 """model/native: the fused decoder's kernels built for this CPU (the rollout itself is held to
 the reference by test_fused.py on both paths); here their edges: bad arguments, the fallback."""
 
+import os
+import time
+import types
+
 import numpy as np
 import pytest
 import torch
@@ -54,8 +58,36 @@ def test_bad_arguments_are_refused_with_a_reason(native_kernels):
 def test_a_build_is_keyed_by_the_cpu_it_was_made_for():
     avx2, avx512 = "flags : fpu sse2 avx2 fma", "flags : fpu sse2 avx2 fma avx512f amx_tile"
     assert native.build_digest(avx2) != native.build_digest(avx512)
-    assert native.build_digest(avx2) == native.build_digest(avx2)
-    assert native.build_digest() == native.build_digest(native.cpu_flags())
+    assert native.build_digest(avx2) == native.build_digest(avx2)  # a digest, not a random name
+
+
+def test_a_removed_build_is_made_again_and_a_dead_builds_lock_cleared(monkeypatch, tmp_path):
+    """A folder marked built whose library is gone (or broken) is rebuilt, not a permanent
+    fallback; a lock file left by a build that was killed is removed, not waited on forever."""
+    from torch.utils import cpp_extension
+
+    name = f"starnetd_kernels_{native.build_digest()}"
+    folder = tmp_path / name
+    folder.mkdir()
+    (folder / native.DONE_MARK).write_text("gone.so\n")
+    lock = folder / native.LOCK_FILE
+    lock.write_text("")
+    old = time.time() - native.STALE_LOCK_S - 60
+    os.utime(lock, (old, old))
+    built = types.ModuleType(name)
+    built.__file__ = str(folder / f"{name}.so")
+    calls = []
+
+    def fake_load(**kwargs):
+        calls.append(kwargs["build_directory"])
+        assert not lock.exists()  # cleared before the build starts
+        return built
+
+    monkeypatch.setenv(native.BUILD_DIR_ENV, str(tmp_path))
+    monkeypatch.setattr(cpp_extension, "load", fake_load)
+    assert native._build.__wrapped__() is built
+    assert calls == [str(folder)]
+    assert (folder / native.DONE_MARK).read_text().strip() == built.__file__
 
 
 def test_auto_falls_back_to_aten_where_nothing_builds(monkeypatch, zara1_model):

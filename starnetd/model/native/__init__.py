@@ -2,12 +2,14 @@
 
 ``load()`` compiles kernels.cpp with ``-march=native`` the first time on a machine (about a
 minute: torch.utils.cpp_extension, g++ and ninja; scripts/setup.sh does it once) and imports
-the cached build afterwards. The build's name carries a digest of the CPU's flags, the compiler
-flags, torch's version and the source, so a build made on another CPU kind (the machines here
-change between AVX2 and AVX-512 with AMX) is never loaded: the compiler's own detection of the
-CPU is the feature detection. Where no build
-is possible ``load()`` raises NativeUnavailable with the reason, and the fused rollout runs its
-ATen path (``EngineConfig.decoder_kernels``: "auto" falls back, "native" refuses to start).
+the cached build afterwards (``$STARNETD_NATIVE_DIR``, default ``~/.cache/starnetd/native``).
+The build's name carries a digest of the CPU's flags, the compiler flags, torch's and Python's
+versions and the source, so a build made on another CPU kind (the machines here change between
+AVX2 and AVX-512 with AMX) is never loaded: the compiler's own detection of the CPU is the
+feature detection. Where no build is possible ``load()`` raises NativeUnavailable with the
+reason, and the fused rollout runs its ATen path (``EngineConfig.decoder_kernels``: "auto"
+falls back, "native" refuses to start). The daemon resolves this at start-up, before its
+workers: a first build takes a minute.
 """
 
 from __future__ import annotations
@@ -18,6 +20,9 @@ import importlib.machinery
 import importlib.util
 import logging
 import os
+import sys
+import sysconfig
+import threading
 import time
 from pathlib import Path
 from types import ModuleType
@@ -60,9 +65,10 @@ def cpu_flags() -> str:
 
 def build_digest(flags: str | None = None) -> str:
     """12 hex digits of what a build depends on: the CPU's flags (this CPU's by default), the
-    compiler flags, torch's version and the source."""
+    compiler flags, torch's and Python's versions and the source."""
     flags = cpu_flags() if flags is None else flags
-    text = "\n".join([flags, " ".join(CFLAGS), torch.__version__, SOURCE.read_text()])
+    abi = f"{sys.version} {sysconfig.get_config_var('EXT_SUFFIX')}"
+    text = "\n".join([flags, " ".join(CFLAGS), torch.__version__, abi, SOURCE.read_text()])
     return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
@@ -73,36 +79,60 @@ def build_root() -> Path:
 # written beside a finished build: a process that finds it imports the build directly (a few
 # ms), where cpp_extension.load takes 3 s to import itself and check the build
 DONE_MARK = "built"
+# cpp_extension's lock file in a build folder, and the age past which it is taken as left by a
+# build that was killed (a build takes about a minute): without this every later start would
+# wait on it forever
+LOCK_FILE, STALE_LOCK_S = "lock", 600.0
+_BUILD_LOCK = threading.Lock()  # one build per process, whichever thread asks first
+
+
+def _import(name: str, library: Path) -> ModuleType:
+    loader = importlib.machinery.ExtensionFileLoader(name, str(library))
+    spec = importlib.util.spec_from_loader(name, loader)
+    assert spec is not None
+    module = importlib.util.module_from_spec(spec)
+    loader.exec_module(module)
+    return module
+
+
+def _compile(name: str, folder: Path) -> ModuleType:
+    from torch.utils import cpp_extension
+
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = folder / LOCK_FILE
+    if lock.exists() and time.time() - lock.stat().st_mtime > STALE_LOCK_S:
+        log.warning("removing %s, left by a build that did not finish", lock)
+        lock.unlink(missing_ok=True)
+    module = cpp_extension.load(
+        name=name,
+        sources=[str(SOURCE)],
+        extra_cflags=list(CFLAGS),
+        build_directory=str(folder),
+        verbose=False,
+    )
+    (folder / DONE_MARK).write_text(f"{module.__file__}\n")
+    return module
 
 
 @functools.lru_cache(maxsize=1)
 def _build() -> ModuleType | NativeUnavailable:
-    name = f"starnetd_kernels_{build_digest()}"
-    folder = build_root() / name
-    library = folder / f"{name}.so"
     start = time.monotonic()
-    try:
-        if (folder / DONE_MARK).exists():
-            loader = importlib.machinery.ExtensionFileLoader(name, str(library))
-            spec = importlib.util.spec_from_loader(name, loader)
-            assert spec is not None
-            module = importlib.util.module_from_spec(spec)
-            loader.exec_module(module)
-        else:
-            from torch.utils import cpp_extension
-
-            folder.mkdir(parents=True, exist_ok=True)
-            module = cpp_extension.load(
-                name=name,
-                sources=[str(SOURCE)],
-                extra_cflags=list(CFLAGS),
-                build_directory=str(folder),
-                verbose=False,
-            )
-            (folder / DONE_MARK).write_text(f"{module.__file__}\n")
-    except Exception as exc:  # a missing compiler or ninja, a failed build: all say why
-        log.warning("native decoder kernels unavailable (%s): the ATen path runs", exc)
-        return NativeUnavailable(f"{type(exc).__name__}: {exc}")
+    with _BUILD_LOCK:
+        try:
+            name = f"starnetd_kernels_{build_digest()}"
+            folder = build_root() / name
+            module = None
+            if (folder / DONE_MARK).exists():
+                try:
+                    module = _import(name, folder / f"{name}.so")
+                except ImportError as exc:  # a build removed or broken since: make it again
+                    log.warning("native decoder kernels %s: %s; rebuilding", name, exc)
+                    (folder / DONE_MARK).unlink(missing_ok=True)
+            if module is None:
+                module = _compile(name, folder)
+        except Exception as exc:  # no compiler or ninja, a failed build, no home: all say why
+            log.warning("native decoder kernels unavailable (%s): the ATen path runs", exc)
+            return NativeUnavailable(f"{type(exc).__name__}: {exc}")
     log.info("native decoder kernels %s loaded in %.2f s", name, time.monotonic() - start)
     return module
 

@@ -1,5 +1,5 @@
-// The fused decoder's elementwise work, one pass per step stage (model/native.py builds this
-// file for the CPU it runs on; model/fused.py calls it).
+// The fused decoder's steps after the first, in one call (model/native/__init__.py builds
+// this file for the CPU it runs on; model/fused.py calls it).
 //
 // Why: at a few agents a decoder step is ~30 small ATen ops of ~10 us each whatever their size,
 // so the small-crowd tick is dispatcher cost, not arithmetic (issue 16). Each function here
@@ -25,8 +25,8 @@
 
 namespace {
 
-// rows per parallel task: below this many a call runs on one thread (a small crowd's step
-// costs less than waking the pool)
+// elements (rows x width) per parallel task: below this many a call runs on one thread (a
+// small crowd's step costs less than waking the pool)
 constexpr int64_t kGrainElements = 1 << 15;
 
 inline float exp_approx(float x) {
@@ -132,6 +132,7 @@ void head_step(const torch::Tensor& h, const torch::Tensor& head_w, const torch:
                 "head_step: expected contiguous [", rows, ", 2] positions, got ", t->sizes());
   }
   if (frame) {
+    check_f32(*frame, "frame", 2);
     TORCH_CHECK(frame->is_contiguous() && frame->size(0) == rows && frame->size(1) == 2,
                 "frame: expected a contiguous [", rows, ", 2]");
   }
@@ -161,13 +162,13 @@ void head_step(const torch::Tensor& h, const torch::Tensor& head_w, const torch:
         s0 += hr[k] * w0[k];
         s1 += hr[k] * w1[k];
       }
-      float w0 = s0, w1 = s1;
+      float step_x = s0, step_y = s1;
       if (fp != nullptr) {
         const float fx = fp[2 * r], fy = fp[2 * r + 1];
-        w0 = fx * s0 - fy * s1;
-        w1 = fy * s0 + fx * s1;
+        step_x = fx * s0 - fy * s1;
+        step_y = fy * s0 + fx * s1;
       }
-      const float x = pin[2 * r] + w0, y = pin[2 * r + 1] + w1;
+      const float x = pin[2 * r] + step_x, y = pin[2 * r + 1] + step_y;
       pout[2 * r] = x;
       pout[2 * r + 1] = y;
       if (up != nullptr) {
@@ -193,6 +194,7 @@ void crowd_pool(const torch::Tensor& p, const torch::Tensor& embed_t,
   check_f32(both_max, "both_max", 3);
   check_index(agent_group, "agent_group", both_max.size(1));
   check_index(stream_group, "stream_group", both_max.size(1));
+  check_f32(embed_t, "embed_t", 2);
   TORCH_CHECK(embed_t.is_contiguous() && embed_t.size(0) == 2, "embed_t: expected [2, W]");
   TORCH_CHECK(p.is_contiguous() && p.size(1) == 2, "p: expected a contiguous [R, 2]");
   const int64_t samples = pooled.size(0), streams = pooled.size(1), e = pooled.size(2);
@@ -256,8 +258,10 @@ void agent_feature(const torch::Tensor& p, const torch::Tensor& agent_embed_t,
   check_f32(out, "out", 2);
   check_index(agent_group, "agent_group", both_max.size(1));
   check_index(row_stream, "row_stream", r_msg.size(0));
+  check_f32(agent_embed_t, "agent_embed_t", 2);
   TORCH_CHECK(agent_embed_t.is_contiguous() && agent_embed_t.size(0) == 2,
               "agent_embed_t: expected [2, F]");
+  TORCH_CHECK(p.is_contiguous() && p.size(1) == 2, "p: expected a contiguous [R, 2]");
   const int64_t rows = p.size(0), width = agent_embed_t.size(1), samples = both_max.size(0);
   const int64_t agents = agent_group.size(0), groups = both_max.size(1);
   TORCH_CHECK(out.size(0) == rows && out.size(1) == width && r_msg.size(1) == width &&
@@ -448,12 +452,18 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
 
 }  // namespace
 
+// Every entry point releases the GIL: ATen needs none, and the daemon's other workers, Zenoh's
+// callbacks and status queries run Python beside a rollout (torch's own ops release it too).
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("lstm_activate", &lstm_activate, "an LSTM cell's nonlinearities and update, in place");
-  m.def("head_step", &head_step, "the head, the world step and the next u");
-  m.def("crowd_pool", &crowd_pool, "one scene's crowd max-pool, centred (and bumped) per stream");
-  m.def("agent_feature", &agent_feature, "the per-agent interaction's operand columns");
-  m.def("stream_term", &stream_term, "the stream term added to the gates");
-  m.def("heading_frame", &heading_frame, "each agent's heading frame and dp in it");
-  m.def("decode", &decode, "a rollout's steps after the first one's gates");
+  using release_gil = py::call_guard<py::gil_scoped_release>;
+  m.def("lstm_activate", &lstm_activate, release_gil(),
+        "an LSTM cell's nonlinearities and update, in place");
+  m.def("head_step", &head_step, release_gil(), "the head, the world step and the next u");
+  m.def("crowd_pool", &crowd_pool, release_gil(),
+        "each crowd's max-pool, centred (and bumped) per hub stream");
+  m.def("agent_feature", &agent_feature, release_gil(),
+        "the per-agent interaction's operand columns");
+  m.def("stream_term", &stream_term, release_gil(), "the stream term added to the gates");
+  m.def("heading_frame", &heading_frame, release_gil(), "each agent's heading frame and dp in it");
+  m.def("decode", &decode, release_gil(), "a rollout's steps after the first one's gates");
 }
