@@ -82,6 +82,17 @@ void check_index(const torch::Tensor& t, const char* name, int64_t size) {
   }
 }
 
+// positions p [R, 2] and a 2 -> W embedding's weights [2, W], both contiguous float32: what the
+// pool and the feature read p W with
+void check_points_and_embedding(const torch::Tensor& p, const torch::Tensor& embed_t,
+                                const char* name) {
+  check_f32(p, "p", 2);
+  check_f32(embed_t, name, 2);
+  TORCH_CHECK(p.is_contiguous() && p.size(1) == 2, "p: expected a contiguous [R, 2]");
+  TORCH_CHECK(embed_t.is_contiguous() && embed_t.size(0) == 2, name, ": expected [2, W], got ",
+              embed_t.sizes());
+}
+
 int64_t grain_rows(int64_t width) { return std::max<int64_t>(1, kGrainElements / std::max<int64_t>(width, 1)); }
 
 // An LSTM cell's step after its GEMM: gates [R, 4H] (i, f, o, g: the fused layout's order),
@@ -188,15 +199,12 @@ void crowd_pool(const torch::Tensor& p, const torch::Tensor& embed_t,
                 const torch::Tensor& agent_group, const torch::Tensor& stream_group,
                 const torch::Tensor& crowd_origin, torch::Tensor pooled, torch::Tensor both_max,
                 bool use_bump, double bump_limit) {
-  check_f32(p, "p", 2);
+  check_points_and_embedding(p, embed_t, "embed_t");
   check_f32(crowd_origin, "crowd_origin", 2);
   check_f32(pooled, "pooled", 3);
   check_f32(both_max, "both_max", 3);
   check_index(agent_group, "agent_group", both_max.size(1));
   check_index(stream_group, "stream_group", both_max.size(1));
-  check_f32(embed_t, "embed_t", 2);
-  TORCH_CHECK(embed_t.is_contiguous() && embed_t.size(0) == 2, "embed_t: expected [2, W]");
-  TORCH_CHECK(p.is_contiguous() && p.size(1) == 2, "p: expected a contiguous [R, 2]");
   const int64_t samples = pooled.size(0), streams = pooled.size(1), e = pooled.size(2);
   const int64_t width = embed_t.size(1), rows = p.size(0), groups = both_max.size(1);
   const int64_t agents = agent_group.size(0);
@@ -252,16 +260,12 @@ void agent_feature(const torch::Tensor& p, const torch::Tensor& agent_embed_t,
                    const torch::Tensor& agent_group, const torch::Tensor& r_msg,
                    const torch::Tensor& row_stream, torch::Tensor out, bool gated,
                    double bump_limit) {
-  check_f32(p, "p", 2);
+  check_points_and_embedding(p, agent_embed_t, "agent_embed_t");
   check_f32(both_max, "both_max", 3);
   check_f32(r_msg, "r_msg", 2);
   check_f32(out, "out", 2);
   check_index(agent_group, "agent_group", both_max.size(1));
   check_index(row_stream, "row_stream", r_msg.size(0));
-  check_f32(agent_embed_t, "agent_embed_t", 2);
-  TORCH_CHECK(agent_embed_t.is_contiguous() && agent_embed_t.size(0) == 2,
-              "agent_embed_t: expected [2, F]");
-  TORCH_CHECK(p.is_contiguous() && p.size(1) == 2, "p: expected a contiguous [R, 2]");
   const int64_t rows = p.size(0), width = agent_embed_t.size(1), samples = both_max.size(0);
   const int64_t agents = agent_group.size(0), groups = both_max.size(1);
   TORCH_CHECK(out.size(0) == rows && out.size(1) == width && r_msg.size(1) == width &&
