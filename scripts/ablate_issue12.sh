@@ -73,5 +73,12 @@ for set in "${@:-zara1 eth}"; do
       "${dilation[@]}" || exit 1
     train lstm-hypotheses-heading-speed "$s" "$minutes" --no-interaction "${schedule[@]}" \
       "${recipe[@]}" || exit 1
+    # the same stage two trained jointly: the host (stage one's weights) learns beside the
+    # interaction, at half the learning rate (it starts trained), so the hub is not capped by
+    # a host that was fitted without it
+    train twostage-joint-hypotheses-heading-speed "$s" "$stage_two" "${peragent[@]}" \
+      "${recipe[@]}" --train-config lr=5e-4 --train-config lr_decay_every=4 \
+      --train-config "init_from=$out/stage1-hypotheses-heading-speed-$s.pt" "${dilation[@]}" \
+      || exit 1
   done
 done
