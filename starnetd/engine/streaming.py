@@ -43,7 +43,7 @@ from starnetd.config import EngineConfig
 from starnetd.engine.cpu import resolve_gemm_dtype
 from starnetd.engine.noise import decoder_latent, track_key
 from starnetd.model import native
-from starnetd.model.fused import select_rollout
+from starnetd.model.fused import native_encoder, select_rollout
 from starnetd.model.starnet import CrowdLayout, StarNet, max_by_group
 
 log = logging.getLogger(__name__)
@@ -120,6 +120,8 @@ class SceneEngine:
         if not fused and cfg.decoder_kernels == "native":
             raise ValueError("decoder_kernels = 'native' is an option of the fused decoder")
         self.kernels = native.resolve(cfg.decoder_kernels) if fused else None
+        # the hub's and the encoder's tick in one native call where the kernels run
+        self._encoder = None if self.kernels is None else native_encoder(model, self.kernels)
         self.counters: Counter = Counter()
         self._dim = model.cfg
         self._timeout_ticks = max(1, math.ceil(cfg.track_timeout_s / cfg.dt_s - 1e-9))
@@ -360,50 +362,15 @@ class SceneEngine:
         # A new hub stream starts in the slot of the one retired after the previous tick.
         j_new = T % L
         self._stream_start[j_new] = T
-        self._hub_h[j_new] = 0
-        self._hub_c[j_new] = 0
-        self._origin[j_new] = pos.sum(0) / max(len(ids), 1)
-        crowd = model.crowd_max(pos, CrowdLayout.single(len(ids)))  # [1, E]
-        pooled = model.centre_pooled(crowd, torch.zeros(L, dtype=torch.long), self._origin)
-        r, (self._hub_h, self._hub_c) = model.hub_step(pooled, (self._hub_h, self._hub_c))
-        self._r_hist[T % L] = r  # [L, E]
-        if model.per_agent:  # max_i W1' p_i, -inf at a tick where nobody was observed
-            self._agent_crowd[T % L] = max_by_group(
-                model.agent_embed(pos), CrowdLayout.single(len(ids))
-            )[0]  # [F]
-
+        slots = torch.tensor([t.slot for t in tracks], dtype=torch.long)
+        last_pos = (
+            torch.from_numpy(np.stack([t.last_pos for t in tracks])) if tracks else pos.clone()
+        )  # [N, 2]
+        started = torch.tensor([s < T for s in self._stream_start])  # [L]
+        step = self._step_native if self._encoder is not None else self._step_functions
+        q, dp, h, c, o = step(T, pos, slots, last_pos, started)  # rows (track, stream) [N*L]
         if not ids:
             return None
-        slots = torch.tensor([t.slot for t in tracks])
-        n = len(ids)
-        h, c = self._enc_h[slots], self._enc_c[slots]  # [N, L, Hd]
-        h[:, j_new] = 0
-        c[:, j_new] = 0
-        if self._agent_frame:
-            o = self._enc_o[slots]  # [N, L, 2]
-            o[:, j_new] = pos
-            self._enc_o[slots] = o
-        else:
-            o = self._origin.unsqueeze(0).expand(n, L, 2)
-        last_pos = torch.from_numpy(np.stack([t.last_pos for t in tracks]))  # [N, 2]
-        started = torch.tensor([s < T for s in self._stream_start])  # [L]
-        dp = torch.where(
-            started.view(1, L, 1), (pos - last_pos).unsqueeze(1), torch.zeros(1, 1, 2)
-        )  # [N, L, 2]
-        rel = pos.unsqueeze(1) - o  # [N, L, 2]
-        feature = None
-        if model.per_agent:  # once per track, the same for all its rows: [N*L, F]
-            feature = model.agent_feature(
-                self._agent_crowd[T % L].unsqueeze(0), torch.zeros(n, dtype=torch.long), pos
-            )
-            feature = feature.unsqueeze(1).expand(n, L, -1).reshape(n * L, -1)
-        q = model.host_input(
-            r.unsqueeze(0).expand(n, L, -1).reshape(n * L, -1), rel.reshape(n * L, 2), feature
-        )  # [N*L, E]
-        dp = dp.expand(n, L, 2).reshape(n * L, 2)
-        h, c = model.encode_step(q, dp, (h.reshape(n * L, -1), c.reshape(n * L, -1)))
-        self._enc_h[slots] = h.view(n, L, -1)
-        self._enc_c[slots] = c.view(n, L, -1)
 
         for track, p in zip(tracks, pos_np, strict=True):
             track.last_tick = T
@@ -435,7 +402,7 @@ class SceneEngine:
             CrowdLayout.single(len(decoded)),
             z,
             cfg.pred_len,
-            host_origin=o.reshape(n * L, 2)[row] if self._agent_frame else None,
+            host_origin=o[row] if self._agent_frame else None,
         )
         weights = model.hypothesis_weights(h_row).numpy() if model.cfg.hypotheses else None
         return TickPrediction(
@@ -447,6 +414,74 @@ class SceneEngine:
             samples=samples.numpy(),
             weights=weights,
         )
+
+    def _step_native(self, T, pos, slots, last_pos, started):
+        """The hub's and the encoder's step of tick T as one native call (model/fused.py
+        NativeEncoder): the same as ``_step_functions``, on the same buffers."""
+        L = self.cfg.obs_len
+        assert self._encoder is not None
+        return self._encoder.tick(
+            pos,
+            slots,
+            last_pos,
+            T % L,
+            started,
+            (self._hub_h, self._hub_c),
+            self._origin,
+            self._r_hist[T % L],
+            self._agent_crowd[T % L],
+            (self._enc_h, self._enc_c),
+            self._enc_o,
+        )
+
+    def _step_functions(self, T, pos, slots, last_pos, started):
+        """The hub's and the encoder's step of tick T through the model's step functions:
+        pos [N, 2] (N may be 0), slots [N] their encoder rows, last_pos [N, 2], started [L]
+        (streams begun before T). -> q [N*L, E], dp [N*L, 2], h, c [N*L, Hd] (also written
+        to the slots), o [N*L, 2] the rows' host origins."""
+        model, L = self.model, self.cfg.obs_len
+        j_new, n = T % L, pos.shape[0]
+        self._hub_h[j_new] = 0
+        self._hub_c[j_new] = 0
+        self._origin[j_new] = pos.sum(0) / max(n, 1)
+        crowd = model.crowd_max(pos, CrowdLayout.single(n))  # [1, E]
+        pooled = model.centre_pooled(crowd, torch.zeros(L, dtype=torch.long), self._origin)
+        r, (self._hub_h, self._hub_c) = model.hub_step(pooled, (self._hub_h, self._hub_c))
+        self._r_hist[T % L] = r  # [L, E]
+        if model.per_agent:  # max_i W1' p_i, -inf at a tick where nobody was observed
+            self._agent_crowd[T % L] = max_by_group(model.agent_embed(pos), CrowdLayout.single(n))[
+                0
+            ]  # [F]
+        if n == 0:
+            none = pos.new_empty(0)
+            return none, none, none, none, none
+        h, c = self._enc_h[slots], self._enc_c[slots]  # [N, L, Hd]
+        h[:, j_new] = 0
+        c[:, j_new] = 0
+        if self._agent_frame:
+            o = self._enc_o[slots]  # [N, L, 2]
+            o[:, j_new] = pos
+            self._enc_o[slots] = o
+        else:
+            o = self._origin.unsqueeze(0).expand(n, L, 2)
+        dp = torch.where(
+            started.view(1, L, 1), (pos - last_pos).unsqueeze(1), torch.zeros(1, 1, 2)
+        )  # [N, L, 2]
+        rel = pos.unsqueeze(1) - o  # [N, L, 2]
+        feature = None
+        if model.per_agent:  # once per track, the same for all its rows: [N*L, F]
+            feature = model.agent_feature(
+                self._agent_crowd[T % L].unsqueeze(0), torch.zeros(n, dtype=torch.long), pos
+            )
+            feature = feature.unsqueeze(1).expand(n, L, -1).reshape(n * L, -1)
+        q = model.host_input(
+            r.unsqueeze(0).expand(n, L, -1).reshape(n * L, -1), rel.reshape(n * L, 2), feature
+        )  # [N*L, E]
+        dp = dp.expand(n, L, 2).reshape(n * L, 2)
+        h, c = model.encode_step(q, dp, (h.reshape(n * L, -1), c.reshape(n * L, -1)))
+        self._enc_h[slots] = h.view(n, L, -1)
+        self._enc_c[slots] = c.view(n, L, -1)
+        return q, dp, h, c, o.reshape(n * L, 2)
 
     # ---- track table ---------------------------------------------------------------------
 

@@ -65,7 +65,18 @@ def select_rollout(
 def fused_rollout(
     model: StarNet, step_dtype: torch.dtype = torch.float32, kernels: ModuleType | None = None
 ) -> FusedRollout:
-    """The inference layout of the model's current weights, rebuilt whenever a weight changes
+    """The inference layout of the model's current weights (``_layout``)."""
+    return _layout(model, (step_dtype, kernels), lambda: FusedRollout(model, step_dtype, kernels))
+
+
+def native_encoder(model: StarNet, kernels: ModuleType) -> NativeEncoder:
+    """The streaming engine's hub and encoder tick of the model's current weights, run by
+    model/native's ``encode_tick`` (``_layout``)."""
+    return _layout(model, ("encoder", kernels), lambda: NativeEncoder(model, kernels))
+
+
+def _layout(model: StarNet, key: tuple, build):
+    """An inference layout of the model's current weights, rebuilt whenever a weight changes
     (an optimiser step or load_state_dict bumps the parameters' versions; ``.data =`` moves
     their storage). The parameters are listed once per model: walking the modules for them
     took 0.2 ms a tick, a tenth of the small-crowd target; a submodule replaced after the
@@ -78,13 +89,12 @@ def fused_rollout(
     if cached is None or cached[0] != version:
         cached = _LAYOUTS[model] = (version, {})
     layouts = cached[1]
-    key = (step_dtype, kernels)
     if key not in layouts:
-        layouts[key] = FusedRollout(model, step_dtype, kernels)
+        layouts[key] = build()
     return layouts[key]
 
 
-# model -> (parameter versions, {(step dtype, kernels): layout}); weak, so a dropped model
+# model -> (parameter versions, {key: layout}); weak, so a dropped model
 # takes its layouts with it
 _LAYOUTS: weakref.WeakKeyDictionary[StarNet, tuple[tuple, dict]] = weakref.WeakKeyDictionary()
 _PARAMETERS: weakref.WeakKeyDictionary[StarNet, list[nn.Parameter]] = weakref.WeakKeyDictionary()
@@ -213,6 +223,11 @@ class _CellRun:
         return torch.mul(o, scratch, out=self.h)  # h = o tanh(c)
 
 
+def _transposed(linear: nn.Linear) -> torch.Tensor:
+    """W^T [In, Out] of a linear layer, contiguous: the right operand of x W^T."""
+    return linear.weight.detach().t().contiguous()
+
+
 def _folded(product: torch.Tensor) -> torch.Tensor:
     """A weight product computed in float64 and stored in float32: folding must not add error."""
     return product.to(torch.float32).contiguous()
@@ -249,6 +264,84 @@ def _check_inputs(q: torch.Tensor, z: torch.Tensor, feature_keep: torch.Tensor |
             raise FusedUnsupported(
                 f"the fused rollout runs float32 on the CPU; {name} is {x.dtype} on {x.device}"
             )
+
+
+class NativeEncoder:
+    """One tick of the streaming engine's hub and encoder (``SceneEngine._tick``'s steps:
+    crowd pool, hub step, per-agent feature, host input, encoder step) as model/native's
+    ``encode_tick``, one C++ call on the engine's buffers where the step functions take ~100
+    ATen ops. The same function to float rounding (the engine's tests hold both paths to the
+    reference step functions)."""
+
+    def __init__(self, model: StarNet, kernels: ModuleType):
+        _check_model(model)
+        if not model.cfg.interaction:
+            raise FusedUnsupported("the engine's encoder tick steps a hub: interaction=True")
+
+        self.kernels = kernels
+        self.crowd_embed_t = _transposed(model.crowd_embed)  # [2, E]
+        self.hub = _InferenceCell(model.hub_lstm, before=model.hub_embed)  # [E + Hh, 4Hh]
+        self.hub_out_t, self.hub_out_b = _transposed(model.hub_out), model.hub_out.bias.detach()
+        self.host_embed_t = _transposed(model.host_embed)  # [2, E]
+        self.encoder = _InferenceCell(model.encoder)  # [E + 2 + Hd, 4Hd]
+        self.per_agent = model.per_agent
+        self.agent_embed_t = _transposed(model.agent_embed) if model.per_agent else None  # [2, F]
+        none = torch.empty(0)
+        self.agent_out_t = _transposed(model.agent_out) if model.per_agent else none  # [F, E]
+        self.bump = model.cfg.hub_input == "bump"
+        self.gated = model.cfg.agent_feature == "bump-gated"
+        self.agent_frame = model.cfg.host_frame == "agent"
+
+    def tick(
+        self,
+        pos: torch.Tensor,
+        slots: torch.Tensor,
+        last_pos: torch.Tensor,
+        j_new: int,
+        started: torch.Tensor,
+        hub: State,
+        origin: torch.Tensor,
+        r_out: torch.Tensor,
+        agent_crowd: torch.Tensor,
+        enc: State,
+        enc_o: torch.Tensor,
+    ) -> tuple[torch.Tensor, ...]:
+        """pos [N, 2] observed now, slots [N] their rows of the encoder state enc ([cap, L,
+        Hd] twice, updated in place; enc_o [cap, L, 2] the host origins with host_frame
+        "agent"), last_pos [N, 2], stream j_new starting now, started [L] bool (streams begun
+        before now), hub ([L, Hh] twice) and origin [L, 2] updated in place, r_out [L, W] and
+        agent_crowd [F] written. -> q [N L, E], dp [N L, 2], h, c [N L, Hd], o [N L, 2]."""
+        return tuple(
+            self.kernels.encode_tick(
+                pos,
+                slots,
+                last_pos,
+                j_new,
+                started,
+                hub[0],
+                hub[1],
+                origin,
+                r_out,
+                agent_crowd,
+                enc[0],
+                enc[1],
+                enc_o,
+                self.crowd_embed_t,
+                self.hub.weight_t,
+                self.hub.bias,
+                self.hub_out_t,
+                self.hub_out_b,
+                self.agent_embed_t,
+                self.agent_out_t,
+                self.host_embed_t,
+                self.encoder.weight_t,
+                self.encoder.bias,
+                self.bump,
+                self.gated,
+                self.agent_frame,
+                BUMP_CLAMP,
+            )
+        )
 
 
 class FusedRollout:
@@ -290,12 +383,9 @@ class FusedRollout:
         _check_model(model)
         self.kernels = kernels
 
-        def t(linear: nn.Linear) -> torch.Tensor:
-            return linear.weight.detach().t().contiguous()
-
         e, hd = model.cfg.crowd_embed, model.cfg.host_hidden
         self.decoder = _InferenceCell(model.decoder, constant=model.cfg.noise_dim)
-        self.head_t, self.head_b = t(model.head), model.head.bias.detach()  # [Hd, 2]
+        self.head_t, self.head_b = _transposed(model.head), model.head.bias.detach()  # [Hd, 2]
         self.head_w = model.head.weight.detach().contiguous()  # [2, Hd]: the native kernel's
         # decoder_frame "heading": the head's columns and the same swapped, [Hd, 4]: one GEMM
         # gives s and (s_y, s_x), from which the world step v R(a) s is two multiplies
@@ -324,10 +414,10 @@ class FusedRollout:
         # the gates' per-row u term's weights (u, or [u | f * r']); None: per stream instead
         self.row_gates_t: torch.Tensor | None = None
         if self.per_agent:
-            self.crowd_embed_t = t(model.crowd_embed)  # [2, E]
+            self.crowd_embed_t = _transposed(model.crowd_embed)  # [2, E]
             self.hub = _InferenceCell(model.hub_lstm, before=model.hub_embed)  # W2 folded in
-            self.hub_out_t, self.hub_out_b = t(model.hub_out), model.hub_out.bias.detach()
-            self.agent_embed_t = t(model.agent_embed)  # [2, F]
+            self.hub_out_t, self.hub_out_b = _transposed(model.hub_out), model.hub_out.bias.detach()
+            self.agent_embed_t = _transposed(model.agent_embed)  # [2, F]
             # W1 p and W1' p of every row in one product, pooled in one max: [2, E + F]
             self.both_embed_t = torch.cat([self.crowd_embed_t, self.agent_embed_t], 1)
             wm = model.agent_out.weight.detach().double()  # [E, F]
@@ -335,7 +425,7 @@ class FusedRollout:
                 torch.cat([per_coord.sum(0).view(2, 4 * hd), wm.t() @ w_q])
             )  # [2 + F, 4Hd]: [u | f * r'] @ [[W_q W5]^T ; (W_q Wm)^T]
         elif self.interaction:
-            self.crowd_embed_t = t(model.crowd_embed)  # [2, E]
+            self.crowd_embed_t = _transposed(model.crowd_embed)  # [2, E]
             self.hub = _InferenceCell(model.hub_lstm, before=model.hub_embed)  # W2 folded in
             w4 = model.hub_out.weight.detach().double()  # [E, Hh]
             self.stream_gates_t = _folded(w4.t() @ per_coord)  # [Hh, 8Hd]

@@ -128,3 +128,80 @@ def test_the_engine_predicts_the_same_on_either_path(zara1_model, native_kernels
     for path in (aten, fast):
         error = np.abs(path - reference)
         assert error.max() < 3e-4 and error.mean() < 1e-6, (error.max(), error.mean())
+
+
+def _abused_walkers(n: int, frames: int, seed: int):
+    """WalkerScene frames with holes: some people unseen for a tick or two (bridged), one for
+    long enough to restart, everyone gone for one frame (a tick of N = 0), a late arrival."""
+    scene, rng = WalkerScene(n, seed=seed), np.random.default_rng(seed)
+    for k in range(frames):
+        stamp, dets = scene.frame(k)
+        if k == 7:
+            dets = []
+        else:
+            dets = [d for d in dets if not (d[0] == 0 and 3 <= k <= 5)]  # a restart
+            dets = [d for d in dets if d[0] != 1 or k >= 5]  # arrives late
+            dets = [d for d in dets if rng.random() > 0.15]  # short gaps, bridged
+        yield stamp, dets
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(),  # the paper's model: world frame, q = r * W5 u (the stream term)
+        dict(host_frame="agent", hub_input="bump"),
+        dict(host_frame="agent", hub_input="bump", agent_feature="bump"),
+        # other sizes: a message of 16 (narrower than the GEMM's tiles: MKL's path)
+        dict(
+            host_frame="agent",
+            agent_feature="bump-gated",
+            crowd_embed=32,
+            hub_hidden=24,
+            agent_embed=16,
+        ),
+    ],
+    ids=["paper", "agent-frame", "per-agent", "gated-sizes"],
+)
+def test_the_engine_tick_is_the_same_on_either_path(native_kernels, kw):
+    """The native hub and encoder tick (model/fused.py NativeEncoder) and the step functions
+    give the same predictions and leave the same state, through gaps that are bridged, a
+    restart and a tick where nobody is seen; both against the reference decoder."""
+    from starnetd.config import ModelConfig
+    from starnetd.model.starnet import StarNet
+
+    torch.manual_seed(5)
+    model = StarNet(ModelConfig(**kw)).eval()
+    with torch.no_grad():
+        # positions here reach 60 m: at init's scale the gates saturate (the sigmoids then
+        # run through float32 denormals, 100x slower) and the bumps read 0
+        for embed in (model.host_embed, model.crowd_embed, getattr(model, "agent_embed", None)):
+            if embed is not None:
+                embed.weight.mul_(0.05)
+        if model.per_agent:  # Wm starts at 0: give the feature a say
+            model.agent_out.weight.normal_(0, 0.3)
+    cfg = dict(samples=4, max_gap_ticks=1, decoder_gemm="float32")
+    engines = {
+        "reference": SceneEngine(model, EngineConfig(**cfg, decoder_kernels="aten"), fused=False),
+        "aten": SceneEngine(model, EngineConfig(**cfg, decoder_kernels="aten")),
+        "native": SceneEngine(model, EngineConfig(**cfg, decoder_kernels="native")),
+    }
+    assert engines["native"]._encoder is not None and engines["aten"]._encoder is None
+    out: dict = {name: [] for name in engines}
+    for stamp, dets in _abused_walkers(12, 24, seed=2):
+        for name, engine in engines.items():
+            result = engine.push(stamp, dets)
+            assert result.accepted, result.detail
+            out[name] += [(p.track_ids, p.samples) for p in result.predictions]
+    native_engine, aten_engine = engines["native"], engines["aten"]
+    assert native_engine.counters == aten_engine.counters
+    counters = native_engine.counters
+    assert counters["ticks_bridged"] > 0 and counters["tracks_restarted"] > 0
+    assert len(out["native"]) >= 15
+    for name in ("aten", "native"):
+        for (ids, got), (ref_ids, ref) in zip(out[name], out["reference"], strict=True):
+            assert ids == ref_ids
+            assert np.abs(got - ref).max() < 1e-4, name
+    for buffer in ("_enc_h", "_enc_c", "_enc_o", "_hub_h", "_hub_c", "_origin", "_r_hist"):
+        torch.testing.assert_close(
+            getattr(native_engine, buffer), getattr(aten_engine, buffer), atol=2e-5, rtol=1e-5
+        )

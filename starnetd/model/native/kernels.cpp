@@ -95,6 +95,86 @@ void check_points_and_embedding(const torch::Tensor& p, const torch::Tensor& emb
 
 int64_t grain_rows(int64_t width) { return std::max<int64_t>(1, kGrainElements / std::max<int64_t>(width, 1)); }
 
+// out = base + a b, float32: a [M, K] (any row stride), b [K, N] contiguous, base [N] (a bias,
+// every row) or [M, N] (any row stride; may be out itself). Why not at::addmm_out: at these
+// shapes (M up to a few hundred rows, K and N 32..512) MKL's call costs more than the arithmetic
+// (measured on one AVX-512 core: 20 x 98 x 256 in 22.5 us against 15.5 here, 8 x 96 x 128 in
+// 12.3 against 4.3, 200 x 98 x 256 in 174 against 134). A register tile of kTileRows rows x
+// kTileCols columns accumulates over K; the compiler vectorises its columns for the build's
+// -march (16 zmm accumulators on AVX-512).
+constexpr int kTileRows = 4, kTileCols = 64;
+
+template <int Rows, int Cols>
+inline void gemm_tile(const float* a, int64_t lda, const float* b, int64_t ldb, const float* base,
+                      int64_t ldbase, float* out, int64_t ldo, int64_t k_len) {
+  float acc[Rows][Cols];
+  for (int i = 0; i < Rows; ++i)
+    for (int j = 0; j < Cols; ++j) acc[i][j] = base[i * ldbase + j];
+  for (int64_t k = 0; k < k_len; ++k) {
+    const float* __restrict bk = b + k * ldb;
+    for (int i = 0; i < Rows; ++i) {
+      const float ak = a[i * lda + k];
+      for (int j = 0; j < Cols; ++j) acc[i][j] += ak * bk[j];
+    }
+  }
+  for (int i = 0; i < Rows; ++i)
+    for (int j = 0; j < Cols; ++j) out[i * ldo + j] = acc[i][j];
+}
+
+// `Rows` rows across every column (a multiple of 32): full tiles, then a 32-wide one. (A
+// 16-wide tile is no step between: GCC 12 leaves it scalar, measured 25 us for 20 x 32 x 32
+// against 3.2 with 32-wide tiles.)
+template <int Rows>
+void gemm_rows(const float* a, int64_t lda, const float* b, int64_t n, const float* base,
+               int64_t ldbase, float* out, int64_t ldo, int64_t k_len) {
+  int64_t j = 0;
+  for (; j + kTileCols <= n; j += kTileCols)
+    gemm_tile<Rows, kTileCols>(a, lda, b + j, n, base + j, ldbase, out + j, ldo, k_len);
+  for (; j < n; j += 32)
+    gemm_tile<Rows, 32>(a, lda, b + j, n, base + j, ldbase, out + j, ldo, k_len);
+}
+
+void gemm(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
+          const torch::Tensor& b) {
+  check_f32(out, "out", 2);
+  check_f32(a, "a", 2);
+  check_f32(b, "b", 2);
+  TORCH_CHECK(base.scalar_type() == torch::kFloat32 && base.device().is_cpu() &&
+                  base.stride(-1) == 1 && (base.dim() == 1 || base.dim() == 2),
+              "base: expected a float32 CPU bias [N] or [M, N] with contiguous rows");
+  const int64_t m = a.size(0), k_len = a.size(1), n = b.size(1);
+  TORCH_CHECK(b.is_contiguous() && b.size(0) == k_len && out.size(0) == m && out.size(1) == n &&
+                  (base.dim() == 1 ? base.size(0) == n : base.size(0) == m && base.size(1) == n),
+              "gemm: a ", a.sizes(), ", b ", b.sizes(), ", base ", base.sizes(), ", out ",
+              out.sizes());
+  if (n % 32 != 0) {  // no model here has such a width; MKL's call then (the tiles need 32)
+    at::addmm_out(out, base, a, b);
+    return;
+  }
+  const float* ap = a.data_ptr<float>();
+  const float* bp = b.data_ptr<float>();
+  const float* cp = base.data_ptr<float>();
+  float* op = out.data_ptr<float>();
+  const int64_t lda = a.stride(0), ldc = base.dim() == 1 ? 0 : base.stride(0), ldo = out.stride(0);
+  const int64_t tiles = (m + kTileRows - 1) / kTileRows;
+  // a task of at least ~2^18 multiply-adds: below that, waking the pool costs more
+  const int64_t grain = std::max<int64_t>(1, (int64_t{1} << 18) / std::max<int64_t>(1, kTileRows * k_len * n));
+  at::parallel_for(0, tiles, grain, [&](int64_t begin, int64_t end) {
+    for (int64_t t = begin; t < end; ++t) {
+      const int64_t r = t * kTileRows;
+      const float* ar = ap + r * lda;
+      const float* cr = cp + r * ldc;
+      float* orow = op + r * ldo;
+      if (r + kTileRows <= m) {
+        gemm_rows<kTileRows>(ar, lda, bp, n, cr, ldc, orow, ldo, k_len);
+      } else {
+        for (int64_t i = r; i < m; ++i, ar += lda, cr += ldc, orow += ldo)
+          gemm_rows<1>(ar, lda, bp, n, cr, ldc, orow, ldo, k_len);
+      }
+    }
+  });
+}
+
 // An LSTM cell's step after its GEMM: gates [R, 4H] (i, f, o, g: the fused layout's order),
 // c [R, H] updated in place, h [R, H] (any row stride: the step GEMM operand's columns) =
 // o tanh(c), c = f c + i g. The gates are read, not written.
@@ -374,7 +454,8 @@ std::tuple<torch::Tensor, torch::Tensor> heading_frame(const torch::Tensor& dp,
 
 // A whole rollout's steps 1..T after the first step's gates (FusedRollout._chunk's loop, the
 // same stages in the same order): one call per rollout chunk, so that a small crowd's 30-odd
-// ops a step cost C++ calls, not Python ones. The GEMMs are ATen's (at::addmm_out).
+// ops a step cost C++ calls, not Python ones. The float32 GEMMs are `gemm` above; the
+// bfloat16 step GEMM is ATen's.
 //
 // Decoder: xh [R, U + Hd] = (u term | h) the step GEMM's operand, c [R, Hd], gates [R, 4Hd]
 // holding step 1's pre-activations, base [R, 4Hd], step_w [U + Hd, 4Hd]; step_low (optional):
@@ -427,12 +508,12 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
         at::mm_out(gates_low, xh_low, *step_low);
         at::add_out(gates, base, gates_low);
       } else {
-        at::addmm_out(gates, base, xh, step_w);
+        gemm(gates, base, xh, step_w);
       }
       if (has_hub && !per_agent) {
         stream_term(gates, u, r_msg, row_stream);
       } else if (row_gates_t) {
-        gates.addmm_(u_msg, *row_gates_t);
+        gemm(gates, gates, u_msg, *row_gates_t);
       }
     }
     lstm_activate(gates, c, h);
@@ -444,14 +525,248 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
     if (last || !has_hub) continue;
     crowd_pool(p, pool_t, agent_group, stream_group, crowd_origin, pooled, crowd_max, use_bump,
                bump_limit);
-    at::addmm_out(hub_gates, hub_b, hub_xh, *hub_w);
+    gemm(hub_gates, hub_b, hub_xh, *hub_w);
     lstm_activate(hub_gates, hub_c, hub_h);
-    at::addmm_out(r_msg, msg_b, hub_h, msg_w);
+    gemm(r_msg, msg_b, hub_h, msg_w);
     if (per_agent) {
       agent_feature(p, agent_embed_t, crowd_max, crowd_origin.size(1), agent_group, r_msg,
                     row_stream, feature_out, gated, bump_limit);
     }
   }
+}
+
+// One tick of the streaming engine's hub and encoder for one scene (engine/streaming.py
+// SceneEngine._tick: the same steps in the same order, on the engine's own buffers), so that a
+// small crowd's ~100 ATen ops a tick are one call. L hub streams (the ring of the last L
+// ticks), N observed people; stream j_new starts now.
+//
+// Hub: hub_h, hub_c [L, Hh] (row j_new zeroed here), origin [L, 2] (row j_new := the crowd's
+// mean position, 0 where N = 0); pooled = max_i p_i W1 - origin W1 (0 for an empty crowd),
+// bumped where `use_bump`; the step through hub_w [E + Hh, 4Hh] (the fused layout: W2 folded
+// in, gates i f o g) and hub_b; r = h W4^T + b4 into r_out [L, W] (the engine's ring row).
+// Per agent (agent_embed_t [2, F] defined): agent_crowd [F] := max_i p_i W1' (-inf where
+// N = 0), f_a = bump(agent_crowd - p_a W1') (* its fade where `gated`), q = u W5^T + (f_a * r)
+// Wm^T with agent_out_t = Wm^T [F, E]; else q = r * (u W5^T). u = p_a - o, o the row's origin
+// (enc_o[slot, l] with `agent_frame`, its row j_new := p_a; else origin[l]).
+// Encoder: rows (a, l) = a * L + l; dp = p_a - last_pos_a where started[l], else 0; h, c from
+// enc_h / enc_c [cap, L, Hd] at slots[a] (row j_new zeroed), stepped through enc_w
+// [E + 2 + Hd, 4Hd] (i f o g) and enc_b, and written back. -> (q [N L, E], dp [N L, 2],
+// h [N L, Hd], c [N L, Hd], o [N L, 2]): what the rollout reads of the decoded rows.
+std::vector<torch::Tensor> encode_tick(
+    const torch::Tensor& pos, const torch::Tensor& slots, const torch::Tensor& last_pos,
+    int64_t j_new, const torch::Tensor& started, torch::Tensor hub_h, torch::Tensor hub_c,
+    torch::Tensor origin, torch::Tensor r_out, torch::Tensor agent_crowd, torch::Tensor enc_h,
+    torch::Tensor enc_c, torch::Tensor enc_o, const torch::Tensor& crowd_embed_t,
+    const torch::Tensor& hub_w, const torch::Tensor& hub_b, const torch::Tensor& hub_out_t,
+    const torch::Tensor& hub_out_b, const c10::optional<torch::Tensor>& agent_embed_t,
+    const torch::Tensor& agent_out_t, const torch::Tensor& host_embed_t,
+    const torch::Tensor& enc_w, const torch::Tensor& enc_b, bool use_bump, bool gated,
+    bool agent_frame, double bump_limit) {
+  check_points_and_embedding(pos, crowd_embed_t, "crowd_embed_t");
+  check_points_and_embedding(last_pos, host_embed_t, "host_embed_t");
+  for (const torch::Tensor* t : {&hub_h, &hub_c, &origin, &r_out}) check_f32(*t, "hub state", 2);
+  for (const torch::Tensor* t : {&enc_h, &enc_c}) check_f32(*t, "encoder state", 3);
+  const int64_t n = pos.size(0), streams = hub_h.size(0), hh = hub_h.size(1);
+  const int64_t e = crowd_embed_t.size(1), width = r_out.size(1), hd = enc_h.size(2);
+  const int64_t cap = enc_h.size(0);
+  const bool per_agent = agent_embed_t.has_value();
+  const int64_t f_width = per_agent ? agent_embed_t->size(1) : 0;
+  check_index(slots, "slots", cap);
+  TORCH_CHECK(started.scalar_type() == torch::kBool && started.is_contiguous() &&
+                  started.numel() == streams,
+              "started: expected a contiguous bool [", streams, "]");
+  TORCH_CHECK(j_new >= 0 && j_new < streams, "j_new = ", j_new, ", expected [0, ", streams, ")");
+  TORCH_CHECK(slots.size(0) == n && last_pos.size(0) == n, "slots / last_pos: expected ", n,
+              " rows");
+  for (const torch::Tensor* t : {&hub_h, &hub_c, &origin, &r_out, &enc_h, &enc_c})
+    TORCH_CHECK(t->is_contiguous(), "the engine's state buffers must be contiguous");
+  TORCH_CHECK(hub_c.size(0) == streams && hub_c.size(1) == hh && origin.size(0) == streams &&
+                  origin.size(1) == 2 && r_out.size(0) == streams &&
+                  enc_h.size(1) == streams && enc_c.sizes() == enc_h.sizes(),
+              "encode_tick: hub ", hub_h.sizes(), " / ", hub_c.sizes(), ", origin ",
+              origin.sizes(), ", r ", r_out.sizes(), ", encoder ", enc_h.sizes(), " / ",
+              enc_c.sizes());
+  TORCH_CHECK(hub_w.is_contiguous() && hub_w.size(0) == e + hh && hub_w.size(1) == 4 * hh &&
+                  hub_out_t.is_contiguous() && hub_out_t.size(0) == hh &&
+                  hub_out_t.size(1) == width && enc_w.is_contiguous() &&
+                  enc_w.size(0) == e + 2 + hd && enc_w.size(1) == 4 * hd &&
+                  host_embed_t.size(1) == e,
+              "encode_tick: weights hub ", hub_w.sizes(), ", r ", hub_out_t.sizes(),
+              ", encoder ", enc_w.sizes());
+  if (per_agent) {
+    check_points_and_embedding(pos, *agent_embed_t, "agent_embed_t");
+    check_f32(agent_out_t, "agent_out_t", 2);
+    TORCH_CHECK(width == f_width && agent_crowd.numel() == f_width &&
+                    agent_crowd.is_contiguous() && agent_out_t.is_contiguous() &&
+                    agent_out_t.size(0) == f_width && agent_out_t.size(1) == e,
+                "encode_tick: per-agent r ", r_out.sizes(), ", crowd ", agent_crowd.sizes(),
+                ", Wm^T ", agent_out_t.sizes());
+  } else {
+    TORCH_CHECK(width == e, "encode_tick: r ", r_out.sizes(), ", expected width ", e);
+  }
+  if (agent_frame) {
+    check_f32(enc_o, "enc_o", 3);
+    TORCH_CHECK(enc_o.is_contiguous() && enc_o.size(0) == cap && enc_o.size(1) == streams &&
+                    enc_o.size(2) == 2,
+                "enc_o: expected a contiguous [", cap, ", ", streams, ", 2]");
+  }
+  const float* pp = pos.data_ptr<float>();
+  const float limit = static_cast<float>(bump_limit);
+  const float inf = std::numeric_limits<float>::infinity();
+
+  // ---- the hub: a new stream in slot j_new, then one step of all L
+  float* hh_p = hub_h.data_ptr<float>();
+  float* hc_p = hub_c.data_ptr<float>();
+  float* op = origin.data_ptr<float>();
+  std::fill(hh_p + j_new * hh, hh_p + (j_new + 1) * hh, 0.0f);
+  std::fill(hc_p + j_new * hh, hc_p + (j_new + 1) * hh, 0.0f);
+  float mx = 0.0f, my = 0.0f;
+  for (int64_t a = 0; a < n; ++a) {
+    mx += pp[2 * a];
+    my += pp[2 * a + 1];
+  }
+  op[2 * j_new] = n > 0 ? mx / static_cast<float>(n) : 0.0f;
+  op[2 * j_new + 1] = n > 0 ? my / static_cast<float>(n) : 0.0f;
+  const float* w1 = crowd_embed_t.data_ptr<float>();
+  std::vector<float> crowd(e, -inf);
+  for (int64_t a = 0; a < n; ++a) {
+    const float x = pp[2 * a], y = pp[2 * a + 1];
+    for (int64_t k = 0; k < e; ++k) crowd[k] = std::max(crowd[k], x * w1[k] + y * w1[e + k]);
+  }
+  if (n == 0) std::fill(crowd.begin(), crowd.end(), 0.0f);
+  torch::Tensor hub_xh = at::empty({streams, e + hh}, pos.options());  // [L, pooled | h]
+  float* hx = hub_xh.data_ptr<float>();
+  for (int64_t l = 0; l < streams; ++l) {
+    float* row = hx + l * (e + hh);
+    const float ox = op[2 * l], oy = op[2 * l + 1];
+    for (int64_t k = 0; k < e; ++k) {
+      const float x = crowd[k] - (ox * w1[k] + oy * w1[e + k]);
+      row[k] = use_bump ? bump(x, limit) : x;
+    }
+    std::memcpy(row + e, hh_p + l * hh, hh * sizeof(float));
+  }
+  torch::Tensor hub_gates = at::empty({streams, 4 * hh}, pos.options());
+  gemm(hub_gates, hub_b, hub_xh, hub_w);
+  lstm_activate(hub_gates, hub_c, hub_h);
+  gemm(r_out, hub_out_b, hub_h, hub_out_t);  // r [L, W]
+
+  // ---- the per-agent crowd: max_i W1' p_i, kept for tracks bridged later
+  std::vector<float> feature;  // [N, F]: f_a
+  if (per_agent) {
+    const float* wa = agent_embed_t->data_ptr<float>();
+    float* ac = agent_crowd.data_ptr<float>();
+    std::fill(ac, ac + f_width, -inf);
+    for (int64_t a = 0; a < n; ++a) {
+      const float x = pp[2 * a], y = pp[2 * a + 1];
+      for (int64_t k = 0; k < f_width; ++k)
+        ac[k] = std::max(ac[k], x * wa[k] + y * wa[f_width + k]);
+    }
+    feature.resize(n * f_width);
+    for (int64_t a = 0; a < n; ++a) {
+      const float x = pp[2 * a], y = pp[2 * a + 1];
+      float* fa = feature.data() + a * f_width;
+      float sq = 0.0f;
+      for (int64_t k = 0; k < f_width; ++k) {
+        fa[k] = ac[k] - (x * wa[k] + y * wa[f_width + k]);
+        sq += fa[k] * fa[k];
+      }
+      float fade = 1.0f;
+      if (gated) {
+        const float exponent = -0.5f * sq / static_cast<float>(f_width);
+        fade = exp_approx(exponent < -40.0f ? -40.0f : exponent);
+      }
+      for (int64_t k = 0; k < f_width; ++k) fa[k] = bump(fa[k], limit) * fade;
+    }
+  }
+  const int64_t rows = n * streams;
+  torch::Tensor q = at::empty({rows, e}, pos.options());
+  torch::Tensor dp = at::empty({rows, 2}, pos.options());
+  torch::Tensor h = at::empty({rows, hd}, pos.options());
+  torch::Tensor c = at::empty({rows, hd}, pos.options());
+  torch::Tensor o = at::empty({rows, 2}, pos.options());
+  if (n == 0) return {q, dp, h, c, o};
+
+  // ---- the encoder rows' operand [q | dp | h] and their cells
+  const int64_t* sl = slots.data_ptr<int64_t>();
+  const bool* st = started.data_ptr<bool>();
+  const float* lp = last_pos.data_ptr<float>();
+  const float* w5 = host_embed_t.data_ptr<float>();
+  const float* rp = r_out.data_ptr<float>();
+  float* ehp = enc_h.data_ptr<float>();
+  float* ecp = enc_c.data_ptr<float>();
+  float* eop = agent_frame ? enc_o.data_ptr<float>() : nullptr;
+  const int64_t in_width = e + 2 + hd;
+  torch::Tensor xe = at::empty({rows, in_width}, pos.options());
+  torch::Tensor fr = at::empty({per_agent ? rows : 0, f_width}, pos.options());  // f_a * r[l]
+  float* xp = xe.data_ptr<float>();
+  float* qp = q.data_ptr<float>();
+  float* dpp = dp.data_ptr<float>();
+  float* cp = c.data_ptr<float>();
+  float* orow = o.data_ptr<float>();
+  float* frp = fr.data_ptr<float>();
+  at::parallel_for(0, n, grain_rows(streams * in_width), [&](int64_t begin, int64_t end) {
+    for (int64_t a = begin; a < end; ++a) {
+      const float px = pp[2 * a], py = pp[2 * a + 1];
+      const float dx = px - lp[2 * a], dy = py - lp[2 * a + 1];
+      const int64_t slot = sl[a];
+      for (int64_t l = 0; l < streams; ++l) {
+        const int64_t r = a * streams + l;
+        float* x = xp + r * in_width;
+        float* qr = qp + r * e;
+        const float* hs = ehp + (slot * streams + l) * hd;
+        const float* cs = ecp + (slot * streams + l) * hd;
+        if (l == j_new) {
+          std::fill(x + e + 2, x + in_width, 0.0f);
+          std::fill(cp + r * hd, cp + (r + 1) * hd, 0.0f);
+        } else {
+          std::memcpy(x + e + 2, hs, hd * sizeof(float));
+          std::memcpy(cp + r * hd, cs, hd * sizeof(float));
+        }
+        float ox, oy;
+        if (agent_frame) {
+          float* eo = eop + (slot * streams + l) * 2;
+          if (l == j_new) {
+            eo[0] = px;
+            eo[1] = py;
+          }
+          ox = eo[0];
+          oy = eo[1];
+        } else {
+          ox = op[2 * l];
+          oy = op[2 * l + 1];
+        }
+        orow[2 * r] = ox;
+        orow[2 * r + 1] = oy;
+        const float ux = px - ox, uy = py - oy;
+        const float* rl = rp + l * width;
+        if (per_agent) {  // q = W5 u here; + Wm (f * r) by the GEMM below
+          for (int64_t k = 0; k < e; ++k) qr[k] = ux * w5[k] + uy * w5[e + k];
+          const float* fa = feature.data() + a * f_width;
+          float* frr = frp + r * f_width;
+          for (int64_t k = 0; k < f_width; ++k) frr[k] = fa[k] * rl[k];
+        } else {
+          for (int64_t k = 0; k < e; ++k) qr[k] = rl[k] * (ux * w5[k] + uy * w5[e + k]);
+        }
+        const float ddx = st[l] ? dx : 0.0f, ddy = st[l] ? dy : 0.0f;
+        dpp[2 * r] = ddx;
+        dpp[2 * r + 1] = ddy;
+        x[e] = ddx;
+        x[e + 1] = ddy;
+      }
+    }
+  });
+  if (per_agent) gemm(q, q, fr, agent_out_t);
+  for (int64_t r = 0; r < rows; ++r) std::memcpy(xp + r * in_width, qp + r * e, e * sizeof(float));
+  torch::Tensor enc_gates = at::empty({rows, 4 * hd}, pos.options());
+  gemm(enc_gates, enc_b, xe, enc_w);
+  lstm_activate(enc_gates, c, h);
+  const float* hp = h.data_ptr<float>();
+  for (int64_t a = 0; a < n; ++a) {  // the new state back into the track's slot
+    const int64_t at_slot = sl[a] * streams * hd;
+    std::memcpy(ehp + at_slot, hp + a * streams * hd, streams * hd * sizeof(float));
+    std::memcpy(ecp + at_slot, cp + a * streams * hd, streams * hd * sizeof(float));
+  }
+  return {q, dp, h, c, o};
 }
 
 }  // namespace
@@ -460,6 +775,7 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
 // callbacks and status queries run Python beside a rollout (torch's own ops release it too).
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   using release_gil = py::call_guard<py::gil_scoped_release>;
+  m.def("gemm", &gemm, release_gil(), "out = base + a b (float32, small shapes)");
   m.def("lstm_activate", &lstm_activate, release_gil(),
         "an LSTM cell's nonlinearities and update, in place");
   m.def("head_step", &head_step, release_gil(), "the head, the world step and the next u");
@@ -470,4 +786,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("stream_term", &stream_term, release_gil(), "the stream term added to the gates");
   m.def("heading_frame", &heading_frame, release_gil(), "each agent's heading frame and dp in it");
   m.def("decode", &decode, release_gil(), "a rollout's steps after the first one's gates");
+  m.def("encode_tick", &encode_tick, release_gil(),
+        "one tick of the streaming engine's hub and encoder for one scene");
 }
