@@ -286,9 +286,10 @@ class EngineConfig:
     # the decoder's step GEMM: "auto" = bfloat16 on a CPU with AMX or AVX-512 BF16 (about
     # 3.5x faster there; engine/cpu.py), else float32; or either one forced
     decoder_gemm: str = _range("auto", choices=("auto", "float32", "bfloat16"))
-    # the fused decoder's rollout (but step 1's GEMM): "native" = model/native's kernels, built for
-    # this CPU (one call per rollout chunk where ATen takes ~30 ops a step: the small-crowd
-    # tick is op overhead); "aten" = torch ops from Python; "auto" = native where it builds
+    # the fused decoder's rollout (but step 1's GEMM) and the engine's hub and encoder tick:
+    # "native" = model/native's kernels, built for this CPU (one call per rollout chunk and one
+    # per tick where ATen takes ~30 ops a decoder step and ~100 a tick: the small-crowd tick is
+    # op overhead); "aten" = torch ops from Python; "auto" = native where it builds
     decoder_kernels: str = _range("auto", choices=("auto", "native", "aten"))
     # a frame this close to a tick time is taken as on the tick
     tick_tolerance_s: float = _range(1e-4, min=0)

@@ -814,7 +814,7 @@ def format_table(r: dict) -> str:
         "",
         "| N | GFLOP/tick | fused GFLOP/tick | floor ms | GEMM+σ ms | tick ms | "
         "tick / floor | tick ms, sizes interleaved | tick ms, rounds' lowest – highest | "
-        f"tick ms, {r.get('shipped_model', 'shipped model')} | tick ms, ATen decoder steps |",
+        f"tick ms, {r.get('shipped_model', 'shipped model')} | tick ms, ATen path |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
@@ -841,9 +841,10 @@ def format_table(r: dict) -> str:
         "rounds' medians; `lowest – highest`: of the rounds); `sizes interleaved`: the sizes one "
         "tick each in turn, each finding its caches evicted by the others'. The shipped "
         "model's column: the same ticks with the checkpoint `starnetd run` serves by default "
-        "(its own K; the targets below read the default-config column). `ATen decoder "
-        'steps`: the default config with `decoder_kernels = "aten"` (the decoder\'s steps '
-        "as torch ops from Python, where the native kernels run them in one call).",
+        "(its own K; the targets below read the default-config column). `ATen path`: the "
+        'default config with `decoder_kernels = "aten"` (the decoder\'s steps and the hub '
+        "and encoder tick as torch ops from Python, where the native kernels run each in one "
+        "call).",
     ]
     baselines = format_baselines(r)
     if baselines:
