@@ -137,11 +137,16 @@ ABLATION_ROWS = (
         "lstm-hypotheses-heading-speed",
         "the recipe's stage one given the whole budget (no interaction)",
     ),
+    (
+        "twostage-joint-hypotheses-heading-speed",
+        "the recipe's stage two trained jointly: host and interaction, half the lr",
+    ),
 )
 # (StarNet row, its no-interaction row at the same budget): the 5 % bar
 ABLATION_GAINS = (
     ("twostage", "stage1"),
     ("twostage-hypotheses-heading-speed", "lstm-hypotheses-heading-speed"),
+    ("twostage-joint-hypotheses-heading-speed", "lstm-hypotheses-heading-speed"),
 )
 ABLATION_SETS = ("zara1", "eth")
 
@@ -548,10 +553,11 @@ def ablation_table(results: dict) -> list[str]:
             if star is not None and host is not None:
                 gain = 1 - star["fde"] / host["fde"]
                 verdict = "meets" if gain >= 0.05 else "does **not** meet"
+                change = "lowers" if gain >= 0 else "raises"
                 out += [
                     "",
-                    f"{ds}, {star_row} against {host_row}: the interaction lowers FDE by "
-                    f"{100 * gain:.1f} %: it {verdict} the issue's 5 %.",
+                    f"{ds}, {star_row} against {host_row}: the interaction {change} FDE by "
+                    f"{abs(100 * gain):.1f} %: it {verdict} the issue's 5 %.",
                 ]
     out += ["", "Commands: `" + command("ablation/twostage", "<set>", 12) + "`.", ""]
     return out

@@ -94,13 +94,26 @@ def test_the_ablation_table_says_whether_the_interaction_buys_five_percent():
         report._key({"column": "ablation/stage1", "dataset": "eth"}): {"ade": 0.6, "fde": 1.0},
         report._key({"column": "ablation/twostage", "dataset": "eth"}): {"ade": 0.5, "fde": 0.9},
     }
+    results[report._key({"column": "ablation/lstm-hypotheses-heading-speed", "dataset": "eth"})] = {
+        "ade": 0.45,
+        "fde": 0.80,
+    }
+    joint = "twostage-joint-hypotheses-heading-speed"
+    results[report._key({"column": f"ablation/{joint}", "dataset": "eth"})] = {
+        "ade": 0.48,
+        "fde": 0.84,
+    }
     text = "\n".join(report.ablation_table(results))
     assert (
         "zara1, twostage against stage1: the interaction lowers FDE by 2.0 %: it does **not**"
         in text
     )
+    assert (
+        f"eth, {joint} against lstm-hypotheses-heading-speed: the interaction raises FDE by "
+        "5.0 %: it does **not** meet" in text
+    )
     assert "eth, twostage against stage1: the interaction lowers FDE by 10.0 %: it meets" in text
-    assert "lstm-hypotheses-heading-speed:" not in text  # neither of that pair is trained here
+    assert "zara1, twostage-joint" not in text  # neither of that pair is trained here
     assert "| LSTM, constant lr | – | – | – | – |" in text
 
 
