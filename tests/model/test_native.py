@@ -31,6 +31,34 @@ def test_the_cell_activation_matches_torch_over_the_whole_range(native_kernels):
     assert not operand[:, :5].any()  # the columns beside h untouched
 
 
+@pytest.mark.parametrize(
+    "rows, inner, cols",
+    [
+        (1, 7, 32),  # one row: the single-row tiles
+        (21, 98, 256),  # full 4-row tiles and a remainder row; 64- and 32-wide column tiles
+        (6, 33, 96),  # 64 + 32 columns
+        (5, 16, 48),  # a width the tiles do not cover: MKL's call
+        (3000, 40, 128),  # a product past the tiles' size: MKL's call
+    ],
+)
+def test_the_gemm_is_torchs_addmm(native_kernels, rows, inner, cols):
+    torch.manual_seed(rows)
+    wide = torch.randn(rows, inner + 3)
+    a = wide[:, 3:]  # a strided operand, as the step GEMM's [u term | h] views are
+    b = torch.randn(inner, cols)
+    bias, base = torch.randn(cols), torch.randn(rows, cols)
+    out = torch.empty(rows, cols)
+    native_kernels.gemm(out, bias, a, b)
+    torch.testing.assert_close(out, torch.addmm(bias, a, b), atol=1e-4, rtol=1e-5)
+    native_kernels.gemm(out, base, a, b)
+    torch.testing.assert_close(out, torch.addmm(base, a, b), atol=1e-4, rtol=1e-5)
+    expected = torch.addmm(out, a, b)
+    native_kernels.gemm(out, out, a, b)  # in place: base is out
+    torch.testing.assert_close(out, expected, atol=1e-4, rtol=1e-5)
+    with pytest.raises(RuntimeError, match="gemm: a"):
+        native_kernels.gemm(out, bias, a, torch.randn(inner + 1, cols))
+
+
 def test_bad_arguments_are_refused_with_a_reason(native_kernels):
     rows, width, streams = 8, 4, 2
     p = torch.zeros(rows, 2)

@@ -42,8 +42,14 @@ CFLAGS = (
     "-fno-math-errno",
     "-fno-trapping-math",
     "-mprefer-vector-width=512",
-    "-fopenmp-simd",  # the kernels' `omp simd` reductions (no OpenMP runtime)
+    # at::parallel_for splits work only in code built with OpenMP (ATen/ParallelOpenMP.h:
+    # without _OPENMP it runs the whole range on the calling thread; measured, a 2000-row GEMM
+    # took as long with 2 threads as with 1); also the kernels' `omp simd` reductions
+    "-fopenmp",
 )
+# the runtime is torch's own libgomp.so.1: loaded with torch, before the kernels, it is the one
+# the kernels' libgomp.so.1 resolves to (one thread pool, the size torch.set_num_threads sets)
+LDFLAGS = ("-fopenmp",)
 # where builds go (a folder per digest); default ~/.cache/starnetd/native
 BUILD_DIR_ENV = "STARNETD_NATIVE_DIR"
 # the choices of EngineConfig.decoder_kernels
@@ -68,7 +74,8 @@ def build_digest(flags: str | None = None) -> str:
     compiler flags, torch's and Python's versions and the source."""
     flags = cpu_flags() if flags is None else flags
     abi = f"{sys.version} {sysconfig.get_config_var('EXT_SUFFIX')}"
-    text = "\n".join([flags, " ".join(CFLAGS), torch.__version__, abi, SOURCE.read_text()])
+    compiler = " ".join(CFLAGS + LDFLAGS)
+    text = "\n".join([flags, compiler, torch.__version__, abi, SOURCE.read_text()])
     return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
@@ -107,6 +114,7 @@ def _compile(name: str, folder: Path) -> ModuleType:
         name=name,
         sources=[str(SOURCE)],
         extra_cflags=list(CFLAGS),
+        extra_ldflags=list(LDFLAGS),
         build_directory=str(folder),
         verbose=False,
     )

@@ -96,13 +96,14 @@ void check_points_and_embedding(const torch::Tensor& p, const torch::Tensor& emb
 int64_t grain_rows(int64_t width) { return std::max<int64_t>(1, kGrainElements / std::max<int64_t>(width, 1)); }
 
 // out = base + a b, float32: a [M, K] (any row stride), b [K, N] contiguous, base [N] (a bias,
-// every row) or [M, N] (any row stride; may be out itself). Why not at::addmm_out: at these
+// every row) or [M, N] (any row stride; may be out itself). Why not at::addmm_out: at small
 // shapes (M up to a few hundred rows, K and N 32..512) MKL's call costs more than the arithmetic
 // (measured on one AVX-512 core: 20 x 98 x 256 in 22.5 us against 15.5 here, 8 x 96 x 128 in
 // 12.3 against 4.3, 200 x 98 x 256 in 174 against 134). A register tile of kTileRows rows x
 // kTileCols columns accumulates over K; the compiler vectorises its columns for the build's
 // -march (16 zmm accumulators on AVX-512).
 constexpr int kTileRows = 4, kTileCols = 64;
+constexpr int64_t kTiledMultiplyAdds = int64_t{1} << 23;  // larger products go to MKL
 
 template <int Rows, int Cols>
 inline void gemm_tile(const float* a, int64_t lda, const float* b, int64_t ldb, const float* base,
@@ -147,7 +148,11 @@ void gemm(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
                   (base.dim() == 1 ? base.size(0) == n : base.size(0) == m && base.size(1) == n),
               "gemm: a ", a.sizes(), ", b ", b.sizes(), ", base ", base.sizes(), ", out ",
               out.sizes());
-  if (n % 32 != 0) {  // no model here has such a width; MKL's call then (the tiles need 32)
+  // MKL where the tiles have nothing to win: a width they do not cover (no model here has
+  // one), or a product large enough that its call costs little beside it (measured, 2
+  // threads: 20 x 98 x 256 21 us here against 32, 400 x 96 x 128 86 against 115, 800 x 66 x
+  // 256 even, 2000 x 98 x 256 1369 against 1198)
+  if (n % 32 != 0 || m * k_len * n > kTiledMultiplyAdds) {
     at::addmm_out(out, base, a, b);
     return;
   }
@@ -157,8 +162,10 @@ void gemm(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
   float* op = out.data_ptr<float>();
   const int64_t lda = a.stride(0), ldc = base.dim() == 1 ? 0 : base.stride(0), ldo = out.stride(0);
   const int64_t tiles = (m + kTileRows - 1) / kTileRows;
-  // a task of at least ~2^18 multiply-adds: below that, waking the pool costs more
-  const int64_t grain = std::max<int64_t>(1, (int64_t{1} << 18) / std::max<int64_t>(1, kTileRows * k_len * n));
+  // a task of at least ~2^20 multiply-adds (~15 us): below that, waking the pool costs more
+  // (at 2^18 a one-person tick spent a third of its decode in libgomp's barrier)
+  const int64_t tile_work = std::max<int64_t>(1, kTileRows * k_len * n);
+  const int64_t grain = std::max<int64_t>(1, (int64_t{1} << 20) / tile_work);
   at::parallel_for(0, tiles, grain, [&](int64_t begin, int64_t end) {
     for (int64_t t = begin; t < end; ++t) {
       const int64_t r = t * kTileRows;
