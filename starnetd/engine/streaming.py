@@ -121,7 +121,7 @@ class SceneEngine:
             raise ValueError("decoder_kernels = 'native' is an option of the fused decoder")
         self.kernels = native.resolve(cfg.decoder_kernels) if fused else None
         # the hub's and the encoder's tick in one native call where the kernels run
-        self._encoder = None if self.kernels is None else native_encoder(model, self.kernels)
+        self.native_tick = self.kernels is not None
         self.counters: Counter = Counter()
         self._dim = model.cfg
         self._timeout_ticks = max(1, math.ceil(cfg.track_timeout_s / cfg.dt_s - 1e-9))
@@ -367,7 +367,7 @@ class SceneEngine:
             torch.from_numpy(np.stack([t.last_pos for t in tracks])) if tracks else pos.clone()
         )  # [N, 2]
         started = torch.tensor([s < T for s in self._stream_start])  # [L]
-        step = self._step_native if self._encoder is not None else self._step_functions
+        step = self._step_native if self.native_tick else self._step_functions
         q, dp, h, c, o = step(T, pos, slots, last_pos, started)  # rows (track, stream) [N*L]
         if not ids:
             return None
@@ -419,8 +419,10 @@ class SceneEngine:
         """The hub's and the encoder's step of tick T as one native call (model/fused.py
         NativeEncoder): the same as ``_step_functions``, on the same buffers."""
         L = self.cfg.obs_len
-        assert self._encoder is not None
-        return self._encoder.tick(
+        assert self.kernels is not None
+        # looked up each tick, as the decoder's layout is: it follows the model's weights
+        encoder = native_encoder(self.model, self.kernels)
+        return encoder.tick(
             pos,
             slots,
             last_pos,

@@ -35,8 +35,9 @@ def test_the_cell_activation_matches_torch_over_the_whole_range(native_kernels):
     "rows, inner, cols",
     [
         (1, 7, 32),  # one row: the single-row tiles
-        (21, 98, 256),  # full 4-row tiles and a remainder row; 64- and 32-wide column tiles
+        (21, 98, 256),  # full 4-row tiles and a remainder row; 64-wide column tiles
         (6, 33, 96),  # 64 + 32 columns
+        (400, 96, 128),  # 100 tiles in 5 parallel tasks
         (5, 16, 48),  # a width the tiles do not cover: MKL's call
         (3000, 40, 128),  # a product past the tiles' size: MKL's call
     ],
@@ -55,6 +56,10 @@ def test_the_gemm_is_torchs_addmm(native_kernels, rows, inner, cols):
     expected = torch.addmm(out, a, b)
     native_kernels.gemm(out, out, a, b)  # in place: base is out
     torch.testing.assert_close(out, expected, atol=1e-4, rtol=1e-5)
+    wide_out = torch.zeros(rows, cols + 5)
+    native_kernels.gemm(wide_out[:, 5:], base, a, b)  # out with a row stride of its own
+    torch.testing.assert_close(wide_out[:, 5:], torch.addmm(base, a, b), atol=1e-4, rtol=1e-5)
+    assert not wide_out[:, :5].any()
     with pytest.raises(RuntimeError, match="gemm: a"):
         native_kernels.gemm(out, bias, a, torch.randn(inner + 1, cols))
 
@@ -104,6 +109,7 @@ def test_a_removed_build_is_made_again_and_a_dead_builds_lock_cleared(monkeypatc
     os.utime(lock, (old, old))
     built = types.ModuleType(name)
     built.__file__ = str(folder / f"{name}.so")
+    built.openmp_threads = torch.get_num_threads  # type: ignore[attr-defined]  # torch's runtime
     calls = []
 
     def fake_load(**kwargs):
@@ -116,6 +122,18 @@ def test_a_removed_build_is_made_again_and_a_dead_builds_lock_cleared(monkeypatc
     assert native._build.__wrapped__() is built
     assert calls == [str(folder)]
     assert (folder / native.DONE_MARK).read_text().strip() == built.__file__
+
+
+def test_kernels_with_an_openmp_runtime_of_their_own_are_refused(native_kernels):
+    """The real build shares torch's thread count; one that does not (a second OpenMP runtime,
+    sized apart from torch.set_num_threads) is refused with the reason."""
+    native._check_runtime(native_kernels)  # the build here: torch's runtime
+    stray = types.ModuleType("stray")
+    stray.openmp_threads = lambda: 16  # type: ignore[attr-defined]
+    threads = torch.get_num_threads()
+    with pytest.raises(native.NativeUnavailable, match="OpenMP runtime is not torch's"):
+        native._check_runtime(stray)
+    assert torch.get_num_threads() == threads  # left as it was
 
 
 def test_auto_falls_back_to_aten_where_nothing_builds(monkeypatch, zara1_model):
@@ -177,6 +195,8 @@ def _abused_walkers(n: int, frames: int, seed: int):
     "kw",
     [
         dict(),  # the paper's model: world frame, q = r * W5 u (the stream term)
+        dict(hub_input="bump"),
+        dict(host_frame="agent"),
         dict(host_frame="agent", hub_input="bump"),
         dict(host_frame="agent", hub_input="bump", agent_feature="bump"),
         # other sizes: a message of 16 (narrower than the GEMM's tiles: MKL's path)
@@ -188,7 +208,7 @@ def _abused_walkers(n: int, frames: int, seed: int):
             agent_embed=16,
         ),
     ],
-    ids=["paper", "agent-frame", "per-agent", "gated-sizes"],
+    ids=["paper", "paper-bump", "agent-frame", "agent-frame-bump", "per-agent", "gated-sizes"],
 )
 def test_the_engine_tick_is_the_same_on_either_path(native_kernels, kw):
     """The native hub and encoder tick (model/fused.py NativeEncoder) and the step functions
@@ -213,14 +233,18 @@ def test_the_engine_tick_is_the_same_on_either_path(native_kernels, kw):
         "aten": SceneEngine(model, EngineConfig(**cfg, decoder_kernels="aten")),
         "native": SceneEngine(model, EngineConfig(**cfg, decoder_kernels="native")),
     }
-    assert engines["native"]._encoder is not None and engines["aten"]._encoder is None
+    assert engines["native"].native_tick and not engines["aten"].native_tick
+    native_engine, aten_engine = engines["native"], engines["aten"]
     out: dict = {name: [] for name in engines}
     for stamp, dets in _abused_walkers(12, 24, seed=2):
         for name, engine in engines.items():
             result = engine.push(stamp, dets)
             assert result.accepted, result.detail
             out[name] += [(p.track_ids, p.samples) for p in result.predictions]
-    native_engine, aten_engine = engines["native"], engines["aten"]
+        for buffer in _STATE:  # after every tick, the empty one too
+            torch.testing.assert_close(
+                getattr(native_engine, buffer), getattr(aten_engine, buffer), atol=2e-5, rtol=1e-5
+            )
     assert native_engine.counters == aten_engine.counters
     counters = native_engine.counters
     assert counters["ticks_bridged"] > 0 and counters["tracks_restarted"] > 0
@@ -229,7 +253,7 @@ def test_the_engine_tick_is_the_same_on_either_path(native_kernels, kw):
         for (ids, got), (ref_ids, ref) in zip(out[name], out["reference"], strict=True):
             assert ids == ref_ids
             assert np.abs(got - ref).max() < 1e-4, name
-    for buffer in ("_enc_h", "_enc_c", "_enc_o", "_hub_h", "_hub_c", "_origin", "_r_hist"):
-        torch.testing.assert_close(
-            getattr(native_engine, buffer), getattr(aten_engine, buffer), atol=2e-5, rtol=1e-5
-        )
+
+
+# the engine's state that a tick writes
+_STATE = ("_enc_h", "_enc_c", "_enc_o", "_hub_h", "_hub_c", "_origin", "_r_hist", "_agent_crowd")

@@ -122,6 +122,23 @@ def _compile(name: str, folder: Path) -> ModuleType:
     return module
 
 
+def _check_runtime(module: ModuleType) -> None:
+    """The kernels' OpenMP runtime must be torch's: a second one (a torch built with another
+    OpenMP, a renamed libgomp) would size its threads apart from torch.set_num_threads and
+    spin a second pool beside torch's. Torch's sets the thread count both see."""
+    before = torch.get_num_threads()
+    try:
+        for threads in {1, before}:
+            torch.set_num_threads(threads)
+            if module.openmp_threads() != threads:
+                raise NativeUnavailable(
+                    f"the kernels' OpenMP runtime is not torch's (torch.set_num_threads"
+                    f"({threads}), the kernels see {module.openmp_threads()})"
+                )
+    finally:
+        torch.set_num_threads(before)
+
+
 @functools.lru_cache(maxsize=1)
 def _build() -> ModuleType | NativeUnavailable:
     start = time.monotonic()
@@ -138,6 +155,7 @@ def _build() -> ModuleType | NativeUnavailable:
                     (folder / DONE_MARK).unlink(missing_ok=True)
             if module is None:
                 module = _compile(name, folder)
+            _check_runtime(module)
         except Exception as exc:  # no compiler or ninja, a failed build, no home: all say why
             log.warning("native decoder kernels unavailable (%s): the ATen path runs", exc)
             return NativeUnavailable(f"{type(exc).__name__}: {exc}")

@@ -14,6 +14,7 @@
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
+#include <omp.h>
 
 #include <algorithm>
 #include <cmath>
@@ -579,6 +580,14 @@ std::vector<torch::Tensor> encode_tick(
   const bool per_agent = agent_embed_t.has_value();
   const int64_t f_width = per_agent ? agent_embed_t->size(1) : 0;
   check_index(slots, "slots", cap);
+  {  // distinct: the rows below are written in parallel, one agent's slot each
+    std::vector<char> taken(cap, 0);
+    const int64_t* s = slots.data_ptr<int64_t>();
+    for (int64_t a = 0; a < slots.numel(); ++a) {
+      TORCH_CHECK(!taken[s[a]], "slots[", a, "] = ", s[a], " is another agent's too");
+      taken[s[a]] = 1;
+    }
+  }
   TORCH_CHECK(started.scalar_type() == torch::kBool && started.is_contiguous() &&
                   started.numel() == streams,
               "started: expected a contiguous bool [", streams, "]");
@@ -627,13 +636,13 @@ std::vector<torch::Tensor> encode_tick(
   float* op = origin.data_ptr<float>();
   std::fill(hh_p + j_new * hh, hh_p + (j_new + 1) * hh, 0.0f);
   std::fill(hc_p + j_new * hh, hc_p + (j_new + 1) * hh, 0.0f);
-  float mx = 0.0f, my = 0.0f;
+  double mx = 0.0, my = 0.0;  // a sequential float sum would drift at a crowd's size
   for (int64_t a = 0; a < n; ++a) {
     mx += pp[2 * a];
     my += pp[2 * a + 1];
   }
-  op[2 * j_new] = n > 0 ? mx / static_cast<float>(n) : 0.0f;
-  op[2 * j_new + 1] = n > 0 ? my / static_cast<float>(n) : 0.0f;
+  op[2 * j_new] = n > 0 ? static_cast<float>(mx / static_cast<double>(n)) : 0.0f;
+  op[2 * j_new + 1] = n > 0 ? static_cast<float>(my / static_cast<double>(n)) : 0.0f;
   const float* w1 = crowd_embed_t.data_ptr<float>();
   std::vector<float> crowd(e, -inf);
   for (int64_t a = 0; a < n; ++a) {
@@ -782,6 +791,8 @@ std::vector<torch::Tensor> encode_tick(
 // callbacks and status queries run Python beside a rollout (torch's own ops release it too).
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   using release_gil = py::call_guard<py::gil_scoped_release>;
+  m.def("openmp_threads", &omp_get_max_threads,
+        "the OpenMP runtime's thread count, as the kernels see it (torch's, if it is torch's)");
   m.def("gemm", &gemm, release_gil(), "out = base + a b (float32, small shapes)");
   m.def("lstm_activate", &lstm_activate, release_gil(),
         "an LSTM cell's nonlinearities and update, in place");
