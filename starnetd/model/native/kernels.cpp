@@ -1,11 +1,13 @@
-// The fused decoder's steps after the first, in one call (model/native/__init__.py builds
-// this file for the CPU it runs on; model/fused.py calls it).
+// The fused decoder's steps after the first in one call, and the streaming engine's hub and
+// encoder tick in another (model/native/__init__.py builds this file for the CPU it runs on;
+// model/fused.py calls it).
 //
 // Why: at a few agents a decoder step is ~30 small ATen ops of ~10 us each whatever their size,
-// so the small-crowd tick is dispatcher cost, not arithmetic (issue 16). Each function here
-// does one stage of a step (a cell's nonlinearities and update, the head and the world step,
-// the crowd's max-pool, the per-agent feature, the stream term) over raw rows: one call where
-// the Python path makes four to ten. The GEMMs stay in ATen (MKL / oneDNN do them better).
+// and a tick's hub and encoder ~100, so the small-crowd tick is dispatcher cost, not
+// arithmetic (issue 16). Each function here does one stage of a step (a cell's nonlinearities
+// and update, the head and the world step, the crowd's max-pool, the per-agent feature, the
+// stream term) over raw rows: one call where the Python path makes four to ten. Small GEMMs are
+// register tiles (`gemm`); large ones stay in ATen (MKL does them as well or better).
 //
 // float32, rows split over torch's intra-op threads (at::parallel_for). The loops are written
 // to be vectorised by the compiler for whatever -march the build names; exp is a polynomial
@@ -256,7 +258,7 @@ void head_step(const torch::Tensor& h, const torch::Tensor& head_w, const torch:
     for (int64_t r = begin; r < end; ++r) {
       const float* __restrict hr = hp + r * hs;
       float s0 = b0, s1 = b1;
-#pragma omp simd reduction(+ : s0, s1)  // -fopenmp-simd: a vector sum without -ffast-math
+#pragma omp simd reduction(+ : s0, s1)  // a vector sum without -ffast-math
       for (int64_t k = 0; k < hd; ++k) {
         s0 += hr[k] * w0[k];
         s1 += hr[k] * w1[k];
