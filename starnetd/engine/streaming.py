@@ -451,9 +451,8 @@ class SceneEngine:
         r, (self._hub_h, self._hub_c) = model.hub_step(pooled, (self._hub_h, self._hub_c))
         self._r_hist[T % L] = r  # [L, E]
         if model.per_agent:  # max_i W1' p_i, -inf at a tick where nobody was observed
-            self._agent_crowd[T % L] = max_by_group(model.agent_embed(pos), CrowdLayout.single(n))[
-                0
-            ]  # [F]
+            agent_crowd = max_by_group(model.agent_embed(pos), CrowdLayout.single(n))  # [1, F]
+            self._agent_crowd[T % L] = agent_crowd[0]
         if n == 0:
             none = pos.new_empty(0)
             return none, none, none, none, none

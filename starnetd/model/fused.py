@@ -284,7 +284,7 @@ class NativeEncoder:
         self.hub_out_t, self.hub_out_b = _transposed(model.hub_out), model.hub_out.bias.detach()
         self.host_embed_t = _transposed(model.host_embed)  # [2, E]
         self.encoder = _InferenceCell(model.encoder)  # [E + 2 + Hd, 4Hd]
-        self.per_agent = model.per_agent
+        # per agent: W1' and Wm (None / empty: the default interaction, q = r * W5 u)
         self.agent_embed_t = _transposed(model.agent_embed) if model.per_agent else None  # [2, F]
         none = torch.empty(0)
         self.agent_out_t = _transposed(model.agent_out) if model.per_agent else none  # [F, E]
