@@ -615,6 +615,7 @@ std::vector<torch::Tensor> encode_tick(
     check_points_and_embedding(pos, *agent_embed_t, "agent_embed_t");
     check_f32(agent_out_t, "agent_out_t", 2);
     TORCH_CHECK(width == f_width && agent_crowd.numel() == f_width &&
+                    agent_crowd.scalar_type() == torch::kFloat32 &&
                     agent_crowd.is_contiguous() && agent_out_t.is_contiguous() &&
                     agent_out_t.size(0) == f_width && agent_out_t.size(1) == e,
                 "encode_tick: per-agent r ", r_out.sizes(), ", crowd ", agent_crowd.sizes(),
