@@ -340,6 +340,25 @@ void crowd_pool(const torch::Tensor& p, const torch::Tensor& embed_t,
   });
 }
 
+// One agent's feature (starnet.agent_feature): f = bump(crowd - (x, y) W1') [F], times its
+// fade exp(max(-mean(d^2) / 2, -40)) of d unclamped where `gated`; w = W1'^T [2, F]. -> f in out.
+inline void agent_feature_row(const float* __restrict crowd, float x, float y,
+                              const float* __restrict w, int64_t width, bool gated, float limit,
+                              float* __restrict out) {
+  float sq = 0.0f;
+#pragma omp simd reduction(+ : sq)
+  for (int64_t k = 0; k < width; ++k) {
+    out[k] = crowd[k] - (x * w[k] + y * w[width + k]);
+    sq += out[k] * out[k];
+  }
+  float fade = 1.0f;
+  if (gated) {
+    const float exponent = -0.5f * sq / static_cast<float>(width);
+    fade = exp_approx(exponent < -40.0f ? -40.0f : exponent);
+  }
+  for (int64_t k = 0; k < width; ++k) out[k] = bump(out[k], limit) * fade;
+}
+
 // The per-agent interaction's operand columns: for row r (sample s, agent a, stream
 // row_stream[r] into r_msg), d = crowd_f - p_r W1' [F], crowd_f = both_max[s, agent_group[a],
 // offset:]; fade = exp(max(-mean(d^2) / 2, -40)) if `gated` (of d unclamped), d = bump(d)
@@ -380,19 +399,8 @@ void agent_feature(const torch::Tensor& p, const torch::Tensor& agent_embed_t,
       const float* __restrict cf = mp + (s * groups + ag[a]) * bw + offset;
       const float* __restrict msg = rm + rs[r] * width;
       float* __restrict dst = op + r * os;
-      const float x = pp[2 * r], y = pp[2 * r + 1];
-      float sq = 0.0f;
-#pragma omp simd reduction(+ : sq)
-      for (int64_t k = 0; k < width; ++k) {
-        d[k] = cf[k] - (x * w[k] + y * w[width + k]);
-        sq += d[k] * d[k];
-      }
-      float fade = 1.0f;
-      if (gated) {
-        const float exponent = -0.5f * sq / static_cast<float>(width);
-        fade = exp_approx(exponent < -40.0f ? -40.0f : exponent);
-      }
-      for (int64_t k = 0; k < width; ++k) dst[k] = bump(d[k], limit) * fade * msg[k];
+      agent_feature_row(cf, pp[2 * r], pp[2 * r + 1], w, width, gated, limit, d.data());
+      for (int64_t k = 0; k < width; ++k) dst[k] = d[k] * msg[k];
     }
   });
 }
@@ -682,19 +690,8 @@ std::vector<torch::Tensor> encode_tick(
     }
     feature.resize(n * f_width);
     for (int64_t a = 0; a < n; ++a) {
-      const float x = pp[2 * a], y = pp[2 * a + 1];
-      float* fa = feature.data() + a * f_width;
-      float sq = 0.0f;
-      for (int64_t k = 0; k < f_width; ++k) {
-        fa[k] = ac[k] - (x * wa[k] + y * wa[f_width + k]);
-        sq += fa[k] * fa[k];
-      }
-      float fade = 1.0f;
-      if (gated) {
-        const float exponent = -0.5f * sq / static_cast<float>(f_width);
-        fade = exp_approx(exponent < -40.0f ? -40.0f : exponent);
-      }
-      for (int64_t k = 0; k < f_width; ++k) fa[k] = bump(fa[k], limit) * fade;
+      agent_feature_row(ac, pp[2 * a], pp[2 * a + 1], wa, f_width, gated, limit,
+                        feature.data() + a * f_width);
     }
   }
   const int64_t rows = n * streams;
