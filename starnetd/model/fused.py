@@ -377,9 +377,9 @@ class FusedRollout:
         step_dtype: torch.dtype = torch.float32,
         kernels: ModuleType | None = None,
     ):
-        """kernels: model/native's module, whose ``decode`` runs every step after the first in
-        one call (the same stages; the elementwise ones as raw loops); None: the loop below,
-        ATen ops from Python."""
+        """kernels: model/native's module, whose ``rollout`` runs a whole chunk (``_chunk``'s
+        set-up and steps, the same stages; the elementwise ones as raw loops) in one call;
+        None: ``_chunk``'s ATen ops from Python."""
         _check_model(model)
         self.kernels = kernels
 
@@ -441,6 +441,44 @@ class FusedRollout:
             if self.row_gates_t is None
             else torch.cat([self.row_gates_t, self.step_t]).contiguous()
         )
+        self.native = None if kernels is None else self._native_weights(kernels)
+
+    def _native_weights(self, kernels: ModuleType):
+        """This layout as model/native's RolloutWeights, handed to every native rollout."""
+        rows_folded = self.step_rows_t is not None and self.step_low is None
+        none = torch.empty(0)
+        hub = self.interaction
+        if self.per_agent:  # the hub's message: r' [S*H, F]
+            msg_w, msg_b = self.hub_out_t, self.hub_out_b
+        elif hub:  # the stream gates (G_x | G_y) [S*H, 8Hd]
+            msg_w, msg_b = self.stream_gates_t, self.stream_gates_b
+        else:
+            msg_w = msg_b = none
+        return kernels.RolloutWeights(
+            first_w=self.decoder.weight_t,
+            first_shift=self.first_shift,
+            constant_w=self.decoder.constant_t,
+            step_bias=self.step_bias,
+            step_w=self.step_rows_t if rows_folded else self.step_t,
+            step_low=self.step_low,
+            row_gates=self.row_gates_t,
+            row_width=self.row_width,
+            head_w=self.head_w,
+            head_b=self.head_b,
+            heading=self.heading_frame,
+            min_speed=self.frame_min_speed,
+            hub_w=self.hub.weight_t if hub else None,
+            hub_b=self.hub.bias if hub else none,
+            crowd_embed_t=self.crowd_embed_t if hub else none,
+            pool_t=(self.both_embed_t if self.per_agent else self.crowd_embed_t) if hub else none,
+            msg_w=msg_w,
+            msg_b=msg_b,
+            agent_embed_t=self.agent_embed_t if self.per_agent else none,
+            bump=self.bump,
+            per_agent=self.per_agent,
+            gated=self.gated,
+            bump_limit=BUMP_CLAMP,
+        )
 
     def rollout(
         self,
@@ -496,80 +534,6 @@ class FusedRollout:
         member, so none is empty): pos [S, A, 2] -> [S, G, E]."""
         return max_by_group(torch.matmul(pos, self.crowd_embed_t), crowd)
 
-    def _decode_native(
-        self,
-        decoder: _CellRun,
-        u_msg: torch.Tensor,
-        row_terms: torch.Tensor | None,
-        frame: torch.Tensor | None,
-        p0: torch.Tensor,
-        out: torch.Tensor,
-        row_origin: torch.Tensor,
-        hub_parts: tuple | None,
-    ) -> None:
-        """``_chunk``'s loop as model/native's ``decode``: out [T, S, A, 2]; hub_parts: (the
-        hub's _CellRun, its operand [S, H, E + Hh], crowd_origin [H, E], the crowd layout,
-        stream_group [H], agent_stream [A]), None without interaction."""
-        assert self.kernels is not None
-        steps, samples, agents = out.shape[:3]
-        rows = samples * agents
-        none = u_msg.new_empty(0)  # the hub's arguments of a model without one
-        hub_w, hub_b, hub_xh, hub_c, hub_gates = None, none, none, none, none
-        pool_t = agent_group = stream_group = crowd_origin = crowd_max = none
-        msg_w, msg_b, r_msg, row_stream = none, none, none, none
-        if hub_parts is not None:
-            hub, hub_operand, crowd_origin, crowd, stream_group, agent_stream = hub_parts
-            streams = hub_operand.shape[1]
-            hub_w, hub_b, hub_c, hub_gates = hub.weight_t, hub.base, hub.c, hub.gates
-            hub_xh = hub_operand.view(samples * streams, -1)
-            # each crowd's max of W1 p (and W1' p): [S, G, E (+ F)]
-            pool_t = self.both_embed_t if self.per_agent else self.crowd_embed_t
-            crowd_max = u_msg.new_empty(samples, crowd.groups, pool_t.shape[1])
-            agent_group, stream_group = crowd.group.contiguous(), stream_group.contiguous()
-            row_stream = sample_offsets(agent_stream, streams, samples)  # [R] into S*H
-            if self.per_agent:  # the hub's message r' [S*H, F]
-                msg_w, msg_b = self.hub_out_t, self.hub_out_b
-            else:  # the stream gates (G_x | G_y) [S*H, 8Hd]
-                msg_w, msg_b = self.stream_gates_t, self.stream_gates_b
-            r_msg = u_msg.new_empty(samples * streams, msg_w.shape[1])
-        self.kernels.decode(
-            decoder.xh,
-            decoder.c,
-            decoder.gates,
-            decoder.base,
-            decoder.weight_t,
-            decoder.weight_low,
-            row_terms,
-            u_msg,
-            u_msg[:, :2],
-            self.head_w,
-            self.head_b,
-            frame,
-            p0,
-            out.view(steps, rows, 2),
-            row_origin,
-            hub_w,
-            hub_b,
-            hub_xh,
-            hub_c,
-            hub_gates,
-            pool_t,
-            agent_group,
-            stream_group,
-            crowd_origin,
-            crowd_max,
-            self.bump,
-            self.per_agent,
-            msg_w,
-            msg_b,
-            r_msg,
-            self.agent_embed_t if self.per_agent else none,
-            u_msg[:, 2:] if self.per_agent else none,
-            self.gated,
-            row_stream,
-            BUMP_CLAMP,
-        )
-
     def _chunk(
         self,
         enc_state,
@@ -586,6 +550,36 @@ class FusedRollout:
         host_origin,
     ) -> None:
         """z [S, A, Z]; writes out [pred_len, S, A, 2]."""
+        if self.native is not None:  # the whole chunk in one native call
+            assert self.kernels is not None
+            hub_h = hub_c = None
+            index = torch.empty(0, dtype=torch.long)
+            agent_group, groups = index, 0
+            if hub_state is not None:
+                hub_h, hub_c = hub_state
+                agent_stream, stream_group = agent_stream.contiguous(), stream_group.contiguous()
+                agent_group, groups = crowd.group.contiguous(), crowd.groups
+            else:
+                agent_stream = stream_group = index
+            self.kernels.rollout(
+                self.native,
+                out,
+                q,
+                dp,
+                enc_state[0],
+                enc_state[1],
+                pos,
+                host_origin,
+                z.contiguous(),
+                hub_h,
+                hub_c,
+                origin,
+                agent_stream,
+                stream_group,
+                agent_group,
+                groups,
+            )
+            return
         samples, agents = z.shape[:2]
         rows, e, hd = samples * agents, q.shape[1], self.decoder.hidden
         streams = origin.shape[0]
@@ -593,10 +587,7 @@ class FusedRollout:
         # frame (model/starnet.py heading_frame); the head's output stays the next dp input,
         # so the fold above holds, and each step maps it to the world once
         frame = None
-        kernels = self.kernels
-        if self.heading_frame and kernels is not None:  # the frame [R, 2], dp in it [A, 2]
-            frame, dp = kernels.heading_frame(dp.contiguous(), self.frame_min_speed, samples)
-        elif self.heading_frame:
+        if self.heading_frame:
             frame = heading_frame(dp, self.frame_min_speed)  # [A, 2]
             dp = to_frame(dp, frame)
             frame = frame.repeat(samples, 1)  # [R, 2] = (f_x, f_y)
@@ -641,22 +632,6 @@ class FusedRollout:
                 hub_xh.view(samples * streams, e + hh), hub_state[1].repeat(samples, 1)
             )
             crowd_origin = origin @ self.crowd_embed_t  # [H, E] = W1 c (eq. 1 + 4)
-        if self.kernels is not None:  # steps 1.. in one native call; step 1's gates are set
-            row_terms = None if rows_folded else self.row_gates_t
-            native_hub = None
-            if hub_state is not None:
-                native_hub = (hub, hub_xh, crowd_origin, crowd, stream_group, agent_stream)
-            self._decode_native(
-                decoder,
-                u_msg,
-                row_terms,
-                frame,
-                pos.repeat(samples, 1),
-                out,
-                row_origin,
-                native_hub,
-            )
-            return
         if hub_state is not None:
             bump_scratch = q.new_empty(samples, streams, e) if self.bump else q.new_empty(0)
             if self.per_agent:

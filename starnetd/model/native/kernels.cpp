@@ -1,6 +1,6 @@
-// The fused decoder's steps after the first in one call, and the streaming engine's hub and
-// encoder tick in another (model/native/__init__.py builds this file for the CPU it runs on;
-// model/fused.py calls it).
+// The fused decoder's rollout in one call (its set-up and every step), and the streaming
+// engine's hub and encoder tick in another (model/native/__init__.py builds this file for the
+// CPU it runs on; model/fused.py calls it).
 //
 // Why: at a few agents a decoder step is ~30 small ATen ops of ~10 us each whatever their size,
 // and a tick's hub and encoder ~100, so the small-crowd tick is dispatcher cost, not
@@ -471,8 +471,8 @@ std::tuple<torch::Tensor, torch::Tensor> heading_frame(const torch::Tensor& dp,
 }
 
 // A whole rollout's steps 1..T after the first step's gates (FusedRollout._chunk's loop, the
-// same stages in the same order): one call per rollout chunk, so that a small crowd's 30-odd
-// ops a step cost C++ calls, not Python ones. The float32 GEMMs are `gemm` above; the
+// same stages in the same order), run by `rollout` below, so that a small crowd's 30-odd ops
+// a step cost C++ calls, not Python ones. The float32 GEMMs are `gemm` above; the
 // bfloat16 step GEMM is ATen's.
 //
 // Decoder: xh [R, U + Hd] = (u term | h) the step GEMM's operand, c [R, Hd], gates [R, 4Hd]
@@ -551,6 +551,166 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
                     row_stream, feature_out, gated, bump_limit);
     }
   }
+}
+
+// What a native rollout reads of the model: FusedRollout's layout, handed over once per layout
+// (model/fused.py) rather than as some thirty arguments of every call.
+//
+// Decoder: first_w [E + 2 + Hd, 4Hd] (step 1's unfolded weights: q | dp | h), first_shift
+// [4Hd], constant_w [Z, 4Hd] (the noise's), step_bias [4Hd], step_w [U + Hd, 4Hd] (the steps
+// after the first: the u term's rows on h's where row_width U > 0 and there is no step_low),
+// step_low (optional) the step GEMM in a lower precision, row_gates (optional) [U, 4Hd] the u
+// term's weights apart; head_w [2, Hd], head_b [2]; heading, min_speed: decoder_frame
+// "heading". Hub (hub_w defined): hub_w [E + Hh, 4Hh], hub_b, crowd_embed_t [2, E], pool_t
+// [2, E (+ F)], msg_w / msg_b (r' or the stream gates, as `decode`), agent_embed_t [2, F];
+// bump, per_agent, gated, bump_limit.
+struct RolloutWeights {
+  torch::Tensor first_w, first_shift, constant_w, step_bias, step_w;
+  c10::optional<torch::Tensor> step_low, row_gates;
+  int64_t row_width;
+  torch::Tensor head_w, head_b;
+  bool heading;
+  double min_speed;
+  c10::optional<torch::Tensor> hub_w;
+  torch::Tensor hub_b, crowd_embed_t, pool_t, msg_w, msg_b, agent_embed_t;
+  bool bump, per_agent, gated;
+  double bump_limit;
+};
+
+// rows [A, W] (contiguous rows) -> [S * A, W], the block repeated for each sample (sample-major)
+torch::Tensor repeat_rows(const torch::Tensor& x, int64_t samples) {
+  const int64_t agents = x.size(0), width = x.size(1);
+  TORCH_CHECK(x.stride(1) == 1, "repeat_rows: the rows must be contiguous");
+  torch::Tensor out = at::empty({samples * agents, width}, x.options());
+  const float* src = x.data_ptr<float>();
+  float* dst = out.data_ptr<float>();
+  for (int64_t s = 0; s < samples; ++s)
+    for (int64_t a = 0; a < agents; ++a)
+      std::memcpy(dst + (s * agents + a) * width, src + a * x.stride(0), width * sizeof(float));
+  return out;
+}
+
+// A whole rollout chunk (FusedRollout._chunk: its set-up, then `decode`) in one call: out [T,
+// S, A, 2] (a slice over samples of the rollout's output: each step's rows contiguous) from the
+// decoded agents' q [A, E], dp [A, 2], encoder state enc_h / enc_c [A, Hd], positions pos [A,
+// 2], host origins [A, 2] and z [S, A, Z]; with a hub, its state hub_h / hub_c [H, Hh], the
+// streams' origins [H, 2], agent_stream [A], stream_group [H] and agent_group [A] into
+// `groups` crowds.
+void rollout(const RolloutWeights& w, torch::Tensor out, const torch::Tensor& q,
+             const torch::Tensor& dp_in, const torch::Tensor& enc_h, const torch::Tensor& enc_c,
+             const torch::Tensor& pos, const torch::Tensor& host_origin, const torch::Tensor& z,
+             const c10::optional<torch::Tensor>& hub_h0,
+             const c10::optional<torch::Tensor>& hub_c0, const torch::Tensor& origin,
+             const torch::Tensor& agent_stream, const torch::Tensor& stream_group,
+             const torch::Tensor& agent_group, int64_t groups) {
+  check_f32(out, "out", 4);
+  for (const torch::Tensor* t : {&q, &dp_in, &enc_h, &enc_c, &pos, &host_origin})
+    check_f32(*t, "q / dp / h / c / pos / host_origin", 2);
+  check_f32(z, "z", 3);
+  const int64_t agents = q.size(0), samples = z.size(0), rows = samples * agents;
+  const int64_t e = q.size(1), hd = enc_h.size(1), zdim = z.size(2), steps = out.size(0);
+  const bool has_hub = w.hub_w.has_value();
+  TORCH_CHECK(has_hub == hub_h0.has_value() && has_hub == hub_c0.has_value(),
+              "rollout: a hub state comes with a hub's weights, and only with them");
+  for (const torch::Tensor* t : {&dp_in, &enc_h, &enc_c, &pos, &host_origin})
+    TORCH_CHECK(t->size(0) == agents, "rollout: expected ", agents, " agents' rows, got ",
+                t->sizes());
+  TORCH_CHECK(z.is_contiguous() && z.size(1) == agents && out.size(1) == samples &&
+                  out.size(2) == agents && out.size(3) == 2 && dp_in.size(1) == 2 &&
+                  pos.size(1) == 2 && host_origin.size(1) == 2 && enc_c.size(1) == hd,
+              "rollout: z ", z.sizes(), ", out ", out.sizes(), ", q ", q.sizes(), ", h ",
+              enc_h.sizes(), ", c ", enc_c.sizes());
+  TORCH_CHECK(w.first_w.size(0) == e + 2 + hd && w.constant_w.size(0) == zdim,
+              "rollout: the weights are of another model (first step ", w.first_w.sizes(),
+              ", noise ", w.constant_w.sizes(), ") than q ", q.sizes(), " / h ", enc_h.sizes(),
+              " / z ", z.sizes());
+  const auto opts = q.options();
+  // decoder_frame "heading": dp in each agent's frame, the frame for every row
+  torch::Tensor dp = dp_in.contiguous();
+  c10::optional<torch::Tensor> frame;
+  if (w.heading) std::tie(frame, dp) = heading_frame(dp, w.min_speed, samples);
+  // step 1 reads the observed q, dp and h, the same for every sample: one GEMM over the agents
+  torch::Tensor first_in = at::empty({agents, e + 2 + hd}, opts);  // [A, q | dp | h]
+  {
+    float* fi = first_in.data_ptr<float>();
+    const float *qp = q.data_ptr<float>(), *dpp = dp.data_ptr<float>();
+    const float* hp = enc_h.data_ptr<float>();
+    for (int64_t a = 0; a < agents; ++a) {
+      float* row = fi + a * (e + 2 + hd);
+      std::memcpy(row, qp + a * q.stride(0), e * sizeof(float));
+      row[e] = dpp[2 * a];
+      row[e + 1] = dpp[2 * a + 1];
+      std::memcpy(row + e + 2, hp + a * enc_h.stride(0), hd * sizeof(float));
+    }
+  }
+  torch::Tensor first = at::empty({agents, 4 * hd}, opts);
+  gemm(first, w.first_shift, first_in, w.first_w);
+  // [R, 4Hd]: the noise's share, both biases and the folded dp's bias, once per rollout
+  torch::Tensor base = at::empty({rows, 4 * hd}, opts);
+  gemm(base, w.step_bias, z.view({rows, zdim}), w.constant_w);
+  torch::Tensor gates = at::empty({rows, 4 * hd}, opts);  // step 1's: base + first
+  {
+    const float *bp = base.data_ptr<float>(), *fp = first.data_ptr<float>();
+    float* gp = gates.data_ptr<float>();
+    for (int64_t r = 0; r < rows; ++r) {
+      const float* __restrict b = bp + r * 4 * hd;
+      const float* __restrict f = fp + (r % agents) * 4 * hd;
+      float* __restrict g = gp + r * 4 * hd;
+      for (int64_t k = 0; k < 4 * hd; ++k) g[k] = b[k] + f[k];
+    }
+  }
+  // the u term shares the step GEMM as the leading columns of its operand [u term | h], or
+  // (a stream term, a lower-precision step GEMM) has a buffer of its own
+  const bool folded = w.row_width > 0 && !w.step_low;
+  torch::Tensor xh, u_msg;
+  if (folded) {
+    xh = at::empty({rows, w.row_width + hd}, opts);
+    u_msg = xh.narrow(1, 0, w.row_width);
+  } else {
+    xh = at::empty({rows, hd}, opts);
+    u_msg = at::empty({rows, std::max<int64_t>(2, w.row_width)}, opts);
+  }
+  torch::Tensor c = repeat_rows(enc_c, samples);
+  torch::Tensor row_origin = repeat_rows(host_origin, samples);
+  torch::Tensor p0 = repeat_rows(pos, samples);
+  const torch::Tensor none = at::empty({0}, opts);
+  torch::Tensor hub_xh = none, hub_c = none, hub_gates = none, crowd_origin = none;
+  torch::Tensor crowd_max = none, r_msg = none, row_stream = at::empty({0}, opts.dtype(at::kLong));
+  if (has_hub) {
+    check_f32(*hub_h0, "hub_h", 2);
+    check_f32(origin, "origin", 2);
+    const int64_t streams = hub_h0->size(0), hh = hub_h0->size(1);
+    TORCH_CHECK(hub_c0->sizes() == hub_h0->sizes() && origin.size(0) == streams &&
+                    origin.size(1) == 2 && w.hub_w->size(0) == e + hh,
+                "rollout: hub ", hub_h0->sizes(), " / ", hub_c0->sizes(), ", origin ",
+                origin.sizes(), ", hub weights ", w.hub_w->sizes());
+    check_index(agent_stream, "agent_stream", streams);
+    TORCH_CHECK(agent_stream.size(0) == agents, "agent_stream: expected ", agents, " entries");
+    hub_xh = at::empty({samples * streams, e + hh}, opts);  // [S H, pooled | h]
+    hub_xh.narrow(1, e, hh).view({samples, streams, hh}).copy_(hub_h0->unsqueeze(0));
+    hub_c = repeat_rows(hub_c0->contiguous(), samples);
+    hub_gates = at::empty({samples * streams, 4 * hh}, opts);
+    crowd_origin = at::empty({streams, e}, opts);  // W1 c per stream (eq. 1 + 4)
+    const float *op = origin.data_ptr<float>(), *w1 = w.crowd_embed_t.data_ptr<float>();
+    float* co = crowd_origin.data_ptr<float>();
+    for (int64_t l = 0; l < streams; ++l)
+      for (int64_t k = 0; k < e; ++k)
+        co[l * e + k] = op[l * origin.stride(0)] * w1[k] + op[l * origin.stride(0) + 1] * w1[e + k];
+    crowd_max = at::empty({samples, groups, w.pool_t.size(1)}, opts);
+    r_msg = at::empty({samples * streams, w.msg_w.size(1)}, opts);
+    row_stream = at::empty({rows}, opts.dtype(at::kLong));  // each row's index into S H
+    int64_t* rs = row_stream.data_ptr<int64_t>();
+    const int64_t* as = agent_stream.data_ptr<int64_t>();
+    for (int64_t s = 0; s < samples; ++s)
+      for (int64_t a = 0; a < agents; ++a) rs[s * agents + a] = s * streams + as[a];
+  }
+  decode(xh, c, gates, base, w.step_w, w.step_low,
+         folded ? c10::optional<torch::Tensor>() : w.row_gates, u_msg, u_msg.narrow(1, 0, 2),
+         w.head_w, w.head_b, frame, p0, out.view({steps, rows, 2}), row_origin, w.hub_w,
+         w.hub_b, hub_xh, hub_c, hub_gates, w.pool_t, agent_group, stream_group, crowd_origin,
+         crowd_max, w.bump, w.per_agent, w.msg_w, w.msg_b, r_msg, w.agent_embed_t,
+         w.per_agent ? u_msg.narrow(1, 2, u_msg.size(1) - 2) : none, w.gated, row_stream,
+         w.bump_limit);
 }
 
 // One tick of the streaming engine's hub and encoder for one scene (engine/streaming.py
@@ -802,8 +962,30 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("agent_feature", &agent_feature, release_gil(),
         "the per-agent interaction's operand columns");
   m.def("stream_term", &stream_term, release_gil(), "the stream term added to the gates");
-  m.def("heading_frame", &heading_frame, release_gil(), "each agent's heading frame and dp in it");
-  m.def("decode", &decode, release_gil(), "a rollout's steps after the first one's gates");
+  py::class_<RolloutWeights>(m, "RolloutWeights", "what a native rollout reads of the model")
+      .def(py::init([](torch::Tensor first_w, torch::Tensor first_shift, torch::Tensor constant_w,
+                       torch::Tensor step_bias, torch::Tensor step_w,
+                       c10::optional<torch::Tensor> step_low,
+                       c10::optional<torch::Tensor> row_gates, int64_t row_width,
+                       torch::Tensor head_w, torch::Tensor head_b, bool heading,
+                       double min_speed, c10::optional<torch::Tensor> hub_w, torch::Tensor hub_b,
+                       torch::Tensor crowd_embed_t, torch::Tensor pool_t, torch::Tensor msg_w,
+                       torch::Tensor msg_b, torch::Tensor agent_embed_t, bool bump,
+                       bool per_agent, bool gated, double bump_limit) {
+             return RolloutWeights{first_w,   first_shift, constant_w,   step_bias,   step_w,
+                                   step_low,  row_gates,   row_width,    head_w,      head_b,
+                                   heading,   min_speed,   hub_w,        hub_b,       crowd_embed_t,
+                                   pool_t,    msg_w,       msg_b,        agent_embed_t, bump,
+                                   per_agent, gated,       bump_limit};
+           }),
+           py::arg("first_w"), py::arg("first_shift"), py::arg("constant_w"),
+           py::arg("step_bias"), py::arg("step_w"), py::arg("step_low"), py::arg("row_gates"),
+           py::arg("row_width"), py::arg("head_w"), py::arg("head_b"), py::arg("heading"),
+           py::arg("min_speed"), py::arg("hub_w"), py::arg("hub_b"), py::arg("crowd_embed_t"),
+           py::arg("pool_t"), py::arg("msg_w"), py::arg("msg_b"), py::arg("agent_embed_t"),
+           py::arg("bump"), py::arg("per_agent"), py::arg("gated"), py::arg("bump_limit"));
+  m.def("rollout", &rollout, release_gil(),
+        "a rollout chunk: its first step's set-up, then every step, in one call");
   m.def("encode_tick", &encode_tick, release_gil(),
         "one tick of the streaming engine's hub and encoder for one scene");
 }
