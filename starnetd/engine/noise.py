@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+from types import ModuleType
 
 import numpy as np
 import torch
@@ -97,9 +98,28 @@ def standard_normal(
 
 
 def sample_noise(
-    seed: int, keys: np.ndarray, ticks: np.ndarray, samples: int, dim: int, kind: str = "gaussian"
+    seed: int,
+    keys: np.ndarray,
+    ticks: np.ndarray,
+    samples: int,
+    dim: int,
+    kind: str = "gaussian",
+    kernels: ModuleType | None = None,
 ) -> torch.Tensor:
-    """[K, A, dim] latent noise of StarNet, keyed by (seed, track, tick); kind: NOISES."""
+    """[K, A, dim] latent noise of StarNet, keyed by (seed, track, tick); kind: NOISES.
+
+    kernels: model/native's module, whose keyed_normal draws the "gaussian" kind's numbers
+    (``standard_normal``'s: the same uniforms, each normal within a float32 rounding, its log
+    and cos being the C library's where numpy has its own) in one call, not ~40 numpy passes.
+    """
+    if kind == "gaussian" and kernels is not None:
+        return kernels.keyed_normal(
+            seed & 0xFFFFFFFFFFFFFFFF,
+            torch.from_numpy(np.ascontiguousarray(keys, dtype=np.uint64).view(np.int64)),
+            torch.from_numpy(np.ascontiguousarray(ticks, dtype=np.int64)),
+            samples,
+            dim,
+        )
     if kind == "gaussian":
         return torch.from_numpy(standard_normal(seed, keys, ticks, samples, dim))
     if kind == "sobol":
@@ -117,10 +137,17 @@ def model_samples(model, requested: int | None = None) -> int:
 
 
 def decoder_latent(
-    model, seed: int, keys: np.ndarray, ticks: np.ndarray, samples: int, kind: str = "gaussian"
+    model,
+    seed: int,
+    keys: np.ndarray,
+    ticks: np.ndarray,
+    samples: int,
+    kind: str = "gaussian",
+    kernels: ModuleType | None = None,
 ) -> torch.Tensor:
     """The decoder's z [K, A, Z] for one decode: a model with learned hypotheses
-    (ModelConfig.hypotheses) reads its K codes, whatever the keys; any other, keyed noise."""
+    (ModelConfig.hypotheses) reads its K codes, whatever the keys; any other, keyed noise
+    (kernels: as ``sample_noise``'s)."""
     if model.cfg.hypotheses:
         if kind != "gaussian":
             raise ValueError(
@@ -132,4 +159,4 @@ def decoder_latent(
                 f"hypotheses; set samples = {model.cfg.hypotheses}"
             )
         return model.hypothesis_latent(len(keys)).detach()
-    return sample_noise(seed, keys, ticks, samples, model.cfg.noise_dim, kind)
+    return sample_noise(seed, keys, ticks, samples, model.cfg.noise_dim, kind, kernels)

@@ -31,6 +31,7 @@ hypotheses reads its K codes instead, and its weights [N, K] come with the sampl
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections import Counter
@@ -103,6 +104,13 @@ class _Track:
     last_pos: np.ndarray  # [2] float32 position at last_tick
 
 
+@functools.lru_cache(maxsize=256)
+def _one_crowd(members: int, streams: int) -> tuple[CrowdLayout, torch.Tensor]:
+    """One scene's crowd layout of ``members`` and its ``streams`` streams' crowd index (all
+    0), made once per size: read only, and 50 us a tick to build."""
+    return CrowdLayout.single(members), torch.zeros(streams, dtype=torch.long)
+
+
 class SceneEngine:
     """Incremental StarNet for one scene. Not thread-safe: one caller per scene."""
 
@@ -145,7 +153,7 @@ class SceneEngine:
         self._hub_h = torch.zeros(L, dim.hub_hidden)
         self._hub_c = torch.zeros(L, dim.hub_hidden)
         self._origin = torch.zeros(L, 2)
-        self._stream_start = [-(10**12)] * L
+        self._stream_start = np.full(L, -(10**12), dtype=np.int64)  # each stream's first tick
         width = dim.agent_embed if self.model.per_agent else dim.crowd_embed
         self._r_hist = torch.zeros(L, L, width)  # [tick slot, stream slot, E (F: r')]
         # agent_feature: max_i W1' p_i at each of the last L ticks, for bridged tracks
@@ -352,8 +360,9 @@ class SceneEngine:
         L = cfg.obs_len
         self._expire(T)
         ids = list(observed)
-        pos = torch.tensor([observed[i] for i in ids], dtype=torch.float32).reshape(-1, 2)
-        pos_np = pos.numpy()  # [N, 2] view
+        # numpy builds small arrays from lists in a third of torch.tensor's time
+        pos_np = np.array([observed[i] for i in ids], dtype=np.float32).reshape(-1, 2)  # [N, 2]
+        pos = torch.from_numpy(pos_np)
         tracks = [self._resolve(tid, T, p) for tid, p in zip(ids, pos_np, strict=True)]
         for i, track in enumerate(tracks):
             if T - track.last_tick > 1:
@@ -362,11 +371,11 @@ class SceneEngine:
         # A new hub stream starts in the slot of the one retired after the previous tick.
         j_new = T % L
         self._stream_start[j_new] = T
-        slots = torch.tensor([t.slot for t in tracks], dtype=torch.long)
-        last_pos = (
-            torch.from_numpy(np.stack([t.last_pos for t in tracks])) if tracks else pos.clone()
+        slots = torch.from_numpy(np.array([t.slot for t in tracks], dtype=np.int64))
+        last_pos = torch.from_numpy(
+            np.array([t.last_pos for t in tracks], dtype=np.float32).reshape(-1, 2)
         )  # [N, 2]
-        started = torch.tensor([s < T for s in self._stream_start])  # [L]
+        started = torch.from_numpy(self._stream_start < T)  # [L]
         step = self._step_native if self.native_tick else self._step_functions
         q, dp, h, c, o = step(T, pos, slots, last_pos, started)  # rows (track, stream) [N*L]
         if not ids:
@@ -385,10 +394,16 @@ class SceneEngine:
         self.counters["decodes"] += 1
         start = T - history[decoded] + 1  # [D]
         row = torch.from_numpy(decoded * L + start % L)  # into N*L
-        used, agent_stream = np.unique(start % L, return_inverse=True)
+        # the streams decoded from, and each track's among them (np.unique's, in half its time)
+        counts = np.bincount(start % L, minlength=L)
+        used = np.flatnonzero(counts)
+        agent_stream = (np.cumsum(counts > 0) - 1)[start % L]
         used_t = torch.from_numpy(used)
         keys = np.array([tracks[i].key for i in decoded], dtype=np.uint64)
-        z = decoder_latent(model, cfg.seed, keys, np.full(len(decoded), T), cfg.samples, cfg.noise)
+        z = decoder_latent(
+            model, cfg.seed, keys, np.full(len(decoded), T), cfg.samples, cfg.noise, self.kernels
+        )
+        crowd, stream_group = _one_crowd(len(decoded), len(used))
         h_row = h[row]  # [D, Hd]: the rollout's and the weight head's
         samples = select_rollout(model, self.fused, self.step_dtype, self.kernels)(
             (h_row, c[row]),
@@ -398,8 +413,8 @@ class SceneEngine:
             (self._hub_h[used_t], self._hub_c[used_t]),
             self._origin[used_t],
             torch.from_numpy(agent_stream),
-            torch.zeros(len(used), dtype=torch.long),
-            CrowdLayout.single(len(decoded)),
+            stream_group,
+            crowd,
             z,
             cfg.pred_len,
             host_origin=o[row] if self._agent_frame else None,
@@ -409,7 +424,7 @@ class SceneEngine:
             scene_tick=T,
             stamp_s=T * cfg.dt_s,
             track_ids=[ids[i] for i in decoded],
-            positions=pos[torch.from_numpy(decoded)].numpy(),
+            positions=pos_np[decoded],
             history_len=history[decoded],
             samples=samples.numpy(),
             weights=weights,

@@ -56,3 +56,19 @@ def test_samples_default_to_the_models_hypotheses_and_a_request_is_kept():
     hypotheses, noise = StarNet(ModelConfig(hypotheses=6)), StarNet(ModelConfig())
     assert (model_samples(hypotheses), model_samples(noise)) == (6, 20)
     assert (model_samples(hypotheses, 20), model_samples(noise, 50)) == (20, 50)
+
+
+def test_the_native_draws_are_numpys_to_a_float32_rounding(native_kernels):
+    rng = np.random.default_rng(3)
+    # keys across the whole uint64 range (the high bit set too), ticks negative and large,
+    # seeds negative and beyond 64 bits (masked as numpy's path masks them)
+    keys = rng.integers(0, 2**64, size=300, dtype=np.uint64)
+    ticks = rng.integers(-(10**9), 10**12, size=300)
+    for seed in (0, 7, -1, 2**70 + 5):
+        for samples, dim in ((20, 8), (3, 5), (1, 1)):
+            ours = sample_noise(seed, keys, ticks, samples, dim, kernels=native_kernels)
+            theirs = standard_normal(seed, keys, ticks, samples, dim)
+            assert ours.dtype == torch.float32 and ours.shape == (samples, 300, dim)
+            np.testing.assert_array_max_ulp(ours.numpy(), theirs, maxulp=1)
+    none = sample_noise(0, keys[:0], ticks[:0], 20, 8, kernels=native_kernels)
+    assert none.shape == (20, 0, 8)

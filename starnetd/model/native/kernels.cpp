@@ -945,6 +945,53 @@ std::vector<torch::Tensor> encode_tick(
   return {q, dp, h, c, o};
 }
 
+// engine/noise.py's "gaussian" noise (standard_normal: splitmix64 keyed by (seed, track, tick),
+// Box-Muller) natively, the same arithmetic in the same order: uniforms bit for bit, normals
+// within a float32 rounding of numpy's (its log and cos are its own SIMD ones). Why: numpy's
+// ~40 passes over the draws took 0.12 ms at one track and 8 ms at 500 (a tenth of the floor).
+inline uint64_t splitmix64(uint64_t x) {
+  uint64_t z = x + 0x9E3779B97F4A7C15ull;
+  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+  z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+  return z ^ (z >> 31);
+}
+
+inline double keyed_uniform(uint64_t base, uint64_t counter) {  // in (0, 1)
+  const uint64_t bits = splitmix64(base + counter * 0x9E3779B97F4A7C15ull);
+  return (static_cast<double>(bits >> 11) + 0.5) * (1.0 / 9007199254740992.0);  // 2^-53
+}
+
+// keys [A] (the uint64 track keys' bits as int64), ticks [A] -> [samples, A, dim] float32 N(0, 1)
+torch::Tensor keyed_normal(uint64_t seed, const torch::Tensor& keys, const torch::Tensor& ticks,
+                           int64_t samples, int64_t dim) {
+  for (const torch::Tensor* t : {&keys, &ticks})
+    TORCH_CHECK(t->scalar_type() == torch::kInt64 && t->dim() == 1 && t->is_contiguous(),
+                "keys / ticks: expected contiguous int64 vectors, got ", t->sizes());
+  TORCH_CHECK(keys.size(0) == ticks.size(0) && samples >= 0 && dim >= 0,
+              "keyed_normal: keys ", keys.sizes(), ", ticks ", ticks.sizes(), ", samples ",
+              samples, ", dim ", dim);
+  const int64_t agents = keys.size(0), n = samples * dim;
+  torch::Tensor out = at::empty({samples, agents, dim}, keys.options().dtype(at::kFloat));
+  const int64_t* kp = keys.data_ptr<int64_t>();
+  const int64_t* tp = ticks.data_ptr<int64_t>();
+  float* op = out.data_ptr<float>();
+  const double two_pi = 2.0 * M_PI;
+  at::parallel_for(0, agents, std::max<int64_t>(1, 4096 / std::max<int64_t>(n, 1)),
+                   [&](int64_t begin, int64_t end) {
+    for (int64_t a = begin; a < end; ++a) {
+      const uint64_t base = splitmix64(splitmix64(static_cast<uint64_t>(kp[a]) ^ seed) ^
+                                       static_cast<uint64_t>(tp[a]));
+      for (int64_t c = 0; c < n; ++c) {  // draw c is sample c / dim's coordinate c % dim
+        const double u1 = keyed_uniform(base, static_cast<uint64_t>(c));
+        const double u2 = keyed_uniform(base, static_cast<uint64_t>(n + c));
+        const double normal = std::sqrt(-2.0 * std::log(u1)) * std::cos(two_pi * u2);
+        op[((c / dim) * agents + a) * dim + c % dim] = static_cast<float>(normal);
+      }
+    }
+  });
+  return out;
+}
+
 }  // namespace
 
 // Every entry point releases the GIL: ATen needs none, and the daemon's other workers, Zenoh's
@@ -986,6 +1033,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
            py::arg("bump"), py::arg("per_agent"), py::arg("gated"), py::arg("bump_limit"));
   m.def("rollout", &rollout, release_gil(),
         "a rollout chunk: its first step's set-up, then every step, in one call");
+  m.def("keyed_normal", &keyed_normal, release_gil(),
+        "engine/noise.py's keyed Gaussian noise [samples, A, dim]");
   m.def("encode_tick", &encode_tick, release_gil(),
         "one tick of the streaming engine's hub and encoder for one scene");
 }
