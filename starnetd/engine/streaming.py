@@ -376,24 +376,24 @@ class SceneEngine:
             np.array([t.last_pos for t in tracks], dtype=np.float32).reshape(-1, 2)
         )  # [N, 2]
         started = torch.from_numpy(self._stream_start < T)  # [L]
+        # A track with L <= obs_len ticks of history is decoded from the row of the stream
+        # that started L - 1 ticks ago; only those rows come back from the step.
+        history = np.array([min(T - t.first_tick + 1, L) for t in tracks], dtype=np.int64)
+        decodable = np.flatnonzero(history >= cfg.min_obs)
+        decoded = decodable if decode else decodable[:0]
+        start = T - history[decoded] + 1  # [D]
+        rows = torch.from_numpy(decoded * L + start % L)  # [D] into the N*L (track, stream) rows
         step = self._step_native if self.native_tick else self._step_functions
-        q, dp, h, c, o = step(T, pos, slots, last_pos, started)  # rows (track, stream) [N*L]
-        if not ids:
-            return None
-
+        q, dp, h, c, o = step(T, pos, slots, last_pos, started, rows)  # each [D, ...]
         for track, p in zip(tracks, pos_np, strict=True):
             track.last_tick = T
             track.last_pos = p.copy()
-        history = np.array([min(T - t.first_tick + 1, L) for t in tracks])
-        decoded = np.flatnonzero(history >= cfg.min_obs)
-        if len(decoded) == 0:
+        if len(decodable) == 0:
             return None
         if not decode:
             self.counters["skipped_decodes"] += 1
             return None
         self.counters["decodes"] += 1
-        start = T - history[decoded] + 1  # [D]
-        row = torch.from_numpy(decoded * L + start % L)  # into N*L
         # the streams decoded from, and each track's among them (np.unique's, in half its time)
         counts = np.bincount(start % L, minlength=L)
         used = np.flatnonzero(counts)
@@ -404,12 +404,11 @@ class SceneEngine:
             model, cfg.seed, keys, np.full(len(decoded), T), cfg.samples, cfg.noise, self.kernels
         )
         crowd, stream_group = _one_crowd(len(decoded), len(used))
-        h_row = h[row]  # [D, Hd]: the rollout's and the weight head's
         samples = select_rollout(model, self.fused, self.step_dtype, self.kernels)(
-            (h_row, c[row]),
-            q[row],
-            dp[row],
-            pos[torch.from_numpy(decoded)],
+            (h, c),
+            q,
+            dp,
+            torch.from_numpy(pos_np[decoded]),
             (self._hub_h[used_t], self._hub_c[used_t]),
             self._origin[used_t],
             torch.from_numpy(agent_stream),
@@ -417,9 +416,9 @@ class SceneEngine:
             crowd,
             z,
             cfg.pred_len,
-            host_origin=o[row] if self._agent_frame else None,
+            host_origin=o if self._agent_frame else None,
         )
-        weights = model.hypothesis_weights(h_row).numpy() if model.cfg.hypotheses else None
+        weights = model.hypothesis_weights(h).numpy() if model.cfg.hypotheses else None
         return TickPrediction(
             scene_tick=T,
             stamp_s=T * cfg.dt_s,
@@ -430,7 +429,7 @@ class SceneEngine:
             weights=weights,
         )
 
-    def _step_native(self, T, pos, slots, last_pos, started):
+    def _step_native(self, T, pos, slots, last_pos, started, rows):
         """The hub's and the encoder's step of tick T as one native call (model/fused.py
         NativeEncoder): the same as ``_step_functions``, on the same buffers."""
         L = self.cfg.obs_len
@@ -449,13 +448,15 @@ class SceneEngine:
             self._agent_crowd[T % L],
             (self._enc_h, self._enc_c),
             self._enc_o,
+            rows,
         )
 
-    def _step_functions(self, T, pos, slots, last_pos, started):
+    def _step_functions(self, T, pos, slots, last_pos, started, rows):
         """The hub's and the encoder's step of tick T through the model's step functions:
         pos [N, 2] (N may be 0), slots [N] their encoder rows, last_pos [N, 2], started [L]
-        (streams begun before T). -> q [N*L, E], dp [N*L, 2], h, c [N*L, Hd] (also written
-        to the slots), o [N*L, 2] the rows' host origins."""
+        (streams begun before T), rows [D] the (track, stream) rows a * L + l to return. ->
+        q [D, E], dp [D, 2], h, c [D, Hd] (every row's also written to the slots), o [D, 2]
+        the rows' host origins."""
         model, L = self.model, self.cfg.obs_len
         j_new, n = T % L, pos.shape[0]
         self._hub_h[j_new] = 0
@@ -497,7 +498,7 @@ class SceneEngine:
         h, c = model.encode_step(q, dp, (h.reshape(n * L, -1), c.reshape(n * L, -1)))
         self._enc_h[slots] = h.view(n, L, -1)
         self._enc_c[slots] = c.view(n, L, -1)
-        return q, dp, h, c, o.reshape(n * L, 2)
+        return q[rows], dp[rows], h[rows], c[rows], o.reshape(n * L, 2)[rows]
 
     # ---- track table ---------------------------------------------------------------------
 

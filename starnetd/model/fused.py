@@ -305,12 +305,14 @@ class NativeEncoder:
         agent_crowd: torch.Tensor,
         enc: State,
         enc_o: torch.Tensor,
+        rows: torch.Tensor,
     ) -> tuple[torch.Tensor, ...]:
         """pos [N, 2] observed now, slots [N] their rows of the encoder state enc ([cap, L,
         Hd] twice, updated in place; enc_o [cap, L, 2] the host origins with host_frame
         "agent"), last_pos [N, 2], stream j_new starting now, started [L] bool (streams begun
         before now), hub ([L, Hh] twice) and origin [L, 2] updated in place, r_out [L, W] and
-        agent_crowd [F] written. -> q [N L, E], dp [N L, 2], h, c [N L, Hd], o [N L, 2]."""
+        agent_crowd [F] written; rows [D] the (track, stream) rows a * L + l wanted back. ->
+        q [D, E], dp [D, 2], h, c [D, Hd], o [D, 2] of those rows."""
         return tuple(
             self.kernels.encode_tick(
                 pos,
@@ -340,6 +342,7 @@ class NativeEncoder:
                 self.gated,
                 self.agent_frame,
                 BUMP_CLAMP,
+                rows,
             )
         )
 

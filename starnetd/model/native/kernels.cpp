@@ -713,6 +713,18 @@ void rollout(const RolloutWeights& w, torch::Tensor out, const torch::Tensor& q,
          w.bump_limit);
 }
 
+// x[index] for contiguous rows x [R, W] and index [D] (checked to lie in [0, R))
+torch::Tensor gather_rows(const torch::Tensor& x, const torch::Tensor& index) {
+  const int64_t width = x.size(1), count = index.numel();
+  torch::Tensor out = at::empty({count, width}, x.options());
+  const int64_t* ip = index.data_ptr<int64_t>();
+  const float* src = x.data_ptr<float>();
+  float* dst = out.data_ptr<float>();
+  for (int64_t d = 0; d < count; ++d)
+    std::memcpy(dst + d * width, src + ip[d] * width, width * sizeof(float));
+  return out;
+}
+
 // One tick of the streaming engine's hub and encoder for one scene (engine/streaming.py
 // SceneEngine._tick: the same steps in the same order, on the engine's own buffers), so that a
 // small crowd's ~100 ATen ops a tick are one call. L hub streams (the ring of the last L
@@ -728,8 +740,8 @@ void rollout(const RolloutWeights& w, torch::Tensor out, const torch::Tensor& q,
 // (enc_o[slot, l] with `agent_frame`, its row j_new := p_a; else origin[l]).
 // Encoder: rows (a, l) = a * L + l; dp = p_a - last_pos_a where started[l], else 0; h, c from
 // enc_h / enc_c [cap, L, Hd] at slots[a] (row j_new zeroed), stepped through enc_w
-// [E + 2 + Hd, 4Hd] (i f o g) and enc_b, and written back. -> (q [N L, E], dp [N L, 2],
-// h [N L, Hd], c [N L, Hd], o [N L, 2]): what the rollout reads of the decoded rows.
+// [E + 2 + Hd, 4Hd] (i f o g) and enc_b, and written back. -> (q [D, E], dp [D, 2], h [D,
+// Hd], c [D, Hd], o [D, 2]) of the rows decode_rows [D] (into N L): what the rollout reads.
 std::vector<torch::Tensor> encode_tick(
     const torch::Tensor& pos, const torch::Tensor& slots, const torch::Tensor& last_pos,
     int64_t j_new, const torch::Tensor& started, torch::Tensor hub_h, torch::Tensor hub_c,
@@ -739,7 +751,7 @@ std::vector<torch::Tensor> encode_tick(
     const torch::Tensor& hub_out_b, const c10::optional<torch::Tensor>& agent_embed_t,
     const torch::Tensor& agent_out_t, const torch::Tensor& host_embed_t,
     const torch::Tensor& enc_w, const torch::Tensor& enc_b, bool use_bump, bool gated,
-    bool agent_frame, double bump_limit) {
+    bool agent_frame, double bump_limit, const torch::Tensor& decode_rows) {
   check_points_and_embedding(pos, crowd_embed_t, "crowd_embed_t");
   check_points_and_embedding(last_pos, host_embed_t, "host_embed_t");
   for (const torch::Tensor* t : {&hub_h, &hub_c, &origin, &r_out}) check_f32(*t, "hub state", 2);
@@ -797,6 +809,7 @@ std::vector<torch::Tensor> encode_tick(
                     enc_o.size(2) == 2,
                 "enc_o: expected a contiguous [", cap, ", ", streams, ", 2]");
   }
+  check_index(decode_rows, "decode_rows", n * streams);
   const float* pp = pos.data_ptr<float>();
   const float limit = static_cast<float>(bump_limit);
   const float inf = std::numeric_limits<float>::infinity();
@@ -942,7 +955,8 @@ std::vector<torch::Tensor> encode_tick(
     std::memcpy(ehp + at_slot, hp + a * streams * hd, streams * hd * sizeof(float));
     std::memcpy(ecp + at_slot, cp + a * streams * hd, streams * hd * sizeof(float));
   }
-  return {q, dp, h, c, o};
+  return {gather_rows(q, decode_rows), gather_rows(dp, decode_rows), gather_rows(h, decode_rows),
+          gather_rows(c, decode_rows), gather_rows(o, decode_rows)};
 }
 
 // engine/noise.py's "gaussian" noise (standard_normal: splitmix64 keyed by (seed, track, tick),
