@@ -9,9 +9,12 @@
 // stream term) over raw rows: one call where the Python path makes four to ten. Small GEMMs are
 // register tiles (`gemm`); large ones stay in ATen (MKL does them as well or better).
 //
-// float32, rows split over torch's intra-op threads (at::parallel_for). The loops are written
-// to be vectorised by the compiler for whatever -march the build names; exp is a polynomial
-// (Cephes' expf: relative error ~2e-7 over the clamped range) so that it vectorises too.
+// float32, rows split over torch's intra-op threads (at::parallel_for), whose bodies capture
+// by value: captured by reference, the pointers and sizes are reloaded through the closure in
+// every iteration (a store may alias them) and the inner loops stay scalar (measured, the head
+// of 2000 rows: 1066 us against 117). The loops are written to be vectorised by the compiler
+// for whatever -march the build names; exp is a polynomial (Cephes' expf: relative error ~2e-7
+// over the clamped range) so that it vectorises too.
 
 #include <torch/extension.h>
 
@@ -169,7 +172,7 @@ void gemm(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
   // (at 2^18 a one-person tick spent a third of its decode in libgomp's barrier)
   const int64_t tile_work = std::max<int64_t>(1, kTileRows * k_len * n);
   const int64_t grain = std::max<int64_t>(1, (int64_t{1} << 20) / tile_work);
-  at::parallel_for(0, tiles, grain, [&](int64_t begin, int64_t end) {
+  at::parallel_for(0, tiles, grain, [=](int64_t begin, int64_t end) {
     for (int64_t t = begin; t < end; ++t) {
       const int64_t r = t * kTileRows;
       const float* ar = ap + r * lda;
@@ -199,7 +202,7 @@ void lstm_activate(const torch::Tensor& gates, torch::Tensor c, torch::Tensor h)
   float* cp = c.data_ptr<float>();
   float* hp = h.data_ptr<float>();
   const int64_t gs = gates.stride(0), cs = c.stride(0), hs = h.stride(0);
-  at::parallel_for(0, rows, grain_rows(4 * hd), [&](int64_t begin, int64_t end) {
+  at::parallel_for(0, rows, grain_rows(4 * hd), [=](int64_t begin, int64_t end) {
     for (int64_t r = begin; r < end; ++r) {
       const float* __restrict g = gp + r * gs;
       float* __restrict cr = cp + r * cs;
@@ -254,7 +257,7 @@ void head_step(const torch::Tensor& h, const torch::Tensor& head_w, const torch:
   const int64_t us = u ? u->stride(0) : 0;
   const float* op = origin.data_ptr<float>();
   const int64_t hs = h.stride(0);
-  at::parallel_for(0, rows, grain_rows(2 * hd), [&](int64_t begin, int64_t end) {
+  at::parallel_for(0, rows, grain_rows(2 * hd), [=](int64_t begin, int64_t end) {
     for (int64_t r = begin; r < end; ++r) {
       const float* __restrict hr = hp + r * hs;
       float s0 = b0, s1 = b1;
@@ -316,7 +319,7 @@ void crowd_pool(const torch::Tensor& p, const torch::Tensor& embed_t,
   float* mp = both_max.data_ptr<float>();
   const int64_t ss = pooled.stride(0), hs = pooled.stride(1);
   const float limit = static_cast<float>(bump_limit);
-  at::parallel_for(0, samples, grain_rows(agents * width), [&](int64_t begin, int64_t end) {
+  at::parallel_for(0, samples, grain_rows(agents * width), [=](int64_t begin, int64_t end) {
     for (int64_t s = begin; s < end; ++s) {
       float* ms = mp + s * groups * width;
       std::fill(ms, ms + groups * width, -std::numeric_limits<float>::infinity());
@@ -392,7 +395,7 @@ void agent_feature(const torch::Tensor& p, const torch::Tensor& agent_embed_t,
   float* op = out.data_ptr<float>();
   const int64_t os = out.stride(0), bw = offset + width;
   const float limit = static_cast<float>(bump_limit);
-  at::parallel_for(0, rows, grain_rows(2 * width), [&](int64_t begin, int64_t end) {
+  at::parallel_for(0, rows, grain_rows(2 * width), [=](int64_t begin, int64_t end) {
     std::vector<float> d(width);
     for (int64_t r = begin; r < end; ++r) {
       const int64_t s = r / agents, a = r - s * agents;
@@ -422,7 +425,7 @@ void stream_term(torch::Tensor gates, const torch::Tensor& u, const torch::Tenso
   const float* sg = stream_gates.data_ptr<float>();
   const int64_t* rs = row_stream.data_ptr<int64_t>();
   const int64_t gs = gates.stride(0), us = u.stride(0);
-  at::parallel_for(0, rows, grain_rows(2 * width), [&](int64_t begin, int64_t end) {
+  at::parallel_for(0, rows, grain_rows(2 * width), [=](int64_t begin, int64_t end) {
     for (int64_t r = begin; r < end; ++r) {
       const int64_t stream = rs[r];
       const float ux = up[r * us], uy = up[r * us + 1];
@@ -893,7 +896,8 @@ std::vector<torch::Tensor> encode_tick(
   float* cp = c.data_ptr<float>();
   float* orow = o.data_ptr<float>();
   float* frp = fr.data_ptr<float>();
-  at::parallel_for(0, n, grain_rows(streams * in_width), [&](int64_t begin, int64_t end) {
+  const float* features = feature.data();  // the body captures by value: not the vector
+  at::parallel_for(0, n, grain_rows(streams * in_width), [=](int64_t begin, int64_t end) {
     for (int64_t a = begin; a < end; ++a) {
       const float px = pp[2 * a], py = pp[2 * a + 1];
       const float dx = px - lp[2 * a], dy = py - lp[2 * a + 1];
@@ -930,7 +934,7 @@ std::vector<torch::Tensor> encode_tick(
         const float* rl = rp + l * width;
         if (per_agent) {  // q = W5 u here; + Wm (f * r) by the GEMM below
           for (int64_t k = 0; k < e; ++k) qr[k] = ux * w5[k] + uy * w5[e + k];
-          const float* fa = feature.data() + a * f_width;
+          const float* fa = features + a * f_width;
           float* frr = frp + r * f_width;
           for (int64_t k = 0; k < f_width; ++k) frr[k] = fa[k] * rl[k];
         } else {
@@ -991,7 +995,7 @@ torch::Tensor keyed_normal(uint64_t seed, const torch::Tensor& keys, const torch
   float* op = out.data_ptr<float>();
   const double two_pi = 2.0 * M_PI;
   at::parallel_for(0, agents, std::max<int64_t>(1, 4096 / std::max<int64_t>(n, 1)),
-                   [&](int64_t begin, int64_t end) {
+                   [=](int64_t begin, int64_t end) {
     for (int64_t a = begin; a < end; ++a) {
       const uint64_t base = splitmix64(splitmix64(static_cast<uint64_t>(kp[a]) ^ seed) ^
                                        static_cast<uint64_t>(tp[a]));
