@@ -286,7 +286,7 @@ class EngineConfig:
     # the decoder's step GEMM: "auto" = bfloat16 on a CPU with AMX or AVX-512 BF16 (about
     # 3.5x faster there; engine/cpu.py), else float32; or either one forced
     decoder_gemm: str = _range("auto", choices=("auto", "float32", "bfloat16"))
-    # the fused decoder's rollout (but step 1's GEMM) and the engine's hub and encoder tick:
+    # the fused decoder's rollout, the engine's hub and encoder tick and its keyed noise:
     # "native" = model/native's kernels, built for this CPU (one call per rollout chunk and one
     # per tick where ATen takes ~30 ops a decoder step and ~100 a tick: the small-crowd tick is
     # op overhead); "aten" = torch ops from Python; "auto" = native where it builds

@@ -4,7 +4,9 @@ Offline evaluation, the streaming engine and the daemon must draw the same laten
 the same pedestrian at the same tick, whatever order tracks are listed in and whatever else is in
 the batch. A stateful generator cannot give that; a hash of (seed, track key, tick, index) can.
 splitmix64 is the mixing function (Steele et al., 2014): cheap, vectorised in numpy, and good
-enough for latent noise.
+enough for latent noise. The engine draws the "gaussian" kind through model/native's
+keyed_normal where the kernels run: the same uniforms, each normal within a float32 rounding of
+numpy's (``sample_noise``), so a tick computed here and offline agree to that rounding.
 
 Two kinds (``NOISES``): "gaussian", i.i.d. draws; "sobol", quasi-random: the first K points of
 one scrambled Sobol sequence in [0, 1)^dim, shifted modulo 1 by a uniform vector keyed by

@@ -25,7 +25,8 @@ State, so that a tick costs one batched encoder call and one batched decoder rol
   bridging) and compute each track's feature once per tick, shared by its rows.
 
 Noise is keyed by (seed, track id, tick) (noise.py), so it does not depend on track order, on
-the other tracks, or on whether the tick was computed here or offline. A model with learned
+the other tracks, or (beyond a float32 rounding: noise.py) on whether the tick was computed
+here or offline. A model with learned
 hypotheses reads its K codes instead, and its weights [N, K] come with the samples.
 """
 

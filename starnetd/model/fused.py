@@ -193,7 +193,7 @@ class _CellRun:
     @functools.cached_property
     def _parts(self) -> tuple[torch.Tensor, ...]:
         """(i, f, o, g, the sigmoid's share i f o, a scratch [R, Hd]): views of the gates made
-        on the first ``activate`` (a native decode never makes them: 7 ops fewer)."""
+        on the first ``activate``."""
         hd = self.hidden
         i, f, o, g = (self.gates[:, k * hd : (k + 1) * hd] for k in range(4))
         return i, f, o, g, self.gates[:, : 3 * hd], self.xh.new_empty(self.h.shape)
@@ -554,7 +554,7 @@ class FusedRollout:
     ) -> None:
         """z [S, A, Z]; writes out [pred_len, S, A, 2]."""
         if self.native is not None:  # the whole chunk in one native call
-            assert self.kernels is not None
+            assert self.kernels is not None  # self.native is its RolloutWeights
             hub_h = hub_c = None
             index = torch.empty(0, dtype=torch.long)
             agent_group, groups = index, 0

@@ -9,18 +9,24 @@ import torch
 from starnetd.engine.noise import NOISES, quasi_normal, sample_noise, standard_normal
 
 
+@pytest.mark.parametrize("native", [False, True], ids=["numpy", "native"])
 @pytest.mark.parametrize("kind", NOISES)
-def test_a_tracks_noise_depends_on_its_key_alone(kind):
+def test_a_tracks_noise_depends_on_its_key_alone(kind, native, request):
+    kernels = request.getfixturevalue("native_kernels") if native else None
+
+    def draw(seed, keys, ticks):
+        return sample_noise(seed, keys, ticks, 20, 8, kind, kernels)
+
     keys = np.array([11, 22, 33, 44], dtype=np.uint64)
     ticks = np.array([5, 5, 6, 7])
-    everyone = sample_noise(0, keys, ticks, 20, 8, kind)  # [K, A, Z]
+    everyone = draw(0, keys, ticks)  # [K, A, Z]
     for a in range(len(keys)):  # alone, or listed in another order: the same draws
-        alone = sample_noise(0, keys[a : a + 1], ticks[a : a + 1], 20, 8, kind)
+        alone = draw(0, keys[a : a + 1], ticks[a : a + 1])
         torch.testing.assert_close(alone[:, 0], everyone[:, a], rtol=0, atol=0)
-    reordered = sample_noise(0, keys[::-1].copy(), ticks[::-1].copy(), 20, 8, kind)
+    reordered = draw(0, keys[::-1].copy(), ticks[::-1].copy())
     torch.testing.assert_close(reordered, everyone.flip(1), rtol=0, atol=0)
-    assert not torch.equal(sample_noise(1, keys, ticks, 20, 8, kind), everyone)  # the seed
-    later = sample_noise(0, keys, ticks + 1, 20, 8, kind)
+    assert not torch.equal(draw(1, keys, ticks), everyone)  # the seed
+    later = draw(0, keys, ticks + 1)
     assert not torch.equal(later, everyone)  # the tick
     assert everyone.dtype == torch.float32 and everyone.shape == (20, 4, 8)
 

@@ -689,6 +689,9 @@ void rollout(const RolloutWeights& w, torch::Tensor out, const torch::Tensor& q,
                 origin.sizes(), ", hub weights ", w.hub_w->sizes());
     check_index(agent_stream, "agent_stream", streams);
     TORCH_CHECK(agent_stream.size(0) == agents, "agent_stream: expected ", agents, " entries");
+    TORCH_CHECK(w.crowd_embed_t.is_contiguous() && w.crowd_embed_t.size(0) == 2 &&
+                    w.crowd_embed_t.size(1) == e,
+                "rollout: crowd_embed_t ", w.crowd_embed_t.sizes(), ", expected [2, ", e, "]");
     hub_xh = at::empty({samples * streams, e + hh}, opts);  // [S H, pooled | h]
     hub_xh.narrow(1, e, hh).view({samples, streams, hh}).copy_(hub_h0->unsqueeze(0));
     hub_c = repeat_rows(hub_c0->contiguous(), samples);
@@ -716,7 +719,8 @@ void rollout(const RolloutWeights& w, torch::Tensor out, const torch::Tensor& q,
          w.bump_limit);
 }
 
-// x[index] for contiguous rows x [R, W] and index [D] (checked to lie in [0, R))
+// x[index] for contiguous rows x [R, W] and index [D], its entries in [0, R) (the caller's
+// check_index)
 torch::Tensor gather_rows(const torch::Tensor& x, const torch::Tensor& index) {
   const int64_t width = x.size(1), count = index.numel();
   torch::Tensor out = at::empty({count, width}, x.options());
@@ -1021,12 +1025,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("gemm", &gemm, release_gil(), "out = base + a b (float32, small shapes)");
   m.def("lstm_activate", &lstm_activate, release_gil(),
         "an LSTM cell's nonlinearities and update, in place");
-  m.def("head_step", &head_step, release_gil(), "the head, the world step and the next u");
-  m.def("crowd_pool", &crowd_pool, release_gil(),
-        "each crowd's max-pool, centred (and bumped) per hub stream");
   m.def("agent_feature", &agent_feature, release_gil(),
         "the per-agent interaction's operand columns");
-  m.def("stream_term", &stream_term, release_gil(), "the stream term added to the gates");
   py::class_<RolloutWeights>(m, "RolloutWeights", "what a native rollout reads of the model")
       .def(py::init([](torch::Tensor first_w, torch::Tensor first_shift, torch::Tensor constant_w,
                        torch::Tensor step_bias, torch::Tensor step_w,
