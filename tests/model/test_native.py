@@ -4,14 +4,20 @@ the reference by test_fused.py on both paths); here their edges: bad arguments, 
 import os
 import time
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from starnetd.config import EngineConfig
+from starnetd.engine.noise import decoder_latent
 from starnetd.engine.streaming import SceneEngine
 from starnetd.model import native
+from starnetd.model.checkpoint import load_model
+from starnetd.model.fused import select_rollout
+from starnetd.research import data
+from starnetd.research.batch import collate
 from starnetd.tools.sim import WalkerScene
 
 
@@ -257,3 +263,29 @@ def test_the_engine_tick_is_the_same_on_either_path(native_kernels, kw):
 
 # the engine's state that a tick writes
 _STATE = ("_enc_h", "_enc_c", "_enc_o", "_hub_h", "_hub_c", "_origin", "_r_hist", "_agent_crowd")
+
+
+@pytest.mark.parametrize("name", ["best.pt", "starnet-zara1.pt", "lstm-zara1.pt"])
+def test_a_rollout_split_over_threads_by_samples_is_the_one_part_rollout(
+    zara1_test, native_kernels, name
+):
+    """The native rollout runs its samples in parts, one per thread, from 256 rows: at two
+    threads these 40 windows' agents (more than 13, K = 20) are split, at one they are not."""
+    model, _ = load_model(Path(__file__).resolve().parents[2] / "models" / name)
+    b = collate(data.windows(zara1_test)[:40])
+    assert b.agent_key.shape[0] * 20 >= 2 * 256  # enough rows for two parts
+    z = decoder_latent(model, 0, b.agent_key, b.agent_tick, 20)
+    threads = torch.get_num_threads()
+    out = {}
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            with torch.inference_mode():
+                rollout = select_rollout(model, True, kernels=native_kernels)
+                out[n] = model(b, z, 12, rollout=rollout)
+    finally:
+        torch.set_num_threads(threads)
+    with torch.no_grad():
+        reference = model(b, z, 12, rollout=select_rollout(model, fused=False))
+    torch.testing.assert_close(out[2], out[1], atol=1e-5, rtol=0)  # MKL blocks the parts apart
+    torch.testing.assert_close(out[2], reference, atol=1e-4, rtol=0)

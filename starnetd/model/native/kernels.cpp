@@ -19,6 +19,7 @@
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
+#include <ATen/ThreadLocalState.h>
 #include <omp.h>
 
 #include <algorithm>
@@ -710,13 +711,42 @@ void rollout(const RolloutWeights& w, torch::Tensor out, const torch::Tensor& q,
     for (int64_t s = 0; s < samples; ++s)
       for (int64_t a = 0; a < agents; ++a) rs[s * agents + a] = s * streams + as[a];
   }
-  decode(xh, c, gates, base, w.step_w, w.step_low,
-         folded ? c10::optional<torch::Tensor>() : w.row_gates, u_msg, u_msg.narrow(1, 0, 2),
-         w.head_w, w.head_b, frame, p0, out.view({steps, rows, 2}), row_origin, w.hub_w,
-         w.hub_b, hub_xh, hub_c, hub_gates, w.pool_t, agent_group, stream_group, crowd_origin,
-         crowd_max, w.bump, w.per_agent, w.msg_w, w.msg_b, r_msg, w.agent_embed_t,
-         w.per_agent ? u_msg.narrow(1, 2, u_msg.size(1) - 2) : none, w.gated, row_stream,
-         w.bump_limit);
+  // Samples are independent during a rollout: each thread runs the whole rollout of its own
+  // samples (rows s * A + a, hub rows s * H + h), one parallel region a chunk where a region
+  // per stage and step had the threads meet some hundred times a tick (at N = 10, 45 % of the
+  // caller's time was spent in libgomp's barrier). The stages' own parallel_for's run inline
+  // in it. (By reference: the body is calls, no loop the vectoriser must see through.)
+  const torch::Tensor out_rows = out.view({steps, rows, 2});
+  const int64_t streams = has_hub ? hub_h0->size(0) : 0;
+  // the caller's thread-local state (inference mode: the views below are of inference
+  // tensors) in the pool's threads too; parallel_for does not carry it
+  const at::ThreadLocalState caller;
+  // At least 256 rows a part: below, one part (on the calling thread, its stages parallel as
+  // before). Measured (2 threads, models/best.pt): split in two, N = 1 took 1.95 ms a tick
+  // against 1.3 and N = 10 the same hot but 15-18 ms against 10-14 at 2.5 Hz (the pool's
+  // other thread wakes for the whole half late and cold); N = 100 31-32 against 35-38 hot and
+  // 33 against 40 at 2.5 Hz.
+  const int64_t grain = std::max<int64_t>(1, 256 / std::max<int64_t>(agents, 1));
+  at::parallel_for(0, samples, grain, [&](int64_t s0, int64_t s1) {
+    const at::ThreadLocalStateGuard same_state(caller);
+    const int64_t r0 = s0 * agents, count = (s1 - s0) * agents;
+    const auto rows_of = [&](const torch::Tensor& t) { return t.narrow(0, r0, count); };
+    const auto hub_rows = [&](const torch::Tensor& t) {
+      return has_hub ? t.narrow(0, s0 * streams, (s1 - s0) * streams) : t;
+    };
+    const torch::Tensor part_u_msg = rows_of(u_msg);
+    decode(rows_of(xh), rows_of(c), rows_of(gates), rows_of(base), w.step_w, w.step_low,
+           folded ? c10::optional<torch::Tensor>() : w.row_gates, part_u_msg,
+           part_u_msg.narrow(1, 0, 2), w.head_w, w.head_b,
+           frame ? c10::optional<torch::Tensor>(rows_of(*frame)) : frame, rows_of(p0),
+           out_rows.narrow(1, r0, count), rows_of(row_origin), w.hub_w, w.hub_b,
+           hub_rows(hub_xh), hub_rows(hub_c), hub_rows(hub_gates), w.pool_t, agent_group,
+           stream_group, crowd_origin, has_hub ? crowd_max.narrow(0, s0, s1 - s0) : crowd_max,
+           w.bump, w.per_agent, w.msg_w, w.msg_b, hub_rows(r_msg), w.agent_embed_t,
+           w.per_agent ? part_u_msg.narrow(1, 2, part_u_msg.size(1) - 2) : none, w.gated,
+           has_hub ? row_stream.narrow(0, 0, count) : row_stream,  // the same for every part
+           w.bump_limit);
+  });
 }
 
 // x[index] for contiguous rows x [R, W] and index [D], its entries in [0, R) (the caller's
