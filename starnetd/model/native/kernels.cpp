@@ -713,9 +713,10 @@ void rollout(const RolloutWeights& w, torch::Tensor out, const torch::Tensor& q,
   }
   // Samples are independent during a rollout: each thread runs the whole rollout of its own
   // samples (rows s * A + a, hub rows s * H + h), one parallel region a chunk where a region
-  // per stage and step had the threads meet some hundred times a tick (at N = 10, 45 % of the
-  // caller's time was spent in libgomp's barrier). The stages' own parallel_for's run inline
-  // in it. (By reference: the body is calls, no loop the vectoriser must see through.)
+  // per stage and step had the threads meet some hundred times a tick (py-spy: at N = 100
+  // about 30 % of the caller's samples, at N = 10 45 %, were in libgomp's barrier). The
+  // stages' own parallel_for's run inline in it. (By reference: the body is calls, no loop
+  // the vectoriser must see through.)
   const torch::Tensor out_rows = out.view({steps, rows, 2});
   const int64_t streams = has_hub ? hub_h0->size(0) : 0;
   // the caller's thread-local state (inference mode: the views below are of inference
