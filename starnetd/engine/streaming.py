@@ -382,8 +382,8 @@ class SceneEngine:
         history = np.array([min(T - t.first_tick + 1, L) for t in tracks], dtype=np.int64)
         decodable = np.flatnonzero(history >= cfg.min_obs)
         decoded = decodable if decode else decodable[:0]
-        start = T - history[decoded] + 1  # [D]
-        rows = torch.from_numpy(decoded * L + start % L)  # [D] into the N*L (track, stream) rows
+        stream = (T - history[decoded] + 1) % L  # [D] the slot of the stream each starts in
+        rows = torch.from_numpy(decoded * L + stream)  # [D] into the N*L (track, stream) rows
         step = self._step_native if self.native_tick else self._step_functions
         q, dp, h, c, o = step(T, pos, slots, last_pos, started, rows)  # each [D, ...]
         for track, p in zip(tracks, pos_np, strict=True):
@@ -396,9 +396,9 @@ class SceneEngine:
             return None
         self.counters["decodes"] += 1
         # the streams decoded from, and each track's among them (np.unique's, in half its time)
-        counts = np.bincount(start % L, minlength=L)
+        counts = np.bincount(stream, minlength=L)
         used = np.flatnonzero(counts)
-        agent_stream = (np.cumsum(counts > 0) - 1)[start % L]
+        agent_stream = (np.cumsum(counts > 0) - 1)[stream]
         used_t = torch.from_numpy(used)
         keys = np.array([tracks[i].key for i in decoded], dtype=np.uint64)
         z = decoder_latent(

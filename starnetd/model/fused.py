@@ -444,11 +444,12 @@ class FusedRollout:
             if self.row_gates_t is None
             else torch.cat([self.row_gates_t, self.step_t]).contiguous()
         )
+        # the per-row u term shares the step GEMM (``_chunk`` says how)
+        self.rows_folded = self.step_rows_t is not None and self.step_low is None
         self.native = None if kernels is None else self._native_weights(kernels)
 
     def _native_weights(self, kernels: ModuleType):
         """This layout as model/native's RolloutWeights, handed to every native rollout."""
-        rows_folded = self.step_rows_t is not None and self.step_low is None
         none = torch.empty(0)
         hub = self.interaction
         if self.per_agent:  # the hub's message: r' [S*H, F]
@@ -462,7 +463,7 @@ class FusedRollout:
             first_shift=self.first_shift,
             constant_w=self.decoder.constant_t,
             step_bias=self.step_bias,
-            step_w=self.step_rows_t if rows_folded else self.step_t,
+            step_w=self.step_rows_t if self.rows_folded else self.step_t,
             step_low=self.step_low,
             row_gates=self.row_gates_t,
             row_width=self.row_width,
@@ -607,8 +608,7 @@ class FusedRollout:
         # The u term (u = p - its host origin, with an agent feature [u | f * r']) either
         # shares the step GEMM, as the leading columns of its operand [u term | h], or (a
         # stream term, a lower-precision step GEMM) has a buffer of its own.
-        rows_folded = self.step_rows_t is not None and self.step_low is None
-        if rows_folded:
+        if self.rows_folded:
             xh = q.new_empty(rows, self.row_width + hd)  # sample-major rows
             u_msg, h = xh[:, : self.row_width], xh[:, self.row_width :]
         else:
@@ -619,7 +619,7 @@ class FusedRollout:
             xh,
             enc_state[1].repeat(samples, 1),
             base=base,
-            weight_t=self.step_rows_t if rows_folded else self.step_t,
+            weight_t=self.step_rows_t if self.rows_folded else self.step_t,
             weight_low=self.step_low,
         )
         torch.add(
@@ -660,7 +660,7 @@ class FusedRollout:
                 gates = decoder.multiply()  # base + [u term |] h W_step
                 if self.row_gates_t is None:
                     stream_term.add_to(gates, u, stream_gates)
-                elif not rows_folded:  # folded, the u term was in the GEMM
+                elif not self.rows_folded:  # folded, the u term was in the GEMM
                     gates.addmm_(u_msg, self.row_gates_t)
             decoder.activate()
             # h W8^T: measured on an AVX-512 Xeon twice as fast as W8 h^T's [2 or 4, R] (122
