@@ -186,9 +186,21 @@ def test_a_bfloat16_step_gemm_stays_within_centimetres_of_float32(zara1_test, na
     assert float(error.mean()) < 0.01 and float(error.max()) < 0.1, (error.mean(), error.max())
     with pytest.raises(FusedUnsupported, match="a fused rollout's option"):
         select_rollout(model, False, torch.bfloat16)
-    if kernels is not None:  # the same bfloat16 GEMMs as the ATen path: held to it tightly
+    if kernels is not None:
         with torch.no_grad():
             aten_low = model(b, z, 12, rollout=select_rollout(model, True, torch.bfloat16))
+        if kernels.bfloat16_gemm() == "mkl":  # its product float32, where ATen's rounds it
+            # measured (AMX): mean 0.28 mm from float32 against ATen's 0.31, worst 3.5 against 4.1
+            aten_error = (aten_low - exact).norm(dim=-1)
+            assert float(error.mean()) <= float(aten_error.mean()), (error.mean(), aten_error)
+            kernels.use_bfloat16_gemm("aten")  # and the fallback, as a torch without MKL runs
+            try:
+                with torch.no_grad():
+                    rollout = select_rollout(model, True, torch.bfloat16, kernels)
+                    low = model(b, z, 12, rollout=rollout)
+            finally:
+                kernels.use_bfloat16_gemm("mkl")
+        # ATen's bfloat16 GEMM called natively: held to the ATen path tightly
         apart = (low - aten_low).norm(dim=-1)
         # measured: mean 6e-7 m, worst 5e-4 (one bfloat16 rounding flipped and carried)
         assert float(apart.mean()) < 1e-5 and float(apart.max()) < 5e-3, apart.max()

@@ -265,12 +265,22 @@ def test_the_engine_tick_is_the_same_on_either_path(native_kernels, kw):
 _STATE = ("_enc_h", "_enc_c", "_enc_o", "_hub_h", "_hub_c", "_origin", "_r_hist", "_agent_crowd")
 
 
-@pytest.mark.parametrize("name", ["best.pt", "starnet-zara1.pt", "lstm-zara1.pt"])
+@pytest.mark.parametrize(
+    "name, step_dtype",
+    [
+        ("best.pt", torch.float32),
+        ("starnet-zara1.pt", torch.float32),
+        ("lstm-zara1.pt", torch.float32),
+        ("best.pt", torch.bfloat16),
+    ],
+)
 def test_a_rollout_split_over_threads_by_samples_is_the_one_part_rollout(
-    zara1_test, native_kernels, name
+    zara1_test, native_kernels, name, step_dtype
 ):
     """The native rollout runs its samples in parts, one per thread, from 256 rows: at two
-    threads these 40 windows' agents (more than 13, K = 20) are split, at one they are not."""
+    threads these 40 windows' agents (more than 13, K = 20) are split, at one they are not.
+    In bfloat16 each part calls the step GEMM (MKL's, where kernels.cpp finds it) from inside
+    the parallel region."""
     model, _ = load_model(Path(__file__).resolve().parents[2] / "models" / name)
     b = collate(data.windows(zara1_test)[:40])
     assert b.agent_key.shape[0] * 20 >= 2 * 256  # enough rows for two parts
@@ -281,11 +291,18 @@ def test_a_rollout_split_over_threads_by_samples_is_the_one_part_rollout(
         for n in (1, 2):
             torch.set_num_threads(n)
             with torch.inference_mode():
-                rollout = select_rollout(model, True, kernels=native_kernels)
+                rollout = select_rollout(model, True, step_dtype, kernels=native_kernels)
                 out[n] = model(b, z, 12, rollout=rollout)
     finally:
         torch.set_num_threads(threads)
     with torch.no_grad():
         reference = model(b, z, 12, rollout=select_rollout(model, fused=False))
-    torch.testing.assert_close(out[2], out[1], atol=1e-5, rtol=0)  # MKL blocks the parts apart
-    torch.testing.assert_close(out[2], reference, atol=1e-4, rtol=0)
+    if step_dtype == torch.float32:
+        torch.testing.assert_close(out[2], out[1], atol=1e-5, rtol=0)  # MKL blocks parts apart
+        torch.testing.assert_close(out[2], reference, atol=1e-4, rtol=0)
+        return
+    # bfloat16: a float32 difference in a GEMM's blocking may flip one rounding of h, carried
+    apart = (out[2] - out[1]).norm(dim=-1)
+    error = (out[2] - reference).norm(dim=-1)
+    assert float(apart.mean()) < 1e-5 and float(apart.max()) < 5e-3, apart.max()
+    assert 0 < float(error.mean()) < 0.01 and float(error.max()) < 0.1, error.max()

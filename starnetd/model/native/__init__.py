@@ -188,9 +188,15 @@ def resolve(setting: str) -> ModuleType | None:
 
 def describe(setting: str) -> dict:
     """What EngineConfig.decoder_kernels runs here, for status and bench: the setting, the
-    path ("native" or "aten") and the build's name, or why there is none."""
+    path ("native" or "aten") and the build's name, or why there is none; for a native build,
+    whose bfloat16 step GEMM it runs (kernels.cpp's bf16_gemm: "mkl" or "aten")."""
     built = _build() if setting != "aten" else None
     if isinstance(built, ModuleType):
-        return {"setting": setting, "running": "native", "build": built.__name__}
+        return {
+            "setting": setting,
+            "running": "native",
+            "build": built.__name__,
+            "bfloat16_gemm": built.bfloat16_gemm(),
+        }
     reason = "decoder_kernels = 'aten'" if built is None else str(built)
     return {"setting": setting, "running": "aten", "unavailable": reason}

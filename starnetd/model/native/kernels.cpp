@@ -20,14 +20,17 @@
 
 #include <ATen/Parallel.h>
 #include <ATen/ThreadLocalState.h>
+#include <dlfcn.h>
 #include <omp.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <tuple>
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <string>
 #include <vector>
 
 namespace {
@@ -66,6 +69,59 @@ inline float bump(float x, float limit) {
   x = x > limit ? limit : x;
   x = x < -limit ? -limit : x;
   return x * exp_approx(0.5f - 0.5f * x * x);
+}
+
+// float32 -> bfloat16 bits, rounded to nearest even (finite x: h and its like are bounded)
+inline uint16_t to_bfloat16(float x) {
+  uint32_t bits;
+  std::memcpy(&bits, &x, sizeof(bits));
+  bits += 0x7FFFu + ((bits >> 16) & 1u);
+  return static_cast<uint16_t>(bits >> 16);
+}
+
+// MKL's bfloat16 GEMM with a float32 product, c = alpha a b + beta c (cblas_gemm_bf16bf16f32;
+// row-major, LP64 ints), found in the libtorch_cpu that torch links MKL into. Why: ATen's
+// bfloat16 mm rounds its product to bfloat16, and adding that to float32 is a mixed-dtype op
+// of its own (measured, 2000 x 64 x 256 on AMX, 2 threads: mm 58 us, the widening add 105;
+// this call 66 us for both, against 313 in float32). Null where the symbol is not there (a
+// torch without MKL) or gives a wrong product: the decoder then uses ATen's ops.
+using Bf16GemmF32 = void (*)(int layout, int trans_a, int trans_b, int m, int n, int k,
+                             float alpha, const uint16_t* a, int lda, const uint16_t* b, int ldb,
+                             float beta, float* c, int ldc);
+constexpr int kCblasRowMajor = 101, kCblasNoTrans = 111;
+
+Bf16GemmF32 find_bf16_gemm() {
+  void* torch_cpu = dlopen("libtorch_cpu.so", RTLD_LAZY | RTLD_NOLOAD);
+  if (torch_cpu == nullptr) return nullptr;
+  auto fn = reinterpret_cast<Bf16GemmF32>(dlsym(torch_cpu, "cblas_gemm_bf16bf16f32"));
+  dlclose(torch_cpu);  // NOLOAD took a reference; torch keeps its own
+  if (fn == nullptr) return nullptr;
+  // [1 2; 3 4] [5; 6] + [1; 1] = [18; 40], exact in bfloat16: the interface is the one assumed
+  const uint16_t a[4] = {to_bfloat16(1), to_bfloat16(2), to_bfloat16(3), to_bfloat16(4)};
+  const uint16_t b[2] = {to_bfloat16(5), to_bfloat16(6)};
+  float c[2] = {1.0f, 1.0f};
+  fn(kCblasRowMajor, kCblasNoTrans, kCblasNoTrans, 2, 1, 2, 1.0f, a, 2, b, 1, 1.0f, c, 1);
+  return c[0] == 18.0f && c[1] == 40.0f ? fn : nullptr;
+}
+
+Bf16GemmF32 mkl_bf16_gemm() {
+  static const Bf16GemmF32 fn = find_bf16_gemm();
+  return fn;
+}
+
+// whether rollouts use MKL's bfloat16 GEMM where there is one (use_bfloat16_gemm: the tests
+// run ATen's on a machine that has both)
+std::atomic<bool> prefer_mkl_bf16{true};
+
+Bf16GemmF32 bf16_gemm() { return prefer_mkl_bf16.load() ? mkl_bf16_gemm() : nullptr; }
+
+std::string bfloat16_gemm_name() { return bf16_gemm() ? "mkl" : "aten"; }
+
+void use_bfloat16_gemm(const std::string& name) {
+  TORCH_CHECK(name == "mkl" || name == "aten", "use_bfloat16_gemm: 'mkl' or 'aten', got ", name);
+  TORCH_CHECK(name == "aten" || mkl_bf16_gemm(),
+              "use_bfloat16_gemm: no MKL bfloat16 GEMM in this torch (cblas_gemm_bf16bf16f32)");
+  prefer_mkl_bf16.store(name == "mkl");
 }
 
 void check_f32(const torch::Tensor& t, const char* name, int64_t dims) {
@@ -189,9 +245,46 @@ void gemm(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
   });
 }
 
-// An LSTM cell's step after its GEMM: gates [R, 4H] (i, f, o, g: the fused layout's order),
-// c [R, H] updated in place, h [R, H] (any row stride: the step GEMM operand's columns) =
-// o tanh(c), c = f c + i g. The gates are read, not written.
+// An LSTM cell's step after its GEMM over raw rows: gates [R, 4H] (i, f, o, g: the fused
+// layout's order; with WithBase, their pre-activations are gates + base), c [R, H] updated in
+// place, h [R, H] = o tanh(c), c = f c + i g; with WithLow, h also into h_low in bfloat16 (the
+// next step's GEMM operand, rounded to nearest even as ATen's cast does). The gates are read,
+// not written.
+template <bool WithBase, bool WithLow>
+void activate_rows(const float* gp, int64_t gs, const float* bp, int64_t bs, float* cp,
+                   int64_t cs, float* hp, int64_t hs, uint16_t* lp, int64_t ls, int64_t rows,
+                   int64_t hd) {
+  at::parallel_for(0, rows, grain_rows(4 * hd), [=](int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r) {
+      const float* __restrict g = gp + r * gs;
+      const float* __restrict b = WithBase ? bp + r * bs : g;
+      float* __restrict cr = cp + r * cs;
+      float* __restrict hr = hp + r * hs;
+      uint16_t* __restrict lr = WithLow ? lp + r * ls : nullptr;
+      // omp simd: without it GCC 12 leaves this loop scalar once base or h_low is in it ("no
+      // vectype"; measured, the bfloat16 tick at N = 100 2.7 x the float32 one)
+#pragma omp simd
+      for (int64_t j = 0; j < hd; ++j) {
+        float gi = g[j], gf = g[hd + j], go = g[2 * hd + j], gg = g[3 * hd + j];
+        if (WithBase) {
+          gi += b[j];
+          gf += b[hd + j];
+          go += b[2 * hd + j];
+          gg += b[3 * hd + j];
+        }
+        const float i = sigmoid(gi), f = sigmoid(gf), o = sigmoid(go);
+        const float cell = f * cr[j] + i * tanh_approx(gg);
+        cr[j] = cell;
+        const float out = o * tanh_approx(cell);
+        hr[j] = out;
+        if (WithLow) lr[j] = to_bfloat16(out);
+      }
+    }
+  });
+}
+
+// An LSTM cell's step after its GEMM: gates [R, 4H] (i, f, o, g), c [R, H] updated in place,
+// h [R, H] (any row stride: the step GEMM operand's columns) = o tanh(c), c = f c + i g.
 void lstm_activate(const torch::Tensor& gates, torch::Tensor c, torch::Tensor h) {
   check_f32(gates, "gates", 2);
   check_f32(c, "c", 2);
@@ -199,23 +292,9 @@ void lstm_activate(const torch::Tensor& gates, torch::Tensor c, torch::Tensor h)
   const int64_t rows = gates.size(0), hd = c.size(1);
   TORCH_CHECK(gates.size(1) == 4 * hd && c.size(0) == rows && h.size(0) == rows && h.size(1) == hd,
               "lstm_activate: gates ", gates.sizes(), ", c ", c.sizes(), ", h ", h.sizes());
-  const float* gp = gates.data_ptr<float>();
-  float* cp = c.data_ptr<float>();
-  float* hp = h.data_ptr<float>();
-  const int64_t gs = gates.stride(0), cs = c.stride(0), hs = h.stride(0);
-  at::parallel_for(0, rows, grain_rows(4 * hd), [=](int64_t begin, int64_t end) {
-    for (int64_t r = begin; r < end; ++r) {
-      const float* __restrict g = gp + r * gs;
-      float* __restrict cr = cp + r * cs;
-      float* __restrict hr = hp + r * hs;
-      for (int64_t j = 0; j < hd; ++j) {
-        const float i = sigmoid(g[j]), f = sigmoid(g[hd + j]), o = sigmoid(g[2 * hd + j]);
-        const float cell = f * cr[j] + i * tanh_approx(g[3 * hd + j]);
-        cr[j] = cell;
-        hr[j] = o * tanh_approx(cell);
-      }
-    }
-  });
+  activate_rows<false, false>(gates.data_ptr<float>(), gates.stride(0), nullptr, 0,
+                              c.data_ptr<float>(), c.stride(0), h.data_ptr<float>(), h.stride(0),
+                              nullptr, 0, rows, hd);
 }
 
 // The head and the world step: s = h W8^T + b8 [R, 2] (head_w = W8 [2, Hd]); the step in the world is s itself or,
@@ -509,11 +588,19 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
   const int64_t steps = out.size(0), hd = c.size(1);
   const bool has_hub = hub_w.has_value();
   const torch::Tensor h = xh.narrow(1, xh.size(1) - hd, hd);
+  // a bfloat16 step GEMM: MKL's with a float32 product where there is one (its operand h_low
+  // written by each step's activation, base added by the next one's), else ATen's
+  const Bf16GemmF32 low_gemm = step_low ? bf16_gemm() : nullptr;
   torch::Tensor xh_low, gates_low;
   if (step_low) {
-    xh_low = at::empty_like(xh, step_low->options());
-    gates_low = at::empty_like(gates, step_low->options());
+    TORCH_CHECK(step_low->is_contiguous() && step_low->size(0) == xh.size(1) &&
+                    step_low->size(1) == gates.size(1),
+                "decode: step_low ", step_low->sizes(), ", xh ", xh.sizes());
+    xh_low = at::empty({xh.size(0), xh.size(1)}, step_low->options());
+    if (!low_gemm) gates_low = at::empty_like(gates, step_low->options());
   }
+  const int64_t rows = gates.size(0);
+  uint16_t* const low_p = low_gemm ? reinterpret_cast<uint16_t*>(xh_low.data_ptr()) : nullptr;
   torch::Tensor hub_h, pooled;
   if (has_hub) {
     const int64_t hh = hub_c.size(1), e = hub_xh.size(1) - hh;
@@ -525,7 +612,13 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
   for (int64_t j = 0; j < steps; ++j) {
     const bool last = j + 1 == steps;
     if (j > 0) {
-      if (step_low) {  // the GEMM's operand and product in low precision, widened as base is added
+      if (low_gemm) {  // gates = h_low step_low in float32; base is added as they activate
+        low_gemm(kCblasRowMajor, kCblasNoTrans, kCblasNoTrans, static_cast<int>(rows),
+                 static_cast<int>(gates.size(1)), static_cast<int>(hd), 1.0f, low_p,
+                 static_cast<int>(hd), reinterpret_cast<const uint16_t*>(step_low->data_ptr()),
+                 static_cast<int>(gates.size(1)), 0.0f, gates.data_ptr<float>(),
+                 static_cast<int>(gates.stride(0)));
+      } else if (step_low) {  // ATen's: operand and product in low precision, widened as added
         xh_low.copy_(xh);
         at::mm_out(gates_low, xh_low, *step_low);
         at::add_out(gates, base, gates_low);
@@ -538,7 +631,19 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
         gemm(gates, gates, u_msg, *row_gates_t);
       }
     }
-    lstm_activate(gates, c, h);
+    if (low_gemm) {
+      float* const gp = gates.data_ptr<float>();
+      float* const cp = c.data_ptr<float>();
+      float* const hp = h.data_ptr<float>();
+      if (j > 0)
+        activate_rows<true, true>(gp, gates.stride(0), base.data_ptr<float>(), base.stride(0),
+                                  cp, c.stride(0), hp, h.stride(0), low_p, hd, rows, hd);
+      else  // step 1's gates hold their whole pre-activations
+        activate_rows<false, true>(gp, gates.stride(0), nullptr, 0, cp, c.stride(0), hp,
+                                   h.stride(0), low_p, hd, rows, hd);
+    } else {
+      lstm_activate(gates, c, h);
+    }
     torch::Tensor p_next = out.select(0, j);
     head_step(h, head_w, head_b, frame, p, p_next,
               last ? c10::optional<torch::Tensor>() : c10::optional<torch::Tensor>(u),
@@ -1054,6 +1159,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("openmp_threads", &omp_get_max_threads,
         "the OpenMP runtime's thread count, as the kernels see it (torch's, if it is torch's)");
   m.def("gemm", &gemm, release_gil(), "out = base + a b (float32, small shapes)");
+  m.def("bfloat16_gemm", &bfloat16_gemm_name,
+        "whose bfloat16 step GEMM a native rollout runs: MKL's with a float32 product, or ATen's");
+  m.def("use_bfloat16_gemm", &use_bfloat16_gemm,
+        "'mkl' (the default, where this torch has it) or 'aten': the bfloat16 step GEMM");
   m.def("lstm_activate", &lstm_activate, release_gil(),
         "an LSTM cell's nonlinearities and update, in place");
   m.def("agent_feature", &agent_feature, release_gil(),
