@@ -306,3 +306,20 @@ def test_a_rollout_split_over_threads_by_samples_is_the_one_part_rollout(
     error = (out[2] - reference).norm(dim=-1)
     assert float(apart.mean()) < 1e-5 and float(apart.max()) < 5e-3, apart.max()
     assert 0 < float(error.mean()) < 0.01 and float(error.max()) < 0.1, error.max()
+
+
+def test_the_bfloat16_gemm_a_rollout_step_runs_keeps_its_product_float32(native_kernels):
+    """MKL's bfloat16 GEMM where kernels.cpp finds it (the pinned torch has it); a product of
+    bfloat16 numbers is exact in float32, so only the sum's order separates it from float32."""
+    if native_kernels.bfloat16_gemm() != "mkl":
+        with pytest.raises(RuntimeError, match="no MKL bfloat16 GEMM"):
+            native_kernels.use_bfloat16_gemm("mkl")
+        return
+    torch.manual_seed(0)
+    a = torch.randn(300, 64).to(torch.bfloat16)
+    b = torch.randn(64, 256).to(torch.bfloat16)
+    out = torch.empty(300, 256)
+    native_kernels.bfloat16_mm(out, a, b)
+    torch.testing.assert_close(out, a.float() @ b.float(), atol=1e-4, rtol=1e-5)
+    with pytest.raises(RuntimeError, match="bfloat16_mm"):
+        native_kernels.bfloat16_mm(out, a.float(), b)

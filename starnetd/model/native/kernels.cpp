@@ -245,6 +245,24 @@ void gemm(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
   });
 }
 
+// out = a b in float32 from bfloat16 a [M, K] and b [K, N], both contiguous, by the GEMM a
+// bfloat16 rollout step runs (MKL's; the benchmark times it)
+void bfloat16_mm(torch::Tensor out, const torch::Tensor& a, const torch::Tensor& b) {
+  check_f32(out, "out", 2);
+  TORCH_CHECK(a.scalar_type() == at::kBFloat16 && b.scalar_type() == at::kBFloat16 &&
+                  a.is_contiguous() && b.is_contiguous() && out.is_contiguous() &&
+                  a.dim() == 2 && b.dim() == 2 && a.size(1) == b.size(0) &&
+                  out.size(0) == a.size(0) && out.size(1) == b.size(1),
+              "bfloat16_mm: a ", a.sizes(), ", b ", b.sizes(), ", out ", out.sizes());
+  const Bf16GemmF32 fn = bf16_gemm();
+  TORCH_CHECK(fn, "bfloat16_mm: this torch has no MKL bfloat16 GEMM (or it is switched off)");
+  fn(kCblasRowMajor, kCblasNoTrans, kCblasNoTrans, static_cast<int>(a.size(0)),
+     static_cast<int>(b.size(1)), static_cast<int>(a.size(1)), 1.0f,
+     reinterpret_cast<const uint16_t*>(a.data_ptr()), static_cast<int>(a.size(1)),
+     reinterpret_cast<const uint16_t*>(b.data_ptr()), static_cast<int>(b.size(1)), 0.0f,
+     out.data_ptr<float>(), static_cast<int>(out.size(1)));
+}
+
 // An LSTM cell's step after its GEMM over raw rows: gates [R, 4H] (i, f, o, g: the fused
 // layout's order; with WithBase, their pre-activations are gates + base), c [R, H] updated in
 // place, h [R, H] = o tanh(c), c = f c + i g; with WithLow, h also into h_low in bfloat16 (the
@@ -1161,6 +1179,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("gemm", &gemm, release_gil(), "out = base + a b (float32, small shapes)");
   m.def("bfloat16_gemm", &bfloat16_gemm_name,
         "whose bfloat16 step GEMM a native rollout runs: MKL's with a float32 product, or ATen's");
+  m.def("bfloat16_mm", &bfloat16_mm, release_gil(),
+        "out = a b, float32 from bfloat16: the GEMM of a bfloat16 rollout step");
   m.def("use_bfloat16_gemm", &use_bfloat16_gemm,
         "'mkl' (the default, where this torch has it) or 'aten': the bfloat16 step GEMM");
   m.def("lstm_activate", &lstm_activate, release_gil(),
