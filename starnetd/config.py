@@ -563,6 +563,14 @@ class DaemonConfig:
     # cores. Which split of the cores sustains more tracks is measured by `starnetd bench`
     # (capacity_by_split); on our 2-core machine the two splits tied.
     workers: int = _range(1, min=1)
+    # With torch_threads > 1: a worker that has ticked nothing for cold_after_s finds its other
+    # threads' cores asleep, and waking them is slow on a VM (measured here, 2 vCPUs: the first
+    # two parallel ops after 0.4 s idle took 7 and 4 ms, against 0.02 each back to back). Such
+    # a cold tick of fewer than cold_one_thread_below tracks runs on one thread (models/best.pt
+    # at 2.5 Hz: 10 tracks 3.5 ms on one thread against 11.6 on two, 50 tracks 9.8 against
+    # 17.0, 100 about even); a busy worker's ticks use every thread. 0 turns this off.
+    cold_after_s: float = _range(0.05, min=0)
+    cold_one_thread_below: int = _range(100, min=0)
     # Prediction tiers offered, each on its own key; a tier is encoded only on ticks when
     # someone subscribes to it (publisher matching status). Queries answer from any tier.
     tiers: tuple[str, ...] = PREDICTION_TIERS

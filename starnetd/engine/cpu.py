@@ -1,4 +1,5 @@
-"""The CPU we run on, and what it makes fast: which dtype the decoder's step GEMM uses.
+"""The CPU we run on, and what it makes fast: which dtype the decoder's step GEMM uses, and
+how many threads a tick gets.
 
 On a CPU with AMX or AVX-512 BF16 the decoder's [rows, 64] x [64, 256] step GEMM runs about
 3.5x faster in bfloat16 than in float32 (measured on such a machine: 81 vs 286 µs at 2000
@@ -8,6 +9,7 @@ rows; issue 16); elsewhere bfloat16 is emulated and slower. ``EngineConfig.decod
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 
@@ -54,3 +56,21 @@ def resolve_gemm_dtype(name: str, info: dict | None = None) -> torch.dtype:
         return GEMM_DTYPES[name]
     except KeyError:
         raise ValueError(f"decoder_gemm must be 'auto' or one of {sorted(GEMM_DTYPES)}") from None
+
+
+@contextlib.contextmanager
+def intra_op_threads(threads: int):
+    """The body's torch ops and native kernels on ``threads`` intra-op threads, restored after.
+
+    torch.set_num_threads: OpenMP's thread count is the calling thread's own (a daemon worker
+    changes its own ticks'), MKL's is the process's (another worker's GEMMs in the meantime
+    use it too: slower or faster, never different numbers)."""
+    before = torch.get_num_threads()
+    if threads == before:
+        yield
+        return
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

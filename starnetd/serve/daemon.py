@@ -40,7 +40,7 @@ import torch
 import zenoh
 
 from starnetd.config import PREDICTION_TIERS, ConfigError, DaemonConfig, EngineConfig
-from starnetd.engine.cpu import cpu_info, resolve_gemm_dtype
+from starnetd.engine.cpu import cpu_info, intra_op_threads, resolve_gemm_dtype
 from starnetd.engine.streaming import SceneEngine, TickPrediction
 from starnetd.model import native
 from starnetd.model.checkpoint import CheckpointError, load_model
@@ -159,6 +159,15 @@ class Frame(NamedTuple):
 STAGES = ("callback", "inbox", "decode", "tick", "encode", "publish", "total")
 
 
+def tick_threads(cfg: DaemonConfig, tracks: int, idle_s: float) -> int:
+    """Intra-op threads for a worker's tick of ``tracks`` detections, ``idle_s`` after its last
+    tick ended: every one of torch_threads, but one for a small tick of a worker that was idle
+    (DaemonConfig.cold_after_s: the other threads' cores are asleep, and waking them costs
+    more than they give)."""
+    cold = idle_s >= cfg.cold_after_s and tracks < cfg.cold_one_thread_below
+    return 1 if cold else cfg.torch_threads
+
+
 class LatencyWindow:
     """Percentiles over the most recent latencies of one kind."""
 
@@ -265,6 +274,7 @@ class _SceneWorker:
         self._next_idle_check = 0.0
         self._part_at = 0.0
         self.progress_at = time.monotonic()
+        self._ticked_at = -math.inf  # when this worker's last tick ended (tick_threads)
         self.busy = False
         self.failures_in_a_row = 0
         self.part = self._make_part()
@@ -345,8 +355,13 @@ class _SceneWorker:
             decode = "all"
         else:
             decode = "none" if newer_waiting else "last"
-        result = engine.push(det.stamp_s, det.tracks(), decode=decode)
+        threads = tick_threads(daemon.cfg, len(det.ids), time.monotonic() - self._ticked_at)
+        if threads < daemon.cfg.torch_threads:
+            self.counters["ticks_cold_one_thread"] += 1
+        with intra_op_threads(threads):
+            result = engine.push(det.stamp_s, det.tracks(), decode=decode)
         clock.append(time.monotonic_ns())
+        self._ticked_at = time.monotonic()
         if new:
             if not result.accepted:
                 self._retired.update(engine.counters)  # the rejection still counts
@@ -872,6 +887,9 @@ class Daemon:
             "decoder_kernels": native.describe(self.engine_cfg.decoder_kernels),
             "uptime_s": now - self._started,
             "workers": len(self.workers),
+            "torch_threads": self.cfg.torch_threads,
+            # ticks a worker ran on one thread because it had been idle (tick_threads)
+            "ticks_cold_one_thread": counters["ticks_cold_one_thread"],
             "lossless": self.cfg.lossless,
             "frames_received": arrived,
             "frames_accepted": counters["accepted"],

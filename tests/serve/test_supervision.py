@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import zenoh
 
 from starnetd.config import DaemonConfig, ZenohConfig
@@ -23,6 +24,7 @@ from starnetd.serve.daemon import (
     Inbox,
     scene_shares,
     supervise,
+    tick_threads,
     worker_of,
 )
 from starnetd.serve.transport import DaemonTransport
@@ -130,6 +132,46 @@ def test_a_full_worker_evicts_its_longest_idle_scene_but_never_an_active_one(mod
     assert status["rejected_by_reason"] == {"too_many_scenes": 6}
     assert status["scenes"] == 4 and status["scenes_evicted"] == 4
     assert set(daemon.latest) == set(new) and set(transport.published) == set(old + new)
+
+
+def test_a_small_tick_of_an_idle_worker_runs_on_one_thread_a_busy_workers_on_all(
+    model_and_meta, monkeypatch
+):
+    """DaemonConfig.cold_after_s / cold_one_thread_below (tick_threads), and in a worker: the
+    threads each tick ran on, as the engine's push saw them. The idle times are chosen so that
+    no machine's speed changes the outcome: 0 s (every tick is cold) and an hour (only the
+    first, after no tick at all)."""
+    two = DaemonConfig(torch_threads=2)
+    assert tick_threads(two, tracks=10, idle_s=1.0) == 1
+    assert tick_threads(two, tracks=10, idle_s=0.01) == 2  # busy: every thread
+    assert tick_threads(two, tracks=100, idle_s=1.0) == 2  # large enough to split
+    assert tick_threads(DaemonConfig(torch_threads=2, cold_one_thread_below=0), 10, 1.0) == 2
+    assert tick_threads(DaemonConfig(torch_threads=1), tracks=10, idle_s=1.0) == 1
+    seen: list[int] = []
+    real_push = SceneEngine.push
+
+    def push(self, *args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return real_push(self, *args, **kwargs)
+
+    monkeypatch.setattr(SceneEngine, "push", push)
+    threads = torch.get_num_threads()
+    try:
+        for cold_after_s, expected in ((0.0, [1, 1, 1]), (3600.0, [1, 2, 2])):
+            seen.clear()
+            daemon, _ = make_daemon(model_and_meta, torch_threads=2, cold_after_s=cold_after_s)
+            daemon.start()
+            try:
+                for k in range(3):
+                    put(daemon, "s", k)
+                status = wait_until(lambda d=daemon: settled(d, 3))
+            finally:
+                daemon.stop(2.0)
+            assert seen == expected, cold_after_s
+            assert status["ticks_cold_one_thread"] == expected.count(1)
+            assert status["torch_threads"] == 2
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_an_exception_in_a_worker_is_counted_and_the_worker_goes_on(model_and_meta, monkeypatch):
