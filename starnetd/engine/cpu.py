@@ -2,9 +2,10 @@
 how many threads a tick gets.
 
 On a CPU with AMX or AVX-512 BF16 the decoder's [rows, 64] x [64, 256] step GEMM runs about
-3.5x faster in bfloat16 than in float32 (measured on such a machine: 81 vs 286 µs at 2000
-rows; issue 16); elsewhere bfloat16 is emulated and slower. ``EngineConfig.decoder_gemm``
-"auto" picks bfloat16 only where the instructions are there.
+3.5x faster in bfloat16 than in float32 (measured on such a machine, 2 threads, 2000 rows: MKL's
+bfloat16 GEMM with a float32 product, as the native rollout runs it, 65 µs against 229; issue
+16); elsewhere bfloat16 is emulated and slower. ``EngineConfig.decoder_gemm`` "auto" picks
+bfloat16 only where the instructions are there.
 """
 
 from __future__ import annotations

@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from starnetd.engine.cpu import resolve_gemm_dtype
 from starnetd.engine.noise import decoder_latent, model_samples
+from starnetd.model import native
 from starnetd.model.fused import select_rollout
 from starnetd.research import data
 from starnetd.research.batch import SceneBatch, collate, rotation_matrices
@@ -120,17 +121,23 @@ def evaluate_windows(
 
 
 def model_predictor(
-    model, seed: int, fused: bool = True, noise: str = "gaussian", decoder_gemm: str = "float32"
+    model,
+    seed: int,
+    fused: bool = True,
+    noise: str = "gaussian",
+    decoder_gemm: str = "float32",
+    kernels=None,
 ) -> Predictor:
     """A Predictor running the model, decoding through the fused inference path unless
     ``fused=False`` (the reference step functions); noise: engine/noise.py NOISES;
-    decoder_gemm: as EngineConfig's (evaluation is float32 unless asked)."""
+    decoder_gemm: as EngineConfig's (evaluation is float32 unless asked); kernels: model/native's
+    module for the fused rollout (None: its ATen path)."""
     step_dtype = resolve_gemm_dtype(decoder_gemm)
 
     def predict(b: SceneBatch, samples: int, pred_len: int):
         z = decoder_latent(model, seed, b.agent_key, b.agent_tick, samples, noise)
         encoded = model.encode(b)
-        pred = encoded.decode(select_rollout(model, fused, step_dtype), z, pred_len)
+        pred = encoded.decode(select_rollout(model, fused, step_dtype, kernels), z, pred_len)
         if not model.cfg.hypotheses:
             return pred
         return pred, model.hypothesis_weights(encoded.enc_state[0])
@@ -243,6 +250,7 @@ def run_evaluation(
     from starnetd.model.checkpoint import load_model
     from starnetd.research.baselines import predict_baseline
 
+    kernels, precision = None, {}  # which kernels ran a lower-precision step GEMM
     root = data.resolve_data_root(data_root)
     recordings = [data.dilate(r, dilate) for r in data.load_split(root, dataset, "test")]
     windows = data.windows(
@@ -281,9 +289,19 @@ def run_evaluation(
             )
             metrics = evaluate_streaming(model, recordings, windows, cfg, progress=progress)
         else:
+            # a lower-precision step GEMM as the daemon runs it: the native rollout's where it
+            # builds (on AMX, MKL's bfloat16 GEMM with a float32 product), else ATen's
+            if decoder_gemm != "float32":
+                kernels = native.resolve("auto")
+                precision = {
+                    "decoder_kernels": "aten" if kernels is None else "native",
+                    "bfloat16_gemm": "aten" if kernels is None else kernels.bfloat16_gemm(),
+                }
             metrics = evaluate_windows(
                 windows,
-                model_predictor(model, seed, noise=noise, decoder_gemm=decoder_gemm),
+                model_predictor(
+                    model, seed, noise=noise, decoder_gemm=decoder_gemm, kernels=kernels
+                ),
                 samples,
                 pred_len,
                 progress=progress,
@@ -302,5 +320,6 @@ def run_evaluation(
         "dilate": dilate,
         "noise": noise,
         "decoder_gemm": decoder_gemm,
+        **precision,
         **metrics,
     }

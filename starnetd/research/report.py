@@ -572,7 +572,10 @@ def bfloat16_table(results: dict) -> list[str]:
         "Same models, the decoder's step GEMM in bfloat16 (the state and the nonlinearities "
         'stay float32). The daemon\'s `decoder_gemm = "auto"` uses it only on a CPU with AMX '
         "or AVX-512 BF16, where that GEMM is about 3.5x faster; elsewhere bfloat16 is "
-        "emulated (slower) but computes the same numbers, so this table can be made anywhere.",
+        "emulated (slower) but computes the same numbers, so this table can be made anywhere. "
+        "The bfloat16 row runs the rollout as the daemon does: through the native kernels "
+        "where they build (MKL's bfloat16 GEMM, its product kept in float32, where torch has "
+        "it), else ATen's bfloat16 GEMM, its product rounded to bfloat16.",
         "",
         "| step GEMM | " + " | ".join(data.DATASETS) + " | average |",
         "|---|" + "---|" * (len(data.DATASETS) + 1),
@@ -591,7 +594,17 @@ def bfloat16_table(results: dict) -> list[str]:
             )
             for m in ("ade", "fde")
         )
-        out += ["", f"Five-set average moved by at most {worst:.4f} m (ADE or FDE)."]
+        ran = sorted(
+            {
+                f"{r.get('decoder_kernels', 'aten')} / {r.get('bfloat16_gemm', 'aten')}"
+                for r in rows["bfloat16"]
+            }
+        )
+        out += [
+            "",
+            f"Five-set average moved by at most {worst:.4f} m (ADE or FDE). The bfloat16 row's "
+            f"kernels / bfloat16 GEMM: {', '.join(ran)}.",
+        ]
     out += [
         "",
         "Commands: `" + command("starnet", "<set>", 12, decoder_gemm="bfloat16") + "`.",
