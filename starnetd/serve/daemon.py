@@ -159,6 +159,15 @@ class Frame(NamedTuple):
 STAGES = ("callback", "inbox", "decode", "tick", "encode", "publish", "total")
 
 
+def _keep_awake_kernel(daemon: Daemon):
+    """The native kernels' keep_awake where keep-warm applies (DaemonConfig.keep_warm_s: more
+    than one torch thread, kernels that build), else None."""
+    if daemon.cfg.torch_threads < 2 or not daemon.cfg.keep_warm_s:
+        return None
+    kernels = native.resolve(daemon.engine_cfg.decoder_kernels)
+    return None if kernels is None else kernels.keep_awake
+
+
 def tick_threads(cfg: DaemonConfig, tracks: int, idle_s: float) -> int:
     """Intra-op threads for a worker's tick of ``tracks`` detections, ``idle_s`` after its last
     tick ended: every one of torch_threads, but one for a small tick of a worker that was idle
@@ -275,6 +284,11 @@ class _SceneWorker:
         self._part_at = 0.0
         self.progress_at = time.monotonic()
         self._ticked_at = -math.inf  # when this worker's last tick ended (tick_threads)
+        # large scenes (cold_one_thread_below tracks or more): their last frame's arrival and
+        # their frames' mean interval, monotonic s (keep-warm)
+        self._large_arrivals: dict[str, tuple[float, float | None]] = {}
+        self._warm_window_of: float | None = None  # the due time of the window being kept
+        self._keep_awake = _keep_awake_kernel(daemon)
         self.busy = False
         self.failures_in_a_row = 0
         self.part = self._make_part()
@@ -301,7 +315,7 @@ class _SceneWorker:
                 self.progress_at = time.monotonic()
 
     def _step(self) -> None:
-        item = self.inbox.get(0.1)
+        item = self._next_frame()
         refused = sum(self.inbox.refused.values())
         if refused > self._refusals_logged:
             self._log(
@@ -320,6 +334,41 @@ class _SceneWorker:
             self._forget_idle_scenes(now)
             self._next_idle_check = now + self._idle_every_s
         self._refresh_part(force=item is None)
+
+    def _next_frame(self):
+        """Inbox.get, but from keep_warm_s before a large scene's next frame is due until
+        keep_warm_s after: waiting there keeps the threads' cores awake (DaemonConfig)."""
+        lead = self.daemon.cfg.keep_warm_s
+        due = self._next_due() if lead and self._keep_awake is not None else None
+        now = time.monotonic()
+        if due is None or now >= due + lead:
+            return self.inbox.get(0.1)
+        if now < due - lead:
+            return self.inbox.get(min(0.1, due - lead - now))
+        if self._warm_window_of != due:
+            self._warm_window_of = due
+            self.counters["keep_warm_windows"] += 1
+        while time.monotonic() < due + lead and not self.daemon.stopping.is_set():
+            item = self.inbox.get(0)
+            if item is not None:
+                return item
+            self._keep_awake(200)  # µs, the GIL released: a frame put meanwhile waits no longer
+        return None
+
+    def _next_due(self) -> float | None:
+        """When the earliest next frame of this worker's large scenes is due (monotonic s)."""
+        due = [last + every for last, every in self._large_arrivals.values() if every]
+        return min(due) if due else None
+
+    def _note_arrival(self, scene: str, tracks: int, arrived_s: float) -> None:
+        if tracks < self.daemon.cfg.cold_one_thread_below:
+            self._large_arrivals.pop(scene, None)
+            return
+        last, every = self._large_arrivals.get(scene, (None, None))
+        gap = None if last is None else arrived_s - last
+        if gap is not None and gap > 0:
+            every = gap if every is None else 0.8 * every + 0.2 * gap
+        self._large_arrivals[scene] = (arrived_s, every)
 
     def _handle(self, frame: Frame, newer_waiting: bool) -> None:
         daemon, scene = self.daemon, frame.scene
@@ -380,6 +429,8 @@ class _SceneWorker:
             )
         self.engines.move_to_end(scene)
         self._last_frame_at[scene] = time.monotonic()
+        if daemon.cfg.torch_threads > 1:
+            self._note_arrival(scene, len(det.ids), frame.arrived_ns / 1e9)
         encode_ns, publish_ns = self._publish(scene, result.predictions, det, frame.arrived_ns)
         if result.predictions:
             self._time_stages(clock, encode_ns, publish_ns)
@@ -548,6 +599,7 @@ class _SceneWorker:
     def _forget(self, scene: str) -> None:
         self._retired.update(self.engines.pop(scene).counters)
         self._last_frame_at.pop(scene)
+        self._large_arrivals.pop(scene, None)
         self._to_announce.discard(scene)
         self._handing_over.pop(scene, None)
         self.daemon.latest.pop(scene, None)
@@ -890,6 +942,8 @@ class Daemon:
             "torch_threads": self.cfg.torch_threads,
             # ticks a worker ran on one thread because it had been idle (tick_threads)
             "ticks_cold_one_thread": counters["ticks_cold_one_thread"],
+            # waits before a large scene's next frame spent keeping the cores awake
+            "keep_warm_windows": counters["keep_warm_windows"],
             "lossless": self.cfg.lossless,
             "frames_received": arrived,
             "frames_accepted": counters["accepted"],

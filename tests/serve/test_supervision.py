@@ -174,6 +174,57 @@ def test_a_small_tick_of_an_idle_worker_runs_on_one_thread_a_busy_workers_on_all
         torch.set_num_threads(threads)
 
 
+def test_a_worker_expects_a_large_scenes_next_frame_at_its_mean_interval(model_and_meta):
+    """keep-warm's clock: arrival times (monotonic s) of a large scene's frames -> when the
+    next is due; a scene that shrinks below cold_one_thread_below is no longer waited for."""
+    daemon, _ = make_daemon(model_and_meta, torch_threads=2, cold_one_thread_below=100)
+    worker = daemon.workers[0]
+    worker._note_arrival("s", 200, 10.0)
+    assert worker._next_due() is None  # one frame: no interval yet
+    worker._note_arrival("s", 200, 10.4)
+    assert worker._next_due() == pytest.approx(10.8)
+    worker._note_arrival("s", 200, 11.0)  # interval 0.8 x 0.4 + 0.2 x 0.6
+    assert worker._next_due() == pytest.approx(11.0 + 0.44)
+    worker._note_arrival("t", 150, 11.0)
+    worker._note_arrival("t", 150, 11.1)
+    assert worker._next_due() == pytest.approx(11.2)  # the earliest of the large scenes
+    worker._note_arrival("t", 99, 11.15)
+    assert worker._next_due() == pytest.approx(11.44)
+
+
+@pytest.mark.parametrize(
+    "cfg, windows",
+    [
+        ({"torch_threads": 2, "keep_warm_s": 0.3}, True),
+        ({"torch_threads": 2, "keep_warm_s": 0.0}, False),
+        ({"torch_threads": 1, "keep_warm_s": 0.3}, False),
+    ],
+)
+def test_an_idle_worker_keeps_its_cores_awake_before_a_large_scenes_next_frame(
+    model_and_meta, native_kernels, cfg, windows
+):
+    """Two frames of a "large" scene (cold_one_thread_below = 1) a moment apart: the next is
+    due at once, so the worker enters a keep-warm window (it keeps the cores awake for up to
+    keep_warm_s past the due time, then waits as before); a frame put after is handled. Off
+    with keep_warm_s = 0 or one torch thread."""
+    threads = torch.get_num_threads()
+    daemon, _ = make_daemon(model_and_meta, cold_one_thread_below=1, **cfg)
+    daemon.start()
+    try:
+        put(daemon, "s", 0)
+        put(daemon, "s", 1)
+        wait_until(lambda: settled(daemon, 2))
+        if windows:
+            wait_until(lambda: daemon.status()["keep_warm_windows"] >= 1, what="no window")
+        put(daemon, "s", 2)
+        status = wait_until(lambda: settled(daemon, 3))
+    finally:
+        daemon.stop(2.0)
+        torch.set_num_threads(threads)
+    assert status["frames_accepted"] == 3 and status["internal_errors"] == 0, status
+    assert (status["keep_warm_windows"] > 0) == windows, status["keep_warm_windows"]
+
+
 def test_an_exception_in_a_worker_is_counted_and_the_worker_goes_on(model_and_meta, monkeypatch):
     daemon, transport = make_daemon(model_and_meta)
     real_push = SceneEngine.push

@@ -25,6 +25,7 @@
 
 #include <algorithm>
 #include <atomic>
+#include <chrono>
 #include <cmath>
 #include <tuple>
 #include <cstdint>
@@ -1168,12 +1169,31 @@ torch::Tensor keyed_normal(uint64_t seed, const torch::Tensor& keys, const torch
   return out;
 }
 
+// Empty parallel regions on the calling thread's OpenMP team for `us` microseconds; -> how
+// many. Between regions the team's threads spin rather than sleep, so that their cores are
+// awake when the next tick forks (serve/daemon.py's keep-warm: on a VM, waking a core that has
+// slept for a frame's interval took 7-11 ms).
+int64_t keep_awake(int64_t us) {
+  const auto end = std::chrono::steady_clock::now() + std::chrono::microseconds(us);
+  const int threads = omp_get_max_threads();
+  int64_t regions = 0;
+  std::atomic<int64_t> joined{0};  // each thread's arrival: the region is not elided
+  do {
+#pragma omp parallel num_threads(threads)
+    joined.fetch_add(1, std::memory_order_relaxed);
+    ++regions;
+  } while (std::chrono::steady_clock::now() < end);
+  return joined.load() / std::max<int64_t>(regions, 1) == threads ? regions : -regions;
+}
+
 }  // namespace
 
 // Every entry point releases the GIL: ATen needs none, and the daemon's other workers, Zenoh's
 // callbacks and status queries run Python beside a rollout (torch's own ops release it too).
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   using release_gil = py::call_guard<py::gil_scoped_release>;
+  m.def("keep_awake", &keep_awake, release_gil(),
+        "empty parallel regions for us microseconds: the team's cores stay awake");
   m.def("openmp_threads", &omp_get_max_threads,
         "the OpenMP runtime's thread count, as the kernels see it (torch's, if it is torch's)");
   m.def("gemm", &gemm, release_gil(), "out = base + a b (float32, small shapes)");
