@@ -572,12 +572,14 @@ class DaemonConfig:
     cold_after_s: float = _range(0.05, min=0)
     cold_one_thread_below: int = _range(100, min=0)
     # With torch_threads > 1 and native kernels: from keep_warm_s before the next frame of a
-    # scene of cold_one_thread_below tracks or more is due (its frames' mean interval after
-    # the last) until keep_warm_s after, an idle worker keeps its threads' cores awake (empty
-    # parallel regions, both cores busy meanwhile) instead of letting them sleep. Measured,
-    # models/best.pt, 100 tracks at 2.5 Hz, 2 threads: 13 ms a tick against 22 (9.5 back to
-    # back). 0 turns this off.
+    # scene of keep_warm_tracks tracks or more is due (its frames' mean interval after the
+    # last; scenes faster than every 4 keep_warm_s are left out) until keep_warm_s after, an
+    # idle worker keeps its threads' cores awake (empty parallel regions, both cores busy
+    # meanwhile) instead of letting them sleep. Measured, models/best.pt, 100 tracks at 2.5 Hz,
+    # 2 threads, through the daemon: the tick 14 ms against 24 (7.4 back to back). 0 turns
+    # this off.
     keep_warm_s: float = _range(0.015, min=0)
+    keep_warm_tracks: int = _range(100, min=1)
     # Prediction tiers offered, each on its own key; a tier is encoded only on ticks when
     # someone subscribes to it (publisher matching status). Queries answer from any tier.
     tiers: tuple[str, ...] = PREDICTION_TIERS

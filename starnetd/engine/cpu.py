@@ -60,18 +60,20 @@ def resolve_gemm_dtype(name: str, info: dict | None = None) -> torch.dtype:
 
 
 @contextlib.contextmanager
-def intra_op_threads(threads: int):
-    """The body's torch ops and native kernels on ``threads`` intra-op threads, restored after.
+def intra_op_threads(threads: int, after: int | None = None):
+    """The body's torch ops and native kernels on ``threads`` intra-op threads, then ``after``
+    (default: the count before).
 
-    torch.set_num_threads: OpenMP's thread count is the calling thread's own (a daemon worker
-    changes its own ticks'), MKL's is the process's (another worker's GEMMs in the meantime
-    use it too: slower or faster, never different numbers)."""
+    torch.set_num_threads sets the calling thread's OpenMP and MKL counts (its own: a daemon
+    worker changes only its own ticks'), and also torch's process default, which a thread
+    reads once, at its first parallel op: a worker sets its own count when it starts."""
     before = torch.get_num_threads()
-    if threads == before:
+    restore = before if after is None else after
+    if threads == before == restore:
         yield
         return
     torch.set_num_threads(threads)
     try:
         yield
     finally:
-        torch.set_num_threads(before)
+        torch.set_num_threads(restore)

@@ -291,7 +291,7 @@ def run_evaluation(
         else:
             # a lower-precision step GEMM as the daemon runs it: the native rollout's where it
             # builds (on AMX, MKL's bfloat16 GEMM with a float32 product), else ATen's
-            if decoder_gemm != "float32":
+            if resolve_gemm_dtype(decoder_gemm) != torch.float32:
                 kernels = native.resolve("auto")
                 precision = {
                     "decoder_kernels": "aten" if kernels is None else "native",

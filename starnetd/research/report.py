@@ -572,10 +572,11 @@ def bfloat16_table(results: dict) -> list[str]:
         "Same models, the decoder's step GEMM in bfloat16 (the state and the nonlinearities "
         'stay float32). The daemon\'s `decoder_gemm = "auto"` uses it only on a CPU with AMX '
         "or AVX-512 BF16, where that GEMM is about 3.5x faster; elsewhere bfloat16 is "
-        "emulated (slower) but computes the same numbers, so this table can be made anywhere. "
-        "The bfloat16 row runs the rollout as the daemon does: through the native kernels "
-        "where they build (MKL's bfloat16 GEMM, its product kept in float32, where torch has "
-        "it), else ATen's bfloat16 GEMM, its product rounded to bfloat16.",
+        "emulated (slower) with the same roundings, so this table can be made anywhere. The "
+        "bfloat16 row runs the rollout as the daemon does: through the native kernels where "
+        "they build (MKL's bfloat16 GEMM, its product kept in float32, where torch has it), "
+        "else ATen's bfloat16 GEMM, its product rounded to bfloat16 (the two differ by "
+        "tenths of a millimetre; the line under the table says which ran).",
         "",
         "| step GEMM | " + " | ".join(data.DATASETS) + " | average |",
         "|---|" + "---|" * (len(data.DATASETS) + 1),

@@ -159,6 +159,10 @@ class Frame(NamedTuple):
 STAGES = ("callback", "inbox", "decode", "tick", "encode", "publish", "total")
 
 
+# a keep-warm wait returns to the worker's loop this often (its housekeeping, the stop)
+KEEP_WARM_SLICE_S = 0.005
+
+
 def _keep_awake_kernel(daemon: Daemon):
     """The native kernels' keep_awake where keep-warm applies (DaemonConfig.keep_warm_s: more
     than one torch thread, kernels that build), else None."""
@@ -288,6 +292,7 @@ class _SceneWorker:
         # their frames' mean interval, monotonic s (keep-warm)
         self._large_arrivals: dict[str, tuple[float, float | None]] = {}
         self._warm_window_of: float | None = None  # the due time of the window being kept
+        self._warming = False  # the last wait was a keep-warm slice (not an idle one)
         self._keep_awake = _keep_awake_kernel(daemon)
         self.busy = False
         self.failures_in_a_row = 0
@@ -297,6 +302,9 @@ class _SceneWorker:
         )
 
     def _work(self) -> None:
+        # this thread's own intra-op count, set before any tick reads it: a new thread starts
+        # from torch's process default, which another worker's intra_op_threads may hold at 1
+        torch.set_num_threads(self.daemon.cfg.torch_threads)
         while not self.daemon.stopping.is_set():
             try:
                 self._step()
@@ -333,35 +341,47 @@ class _SceneWorker:
         if now >= self._next_idle_check:  # on a timer, whatever the load
             self._forget_idle_scenes(now)
             self._next_idle_check = now + self._idle_every_s
-        self._refresh_part(force=item is None)
+        self._refresh_part(force=item is None and not self._warming)
 
     def _next_frame(self):
         """Inbox.get, but from keep_warm_s before a large scene's next frame is due until
-        keep_warm_s after: waiting there keeps the threads' cores awake (DaemonConfig)."""
+        keep_warm_s after: waiting there keeps the threads' cores awake (DaemonConfig), in
+        slices of a few ms so that the worker's housekeeping runs between them."""
+        self._warming = False
         lead = self.daemon.cfg.keep_warm_s
-        due = self._next_due() if lead and self._keep_awake is not None else None
         now = time.monotonic()
-        if due is None or now >= due + lead:
+        due = self._next_due(now) if lead and self._keep_awake is not None else None
+        if due is None:
             return self.inbox.get(0.1)
         if now < due - lead:
             return self.inbox.get(min(0.1, due - lead - now))
         if self._warm_window_of != due:
             self._warm_window_of = due
             self.counters["keep_warm_windows"] += 1
-        while time.monotonic() < due + lead and not self.daemon.stopping.is_set():
+        self._warming = True
+        until = min(due + lead, now + KEEP_WARM_SLICE_S)
+        while time.monotonic() < until and not self.daemon.stopping.is_set():
             item = self.inbox.get(0)
             if item is not None:
                 return item
             self._keep_awake(200)  # µs, the GIL released: a frame put meanwhile waits no longer
         return None
 
-    def _next_due(self) -> float | None:
-        """When the earliest next frame of this worker's large scenes is due (monotonic s)."""
-        due = [last + every for last, every in self._large_arrivals.values() if every]
+    def _next_due(self, now: float) -> float | None:
+        """When the earliest next frame of this worker's large scenes is due (monotonic s),
+        of those whose keep-warm window has not passed (a late or stopped scene does not hold
+        the others' back) and whose frames come no faster than every 4 keep_warm_s (faster,
+        the window would be most of the interval: both cores busy for good)."""
+        lead = self.daemon.cfg.keep_warm_s
+        due = [
+            last + every
+            for last, every in self._large_arrivals.values()
+            if every and every >= 4 * lead and last + every + lead > now
+        ]
         return min(due) if due else None
 
     def _note_arrival(self, scene: str, tracks: int, arrived_s: float) -> None:
-        if tracks < self.daemon.cfg.cold_one_thread_below:
+        if tracks < self.daemon.cfg.keep_warm_tracks:
             self._large_arrivals.pop(scene, None)
             return
         last, every = self._large_arrivals.get(scene, (None, None))
@@ -407,7 +427,7 @@ class _SceneWorker:
         threads = tick_threads(daemon.cfg, len(det.ids), time.monotonic() - self._ticked_at)
         if threads < daemon.cfg.torch_threads:
             self.counters["ticks_cold_one_thread"] += 1
-        with intra_op_threads(threads):
+        with intra_op_threads(threads, after=daemon.cfg.torch_threads):
             result = engine.push(det.stamp_s, det.tracks(), decode=decode)
         clock.append(time.monotonic_ns())
         self._ticked_at = time.monotonic()

@@ -179,6 +179,7 @@ def int8_step_gemm_us(cfg: ModelConfig, rows: int = 2000) -> dict:
     kernels = native.resolve("auto")
     if kernels is not None and kernels.bfloat16_gemm() == "mkl":
         # the native rollout's: a float32 product, which its activation adds to base
+        h_low.copy_(h)
         figures["bfloat16_mkl_us"] = _median_us(lambda: kernels.bfloat16_mm(out, h_low, w_low))
     return {
         "rows": rows,

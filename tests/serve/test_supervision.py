@@ -176,44 +176,58 @@ def test_a_small_tick_of_an_idle_worker_runs_on_one_thread_a_busy_workers_on_all
 
 def test_a_worker_expects_a_large_scenes_next_frame_at_its_mean_interval(model_and_meta):
     """keep-warm's clock: arrival times (monotonic s) of a large scene's frames -> when the
-    next is due; a scene that shrinks below cold_one_thread_below is no longer waited for."""
-    daemon, _ = make_daemon(model_and_meta, torch_threads=2, cold_one_thread_below=100)
+    next is due; a scene that shrinks below keep_warm_tracks is no longer waited for."""
+    daemon, _ = make_daemon(model_and_meta, torch_threads=2, keep_warm_tracks=100)
     worker = daemon.workers[0]
+    lead = daemon.cfg.keep_warm_s
+    assert lead == 0.015
     worker._note_arrival("s", 200, 10.0)
-    assert worker._next_due() is None  # one frame: no interval yet
+    assert worker._next_due(10.0) is None  # one frame: no interval yet
     worker._note_arrival("s", 200, 10.4)
-    assert worker._next_due() == pytest.approx(10.8)
+    assert worker._next_due(10.4) == pytest.approx(10.8)
     worker._note_arrival("s", 200, 11.0)  # interval 0.8 x 0.4 + 0.2 x 0.6
-    assert worker._next_due() == pytest.approx(11.0 + 0.44)
+    assert worker._next_due(11.0) == pytest.approx(11.0 + 0.44)
     worker._note_arrival("t", 150, 11.0)
     worker._note_arrival("t", 150, 11.1)
-    assert worker._next_due() == pytest.approx(11.2)  # the earliest of the large scenes
-    worker._note_arrival("t", 99, 11.15)
-    assert worker._next_due() == pytest.approx(11.44)
+    assert worker._next_due(11.1) == pytest.approx(11.2)  # the earliest of the large scenes
+    worker._note_arrival("t", 99, 11.15)  # below keep_warm_tracks: no longer waited for
+    assert worker._next_due(11.0) == pytest.approx(11.44)
+    # a scene whose frame is late past its window holds the others' back no longer
+    worker._note_arrival("u", 150, 10.0)
+    worker._note_arrival("u", 150, 11.0)
+    assert worker._next_due(11.3) == pytest.approx(11.44)  # u's 12.0 is later
+    assert worker._next_due(11.46) == pytest.approx(12.0)  # s's window (to 11.455) passed
+    assert worker._next_due(12.1) is None
+    # frames faster than every 4 keep_warm_s: the window would be most of the interval
+    worker._note_arrival("fast", 150, 20.0)
+    worker._note_arrival("fast", 150, 20.05)
+    assert worker._next_due(20.05) is None
 
 
 @pytest.mark.parametrize(
     "cfg, windows",
     [
-        ({"torch_threads": 2, "keep_warm_s": 0.3}, True),
+        ({"torch_threads": 2, "keep_warm_s": 30.0}, True),
         ({"torch_threads": 2, "keep_warm_s": 0.0}, False),
-        ({"torch_threads": 1, "keep_warm_s": 0.3}, False),
+        ({"torch_threads": 1, "keep_warm_s": 30.0}, False),
     ],
 )
 def test_an_idle_worker_keeps_its_cores_awake_before_a_large_scenes_next_frame(
     model_and_meta, native_kernels, cfg, windows
 ):
-    """Two frames of a "large" scene (cold_one_thread_below = 1) a moment apart: the next is
-    due at once, so the worker enters a keep-warm window (it keeps the cores awake for up to
-    keep_warm_s past the due time, then waits as before); a frame put after is handled. Off
-    with keep_warm_s = 0 or one torch thread."""
+    """A "large" scene (keep_warm_tracks = 1) whose next frame is due now (its clock set as
+    _note_arrival would after frames every 120 s, the last 90 s ago; the clock itself is the
+    test above): the worker waits in a keep-warm window of +- 30 s, whatever the machine's
+    speed, in slices between which its status stays current; a frame put then is handled,
+    and the stop ends the window. Off with keep_warm_s = 0 or one torch thread."""
     threads = torch.get_num_threads()
-    daemon, _ = make_daemon(model_and_meta, cold_one_thread_below=1, **cfg)
+    daemon, _ = make_daemon(model_and_meta, keep_warm_tracks=1, **cfg)
     daemon.start()
     try:
         put(daemon, "s", 0)
         put(daemon, "s", 1)
         wait_until(lambda: settled(daemon, 2))
+        daemon.workers[0]._large_arrivals["s"] = (time.monotonic() - 90.0, 120.0)
         if windows:
             wait_until(lambda: daemon.status()["keep_warm_windows"] >= 1, what="no window")
         put(daemon, "s", 2)

@@ -613,8 +613,12 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
   torch::Tensor xh_low, gates_low;
   if (step_low) {
     TORCH_CHECK(step_low->is_contiguous() && step_low->size(0) == xh.size(1) &&
-                    step_low->size(1) == gates.size(1),
-                "decode: step_low ", step_low->sizes(), ", xh ", xh.sizes());
+                    step_low->size(1) == gates.size(1) && xh.size(1) == hd,
+                "decode: step_low ", step_low->sizes(), ", xh ", xh.sizes(),
+                " (a low-precision step GEMM multiplies h alone)");
+    TORCH_CHECK(!low_gemm || step_low->scalar_type() == at::kBFloat16,
+                "decode: MKL's low-precision step GEMM is bfloat16's, step_low is ",
+                step_low->scalar_type());
     xh_low = at::empty({xh.size(0), xh.size(1)}, step_low->options());
     if (!low_gemm) gates_low = at::empty_like(gates, step_low->options());
   }
