@@ -19,6 +19,7 @@ from starnetd.serve.daemon import Daemon
 from starnetd.serve.transport import DaemonTransport
 from starnetd.tools.loopback import loopback_endpoint
 from starnetd.tools.sim import Crowd, SimConfig
+from starnetd.wire.messages import decode_predictions
 
 MODEL = "models/starnet-zara1.pt"
 SCENES = [f"peers/plaza{i}" for i in range(6)]
@@ -47,7 +48,12 @@ def test_peers_share_the_scenes_take_them_on_join_and_hand_them_over_on_stop():
     lock = threading.Lock()
     client = Client(zenoh_config=ZenohConfig(mode="peer", connect=(ep1,)))
 
-    def on_prediction(p) -> None:
+    def on_sample(key: str, payload: bytes) -> None:
+        # every sample, on Zenoh's thread (a tap): the queue behind a subscription's callback
+        # keeps a scene's latest message only, so a newcomer's caught-up tick and the next
+        # one, published ms apart, could reach a callback as one (seen: tick 50 of a moved
+        # scene "missing" in 3 runs of 8). Decoding a summary here is tens of µs.
+        p = decode_predictions(payload)
         with lock:
             got[(p.scene, p.tick)].add(p.instance)
 
@@ -65,7 +71,7 @@ def test_peers_share_the_scenes_take_them_on_join_and_hand_them_over_on_stop():
 
     feeder = threading.Thread(target=stream, daemon=True)
     try:
-        client.subscribe("peers/**", tier="summary", callback=on_prediction)
+        client.subscribe("peers/**", tier="summary", tap=on_sample)
         feeder.start()
 
         def ticks_of(scene: str) -> list[int]:
