@@ -288,7 +288,7 @@ class _SceneWorker:
         self._part_at = 0.0
         self.progress_at = time.monotonic()
         self._ticked_at = -math.inf  # when this worker's last tick ended (tick_threads)
-        # large scenes (cold_one_thread_below tracks or more): their last frame's arrival and
+        # large scenes (keep_warm_tracks tracks or more): their last frame's arrival and
         # their frames' mean interval, monotonic s (keep-warm)
         self._large_arrivals: dict[str, tuple[float, float | None]] = {}
         self._warm_window_of: float | None = None  # the due time of the window being kept

@@ -100,6 +100,9 @@ class SoakConfig:
     chunk_s: float = 0.05  # the daemon's work queued from the hostile publisher, seconds
     warmup_fraction: float = 0.1
     drain_timeout_s: float = 60.0  # for the daemon to process what it was sent
+    # the good scene streams on after the hostile messages until it has sent this many frames:
+    # a fast CPU got through 20,000 of them within 7 good frames (2.8 s), too few ticks to judge
+    min_good_frames: int = 0
 
 
 def daemon_toml() -> str:
@@ -798,6 +801,10 @@ def _soak(cfg, daemon, good_session, hostile_session, good, budget, progress) ->
             if budget.claimed >= next_report * cfg.messages:
                 progress(f"{budget.claimed} / {cfg.messages} hostile messages sent")
                 next_report += 0.1
+        deadline = time.monotonic() + cfg.min_good_frames * cfg.good_frame_s + 30.0
+        while good.frames < cfg.min_good_frames and time.monotonic() < deadline:
+            if good.stop.wait(cfg.good_frame_s / 4):
+                break
         good.stop.set()
         good.thread.join(30)
         good.wait_last(10.0)

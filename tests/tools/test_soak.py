@@ -11,7 +11,9 @@ pytestmark = pytest.mark.slow
 
 
 def test_a_short_soak_keeps_the_daemon_alive_and_accounts_for_every_message():
-    r = run_soak(SoakConfig(messages=20_000, seed=0), progress=lambda msg: None)
+    # at least 25 good frames whatever the machine's speed (an AMX machine sent the 20,000
+    # hostile messages within 7), the last of them after the hostile messages
+    r = run_soak(SoakConfig(messages=20_000, seed=0, min_good_frames=25), progress=lambda m: None)
     shown = ("died", "daemon_exceptions", "rejected", "good_ticks_missed")
     diagnosis = {k: r.get(k) for k in shown}
 
@@ -24,7 +26,7 @@ def test_a_short_soak_keeps_the_daemon_alive_and_accounts_for_every_message():
     assert r["accepted"] + r["rejected_total"] == r["messages"], diagnosis
     assert r["accepted"] > r["good_frames"] and len(r["rejected"]) >= 8, diagnosis
 
-    # A run this short has 20-100 good ticks, so 99 % would mean none missed. The daemon
+    # A run this short has 25-100 good ticks, so 99 % would mean none missed. The daemon
     # misses one by design when a frame waits longer than a tick (0.4 s) behind others: it
     # then predicts the newer frame. A stall that long happens on a loaded 2-core CI box with
     # the pacing's backlog of ~50 ms, rarely; so one missed tick is allowed, 1 % beyond 100.
