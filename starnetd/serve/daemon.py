@@ -350,7 +350,7 @@ class _SceneWorker:
         self._warming = False
         lead = self.daemon.cfg.keep_warm_s
         now = time.monotonic()
-        due = self._next_due(now) if lead and self._keep_awake is not None else None
+        due = self._next_due(now) if self._keep_awake is not None else None
         if due is None:
             return self.inbox.get(0.1)
         if now < due - lead:
@@ -449,7 +449,7 @@ class _SceneWorker:
             )
         self.engines.move_to_end(scene)
         self._last_frame_at[scene] = time.monotonic()
-        if daemon.cfg.torch_threads > 1:
+        if self._keep_awake is not None:  # keep-warm applies (_keep_awake_kernel)
             self._note_arrival(scene, len(det.ids), frame.arrived_ns / 1e9)
         encode_ns, publish_ns = self._publish(scene, result.predictions, det, frame.arrived_ns)
         if result.predictions:

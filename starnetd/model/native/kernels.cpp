@@ -118,6 +118,15 @@ Bf16GemmF32 bf16_gemm() { return prefer_mkl_bf16.load() ? mkl_bf16_gemm() : null
 
 std::string bfloat16_gemm_name() { return bf16_gemm() ? "mkl" : "aten"; }
 
+// c [M, N] (row stride ldc) = a [M, K] b [K, N] in float32, a and b contiguous bfloat16 bits:
+// the one way the kernels call `fn` (beta 0: c is written, not read)
+void bf16_mm_into(Bf16GemmF32 fn, int64_t m, int64_t n, int64_t k, const uint16_t* a,
+                  const uint16_t* b, float* c, int64_t ldc) {
+  fn(kCblasRowMajor, kCblasNoTrans, kCblasNoTrans, static_cast<int>(m), static_cast<int>(n),
+     static_cast<int>(k), 1.0f, a, static_cast<int>(k), b, static_cast<int>(n), 0.0f, c,
+     static_cast<int>(ldc));
+}
+
 void use_bfloat16_gemm(const std::string& name) {
   TORCH_CHECK(name == "mkl" || name == "aten", "use_bfloat16_gemm: 'mkl' or 'aten', got ", name);
   TORCH_CHECK(name == "aten" || mkl_bf16_gemm(),
@@ -257,11 +266,10 @@ void bfloat16_mm(torch::Tensor out, const torch::Tensor& a, const torch::Tensor&
               "bfloat16_mm: a ", a.sizes(), ", b ", b.sizes(), ", out ", out.sizes());
   const Bf16GemmF32 fn = bf16_gemm();
   TORCH_CHECK(fn, "bfloat16_mm: this torch has no MKL bfloat16 GEMM (or it is switched off)");
-  fn(kCblasRowMajor, kCblasNoTrans, kCblasNoTrans, static_cast<int>(a.size(0)),
-     static_cast<int>(b.size(1)), static_cast<int>(a.size(1)), 1.0f,
-     reinterpret_cast<const uint16_t*>(a.data_ptr()), static_cast<int>(a.size(1)),
-     reinterpret_cast<const uint16_t*>(b.data_ptr()), static_cast<int>(b.size(1)), 0.0f,
-     out.data_ptr<float>(), static_cast<int>(out.size(1)));
+  bf16_mm_into(fn, a.size(0), b.size(1), a.size(1),
+               reinterpret_cast<const uint16_t*>(a.data_ptr()),
+               reinterpret_cast<const uint16_t*>(b.data_ptr()), out.data_ptr<float>(),
+               out.size(1));
 }
 
 // An LSTM cell's step after its GEMM over raw rows: gates [R, 4H] (i, f, o, g: the fused
@@ -636,11 +644,9 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
     const bool last = j + 1 == steps;
     if (j > 0) {
       if (low_gemm) {  // gates = h_low step_low in float32; base is added as they activate
-        low_gemm(kCblasRowMajor, kCblasNoTrans, kCblasNoTrans, static_cast<int>(rows),
-                 static_cast<int>(gates.size(1)), static_cast<int>(hd), 1.0f, low_p,
-                 static_cast<int>(hd), reinterpret_cast<const uint16_t*>(step_low->data_ptr()),
-                 static_cast<int>(gates.size(1)), 0.0f, gates.data_ptr<float>(),
-                 static_cast<int>(gates.stride(0)));
+        bf16_mm_into(low_gemm, rows, gates.size(1), hd, low_p,
+                     reinterpret_cast<const uint16_t*>(step_low->data_ptr()),
+                     gates.data_ptr<float>(), gates.stride(0));
       } else if (step_low) {  // ATen's: operand and product in low precision, widened as added
         xh_low.copy_(xh);
         at::mm_out(gates_low, xh_low, *step_low);
