@@ -409,6 +409,16 @@ def report(results, out, data_root, rerun, threads, columns, datasets) -> None:
     help="Only the per-tick cost of these checkpoints side by side (give two or more, the "
     "reference first; with --write: README.md's checkpoints table alone).",
 )
+@click.option(
+    "--setting",
+    "settings",
+    multiple=True,
+    help="Only the end to end of one scene through the daemon, once per setting (a top-level "
+    'line of its TOML config, "helpers_sched_idle = false"; "" for the defaults), the settings '
+    "taking turns --runs times.",
+)
+@click.option("--tracks", default=100, show_default=True, type=click.IntRange(1))
+@click.option("--runs", default=3, show_default=True, type=click.IntRange(1))
 def bench(
     quick,
     threads,
@@ -419,6 +429,9 @@ def bench(
     dashboard_only,
     fleet_only,
     checkpoints,
+    settings,
+    tracks,
+    runs,
 ) -> None:
     """Per-tick cost vs this machine's compute floor and a pairwise baseline; Zenoh latency."""
     from starnetd.research.docs import replace_block
@@ -441,6 +454,19 @@ def bench(
             )
         click.echo(json.dumps(figures) if as_json else render(figures))
 
+    if settings:
+        from starnetd.engine.cpu import cpu_info
+        from starnetd.tools.bench import cpu_line
+        from starnetd.tools.bench_zenoh import format_settings_e2e, settings_e2e
+
+        rows = settings_e2e(settings, threads, tracks, runs, ticks=30 if quick else 100)
+        info = cpu_info()
+        if as_json:
+            click.echo(json.dumps({"cpu": info, "threads": threads, "runs": rows}))
+        else:
+            click.echo(f"{cpu_line(info)}; {threads} torch threads, {tracks} tracks at 2.5 Hz\n")
+            click.echo(format_settings_e2e(rows))
+        return
     if checkpoints:
         from starnetd.tools.bench import checkpoint_figures, format_checkpoints
 

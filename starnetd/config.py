@@ -580,6 +580,14 @@ class DaemonConfig:
     # this off.
     keep_warm_s: float = _range(0.015, min=0)
     keep_warm_tracks: int = _range(100, min=1)
+    # With torch_threads > 1 and native kernels: between a worker's ticks, its OpenMP helper
+    # threads run at SCHED_IDLE (their ticks at the normal policy), so that Zenoh's threads take
+    # a core that a helper spins on after a tick (libgomp's spin) or during keep-warm at once,
+    # not after the scheduler's slice. Needs the right to set a thread back (RLIMIT_NICE >= 20
+    # or CAP_SYS_NICE; status says whether it applies). Measured, models/best.pt, 100 tracks at
+    # 2.5 Hz, 2 threads, through the daemon (three runs each): end to end p50 15.3-17.8 ms
+    # against 19.2-20.9, the inbox's p99 0.5-3.8 ms against 1.5-6.2.
+    helpers_sched_idle: bool = True
     # Prediction tiers offered, each on its own key; a tier is encoded only on ticks when
     # someone subscribes to it (publisher matching status). Queries answer from any tier.
     tiers: tuple[str, ...] = PREDICTION_TIERS

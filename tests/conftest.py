@@ -1,3 +1,4 @@
+import os
 from pathlib import Path
 
 import pytest
@@ -42,3 +43,20 @@ def native_kernels():
     from starnetd.model import native
 
     return native.load()
+
+
+@pytest.fixture
+def sched_idle_threads():
+    """-> a function: the ids of this process's threads at SCHED_IDLE now."""
+
+    def at_sched_idle() -> set[int]:
+        ids = set()
+        for tid in map(int, os.listdir("/proc/self/task")):
+            try:
+                if os.sched_getscheduler(tid) == os.SCHED_IDLE:
+                    ids.add(tid)
+            except OSError:  # the thread ended meanwhile
+                pass
+        return ids
+
+    return at_sched_idle

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import threading
 
 import torch
 
@@ -77,3 +78,26 @@ def intra_op_threads(threads: int, after: int | None = None):
         yield
     finally:
         torch.set_num_threads(restore)
+
+
+@functools.lru_cache(maxsize=1)
+def sched_idle_reversible() -> bool:
+    """Whether a thread of this process may go to SCHED_IDLE and come back to SCHED_OTHER.
+    The way back needs RLIMIT_NICE >= 20 or CAP_SYS_NICE (sched(7)): a thread without it
+    would stay at SCHED_IDLE for good, starved on a busy host. Tried on a thread of its own."""
+    if not hasattr(os, "SCHED_IDLE"):
+        return False
+    came_back = []
+
+    def attempt() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # 0: this thread
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            came_back.append(True)
+        except OSError:
+            pass
+
+    thread = threading.Thread(target=attempt, name="starnetd-sched-probe")
+    thread.start()
+    thread.join()
+    return bool(came_back)

@@ -19,6 +19,7 @@ predicts is worse than one that is visibly gone.
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import json
 import logging
@@ -40,7 +41,12 @@ import torch
 import zenoh
 
 from starnetd.config import PREDICTION_TIERS, ConfigError, DaemonConfig, EngineConfig
-from starnetd.engine.cpu import cpu_info, intra_op_threads, resolve_gemm_dtype
+from starnetd.engine.cpu import (
+    cpu_info,
+    intra_op_threads,
+    resolve_gemm_dtype,
+    sched_idle_reversible,
+)
 from starnetd.engine.streaming import SceneEngine, TickPrediction
 from starnetd.model import native
 from starnetd.model.checkpoint import CheckpointError, load_model
@@ -172,6 +178,29 @@ def _keep_awake_kernel(daemon: Daemon):
     return None if kernels is None else kernels.keep_awake
 
 
+def _helpers_sched_idle_kernel(daemon: Daemon):
+    """The native kernels' helpers_sched_idle where it applies (DaemonConfig.helpers_sched_idle),
+    else None."""
+    if daemon.helpers_sched_idle != "on":
+        return None
+    kernels = native.resolve(daemon.engine_cfg.decoder_kernels)
+    return None if kernels is None else kernels.helpers_sched_idle
+
+
+def helpers_sched_idle_state(cfg: DaemonConfig, kernels: str) -> str:
+    """Whether DaemonConfig.helpers_sched_idle applies here (``kernels``: the setting of
+    EngineConfig.decoder_kernels): "on", or "off: why"."""
+    if not cfg.helpers_sched_idle:
+        return "off: helpers_sched_idle = false"
+    if cfg.torch_threads < 2:
+        return "off: one torch thread, no helpers"
+    if native.resolve(kernels) is None:
+        return "off: no native kernels"
+    if not sched_idle_reversible():
+        return "off: no right to leave SCHED_IDLE (RLIMIT_NICE < 20, no CAP_SYS_NICE)"
+    return "on"
+
+
 def tick_threads(cfg: DaemonConfig, tracks: int, idle_s: float) -> int:
     """Intra-op threads for a worker's tick of ``tracks`` detections, ``idle_s`` after its last
     tick ended: every one of torch_threads, but one for a small tick of a worker that was idle
@@ -294,6 +323,7 @@ class _SceneWorker:
         self._warm_window_of: float | None = None  # the due time of the window being kept
         self._warming = False  # the last wait was a keep-warm slice (not an idle one)
         self._keep_awake = _keep_awake_kernel(daemon)
+        self._helpers_sched_idle = _helpers_sched_idle_kernel(daemon)
         self.busy = False
         self.failures_in_a_row = 0
         self.part = self._make_part()
@@ -427,7 +457,12 @@ class _SceneWorker:
         threads = tick_threads(daemon.cfg, len(det.ids), time.monotonic() - self._ticked_at)
         if threads < daemon.cfg.torch_threads:
             self.counters["ticks_cold_one_thread"] += 1
-        with intra_op_threads(threads, after=daemon.cfg.torch_threads):
+        # the helpers' policy first and back last: their return to SCHED_IDLE is a region of
+        # the whole team, after intra_op_threads has restored torch_threads
+        with (
+            self._helpers_at_work(threads),
+            intra_op_threads(threads, after=daemon.cfg.torch_threads),
+        ):
             result = engine.push(det.stamp_s, det.tracks(), decode=decode)
         clock.append(time.monotonic_ns())
         self._ticked_at = time.monotonic()
@@ -457,6 +492,35 @@ class _SceneWorker:
             if scene in self._to_announce and daemon.fleet is not None:
                 daemon.fleet.announce_took(scene, result.predictions[0].scene_tick)
                 self._to_announce.discard(scene)
+
+    @contextlib.contextmanager
+    def _helpers_at_work(self, threads: int):
+        """A tick's helpers at the normal policy, SCHED_IDLE again after it
+        (DaemonConfig.helpers_sched_idle). A one-thread tick leaves them be: a region to set
+        them back would wake the cores that such a tick spares."""
+        set_idle = self._helpers_sched_idle if threads > 1 else None
+        if set_idle is None:
+            yield
+            return
+        self._count_policy_failures(set_idle(False))
+        try:
+            yield
+        finally:
+            self._count_policy_failures(set_idle(True))
+
+    def _count_policy_failures(self, failed: int) -> None:
+        if failed:
+            # a helper that stays at SCHED_IDLE starves on a busy host: stop for good
+            self.counters["helper_policy_failures"] += failed
+            self._helpers_sched_idle = None
+            self._log(
+                "helper_policy",
+                log.error,
+                "worker %d: %d helper threads kept their "
+                "scheduling policy; helpers_sched_idle is off for it",
+                self.index,
+                failed,
+            )
 
     def _publish(self, scene: str, predictions, det: Detections, arrived_ns: int | None):
         """Encode and publish each tick's predictions; -> (encode ns, publish ns)."""
@@ -719,6 +783,7 @@ class Daemon:
         self._queries: Counter = Counter()  # on Zenoh threads: under _queries_lock
         self._queries_lock = threading.Lock()
         self._started = time.monotonic()
+        self.helpers_sched_idle = helpers_sched_idle_state(cfg, self.engine_cfg.decoder_kernels)
         n = cfg.workers
         self.workers = [
             _SceneWorker(self, i, cfg.inbox_frames // n, cfg.inbox_bytes // n, share)
@@ -964,6 +1029,10 @@ class Daemon:
             "ticks_cold_one_thread": counters["ticks_cold_one_thread"],
             # waits before a large scene's next frame spent keeping the cores awake
             "keep_warm_windows": counters["keep_warm_windows"],
+            # helpers at SCHED_IDLE between ticks: "on" or "off: why"; helper threads whose
+            # policy could not be changed (the worker then stops changing it)
+            "helpers_sched_idle": self.helpers_sched_idle,
+            "helper_policy_failures": counters["helper_policy_failures"],
             "lossless": self.cfg.lossless,
             "frames_received": arrived,
             "frames_accepted": counters["accepted"],

@@ -86,13 +86,13 @@ def daemon_status(session: zenoh.Session, instance: str, timeout_s: float = 3.0)
 
 
 class DaemonProcess:
-    def __init__(self, threads: int = 1, workers: int = 1):
+    def __init__(self, threads: int = 1, workers: int = 1, settings: tuple[str, ...] = ()):
+        """``settings``: more top-level lines of its TOML config ("keep_warm_s = 0")."""
         self.endpoint = loopback_endpoint()
         cfg = PROJECT / "runs" / "bench-daemon.toml"
         cfg.parent.mkdir(exist_ok=True)
-        cfg.write_text(
-            f"torch_threads = {threads}\nworkers = {workers}\n[engine]\nmax_tracks = 2000\n"
-        )
+        top = [f"torch_threads = {threads}", f"workers = {workers}", *settings]
+        cfg.write_text("\n".join(top) + "\n[engine]\nmax_tracks = 2000\n")
         self.proc = spawn_daemon(_model_path(), self.endpoint, cfg, instance="bench")
         self.session = open_session(
             ZenohConfig(connect=(self.endpoint,), listen=("tcp/127.0.0.1:0",))
@@ -190,6 +190,41 @@ def e2e_latency(threads: int, workers: int = 1, quick: bool = False) -> dict:
         finally:
             d.close()
     return out
+
+
+def settings_e2e(
+    settings: tuple[str, ...], threads: int, tracks: int, runs: int, ticks: int = 100
+) -> list[dict]:
+    """One scene of ``tracks`` end to end (the e2e case) on a daemon of its own per setting (a
+    top-level TOML line, "" for the defaults), the settings taking turns ``runs`` times, so
+    that the machine's drift falls on each alike: -> one row per run."""
+    rows = []
+    for run in range(runs):
+        for setting in settings:
+            d = DaemonProcess(threads, 1, (setting,) if setting else ())
+            try:
+                r = _run_case(d, f"ab{tracks}", 1, tracks, ticks)
+                status = d.status()
+            finally:
+                d.close()
+            rows.append({"run": run + 1, "setting": setting or "(defaults)", **r, "status": status})
+    return rows
+
+
+def format_settings_e2e(rows: list[dict]) -> str:
+    lines = [
+        "| run | setting | e2e p50 / p99 ms | tick p50 / p99 | e2e − tick p50 | inbox p99 | "
+        "received |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        tick, inbox = r["status"]["stages_ms"]["tick"], r["status"]["stages_ms"]["inbox"]
+        lines.append(
+            f"| {r['run']} | `{r['setting']}` | {r['p50']:.1f} / {r['p99']:.1f} | "
+            f"{tick['p50']:.1f} / {tick['p99']:.1f} | {r['p50'] - tick['p50']:+.1f} | "
+            f"{inbox['p99']:.2f} | {r['received']}/{r['expected']} |"
+        )
+    return "\n".join(lines)
 
 
 def capacity_tracks(d: DaemonProcess, quick: bool = False, per_scene: int = 100) -> int:

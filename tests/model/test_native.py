@@ -2,6 +2,7 @@
 the reference by test_fused.py on both paths); here their edges: bad arguments, the fallback."""
 
 import os
+import threading
 import time
 import types
 from pathlib import Path
@@ -323,3 +324,29 @@ def test_the_bfloat16_gemm_a_rollout_step_runs_keeps_its_product_float32(native_
     torch.testing.assert_close(out, a.float() @ b.float(), atol=1e-4, rtol=1e-5)
     with pytest.raises(RuntimeError, match="bfloat16_mm"):
         native_kernels.bfloat16_mm(out, a.float(), b)
+
+
+def test_a_threads_openmp_helpers_go_to_sched_idle_and_back(native_kernels, sched_idle_threads):
+    """helpers_sched_idle(True): the calling thread's team but itself at SCHED_IDLE;
+    (False): back, set by their ids. On a thread of its own: its own team (libgomp's pool is
+    per calling thread), so the test's thread and other tests' teams are left alone."""
+    seen: dict = {}
+
+    def team_of_three() -> None:
+        torch.set_num_threads(3)
+        before = sched_idle_threads()
+        seen["failed"] = native_kernels.helpers_sched_idle(True)
+        seen["idle"] = sched_idle_threads() - before
+        seen["again"] = native_kernels.helpers_sched_idle(True)  # idempotent
+        seen["idle_again"] = sched_idle_threads() - before
+        seen["back_failed"] = native_kernels.helpers_sched_idle(False)
+        seen["after"] = sched_idle_threads() - before
+        seen["caller"] = threading.get_native_id()
+
+    thread = threading.Thread(target=team_of_three)
+    thread.start()
+    thread.join()
+    assert seen["failed"] == 0 and seen["again"] == 0 and seen["back_failed"] == 0, seen
+    assert len(seen["idle"]) == 2 and seen["caller"] not in seen["idle"], seen
+    assert seen["idle_again"] == seen["idle"]
+    assert seen["after"] == set(), seen

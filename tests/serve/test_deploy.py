@@ -280,6 +280,7 @@ def test_unit_runs_as_its_own_user_hardened(unit):
     assert "network-online.target" in unit["Unit"]["Wants"].split()
     assert unit["Install"]["WantedBy"] == "multi-user.target"
     assert "MemoryDenyWriteExecute" not in service  # oneDNN's JIT needs W+X memory
+    assert service.get("LimitNICE") == "+0"  # RLIMIT_NICE 20: helpers_sched_idle's way back
 
 
 def test_unit_execstart_uses_real_run_options(unit):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -172,6 +174,69 @@ def test_a_small_tick_of_an_idle_worker_runs_on_one_thread_a_busy_workers_on_all
             assert status["torch_threads"] == 2
     finally:
         torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_a_workers_helpers_rest_at_sched_idle_between_its_ticks(
+    model_and_meta, native_kernels, sched_idle_threads, monkeypatch, enabled
+):
+    """DaemonConfig.helpers_sched_idle: the helper of a 2-thread worker is at SCHED_IDLE once a
+    2-thread tick has ended, and no thread of the process is during a tick (as the engine's
+    push sees it), so a tick never runs starved. The first tick, cold (cold_after_s: an hour,
+    so only it), runs on one thread and leaves the policies alone. Off: nothing changes."""
+    baseline = sched_idle_threads()
+    during: list[set] = []
+    real_push = SceneEngine.push
+
+    def push(self, *args, **kwargs):
+        during.append(sched_idle_threads() - baseline)
+        return real_push(self, *args, **kwargs)
+
+    monkeypatch.setattr(SceneEngine, "push", push)
+    threads = torch.get_num_threads()
+    daemon, _ = make_daemon(
+        model_and_meta, torch_threads=2, cold_after_s=3600.0, helpers_sched_idle=enabled
+    )
+    daemon.start()
+    try:
+        for k in range(4):
+            put(daemon, "s", k)
+        status = wait_until(lambda: settled(daemon, 4))
+        resting = sched_idle_threads() - baseline
+    finally:
+        daemon.stop(2.0)
+        torch.set_num_threads(threads)
+    assert status["frames_accepted"] == 4 and status["ticks_cold_one_thread"] == 1, status
+    assert during == [set()] * 4  # after ticks 2 and 3 the helper was at SCHED_IDLE, not in 3, 4
+    assert len(resting) == (1 if enabled else 0), resting
+    assert daemon.workers[0].thread.native_id not in resting  # the worker itself never
+    assert status["helpers_sched_idle"] == ("on" if enabled else "off: helpers_sched_idle = false")
+    assert status["helper_policy_failures"] == 0
+
+
+def test_helpers_rest_only_where_the_process_may_set_them_back(native_kernels):
+    """Without CAP_SYS_NICE (dropped by setpriv) and with RLIMIT_NICE 0 (prlimit), a thread
+    cannot leave SCHED_IDLE (sched(7)); a helper that could not come back would be starved
+    for good on a busy host, so the daemon does not start. The RLIMIT_NICE >= 20 way
+    (deploy/starnetd.service: LimitNICE=+0) needs CAP_SYS_RESOURCE to set up, which the
+    machines here lack; with CAP_SYS_NICE it is "on" (the test above)."""
+    script = (
+        "from starnetd.config import DaemonConfig\n"
+        "from starnetd.serve.daemon import helpers_sched_idle_state\n"
+        "print(helpers_sched_idle_state(DaemonConfig(torch_threads=2), 'native'))\n"
+    )
+    drop = ["setpriv", "--inh-caps=-sys_nice", "--bounding-set=-sys_nice"]
+    out = subprocess.run(
+        ["prlimit", "--nice=0", *drop, sys.executable, "-c", script],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    assert (
+        out.stdout.strip()
+        == "off: no right to leave SCHED_IDLE (RLIMIT_NICE < 20, no CAP_SYS_NICE)"
+    )
 
 
 def test_a_worker_expects_a_large_scenes_next_frame_at_its_mean_interval(model_and_meta):

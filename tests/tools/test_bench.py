@@ -266,6 +266,24 @@ def test_checkpoints_are_timed_side_by_side_with_their_own_samples(tmp_path):
 
 
 @pytest.mark.slow
+def test_settings_take_turns_each_on_a_daemon_of_its_own():
+    """`starnetd bench --setting A --setting B`: a daemon per setting and run, in turn, each
+    with its setting applied (seen in its own status); the figures are the bench's."""
+    from starnetd.tools.bench_zenoh import format_settings_e2e, settings_e2e
+
+    settings = ("helpers_sched_idle = false", "")
+    rows = settings_e2e(settings, threads=2, tracks=3, runs=1, ticks=4)
+    assert [r["setting"] for r in rows] == ["helpers_sched_idle = false", "(defaults)"]
+    assert all(r["received"] > 0 and r["p50"] > 0 for r in rows), rows
+    assert [r["status"]["torch_threads"] for r in rows] == [2, 2]
+    off = "off: helpers_sched_idle = false"
+    assert rows[0]["status"]["helpers_sched_idle"] == off
+    assert rows[1]["status"]["helpers_sched_idle"] != off
+    table = format_settings_e2e(rows)
+    assert "| 1 | `helpers_sched_idle = false` |" in table and "| 1 | `(defaults)` |" in table
+
+
+@pytest.mark.slow
 def test_fleet_bench_measures_a_router_restart():
     """`starnetd bench --fleet`'s router-restart part, once, small: every scene is predicted
     again after the router is back (the figures are the bench's, not checked)."""

@@ -22,6 +22,9 @@
 #include <ATen/ThreadLocalState.h>
 #include <dlfcn.h>
 #include <omp.h>
+#include <sched.h>
+#include <sys/syscall.h>
+#include <unistd.h>
 
 #include <algorithm>
 #include <atomic>
@@ -1196,6 +1199,41 @@ int64_t keep_awake(int64_t us) {
   return joined.load() / std::max<int64_t>(regions, 1) == threads ? regions : -regions;
 }
 
+// The calling thread's OpenMP helpers (its team's threads but its own; libgomp keeps a pool
+// per calling thread) that helpers_sched_idle(true) put at SCHED_IDLE, by thread id.
+thread_local std::vector<pid_t> idle_helpers;
+
+// After a parallel region libgomp's helpers spin on for a while (GOMP_SPINCOUNT) before they
+// sleep: a core that Zenoh's threads then wait for. At SCHED_IDLE, any other thread takes that
+// core at once (the scheduler counts it as idle), and keep_awake's spin yields it likewise.
+// true: each helper sets its own policy (a region); false: the caller sets theirs back by id,
+// so that a helper starved at SCHED_IDLE (a loaded host) need not run first. -> how many
+// helpers could not be changed (leaving SCHED_IDLE needs RLIMIT_NICE >= 20 or CAP_SYS_NICE).
+int64_t helpers_sched_idle(bool idle) {
+  const sched_param param{};
+  int64_t failed = 0;
+  if (!idle) {
+    for (const pid_t tid : idle_helpers) failed += sched_setscheduler(tid, SCHED_OTHER, &param) != 0;
+    idle_helpers.clear();
+    return failed;
+  }
+  const int threads = omp_get_max_threads();
+  std::vector<pid_t> ids(threads, 0);  // a helper's id where it is now at SCHED_IDLE, else 0
+#pragma omp parallel num_threads(threads)
+  {
+    const int t = omp_get_thread_num();
+    if (t != 0 && sched_setscheduler(0, SCHED_IDLE, &param) == 0)
+      ids[t] = static_cast<pid_t>(syscall(SYS_gettid));
+  }
+  for (int t = 1; t < threads; ++t) {
+    if (ids[t] == 0)
+      ++failed;
+    else if (std::find(idle_helpers.begin(), idle_helpers.end(), ids[t]) == idle_helpers.end())
+      idle_helpers.push_back(ids[t]);
+  }
+  return failed;
+}
+
 }  // namespace
 
 // Every entry point releases the GIL: ATen needs none, and the daemon's other workers, Zenoh's
@@ -1204,6 +1242,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   using release_gil = py::call_guard<py::gil_scoped_release>;
   m.def("keep_awake", &keep_awake, release_gil(),
         "empty parallel regions for us microseconds: the team's cores stay awake");
+  m.def("helpers_sched_idle", &helpers_sched_idle, release_gil(),
+        "the calling thread's OpenMP helpers to SCHED_IDLE (true) or back (false); -> failures");
   m.def("openmp_threads", &omp_get_max_threads,
         "the OpenMP runtime's thread count, as the kernels see it (torch's, if it is torch's)");
   m.def("gemm", &gemm, release_gil(), "out = base + a b (float32, small shapes)");
