@@ -45,6 +45,16 @@ def cpu_info() -> dict:
     }
 
 
+def cpu_description(info: dict | None = None) -> str:
+    """One line of what decides a CPU's speed here: "<model>, <torch capability>[ + AMX,
+    AVX-512 BF16]" (a training budget in CPU time buys more epochs where GEMMs are faster)."""
+    info = cpu_info() if info is None else info
+    extras = [
+        name for key, name in (("amx", "AMX"), ("avx512_bf16", "AVX-512 BF16")) if info.get(key)
+    ]
+    return f"{info['model']}, {info['capability']}" + (f" + {', '.join(extras)}" if extras else "")
+
+
 def bf16_is_fast(info: dict) -> bool:
     return bool(info.get("amx") or info.get("avx512_bf16"))
 

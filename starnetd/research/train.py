@@ -20,6 +20,7 @@ import torch
 from tqdm import tqdm
 
 from starnetd.config import ModelConfig, TrainConfig
+from starnetd.engine.cpu import cpu_description
 from starnetd.model.checkpoint import load_model, save_model
 from starnetd.model.starnet import StarNet
 from starnetd.research import data
@@ -146,6 +147,12 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
             val_metrics=val,
             epoch=state["epoch"],
             train_config=_config_dict(cfg),
+            # the CPUs its epochs ran on (a run resumed elsewhere has several; older runs'
+            # epochs did not record theirs)
+            trained_on=sorted(
+                {h.get("cpu", "not recorded") for h in state["history"] if h["epoch"]}
+            )
+            or [cpu_description()],
         )
 
     def validate() -> dict:
@@ -267,6 +274,7 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
                 "seconds": epoch_s,
                 "cpu_seconds": epoch_cpu_s,
                 "lr": learning_rate(cfg, state["epoch"] - 1),
+                "cpu": cpu_description(),  # what the epoch's CPU seconds bought
                 # the most probable hypothesis alone (learned hypotheses): is the head learning?
                 **{k: val[k] for k in ("ade_top1", "fde_top1") if k in val},
             }

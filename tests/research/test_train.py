@@ -10,6 +10,7 @@ from click.testing import CliRunner
 
 from starnetd.cli import main
 from starnetd.config import ModelConfig, TrainConfig
+from starnetd.engine.cpu import cpu_description
 from starnetd.model.checkpoint import load_model
 from starnetd.research.train import _config_dict, _identity, fold_config
 
@@ -89,10 +90,18 @@ def test_the_variant_trains_checkpoints_resumes_and_evaluates(tiny_root, restore
     assert meta["train_config"]["interaction_dropout"] == 0.3
     assert meta["train_config"]["dilate_max"] == 8.0
     assert meta["train_config"]["scale_max"] == 1.6
+    assert meta["trained_on"] == [cpu_description()]  # the CPU the budget was spent on
     assert float(model.agent_out.weight.detach().abs().max()) > 0  # Wm starts at 0: trained
 
+    # a run resumed on another CPU: the checkpoint names both (the first epoch's as if
+    # recorded elsewhere; the second, better on the tiny set or not, then saves the best)
+    saved = torch.load(run_dir / "last.pt", weights_only=True)
+    saved["state"]["history"][-1]["cpu"] = "another CPU, AVX2"
+    saved["state"]["best_ade"] = float("inf")  # epoch 2 is saved as the best whatever it gives
+    torch.save(saved, run_dir / "last.pt")
     second = _cli(*train, "--max-epochs", "2")  # resumes at epoch 1
     assert second["epochs"] == 2
+    assert load_model(out)[1]["trained_on"] == sorted(["another CPU, AVX2", cpu_description()])
 
     # budget stop: a run whose next epoch would pass the budget stops before it
     saved = torch.load(run_dir / "last.pt", weights_only=True)
