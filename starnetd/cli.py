@@ -417,8 +417,12 @@ def report(results, out, data_root, rerun, threads, columns, datasets) -> None:
     'line of its TOML config, "helpers_sched_idle = false"; "" for the defaults), the settings '
     "taking turns --runs times.",
 )
-@click.option("--tracks", default=100, show_default=True, type=click.IntRange(1))
-@click.option("--runs", default=3, show_default=True, type=click.IntRange(1))
+@click.option(
+    "--tracks", default=100, show_default=True, type=click.IntRange(1), help="With --setting."
+)
+@click.option(
+    "--runs", default=3, show_default=True, type=click.IntRange(1), help="With --setting."
+)
 def bench(
     quick,
     threads,
@@ -455,6 +459,8 @@ def bench(
         click.echo(json.dumps(figures) if as_json else render(figures))
 
     if settings:
+        if write_md or no_zenoh:
+            raise click.UsageError("--setting measures through the daemon and writes nothing")
         from starnetd.engine.cpu import cpu_info
         from starnetd.tools.bench import cpu_line
         from starnetd.tools.bench_zenoh import format_settings_e2e, settings_e2e

@@ -584,9 +584,11 @@ class DaemonConfig:
     # threads run at SCHED_IDLE (their ticks at the normal policy), so that Zenoh's threads take
     # a core that a helper spins on after a tick (libgomp's spin) or during keep-warm at once,
     # not after the scheduler's slice. Needs the right to set a thread back (RLIMIT_NICE >= 20
-    # or CAP_SYS_NICE; status says whether it applies). Measured by `starnetd bench --setting
-    # "helpers_sched_idle = false" --setting "" --tracks 100 --runs 3` (2 threads, 2.5 Hz):
-    # end to end p50 15.3-18.2 ms against 18.4-21.0 off, p99 29.5-33.9 against 45.3-97.4.
+    # at nice 0, or CAP_SYS_NICE; status says whether it applies). A helper that refuses a
+    # policy turns it off for its worker (one-thread ticks if a helper may stay idle).
+    # Measured by `starnetd bench --setting "helpers_sched_idle = false" --setting ""
+    # --tracks 100 --runs 3` (2 threads, 2.5 Hz): end to end p50 15.3-18.2 ms against
+    # 18.4-21.0 off, p99 29.5-33.9 against 45.3-97.4.
     helpers_sched_idle: bool = True
     # Prediction tiers offered, each on its own key; a tier is encoded only on ticks when
     # someone subscribes to it (publisher matching status). Queries answer from any tier.

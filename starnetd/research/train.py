@@ -147,12 +147,7 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
             val_metrics=val,
             epoch=state["epoch"],
             train_config=_config_dict(cfg),
-            # the CPUs its epochs ran on (a run resumed elsewhere has several; older runs'
-            # epochs did not record theirs)
-            trained_on=sorted(
-                {h.get("cpu", "not recorded") for h in state["history"] if h["epoch"]}
-            )
-            or [cpu_description()],
+            trained_on=trained_on(state["history"], cfg.init_from),
         )
 
     def validate() -> dict:
@@ -321,6 +316,17 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
         if (trained := [h["seconds"] for h in state["history"] if h["epoch"]])
         else None,
     }
+
+
+def trained_on(history: list[dict], init_from: str | None) -> list[str]:
+    """The CPUs a checkpoint's training ran on: its epochs' (a run resumed elsewhere has
+    several) and those of the checkpoint it started from (stage one's); "not recorded" for
+    epochs or checkpoints from before this was kept."""
+    cpus = {h.get("cpu", "not recorded") for h in history if h["epoch"]}
+    if init_from:
+        _, meta = load_model(init_from)
+        cpus.update(meta.get("trained_on", ["not recorded"]))
+    return sorted(cpus)
 
 
 def learning_rate(cfg: TrainConfig, epoch: int) -> float:

@@ -167,6 +167,11 @@ STAGES = ("callback", "inbox", "decode", "tick", "encode", "publish", "total")
 
 # a keep-warm wait returns to the worker's loop this often (its housekeeping, the stop)
 KEEP_WARM_SLICE_S = 0.005
+# one keep_awake call: its empty regions for this long (µs), then the inbox is looked at
+KEEP_AWAKE_US = 200
+# a keep_awake call past its first in a window that takes this long (s) waited for a helper
+# kept from its core: the window is given up (status: keep_warm_stalls)
+KEEP_WARM_STALL_S = 0.002
 
 
 def _keep_awake_kernel(daemon: Daemon):
@@ -321,9 +326,12 @@ class _SceneWorker:
         # their frames' mean interval, monotonic s (keep-warm)
         self._large_arrivals: dict[str, tuple[float, float | None]] = {}
         self._warm_window_of: float | None = None  # the due time of the window being kept
+        self._woken = False  # the window's first keep_awake region has run
+        self._given_up: float | None = None  # the due time of a window that stalled
         self._warming = False  # the last wait was a keep-warm slice (not an idle one)
         self._keep_awake = _keep_awake_kernel(daemon)
         self._helpers_sched_idle = _helpers_sched_idle_kernel(daemon)
+        self._helpers_stuck = False  # a helper could not be set back: one-thread ticks only
         self.busy = False
         self.failures_in_a_row = 0
         self.part = self._make_part()
@@ -381,12 +389,13 @@ class _SceneWorker:
         lead = self.daemon.cfg.keep_warm_s
         now = time.monotonic()
         due = self._next_due(now) if self._keep_awake is not None else None
-        if due is None:
+        if due is None or due == self._given_up:
             return self.inbox.get(0.1)
         if now < due - lead:
             return self.inbox.get(min(0.1, due - lead - now))
         if self._warm_window_of != due:
             self._warm_window_of = due
+            self._woken = False
             self.counters["keep_warm_windows"] += 1
         self._warming = True
         until = min(due + lead, now + KEEP_WARM_SLICE_S)
@@ -394,7 +403,15 @@ class _SceneWorker:
             item = self.inbox.get(0)
             if item is not None:
                 return item
-            self._keep_awake(200)  # µs, the GIL released: a frame put meanwhile waits no longer
+            started = time.monotonic()
+            self._keep_awake(KEEP_AWAKE_US)  # the GIL released
+            if self._woken and time.monotonic() - started > KEEP_WARM_STALL_S:
+                # A region waited for a helper kept from its core (at SCHED_IDLE, by another
+                # process), and a frame put meanwhile waited too: the window ends here.
+                self.counters["keep_warm_stalls"] += 1
+                self._given_up = due
+                return None
+            self._woken = True  # the first region of a window wakes the cores: it may be slow
         return None
 
     def _next_due(self, now: float) -> float | None:
@@ -449,12 +466,15 @@ class _SceneWorker:
                 )
             engine = SceneEngine(daemon.model, daemon.engine_cfg, fused=True)
             if daemon.fleet is not None:
-                self._rebuild(scene, engine, det, released_at)
+                with self._helpers_at_work(daemon.cfg.torch_threads):  # its replay's ticks
+                    self._rebuild(scene, engine, det, released_at)
         if daemon.cfg.lossless:
             decode = "all"
         else:
             decode = "none" if newer_waiting else "last"
         threads = tick_threads(daemon.cfg, len(det.ids), time.monotonic() - self._ticked_at)
+        if self._helpers_stuck:  # its helpers may be at SCHED_IDLE for good (_set_helpers_idle)
+            threads = 1
         if threads < daemon.cfg.torch_threads:
             self.counters["ticks_cold_one_thread"] += 1
         # the helpers' policy first and back last: their return to SCHED_IDLE is a region of
@@ -498,29 +518,40 @@ class _SceneWorker:
         """A tick's helpers at the normal policy, SCHED_IDLE again after it
         (DaemonConfig.helpers_sched_idle). A one-thread tick leaves them be: a region to set
         them back would wake the cores that such a tick spares."""
-        set_idle = self._helpers_sched_idle if threads > 1 else None
-        if set_idle is None:
+        if threads < 2 or self._helpers_sched_idle is None:
             yield
             return
-        self._count_policy_failures(set_idle(False))
+        self._set_helpers_idle(False)
         try:
             yield
         finally:
-            self._count_policy_failures(set_idle(True))
+            if self._helpers_sched_idle is not None:  # not turned off meanwhile
+                self._set_helpers_idle(True)
 
-    def _count_policy_failures(self, failed: int) -> None:
-        if failed:
-            # a helper that stays at SCHED_IDLE starves on a busy host: stop for good
-            self.counters["helper_policy_failures"] += failed
-            self._helpers_sched_idle = None
-            self._log(
-                "helper_policy",
-                log.error,
-                "worker %d: %d helper threads kept their "
-                "scheduling policy; helpers_sched_idle is off for it",
-                self.index,
-                failed,
-            )
+    def _set_helpers_idle(self, idle: bool) -> None:
+        set_idle = self._helpers_sched_idle
+        assert set_idle is not None
+        failed = set_idle(idle)
+        if not failed:
+            return
+        # Off for this worker, every helper set back as far as it can be. One that cannot be
+        # (its policy refused) may stay at SCHED_IDLE, starved on a busy host, and a tick on
+        # two threads would wait for it: the worker's ticks then run on one thread.
+        self._helpers_sched_idle = None
+        stuck = set_idle(False)
+        self.counters["helper_policy_failures"] += failed + stuck
+        if stuck:
+            self._helpers_stuck = True
+            self._keep_awake = None
+        self._log(
+            "helper_policy",
+            log.error,
+            "worker %d: %d helper threads refused a scheduling policy; helpers_sched_idle is off "
+            "for it%s",
+            self.index,
+            failed + stuck,
+            ", and its ticks run on one thread (a helper may stay at SCHED_IDLE)" if stuck else "",
+        )
 
     def _publish(self, scene: str, predictions, det: Detections, arrived_ns: int | None):
         """Encode and publish each tick's predictions; -> (encode ns, publish ns)."""
@@ -992,6 +1023,14 @@ class Daemon:
 
     # ---- status --------------------------------------------------------------------------
 
+    def _helpers_sched_idle_now(self) -> str:
+        """helpers_sched_idle as it applies now: a worker turns it off for itself when a helper
+        refuses a policy (_SceneWorker._set_helpers_idle)."""
+        off = [w.index for w in self.workers if w._helpers_sched_idle is None]
+        if self.helpers_sched_idle != "on" or not off:
+            return self.helpers_sched_idle
+        return f"off in worker(s) {off}: a helper refused a policy (helper_policy_failures)"
+
     def status(self) -> dict:
         """Merged from the workers' latest parts (each at most 0.2 s old)."""
         parts = [w.part for w in self.workers]
@@ -1029,9 +1068,11 @@ class Daemon:
             "ticks_cold_one_thread": counters["ticks_cold_one_thread"],
             # waits before a large scene's next frame spent keeping the cores awake
             "keep_warm_windows": counters["keep_warm_windows"],
+            # windows given up: a region waited for a helper kept from its core
+            "keep_warm_stalls": counters["keep_warm_stalls"],
             # helpers at SCHED_IDLE between ticks: "on" or "off: why"; helper threads whose
             # policy could not be changed (the worker then stops changing it)
-            "helpers_sched_idle": self.helpers_sched_idle,
+            "helpers_sched_idle": self._helpers_sched_idle_now(),
             "helper_policy_failures": counters["helper_policy_failures"],
             "lossless": self.cfg.lossless,
             "frames_received": arrived,

@@ -219,10 +219,15 @@ def format_settings_e2e(rows: list[dict]) -> str:
     ]
     for r in rows:
         tick, inbox = r["status"]["stages_ms"]["tick"], r["status"]["stages_ms"]["inbox"]
+        if tick["p50"] is None:  # nothing was predicted
+            figures = "– | – | – | –"
+        else:
+            figures = (
+                f"{r['p50']:.1f} / {r['p99']:.1f} | {tick['p50']:.1f} / {tick['p99']:.1f} | "
+                f"{r['p50'] - tick['p50']:+.1f} | {inbox['p99']:.2f}"
+            )
         lines.append(
-            f"| {r['run']} | `{r['setting']}` | {r['p50']:.1f} / {r['p99']:.1f} | "
-            f"{tick['p50']:.1f} / {tick['p99']:.1f} | {r['p50'] - tick['p50']:+.1f} | "
-            f"{inbox['p99']:.2f} | {r['received']}/{r['expected']} |"
+            f"| {r['run']} | `{r['setting']}` | {figures} | {r['received']}/{r['expected']} |"
         )
     return "\n".join(lines)
 

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from starnetd.config import EngineConfig
+from starnetd.engine.cpu import sched_idle_reversible
 from starnetd.engine.noise import decoder_latent
 from starnetd.engine.streaming import SceneEngine
 from starnetd.model import native
@@ -330,10 +331,18 @@ def test_a_threads_openmp_helpers_go_to_sched_idle_and_back(native_kernels, sche
     """helpers_sched_idle(True): the calling thread's team but itself at SCHED_IDLE;
     (False): back, set by their ids. On a thread of its own: its own team (libgomp's pool is
     per calling thread), so the test's thread and other tests' teams are left alone."""
+    assert sched_idle_reversible(), "needs CAP_SYS_NICE or RLIMIT_NICE 20 (ulimit -e 20)"
     seen: dict = {}
 
     def team_of_three() -> None:
-        torch.set_num_threads(3)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(3)  # also torch's process default: restored below
+        try:
+            team(seen)
+        finally:
+            torch.set_num_threads(threads)
+
+    def team(seen: dict) -> None:
         before = sched_idle_threads()
         seen["failed"] = native_kernels.helpers_sched_idle(True)
         seen["idle"] = sched_idle_threads() - before

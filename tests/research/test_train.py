@@ -199,6 +199,8 @@ def test_stage_two_starts_from_the_lstm_keeps_its_host_and_never_ends_worse(
         "--max-epochs",
         "1",
     )
+    raw = torch.load(lstm, weights_only=True)  # stage one as if trained on another CPU
+    torch.save({**raw, "trained_on": ["stage one's CPU"]}, lstm)
     star = tiny_root / "star.pt"
     stage_two = [
         *common,
@@ -218,6 +220,9 @@ def test_stage_two_starts_from_the_lstm_keeps_its_host_and_never_ends_worse(
     assert result["best_val"]["ade"] <= history[0]["val_ade"]
     model, meta = load_model(star)
     assert meta["train_config"]["init_from"] == str(lstm)
+    # stage one's CPU, and this one's where a trained epoch (not the init, epoch 0) was best
+    here = [cpu_description()] if meta["epoch"] > 0 else []
+    assert meta["trained_on"] == sorted(["stage one's CPU", *here])
     for name, param in source.state_dict().items():  # the host did not move
         assert torch.equal(model.state_dict()[name], param), name
     trained = saved["model"]["agent_out.weight"]

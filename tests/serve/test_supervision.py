@@ -14,6 +14,7 @@ import torch
 import zenoh
 
 from starnetd.config import DaemonConfig, ZenohConfig
+from starnetd.engine.cpu import sched_idle_reversible
 from starnetd.engine.streaming import SceneEngine
 from starnetd.model.checkpoint import load_model
 from starnetd.serve import daemon as daemon_module
@@ -176,50 +177,105 @@ def test_a_small_tick_of_an_idle_worker_runs_on_one_thread_a_busy_workers_on_all
         torch.set_num_threads(threads)
 
 
+def run_four_frames(daemon: Daemon) -> dict:
+    """Frames 0-3 of a small scene through ``daemon``; -> its status once all are handled."""
+    threads = torch.get_num_threads()
+    daemon.start()
+    try:
+        for k in range(4):
+            put(daemon, "s", k)
+        return wait_until(lambda: settled(daemon, 4))
+    finally:
+        daemon.stop(2.0)
+        torch.set_num_threads(threads)
+
+
 @pytest.mark.parametrize("enabled", [True, False])
 def test_a_workers_helpers_rest_at_sched_idle_between_its_ticks(
     model_and_meta, native_kernels, sched_idle_threads, monkeypatch, enabled
 ):
-    """DaemonConfig.helpers_sched_idle: the helper of a 2-thread worker is at SCHED_IDLE once a
-    2-thread tick has ended, and no thread of the process is during a tick (as the engine's
-    push sees it), so a tick never runs starved. The first tick, cold (cold_after_s: an hour,
-    so only it), runs on one thread and leaves the policies alone. Off: nothing changes."""
+    """DaemonConfig.helpers_sched_idle: a 2-thread worker's helper is at SCHED_IDLE between its
+    2-thread ticks (seen as the worker sets it back) and after the last, and no thread of the
+    process is during a tick (as the engine's push sees it), so a tick never runs starved.
+    The first tick, cold (cold_after_s: an hour, so only it), runs on one thread and leaves
+    the policies alone. Off: nothing changes."""
+    assert sched_idle_reversible(), "needs CAP_SYS_NICE or RLIMIT_NICE 20 (ulimit -e 20)"
     baseline = sched_idle_threads()
     during: list[set] = []
-    real_push = SceneEngine.push
+    real_push, real_set = SceneEngine.push, daemon_module._SceneWorker._set_helpers_idle
+    policy_calls: list[tuple[bool, int]] = []  # (idle?, threads at SCHED_IDLE just before)
 
     def push(self, *args, **kwargs):
         during.append(sched_idle_threads() - baseline)
         return real_push(self, *args, **kwargs)
 
+    def set_helpers_idle(self, idle: bool) -> None:
+        policy_calls.append((idle, len(sched_idle_threads() - baseline)))
+        real_set(self, idle)
+
     monkeypatch.setattr(SceneEngine, "push", push)
-    threads = torch.get_num_threads()
+    monkeypatch.setattr(daemon_module._SceneWorker, "_set_helpers_idle", set_helpers_idle)
     daemon, _ = make_daemon(
         model_and_meta, torch_threads=2, cold_after_s=3600.0, helpers_sched_idle=enabled
     )
-    daemon.start()
-    try:
-        for k in range(4):
-            put(daemon, "s", k)
-        status = wait_until(lambda: settled(daemon, 4))
-        resting = sched_idle_threads() - baseline
-    finally:
-        daemon.stop(2.0)
-        torch.set_num_threads(threads)
+    status = run_four_frames(daemon)
+    resting = sched_idle_threads() - baseline
     assert status["frames_accepted"] == 4 and status["ticks_cold_one_thread"] == 1, status
-    assert during == [set()] * 4  # after ticks 2 and 3 the helper was at SCHED_IDLE, not in 3, 4
+    assert during == [set()] * 4
+    if enabled:  # ticks 2-4: back before each (the helper idle from tick 3 on), idle after
+        assert policy_calls == [(False, 0), (True, 0), (False, 1), (True, 0), (False, 1), (True, 0)]
+    else:
+        assert policy_calls == []
     assert len(resting) == (1 if enabled else 0), resting
     assert daemon.workers[0].thread.native_id not in resting  # the worker itself never
     assert status["helpers_sched_idle"] == ("on" if enabled else "off: helpers_sched_idle = false")
     assert status["helper_policy_failures"] == 0
 
 
+@pytest.mark.parametrize(
+    "refuses, threads, failures",
+    [
+        ("idle", [1, 2, 2, 2], 1),  # off for the worker, its helpers back: ticks on two threads
+        ("back", [1, 2, 1, 1], 2),  # a helper may stay at SCHED_IDLE: ticks on one thread
+    ],
+)
+def test_a_helper_that_refuses_a_policy_turns_it_off_for_its_worker(
+    model_and_meta, native_kernels, monkeypatch, refuses, threads, failures
+):
+    """A kernel that reports a helper it could not change (refusing SCHED_IDLE, or the way
+    back): the worker stops changing policies, counts it, and, where a helper may be left at
+    SCHED_IDLE, runs its ticks on one thread; status says so. The frames are all predicted."""
+    calls: list[bool] = []
+
+    def refusing_kernel(idle: bool) -> int:
+        calls.append(idle)
+        return int(idle == (refuses == "idle"))
+
+    monkeypatch.setattr(daemon_module, "_helpers_sched_idle_kernel", lambda d: refusing_kernel)
+    seen: list[int] = []
+    real_push = SceneEngine.push
+
+    def push(self, *args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return real_push(self, *args, **kwargs)
+
+    monkeypatch.setattr(SceneEngine, "push", push)
+    daemon, _ = make_daemon(model_and_meta, torch_threads=2, cold_after_s=3600.0)
+    status = run_four_frames(daemon)
+    assert status["frames_accepted"] == 4 and status["internal_errors"] == 0, status
+    assert seen == threads
+    assert calls == ([False, True, False] if refuses == "idle" else [False, False])
+    assert status["helper_policy_failures"] == failures
+    assert status["helpers_sched_idle"].startswith("off in worker(s) [0]: a helper refused")
+
+
 def test_helpers_rest_only_where_the_process_may_set_them_back(native_kernels):
-    """Without CAP_SYS_NICE (dropped by setpriv) and with RLIMIT_NICE 0 (prlimit), a thread
-    cannot leave SCHED_IDLE (sched(7)); a helper that could not come back would be starved
-    for good on a busy host, so the daemon does not start. The RLIMIT_NICE >= 20 way
-    (deploy/starnetd.service: LimitNICE=+0) needs CAP_SYS_RESOURCE to set up, which the
-    machines here lack; with CAP_SYS_NICE it is "on" (the test above)."""
+    """Without CAP_SYS_NICE (dropped by setpriv; it needs CAP_SETPCAP to) and with RLIMIT_NICE
+    0 (prlimit), a thread cannot leave SCHED_IDLE (sched(7)); a helper that could not come
+    back would be starved for good on a busy host, so the daemon leaves them be: the feature
+    is off. The RLIMIT_NICE >= 20 way (deploy/starnetd.service: LimitNICE=+0) needs
+    CAP_SYS_RESOURCE to set up, which the machines here lack; with CAP_SYS_NICE it is "on"
+    (the test above)."""
     script = (
         "from starnetd.config import DaemonConfig\n"
         "from starnetd.serve.daemon import helpers_sched_idle_state\n"
@@ -302,6 +358,39 @@ def test_an_idle_worker_keeps_its_cores_awake_before_a_large_scenes_next_frame(
         torch.set_num_threads(threads)
     assert status["frames_accepted"] == 3 and status["internal_errors"] == 0, status
     assert (status["keep_warm_windows"] > 0) == windows, status["keep_warm_windows"]
+
+
+def test_a_keep_warm_window_whose_regions_stall_is_given_up(model_and_meta, monkeypatch):
+    """A keep_awake call that takes longer than KEEP_WARM_STALL_S past the window's first (a
+    region waiting for a helper kept from its core; here a fake that sleeps 3x as long) ends
+    the window for good, counted; the next frame is handled as ever."""
+    calls: list[float] = []
+
+    def stalling_keep_awake(us: int) -> int:
+        calls.append(us)
+        time.sleep(3 * daemon_module.KEEP_WARM_STALL_S)
+        return 1
+
+    monkeypatch.setattr(daemon_module, "_keep_awake_kernel", lambda d: stalling_keep_awake)
+    threads = torch.get_num_threads()
+    daemon, _ = make_daemon(model_and_meta, torch_threads=2, keep_warm_s=30.0, keep_warm_tracks=1)
+    daemon.start()
+    try:
+        put(daemon, "s", 0)
+        put(daemon, "s", 1)
+        wait_until(lambda: settled(daemon, 2))
+        daemon.workers[0]._large_arrivals["s"] = (time.monotonic() - 90.0, 120.0)
+        wait_until(lambda: daemon.status()["keep_warm_stalls"] >= 1, what="no stall")
+        put(daemon, "s", 2)
+        status = wait_until(lambda: settled(daemon, 3))
+    finally:
+        daemon.stop(2.0)
+        torch.set_num_threads(threads)
+    assert status["frames_accepted"] == 3 and status["internal_errors"] == 0, status
+    # one window, given up at its second call (the first wakes the cores and may be slow);
+    # frame 2 then moved the next due time ~100 s ahead: no window since
+    assert (status["keep_warm_windows"], status["keep_warm_stalls"]) == (1, 1), status
+    assert len(calls) == 2
 
 
 def test_an_exception_in_a_worker_is_counted_and_the_worker_goes_on(model_and_meta, monkeypatch):

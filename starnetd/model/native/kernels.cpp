@@ -27,6 +27,7 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <cerrno>
 #include <atomic>
 #include <chrono>
 #include <cmath>
@@ -1203,30 +1204,38 @@ int64_t keep_awake(int64_t us) {
 // per calling thread) that helpers_sched_idle(true) put at SCHED_IDLE, by thread id.
 thread_local std::vector<pid_t> idle_helpers;
 
+// Whether thread id `tid` is still a thread of this process: a pool's thread may have ended
+// since, and its id be another process's.
+bool is_ours(pid_t tid) { return syscall(SYS_tgkill, getpid(), tid, 0) == 0; }
+
 // After a parallel region libgomp's helpers spin on for a while (GOMP_SPINCOUNT) before they
 // sleep: a core that Zenoh's threads then wait for. At SCHED_IDLE, any other thread takes that
-// core at once (the scheduler counts it as idle), and keep_awake's spin yields it likewise.
-// true: each helper sets its own policy (a region); false: the caller sets theirs back by id,
-// so that a helper starved at SCHED_IDLE (a loaded host) need not run first. -> how many
-// helpers could not be changed (leaving SCHED_IDLE needs RLIMIT_NICE >= 20 or CAP_SYS_NICE).
+// core at once (the scheduler counts it as idle), also while keep_awake's regions spin on it.
+// Both ways the caller sets the policies by id: true after a region in which the helpers only
+// say who they are (they run at the normal policy then: no region waits on a helper at
+// SCHED_IDLE), false with no region at all (a helper starved at SCHED_IDLE on a loaded host
+// need not run first). -> how many helpers could not be changed; one that has ended is not
+// counted. Leaving SCHED_IDLE needs RLIMIT_NICE >= 20 (at nice 0) or CAP_SYS_NICE.
 int64_t helpers_sched_idle(bool idle) {
   const sched_param param{};
   int64_t failed = 0;
   if (!idle) {
-    for (const pid_t tid : idle_helpers) failed += sched_setscheduler(tid, SCHED_OTHER, &param) != 0;
+    for (const pid_t tid : idle_helpers)
+      failed += is_ours(tid) && sched_setscheduler(tid, SCHED_OTHER, &param) != 0 && errno != ESRCH;
     idle_helpers.clear();
     return failed;
   }
   const int threads = omp_get_max_threads();
-  std::vector<pid_t> ids(threads, 0);  // a helper's id where it is now at SCHED_IDLE, else 0
+  std::vector<pid_t> ids(threads, 0);
+  int team = 1;  // libgomp may give fewer threads than asked (OMP_DYNAMIC, a thread limit)
 #pragma omp parallel num_threads(threads)
   {
-    const int t = omp_get_thread_num();
-    if (t != 0 && sched_setscheduler(0, SCHED_IDLE, &param) == 0)
-      ids[t] = static_cast<pid_t>(syscall(SYS_gettid));
+    ids[omp_get_thread_num()] = static_cast<pid_t>(syscall(SYS_gettid));
+#pragma omp master
+    team = omp_get_num_threads();
   }
-  for (int t = 1; t < threads; ++t) {
-    if (ids[t] == 0)
+  for (int t = 1; t < team; ++t) {
+    if (sched_setscheduler(ids[t], SCHED_IDLE, &param) != 0)
       ++failed;
     else if (std::find(idle_helpers.begin(), idle_helpers.end(), ids[t]) == idle_helpers.end())
       idle_helpers.push_back(ids[t]);
