@@ -100,6 +100,20 @@ def settled(daemon: Daemon, frames: int):
     return status if done >= frames and status["inbox"]["depth"] == 0 else None
 
 
+def before_each_push(monkeypatch, look) -> list:
+    """SceneEngine.push wrapped: ``look()`` is called as each tick starts (on the worker's
+    thread); -> the list of what it returned, one per tick."""
+    seen: list = []
+    real_push = SceneEngine.push
+
+    def push(self, *args, **kwargs):
+        seen.append(look())
+        return real_push(self, *args, **kwargs)
+
+    monkeypatch.setattr(SceneEngine, "push", push)
+    return seen
+
+
 def names_owned(worker: int, workers: int, count: int, prefix: str) -> list[str]:
     names = (f"{prefix}{i}" for i in range(10_000))
     return [n for n in names if worker_of(n, workers) == worker][:count]
@@ -150,14 +164,7 @@ def test_a_small_tick_of_an_idle_worker_runs_on_one_thread_a_busy_workers_on_all
     assert tick_threads(two, tracks=100, idle_s=1.0) == 2  # large enough to split
     assert tick_threads(DaemonConfig(torch_threads=2, cold_one_thread_below=0), 10, 1.0) == 2
     assert tick_threads(DaemonConfig(torch_threads=1), tracks=10, idle_s=1.0) == 1
-    seen: list[int] = []
-    real_push = SceneEngine.push
-
-    def push(self, *args, **kwargs):
-        seen.append(torch.get_num_threads())
-        return real_push(self, *args, **kwargs)
-
-    monkeypatch.setattr(SceneEngine, "push", push)
+    seen = before_each_push(monkeypatch, torch.get_num_threads)
     threads = torch.get_num_threads()
     try:
         for cold_after_s, expected in ((0.0, [1, 1, 1]), (3600.0, [1, 2, 2])):
@@ -177,14 +184,15 @@ def test_a_small_tick_of_an_idle_worker_runs_on_one_thread_a_busy_workers_on_all
         torch.set_num_threads(threads)
 
 
-def run_four_frames(daemon: Daemon) -> dict:
-    """Frames 0-3 of a small scene through ``daemon``; -> its status once all are handled."""
+def run_four_frames(daemon: Daemon, look=lambda: None) -> tuple[dict, object]:
+    """Frames 0-3 of a small scene through ``daemon``; -> its status once all are handled,
+    and what ``look()`` returned then, before the stop (whose workers' helpers end with them)."""
     threads = torch.get_num_threads()
     daemon.start()
     try:
         for k in range(4):
             put(daemon, "s", k)
-        return wait_until(lambda: settled(daemon, 4))
+        return wait_until(lambda: settled(daemon, 4)), look()
     finally:
         daemon.stop(2.0)
         torch.set_num_threads(threads)
@@ -201,25 +209,19 @@ def test_a_workers_helpers_rest_at_sched_idle_between_its_ticks(
     the policies alone. Off: nothing changes."""
     assert sched_idle_reversible(), "needs CAP_SYS_NICE or RLIMIT_NICE 20 (ulimit -e 20)"
     baseline = sched_idle_threads()
-    during: list[set] = []
-    real_push, real_set = SceneEngine.push, daemon_module._SceneWorker._set_helpers_idle
+    during = before_each_push(monkeypatch, lambda: sched_idle_threads() - baseline)
+    real_set = daemon_module._SceneWorker._set_helpers_idle
     policy_calls: list[tuple[bool, int]] = []  # (idle?, threads at SCHED_IDLE just before)
-
-    def push(self, *args, **kwargs):
-        during.append(sched_idle_threads() - baseline)
-        return real_push(self, *args, **kwargs)
 
     def set_helpers_idle(self, idle: bool) -> None:
         policy_calls.append((idle, len(sched_idle_threads() - baseline)))
         real_set(self, idle)
 
-    monkeypatch.setattr(SceneEngine, "push", push)
     monkeypatch.setattr(daemon_module._SceneWorker, "_set_helpers_idle", set_helpers_idle)
     daemon, _ = make_daemon(
         model_and_meta, torch_threads=2, cold_after_s=3600.0, helpers_sched_idle=enabled
     )
-    status = run_four_frames(daemon)
-    resting = sched_idle_threads() - baseline
+    status, resting = run_four_frames(daemon, lambda: sched_idle_threads() - baseline)
     assert status["frames_accepted"] == 4 and status["ticks_cold_one_thread"] == 1, status
     assert during == [set()] * 4
     if enabled:  # ticks 2-4: back before each (the helper idle from tick 3 on), idle after
@@ -252,16 +254,9 @@ def test_a_helper_that_refuses_a_policy_turns_it_off_for_its_worker(
         return int(idle == (refuses == "idle"))
 
     monkeypatch.setattr(daemon_module, "_helpers_sched_idle_kernel", lambda d: refusing_kernel)
-    seen: list[int] = []
-    real_push = SceneEngine.push
-
-    def push(self, *args, **kwargs):
-        seen.append(torch.get_num_threads())
-        return real_push(self, *args, **kwargs)
-
-    monkeypatch.setattr(SceneEngine, "push", push)
+    seen = before_each_push(monkeypatch, torch.get_num_threads)
     daemon, _ = make_daemon(model_and_meta, torch_threads=2, cold_after_s=3600.0)
-    status = run_four_frames(daemon)
+    status, _ = run_four_frames(daemon)
     assert status["frames_accepted"] == 4 and status["internal_errors"] == 0, status
     assert seen == threads
     assert calls == ([False, True, False] if refuses == "idle" else [False, False])
