@@ -251,6 +251,7 @@ def run_evaluation(
     from starnetd.research.baselines import predict_baseline
 
     kernels, precision = None, {}  # which kernels ran a lower-precision step GEMM
+    trained_on: dict = {}  # a model's
     root = data.resolve_data_root(data_root)
     recordings = [data.dilate(r, dilate) for r in data.load_split(root, dataset, "test")]
     windows = data.windows(
@@ -271,6 +272,8 @@ def run_evaluation(
     else:
         model, meta = load_model(model_path)
         name = str(model_path)
+        # the CPUs its training budget was spent on, where the checkpoint records them
+        trained_on = {"trained_on": meta.get("trained_on")}
         samples = model_samples(model, samples)
         if streaming:
             if rotation_deg:
@@ -321,5 +324,6 @@ def run_evaluation(
         "noise": noise,
         "decoder_gemm": decoder_gemm,
         **precision,
+        **trained_on,
         **metrics,
     }

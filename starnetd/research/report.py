@@ -559,6 +559,22 @@ def ablation_table(results: dict) -> list[str]:
                     f"{ds}, {star_row} against {host_row}: the interaction {change} FDE by "
                     f"{abs(100 * gain):.1f} %: it {verdict} the issue's 5 %.",
                 ]
+    # A budget of CPU time buys more epochs where GEMMs are faster (AMX against AVX2: about
+    # 3 x): which CPU each row ran on says how far two rows' budgets compare.
+    cpus = {}
+    for row, _ in ABLATION_ROWS:
+        for ds in ABLATION_SETS:
+            r = _cell(results, column=f"ablation/{row}", dataset=ds, pred_len=12)
+            if r is not None:
+                cpus.setdefault(", ".join(r.get("trained_on") or ["not recorded"]), []).append(
+                    f"{row}-{ds}"
+                )
+    if cpus:
+        out += [
+            "",
+            "The CPUs each row's budget was spent on (a checkpoint records them since 2026-12-17):",
+        ]
+        out += [""] + [f"- {cpu}: {', '.join(names)}" for cpu, names in cpus.items()]
     out += ["", "Commands: `" + command("ablation/twostage", "<set>", 12) + "`.", ""]
     return out
 

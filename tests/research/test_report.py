@@ -97,6 +97,7 @@ def test_the_ablation_table_says_whether_the_interaction_buys_five_percent():
     results[report._key({"column": "ablation/lstm-hypotheses-heading-speed", "dataset": "eth"})] = {
         "ade": 0.45,
         "fde": 0.80,
+        "trained_on": ["Xeon, AVX512 + AMX", "Xeon, AVX2"],  # a run resumed on another CPU
     }
     joint = "twostage-joint-hypotheses-heading-speed"
     results[report._key({"column": f"ablation/{joint}", "dataset": "eth"})] = {
@@ -115,6 +116,8 @@ def test_the_ablation_table_says_whether_the_interaction_buys_five_percent():
     assert "eth, twostage against stage1: the interaction lowers FDE by 10.0 %: it meets" in text
     assert "zara1, twostage-joint" not in text  # neither of that pair is trained here
     assert "| LSTM, constant lr | – | – | – | – |" in text
+    assert "- Xeon, AVX512 + AMX, Xeon, AVX2: lstm-hypotheses-heading-speed-eth" in text
+    assert "- not recorded: stage1-zara1, stage1-eth, twostage-zara1, twostage-eth, " in text
 
 
 def test_the_hypotheses_table_scores_the_most_probable_one_where_measured():
