@@ -21,6 +21,9 @@ x-member: &member
   volumes:
     - ./starnetd.toml:/etc/starnetd/starnetd.toml:ro
     - ./zenoh-client.json5:/etc/starnetd/zenoh-client.json5:ro
+  # See docker-compose.yml: RLIMIT_NICE 20 for helpers_sched_idle (torch_threads > 1).
+  ulimits:
+    nice: 20
   # See docker-compose.yml: 2 and 3 repeat on every restart, 4 and 5 usually clear.
   restart: "on-failure:5"
   # SIGTERM: the member leaves the fleet and serves until its scenes are taken (at most

@@ -46,6 +46,11 @@ services:
     volumes:
       - ./starnetd.toml:/etc/starnetd/starnetd.toml:ro
       - ./zenoh-client.json5:/etc/starnetd/zenoh-client.json5:ro
+    # With torch_threads > 1, helpers_sched_idle sets torch's helper threads back from
+    # SCHED_IDLE for each tick, which needs RLIMIT_NICE 20 (Docker grants no CAP_SYS_NICE);
+    # without it the daemon leaves them be and its status says so.
+    ulimits:
+      nice: 20
     # Exit codes 2 (config) and 3 (model) repeat on every restart, and compose cannot exclude
     # exit codes the way RestartPreventExitStatus does. So the retries are capped; 4 (router
     # unreachable) and 5 (a worker died or stalled) usually clear within them.

@@ -373,6 +373,7 @@ def test_compose_services_and_files(compose):
     mounted = {v.split(":")[1]: v.split(":")[0] for v in daemon["volumes"]}
     assert mounted[run["--config"][0]] == "./starnetd.toml"
     assert mounted[run["--zenoh-config"][0]] == "./zenoh-client.json5"
+    assert daemon["ulimits"]["nice"] == 20  # RLIMIT_NICE: helpers_sched_idle's way back
 
 
 def test_compose_healthcheck_is_starnetd_status(compose):
@@ -396,6 +397,7 @@ def test_fleet_compose_runs_three_members_of_one_fleet_through_the_router(compos
         fleets.update(flags["--fleet"])
         instances.update(flags["--instance"])
         assert service["depends_on"]["router"]["condition"] == "service_healthy"
+        assert service["ulimits"]["nice"] == 20
         for volume in service["volumes"]:
             assert (DEPLOY / volume.split(":")[0]).exists(), f"{name}: mounts missing {volume}"
         # SIGTERM hands the scenes over first (Daemon.stop): compose must wait for that
