@@ -587,8 +587,8 @@ class DaemonConfig:
     # at nice 0, or CAP_SYS_NICE; status says whether it applies). A helper that refuses a
     # policy turns it off for its worker (one-thread ticks if a helper may stay idle).
     # Measured by `starnetd bench --setting "helpers_sched_idle = false" --setting ""
-    # --tracks 100 --runs 3` (2 threads, 2.5 Hz): end to end p50 15.3-18.2 ms against
-    # 18.4-21.0 off, p99 29.5-33.9 against 45.3-97.4.
+    # --tracks 100 --runs 3` (2 threads, 2.5 Hz): end to end p50 13.2-15.4 ms against
+    # 18.0-18.7 off, p99 26.8-30.9 against 39.8-52.1.
     helpers_sched_idle: bool = True
     # Prediction tiers offered, each on its own key; a tier is encoded only on ticks when
     # someone subscribes to it (publisher matching status). Queries answer from any tier.
