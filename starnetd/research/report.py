@@ -105,6 +105,11 @@ def plan() -> list[dict]:
                 cells.append(
                     {"column": f"ablation/{row}", "dataset": ds, "pred_len": 12, "noise": noise}
                 )
+    for row in ABLATION_DILATED:  # what dilation augmentation is for: people spread apart
+        for ds in ABLATION_SETS:
+            cells.append(
+                {"column": f"ablation/{row}", "dataset": ds, "pred_len": 12, "dilate": 8.0}
+            )
     for ds in data.DATASETS:  # issue 16: does accuracy hold with the step GEMM in bfloat16?
         cells.append(
             {"column": "starnet", "dataset": ds, "pred_len": 12, "decoder_gemm": "bfloat16"}
@@ -149,6 +154,8 @@ ABLATION_GAINS = (
     ("twostage-joint-hypotheses-heading-speed", "lstm-hypotheses-heading-speed"),
 )
 ABLATION_SETS = ("zara1", "eth")
+# rows also evaluated with the crowd spread apart (s = 8): with and without dilation in training
+ABLATION_DILATED = ("twostage", "twostage-nodilation")
 
 
 def _ablation_noises(row: str) -> tuple[str, ...]:
@@ -559,6 +566,16 @@ def ablation_table(results: dict) -> list[str]:
                     f"{ds}, {star_row} against {host_row}: the interaction {change} FDE by "
                     f"{abs(100 * gain):.1f} %: it {verdict} the issue's 5 %.",
                 ]
+    for ds in ABLATION_SETS:  # dilation in training is for the crowd spread apart
+        spread = [
+            _cell(results, column=f"ablation/{row}", dataset=ds, pred_len=12, dilate=8.0)
+            for row in ABLATION_DILATED
+        ]
+        if all(r is not None for r in spread):
+            figures = ", ".join(
+                f"{row} {_pair(r)}" for row, r in zip(ABLATION_DILATED, spread, strict=True)
+            )
+            out += ["", f"{ds} at s = 8 (the Transfer table's dilation): {figures}."]
     # A budget of CPU time buys more epochs where GEMMs are faster (AMX against AVX2: about
     # 3 x): which CPU each row ran on says how far two rows' budgets compare.
     cpus = {}

@@ -104,7 +104,15 @@ def test_the_ablation_table_says_whether_the_interaction_buys_five_percent():
         "ade": 0.48,
         "fde": 0.84,
     }
+    for row, fde in (("twostage", 0.55), ("twostage-nodilation", 0.75)):  # zara1 only
+        cell = {"column": f"ablation/{row}", "dataset": "zara1", "dilate": 8.0}
+        results[report._key(cell)] = {"ade": 0.3, "fde": fde}
     text = "\n".join(report.ablation_table(results))
+    assert (
+        "zara1 at s = 8 (the Transfer table's dilation): twostage 0.300 / 0.550, "
+        "twostage-nodilation 0.300 / 0.750." in text
+    )
+    assert "eth at s = 8" not in text
     assert (
         "zara1, twostage against stage1: the interaction lowers FDE by 2.0 %: it does **not**"
         in text
