@@ -169,8 +169,8 @@ STAGES = ("callback", "inbox", "decode", "tick", "encode", "publish", "total")
 KEEP_WARM_SLICE_S = 0.005
 # one keep_awake call: its empty regions for this long (µs), then the inbox is looked at
 KEEP_AWAKE_US = 200
-# a keep_awake call past its first in a window that takes this long (s) waited for a helper
-# kept from its core: the window is given up (status: keep_warm_stalls)
+# a keep_awake call past its first in a window that takes this long (s, by its own clock)
+# waited for a helper kept from its core: the window is given up (status: keep_warm_stalls)
 KEEP_WARM_STALL_S = 0.002
 
 
@@ -403,9 +403,8 @@ class _SceneWorker:
             item = self.inbox.get(0)
             if item is not None:
                 return item
-            started = time.monotonic()
-            self._keep_awake(KEEP_AWAKE_US)  # the GIL released
-            if self._woken and time.monotonic() - started > KEEP_WARM_STALL_S:
+            took_us = self._keep_awake(KEEP_AWAKE_US)  # the GIL released
+            if self._woken and took_us > 1e6 * KEEP_WARM_STALL_S:
                 # A region waited for a helper kept from its core (at SCHED_IDLE, by another
                 # process), and a frame put meanwhile waited too: the window ends here.
                 self.counters["keep_warm_stalls"] += 1

@@ -359,3 +359,8 @@ def test_a_threads_openmp_helpers_go_to_sched_idle_and_back(native_kernels, sche
     assert len(seen["idle"]) == 2 and seen["caller"] not in seen["idle"], seen
     assert seen["idle_again"] == seen["idle"]
     assert seen["after"] == set(), seen
+
+
+def test_keep_awake_runs_its_regions_for_as_long_as_asked_and_says_how_long(native_kernels):
+    took_us = native_kernels.keep_awake(2000)
+    assert 2000 <= took_us < 60_000_000, took_us  # its own clock: at least the time asked

@@ -361,10 +361,10 @@ def test_a_keep_warm_window_whose_regions_stall_is_given_up(model_and_meta, monk
     the window for good, counted; the next frame is handled as ever."""
     calls: list[float] = []
 
-    def stalling_keep_awake(us: int) -> int:
+    def stalling_keep_awake(us: int) -> int:  # -> the µs it took
         calls.append(us)
         time.sleep(3 * daemon_module.KEEP_WARM_STALL_S)
-        return 1
+        return int(3e6 * daemon_module.KEEP_WARM_STALL_S)
 
     monkeypatch.setattr(daemon_module, "_keep_awake_kernel", lambda d: stalling_keep_awake)
     threads = torch.get_num_threads()

@@ -1183,21 +1183,23 @@ torch::Tensor keyed_normal(uint64_t seed, const torch::Tensor& keys, const torch
   return out;
 }
 
-// Empty parallel regions on the calling thread's OpenMP team for `us` microseconds; -> how
-// many. Between regions the team's threads spin rather than sleep, so that their cores are
-// awake when the next tick forks (serve/daemon.py's keep-warm: on a VM, waking a core that has
-// slept for a frame's interval took 7-11 ms).
+// Empty parallel regions on the calling thread's OpenMP team for `us` microseconds. Between
+// regions the team's threads spin rather than sleep, so that their cores are awake when the
+// next tick forks (serve/daemon.py's keep-warm: on a VM, waking a core that has slept for a
+// frame's interval took 7-11 ms). -> the µs it took, measured here, without the GIL: well past
+// `us`, a region waited for a thread kept from its core (the caller's own clock would also
+// count its wait for the GIL, up to Python's 5 ms switch interval).
 int64_t keep_awake(int64_t us) {
-  const auto end = std::chrono::steady_clock::now() + std::chrono::microseconds(us);
+  const auto start = std::chrono::steady_clock::now();
+  const auto end = start + std::chrono::microseconds(us);
   const int threads = omp_get_max_threads();
-  int64_t regions = 0;
   std::atomic<int64_t> joined{0};  // each thread's arrival: the region is not elided
   do {
 #pragma omp parallel num_threads(threads)
     joined.fetch_add(1, std::memory_order_relaxed);
-    ++regions;
   } while (std::chrono::steady_clock::now() < end);
-  return joined.load() / std::max<int64_t>(regions, 1) == threads ? regions : -regions;
+  const auto took = std::chrono::steady_clock::now() - start;
+  return std::chrono::duration_cast<std::chrono::microseconds>(took).count();
 }
 
 // The calling thread's OpenMP helpers (its team's threads but its own; libgomp keeps a pool
@@ -1250,7 +1252,7 @@ int64_t helpers_sched_idle(bool idle) {
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   using release_gil = py::call_guard<py::gil_scoped_release>;
   m.def("keep_awake", &keep_awake, release_gil(),
-        "empty parallel regions for us microseconds: the team's cores stay awake");
+        "empty parallel regions for us microseconds (the team's cores stay awake); -> µs taken");
   m.def("helpers_sched_idle", &helpers_sched_idle, release_gil(),
         "the calling thread's OpenMP helpers to SCHED_IDLE (true) or back (false); -> failures");
   m.def("openmp_threads", &omp_get_max_threads,
