@@ -585,7 +585,7 @@ class DaemonConfig:
     # a core that a helper spins on after a tick (libgomp's spin) or during keep-warm at once,
     # not after the scheduler's slice. Needs the right to set a thread back (RLIMIT_NICE >= 20
     # at nice 0, or CAP_SYS_NICE; status says whether it applies). A helper that refuses a
-    # policy turns it off for its worker (one-thread ticks if a helper may stay idle).
+    # policy turns it off for its worker (which moves to one thread if a helper may stay idle).
     # Measured by `starnetd bench --setting "helpers_sched_idle = false" --setting ""
     # --tracks 100 --runs 3` (2 threads, 2.5 Hz): end to end p50 13.2-15.4 ms against
     # 18.0-18.7 off, p99 26.8-30.9 against 39.8-52.1.

@@ -576,6 +576,13 @@ def ablation_table(results: dict) -> list[str]:
                 f"{row} {_pair(r)}" for row, r in zip(ABLATION_DILATED, spread, strict=True)
             )
             out += ["", f"{ds} at s = 8 (the Transfer table's dilation): {figures}."]
+    if any(
+        _cell(results, column=f"ablation/{row}", dataset=ds, pred_len=12, dilate=8.0)
+        for row in ABLATION_DILATED
+        for ds in ABLATION_SETS
+    ):
+        spread_cmd = command(f"ablation/{ABLATION_DILATED[0]}", "<set>", 12, dilate=8.0)
+        out += ["", f"Commands at s = 8: `{spread_cmd}` (and `{ABLATION_DILATED[1]}`)."]
     # A budget of CPU time buys more epochs where GEMMs are faster (AMX against AVX2: about
     # 3 x): which CPU each row ran on says how far two rows' budgets compare.
     cpus = {}

@@ -331,7 +331,9 @@ class _SceneWorker:
         self._warming = False  # the last wait was a keep-warm slice (not an idle one)
         self._keep_awake = _keep_awake_kernel(daemon)
         self._helpers_sched_idle = _helpers_sched_idle_kernel(daemon)
-        self._helpers_stuck = False  # a helper could not be set back: one-thread ticks only
+        # its intra-op threads: torch_threads, but 1 once a helper could not be set back from
+        # SCHED_IDLE (_set_helpers_idle)
+        self.threads = daemon.cfg.torch_threads
         self.busy = False
         self.failures_in_a_row = 0
         self.part = self._make_part()
@@ -389,7 +391,7 @@ class _SceneWorker:
         lead = self.daemon.cfg.keep_warm_s
         now = time.monotonic()
         due = self._next_due(now) if self._keep_awake is not None else None
-        if due is None or due == self._given_up:
+        if due is None:
             return self.inbox.get(0.1)
         if now < due - lead:
             return self.inbox.get(min(0.1, due - lead - now))
@@ -402,6 +404,7 @@ class _SceneWorker:
         while time.monotonic() < until and not self.daemon.stopping.is_set():
             item = self.inbox.get(0)
             if item is not None:
+                self._woken = False  # the helpers may sleep by the time it is handled
                 return item
             took_us = self._keep_awake(KEEP_AWAKE_US)  # the GIL released
             if self._woken and took_us > 1e6 * KEEP_WARM_STALL_S:
@@ -417,12 +420,16 @@ class _SceneWorker:
         """When the earliest next frame of this worker's large scenes is due (monotonic s),
         of those whose keep-warm window has not passed (a late or stopped scene does not hold
         the others' back) and whose frames come no faster than every 4 keep_warm_s (faster,
-        the window would be most of the interval: both cores busy for good)."""
+        the window would be most of the interval: both cores busy for good), but for a window
+        given up (a stall: _next_frame)."""
         lead = self.daemon.cfg.keep_warm_s
         due = [
             last + every
             for last, every in self._large_arrivals.values()
-            if every and every >= 4 * lead and last + every + lead > now
+            if every
+            and every >= 4 * lead
+            and last + every + lead > now
+            and last + every != self._given_up  # a window that stalled
         ]
         return min(due) if due else None
 
@@ -465,22 +472,23 @@ class _SceneWorker:
                 )
             engine = SceneEngine(daemon.model, daemon.engine_cfg, fused=True)
             if daemon.fleet is not None:
-                with self._helpers_at_work(daemon.cfg.torch_threads):  # its replay's ticks
+                with (  # its replay's ticks, as a tick's below
+                    self._helpers_at_work(self.threads) as threads,
+                    intra_op_threads(threads, after=self.threads),
+                ):
                     self._rebuild(scene, engine, det, released_at)
         if daemon.cfg.lossless:
             decode = "all"
         else:
             decode = "none" if newer_waiting else "last"
         threads = tick_threads(daemon.cfg, len(det.ids), time.monotonic() - self._ticked_at)
-        if self._helpers_stuck:  # its helpers may be at SCHED_IDLE for good (_set_helpers_idle)
-            threads = 1
-        if threads < daemon.cfg.torch_threads:
+        if threads < self.threads:
             self.counters["ticks_cold_one_thread"] += 1
         # the helpers' policy first and back last: their return to SCHED_IDLE is a region of
-        # the whole team, after intra_op_threads has restored torch_threads
+        # the whole team, after intra_op_threads has restored the worker's count
         with (
-            self._helpers_at_work(threads),
-            intra_op_threads(threads, after=daemon.cfg.torch_threads),
+            self._helpers_at_work(min(threads, self.threads)) as threads,
+            intra_op_threads(threads, after=self.threads),
         ):
             result = engine.push(det.stamp_s, det.tracks(), decode=decode)
         clock.append(time.monotonic_ns())
@@ -514,15 +522,16 @@ class _SceneWorker:
 
     @contextlib.contextmanager
     def _helpers_at_work(self, threads: int):
-        """A tick's helpers at the normal policy, SCHED_IDLE again after it
-        (DaemonConfig.helpers_sched_idle). A one-thread tick leaves them be: a region to set
-        them back would wake the cores that such a tick spares."""
+        """A tick of ``threads`` with its helpers at the normal policy, SCHED_IDLE again after
+        it (DaemonConfig.helpers_sched_idle); -> the threads the tick may use: one where a
+        helper refused to come back (this call may be the one that finds it). A one-thread
+        tick leaves them be: a region to set them back would wake the cores it spares."""
         if threads < 2 or self._helpers_sched_idle is None:
-            yield
+            yield threads
             return
         self._set_helpers_idle(False)
         try:
-            yield
+            yield min(threads, self.threads)
         finally:
             if self._helpers_sched_idle is not None:  # not turned off meanwhile
                 self._set_helpers_idle(True)
@@ -537,10 +546,11 @@ class _SceneWorker:
         # (its policy refused) may stay at SCHED_IDLE, starved on a busy host, and a tick on
         # two threads would wait for it: the worker's ticks then run on one thread.
         self._helpers_sched_idle = None
-        stuck = set_idle(False)
-        self.counters["helper_policy_failures"] += failed + stuck
+        self.counters["helper_policy_failures"] += failed
+        stuck = set_idle(False) if idle else failed  # those set idle before the refusal, back
         if stuck:
-            self._helpers_stuck = True
+            self.threads = 1  # for good: every tick, replay and keep-warm of this worker
+            torch.set_num_threads(1)  # this thread's count (the worker's), where ticks run
             self._keep_awake = None
         self._log(
             "helper_policy",
@@ -548,7 +558,7 @@ class _SceneWorker:
             "worker %d: %d helper threads refused a scheduling policy; helpers_sched_idle is off "
             "for it%s",
             self.index,
-            failed + stuck,
+            failed,
             ", and its ticks run on one thread (a helper may stay at SCHED_IDLE)" if stuck else "",
         )
 
@@ -1028,7 +1038,12 @@ class Daemon:
         off = [w.index for w in self.workers if w._helpers_sched_idle is None]
         if self.helpers_sched_idle != "on" or not off:
             return self.helpers_sched_idle
-        return f"off in worker(s) {off}: a helper refused a policy (helper_policy_failures)"
+        alone = [w.index for w in self.workers if w.threads < self.cfg.torch_threads]
+        return f"off in worker(s) {off}: a helper refused a policy (helper_policy_failures)" + (
+            f"; worker(s) {alone} tick on one thread, a helper may be left at SCHED_IDLE"
+            if alone
+            else ""
+        )
 
     def status(self) -> dict:
         """Merged from the workers' latest parts (each at most 0.2 s old)."""

@@ -238,7 +238,8 @@ def test_a_workers_helpers_rest_at_sched_idle_between_its_ticks(
     "refuses, threads, failures",
     [
         ("idle", [1, 2, 2, 2], 1),  # off for the worker, its helpers back: ticks on two threads
-        ("back", [1, 2, 1, 1], 2),  # a helper may stay at SCHED_IDLE: ticks on one thread
+        # a helper may stay at SCHED_IDLE: from the tick that finds it on, one thread
+        ("back", [1, 2, 1, 1], 1),
     ],
 )
 def test_a_helper_that_refuses_a_policy_turns_it_off_for_its_worker(
@@ -248,10 +249,19 @@ def test_a_helper_that_refuses_a_policy_turns_it_off_for_its_worker(
     back): the worker stops changing policies, counts it, and, where a helper may be left at
     SCHED_IDLE, runs its ticks on one thread; status says so. The frames are all predicted."""
     calls: list[bool] = []
+    resting = [0]  # helpers the fake has at SCHED_IDLE
 
-    def refusing_kernel(idle: bool) -> int:
+    def refusing_kernel(idle: bool) -> int:  # -> helpers it could not change, as the kernel's
         calls.append(idle)
-        return int(idle == (refuses == "idle"))
+        if idle:
+            if refuses == "idle":
+                return 1
+            resting[0] = 1
+            return 0
+        if refuses == "back":
+            return resting[0]  # still at SCHED_IDLE
+        resting[0] = 0
+        return 0
 
     monkeypatch.setattr(daemon_module, "_helpers_sched_idle_kernel", lambda d: refusing_kernel)
     seen = before_each_push(monkeypatch, torch.get_num_threads)
@@ -259,9 +269,11 @@ def test_a_helper_that_refuses_a_policy_turns_it_off_for_its_worker(
     status, _ = run_four_frames(daemon)
     assert status["frames_accepted"] == 4 and status["internal_errors"] == 0, status
     assert seen == threads
-    assert calls == ([False, True, False] if refuses == "idle" else [False, False])
+    assert calls == [False, True, False]  # "back": the third finds the helper stuck
     assert status["helper_policy_failures"] == failures
     assert status["helpers_sched_idle"].startswith("off in worker(s) [0]: a helper refused")
+    alone = "; worker(s) [0] tick on one thread" in status["helpers_sched_idle"]
+    assert alone == (refuses == "back"), status["helpers_sched_idle"]
 
 
 def test_helpers_rest_only_where_the_process_may_set_them_back(native_kernels):
@@ -314,6 +326,9 @@ def test_a_worker_expects_a_large_scenes_next_frame_at_its_mean_interval(model_a
     assert worker._next_due(11.3) == pytest.approx(11.44)  # u's 12.0 is later
     assert worker._next_due(11.46) == pytest.approx(12.0)  # s's window (to 11.455) passed
     assert worker._next_due(12.1) is None
+    worker._given_up = worker._next_due(11.3)  # s's (11.44) stalled: u's is next, not none
+    assert worker._next_due(11.3) == pytest.approx(12.0)
+    worker._given_up = None
     # frames faster than every 4 keep_warm_s: the window would be most of the interval
     worker._note_arrival("fast", 150, 20.0)
     worker._note_arrival("fast", 150, 20.05)

@@ -1216,16 +1216,19 @@ bool is_ours(pid_t tid) { return syscall(SYS_tgkill, getpid(), tid, 0) == 0; }
 // Both ways the caller sets the policies by id: true after a region in which the helpers only
 // say who they are (they run at the normal policy then: no region waits on a helper at
 // SCHED_IDLE), false with no region at all (a helper starved at SCHED_IDLE on a loaded host
-// need not run first). -> how many helpers could not be changed; one that has ended is not
-// counted. Leaving SCHED_IDLE needs RLIMIT_NICE >= 20 (at nice 0) or CAP_SYS_NICE.
+// need not run first). -> how many helpers could not be changed (one that has ended is not
+// counted; one that refused the way back stays listed, for the next call). Leaving SCHED_IDLE
+// needs RLIMIT_NICE >= 20 (at nice 0) or CAP_SYS_NICE.
 int64_t helpers_sched_idle(bool idle) {
   const sched_param param{};
   int64_t failed = 0;
-  if (!idle) {
+  if (!idle) {  // those that refuse stay listed: they are still at SCHED_IDLE
+    std::vector<pid_t> refused;
     for (const pid_t tid : idle_helpers)
-      failed += is_ours(tid) && sched_setscheduler(tid, SCHED_OTHER, &param) != 0 && errno != ESRCH;
-    idle_helpers.clear();
-    return failed;
+      if (is_ours(tid) && sched_setscheduler(tid, SCHED_OTHER, &param) != 0 && errno != ESRCH)
+        refused.push_back(tid);
+    idle_helpers.swap(refused);
+    return static_cast<int64_t>(idle_helpers.size());
   }
   const int threads = omp_get_max_threads();
   std::vector<pid_t> ids(threads, 0);
