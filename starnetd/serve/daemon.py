@@ -170,8 +170,11 @@ KEEP_WARM_SLICE_S = 0.005
 # one keep_awake call: its empty regions for this long (µs), then the inbox is looked at
 KEEP_AWAKE_US = 200
 # a keep_awake call past its first in a window that takes this long (s, by its own clock)
-# waited for a helper kept from its core: the window is given up (status: keep_warm_stalls)
+# waited for a helper kept from its core; the window is given up at the KEEP_WARM_STALLS-th
+# (status: keep_warm_stalls). One alone is often the host: measured on a quiet 2-vCPU VM, 100
+# tracks at 2.5 Hz, 7 and 13 of 99 windows had one.
 KEEP_WARM_STALL_S = 0.002
+KEEP_WARM_STALLS = 2
 
 
 def _keep_awake_kernel(daemon: Daemon):
@@ -327,6 +330,7 @@ class _SceneWorker:
         self._large_arrivals: dict[str, tuple[float, float | None]] = {}
         self._warm_window_of: float | None = None  # the due time of the window being kept
         self._woken = False  # the window's first keep_awake region has run
+        self._stalled = 0  # the window's keep_awake calls that took over KEEP_WARM_STALL_S
         self._given_up: float | None = None  # the due time of a window that stalled
         self._warming = False  # the last wait was a keep-warm slice (not an idle one)
         self._keep_awake = _keep_awake_kernel(daemon)
@@ -398,6 +402,7 @@ class _SceneWorker:
         if self._warm_window_of != due:
             self._warm_window_of = due
             self._woken = False
+            self._stalled = 0
             self.counters["keep_warm_windows"] += 1
         self._warming = True
         until = min(due + lead, now + KEEP_WARM_SLICE_S)
@@ -409,10 +414,13 @@ class _SceneWorker:
             took_us = self._keep_awake(KEEP_AWAKE_US)  # the GIL released
             if self._woken and took_us > 1e6 * KEEP_WARM_STALL_S:
                 # A region waited for a helper kept from its core (at SCHED_IDLE, by another
-                # process), and a frame put meanwhile waited too: the window ends here.
-                self.counters["keep_warm_stalls"] += 1
-                self._given_up = due
-                return None
+                # process; or the host took the vCPU, once), and a frame put meanwhile
+                # waited too: the second such call ends the window.
+                self._stalled += 1
+                if self._stalled >= KEEP_WARM_STALLS:
+                    self.counters["keep_warm_stalls"] += 1
+                    self._given_up = due
+                    return None
             self._woken = True  # the first region of a window wakes the cores: it may be slow
         return None
 

@@ -371,9 +371,9 @@ def test_an_idle_worker_keeps_its_cores_awake_before_a_large_scenes_next_frame(
 
 
 def test_a_keep_warm_window_whose_regions_stall_is_given_up(model_and_meta, monkeypatch):
-    """A keep_awake call that takes longer than KEEP_WARM_STALL_S past the window's first (a
-    region waiting for a helper kept from its core; here a fake that sleeps 3x as long) ends
-    the window for good, counted; the next frame is handled as ever."""
+    """keep_awake calls that take longer than KEEP_WARM_STALL_S past the window's first (a
+    region waiting for a helper kept from its core; here a fake that sleeps 3x as long): the
+    KEEP_WARM_STALLS-th ends the window for good, counted; the next frame is handled as ever."""
     calls: list[float] = []
 
     def stalling_keep_awake(us: int) -> int:  # -> the µs it took
@@ -397,10 +397,11 @@ def test_a_keep_warm_window_whose_regions_stall_is_given_up(model_and_meta, monk
         daemon.stop(2.0)
         torch.set_num_threads(threads)
     assert status["frames_accepted"] == 3 and status["internal_errors"] == 0, status
-    # one window, given up at its second call (the first wakes the cores and may be slow);
+    # one window, given up at its third call (the first wakes the cores and may be slow, the
+    # second is its first stall);
     # frame 2 then moved the next due time ~100 s ahead: no window since
     assert (status["keep_warm_windows"], status["keep_warm_stalls"]) == (1, 1), status
-    assert len(calls) == 2
+    assert len(calls) == 1 + daemon_module.KEEP_WARM_STALLS
 
 
 def test_an_exception_in_a_worker_is_counted_and_the_worker_goes_on(model_and_meta, monkeypatch):
