@@ -335,6 +335,27 @@ def test_a_worker_expects_a_large_scenes_next_frame_at_its_mean_interval(model_a
     assert worker._next_due(20.05) is None
 
 
+def through_a_window_due_now(daemon: Daemon, counted: str | None) -> dict:
+    """Frames 0 and 1 of a "large" scene (keep_warm_tracks = 1), then its clock set as
+    _note_arrival would after frames every 120 s, the last 90 s ago (its next frame due now),
+    a wait for status[counted] >= 1 (if given), and frame 2; -> the status once all three
+    are handled."""
+    threads = torch.get_num_threads()
+    daemon.start()
+    try:
+        put(daemon, "s", 0)
+        put(daemon, "s", 1)
+        wait_until(lambda: settled(daemon, 2))
+        daemon.workers[0]._large_arrivals["s"] = (time.monotonic() - 90.0, 120.0)
+        if counted:
+            wait_until(lambda: daemon.status()[counted] >= 1, what=f"no {counted}")
+        put(daemon, "s", 2)
+        return wait_until(lambda: settled(daemon, 3))
+    finally:
+        daemon.stop(2.0)
+        torch.set_num_threads(threads)
+
+
 @pytest.mark.parametrize(
     "cfg, windows",
     [
@@ -351,21 +372,8 @@ def test_an_idle_worker_keeps_its_cores_awake_before_a_large_scenes_next_frame(
     test above): the worker waits in a keep-warm window of +- 30 s, whatever the machine's
     speed, in slices between which its status stays current; a frame put then is handled,
     and the stop ends the window. Off with keep_warm_s = 0 or one torch thread."""
-    threads = torch.get_num_threads()
     daemon, _ = make_daemon(model_and_meta, keep_warm_tracks=1, **cfg)
-    daemon.start()
-    try:
-        put(daemon, "s", 0)
-        put(daemon, "s", 1)
-        wait_until(lambda: settled(daemon, 2))
-        daemon.workers[0]._large_arrivals["s"] = (time.monotonic() - 90.0, 120.0)
-        if windows:
-            wait_until(lambda: daemon.status()["keep_warm_windows"] >= 1, what="no window")
-        put(daemon, "s", 2)
-        status = wait_until(lambda: settled(daemon, 3))
-    finally:
-        daemon.stop(2.0)
-        torch.set_num_threads(threads)
+    status = through_a_window_due_now(daemon, "keep_warm_windows" if windows else None)
     assert status["frames_accepted"] == 3 and status["internal_errors"] == 0, status
     assert (status["keep_warm_windows"] > 0) == windows, status["keep_warm_windows"]
 
@@ -382,20 +390,8 @@ def test_a_keep_warm_window_whose_regions_stall_is_given_up(model_and_meta, monk
         return int(3e6 * daemon_module.KEEP_WARM_STALL_S)
 
     monkeypatch.setattr(daemon_module, "_keep_awake_kernel", lambda d: stalling_keep_awake)
-    threads = torch.get_num_threads()
     daemon, _ = make_daemon(model_and_meta, torch_threads=2, keep_warm_s=30.0, keep_warm_tracks=1)
-    daemon.start()
-    try:
-        put(daemon, "s", 0)
-        put(daemon, "s", 1)
-        wait_until(lambda: settled(daemon, 2))
-        daemon.workers[0]._large_arrivals["s"] = (time.monotonic() - 90.0, 120.0)
-        wait_until(lambda: daemon.status()["keep_warm_stalls"] >= 1, what="no stall")
-        put(daemon, "s", 2)
-        status = wait_until(lambda: settled(daemon, 3))
-    finally:
-        daemon.stop(2.0)
-        torch.set_num_threads(threads)
+    status = through_a_window_due_now(daemon, "keep_warm_stalls")
     assert status["frames_accepted"] == 3 and status["internal_errors"] == 0, status
     # one window, given up at its third call (the first wakes the cores and may be slow, the
     # second is its first stall);
