@@ -267,6 +267,7 @@ def test_the_engine_tick_is_the_same_on_either_path(native_kernels, kw):
 _STATE = ("_enc_h", "_enc_c", "_enc_o", "_hub_h", "_hub_c", "_origin", "_r_hist", "_agent_crowd")
 
 
+@pytest.mark.parametrize("windows", [40, 1])
 @pytest.mark.parametrize(
     "name, step_dtype",
     [
@@ -277,15 +278,15 @@ _STATE = ("_enc_h", "_enc_c", "_enc_o", "_hub_h", "_hub_c", "_origin", "_r_hist"
     ],
 )
 def test_a_rollout_split_over_threads_by_samples_is_the_one_part_rollout(
-    zara1_test, native_kernels, name, step_dtype
+    zara1_test, native_kernels, name, step_dtype, windows
 ):
-    """The native rollout runs its samples in parts, one per thread, from 256 rows: at two
-    threads these 40 windows' agents (more than 13, K = 20) are split, at one they are not.
-    In bfloat16 each part calls the step GEMM (MKL's, where kernels.cpp finds it) from inside
-    the parallel region."""
+    """The native rollout runs its samples in parts, one per thread, from a grain of 16 rows:
+    at two threads the agents of 40 windows, and of one, are split (K = 20), at one they are
+    not. In bfloat16 each part calls the step GEMM (MKL's, where kernels.cpp finds it) from
+    inside the parallel region."""
     model, _ = load_model(Path(__file__).resolve().parents[2] / "models" / name)
-    b = collate(data.windows(zara1_test)[:40])
-    assert b.agent_key.shape[0] * 20 >= 2 * 256  # enough rows for two parts
+    b = collate(data.windows(zara1_test)[:windows])
+    assert b.agent_key.shape[0] * 20 >= 2 * 16  # enough rows for two parts
     z = decoder_latent(model, 0, b.agent_key, b.agent_tick, 20)
     threads = torch.get_num_threads()
     out = {}

@@ -860,12 +860,14 @@ void rollout(const RolloutWeights& w, torch::Tensor out, const torch::Tensor& q,
   // the caller's thread-local state (inference mode: the views below are of inference
   // tensors) in the pool's threads too; parallel_for does not carry it
   const at::ThreadLocalState caller;
-  // At least 256 rows a part: below, one part (on the calling thread, its stages parallel as
-  // before). Measured (2 threads, models/best.pt): split in two, N = 1 took 1.95 ms a tick
-  // against 1.3 and N = 10 the same hot but 15-18 ms against 10-14 at 2.5 Hz (the pool's
-  // other thread wakes for the whole half late and cold); N = 100 31-32 against 35-38 hot and
-  // 33 against 40 at 2.5 Hz.
-  const int64_t grain = std::max<int64_t>(1, 256 / std::max<int64_t>(agents, 1));
+  // A grain of 16 rows (ATen splits the samples evenly over the threads): even one person's 20
+  // samples run as two parts of 10. Measured (AMX Xeon, 2 threads, hot ticks, each size's
+  // ticks alternating between the two grains) against 256 rows: N = 1 0.89 x, N = 2 0.73 x,
+  // N = 5 0.63 x, N = 10 0.76 x (models/best.pt: 1.00, 0.71, 0.66, 0.77 x); N = 20 to 100 the
+  // same (split before too). A tick after idle finds the other thread's core asleep and waits
+  // for its whole half (an earlier build, N = 10 at 2.5 Hz: 15-18 ms split, 10-14 not): the
+  // daemon runs such a small cold tick on one thread (DaemonConfig.cold_one_thread_below).
+  const int64_t grain = std::max<int64_t>(1, 16 / std::max<int64_t>(agents, 1));
   at::parallel_for(0, samples, grain, [&](int64_t s0, int64_t s1) {
     const at::ThreadLocalStateGuard same_state(caller);
     const int64_t r0 = s0 * agents, count = (s1 - s0) * agents;
