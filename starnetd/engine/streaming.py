@@ -76,6 +76,10 @@ class TickPrediction:
     samples:     [K, pred_len, N, 2] predicted world positions, step j at (tick + j + 1) * dt
     weights:     [N, K] each sample's probability (rows sum to 1) for a model with learned
                  hypotheses (ModelConfig.hypotheses), else None (every sample weighs 1 / K)
+    summary:     (mean [N, pred_len, 2], cov [N, pred_len, 3] as xx, xy, yy) of the samples
+                 under the weights, as wire.messages.summarize computes it, where the native
+                 kernels run (summed with the tick, on a warm CPU: numpy's, in the encode after
+                 it, found the CPU cold at 2.5 Hz); None on the ATen path (the encode computes it)
     """
 
     scene_tick: int
@@ -85,6 +89,7 @@ class TickPrediction:
     history_len: np.ndarray
     samples: np.ndarray
     weights: np.ndarray | None = None
+    summary: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass
@@ -419,7 +424,11 @@ class SceneEngine:
             cfg.pred_len,
             host_origin=o if self._agent_frame else None,
         )
-        weights = model.hypothesis_weights(h).numpy() if model.cfg.hypotheses else None
+        weights = model.hypothesis_weights(h) if model.cfg.hypotheses else None  # [A, K]
+        summary = None
+        if self.kernels is not None:
+            mean, cov = self.kernels.summarize(samples.contiguous(), weights)
+            summary = (mean.numpy(), cov.numpy())
         return TickPrediction(
             scene_tick=T,
             stamp_s=T * cfg.dt_s,
@@ -427,7 +436,8 @@ class SceneEngine:
             positions=pos_np[decoded],
             history_len=history[decoded],
             samples=samples.numpy(),
-            weights=weights,
+            weights=None if weights is None else weights.numpy(),
+            summary=summary,
         )
 
     def _step_native(self, T, pos, slots, last_pos, started, rows):

@@ -1036,6 +1036,7 @@ class Daemon:
             samples=pred.samples,
             weights=pred.weights,
             instance=self.transport.instance,
+            summary=pred.summary,
         )
 
     # ---- status --------------------------------------------------------------------------

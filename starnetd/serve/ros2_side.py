@@ -74,7 +74,8 @@ class Ros2Side:
             for scene, (fields, frame) in work:
                 try:
                     weights = fields.get("weights")  # [N, K] or None
-                    mean, _ = summarize(fields["samples"], weights)
+                    given = fields.get("summary")  # the engine's, where it has one
+                    mean = summarize(fields["samples"], weights)[0] if given is None else given[0]
                     self.node.publish(
                         scene,
                         fields["ids"],

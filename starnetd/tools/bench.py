@@ -540,12 +540,14 @@ def tier_figures(model_path: str = "models/best.pt", n: int = 100, repeats: int 
         positions=pred.positions,
         samples=pred.samples,
         weights=pred.weights,  # [N, K] for a model with learned hypotheses: on the wire too
+        summary=pred.summary,  # the engine's, as the daemon encodes it
     )
     out: dict = {
         "model": model_path,
         "tracks": len(pred.track_ids),
         "samples": int(pred.samples.shape[0]),
         "cpu": cpu_info(),
+        "summary_with_tick": pred.summary is not None,
     }
     exact = pred.samples.astype(np.float64).transpose(2, 0, 1, 3)  # [N, K, T, 2]
     for tier in TIERS:
@@ -569,6 +571,13 @@ def format_tiers(r: dict) -> str:
     lines = [
         f"{r['tracks']} tracks, K = {r['samples']}, T = 12, the shipped model's "
         f"({r.get('model', 'models/best.pt')}) predictions of walkers; {cpu_line(r['cpu'])}",
+        "",
+        "encode µs: as the daemon encodes, "
+        + (
+            "the mean and covariance given (the engine's, computed with its tick)"
+            if r.get("summary_with_tick")
+            else "the mean and covariance computed too (no native kernels: the engine gives none)"
+        ),
         "",
         "| tier | bytes per tick | KB/s per scene at 2.5 Hz | encode µs | decode µs "
         "| largest error |",

@@ -238,9 +238,10 @@ def encode_predictions(*, tier: str = "full", track=None, **fields) -> bytes:
     fields (keywords): scene, tick, stamp_s, dt_s, model_id; ids: [N]; history_len: [N]
     observed ticks used; positions: [N, 2] last observed position; samples: [K, T, N, 2], the
     engine's layout, sent as trajectories [N, K, T, 2] (one track's samples contiguous);
-    optional weights: [N, K] and instance. track: keep only the track with this id (compared
-    with ==, so the caller turns a selector's "7" into 7 where the ids are ints); absent ->
-    MessageError("unknown_track").
+    optional weights: [N, K] and instance; optional summary: (mean [N, T, 2], cov [N, T, 3]),
+    summarize(samples, weights) computed by the caller (the engine, with its tick), else here.
+    track: keep only the track with this id (compared with ==, so the caller turns a
+    selector's "7" into 7 where the ids are ints); absent -> MessageError("unknown_track").
     """
     message, samples = _prediction_message(track=track, **fields)
     return _pack_prediction(message, samples, tier)
@@ -267,6 +268,7 @@ def _prediction_message(
     weights=None,
     instance=None,
     track=None,
+    summary=None,
 ) -> tuple[dict, np.ndarray]:
     """Checked fields of a predictions message but ``summary`` and the samples."""
     ids = _wire_ids(ids)
@@ -287,6 +289,8 @@ def _prediction_message(
         )
     if weights is not None:
         weights = _as_rows(weights, len(ids), samples.shape[0], "weights")
+    if summary is not None:
+        summary = _given_summary(summary, len(ids), samples.shape[1])
     if track is not None:
         index = next((i for i, tid in enumerate(ids) if tid == track), None)
         if index is None:
@@ -299,7 +303,8 @@ def _prediction_message(
         ids, positions, history_len = ids[keep], positions[keep], history_len[keep]
         samples = samples[:, :, keep]
         weights = None if weights is None else weights[keep]
-    mean, cov = summarize(samples, weights)
+        summary = None if summary is None else (summary[0][keep], summary[1][keep])
+    mean, cov = summarize(samples, weights) if summary is None else summary
     K, T = samples.shape[:2]
     message = {
         "schema": PREDICTIONS_SCHEMA,
@@ -607,6 +612,25 @@ def _as_rows(values, n: int, width: int, name: str) -> np.ndarray:
             field=name,
         )
     return array
+
+
+def _given_summary(summary, n: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """A caller's (mean [N, T, 2], cov [N, T, 3]), checked as the fields it stands for."""
+    if not isinstance(summary, (tuple, list)) or len(summary) != 2:
+        raise MessageError(
+            "wrong_type", "summary: expected (mean, cov), got " + _show(summary), field="summary"
+        )
+    checked = []
+    for name, values, width in (("mean", summary[0], 2), ("cov", summary[1], 3)):
+        array = np.asarray(values)
+        if array.shape != (n, steps, width):
+            raise MessageError(
+                "bad_length",
+                f"summary: {name} expected shape [{n}, {steps}, {width}], got {list(array.shape)}",
+                field="summary",
+            )
+        checked.append(array)
+    return checked[0], checked[1]
 
 
 def _track_major(samples: np.ndarray) -> np.ndarray:

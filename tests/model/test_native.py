@@ -21,6 +21,7 @@ from starnetd.model.fused import select_rollout
 from starnetd.research import data
 from starnetd.research.batch import collate
 from starnetd.tools.sim import WalkerScene
+from starnetd.wire.messages import summarize
 
 
 def test_the_cell_activation_matches_torch_over_the_whole_range(native_kernels):
@@ -182,6 +183,47 @@ def test_the_engine_predicts_the_same_on_either_path(zara1_model, native_kernels
     for path in (aten, fast):
         error = np.abs(path - reference)
         assert error.max() < 3e-4 and error.mean() < 1e-6, (error.max(), error.mean())
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_the_native_summary_is_the_wires_in_float64(native_kernels, weighted):
+    """kernels.summarize (the engine's, with its tick) against wire.messages.summarize of the
+    same float32 samples in float64, 200 m from the origin: within a float32 rounding of the
+    result (its sums are float64). Shapes it cannot summarise are refused."""
+    rng = np.random.default_rng(7)
+    samples = (rng.normal(size=(20, 12, 30, 2)) * 3 + [200.0, -150.0]).astype(np.float32)
+    weights = rng.random((30, 20)).astype(np.float32) if weighted else None
+    given = None if weights is None else torch.from_numpy(weights)
+    mean, cov = native_kernels.summarize(torch.from_numpy(samples), given)
+    ref_mean, ref_cov = summarize(samples.astype(np.float64), weights)
+    assert mean.shape == (30, 12, 2) and cov.shape == (30, 12, 3)
+    assert np.abs(mean.numpy() - ref_mean).max() < 1.6e-5  # a float32 ulp at 200 m
+    np.testing.assert_allclose(cov.numpy(), ref_cov, rtol=1e-6, atol=1e-6)
+    with pytest.raises(RuntimeError, match="summarize: weights"):
+        native_kernels.summarize(torch.from_numpy(samples), torch.ones(30, 19))
+    with pytest.raises(RuntimeError, match="summarize: samples"):
+        native_kernels.summarize(torch.from_numpy(samples[..., :1].copy()))
+
+
+def test_the_engine_summarises_its_tick_on_the_native_path_only(native_kernels):
+    """With native kernels each TickPrediction carries the summary of its samples under its
+    weights (models/best.pt has learned hypotheses), which the daemon sends; on the ATen path
+    it carries none and the encode computes it."""
+    model, _ = load_model(Path(__file__).resolve().parents[2] / "models" / "best.pt")
+    scene, summaries = WalkerScene(12, seed=4), {}
+    for kernels in ("native", "aten"):
+        engine = SceneEngine(model, EngineConfig(samples=20, decoder_kernels=kernels))
+        preds = [p for k in range(10) for p in engine.push(*scene.frame(k)).predictions]
+        assert len(preds) >= 8
+        summaries[kernels] = [p.summary for p in preds]
+        if kernels == "aten":
+            continue
+        for p in preds:
+            assert p.weights is not None
+            mean, cov = summarize(p.samples.astype(np.float64), p.weights)
+            assert np.abs(p.summary[0] - mean).max() < 1e-5
+            np.testing.assert_allclose(p.summary[1], cov, rtol=1e-5, atol=1e-6)
+    assert all(s is None for s in summaries["aten"])
 
 
 def _abused_walkers(n: int, frames: int, seed: int):

@@ -477,6 +477,29 @@ def test_float32_summary_keeps_its_digits_far_from_the_origin(weighted):
     assert np.abs(cov - cov64).max() < 2e-6
 
 
+def test_a_given_summary_is_the_one_sent_and_a_track_query_keeps_its_row():
+    """The engine hands its own summary (computed with the tick): encode sends that, not its
+    own, for the selected track alone on a query; one of the wrong shape is refused."""
+    kw = _prediction_inputs(N=3, K=4, T=5, seed=2)
+    rng = np.random.default_rng(3)
+    mean, cov = rng.normal(size=(3, 5, 2)), rng.random((3, 5, 3))
+    d = decode_predictions(encode_predictions(**kw, summary=(mean, cov), tier="summary"))
+    np.testing.assert_array_equal(d.mean, mean.astype(np.float32))
+    np.testing.assert_array_equal(d.cov, cov.astype(np.float32))
+    d = decode_predictions(encode_predictions(**kw, summary=(mean, cov), track="s"))
+    assert d.ids == ["s"]
+    np.testing.assert_array_equal(d.mean, mean[2:].astype(np.float32))
+    np.testing.assert_array_equal(d.cov, cov[2:].astype(np.float32))
+    for bad, reason in [
+        ((mean[:2], cov), "bad_length"),
+        ((mean, cov[..., :2]), "bad_length"),
+        (mean, "wrong_type"),
+    ]:
+        with pytest.raises(MessageError) as info:
+            encode_predictions(**kw, summary=bad)
+        assert (info.value.reason, info.value.field) == (reason, "summary")
+
+
 def test_instance_is_optional_and_step_stamps_follow_the_ticks():
     kw = _prediction_inputs(N=2, K=3, T=4, seed=3)
     d = decode_predictions(encode_predictions(**kw, instance="node-a"))

@@ -1185,6 +1185,70 @@ torch::Tensor keyed_normal(uint64_t seed, const torch::Tensor& keys, const torch
   return out;
 }
 
+// The samples' summary per track and step, as wire/messages.py summarize computes it: the
+// (weighted) mean and the covariance about it, normalised by the weights' sum (by K without
+// weights). samples [K, T, N, 2], weights [N, K] or none -> mean [N, T, 2], cov [N, T, 3] (xx,
+// xy, yy), float32, summed in float64. Why native: numpy's is some fifteen small ops, which a
+// tick at 2.5 Hz runs on a cold CPU (measured, 10 tracks: 252 us after 0.4 s idle, 24 hot).
+std::tuple<torch::Tensor, torch::Tensor> summarize(const torch::Tensor& samples,
+                                                   const c10::optional<torch::Tensor>& weights) {
+  check_f32(samples, "samples", 4);
+  TORCH_CHECK(samples.is_contiguous() && samples.size(3) == 2,
+              "summarize: samples ", samples.sizes(), ", expected contiguous [K, T, N, 2]");
+  const int64_t k_len = samples.size(0), steps = samples.size(1), tracks = samples.size(2);
+  std::vector<double> w(tracks * k_len, 1.0 / std::max<int64_t>(k_len, 1));  // [N, K]
+  if (weights) {
+    check_f32(*weights, "weights", 2);
+    TORCH_CHECK(weights->is_contiguous() && weights->size(0) == tracks &&
+                    weights->size(1) == k_len,
+                "summarize: weights ", weights->sizes(), ", expected [", tracks, ", ", k_len, "]");
+    const float* wp = weights->data_ptr<float>();
+    for (int64_t n = 0; n < tracks; ++n) {
+      double sum = 0.0;
+      for (int64_t k = 0; k < k_len; ++k) sum += wp[n * k_len + k];
+      for (int64_t k = 0; k < k_len; ++k) w[n * k_len + k] = wp[n * k_len + k] / sum;
+    }
+  }
+  const float* x = samples.data_ptr<float>();
+  const int64_t cells = steps * tracks;  // [T, N] as the samples are
+  std::vector<double> mean(2 * cells, 0.0), cov(3 * cells, 0.0);
+  for (int64_t k = 0; k < k_len; ++k)
+    for (int64_t t = 0; t < steps; ++t) {
+      const float* xt = x + 2 * (k * steps + t) * tracks;
+      double* mt = mean.data() + 2 * t * tracks;
+      for (int64_t n = 0; n < tracks; ++n) {
+        const double wk = w[n * k_len + k];
+        mt[2 * n] += wk * xt[2 * n];
+        mt[2 * n + 1] += wk * xt[2 * n + 1];
+      }
+    }
+  for (int64_t k = 0; k < k_len; ++k)  // about the mean: no digits lost to far positions
+    for (int64_t t = 0; t < steps; ++t) {
+      const float* xt = x + 2 * (k * steps + t) * tracks;
+      const double* mt = mean.data() + 2 * t * tracks;
+      double* ct = cov.data() + 3 * t * tracks;
+      for (int64_t n = 0; n < tracks; ++n) {
+        const double wk = w[n * k_len + k];
+        const double dx = xt[2 * n] - mt[2 * n], dy = xt[2 * n + 1] - mt[2 * n + 1];
+        ct[3 * n] += wk * dx * dx;
+        ct[3 * n + 1] += wk * dx * dy;
+        ct[3 * n + 2] += wk * dy * dy;
+      }
+    }
+  const auto opts = samples.options();
+  torch::Tensor mean_out = at::empty({tracks, steps, 2}, opts);
+  torch::Tensor cov_out = at::empty({tracks, steps, 3}, opts);
+  float* mo = mean_out.data_ptr<float>();
+  float* co = cov_out.data_ptr<float>();
+  for (int64_t t = 0; t < steps; ++t)
+    for (int64_t n = 0; n < tracks; ++n) {
+      const int64_t c = t * tracks + n, o = n * steps + t;  // [T, N] -> [N, T]
+      for (int d = 0; d < 2; ++d) mo[2 * o + d] = static_cast<float>(mean[2 * c + d]);
+      for (int d = 0; d < 3; ++d) co[3 * o + d] = static_cast<float>(cov[3 * c + d]);
+    }
+  return {mean_out, cov_out};
+}
+
 // Empty parallel regions on the calling thread's OpenMP team for `us` microseconds. Between
 // regions the team's threads spin rather than sleep, so that their cores are awake when the
 // next tick forks (serve/daemon.py's keep-warm: on a VM, waking a core that has slept for a
@@ -1297,6 +1361,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
            py::arg("bump"), py::arg("per_agent"), py::arg("gated"), py::arg("bump_limit"));
   m.def("rollout", &rollout, release_gil(),
         "a rollout chunk: its first step's set-up, then every step, in one call");
+  m.def("summarize", &summarize, release_gil(),
+        "samples [K, T, N, 2], weights [N, K] or None -> mean [N, T, 2], cov [N, T, 3]",
+        py::arg("samples"), py::arg("weights") = py::none());
   m.def("keyed_normal", &keyed_normal, release_gil(),
         "engine/noise.py's keyed Gaussian noise [samples, A, dim]");
   m.def("encode_tick", &encode_tick, release_gil(),
