@@ -77,9 +77,11 @@ class TickPrediction:
     weights:     [N, K] each sample's probability (rows sum to 1) for a model with learned
                  hypotheses (ModelConfig.hypotheses), else None (every sample weighs 1 / K)
     summary:     (mean [N, pred_len, 2], cov [N, pred_len, 3] as xx, xy, yy) of the samples
-                 under the weights, as wire.messages.summarize computes it, where the native
-                 kernels run (summed with the tick, on a warm CPU: numpy's, in the encode after
-                 it, found the CPU cold at 2.5 Hz); None on the ATen path (the encode computes it)
+                 under the weights, what wire.messages.summarize computes (in float64 sums),
+                 where the native kernels run: one call in the tick, whose code and data are
+                 warm, where numpy's fifteen ops in the encode after it found the CPU cold at
+                 2.5 Hz; computed whether or not a tier is wanted (tens of µs at 100 tracks).
+                 None on the ATen path (the encode computes it).
     """
 
     scene_tick: int
@@ -427,7 +429,7 @@ class SceneEngine:
         weights = model.hypothesis_weights(h) if model.cfg.hypotheses else None  # [A, K]
         summary = None
         if self.kernels is not None:
-            mean, cov = self.kernels.summarize(samples.contiguous(), weights)
+            mean, cov = self.kernels.summarize(samples, weights)  # samples: a strided view
             summary = (mean.numpy(), cov.numpy())
         return TickPrediction(
             scene_tick=T,

@@ -160,8 +160,9 @@ class Frame(NamedTuple):
 
 # The stages of a frame's way through the daemon, timed by the worker (status "stages_ms"):
 # callback (admission and the copy out of Zenoh's buffer), inbox (waiting for the worker),
-# decode, tick (SceneEngine.push: resampling, hub, encoder, decoder), encode (the tiers'
-# msgpack), publish (Zenoh puts), total (callback to the last put of the frame).
+# decode, tick (SceneEngine.push: resampling, hub, encoder, decoder, and with native kernels
+# the samples' summary), encode (the tiers' msgpack), publish (Zenoh puts), total (callback to
+# the last put of the frame).
 STAGES = ("callback", "inbox", "decode", "tick", "encode", "publish", "total")
 
 

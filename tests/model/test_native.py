@@ -199,8 +199,14 @@ def test_the_native_summary_is_the_wires_in_float64(native_kernels, weighted):
     assert mean.shape == (30, 12, 2) and cov.shape == (30, 12, 3)
     assert np.abs(mean.numpy() - ref_mean).max() < 1.6e-5  # a float32 ulp at 200 m
     np.testing.assert_allclose(cov.numpy(), ref_cov, rtol=1e-6, atol=1e-6)
-    with pytest.raises(RuntimeError, match="summarize: weights"):
-        native_kernels.summarize(torch.from_numpy(samples), torch.ones(30, 19))
+    # the engine's samples: a [K, T, N, 2] view of its [T, K, N, 2] rollout, read by strides
+    strided = torch.from_numpy(samples.transpose(1, 0, 2, 3).copy()).transpose(0, 1)
+    assert not strided.is_contiguous()
+    for got, want in zip(native_kernels.summarize(strided, given), (mean, cov), strict=True):
+        torch.testing.assert_close(got, want, atol=0, rtol=0)
+    for bad in (torch.ones(30, 19), torch.ones(30, 20, dtype=torch.float64)):
+        with pytest.raises(RuntimeError, match="summarize: weights"):
+            native_kernels.summarize(torch.from_numpy(samples), bad)
     with pytest.raises(RuntimeError, match="summarize: samples"):
         native_kernels.summarize(torch.from_numpy(samples[..., :1].copy()))
 
@@ -328,7 +334,8 @@ def test_a_rollout_split_over_threads_by_samples_is_the_one_part_rollout(
     inside the parallel region."""
     model, _ = load_model(Path(__file__).resolve().parents[2] / "models" / name)
     b = collate(data.windows(zara1_test)[:windows])
-    assert b.agent_key.shape[0] * 20 >= 2 * 16  # enough rows for two parts
+    if windows == 1:  # a small crowd: one part under a grain of 256 rows, two under 16's
+        assert b.agent_key.shape[0] * 20 < 256
     z = decoder_latent(model, 0, b.agent_key, b.agent_tick, 20)
     threads = torch.get_num_threads()
     out = {}

@@ -615,7 +615,13 @@ def test_a_tier_nobody_subscribes_to_is_not_encoded(model_and_meta, monkeypatch)
     assert status["published"] == {"full": 0, "compact": 0, "summary": 2, "none": 1}
     assert len(encoded) == 2 and transport.published == []
     # a query still gets the full message of a tick that was never published in full
-    assert decode_predictions(daemon.latest["a"].payload("full")).tier == "full"
+    latest = daemon.latest["a"]
+    full = decode_predictions(latest.payload("full"))
+    assert full.tier == "full"
+    # its mean is the engine's summary (native kernels: computed with the tick), as sent
+    assert latest.pred.summary is not None
+    np.testing.assert_array_equal(full.mean, latest.pred.summary[0])
+    np.testing.assert_array_equal(full.cov, latest.pred.summary[1])
 
 
 def test_the_status_breaks_each_predicted_frame_into_stages(model_and_meta):

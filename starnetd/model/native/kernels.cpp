@@ -1185,54 +1185,60 @@ torch::Tensor keyed_normal(uint64_t seed, const torch::Tensor& keys, const torch
   return out;
 }
 
-// The samples' summary per track and step, as wire/messages.py summarize computes it: the
-// (weighted) mean and the covariance about it, normalised by the weights' sum (by K without
-// weights). samples [K, T, N, 2], weights [N, K] or none -> mean [N, T, 2], cov [N, T, 3] (xx,
-// xy, yy), float32, summed in float64. Why native: numpy's is some fifteen small ops, which a
-// tick at 2.5 Hz runs on a cold CPU (measured, 10 tracks: 252 us after 0.4 s idle, 24 hot).
+// The samples' summary per track and step, the quantities wire/messages.py summarize computes:
+// the (weighted) mean and the covariance about it, normalised by the weights' sum (by K without
+// weights). samples [K, T, N, 2] (any strides but the last: the engine's is a view of its
+// [T, K, N, 2] rollout), weights [N, K] or none -> mean [N, T, 2], cov [N, T, 3] (xx, xy, yy),
+// float32, summed in float64. Why native: numpy's is some fifteen small ops, which a tick at
+// 2.5 Hz runs on a cold CPU (measured, 10 tracks: 252 us after 0.4 s idle, 24 hot).
 std::tuple<torch::Tensor, torch::Tensor> summarize(const torch::Tensor& samples,
                                                    const c10::optional<torch::Tensor>& weights) {
-  check_f32(samples, "samples", 4);
-  TORCH_CHECK(samples.is_contiguous() && samples.size(3) == 2,
-              "summarize: samples ", samples.sizes(), ", expected contiguous [K, T, N, 2]");
+  TORCH_CHECK(samples.scalar_type() == torch::kFloat32 && samples.device().is_cpu() &&
+                  samples.dim() == 4 && samples.size(3) == 2 && samples.stride(3) == 1,
+              "summarize: samples ", samples.sizes(), ", expected float32 [K, T, N, 2] with "
+              "(x, y) pairs contiguous");
   const int64_t k_len = samples.size(0), steps = samples.size(1), tracks = samples.size(2);
-  std::vector<double> w(tracks * k_len, 1.0 / std::max<int64_t>(k_len, 1));  // [N, K]
+  const int64_t sk = samples.stride(0), st = samples.stride(1), sn = samples.stride(2);
+  // [K, N]: one sample's weight of every track in a row, as the loops over tracks read them
+  std::vector<double> w(k_len * tracks, 1.0 / std::max<int64_t>(k_len, 1));
   if (weights) {
-    check_f32(*weights, "weights", 2);
-    TORCH_CHECK(weights->is_contiguous() && weights->size(0) == tracks &&
+    TORCH_CHECK(weights->scalar_type() == torch::kFloat32 && weights->device().is_cpu() &&
+                    weights->dim() == 2 && weights->size(0) == tracks &&
                     weights->size(1) == k_len,
-                "summarize: weights ", weights->sizes(), ", expected [", tracks, ", ", k_len, "]");
-    const float* wp = weights->data_ptr<float>();
+                "summarize: weights ", weights->sizes(), ", expected float32 [", tracks, ", ",
+                k_len, "]");
+    const torch::Tensor wc = weights->contiguous();
+    const float* wp = wc.data_ptr<float>();
     for (int64_t n = 0; n < tracks; ++n) {
       double sum = 0.0;
       for (int64_t k = 0; k < k_len; ++k) sum += wp[n * k_len + k];
-      for (int64_t k = 0; k < k_len; ++k) w[n * k_len + k] = wp[n * k_len + k] / sum;
+      for (int64_t k = 0; k < k_len; ++k) w[k * tracks + n] = wp[n * k_len + k] / sum;
     }
   }
   const float* x = samples.data_ptr<float>();
-  const int64_t cells = steps * tracks;  // [T, N] as the samples are
+  const int64_t cells = steps * tracks;  // [T, N]
   std::vector<double> mean(2 * cells, 0.0), cov(3 * cells, 0.0);
   for (int64_t k = 0; k < k_len; ++k)
     for (int64_t t = 0; t < steps; ++t) {
-      const float* xt = x + 2 * (k * steps + t) * tracks;
+      const float* xt = x + k * sk + t * st;
+      const double* wk = w.data() + k * tracks;
       double* mt = mean.data() + 2 * t * tracks;
       for (int64_t n = 0; n < tracks; ++n) {
-        const double wk = w[n * k_len + k];
-        mt[2 * n] += wk * xt[2 * n];
-        mt[2 * n + 1] += wk * xt[2 * n + 1];
+        mt[2 * n] += wk[n] * xt[n * sn];
+        mt[2 * n + 1] += wk[n] * xt[n * sn + 1];
       }
     }
   for (int64_t k = 0; k < k_len; ++k)  // about the mean: no digits lost to far positions
     for (int64_t t = 0; t < steps; ++t) {
-      const float* xt = x + 2 * (k * steps + t) * tracks;
+      const float* xt = x + k * sk + t * st;
+      const double* wk = w.data() + k * tracks;
       const double* mt = mean.data() + 2 * t * tracks;
       double* ct = cov.data() + 3 * t * tracks;
       for (int64_t n = 0; n < tracks; ++n) {
-        const double wk = w[n * k_len + k];
-        const double dx = xt[2 * n] - mt[2 * n], dy = xt[2 * n + 1] - mt[2 * n + 1];
-        ct[3 * n] += wk * dx * dx;
-        ct[3 * n + 1] += wk * dx * dy;
-        ct[3 * n + 2] += wk * dy * dy;
+        const double dx = xt[n * sn] - mt[2 * n], dy = xt[n * sn + 1] - mt[2 * n + 1];
+        ct[3 * n] += wk[n] * dx * dx;
+        ct[3 * n + 1] += wk[n] * dx * dy;
+        ct[3 * n + 2] += wk[n] * dy * dy;
       }
     }
   const auto opts = samples.options();
