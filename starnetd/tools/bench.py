@@ -378,6 +378,10 @@ def memory_per_track_bytes(model: StarNet, n: int = 500) -> dict:
     return {"state_bytes": state, "python_bytes": python_bytes, "total_bytes": state + python_bytes}
 
 
+# float32 elements of the pairwise baseline's widest activation per part (512 MB)
+PAIRWISE_PART_ELEMENTS = 1 << 27
+
+
 class PairwisePooling(nn.Module):
     """PoolHiddenNet-style pooling over all pairs (Gupta et al. 2018), per sample; here used at
     every decoder step, heavier than Social GAN as published (social_gan.py)."""
@@ -390,7 +394,16 @@ class PairwisePooling(nn.Module):
         )
 
     def forward(self, pos: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-        """pos [S, N, 2], h [S, N, H] -> [S, N, bottleneck]."""
+        """pos [S, N, 2], h [S, N, H] -> [S, N, bottleneck], a few samples at a time: the
+        MLP's [S, N, N, 512] activations of all 20 samples at N = 500 are 10 GB each (the bench
+        was killed for memory beside two training processes); the same FLOPs in 512 MB parts."""
+        s, n = pos.shape[:2]
+        per_part = max(1, PAIRWISE_PART_ELEMENTS // max(1, n * n * self.mlp[0].out_features))
+        return torch.cat(
+            [self._pool(pos[k : k + per_part], h[k : k + per_part]) for k in range(0, s, per_part)]
+        )
+
+    def _pool(self, pos: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         rel = pos.unsqueeze(1) - pos.unsqueeze(2)  # [S, N, N, 2]
         hidden = h.unsqueeze(1).expand(-1, h.shape[1], -1, -1)  # [S, N, N, H]
         feats = self.mlp(torch.cat([self.embed(rel), hidden], dim=-1))  # [S, N, N, b]

@@ -36,6 +36,19 @@ def test_fused_tick_flops_counts_what_the_folded_decoder_multiplies():
     assert bench.fused_tick_flops(cfg, n, k, t, obs) < 0.55 * bench.tick_flops(cfg, n, k, t, obs)
 
 
+def test_the_pairwise_baseline_pools_in_parts_as_in_one(monkeypatch):
+    """Its samples pooled a few at a time (memory) give what one part of all of them gives."""
+    torch.manual_seed(0)
+    pool = bench.PairwisePooling().eval()
+    pos, h = torch.randn(7, 12, 2), torch.randn(7, 12, 64)
+    with torch.inference_mode():
+        whole = pool(pos, h)
+        monkeypatch.setattr(bench, "PAIRWISE_PART_ELEMENTS", 2 * 12 * 12 * 512)  # 2 a part
+        parts = pool(pos, h)
+    assert whole.shape == (7, 12, 8)
+    torch.testing.assert_close(parts, whole, atol=1e-6, rtol=0)
+
+
 def test_engine_and_pairwise_tick_run_and_scale(tmp_path):
     torch.manual_seed(0)
     model = StarNet().eval()
