@@ -2,7 +2,8 @@
 # Issue 12's ablation: each change alone and together, on two folds (zara1, eth), the same CPU
 # budget for every row ($MINUTES CPU-minutes of one thread per row and fold, default 40).
 # Checkpoints go to models/ablation/<row>-<set>.pt; `starnetd report` evaluates every one it
-# finds (EVALUATION.md, "Ablation"), with i.i.d. and quasi-random noise. Resumable: re-run the
+# finds (EVALUATION.md, "Ablation"), with i.i.d. and quasi-random noise, but a row whose run
+# dir here says it trains on (its checkpoint is the best epoch so far). Resumable: re-run the
 # same command (runs/ablation/<row>-<set>/). Selected on validation ADE only.
 # Usage: scripts/ablate_issue12.sh [SET ...]   (default: zara1 eth; one lane, one thread)
 # ROWS="stage1 stage1-hypotheses" trains only those rows (in the order below); a twostage row

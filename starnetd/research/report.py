@@ -18,6 +18,7 @@ import numpy as np
 from starnetd.research import data
 from starnetd.research.docs import replace_block
 from starnetd.research.evaluate import run_evaluation
+from starnetd.research.train import run_finished
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +42,20 @@ COLUMNS = (
 # The StarNet models that sample latent noise (models/noise/, the ones shipped before the
 # learned hypotheses): the coverage curve is theirs, a hypotheses model predicts its K only.
 NOISE_COLUMN = "noise/starnet"
+
+
+# scripts/ablate_issue12.sh's --run-dir of each row and set: runs/ablation/<row>-<set>
+ABLATION_RUNS = Path("runs/ablation")
+
+
+def _still_training(column: str, dataset: str) -> Path | None:
+    """The run dir of an ablation row that this machine is still training (its checkpoint is
+    that run's best epoch so far, not its result), else None (finished, or trained elsewhere:
+    a clean checkout has only the finished checkpoints that were committed)."""
+    if not column.startswith("ablation/"):
+        return None
+    run_dir = ABLATION_RUNS / f"{column.removeprefix('ablation/')}-{dataset}"
+    return run_dir if run_finished(run_dir) is False else None
 
 
 def _source(column: str, dataset: str) -> dict:
@@ -147,11 +162,13 @@ ABLATION_ROWS = (
         "the recipe's stage two trained jointly: host and interaction, half the lr",
     ),
 )
-# (StarNet row, its no-interaction row at the same budget): the issue's 5 % bar
+# (StarNet row, a no-interaction row, which budgets): the issue's 5 % bar is at the same budget;
+# against its own stage one a two-stage row has had the stage-two minutes more
 ABLATION_GAINS = (
-    ("twostage", "stage1"),
-    ("twostage-hypotheses-heading-speed", "lstm-hypotheses-heading-speed"),
-    ("twostage-joint-hypotheses-heading-speed", "lstm-hypotheses-heading-speed"),
+    ("twostage", "stage1", "its own stage one, given 25 of the 60 minutes"),
+    ("twostage", "lstm-schedule", "the same budget, the same lr schedule"),
+    ("twostage-hypotheses-heading-speed", "lstm-hypotheses-heading-speed", "the same budget"),
+    ("twostage-joint-hypotheses-heading-speed", "lstm-hypotheses-heading-speed", "the same budget"),
 )
 ABLATION_SETS = ("zara1", "eth")
 # rows also evaluated with the crowd spread apart (s = 8): with and without dilation in training
@@ -224,6 +241,16 @@ def run_report(
             if not Path(src["model_path"]).exists():
                 log.warning(
                     "%s: %s does not exist yet; its cell stays empty", key, src["model_path"]
+                )
+                results.pop(key, None)
+                continue
+            training = _still_training(cell["column"], cell["dataset"])
+            if training is not None:
+                log.warning(
+                    "%s: %s is still training (%s); its cell stays empty",
+                    key,
+                    src["model_path"],
+                    training,
                 )
                 results.pop(key, None)
                 continue
@@ -551,7 +578,7 @@ def ablation_table(results: dict) -> list[str]:
             for noise in ("gaussian", "sobol")
         ]
         out.append(f"| {what} | " + " | ".join(cells) + " |")
-    for star_row, host_row in ABLATION_GAINS:  # the issue's bar: 5 % of FDE or more
+    for star_row, host_row, budgets in ABLATION_GAINS:  # the issue's bar: 5 % of FDE or more
         for ds in ABLATION_SETS:
             star, host = (
                 _cell(results, column=f"ablation/{row}", dataset=ds, pred_len=12)
@@ -563,8 +590,8 @@ def ablation_table(results: dict) -> list[str]:
                 change = "lowers" if gain >= 0 else "raises"
                 out += [
                     "",
-                    f"{ds}, {star_row} against {host_row}: the interaction {change} FDE by "
-                    f"{abs(100 * gain):.1f} %: it {verdict} the issue's 5 %.",
+                    f"{ds}, {star_row} against {host_row} ({budgets}): the interaction "
+                    f"{change} FDE by {abs(100 * gain):.1f} %: it {verdict} the issue's 5 %.",
                 ]
     for ds in ABLATION_SETS:  # dilation in training is for the crowd spread apart
         spread = [

@@ -176,21 +176,11 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
     cpu_before = state.get("cpu_seconds", state["seconds"])
     full_len = by_len[cfg.obs_len]
     batches_per_epoch = max(1, len(full_len) // cfg.batch_windows)
-    while state["epoch"] < cfg.max_epochs and state["bad_epochs"] < cfg.patience:
+    while True:
         spent = cpu_before + time.process_time() - cpu_started
-        typical = float(
-            np.mean([h.get("cpu_seconds", h["seconds"]) for h in state["history"] if h["epoch"]])
-            if any(h["epoch"] for h in state["history"])
-            else 0.0
-        )
-        if spent + typical > cfg.max_minutes * 60:
-            # stop before an epoch that would end past the budget (at its typical length)
-            log.info(
-                "CPU budget of %.1f min spent, or the next epoch (about %.0f CPU s) would "
-                "pass it; stopping (resume with the same command)",
-                cfg.max_minutes,
-                typical,
-            )
+        reason = stop_reason(state, cfg.max_epochs, cfg.patience, cfg.max_minutes, spent)
+        if reason is not None:
+            log.info("stopping: %s (a resume with the same command stops here too)", reason)
             break
         epoch_start, epoch_cpu = time.monotonic(), time.process_time()
         for group in optim.param_groups:
@@ -316,6 +306,44 @@ def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool 
         if (trained := [h["seconds"] for h in state["history"] if h["epoch"]])
         else None,
     }
+
+
+def stop_reason(
+    state: dict, max_epochs: int, patience: int, max_minutes: float, spent_cpu_s: float
+) -> str | None:
+    """Why a run with this state trains no further epoch, or None while it would: its epochs
+    or its patience used up, or its CPU budget (the next epoch, at its typical length, would
+    end past it: a run stops before, not after)."""
+    if state["epoch"] >= max_epochs:
+        return f"{max_epochs} epochs"
+    if state["bad_epochs"] >= patience:
+        return f"{patience} epochs without a better validation ADE"
+    epochs = [h.get("cpu_seconds", h["seconds"]) for h in state["history"] if h["epoch"]]
+    typical = float(np.mean(epochs)) if epochs else 0.0
+    if spent_cpu_s + typical > max_minutes * 60:
+        return (
+            f"CPU budget of {max_minutes:.1f} min spent, or the next epoch (about "
+            f"{typical:.0f} CPU s) would pass it"
+        )
+    return None
+
+
+def run_finished(run_dir: Path) -> bool | None:
+    """Whether the run in ``run_dir`` (its last.pt) has stopped for good under its own config
+    (stop_reason), False while it would train on (a resume is due; also before its first
+    epoch's last.pt, when a stage two has already written its starting model), None: no run
+    there. Its --out checkpoint is the best epoch so far, not yet the run's result, until it
+    has."""
+    if not run_dir.is_dir():
+        return None
+    last = run_dir / "last.pt"
+    if not last.is_file():
+        return False
+    saved = torch.load(last, map_location="cpu", weights_only=True)
+    config, state = {**_config_dict(TrainConfig()), **saved["train_config"]}, saved["state"]
+    spent = state.get("cpu_seconds", state["seconds"])
+    budget = (config["max_epochs"], config["patience"], config["max_minutes"])
+    return stop_reason(state, *budget, spent) is not None
 
 
 def trained_on(history: list[dict], init_from: str | None) -> list[str]:

@@ -65,6 +65,32 @@ def test_report_reruns_a_cell_whose_checkpoint_changed(tmp_path, data_root, monk
     assert "| ADE | eth | – | – | – | 0.50 | 0.50 |" in md.read_text()
 
 
+def test_report_leaves_an_ablation_row_that_is_still_training_empty(
+    tmp_path, data_root, monkeypatch
+):
+    """scripts/ablate_issue12.sh writes a row's best epoch so far as it trains: while its run
+    dir says the run goes on (here: no epoch's last.pt yet), that checkpoint is no result."""
+    calls = []
+    fake = {"ade": 0.5, "fde": 1.0, "ade_joint": 0.6, "fde_joint": 1.2, "windows": 1, "agents": 2}
+    monkeypatch.setattr(report, "run_evaluation", lambda **kw: calls.append(kw) or fake)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "models" / "ablation").mkdir(parents=True)
+    (tmp_path / "models" / "ablation" / "lstm-zara1.pt").write_bytes(b"epoch 3 of 40")
+    (tmp_path / "runs" / "ablation" / "lstm-zara1").mkdir(parents=True)
+    results, md = tmp_path / "results.json", tmp_path / "EVALUATION.md"
+    run = dict(
+        data_root=data_root,
+        columns={"ablation/lstm"},
+        datasets={"zara1"},
+        readme=tmp_path / "R.md",
+    )
+    report.run_report(results, md, **run)
+    assert calls == [] and not (results.exists() and json.loads(results.read_text()))
+    (tmp_path / "runs" / "ablation" / "lstm-zara1").rmdir()  # trained elsewhere: committed
+    report.run_report(results, md, **run)
+    assert {c["model_path"] for c in calls} == {"models/ablation/lstm-zara1.pt"}
+
+
 def test_the_transfer_table_says_where_starnet_is_worse_than_its_lstm():
     def cell(ade, fde):
         return {"ade": ade, "fde": fde}
@@ -92,6 +118,10 @@ def test_the_ablation_table_says_whether_the_interaction_buys_five_percent():
             "fde": 0.49,
         },
         report._key({"column": "ablation/stage1", "dataset": "eth"}): {"ade": 0.6, "fde": 1.0},
+        report._key({"column": "ablation/lstm-schedule", "dataset": "zara1"}): {
+            "ade": 0.27,
+            "fde": 0.45,
+        },
         report._key({"column": "ablation/twostage", "dataset": "eth"}): {"ade": 0.5, "fde": 0.9},
     }
     results[report._key({"column": "ablation/lstm-hypotheses-heading-speed", "dataset": "eth"})] = {
@@ -113,19 +143,28 @@ def test_the_ablation_table_says_whether_the_interaction_buys_five_percent():
         "twostage-nodilation 0.300 / 0.750." in text
     )
     assert "eth at s = 8" not in text
+    own = "(its own stage one, given 25 of the 60 minutes)"
     assert (
-        "zara1, twostage against stage1: the interaction lowers FDE by 2.0 %: it does **not**"
-        in text
+        f"zara1, twostage against stage1 {own}: the interaction lowers FDE by 2.0 %: it does "
+        "**not**" in text
     )
     assert (
-        f"eth, {joint} against lstm-hypotheses-heading-speed: the interaction raises FDE by "
-        "5.0 %: it does **not** meet" in text
+        f"eth, {joint} against lstm-hypotheses-heading-speed (the same budget): the interaction "
+        "raises FDE by 5.0 %: it does **not** meet" in text
     )
-    assert "eth, twostage against stage1: the interaction lowers FDE by 10.0 %: it meets" in text
+    assert (
+        f"eth, twostage against stage1 {own}: the interaction lowers FDE by 10.0 %: it meets"
+        in (text)
+    )
+    # the same budget and schedule without the interaction: 0.49 against 0.45
+    assert (
+        "zara1, twostage against lstm-schedule (the same budget, the same lr schedule): the "
+        "interaction raises FDE by 8.9 %: it does **not** meet" in text
+    )
     assert "zara1, twostage-joint" not in text  # neither of that pair is trained here
     assert "| LSTM, constant lr | – | – | – | – |" in text
     assert "- Xeon, AVX512 + AMX, Xeon, AVX2: lstm-hypotheses-heading-speed-eth" in text
-    assert "- not recorded: stage1-zara1, stage1-eth, twostage-zara1, twostage-eth, " in text
+    assert "- not recorded: lstm-schedule-zara1, stage1-zara1, stage1-eth, twostage-zara1, " in text
 
 
 def test_the_hypotheses_table_scores_the_most_probable_one_where_measured():

@@ -12,7 +12,7 @@ from starnetd.cli import main
 from starnetd.config import ModelConfig, TrainConfig
 from starnetd.engine.cpu import cpu_description
 from starnetd.model.checkpoint import load_model
-from starnetd.research.train import _config_dict, _identity, fold_config
+from starnetd.research.train import _config_dict, _identity, fold_config, run_finished
 
 VARIANT = [
     "--model-config",
@@ -81,8 +81,16 @@ def test_the_variant_trains_checkpoints_resumes_and_evaluates(tiny_root, restore
         "--no-progress",
         *VARIANT,
     ]
+    assert run_finished(run_dir) is None  # no run there yet
     first = _cli(*train, "--max-epochs", "1")
     assert first["epochs"] == 1 and first["best_epoch"] == 1
+    # its one epoch done, the run has stopped for good; with more to go its checkpoint is the
+    # best epoch so far, not the run's result (starnetd report leaves such a cell empty)
+    assert run_finished(run_dir) is True
+    saved = torch.load(run_dir / "last.pt", weights_only=True)
+    saved["train_config"]["max_epochs"] = 5
+    torch.save(saved, run_dir / "last.pt")
+    assert run_finished(run_dir) is False
     model, meta = load_model(out)  # weights_only, the variant rebuilt from its meta
     assert model.cfg == ModelConfig(
         host_frame="agent", hub_input="bump", agent_feature="bump", agent_embed=16
@@ -110,7 +118,7 @@ def test_the_variant_trains_checkpoints_resumes_and_evaluates(tiny_root, restore
         h["cpu_seconds"] = 1e4  # "an epoch takes 3 CPU hours" (the budget is CPU time)
     torch.save(saved, run_dir / "last.pt")
     third = _cli(*train, "--max-epochs", "3", "--max-minutes", "1")
-    assert third["epochs"] == 2
+    assert third["epochs"] == 2 and run_finished(run_dir) is True  # stopped by its budget
 
     evaluate = ["eval", "--model", str(out), "--dataset", "zara1", "--data-root", str(tiny_root)]
     evaluate += ["--samples", "4", "--threads", "1", "--json"]
