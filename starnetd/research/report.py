@@ -719,7 +719,10 @@ def readme_summary(results: dict) -> str:
         "Every cell is one `starnetd eval ... --json` run, listed in "
         "[EVALUATION.md](EVALUATION.md) with by-observed-length, rotation, transfer "
         "(dilation), coverage (best-of-N, quasi-random noise), bfloat16, ablation and "
-        "Social-GAN joint tables; `starnetd report` reruns them and rewrites this block."
+        "Social-GAN joint tables; `starnetd report` reruns them and rewrites this block. A row "
+        "of the ablation (`scripts/ablate_issue12.sh`, its checkpoint the best epoch so far "
+        "while it trains) stays empty while its run dir here (`runs/ablation/<row>-<set>/`) "
+        "says it trains on."
     )
     return "\n".join(out)
 
