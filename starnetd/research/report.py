@@ -58,6 +58,14 @@ def _still_training(column: str, dataset: str) -> Path | None:
     return run_dir if run_finished(run_dir) is False else None
 
 
+def _unready(model_path: str, column: str, dataset: str) -> str | None:
+    """Why a cell's checkpoint is no result to evaluate yet, or None."""
+    if not Path(model_path).exists():
+        return "does not exist yet"
+    training = _still_training(column, dataset)
+    return None if training is None else f"is still training ({training})"
+
+
 def _source(column: str, dataset: str) -> dict:
     if column in ("cvm", "cvm-s"):
         return {"baseline": column}
@@ -238,20 +246,9 @@ def run_report(
         src = _source(cell["column"], cell["dataset"])
         digest = None
         if "model_path" in src:
-            if not Path(src["model_path"]).exists():
-                log.warning(
-                    "%s: %s does not exist yet; its cell stays empty", key, src["model_path"]
-                )
-                results.pop(key, None)
-                continue
-            training = _still_training(cell["column"], cell["dataset"])
-            if training is not None:
-                log.warning(
-                    "%s: %s is still training (%s); its cell stays empty",
-                    key,
-                    src["model_path"],
-                    training,
-                )
+            unready = _unready(src["model_path"], cell["column"], cell["dataset"])
+            if unready:
+                log.warning("%s: %s %s; its cell stays empty", key, src["model_path"], unready)
                 results.pop(key, None)
                 continue
             digest = hashlib.sha256(Path(src["model_path"]).read_bytes()).hexdigest()
