@@ -40,37 +40,60 @@ def test_the_cell_activation_matches_torch_over_the_whole_range(native_kernels):
     assert not operand[:, :5].any()  # the columns beside h untouched
 
 
-@pytest.mark.parametrize(
-    "rows, inner, cols",
-    [
-        (1, 7, 32),  # one row: the single-row tiles
-        (21, 98, 256),  # full 4-row tiles and a remainder row; 64-wide column tiles
-        (6, 33, 96),  # 64 + 32 columns
-        (400, 96, 128),  # 100 tiles in 5 parallel tasks
-        (5, 16, 48),  # a width the tiles do not cover: MKL's call
-        (3000, 40, 128),  # a product past the tiles' size: MKL's call
-    ],
-)
-def test_the_gemm_is_torchs_addmm(native_kernels, rows, inner, cols):
+GEMM_SHAPES = [
+    (1, 7, 32),  # one row: the single-row tiles
+    (21, 98, 256),  # full tiles (4 or 6 rows) and remainder rows; 64- or 16-wide column tiles
+    (6, 33, 96),  # 64 + 32 columns of the AVX-512 tile
+    (400, 96, 128),  # many tiles in several parallel tasks
+    (5, 16, 48),  # a width the tiles do not cover: MKL's call
+    (3000, 40, 128),  # a product past the tiles' size: MKL's call (gemm; a given tile runs it)
+]
+
+
+@pytest.mark.parametrize("tile", ["this build's", "avx512", "avx2"])
+@pytest.mark.parametrize("rows, inner, cols", GEMM_SHAPES)
+def test_the_gemm_is_torchs_addmm(native_kernels, rows, inner, cols, tile):
+    """Every tile shape on every CPU: a build runs one (by its -march), the other is checked
+    here through gemm_with_tile."""
+    if tile == "this build's":
+        gemm = native_kernels.gemm
+    else:
+
+        def gemm(out, base, a, b):
+            native_kernels.gemm_with_tile(out, base, a, b, tile)
+
     torch.manual_seed(rows)
     wide = torch.randn(rows, inner + 3)
     a = wide[:, 3:]  # a strided operand, as the step GEMM's [u term | h] views are
     b = torch.randn(inner, cols)
     bias, base = torch.randn(cols), torch.randn(rows, cols)
     out = torch.empty(rows, cols)
-    native_kernels.gemm(out, bias, a, b)
+    if tile != "this build's" and cols % 32:
+        with pytest.raises(RuntimeError, match="multiple of 32"):
+            gemm(out, bias, a, b)
+        return
+    gemm(out, bias, a, b)
     torch.testing.assert_close(out, torch.addmm(bias, a, b), atol=1e-4, rtol=1e-5)
-    native_kernels.gemm(out, base, a, b)
+    gemm(out, base, a, b)
     torch.testing.assert_close(out, torch.addmm(base, a, b), atol=1e-4, rtol=1e-5)
     expected = torch.addmm(out, a, b)
-    native_kernels.gemm(out, out, a, b)  # in place: base is out
+    gemm(out, out, a, b)  # in place: base is out
     torch.testing.assert_close(out, expected, atol=1e-4, rtol=1e-5)
     wide_out = torch.zeros(rows, cols + 5)
-    native_kernels.gemm(wide_out[:, 5:], base, a, b)  # out with a row stride of its own
+    gemm(wide_out[:, 5:], base, a, b)  # out with a row stride of its own
     torch.testing.assert_close(wide_out[:, 5:], torch.addmm(base, a, b), atol=1e-4, rtol=1e-5)
     assert not wide_out[:, :5].any()
     with pytest.raises(RuntimeError, match="gemm: a"):
-        native_kernels.gemm(out, bias, a, torch.randn(inner + 1, cols))
+        gemm(out, bias, a, torch.randn(inner + 1, cols))
+
+
+def test_the_build_runs_the_tile_of_its_cpu(native_kernels):
+    """AVX-512's 32 vector registers hold the 4 x 64 tile; AVX2's 16 do not (they spill)."""
+    avx512 = "avx512f" in native.cpu_flags().split()
+    assert native_kernels.gemm_tile() == ("avx512" if avx512 else "avx2")
+    out, a, b = torch.empty(2, 32), torch.randn(2, 4), torch.randn(4, 32)
+    with pytest.raises(RuntimeError, match='tile must be "avx512" or "avx2"'):
+        native_kernels.gemm_with_tile(out, torch.zeros(32), a, b, "sse")
 
 
 def test_bad_arguments_are_refused_with_a_reason(native_kernels):

@@ -21,6 +21,7 @@
 #include <ATen/Parallel.h>
 #include <ATen/ThreadLocalState.h>
 #include <dlfcn.h>
+#include <immintrin.h>
 #include <omp.h>
 #include <sched.h>
 #include <sys/syscall.h>
@@ -176,15 +177,50 @@ int64_t grain_rows(int64_t width) { return std::max<int64_t>(1, kGrainElements /
 // every row) or [M, N] (any row stride; may be out itself). Why not at::addmm_out: at small
 // shapes (M up to a few hundred rows, K and N 32..512) MKL's call costs more than the arithmetic
 // (measured on one AVX-512 core: 20 x 98 x 256 in 22.5 us against 15.5 here, 8 x 96 x 128 in
-// 12.3 against 4.3, 200 x 98 x 256 in 174 against 134). A register tile of kTileRows rows x
-// kTileCols columns accumulates over K; the compiler vectorises its columns for the build's
-// -march (16 zmm accumulators on AVX-512).
-constexpr int kTileRows = 4, kTileCols = 64;
-constexpr int64_t kTiledMultiplyAdds = int64_t{1} << 23;  // larger products go to MKL
+// 12.3 against 4.3, 200 x 98 x 256 in 174 against 134). A register tile of TileRows rows x
+// TileCols columns accumulates over K; the compiler vectorises its columns for the build's
+// -march. Its accumulators must fit the vector registers, or every FMA reloads a spilled one:
+// AVX-512's 32 zmm hold 4 x 64 (16 registers); AVX2's 16 ymm hold 6 x 16 (12, the two rows of
+// B and the broadcast), written with FMA intrinsics. Measured on one core of an AMD EPYC
+// (AVX2), 200 x 64 x 256: the AVX-512 shape 169 us, the compiler's best AVX2 shape (3 x 32)
+// 122, 6 x 16 82, MKL 83; on two, 103, 76, 39 and 48.
+#if defined(__AVX2__) && defined(__FMA__)
+#define STARNETD_FMA16 1
+// Rows x 16 columns in two ymm accumulators a row, written out: GCC leaves a 16-wide loop of
+// the generic tile below scalar.
+template <int Rows>
+inline void gemm_tile_fma16(const float* a, int64_t lda, const float* b, int64_t ldb,
+                            const float* base, int64_t ldbase, float* out, int64_t ldo,
+                            int64_t k_len) {
+  __m256 acc[Rows][2];
+  for (int i = 0; i < Rows; ++i) {
+    acc[i][0] = _mm256_loadu_ps(base + i * ldbase);
+    acc[i][1] = _mm256_loadu_ps(base + i * ldbase + 8);
+  }
+  for (int64_t k = 0; k < k_len; ++k) {
+    const __m256 b0 = _mm256_loadu_ps(b + k * ldb), b1 = _mm256_loadu_ps(b + k * ldb + 8);
+    for (int i = 0; i < Rows; ++i) {
+      const __m256 ak = _mm256_broadcast_ss(a + i * lda + k);
+      acc[i][0] = _mm256_fmadd_ps(ak, b0, acc[i][0]);
+      acc[i][1] = _mm256_fmadd_ps(ak, b1, acc[i][1]);
+    }
+  }
+  for (int i = 0; i < Rows; ++i) {
+    _mm256_storeu_ps(out + i * ldo, acc[i][0]);
+    _mm256_storeu_ps(out + i * ldo + 8, acc[i][1]);
+  }
+}
+#endif
 
 template <int Rows, int Cols>
 inline void gemm_tile(const float* a, int64_t lda, const float* b, int64_t ldb, const float* base,
                       int64_t ldbase, float* out, int64_t ldo, int64_t k_len) {
+#ifdef STARNETD_FMA16
+  if constexpr (Cols == 16) {
+    gemm_tile_fma16<Rows>(a, lda, b, ldb, base, ldbase, out, ldo, k_len);
+    return;
+  }
+#endif
   float acc[Rows][Cols];
   for (int i = 0; i < Rows; ++i)
     for (int j = 0; j < Cols; ++j) acc[i][j] = base[i * ldbase + j];
@@ -199,21 +235,68 @@ inline void gemm_tile(const float* a, int64_t lda, const float* b, int64_t ldb, 
     for (int j = 0; j < Cols; ++j) out[i * ldo + j] = acc[i][j];
 }
 
-// `Rows` rows across every column (a multiple of 32): full tiles, then a 32-wide one. (A
-// 16-wide tile is no step between: GCC 12 leaves it scalar, measured 25 us for 20 x 32 x 32
-// against 3.2 with 32-wide tiles.)
-template <int Rows>
+// `Rows` rows across every column (a multiple of 32): full tiles, then a 32-wide one. (The
+// generic tile 16 wide is no step between: GCC 12 leaves it scalar, measured 25 us for 20 x 32
+// x 32 against 3.2 with 32-wide tiles; and with FMA a 16-wide tile is gemm_tile_fma16.)
+template <int Rows, int Cols>
 void gemm_rows(const float* a, int64_t lda, const float* b, int64_t n, const float* base,
                int64_t ldbase, float* out, int64_t ldo, int64_t k_len) {
   int64_t j = 0;
-  for (; j + kTileCols <= n; j += kTileCols)
-    gemm_tile<Rows, kTileCols>(a, lda, b + j, n, base + j, ldbase, out + j, ldo, k_len);
+  for (; j + Cols <= n; j += Cols)
+    gemm_tile<Rows, Cols>(a, lda, b + j, n, base + j, ldbase, out + j, ldo, k_len);
   for (; j < n; j += 32)
     gemm_tile<Rows, 32>(a, lda, b + j, n, base + j, ldbase, out + j, ldo, k_len);
 }
 
-void gemm(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
-          const torch::Tensor& b) {
+// The tile shapes the kernels are built with: this build's (by its -march) runs; the test
+// entry (gemm_with_tile) runs either, so each is checked on every CPU.
+struct TileShape {
+  int rows, cols;
+};
+#ifdef STARNETD_FMA16
+constexpr TileShape kTileAvx512{4, 64}, kTileAvx2{6, 16};
+#else  // no FMA (no CPU here): the generic tile's best AVX2 shape
+constexpr TileShape kTileAvx512{4, 64}, kTileAvx2{3, 32};
+#endif
+#if defined(__AVX512F__)
+constexpr TileShape kTile = kTileAvx512;
+#else
+constexpr TileShape kTile = kTileAvx2;
+#endif
+constexpr int64_t kTiledMultiplyAdds = int64_t{1} << 23;  // larger products go to MKL
+
+template <int Rows, int Cols>
+void gemm_tiled(const torch::Tensor& out, const torch::Tensor& base, const torch::Tensor& a,
+                const torch::Tensor& b) {
+  const int64_t m = a.size(0), k_len = a.size(1), n = b.size(1);
+  const float* ap = a.data_ptr<float>();
+  const float* bp = b.data_ptr<float>();
+  const float* cp = base.data_ptr<float>();
+  float* op = out.data_ptr<float>();
+  const int64_t lda = a.stride(0), ldc = base.dim() == 1 ? 0 : base.stride(0), ldo = out.stride(0);
+  const int64_t tiles = (m + Rows - 1) / Rows;
+  // a task of at least ~2^20 multiply-adds (~15 us): below that, waking the pool costs more
+  // (at 2^18 a one-person tick spent a third of its decode in libgomp's barrier)
+  const int64_t tile_work = std::max<int64_t>(1, Rows * k_len * n);
+  const int64_t grain = std::max<int64_t>(1, (int64_t{1} << 20) / tile_work);
+  at::parallel_for(0, tiles, grain, [=](int64_t begin, int64_t end) {
+    for (int64_t t = begin; t < end; ++t) {
+      const int64_t r = t * Rows;
+      const float* ar = ap + r * lda;
+      const float* cr = cp + r * ldc;
+      float* orow = op + r * ldo;
+      if (r + Rows <= m) {
+        gemm_rows<Rows, Cols>(ar, lda, bp, n, cr, ldc, orow, ldo, k_len);
+      } else {
+        for (int64_t i = r; i < m; ++i, ar += lda, cr += ldc, orow += ldo)
+          gemm_rows<1, Cols>(ar, lda, bp, n, cr, ldc, orow, ldo, k_len);
+      }
+    }
+  });
+}
+
+void check_gemm(const torch::Tensor& out, const torch::Tensor& base, const torch::Tensor& a,
+                const torch::Tensor& b) {
   check_f32(out, "out", 2);
   check_f32(a, "a", 2);
   check_f32(b, "b", 2);
@@ -225,6 +308,12 @@ void gemm(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
                   (base.dim() == 1 ? base.size(0) == n : base.size(0) == m && base.size(1) == n),
               "gemm: a ", a.sizes(), ", b ", b.sizes(), ", base ", base.sizes(), ", out ",
               out.sizes());
+}
+
+void gemm(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
+          const torch::Tensor& b) {
+  check_gemm(out, base, a, b);
+  const int64_t m = a.size(0), k_len = a.size(1), n = b.size(1);
   // MKL where the tiles have nothing to win: a width they do not cover (no model here has
   // one), or a product large enough that its call costs little beside it (measured, 2
   // threads: 20 x 98 x 256 21 us here against 32, 400 x 96 x 128 86 against 115, 800 x 66 x
@@ -233,31 +322,25 @@ void gemm(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
     at::addmm_out(out, base, a, b);
     return;
   }
-  const float* ap = a.data_ptr<float>();
-  const float* bp = b.data_ptr<float>();
-  const float* cp = base.data_ptr<float>();
-  float* op = out.data_ptr<float>();
-  const int64_t lda = a.stride(0), ldc = base.dim() == 1 ? 0 : base.stride(0), ldo = out.stride(0);
-  const int64_t tiles = (m + kTileRows - 1) / kTileRows;
-  // a task of at least ~2^20 multiply-adds (~15 us): below that, waking the pool costs more
-  // (at 2^18 a one-person tick spent a third of its decode in libgomp's barrier)
-  const int64_t tile_work = std::max<int64_t>(1, kTileRows * k_len * n);
-  const int64_t grain = std::max<int64_t>(1, (int64_t{1} << 20) / tile_work);
-  at::parallel_for(0, tiles, grain, [=](int64_t begin, int64_t end) {
-    for (int64_t t = begin; t < end; ++t) {
-      const int64_t r = t * kTileRows;
-      const float* ar = ap + r * lda;
-      const float* cr = cp + r * ldc;
-      float* orow = op + r * ldo;
-      if (r + kTileRows <= m) {
-        gemm_rows<kTileRows>(ar, lda, bp, n, cr, ldc, orow, ldo, k_len);
-      } else {
-        for (int64_t i = r; i < m; ++i, ar += lda, cr += ldc, orow += ldo)
-          gemm_rows<1>(ar, lda, bp, n, cr, ldc, orow, ldo, k_len);
-      }
-    }
-  });
+  gemm_tiled<kTile.rows, kTile.cols>(out, base, a, b);
 }
+
+// gemm with a given tile shape, "avx512" or "avx2", whatever this build's: for the tests.
+void gemm_with_tile(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
+                    const torch::Tensor& b, const std::string& tile) {
+  check_gemm(out, base, a, b);
+  TORCH_CHECK(b.size(1) % 32 == 0, "gemm_with_tile: N must be a multiple of 32, got ", b.size(1));
+  if (tile == "avx512") {
+    gemm_tiled<kTileAvx512.rows, kTileAvx512.cols>(out, base, a, b);
+  } else if (tile == "avx2") {
+    gemm_tiled<kTileAvx2.rows, kTileAvx2.cols>(out, base, a, b);
+  } else {
+    TORCH_CHECK(false, "gemm_with_tile: tile must be \"avx512\" or \"avx2\", got \"", tile, "\"");
+  }
+}
+
+// this build's tile shape, "avx512" or "avx2"
+std::string gemm_tile_name() { return kTile.cols == kTileAvx512.cols ? "avx512" : "avx2"; }
 
 // out = a b in float32 from bfloat16 a [M, K] and b [K, N], both contiguous, by the GEMM a
 // bfloat16 rollout step runs (MKL's; the benchmark times it)
@@ -1333,6 +1416,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("openmp_threads", &omp_get_max_threads,
         "the OpenMP runtime's thread count, as the kernels see it (torch's, if it is torch's)");
   m.def("gemm", &gemm, release_gil(), "out = base + a b (float32, small shapes)");
+  m.def("gemm_with_tile", &gemm_with_tile, release_gil(),
+        "gemm with the register tile of \"avx512\" or \"avx2\" builds (tests)");
+  m.def("gemm_tile", &gemm_tile_name, "this build's register tile: \"avx512\" or \"avx2\"");
   m.def("bfloat16_gemm", &bfloat16_gemm_name,
         "whose bfloat16 step GEMM a native rollout runs: MKL's with a float32 product, or ATen's");
   m.def("bfloat16_mm", &bfloat16_mm, release_gil(),
