@@ -267,6 +267,62 @@ def engine_ticks_rounds(
     )
 
 
+def ticks_beside_bounds(
+    model: StarNet,
+    sizes,
+    rounds: int,
+    samples: int = 20,
+    pred_len: int = 12,
+    obs_len: int = 8,
+    warm: int = 10,
+    measured: int = 20,
+) -> dict:
+    """Each size's floor, kernel bound (GEMM+σ) and ticks measured together, in ``rounds``
+    passes over the sizes -> {"tick_ms", "floor_ms", "kernel_bound_ms": {N: median of the
+    passes'}, "tick_spread_ms": {N: [lowest, highest] tick}, "tick_per_floor",
+    "tick_per_bound": {N: median of the passes' own ratios}}. On a shared VM the floor itself
+    has doubled from one minute to the next (N = 100: 10.8 ms in one run, 20.8 in the next, on
+    one machine): a ratio of figures taken minutes apart measures the drift."""
+    cfg = model.cfg
+    passes: list[dict] = []
+    for _ in range(rounds):
+        figures: dict = {"floor_ms": {}, "kernel_bound_ms": {}, "tick_ms": {}}
+        for n in sizes:
+            figures["floor_ms"][n] = floor_ms(cfg, n, samples, pred_len, obs_len)
+            figures["kernel_bound_ms"][n] = kernel_bound_ms(cfg, n, samples, pred_len)
+            figures["tick_ms"][n] = engine_ticks_ms(
+                model, [n], samples, warm=warm, measured=measured
+            )[n]
+        passes.append(figures)
+
+    def median(key: str, n: int) -> float:
+        return statistics.median(p[key][n] for p in passes)
+
+    def ratio(over: str, n: int) -> float:
+        return statistics.median(p["tick_ms"][n] / p[over][n] for p in passes)
+
+    out = {key: {n: median(key, n) for n in sizes} for key in passes[0]}
+    out["tick_spread_ms"] = {
+        n: [min(p["tick_ms"][n] for p in passes), max(p["tick_ms"][n] for p in passes)]
+        for n in sizes
+    }
+    out["tick_per_floor"] = {n: ratio("floor_ms", n) for n in sizes}
+    out["tick_per_bound"] = {n: ratio("kernel_bound_ms", n) for n in sizes}
+    return out
+
+
+def tick_ratio(r: dict, over: str, n: int) -> float:
+    """tick / floor (over="floor") or / GEMM+σ (over="bound") at N: the median of the rounds'
+    own ratios where the run kept them (ticks_beside_bounds), else of the medians."""
+    kept, base = {
+        "floor": ("tick_per_floor", "floor_ms"),
+        "bound": ("tick_per_bound", "kernel_bound_ms"),
+    }[over]
+    if n in r.get(kept, {}):
+        return r[kept][n]
+    return r["tick_ms"][n] / r[base][n]
+
+
 def checkpoint_figures(
     paths, sizes=(10, 50, 100, 200), warm: int = 10, measured: int = 40, threads: int = 2
 ) -> dict:
@@ -643,19 +699,18 @@ def run_bench(
         "kernel_bound_ms": {},
     }
     for n in sizes:
-        progress(f"N={n}: floor")
         out["gflop_per_tick"][n] = (
             tick_flops(model.cfg, n, cfg.samples, cfg.pred_len, cfg.obs_len) / 1e9
         )
         out["fused_gflop_per_tick"][n] = (
             fused_tick_flops(model.cfg, n, cfg.samples, cfg.pred_len, cfg.obs_len) / 1e9
         )
-        out["kernel_bound_ms"][n] = kernel_bound_ms(model.cfg, n, cfg.samples, cfg.pred_len)
-        out["floor_ms"][n] = floor_ms(model.cfg, n, cfg.samples, cfg.pred_len, cfg.obs_len)
     ticks = dict(warm=5 if quick else 10, measured=5 if quick else 20)
     rounds = 1 if quick else 3
-    progress(f"ticks of N = {sizes}, each size alone, {rounds} round(s)")
-    out["tick_ms"], out["tick_spread_ms"] = engine_ticks_rounds(model, sizes, rounds, **ticks)
+    progress(f"floor, GEMM+σ and ticks of N = {sizes}, each size alone, {rounds} round(s)")
+    out.update(
+        ticks_beside_bounds(model, sizes, rounds, cfg.samples, cfg.pred_len, cfg.obs_len, **ticks)
+    )
     if out["decoder_kernels"]["running"] == "native":  # the same ticks on the ATen path
         progress(f"ticks of N = {sizes}, decoder_kernels = 'aten', each size alone")
         out["tick_aten_ms"], _ = engine_ticks_rounds(model, sizes, rounds, kernels="aten", **ticks)
@@ -734,18 +789,10 @@ def target_lines(r: dict) -> list[str]:
             + (f" ({context})" if context and not met else "")
         )
 
-    if 100 in tick:
-        add(
-            "N = 100, tick ≤ 2 × floor",
-            f"{tick[100] / floor[100]:.2f} ×",
-            tick[100] <= 2 * floor[100],
-        )
-    if 500 in tick:
-        add(
-            "N = 500, tick ≤ 1.6 × floor",
-            f"{tick[500] / floor[500]:.2f} ×",
-            tick[500] <= 1.6 * floor[500],
-        )
+    for n, most in ((100, 2.0), (500, 1.6)):
+        if n in tick:
+            ratio = tick_ratio(r, "floor", n)
+            add(f"N = {n}, tick ≤ {most:g} × floor", f"{ratio:.2f} ×", ratio <= most)
     if 10 in tick:
         why = (
             f"GEMM+σ alone is {bound[10]:.2f} ms, the floor {floor[10]:.2f} ms"
@@ -863,14 +910,17 @@ def format_table(r: dict) -> str:
         lines.append(
             f"| {n} | {r['gflop_per_tick'][n]:.3f} | {cell('fused_gflop_per_tick', n, '.3f')} | "
             f"{floor:.2f} | {cell('kernel_bound_ms', n, '.2f')} | {tick:.2f} | "
-            f"{tick / floor:.2f} | {cell('tick_interleaved_ms', n, '.2f')} | "
+            f"{tick_ratio(r, 'floor', n):.2f} | {cell('tick_interleaved_ms', n, '.2f')} | "
             f"{spread(n)} | {cell('tick_shipped_ms', n, '.2f')} | "
             f"{cell('tick_aten_ms', n, '.2f')} |"
         )
     lines += [
         "",
         "`tick ms`: each size alone, its own warm-up and measured ticks (the median of the "
-        "rounds' medians; `lowest – highest`: of the rounds); `sizes interleaved`: the sizes one "
+        "rounds' medians; `lowest – highest`: of the rounds); each round times a size's floor "
+        "and GEMM+σ just before its ticks, and `tick / floor` (and the targets' tick / GEMM+σ) "
+        "is the median of the rounds' own ratios, so that the machine's drift between rounds "
+        "falls on both sides of a ratio; `sizes interleaved`: the sizes one "
         "tick each in turn, each finding its caches evicted by the others'. The shipped "
         "model's column: the same ticks with the checkpoint `starnetd run` serves by default "
         "(its own K; the targets below read the default-config column). `ATen path`: the "
@@ -1028,7 +1078,7 @@ def benchmarks_markdown(old: str, result: dict, command: str, cpus: int | None) 
 def latency_target_lines(r: dict) -> list[str]:
     """Issue 16's targets, each with the figure of this run that decides it; the tick / floor
     and capacity targets are those of this run's CPU kind (FLOOR_TARGETS)."""
-    tick, floor = r["tick_ms"], r["floor_ms"]
+    tick = r["tick_ms"]
     bound = r.get("kernel_bound_ms", {})
     info = r.get("cpu", {})
     kind = cpu_kind_key(info)
@@ -1048,19 +1098,15 @@ def latency_target_lines(r: dict) -> list[str]:
                 over50 <= 2.0 and over99 <= 5.0,
             )
     if 10 in tick and 10 in bound:
-        add(
-            "N = 10, tick ≤ 1.5 × kernel bound (GEMM+σ)",
-            f"{tick[10] / bound[10]:.2f} ×",
-            tick[10] <= 1.5 * bound[10],
-        )
+        ratio = tick_ratio(r, "bound", 10)
+        add("N = 10, tick ≤ 1.5 × kernel bound (GEMM+σ)", f"{ratio:.2f} ×", ratio <= 1.5)
     if 1 in tick:
         add("N = 1, tick ≤ 2 ms", f"{tick[1]:.2f} ms", tick[1] <= 2.0)
-    for n, ratio in FLOOR_TARGETS[kind].items():
+    for n, most in FLOOR_TARGETS[kind].items():
         if n in tick:
+            ratio = tick_ratio(r, "floor", n)
             add(
-                f"N = {n}, tick ≤ {ratio} × floor ({kind} CPU kind)",
-                f"{tick[n] / floor[n]:.2f} ×",
-                tick[n] <= ratio * floor[n],
+                f"N = {n}, tick ≤ {most} × floor ({kind} CPU kind)", f"{ratio:.2f} ×", ratio <= most
             )
     if kind == "bf16" and "capacity_tracks" in r:
         add(

@@ -259,6 +259,33 @@ def test_issue_16_targets_are_those_of_the_cpu_kind_and_use_the_daemons_own_tick
     assert not any("capacity" in line for line in avx2)
 
 
+def test_a_ratio_is_of_figures_measured_together(monkeypatch):
+    """Each round's floor and GEMM+σ are timed beside its ticks, and the ratios that decide the
+    targets are the rounds' own: here the machine is twice as slow in the second round (all of
+    its figures), and each round's ratio is 1.2, what the medians' ratio would not be."""
+    slow = iter([1.0, 2.0, 1.0])  # the rounds' speed
+    speed = {"now": 1.0}
+
+    def floor(cfg, n, *args):
+        speed["now"] = next(slow)
+        return 10.0 * speed["now"]
+
+    monkeypatch.setattr(bench, "floor_ms", floor)
+    monkeypatch.setattr(bench, "kernel_bound_ms", lambda cfg, n, *a: 5.0 * speed["now"])
+    ticks = iter([12.0, 24.0, 12.0])  # a tick of 1.2 floors in every round
+    monkeypatch.setattr(bench, "engine_ticks_ms", lambda model, sizes, *a, **k: {100: next(ticks)})
+    r = bench.ticks_beside_bounds(StarNet().eval(), [100], 3)
+    assert r["tick_ms"] == {100: 12.0} and r["floor_ms"] == {100: 10.0}
+    assert r["tick_spread_ms"] == {100: [12.0, 24.0]}
+    assert r["tick_per_floor"] == {100: 1.2} and r["tick_per_bound"] == {100: 2.4}
+    # the targets read the rounds' ratios where the run kept them, else the medians'
+    kept = {**r, "tick_per_floor": {100: 1.3}, "cpu": {"amx": False, "avx512_bf16": False}}
+    assert "- N = 100, tick ≤ 1.36 × floor (float32 CPU kind): 1.30 ×: met" in (
+        bench.latency_target_lines(kept)
+    )
+    assert bench.tick_ratio({"tick_ms": {10: 3.0}, "floor_ms": {10: 2.0}}, "floor", 10) == 1.5
+
+
 def test_checkpoints_are_timed_side_by_side_with_their_own_samples(tmp_path):
     """`starnetd bench --checkpoint A --checkpoint B`: both run, each with its own K, and the
     table states the issue-12 verdict at N = 100 (the figures are the bench's, not checked)."""
