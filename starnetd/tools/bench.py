@@ -918,15 +918,17 @@ def format_table(r: dict) -> str:
         "",
         "`tick ms`: each size alone, its own warm-up and measured ticks (the median of the "
         "rounds' medians; `lowest – highest`: of the rounds); each round times a size's floor "
-        "and GEMM+σ just before its ticks, and `tick / floor` (and the targets' tick / GEMM+σ) "
-        "is the median of the rounds' own ratios, so that the machine's drift between rounds "
-        "falls on both sides of a ratio; `sizes interleaved`: the sizes one "
+        "and GEMM+σ just before its ticks (their columns: the rounds' medians), and "
+        "`tick / floor` (and the targets' tick / GEMM+σ) is the median of the rounds' own "
+        "ratios (JSON `tick_per_floor`, `tick_per_bound`), so that the machine's drift between "
+        "rounds falls on both sides of a ratio; `sizes interleaved`: the sizes one "
         "tick each in turn, each finding its caches evicted by the others'. The shipped "
-        "model's column: the same ticks with the checkpoint `starnetd run` serves by default "
+        "model's column: ticks of the same scenes, in rounds of their own after those, with the "
+        "checkpoint `starnetd run` serves by default "
         "(its own K; the targets below read the default-config column). `ATen path`: the "
         'default config with `decoder_kernels = "aten"` (the decoder\'s steps and the hub '
         "and encoder tick as torch ops from Python, where the native kernels run each in one "
-        "call).",
+        "call), in rounds of its own too.",
     ]
     baselines = format_baselines(r)
     if baselines:
@@ -1070,7 +1072,9 @@ def benchmarks_markdown(old: str, result: dict, command: str, cpus: int | None) 
     intro = (
         "# Benchmarks\n\nOne section per CPU kind, each written by the `starnetd bench "
         "--write` of a machine of that kind (its targets are its own); figures of different "
-        "sections, or of different runs, do not compare.\n\n"
+        "sections, or of different runs, do not compare, and each section's notes say how its "
+        "ratios were taken (a section written before 2026-12-23 divides the medians of figures "
+        "timed minutes apart).\n\n"
     )
     return intro + "".join(kinds.values()) + "".join(others)
 

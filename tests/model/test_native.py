@@ -67,6 +67,7 @@ def test_the_gemm_is_torchs_addmm(native_kernels, rows, inner, cols, tile):
     a = wide[:, 3:]  # a strided operand, as the step GEMM's [u term | h] views are
     b = torch.randn(inner, cols)
     bias, base = torch.randn(cols), torch.randn(rows, cols)
+    strided_base = torch.randn(rows, cols + 7)[:, 7:]  # a base with a row stride of its own
     out = torch.empty(rows, cols)
     if tile != "this build's" and cols % 32:
         with pytest.raises(RuntimeError, match="multiple of 32"):
@@ -76,6 +77,8 @@ def test_the_gemm_is_torchs_addmm(native_kernels, rows, inner, cols, tile):
     torch.testing.assert_close(out, torch.addmm(bias, a, b), atol=1e-4, rtol=1e-5)
     gemm(out, base, a, b)
     torch.testing.assert_close(out, torch.addmm(base, a, b), atol=1e-4, rtol=1e-5)
+    gemm(out, strided_base, a, b)
+    torch.testing.assert_close(out, torch.addmm(strided_base, a, b), atol=1e-4, rtol=1e-5)
     expected = torch.addmm(out, a, b)
     gemm(out, out, a, b)  # in place: base is out
     torch.testing.assert_close(out, expected, atol=1e-4, rtol=1e-5)
@@ -89,8 +92,12 @@ def test_the_gemm_is_torchs_addmm(native_kernels, rows, inner, cols, tile):
 
 def test_the_build_runs_the_tile_of_its_cpu(native_kernels):
     """AVX-512's 32 vector registers hold the 4 x 64 tile; AVX2's 16 do not (they spill)."""
-    avx512 = "avx512f" in native.cpu_flags().split()
-    assert native_kernels.gemm_tile() == ("avx512" if avx512 else "avx2")
+    flags = native.cpu_flags().split()
+    if "avx512f" in flags:
+        expected = "avx512"
+    else:
+        expected = "avx2" if {"avx2", "fma"} <= set(flags) else "generic"
+    assert native_kernels.gemm_tile() == expected
     out, a, b = torch.empty(2, 32), torch.randn(2, 4), torch.randn(4, 32)
     with pytest.raises(RuntimeError, match='tile must be "avx512" or "avx2"'):
         native_kernels.gemm_with_tile(out, torch.zeros(32), a, b, "sse")

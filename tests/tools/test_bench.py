@@ -262,7 +262,7 @@ def test_issue_16_targets_are_those_of_the_cpu_kind_and_use_the_daemons_own_tick
 def test_a_ratio_is_of_figures_measured_together(monkeypatch):
     """Each round's floor and GEMM+σ are timed beside its ticks, and the ratios that decide the
     targets are the rounds' own: here the machine is twice as slow in the second round (all of
-    its figures), and each round's ratio is 1.2, what the medians' ratio would not be."""
+    its figures); the rounds' ratios are 1.2, 1.2 and 1.8 (median 1.2), the medians' 1.8."""
     slow = iter([1.0, 2.0, 1.0])  # the rounds' speed
     speed = {"now": 1.0}
 
@@ -272,10 +272,10 @@ def test_a_ratio_is_of_figures_measured_together(monkeypatch):
 
     monkeypatch.setattr(bench, "floor_ms", floor)
     monkeypatch.setattr(bench, "kernel_bound_ms", lambda cfg, n, *a: 5.0 * speed["now"])
-    ticks = iter([12.0, 24.0, 12.0])  # a tick of 1.2 floors in every round
+    ticks = iter([12.0, 24.0, 18.0])
     monkeypatch.setattr(bench, "engine_ticks_ms", lambda model, sizes, *a, **k: {100: next(ticks)})
     r = bench.ticks_beside_bounds(StarNet().eval(), [100], 3)
-    assert r["tick_ms"] == {100: 12.0} and r["floor_ms"] == {100: 10.0}
+    assert r["tick_ms"] == {100: 18.0} and r["floor_ms"] == {100: 10.0}
     assert r["tick_spread_ms"] == {100: [12.0, 24.0]}
     assert r["tick_per_floor"] == {100: 1.2} and r["tick_per_bound"] == {100: 2.4}
     # the targets read the rounds' ratios where the run kept them, else the medians'
@@ -284,6 +284,11 @@ def test_a_ratio_is_of_figures_measured_together(monkeypatch):
         bench.latency_target_lines(kept)
     )
     assert bench.tick_ratio({"tick_ms": {10: 3.0}, "floor_ms": {10: 2.0}}, "floor", 10) == 1.5
+    # the table's column and issue 6's lines read them too
+    table = bench.format_table({**_table_figures(), "tick_per_floor": {1: 1.25, 10: 1.75}})
+    assert "| 10 | 0.200 | 0.100 | 2.00 | 1.50 | 4.00 | 1.75 |" in table
+    kept_6 = {"tick_ms": {100: 30.0}, "floor_ms": {100: 10.0}, "tick_per_floor": {100: 1.9}}
+    assert "- N = 100, tick ≤ 2 × floor: 1.90 ×: met" in bench.target_lines(kept_6)
 
 
 def test_checkpoints_are_timed_side_by_side_with_their_own_samples(tmp_path):

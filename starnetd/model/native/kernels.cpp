@@ -13,15 +13,15 @@
 // by value: captured by reference, the pointers and sizes are reloaded through the closure in
 // every iteration (a store may alias them) and the inner loops stay scalar (measured, the head
 // of 2000 rows: 1066 us against 117). The loops are written to be vectorised by the compiler
-// for whatever -march the build names; exp is a polynomial (Cephes' expf: relative error ~2e-7
-// over the clamped range) so that it vectorises too.
+// for whatever -march the build names (but the AVX2 GEMM tile, written with FMA intrinsics:
+// `gemm`); exp is a polynomial (Cephes' expf: relative error ~2e-7 over the clamped range) so
+// that it vectorises too.
 
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
 #include <ATen/ThreadLocalState.h>
 #include <dlfcn.h>
-#include <immintrin.h>
 #include <omp.h>
 #include <sched.h>
 #include <sys/syscall.h>
@@ -180,11 +180,12 @@ int64_t grain_rows(int64_t width) { return std::max<int64_t>(1, kGrainElements /
 // 12.3 against 4.3, 200 x 98 x 256 in 174 against 134). A register tile of TileRows rows x
 // TileCols columns accumulates over K; the compiler vectorises its columns for the build's
 // -march. Its accumulators must fit the vector registers, or every FMA reloads a spilled one:
-// AVX-512's 32 zmm hold 4 x 64 (16 registers); AVX2's 16 ymm hold 6 x 16 (12, the two rows of
-// B and the broadcast), written with FMA intrinsics. Measured on one core of an AMD EPYC
+// AVX-512's 32 zmm hold 4 x 64 (16 registers); AVX2's 16 ymm hold 6 x 16 (12, the two halves
+// of B's row k and the broadcast), written with FMA intrinsics. Measured on one core of an AMD EPYC
 // (AVX2), 200 x 64 x 256: the AVX-512 shape 169 us, the compiler's best AVX2 shape (3 x 32)
 // 122, 6 x 16 82, MKL 83; on two, 103, 76, 39 and 48.
 #if defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
 #define STARNETD_FMA16 1
 // Rows x 16 columns in two ymm accumulators a row, written out: GCC leaves a 16-wide loop of
 // the generic tile below scalar.
@@ -218,21 +219,22 @@ inline void gemm_tile(const float* a, int64_t lda, const float* b, int64_t ldb, 
 #ifdef STARNETD_FMA16
   if constexpr (Cols == 16) {
     gemm_tile_fma16<Rows>(a, lda, b, ldb, base, ldbase, out, ldo, k_len);
-    return;
-  }
+  } else
 #endif
-  float acc[Rows][Cols];
-  for (int i = 0; i < Rows; ++i)
-    for (int j = 0; j < Cols; ++j) acc[i][j] = base[i * ldbase + j];
-  for (int64_t k = 0; k < k_len; ++k) {
-    const float* __restrict bk = b + k * ldb;
-    for (int i = 0; i < Rows; ++i) {
-      const float ak = a[i * lda + k];
-      for (int j = 0; j < Cols; ++j) acc[i][j] += ak * bk[j];
+  {
+    float acc[Rows][Cols];
+    for (int i = 0; i < Rows; ++i)
+      for (int j = 0; j < Cols; ++j) acc[i][j] = base[i * ldbase + j];
+    for (int64_t k = 0; k < k_len; ++k) {
+      const float* __restrict bk = b + k * ldb;
+      for (int i = 0; i < Rows; ++i) {
+        const float ak = a[i * lda + k];
+        for (int j = 0; j < Cols; ++j) acc[i][j] += ak * bk[j];
+      }
     }
+    for (int i = 0; i < Rows; ++i)
+      for (int j = 0; j < Cols; ++j) out[i * ldo + j] = acc[i][j];
   }
-  for (int i = 0; i < Rows; ++i)
-    for (int j = 0; j < Cols; ++j) out[i * ldo + j] = acc[i][j];
 }
 
 // `Rows` rows across every column (a multiple of 32): full tiles, then a 32-wide one. (The
@@ -325,7 +327,8 @@ void gemm(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
   gemm_tiled<kTile.rows, kTile.cols>(out, base, a, b);
 }
 
-// gemm with a given tile shape, "avx512" or "avx2", whatever this build's: for the tests.
+// gemm with a given tile shape, "avx512" or "avx2" (the generic 3 x 32 where the build has no
+// FMA), whatever this build's: for the tests.
 void gemm_with_tile(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
                     const torch::Tensor& b, const std::string& tile) {
   check_gemm(out, base, a, b);
@@ -339,8 +342,16 @@ void gemm_with_tile(torch::Tensor out, const torch::Tensor& base, const torch::T
   }
 }
 
-// this build's tile shape, "avx512" or "avx2"
-std::string gemm_tile_name() { return kTile.cols == kTileAvx512.cols ? "avx512" : "avx2"; }
+// this build's tile shape: "avx512", "avx2" (6 x 16 with FMA intrinsics), or "generic" (a CPU
+// without AVX2 and FMA, none here: the generic 3 x 32)
+std::string gemm_tile_name() {
+  if (kTile.cols == kTileAvx512.cols) return "avx512";
+#ifdef STARNETD_FMA16
+  return "avx2";
+#else
+  return "generic";
+#endif
+}
 
 // out = a b in float32 from bfloat16 a [M, K] and b [K, N], both contiguous, by the GEMM a
 // bfloat16 rollout step runs (MKL's; the benchmark times it)
