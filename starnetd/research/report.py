@@ -175,6 +175,8 @@ ABLATION_ROWS = (
 ABLATION_GAINS = (
     ("twostage", "stage1", "its own stage one, given 25 of the 60 minutes"),
     ("twostage", "lstm-schedule", "the same budget, the same lr schedule"),
+    ("starnet-onestage", "lstm-schedule", "the same budget, the same lr schedule, one stage"),
+    ("twostage-hypotheses", "stage1-hypotheses", "its own stage one, given 25 of the 60 minutes"),
     ("twostage-hypotheses-heading-speed", "lstm-hypotheses-heading-speed", "the same budget"),
     ("twostage-joint-hypotheses-heading-speed", "lstm-hypotheses-heading-speed", "the same budget"),
 )
