@@ -261,6 +261,11 @@ def engine_ticks_rounds(
         engine_ticks_ms(model, sizes, samples, warm=warm, measured=measured, kernels=kernels)
         for _ in range(rounds)
     ]
+    return _median_and_spread(passes, sizes)
+
+
+def _median_and_spread(passes: list[dict], sizes) -> tuple[dict, dict]:
+    """Per-pass {N: ms} -> ({N: median of the passes}, {N: [lowest, highest]})."""
     return (
         {n: statistics.median(p[n] for p in passes) for n in sizes},
         {n: [min(p[n] for p in passes), max(p[n] for p in passes)] for n in sizes},
@@ -295,17 +300,11 @@ def ticks_beside_bounds(
             )[n]
         passes.append(figures)
 
-    def median(key: str, n: int) -> float:
-        return statistics.median(p[key][n] for p in passes)
-
     def ratio(over: str, n: int) -> float:
         return statistics.median(p["tick_ms"][n] / p[over][n] for p in passes)
 
-    out = {key: {n: median(key, n) for n in sizes} for key in passes[0]}
-    out["tick_spread_ms"] = {
-        n: [min(p["tick_ms"][n] for p in passes), max(p["tick_ms"][n] for p in passes)]
-        for n in sizes
-    }
+    out = {key: _median_and_spread([p[key] for p in passes], sizes)[0] for key in passes[0]}
+    out["tick_spread_ms"] = _median_and_spread([p["tick_ms"] for p in passes], sizes)[1]
     out["tick_per_floor"] = {n: ratio("floor_ms", n) for n in sizes}
     out["tick_per_bound"] = {n: ratio("kernel_bound_ms", n) for n in sizes}
     return out
