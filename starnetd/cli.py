@@ -438,6 +438,8 @@ def bench(
     runs,
 ) -> None:
     """Per-tick cost vs this machine's compute floor and a pairwise baseline; Zenoh latency."""
+    from starnetd.config import DaemonConfig
+    from starnetd.engine.cpu import keep_freed_heap
     from starnetd.research.docs import replace_block
     from starnetd.tools.bench import (
         benchmarks_markdown,
@@ -447,6 +449,11 @@ def bench(
         run_bench,
         tier_figures,
     )
+
+    # The engines timed here run under the daemon's heap (a fresh daemon's, whatever sizes ran
+    # before): with glibc's own thresholds a size's ticks faulted their buffers in or not
+    # depending on the largest size timed before it.
+    keep_freed_heap(DaemonConfig().heap_keep_mb)
 
     def one_part(block: str, flag: str, figures: dict, render) -> None:
         """A part measured alone: its README block (with --write), then JSON or the table."""

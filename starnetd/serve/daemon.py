@@ -25,6 +25,7 @@ import json
 import logging
 import math
 import os
+import resource
 import signal
 import socket
 import threading
@@ -43,7 +44,9 @@ import zenoh
 from starnetd.config import PREDICTION_TIERS, ConfigError, DaemonConfig, EngineConfig
 from starnetd.engine.cpu import (
     cpu_info,
+    heap_state,
     intra_op_threads,
+    keep_freed_heap,
     resolve_gemm_dtype,
     sched_idle_reversible,
 )
@@ -1098,6 +1101,11 @@ class Daemon:
             # policy could not be changed (the worker then stops changing it)
             "helpers_sched_idle": self._helpers_sched_idle_now(),
             "helper_policy_failures": counters["helper_policy_failures"],
+            # freed memory kept mapped (DaemonConfig.heap_keep_mb), as the process has it
+            "heap_keep": heap_state(),
+            # the process's minor page faults since it started (getrusage): a tick's buffers
+            # faulted in afresh show here
+            "minor_page_faults": resource.getrusage(resource.RUSAGE_SELF).ru_minflt,
             "lossless": self.cfg.lossless,
             "frames_received": arrived,
             "frames_accepted": counters["accepted"],
@@ -1261,6 +1269,8 @@ def check_samples(model, engine: EngineConfig) -> None:
 
 def run(cfg: DaemonConfig) -> int:
     """Run until SIGINT/SIGTERM or a failed worker; -> exit code (EXIT_*)."""
+    # before the model and the workers allocate: every later free follows it
+    log.info("heap: %s", keep_freed_heap(cfg.heap_keep_mb))
     try:
         model, meta = load_model(cfg.model_path)
     except CheckpointError as exc:

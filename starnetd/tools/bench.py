@@ -48,7 +48,7 @@ import torch
 from torch import nn
 
 from starnetd.config import EngineConfig, ModelConfig
-from starnetd.engine.cpu import cpu_info, resolve_gemm_dtype
+from starnetd.engine.cpu import cpu_info, heap_state, resolve_gemm_dtype
 from starnetd.engine.streaming import SceneEngine
 from starnetd.model import native
 from starnetd.model.fused import chunk_samples
@@ -682,6 +682,8 @@ def run_bench(
         # and what ran its elementwise stages (EngineConfig.decoder_kernels, "auto")
         "decoder_kernels": native.describe(cfg.decoder_kernels),
         "threads": threads,
+        # glibc's heap as this process has it (engine.cpu.keep_freed_heap; the daemon's default)
+        "heap": heap_state(),
         "samples": cfg.samples,
         "pred_len": cfg.pred_len,
         "dt_s": cfg.dt_s,
@@ -888,7 +890,7 @@ def format_table(r: dict) -> str:
         "",
         f"threads {r['threads']}, K={r['samples']}, pred_len {r['pred_len']}, torch {r['torch']}, "
         f"decoder step GEMM {r.get('decoder_gemm', 'float32')}, decoder kernels "
-        f"{kernels_line(r.get('decoder_kernels'))}",
+        f"{kernels_line(r.get('decoder_kernels'))}, heap {r.get('heap', 'not recorded')}",
         "",
         "| N | GFLOP/tick | fused GFLOP/tick | floor ms | GEMM+σ ms | tick ms | "
         "tick / floor | tick ms, sizes interleaved | tick ms, rounds' lowest – highest | "

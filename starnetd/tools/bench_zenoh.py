@@ -203,28 +203,38 @@ def settings_e2e(
         for setting in settings:
             d = DaemonProcess(threads, 1, (setting,) if setting else ())
             try:
+                before = d.status()
                 r = _run_case(d, f"ab{tracks}", 1, tracks, ticks)
                 status = d.status()
             finally:
                 d.close()
-            rows.append({"run": run + 1, "setting": setting or "(defaults)", **r, "status": status})
+            faults = status["minor_page_faults"] - before["minor_page_faults"]
+            rows.append(
+                {
+                    "run": run + 1,
+                    "setting": setting or "(defaults)",
+                    **r,
+                    "status": status,
+                    "faults_per_tick": faults / max(status["ticks"] - before["ticks"], 1),
+                }
+            )
     return rows
 
 
 def format_settings_e2e(rows: list[dict]) -> str:
     lines = [
         "| run | setting | e2e p50 / p99 ms | tick p50 / p99 | e2e − tick p50 | inbox p99 | "
-        "received |",
-        "|---|---|---|---|---|---|---|",
+        "page faults / tick | received |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         tick, inbox = r["status"]["stages_ms"]["tick"], r["status"]["stages_ms"]["inbox"]
         if tick["p50"] is None:  # nothing was predicted
-            figures = "– | – | – | –"
+            figures = "– | – | – | – | –"
         else:
             figures = (
                 f"{r['p50']:.1f} / {r['p99']:.1f} | {tick['p50']:.1f} / {tick['p99']:.1f} | "
-                f"{r['p50'] - tick['p50']:+.1f} | {inbox['p99']:.2f}"
+                f"{r['p50'] - tick['p50']:+.1f} | {inbox['p99']:.2f} | {r['faults_per_tick']:.0f}"
             )
         lines.append(
             f"| {r['run']} | `{r['setting']}` | {figures} | {r['received']}/{r['expected']} |"

@@ -316,14 +316,16 @@ def test_settings_take_turns_each_on_a_daemon_of_its_own():
     with its setting applied (seen in its own status); the figures are the bench's."""
     from starnetd.tools.bench_zenoh import format_settings_e2e, settings_e2e
 
-    settings = ("helpers_sched_idle = false", "")
+    settings = ("helpers_sched_idle = false", "heap_keep_mb = 0", "")
     rows = settings_e2e(settings, threads=2, tracks=3, runs=1, ticks=4)
-    assert [r["setting"] for r in rows] == ["helpers_sched_idle = false", "(defaults)"]
-    assert all(r["received"] > 0 and r["p50"] > 0 for r in rows), rows
-    assert [r["status"]["torch_threads"] for r in rows] == [2, 2]
+    assert [r["setting"] for r in rows] == [*settings[:2], "(defaults)"]
+    assert all(r["received"] > 0 and r["p50"] > 0 and r["faults_per_tick"] >= 0 for r in rows)
+    assert [r["status"]["torch_threads"] for r in rows] == [2, 2, 2]
     off = "off: helpers_sched_idle = false"
-    assert rows[0]["status"]["helpers_sched_idle"] == off
-    assert rows[1]["status"]["helpers_sched_idle"] != off
+    assert [r["status"]["helpers_sched_idle"] == off for r in rows] == [True, False, False]
+    heaps = [r["status"]["heap_keep"] for r in rows]
+    defaults = "glibc's defaults (heap_keep_mb = 0)"
+    assert heaps[1] == defaults and heaps[0] == heaps[2] != defaults, heaps
     table = format_settings_e2e(rows)
     assert "| 1 | `helpers_sched_idle = false` |" in table and "| 1 | `(defaults)` |" in table
 
