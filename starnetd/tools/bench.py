@@ -974,8 +974,10 @@ def format_table(r: dict) -> str:
             "End to end (detection put -> prediction received) and the daemon's stages "
             "(status `stages_ms`), p50 / p99 ms:",
             "",
-            "| case | end to end | " + " | ".join(stage_names) + " | e2e - daemon total |",
-            "|---|---|" + "---|" * len(stage_names) + "---|",
+            "| case | ticks predicted | end to end | "
+            + " | ".join(stage_names)
+            + " | e2e - daemon total |",
+            "|---|---|---|" + "---|" * len(stage_names) + "---|",
         ]
         for case, v in r["e2e_ms"].items():
             stages = v.get("stages_ms", {})
@@ -988,7 +990,7 @@ def format_table(r: dict) -> str:
             total = stages.get("total", {}).get("p50")
             rest = "" if total is None else f"{v['p50'] - total:.1f}"
             lines.append(
-                f"| {case} | {v['p50']:.1f} / {v['p99']:.1f} | "
+                f"| {case} | {v['received']} / {v['expected']} | {v['p50']:.1f} / {v['p99']:.1f} | "
                 + " | ".join(cells)
                 + f" | {rest} |"
             )
@@ -1097,10 +1099,12 @@ def latency_target_lines(r: dict) -> list[str]:
         daemon_tick = (e2e or {}).get("stages_ms", {}).get("tick", {})
         if e2e and daemon_tick.get("p50") is not None:
             over50, over99 = e2e["p50"] - daemon_tick["p50"], e2e["p99"] - daemon_tick["p99"]
+            frames = e2e.get("received", 0)
             add(
-                f"{case}: end to end p50 ≤ tick + 2 ms, p99 ≤ tick + 5 ms (the daemon's own tick)",
-                f"tick + {over50:.1f} ms, tick + {over99:.1f} ms",
-                over50 <= 2.0 and over99 <= 5.0,
+                f"{case}: end to end p50 ≤ tick + 2 ms, p99 ≤ tick + 5 ms (the daemon's own "
+                "tick), over ≥ 100 ticks",
+                f"tick + {over50:.1f} ms, tick + {over99:.1f} ms over {frames} ticks",
+                over50 <= 2.0 and over99 <= 5.0 and frames >= 100,
             )
     if 10 in tick and 10 in bound:
         ratio = tick_ratio(r, "bound", 10)

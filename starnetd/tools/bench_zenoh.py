@@ -176,12 +176,17 @@ def _run_case(
 def e2e_latency(threads: int, workers: int = 1, quick: bool = False) -> dict:
     """Detection put -> prediction received, per case, each case on a daemon of its own so
     that its status's stage breakdown (where the daemon's part of the time goes) is that
-    case's alone. At least 100 ticks per case (30 with quick)."""
-    ticks, drain_s = (30, 1.0) if quick else (100, 1.5)
+    case's alone. 100 ticks a case (30 with quick); 300 for the cases issue 16's targets judge
+    (10 and 100 tracks), whose p99 over 100 ticks was the second-worst frame: two runs of one
+    commit disagreed by 2-4 x there."""
+    drain_s = 1.0 if quick else 1.5
     out = {}
-    cases = [(f"1 scene x {n} tracks", f"lat{n}", 1, n) for n in (10, 100, 500)]
-    cases.append(("20 scenes x 25 tracks", "lat20x25", 20, 25))
-    for name, tag, scenes, per_scene in cases:
+    cases = [
+        (f"1 scene x {n} tracks", f"lat{n}", 1, n, 30 if quick else ticks)
+        for n, ticks in ((10, 300), (100, 300), (500, 100))
+    ]
+    cases.append(("20 scenes x 25 tracks", "lat20x25", 20, 25, 30 if quick else 100))
+    for name, tag, scenes, per_scene, ticks in cases:
         d = DaemonProcess(threads, workers)
         try:
             r = _run_case(d, tag, scenes, per_scene, ticks, drain_s=drain_s)

@@ -127,11 +127,14 @@ def test_table_renders_every_measured_size():
     )
     assert "capacity" not in table  # no Zenoh figures, no Zenoh lines
     r.update(
-        e2e_ms={"1 scene x 10 tracks": {"p50": 9.0, "p99": 30.0}},
+        e2e_ms={
+            "1 scene x 10 tracks": {"p50": 9.0, "p99": 30.0, "received": 298, "expected": 299}
+        },
         capacity_tracks=1000,
         capacity_by_split={"1x2": 1000, "2x1": 750},
     )
     table = bench.format_table(r)
+    assert "| 1 scene x 10 tracks | 298 / 299 | 9.0 / 30.0 |" in table
     assert (
         "capacity at 2.5 Hz: 1000 tracks (scenes of 100; 1 worker(s) x 2 thread(s): 1000, "
         "2 worker(s) x 1 thread(s): 750)"
@@ -227,11 +230,13 @@ def test_issue_16_targets_are_those_of_the_cpu_kind_and_use_the_daemons_own_tick
             "1 scene x 10 tracks": {
                 "p50": 6.5,
                 "p99": 12.0,
+                "received": 299,
                 "stages_ms": {"tick": {"p50": 5.0, "p99": 8.0}},
             },
             "1 scene x 100 tracks": {  # 3 ms above its tick at p50: not met
                 "p50": 20.0,
                 "p99": 25.0,
+                "received": 299,
                 "stages_ms": {"tick": {"p50": 17.0, "p99": 22.0}},
             },
         },
@@ -242,7 +247,7 @@ def test_issue_16_targets_are_those_of_the_cpu_kind_and_use_the_daemons_own_tick
     for lines in (avx2, amx):
         assert any(
             line.startswith("- 1 scene x 10 tracks: end to end")
-            and "tick + 1.5 ms, tick + 4.0 ms: met" in line
+            and "tick + 1.5 ms, tick + 4.0 ms over 299 ticks: met" in line
             for line in lines
         ), lines
         assert any("1 scene x 100 tracks" in line and line.endswith("not met") for line in lines)
@@ -257,6 +262,10 @@ def test_issue_16_targets_are_those_of_the_cpu_kind_and_use_the_daemons_own_tick
         in amx
     )
     assert not any("capacity" in line for line in avx2)
+    # within both bounds, but over 29 ticks (--quick): the target is over 100 or more
+    quick = {**base["e2e_ms"]["1 scene x 10 tracks"], "received": 29}
+    lines = bench.latency_target_lines({**base, "e2e_ms": {"1 scene x 10 tracks": quick}})
+    assert any("over 29 ticks: not met" in line for line in lines), lines
 
 
 def test_a_ratio_is_of_figures_measured_together(monkeypatch):
