@@ -127,9 +127,7 @@ def test_table_renders_every_measured_size():
     )
     assert "capacity" not in table  # no Zenoh figures, no Zenoh lines
     r.update(
-        e2e_ms={
-            "1 scene x 10 tracks": {"p50": 9.0, "p99": 30.0, "received": 298, "expected": 299}
-        },
+        e2e_ms={"1 scene x 10 tracks": {"p50": 9.0, "p99": 30.0, "received": 298, "expected": 299}},
         capacity_tracks=1000,
         capacity_by_split={"1x2": 1000, "2x1": 750},
     )
