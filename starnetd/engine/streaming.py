@@ -391,8 +391,14 @@ class SceneEngine:
         decoded = decodable if decode else decodable[:0]
         stream = (T - history[decoded] + 1) % L  # [D] the slot of the stream each starts in
         rows = torch.from_numpy(decoded * L + stream)  # [D] into the N*L (track, stream) rows
-        step = self._step_native if self.native_tick else self._step_functions
-        q, dp, h, c, o = step(T, pos, slots, last_pos, started, rows)  # each [D, ...]
+        if self.native_tick:
+            # looked up each tick, as the decoder's layout is: it follows the model's weights
+            encoder = native_encoder(model, self.kernels)
+            q, dp, h, c, o = self._step_native(encoder, T, pos, slots, last_pos, started, rows)
+            weigh = encoder.hypothesis_weights
+        else:
+            q, dp, h, c, o = self._step_functions(T, pos, slots, last_pos, started, rows)
+            weigh = model.hypothesis_weights if model.cfg.hypotheses else lambda _h: None
         for track, p in zip(tracks, pos_np, strict=True):
             track.last_tick = T
             track.last_pos = p.copy()
@@ -426,7 +432,7 @@ class SceneEngine:
             cfg.pred_len,
             host_origin=o if self._agent_frame else None,
         )
-        weights = model.hypothesis_weights(h) if model.cfg.hypotheses else None  # [A, K]
+        weights = weigh(h)  # [A, K] or None
         summary = None
         if self.kernels is not None:
             mean, cov = self.kernels.summarize(samples, weights)  # samples: a strided view
@@ -442,13 +448,10 @@ class SceneEngine:
             summary=summary,
         )
 
-    def _step_native(self, T, pos, slots, last_pos, started, rows):
-        """The hub's and the encoder's step of tick T as one native call (model/fused.py
-        NativeEncoder): the same as ``_step_functions``, on the same buffers."""
+    def _step_native(self, encoder, T, pos, slots, last_pos, started, rows):
+        """The hub's and the encoder's step of tick T as one native call (``encoder``, the
+        model's NativeEncoder): the same as ``_step_functions``, on the same buffers."""
         L = self.cfg.obs_len
-        assert self.kernels is not None
-        # looked up each tick, as the decoder's layout is: it follows the model's weights
-        encoder = native_encoder(self.model, self.kernels)
         return encoder.tick(
             pos,
             slots,

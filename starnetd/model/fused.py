@@ -291,6 +291,21 @@ class NativeEncoder:
         self.bump = model.cfg.hub_input == "bump"
         self.gated = model.cfg.agent_feature == "bump-gated"
         self.agent_frame = model.cfg.host_frame == "agent"
+        # the learned hypotheses' weight head (W1^T, b1, W2^T, b2), or None
+        self.weight_head = None
+        if model.cfg.hypotheses:
+            first, last = model.weight_head[0], model.weight_head[2]
+            self.weight_head = tuple(
+                t.detach().contiguous()
+                for t in (_transposed(first), first.bias, _transposed(last), last.bias)
+            )
+
+    def hypothesis_weights(self, enc_h: torch.Tensor) -> torch.Tensor | None:
+        """StarNet.hypothesis_weights in one native call: enc_h [D, Hd] -> [D, K], or None
+        for a model without learned hypotheses."""
+        if self.weight_head is None:
+            return None
+        return self.kernels.hypothesis_weights(enc_h, *self.weight_head)
 
     def tick(
         self,

@@ -40,6 +40,27 @@ def test_the_cell_activation_matches_torch_over_the_whole_range(native_kernels):
     assert not operand[:, :5].any()  # the columns beside h untouched
 
 
+def test_the_native_weight_head_is_the_models(native_kernels):
+    """NativeEncoder.hypothesis_weights (one native call) against StarNet.hypothesis_weights,
+    h a strided view as the engine's rows are; rows are probabilities."""
+    from starnetd.model.fused import native_encoder
+
+    model, _ = load_model(Path(__file__).resolve().parents[2] / "models" / "best.pt")
+    torch.manual_seed(0)
+    operand = torch.randn(13, 3 + model.cfg.host_hidden) * 2
+    h = operand[:, 3:]
+    with torch.inference_mode():
+        got = native_encoder(model, native_kernels).hypothesis_weights(h)
+        ref = model.hypothesis_weights(h)
+    assert got.shape == (13, model.cfg.hypotheses)
+    torch.testing.assert_close(got, ref, atol=1e-6, rtol=1e-5)
+    assert (got >= 0).all() and torch.allclose(got.sum(1), torch.ones(13), atol=1e-6)
+    with pytest.raises(RuntimeError, match="hypothesis_weights: h"):
+        native_kernels.hypothesis_weights(
+            h[:, 1:], *native_encoder(model, native_kernels).weight_head
+        )
+
+
 GEMM_SHAPES = [
     (1, 7, 32),  # one row: the single-row tiles
     (21, 98, 256),  # full tiles (4 or 6 rows) and remainder rows; 64- or 16-wide column tiles
@@ -293,8 +314,24 @@ def _abused_walkers(n: int, frames: int, seed: int):
             hub_hidden=24,
             agent_embed=16,
         ),
+        # learned hypotheses (their weights from the native weight head), heading frame
+        dict(
+            host_frame="agent",
+            hub_input="bump",
+            agent_feature="bump",
+            hypotheses=4,
+            decoder_frame="heading",
+        ),
     ],
-    ids=["paper", "paper-bump", "agent-frame", "agent-frame-bump", "per-agent", "gated-sizes"],
+    ids=[
+        "paper",
+        "paper-bump",
+        "agent-frame",
+        "agent-frame-bump",
+        "per-agent",
+        "gated-sizes",
+        "hypotheses",
+    ],
 )
 def test_the_engine_tick_is_the_same_on_either_path(native_kernels, kw):
     """The native hub and encoder tick (model/fused.py NativeEncoder) and the step functions
@@ -326,7 +363,7 @@ def test_the_engine_tick_is_the_same_on_either_path(native_kernels, kw):
         for name, engine in engines.items():
             result = engine.push(stamp, dets)
             assert result.accepted, result.detail
-            out[name] += [(p.track_ids, p.samples) for p in result.predictions]
+            out[name] += [(p.track_ids, p.samples, p.weights) for p in result.predictions]
         for buffer in _STATE:  # after every tick, the empty one too
             torch.testing.assert_close(
                 getattr(native_engine, buffer), getattr(aten_engine, buffer), atol=2e-5, rtol=1e-5
@@ -336,9 +373,14 @@ def test_the_engine_tick_is_the_same_on_either_path(native_kernels, kw):
     assert counters["ticks_bridged"] > 0 and counters["tracks_restarted"] > 0
     assert len(out["native"]) >= 15
     for name in ("aten", "native"):
-        for (ids, got), (ref_ids, ref) in zip(out[name], out["reference"], strict=True):
+        for (ids, got, weights), (ref_ids, ref, ref_weights) in zip(
+            out[name], out["reference"], strict=True
+        ):
             assert ids == ref_ids
             assert np.abs(got - ref).max() < 1e-4, name
+            assert (weights is None) == (ref_weights is None) == (not model.cfg.hypotheses)
+            if weights is not None:
+                np.testing.assert_allclose(weights, ref_weights, atol=1e-6, rtol=1e-5)
 
 
 # the engine's state that a tick writes

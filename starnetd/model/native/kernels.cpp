@@ -375,32 +375,37 @@ void bfloat16_mm(torch::Tensor out, const torch::Tensor& a, const torch::Tensor&
 // place, h [R, H] = o tanh(c), c = f c + i g; with WithLow, h also into h_low in bfloat16 (the
 // next step's GEMM operand, rounded to nearest even as ATen's cast does). The gates are read,
 // not written.
+//
+// A row in three passes (the gates' nonlinearities into a scratch row, the cell, h) rather
+// than one loop doing all of a unit: a unit's five exp polynomials and divisions are one chain
+// of dependent operations (gate -> cell -> tanh(cell)) some 150 cycles long, and the one loop
+// left the core waiting on it (measured on an AMD EPYC, AVX2, one core, 100 rows: 28.5 us, 4.5
+// ns a unit). In a pass every vector is independent of the next, so the core overlaps them.
 template <bool WithBase, bool WithLow>
 void activate_rows(const float* gp, int64_t gs, const float* bp, int64_t bs, float* cp,
                    int64_t cs, float* hp, int64_t hs, uint16_t* lp, int64_t ls, int64_t rows,
                    int64_t hd) {
   at::parallel_for(0, rows, grain_rows(4 * hd), [=](int64_t begin, int64_t end) {
+    std::vector<float> scratch(4 * hd);  // a row's sigma(i), sigma(f), sigma(o), tanh(g)
+    float* __restrict act = scratch.data();
     for (int64_t r = begin; r < end; ++r) {
       const float* __restrict g = gp + r * gs;
       const float* __restrict b = WithBase ? bp + r * bs : g;
       float* __restrict cr = cp + r * cs;
       float* __restrict hr = hp + r * hs;
       uint16_t* __restrict lr = WithLow ? lp + r * ls : nullptr;
-      // omp simd: without it GCC 12 leaves this loop scalar once base or h_low is in it ("no
-      // vectype"; measured, the bfloat16 tick at N = 100 2.7 x the float32 one)
+      // omp simd: without it GCC 12 leaves these loops scalar once base or h_low is in them
+      // ("no vectype"; measured, the bfloat16 tick at N = 100 2.7 x the float32 one)
+#pragma omp simd
+      for (int64_t j = 0; j < 3 * hd; ++j) act[j] = sigmoid(WithBase ? g[j] + b[j] : g[j]);
+#pragma omp simd
+      for (int64_t j = 3 * hd; j < 4 * hd; ++j)
+        act[j] = tanh_approx(WithBase ? g[j] + b[j] : g[j]);
+#pragma omp simd
+      for (int64_t j = 0; j < hd; ++j) cr[j] = act[hd + j] * cr[j] + act[j] * act[3 * hd + j];
 #pragma omp simd
       for (int64_t j = 0; j < hd; ++j) {
-        float gi = g[j], gf = g[hd + j], go = g[2 * hd + j], gg = g[3 * hd + j];
-        if (WithBase) {
-          gi += b[j];
-          gf += b[hd + j];
-          go += b[2 * hd + j];
-          gg += b[3 * hd + j];
-        }
-        const float i = sigmoid(gi), f = sigmoid(gf), o = sigmoid(go);
-        const float cell = f * cr[j] + i * tanh_approx(gg);
-        cr[j] = cell;
-        const float out = o * tanh_approx(cell);
+        const float out = act[2 * hd + j] * tanh_approx(cr[j]);
         hr[j] = out;
         if (WithLow) lr[j] = to_bfloat16(out);
       }
@@ -1279,6 +1284,52 @@ torch::Tensor keyed_normal(uint64_t seed, const torch::Tensor& keys, const torch
   return out;
 }
 
+// Each agent's weight of each learned hypothesis (StarNet.hypothesis_weights): softmax over K of
+// relu(h W1 + b1) W2 + b2; h [A, Hd] (any row stride), w1_t [Hd, H1], b1 [H1], w2_t [H1, K],
+// b2 [K], all float32, the weights contiguous -> [A, K]. Why native: the module's four ATen
+// ops and their Python cost 50 us a tick at ten people, this call a few.
+torch::Tensor hypothesis_weights(const torch::Tensor& h, const torch::Tensor& w1_t,
+                                 const torch::Tensor& b1, const torch::Tensor& w2_t,
+                                 const torch::Tensor& b2) {
+  check_f32(h, "h", 2);
+  for (const torch::Tensor* t : {&w1_t, &w2_t}) check_f32(*t, "w1_t / w2_t", 2);
+  const int64_t agents = h.size(0), hd = h.size(1), width = w1_t.size(1), k_len = w2_t.size(1);
+  TORCH_CHECK(w1_t.is_contiguous() && w2_t.is_contiguous() && b1.is_contiguous() &&
+                  b2.is_contiguous() && h.stride(1) == 1 && w1_t.size(0) == hd &&
+                  w2_t.size(0) == width && b1.numel() == width && b2.numel() == k_len &&
+                  b1.scalar_type() == torch::kFloat32 && b2.scalar_type() == torch::kFloat32,
+              "hypothesis_weights: h ", h.sizes(), ", w1_t ", w1_t.sizes(), ", b1 ", b1.sizes(),
+              ", w2_t ", w2_t.sizes(), ", b2 ", b2.sizes());
+  torch::Tensor out = at::empty({agents, k_len}, h.options());
+  const float *hp = h.data_ptr<float>(), *w1 = w1_t.data_ptr<float>(), *w2 = w2_t.data_ptr<float>();
+  const float *c1 = b1.data_ptr<float>(), *c2 = b2.data_ptr<float>();
+  float* op = out.data_ptr<float>();
+  const int64_t hs = h.stride(0);
+  std::vector<float> hidden(width);
+  for (int64_t a = 0; a < agents; ++a) {
+    const float* __restrict x = hp + a * hs;
+    float* __restrict y = hidden.data();
+    float* __restrict logits = op + a * k_len;
+    std::memcpy(y, c1, width * sizeof(float));
+    for (int64_t i = 0; i < hd; ++i)
+      for (int64_t j = 0; j < width; ++j) y[j] += x[i] * w1[i * width + j];
+    for (int64_t j = 0; j < width; ++j) y[j] = y[j] > 0.0f ? y[j] : 0.0f;
+    std::memcpy(logits, c2, k_len * sizeof(float));
+    for (int64_t i = 0; i < width; ++i)
+      for (int64_t k = 0; k < k_len; ++k) logits[k] += y[i] * w2[i * k_len + k];
+    float top = logits[0];
+    for (int64_t k = 1; k < k_len; ++k) top = logits[k] > top ? logits[k] : top;
+    double sum = 0.0;
+    for (int64_t k = 0; k < k_len; ++k) {
+      logits[k] = std::exp(logits[k] - top);
+      sum += logits[k];
+    }
+    const float scale = static_cast<float>(1.0 / sum);
+    for (int64_t k = 0; k < k_len; ++k) logits[k] *= scale;
+  }
+  return out;
+}
+
 // The samples' summary per track and step, the quantities wire/messages.py summarize computes:
 // the (weighted) mean and the covariance about it, normalised by the weights' sum (by K without
 // weights). samples [K, T, N, 2] (any strides but the last: the engine's is a view of its
@@ -1464,6 +1515,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
            py::arg("bump"), py::arg("per_agent"), py::arg("gated"), py::arg("bump_limit"));
   m.def("rollout", &rollout, release_gil(),
         "a rollout chunk: its first step's set-up, then every step, in one call");
+  m.def("hypothesis_weights", &hypothesis_weights, release_gil(),
+        "softmax(relu(h W1 + b1) W2 + b2) per agent: the learned hypotheses' weights [A, K]");
   m.def("summarize", &summarize, release_gil(),
         "samples [K, T, N, 2], weights [N, K] or None -> mean [N, T, 2], cov [N, T, 3]",
         py::arg("samples"), py::arg("weights") = py::none());
