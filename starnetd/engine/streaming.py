@@ -36,6 +36,7 @@ import functools
 import logging
 import math
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -391,7 +392,9 @@ class SceneEngine:
         decoded = decodable if decode else decodable[:0]
         stream = (T - history[decoded] + 1) % L  # [D] the slot of the stream each starts in
         rows = torch.from_numpy(decoded * L + stream)  # [D] into the N*L (track, stream) rows
+        weigh: Callable[[torch.Tensor], torch.Tensor | None]
         if self.native_tick:
+            assert self.kernels is not None
             # looked up each tick, as the decoder's layout is: it follows the model's weights
             encoder = native_encoder(model, self.kernels)
             q, dp, h, c, o = self._step_native(encoder, T, pos, slots, last_pos, started, rows)

@@ -292,9 +292,10 @@ class NativeEncoder:
         self.gated = model.cfg.agent_feature == "bump-gated"
         self.agent_frame = model.cfg.host_frame == "agent"
         # the learned hypotheses' weight head (W1^T, b1, W2^T, b2), or None
-        self.weight_head = None
+        self.weight_head: tuple[torch.Tensor, ...] | None = None
         if model.cfg.hypotheses:
             first, last = model.weight_head[0], model.weight_head[2]
+            assert isinstance(first, nn.Linear) and isinstance(last, nn.Linear)
             self.weight_head = tuple(
                 t.detach().contiguous()
                 for t in (_transposed(first), first.bias, _transposed(last), last.bias)
