@@ -64,6 +64,8 @@ def test_the_native_weight_head_is_the_models(native_kernels):
 GEMM_SHAPES = [
     (1, 7, 32),  # one row: the single-row tiles
     (21, 98, 256),  # full tiles (4 or 6 rows) and remainder rows; 64- or 16-wide column tiles
+    (23, 98, 256),  # the largest remainder of either tile (5 rows of 6, 3 of 4)
+    (10, 96, 128),  # the hub's step at ten people's samples a thread: 4 rows left, or 2
     (6, 33, 96),  # 64 + 32 columns of the AVX-512 tile
     (400, 96, 128),  # many tiles in several parallel tasks
     (5, 16, 48),  # a width the tiles do not cover: MKL's call

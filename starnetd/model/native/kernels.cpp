@@ -188,9 +188,11 @@ int64_t grain_rows(int64_t width) { return std::max<int64_t>(1, kGrainElements /
 #include <immintrin.h>
 #define STARNETD_FMA16 1
 // Rows x 16 columns in two ymm accumulators a row, written out: GCC leaves a 16-wide loop of
-// the generic tile below scalar.
+// the generic tile below scalar. Always inlined: compiled on its own (as it was once the tail
+// tiles below instantiated more of it), GCC kept `acc` in memory and stored every accumulator
+// after each FMA (100 x 98 x 256: 159 us against 62).
 template <int Rows>
-inline void gemm_tile_fma16(const float* a, int64_t lda, const float* b, int64_t ldb,
+[[gnu::always_inline]] inline void gemm_tile_fma16(const float* a, int64_t lda, const float* b, int64_t ldb,
                             const float* base, int64_t ldbase, float* out, int64_t ldo,
                             int64_t k_len) {
   __m256 acc[Rows][2];
@@ -214,8 +216,9 @@ inline void gemm_tile_fma16(const float* a, int64_t lda, const float* b, int64_t
 #endif
 
 template <int Rows, int Cols>
-inline void gemm_tile(const float* a, int64_t lda, const float* b, int64_t ldb, const float* base,
-                      int64_t ldbase, float* out, int64_t ldo, int64_t k_len) {
+[[gnu::always_inline]] inline void gemm_tile(const float* a, int64_t lda, const float* b,
+                                             int64_t ldb, const float* base, int64_t ldbase,
+                                             float* out, int64_t ldo, int64_t k_len) {
 #ifdef STARNETD_FMA16
   if constexpr (Cols == 16) {
     gemm_tile_fma16<Rows>(a, lda, b, ldb, base, ldbase, out, ldo, k_len);
@@ -248,6 +251,22 @@ void gemm_rows(const float* a, int64_t lda, const float* b, int64_t n, const flo
     gemm_tile<Rows, Cols>(a, lda, b + j, n, base + j, ldbase, out + j, ldo, k_len);
   for (; j < n; j += 32)
     gemm_tile<Rows, 32>(a, lda, b + j, n, base + j, ldbase, out + j, ldo, k_len);
+}
+
+// A GEMM's last rows, fewer than a tile's (`rows` of at most MaxRows), as one tile of that many
+// rows. Why: one-row tiles (before) hold two accumulators a column tile, so each FMA waits on
+// the one before (4 cycles); ten people's 100 rows a thread on AVX2 end in 4 such rows, whose
+// step GEMM then took about a sixth of the whole.
+template <int MaxRows, int Cols>
+void gemm_rows_tail(int64_t rows, const float* a, int64_t lda, const float* b, int64_t n,
+                    const float* base, int64_t ldbase, float* out, int64_t ldo, int64_t k_len) {
+  if constexpr (MaxRows >= 1) {
+    if (rows == MaxRows) {
+      gemm_rows<MaxRows, Cols>(a, lda, b, n, base, ldbase, out, ldo, k_len);
+    } else {
+      gemm_rows_tail<MaxRows - 1, Cols>(rows, a, lda, b, n, base, ldbase, out, ldo, k_len);
+    }
+  }
 }
 
 // The tile shapes the kernels are built with: this build's (by its -march) runs; the test
@@ -290,8 +309,7 @@ void gemm_tiled(const torch::Tensor& out, const torch::Tensor& base, const torch
       if (r + Rows <= m) {
         gemm_rows<Rows, Cols>(ar, lda, bp, n, cr, ldc, orow, ldo, k_len);
       } else {
-        for (int64_t i = r; i < m; ++i, ar += lda, cr += ldc, orow += ldo)
-          gemm_rows<1, Cols>(ar, lda, bp, n, cr, ldc, orow, ldo, k_len);
+        gemm_rows_tail<Rows - 1, Cols>(m - r, ar, lda, bp, n, cr, ldc, orow, ldo, k_len);
       }
     }
   });
