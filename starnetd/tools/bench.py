@@ -1077,7 +1077,8 @@ def benchmarks_markdown(old: str, result: dict, command: str, cpus: int | None) 
         "--write` of a machine of that kind (its targets are its own); figures of different "
         "sections, or of different runs, do not compare, and each section's notes say how its "
         "ratios were taken (a section written before 2026-12-23 divides the medians of figures "
-        "timed minutes apart).\n\n"
+        "timed minutes apart; one whose settings line names no heap ran under glibc's own malloc "
+        "thresholds, where a tick's buffers could be faulted in afresh each tick).\n\n"
     )
     return intro + "".join(kinds.values()) + "".join(others)
 
