@@ -74,7 +74,10 @@ class TickPrediction:
 
     positions:   [N, 2] observed position at the tick
     history_len: [N] observed ticks the prediction used (<= obs_len)
-    samples:     [K, pred_len, N, 2] predicted world positions, step j at (tick + j + 1) * dt
+    samples:     [K, pred_len, N, 2] predicted world positions, step j at (tick + j + 1) * dt;
+                 where the native kernels run, a view of an [N, K, pred_len, 2] array (each
+                 track's samples together, as the full and compact tiers send them), made in
+                 the tick while the samples are in cache
     weights:     [N, K] each sample's probability (rows sum to 1) for a model with learned
                  hypotheses (ModelConfig.hypotheses), else None (every sample weighs 1 / K)
     summary:     (mean [N, pred_len, 2], cov [N, pred_len, 3] as xx, xy, yy) of the samples
@@ -440,6 +443,8 @@ class SceneEngine:
         if self.kernels is not None:
             mean, cov = self.kernels.summarize(samples, weights)  # samples: a strided view
             summary = (mean.numpy(), cov.numpy())
+            # [K, T, N, 2], a view of the [N, K, T, 2] copy the tiers send (TickPrediction)
+            samples = self.kernels.track_major(samples).permute(1, 2, 0, 3)
         return TickPrediction(
             scene_tick=T,
             stamp_s=T * cfg.dt_s,

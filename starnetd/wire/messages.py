@@ -339,7 +339,7 @@ def _pack_prediction(message: dict, samples: np.ndarray, tier: str) -> bytes:
     message = {k: v for k, v in message.items() if k != "_positions"}
     message["summary"] = tier != "full"
     if tier == "full":
-        message["trajectories"] = _track_major(samples).tobytes()
+        message["trajectories"] = _bin(_track_major(samples))
     elif tier == "compact":
         # [N, K, T, 2] offsets from each track's last position, in float32 before float16
         offsets = _track_major(samples) - positions.astype(_F32)[:, None, None, :]
@@ -634,9 +634,13 @@ def _given_summary(summary, n: int, steps: int) -> tuple[np.ndarray, np.ndarray]
 
 
 def _track_major(samples: np.ndarray) -> np.ndarray:
-    """[K, T, N, 2] -> float32 [N, K, T, 2], C-contiguous (one track's samples together). An
-    (x, y) pair moves as one 8-byte item: numpy's copy of that [K*T, N] transpose took 16 µs
-    against 180 µs for the 4-D float transpose (K = 20, T = 12, N = 100)."""
+    """[K, T, N, 2] -> float32 [N, K, T, 2], C-contiguous (one track's samples together): the
+    samples' own array where they are a view of one (the engine's, with native kernels), else a
+    copy. An (x, y) pair moves as one 8-byte item: numpy's copy of that [K*T, N] transpose took
+    16 µs against 180 µs for the 4-D float transpose (K = 20, T = 12, N = 100)."""
+    by_track = samples.transpose(2, 0, 1, 3)
+    if by_track.dtype == _F32 and by_track.flags.c_contiguous:
+        return by_track
     with np.errstate(over="ignore"):  # a value beyond float32 becomes inf; decoders refuse it
         s = np.ascontiguousarray(samples, dtype=_F32)
     k, t, n, _ = s.shape
@@ -656,6 +660,12 @@ def _packb(message: dict) -> bytes:
     if packer is None:
         packer = _PACKERS.packer = msgpack.Packer(use_bin_type=True)
     return packer.pack(message)
+
+
+def _bin(array: np.ndarray) -> memoryview | bytes:
+    """A C-contiguous array's bytes for msgpack's bin: its buffer, not a copy (msgpack packs the
+    two alike); an empty array's b"" (a memoryview of one cannot be cast)."""
+    return memoryview(array).cast("B") if array.size else b""
 
 
 def _f32_bin(array: np.ndarray) -> bytes:

@@ -269,20 +269,27 @@ def test_the_engine_summarises_its_tick_on_the_native_path_only(native_kernels):
     weights (models/best.pt has learned hypotheses), which the daemon sends; on the ATen path
     it carries none and the encode computes it."""
     model, _ = load_model(Path(__file__).resolve().parents[2] / "models" / "best.pt")
-    scene, summaries = WalkerScene(12, seed=4), {}
+    summaries, samples = {}, {}
     for kernels in ("native", "aten"):
+        scene = WalkerScene(12, seed=4)  # its own: a scene's jitter draws on as frames are made
         engine = SceneEngine(model, EngineConfig(samples=20, decoder_kernels=kernels))
         preds = [p for k in range(10) for p in engine.push(*scene.frame(k)).predictions]
         assert len(preds) >= 8
         summaries[kernels] = [p.summary for p in preds]
+        samples[kernels] = [p.samples for p in preds]
         if kernels == "aten":
             continue
         for p in preds:
             assert p.weights is not None
+            # a view of the track-major rows the full and compact tiers send (track_major)
+            assert p.samples.transpose(2, 0, 1, 3).flags.c_contiguous
             mean, cov = summarize(p.samples.astype(np.float64), p.weights)
             assert np.abs(p.summary[0] - mean).max() < 1e-5
             np.testing.assert_allclose(p.summary[1], cov, rtol=1e-5, atol=1e-6)
     assert all(s is None for s in summaries["aten"])
+    # the same samples either way
+    for native_p, aten_p in zip(samples["native"], samples["aten"], strict=True):
+        np.testing.assert_allclose(native_p, aten_p, atol=2e-5)
 
 
 def _abused_walkers(n: int, frames: int, seed: int):

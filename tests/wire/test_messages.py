@@ -13,6 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from starnetd.wire import messages
 from starnetd.wire.messages import (
     DETECTIONS_SCHEMA,
     PREDICTIONS_SCHEMA,
@@ -417,6 +418,22 @@ def test_tiers_together_are_the_single_encodings():
     together = encode_tiers(TIERS, **kw)
     assert together == {tier: encode_predictions(**kw, tier=tier) for tier in TIERS}
     assert len(together["summary"]) < len(together["compact"]) < len(together["full"])
+
+
+@pytest.mark.parametrize("N", [0, 1, 7])
+def test_samples_that_are_a_view_of_track_major_rows_encode_alike_without_a_copy(N):
+    """The engine's samples (native kernels) are a [K, T, N, 2] view of an [N, K, T, 2] array,
+    the tiers' layout: each tier's bytes are those of the same samples in [K, T, N, 2] order,
+    and the full tier sends that array as it is."""
+    kw = _prediction_inputs(N=N, K=6, T=3, seed=7)
+    by_track = np.ascontiguousarray(kw["samples"].transpose(2, 0, 1, 3))  # [N, K, T, 2]
+    view = by_track.transpose(1, 2, 0, 3)
+    assert np.array_equal(view, kw["samples"])
+    assert encode_tiers(TIERS, **{**kw, "samples": view}) == encode_tiers(TIERS, **kw)
+    assert np.shares_memory(messages._track_major(view), by_track) == (N > 0)
+    # samples in [K, T, N, 2] order are copied (but where one track's are already together)
+    plain = messages._track_major(kw["samples"])
+    assert np.shares_memory(plain, kw["samples"]) == (N == 1)
 
 
 def test_compact_tier_keeps_centimetres_and_a_v1_reader_takes_it_for_a_summary():

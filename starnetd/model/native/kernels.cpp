@@ -1302,6 +1302,31 @@ torch::Tensor keyed_normal(uint64_t seed, const torch::Tensor& keys, const torch
   return out;
 }
 
+// samples [K, T, N, 2] (any strides but the last: the engine's is a view of its [T, K, N, 2]
+// rollout) -> [N, K, T, 2] contiguous: each track's samples together, the full and compact
+// tiers' layout (wire/messages.py _track_major). Why in the tick: its samples were just written
+// and are in cache; the same transpose in the encode after it, on a cold CPU at 2.5 Hz, took
+// 111 us at 100 tracks (16 hot).
+torch::Tensor track_major(const torch::Tensor& samples) {
+  TORCH_CHECK(samples.scalar_type() == torch::kFloat32 && samples.device().is_cpu() &&
+                  samples.dim() == 4 && samples.size(3) == 2 && samples.stride(3) == 1,
+              "track_major: samples ", samples.sizes(), ", expected float32 [K, T, N, 2] with "
+              "(x, y) pairs contiguous");
+  const int64_t k_len = samples.size(0), steps = samples.size(1), tracks = samples.size(2);
+  const int64_t sk = samples.stride(0), st = samples.stride(1), sn = samples.stride(2);
+  torch::Tensor out = at::empty({tracks, k_len, steps, 2}, samples.options());
+  const float* src = samples.data_ptr<float>();
+  float* dst = out.data_ptr<float>();
+  for (int64_t k = 0; k < k_len; ++k)
+    for (int64_t t = 0; t < steps; ++t) {
+      const float* row = src + k * sk + t * st;
+      float* col = dst + (k * steps + t) * 2;
+      for (int64_t n = 0; n < tracks; ++n)
+        std::memcpy(col + n * k_len * steps * 2, row + n * sn, 2 * sizeof(float));
+    }
+  return out;
+}
+
 // Each agent's weight of each learned hypothesis (StarNet.hypothesis_weights): softmax over K of
 // relu(h W1 + b1) W2 + b2; h [A, Hd] (any row stride), w1_t [Hd, H1], b1 [H1], w2_t [H1, K],
 // b2 [K], all float32, the weights contiguous -> [A, K]. Why native: the module's four ATen
@@ -1533,6 +1558,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
            py::arg("bump"), py::arg("per_agent"), py::arg("gated"), py::arg("bump_limit"));
   m.def("rollout", &rollout, release_gil(),
         "a rollout chunk: its first step's set-up, then every step, in one call");
+  m.def("track_major", &track_major, release_gil(),
+        "samples [K, T, N, 2] -> [N, K, T, 2] contiguous (the full and compact tiers' layout)");
   m.def("hypothesis_weights", &hypothesis_weights, release_gil(),
         "softmax(relu(h W1 + b1) W2 + b2) per agent: the learned hypotheses' weights [A, K]");
   m.def("summarize", &summarize, release_gil(),
