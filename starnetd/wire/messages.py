@@ -665,7 +665,7 @@ def _packb(message: dict) -> bytes:
 def _bin(array: np.ndarray) -> memoryview | bytes:
     """A C-contiguous array's bytes for msgpack's bin: its buffer, not a copy (msgpack packs the
     two alike); an empty array's b"" (a memoryview of one cannot be cast)."""
-    return memoryview(array).cast("B") if array.size else b""
+    return array.data.cast("B") if array.size else b""
 
 
 def _f32_bin(array: np.ndarray) -> bytes:

@@ -1302,16 +1302,22 @@ torch::Tensor keyed_normal(uint64_t seed, const torch::Tensor& keys, const torch
   return out;
 }
 
+// samples [K, T, N, 2], float32 on the CPU, each (x, y) pair contiguous: what `track_major`
+// and `summarize` read
+void check_samples(const torch::Tensor& samples, const char* name) {
+  TORCH_CHECK(samples.scalar_type() == torch::kFloat32 && samples.device().is_cpu() &&
+                  samples.dim() == 4 && samples.size(3) == 2 && samples.stride(3) == 1,
+              name, ": samples ", samples.sizes(), ", expected float32 [K, T, N, 2] with "
+              "(x, y) pairs contiguous");
+}
+
 // samples [K, T, N, 2] (any strides but the last: the engine's is a view of its [T, K, N, 2]
 // rollout) -> [N, K, T, 2] contiguous: each track's samples together, the full and compact
 // tiers' layout (wire/messages.py _track_major). Why in the tick: its samples were just written
 // and are in cache; the same transpose in the encode after it, on a cold CPU at 2.5 Hz, took
 // 111 us at 100 tracks (16 hot).
 torch::Tensor track_major(const torch::Tensor& samples) {
-  TORCH_CHECK(samples.scalar_type() == torch::kFloat32 && samples.device().is_cpu() &&
-                  samples.dim() == 4 && samples.size(3) == 2 && samples.stride(3) == 1,
-              "track_major: samples ", samples.sizes(), ", expected float32 [K, T, N, 2] with "
-              "(x, y) pairs contiguous");
+  check_samples(samples, "track_major");
   const int64_t k_len = samples.size(0), steps = samples.size(1), tracks = samples.size(2);
   const int64_t sk = samples.stride(0), st = samples.stride(1), sn = samples.stride(2);
   torch::Tensor out = at::empty({tracks, k_len, steps, 2}, samples.options());
@@ -1381,10 +1387,7 @@ torch::Tensor hypothesis_weights(const torch::Tensor& h, const torch::Tensor& w1
 // 2.5 Hz runs on a cold CPU (measured, 10 tracks: 252 us after 0.4 s idle, 24 hot).
 std::tuple<torch::Tensor, torch::Tensor> summarize(const torch::Tensor& samples,
                                                    const c10::optional<torch::Tensor>& weights) {
-  TORCH_CHECK(samples.scalar_type() == torch::kFloat32 && samples.device().is_cpu() &&
-                  samples.dim() == 4 && samples.size(3) == 2 && samples.stride(3) == 1,
-              "summarize: samples ", samples.sizes(), ", expected float32 [K, T, N, 2] with "
-              "(x, y) pairs contiguous");
+  check_samples(samples, "summarize");
   const int64_t k_len = samples.size(0), steps = samples.size(1), tracks = samples.size(2);
   const int64_t sk = samples.stride(0), st = samples.stride(1), sn = samples.stride(2);
   // [K, N]: one sample's weight of every track in a row, as the loops over tracks read them
