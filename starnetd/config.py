@@ -592,8 +592,9 @@ class DaemonConfig:
     helpers_sched_idle: bool = True
     # Freed memory (MiB) the process keeps mapped, glibc's malloc serving every allocation
     # under 32 MiB from its heap (engine.cpu.keep_freed_heap): a tick's buffers then reuse
-    # pages instead of faulting them in afresh each tick (measured, 100 tracks at 2.5 Hz: about
-    # 1,100 minor faults a tick with glibc's defaults, none with this). 0 keeps glibc's defaults.
+    # pages instead of faulting them in afresh each tick (`starnetd bench --setting`, 100 tracks
+    # at 2.5 Hz: 700-1,200 minor faults a tick with glibc's defaults, about 125 with this). 0
+    # keeps glibc's defaults.
     heap_keep_mb: int = _range(256, min=0, max=2047)
     # Prediction tiers offered, each on its own key; a tier is encoded only on ticks when
     # someone subscribes to it (publisher matching status). Queries answer from any tier.

@@ -133,7 +133,8 @@ def keep_freed_heap(keep_mb: int) -> str:
     tick every 0.4 s, in one process): 1,085 minor faults a tick with the defaults, 0 with these
     settings. Setting either turns off glibc's own adjustment of both (mallopt(3)), so both are
     set. The process keeps its peak heap mapped: memory for latency, as a daemon wants. 0 sets
-    nothing."""
+    nothing. (Under a preloaded allocator, jemalloc's or tcmalloc's, this sets glibc's unused
+    one: the state then claims what that allocator does not do.)"""
     global _heap_state
     if keep_mb <= 0:
         _heap_state = "glibc's defaults (heap_keep_mb = 0)"
@@ -145,8 +146,11 @@ def keep_freed_heap(keep_mb: int) -> str:
         return _heap_state
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
     keep = min(keep_mb, 2047) << 20  # an int, as mallopt takes it
-    if not (mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_MAX) and mallopt(_M_TRIM_THRESHOLD, keep)):
-        _heap_state = "not set: mallopt refused"
+    if not mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_MAX):
+        _heap_state = "not set: mallopt refused M_MMAP_THRESHOLD"
+        return _heap_state
+    if not mallopt(_M_TRIM_THRESHOLD, keep):
+        _heap_state = "partly set: mmap above 32 MiB; mallopt refused M_TRIM_THRESHOLD"
         return _heap_state
     _heap_state = f"keeps {keep >> 20} MiB freed; mmap above {MMAP_THRESHOLD_MAX >> 20} MiB"
     return _heap_state

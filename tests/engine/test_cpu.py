@@ -1,6 +1,7 @@
 """Which dtype the decoder's step GEMM runs in, per CPU kind, and the engine honouring it; the
 heap that keeps a tick's freed buffers."""
 
+import os
 import platform
 import subprocess
 import sys
@@ -51,21 +52,19 @@ def test_the_engine_runs_the_step_gemm_in_the_configured_dtype(zara1_model):
         predictions("bfloat16", fused=False)
 
 
-# Rounds of ten 1 MiB arrays, written and freed, as a tick's buffers are; a 3 MiB one before
-# them raises glibc's own thresholds the way a daemon's first large tick does (mmap 3 MiB,
-# trim 6 MiB: so the 10 MiB freed at each round's end is past the trim and goes back). Prints
-# the minor page faults of each round after the first.
+# Rounds of a hundred 1 MiB arrays, written and freed, as a tick's buffers are. 100 MiB is past
+# any trim threshold glibc's own adjustment reaches (at most twice its 32 MiB mmap maximum), so
+# with glibc's defaults each round's memory goes back to the kernel whatever was freed before.
+# Prints the minor page faults of each round after the first.
 _HEAP_ROUNDS = """
 import resource, sys
 import numpy as np
 from starnetd.engine.cpu import keep_freed_heap
 print(keep_freed_heap(int(sys.argv[1])))
-big = np.ones(3 << 17)  # float64: 3 MiB
-del big
 faults = []
 for round_ in range(4):
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    buffers = [np.ones(1 << 17) for _ in range(10)]
+    buffers = [np.ones(1 << 17) for _ in range(100)]
     del buffers
     faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 print(*faults[1:])
@@ -73,24 +72,30 @@ print(*faults[1:])
 
 
 def _heap_rounds(keep_mb: int) -> tuple[str, list[int]]:
+    # glibc's malloc as it comes: no tunables or another allocator from the environment
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith("MALLOC_") and k not in ("GLIBC_TUNABLES", "LD_PRELOAD")
+    }
     out = subprocess.run(
         [sys.executable, "-c", _HEAP_ROUNDS, str(keep_mb)],
         capture_output=True,
         text=True,
         timeout=60,
         check=True,
+        env=env,
     ).stdout.splitlines()
     return out[0], [int(f) for f in out[1].split()]
 
 
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="mallopt's thresholds are glibc's")
 def test_kept_freed_heap_serves_the_next_ticks_buffers_without_faulting_pages_in():
-    """10 MiB of buffers a round, 2,560 pages. With glibc's defaults each round faults in
-    again what was trimmed (here about 1,500 pages); kept, a round after the first reuses
-    them."""
+    """100 MiB of buffers a round, 25,600 pages. With glibc's defaults each round faults them
+    in again; kept (256 MiB), a round after the first reuses them."""
     state, faults = _heap_rounds(0)
     assert state == "glibc's defaults (heap_keep_mb = 0)"
-    assert min(faults) > 1000, faults
-    state, faults = _heap_rounds(64)
-    assert state == "keeps 64 MiB freed; mmap above 32 MiB", state
-    assert max(faults) < 100, faults
+    assert min(faults) > 10_000, faults
+    state, faults = _heap_rounds(256)
+    assert state == "keeps 256 MiB freed; mmap above 32 MiB", state
+    assert max(faults) < 500, faults

@@ -55,16 +55,18 @@ def test_the_native_weight_head_is_the_models(native_kernels):
     assert got.shape == (13, model.cfg.hypotheses)
     torch.testing.assert_close(got, ref, atol=1e-6, rtol=1e-5)
     assert (got >= 0).all() and torch.allclose(got.sum(1), torch.ones(13), atol=1e-6)
+    w1_t, b1, w2_t, b2 = native_encoder(model, native_kernels).weight_head
     with pytest.raises(RuntimeError, match="hypothesis_weights: h"):
-        native_kernels.hypothesis_weights(
-            h[:, 1:], *native_encoder(model, native_kernels).weight_head
-        )
+        native_kernels.hypothesis_weights(h[:, 1:], w1_t, b1, w2_t, b2)  # Hd - 1 columns
+    with pytest.raises(RuntimeError, match="hypothesis_weights: h"):  # no hypotheses
+        native_kernels.hypothesis_weights(h, w1_t, b1, w2_t[:, :0].contiguous(), b2[:0])
 
 
 GEMM_SHAPES = [
     (1, 7, 32),  # one row: the single-row tiles
     (21, 98, 256),  # full tiles (4 or 6 rows) and remainder rows; 64- or 16-wide column tiles
     (23, 98, 256),  # the largest remainder of either tile (5 rows of 6, 3 of 4)
+    (20, 98, 256),  # 2 rows of 6 left (and none of 4)
     (10, 96, 128),  # the hub's step at ten people's samples a thread: 4 rows left, or 2
     (6, 33, 96),  # 64 + 32 columns of the AVX-512 tile
     (400, 96, 128),  # many tiles in several parallel tasks
@@ -272,7 +274,9 @@ def test_the_engine_summarises_its_tick_on_the_native_path_only(native_kernels):
     summaries, samples = {}, {}
     for kernels in ("native", "aten"):
         scene = WalkerScene(12, seed=4)  # its own: a scene's jitter draws on as frames are made
-        engine = SceneEngine(model, EngineConfig(samples=20, decoder_kernels=kernels))
+        # float32 on both paths: bfloat16's differ by their rounding (a CPU with AMX)
+        cfg = EngineConfig(samples=20, decoder_kernels=kernels, decoder_gemm="float32")
+        engine = SceneEngine(model, cfg)
         preds = [p for k in range(10) for p in engine.push(*scene.frame(k)).predictions]
         assert len(preds) >= 8
         summaries[kernels] = [p.summary for p in preds]
@@ -287,9 +291,9 @@ def test_the_engine_summarises_its_tick_on_the_native_path_only(native_kernels):
             assert np.abs(p.summary[0] - mean).max() < 1e-5
             np.testing.assert_allclose(p.summary[1], cov, rtol=1e-5, atol=1e-6)
     assert all(s is None for s in summaries["aten"])
-    # the same samples either way
+    # the same samples either way (float rounding: test_the_engine_predicts_the_same_on_either_path)
     for native_p, aten_p in zip(samples["native"], samples["aten"], strict=True):
-        np.testing.assert_allclose(native_p, aten_p, atol=2e-5)
+        assert np.abs(native_p - aten_p).max() < 3e-4
 
 
 def _abused_walkers(n: int, frames: int, seed: int):

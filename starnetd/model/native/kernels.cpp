@@ -1346,7 +1346,9 @@ torch::Tensor hypothesis_weights(const torch::Tensor& h, const torch::Tensor& w1
   TORCH_CHECK(w1_t.is_contiguous() && w2_t.is_contiguous() && b1.is_contiguous() &&
                   b2.is_contiguous() && h.stride(1) == 1 && w1_t.size(0) == hd &&
                   w2_t.size(0) == width && b1.numel() == width && b2.numel() == k_len &&
-                  b1.scalar_type() == torch::kFloat32 && b2.scalar_type() == torch::kFloat32,
+                  k_len > 0 && b1.scalar_type() == torch::kFloat32 &&
+                  b2.scalar_type() == torch::kFloat32 && b1.device().is_cpu() &&
+                  b2.device().is_cpu(),
               "hypothesis_weights: h ", h.sizes(), ", w1_t ", w1_t.sizes(), ", b1 ", b1.sizes(),
               ", w2_t ", w2_t.sizes(), ", b2 ", b2.sizes());
   torch::Tensor out = at::empty({agents, k_len}, h.options());
