@@ -296,9 +296,11 @@ class NativeEncoder:
         if model.cfg.hypotheses:
             first, last = model.weight_head[0], model.weight_head[2]
             assert isinstance(first, nn.Linear) and isinstance(last, nn.Linear)
-            self.weight_head = tuple(
-                t.detach().contiguous()
-                for t in (_transposed(first), first.bias, _transposed(last), last.bias)
+            self.weight_head = (
+                _transposed(first),
+                first.bias.detach(),
+                _transposed(last),
+                last.bias.detach(),
             )
 
     def hypothesis_weights(self, enc_h: torch.Tensor) -> torch.Tensor | None:

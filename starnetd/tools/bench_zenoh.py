@@ -182,14 +182,14 @@ def e2e_latency(threads: int, workers: int = 1, quick: bool = False) -> dict:
     drain_s = 1.0 if quick else 1.5
     out = {}
     cases = [
-        (f"1 scene x {n} tracks", f"lat{n}", 1, n, 30 if quick else ticks)
-        for n, ticks in ((10, 300), (100, 300), (500, 100))
+        (f"1 scene x {n} tracks", f"lat{n}", 1, n, t)
+        for n, t in ((10, 300), (100, 300), (500, 100))
     ]
-    cases.append(("20 scenes x 25 tracks", "lat20x25", 20, 25, 30 if quick else 100))
+    cases.append(("20 scenes x 25 tracks", "lat20x25", 20, 25, 100))
     for name, tag, scenes, per_scene, ticks in cases:
         d = DaemonProcess(threads, workers)
         try:
-            r = _run_case(d, tag, scenes, per_scene, ticks, drain_s=drain_s)
+            r = _run_case(d, tag, scenes, per_scene, 30 if quick else ticks, drain_s=drain_s)
             r["stages_ms"] = d.status()["stages_ms"]
             out[name] = r
         finally:

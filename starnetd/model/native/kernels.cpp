@@ -192,9 +192,10 @@ int64_t grain_rows(int64_t width) { return std::max<int64_t>(1, kGrainElements /
 // tiles below instantiated more of it), GCC kept `acc` in memory and stored every accumulator
 // after each FMA (100 x 98 x 256: 159 us against 62).
 template <int Rows>
-[[gnu::always_inline]] inline void gemm_tile_fma16(const float* a, int64_t lda, const float* b, int64_t ldb,
-                            const float* base, int64_t ldbase, float* out, int64_t ldo,
-                            int64_t k_len) {
+[[gnu::always_inline]] inline void gemm_tile_fma16(const float* a, int64_t lda, const float* b,
+                                                   int64_t ldb, const float* base,
+                                                   int64_t ldbase, float* out, int64_t ldo,
+                                                   int64_t k_len) {
   __m256 acc[Rows][2];
   for (int i = 0; i < Rows; ++i) {
     acc[i][0] = _mm256_loadu_ps(base + i * ldbase);
