@@ -131,6 +131,11 @@ class SceneEngine:
         reference step functions."""
         if not model.cfg.interaction:
             raise ValueError("the streaming engine runs StarNet with its hub (interaction=True)")
+        if model.cfg.agent_feature == "local":
+            raise ValueError(
+                "agent_feature = 'local' is experimental (training and batch evaluation only): "
+                "the streaming engine does not step it"
+            )
         self.model = model.eval()
         self.cfg = cfg
         self.fused = fused

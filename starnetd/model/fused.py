@@ -53,7 +53,11 @@ def select_rollout(
     the environment does not force the reference), else ``StarNet.rollout``. step_dtype: of
     the fused decoder's step GEMM (bfloat16 where the CPU is fast at it: engine/cpu.py);
     kernels: model/native's module, to run the decoder's steps (None: ATen ops from Python)."""
-    if fused and os.environ.get(REFERENCE_ENV, "") not in ("1", "true", "yes"):
+    if (
+        fused
+        and model.cfg.agent_feature != "local"  # experimental: the reference only
+        and os.environ.get(REFERENCE_ENV, "") not in ("1", "true", "yes")
+    ):
         return fused_rollout(model, step_dtype, kernels).rollout
     if step_dtype != torch.float32 or kernels is not None:
         raise FusedUnsupported(
@@ -234,6 +238,10 @@ def _folded(product: torch.Tensor) -> torch.Tensor:
 
 
 def _check_model(model: StarNet) -> None:
+    if model.cfg.agent_feature == "local":
+        raise FusedUnsupported(
+            "agent_feature = 'local' is experimental: it decodes through StarNet.rollout only"
+        )
     linear = [model.host_embed] + ([model.crowd_embed] if model.cfg.interaction else [])
     if model.per_agent:
         linear += [model.agent_embed, model.agent_out]

@@ -40,6 +40,16 @@ Choices where the paper is ambiguous (also in README "Model"):
   a forked RNG: at step 0 the model *is* the same-seed LSTM (same host weights, same torch RNG
   after construction). "bump-gated" also scales f_a by exp(-mean_e d_a[e]^2 / 2), a Gaussian
   fade (bump alone fades as 1/D along directions nearly perpendicular to a far neighbour).
+* Local neighbour feature (ModelConfig.agent_feature "local"; experimental, ``local_feature``).
+  bump's f_a reads max_i W1' (p_i - p_a): along each direction of W1', the crowd's member
+  farthest out from a, so it says where a stands in the crowd's hull, not who walks next to it
+  (measured on zara1's validation: the same mean |f_a| with the nearest person under 1 m or at
+  2-4 m), and spreading a crowd moves exactly those extremes. "local" pools only the
+  neighbours within R = neighbour_radius metres: f_a = max(0, max_i phi(p_i - p_a, v_i - v_a)),
+  phi = relu(W1' [d / R, dv] + b) (1 - |d|^2 / R^2)^2, 0 for a lone agent and for anyone
+  beyond R, in the same q = W5 u + Wm (f_a * r'). Training embeds only the pairs within R; a
+  linear-cost inference (neighbours from a grid of R-sized cells) is not written, so the fused
+  decoder and the streaming engine refuse it.
 * Learned hypotheses (ModelConfig.hypotheses = K). The decoder's z is one of K learned codes
   instead of a noise draw, so every agent gets the same K hypotheses, each a trajectory of its
   own; a weight head (an MLP on the encoder's detached hidden state at the decision tick) gives
@@ -117,7 +127,11 @@ class StarNet(nn.Module):
                 self.hub_embed = nn.Linear(e, e)  # W2
                 self.hub_lstm = nn.LSTMCell(e, cfg.hub_hidden)  # W3
                 self.hub_out = nn.Linear(cfg.hub_hidden, cfg.agent_embed)  # W4: r'
-                self.agent_embed = nn.Linear(2, cfg.agent_embed, bias=False)  # W1'
+                if cfg.agent_feature == "local":
+                    # phi: a neighbour's offset / R and relative displacement, 4 -> F
+                    self.agent_embed = nn.Linear(4, cfg.agent_embed)
+                else:
+                    self.agent_embed = nn.Linear(2, cfg.agent_embed, bias=False)  # W1'
                 self.agent_out = nn.Linear(cfg.agent_embed, e, bias=False)  # Wm
                 nn.init.zeros_(self.agent_out.weight)
         elif cfg.interaction:
@@ -220,6 +234,47 @@ class StarNet(nn.Module):
             return bump(d) * gaussian_fade(d)
         return bump(d)
 
+    def local_feature(
+        self,
+        members: torch.Tensor,
+        layout: CrowdLayout,
+        present: torch.Tensor | None,
+        agent_group: torch.Tensor,
+        agent_slot: torch.Tensor,
+        agents: torch.Tensor,
+    ) -> torch.Tensor:
+        """agent_feature "local": f_a = max(0, max_i phi(p_i - p_a, v_i - v_a)) over a's
+        neighbours i within R = neighbour_radius of it, phi(d, dv) = relu(W [d / R, dv] + b)
+        (1 - |d|^2 / R^2)^2: 0 for a lone agent and for anyone beyond R, fading to 0 at R.
+
+        members [..., M, 4] (position, displacement) laid out by ``layout``, present [M] bool
+        or None (all); agent a is member (agent_group[a], agent_slot[a]) of it and is not its
+        own neighbour; agents [..., A, 4] -> [..., A, F]. Only pairs within R are embedded.
+        """
+        lead = members.shape[:-2]
+        dense = members.new_zeros(*lead, layout.groups, layout.width, 4)
+        dense[..., layout.group, layout.slot, :] = members  # [..., G, S, 4]
+        occupied = torch.zeros(layout.groups, layout.width, dtype=torch.bool)
+        occupied[layout.group, layout.slot] = True if present is None else present
+        rel = dense[..., agent_group, :, :] - agents.unsqueeze(-2)  # [..., A, S, 4]
+        radius = self.cfg.neighbour_radius
+        dist2 = rel[..., :2].square().sum(-1)  # [..., A, S]
+        near = occupied[agent_group]  # [A, S]
+        near[torch.arange(agent_group.shape[0]), agent_slot] = False
+        pair = (near & (dist2 < radius * radius)).nonzero(as_tuple=True)  # (*lead, A, S)
+        d = rel[pair]  # [P, 4]
+        fade = (1.0 - dist2[pair] / (radius * radius)).square().unsqueeze(1)  # [P, 1]
+        phi = torch.relu(self.agent_embed(torch.cat([d[:, :2] / radius, d[:, 2:]], 1))) * fade
+        rows = agents.shape[:-1].numel()
+        agent_row = torch.zeros(pair[0].shape, dtype=torch.long)  # flat (*lead, A) of a pair
+        for index, size in zip(pair[:-1], agents.shape[:-1], strict=True):
+            agent_row = agent_row * size + index
+        out = phi.new_zeros(rows, phi.shape[1])
+        out = out.scatter_reduce(
+            0, agent_row.unsqueeze(1).expand_as(phi), phi, "amax", include_self=True
+        )
+        return out.view(*agents.shape[:-1], -1)
+
     def encode_step(self, q: torch.Tensor, dp: torch.Tensor, state: State | None) -> State:
         """Eq. 7: q [A, E], dp [A, 2] (0 at an agent's first tick) -> ([A, Hd], [A, Hd])."""
         return self.encoder(torch.cat([q, dp], dim=1), state)
@@ -287,7 +342,8 @@ class StarNet(nn.Module):
         out = []
         for j in range(pred_len):
             step, state = self.decode_step(q, dp, z, state)  # in the decoder's frame
-            pos = pos + (step if frame is None else from_frame(step, frame))
+            world_step = step if frame is None else from_frame(step, frame)
+            pos = pos + world_step
             out.append(pos)
             if j + 1 == pred_len:
                 break
@@ -303,9 +359,15 @@ class StarNet(nn.Module):
             if self.per_agent:
                 assert crowd is not None
                 kpos = pos.view(samples, agents, 2)
-                feature = self.agent_feature(
-                    self.crowd_max(kpos, crowd, embed=self.agent_embed), crowd.group, kpos
-                ).reshape(samples * agents, -1)  # [K*A, F]
+                if self.cfg.agent_feature == "local":
+                    moving = torch.cat([pos, world_step], 1).view(samples, agents, 4)
+                    feature = self.local_feature(
+                        moving, crowd, None, crowd.group, crowd.slot, moving
+                    ).reshape(samples * agents, -1)  # [K*A, F]
+                else:
+                    feature = self.agent_feature(
+                        self.crowd_max(kpos, crowd, embed=self.agent_embed), crowd.group, kpos
+                    ).reshape(samples * agents, -1)  # [K*A, F]
                 if keep is not None:
                     feature = feature * keep.unsqueeze(1)
             q = self.host_input(r, pos - agent_origin, feature)
@@ -349,12 +411,12 @@ class StarNet(nn.Module):
                 obs, CrowdLayout.of(batch.ped_window, batch.num_windows), observed
             )  # [L, B, E]
             pooled = self.centre_pooled(context, stream_window, origin)  # [L, H, E]
-            if self.per_agent:
+            ped_layout = CrowdLayout.of(batch.ped_window, batch.num_windows)
+            if self.cfg.agent_feature == "local":
+                agent_slot = ped_layout.slot[agent_ped]  # [A]: each agent's own place
+            elif self.per_agent:
                 agent_context = self.crowd_max(
-                    obs,
-                    CrowdLayout.of(batch.ped_window, batch.num_windows),
-                    observed,
-                    embed=self.agent_embed,
+                    obs, ped_layout, observed, embed=self.agent_embed
                 )  # [L, B, F]
             hub = (
                 obs.new_zeros(streams, self.cfg.hub_hidden),
@@ -386,7 +448,19 @@ class StarNet(nn.Module):
             prev = obs[t - 1, agent_ped] if t > 0 else pos
             dp = torch.where(started.unsqueeze(1), pos - prev, torch.zeros_like(pos))
             feature = None
-            if self.per_agent:
+            if self.cfg.agent_feature == "local":
+                ped_dp = obs[t] - obs[t - 1] if t > 0 else torch.zeros_like(obs[t])  # [P, 2]
+                if t > 0:
+                    ped_dp = ped_dp * observed[t - 1].unsqueeze(1)
+                feature = self.local_feature(
+                    torch.cat([obs[t], ped_dp], 1),
+                    ped_layout,
+                    observed[t],
+                    batch.agent_window,
+                    agent_slot,
+                    torch.cat([pos, dp], 1),
+                )  # [A, F]
+            elif self.per_agent:
                 feature = self.agent_feature(agent_context[t], batch.agent_window, pos)  # [A, F]
                 if feature_keep is not None:
                     feature = feature * feature_keep.unsqueeze(1)

@@ -443,3 +443,77 @@ def test_a_heading_frame_decoder_that_always_says_one_along_x_is_constant_veloci
     torch.testing.assert_close(
         pred[:, :, walking], cvm[:, :, walking].expand_as(pred[:, :, walking]), atol=1e-4, rtol=0
     )
+
+
+LOCAL = ModelConfig(host_frame="agent", hub_input="bump", agent_feature="local")
+
+
+def test_local_feature_is_the_max_over_the_neighbours_within_the_radius():
+    """The sparse pairs and their scatter-max against a loop over every pair: a neighbour
+    beyond R, an absent member and the agent itself give nothing; a lone agent reads 0."""
+    torch.manual_seed(7)
+    model = StarNet(LOCAL)
+    radius = model.cfg.neighbour_radius
+    first = [[0, 0, 0.4, 0], [1, 0.5, 0.3, 0.1], [2.5, -1, 0, 0.4], [9, 9, 0, 0]]
+    second = [[50, 50, 0.1, 0], [50.5, 51, 0, -0.2]]
+    # [M, 4]: position, displacement; two crowds of 4 and 2
+    members = torch.tensor([*first, *second], dtype=torch.float32)
+    present = torch.tensor([True, True, False, True, True, True])
+    layout = CrowdLayout.of(torch.tensor([0, 0, 0, 0, 1, 1]), 2)
+    agents = torch.tensor([0, 1, 3, 5])  # the members that are agents
+    with torch.no_grad():
+        got = model.local_feature(
+            members, layout, present, layout.group[agents], layout.slot[agents], members[agents]
+        )
+        want = torch.zeros(len(agents), model.cfg.agent_embed)
+        for row, a in enumerate(agents.tolist()):
+            for i in range(len(members)):
+                d = members[i] - members[a]
+                dist2 = float(d[:2].square().sum())
+                if i == a or not present[i] or layout.group[i] != layout.group[a]:
+                    continue
+                if dist2 >= radius * radius:
+                    continue
+                x = torch.cat([d[:2] / radius, d[2:]])
+                phi = torch.relu(model.agent_embed(x)) * (1 - dist2 / radius**2) ** 2
+                want[row] = torch.maximum(want[row], phi)
+    torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
+    assert torch.equal(got[2], torch.zeros(model.cfg.agent_embed))  # 9.9 m from anyone
+    assert got[0].abs().max() > 0 and got[3].abs().max() > 0
+
+
+def test_the_local_feature_model_is_the_same_seed_lstm_when_nobody_is_within_reach(zara1_test):
+    """Spread apart beyond the radius, with a trained-looking Wm: exactly the LSTM's
+    predictions; at the recording's own spacing the interaction changes them."""
+    torch.manual_seed(5)
+    lstm = StarNet(ModelConfig(interaction=False)).eval()
+    torch.manual_seed(5)
+    model = StarNet(LOCAL).eval()
+    with torch.no_grad():
+        model.agent_out.weight.normal_(0, 0.5)
+    windows = data.windows(zara1_test)[30:40]
+    far = collate([data.dilate_window(w, 1000.0) for w in windows])
+    assert torch.equal(_predict(model, far), _predict(lstm, far))
+    near = collate(windows)
+    assert (_predict(model, near) - _predict(lstm, near)).abs().max() > 1e-3
+
+
+def test_the_local_feature_trains_and_only_the_reference_decodes_it(zara1_test):
+    """Gradients reach phi through the encoder and the decoder; the fused decoder and the
+    streaming engine refuse the experimental variant by name."""
+    from starnetd.config import EngineConfig
+    from starnetd.engine.streaming import SceneEngine
+    from starnetd.model.fused import FusedRollout, FusedUnsupported, select_rollout
+
+    torch.manual_seed(8)
+    model = StarNet(LOCAL)
+    with torch.no_grad():
+        model.agent_out.weight.normal_(0, 0.1)
+    b = collate(data.windows(zara1_test)[30:34])
+    model(b, torch.randn(2, b.agent_ped.shape[0], 8), 12).square().mean().backward()
+    assert model.agent_embed.weight.grad.abs().sum() > 0
+    assert select_rollout(model, fused=True) == model.rollout
+    with pytest.raises(FusedUnsupported, match="agent_feature = 'local' is experimental"):
+        FusedRollout(model)
+    with pytest.raises(ValueError, match="agent_feature = 'local' is experimental"):
+        SceneEngine(model, EngineConfig())
