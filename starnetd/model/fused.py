@@ -53,15 +53,15 @@ def select_rollout(
     the environment does not force the reference), else ``StarNet.rollout``. step_dtype: of
     the fused decoder's step GEMM (bfloat16 where the CPU is fast at it: engine/cpu.py);
     kernels: model/native's module, to run the decoder's steps (None: ATen ops from Python)."""
-    if (
-        fused
-        and model.cfg.agent_feature != "local"  # experimental: the reference only
-        and os.environ.get(REFERENCE_ENV, "") not in ("1", "true", "yes")
-    ):
+    local = model.cfg.agent_feature == "local"  # experimental: the reference decodes it
+    if fused and not local and os.environ.get(REFERENCE_ENV, "") not in ("1", "true", "yes"):
         return fused_rollout(model, step_dtype, kernels).rollout
     if step_dtype != torch.float32 or kernels is not None:
         raise FusedUnsupported(
-            "a low-precision step GEMM and native kernels are a fused rollout's options"
+            "agent_feature = 'local' is experimental: it decodes through StarNet.rollout only, "
+            "in float32 without native kernels"
+            if local
+            else "a low-precision step GEMM and native kernels are a fused rollout's options"
         )
     return model.rollout
 

@@ -513,7 +513,11 @@ def test_the_local_feature_trains_and_only_the_reference_decodes_it(zara1_test):
     model(b, torch.randn(2, b.agent_ped.shape[0], 8), 12).square().mean().backward()
     assert model.agent_embed.weight.grad.abs().sum() > 0
     assert select_rollout(model, fused=True) == model.rollout
-    with pytest.raises(FusedUnsupported, match="agent_feature = 'local' is experimental"):
-        FusedRollout(model)
+    for refused in (
+        lambda: FusedRollout(model),
+        lambda: select_rollout(model, fused=True, step_dtype=torch.bfloat16),
+    ):
+        with pytest.raises(FusedUnsupported, match="agent_feature = 'local' is experimental"):
+            refused()
     with pytest.raises(ValueError, match="agent_feature = 'local' is experimental"):
         SceneEngine(model, EngineConfig())
