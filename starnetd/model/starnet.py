@@ -42,9 +42,9 @@ Choices where the paper is ambiguous (also in README "Model"):
   fade (bump alone fades as 1/D along directions nearly perpendicular to a far neighbour).
 * Local neighbour feature (ModelConfig.agent_feature "local"; experimental, ``local_feature``).
   bump's f_a reads max_i W1' (p_i - p_a): along each direction of W1', the crowd's member
-  farthest out from a, so it says where a stands in the crowd's hull, not who walks next to it
-  (measured on zara1's validation: the same mean |f_a| with the nearest person under 1 m or at
-  2-4 m), and spreading a crowd moves exactly those extremes. "local" pools only the
+  farthest out from a (the max along a direction is its extreme member), so it says where a
+  stands in the crowd's hull, not who walks next to it, and spreading a crowd moves exactly
+  those extremes. "local" pools only the
   neighbours within R = neighbour_radius metres: f_a = max(0, max_i phi(p_i - p_a, v_i - v_a)),
   phi = relu(W1' [d / R, dv] + b) (1 - |d|^2 / R^2)^2, 0 for a lone agent and for anyone
   beyond R, in the same q = W5 u + Wm (f_a * r'). Training embeds only the pairs within R; a

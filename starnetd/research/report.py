@@ -169,6 +169,10 @@ ABLATION_ROWS = (
         "twostage-joint-hypotheses-heading-speed",
         "the recipe's stage two trained jointly: host and interaction, half the lr",
     ),
+    (
+        "twostage-local-hypotheses-heading-speed",
+        "the recipe's stage two, the local neighbour feature (within 3 m) for bump's",
+    ),
 )
 # (StarNet row, a no-interaction row, which budgets): the 5 % bar is at the same budget;
 # against its own stage one a two-stage row has had the stage-two minutes more
@@ -179,6 +183,7 @@ ABLATION_GAINS = (
     ("twostage-hypotheses", "stage1-hypotheses", "its own stage one, given 25 of the 60 minutes"),
     ("twostage-hypotheses-heading-speed", "lstm-hypotheses-heading-speed", "the same budget"),
     ("twostage-joint-hypotheses-heading-speed", "lstm-hypotheses-heading-speed", "the same budget"),
+    ("twostage-local-hypotheses-heading-speed", "lstm-hypotheses-heading-speed", "the same budget"),
 )
 ABLATION_SETS = ("zara1", "eth")
 # rows also evaluated with the crowd spread apart (s = 8): with and without dilation in training
