@@ -524,6 +524,8 @@ def _ids(m: dict, max_tracks: int) -> list:
             f"ids: {len(ids)} tracks exceeds max_tracks={max_tracks}",
             field="ids",
         )
+    if _all_int64(ids):
+        return ids
     for i, tid in enumerate(ids):
         if not _valid_id(tid):
             raise MessageError(
@@ -533,6 +535,18 @@ def _ids(m: dict, max_tracks: int) -> list:
                 field="ids",
             )
     return ids
+
+
+def _all_int64(ids: list) -> bool:
+    """Whether every id is a Python int within int64: the common case, checked by builtins
+    that loop in C (a Python loop over _valid_id took 24-55 µs for 100 ids, on the latency
+    path twice: the detections' decode and the predictions' encode)."""
+    return (
+        bool(ids)
+        and set(map(type, ids)) == {int}
+        and min(ids) >= _INT64_MIN
+        and max(ids) <= _INT64_MAX
+    )
 
 
 def _valid_id(tid) -> bool:
@@ -584,6 +598,8 @@ def _floats(m: dict, name: str, shape: tuple, per: str, dtype: np.dtype = _F32) 
 
 def _wire_ids(ids) -> list:
     """Track ids as msgpack-ready Python ints and strs (numpy scalars converted)."""
+    if isinstance(ids, list) and _all_int64(ids):
+        return list(ids)
     out = []
     for i, tid in enumerate(ids):
         if isinstance(tid, np.integer):

@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -523,3 +524,31 @@ def test_instance_is_optional_and_step_stamps_follow_the_ticks():
     assert d.instance == "node-a" and decode_predictions(encode_predictions(**kw)).instance is None
     np.testing.assert_allclose(d.step_stamps(), (d.tick + 1 + np.arange(4)) * d.dt_s)
     assert d.index_of(d.ids[1]) == 1
+
+
+@pytest.mark.parametrize(
+    "ids, bad",
+    [
+        ([-(1 << 63), (1 << 63) - 1, 7], None),  # int64's ends: the all-int fast path
+        ([5, 1 << 63], "ids[1]"),
+        ([5, -(1 << 63) - 1], "ids[1]"),
+        ([5, True], "ids[1]"),  # a bool is an int to isinstance, not a track id
+        ([5, ""], "ids[1]"),
+    ],
+)
+def test_track_ids_are_int64_or_short_strings_in_both_directions(ids, bad):
+    """The decoder and the encoder check ids alike, where every id is an int (one check of
+    types and range) and where one is not (each id in turn)."""
+    inputs = _prediction_inputs(N=len(ids)) | {"ids": ids}
+    calls = [lambda: encode_predictions(**inputs)]
+    if min(i for i in ids if type(i) is int) >= -(1 << 63):  # msgpack carries no less
+        payload = _det(ids=ids, xy=[0.0] * (2 * len(ids)))
+        calls.append(lambda: decode_detections(payload))
+    if bad is None:
+        assert decode_detections(payload).ids == ids
+        assert decode_predictions(encode_predictions(**inputs)).ids == ids
+        return
+    for call in calls:
+        with pytest.raises(MessageError, match=re.escape(bad)) as err:
+            call()
+        assert err.value.reason == "wrong_type"
