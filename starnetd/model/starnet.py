@@ -44,10 +44,10 @@ Choices where the paper is ambiguous (also in README "Model"):
   bump's f_a reads max_i W1' (p_i - p_a): along each direction of W1', the crowd's member
   farthest out from a (the max along a direction is its extreme member), so it says where a
   stands in the crowd's hull, not who walks next to it, and spreading a crowd moves exactly
-  those extremes. "local" pools only the
-  neighbours within R = neighbour_radius metres: f_a = max(0, max_i phi(p_i - p_a, v_i - v_a)),
-  phi = relu(W1' [d / R, dv] + b) (1 - |d|^2 / R^2)^2, 0 for a lone agent and for anyone
-  beyond R, in the same q = W5 u + Wm (f_a * r'). Training embeds only the pairs within R; a
+  those extremes. "local" pools only the neighbours within R = neighbour_radius metres:
+  f_a = max(0, max_i phi(p_i - p_a, v_i - v_a)), phi = relu(W1' [d / R, dv] + b)
+  (1 - |d|^2 / R^2)^2, 0 for a lone agent and for anyone beyond R, in the same
+  q = W5 u + Wm (f_a * r'). Training embeds only the pairs within R; a
   linear-cost inference (neighbours from a grid of R-sized cells) is not written, so the fused
   decoder and the streaming engine refuse it.
 * Learned hypotheses (ModelConfig.hypotheses = K). The decoder's z is one of K learned codes
@@ -407,11 +407,9 @@ class StarNet(nn.Module):
                 stream_window, stream_start
             ]  # [H, 2]
             crowd = CrowdLayout.of(batch.agent_window, batch.num_windows)
-            context = self.crowd_max(
-                obs, CrowdLayout.of(batch.ped_window, batch.num_windows), observed
-            )  # [L, B, E]
-            pooled = self.centre_pooled(context, stream_window, origin)  # [L, H, E]
             ped_layout = CrowdLayout.of(batch.ped_window, batch.num_windows)
+            context = self.crowd_max(obs, ped_layout, observed)  # [L, B, E]
+            pooled = self.centre_pooled(context, stream_window, origin)  # [L, H, E]
             if self.cfg.agent_feature == "local":
                 agent_slot = ped_layout.slot[agent_ped]  # [A]: each agent's own place
             elif self.per_agent:
@@ -462,8 +460,8 @@ class StarNet(nn.Module):
                 )  # [A, F]
             elif self.per_agent:
                 feature = self.agent_feature(agent_context[t], batch.agent_window, pos)  # [A, F]
-                if feature_keep is not None:
-                    feature = feature * feature_keep.unsqueeze(1)
+            if feature is not None and feature_keep is not None:
+                feature = feature * feature_keep.unsqueeze(1)
             q = self.host_input(r, pos - agent_origin, feature)
             new_enc = self.encode_step(q, dp, enc)
             live = (agent_start <= t).unsqueeze(1)

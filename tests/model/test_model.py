@@ -1,3 +1,4 @@
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -331,10 +332,11 @@ def test_per_agent_feature_is_zero_for_a_lone_agent_and_fades_with_distance(kind
     assert size[0] > 0.1 and size[2] < 1e-3, size
 
 
-def test_interaction_dropout_reads_the_host_alone(zara1_test):
+@pytest.mark.parametrize("feature", ["bump", "local"])
+def test_interaction_dropout_reads_the_host_alone(zara1_test, feature):
     """feature_keep = 0 for every agent predicts as the same model with Wm = 0."""
     torch.manual_seed(8)
-    model = StarNet(PER_AGENT).eval()
+    model = StarNet(replace(PER_AGENT, agent_feature=feature)).eval()
     with torch.no_grad():
         model.agent_out.weight.normal_(0, 0.3)
     b = collate(data.windows(zara1_test)[30:34])
