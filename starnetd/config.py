@@ -146,10 +146,11 @@ class ModelConfig:
     # interaction q = W5 u + Wm (bump(max_i W1' p_i - W1' p_a) * r'); "bump-gated", the same
     # feature also scaled by a Gaussian fade in the crowd's distance (untrained so far);
     # "local" (experimental: training and evaluation only, the fused decoder and the streaming
-    # engine refuse it), f_a pooled over the neighbours within neighbour_radius metres only.
+    # engine refuse it), f_a pooled over the neighbours within neighbour_radius_m only.
     agent_feature: str = _range("none", choices=("none", "bump", "bump-gated", "local"))
-    agent_embed: int = _range(32, min=1, max=4096)  # F: W1' 2 -> F and the hub's message r'
-    neighbour_radius: float = _range(3.0, above=0.0, max=100.0)  # agent_feature "local"
+    # F: W1' 2 -> F ("local": 4 -> F, with a bias) and the hub's message r'
+    agent_embed: int = _range(32, min=1, max=4096)
+    neighbour_radius_m: float = _range(3.0, above=0.0, max=100.0)  # agent_feature "local"
     # Coverage (issue 12): 0 = the decoder reads latent noise z ~ N(0, I) (the paper); K > 0 =
     # it reads one of K learned hypothesis codes instead (z_k, trained winner-takes-all), and a
     # weight head gives each agent a probability per hypothesis. Samples are then the K codes.

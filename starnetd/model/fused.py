@@ -52,7 +52,9 @@ def select_rollout(
     """The decoder to run: ``FusedRollout`` of the model's current weights when ``fused`` (and
     the environment does not force the reference), else ``StarNet.rollout``. step_dtype: of
     the fused decoder's step GEMM (bfloat16 where the CPU is fast at it: engine/cpu.py);
-    kernels: model/native's module, to run the decoder's steps (None: ATen ops from Python)."""
+    kernels: model/native's module, to run the decoder's steps (None: ATen ops from Python).
+    The experimental agent_feature "local" always gets ``StarNet.rollout`` (float32, no native
+    kernels: FusedUnsupported otherwise)."""
     local = model.cfg.agent_feature == "local"  # experimental: the reference decodes it
     if fused and not local and os.environ.get(REFERENCE_ENV, "") not in ("1", "true", "yes"):
         return fused_rollout(model, step_dtype, kernels).rollout

@@ -44,7 +44,7 @@ Choices where the paper is ambiguous (also in README "Model"):
   bump's f_a reads max_i W1' (p_i - p_a): along each direction of W1', the crowd's member
   farthest out from a (the max along a direction is its extreme member), so it says where a
   stands in the crowd's hull, not who walks next to it, and spreading a crowd moves exactly
-  those extremes. "local" pools only the neighbours within R = neighbour_radius metres:
+  those extremes. "local" pools only the neighbours within R = neighbour_radius_m:
   f_a = max(0, max_i phi(p_i - p_a, v_i - v_a)), phi = relu(W1' [d / R, dv] + b)
   (1 - |d|^2 / R^2)^2, 0 for a lone agent and for anyone beyond R, in the same
   q = W5 u + Wm (f_a * r'). Training embeds only the pairs within R; a
@@ -244,7 +244,7 @@ class StarNet(nn.Module):
         agents: torch.Tensor,
     ) -> torch.Tensor:
         """agent_feature "local": f_a = max(0, max_i phi(p_i - p_a, v_i - v_a)) over a's
-        neighbours i within R = neighbour_radius of it, phi(d, dv) = relu(W [d / R, dv] + b)
+        neighbours i within R = neighbour_radius_m of it, phi(d, dv) = relu(W [d / R, dv] + b)
         (1 - |d|^2 / R^2)^2: 0 for a lone agent and for anyone beyond R, fading to 0 at R.
 
         members [..., M, 4] (position, displacement) laid out by ``layout``, present [M] bool
@@ -257,7 +257,7 @@ class StarNet(nn.Module):
         occupied = torch.zeros(layout.groups, layout.width, dtype=torch.bool)
         occupied[layout.group, layout.slot] = True if present is None else present
         rel = dense[..., agent_group, :, :] - agents.unsqueeze(-2)  # [..., A, S, 4]
-        radius = self.cfg.neighbour_radius
+        radius = self.cfg.neighbour_radius_m
         dist2 = rel[..., :2].square().sum(-1)  # [..., A, S]
         near = occupied[agent_group]  # [A, S]
         near[torch.arange(agent_group.shape[0]), agent_slot] = False
@@ -273,7 +273,7 @@ class StarNet(nn.Module):
         out = out.scatter_reduce(
             0, agent_row.unsqueeze(1).expand_as(phi), phi, "amax", include_self=True
         )
-        return out.view(*agents.shape[:-1], -1)
+        return out.view(*agents.shape[:-1], phi.shape[1])  # not -1: A may be 0
 
     def encode_step(self, q: torch.Tensor, dp: torch.Tensor, state: State | None) -> State:
         """Eq. 7: q [A, E], dp [A, 2] (0 at an agent's first tick) -> ([A, Hd], [A, Hd])."""
@@ -306,7 +306,8 @@ class StarNet(nn.Module):
         """Decode K samples for every agent, the hub following each sample's predicted crowd.
 
         The reference: the step functions, differentiable (training). ``fused.FusedRollout``
-        computes the same for inference, and is what evaluation and streaming select.
+        computes the same for inference, and is what evaluation and streaming select (but for
+        the experimental agent_feature "local", which only this decodes).
 
         enc_state: ([A, Hd], [A, Hd]) encoder state at the last observed tick
         q, dp, pos: [A, E], [A, 2], [A, 2] last observed q, displacement and world position

@@ -455,7 +455,7 @@ def test_local_feature_is_the_max_over_the_neighbours_within_the_radius():
     beyond R, an absent member and the agent itself give nothing; a lone agent reads 0."""
     torch.manual_seed(7)
     model = StarNet(LOCAL)
-    radius = model.cfg.neighbour_radius
+    radius = model.cfg.neighbour_radius_m
     first = [[0, 0, 0.4, 0], [1, 0.5, 0.3, 0.1], [2.5, -1, 0, 0.4], [9, 9, 0, 0]]
     second = [[50, 50, 0.1, 0], [50.5, 51, 0, -0.2]]
     # [M, 4]: position, displacement; two crowds of 4 and 2
@@ -480,8 +480,30 @@ def test_local_feature_is_the_max_over_the_neighbours_within_the_radius():
                 phi = torch.relu(model.agent_embed(x)) * (1 - dist2 / radius**2) ** 2
                 want[row] = torch.maximum(want[row], phi)
     torch.testing.assert_close(got, want, atol=1e-6, rtol=0)
-    assert torch.equal(got[2], torch.zeros(model.cfg.agent_embed))  # 9.9 m from anyone
+    assert torch.equal(got[2], torch.zeros(model.cfg.agent_embed))  # 11.7 m from anyone
     assert got[0].abs().max() > 0 and got[3].abs().max() > 0
+    # samples as a leading dim (the rollout's [K, A, 4]): each sample as if alone
+    shifted = members + torch.tensor([0.8, -0.3, 0.0, 0.1])
+    shifted[1] = members[1]  # sample 1 moves everyone but member 1: other pairs, other rows
+    both = torch.stack([members, shifted])  # [2, M, 4]
+    with torch.no_grad():
+        batched = model.local_feature(
+            both, layout, present, layout.group[agents], layout.slot[agents], both[:, agents]
+        )
+        alone = model.local_feature(
+            shifted, layout, present, layout.group[agents], layout.slot[agents], shifted[agents]
+        )
+        nobody = model.local_feature(
+            both[:, :0],
+            CrowdLayout.of(torch.zeros(0, dtype=torch.long), 1),
+            None,
+            torch.zeros(0, dtype=torch.long),
+            torch.zeros(0, dtype=torch.long),
+            both[:, :0],
+        )
+    torch.testing.assert_close(batched, torch.stack([got, alone]), atol=1e-6, rtol=0)
+    assert (alone - got).abs().max() > 1e-3
+    assert nobody.shape == (2, 0, model.cfg.agent_embed)
 
 
 def test_the_local_feature_model_is_the_same_seed_lstm_when_nobody_is_within_reach(zara1_test):
@@ -501,8 +523,8 @@ def test_the_local_feature_model_is_the_same_seed_lstm_when_nobody_is_within_rea
 
 
 def test_the_local_feature_trains_and_only_the_reference_decodes_it(zara1_test):
-    """Gradients reach phi through the encoder and the decoder; the fused decoder and the
-    streaming engine refuse the experimental variant by name."""
+    """Gradients reach phi through the encoder (one predicted step reads no decoder feature)
+    and the decoder; the fused decoder and the streaming engine refuse the variant by name."""
     from starnetd.config import EngineConfig
     from starnetd.engine.streaming import SceneEngine
     from starnetd.model.fused import FusedRollout, FusedUnsupported, select_rollout
@@ -512,8 +534,11 @@ def test_the_local_feature_trains_and_only_the_reference_decodes_it(zara1_test):
     with torch.no_grad():
         model.agent_out.weight.normal_(0, 0.1)
     b = collate(data.windows(zara1_test)[30:34])
-    model(b, torch.randn(2, b.agent_ped.shape[0], 8), 12).square().mean().backward()
-    assert model.agent_embed.weight.grad.abs().sum() > 0
+    z = torch.randn(2, b.agent_ped.shape[0], 8)
+    for pred_len in (1, 12):
+        model.zero_grad()
+        model(b, z, pred_len).square().mean().backward()
+        assert model.agent_embed.weight.grad.abs().sum() > 0, pred_len
     assert select_rollout(model, fused=True) == model.rollout
     for refused in (
         lambda: FusedRollout(model),
