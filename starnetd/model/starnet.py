@@ -261,14 +261,13 @@ class StarNet(nn.Module):
         dist2 = rel[..., :2].square().sum(-1)  # [..., A, S]
         near = occupied[agent_group]  # [A, S]
         near[torch.arange(agent_group.shape[0]), agent_slot] = False
-        pair = (near & (dist2 < radius * radius)).nonzero(as_tuple=True)  # (*lead, A, S)
-        d = rel[pair]  # [P, 4]
-        fade = (1.0 - dist2[pair] / (radius * radius)).square().unsqueeze(1)  # [P, 1]
-        phi = torch.relu(self.agent_embed(torch.cat([d[:, :2] / radius, d[:, 2:]], 1))) * fade
-        rows = agents.shape[:-1].numel()
-        agent_row = torch.zeros(pair[0].shape, dtype=torch.long)  # flat (*lead, A) of a pair
-        for index, size in zip(pair[:-1], agents.shape[:-1], strict=True):
-            agent_row = agent_row * size + index
+        rows, width = agents.shape[:-1].numel(), layout.width
+        within = (near & (dist2 < radius * radius)).reshape(rows, width)  # [(*lead, A), S]
+        agent_row, slot = within.nonzero(as_tuple=True)  # [P] each
+        d = rel.reshape(rows, width, 4)[agent_row, slot]  # [P, 4]
+        fade = (1.0 - dist2.reshape(rows, width)[agent_row, slot] / (radius * radius)).square()
+        phi = torch.relu(self.agent_embed(torch.cat([d[:, :2] / radius, d[:, 2:]], 1)))
+        phi = phi * fade.unsqueeze(1)  # [P, F]
         out = phi.new_zeros(rows, phi.shape[1])
         out = out.scatter_reduce(
             0, agent_row.unsqueeze(1).expand_as(phi), phi, "amax", include_self=True
@@ -359,13 +358,13 @@ class StarNet(nn.Module):
             feature = None
             if self.per_agent:
                 assert crowd is not None
-                kpos = pos.view(samples, agents, 2)
                 if self.cfg.agent_feature == "local":
                     moving = torch.cat([pos, world_step], 1).view(samples, agents, 4)
                     feature = self.local_feature(
                         moving, crowd, None, crowd.group, crowd.slot, moving
                     ).reshape(samples * agents, -1)  # [K*A, F]
                 else:
+                    kpos = pos.view(samples, agents, 2)
                     feature = self.agent_feature(
                         self.crowd_max(kpos, crowd, embed=self.agent_embed), crowd.group, kpos
                     ).reshape(samples * agents, -1)  # [K*A, F]
@@ -448,9 +447,11 @@ class StarNet(nn.Module):
             dp = torch.where(started.unsqueeze(1), pos - prev, torch.zeros_like(pos))
             feature = None
             if self.cfg.agent_feature == "local":
-                ped_dp = obs[t] - obs[t - 1] if t > 0 else torch.zeros_like(obs[t])  # [P, 2]
-                if t > 0:
-                    ped_dp = ped_dp * observed[t - 1].unsqueeze(1)
+                ped_dp = (  # [P, 2]: 0 for a member not observed the tick before
+                    (obs[t] - obs[t - 1]) * observed[t - 1].unsqueeze(1)
+                    if t > 0
+                    else torch.zeros_like(obs[t])
+                )
                 feature = self.local_feature(
                     torch.cat([obs[t], ped_dp], 1),
                     ped_layout,
