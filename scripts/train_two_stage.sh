@@ -23,6 +23,9 @@ model_flags=()
 # SPEED=1: both stages train with speed-scaling augmentation (scale_prob 0.5, scale_max 1.6)
 [ "${HEADING:-0}" = 1 ] && model_flags+=(--model-config decoder_frame=heading)
 [ "${SPEED:-0}" = 1 ] && model_flags+=(--train-config scale_prob=0.5 --train-config scale_max=1.6)
+# AGENT_FEATURE=local: stage two's interaction reads the neighbours within 3 m (ModelConfig.
+# agent_feature "local") in place of the crowd-wide bump feature
+agent_feature=${AGENT_FEATURE:-bump}
 mkdir -p "$out_dir"
 
 stage() {  # name test-set minutes [train flags]
@@ -37,7 +40,7 @@ for set in "$@"; do
     --train-config lr_decay_every=8 || exit 1
   stage "starnet-$set" "$set" "$starnet_minutes" --max-epochs 20 --patience 6 \
     --model-config host_frame=agent --model-config hub_input=bump \
-    --model-config agent_feature=bump \
+    --model-config "agent_feature=$agent_feature" \
     --train-config "init_from=$out_dir/lstm-$set.pt" --train-config freeze_init=true \
     --train-config dilate_prob=0.5 --train-config dilate_max=8 \
     --train-config lr_decay_every=4 || exit 1

@@ -240,39 +240,27 @@ class StarNet(nn.Module):
         layout: CrowdLayout,
         present: torch.Tensor | None,
         agent_group: torch.Tensor,
-        agent_slot: torch.Tensor,
+        agent_member: torch.Tensor | None,
         agents: torch.Tensor,
     ) -> torch.Tensor:
-        """agent_feature "local": f_a = max(0, max_i phi(p_i - p_a, v_i - v_a)) over a's
-        neighbours i within R = neighbour_radius_m of it, phi(d, dv) = relu(W [d / R, dv] + b)
-        (1 - |d|^2 / R^2)^2: 0 for a lone agent and for anyone beyond R, fading to 0 at R.
+        """agent_feature "local" (``local_feature`` with this model's phi and radius).
 
-        members [..., M, 4] (position, displacement) laid out by ``layout``, present [M] bool
-        or None (all); agent a is member (agent_group[a], agent_slot[a]) of it and is not its
-        own neighbour; agents [..., A, 4] -> [..., A, F]. Only pairs within R are embedded.
+        members [..., M, 4] (position, displacement) in the crowds of ``layout``, present [M]
+        bool or None (all); agents [..., A, 4] in crowds agent_group [A]; agent a is member
+        agent_member[a] (not its own neighbour), or None: no agent is a member -> [..., A, F]
         """
-        lead = members.shape[:-2]
-        dense = members.new_zeros(*lead, layout.groups, layout.width, 4)
-        dense[..., layout.group, layout.slot, :] = members  # [..., G, S, 4]
-        occupied = torch.zeros(layout.groups, layout.width, dtype=torch.bool)
-        occupied[layout.group, layout.slot] = True if present is None else present
-        rel = dense[..., agent_group, :, :] - agents.unsqueeze(-2)  # [..., A, S, 4]
-        radius = self.cfg.neighbour_radius_m
-        dist2 = rel[..., :2].square().sum(-1)  # [..., A, S]
-        near = occupied[agent_group]  # [A, S]
-        near[torch.arange(agent_group.shape[0]), agent_slot] = False
-        rows, width = agents.shape[:-1].numel(), layout.width
-        within = (near & (dist2 < radius * radius)).reshape(rows, width)  # [(*lead, A), S]
-        agent_row, slot = within.nonzero(as_tuple=True)  # [P] each
-        d = rel.reshape(rows, width, 4)[agent_row, slot]  # [P, 4]
-        fade = (1.0 - dist2.reshape(rows, width)[agent_row, slot] / (radius * radius)).square()
-        phi = torch.relu(self.agent_embed(torch.cat([d[:, :2] / radius, d[:, 2:]], 1)))
-        phi = phi * fade.unsqueeze(1)  # [P, F]
-        out = phi.new_zeros(rows, phi.shape[1])
-        out = out.scatter_reduce(
-            0, agent_row.unsqueeze(1).expand_as(phi), phi, "amax", include_self=True
+        return local_feature(
+            members,
+            layout.group,
+            present,
+            agents,
+            agent_group,
+            agent_member,
+            layout.groups,
+            self.agent_embed.weight,
+            self.agent_embed.bias,
+            self.cfg.neighbour_radius_m,
         )
-        return out.view(*agents.shape[:-1], phi.shape[1])  # not -1: A may be 0
 
     def encode_step(self, q: torch.Tensor, dp: torch.Tensor, state: State | None) -> State:
         """Eq. 7: q [A, E], dp [A, 2] (0 at an agent's first tick) -> ([A, Hd], [A, Hd])."""
@@ -361,7 +349,7 @@ class StarNet(nn.Module):
                 if self.cfg.agent_feature == "local":
                     moving = torch.cat([pos, world_step], 1).view(samples, agents, 4)
                     feature = self.local_feature(
-                        moving, crowd, None, crowd.group, crowd.slot, moving
+                        moving, crowd, None, crowd.group, torch.arange(agents), moving
                     ).reshape(samples * agents, -1)  # [K*A, F]
                 else:
                     kpos = pos.view(samples, agents, 2)
@@ -410,9 +398,7 @@ class StarNet(nn.Module):
             ped_layout = CrowdLayout.of(batch.ped_window, batch.num_windows)
             context = self.crowd_max(obs, ped_layout, observed)  # [L, B, E]
             pooled = self.centre_pooled(context, stream_window, origin)  # [L, H, E]
-            if self.cfg.agent_feature == "local":
-                agent_slot = ped_layout.slot[agent_ped]  # [A]: each agent's own place
-            elif self.per_agent:
+            if self.per_agent and self.cfg.agent_feature != "local":
                 agent_context = self.crowd_max(
                     obs, ped_layout, observed, embed=self.agent_embed
                 )  # [L, B, F]
@@ -457,7 +443,7 @@ class StarNet(nn.Module):
                     ped_layout,
                     observed[t],
                     batch.agent_window,
-                    agent_slot,
+                    agent_ped,
                     torch.cat([pos, dp], 1),
                 )  # [A, F]
             elif self.per_agent:
@@ -544,6 +530,113 @@ def gaussian_fade(d: torch.Tensor) -> torch.Tensor:
     """agent_feature "bump-gated": exp(-mean_e d[e]^2 / 2) per agent, d [..., F] -> [..., 1]
     (the exponent clamped at -40, as bump's, to stay out of float32 denormals)."""
     return torch.exp((-0.5 * (d * d).mean(-1, keepdim=True)).clamp(min=-40.0))
+
+
+def local_feature(
+    members: torch.Tensor,
+    member_group: torch.Tensor,
+    present: torch.Tensor | None,
+    agents: torch.Tensor,
+    agent_group: torch.Tensor,
+    agent_member: torch.Tensor | None,
+    groups: int,
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    radius: float,
+) -> torch.Tensor:
+    """agent_feature "local": f_a = max(0, max_i phi(p_i - p_a, v_i - v_a)) over a's
+    neighbours i within the radius R, phi(d, dv) = relu(W [d / R, dv] + b) (1 - |d|^2 / R^2)^2:
+    0 for a lone agent and for anyone beyond R, fading to 0 at R. Only the pairs within R
+    (``neighbour_pairs``, linear in the people) are embedded.
+
+    members [..., M, 4] (position, displacement) in crowds member_group [M] (of ``groups``),
+    present [M] bool or None (all); agents [..., A, 4] in crowds agent_group [A]; agent a is
+    member agent_member[a] (not its own neighbour), or None (no agent is a member); W [F, 4],
+    b [F] -> [..., A, F]
+    """
+    lead, width = agents.shape[:-2], weight.shape[0]
+    flat_members = members.reshape(lead.numel(), members.shape[-2], 4)  # [B, M, 4]
+    flat_agents = agents.reshape(lead.numel(), agents.shape[-2], 4)  # [B, A, 4]
+    agent_row, member_row = neighbour_pairs(
+        flat_agents[..., :2],
+        agent_group,
+        flat_members[..., :2],
+        member_group,
+        groups,
+        radius,
+        present,
+        agent_member,
+    )  # [P] each, into [B * A] and [B * M]
+    d = flat_members.reshape(-1, 4)[member_row] - flat_agents.reshape(-1, 4)[agent_row]  # [P, 4]
+    dist2 = d[:, :2].square().sum(1)  # [P]
+    fade = (1.0 - dist2 / (radius * radius)).square()
+    phi = torch.relu(torch.addmm(bias, torch.cat([d[:, :2] / radius, d[:, 2:]], 1), weight.t()))
+    phi = phi * fade.unsqueeze(1)  # [P, F]
+    out = phi.new_zeros(flat_agents.shape[0] * flat_agents.shape[1], width)
+    out = out.scatter_reduce(
+        0, agent_row.unsqueeze(1).expand_as(phi), phi, "amax", include_self=True
+    )
+    return out.view(*lead, agents.shape[-2], width)  # not -1: A may be 0
+
+
+def neighbour_pairs(
+    query: torch.Tensor,
+    query_group: torch.Tensor,
+    points: torch.Tensor,
+    point_group: torch.Tensor,
+    groups: int,
+    radius: float,
+    point_valid: torch.Tensor | None = None,
+    query_self: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every (query, point) pair of one sample and one group closer than ``radius``, in time
+    linear in the people: points are sorted into square cells of side R, and each query reads
+    the 3 x 3 cells around its own (anyone within R is in one of them).
+
+    query [B, Q, 2] in groups query_group [Q], points [B, M, 2] in point_group [M], both of
+    ``groups``; point_valid [M] bool or None (all); query q is point query_self[q] (skipped),
+    or None -> (query rows [P] into B * Q, point rows [P] into B * M), grouped by query row.
+    """
+    samples, queries, count = query.shape[0], query.shape[1], points.shape[1]
+    empty = torch.zeros(0, dtype=torch.long)
+    if samples * queries == 0 or count == 0:
+        return empty, empty
+    with torch.no_grad():
+        cell_q = torch.floor(query / radius).long()  # [B, Q, 2]
+        cell_p = torch.floor(points / radius).long()  # [B, M, 2]
+        low = torch.minimum(cell_q.amin((0, 1)), cell_p.amin((0, 1))) - 1  # [2]
+        cell_q, cell_p = cell_q - low, cell_p - low  # >= 1: a neighbour cell is >= 0
+        span = torch.maximum(cell_q.amax((0, 1)), cell_p.amax((0, 1))) + 2  # [2]
+        span_x, span_y = int(span[0]), int(span[1])
+        if samples * groups * span_x * span_y >= 2**62:
+            raise ValueError(
+                f"neighbour search: {samples * groups} crowds over {span_x} x {span_y} cells "
+                f"of {radius} m overflow a 64-bit cell key"
+            )
+        sample = torch.arange(samples).unsqueeze(1)  # [B, 1]
+
+        def key(cell: torch.Tensor, group: torch.Tensor) -> torch.Tensor:  # -> [B, n]
+            return ((sample * groups + group) * span_x + cell[..., 0]) * span_y + cell[..., 1]
+
+        point_key = key(cell_p, point_group)  # [B, M]
+        if point_valid is not None:  # an absent point's key matches no query's cells
+            point_key = point_key.masked_fill(~point_valid, -1)
+        sorted_key, order = torch.sort(point_key.reshape(-1))
+        centre = key(cell_q, query_group).reshape(-1, 1)  # [B * Q, 1]
+        column = centre + torch.tensor([-span_y, 0, span_y])  # [B * Q, 3]: cells x - 1, x, x + 1
+        first = torch.searchsorted(sorted_key, column - 1)  # y - 1 .. y + 1 of each column
+        stop = torch.searchsorted(sorted_key, column + 1, right=True)
+        lengths = (stop - first).reshape(-1)  # [B * Q * 3]
+        run = torch.repeat_interleave(torch.arange(lengths.shape[0]), lengths)  # [C]
+        offset = torch.arange(run.shape[0]) - (torch.cumsum(lengths, 0) - lengths)[run]
+        point_row = order[first.reshape(-1)[run] + offset]  # [C] candidates
+        query_row = run // 3
+        d = points.reshape(-1, 2)[point_row] - query.reshape(-1, 2)[query_row]
+        keep = d.square().sum(1) < radius * radius
+        if query_self is not None:
+            own = (query_row // queries) * count + query_self[query_row % queries]
+            keep &= point_row != own
+        return query_row[keep], point_row[keep]
 
 
 def max_by_group(emb: torch.Tensor, layout: CrowdLayout) -> torch.Tensor:

@@ -8,7 +8,7 @@ import torch
 from starnetd.config import ModelConfig
 from starnetd.engine.noise import sample_noise
 from starnetd.model.checkpoint import CheckpointError, load_model, save_model
-from starnetd.model.starnet import CrowdLayout, StarNet
+from starnetd.model.starnet import CrowdLayout, StarNet, neighbour_pairs
 from starnetd.research import data
 from starnetd.research.batch import collate
 
@@ -465,7 +465,7 @@ def test_local_feature_is_the_max_over_the_neighbours_within_the_radius():
     agents = torch.tensor([0, 1, 3, 5])  # the members that are agents
     with torch.no_grad():
         got = model.local_feature(
-            members, layout, present, layout.group[agents], layout.slot[agents], members[agents]
+            members, layout, present, layout.group[agents], agents, members[agents]
         )
         want = torch.zeros(len(agents), model.cfg.agent_embed)
         for row, a in enumerate(agents.tolist()):
@@ -488,10 +488,10 @@ def test_local_feature_is_the_max_over_the_neighbours_within_the_radius():
     both = torch.stack([members, shifted])  # [2, M, 4]
     with torch.no_grad():
         batched = model.local_feature(
-            both, layout, present, layout.group[agents], layout.slot[agents], both[:, agents]
+            both, layout, present, layout.group[agents], agents, both[:, agents]
         )
         alone = model.local_feature(
-            shifted, layout, present, layout.group[agents], layout.slot[agents], shifted[agents]
+            shifted, layout, present, layout.group[agents], agents, shifted[agents]
         )
         nobody = model.local_feature(
             both[:, :0],
@@ -504,6 +504,41 @@ def test_local_feature_is_the_max_over_the_neighbours_within_the_radius():
     torch.testing.assert_close(batched, torch.stack([got, alone]), atol=1e-6, rtol=0)
     assert (alone - got).abs().max() > 1e-3
     assert nobody.shape == (2, 0, model.cfg.agent_embed)
+
+
+def test_neighbour_pairs_are_every_close_pair_of_one_sample_and_crowd():
+    """The cell search against all pairs: samples and crowds apart, absent points and a query's
+    own point skipped, pairs just inside and just outside R, negative coordinates, and each
+    pair once."""
+    gen = torch.Generator().manual_seed(3)
+    samples, groups, radius = 3, 4, 1.5
+    point_group = torch.arange(groups).repeat_interleave(10)  # [40]
+    points = torch.rand(samples, 40, 2, generator=gen) * 8 - 6  # cells of both signs
+    points[0, 1] = points[0, 0] + torch.tensor([radius - 1e-4, 0.0])  # just inside
+    points[0, 2] = points[0, 0] + torch.tensor([0.0, radius + 1e-4])  # just outside
+    valid = torch.rand(40, generator=gen) > 0.2
+    valid[:3] = True
+    picked = torch.tensor([0, 1, 2, 5, 17, 33, 39])  # queries: these points and two strangers
+    query = torch.cat([points[:, picked], torch.rand(samples, 2, 2, generator=gen) * 8], 1)
+    query_group = torch.cat([point_group[picked], torch.tensor([1, 3])])
+    query_self = torch.cat([picked, torch.tensor([-1, -1])])  # strangers are no point
+    rows, cols = neighbour_pairs(
+        query, query_group, points, point_group, groups, radius, valid, query_self.clamp(min=0)
+    )
+    want = set()
+    for b in range(samples):
+        for q in range(query.shape[1]):
+            for m in range(40):
+                same = query_group[q] == point_group[m] and (q >= len(picked) or m != picked[q])
+                close = float((points[b, m] - query[b, q]).square().sum()) < radius**2
+                if same and close and valid[m]:
+                    want.add((b * query.shape[1] + q, b * 40 + m))
+    got = list(zip(rows.tolist(), cols.tolist(), strict=True))
+    assert len(got) == len(set(got)) and set(got) == want and len(want) > 10
+    assert (0, 1) in want and (0, 2) not in want
+    assert rows.tolist() == sorted(rows.tolist())  # grouped by query row
+    empty = neighbour_pairs(query[:, :0], query_group[:0], points, point_group, groups, radius)
+    assert [t.numel() for t in empty] == [0, 0]
 
 
 def test_the_local_feature_model_is_the_same_seed_lstm_when_nobody_is_within_reach(zara1_test):
