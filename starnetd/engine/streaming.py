@@ -116,6 +116,11 @@ class _Track:
     last_pos: np.ndarray  # [2] float32 position at last_tick
 
 
+def _and_still(x: torch.Tensor) -> torch.Tensor:
+    """[n, 4] (position, displacement) -> [2, n, 4]: x, then x with its displacements 0."""
+    return torch.stack([x, torch.cat([x[:, :2], torch.zeros_like(x[:, 2:])], 1)])
+
+
 @functools.lru_cache(maxsize=256)
 def _one_crowd(members: int, streams: int) -> tuple[CrowdLayout, torch.Tensor]:
     """One scene's crowd layout of ``members`` and its ``streams`` streams' crowd index (all
@@ -131,11 +136,6 @@ class SceneEngine:
         reference step functions."""
         if not model.cfg.interaction:
             raise ValueError("the streaming engine runs StarNet with its hub (interaction=True)")
-        if model.cfg.agent_feature == "local":
-            raise ValueError(
-                "agent_feature = 'local' is experimental (training and batch evaluation only): "
-                "the streaming engine does not step it"
-            )
         self.model = model.eval()
         self.cfg = cfg
         self.fused = fused
@@ -174,7 +174,12 @@ class SceneEngine:
         width = dim.agent_embed if self.model.per_agent else dim.crowd_embed
         self._r_hist = torch.zeros(L, L, width)  # [tick slot, stream slot, E (F: r')]
         # agent_feature: max_i W1' p_i at each of the last L ticks, for bridged tracks
-        self._agent_crowd = torch.zeros(L, dim.agent_embed if self.model.per_agent else 0)
+        self._local = dim.agent_feature == "local"
+        bump_width = dim.agent_embed if self.model.per_agent and not self._local else 0
+        self._agent_crowd = torch.zeros(L, bump_width)
+        # agent_feature "local": who was observed at each of the last L ticks (position,
+        # displacement into it: [n, 4]), the neighbours of a track bridged through that tick
+        self._observed_hist = [torch.zeros(0, 4)] * L
         self._next_tick: int | None = None
         self._last_stamp: float | None = None
         self._prev_frame: dict[object, tuple[float, float]] = {}
@@ -465,6 +470,8 @@ class SceneEngine:
         """The hub's and the encoder's step of tick T as one native call (``encoder``, the
         model's NativeEncoder): the same as ``_step_functions``, on the same buffers."""
         L = self.cfg.obs_len
+        if self._local:
+            self._observed_hist[T % L] = torch.cat([pos, pos - last_pos], 1)
         return encoder.tick(
             pos,
             slots,
@@ -495,7 +502,9 @@ class SceneEngine:
         pooled = model.centre_pooled(crowd, torch.zeros(L, dtype=torch.long), self._origin)
         r, (self._hub_h, self._hub_c) = model.hub_step(pooled, (self._hub_h, self._hub_c))
         self._r_hist[T % L] = r  # [L, E]
-        if model.per_agent:  # max_i W1' p_i, -inf at a tick where nobody was observed
+        if self._local:
+            self._observed_hist[T % L] = torch.cat([pos, pos - last_pos], 1)  # [N, 4]
+        elif model.per_agent:  # max_i W1' p_i, -inf at a tick where nobody was observed
             agent_crowd = max_by_group(model.agent_embed(pos), CrowdLayout.single(n))  # [1, F]
             self._agent_crowd[T % L] = agent_crowd[0]
         if n == 0:
@@ -515,7 +524,11 @@ class SceneEngine:
         )  # [N, L, 2]
         rel = pos.unsqueeze(1) - o  # [N, L, 2]
         feature = None
-        if model.per_agent:  # once per track, the same for all its rows: [N*L, F]
+        if self._local:  # [N*L, F]
+            feature = self._local_rows(
+                self._observed_hist[T % L], self._observed_hist[T % L], started, torch.arange(n)
+            )
+        elif model.per_agent:  # once per track, the same for all its rows: [N*L, F]
             feature = model.agent_feature(
                 self._agent_crowd[T % L].unsqueeze(0), torch.zeros(n, dtype=torch.long), pos
             )
@@ -528,6 +541,23 @@ class SceneEngine:
         self._enc_h[slots] = h.view(n, L, -1)
         self._enc_c[slots] = c.view(n, L, -1)
         return q[rows], dp[rows], h[rows], c[rows], o.reshape(n * L, 2)[rows]
+
+    def _local_rows(
+        self, members: torch.Tensor, agents: torch.Tensor, started: torch.Tensor, own
+    ) -> torch.Tensor:
+        """agent_feature "local" of each (track, stream) row: members [M, 4] the neighbours
+        and agents [N, 4] the tracks (position, displacement), started [L] the streams begun
+        before now, own [N] each track's member row or None -> [N*L, F]. A row whose stream
+        starts now reads every displacement as 0, the neighbours' too (StarNet.encode: none
+        is in its history yet)."""
+        n, L = agents.shape[0], self.cfg.obs_len
+        layout, in_the_scene = _one_crowd(members.shape[0], n)  # in_the_scene [N]: crowd 0
+        feature = self.model.local_feature(
+            _and_still(members), layout, None, in_the_scene, own, _and_still(agents)
+        )  # [2, N, F]: as observed, and for the row starting now
+        return torch.where(
+            started.view(1, L, 1), feature[0].unsqueeze(1), feature[1].unsqueeze(1)
+        ).reshape(n * L, -1)
 
     # ---- track table ---------------------------------------------------------------------
 
@@ -570,7 +600,10 @@ class SceneEngine:
             else:
                 origin = self._origin_at(starts)
             feature = None
-            if model.per_agent:
+            if self._local:  # its neighbours: who was observed at t
+                bridged = torch.cat([p, p - prev]).unsqueeze(0)  # [1, 4]
+                feature = self._local_rows(self._observed_hist[t % L], bridged, starts < t, None)
+            elif model.per_agent:
                 # the bridged track counts in its own crowd, as an observed one does: alone at
                 # t (or beyond everyone) it reads 0, the lone-agent feature
                 crowd = torch.maximum(self._agent_crowd[t % L], model.agent_embed(p))  # [F]

@@ -30,6 +30,7 @@ from starnetd.model.starnet import (
     State,
     gaussian_fade,
     heading_frame,
+    local_feature,
     max_by_group,
     sample_offsets,
     to_frame,
@@ -52,18 +53,12 @@ def select_rollout(
     """The decoder to run: ``FusedRollout`` of the model's current weights when ``fused`` (and
     the environment does not force the reference), else ``StarNet.rollout``. step_dtype: of
     the fused decoder's step GEMM (bfloat16 where the CPU is fast at it: engine/cpu.py);
-    kernels: model/native's module, to run the decoder's steps (None: ATen ops from Python).
-    The experimental agent_feature "local" always gets ``StarNet.rollout`` (float32, no native
-    kernels: FusedUnsupported otherwise)."""
-    local = model.cfg.agent_feature == "local"  # experimental: the reference decodes it
-    if fused and not local and os.environ.get(REFERENCE_ENV, "") not in ("1", "true", "yes"):
+    kernels: model/native's module, to run the decoder's steps (None: ATen ops from Python)."""
+    if fused and os.environ.get(REFERENCE_ENV, "") not in ("1", "true", "yes"):
         return fused_rollout(model, step_dtype, kernels).rollout
     if step_dtype != torch.float32 or kernels is not None:
         raise FusedUnsupported(
-            "agent_feature = 'local' is experimental: it decodes through StarNet.rollout only, "
-            "in float32 without native kernels"
-            if local
-            else "a low-precision step GEMM and native kernels are a fused rollout's options"
+            "a low-precision step GEMM and native kernels are a fused rollout's options"
         )
     return model.rollout
 
@@ -240,16 +235,15 @@ def _folded(product: torch.Tensor) -> torch.Tensor:
 
 
 def _check_model(model: StarNet) -> None:
-    if model.cfg.agent_feature == "local":
-        raise FusedUnsupported(
-            "agent_feature = 'local' is experimental: it decodes through StarNet.rollout only"
-        )
     linear = [model.host_embed] + ([model.crowd_embed] if model.cfg.interaction else [])
-    if model.per_agent:
-        linear += [model.agent_embed, model.agent_out]
+    if model.per_agent:  # the local feature's phi is not folded: its bias stays
+        linear += [model.agent_out]
+        if model.cfg.agent_feature != "local":
+            linear += [model.agent_embed]
     if any(layer.bias is not None for layer in linear):
         raise FusedUnsupported(
-            "the fused rollout folds W5 (and W1, W1', Wm) as linear maps: they must have no bias"
+            "the fused rollout folds W5 (and W1, bump's W1', Wm) as linear maps: they must have "
+            "no bias"
         )
     for name, p in model.named_parameters():
         if p.dtype != torch.float32 or p.device.type != "cpu":
@@ -301,6 +295,10 @@ class NativeEncoder:
         self.bump = model.cfg.hub_input == "bump"
         self.gated = model.cfg.agent_feature == "bump-gated"
         self.agent_frame = model.cfg.host_frame == "agent"
+        # agent_feature "local": agent_embed_t is its phi's W^T [4, F], with this bias and R
+        self.local = model.cfg.agent_feature == "local"
+        self.local_b = model.agent_embed.bias.detach() if self.local else none
+        self.radius = model.cfg.neighbour_radius_m
         # the learned hypotheses' weight head (W1^T, b1, W2^T, b2), or None
         self.weight_head: tuple[torch.Tensor, ...] | None = None
         if model.cfg.hypotheses:
@@ -370,6 +368,9 @@ class NativeEncoder:
                 self.gated,
                 self.agent_frame,
                 BUMP_CLAMP,
+                self.local,
+                self.local_b,
+                self.radius,
                 rows,
             )
         )
@@ -440,6 +441,14 @@ class FusedRollout:
         self.bump = model.cfg.hub_input == "bump"
         self.per_agent = model.per_agent
         self.gated = model.cfg.agent_feature == "bump-gated"
+        # agent_feature "local": phi's weights [F, 4] and bias [F], and R (starnet.local_feature)
+        self.local: tuple[torch.Tensor, torch.Tensor, float] | None = None
+        if model.cfg.agent_feature == "local":
+            self.local = (
+                model.agent_embed.weight.detach(),
+                model.agent_embed.bias.detach(),
+                model.cfg.neighbour_radius_m,
+            )
         self.heading_frame = model.cfg.decoder_frame == "heading"
         self.frame_min_speed = model.cfg.frame_min_speed
         # the gates' per-row u term's weights (u, or [u | f * r']); None: per stream instead
@@ -448,9 +457,14 @@ class FusedRollout:
             self.crowd_embed_t = _transposed(model.crowd_embed)  # [2, E]
             self.hub = _InferenceCell(model.hub_lstm, before=model.hub_embed)  # W2 folded in
             self.hub_out_t, self.hub_out_b = _transposed(model.hub_out), model.hub_out.bias.detach()
-            self.agent_embed_t = _transposed(model.agent_embed)  # [2, F]
+            self.agent_embed_t = _transposed(model.agent_embed)  # [2, F] ([4, F]: local's phi)
             # W1 p and W1' p of every row in one product, pooled in one max: [2, E + F]
-            self.both_embed_t = torch.cat([self.crowd_embed_t, self.agent_embed_t], 1)
+            # (the local feature pools W1 p alone)
+            self.both_embed_t = (
+                self.crowd_embed_t
+                if self.local
+                else torch.cat([self.crowd_embed_t, self.agent_embed_t], 1)
+            )
             wm = model.agent_out.weight.detach().double()  # [E, F]
             self.row_gates_t = _folded(
                 torch.cat([per_coord.sum(0).view(2, 4 * hd), wm.t() @ w_q])
@@ -510,6 +524,9 @@ class FusedRollout:
             per_agent=self.per_agent,
             gated=self.gated,
             bump_limit=BUMP_CLAMP,
+            local=self.local is not None,
+            local_b=none if self.local is None else self.local[1],
+            radius=0.0 if self.local is None else self.local[2],
         )
 
     def rollout(
@@ -665,10 +682,13 @@ class FusedRollout:
             crowd_origin = origin @ self.crowd_embed_t  # [H, E] = W1 c (eq. 1 + 4)
         if hub_state is not None:
             bump_scratch = q.new_empty(samples, streams, e) if self.bump else q.new_empty(0)
-            if self.per_agent:
+            if self.local:
+                local_term = _LocalTerm(self, crowd, agent_stream, samples, streams, u_msg[:, 2:])
+            elif self.per_agent:
                 agent_term = _AgentTerm(
                     self, crowd, stream_group, agent_stream, samples, streams, u_msg[:, 2:]
                 )
+            if self.per_agent:
                 r_msg = q.new_empty(samples * streams, self.hub_out_t.shape[1])  # [S*H, F]
             else:
                 stream_term = _StreamTerm(agent_stream, streams, samples, 4 * hd)
@@ -704,7 +724,7 @@ class FusedRollout:
             torch.sub(p, row_origin, out=u)
             if hub_state is None:
                 continue
-            if self.per_agent:
+            if self.per_agent and not self.local:
                 per_stream, crowd_f = agent_term.pool(p)
             else:
                 crowd_max = self._crowd_max(p.view(samples, agents, 2), crowd)  # [S, G, E]
@@ -718,7 +738,10 @@ class FusedRollout:
                 bump_(pooled_in, bump_scratch)
             if self.per_agent:
                 torch.addmm(self.hub_out_b, hub.step(), self.hub_out_t, out=r_msg)
-                agent_term.feature(crowd_f, r_msg)
+                if self.local:
+                    local_term.feature(p, step if frame is None else world_step, r_msg)
+                else:
+                    agent_term.feature(crowd_f, r_msg)
                 continue
             stream_gates = torch.addmm(
                 self.stream_gates_b, hub.step(), self.stream_gates_t
@@ -783,6 +806,51 @@ class _AgentTerm:
         # index_select: a quarter of the time of r_msg[row_stream] at 2000 rows
         torch.index_select(r_msg, 0, self.row_stream, out=self.r_rows)
         torch.mul(self.d_rows, self.r_rows, out=self.feature_out)
+
+
+class _LocalTerm:
+    """FusedRollout's per-step feature with agent_feature "local": each row's f (the local
+    feature among its sample's predicted crowd: positions p and world steps, as
+    StarNet.rollout reads them) times its r' into the step GEMM's operand."""
+
+    def __init__(
+        self,
+        fused: FusedRollout,
+        crowd: CrowdLayout,
+        agent_stream: torch.Tensor,
+        samples: int,
+        streams: int,
+        feature_out: torch.Tensor,
+    ):
+        """feature_out [R, F]: where f * r' goes (the step GEMM operand's columns)."""
+        assert fused.local is not None
+        self.weight, self.bias, self.radius = fused.local
+        self.samples, self.crowd, self.feature_out = samples, crowd, feature_out
+        self.agents = agent_stream.shape[0]
+        self.own = torch.arange(self.agents)  # each agent is its own crowd's member
+        self.moving = feature_out.new_empty(samples, self.agents, 4)  # [S, A, p | step]
+        self.row_stream = sample_offsets(agent_stream, streams, samples)  # [R] into S*H
+        self.r_rows = feature_out.new_empty(samples * self.agents, self.weight.shape[0])
+
+    def feature(self, p: torch.Tensor, world_step: torch.Tensor, r_msg: torch.Tensor) -> None:
+        """p, world_step [R, 2]; r_msg [S*H, F] the hub's message of each stream."""
+        rows = self.samples * self.agents
+        self.moving.view(rows, 4)[:, :2] = p
+        self.moving.view(rows, 4)[:, 2:] = world_step
+        f = local_feature(
+            self.moving,
+            self.crowd.group,
+            None,
+            self.moving,
+            self.crowd.group,
+            self.own,
+            self.crowd.groups,
+            self.weight,
+            self.bias,
+            self.radius,
+        ).view(rows, -1)  # [R, F]
+        torch.index_select(r_msg, 0, self.row_stream, out=self.r_rows)
+        torch.mul(f, self.r_rows, out=self.feature_out)
 
 
 # 0.5 as a tensor: a Python scalar operand costs a tensor conversion per call

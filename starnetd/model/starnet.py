@@ -438,14 +438,16 @@ class StarNet(nn.Module):
                     if t > 0
                     else torch.zeros_like(obs[t])
                 )
-                feature = self.local_feature(
-                    torch.cat([obs[t], ped_dp], 1),
-                    ped_layout,
-                    observed[t],
-                    batch.agent_window,
-                    agent_ped,
-                    torch.cat([pos, dp], 1),
-                )  # [A, F]
+                # At an agent's first tick nobody's displacement is in its history: the others'
+                # read 0 as its own does (as in the streaming engine, whose row starting now
+                # cannot know how long the history decoded from it will be).
+                # [2, P, 4] and [2, A, 4]: as observed, then with every displacement 0
+                members = torch.stack([torch.cat([obs[t], d], 1) for d in (ped_dp, 0 * ped_dp)])
+                agents = torch.stack([torch.cat([pos, d], 1) for d in (dp, 0 * dp)])
+                both = self.local_feature(
+                    members, ped_layout, observed[t], batch.agent_window, agent_ped, agents
+                )  # [2, A, F]
+                feature = torch.where(started.unsqueeze(1), both[0], both[1])  # [A, F]
             elif self.per_agent:
                 feature = self.agent_feature(agent_context[t], batch.agent_window, pos)  # [A, F]
             if feature is not None and feature_keep is not None:

@@ -394,6 +394,7 @@ def _variant(seed: int, **kw):
         (dict(host_frame="agent", hub_input="bump", agent_feature="bump"), 1),
         (dict(host_frame="agent", hub_input="bump"), 5),
         (dict(host_frame="agent", hub_input="bump", agent_feature="bump-gated"), 9),
+        (dict(host_frame="agent", hub_input="bump", agent_feature="local"), 3),
     ],
 )
 def test_replay_equals_batch_for_the_transfer_variants(zara1_test, kw, every):
@@ -436,11 +437,12 @@ def test_replay_equals_batch_with_learned_hypotheses_and_their_weights(zara1_tes
     assert largest > 2 / 20  # the head decides: not all 1 / K
 
 
-def test_a_bridged_gap_reads_as_the_interpolated_positions_for_a_per_agent_model():
+@pytest.mark.parametrize("feature", ["bump", "local"])
+def test_a_bridged_gap_reads_as_the_interpolated_positions_for_a_per_agent_model(feature):
     """With the hub blind (W1 = 0) a lone walker missing for a tick is predicted exactly as if
     it had been seen at the interpolated position: the bridged rows get their host origins and
     their (lone: 0) feature as observed rows do."""
-    model = _variant(9, host_frame="agent", hub_input="bump", agent_feature="bump")
+    model = _variant(9, host_frame="agent", hub_input="bump", agent_feature=feature)
     with torch.no_grad():
         model.crowd_embed.weight.zero_()
     cfg = EngineConfig(samples=3, max_gap_ticks=2)
@@ -453,3 +455,32 @@ def test_a_bridged_gap_reads_as_the_interpolated_positions_for_a_per_agent_model
     assert set(bridged) == set(seen) - {4, 5}
     for tick in bridged:
         assert np.abs(bridged[tick].samples - seen[tick].samples).max() < 1e-5, tick
+
+
+def test_a_bridged_track_reads_the_neighbours_observed_at_the_missed_ticks():
+    """agent_feature "local": a track bridged through two ticks reads the people observed at
+    those ticks (their positions and displacements), as if it had been seen there. Walker 1
+    walks a straight line (its interpolated positions are its true ones) 1 m from walker 2,
+    who wiggles. Walker 1's encoder state after the gap is the one of the run where it was
+    seen, and differs from a run where walker 2 was gone during the gap too. (Its encoder
+    state, not its predictions: those read walker 2's predicted path, and walker 2's own state
+    saw walker 1 in one run and not in the other.)"""
+    model = _variant(9, host_frame="agent", hub_input="bump", agent_feature="local")
+    with torch.no_grad():
+        model.crowd_embed.weight.zero_()  # the hub blind: only the local feature sees anyone
+    cfg = EngineConfig(samples=3, max_gap_ticks=2, decoder_gemm=FLOAT32)
+    frames = [
+        (0.4 * k, [(1, 0.3 * k, 0.5), (2, 0.3 * k + 0.2 * math.sin(k), 1.5)]) for k in range(8)
+    ]
+
+    def state_of_walker_1(gone: dict) -> torch.Tensor:
+        engine = SceneEngine(model, cfg)
+        for k, (t, dets) in enumerate(frames):
+            engine.push(t, [d for d in dets if d[0] not in gone.get(k, ())])
+        return engine._enc_h[engine.tracks[1].slot].clone()  # [L, Hd]
+
+    seen = state_of_walker_1({})
+    bridged = state_of_walker_1({4: {1}, 5: {1}})
+    alone = state_of_walker_1({4: {1, 2}, 5: {1, 2}})
+    assert (bridged - seen).abs().max() < 1e-5
+    assert (bridged - alone).abs().max() > 1e-4

@@ -134,6 +134,17 @@ VARIANTS = {
     "heading-per-agent-hypotheses": ModelConfig(
         host_frame="agent", agent_feature="bump", decoder_frame="heading", hypotheses=6
     ),
+    "local": ModelConfig(host_frame="agent", hub_input="bump", agent_feature="local"),
+    # the shipped recipe's: learned hypotheses, heading frame, a narrower phi, a smaller R
+    "local-heading-hypotheses": ModelConfig(
+        host_frame="agent",
+        hub_input="bump",
+        agent_feature="local",
+        decoder_frame="heading",
+        hypotheses=6,
+        agent_embed=12,
+        neighbour_radius_m=1.5,
+    ),
 }
 
 
@@ -157,6 +168,10 @@ def test_fused_matches_the_reference_for_the_transfer_variants(
     fused, reference = _both(model, b, kernels=kernels)
     assert fused.shape[2] > 1  # a crowd, not a lone agent, in the one window too
     torch.testing.assert_close(fused, reference, atol=1e-5, rtol=0)
+    if model.per_agent:  # the feature is not 0 here (people within the local feature's R)
+        with torch.no_grad():
+            model.agent_out.weight.zero_()
+        assert (_both(model, b, kernels=kernels)[1] - reference).abs().max() > 1e-3
 
 
 def test_interaction_dropout_is_refused_by_the_fused_rollout(zara1_test):

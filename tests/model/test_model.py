@@ -557,29 +557,19 @@ def test_the_local_feature_model_is_the_same_seed_lstm_when_nobody_is_within_rea
     assert (_predict(model, near) - _predict(lstm, near)).abs().max() > 1e-3
 
 
-def test_the_local_feature_trains_and_only_the_reference_decodes_it(zara1_test):
+def test_the_local_feature_trains_through_the_encoder_and_the_decoder(zara1_test):
     """Gradients reach phi through the encoder (one predicted step reads no decoder feature)
-    and the decoder; the fused decoder and the streaming engine refuse the variant by name."""
-    from starnetd.config import EngineConfig
-    from starnetd.engine.streaming import SceneEngine
-    from starnetd.model.fused import FusedRollout, FusedUnsupported, select_rollout
-
+    and through the decoder (twelve)."""
     torch.manual_seed(8)
     model = StarNet(LOCAL)
     with torch.no_grad():
         model.agent_out.weight.normal_(0, 0.1)
     b = collate(data.windows(zara1_test)[30:34])
     z = torch.randn(2, b.agent_ped.shape[0], 8)
+    grads = []
     for pred_len in (1, 12):
         model.zero_grad()
         model(b, z, pred_len).square().mean().backward()
-        assert model.agent_embed.weight.grad.abs().sum() > 0, pred_len
-    assert select_rollout(model, fused=True) == model.rollout
-    for refused in (
-        lambda: FusedRollout(model),
-        lambda: select_rollout(model, fused=True, step_dtype=torch.bfloat16),
-    ):
-        with pytest.raises(FusedUnsupported, match="agent_feature = 'local' is experimental"):
-            refused()
-    with pytest.raises(ValueError, match="agent_feature = 'local' is experimental"):
-        SceneEngine(model, EngineConfig())
+        grads.append(model.agent_embed.weight.grad.clone())
+        assert grads[-1].abs().sum() > 0, pred_len
+    assert not torch.allclose(grads[0], grads[1])

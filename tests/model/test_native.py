@@ -335,6 +335,14 @@ def _abused_walkers(n: int, frames: int, seed: int):
             hypotheses=4,
             decoder_frame="heading",
         ),
+        # the local neighbour feature (these frames hold some 20 pairs of walkers within its 3 m)
+        dict(
+            host_frame="agent",
+            hub_input="bump",
+            agent_feature="local",
+            hypotheses=4,
+            decoder_frame="heading",
+        ),
     ],
     ids=[
         "paper",
@@ -344,6 +352,7 @@ def _abused_walkers(n: int, frames: int, seed: int):
         "per-agent",
         "gated-sizes",
         "hypotheses",
+        "local",
     ],
 )
 def test_the_engine_tick_is_the_same_on_either_path(native_kernels, kw):

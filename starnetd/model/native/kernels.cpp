@@ -448,12 +448,14 @@ void lstm_activate(const torch::Tensor& gates, torch::Tensor c, torch::Tensor h)
 
 // The head and the world step: s = h W8^T + b8 [R, 2] (head_w = W8 [2, Hd]); the step in the world is s itself or,
 // with a heading frame f = (f_x, f_y) per row, v R(a) s = (f_x s_x - f_y s_y, f_y s_x + f_x s_y);
-// p_out = p_in + step; u (if defined) = p_out - origin. h [R, Hd] any row stride; frame,
-// p_in, p_out, origin [R, 2]; u [R, 2] any row stride.
+// p_out = p_in + step; u (if defined) = p_out - origin; the step itself into world_step (if
+// defined: the local feature's displacements). h [R, Hd] any row stride; frame, p_in, p_out,
+// origin, world_step [R, 2]; u [R, 2] any row stride.
 void head_step(const torch::Tensor& h, const torch::Tensor& head_w, const torch::Tensor& head_b,
                const c10::optional<torch::Tensor>& frame, const torch::Tensor& p_in,
                torch::Tensor p_out, const c10::optional<torch::Tensor>& u,
-               const torch::Tensor& origin) {
+               const torch::Tensor& origin,
+               const c10::optional<torch::Tensor>& world_step = c10::nullopt) {
   check_f32(h, "h", 2);
   TORCH_CHECK(head_w.is_contiguous() && head_w.size(0) == 2 && head_w.size(1) == h.size(1),
               "head_w: expected a contiguous [2, ", h.size(1), "], got ", head_w.sizes());
@@ -473,6 +475,13 @@ void head_step(const torch::Tensor& h, const torch::Tensor& head_w, const torch:
     check_f32(*u, "u", 2);
     TORCH_CHECK(u->size(0) == rows && u->size(1) == 2, "u: expected [", rows, ", 2]");
   }
+  if (world_step) {
+    check_f32(*world_step, "world_step", 2);
+    TORCH_CHECK(world_step->is_contiguous() && world_step->size(0) == rows &&
+                    world_step->size(1) == 2,
+                "world_step: expected a contiguous [", rows, ", 2]");
+  }
+  float* wsp = world_step ? world_step->data_ptr<float>() : nullptr;
   const float* hp = h.data_ptr<float>();
   const float* w0 = head_w.data_ptr<float>();
   const float* w1 = w0 + hd;
@@ -502,6 +511,10 @@ void head_step(const torch::Tensor& h, const torch::Tensor& head_w, const torch:
         step_y = fy * s0 + fx * s1;
       }
       const float x = pin[2 * r] + step_x, y = pin[2 * r + 1] + step_y;
+      if (wsp != nullptr) {
+        wsp[2 * r] = step_x;
+        wsp[2 * r + 1] = step_y;
+      }
       pout[2 * r] = x;
       pout[2 * r + 1] = y;
       if (up != nullptr) {
@@ -637,6 +650,138 @@ void agent_feature(const torch::Tensor& p, const torch::Tensor& agent_embed_t,
   });
 }
 
+// agent_feature "local" (starnet.local_feature) over one crowd whose agents are its members:
+// f_a = max(0, max_i relu(W [d / R, dv] + b) (1 - |d|^2 / R^2)^2) over the members i != a
+// within R of a, d = p_i - p_a, dv = v_i - v_a. pos [M, 2] the members' positions, vel [M, 2]
+// their displacements (all 0: a row at its stream's first tick); wt = W^T [4, F], b [F].
+// -> out [M, F] (row stride os).
+//
+// Linear in M: members go into buckets by their cell of side R (a hash of the cell: a table
+// of about 2 M buckets whatever the crowd's extent), and an agent reads the buckets of the
+// 3 x 3 cells around its own (anyone within R is in one of them; a bucket two cells share is
+// read twice, which a max does not see). W [d / R, dv] = e_i - e_a with e = W [(p - c) / R, v]
+// per member, c the crowd's first position (rounding relative to the crowd, not to the world's
+// origin), so a pair costs F adds, not 4 F multiply-adds.
+struct LocalScratch {
+  std::vector<float> e, g;
+  std::vector<int64_t> cell;
+  std::vector<int32_t> start, order;
+};
+
+inline uint32_t cell_bucket(int64_t ix, int64_t iy, uint32_t mask) {
+  const uint64_t h = static_cast<uint64_t>(ix) * 0x9E3779B97F4A7C15ull ^
+                     static_cast<uint64_t>(iy) * 0xC2B2AE3D27D4EB4Full;
+  return static_cast<uint32_t>(h >> 32) & mask;
+}
+
+void local_crowd(const float* __restrict pos, const float* __restrict vel, int64_t m,
+                 const float* __restrict wt,
+                 const float* __restrict b, int64_t width, float radius, float* out, int64_t os,
+                 LocalScratch& scratch) {
+  for (int64_t a = 0; a < m; ++a) std::fill(out + a * os, out + a * os + width, 0.0f);
+  if (m < 2) return;
+  const float inv_r = 1.0f / radius, r2 = radius * radius;
+  const float cx = pos[0], cy = pos[1];
+  const float *w0 = wt, *w1 = wt + width, *w2 = wt + 2 * width, *w3 = wt + 3 * width;
+  scratch.e.resize(m * width);
+  scratch.g.resize(width);
+  float* e = scratch.e.data();
+  for (int64_t i = 0; i < m; ++i) {
+    const float x = (pos[2 * i] - cx) * inv_r, y = (pos[2 * i + 1] - cy) * inv_r;
+    const float vx = vel[2 * i], vy = vel[2 * i + 1];
+    float* ei = e + i * width;
+    for (int64_t k = 0; k < width; ++k) ei[k] = x * w0[k] + y * w1[k] + vx * w2[k] + vy * w3[k];
+  }
+  uint32_t buckets = 16;
+  while (buckets < 2 * m) buckets *= 2;
+  const uint32_t mask = buckets - 1;
+  scratch.cell.resize(2 * m);
+  scratch.start.assign(buckets + 1, 0);
+  scratch.order.resize(m);
+  int64_t* cell = scratch.cell.data();
+  int32_t* start = scratch.start.data();
+  for (int64_t i = 0; i < m; ++i) {
+    cell[2 * i] = static_cast<int64_t>(std::floor(pos[2 * i] * inv_r));
+    cell[2 * i + 1] = static_cast<int64_t>(std::floor(pos[2 * i + 1] * inv_r));
+    ++start[cell_bucket(cell[2 * i], cell[2 * i + 1], mask) + 1];
+  }
+  for (uint32_t k = 0; k < buckets; ++k) start[k + 1] += start[k];
+  {
+    std::vector<int32_t> fill(start, start + buckets);
+    for (int64_t i = 0; i < m; ++i)
+      scratch.order[fill[cell_bucket(cell[2 * i], cell[2 * i + 1], mask)]++] =
+          static_cast<int32_t>(i);
+  }
+  const int32_t* order = scratch.order.data();
+  float* g = scratch.g.data();
+  for (int64_t a = 0; a < m; ++a) {
+    const float px = pos[2 * a], py = pos[2 * a + 1];
+    {  // g = b - e_a, with the agent's own displacement
+      const float x = (px - cx) * inv_r, y = (py - cy) * inv_r;
+      const float vx = vel[2 * a], vy = vel[2 * a + 1];
+      for (int64_t k = 0; k < width; ++k)
+        g[k] = b[k] - (x * w0[k] + y * w1[k] + vx * w2[k] + vy * w3[k]);
+    }
+    float* __restrict f = out + a * os;
+    for (int64_t dx = -1; dx <= 1; ++dx)
+      for (int64_t dy = -1; dy <= 1; ++dy) {
+        const uint32_t bk = cell_bucket(cell[2 * a] + dx, cell[2 * a + 1] + dy, mask);
+        for (int32_t j = start[bk]; j < start[bk + 1]; ++j) {
+          const int64_t i = order[j];
+          const float ddx = pos[2 * i] - px, ddy = pos[2 * i + 1] - py;
+          const float d2 = ddx * ddx + ddy * ddy;
+          if (i == a || !(d2 < r2)) continue;
+          float fade = 1.0f - d2 / r2;
+          fade *= fade;
+          const float* __restrict ei = e + i * width;
+          for (int64_t k = 0; k < width; ++k)
+            f[k] = std::max(f[k], std::max(0.0f, ei[k] + g[k]) * fade);
+        }
+      }
+  }
+}
+
+// The local feature's operand columns of a rollout step: for each sample of p [S * A, 2]
+// (sample-major) and each crowd (agent_group [A], non-decreasing: a crowd's agents are
+// contiguous), f = local_crowd of its agents at positions p moving by world_step [S * A, 2];
+// out[r] = f_r * r_msg[row_stream[r]] (out [S * A, F] any row stride, r_msg [S * H, F]).
+void local_feature_step(const torch::Tensor& p, const torch::Tensor& world_step,
+                        const torch::Tensor& agent_group, const torch::Tensor& local_w,
+                        const torch::Tensor& local_b, double radius, const torch::Tensor& r_msg,
+                        const torch::Tensor& row_stream, torch::Tensor out) {
+  const int64_t agents = agent_group.size(0), rows = p.size(0), width = local_w.size(1);
+  TORCH_CHECK(local_w.is_contiguous() && local_w.size(0) == 4 && local_b.is_contiguous() &&
+                  local_b.numel() == width && r_msg.is_contiguous() && r_msg.size(1) == width &&
+                  out.size(0) == rows && out.size(1) == width && agents > 0 &&
+                  rows % agents == 0 && world_step.is_contiguous() && p.is_contiguous() &&
+                  world_step.size(0) == rows,
+              "local_feature_step: p ", p.sizes(), ", out ", out.sizes(), ", W^T ",
+              local_w.sizes(), ", r_msg ", r_msg.sizes());
+  const int64_t* ag = agent_group.data_ptr<int64_t>();
+  const int64_t* rs = row_stream.data_ptr<int64_t>();
+  const float *pp = p.data_ptr<float>(), *vp = world_step.data_ptr<float>();
+  const float *wt = local_w.data_ptr<float>(), *bp = local_b.data_ptr<float>();
+  const float* rm = r_msg.data_ptr<float>();
+  float* op = out.data_ptr<float>();
+  const int64_t os = out.stride(0);
+  LocalScratch scratch;
+  for (int64_t s = 0; s < rows / agents; ++s) {
+    for (int64_t a0 = 0; a0 < agents;) {
+      int64_t a1 = a0 + 1;
+      while (a1 < agents && ag[a1] == ag[a0]) ++a1;
+      const int64_t r0 = s * agents + a0;
+      local_crowd(pp + 2 * r0, vp + 2 * r0, a1 - a0, wt, bp, width,
+                  static_cast<float>(radius), op + r0 * os, os, scratch);
+      a0 = a1;
+    }
+  }
+  for (int64_t r = 0; r < rows; ++r) {
+    float* __restrict dst = op + r * os;
+    const float* __restrict msg = rm + rs[r] * width;
+    for (int64_t k = 0; k < width; ++k) dst[k] *= msg[k];
+  }
+}
+
 // The stream term of the default (non per-agent) interaction: gates [R, W] += u_x G_x + u_y
 // G_y, (G_x | G_y) = stream_gates[row_stream[r]] [S * H, 2W]; u [R, 2] any row stride.
 void stream_term(torch::Tensor gates, const torch::Tensor& u, const torch::Tensor& stream_gates,
@@ -716,7 +861,8 @@ std::tuple<torch::Tensor, torch::Tensor> heading_frame(const torch::Tensor& dp,
 // Hub (hub_w defined): hub_xh [S * H, E + Hh] (pooled | h), hub_c [S * H, Hh], hub_gates
 // [S * H, 4Hh], hub_w, hub_b; pool_t [2, E (+ F)], agent_group [A], stream_group [H],
 // crowd_origin [H, E], crowd_max [S, G, E (+ F)], use_bump. Then either per agent (msg_w
-// [Hh, F], msg_b [F], r_msg [S * H, F], agent_embed_t [2, F], feature_out [R, F], gated) or
+// [Hh, F], msg_b [F], r_msg [S * H, F], agent_embed_t [2, F], feature_out [R, F], gated; with
+// `local` the local feature's W^T [4, F] as agent_embed_t, its local_b [F] and radius) or
 // by stream (msg_w [Hh, 8Hd], msg_b [8Hd], r_msg = the stream gates [S * H, 8Hd], added to
 // the gates each step); row_stream [R] each row's index into S * H.
 void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch::Tensor& base,
@@ -732,7 +878,8 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
             torch::Tensor crowd_max, bool use_bump, bool per_agent, const torch::Tensor& msg_w,
             const torch::Tensor& msg_b, torch::Tensor r_msg,
             const torch::Tensor& agent_embed_t, torch::Tensor feature_out, bool gated,
-            const torch::Tensor& row_stream, double bump_limit) {
+            const torch::Tensor& row_stream, double bump_limit, bool local,
+            const torch::Tensor& local_b, double radius) {
   check_f32(out, "out", 3);
   const int64_t steps = out.size(0), hd = c.size(1);
   const bool has_hub = hub_w.has_value();
@@ -762,6 +909,8 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
     pooled = hub_xh.view({samples, streams, e + hh}).narrow(2, 0, e);
   }
   torch::Tensor p = p0;
+  // agent_feature "local": each step's displacements in the world, its members' and agents'
+  const torch::Tensor world_step = at::empty({local ? rows : 0, 2}, p0.options());
   for (int64_t j = 0; j < steps; ++j) {
     const bool last = j + 1 == steps;
     if (j > 0) {
@@ -798,7 +947,8 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
     torch::Tensor p_next = out.select(0, j);
     head_step(h, head_w, head_b, frame, p, p_next,
               last ? c10::optional<torch::Tensor>() : c10::optional<torch::Tensor>(u),
-              row_origin);
+              row_origin,
+              local ? c10::optional<torch::Tensor>(world_step) : c10::nullopt);
     p = p_next;
     if (last || !has_hub) continue;
     crowd_pool(p, pool_t, agent_group, stream_group, crowd_origin, pooled, crowd_max, use_bump,
@@ -806,7 +956,10 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
     gemm(hub_gates, hub_b, hub_xh, *hub_w);
     lstm_activate(hub_gates, hub_c, hub_h);
     gemm(r_msg, msg_b, hub_h, msg_w);
-    if (per_agent) {
+    if (local) {
+      local_feature_step(p, world_step, agent_group, agent_embed_t, local_b, radius, r_msg,
+                         row_stream, feature_out);
+    } else if (per_agent) {
       agent_feature(p, agent_embed_t, crowd_max, crowd_origin.size(1), agent_group, r_msg,
                     row_stream, feature_out, gated, bump_limit);
     }
@@ -823,7 +976,8 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
 // term's weights apart; head_w [2, Hd], head_b [2]; heading, min_speed: decoder_frame
 // "heading". Hub (hub_w defined): hub_w [E + Hh, 4Hh], hub_b, crowd_embed_t [2, E], pool_t
 // [2, E (+ F)], msg_w / msg_b (r' or the stream gates, as `decode`), agent_embed_t [2, F];
-// bump, per_agent, gated, bump_limit.
+// bump, per_agent, gated, bump_limit; local (agent_embed_t the local feature's W^T [4, F]),
+// local_b [F], radius.
 struct RolloutWeights {
   torch::Tensor first_w, first_shift, constant_w, step_bias, step_w;
   c10::optional<torch::Tensor> step_low, row_gates;
@@ -835,6 +989,9 @@ struct RolloutWeights {
   torch::Tensor hub_b, crowd_embed_t, pool_t, msg_w, msg_b, agent_embed_t;
   bool bump, per_agent, gated;
   double bump_limit;
+  bool local;  // agent_feature "local": agent_embed_t is its W^T [4, F]
+  torch::Tensor local_b;
+  double radius;
 };
 
 // rows [A, W] (contiguous rows) -> [S * A, W], the block repeated for each sample (sample-major)
@@ -946,6 +1103,12 @@ void rollout(const RolloutWeights& w, torch::Tensor out, const torch::Tensor& q,
                 origin.sizes(), ", hub weights ", w.hub_w->sizes());
     check_index(agent_stream, "agent_stream", streams);
     TORCH_CHECK(agent_stream.size(0) == agents, "agent_stream: expected ", agents, " entries");
+    if (w.local) {  // local_feature_step reads each crowd as one run of agents
+      check_index(agent_group, "agent_group", groups);
+      const int64_t* ag = agent_group.data_ptr<int64_t>();
+      for (int64_t a = 1; a < agents; ++a)
+        TORCH_CHECK(ag[a] >= ag[a - 1], "rollout: agent_group must be non-decreasing");
+    }
     TORCH_CHECK(w.crowd_embed_t.is_contiguous() && w.crowd_embed_t.size(0) == 2 &&
                     w.crowd_embed_t.size(1) == e,
                 "rollout: crowd_embed_t ", w.crowd_embed_t.sizes(), ", expected [2, ", e, "]");
@@ -1004,7 +1167,7 @@ void rollout(const RolloutWeights& w, torch::Tensor out, const torch::Tensor& q,
            w.bump, w.per_agent, w.msg_w, w.msg_b, hub_rows(r_msg), w.agent_embed_t,
            w.per_agent ? part_u_msg.narrow(1, 2, part_u_msg.size(1) - 2) : none, w.gated,
            has_hub ? row_stream.narrow(0, 0, count) : row_stream,  // the same for every part
-           w.bump_limit);
+           w.bump_limit, w.local, w.local_b, w.radius);
   });
 }
 
@@ -1032,7 +1195,10 @@ torch::Tensor gather_rows(const torch::Tensor& x, const torch::Tensor& index) {
 // in, gates i f o g) and hub_b; r = h W4^T + b4 into r_out [L, W] (the engine's ring row).
 // Per agent (agent_embed_t [2, F] defined): agent_crowd [F] := max_i p_i W1' (-inf where
 // N = 0), f_a = bump(agent_crowd - p_a W1') (* its fade where `gated`), q = u W5^T + (f_a * r)
-// Wm^T with agent_out_t = Wm^T [F, E]; else q = r * (u W5^T). u = p_a - o, o the row's origin
+// Wm^T with agent_out_t = Wm^T [F, E]; else q = r * (u W5^T). With `local` (agent_embed_t
+// the local feature's W^T [4, F], local_b, radius; agent_crowd empty) f_a is local_crowd's over
+// the N, their displacements p - last_pos; a row whose stream starts now reads every
+// displacement as 0 (starnet.encode: none is in its history yet). u = p_a - o, o the row's origin
 // (enc_o[slot, l] with `agent_frame`, its row j_new := p_a; else origin[l]).
 // Encoder: rows (a, l) = a * L + l; dp = p_a - last_pos_a where started[l], else 0; h, c from
 // enc_h / enc_c [cap, L, Hd] at slots[a] (row j_new zeroed), stepped through enc_w
@@ -1047,7 +1213,8 @@ std::vector<torch::Tensor> encode_tick(
     const torch::Tensor& hub_out_b, const c10::optional<torch::Tensor>& agent_embed_t,
     const torch::Tensor& agent_out_t, const torch::Tensor& host_embed_t,
     const torch::Tensor& enc_w, const torch::Tensor& enc_b, bool use_bump, bool gated,
-    bool agent_frame, double bump_limit, const torch::Tensor& decode_rows) {
+    bool agent_frame, double bump_limit, bool local, const torch::Tensor& local_b,
+    double radius, const torch::Tensor& decode_rows) {
   check_points_and_embedding(pos, crowd_embed_t, "crowd_embed_t");
   check_points_and_embedding(last_pos, host_embed_t, "host_embed_t");
   for (const torch::Tensor* t : {&hub_h, &hub_c, &origin, &r_out}) check_f32(*t, "hub state", 2);
@@ -1087,10 +1254,17 @@ std::vector<torch::Tensor> encode_tick(
                   host_embed_t.size(1) == e,
               "encode_tick: weights hub ", hub_w.sizes(), ", r ", hub_out_t.sizes(),
               ", encoder ", enc_w.sizes());
+  if (local) {
+    TORCH_CHECK(per_agent && agent_embed_t->is_contiguous() && agent_embed_t->size(0) == 4 &&
+                    local_b.is_contiguous() && local_b.numel() == f_width &&
+                    local_b.scalar_type() == torch::kFloat32 && radius > 0,
+                "encode_tick: the local feature's W^T ", agent_embed_t->sizes(), ", b ",
+                local_b.sizes(), ", radius ", radius);
+  }
   if (per_agent) {
-    check_points_and_embedding(pos, *agent_embed_t, "agent_embed_t");
+    if (!local) check_points_and_embedding(pos, *agent_embed_t, "agent_embed_t");
     check_f32(agent_out_t, "agent_out_t", 2);
-    TORCH_CHECK(width == f_width && agent_crowd.numel() == f_width &&
+    TORCH_CHECK(width == f_width && agent_crowd.numel() == (local ? 0 : f_width) &&
                     agent_crowd.scalar_type() == torch::kFloat32 &&
                     agent_crowd.is_contiguous() && agent_out_t.is_contiguous() &&
                     agent_out_t.size(0) == f_width && agent_out_t.size(1) == e,
@@ -1147,8 +1321,21 @@ std::vector<torch::Tensor> encode_tick(
   gemm(r_out, hub_out_b, hub_h, hub_out_t);  // r [L, W]
 
   // ---- the per-agent crowd: max_i W1' p_i, kept for tracks bridged later
-  std::vector<float> feature;  // [N, F]: f_a
-  if (per_agent) {
+  std::vector<float> feature;  // [N, F]: f_a ([2, N, F] local: rows of started streams, then
+                               // the row starting now, which reads no displacement)
+  if (local) {
+    std::vector<float> vel(2 * n), still(2 * n, 0.0f);
+    const float* lp0 = last_pos.data_ptr<float>();
+    for (int64_t k = 0; k < 2 * n; ++k) vel[k] = pp[k] - lp0[k];
+    feature.resize(2 * n * f_width);
+    LocalScratch scratch;
+    const float* wt = agent_embed_t->data_ptr<float>();
+    const float* bp = local_b.data_ptr<float>();
+    local_crowd(pp, vel.data(), n, wt, bp, f_width, static_cast<float>(radius),
+                feature.data(), f_width, scratch);
+    local_crowd(pp, still.data(), n, wt, bp, f_width, static_cast<float>(radius),
+                feature.data() + n * f_width, f_width, scratch);
+  } else if (per_agent) {
     const float* wa = agent_embed_t->data_ptr<float>();
     float* ac = agent_crowd.data_ptr<float>();
     std::fill(ac, ac + f_width, -inf);
@@ -1227,7 +1414,7 @@ std::vector<torch::Tensor> encode_tick(
         const float* rl = rp + l * width;
         if (per_agent) {  // q = W5 u here; + Wm (f * r) by the GEMM below
           for (int64_t k = 0; k < e; ++k) qr[k] = ux * w5[k] + uy * w5[e + k];
-          const float* fa = features + a * f_width;
+          const float* fa = features + ((local && !st[l]) ? n + a : a) * f_width;
           float* frr = frp + r * f_width;
           for (int64_t k = 0; k < f_width; ++k) frr[k] = fa[k] * rl[k];
         } else {
@@ -1549,19 +1736,22 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
                        double min_speed, c10::optional<torch::Tensor> hub_w, torch::Tensor hub_b,
                        torch::Tensor crowd_embed_t, torch::Tensor pool_t, torch::Tensor msg_w,
                        torch::Tensor msg_b, torch::Tensor agent_embed_t, bool bump,
-                       bool per_agent, bool gated, double bump_limit) {
+                       bool per_agent, bool gated, double bump_limit, bool local,
+                       torch::Tensor local_b, double radius) {
              return RolloutWeights{first_w,   first_shift, constant_w,   step_bias,   step_w,
                                    step_low,  row_gates,   row_width,    head_w,      head_b,
                                    heading,   min_speed,   hub_w,        hub_b,       crowd_embed_t,
                                    pool_t,    msg_w,       msg_b,        agent_embed_t, bump,
-                                   per_agent, gated,       bump_limit};
+                                   per_agent, gated,       bump_limit,   local,       local_b,
+                                   radius};
            }),
            py::arg("first_w"), py::arg("first_shift"), py::arg("constant_w"),
            py::arg("step_bias"), py::arg("step_w"), py::arg("step_low"), py::arg("row_gates"),
            py::arg("row_width"), py::arg("head_w"), py::arg("head_b"), py::arg("heading"),
            py::arg("min_speed"), py::arg("hub_w"), py::arg("hub_b"), py::arg("crowd_embed_t"),
            py::arg("pool_t"), py::arg("msg_w"), py::arg("msg_b"), py::arg("agent_embed_t"),
-           py::arg("bump"), py::arg("per_agent"), py::arg("gated"), py::arg("bump_limit"));
+           py::arg("bump"), py::arg("per_agent"), py::arg("gated"), py::arg("bump_limit"),
+           py::arg("local"), py::arg("local_b"), py::arg("radius"));
   m.def("rollout", &rollout, release_gil(),
         "a rollout chunk: its first step's set-up, then every step, in one call");
   m.def("track_major", &track_major, release_gil(),
