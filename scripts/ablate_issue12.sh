@@ -81,7 +81,7 @@ for set in "${@:-zara1 eth}"; do
       "${recipe[@]}" --train-config lr=5e-4 --train-config lr_decay_every=4 \
       --train-config "init_from=$out/stage1-hypotheses-heading-speed-$s.pt" "${dilation[@]}" \
       || exit 1
-    # the recipe's stage two with the experimental local neighbour feature in place of bump's
+    # the recipe's stage two with the local neighbour feature in place of bump's
     # crowd extremes (ModelConfig.agent_feature "local": neighbours within 3 m only)
     train twostage-local-hypotheses-heading-speed "$s" "$stage_two" \
       --model-config host_frame=agent --model-config hub_input=bump \

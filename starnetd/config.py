@@ -145,8 +145,8 @@ class ModelConfig:
     # agent_feature: "none", the host reads q = r * W5 u (eq. 6); "bump", the per-agent fading
     # interaction q = W5 u + Wm (bump(max_i W1' p_i - W1' p_a) * r'); "bump-gated", the same
     # feature also scaled by a Gaussian fade in the crowd's distance (untrained so far);
-    # "local" (experimental: training and evaluation only, the fused decoder and the streaming
-    # engine refuse it), f_a pooled over the neighbours within neighbour_radius_m only.
+    # "local", f_a pooled over the neighbours within neighbour_radius_m only
+    # (model/starnet.py local_feature).
     agent_feature: str = _range("none", choices=("none", "bump", "bump-gated", "local"))
     # F: W1' 2 -> F ("local": 4 -> F, with a bias) and the hub's message r'
     agent_embed: int = _range(32, min=1, max=4096)
@@ -303,6 +303,12 @@ class EngineConfig:
         if not 2 <= self.min_obs <= self.obs_len:
             raise ConfigError(
                 f"min_obs = {self.min_obs}: expected 2 <= min_obs <= obs_len ({self.obs_len})"
+            )
+        if self.max_gap_ticks > self.obs_len:
+            # a bridged track reads the hub's output at each missed tick from a ring of the
+            # last obs_len ticks
+            raise ConfigError(
+                f"max_gap_ticks = {self.max_gap_ticks}: expected <= obs_len ({self.obs_len})"
             )
         if self.tick_tolerance_s >= self.dt_s / 2:
             raise ConfigError(

@@ -63,6 +63,7 @@ def test_every_key_rejects_a_value_of_the_wrong_type(tmp_path, section, f):
         (None, "stall_timeout_s", "nan", "number"),
         ("engine", "min_obs", "1", ">= 2"),
         ("engine", "min_obs", "9", "obs_len"),
+        ("engine", "max_gap_ticks", "9", "obs_len"),
         ("engine", "dt_s", "-0.4", "> 0"),
         ("zenoh", "mode", '"peers"', "one of 'peer', 'client', 'router'"),
         ("keys", "predictions", '"starnet/pred/"', "trailing"),

@@ -22,7 +22,10 @@ State, so that a tick costs one batched encoder call and one batched decoder rol
   was observed). A longer gap restarts its history; track_timeout_s without a sighting frees it.
 * host_frame "agent": each row also keeps its host origin, the track's position at the row's
   first tick. agent_feature models also keep max_i W1' p_i of the last obs_len ticks (for
-  bridging) and compute each track's feature once per tick, shared by its rows.
+  bridging) and compute each track's feature once per tick, shared by its rows; "local" keeps
+  who was observed at each of those ticks instead (a bridged track's neighbours) and computes
+  two features per track (its rows of streams begun before now; the row starting now, which
+  reads no displacement).
 
 Noise is keyed by (seed, track id, tick) (noise.py), so it does not depend on track order, on
 the other tracks, or (beyond a float32 rounding: noise.py) on whether the tick was computed
@@ -155,6 +158,7 @@ class SceneEngine:
         self._enc_c = torch.zeros(cap, L, model.cfg.host_hidden)
         # host_frame "agent": each row's host origin (the track's position at the row's start)
         self._agent_frame = model.cfg.host_frame == "agent"
+        self._local = model.cfg.agent_feature == "local"
         self._enc_o = torch.zeros(cap if self._agent_frame else 0, L, 2)
         self._free_slots = list(range(cap - 1, -1, -1))
         self.reset()
@@ -174,7 +178,6 @@ class SceneEngine:
         width = dim.agent_embed if self.model.per_agent else dim.crowd_embed
         self._r_hist = torch.zeros(L, L, width)  # [tick slot, stream slot, E (F: r')]
         # agent_feature: max_i W1' p_i at each of the last L ticks, for bridged tracks
-        self._local = dim.agent_feature == "local"
         bump_width = dim.agent_embed if self.model.per_agent and not self._local else 0
         self._agent_crowd = torch.zeros(L, bump_width)
         # agent_feature "local": who was observed at each of the last L ticks (position,

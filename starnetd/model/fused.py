@@ -396,6 +396,9 @@ class FusedRollout:
       subtraction per step (linear in the agents). That per-row term (u alone without
       interaction) shares the step's GEMM in float32: its operand is [u term | h],
       K = 2 + F + Hd (a bfloat16 step GEMM multiplies h alone and adds the u term apart).
+      With agent_feature "local", f is each row's local feature among its sample's predicted
+      crowd (a cell search per sample and step: starnet.local_feature, or kernels.cpp's
+      local_crowd), the same operand columns.
 
     So the per-row GEMM of a step has K = host_hidden (64, plus the per-row term's 2 or
     2 + F) instead of E + 2 + Hd (130). The first step, whose q, dp and h are

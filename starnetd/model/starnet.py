@@ -40,16 +40,18 @@ Choices where the paper is ambiguous (also in README "Model"):
   a forked RNG: at step 0 the model *is* the same-seed LSTM (same host weights, same torch RNG
   after construction). "bump-gated" also scales f_a by exp(-mean_e d_a[e]^2 / 2), a Gaussian
   fade (bump alone fades as 1/D along directions nearly perpendicular to a far neighbour).
-* Local neighbour feature (ModelConfig.agent_feature "local"; experimental, ``local_feature``).
+* Local neighbour feature (ModelConfig.agent_feature "local", ``local_feature``).
   bump's f_a reads max_i W1' (p_i - p_a): along each direction of W1', the crowd's member
   farthest out from a (the max along a direction is its extreme member), so it says where a
   stands in the crowd's hull, not who walks next to it, and spreading a crowd moves exactly
   those extremes. "local" pools only the neighbours within R = neighbour_radius_m:
   f_a = max(0, max_i phi(p_i - p_a, v_i - v_a)), phi = relu(W1' [d / R, dv] + b)
   (1 - |d|^2 / R^2)^2, 0 for a lone agent and for anyone beyond R, in the same
-  q = W5 u + Wm (f_a * r'). Training embeds only the pairs within R; a
-  linear-cost inference (neighbours from a grid of R-sized cells) is not written, so the fused
-  decoder and the streaming engine refuse it.
+  q = W5 u + Wm (f_a * r'). The pairs within R come from a cell search (``neighbour_pairs``,
+  linear in the people), in training as in the fused decoder and the streaming engine. At an
+  agent's first tick every displacement reads 0, the neighbours' too: a streaming row that
+  starts now cannot know how long the history decoded from it will be, so neither does the
+  batch.
 * Learned hypotheses (ModelConfig.hypotheses = K). The decoder's z is one of K learned codes
   instead of a noise draw, so every agent gets the same K hypotheses, each a trajectory of its
   own; a weight head (an MLP on the encoder's detached hidden state at the decision tick) gives
@@ -293,8 +295,7 @@ class StarNet(nn.Module):
         """Decode K samples for every agent, the hub following each sample's predicted crowd.
 
         The reference: the step functions, differentiable (training). ``fused.FusedRollout``
-        computes the same for inference, and is what evaluation and streaming select (but for
-        the experimental agent_feature "local", which only this decodes).
+        computes the same for inference, and is what evaluation and streaming select.
 
         enc_state: ([A, Hd], [A, Hd]) encoder state at the last observed tick
         q, dp, pos: [A, E], [A, 2], [A, 2] last observed q, displacement and world position

@@ -12,8 +12,10 @@ pytestmark = pytest.mark.slow
 
 def test_a_short_soak_keeps_the_daemon_alive_and_accounts_for_every_message():
     # at least 25 good frames whatever the machine's speed (an AMX machine sent the 20,000
-    # hostile messages within 7), the last of them after the hostile messages
-    r = run_soak(SoakConfig(messages=20_000, seed=0, min_good_frames=25), progress=lambda m: None)
+    # hostile messages within 7), the last of them after the hostile messages; half of them
+    # the warm-up (the RSS check below)
+    cfg = SoakConfig(messages=20_000, seed=0, min_good_frames=25, warmup_fraction=0.5)
+    r = run_soak(cfg, progress=lambda m: None)
     shown = ("died", "daemon_exceptions", "rejected", "good_ticks_missed")
     diagnosis = {k: r.get(k) for k in shown}
 
@@ -34,6 +36,8 @@ def test_a_short_soak_keeps_the_daemon_alive_and_accounts_for_every_message():
     assert r["good_ticks_expected"] >= 10, r
     assert missed <= max(1, r["good_ticks_expected"] // 100), diagnosis
 
-    # Generous: the scene table's steady state is reached in the warm-up; what a run this
-    # short adds is allocator noise (a few MB here), not a leak.
+    # Generous: the daemon's steady state (about 420 MB, BENCHMARKS.md "Soak") is reached in
+    # the warm-up of 10,000 messages; what the rest adds is allocator noise, not a leak.
+    # Measured with both cores loaded: 6 and 18 MB. (The default warm-up, a tenth here, ended
+    # some 50 MB short of the steady state: 35-53 MB of "growth", which once failed this.)
     assert r["rss_growth_mb"] is not None and r["rss_growth_mb"] <= 50.0, r
