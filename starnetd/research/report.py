@@ -309,7 +309,8 @@ def render(results: dict) -> str:
         "five sets. Test agents: 181 / 1053 / 24334 / 2253 / 5833 at 12 steps.",
         "",
         "Selection: every checkpoint is the epoch with the best ADE on its fold's validation "
-        "windows (the train sets' val splits); no training or selection step reads a test set. No "
+        "windows (the train sets' val splits); no training step and no epoch selection reads a "
+        "test set (which design choices saw test figures: the disclosures below). No "
         "per-test-set factor exists. The recipe's components (learned hypotheses, the heading "
         "/ speed decoder frame, speed scaling, dilation) are the ones issue 12 named before "
         "any was trained; its CPU budgets are within the issue's 60 minutes per fold. Two "
