@@ -23,9 +23,10 @@ State, so that a tick costs one batched encoder call and one batched decoder rol
 * host_frame "agent": each row also keeps its host origin, the track's position at the row's
   first tick. agent_feature models also keep max_i W1' p_i of the last obs_len ticks (for
   bridging) and compute each track's feature once per tick, shared by its rows; "local" keeps
-  who was observed at each of those ticks instead (a bridged track's neighbours) and computes
-  two features per track (its rows of streams begun before now; the row starting now, which
-  reads no displacement).
+  who was observed at each of those ticks instead (a bridged track's neighbours: there, a
+  neighbour bridged itself moves by its interpolated step, as it is "observed" there) and
+  computes two features per track (its rows of streams begun before now; the row starting
+  now, which reads no displacement).
 
 Noise is keyed by (seed, track id, tick) (noise.py), so it does not depend on track order, on
 the other tracks, or (beyond a float32 rounding: noise.py) on whether the tick was computed
@@ -389,9 +390,12 @@ class SceneEngine:
         pos_np = np.array([observed[i] for i in ids], dtype=np.float32).reshape(-1, 2)  # [N, 2]
         pos = torch.from_numpy(pos_np)
         tracks = [self._resolve(tid, T, p) for tid, p in zip(ids, pos_np, strict=True)]
-        for i, track in enumerate(tracks):
-            if T - track.last_tick > 1:
-                self._catch_up(track, pos[i], T)
+        bridged = [(track, pos[i]) for i, track in enumerate(tracks) if T - track.last_tick > 1]
+        # agent_feature "local": every bridged track's feature at each missed tick, one
+        # neighbour search per tick for all of them
+        features = self._bridged_local_features(bridged, T) if self._local else None
+        for k, (track, p_new) in enumerate(bridged):
+            self._catch_up(track, p_new, T, None if features is None else features[k])
 
         # A new hub stream starts in the slot of the one retired after the previous tick.
         j_new = T % L
@@ -583,16 +587,52 @@ class SceneEngine:
             self._free_slots.append(self.tracks.pop(tid).slot)
         self.counters["tracks_timed_out"] += len(gone)
 
-    def _catch_up(self, track: _Track, p_new: torch.Tensor, T: int) -> None:
-        """Advance a bridged track's rows through its missed ticks (interpolated positions)."""
-        model, L = self.model, self.cfg.obs_len
+    @staticmethod
+    def _bridge(track: _Track, p_new: torch.Tensor, T: int) -> list[torch.Tensor]:
+        """A bridged track's positions [2] at its last tick and at each tick it missed before
+        T, interpolated towards p_new at T."""
         p_old = torch.from_numpy(track.last_pos)
         t0, span = track.last_tick, T - track.last_tick
+        return [p_old] + [p_old + (p_new - p_old) * ((t - t0) / span) for t in range(t0 + 1, T)]
+
+    def _bridged_local_features(self, bridged: list, T: int) -> list[dict[int, torch.Tensor]]:
+        """agent_feature "local" of each bridged (track, p_new) at each tick t it missed: the
+        people observed at t are its neighbours. One neighbour search per missed tick for all
+        the tracks bridged through it. -> per track {t: [L, F]}."""
+        L = self.cfg.obs_len
+        paths = [self._bridge(track, p_new, T) for track, p_new in bridged]
+        out: list[dict[int, torch.Tensor]] = [{} for _ in bridged]
+        first = min((track.last_tick for track, _ in bridged), default=T)
+        for t in range(first + 1, T):
+            through = [k for k, (track, _) in enumerate(bridged) if track.last_tick < t]
+            rows = []
+            for k in through:
+                path, t0 = paths[k], bridged[k][0].last_tick
+                rows.append(torch.cat([path[t - t0], path[t - t0] - path[t - t0 - 1]]))
+            starts = torch.tensor([t - ((t - j) % L) for j in range(L)])  # start per slot
+            members = self._observed_hist[t % L]
+            feature = self._local_rows(members, torch.stack(rows), starts < t, None)
+            for k, rows_k in zip(through, feature.view(len(through), L, -1), strict=True):
+                out[k][t] = rows_k  # [L, F]
+        return out
+
+    def _catch_up(
+        self,
+        track: _Track,
+        p_new: torch.Tensor,
+        T: int,
+        local_features: dict[int, torch.Tensor] | None = None,
+    ) -> None:
+        """Advance a bridged track's rows through its missed ticks (interpolated positions).
+        local_features: agent_feature "local"'s at each tick missed (_bridged_local_features)."""
+        model, L = self.model, self.cfg.obs_len
+        t0, span = track.last_tick, T - track.last_tick
+        path = self._bridge(track, p_new, T)
         h, c = self._enc_h[track.slot], self._enc_c[track.slot]  # [L, Hd]
         o = self._enc_o[track.slot] if self._agent_frame else None  # [L, 2]
-        prev = p_old
+        prev = path[0]
         for t in range(t0 + 1, T):
-            p = p_old + (p_new - p_old) * ((t - t0) / span)
+            p = path[t - t0]
             h[t % L] = 0
             c[t % L] = 0
             starts = torch.tensor([t - ((t - j) % L) for j in range(L)])  # start per slot
@@ -604,8 +644,8 @@ class SceneEngine:
                 origin = self._origin_at(starts)
             feature = None
             if self._local:  # its neighbours: who was observed at t
-                bridged = torch.cat([p, p - prev]).unsqueeze(0)  # [1, 4]
-                feature = self._local_rows(self._observed_hist[t % L], bridged, starts < t, None)
+                assert local_features is not None, "a local model's bridged features come first"
+                feature = local_features[t]
             elif model.per_agent:
                 # the bridged track counts in its own crowd, as an observed one does: alone at
                 # t (or beyond everyone) it reads 0, the lone-agent feature

@@ -289,7 +289,8 @@ class NativeEncoder:
         self.host_embed_t = _transposed(model.host_embed)  # [2, E]
         self.encoder = _InferenceCell(model.encoder)  # [E + 2 + Hd, 4Hd]
         # per agent: W1' and Wm (None / empty: the default interaction, q = r * W5 u)
-        self.agent_embed_t = _transposed(model.agent_embed) if model.per_agent else None  # [2, F]
+        # [2, F] (bump's W1'), [4, F] (local's phi)
+        self.agent_embed_t = _transposed(model.agent_embed) if model.per_agent else None
         none = torch.empty(0)
         self.agent_out_t = _transposed(model.agent_out) if model.per_agent else none  # [F, E]
         self.bump = model.cfg.hub_input == "bump"
@@ -337,8 +338,9 @@ class NativeEncoder:
         Hd] twice, updated in place; enc_o [cap, L, 2] the host origins with host_frame
         "agent"), last_pos [N, 2], stream j_new starting now, started [L] bool (streams begun
         before now), hub ([L, Hh] twice) and origin [L, 2] updated in place, r_out [L, W] and
-        agent_crowd [F] written; rows [D] the (track, stream) rows a * L + l wanted back. ->
-        q [D, E], dp [D, 2], h, c [D, Hd], o [D, 2] of those rows."""
+        agent_crowd [F] written (bump's; [0] with the local feature); rows [D] the (track,
+        stream) rows a * L + l wanted back. -> q [D, E], dp [D, 2], h, c [D, Hd], o [D, 2] of
+        those rows."""
         return tuple(
             self.kernels.encode_tick(
                 pos,

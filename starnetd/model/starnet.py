@@ -597,8 +597,9 @@ def neighbour_pairs(
     the 3 x 3 cells around its own (anyone within R is in one of them).
 
     query [B, Q, 2] in groups query_group [Q], points [B, M, 2] in point_group [M], both of
-    ``groups``; point_valid [M] bool or None (all); query q is point query_self[q] (skipped),
-    or None -> (query rows [P] into B * Q, point rows [P] into B * M), grouped by query row.
+    ``groups``; point_valid [M] bool or None (all); query q is point query_self[q] (skipped;
+    -1: no point), or None -> (query rows [P] into B * Q, point rows [P] into B * M), grouped
+    by query row.
     """
     samples, queries, count = query.shape[0], query.shape[1], points.shape[1]
     empty = torch.zeros(0, dtype=torch.long)
@@ -637,8 +638,8 @@ def neighbour_pairs(
         d = points.reshape(-1, 2)[point_row] - query.reshape(-1, 2)[query_row]
         keep = d.square().sum(1) < radius * radius
         if query_self is not None:
-            own = (query_row // queries) * count + query_self[query_row % queries]
-            keep &= point_row != own
+            own_point = query_self[query_row % queries]  # [C]
+            keep &= (point_row != (query_row // queries) * count + own_point) | (own_point < 0)
         return query_row[keep], point_row[keep]
 
 

@@ -458,29 +458,38 @@ def test_a_bridged_gap_reads_as_the_interpolated_positions_for_a_per_agent_model
 
 
 def test_a_bridged_track_reads_the_neighbours_observed_at_the_missed_ticks():
-    """agent_feature "local": a track bridged through two ticks reads the people observed at
-    those ticks (their positions and displacements), as if it had been seen there. Walker 1
-    walks a straight line (its interpolated positions are its true ones) 1 m from walker 2,
-    who wiggles. Walker 1's encoder state after the gap is the one of the run where it was
-    seen, and differs from a run where walker 2 was gone during the gap too. (Its encoder
-    state, not its predictions: those read walker 2's predicted path, and walker 2's own state
-    saw walker 1 in one run and not in the other.)"""
+    """agent_feature "local": a track bridged through missed ticks reads the people observed
+    at those ticks (their positions and displacements), as if it had been seen there. Walkers
+    1 and 3 walk straight lines (their interpolated positions are their true ones), each 1 m
+    from a wiggling walker (2, 4); 1 and 3 are 10 m apart. Bridged together (1 unseen at
+    ticks 4 and 5, 3 at tick 5 only: one neighbour search per missed tick serves both), each
+    one's encoder state after the gap is that of the run where it was seen, and differs from a
+    run where its neighbour was gone during the gap too. (Encoder states, not predictions:
+    those read the neighbours' predicted paths, and a neighbour's own state saw the walker in
+    one run and not in the other.)"""
     model = _variant(9, host_frame="agent", hub_input="bump", agent_feature="local")
     with torch.no_grad():
         model.crowd_embed.weight.zero_()  # the hub blind: only the local feature sees anyone
     cfg = EngineConfig(samples=3, max_gap_ticks=2, decoder_gemm=FLOAT32)
-    frames = [
-        (0.4 * k, [(1, 0.3 * k, 0.5), (2, 0.3 * k + 0.2 * math.sin(k), 1.5)]) for k in range(8)
-    ]
 
-    def state_of_walker_1(gone: dict) -> torch.Tensor:
+    def frame(k: int) -> list:
+        wiggle = 0.2 * math.sin(k)
+        return [
+            (1, 0.3 * k, 0.5),
+            (2, 0.3 * k + wiggle, 1.5),
+            (3, 0.3 * k, 10.5),
+            (4, 0.3 * k - wiggle, 11.5),
+        ]
+
+    def states(gone: dict) -> dict:
         engine = SceneEngine(model, cfg)
-        for k, (t, dets) in enumerate(frames):
-            engine.push(t, [d for d in dets if d[0] not in gone.get(k, ())])
-        return engine._enc_h[engine.tracks[1].slot].clone()  # [L, Hd]
+        for k in range(8):
+            engine.push(0.4 * k, [d for d in frame(k) if d[0] not in gone.get(k, ())])
+        return {tid: engine._enc_h[engine.tracks[tid].slot].clone() for tid in (1, 3)}
 
-    seen = state_of_walker_1({})
-    bridged = state_of_walker_1({4: {1}, 5: {1}})
-    alone = state_of_walker_1({4: {1, 2}, 5: {1, 2}})
-    assert (bridged - seen).abs().max() < 1e-5
-    assert (bridged - alone).abs().max() > 1e-4
+    seen = states({})
+    bridged = states({4: {1}, 5: {1, 3}})
+    alone = states({4: {1, 2}, 5: {1, 2, 3, 4}})
+    for tid in (1, 3):
+        assert (bridged[tid] - seen[tid]).abs().max() < 1e-5, tid
+        assert (bridged[tid] - alone[tid]).abs().max() > 1e-4, tid

@@ -168,10 +168,13 @@ def test_fused_matches_the_reference_for_the_transfer_variants(
     fused, reference = _both(model, b, kernels=kernels)
     assert fused.shape[2] > 1  # a crowd, not a lone agent, in the one window too
     torch.testing.assert_close(fused, reference, atol=1e-5, rtol=0)
-    if model.per_agent:  # the feature is not 0 here (people within the local feature's R)
+    if model.per_agent:  # the decoder's feature is not 0 here (people within local's R)
+        z = decoder_latent(model, 0, b.agent_key, b.agent_tick, 6)
         with torch.no_grad():
+            encoded = model.encode(b)  # the encoder's features read, then the decoder's off
             model.agent_out.weight.zero_()
-        assert (_both(model, b, kernels=kernels)[1] - reference).abs().max() > 1e-3
+            silent = encoded.decode(select_rollout(model, fused=False), z, 12)
+        assert (silent - reference).abs().max() > 1e-3
 
 
 def test_interaction_dropout_is_refused_by_the_fused_rollout(zara1_test):

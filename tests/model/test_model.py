@@ -520,10 +520,10 @@ def test_neighbour_pairs_are_every_close_pair_of_one_sample_and_crowd():
     valid[:3] = True
     picked = torch.tensor([0, 1, 2, 5, 17, 33, 39])  # queries: these points and two strangers
     query = torch.cat([points[:, picked], torch.rand(samples, 2, 2, generator=gen) * 8], 1)
-    query_group = torch.cat([point_group[picked], torch.tensor([1, 3])])
+    query_group = torch.cat([point_group[picked], torch.tensor([0, 3])])  # 0: point 0's crowd
     query_self = torch.cat([picked, torch.tensor([-1, -1])])  # strangers are no point
     rows, cols = neighbour_pairs(
-        query, query_group, points, point_group, groups, radius, valid, query_self.clamp(min=0)
+        query, query_group, points, point_group, groups, radius, valid, query_self
     )
     want = set()
     for b in range(samples):

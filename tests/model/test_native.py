@@ -367,7 +367,10 @@ def test_the_engine_tick_is_the_same_on_either_path(native_kernels, kw):
     with torch.no_grad():
         # positions here reach 60 m: at init's scale the gates saturate (the sigmoids then
         # run through float32 denormals, 100x slower) and the bumps read 0
-        for embed in (model.host_embed, model.crowd_embed, getattr(model, "agent_embed", None)):
+        # (not the local feature's phi: it reads offsets / R and displacements, bounded)
+        local = model.cfg.agent_feature == "local"
+        agent_embed = None if local else getattr(model, "agent_embed", None)
+        for embed in (model.host_embed, model.crowd_embed, agent_embed):
             if embed is not None:
                 embed.weight.mul_(0.05)
         if model.per_agent:  # Wm starts at 0: give the feature a say

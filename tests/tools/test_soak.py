@@ -39,5 +39,7 @@ def test_a_short_soak_keeps_the_daemon_alive_and_accounts_for_every_message():
     # Generous: the daemon's steady state (about 420 MB, BENCHMARKS.md "Soak") is reached in
     # the warm-up of 10,000 messages; what the rest adds is allocator noise, not a leak.
     # Measured with both cores loaded: 6 and 18 MB. (The default warm-up, a tenth here, ended
-    # some 50 MB short of the steady state: 35-53 MB of "growth", which once failed this.)
+    # some 50 MB short of the steady state: 35-53 MB of "growth", which once failed this.) A
+    # smoke check over 10,000 messages: the leak check is the soak of BENCHMARKS.md (1,000,000
+    # messages, growth <= 20 MB).
     assert r["rss_growth_mb"] is not None and r["rss_growth_mb"] <= 50.0, r

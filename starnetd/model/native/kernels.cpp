@@ -656,16 +656,16 @@ void agent_feature(const torch::Tensor& p, const torch::Tensor& agent_embed_t,
 // their displacements (all 0: a row at its stream's first tick); wt = W^T [4, F], b [F].
 // -> out [M, F] (row stride os).
 //
-// Linear in M: members go into buckets by their cell of side R (a hash of the cell: a table
-// of about 2 M buckets whatever the crowd's extent), and an agent reads the buckets of the
+// Linear in M: members go into buckets by their cell of side R (a hash of the cell: 2 M
+// buckets, at least 16, whatever the crowd's extent), and an agent reads the buckets of the
 // 3 x 3 cells around its own (anyone within R is in one of them; a bucket two cells share is
-// read twice, which a max does not see). W [d / R, dv] = e_i - e_a with e = W [(p - c) / R, v]
-// per member, c the crowd's first position (rounding relative to the crowd, not to the world's
-// origin), so a pair costs F adds, not 4 F multiply-adds.
+// read twice, which a max does not see). The displacement term W_v dv = e_i - e_a with e = W_v v
+// per member (displacements are small: no cancellation), the position term per pair from d
+// itself (a per-member W_p p would cancel to float32's rounding of the scene's extent).
 struct LocalScratch {
   std::vector<float> e, g;
   std::vector<int64_t> cell;
-  std::vector<int32_t> start, order;
+  std::vector<int32_t> start, fill, order;
 };
 
 inline uint32_t cell_bucket(int64_t ix, int64_t iy, uint32_t mask) {
@@ -675,22 +675,19 @@ inline uint32_t cell_bucket(int64_t ix, int64_t iy, uint32_t mask) {
 }
 
 void local_crowd(const float* __restrict pos, const float* __restrict vel, int64_t m,
-                 const float* __restrict wt,
-                 const float* __restrict b, int64_t width, float radius, float* out, int64_t os,
-                 LocalScratch& scratch) {
+                 const float* __restrict wt, const float* __restrict b, int64_t width,
+                 float radius, float* out, int64_t os, LocalScratch& scratch) {
   for (int64_t a = 0; a < m; ++a) std::fill(out + a * os, out + a * os + width, 0.0f);
   if (m < 2) return;
   const float inv_r = 1.0f / radius, r2 = radius * radius;
-  const float cx = pos[0], cy = pos[1];
   const float *w0 = wt, *w1 = wt + width, *w2 = wt + 2 * width, *w3 = wt + 3 * width;
   scratch.e.resize(m * width);
   scratch.g.resize(width);
   float* e = scratch.e.data();
   for (int64_t i = 0; i < m; ++i) {
-    const float x = (pos[2 * i] - cx) * inv_r, y = (pos[2 * i + 1] - cy) * inv_r;
     const float vx = vel[2 * i], vy = vel[2 * i + 1];
     float* ei = e + i * width;
-    for (int64_t k = 0; k < width; ++k) ei[k] = x * w0[k] + y * w1[k] + vx * w2[k] + vy * w3[k];
+    for (int64_t k = 0; k < width; ++k) ei[k] = vx * w2[k] + vy * w3[k];
   }
   uint32_t buckets = 16;
   while (buckets < 2 * m) buckets *= 2;
@@ -706,22 +703,16 @@ void local_crowd(const float* __restrict pos, const float* __restrict vel, int64
     ++start[cell_bucket(cell[2 * i], cell[2 * i + 1], mask) + 1];
   }
   for (uint32_t k = 0; k < buckets; ++k) start[k + 1] += start[k];
-  {
-    std::vector<int32_t> fill(start, start + buckets);
-    for (int64_t i = 0; i < m; ++i)
-      scratch.order[fill[cell_bucket(cell[2 * i], cell[2 * i + 1], mask)]++] =
-          static_cast<int32_t>(i);
-  }
+  scratch.fill.assign(start, start + buckets);
+  for (int64_t i = 0; i < m; ++i)
+    scratch.order[scratch.fill[cell_bucket(cell[2 * i], cell[2 * i + 1], mask)]++] =
+        static_cast<int32_t>(i);
   const int32_t* order = scratch.order.data();
   float* g = scratch.g.data();
   for (int64_t a = 0; a < m; ++a) {
     const float px = pos[2 * a], py = pos[2 * a + 1];
-    {  // g = b - e_a, with the agent's own displacement
-      const float x = (px - cx) * inv_r, y = (py - cy) * inv_r;
-      const float vx = vel[2 * a], vy = vel[2 * a + 1];
-      for (int64_t k = 0; k < width; ++k)
-        g[k] = b[k] - (x * w0[k] + y * w1[k] + vx * w2[k] + vy * w3[k]);
-    }
+    const float vx = vel[2 * a], vy = vel[2 * a + 1];
+    for (int64_t k = 0; k < width; ++k) g[k] = b[k] - (vx * w2[k] + vy * w3[k]);
     float* __restrict f = out + a * os;
     for (int64_t dx = -1; dx <= 1; ++dx)
       for (int64_t dy = -1; dy <= 1; ++dy) {
@@ -733,9 +724,10 @@ void local_crowd(const float* __restrict pos, const float* __restrict vel, int64
           if (i == a || !(d2 < r2)) continue;
           float fade = 1.0f - d2 / r2;
           fade *= fade;
+          const float x = ddx * inv_r, y = ddy * inv_r;
           const float* __restrict ei = e + i * width;
           for (int64_t k = 0; k < width; ++k)
-            f[k] = std::max(f[k], std::max(0.0f, ei[k] + g[k]) * fade);
+            f[k] = std::max(f[k], std::max(0.0f, x * w0[k] + y * w1[k] + ei[k] + g[k]) * fade);
         }
       }
   }
@@ -748,10 +740,13 @@ void local_crowd(const float* __restrict pos, const float* __restrict vel, int64
 void local_feature_step(const torch::Tensor& p, const torch::Tensor& world_step,
                         const torch::Tensor& agent_group, const torch::Tensor& local_w,
                         const torch::Tensor& local_b, double radius, const torch::Tensor& r_msg,
-                        const torch::Tensor& row_stream, torch::Tensor out) {
+                        const torch::Tensor& row_stream, torch::Tensor out,
+                        LocalScratch& scratch) {
   const int64_t agents = agent_group.size(0), rows = p.size(0), width = local_w.size(1);
   TORCH_CHECK(local_w.is_contiguous() && local_w.size(0) == 4 && local_b.is_contiguous() &&
-                  local_b.numel() == width && r_msg.is_contiguous() && r_msg.size(1) == width &&
+                  local_b.numel() == width && local_b.scalar_type() == torch::kFloat32 &&
+                  local_w.scalar_type() == torch::kFloat32 && r_msg.is_contiguous() &&
+                  r_msg.size(1) == width &&
                   out.size(0) == rows && out.size(1) == width && agents > 0 &&
                   rows % agents == 0 && world_step.is_contiguous() && p.is_contiguous() &&
                   world_step.size(0) == rows,
@@ -764,7 +759,6 @@ void local_feature_step(const torch::Tensor& p, const torch::Tensor& world_step,
   const float* rm = r_msg.data_ptr<float>();
   float* op = out.data_ptr<float>();
   const int64_t os = out.stride(0);
-  LocalScratch scratch;
   for (int64_t s = 0; s < rows / agents; ++s) {
     for (int64_t a0 = 0; a0 < agents;) {
       int64_t a1 = a0 + 1;
@@ -911,6 +905,7 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
   torch::Tensor p = p0;
   // agent_feature "local": each step's displacements in the world, its members' and agents'
   const torch::Tensor world_step = at::empty({local ? rows : 0, 2}, p0.options());
+  LocalScratch local_scratch;  // its buffers, reused by every step
   for (int64_t j = 0; j < steps; ++j) {
     const bool last = j + 1 == steps;
     if (j > 0) {
@@ -958,7 +953,7 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
     gemm(r_msg, msg_b, hub_h, msg_w);
     if (local) {
       local_feature_step(p, world_step, agent_group, agent_embed_t, local_b, radius, r_msg,
-                         row_stream, feature_out);
+                         row_stream, feature_out, local_scratch);
     } else if (per_agent) {
       agent_feature(p, agent_embed_t, crowd_max, crowd_origin.size(1), agent_group, r_msg,
                     row_stream, feature_out, gated, bump_limit);
