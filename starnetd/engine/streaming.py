@@ -51,7 +51,7 @@ from starnetd.engine.cpu import resolve_gemm_dtype
 from starnetd.engine.noise import decoder_latent, track_key
 from starnetd.model import native
 from starnetd.model.fused import native_encoder, select_rollout
-from starnetd.model.starnet import CrowdLayout, StarNet, max_by_group
+from starnetd.model.starnet import CrowdLayout, StarNet, and_still, max_by_group
 
 log = logging.getLogger(__name__)
 
@@ -118,11 +118,6 @@ class _Track:
     first_tick: int  # first tick of the current run of observations
     last_tick: int  # last tick it was observed (or bridged)
     last_pos: np.ndarray  # [2] float32 position at last_tick
-
-
-def _and_still(x: torch.Tensor) -> torch.Tensor:
-    """[n, 4] (position, displacement) -> [2, n, 4]: x, then x with its displacements 0."""
-    return torch.stack([x, torch.cat([x[:, :2], torch.zeros_like(x[:, 2:])], 1)])
 
 
 @functools.lru_cache(maxsize=256)
@@ -390,12 +385,17 @@ class SceneEngine:
         pos_np = np.array([observed[i] for i in ids], dtype=np.float32).reshape(-1, 2)  # [N, 2]
         pos = torch.from_numpy(pos_np)
         tracks = [self._resolve(tid, T, p) for tid, p in zip(ids, pos_np, strict=True)]
-        bridged = [(track, pos[i]) for i, track in enumerate(tracks) if T - track.last_tick > 1]
+        # each bridged track and its positions from its last tick through the ones it missed
+        bridged = [
+            (track, self._bridge(track, pos[i], T))
+            for i, track in enumerate(tracks)
+            if T - track.last_tick > 1
+        ]
         # agent_feature "local": every bridged track's feature at each missed tick, one
         # neighbour search per tick for all of them
         features = self._bridged_local_features(bridged, T) if self._local else None
-        for k, (track, p_new) in enumerate(bridged):
-            self._catch_up(track, p_new, T, None if features is None else features[k])
+        for k, (track, path) in enumerate(bridged):
+            self._catch_up(track, path, T, None if features is None else features[k])
 
         # A new hub stream starts in the slot of the one retired after the previous tick.
         j_new = T % L
@@ -404,6 +404,8 @@ class SceneEngine:
         last_pos = torch.from_numpy(
             np.array([t.last_pos for t in tracks], dtype=np.float32).reshape(-1, 2)
         )  # [N, 2]
+        if self._local:  # who is observed now, and how each moved into now: [N, 4]
+            self._observed_hist[T % L] = torch.cat([pos, pos - last_pos], 1)
         started = torch.from_numpy(self._stream_start < T)  # [L]
         # A track with L <= obs_len ticks of history is decoded from the row of the stream
         # that started L - 1 ticks ago; only those rows come back from the step.
@@ -477,8 +479,6 @@ class SceneEngine:
         """The hub's and the encoder's step of tick T as one native call (``encoder``, the
         model's NativeEncoder): the same as ``_step_functions``, on the same buffers."""
         L = self.cfg.obs_len
-        if self._local:
-            self._observed_hist[T % L] = torch.cat([pos, pos - last_pos], 1)
         return encoder.tick(
             pos,
             slots,
@@ -509,9 +509,9 @@ class SceneEngine:
         pooled = model.centre_pooled(crowd, torch.zeros(L, dtype=torch.long), self._origin)
         r, (self._hub_h, self._hub_c) = model.hub_step(pooled, (self._hub_h, self._hub_c))
         self._r_hist[T % L] = r  # [L, E]
-        if self._local:
-            self._observed_hist[T % L] = torch.cat([pos, pos - last_pos], 1)  # [N, 4]
-        elif model.per_agent:  # max_i W1' p_i, -inf at a tick where nobody was observed
+        if (
+            model.per_agent and not self._local
+        ):  # max_i W1' p_i, -inf at a tick where nobody was observed
             agent_crowd = max_by_group(model.agent_embed(pos), CrowdLayout.single(n))  # [1, F]
             self._agent_crowd[T % L] = agent_crowd[0]
         if n == 0:
@@ -560,7 +560,7 @@ class SceneEngine:
         n, L = agents.shape[0], self.cfg.obs_len
         layout, in_the_scene = _one_crowd(members.shape[0], n)  # in_the_scene [N]: crowd 0
         feature = self.model.local_feature(
-            _and_still(members), layout, None, in_the_scene, own, _and_still(agents)
+            and_still(members), layout, None, in_the_scene, own, and_still(agents)
         )  # [2, N, F]: as observed, and for the row starting now
         return torch.where(
             started.view(1, L, 1), feature[0].unsqueeze(1), feature[1].unsqueeze(1)
@@ -596,22 +596,21 @@ class SceneEngine:
         return [p_old] + [p_old + (p_new - p_old) * ((t - t0) / span) for t in range(t0 + 1, T)]
 
     def _bridged_local_features(self, bridged: list, T: int) -> list[dict[int, torch.Tensor]]:
-        """agent_feature "local" of each bridged (track, p_new) at each tick t it missed: the
-        people observed at t are its neighbours. One neighbour search per missed tick for all
-        the tracks bridged through it. -> per track {t: [L, F]}."""
+        """agent_feature "local" of each bridged (track, path: ``_bridge``) at each tick t it
+        missed: the people observed at t are its neighbours. One neighbour search per missed
+        tick for all the tracks bridged through it. -> per track {t: [L, F]}."""
         L = self.cfg.obs_len
-        paths = [self._bridge(track, p_new, T) for track, p_new in bridged]
         out: list[dict[int, torch.Tensor]] = [{} for _ in bridged]
         first = min((track.last_tick for track, _ in bridged), default=T)
         for t in range(first + 1, T):
             through = [k for k, (track, _) in enumerate(bridged) if track.last_tick < t]
             rows = []
             for k in through:
-                path, t0 = paths[k], bridged[k][0].last_tick
+                path, t0 = bridged[k][1], bridged[k][0].last_tick
                 rows.append(torch.cat([path[t - t0], path[t - t0] - path[t - t0 - 1]]))
-            starts = torch.tensor([t - ((t - j) % L) for j in range(L)])  # start per slot
             members = self._observed_hist[t % L]
-            feature = self._local_rows(members, torch.stack(rows), starts < t, None)
+            started = self._stream_starts(t) < t
+            feature = self._local_rows(members, torch.stack(rows), started, None)
             for k, rows_k in zip(through, feature.view(len(through), L, -1), strict=True):
                 out[k][t] = rows_k  # [L, F]
         return out
@@ -619,15 +618,15 @@ class SceneEngine:
     def _catch_up(
         self,
         track: _Track,
-        p_new: torch.Tensor,
+        path: list[torch.Tensor],
         T: int,
         local_features: dict[int, torch.Tensor] | None = None,
     ) -> None:
-        """Advance a bridged track's rows through its missed ticks (interpolated positions).
-        local_features: agent_feature "local"'s at each tick missed (_bridged_local_features)."""
+        """Advance a bridged track's rows through its missed ticks, at the positions of its
+        path (``_bridge``). local_features: agent_feature "local"'s at each tick missed
+        (``_bridged_local_features``)."""
         model, L = self.model, self.cfg.obs_len
         t0, span = track.last_tick, T - track.last_tick
-        path = self._bridge(track, p_new, T)
         h, c = self._enc_h[track.slot], self._enc_c[track.slot]  # [L, Hd]
         o = self._enc_o[track.slot] if self._agent_frame else None  # [L, 2]
         prev = path[0]
@@ -635,7 +634,7 @@ class SceneEngine:
             p = path[t - t0]
             h[t % L] = 0
             c[t % L] = 0
-            starts = torch.tensor([t - ((t - j) % L) for j in range(L)])  # start per slot
+            starts = self._stream_starts(t)
             dp = torch.where((starts < t).unsqueeze(1), (p - prev).unsqueeze(0), torch.zeros(1, 2))
             if o is not None:
                 o[t % L] = p  # the row starting at t
@@ -662,6 +661,11 @@ class SceneEngine:
         track.last_pos = prev.numpy().copy()
         track.last_tick = T - 1
         self.counters["ticks_bridged"] += span - 1
+
+    def _stream_starts(self, t: int) -> torch.Tensor:
+        """The tick each stream slot's stream started at, as of tick t: [L]."""
+        L = self.cfg.obs_len
+        return torch.tensor([t - ((t - j) % L) for j in range(L)])
 
     def _origin_at(self, starts: torch.Tensor) -> torch.Tensor:
         """Origins of the streams that started at ``starts`` (all still in the ring)."""

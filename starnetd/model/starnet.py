@@ -442,12 +442,14 @@ class StarNet(nn.Module):
                 # At an agent's first tick nobody's displacement is in its history: the others'
                 # read 0 as its own does (as in the streaming engine, whose row starting now
                 # cannot know how long the history decoded from it will be).
-                # [2, P, 4] and [2, A, 4]: as observed, then with every displacement 0
-                members = torch.stack([torch.cat([obs[t], d], 1) for d in (ped_dp, 0 * ped_dp)])
-                agents = torch.stack([torch.cat([pos, d], 1) for d in (dp, 0 * dp)])
                 both = self.local_feature(
-                    members, ped_layout, observed[t], batch.agent_window, agent_ped, agents
-                )  # [2, A, F]
+                    and_still(torch.cat([obs[t], ped_dp], 1)),
+                    ped_layout,
+                    observed[t],
+                    batch.agent_window,
+                    agent_ped,
+                    and_still(torch.cat([pos, dp], 1)),
+                )  # [2, A, F]: as observed, then with every displacement 0
                 feature = torch.where(started.unsqueeze(1), both[0], both[1])  # [A, F]
             elif self.per_agent:
                 feature = self.agent_feature(agent_context[t], batch.agent_window, pos)  # [A, F]
@@ -533,6 +535,12 @@ def gaussian_fade(d: torch.Tensor) -> torch.Tensor:
     """agent_feature "bump-gated": exp(-mean_e d[e]^2 / 2) per agent, d [..., F] -> [..., 1]
     (the exponent clamped at -40, as bump's, to stay out of float32 denormals)."""
     return torch.exp((-0.5 * (d * d).mean(-1, keepdim=True)).clamp(min=-40.0))
+
+
+def and_still(x: torch.Tensor) -> torch.Tensor:
+    """[n, 4] (position, displacement) -> [2, n, 4]: x, then x with its displacements 0 (the
+    local feature at a row's first tick)."""
+    return torch.stack([x, torch.cat([x[:, :2], torch.zeros_like(x[:, 2:])], 1)])
 
 
 def local_feature(
