@@ -316,6 +316,58 @@ def format_result(r: dict) -> str:
     return "\n".join(lines)
 
 
+@main.command("nested-check")
+@click.option("--fold", type=click.Choice(DATASETS), required=True, help="Leave-one-out fold.")
+@click.option(
+    "--model",
+    "starnet_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="The fold's stage two, whose recipe is retrained; default models/starnet-<fold>.pt.",
+)
+@click.option(
+    "--lstm",
+    "lstm_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Its stage one (frozen host); default models/lstm-<fold>.pt.",
+)
+@click.option(
+    "--out-dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("runs/nested"),
+    show_default=True,
+)
+@click.option("--data-root", default=None, help=DATA_ROOT_HELP)
+@click.option(
+    "--scene",
+    "scenes",
+    multiple=True,
+    help="Train only the runs without these places (a lane); repeatable; default all.",
+)
+@click.option("--threads", default=1, show_default=True, type=click.IntRange(1))
+@click.option("--train-only", is_flag=True, help="Train, and do not score yet.")
+def nested_check(
+    fold, starnet_path, lstm_path, out_dir, data_root, scenes, threads, train_only
+) -> None:
+    """Retrain a fold's stage two without each place in turn and score it there against its
+    stage one (research/nested.py): whether the fold's interaction transfers. Resumable."""
+    from starnetd.research.nested import run_check
+
+    result = run_check(
+        fold,
+        starnet_path or Path(f"models/starnet-{fold}.pt"),
+        lstm_path or Path(f"models/lstm-{fold}.pt"),
+        out_dir,
+        data_root,
+        list(scenes) or None,
+        threads,
+        train_only,
+    )
+    if result is not None:
+        click.echo(json.dumps({k: v for k, v in result.items() if k != "rows"}))
+
+
 @main.command()
 @click.option(
     "--results",

@@ -188,6 +188,9 @@ class TrainConfig:
     # Folders whose train/val splits are used: ("zara1",) is the zara1 leave-one-out fold (that
     # folder holds the other four sets); all five is the deployment model.
     datasets: tuple[str, ...] = ("eth", "hotel", "univ", "zara1", "zara2")
+    # Places (research/data.py SCENES) whose files are left out of the train and val splits:
+    # the nested leave-one-scene-out check trains without one to test on it (research/nested.py)
+    exclude_scenes: tuple[str, ...] = ()
     obs_len: int = 8
     min_obs: int = 2  # shortest history trained on (variable obs length 2..obs_len)
     pred_len: int = 12

@@ -29,6 +29,23 @@ SECONDS_PER_FRAME = DT_S / FRAME_STEP
 
 DATASETS = ("eth", "hotel", "univ", "zara1", "zara2")
 SPLITS = ("train", "val", "test")
+# The four places filmed, by file-name prefix: zara1, zara2 and the training-only zara03 are
+# one street (Zara), univ and uni_examples one campus. A model that never saw a scene is
+# tested on it only by holding out all of that place's files (research/nested.py).
+SCENES = {
+    "eth": ("biwi_eth",),
+    "hotel": ("biwi_hotel",),
+    "univ": ("students001", "students003", "uni_examples"),
+    "zara": ("crowds_zara01", "crowds_zara02", "crowds_zara03"),
+}
+
+
+def scene_of(file_name: str) -> str:
+    """The place an ETH/UCY file was filmed (a key of SCENES)."""
+    for scene, prefixes in SCENES.items():
+        if file_name.startswith(prefixes):
+            return scene
+    raise DataError(f"{file_name!r}: no scene of {', '.join(SCENES)} has this file")
 
 
 class DataError(ValueError):
@@ -153,17 +170,33 @@ def split_files(root: Path, dataset: str, split: str) -> list[Path]:
     return files
 
 
-def load_split(root: Path, datasets: str | list[str], split: str) -> list[Recording]:
-    """Recordings of a split; with several datasets, each distinct file once.
+def load_split(
+    root: Path,
+    datasets: str | list[str],
+    split: str,
+    exclude_scenes: tuple[str, ...] = (),
+    only_scene: str | None = None,
+) -> list[Recording]:
+    """Recordings of a split; with several datasets, each distinct file once; without the files
+    of ``exclude_scenes`` or, with ``only_scene``, only that scene's (SCENES).
 
     ``best.pt`` trains on the train splits of all five sets; the leave-one-out folds repeat files
     (zara1/train and zara2/train both hold crowds_zara03_train), so files are de-duplicated by name.
     """
+    for scene in (*exclude_scenes, *([only_scene] if only_scene else [])):
+        if scene not in SCENES:
+            raise DataError(f"unknown scene {scene!r}; expected one of {', '.join(SCENES)}")
     names = [datasets] if isinstance(datasets, str) else list(datasets)
     seen: dict[str, Path] = {}
     for name in names:
         for f in split_files(root, name, split):
-            seen.setdefault(f.name, f)
+            scene = scene_of(f.name)
+            if scene not in exclude_scenes and only_scene in (None, scene):
+                seen.setdefault(f.name, f)
+    if not seen:
+        raise DataError(
+            f"no {split} files of {names} are left (scenes {exclude_scenes or only_scene})"
+        )
     return [read_recording(seen[k]) for k in sorted(seen)]
 
 

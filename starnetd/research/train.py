@@ -70,7 +70,7 @@ def hypothesis_loss(
 
 
 def _load_windows(root: Path, cfg: TrainConfig, split: str) -> list[data.Recording]:
-    return data.load_split(root, list(cfg.datasets), split)
+    return data.load_split(root, list(cfg.datasets), split, exclude_scenes=cfg.exclude_scenes)
 
 
 def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool = True) -> dict:
