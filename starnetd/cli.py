@@ -317,7 +317,12 @@ def format_result(r: dict) -> str:
 
 
 @main.command("nested-check")
-@click.option("--fold", type=click.Choice(DATASETS), required=True, help="Leave-one-out fold.")
+@click.option(
+    "--fold",
+    type=click.Choice([*DATASETS, "all"]),
+    required=True,
+    help="Leave-one-out fold, or 'all' (best.pt: give --model and --lstm).",
+)
 @click.option(
     "--model",
     "starnet_path",
@@ -347,25 +352,43 @@ def format_result(r: dict) -> str:
 )
 @click.option("--threads", default=1, show_default=True, type=click.IntRange(1))
 @click.option("--train-only", is_flag=True, help="Train, and do not score yet.")
+@click.option(
+    "--ship",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Write the checkpoint the fold ships here: --model if it keeps its interaction, "
+    "else stage two's epoch-0 candidate (its LSTM).",
+)
 def nested_check(
-    fold, starnet_path, lstm_path, out_dir, data_root, scenes, threads, train_only
+    fold, starnet_path, lstm_path, out_dir, data_root, scenes, threads, train_only, ship
 ) -> None:
     """Retrain a fold's stage two without each place in turn and score it there against its
     stage one (research/nested.py): whether the fold's interaction transfers. Resumable."""
-    from starnetd.research.nested import run_check
+    import shutil
 
+    from starnetd.research.nested import epoch_zero, run_check
+
+    if fold == "all" and not (starnet_path and lstm_path):
+        raise click.UsageError("--fold all: give --model and --lstm (best.pt's stage one)")
+    starnet_path = starnet_path or Path(f"models/starnet-{fold}.pt")
+    lstm_path = lstm_path or Path(f"models/lstm-{fold}.pt")
     result = run_check(
         fold,
-        starnet_path or Path(f"models/starnet-{fold}.pt"),
-        lstm_path or Path(f"models/lstm-{fold}.pt"),
+        starnet_path,
+        lstm_path,
         out_dir,
         data_root,
         list(scenes) or None,
         threads,
         train_only,
     )
-    if result is not None:
-        click.echo(json.dumps({k: v for k, v in result.items() if k != "rows"}))
+    if result is None:
+        return
+    if ship and (result["keep_interaction"] or "skipped" in result):
+        shutil.copyfile(starnet_path, ship)
+    elif ship:
+        epoch_zero(starnet_path, lstm_path, ship, out_dir / f"{ship.stem}-epoch0", data_root)
+    click.echo(json.dumps({k: v for k, v in result.items() if k != "rows"}))
 
 
 @main.command()

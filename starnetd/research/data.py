@@ -190,7 +190,8 @@ def load_split(
     seen: dict[str, Path] = {}
     for name in names:
         for f in split_files(root, name, split):
-            scene = scene_of(f.name)
+            # only a filter needs the place: files of another layout load as they are
+            scene = scene_of(f.name) if exclude_scenes or only_scene else None
             if scene not in exclude_scenes and only_scene in (None, scene):
                 seen.setdefault(f.name, f)
     if not seen:

@@ -27,6 +27,12 @@ from starnetd.model.fused import select_rollout
 from starnetd.research import data
 from starnetd.research.batch import SceneBatch, collate, rotation_matrices
 
+# The transfer test (issue 12): every person's track moved away from the recording's mean
+# position by (s - 1) (first position - mean), each one's own motion unchanged (data.dilate).
+DILATIONS = (1.0, 2.0, 4.0, 8.0)
+# "StarNet is no worse than its no-interaction LSTM": within this much, ADE and FDE (m).
+TRANSFER_TOLERANCE_M = 0.005
+
 # (batch, samples, pred_len) -> [K, T, A, 2], or with weights: ([K, T, A, 2], [A, K])
 Predictor = Callable[[SceneBatch, int, int], torch.Tensor | tuple[torch.Tensor, torch.Tensor]]
 

@@ -1,19 +1,20 @@
 """The nested leave-one-scene-out check: does a fold's interaction help on a place it never saw?
 
-A fold's stage two is selected on the val splits of the scenes it trains on, so validation cannot
-say whether what the interaction learned carries over to a new place, which is what the test
-set asks. Here, for each place (data.SCENES) in the fold's training files, the shipped stage two
-is retrained by its own recipe (the checkpoint's train config, the same frozen stage one, the
-same budget) without that place's files, and both it and the stage one alone are scored on the
-held-out place's train and val files, spread apart by s = 1, 2, 4, 8 as in the transfer test
-(data.dilate). The held-out place is unseen by the interaction; the frozen host saw its train
-files, in both columns alike.
+A fold's stage two is selected on the val splits of the places it trains on, so validation
+cannot say whether what the interaction learned carries over to a new place, which is what the
+test set asks. Here, for each place (data.SCENES) in the fold's training files, the fold's
+stage two is retrained by its own recipe (the checkpoint's train config, the same frozen stage
+one, the same budget) without that place's files, and both it and the stage one alone are
+scored on the held-out place's train and val files, spread apart by s = 1, 2, 4, 8 as in the
+transfer test (data.dilate). The held-out place is unseen by the interaction; the frozen host
+saw its train files, in both columns alike.
 
 The rule, fixed before any inner run was trained (issue 12): a fold keeps its interaction
 (ships its validation-selected stage two) only if, on every held-out place and at every s, the
-inner StarNet is no worse than the stage one by more than TOLERANCE in ADE and in FDE, and
-its FDE at s = 1, averaged over the held-out places, is lower. Otherwise the fold ships stage
-two's epoch-0 candidate: its stage one with the interaction untrained (exactly the LSTM).
+inner StarNet is no worse than the stage one by more than TRANSFER_TOLERANCE_M in ADE and in
+FDE, and its FDE at s = 1, averaged over the held-out places, is lower. Otherwise the fold ships
+stage two's epoch-0 candidate (``epoch_zero``): its stage one with the interaction untrained,
+which predicts exactly as the LSTM. A stage two whose best epoch already is 0 needs no check.
 """
 
 from __future__ import annotations
@@ -28,31 +29,41 @@ import numpy as np
 from starnetd.config import ModelConfig, TrainConfig
 from starnetd.model.checkpoint import load_model
 from starnetd.research import data
-from starnetd.research.evaluate import evaluate_windows, model_predictor
+from starnetd.research.evaluate import (
+    DILATIONS,
+    TRANSFER_TOLERANCE_M,
+    evaluate_windows,
+    model_predictor,
+)
 from starnetd.research.train import train
 
 log = logging.getLogger(__name__)
 
-DILATIONS = (1.0, 2.0, 4.0, 8.0)
-TOLERANCE = 0.005  # m: the transfer test's "no worse" (issue 12)
+
+def folders(fold: str) -> list[str]:
+    """The data folders a fold reads: its own, or every set's for "all" (best.pt)."""
+    return list(data.DATASETS) if fold == "all" else [fold]
 
 
 def fold_scenes(root: Path, fold: str) -> list[str]:
     """The places in a fold's training files."""
-    return sorted({data.scene_of(f.name) for f in data.split_files(root, fold, "train")})
+    return sorted(
+        {data.scene_of(f.name) for d in folders(fold) for f in data.split_files(root, d, "train")}
+    )
 
 
-def inner_config(starnet_path: Path, scene: str, init_from: Path, threads: int) -> TrainConfig:
-    """The shipped stage two's own training config, without ``scene``'s files, started from
-    ``init_from`` (the fold's stage one: the checkpoint records where it was when trained)."""
+def stage_two_config(starnet_path: Path, init_from: Path, **changes) -> TrainConfig:
+    """The training config a stage-two checkpoint records, started from ``init_from`` (the
+    fold's stage one: the checkpoint records where that was when it trained), with ``changes``."""
     _, meta = load_model(starnet_path)
     saved = dict(meta["train_config"])
     model = ModelConfig.from_dict(saved.pop("model"))
-    saved["datasets"] = tuple(saved["datasets"])
+    for key in ("datasets", "exclude_scenes"):  # lists in a checkpoint's config
+        saved[key] = tuple(saved.get(key, ()))
     cfg = TrainConfig(**saved, model=model)
     if not cfg.init_from or not cfg.freeze_init:
         raise ValueError(f"{starnet_path} is not a stage two (init_from with freeze_init)")
-    return replace(cfg, exclude_scenes=(scene,), init_from=str(init_from), threads=threads)
+    return replace(cfg, init_from=str(init_from), **changes)
 
 
 def held_out_windows(root: Path, fold: str, scene: str, dilate: float) -> list[data.Window]:
@@ -60,7 +71,7 @@ def held_out_windows(root: Path, fold: str, scene: str, dilate: float) -> list[d
     recordings = [
         data.dilate(r, dilate)
         for split in ("train", "val")
-        for r in data.load_split(root, fold, split, only_scene=scene)
+        for r in data.load_split(root, folders(fold), split, only_scene=scene)
     ]
     return data.windows(recordings, obs_len=8, pred_len=12)
 
@@ -68,27 +79,31 @@ def held_out_windows(root: Path, fold: str, scene: str, dilate: float) -> list[d
 def score(model_path: Path, windows: list[data.Window]) -> dict:
     model, _ = load_model(model_path)
     model.eval()
-    samples = model.cfg.hypotheses or 20
-    m = evaluate_windows(windows, model_predictor(model, seed=0), samples, 12)
+    m = evaluate_windows(windows, model_predictor(model, seed=0), model.cfg.hypotheses or 20, 12)
     return {"ade": m["ade"], "fde": m["fde"], "agents": m["agents"]}
 
 
 def decide(rows: list[dict]) -> dict:
-    """The rule above over rows {scene, s, starnet: {ade, fde}, lstm: {ade, fde}}."""
+    """The rule above, over rows {scene, s, starnet: {ade, fde}, lstm: {ade, fde}}."""
     worse = [
         r
         for r in rows
-        if r["starnet"]["ade"] - r["lstm"]["ade"] > TOLERANCE
-        or r["starnet"]["fde"] - r["lstm"]["fde"] > TOLERANCE
+        if r["starnet"]["ade"] - r["lstm"]["ade"] > TRANSFER_TOLERANCE_M
+        or r["starnet"]["fde"] - r["lstm"]["fde"] > TRANSFER_TOLERANCE_M
     ]
-    at_one = [r for r in rows if r["s"] == 1.0]
-    gain = float(np.mean([r["lstm"]["fde"] - r["starnet"]["fde"] for r in at_one]))
-    keep = not worse and gain > 0
+    at_one = [r["lstm"]["fde"] - r["starnet"]["fde"] for r in rows if r["s"] == 1.0]
+    if not at_one:
+        raise ValueError("no held-out place scored at s = 1")
+    gain = float(np.mean(at_one))
     return {
-        "keep_interaction": keep,
+        "keep_interaction": not worse and gain > 0,
         "mean_fde_gain_s1": gain,
         "worse_than_tolerance": [f"{r['scene']} s={r['s']:g}" for r in worse],
     }
+
+
+def inner_name(fold: str, scene: str) -> str:
+    return f"starnet-{fold}-without-{scene}"
 
 
 def run_check(
@@ -106,44 +121,46 @@ def run_check(
     ``train_only``: stop before scoring (the other lanes' runs may still be training)."""
     root = data.resolve_data_root(data_root)
     every = fold_scenes(root, fold)
-    for scene in scenes or every:
-        if scene not in every:
-            raise ValueError(f"{scene!r} is not in fold {fold}'s training files ({every})")
-        name = f"starnet-{fold}-without-{scene}"
-        cfg = inner_config(starnet_path, scene, lstm_path, threads)
-        log.info("%s: training without %s", fold, scene)
-        train(cfg, root, out_dir / f"{name}.pt", out_dir / name, progress=False)
-    if train_only:
-        return None
-    rows: list[dict] = []
-    for scene in every:
-        inner = out_dir / f"starnet-{fold}-without-{scene}.pt"
-        for s in DILATIONS:
-            windows = held_out_windows(root, fold, scene, s)
-            rows.append(
-                {
-                    "scene": scene,
-                    "s": s,
-                    "starnet": score(inner, windows),
-                    "lstm": score(lstm_path, windows),
-                }
+    out_dir.mkdir(parents=True, exist_ok=True)
+    result: dict = {"fold": fold, "starnet": str(starnet_path), "lstm": str(lstm_path)}
+    if load_model(starnet_path)[1]["epoch"] == 0:
+        result.update(keep_interaction=False, skipped="its best epoch is 0: it is its LSTM")
+    else:
+        for scene in scenes or every:
+            if scene not in every:
+                raise ValueError(f"{scene!r} is not in fold {fold}'s training files ({every})")
+            cfg = stage_two_config(
+                starnet_path, lstm_path, exclude_scenes=(scene,), threads=threads
             )
-            log.info(
-                "%s without %s, s = %g: StarNet %.4f / %.4f, LSTM %.4f / %.4f",
-                fold,
-                scene,
-                s,
-                rows[-1]["starnet"]["ade"],
-                rows[-1]["starnet"]["fde"],
-                rows[-1]["lstm"]["ade"],
-                rows[-1]["lstm"]["fde"],
-            )
-    result = {
-        "fold": fold,
-        "starnet": str(starnet_path),
-        "lstm": str(lstm_path),
-        "rows": rows,
-        **decide(rows),
-    }
+            log.info("%s: training without %s", fold, scene)
+            name = inner_name(fold, scene)
+            train(cfg, root, out_dir / f"{name}.pt", out_dir / name, progress=False)
+        if train_only:
+            return None
+        rows = [
+            {"scene": scene, "s": s, **_scored(root, fold, scene, s, out_dir, lstm_path)}
+            for scene in every
+            for s in DILATIONS
+        ]
+        result.update(rows=rows, **decide(rows))
     (out_dir / f"{fold}.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def _scored(root: Path, fold: str, scene: str, s: float, out_dir: Path, lstm: Path) -> dict:
+    windows = held_out_windows(root, fold, scene, s)
+    star = score(out_dir / f"{inner_name(fold, scene)}.pt", windows)
+    base = score(lstm, windows)
+    log.info(
+        "%s without %s, s = %g: StarNet %.4f / %.4f, LSTM %.4f / %.4f",
+        *(fold, scene, s, star["ade"], star["fde"], base["ade"], base["fde"]),
+    )
+    return {"starnet": star, "lstm": base}
+
+
+def epoch_zero(starnet_path: Path, lstm_path: Path, out: Path, run_dir: Path, data_root=None):
+    """Stage two's epoch-0 candidate under ``starnet_path``'s own config: the stage one with
+    the interaction as initialised (zero: exactly the LSTM's predictions), what a fold whose
+    check rejects its interaction ships. Validated on the fold's val windows like any epoch."""
+    cfg = stage_two_config(starnet_path, lstm_path, max_epochs=0)
+    return train(cfg, data_root, out, run_dir, progress=False)

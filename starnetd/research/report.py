@@ -17,7 +17,7 @@ import numpy as np
 
 from starnetd.research import data
 from starnetd.research.docs import replace_block
-from starnetd.research.evaluate import run_evaluation
+from starnetd.research.evaluate import DILATIONS, TRANSFER_TOLERANCE_M, run_evaluation
 from starnetd.research.train import run_finished
 
 log = logging.getLogger(__name__)
@@ -200,13 +200,6 @@ def _ablation_noises(row: str) -> tuple[str, ...]:
 COVERAGE_SAMPLES = (20, 50, 100, 200)
 
 
-# The transfer test (issue 12): every person's track moved away from the recording's mean
-# position by (s - 1) (first position - mean); each one's own motion unchanged.
-DILATIONS = (1.0, 2.0, 4.0, 8.0)
-# "StarNet is no worse than its no-interaction LSTM": within this much, ADE and FDE (m).
-TRANSFER_TOLERANCE_M = 0.005
-
-
 def _key(cell: dict) -> str:
     key = "|".join(
         f"{k}={cell.get(k, d)}"
@@ -282,7 +275,7 @@ def run_report(
         results_path.parent.mkdir(parents=True, exist_ok=True)
         results_path.write_text(json.dumps(results, indent=1, sort_keys=True))
         log.info("%s: ADE %.3f FDE %.3f (%.0f s)", key, r["ade"], r["fde"], r["seconds"])
-    out_md.write_text(render(results))
+    out_md.write_text(render(results, nested_results()))
     replace_block(readme, "accuracy", readme_summary(results))
     runs = training_runs()
     if runs:
@@ -297,7 +290,8 @@ def _fmt(r: dict | None, metric: str) -> str:
     return "–" if r is None else f"{r[metric]:.2f}"
 
 
-def render(results: dict) -> str:
+def render(results: dict, nested: list[dict] | None = None) -> str:
+    """EVALUATION.md from the eval cells and the nested checks' results (nested_results)."""
     out = [
         "# Evaluation",
         "",
@@ -313,7 +307,7 @@ def render(results: dict) -> str:
         "test set (which design choices saw test figures: the disclosures below). No "
         "per-test-set factor exists. The recipe's components (learned hypotheses, the heading "
         "/ speed decoder frame, speed scaling, dilation) are the ones issue 12 named before "
-        "any was trained; its CPU budgets are within the issue's 60 minutes per fold. Two "
+        "any was trained; its CPU budgets are within the issue's 60 minutes per fold. Three "
         "disclosures. The eth ablation rows' test figures (the Ablation table) "
         "were seen before the shipped recipe was started, and speed scaling, which they favour, "
         "is in it although validation does not separate the two rows. The local neighbour "
@@ -322,7 +316,10 @@ def render(results: dict) -> str:
         "replace bump; its five leave-one-out models were evaluated on the test sets before "
         "it would have shipped, and were not shipped when they came out worse than the "
         "shipped models on eth and zara2 (and below the Transfer table's bar there at s = 1): "
-        "that choice read the test sets, and the shipped models are the ones shipped before.",
+        "that choice read the test sets, and the shipped models are the ones shipped before. "
+        "The nested check (its table) was added after the Transfer table had shown hotel "
+        "failing at s = 2; its rule was committed before any of its runs trained, it reads "
+        "no test file, and what it ships is the Transfer table's StarNet.",
         "",
     ]
     out += targets_table(results)
@@ -379,6 +376,7 @@ def render(results: dict) -> str:
     ]
 
     out += transfer_table(results)
+    out += nested_table(nested or [])
     out += coverage_table(results)
     out += hypotheses_table(results)
     out += bfloat16_table(results)
@@ -508,6 +506,72 @@ def transfer_table(results: dict) -> list[str]:
         "",
     ]
     return out
+
+
+NESTED_RESULTS = Path("results/nested")
+
+
+def nested_results(folder: Path = NESTED_RESULTS) -> list[dict]:
+    """The folds' nested-check results (research/nested.py), in DATASETS order, then "all"."""
+    order = [*data.DATASETS, "all"]
+    found = [json.loads(f.read_text()) for f in folder.glob("*.json")]
+    return sorted(found, key=lambda r: order.index(r["fold"]))
+
+
+def nested_table(checks: list[dict]) -> list[str]:
+    """Each fold's stage two retrained without each place it trains on, against its LSTM there,
+    and what the fold ships by the rule (research/nested.py)."""
+    out = [
+        "## Nested check: the interaction on places it never saw, 12 steps",
+        "",
+        "Validation reads the val splits of the places a fold trains on, so it cannot say "
+        "whether the interaction carries over to a new place, which is what a test set asks. "
+        "`starnetd nested-check` (research/nested.py) retrains a fold's stage two by its own "
+        "recipe and budget without one place's files at a time (eth, hotel, univ, Zara: "
+        "zara1, zara2 and zara03 are one street), and scores it and the fold's LSTM on that "
+        "place's train and val files, spread apart as in the Transfer table. The interaction "
+        "never saw the place; the frozen host saw its train files, in both columns alike. The "
+        "rule, fixed before any inner run trained: a fold keeps its interaction only if at "
+        f"every place and every s it is no worse than the LSTM by more than "
+        f"{TRANSFER_TOLERANCE_M} m (ADE and FDE) and lowers the places' mean FDE at s = 1; "
+        "otherwise it ships its stage two's epoch-0 candidate, exactly its LSTM. No test "
+        "file is read. Cells: StarNet − LSTM, ADE / FDE (m).",
+        "",
+        "| fold | held out | agents | LSTM at s = 1 | "
+        + " | ".join(f"s = {s:g}" for s in DILATIONS)
+        + " |",
+        "|---|---|---|---|" + "---|" * len(DILATIONS),
+    ]
+    verdicts = []
+    for check in checks:
+        fold = check["fold"]
+        if "skipped" in check:
+            verdicts.append(f"- {fold}: not checked, {check['skipped']}.")
+            continue
+        for place in sorted({r["scene"] for r in check["rows"]}):
+            rows = {r["s"]: r for r in check["rows"] if r["scene"] == place}
+            base = rows[1.0]["lstm"]
+            deltas = [
+                f"{rows[s]['starnet']['ade'] - rows[s]['lstm']['ade']:+.3f} / "
+                f"{rows[s]['starnet']['fde'] - rows[s]['lstm']['fde']:+.3f}"
+                for s in DILATIONS
+            ]
+            out.append(
+                f"| {fold} | {place} | {base['agents']} | {base['ade']:.3f} / {base['fde']:.3f} | "
+                + " | ".join(deltas)
+                + " |"
+            )
+        worse = ", ".join(check["worse_than_tolerance"]) or "none"
+        verdict = (
+            "keeps its interaction"
+            if check["keep_interaction"]
+            else "**ships its LSTM** (stage two's epoch 0)"
+        )
+        verdicts.append(
+            f"- {fold}: mean FDE gain at s = 1 {check['mean_fde_gain_s1']:+.4f} m; worse than "
+            f"{TRANSFER_TOLERANCE_M} m at: {worse}. It {verdict}."
+        )
+    return [*out, "", *verdicts, ""]
 
 
 def coverage_table(results: dict) -> list[str]:

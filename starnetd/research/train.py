@@ -407,12 +407,16 @@ def _identity(config: dict) -> dict:
     defaults = _config_dict(TrainConfig())
     full = {**defaults, **config}
     full["model"] = {**defaults["model"], **config.get("model", {})}
-    return {k: v for k, v in full.items() if k not in _BUDGET_KEYS}
+    # a list written as a tuple (exclude_scenes before _config_dict listed it) is the same run
+    return {
+        k: list(v) if isinstance(v, tuple) else v for k, v in full.items() if k not in _BUDGET_KEYS
+    }
 
 
 def _config_dict(cfg: TrainConfig) -> dict:
     d = asdict(cfg)
     d["datasets"] = list(cfg.datasets)
+    d["exclude_scenes"] = list(cfg.exclude_scenes)
     return d
 
 

@@ -2,7 +2,7 @@
 
 import json
 
-from starnetd.research import report
+from starnetd.research import nested, report
 from starnetd.research.docs import replace_block
 
 
@@ -203,3 +203,38 @@ def test_the_targets_table_judges_every_bar_from_the_cells():
     gain = "the interaction lowers FDE ≥ 5 % against its LSTM"
     assert rows[f"eth: {gain}"].endswith("| +12.0 % (0.440 vs 0.500) | met |")
     assert rows[f"zara2: {gain}"].endswith("| +2.2 % (0.440 vs 0.450) | **not met** |")
+
+
+def test_the_nested_table_shows_each_place_and_what_each_fold_ships():
+    def row(scene, s, d_fde):
+        return {
+            "scene": scene,
+            "s": s,
+            "lstm": {"ade": 0.2, "fde": 0.4, "agents": 101},
+            "starnet": {"ade": 0.199, "fde": 0.4 + d_fde, "agents": 101},
+        }
+
+    rows = [
+        row(p, s, 0.006 if (p, s) == ("eth", 2.0) else -0.002)
+        for p in ("eth", "univ")
+        for s in report.DILATIONS
+    ]
+    checks = [
+        {"fold": "hotel", "rows": rows, **nested.decide(rows)},
+        {
+            "fold": "univ",
+            "keep_interaction": False,
+            "skipped": "its best epoch is 0: it is its LSTM",
+        },
+    ]
+    table = report.nested_table(checks)
+    assert (
+        "| hotel | eth | 101 | 0.200 / 0.400 | -0.001 / -0.002 | -0.001 / +0.006 "
+        "| -0.001 / -0.002 | -0.001 / -0.002 |" in table
+    )
+    assert (
+        "- hotel: mean FDE gain at s = 1 +0.0020 m; worse than 0.005 m at: eth s=2. "
+        "It **ships its LSTM** (stage two's epoch 0)." in table
+    )
+    assert "- univ: not checked, its best epoch is 0: it is its LSTM." in table
+    assert not any(line.startswith("| univ") for line in table)
