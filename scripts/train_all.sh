@@ -14,7 +14,7 @@
 # models/training-logs/ (per-epoch loss, validation ADE / FDE and seconds; `starnetd report`
 # tabulates them in the README) and the checks' results in results/nested/.
 # Usage: scripts/train_all.sh          train both lanes, then ship
-#        scripts/train_all.sh ship     only copy finished runs into models/
+#        scripts/train_all.sh ship     only copy finished runs and checks into models/
 set -uo pipefail
 cd "$(dirname "$0")/.."
 export HYPOTHESES=${HYPOTHESES:-20} HEADING=${HEADING:-1} SPEED=${SPEED:-1}
@@ -41,9 +41,13 @@ ship() {
   done
   for set in "${sets[@]}"; do
     cp "$OUT_DIR/lstm-$set.pt" models/ && cp "$OUT_DIR/lstm-$set.log" "$logs/" || return 1
-    cp "$nested/starnet-$set.pt" models/ && cp "$OUT_DIR/starnet-$set.log" "$logs/" || return 1
+    cp "$nested/starnet-$set.pt" models/ && cp "$(log_of "$set")" "$logs/starnet-$set.log" || return 1
   done
-  cp "$nested/starnet-all.pt" models/best.pt && cp "$OUT_DIR/starnet-all.log" "$logs/best.log"
+  cp "$nested/starnet-all.pt" models/best.pt && cp "$(log_of all)" "$logs/best.log"
+}
+
+log_of() {  # the training log of what a fold ships: its epoch-0 candidate's, if the check wrote one
+  if [ -f "$nested/starnet-$1.log" ]; then echo "$nested/starnet-$1.log"; else echo "$OUT_DIR/starnet-$1.log"; fi
 }
 
 if [ "${1:-}" != ship ]; then

@@ -348,10 +348,10 @@ def format_result(r: dict) -> str:
     "--scene",
     "scenes",
     multiple=True,
-    help="Train only the runs without these places (a lane); repeatable; default all.",
+    help="Train only the runs without these places, and score nothing (one lane of several); "
+    "repeatable; default: every place, then score.",
 )
 @click.option("--threads", default=1, show_default=True, type=click.IntRange(1))
-@click.option("--train-only", is_flag=True, help="Train, and do not score yet.")
 @click.option(
     "--ship",
     type=click.Path(dir_okay=False, path_type=Path),
@@ -359,9 +359,7 @@ def format_result(r: dict) -> str:
     help="Write the checkpoint the fold ships here: --model if it keeps its interaction, "
     "else stage two's epoch-0 candidate (its LSTM).",
 )
-def nested_check(
-    fold, starnet_path, lstm_path, out_dir, data_root, scenes, threads, train_only, ship
-) -> None:
+def nested_check(fold, starnet_path, lstm_path, out_dir, data_root, scenes, threads, ship) -> None:
     """Retrain a fold's stage two without each place in turn and score it there against its
     stage one (research/nested.py): whether the fold's interaction transfers. Resumable."""
     import shutil
@@ -372,22 +370,23 @@ def nested_check(
         raise click.UsageError("--fold all: give --model and --lstm (best.pt's stage one)")
     starnet_path = starnet_path or Path(f"models/starnet-{fold}.pt")
     lstm_path = lstm_path or Path(f"models/lstm-{fold}.pt")
-    result = run_check(
-        fold,
-        starnet_path,
-        lstm_path,
-        out_dir,
-        data_root,
-        list(scenes) or None,
-        threads,
-        train_only,
-    )
+    if ship and ship.resolve() == starnet_path.resolve():
+        raise click.UsageError("--ship: another file than --model (it is what the check reads)")
+    result = run_check(fold, starnet_path, lstm_path, out_dir, data_root, list(scenes), threads)
     if result is None:
         return
-    if ship and (result["keep_interaction"] or "skipped" in result):
-        shutil.copyfile(starnet_path, ship)
-    elif ship:
-        epoch_zero(starnet_path, lstm_path, ship, out_dir / f"{ship.stem}-epoch0", data_root)
+    if ship:
+        # the shipped file's training log: the stage two's own where it ships as trained,
+        # else its epoch-0 candidate's summary, written here (report.training_runs reads it)
+        zero_log = ship.with_suffix(".log")
+        zero_log.unlink(missing_ok=True)
+        if result["keep_interaction"] or "skipped" in result:
+            shutil.copyfile(starnet_path, ship)
+        else:
+            summary = epoch_zero(
+                starnet_path, lstm_path, ship, out_dir / f"{ship.stem}-epoch0", data_root
+            )
+            zero_log.write_text("\n" + json.dumps(summary, indent=2) + "\n")
     click.echo(json.dumps({k: v for k, v in result.items() if k != "rows"}))
 
 

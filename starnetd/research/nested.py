@@ -7,7 +7,7 @@ stage two is retrained by its own recipe (the checkpoint's train config, the sam
 one, the same budget) without that place's files, and both it and the stage one alone are
 scored on the held-out place's train and val files, spread apart by s = 1, 2, 4, 8 as in the
 transfer test (data.dilate). The held-out place is unseen by the interaction; the frozen host
-saw its train files, in both columns alike.
+trained on its train files and was selected on its val files, in both columns alike.
 
 The rule, fixed before any inner run was trained (issue 12): a fold keeps its interaction
 (ships its validation-selected stage two) only if, on every held-out place and at every s, the
@@ -25,6 +25,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from starnetd.config import ModelConfig, TrainConfig
 from starnetd.model.checkpoint import load_model
@@ -35,7 +36,7 @@ from starnetd.research.evaluate import (
     evaluate_windows,
     model_predictor,
 )
-from starnetd.research.train import train
+from starnetd.research.train import WEIGHT_HEAD, train
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +64,20 @@ def stage_two_config(starnet_path: Path, init_from: Path, **changes) -> TrainCon
     cfg = TrainConfig(**saved, model=model)
     if not cfg.init_from or not cfg.freeze_init:
         raise ValueError(f"{starnet_path} is not a stage two (init_from with freeze_init)")
+    _check_host(starnet_path, init_from)
     return replace(cfg, init_from=str(init_from), **changes)
+
+
+def _check_host(starnet_path: Path, lstm_path: Path) -> None:
+    """``lstm_path`` must be the stage two's own stage one: its frozen host, tensor for tensor
+    (the weight head trains in stage two, so it may differ), or both columns are another
+    model's."""
+    star = load_model(starnet_path)[0].state_dict()
+    for name, tensor in load_model(lstm_path)[0].state_dict().items():
+        if name.startswith(WEIGHT_HEAD):
+            continue
+        if name not in star or not torch.equal(star[name], tensor):
+            raise ValueError(f"{lstm_path} is not the stage one of {starnet_path} ({name})")
 
 
 def held_out_windows(root: Path, fold: str, scene: str, dilate: float) -> list[data.Window]:
@@ -114,11 +128,11 @@ def run_check(
     data_root=None,
     scenes: list[str] | None = None,
     threads: int = 1,
-    train_only: bool = False,
 ) -> dict | None:
     """Train (or resume) the fold's inner runs into ``out_dir``, then score and decide; writes
-    and returns ``<out_dir>/<fold>.json``. ``scenes``: train only these (one lane of several);
-    ``train_only``: stop before scoring (the other lanes' runs may still be training)."""
+    and returns ``<out_dir>/<fold>.json``. ``scenes``: train only these and score nothing (one
+    lane of several; None once they are all done: the call without them trains what is left,
+    each run to its end, and a run another lane is training is refused by train's lock)."""
     root = data.resolve_data_root(data_root)
     every = fold_scenes(root, fold)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -135,7 +149,7 @@ def run_check(
             log.info("%s: training without %s", fold, scene)
             name = inner_name(fold, scene)
             train(cfg, root, out_dir / f"{name}.pt", out_dir / name, progress=False)
-        if train_only:
+        if scenes:
             return None
         rows = [
             {"scene": scene, "s": s, **_scored(root, fold, scene, s, out_dir, lstm_path)}
@@ -161,6 +175,10 @@ def _scored(root: Path, fold: str, scene: str, s: float, out_dir: Path, lstm: Pa
 def epoch_zero(starnet_path: Path, lstm_path: Path, out: Path, run_dir: Path, data_root=None):
     """Stage two's epoch-0 candidate under ``starnet_path``'s own config: the stage one with
     the interaction as initialised (zero: exactly the LSTM's predictions), what a fold whose
-    check rejects its interaction ships. Validated on the fold's val windows like any epoch."""
+    check rejects its interaction ships. Validated on the fold's val windows like any epoch; it
+    trains none, so its run dir keeps no last.pt (a rerun validates it again)."""
     cfg = stage_two_config(starnet_path, lstm_path, max_epochs=0)
+    if not (cfg.model.interaction and cfg.model.agent_feature != "none"):
+        # the classic hub's r = hub_out(...) only starts near 1: not exactly the LSTM
+        raise ValueError(f"{starnet_path}: epoch 0 is its LSTM only for a per-agent model")
     return train(cfg, data_root, out, run_dir, progress=False)

@@ -307,7 +307,9 @@ def render(results: dict, nested: list[dict] | None = None) -> str:
         "test set (which design choices saw test figures: the disclosures below). No "
         "per-test-set factor exists. The recipe's components (learned hypotheses, the heading "
         "/ speed decoder frame, speed scaling, dilation) are the ones issue 12 named before "
-        "any was trained; its CPU budgets are within the issue's 60 minutes per fold. Three "
+        "any was trained; its CPU budgets are within the issue's 60 minutes per fold (the "
+        "nested check's retraining, three or four stage twos of 15 CPU-minutes per fold, comes "
+        "on top). Three "
         "disclosures. The eth ablation rows' test figures (the Ablation table) "
         "were seen before the shipped recipe was started, and speed scaling, which they favour, "
         "is in it although validation does not separate the two rows. The local neighbour "
@@ -530,7 +532,8 @@ def nested_table(checks: list[dict]) -> list[str]:
         "recipe and budget without one place's files at a time (eth, hotel, univ, Zara: "
         "zara1, zara2 and zara03 are one street), and scores it and the fold's LSTM on that "
         "place's train and val files, spread apart as in the Transfer table. The interaction "
-        "never saw the place; the frozen host saw its train files, in both columns alike. The "
+        "never saw the place; the frozen host trained on its train files and was selected on "
+        "its val files, in both columns alike. The "
         "rule, fixed before any inner run trained: a fold keeps its interaction only if at "
         f"every place and every s it is no worse than the LSTM by more than "
         f"{TRANSFER_TOLERANCE_M} m (ADE and FDE) and lowers the places' mean FDE at s = 1; "
@@ -542,7 +545,8 @@ def nested_table(checks: list[dict]) -> list[str]:
         + " |",
         "|---|---|---|---|" + "---|" * len(DILATIONS),
     ]
-    verdicts = []
+    missing = [f for f in (*data.DATASETS, "all") if f not in {c["fold"] for c in checks}]
+    verdicts = [f"- {', '.join(missing)}: not run yet."] if missing else []
     for check in checks:
         fold = check["fold"]
         if "skipped" in check:
@@ -833,8 +837,9 @@ def training_table(runs: list[dict], models: Path = Path("models")) -> str:
         r = by_name.get(path.stem)
         if r is not None:
             val = r.get("best_val") or {}
+            per_epoch = r["seconds_per_epoch"]  # None: no epoch trained (an epoch-0 candidate)
             out.append(
-                f"| {path} | {r['epochs']} | {r['seconds_per_epoch']:.0f} | "
+                f"| {path} | {r['epochs']} | {'–' if per_epoch is None else f'{per_epoch:.0f}'} | "
                 f"{r['best_epoch']} | {val['ade']:.3f} | {val['fde']:.3f} |"
             )
         else:

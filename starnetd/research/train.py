@@ -9,6 +9,7 @@ session stopped at any moment loses at most one epoch; the best-validation model
 
 from __future__ import annotations
 
+import fcntl
 import logging
 import math
 import time
@@ -74,7 +75,20 @@ def _load_windows(root: Path, cfg: TrainConfig, split: str) -> list[data.Recordi
 
 
 def train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool = True) -> dict:
-    """Train (or resume) one model; returns the final validation metrics of the best model."""
+    """Train (or resume) one model; returns the final validation metrics of the best model.
+
+    One process at a time per run dir (a lock file): two resuming one last.pt would each
+    overwrite the other's epochs."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with open(run_dir / "lock", "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RuntimeError(f"another process is training {run_dir}") from None
+        return _train(cfg, data_root, out, run_dir, progress)
+
+
+def _train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool) -> dict:
     torch.set_num_threads(cfg.threads)
     root = data.resolve_data_root(data_root)
     train_recs = _load_windows(root, cfg, "train")

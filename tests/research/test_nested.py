@@ -8,9 +8,11 @@ import torch
 from click.testing import CliRunner
 
 from starnetd.cli import main
+from starnetd.config import TrainConfig
 from starnetd.model.checkpoint import load_model
 from starnetd.research import data, nested
 from starnetd.research.evaluate import DILATIONS, TRANSFER_TOLERANCE_M
+from starnetd.research.train import _load_windows, train
 
 
 def test_every_file_of_the_data_has_its_place(data_root):
@@ -59,7 +61,7 @@ def test_the_rule_keeps_an_interaction_only_where_every_place_and_spread_holds()
         "mean_fde_gain_s1": pytest.approx(0.004),
         "worse_than_tolerance": [],
     }
-    # at the tolerance itself it holds; past it, at one spread of one place, it does not
+    # within the tolerance it holds; past it, at one spread of one place, it does not
     edge = [*good[:-1], _row("univ", 8.0, 0.0, TRANSFER_TOLERANCE_M - 1e-9)]
     assert nested.decide(edge)["keep_interaction"]
     bad = [*good[:-1], _row("univ", 8.0, 0.0, TRANSFER_TOLERANCE_M + 1e-4)]
@@ -99,7 +101,9 @@ def _cli(*args) -> dict:
 
 
 @pytest.mark.slow
-def test_a_fold_is_checked_on_each_place_it_never_saw_and_ships_by_the_rule(two_place_root):
+def test_a_fold_is_checked_on_each_place_it_never_saw_and_ships_by_the_rule(
+    two_place_root, monkeypatch
+):
     threads = torch.get_num_threads()
     root = two_place_root
     common = [
@@ -122,6 +126,10 @@ def test_a_fold_is_checked_on_each_place_it_never_saw_and_ships_by_the_rule(two_
         *("nested-check", "--fold", "hotel", "--model", str(star), "--lstm", str(lstm)),
         *("--out-dir", str(root / "nested"), "--data-root", str(root)),
     ]
+    # one lane trains only its place and scores nothing
+    assert CliRunner().invoke(main, [*check, "--scene", "univ"]).stdout == ""
+    assert not (root / "nested" / "hotel.json").exists()
+    assert not (root / "nested" / "starnet-hotel-without-zara").exists()
     summary = _cli(*check, "--ship", str(root / "shipped.pt"))
     torch.set_num_threads(threads)
     result = json.loads((root / "nested" / "hotel.json").read_text())
@@ -134,7 +142,14 @@ def test_a_fold_is_checked_on_each_place_it_never_saw_and_ships_by_the_rule(two_
         _, meta = load_model(root / "nested" / f"starnet-hotel-without-{place}.pt")
         assert meta["train_config"]["exclude_scenes"] == [place]
         assert not any(f.startswith(files) for f in meta["train_files"])  # never trained on it
+        assert meta["train_files"]  # on the other place's
         assert meta["train_config"]["dilate_max"] == 8.0  # the fold's own recipe
+        cfg = nested.stage_two_config(star, lstm, exclude_scenes=(place,))
+        val = [r.name for r in _load_windows(root, cfg, "val")]  # nor selected on it
+        assert val and not any(n.startswith(files) for n in val)
+        # scored on exactly the held-out place's train and val recordings
+        scored = {w.recording for w in nested.held_out_windows(root, "hotel", place, 1.0)}
+        assert scored == {f"{files}_train", f"{files}_val"}
         rows = [r for r in result["rows"] if r["scene"] == place]
         # the LSTM reads nobody else: spreading the crowd leaves it where it was (to float32's
         # rounding of the moved positions)
@@ -142,20 +157,41 @@ def test_a_fold_is_checked_on_each_place_it_never_saw_and_ships_by_the_rule(two_
             assert r["lstm"] == pytest.approx(rows[0]["lstm"], abs=1e-5), r["s"]
         assert rows[0]["lstm"]["agents"] > 0
 
-    load_model(root / "shipped.pt")  # whichever it is, it loads
-    if result["keep_interaction"]:
-        assert (root / "shipped.pt").read_bytes() == star.read_bytes()
-    # the epoch-0 candidate, what a rejected fold ships, predicts exactly as the LSTM
-    zero = root / "zero.pt"
-    nested.epoch_zero(star, lstm, zero, root / "zero-run", root)
-    torch.set_num_threads(threads)
-    model, meta = load_model(zero)
-    assert meta["epoch"] == 0 and model.cfg.agent_feature == "bump"
+    # both ways the rule can go, forced: a kept interaction ships the stage two as trained;
+    # a rejected one its epoch-0 candidate, which predicts exactly as the LSTM, with its log
     windows = nested.held_out_windows(root, "hotel", "zara", 4.0)
-    assert nested.score(zero, windows) == nested.score(lstm, windows)
-    if not result["keep_interaction"]:
-        assert nested.score(root / "shipped.pt", windows) == nested.score(lstm, windows)
+    for keep in (True, False):
+        verdict = {"keep_interaction": keep, "mean_fde_gain_s1": 0.0, "worse_than_tolerance": []}
+        monkeypatch.setattr(nested, "decide", lambda rows, v=verdict: v)
+        _cli(*check, "--ship", str(root / "shipped.pt"))
+        torch.set_num_threads(threads)
+        shipped, meta = load_model(root / "shipped.pt")
+        log = root / "shipped.log"
+        if keep:
+            assert (root / "shipped.pt").read_bytes() == star.read_bytes() and not log.exists()
+        else:
+            assert meta["epoch"] == 0 and shipped.cfg.agent_feature == "bump"
+            assert nested.score(root / "shipped.pt", windows) == nested.score(lstm, windows)
+            assert json.loads(log.read_text())["best_epoch"] == 0  # report.training_runs reads it
+    monkeypatch.undo()
+    with pytest.raises(ValueError, match="is not the stage one of"):
+        nested.stage_two_config(star, root / "nested" / "starnet-hotel-without-zara.pt")
+    bad = CliRunner().invoke(main, [*check, "--ship", str(star)])
+    assert bad.exit_code == 2 and "another file than --model" in bad.output
+
     # a stage two whose best epoch is 0 is its LSTM already: nothing to check or train
+    zero = root / "shipped.pt"
     skipped = _cli(*check[:4], str(zero), *check[5:], "--ship", str(root / "again.pt"))
     assert skipped["keep_interaction"] is False and "skipped" in skipped
     assert (root / "again.pt").read_bytes() == zero.read_bytes()
+
+
+def test_one_run_dir_is_trained_by_one_process_at_a_time(tmp_path):
+    import fcntl
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    with open(run_dir / "lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as another process training it
+        with pytest.raises(RuntimeError, match="another process is training"):
+            train(TrainConfig(), tmp_path, tmp_path / "out.pt", run_dir)
