@@ -56,7 +56,18 @@ def test_fused_matches_the_reference_however_it_is_chunked(
     torch.testing.assert_close(fused, reference, atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("name", ["best.pt", "starnet-zara1.pt", "starnet-eth.pt", "lstm-zara1.pt"])
+# starnet-eth.pt ships its LSTM (its nested check rejected the interaction: Wm = 0); the
+# ablation's eth stage two of the same recipe keeps a trained interaction from that fold here
+@pytest.mark.parametrize(
+    "name",
+    [
+        "best.pt",
+        "starnet-zara1.pt",
+        "ablation/twostage-hypotheses-heading-speed-eth.pt",
+        "starnet-eth.pt",
+        "lstm-zara1.pt",
+    ],
+)
 def test_fused_matches_the_reference_on_the_shipped_checkpoints(zara1_test, name, kernels):
     model, _ = load_model(MODELS / name)
     b = collate(data.windows(zara1_test)[:40])
