@@ -539,7 +539,9 @@ def nested_table(checks: list[dict]) -> list[str]:
         f"every place and every s it is no worse than the LSTM by more than "
         f"{TRANSFER_TOLERANCE_M} m (ADE and FDE) and lowers the places' mean FDE at s = 1; "
         "otherwise it ships its stage two's epoch-0 candidate, exactly its LSTM. No test "
-        "file is read. Cells: StarNet − LSTM, ADE / FDE (m).",
+        "file is read. A fold that ships its epoch-0 candidate replaces the checked stage two "
+        "in models/ (git keeps it; `scripts/train_all.sh` checks its runs/ copy), so a "
+        "check rerun on models/ finds epoch 0 and skips. Cells: StarNet − LSTM, ADE / FDE (m).",
         "",
         "| fold | held out | agents | LSTM at s = 1 | "
         + " | ".join(f"s = {s:g}" for s in DILATIONS)
