@@ -362,9 +362,7 @@ def format_result(r: dict) -> str:
 def nested_check(fold, starnet_path, lstm_path, out_dir, data_root, scenes, threads, ship) -> None:
     """Retrain a fold's stage two without each place in turn and score it there against its
     stage one (research/nested.py): whether the fold's interaction transfers. Resumable."""
-    import shutil
-
-    from starnetd.research.nested import epoch_zero, run_check
+    from starnetd.research.nested import run_check, ship_fold
 
     if fold == "all" and not (starnet_path and lstm_path):
         raise click.UsageError("--fold all: give --model and --lstm (best.pt's stage one)")
@@ -376,17 +374,7 @@ def nested_check(fold, starnet_path, lstm_path, out_dir, data_root, scenes, thre
     if result is None:
         return
     if ship:
-        # the shipped file's training log: the stage two's own where it ships as trained,
-        # else its epoch-0 candidate's summary, written here (report.training_runs reads it)
-        zero_log = ship.with_suffix(".log")
-        zero_log.unlink(missing_ok=True)
-        if result["keep_interaction"] or "skipped" in result:
-            shutil.copyfile(starnet_path, ship)
-        else:
-            summary = epoch_zero(
-                starnet_path, lstm_path, ship, out_dir / f"{ship.stem}-epoch0", data_root
-            )
-            zero_log.write_text("\n" + json.dumps(summary, indent=2) + "\n")
+        ship_fold(result, starnet_path, lstm_path, ship, out_dir, data_root)
     click.echo(json.dumps({k: v for k, v in result.items() if k != "rows"}))
 
 

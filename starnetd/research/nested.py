@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -140,14 +141,13 @@ def run_check(
     if load_model(starnet_path)[1]["epoch"] == 0:
         result.update(keep_interaction=False, skipped="its best epoch is 0: it is its LSTM")
     else:
+        recipe = stage_two_config(starnet_path, lstm_path, threads=threads)
         for scene in scenes or every:
             if scene not in every:
                 raise ValueError(f"{scene!r} is not in fold {fold}'s training files ({every})")
-            cfg = stage_two_config(
-                starnet_path, lstm_path, exclude_scenes=(scene,), threads=threads
-            )
             log.info("%s: training without %s", fold, scene)
             name = inner_name(fold, scene)
+            cfg = replace(recipe, exclude_scenes=(scene,))
             train(cfg, root, out_dir / f"{name}.pt", out_dir / name, progress=False)
         if scenes:
             return None
@@ -182,3 +182,20 @@ def epoch_zero(starnet_path: Path, lstm_path: Path, out: Path, run_dir: Path, da
         # the classic hub's r = hub_out(...) only starts near 1: not exactly the LSTM
         raise ValueError(f"{starnet_path}: epoch 0 is its LSTM only for a per-agent model")
     return train(cfg, data_root, out, run_dir, progress=False)
+
+
+def ship_fold(
+    result: dict, starnet_path: Path, lstm_path: Path, ship: Path, out_dir: Path, data_root=None
+) -> None:
+    """Write what a checked fold ships to ``ship``: the stage two as trained where it keeps
+    its interaction (or was not checked), else its epoch-0 candidate, whose summary goes
+    beside it as its training log (report.training_runs reads it; the stage two's own log
+    stays the log of a stage two shipped as trained). ``ship`` is another file than
+    ``starnet_path`` (the CLI refuses that before the check runs)."""
+    zero_log = ship.with_suffix(".log")
+    zero_log.unlink(missing_ok=True)
+    if result["keep_interaction"] or "skipped" in result:
+        shutil.copyfile(starnet_path, ship)
+        return
+    summary = epoch_zero(starnet_path, lstm_path, ship, out_dir / f"{ship.stem}-epoch0", data_root)
+    zero_log.write_text("\n" + json.dumps(summary, indent=2) + "\n")

@@ -128,7 +128,6 @@ def _train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool
         "seconds": 0.0,
         "bad_epochs": 0,
     }
-    run_dir.mkdir(parents=True, exist_ok=True)
     last = run_dir / "last.pt"
     if last.is_file():
         saved = torch.load(last, map_location="cpu", weights_only=True)
