@@ -174,13 +174,15 @@ ABLATION_ROWS = (
         "the recipe's stage two, the local neighbour feature (within 3 m) for bump's",
     ),
 )
+# scripts/ablate_issue12.sh splits a two-stage row's budget (MINUTES, 40) as the recipe does
+OWN_STAGE_ONE = "its own stage one, given 25/60 of the budget (16 of the 40 minutes)"
 # (StarNet row, a no-interaction row, which budgets): the issue's 5 % bar is at the same budget;
 # against its own stage one a two-stage row has had the stage-two minutes more
 ABLATION_GAINS = (
-    ("twostage", "stage1", "its own stage one, given 25 of the 60 minutes"),
+    ("twostage", "stage1", OWN_STAGE_ONE),
     ("twostage", "lstm-schedule", "the same budget, the same lr schedule"),
     ("starnet-onestage", "lstm-schedule", "the same budget, the same lr schedule, one stage"),
-    ("twostage-hypotheses", "stage1-hypotheses", "its own stage one, given 25 of the 60 minutes"),
+    ("twostage-hypotheses", "stage1-hypotheses", OWN_STAGE_ONE),
     ("twostage-hypotheses-heading-speed", "lstm-hypotheses-heading-speed", "the same budget"),
     ("twostage-joint-hypotheses-heading-speed", "lstm-hypotheses-heading-speed", "the same budget"),
     ("twostage-local-hypotheses-heading-speed", "lstm-hypotheses-heading-speed", "the same budget"),

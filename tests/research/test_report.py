@@ -143,7 +143,7 @@ def test_the_ablation_table_says_whether_the_interaction_buys_five_percent():
         "twostage-nodilation 0.300 / 0.750." in text
     )
     assert "eth at s = 8" not in text
-    own = "(its own stage one, given 25 of the 60 minutes)"
+    own = "(its own stage one, given 25/60 of the budget (16 of the 40 minutes))"
     assert (
         f"zara1, twostage against stage1 {own}: the interaction lowers FDE by 2.0 %: it does "
         "**not**" in text
