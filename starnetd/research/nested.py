@@ -57,7 +57,7 @@ def fold_scenes(root: Path, fold: str) -> list[str]:
 def stage_two_config(starnet_path: Path, init_from: Path, **changes) -> TrainConfig:
     """The training config a stage-two checkpoint records, started from ``init_from`` (the
     fold's stage one: the checkpoint records where that was when it trained), with ``changes``."""
-    _, meta = load_model(starnet_path)
+    star, meta = load_model(starnet_path)
     saved = dict(meta["train_config"])
     model = ModelConfig.from_dict(saved.pop("model"))
     for key in ("datasets", "exclude_scenes"):  # lists in a checkpoint's config
@@ -65,15 +65,14 @@ def stage_two_config(starnet_path: Path, init_from: Path, **changes) -> TrainCon
     cfg = TrainConfig(**saved, model=model)
     if not cfg.init_from or not cfg.freeze_init:
         raise ValueError(f"{starnet_path} is not a stage two (init_from with freeze_init)")
-    _check_host(starnet_path, init_from)
+    _check_host(star.state_dict(), starnet_path, init_from)
     return replace(cfg, init_from=str(init_from), **changes)
 
 
-def _check_host(starnet_path: Path, lstm_path: Path) -> None:
-    """``lstm_path`` must be the stage two's own stage one: its frozen host, tensor for tensor
-    (the weight head trains in stage two, so it may differ), or both columns are another
-    model's."""
-    star = load_model(starnet_path)[0].state_dict()
+def _check_host(star: dict, starnet_path: Path, lstm_path: Path) -> None:
+    """``lstm_path`` must be the stage two's own stage one (``star``: the stage two's state
+    dict): its frozen host, tensor for tensor (the weight head trains in stage two, so it may
+    differ), or both columns are another model's."""
     for name, tensor in load_model(lstm_path)[0].state_dict().items():
         if name.startswith(WEIGHT_HEAD):
             continue

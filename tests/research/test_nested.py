@@ -1,5 +1,6 @@
 """The nested leave-one-scene-out check: places, the rule, and a whole check on a tiny fold."""
 
+import fcntl
 import json
 from pathlib import Path
 
@@ -187,8 +188,6 @@ def test_a_fold_is_checked_on_each_place_it_never_saw_and_ships_by_the_rule(
 
 
 def test_one_run_dir_is_trained_by_one_process_at_a_time(tmp_path):
-    import fcntl
-
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     with open(run_dir / "lock", "w") as held:
