@@ -46,6 +46,17 @@ def native_kernels():
 
 
 @pytest.fixture
+def other_activation(native_kernels):
+    """native_kernels with the cells' activation run by the loops this build does not default
+    to (kernels.cpp use_activation: "avx2" or "generic"), set back after the test: each is
+    checked on every CPU (all of them here have AVX2 and FMA)."""
+    default = native_kernels.activation()
+    native_kernels.use_activation("generic" if default == "avx2" else "avx2")
+    yield native_kernels
+    native_kernels.use_activation(default)
+
+
+@pytest.fixture
 def sched_idle_threads():
     """-> a function: the ids of this process's threads at SCHED_IDLE now."""
 

@@ -879,7 +879,9 @@ def kernels_line(described: dict | None) -> str:
     if not described:
         return "not recorded"
     if described["running"] == "native":
-        return f"native ({described['build']}, built for this CPU)"
+        # "activation": recorded since the AVX2 loops (runs before name only the build)
+        loops = f", cell activation {described['activation']}" if "activation" in described else ""
+        return f"native ({described['build']}, built for this CPU{loops})"
     return f"aten ({described.get('unavailable', '')})"
 
 

@@ -23,10 +23,15 @@ from starnetd.research.batch import collate
 MODELS = Path(__file__).resolve().parents[2] / "models"
 
 
-@pytest.fixture(params=["aten", "native"])
+@pytest.fixture(params=["aten", "native", "native-other-activation"])
 def kernels(request):
-    """Each fused test on both paths of the elementwise stages: ATen ops and model/native."""
-    return request.getfixturevalue("native_kernels") if request.param == "native" else None
+    """Each fused test on every path of the elementwise stages: ATen ops, model/native, and
+    model/native with the cells' activation on the loops its build does not default to."""
+    if request.param == "aten":
+        return None
+    if request.param == "native":
+        return request.getfixturevalue("native_kernels")
+    return request.getfixturevalue("other_activation")
 
 
 def _both(model, b, samples=6, pred_len=12, seed=0, kernels=None):

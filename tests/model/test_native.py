@@ -24,9 +24,13 @@ from starnetd.tools.sim import WalkerScene
 from starnetd.wire.messages import summarize
 
 
-def test_the_cell_activation_matches_torch_over_the_whole_range(native_kernels):
+@pytest.mark.parametrize("loops", ["this build's", "the other"])
+def test_the_cell_activation_matches_torch_over_the_whole_range(request, native_kernels, loops):
+    """Either loops (kernels.cpp use_activation: the AVX2 intrinsics and the compiler's)."""
+    if loops == "the other":
+        native_kernels = request.getfixturevalue("other_activation")
     torch.manual_seed(0)
-    rows, hd = 37, 24  # not a multiple of any vector width
+    rows, hd = 37, 20  # not a multiple of any vector width (8 or 16 lanes): the scalar tails
     gates = torch.randn(rows, 4 * hd) * 30  # saturated gates too: |x| up to ~100
     gates[0, :] = torch.tensor([-200.0, 200.0]).repeat(2 * hd)  # beyond the exp's clamp
     c0 = torch.randn(rows, hd) * 3
@@ -38,6 +42,8 @@ def test_the_cell_activation_matches_torch_over_the_whole_range(native_kernels):
     torch.testing.assert_close(c, c_ref, atol=1e-6, rtol=1e-6)
     torch.testing.assert_close(operand[:, 5:], o * c_ref.tanh(), atol=1e-6, rtol=1e-6)
     assert not operand[:, :5].any()  # the columns beside h untouched
+    with pytest.raises(RuntimeError, match="use_activation: 'avx2' or 'generic'"):
+        native_kernels.use_activation("sse")
 
 
 def test_the_native_weight_head_is_the_models(native_kernels):

@@ -189,7 +189,8 @@ def resolve(setting: str) -> ModuleType | None:
 def describe(setting: str) -> dict:
     """What EngineConfig.decoder_kernels runs here, for status and bench: the setting, the
     path ("native" or "aten") and the build's name, or why there is none; for a native build,
-    whose bfloat16 step GEMM it runs (kernels.cpp's bf16_gemm: "mkl" or "aten")."""
+    whose bfloat16 step GEMM it runs (kernels.cpp's bf16_gemm: "mkl" or "aten") and its cells'
+    activation loops ("avx2" or "generic": use_activation)."""
     built = _build() if setting != "aten" else None
     if isinstance(built, ModuleType):
         return {
@@ -197,6 +198,7 @@ def describe(setting: str) -> dict:
             "running": "native",
             "build": built.__name__,
             "bfloat16_gemm": built.bfloat16_gemm(),
+            "activation": built.activation(),
         }
     reason = "decoder_kernels = 'aten'" if built is None else str(built)
     return {"setting": setting, "running": "aten", "unavailable": reason}

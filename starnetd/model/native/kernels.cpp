@@ -33,6 +33,7 @@
 #include <chrono>
 #include <cmath>
 #include <tuple>
+#include <type_traits>
 #include <cstdint>
 #include <cstring>
 #include <limits>
@@ -346,6 +347,20 @@ void gemm(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
   gemm_tiled<kTile.rows, kTile.cols>(out, base, a, b);
 }
 
+// out = a b (gemm without a base; zeros: [N] zeros, the tiles' base): where gemm calls MKL,
+// its mm (at::addmm_out first copies the base into out, a pass over out of its own: 4 % of a
+// 100-track rollout's samples). The decoder's step adds its base as it activates.
+void gemm_product(torch::Tensor out, const torch::Tensor& zeros, const torch::Tensor& a,
+                  const torch::Tensor& b) {
+  check_gemm(out, zeros, a, b);
+  const int64_t m = a.size(0), k_len = a.size(1), n = b.size(1);
+  if (n % 32 != 0 || m * k_len * n > kTiledMultiplyAdds) {
+    at::mm_out(out, a, b);
+    return;
+  }
+  gemm_tiled<kTile.rows, kTile.cols>(out, zeros, a, b);
+}
+
 // gemm with a given tile shape, "avx512" or "avx2" (the generic 3 x 32 where the build has no
 // FMA), whatever this build's: for the tests.
 void gemm_with_tile(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
@@ -389,6 +404,122 @@ void bfloat16_mm(torch::Tensor out, const torch::Tensor& a, const torch::Tensor&
                out.size(1));
 }
 
+// The default (non per-agent) interaction's stream term of a decoder step's pre-activations,
+// u_x G_x + u_y G_y with (G_x | G_y) the gates of the row's stream, added by activate_rows as
+// it reads them rather than in a pass of its own over the gates (a read and a write of them a
+// step, megabytes at 100 tracks): u [R, 2] with row stride us, gates [S * H, 2 W] contiguous
+// (W = 4 Hd), row_stream [R].
+struct StreamTerm {
+  const float* u = nullptr;
+  int64_t us = 0;
+  const float* gates = nullptr;
+  const int64_t* row_stream = nullptr;
+  int64_t width = 0;
+};
+
+// exp_approx, sigmoid and tanh_approx on 8 lanes, with AVX2 and FMA intrinsics: the same
+// operations lane for lane (a contraction into FMA may differ from the compiler's: within an
+// ulp). Why: GCC's vectorisation of the scalar functions reloads their dozen constants from
+// the stack in every loop of every row and clamps by compares and blends; here they stay in
+// registers and the clamps are min / max (measured on an AMD EPYC, AVX2, one core, 100 rows of
+// 64 units: 16-18 us against 22.7). AVX-512 builds keep the compiler's 16-lane loops.
+#ifdef STARNETD_FMA16
+struct Exp8 {
+  const __m256 hi = _mm256_set1_ps(88.3f), lo = _mm256_set1_ps(-87.3f);
+  const __m256 log2e = _mm256_set1_ps(1.44269504088896341f), shifter = _mm256_set1_ps(12582912.0f);
+  const __m256 ln2_hi = _mm256_set1_ps(0.693359375f), ln2_lo = _mm256_set1_ps(2.12194440e-4f);
+  const __m256 p0 = _mm256_set1_ps(1.9875691500e-4f), p1 = _mm256_set1_ps(1.3981999507e-3f);
+  const __m256 p2 = _mm256_set1_ps(8.3334519073e-3f), p3 = _mm256_set1_ps(4.1665795894e-2f);
+  const __m256 p4 = _mm256_set1_ps(1.6666665459e-1f), p5 = _mm256_set1_ps(5.0000001201e-1f);
+  const __m256 one = _mm256_set1_ps(1.0f), two = _mm256_set1_ps(2.0f);
+  const __m256i bias = _mm256_set1_epi32(127);
+
+  [[gnu::always_inline]] __m256 exp(__m256 x) const {
+    x = _mm256_max_ps(_mm256_min_ps(x, hi), lo);
+    const __m256 n = _mm256_sub_ps(_mm256_fmadd_ps(x, log2e, shifter), shifter);
+    __m256 r = _mm256_fnmadd_ps(n, ln2_hi, x);
+    r = _mm256_fmadd_ps(n, ln2_lo, r);
+    __m256 p = _mm256_fmadd_ps(p0, r, p1);
+    p = _mm256_fmadd_ps(p, r, p2);
+    p = _mm256_fmadd_ps(p, r, p3);
+    p = _mm256_fmadd_ps(p, r, p4);
+    p = _mm256_fmadd_ps(p, r, p5);
+    p = _mm256_fmadd_ps(_mm256_mul_ps(p, r), r, _mm256_add_ps(r, one));
+    const __m256i bits = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvttps_epi32(n), bias), 23);
+    return _mm256_mul_ps(p, _mm256_castsi256_ps(bits));
+  }
+  [[gnu::always_inline]] __m256 sigmoid(__m256 x) const {
+    return _mm256_div_ps(one, _mm256_add_ps(one, exp(_mm256_sub_ps(_mm256_setzero_ps(), x))));
+  }
+  [[gnu::always_inline]] __m256 tanh(__m256 x) const {
+    return _mm256_sub_ps(one, _mm256_div_ps(two, _mm256_add_ps(exp(_mm256_mul_ps(two, x)), one)));
+  }
+};
+
+// One row of activate_rows (float32 h, no h_low) on 8 lanes; the units past a multiple of 8
+// by the scalar functions. act: the row's scratch [4 hd].
+template <bool WithBase, bool WithStream>
+[[gnu::always_inline]] inline void activate_row8(const Exp8& k, const float* g, const float* b,
+                                                 float ux, float uy, const float* gx,
+                                                 const float* gy, float* cr, float* hr,
+                                                 float* act, int64_t hd) {
+  const __m256 vx = _mm256_set1_ps(ux), vy = _mm256_set1_ps(uy);
+  const auto pre = [&](int64_t j) {
+    __m256 x = _mm256_loadu_ps(g + j);
+    if constexpr (WithBase) x = _mm256_add_ps(x, _mm256_loadu_ps(b + j));
+    if constexpr (WithStream)
+      x = _mm256_add_ps(x, _mm256_fmadd_ps(vx, _mm256_loadu_ps(gx + j),
+                                           _mm256_mul_ps(vy, _mm256_loadu_ps(gy + j))));
+    return x;
+  };
+  const auto pre1 = [&](int64_t j) {
+    float x = WithBase ? g[j] + b[j] : g[j];
+    if constexpr (WithStream) x += ux * gx[j] + uy * gy[j];
+    return x;
+  };
+  int64_t j = 0;
+  for (; j + 8 <= 3 * hd; j += 8) _mm256_storeu_ps(act + j, k.sigmoid(pre(j)));
+  for (; j < 3 * hd; ++j) act[j] = sigmoid(pre1(j));
+  for (j = 3 * hd; j + 8 <= 4 * hd; j += 8) _mm256_storeu_ps(act + j, k.tanh(pre(j)));
+  for (; j < 4 * hd; ++j) act[j] = tanh_approx(pre1(j));
+  for (j = 0; j + 8 <= hd; j += 8) {
+    const __m256 c = _mm256_fmadd_ps(_mm256_loadu_ps(act + hd + j), _mm256_loadu_ps(cr + j),
+                                     _mm256_mul_ps(_mm256_loadu_ps(act + j),
+                                                   _mm256_loadu_ps(act + 3 * hd + j)));
+    _mm256_storeu_ps(cr + j, c);
+    _mm256_storeu_ps(hr + j, _mm256_mul_ps(_mm256_loadu_ps(act + 2 * hd + j), k.tanh(c)));
+  }
+  for (; j < hd; ++j) {
+    cr[j] = act[hd + j] * cr[j] + act[j] * act[3 * hd + j];
+    hr[j] = act[2 * hd + j] * tanh_approx(cr[j]);
+  }
+}
+#endif
+
+// Which loops activate_rows runs a float32 row with: the 8-lane intrinsics ("avx2") or the
+// compiler's vectorisation of the scalar functions ("generic"). This build's by its -march;
+// use_activation switches it for the process (the tests run each on every CPU with AVX2).
+enum class ActivatePath { kGeneric, kAvx2 };
+#if defined(STARNETD_FMA16) && !defined(__AVX512F__)
+constexpr ActivatePath kActivatePath = ActivatePath::kAvx2;
+#else
+constexpr ActivatePath kActivatePath = ActivatePath::kGeneric;
+#endif
+std::atomic<ActivatePath> activate_path{kActivatePath};
+
+void use_activation(const std::string& name) {
+  TORCH_CHECK(name == "avx2" || name == "generic",
+              "use_activation: 'avx2' or 'generic', got ", name);
+#ifndef STARNETD_FMA16
+  TORCH_CHECK(name == "generic", "use_activation: this build has no AVX2 and FMA loops");
+#endif
+  activate_path.store(name == "avx2" ? ActivatePath::kAvx2 : ActivatePath::kGeneric);
+}
+
+std::string activation_name() {
+  return activate_path.load() == ActivatePath::kAvx2 ? "avx2" : "generic";
+}
+
 // An LSTM cell's step after its GEMM over raw rows: gates [R, 4H] (i, f, o, g: the fused
 // layout's order; with WithBase, their pre-activations are gates + base), c [R, H] updated in
 // place, h [R, H] = o tanh(c), c = f c + i g; with WithLow, h also into h_low in bfloat16 (the
@@ -400,26 +531,64 @@ void bfloat16_mm(torch::Tensor out, const torch::Tensor& a, const torch::Tensor&
 // of dependent operations (gate -> cell -> tanh(cell)) some 150 cycles long, and the one loop
 // left the core waiting on it (measured on an AMD EPYC, AVX2, one core, 100 rows: 28.5 us, 4.5
 // ns a unit). In a pass every vector is independent of the next, so the core overlaps them.
-template <bool WithBase, bool WithLow>
+template <bool WithBase, bool WithLow, bool WithStream = false>
 void activate_rows(const float* gp, int64_t gs, const float* bp, int64_t bs, float* cp,
                    int64_t cs, float* hp, int64_t hs, uint16_t* lp, int64_t ls, int64_t rows,
-                   int64_t hd) {
+                   int64_t hd, StreamTerm stream = {}) {
+  [[maybe_unused]] const ActivatePath path = activate_path.load();
   at::parallel_for(0, rows, grain_rows(4 * hd), [=](int64_t begin, int64_t end) {
     std::vector<float> scratch(4 * hd);  // a row's sigma(i), sigma(f), sigma(o), tanh(g)
     float* __restrict act = scratch.data();
+    // row r's stream term: u_x, u_y and its stream's G_x, G_y rows
+    const auto stream_of = [&](int64_t r, float& ux, float& uy, const float*& gx,
+                               const float*& gy) {
+      if constexpr (WithStream) {
+        ux = stream.u[r * stream.us];
+        uy = stream.u[r * stream.us + 1];
+        gx = stream.gates + stream.row_stream[r] * 2 * stream.width;
+        gy = gx + stream.width;
+      }
+    };
+#ifdef STARNETD_FMA16
+    if constexpr (!WithLow) {
+      if (path == ActivatePath::kAvx2) {
+        const Exp8 k;
+        for (int64_t r = begin; r < end; ++r) {
+          float ux = 0, uy = 0;
+          const float *gx = nullptr, *gy = nullptr;
+          stream_of(r, ux, uy, gx, gy);
+          activate_row8<WithBase, WithStream>(k, gp + r * gs, WithBase ? bp + r * bs : nullptr,
+                                              ux, uy, gx, gy, cp + r * cs, hp + r * hs, act, hd);
+        }
+        return;
+      }
+    }
+#endif
     for (int64_t r = begin; r < end; ++r) {
       const float* __restrict g = gp + r * gs;
       const float* __restrict b = WithBase ? bp + r * bs : g;
       float* __restrict cr = cp + r * cs;
       float* __restrict hr = hp + r * hs;
       uint16_t* __restrict lr = WithLow ? lp + r * ls : nullptr;
+      float ux = 0, uy = 0;
+      const float *gx0 = g, *gy0 = g;  // read only WithStream
+      stream_of(r, ux, uy, gx0, gy0);
+      const float* __restrict gx = gx0;
+      const float* __restrict gy = gy0;
       // omp simd: without it GCC 12 leaves these loops scalar once base or h_low is in them
       // ("no vectype"; measured, the bfloat16 tick at N = 100 2.7 x the float32 one)
 #pragma omp simd
-      for (int64_t j = 0; j < 3 * hd; ++j) act[j] = sigmoid(WithBase ? g[j] + b[j] : g[j]);
+      for (int64_t j = 0; j < 3 * hd; ++j) {
+        float x = WithBase ? g[j] + b[j] : g[j];
+        if constexpr (WithStream) x += ux * gx[j] + uy * gy[j];
+        act[j] = sigmoid(x);
+      }
 #pragma omp simd
-      for (int64_t j = 3 * hd; j < 4 * hd; ++j)
-        act[j] = tanh_approx(WithBase ? g[j] + b[j] : g[j]);
+      for (int64_t j = 3 * hd; j < 4 * hd; ++j) {
+        float x = WithBase ? g[j] + b[j] : g[j];
+        if constexpr (WithStream) x += ux * gx[j] + uy * gy[j];
+        act[j] = tanh_approx(x);
+      }
 #pragma omp simd
       for (int64_t j = 0; j < hd; ++j) cr[j] = act[hd + j] * cr[j] + act[j] * act[3 * hd + j];
 #pragma omp simd
@@ -776,35 +945,6 @@ void local_feature_step(const torch::Tensor& p, const torch::Tensor& world_step,
   }
 }
 
-// The stream term of the default (non per-agent) interaction: gates [R, W] += u_x G_x + u_y
-// G_y, (G_x | G_y) = stream_gates[row_stream[r]] [S * H, 2W]; u [R, 2] any row stride.
-void stream_term(torch::Tensor gates, const torch::Tensor& u, const torch::Tensor& stream_gates,
-                 const torch::Tensor& row_stream) {
-  check_f32(gates, "gates", 2);
-  check_f32(u, "u", 2);
-  check_f32(stream_gates, "stream_gates", 2);
-  check_index(row_stream, "row_stream", stream_gates.size(0));
-  const int64_t rows = gates.size(0), width = gates.size(1);
-  TORCH_CHECK(stream_gates.size(1) == 2 * width && stream_gates.is_contiguous() &&
-                  u.size(0) == rows && row_stream.size(0) == rows,
-              "stream_term: gates ", gates.sizes(), ", stream_gates ", stream_gates.sizes());
-  float* gp = gates.data_ptr<float>();
-  const float* up = u.data_ptr<float>();
-  const float* sg = stream_gates.data_ptr<float>();
-  const int64_t* rs = row_stream.data_ptr<int64_t>();
-  const int64_t gs = gates.stride(0), us = u.stride(0);
-  at::parallel_for(0, rows, grain_rows(2 * width), [=](int64_t begin, int64_t end) {
-    for (int64_t r = begin; r < end; ++r) {
-      const int64_t stream = rs[r];
-      const float ux = up[r * us], uy = up[r * us + 1];
-      const float* __restrict gx = sg + stream * 2 * width;
-      const float* __restrict gy = gx + width;
-      float* __restrict g = gp + r * gs;
-      for (int64_t k = 0; k < width; ++k) g[k] += ux * gx[k] + uy * gy[k];
-    }
-  });
-}
-
 // decoder_frame "heading" (starnet.heading_frame and to_frame): for each agent's last
 // displacement dp [A, 2], its frame f = v (cos a, sin a), a its direction ((1, 0) where dp =
 // 0), v = max(|dp|, min_speed); -> (f repeated for `samples` sample-major rows [S * A, 2],
@@ -846,6 +986,53 @@ std::tuple<torch::Tensor, torch::Tensor> heading_frame(const torch::Tensor& dp,
 // a step cost C++ calls, not Python ones. The float32 GEMMs are `gemm` above; the
 // bfloat16 step GEMM is ATen's.
 //
+// the stream term's operands as a StreamTerm (empty where `wanted` is false)
+StreamTerm stream_term_of(const torch::Tensor& u, const torch::Tensor& stream_gates,
+                          const torch::Tensor& row_stream, bool wanted) {
+  if (!wanted) return {};
+  check_f32(u, "u", 2);
+  check_f32(stream_gates, "stream_gates", 2);
+  TORCH_CHECK(stream_gates.is_contiguous() && stream_gates.size(1) % 2 == 0 &&
+                  u.size(0) == row_stream.size(0),
+              "stream term: u ", u.sizes(), ", stream_gates ", stream_gates.sizes(),
+              ", row_stream ", row_stream.sizes());
+  check_index(row_stream, "row_stream", stream_gates.size(0));
+  return {u.data_ptr<float>(), u.stride(0), stream_gates.data_ptr<float>(),
+          row_stream.data_ptr<int64_t>(), stream_gates.size(1) / 2};
+}
+
+// A decoder step's activation (activate_rows) of gates [R, 4 Hd] into c and h, with base [R,
+// 4 Hd] and the stream term added where asked, h also into h_low (low: a bfloat16 operand)
+void activate_step(bool low, bool with_base, bool with_stream, const torch::Tensor& gates,
+                   const torch::Tensor& base, torch::Tensor c, torch::Tensor h, uint16_t* h_low,
+                   int64_t ls, const StreamTerm& stream) {
+  const int64_t rows = gates.size(0), hd = c.size(1);
+  TORCH_CHECK(gates.size(1) == 4 * hd && c.size(0) == rows && h.size(0) == rows &&
+                  (!with_base || (base.size(0) == rows && base.size(1) == 4 * hd)) &&
+                  (!with_stream || stream.width == 4 * hd),
+              "decode: gates ", gates.sizes(), ", base ", base.sizes(), ", c ", c.sizes());
+  const float* gp = gates.data_ptr<float>();
+  const float* bp = with_base ? base.data_ptr<float>() : nullptr;
+  const int64_t gs = gates.stride(0), bs = with_base ? base.stride(0) : 0;
+  float* cp = c.data_ptr<float>();
+  float* hp = h.data_ptr<float>();
+  const int64_t cs = c.stride(0), hs = h.stride(0);
+  const auto run = [&](auto base_tag, auto low_tag, auto stream_tag) {
+    activate_rows<decltype(base_tag)::value, decltype(low_tag)::value,
+                  decltype(stream_tag)::value>(gp, gs, bp, bs, cp, cs, hp, hs, h_low, ls, rows,
+                                               hd, stream);
+  };
+  using T = std::true_type;
+  using F = std::false_type;
+  if (low) {
+    if (with_base) with_stream ? run(T{}, T{}, T{}) : run(T{}, T{}, F{});
+    else with_stream ? run(F{}, T{}, T{}) : run(F{}, T{}, F{});
+  } else {
+    if (with_base) with_stream ? run(T{}, F{}, T{}) : run(T{}, F{}, F{});
+    else with_stream ? run(F{}, F{}, T{}) : run(F{}, F{}, F{});
+  }
+}
+
 // Decoder: xh [R, U + Hd] = (u term | h) the step GEMM's operand, c [R, Hd], gates [R, 4Hd]
 // holding step 1's pre-activations, base [R, 4Hd], step_w [U + Hd, 4Hd]; step_low (optional):
 // step_w in a low precision, the GEMM then multiplying h alone (xh = h) with row_gates_t
@@ -902,6 +1089,9 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
     hub_h = hub_xh.narrow(1, e, hh);
     pooled = hub_xh.view({samples, streams, e + hh}).narrow(2, 0, e);
   }
+  // the default interaction's stream term, added by the activation (StreamTerm)
+  const bool stream_in_step = has_hub && !per_agent;
+  const torch::Tensor zeros = at::zeros({gates.size(1)}, gates.options());  // gemm_product's
   torch::Tensor p = p0;
   // agent_feature "local": each step's displacements in the world, its members' and agents'
   const torch::Tensor world_step = at::empty({local ? rows : 0, 2}, p0.options());
@@ -917,28 +1107,17 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
         xh_low.copy_(xh);
         at::mm_out(gates_low, xh_low, *step_low);
         at::add_out(gates, base, gates_low);
-      } else {
-        gemm(gates, base, xh, step_w);
+      } else {  // base added as they activate
+        gemm_product(gates, zeros, xh, step_w);
       }
-      if (has_hub && !per_agent) {
-        stream_term(gates, u, r_msg, row_stream);
-      } else if (row_gates_t) {
-        gemm(gates, gates, u_msg, *row_gates_t);
-      }
+      if (row_gates_t && !stream_in_step) gemm(gates, gates, u_msg, *row_gates_t);
     }
-    if (low_gemm) {
-      float* const gp = gates.data_ptr<float>();
-      float* const cp = c.data_ptr<float>();
-      float* const hp = h.data_ptr<float>();
-      if (j > 0)
-        activate_rows<true, true>(gp, gates.stride(0), base.data_ptr<float>(), base.stride(0),
-                                  cp, c.stride(0), hp, h.stride(0), low_p, hd, rows, hd);
-      else  // step 1's gates hold their whole pre-activations
-        activate_rows<false, true>(gp, gates.stride(0), nullptr, 0, cp, c.stride(0), hp,
-                                   h.stride(0), low_p, hd, rows, hd);
-    } else {
-      lstm_activate(gates, c, h);
-    }
+    // step 1's gates hold their whole pre-activations; a later step's, but the base (where
+    // the step's own GEMM wrote them) and the stream term, added here
+    const bool with_base = j > 0 && !(step_low && !low_gemm);
+    const bool with_stream = j > 0 && stream_in_step;
+    activate_step(low_gemm != nullptr, with_base, with_stream, gates, base, c, h, low_p, hd,
+                  stream_term_of(u, r_msg, row_stream, with_stream));
     torch::Tensor p_next = out.select(0, j);
     head_step(h, head_w, head_b, frame, p, p_next,
               last ? c10::optional<torch::Tensor>() : c10::optional<torch::Tensor>(u),
@@ -1720,6 +1899,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         "'mkl' (the default, where this torch has it) or 'aten': the bfloat16 step GEMM");
   m.def("lstm_activate", &lstm_activate, release_gil(),
         "an LSTM cell's nonlinearities and update, in place");
+  m.def("use_activation", &use_activation,
+        "'avx2' (this build's default where it has AVX2 and FMA, but AVX-512) or 'generic': the "
+        "loops of the cells' float32 activation, for the process");
+  m.def("activation", &activation_name, "the cells' activation loops now: 'avx2' or 'generic'");
   m.def("agent_feature", &agent_feature, release_gil(),
         "the per-agent interaction's operand columns");
   py::class_<RolloutWeights>(m, "RolloutWeights", "what a native rollout reads of the model")
