@@ -120,6 +120,15 @@ class _Track:
     last_pos: np.ndarray  # [2] float32 position at last_tick
 
 
+def _rows_of(x: torch.Tensor, rows: list[int]) -> torch.Tensor:
+    """x[rows] for ascending distinct rows: a view where they are one run (every track decoded
+    from one stream, or from adjacent ones: the common case), else index_select's copy. For
+    the rollouts, which read their hub state and origins and write their own copies."""
+    if rows and rows[-1] - rows[0] + 1 == len(rows):
+        return x[rows[0] : rows[-1] + 1]
+    return x.index_select(0, torch.tensor(rows, dtype=torch.long))
+
+
 @functools.lru_cache(maxsize=256)
 def _one_crowd(members: int, streams: int) -> tuple[CrowdLayout, torch.Tensor]:
     """One scene's crowd layout of ``members`` and its ``streams`` streams' crowd index (all
@@ -408,12 +417,16 @@ class SceneEngine:
             self._observed_hist[T % L] = torch.cat([pos, pos - last_pos], 1)
         started = torch.from_numpy(self._stream_start < T)  # [L]
         # A track with L <= obs_len ticks of history is decoded from the row of the stream
-        # that started L - 1 ticks ago; only those rows come back from the step.
-        history = np.array([min(T - t.first_tick + 1, L) for t in tracks], dtype=np.int64)
-        decodable = np.flatnonzero(history >= cfg.min_obs)
-        decoded = decodable if decode else decodable[:0]
-        stream = (T - history[decoded] + 1) % L  # [D] the slot of the stream each starts in
-        rows = torch.from_numpy(decoded * L + stream)  # [D] into the N*L (track, stream) rows
+        # that started L - 1 ticks ago; only those rows come back from the step. Index lists
+        # in Python, not numpy: each numpy call costs microseconds whatever its size, more
+        # after a rollout has evicted its code from the caches, and these are a dozen.
+        history = [min(T - t.first_tick + 1, L) for t in tracks]
+        decodable = [i for i, length in enumerate(history) if length >= cfg.min_obs]
+        decoded = decodable if decode else []
+        stream = [(T - history[i] + 1) % L for i in decoded]  # [D] the slot each starts in
+        rows = torch.from_numpy(  # [D] into the N*L (track, stream) rows
+            np.array([i * L + j for i, j in zip(decoded, stream, strict=True)], dtype=np.int64)
+        )
         weigh: Callable[[torch.Tensor], torch.Tensor | None]
         if self.native_tick:
             assert self.kernels is not None
@@ -426,30 +439,31 @@ class SceneEngine:
             weigh = model.hypothesis_weights if model.cfg.hypotheses else lambda _h: None
         for track, p in zip(tracks, pos_np, strict=True):
             track.last_tick = T
-            track.last_pos = p.copy()
-        if len(decodable) == 0:
+            track.last_pos = p  # a row of this tick's pos_np, which nothing writes
+        if not decodable:
             return None
         if not decode:
             self.counters["skipped_decodes"] += 1
             return None
         self.counters["decodes"] += 1
-        # the streams decoded from, and each track's among them (np.unique's, in half its time)
-        counts = np.bincount(stream, minlength=L)
-        used = np.flatnonzero(counts)
-        agent_stream = (np.cumsum(counts > 0) - 1)[stream]
-        used_t = torch.from_numpy(used)
+        used = sorted(set(stream))  # the streams decoded from, and each track's among them
+        rank = {j: k for k, j in enumerate(used)}
+        agent_stream = np.array([rank[j] for j in stream], dtype=np.int64)  # [D]
         keys = np.array([tracks[i].key for i in decoded], dtype=np.uint64)
         z = decoder_latent(
             model, cfg.seed, keys, np.full(len(decoded), T), cfg.samples, cfg.noise, self.kernels
         )
         crowd, stream_group = _one_crowd(len(decoded), len(used))
+        # [D, 2], a copy (TickPrediction's own: the tracks keep rows of pos_np); a copy of
+        # the whole where every track is decoded, a third of the fancy index's time
+        positions = pos_np.copy() if len(decoded) == len(ids) else pos_np[decoded]
         samples = select_rollout(model, self.fused, self.step_dtype, self.kernels)(
             (h, c),
             q,
             dp,
-            torch.from_numpy(pos_np[decoded]),
-            (self._hub_h[used_t], self._hub_c[used_t]),
-            self._origin[used_t],
+            torch.from_numpy(positions),
+            (_rows_of(self._hub_h, used), _rows_of(self._hub_c, used)),
+            _rows_of(self._origin, used),
             torch.from_numpy(agent_stream),
             stream_group,
             crowd,
@@ -468,8 +482,8 @@ class SceneEngine:
             scene_tick=T,
             stamp_s=T * cfg.dt_s,
             track_ids=[ids[i] for i in decoded],
-            positions=pos_np[decoded],
-            history_len=history[decoded],
+            positions=positions,
+            history_len=np.array([history[i] for i in decoded], dtype=np.int64),
             samples=samples.numpy(),
             weights=None if weights is None else weights.numpy(),
             summary=summary,

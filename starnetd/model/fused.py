@@ -264,7 +264,7 @@ def _check_inputs(q: torch.Tensor, z: torch.Tensor, feature_keep: torch.Tensor |
             "backward: train through StarNet.rollout"
         )
     for name, x in (("q", q), ("z", z)):
-        if x.dtype != torch.float32 or x.device.type != "cpu":
+        if x.dtype != torch.float32 or not x.is_cpu:
             raise FusedUnsupported(
                 f"the fused rollout runs float32 on the CPU; {name} is {x.dtype} on {x.device}"
             )
@@ -607,14 +607,13 @@ class FusedRollout:
         if self.native is not None:  # the whole chunk in one native call
             assert self.kernels is not None  # self.native is its RolloutWeights
             hub_h = hub_c = None
-            index = torch.empty(0, dtype=torch.long)
-            agent_group, groups = index, 0
             if hub_state is not None:
                 hub_h, hub_c = hub_state
                 agent_stream, stream_group = agent_stream.contiguous(), stream_group.contiguous()
                 agent_group, groups = crowd.group.contiguous(), crowd.groups
             else:
-                agent_stream = stream_group = index
+                agent_stream = stream_group = agent_group = torch.empty(0, dtype=torch.long)
+                groups = 0
             self.kernels.rollout(
                 self.native,
                 out,

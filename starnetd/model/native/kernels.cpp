@@ -1648,7 +1648,9 @@ torch::Tensor keyed_normal(uint64_t seed, const torch::Tensor& keys, const torch
   const int64_t* tp = ticks.data_ptr<int64_t>();
   float* op = out.data_ptr<float>();
   const double two_pi = 2.0 * M_PI;
-  at::parallel_for(0, agents, std::max<int64_t>(1, 4096 / std::max<int64_t>(n, 1)),
+  // a task of ~1024 draws (~40 us: a log and a cos in double each): ten people's 20 x 8
+  // draws split over two threads (4096, before, kept them on one)
+  at::parallel_for(0, agents, std::max<int64_t>(1, 1024 / std::max<int64_t>(n, 1)),
                    [=](int64_t begin, int64_t end) {
     for (int64_t a = begin; a < end; ++a) {
       const uint64_t base = splitmix64(splitmix64(static_cast<uint64_t>(kp[a]) ^ seed) ^
