@@ -816,14 +816,22 @@ def target_lines(r: dict) -> list[str]:
         )
     if "capacity_tracks" in r:
         budget = 1e3 * r.get("dt_s", 0.4) / 30  # ms per scene of 100 for 3,000 tracks
-        why = (
-            (
+        # the daemon's own 100-track tick, at 2.5 Hz (the e2e case): what the capacity run pays
+        daemon_tick = (
+            r.get("e2e_ms", {}).get("1 scene x 100 tracks", {}).get("stages_ms", {}).get("tick")
+        )
+        why = ""
+        if 100 in bound and bound[100] > budget:
+            why = (
                 f"3,000 tracks in scenes of 100 need the N = 100 GEMM+σ alone under "
                 f"{budget:.1f} ms; it is {bound[100]:.1f} ms"
             )
-            if 100 in bound
-            else ""
-        )
+        elif daemon_tick and daemon_tick.get("p50") is not None:
+            why = (
+                f"3,000 tracks in scenes of 100 leave a scene's tick {budget:.1f} ms; the "
+                f"daemon's 100-track tick at 2.5 Hz is {daemon_tick['p50']:.1f} ms (p50), "
+                "where the same tick back to back is this table's `tick ms`"
+            )
         add(
             "capacity ≥ 3,000 tracks at 2.5 Hz",
             f"{r['capacity_tracks']} tracks",

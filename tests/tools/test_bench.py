@@ -138,6 +138,22 @@ def test_table_renders_every_measured_size():
         "2 worker(s) x 1 thread(s): 750)"
     ) in table
     assert "- capacity ≥ 3,000 tracks at 2.5 Hz: 1000 tracks: not met" in table
+    # why it is not met: the GEMM bound where that alone is over the budget, else the daemon's
+    # own tick (a scene of 100 every 13.3 ms a worker at 2.5 Hz)
+    r["kernel_bound_ms"] = {100: 20.0}
+    assert "need the N = 100 GEMM+σ alone under 13.3 ms; it is 20.0 ms" in bench.format_table(r)
+    r["kernel_bound_ms"] = {100: 8.0}
+    r["e2e_ms"]["1 scene x 100 tracks"] = {
+        "p50": 19.0,
+        "p99": 25.0,
+        "received": 299,
+        "expected": 299,
+        "stages_ms": {"tick": {"p50": 17.5, "p99": 20.0}},
+    }
+    table = bench.format_table(r)
+    assert "GEMM+σ alone under" not in table
+    assert "leave a scene's tick 13.3 ms; the daemon's 100-track tick at 2.5 Hz is 17.5 ms" in table
+    del r["kernel_bound_ms"], r["e2e_ms"]["1 scene x 100 tracks"]
     r.update(
         tick_ms={10: 1.9, 100: 3.0, 1000: 30.0},
         floor_ms={10: 2.0, 100: 2.0, 1000: 20.0},
