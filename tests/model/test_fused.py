@@ -89,6 +89,17 @@ def test_fused_matches_the_reference_on_the_shipped_checkpoints(zara1_test, name
         ModelConfig(crowd_embed=32, hub_hidden=16, host_hidden=48, noise_dim=4),
         ModelConfig(crowd_embed=96, hub_hidden=40, host_hidden=80, noise_dim=12),
         ModelConfig(crowd_embed=16, hub_hidden=8, host_hidden=24, noise_dim=2, interaction=False),
+        # a hidden width of no whole 8-lane vector: the activation's scalar tails, with the
+        # step's base and stream term, and with the per-agent u term
+        ModelConfig(crowd_embed=32, hub_hidden=12, host_hidden=20, noise_dim=4),
+        ModelConfig(
+            crowd_embed=32,
+            hub_hidden=12,
+            host_hidden=20,
+            noise_dim=4,
+            host_frame="agent",
+            agent_feature="bump",
+        ),
     ],
 )
 def test_fused_matches_the_reference_at_other_sizes(zara1_test, cfg, kernels):

@@ -33,14 +33,17 @@ def test_the_cell_activation_matches_torch_over_the_whole_range(request, native_
     rows, hd = 37, 20  # not a multiple of any vector width (8 or 16 lanes): the scalar tails
     gates = torch.randn(rows, 4 * hd) * 30  # saturated gates too: |x| up to ~100
     gates[0, :] = torch.tensor([-200.0, 200.0]).repeat(2 * hd)  # beyond the exp's clamp
+    gates[1, :3] = float("nan")  # a NaN stays NaN through the clamps, as in torch
     c0 = torch.randn(rows, hd) * 3
     operand = torch.zeros(rows, 5 + hd)  # h is a strided view, as in the step GEMM's operand
     c = c0.clone()
     native_kernels.lstm_activate(gates, c, operand[:, 5:])
     i, f, o = (gates[:, k * hd : (k + 1) * hd].sigmoid() for k in range(3))
     c_ref = f * c0 + i * gates[:, 3 * hd :].tanh()
-    torch.testing.assert_close(c, c_ref, atol=1e-6, rtol=1e-6)
-    torch.testing.assert_close(operand[:, 5:], o * c_ref.tanh(), atol=1e-6, rtol=1e-6)
+    close = dict(atol=1e-6, rtol=1e-6, equal_nan=True)
+    torch.testing.assert_close(c, c_ref, **close)
+    torch.testing.assert_close(operand[:, 5:], o * c_ref.tanh(), **close)
+    assert c[1, :3].isnan().all() and not c[2:].isnan().any()
     assert not operand[:, :5].any()  # the columns beside h untouched
     with pytest.raises(RuntimeError, match="use_activation: 'avx2' or 'generic'"):
         native_kernels.use_activation("sse")

@@ -109,6 +109,10 @@ def test_table_renders_every_measured_size():
     )
     assert "| 1 | 0.100 | 0.050 | 1.00 |  | 2.00 | 2.00 | 2.50 |  |  |  |" in table
     assert "decoder kernels native (starnetd_x, built for this CPU)" in table
+    assert (
+        bench.kernels_line({"running": "native", "build": "starnetd_y", "activation": "avx2"})
+        == "native (starnetd_y, built for this CPU, cell activation avx2)"
+    )
     assert "| tick ms, models/best.pt |" in table
     # every table names the CPU and the model it timed
     assert "CPU: Test CPU, 2 cores, torch capability AVX2" in table

@@ -5,17 +5,18 @@
 // Why: at a few agents a decoder step is ~30 small ATen ops of ~10 us each whatever their size,
 // and a tick's hub and encoder ~100, so the small-crowd tick is dispatcher cost, not
 // arithmetic (issue 16). Each function here does one stage of a step (a cell's nonlinearities
-// and update, the head and the world step, the crowd's max-pool, the per-agent feature, the
-// stream term) over raw rows: one call where the Python path makes four to ten. Small GEMMs are
-// register tiles (`gemm`); large ones stay in ATen (MKL does them as well or better).
+// and update, with a decoder step's base and stream term added as it reads the gates; the head
+// and the world step, the crowd's max-pool, the per-agent feature) over raw rows: one call
+// where the Python path makes four to ten. Small GEMMs are register tiles (`gemm`); large ones
+// stay in ATen (MKL does them as well or better).
 //
 // float32, rows split over torch's intra-op threads (at::parallel_for), whose bodies capture
 // by value: captured by reference, the pointers and sizes are reloaded through the closure in
 // every iteration (a store may alias them) and the inner loops stay scalar (measured, the head
 // of 2000 rows: 1066 us against 117). The loops are written to be vectorised by the compiler
-// for whatever -march the build names (but the AVX2 GEMM tile, written with FMA intrinsics:
-// `gemm`); exp is a polynomial (Cephes' expf: relative error ~2e-7 over the clamped range) so
-// that it vectorises too.
+// for whatever -march the build names (but two AVX2 parts, written with FMA intrinsics: the
+// GEMM tile, `gemm`, and the float32 cell activation, `Exp8`); exp is a polynomial (Cephes'
+// expf: relative error ~2e-7 over the clamped range) so that it vectorises too.
 
 #include <torch/extension.h>
 
@@ -418,8 +419,9 @@ struct StreamTerm {
 };
 
 // exp_approx, sigmoid and tanh_approx on 8 lanes, with AVX2 and FMA intrinsics: the same
-// operations lane for lane (a contraction into FMA may differ from the compiler's: within an
-// ulp). Why: GCC's vectorisation of the scalar functions reloads their dozen constants from
+// polynomial, clamps and divisions, within an ulp (the FMA contractions are not all the
+// compiler's: p r r + r + 1 is fma(p r, r, r + 1) here); a NaN stays NaN, as in the scalar
+// clamps (min and max return their second operand for a NaN: x goes second). Why: GCC's vectorisation of the scalar functions reloads their dozen constants from
 // the stack in every loop of every row and clamps by compares and blends; here they stay in
 // registers and the clamps are min / max (measured on an AMD EPYC, AVX2, one core, 100 rows of
 // 64 units: 16-18 us against 22.7). AVX-512 builds keep the compiler's 16-lane loops.
@@ -435,7 +437,7 @@ struct Exp8 {
   const __m256i bias = _mm256_set1_epi32(127);
 
   [[gnu::always_inline]] __m256 exp(__m256 x) const {
-    x = _mm256_max_ps(_mm256_min_ps(x, hi), lo);
+    x = _mm256_max_ps(lo, _mm256_min_ps(hi, x));
     const __m256 n = _mm256_sub_ps(_mm256_fmadd_ps(x, log2e, shifter), shifter);
     __m256 r = _mm256_fnmadd_ps(n, ln2_hi, x);
     r = _mm256_fmadd_ps(n, ln2_lo, r);
@@ -981,19 +983,15 @@ std::tuple<torch::Tensor, torch::Tensor> heading_frame(const torch::Tensor& dp,
   return {frame, local};
 }
 
-// A whole rollout's steps 1..T after the first step's gates (FusedRollout._chunk's loop, the
-// same stages in the same order), run by `rollout` below, so that a small crowd's 30-odd ops
-// a step cost C++ calls, not Python ones. The float32 GEMMs are `gemm` above; the
-// bfloat16 step GEMM is ATen's.
-//
-// the stream term's operands as a StreamTerm (empty where `wanted` is false)
+// the stream term's operands as a StreamTerm for `rows` gate rows (empty where `wanted` is
+// false)
 StreamTerm stream_term_of(const torch::Tensor& u, const torch::Tensor& stream_gates,
-                          const torch::Tensor& row_stream, bool wanted) {
+                          const torch::Tensor& row_stream, int64_t rows, bool wanted) {
   if (!wanted) return {};
   check_f32(u, "u", 2);
   check_f32(stream_gates, "stream_gates", 2);
   TORCH_CHECK(stream_gates.is_contiguous() && stream_gates.size(1) % 2 == 0 &&
-                  u.size(0) == row_stream.size(0),
+                  u.size(0) == rows && row_stream.size(0) == rows,
               "stream term: u ", u.sizes(), ", stream_gates ", stream_gates.sizes(),
               ", row_stream ", row_stream.sizes());
   check_index(row_stream, "row_stream", stream_gates.size(0));
@@ -1033,6 +1031,12 @@ void activate_step(bool low, bool with_base, bool with_stream, const torch::Tens
   }
 }
 
+// A whole rollout's steps 1..T after the first step's gates (FusedRollout._chunk's loop, the
+// same stages in the same order), run by `rollout` below, so that a small crowd's 30-odd ops
+// a step cost C++ calls, not Python ones. The float32 step GEMM is `gemm_product` (its base
+// added by the activation), the other float32 GEMMs `gemm`; the bfloat16 step GEMM is MKL's
+// with a float32 product where there is one, else ATen's.
+//
 // Decoder: xh [R, U + Hd] = (u term | h) the step GEMM's operand, c [R, Hd], gates [R, 4Hd]
 // holding step 1's pre-activations, base [R, 4Hd], step_w [U + Hd, 4Hd]; step_low (optional):
 // step_w in a low precision, the GEMM then multiplying h alone (xh = h) with row_gates_t
@@ -1091,7 +1095,9 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
   }
   // the default interaction's stream term, added by the activation (StreamTerm)
   const bool stream_in_step = has_hub && !per_agent;
-  const torch::Tensor zeros = at::zeros({gates.size(1)}, gates.options());  // gemm_product's
+  // gemm_product's base: the float32 step's (a bfloat16 step has its own GEMM)
+  const torch::Tensor zeros =
+      step_low ? torch::Tensor() : at::zeros({gates.size(1)}, gates.options());
   torch::Tensor p = p0;
   // agent_feature "local": each step's displacements in the world, its members' and agents'
   const torch::Tensor world_step = at::empty({local ? rows : 0, 2}, p0.options());
@@ -1117,7 +1123,7 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
     const bool with_base = j > 0 && !(step_low && !low_gemm);
     const bool with_stream = j > 0 && stream_in_step;
     activate_step(low_gemm != nullptr, with_base, with_stream, gates, base, c, h, low_p, hd,
-                  stream_term_of(u, r_msg, row_stream, with_stream));
+                  stream_term_of(u, r_msg, row_stream, rows, with_stream));
     torch::Tensor p_next = out.select(0, j);
     head_step(h, head_w, head_b, frame, p, p_next,
               last ? c10::optional<torch::Tensor>() : c10::optional<torch::Tensor>(u),
