@@ -333,15 +333,19 @@ void check_gemm(const torch::Tensor& out, const torch::Tensor& base, const torch
               out.sizes());
 }
 
+// MKL where the tiles have nothing to win: a width they do not cover (no model here has one),
+// or a product large enough that its call costs little beside it (measured, 2 threads: 20 x 98
+// x 256 21 us here against 32, 400 x 96 x 128 86 against 115, 800 x 66 x 256 even, 2000 x 98 x
+// 256 1369 against 1198)
+bool gemm_by_mkl(const torch::Tensor& a, const torch::Tensor& b) {
+  const int64_t m = a.size(0), k_len = a.size(1), n = b.size(1);
+  return n % 32 != 0 || m * k_len * n > kTiledMultiplyAdds;
+}
+
 void gemm(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
           const torch::Tensor& b) {
   check_gemm(out, base, a, b);
-  const int64_t m = a.size(0), k_len = a.size(1), n = b.size(1);
-  // MKL where the tiles have nothing to win: a width they do not cover (no model here has
-  // one), or a product large enough that its call costs little beside it (measured, 2
-  // threads: 20 x 98 x 256 21 us here against 32, 400 x 96 x 128 86 against 115, 800 x 66 x
-  // 256 even, 2000 x 98 x 256 1369 against 1198)
-  if (n % 32 != 0 || m * k_len * n > kTiledMultiplyAdds) {
+  if (gemm_by_mkl(a, b)) {
     at::addmm_out(out, base, a, b);
     return;
   }
@@ -354,8 +358,7 @@ void gemm(torch::Tensor out, const torch::Tensor& base, const torch::Tensor& a,
 void gemm_product(torch::Tensor out, const torch::Tensor& zeros, const torch::Tensor& a,
                   const torch::Tensor& b) {
   check_gemm(out, zeros, a, b);
-  const int64_t m = a.size(0), k_len = a.size(1), n = b.size(1);
-  if (n % 32 != 0 || m * k_len * n > kTiledMultiplyAdds) {
+  if (gemm_by_mkl(a, b)) {
     at::mm_out(out, a, b);
     return;
   }
@@ -418,13 +421,26 @@ struct StreamTerm {
   int64_t width = 0;
 };
 
+// One row's share of a StreamTerm: u_x, u_y and its stream's G_x, G_y
+struct RowStream {
+  float ux = 0, uy = 0;
+  const float* gx = nullptr;
+  const float* gy = nullptr;
+};
+
+inline RowStream row_stream_of(const StreamTerm& st, int64_t r) {
+  const float* gx = st.gates + st.row_stream[r] * 2 * st.width;
+  return {st.u[r * st.us], st.u[r * st.us + 1], gx, gx + st.width};
+}
+
 // exp_approx, sigmoid and tanh_approx on 8 lanes, with AVX2 and FMA intrinsics: the same
 // polynomial, clamps and divisions, within an ulp (the FMA contractions are not all the
 // compiler's: p r r + r + 1 is fma(p r, r, r + 1) here); a NaN stays NaN, as in the scalar
-// clamps (min and max return their second operand for a NaN: x goes second). Why: GCC's vectorisation of the scalar functions reloads their dozen constants from
-// the stack in every loop of every row and clamps by compares and blends; here they stay in
-// registers and the clamps are min / max (measured on an AMD EPYC, AVX2, one core, 100 rows of
-// 64 units: 16-18 us against 22.7). AVX-512 builds keep the compiler's 16-lane loops.
+// clamps (min and max return their second operand for a NaN: x goes second). Why: GCC's
+// vectorisation of the scalar functions reloads their dozen constants from the stack in every
+// loop of every row and clamps by compares and blends; here they stay in registers and the
+// clamps are min / max (measured on an AMD EPYC, AVX2, one core, 100 rows of 64 units: 19.0
+// us against 23.6). AVX-512 builds keep the compiler's 16-lane loops.
 #ifdef STARNETD_FMA16
 struct Exp8 {
   const __m256 hi = _mm256_set1_ps(88.3f), lo = _mm256_set1_ps(-87.3f);
@@ -462,9 +478,10 @@ struct Exp8 {
 // by the scalar functions. act: the row's scratch [4 hd].
 template <bool WithBase, bool WithStream>
 [[gnu::always_inline]] inline void activate_row8(const Exp8& k, const float* g, const float* b,
-                                                 float ux, float uy, const float* gx,
-                                                 const float* gy, float* cr, float* hr,
+                                                 const RowStream& st, float* cr, float* hr,
                                                  float* act, int64_t hd) {
+  const float ux = st.ux, uy = st.uy;
+  const float *gx = st.gx, *gy = st.gy;
   const __m256 vx = _mm256_set1_ps(ux), vy = _mm256_set1_ps(uy);
   const auto pre = [&](int64_t j) {
     __m256 x = _mm256_loadu_ps(g + j);
@@ -541,27 +558,18 @@ void activate_rows(const float* gp, int64_t gs, const float* bp, int64_t bs, flo
   at::parallel_for(0, rows, grain_rows(4 * hd), [=](int64_t begin, int64_t end) {
     std::vector<float> scratch(4 * hd);  // a row's sigma(i), sigma(f), sigma(o), tanh(g)
     float* __restrict act = scratch.data();
-    // row r's stream term: u_x, u_y and its stream's G_x, G_y rows
-    const auto stream_of = [&](int64_t r, float& ux, float& uy, const float*& gx,
-                               const float*& gy) {
-      if constexpr (WithStream) {
-        ux = stream.u[r * stream.us];
-        uy = stream.u[r * stream.us + 1];
-        gx = stream.gates + stream.row_stream[r] * 2 * stream.width;
-        gy = gx + stream.width;
-      }
+    // row r's stream term (none without WithStream)
+    const auto stream_of = [&](int64_t r) {
+      if constexpr (WithStream) return row_stream_of(stream, r);
+      return RowStream{};
     };
 #ifdef STARNETD_FMA16
     if constexpr (!WithLow) {
       if (path == ActivatePath::kAvx2) {
         const Exp8 k;
-        for (int64_t r = begin; r < end; ++r) {
-          float ux = 0, uy = 0;
-          const float *gx = nullptr, *gy = nullptr;
-          stream_of(r, ux, uy, gx, gy);
+        for (int64_t r = begin; r < end; ++r)
           activate_row8<WithBase, WithStream>(k, gp + r * gs, WithBase ? bp + r * bs : nullptr,
-                                              ux, uy, gx, gy, cp + r * cs, hp + r * hs, act, hd);
-        }
+                                              stream_of(r), cp + r * cs, hp + r * hs, act, hd);
         return;
       }
     }
@@ -572,11 +580,10 @@ void activate_rows(const float* gp, int64_t gs, const float* bp, int64_t bs, flo
       float* __restrict cr = cp + r * cs;
       float* __restrict hr = hp + r * hs;
       uint16_t* __restrict lr = WithLow ? lp + r * ls : nullptr;
-      float ux = 0, uy = 0;
-      const float *gx0 = g, *gy0 = g;  // read only WithStream
-      stream_of(r, ux, uy, gx0, gy0);
-      const float* __restrict gx = gx0;
-      const float* __restrict gy = gy0;
+      const RowStream st = stream_of(r);
+      const float ux = st.ux, uy = st.uy;
+      const float* __restrict gx = st.gx;  // read only WithStream
+      const float* __restrict gy = st.gy;
       // omp simd: without it GCC 12 leaves these loops scalar once base or h_low is in them
       // ("no vectype"; measured, the bfloat16 tick at N = 100 2.7 x the float32 one)
 #pragma omp simd
@@ -1093,8 +1100,10 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
     hub_h = hub_xh.narrow(1, e, hh);
     pooled = hub_xh.view({samples, streams, e + hh}).narrow(2, 0, e);
   }
-  // the default interaction's stream term, added by the activation (StreamTerm)
+  // the default interaction's stream term, added by the activation (StreamTerm): its
+  // operands, checked once here, are the same buffers every step
   const bool stream_in_step = has_hub && !per_agent;
+  const StreamTerm stream = stream_term_of(u, r_msg, row_stream, rows, stream_in_step);
   // gemm_product's base: the float32 step's (a bfloat16 step has its own GEMM)
   const torch::Tensor zeros =
       step_low ? torch::Tensor() : at::zeros({gates.size(1)}, gates.options());
@@ -1123,7 +1132,7 @@ void decode(torch::Tensor xh, torch::Tensor c, torch::Tensor gates, const torch:
     const bool with_base = j > 0 && !(step_low && !low_gemm);
     const bool with_stream = j > 0 && stream_in_step;
     activate_step(low_gemm != nullptr, with_base, with_stream, gates, base, c, h, low_p, hd,
-                  stream_term_of(u, r_msg, row_stream, rows, with_stream));
+                  stream);
     torch::Tensor p_next = out.select(0, j);
     head_step(h, head_w, head_b, frame, p, p_next,
               last ? c10::optional<torch::Tensor>() : c10::optional<torch::Tensor>(u),
