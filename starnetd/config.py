@@ -414,8 +414,22 @@ def literal_prefix(keyexpr: str) -> str:
 
 
 def strip_prefix(key: str, prefix: str) -> str:
-    """``starnet/det/site-a/cam3`` with prefix ``starnet/det`` -> ``site-a/cam3``."""
-    return key[len(prefix) + 1 :] if key.startswith(prefix + "/") else key
+    """``starnet/det/site-a/cam3`` with prefix ``starnet/det`` -> ``site-a/cam3``; a key that
+    does not continue the prefix (``starnet/det`` itself, which ``starnet/det/**`` matches) ->
+    "", which names no scene or instance."""
+    return key[len(prefix) + 1 :] if key.startswith(prefix + "/") else ""
+
+
+def scene_error(scene: str) -> str | None:
+    """Why ``scene`` cannot name a scene, or None. A scene is a concrete key: a put on
+    ``starnet/det/*`` reaches the daemon with its wildcard, and a scene named ``*`` would
+    publish on ``starnet/pred/*``, which every scene's subscribers and queries match."""
+    if not scene:
+        return "is empty"
+    for chunk in scene.split("/"):
+        if "*" in chunk or "$" in chunk:
+            return f"chunk {chunk!r} is a wildcard: a scene is one concrete key"
+    return None
 
 
 def _ros_name_error(name: str, *, absolute_ok: bool, relative_ok: bool) -> str | None:

@@ -14,7 +14,7 @@ from collections import Counter, OrderedDict
 
 import zenoh
 
-from starnetd.config import ConfigError, DaemonConfig
+from starnetd.config import ConfigError, DaemonConfig, scene_error
 
 # Why a frame was refused before it was queued.
 ADMISSION_REASONS = ("bad_scene", "too_large", "scene_not_allowed", "rate_limited", "not_a_put")
@@ -58,7 +58,7 @@ class Admission:
         return reason
 
     def _reason(self, scene: str, size: int) -> str | None:
-        if not scene:
+        if scene_error(scene) is not None:  # empty, or a wildcard that other scenes match
             return "bad_scene"
         if size > self.max_bytes:
             return "too_large"

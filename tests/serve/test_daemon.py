@@ -210,6 +210,10 @@ def test_malformed_payloads_are_counted_while_a_good_scene_flows(daemon):
         "non_finite": encode_detections(1.0, [1], np.array([[np.nan, 0.0]]), binary=False),
         "too_large": b"\x00" * (2 << 20),
     }
+    # a valid frame on a key that is no one scene: "*" would be published on starnet/pred/*,
+    # which the good scene's subscriber (and its queries) match; the bare prefix names none
+    spoof = encode_detections(0.0, [666], np.array([[1.0, 1.0]]))
+    bad_scenes = ["starnet/det/*", "starnet/det/**", "starnet/det/go$*", "starnet/det"]
     # the good and the bad scene are owned by different workers
     assert {worker_of("good", 2), worker_of("bad", 2)} == {0, 1}
     status_before = get_status(session, "t1")
@@ -230,6 +234,8 @@ def test_malformed_payloads_are_counted_while_a_good_scene_flows(daemon):
                 session.put(
                     "starnet/det/bad", payload, congestion_control=zenoh.CongestionControl.BLOCK
                 )
+            for key in bad_scenes:
+                session.put(key, spoof, congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(0.02)
     assert collector.wait_for(lambda m: any(p.tick == 29 for p in m), 60)
     assert proc.poll() is None
@@ -237,7 +243,10 @@ def test_malformed_payloads_are_counted_while_a_good_scene_flows(daemon):
 
     def counted(status) -> bool:
         after = status["rejected_by_reason"]
-        return all(after.get(r, 0) - before.get(r, 0) >= 6 for r in bad_payloads)
+        scenes_refused = after.get("bad_scene", 0) - before.get("bad_scene", 0)
+        return scenes_refused >= 6 * len(bad_scenes) and all(
+            after.get(r, 0) - before.get(r, 0) >= 6 for r in bad_payloads
+        )
 
     deadline = time.monotonic() + 60
     while not counted(status := get_status(session, "t1")):
@@ -247,8 +256,10 @@ def test_malformed_payloads_are_counted_while_a_good_scene_flows(daemon):
     # Lossless: every tick with 2 observations is predicted, once.
     assert status["skipped_decodes"] == status_before["skipped_decodes"]
     assert ticks == list(range(1, 30)), ticks
+    assert all(p.scene == "good" and 666 not in p.ids for p in collector.messages)
     for reason in bad_payloads:
         assert after.get(reason, 0) - before.get(reason, 0) == 6, (reason, after)
+    assert after.get("bad_scene", 0) - before.get("bad_scene", 0) == 6 * len(bad_scenes)
     assert status["internal_errors"] == 0
 
 

@@ -543,11 +543,14 @@ def test_admission_checks_size_scene_and_rate_before_the_payload_is_copied():
     assert gate.check("site-a/cam1", 500) == "too_large"
     assert gate.check("site-b/cam1", 10) == "scene_not_allowed"
     assert gate.check("", 10) == "bad_scene"
+    # a wildcard names every scene it matches, even inside allowed_scenes
+    wildcards = ("site-a/*", "site-a/**", "site-a/cam$*")
+    assert [gate.check(s, 10) for s in wildcards] == ["bad_scene"] * 3
     assert [gate.check("site-a/cam1", 10) for _ in range(3)] == [None, None, "rate_limited"]
     now[0] += 0.5  # one more token
     assert gate.check("site-a/cam1", 10) is None and gate.check("site-a/cam1", 10)
     arrived, rejected = gate.snapshot()
-    assert arrived == 8 and sum(rejected.values()) == 5
+    assert arrived == 11 and sum(rejected.values()) == 8
 
     daemon_reads = []
     daemon, _ = make_daemon(
