@@ -25,7 +25,7 @@ from typing import NamedTuple
 
 import zenoh
 
-from starnetd.config import PREDICTION_TIERS, KeysConfig, ZenohConfig
+from starnetd.config import PREDICTION_TIERS, KeysConfig, ZenohConfig, scene_error
 from starnetd.session import MSGPACK, open_session
 from starnetd.wire.messages import (
     MessageError,
@@ -276,6 +276,9 @@ class Client:
     # ---- detections --------------------------------------------------------------------
 
     def publisher(self, scene: str, *, block: bool = False) -> DetectionPublisher:
+        """ValueError for a scene the daemon would refuse as ``bad_scene`` (a wildcard)."""
+        if (why := scene_error(scene)) is not None:
+            raise ValueError(f"scene {scene!r}: {why}")
         pub = DetectionPublisher(self.session, self.keys.detection_key(scene), block=block)
         self._closers.append(pub.close)
         return pub

@@ -227,17 +227,25 @@ class SceneEngine:
             self.counters[f"rejected_{reason}"] += 1
             self.counters["rejected"] += 1
             return FrameResult(False, reason, detail)
-        self.counters["accepted"] += 1
         self._jump_stamps.clear()
         predictions = []
-        with torch.inference_mode():
-            last = math.floor((stamp_s + self.cfg.tick_tolerance_s) / self.cfg.dt_s)
-            for tick, observed in self._ticks_due(stamp_s, frame):
-                wanted = decode == "all" or (decode == "last" and tick == last)
-                pred = self._tick(tick, observed, wanted)
-                self.counters["ticks"] += 1
-                if pred is not None:
-                    predictions.append(pred)
+        try:
+            with torch.inference_mode():
+                last = math.floor((stamp_s + self.cfg.tick_tolerance_s) / self.cfg.dt_s)
+                for tick, observed in self._ticks_due(stamp_s, frame):
+                    wanted = decode == "all" or (decode == "last" and tick == last)
+                    pred = self._tick(tick, observed, wanted)
+                    self.counters["ticks"] += 1
+                    if pred is not None:
+                        predictions.append(pred)
+        except Exception:
+            # A tick that failed half-way leaves the tracks, their slots and the LSTM state
+            # disagreeing: the scene starts afresh rather than predicting from that. The
+            # caller counts the frame (the daemon: rejected_internal_error), not accepted.
+            self.counters["resets_after_error"] += 1
+            self.reset()
+            raise
+        self.counters["accepted"] += 1
         self._prev_frame = frame
         self._last_stamp = stamp_s
         return FrameResult(True, predictions=predictions)
@@ -278,8 +286,10 @@ class SceneEngine:
             )
         frame, reason, detail = self._validate_detections(detections)
         if reason is None:
-            new = sum(1 for tid in frame if tid not in self.tracks)
-            live = len(self.tracks) - self._expired_count(stamp_s)
+            # a track that times out at this frame's tick and is in it again takes a new slot
+            expiring = self._expiring(stamp_s)
+            new = sum(1 for tid in frame if tid not in self.tracks or tid in expiring)
+            live = len(self.tracks) - len(expiring)
             if len(frame) > cfg.max_tracks or live + new > cfg.max_tracks:
                 return (
                     None,
@@ -343,11 +353,13 @@ class SceneEngine:
             frame[tid] = (x, y)
         return frame, None, None
 
-    def _expired_count(self, stamp_s: float) -> int:
+    def _expiring(self, stamp_s: float) -> set:
+        """The ids of the tracks that time out by the newest tick this frame completes
+        (_expire at that tick)."""
         if self._next_tick is None:
-            return 0
+            return set()
         newest = math.floor((stamp_s + self.cfg.tick_tolerance_s) / self.cfg.dt_s)
-        return sum(1 for t in self.tracks.values() if newest - t.last_tick > self._timeout_ticks)
+        return {tid for tid, t in self.tracks.items() if newest - t.last_tick > self._timeout_ticks}
 
     # ---- time ----------------------------------------------------------------------------
 

@@ -1117,6 +1117,11 @@ class Daemon:
             "scenes": sum(p["scenes"] for p in parts),
             "scenes_forgotten": counters["scenes_forgotten"],
             "scenes_evicted": counters["scenes_evicted"],
+            # a scene started afresh: its clock restarted (confirmed frames), or a tick failed
+            "scene_resets": {
+                "clock": counters["scene_resets"],
+                "after_error": counters["resets_after_error"],
+            },
             "tracks": sum(p["tracks"] for p in parts),
             "tick_latency_ms": latency,
             # where a predicted frame's time goes (STAGES), over each worker's last 2048

@@ -83,6 +83,8 @@ def test_tiers_over_zenoh_match_the_full_message_and_unwanted_tiers_are_not_enco
             return len(set(got["compact"]) & set(got["summary"])) >= 3
 
         pub = client.publisher("tiers")
+        with pytest.raises(ValueError, match="wildcard"):  # the daemon's bad_scene
+            client.publisher("tiers/*")
         sent = feed_until(pub, drain)
         # Past the warm-up of the scene's publishers, the full tier (nobody subscribes to it)
         # is no longer encoded while the other two go on. With the feed paused, the warm-up

@@ -225,6 +225,41 @@ def test_bad_frames_are_rejected_counted_and_harmless(random_model):
         assert c[f"rejected_{reason}"] >= 1, reason
 
 
+def test_tracks_coming_back_after_timing_out_count_against_max_tracks(random_model):
+    """They time out at the frame's tick and are admitted afresh: each needs a slot again."""
+    cfg = EngineConfig(samples=2, max_tracks=4, track_timeout_s=0.8)  # 2 ticks
+    engine = SceneEngine(random_model, cfg)
+    crowd = [(i, float(i), 0.0) for i in range(3)]
+    assert engine.push(0.0, [*crowd, ("b", 5.0, 5.0)]).accepted  # every slot taken
+    for k in (1, 2):
+        assert engine.push(0.4 * k, [("b", 5.0, 5.0 + 0.1 * k)]).accepted
+    # the crowd times out at tick 3, the tick of the frame it comes back in
+    r = engine.push(1.2, [*crowd, ("new", 9.0, 9.0)])  # b lives on: 5 tracks
+    assert not r.accepted and r.reason == "too_many_tracks" and "4 new" in r.detail, r.detail
+    r = engine.push(1.2, [*crowd, ("b", 5.0, 5.3)])  # within max_tracks: taken
+    assert r.accepted and set(engine.tracks) == {0, 1, 2, "b"}
+    c = engine.counters
+    assert c["frames"] == c["accepted"] + c["rejected"] and c["resets_after_error"] == 0
+
+
+def test_a_tick_that_fails_resets_its_scene_and_is_not_counted_accepted(random_model, monkeypatch):
+    engine = SceneEngine(random_model, EngineConfig(samples=2))
+    frames = _walkers(4, [1, 2])
+    for t, dets in frames[:3]:
+        assert engine.push(t, dets).accepted
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a bug in a tick")
+
+    monkeypatch.setattr(engine, "_tick", broken)
+    with pytest.raises(RuntimeError):
+        engine.push(*frames[3])
+    c = engine.counters
+    assert (c["accepted"], c["resets_after_error"]) == (3, 1) and not engine.tracks
+    monkeypatch.undo()  # the scene starts afresh from its next frame
+    assert engine.push(frames[3][0] + 0.4, frames[3][1]).accepted and set(engine.tracks) == {1, 2}
+
+
 def test_a_jump_back_resets_the_scene_once_frames_confirm_it(random_model):
     cfg = EngineConfig(samples=2, reset_backward_s=5.0, jump_confirm_frames=3)
     engine = SceneEngine(random_model, cfg)

@@ -402,16 +402,16 @@ def test_a_keep_warm_window_whose_regions_stall_is_given_up(model_and_meta, monk
 
 def test_an_exception_in_a_worker_is_counted_and_the_worker_goes_on(model_and_meta, monkeypatch):
     daemon, transport = make_daemon(model_and_meta)
-    real_push = SceneEngine.push
+    real_tick = SceneEngine._tick
     calls = {"n": 0}
 
-    def flaky_push(self, *args, **kwargs):
+    def flaky_tick(self, *args, **kwargs):  # inside push, after the frame passed its checks
         calls["n"] += 1
         if calls["n"] == 2:
             raise RuntimeError("injected fault")
-        return real_push(self, *args, **kwargs)
+        return real_tick(self, *args, **kwargs)
 
-    monkeypatch.setattr(SceneEngine, "push", flaky_push)
+    monkeypatch.setattr(SceneEngine, "_tick", flaky_tick)
     daemon.start()
     try:
         for k in range(6):
@@ -427,6 +427,8 @@ def test_an_exception_in_a_worker_is_counted_and_the_worker_goes_on(model_and_me
         # the frame it failed on is accounted for
         assert status["rejected_by_reason"] == {"internal_error": 1}
         assert status["frames_accepted"] + status["frames_rejected"] == 6
+        # the scene whose tick failed half-way started afresh, and predicts again
+        assert status["scene_resets"] == {"clock": 0, "after_error": 1}
     finally:
         daemon.stop(2.0)
 
