@@ -343,8 +343,17 @@ def _pack_prediction(message: dict, samples: np.ndarray, tier: str) -> bytes:
     elif tier == "compact":
         # [N, K, T, 2] offsets from each track's last position, in float32 before float16
         offsets = _track_major(samples) - positions.astype(_F32)[:, None, None, :]
-        with np.errstate(over="ignore"):  # beyond 65504 m: inf, which decoders refuse
-            message["trajectories_f16"] = offsets.astype(_F16).tobytes()
+        with np.errstate(over="ignore"):  # beyond 65504 m: inf
+            f16 = offsets.astype(_F16)
+        if np.isfinite(f16).all():
+            message["trajectories_f16"] = f16.tobytes()
+        else:
+            # One track predicted tens of km from its last position (a teleport the input
+            # checks let through) would make the whole tick's message one that decoders
+            # refuse, every other track's samples with it: this tick goes as the full tier's
+            # message instead, which every reader reads (tier "full" on the compact key).
+            message["summary"] = False
+            message["trajectories"] = _bin(_track_major(samples))
     return _packb(message)
 
 

@@ -457,6 +457,18 @@ def test_compact_tier_keeps_centimetres_and_a_v1_reader_takes_it_for_a_summary()
     _validator("predictions.v1.schema.json").validate(_as_json(payload))
 
 
+def test_a_tick_whose_offsets_overflow_float16_goes_on_the_compact_key_as_the_full_tier():
+    """One teleporting track (offsets past 65504 m) must not cost the others their samples."""
+    kw = _prediction_inputs(N=4, K=5, T=3, seed=3)
+    kw["samples"][:, :, 1] += 2e5  # track 1: 200 km from its last position
+    d = decode_predictions(encode_predictions(**kw, tier="compact"))
+    full = decode_predictions(encode_predictions(**kw, tier="full"))
+    assert d.tier == "full" and not d.summary
+    np.testing.assert_array_equal(d.samples, full.samples)
+    kw["samples"][:, :, 1] -= 2e5  # in range again: float16 offsets
+    assert decode_predictions(encode_predictions(**kw, tier="compact")).tier == "compact"
+
+
 def test_weights_travel_and_weight_the_summary():
     kw = _prediction_inputs(N=3, K=4, T=2, seed=1)
     rng = np.random.default_rng(0)
