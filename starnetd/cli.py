@@ -38,7 +38,29 @@ def _setup_logging(level: str) -> None:
     )
 
 
-@click.group()
+EXIT_TRANSPORT = 4  # serve.daemon's: Zenoh could not be configured or opened
+
+
+def _transport_error() -> type[Exception]:
+    """session.TransportError, imported only when an exception is being matched: the CLI
+    starts without zenoh."""
+    from starnetd.session import TransportError
+
+    return TransportError
+
+
+class _Commands(click.Group):
+    """Every command's Zenoh failure is one line and exit 4, not a traceback."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except _transport_error() as exc:  # evaluated only once an exception propagates
+            log.error("%s", exc)
+            sys.exit(EXIT_TRANSPORT)
+
+
+@click.group(cls=_Commands)
 @click.version_option(__version__)
 @click.option(
     "--log-level",
@@ -431,7 +453,11 @@ def report(results, out, data_root, rerun, threads, columns, datasets) -> None:
 
 
 @main.command()
-@click.option("--quick", is_flag=True, help="Fewer sizes and repeats: under a minute.")
+@click.option(
+    "--quick",
+    is_flag=True,
+    help="Fewer sizes and repeats: a few minutes on 2 cores, against some 20 for the whole.",
+)
 @click.option("--threads", default=2, show_default=True, type=click.IntRange(1))
 @click.option("--no-zenoh", is_flag=True, help="Skip the end-to-end and capacity runs.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
@@ -1043,20 +1069,15 @@ def dashboard(http_at, max_fps, mode, connect, listen, zenoh_config) -> None:
     from starnetd.client import Client
     from starnetd.config import KeysConfig
     from starnetd.dashboard import Dashboard, DashboardConfig
-    from starnetd.session import TransportError
     from starnetd.tools.commands import wait_for_signal
 
     host, _, port = http_at.rpartition(":")
     if not port.isdigit():
         raise click.BadParameter(f"{http_at!r}: expected HOST:PORT", param_hint="--http")
-    try:
-        client = Client(
-            zenoh_config=_zenoh_config(None, mode, connect, listen, zenoh_config),
-            keys=KeysConfig(),
-        )
-    except TransportError as exc:
-        log.error("%s", exc)
-        sys.exit(4)
+    client = Client(
+        zenoh_config=_zenoh_config(None, mode, connect, listen, zenoh_config),
+        keys=KeysConfig(),
+    )
     try:
         with Dashboard(
             client, host or "127.0.0.1", int(port), DashboardConfig(max_fps=max_fps)
@@ -1074,14 +1095,9 @@ def dashboard(http_at, max_fps, mode, connect, listen, zenoh_config) -> None:
 @zenoh_options
 def router(mode, connect, listen, zenoh_config) -> None:
     """A Zenoh router in-process (for tests, the demo and small sites)."""
-    from starnetd.session import TransportError
     from starnetd.tools.commands import router as run_router
 
-    try:
-        run_router(_zenoh_config(None, "router", connect, listen, zenoh_config))
-    except TransportError as exc:
-        log.error("%s", exc)
-        sys.exit(4)
+    run_router(_zenoh_config(None, "router", connect, listen, zenoh_config))
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import zenoh
@@ -25,6 +26,8 @@ RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_fact
 
 def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
     """A zenoh.Config from our flags; a --zenoh-config file is the base, flags override it."""
+    if zc.config_file and not os.path.isfile(zc.config_file):
+        raise TransportError(f"zenoh config_file {zc.config_file!r}: no such file")
     try:
         conf = zenoh.Config.from_file(zc.config_file) if zc.config_file else zenoh.Config()
         if zc.mode is not None or not zc.config_file:
@@ -38,7 +41,8 @@ def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
         if not zc.config_file:  # a file says its own (deploy/zenoh-client.json5: the same)
             conf.insert_json5("connect/retry", json.dumps(RECONNECT))
     except zenoh.ZError as exc:
-        raise TransportError(f"zenoh configuration rejected: {exc}") from exc
+        source = f" ({zc.config_file!r} and the flags)" if zc.config_file else ""
+        raise TransportError(f"zenoh configuration{source} rejected: {exc}") from exc
     return conf
 
 
@@ -48,9 +52,8 @@ def open_session(zc: ZenohConfig) -> zenoh.Session:
         return zenoh.open(zenoh_config(zc))
     except zenoh.ZError as exc:
         endpoints = ", ".join(zc.listen + zc.connect) or "default endpoints"
-        raise TransportError(
-            f"cannot open a zenoh {zc.mode or 'configured'} session on {endpoints}: {exc}"
-        ) from exc
+        mode = zc.mode or (f"{zc.config_file!r}-configured" if zc.config_file else "peer")
+        raise TransportError(f"cannot open a zenoh {mode} session on {endpoints}: {exc}") from exc
 
 
 class Demand:

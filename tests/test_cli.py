@@ -99,3 +99,36 @@ def test_console_script_is_installed():
         [sys.executable, "-m", "starnetd.cli", "--version"], capture_output=True, text=True
     )
     assert out.returncode == 0 and "version" in out.stdout
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["status"],
+        ["query", "some/scene"],
+        ["watch", "some/scene", "--duration", "1"],
+    ],
+)
+def test_a_zenoh_that_cannot_be_reached_is_one_line_and_exit_4(args):
+    """A client-mode command towards a loopback port that nothing listens on."""
+    from starnetd.tools.loopback import free_port
+
+    unreachable = ["-m", "client", "-e", f"tcp/127.0.0.1:{free_port()}"]
+    out = subprocess.run(
+        [sys.executable, "-m", "starnetd.cli", *args, *unreachable],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 4, out.stderr
+    assert "Traceback" not in out.stderr and "cannot open a zenoh client session" in out.stderr
+
+
+def test_a_missing_zenoh_config_file_is_named(tmp_path):
+    """config_file from a --config TOML (the flag's own check does not see it)."""
+    from starnetd.config import ZenohConfig
+    from starnetd.session import TransportError, zenoh_config
+
+    missing = tmp_path / "zenoh-client.json5"
+    with pytest.raises(TransportError, match=r"zenoh-client\.json5.*no such file"):
+        zenoh_config(ZenohConfig(config_file=str(missing)))

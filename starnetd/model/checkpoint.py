@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import io
 import os
+import zipfile
 from pathlib import Path
 
 import torch
@@ -58,10 +59,22 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
     except OSError as exc:
         reason = "does not exist" if not path.exists() else f"cannot be read: {exc.strerror}"
         raise CheckpointError(f"model file {name} {reason}") from exc
+    if not zipfile.is_zipfile(io.BytesIO(raw)):  # torch.save writes a zip archive
+        what = (
+            "is truncated or corrupt (a zip archive without its end)"
+            if raw.startswith(b"PK\x03\x04")
+            else f"is not a checkpoint (torch.save's zip archive): it starts {raw[:8]!r}"
+        )
+        raise CheckpointError(f"model file {name} {what}")
     try:
         payload = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
-    except Exception as exc:  # unpickling refused, truncated or corrupt file: say which
-        raise CheckpointError(f"model file {name} cannot be loaded safely: {exc}") from exc
+    except Exception as exc:  # objects other than tensors and primitives, or a corrupt archive
+        # torch's message is a page that suggests weights_only=False; its last line says why
+        why = next(
+            (line.strip() for line in str(exc).splitlines() if "WeightsUnpickler" in line),
+            str(exc),
+        )
+        raise CheckpointError(f"model file {name} cannot be loaded safely: {why}") from exc
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"model file {name} is not a {FORMAT} checkpoint")
     if payload.get("normalisation") != NORMALISATION:

@@ -435,12 +435,12 @@ def _draw(result, source, received, out_png, echo) -> None:
     observed, samples, actual = prediction_views(chosen, source.truth)
     title = (
         f"starnetd demo: {source.what}\nscene {source.scene}, tick {chosen.tick} "
-        f"(t = {chosen.stamp_s:.1f} s), {len(chosen.ids)} tracks, "
+        f"(t = {chosen.stamp_s:.1f} s), {len(observed)} of {len(chosen.ids)} tracks, "
         f"K = {chosen.num_samples}, horizon {chosen.pred_len * chosen.dt_s:.1f} s"
     )
     png = plot_scene(out_png, observed, samples, actual, title, bounds=source.bounds)
     result.update(png=str(png), plot_tick=chosen.tick)
     echo(
-        f"wrote {png}: tick {chosen.tick}, {len(observed)} tracks drawn, "
+        f"wrote {png}: tick {chosen.tick}, {len(observed)} of {len(chosen.ids)} tracks drawn, "
         f"{complete_futures(chosen, source.truth)} with their whole future known"
     )

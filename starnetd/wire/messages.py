@@ -457,8 +457,10 @@ def _unpack(payload, max_bytes: int, schema: str) -> dict:
         # Limits default to the payload size, so a forged length cannot make it allocate more.
         m = msgpack.unpackb(payload, raw=False, strict_map_key=False)
     except Exception as exc:
+        why = type(exc).__name__ + (f": {_truncate(str(exc))}" if str(exc) else "")
+        head = f"; it starts {bytes(memoryview(payload)[:8]).hex(' ')}" if size else ""
         raise MessageError(
-            "not_msgpack", f"payload: {type(exc).__name__}: {_truncate(str(exc))}"
+            "not_msgpack", f"payload of {size} bytes is not msgpack ({why}){head}"
         ) from None
     if not isinstance(m, dict):
         raise MessageError(

@@ -92,8 +92,10 @@ def test_unsafe_or_foreign_checkpoints_are_refused(tmp_path):
 
     bad = tmp_path / "evil.pt"
     torch.save({"format": "starnetd-checkpoint/1", "x": Evil()}, bad)
-    with pytest.raises(CheckpointError, match="cannot be loaded safely"):
+    with pytest.raises(CheckpointError, match="cannot be loaded safely") as info:
         load_model(bad)
+    # why, without torch's advice to load it with weights_only=False
+    assert "Unsupported global" in str(info.value) and "weights_only" not in str(info.value)
     other = tmp_path / "other.pt"
     torch.save({"weights": torch.zeros(2)}, other)
     with pytest.raises(CheckpointError, match="not a starnetd"):
@@ -227,8 +229,13 @@ def test_a_truncated_checkpoint_is_a_checkpoint_error(tmp_path, random_model):
     for keep in (0, 100, len(data_bytes) // 2, len(data_bytes) - 10):
         cut = tmp_path / f"cut{keep}.pt"
         cut.write_bytes(data_bytes[:keep])
-        with pytest.raises(CheckpointError, match="cannot be loaded safely"):
+        expected = "truncated or corrupt" if keep else "is not a checkpoint"
+        with pytest.raises(CheckpointError, match=expected):
             load_model(cut)
+    readme = tmp_path / "README.md"
+    readme.write_text("# not a model\n")
+    with pytest.raises(CheckpointError, match=r"is not a checkpoint.*# not a"):
+        load_model(readme)
 
 
 # ---- transfer variants (issue 12): host_frame, hub_input, agent_feature ----------------------

@@ -244,6 +244,12 @@ def test_each_reject_reason_names_the_field(reason, payload, limits, field):
     assert field in str(info.value)
 
 
+def test_a_payload_that_is_not_msgpack_is_described_by_its_size_and_first_bytes():
+    with pytest.raises(MessageError) as info:  # msgpack's FormatError has no message
+        decode_detections(b"\xc1\xff garbage")
+    assert "10 bytes" in str(info.value) and "starts c1 ff 20" in str(info.value)
+
+
 def test_reject_reasons_are_all_produced():
     produced = {r[0] for r in REJECTS} | {"bad_value"}  # bad_value: predictions, below
     assert produced == set(REJECT_REASONS)
