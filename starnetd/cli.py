@@ -985,11 +985,15 @@ def watch(scene, tier, duration, mode, connect, listen, zenoh_config) -> None:
 @click.argument("scene", default="**")
 @click.option("--track", default=None, help="Only this track id.")
 @_TIER_OPTION
-@click.option("--timeout", default=2.0, show_default=True, type=float)
+@click.option(
+    "--timeout", default=2.0, show_default=True, type=float, help="Seconds to wait for replies."
+)
 @zenoh_options
 def query(scene, track, tier, timeout, mode, connect, listen, zenoh_config) -> None:
-    """Latest predictions of every matching scene, as JSON (one object per line). A wildcard
-    gets summaries and one scene the full message, unless --tier says otherwise."""
+    """Latest predictions of every matching scene, as JSON (one object per line), with the
+    fields of a decoded Predictions (wire/messages.py): positions, num_samples, samples
+    [N, K, T, 2] or null. A wildcard gets summaries and one scene the full message, unless
+    --tier says otherwise. Exits 1 when nothing matched."""
     from starnetd.config import KeysConfig
     from starnetd.tools.commands import query as run_query
 
@@ -1006,6 +1010,9 @@ def query(scene, track, tier, timeout, mode, connect, listen, zenoh_config) -> N
         click.echo(
             json.dumps({k: v.tolist() if hasattr(v, "tolist") else v for k, v in fields.items()})
         )
+    if not found:  # the daemons' notes, if any, are logged above
+        log.error("no predictions for %r%s", scene, "" if track is None else f", track {track}")
+        sys.exit(1)
 
 
 @main.command()
@@ -1020,6 +1027,8 @@ def status(as_json, timeout, mode, connect, listen, zenoh_config) -> None:
     found = run_status(
         _zenoh_config(None, mode, connect, listen, zenoh_config), KeysConfig(), timeout
     )
+    if not found:
+        log.error("no starnetd instance answered within %g s", timeout)
     if as_json:
         click.echo(json.dumps(found))
     else:

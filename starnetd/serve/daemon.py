@@ -1010,9 +1010,19 @@ class Daemon:
                 f"{cfg.max_query_scenes}, max_query_bytes={cfg.max_query_bytes}): narrow "
                 "the key expression, or ask for summaries"
             )
+        # scenes here match but none has the track: say so, rather than an empty reply that
+        # reads like "no such scene" (a member without matching scenes stays silent)
+        no_track = track is not None and scenes and not matched
+        if no_track:
+            note = (
+                f"track={track!r}: not in the latest tick of the {len(scenes)} matching "
+                f"scene(s) of {self.transport.instance} (an id as written in decimal, or a "
+                "string id as it is)"
+            )
         with self._queries_lock:
             self._queries["answered"] += 1
-            self._queries["cut"] += note is not None
+            self._queries["cut"] += len(out) < matched
+            self._queries["no_track"] += bool(no_track)
         return out, note
 
     def _answers_for(self, scene: str) -> bool:
@@ -1151,6 +1161,7 @@ class Daemon:
                 "answered": queries.get("answered", 0),
                 "cut": queries.get("cut", 0),
                 "bad": queries.get("bad", 0),
+                "no_track": queries.get("no_track", 0),
             },
             # ticks published per tier; "none": a tick nobody subscribed to (nothing encoded)
             "published": {t: counters[f"published_{t}"] for t in (*PREDICTION_TIERS, "none")},

@@ -590,7 +590,12 @@ def test_queries_answer_summaries_to_wildcards_and_are_capped(model_and_meta):
     assert len(replies) == 2 and "max_query_bytes" in note
     replies, note = daemon._answer_predictions(every, {"tier": "f16"}, wildcard=True)
     assert replies == [] and "tier='f16'" in note
-    assert daemon.status()["queries"] == {"answered": 6, "cut": 4, "bad": 1}
+    # a track that matching scenes do not hold: an error reply, not a silent empty one
+    replies, note = daemon._answer_predictions(every, {"track": "999"}, wildcard=True)
+    assert replies == [] and "track='999'" in note and "5 matching" in note
+    replies, note = daemon._answer_predictions(lambda s: False, {"track": "999"}, False)
+    assert replies == [] and note is None  # no scene here: another member may hold it
+    assert daemon.status()["queries"] == {"answered": 8, "cut": 4, "bad": 1, "no_track": 1}
 
 
 def test_a_tier_nobody_subscribes_to_is_not_encoded(model_and_meta, monkeypatch):
