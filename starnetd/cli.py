@@ -636,7 +636,7 @@ def soak(messages, seed, model_path, as_json) -> None:
     )
     click.echo(json.dumps(result) if as_json else format_summary(result))
     checks = result["targets"]
-    sys.exit(0 if checks["alive"] and checks["accepted + rejected = messages"] else 1)
+    sys.exit(0 if checks["alive"] and checks["accepted + rejected + held = messages"] else 1)
 
 
 @main.command()

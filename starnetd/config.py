@@ -281,11 +281,18 @@ class EngineConfig:
     max_abs_coord_m: float = _range(1.0e5, above=0)  # |x| or |y| beyond this is absurd
     # a timestamp this far back may restart the scene's clock (a replay restarting; see below)
     reset_backward_s: float = _range(10.0, above=0)
-    # a timestamp this far ahead of the scene's clock is rejected (future_timestamp) ...
+    # A frame more than this ahead of the scene's clock is held, not taken ...
     max_forward_jump_s: float = _range(60.0, above=0)
-    # ... and one more than reset_backward_s behind it (stale_timestamp), unless this many such
-    # frames in a row agree with each other: a tracker or a replay restarted with a new clock,
-    # and the scene resets to it. One spoofed frame can neither reset nor black out a scene.
+    # ... as is one whose stamp ran this much further ahead than the time that passed since
+    # the scene's last frame came (where the caller gives arrival times: the daemon, but in
+    # lossless mode; a tracker back after a silence ran ahead by nothing; default: the span
+    # the engine bridges, (max_gap_ticks + 1) dt_s at the defaults) ...
+    max_clock_lead_s: float = _range(1.2, above=0)
+    # ... and one more than reset_backward_s behind it, until this many such frames in a row
+    # agree with each other (each at most max_forward_jump_s after the one before): a tracker
+    # whose clock jumped, or one restarted with a new clock (the scene resets to it); then the
+    # run is taken, its frames in order. A frame on the scene's clock refuses the held ones
+    # (future_timestamp, stale_timestamp). One spoofed frame moves no scene's clock.
     jump_confirm_frames: int = _range(3, min=1)
     seed: int = 0
     # latent noise (engine/noise.py): "gaussian" i.i.d. draws, "sobol" quasi-random

@@ -41,7 +41,7 @@ import logging
 import math
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -110,6 +110,21 @@ class FrameResult:
     predictions: list[TickPrediction] = field(default_factory=list)
 
 
+# push's reason for a frame held in a run far from the scene's clock (neither taken nor
+# refused yet: SceneEngine.held counts them)
+HELD = "held"
+_CONFIRMED: dict = {}  # _validate's frame for the newest of a confirmed run (push takes the run)
+
+
+@dataclass
+class _Held:
+    stamp_s: float
+    frame: dict
+    reason: str  # its rejection if the run is refused: future_timestamp or stale_timestamp
+    behind: bool  # behind the scene's clock: a restarted one
+    arrived_s: float | None
+
+
 @dataclass
 class _Track:
     track_id: object
@@ -166,6 +181,8 @@ class SceneEngine:
         self._local = model.cfg.agent_feature == "local"
         self._enc_o = torch.zeros(cap if self._agent_frame else 0, L, 2)
         self._free_slots = list(range(cap - 1, -1, -1))
+        # frames far from the scene's clock, held until enough in a row agree (_clock_jump)
+        self._held: list[_Held] = []
         self.reset()
 
     # ---- public --------------------------------------------------------------------------
@@ -190,8 +207,9 @@ class SceneEngine:
         self._observed_hist = [torch.zeros(0, 4)] * L
         self._next_tick: int | None = None
         self._last_stamp: float | None = None
+        self._last_arrival: float | None = None  # when the last accepted frame came (push)
         self._prev_frame: dict[object, tuple[float, float]] = {}
-        self._jump_stamps: list[float] = []  # a run of frames far from the scene's clock
+        self.drop_held("the scene was reset")
 
     @property
     def next_tick(self) -> int | None:
@@ -202,32 +220,89 @@ class SceneEngine:
         """The stamp of the last accepted frame."""
         return self._last_stamp
 
-    def push(self, stamp_s: float, detections, decode: str = "all") -> FrameResult:
+    def push(
+        self, stamp_s: float, detections, decode: str = "all", arrived_s: float | None = None
+    ) -> FrameResult:
         """Take one frame; returns whether it was accepted and the predictions it triggered.
 
         decode: "all" decodes every tick the frame completes; "last" only the newest of them
         (older ones are stale on arrival); "none" advances the encoder state only (a backlog:
         a newer frame of this scene is already waiting). Skipped decodes are counted.
+        arrived_s: when the frame came, on a monotonic clock (the daemon's), so that a frame
+        whose stamp ran ahead of the time that passed is held (max_clock_lead_s); None (a
+        replay as fast as it goes) leaves that check out. A held frame (reason HELD) is neither
+        accepted nor refused yet: a later push takes it, or refuses it.
         """
         if decode not in ("all", "last", "none"):
             raise ValueError(f"decode must be 'all', 'last' or 'none', got {decode!r}")
         self.counters["frames"] += 1
-        frame, reason, detail = self._validate(stamp_s, detections)
-        if reason == "reset":
-            assert self._last_stamp is not None  # a reset is a jump from the last stamp
-            log.info(
-                "scene reset: timestamp %.3f s, the last one was %.3f s",
-                stamp_s,
-                self._last_stamp,
-            )
-            self.counters["scene_resets"] += 1
-            self.reset()
-            reason = None
+        frame, reason, detail = self._validate(stamp_s, detections, arrived_s)
+        if reason == HELD:
+            self.counters["held"] += 1
+            return FrameResult(False, HELD, detail)
         if reason is not None:
             self.counters[f"rejected_{reason}"] += 1
             self.counters["rejected"] += 1
             return FrameResult(False, reason, detail)
-        self._jump_stamps.clear()
+        if frame is _CONFIRMED:
+            return FrameResult(True, predictions=self._take_confirmed_run(decode))
+        self.drop_held("the scene's clock went on")
+        return FrameResult(True, predictions=self._accept(stamp_s, frame, decode, arrived_s))
+
+    @property
+    def held(self) -> int:
+        """Frames held now: far from the scene's clock, not yet confirmed nor refused."""
+        return len(self._held)
+
+    def drop_held(self, why: str) -> None:
+        """Refuse the held frames (their reason: future or stale timestamp), e.g. when a frame
+        on the scene's clock is accepted, or the scene is forgotten."""
+        for held in self._held:
+            self.counters[f"rejected_{held.reason}"] += 1
+            self.counters["rejected"] += 1
+            self.counters["held_resolved"] += 1
+        if self._held:
+            log.info("%d held frame(s) refused: %s", len(self._held), why)
+        self._held = []
+
+    def _take_confirmed_run(self, decode: str) -> list[TickPrediction]:
+        """The held run is a clock that restarted (behind) or went on after a silence (ahead):
+        reset to a clock behind, then take the run's frames in order, the newest last."""
+        run, self._held = self._held, []
+        first = run[0]
+        if first.behind:
+            assert self._last_stamp is not None
+            log.info(
+                "scene reset: timestamp %.3f s, the last one was %.3f s",
+                first.stamp_s,
+                self._last_stamp,
+            )
+            self.counters["scene_resets"] += 1
+            self.reset()
+        else:
+            self.counters["clock_jumps_taken"] += 1
+        predictions = []
+        for k, held in enumerate(run):
+            newest = k == len(run) - 1
+            try:
+                predictions += self._accept(
+                    held.stamp_s,
+                    held.frame,
+                    decode if newest or decode == "all" else "none",
+                    held.arrived_s,
+                )
+            except Exception:  # the scene was reset (_accept); the newest is the caller's
+                self._held = [replace(h, reason="internal_error") for h in run[k:-1]]
+                self.drop_held("a tick failed")
+                raise
+            if not newest:  # counted held when it came; the newest is this push's frame
+                self.counters["held_resolved"] += 1
+        return predictions
+
+    def _accept(
+        self, stamp_s: float, frame: dict, decode: str, arrived_s: float | None
+    ) -> list[TickPrediction]:
+        """Run the ticks a valid frame completes -> their predictions (counted accepted)."""
         predictions = []
         try:
             with torch.inference_mode():
@@ -247,12 +322,12 @@ class SceneEngine:
             raise
         self.counters["accepted"] += 1
         self._prev_frame = frame
-        self._last_stamp = stamp_s
-        return FrameResult(True, predictions=predictions)
+        self._last_stamp, self._last_arrival = stamp_s, arrived_s
+        return predictions
 
     # ---- input checks --------------------------------------------------------------------
 
-    def _validate(self, stamp_s, detections):
+    def _validate(self, stamp_s, detections, arrived_s: float | None):
         cfg = self.cfg
         if (
             not isinstance(stamp_s, (int, float))
@@ -269,7 +344,23 @@ class SceneEngine:
                 "future_timestamp",
                 f"timestamp {stamp_s} is more than max_forward_jump_s={cfg.max_forward_jump_s} "
                 f"after the scene's clock ({last})",
+                arrived_s,
             )
+        came = self._last_arrival
+        if last is not None and arrived_s is not None and came is not None:
+            # what the stamp gained beyond the time that passed: a tracker after a silence
+            # gains nothing, one spoofed frame from the future gains its whole jump
+            lead = (stamp_s - last) - (arrived_s - came)
+            if lead > cfg.max_clock_lead_s + cfg.tick_tolerance_s:
+                return self._clock_jump(
+                    stamp_s,
+                    detections,
+                    "future_timestamp",
+                    f"timestamp {stamp_s} is {stamp_s - last:.3f} s after the scene's clock "
+                    f"({last}), {arrived_s - came:.3f} s after its last frame came: "
+                    f"{lead:.3f} s ahead, more than max_clock_lead_s={cfg.max_clock_lead_s}",
+                    arrived_s,
+                )
         if last is not None and stamp_s <= last:
             if last - stamp_s > cfg.reset_backward_s:
                 return self._clock_jump(
@@ -278,6 +369,7 @@ class SceneEngine:
                     "stale_timestamp",
                     f"timestamp {stamp_s} is more than reset_backward_s={cfg.reset_backward_s} "
                     f"before the scene's clock ({last})",
+                    arrived_s,
                 )
             return (
                 None,
@@ -301,26 +393,46 @@ class SceneEngine:
                 )
         return frame, reason, detail
 
-    def _clock_jump(self, stamp_s: float, detections, reason: str, detail: str):
-        """A frame far ahead of or behind the scene's clock: rejected, unless it completes a run
-        of jump_confirm_frames such frames that agree with each other (each a little after the
-        one before): a tracker or a replay restarted with a new clock, and the scene resets to
-        it. One spoofed frame, or scattered ones, can neither reset a scene nor black it out:
-        any accepted frame ends the run."""
+    def _clock_jump(
+        self, stamp_s: float, detections, reason: str, detail: str, arrived_s: float | None
+    ):
+        """A frame far ahead of or behind the scene's clock (or running ahead of the time that
+        passed) is held, not taken: a run of jump_confirm_frames such frames that agree with
+        each other (_continues) is a tracker whose clock jumped (ahead) or one restarted with a
+        new clock (behind), and then the run is taken, its frames in order (behind: the scene
+        resets to it first). A frame on the scene's clock refuses the run (``reason``), as
+        does one that does not agree with it (and starts its own). So one spoofed frame, or
+        scattered ones, neither move a scene's clock nor black it out, and a confirmed jump
+        costs no frames."""
         cfg = self.cfg
-        run = self._jump_stamps
-        if run and not 0 < stamp_s - run[-1] <= cfg.max_forward_jump_s:
-            run.clear()
-        run.append(stamp_s)
-        if len(run) < cfg.jump_confirm_frames:
-            return None, reason, detail
         frame, bad, bad_detail = self._validate_detections(detections)
         if bad is not None:
             return None, bad, bad_detail
         if len(frame) > cfg.max_tracks:
             return None, "too_many_tracks", f"{len(frame)} detections > max_tracks={cfg.max_tracks}"
-        run.clear()
-        return frame, "reset", None
+        if self._held and not self._continues(self._held[-1], stamp_s, arrived_s):
+            self.drop_held(f"timestamp {stamp_s} does not continue their run")
+        assert self._last_stamp is not None  # a jump is from the scene's clock
+        behind = stamp_s < self._last_stamp
+        self._held.append(_Held(stamp_s, frame, reason, behind, arrived_s))
+        if len(self._held) < cfg.jump_confirm_frames:
+            return (
+                None,
+                HELD,
+                f"{detail}: held until {cfg.jump_confirm_frames} frames in a row agree "
+                f"({len(self._held)} so far)",
+            )
+        return _CONFIRMED, None, None
+
+    def _continues(self, held: _Held, stamp_s: float, arrived_s: float | None) -> bool:
+        """Whether a frame far from the scene's clock agrees with the run's newest: a little
+        after it, and (arrival times given) not running ahead of the time between them."""
+        cfg, gained = self.cfg, stamp_s - held.stamp_s
+        if not 0 < gained <= cfg.max_forward_jump_s:
+            return False
+        if arrived_s is None or held.arrived_s is None:
+            return True
+        return gained - (arrived_s - held.arrived_s) <= cfg.max_clock_lead_s + cfg.tick_tolerance_s
 
     def _validate_detections(self, detections):
         frame: dict[object, tuple[float, float]] = {}

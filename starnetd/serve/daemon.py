@@ -50,7 +50,7 @@ from starnetd.engine.cpu import (
     resolve_gemm_dtype,
     sched_idle_reversible,
 )
-from starnetd.engine.streaming import SceneEngine, TickPrediction
+from starnetd.engine.streaming import HELD, SceneEngine, TickPrediction
 from starnetd.model import native
 from starnetd.model.checkpoint import CheckpointError, load_model
 from starnetd.serve.admission import Admission
@@ -317,6 +317,10 @@ class _SceneWorker:
             max_forward_jump_s=ec.max_forward_jump_s,
             confirm=ec.jump_confirm_frames,
             history_s=history_s,
+            # the engine's lead check, which it runs where it is given arrival times
+            max_clock_lead_s=(
+                math.inf if cfg.lossless else ec.max_clock_lead_s + ec.tick_tolerance_s
+            ),
         )
         self._handing_over: dict[str, float] = {}
         self._awaiting: dict[str, tuple[str, float]] = {}  # scene -> (its owner, since when)
@@ -469,7 +473,7 @@ class _SceneWorker:
         clock.append(time.monotonic_ns())
         released_at = None  # fleet: the stamp up to which a live member served this scene
         if daemon.fleet is not None:
-            serves, released_at = self._serves(scene, det)
+            serves, released_at = self._serves(scene, det, frame.arrived_ns / 1e9)
             if not serves:
                 return
         engine = self.engines.get(scene)
@@ -502,7 +506,9 @@ class _SceneWorker:
             self._helpers_at_work(min(threads, self.threads)) as threads,
             intra_op_threads(threads, after=self.threads),
         ):
-            result = engine.push(det.stamp_s, det.tracks(), decode=decode)
+            # lossless (replays as fast as they go): stamps may run ahead of the time passed
+            arrived_s = None if daemon.cfg.lossless else frame.arrived_ns / 1e9
+            result = engine.push(det.stamp_s, det.tracks(), decode=decode, arrived_s=arrived_s)
         clock.append(time.monotonic_ns())
         self._ticked_at = time.monotonic()
         if new:
@@ -517,6 +523,8 @@ class _SceneWorker:
                     else:
                         daemon.fleet.forget_released(scene)  # used: a later wait needs its own
                 log.info("new scene %r", scene)
+        if result.reason == HELD:  # neither taken nor refused yet (status frames_held)
+            return self._log(HELD, log.info, "held a frame of scene %r: %s", scene, result.detail)
         if not result.accepted:
             return self._reject(
                 result.reason or "rejected", scene, result.detail, already_counted=True
@@ -600,14 +608,14 @@ class _SceneWorker:
 
     # ---- fleet mode ----------------------------------------------------------------------
 
-    def _serves(self, scene: str, det: Detections) -> tuple[bool, float | None]:
+    def _serves(self, scene: str, det: Detections, arrived_s: float) -> tuple[bool, float | None]:
         """Whether this member handles the frame (else it is only kept for a takeover), and,
         for a scene released to us by a live member, the stamp up to which it served it."""
         fleet = self.daemon.fleet
         assert fleet is not None
         now = time.monotonic()
         owner = fleet.owner_of(scene)
-        self.standby.add(scene, det, now, owner)
+        self.standby.add(scene, det, arrived_s, owner)  # when it came, as the engine sees it
         if owner == fleet.instance:
             self._handing_over.pop(scene, None)
             if scene in self.engines:
@@ -733,7 +741,9 @@ class _SceneWorker:
         )
 
     def _forget(self, scene: str) -> None:
-        self._retired.update(self.engines.pop(scene).counters)
+        engine = self.engines.pop(scene)
+        engine.drop_held("the scene is forgotten")
+        self._retired.update(engine.counters)
         self._last_frame_at.pop(scene)
         self._large_arrivals.pop(scene, None)
         self._to_announce.discard(scene)
@@ -1119,6 +1129,8 @@ class Daemon:
             "lossless": self.cfg.lossless,
             "frames_received": arrived,
             "frames_accepted": counters["accepted"],
+            # far from their scene's clock, until a run of them agrees or a frame refuses them
+            "frames_held": counters["held"] - counters["held_resolved"],
             "frames_rejected": sum(rejected.values()),
             "rejected_by_reason": rejected,
             "ticks": counters["ticks"],

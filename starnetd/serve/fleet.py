@@ -83,9 +83,11 @@ class StandbyFrames:
     ``window_s`` of the scene's newest frame (at most ``max_frames`` of them), for at most
     ``max_scenes`` scenes (the one heard from longest ago goes first).
 
-    Kept as the engine would take them: a frame not newer than the last, or one jump more than
-    ``max_forward_jump_s`` ahead, is not kept; a clock that went back restarts the window only
-    after ``confirm`` frames in a row agree (one spoofed frame wipes nothing)."""
+    Kept as the engine would take them: a frame not newer than the last is not kept; a clock
+    that went back restarts the window only after ``confirm`` frames in a row agree, and frames
+    more than ``max_forward_jump_s`` ahead are kept only once ``confirm`` of them in a row
+    agree, all of them then (the engine holds them until then; one spoofed frame wipes
+    nothing)."""
 
     def __init__(
         self,
@@ -95,14 +97,21 @@ class StandbyFrames:
         max_forward_jump_s: float = 60.0,
         confirm: int = 3,
         history_s: float | None = None,
+        max_clock_lead_s: float = math.inf,
     ):
         """history_s: what one tick's state depends on (window_s by default); a window longer
         than that lets a newcomer publish, exactly, ticks it kept while it waited for a
-        release (each needs history_s of frames before it)."""
+        release (each needs history_s of frames before it). max_clock_lead_s: the engine's,
+        where it is given arrival times (``now`` of ``add``)."""
         self.window_s, self.max_scenes, self.max_frames = window_s, max_scenes, max_frames
         self.history_s = window_s if history_s is None else history_s
         self.max_forward_jump_s, self.confirm = max_forward_jump_s, confirm
+        self.max_clock_lead_s = max_clock_lead_s
         self._behind: dict[str, list[Detections]] = {}  # frames of a clock that went back
+        # frames far ahead (or running ahead of the time passed), not yet confirmed: (frame,
+        # when it came)
+        self._ahead: dict[str, list[tuple[Detections, float]]] = {}
+        self._kept_at: dict[str, float] = {}  # when the scene's newest kept frame came
         self._frames: OrderedDict[str, deque[Detections]] = OrderedDict()
         self._seen: dict[str, float] = {}
         self._first: dict[str, float] = {}  # the stamp since which a scene is kept whole
@@ -132,13 +141,35 @@ class StandbyFrames:
             frames.extend(behind)
             self._first[scene] = behind[0].stamp_s
             self._behind.pop(scene)
+            self._kept_at[scene] = now
             return
         self._behind.pop(scene, None)
-        if frames and det.stamp_s > frames[-1].stamp_s + self.max_forward_jump_s:
-            return  # the engine refuses it too (future_timestamp)
+        if frames and self._far_ahead(det.stamp_s, now, frames[-1].stamp_s, self._kept_at[scene]):
+            ahead = self._ahead.setdefault(scene, [])
+            if ahead and not self._agrees(det.stamp_s, now, *ahead[-1]):
+                ahead.clear()  # does not continue the run: the engine refuses the run
+            ahead.append((det, now))
+            if len(ahead) < self.confirm:
+                return  # held by the engine too
+            frames.extend(d for d, _ in self._ahead.pop(scene)[:-1])  # the run, in order
+        else:
+            self._ahead.pop(scene, None)  # a frame on the clock: the engine refuses the run
         frames.append(det)
+        self._kept_at[scene] = now
         while frames and frames[0].stamp_s < det.stamp_s - self.window_s:
             frames.popleft()
+
+    def _far_ahead(self, stamp_s: float, now: float, last_s: float, last_at: float) -> bool:
+        """SceneEngine._validate's frames held ahead of the scene's clock."""
+        gained = stamp_s - last_s
+        return gained > self.max_forward_jump_s or gained - (now - last_at) > self.max_clock_lead_s
+
+    def _agrees(self, stamp_s: float, now: float, prev: Detections, prev_at: float) -> bool:
+        """SceneEngine._continues."""
+        gained = stamp_s - prev.stamp_s
+        return 0 < gained <= self.max_forward_jump_s and (
+            gained - (now - prev_at) <= self.max_clock_lead_s
+        )
 
     def before(self, scene: str, stamp_s: float) -> list[Detections]:
         """The kept frames older than stamp_s (the frame being handled is not replayed)."""
@@ -163,6 +194,8 @@ class StandbyFrames:
         self._seen.pop(scene, None)
         self._first.pop(scene, None)
         self._behind.pop(scene, None)
+        self._ahead.pop(scene, None)
+        self._kept_at.pop(scene, None)
 
     def whole(self, now: float | None = None, quiet_s: float | None = None) -> bool:
         """Whether every scene's window is complete: kept since at least window_s before its

@@ -848,8 +848,10 @@ def _figures(fuzzer, budget, good, base, status, alive, rss_warm, rss_end, elaps
             rejected_total=status["frames_rejected"] - base["frames_rejected"],
             internal_errors=status.get("internal_errors", 0) - base.get("internal_errors", 0),
             skipped_decodes=status["skipped_decodes"] - base["skipped_decodes"],
+            # far from their scene's clock, neither taken nor refused yet
+            held=status["frames_held"] - base["frames_held"],
         )
-        out["unaccounted"] = out["messages"] - out["accepted"] - out["rejected_total"]
+        out["unaccounted"] = out["messages"] - out["accepted"] - out["rejected_total"] - out["held"]
     expected = range(1, good.frames)  # tick 0: one observation, nothing to predict
     predicted = sum(1 for t in expected if t in good.ticks)
     missed = [t for t in expected if t not in good.ticks]
@@ -883,7 +885,7 @@ def targets(r: dict) -> dict:
     """Issue 11's targets (set at N = 1,000,000) against this run's figures."""
     return {
         "alive": r["alive"],
-        "accepted + rejected = messages": r.get("unaccounted") == 0
+        "accepted + rejected + held = messages": r.get("unaccounted") == 0
         and r.get("frames_received") == r["messages"],
         "good ticks >= 99.9 % predicted": r["good_ticks_predicted_ratio"] >= 0.999,
         "RSS growth <= 20 MB": r["rss_growth_mb"] is not None and r["rss_growth_mb"] <= 20.0,
@@ -895,7 +897,8 @@ def format_summary(r: dict) -> str:
         f"messages {r['messages']} ({r['hostile']} hostile, {r['good_frames']} good frames) "
         f"in {r['elapsed_s']} s ({r['hostile_per_s']} hostile/s)",
         f"received {r.get('frames_received')}, accepted {r.get('accepted')}, "
-        f"rejected {r.get('rejected_total')}, unaccounted {r.get('unaccounted')}, "
+        f"rejected {r.get('rejected_total')}, held {r.get('held')}, "
+        f"unaccounted {r.get('unaccounted')}, "
         f"internal errors {r.get('internal_errors')}",
         "rejected by reason: "
         + ", ".join(f"{k} {v}" for k, v in (r.get("rejected") or {}).items()),

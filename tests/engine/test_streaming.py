@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from starnetd.config import EngineConfig
 from starnetd.engine.noise import decoder_latent
-from starnetd.engine.streaming import REJECT_REASONS, SceneEngine
+from starnetd.engine.streaming import HELD, REJECT_REASONS, SceneEngine
 from starnetd.model.fused import select_rollout
 from starnetd.research import data
 from starnetd.research.batch import collate
@@ -210,9 +210,9 @@ def test_bad_frames_are_rejected_counted_and_harmless(random_model):
                 r = engine.push(t + 0.01, dets_bad)
                 assert not r.accepted and r.reason == reason and r.detail
             assert engine.push(float("nan"), []).reason == "bad_timestamp"
-            assert engine.push(t + 1e4, dets).reason == "future_timestamp"  # one spoofed frame
+            assert engine.push(t + 1e4, dets).reason == HELD  # one spoofed frame ...
         r = engine.push(t, dets)
-        assert r.accepted
+        assert r.accepted and not engine.held  # ... refused by the next on the clock
         if k == 4:
             assert engine.push(t, dets).reason == "stale_timestamp"  # repeated
             assert engine.push(t - 0.2, dets).reason == "stale_timestamp"  # backwards
@@ -265,39 +265,81 @@ def test_a_jump_back_resets_the_scene_once_frames_confirm_it(random_model):
     engine = SceneEngine(random_model, cfg)
     _run(engine, _walkers(20, [1, 2]))  # up to 7.6 s
     assert engine.push(4.0, [(1, 0.0, 0.0)]).reason == "stale_timestamp"  # 3.6 s back
-    # one spoofed frame far back: refused, the scene unharmed, and the real clock goes on
-    assert engine.push(0.0, [(1, 0.0, 0.0)]).reason == "stale_timestamp"
-    assert engine.push(8.0, [(1, 3.2, 0.0), (2, 4.2, 0.4)]).accepted
+    # one spoofed frame far back: held, refused by the next frame on the clock, which goes on
+    assert engine.push(0.0, [(1, 0.0, 0.0)]).reason == HELD and engine.held == 1
+    assert engine.push(8.0, [(1, 3.2, 0.0), (2, 4.2, 0.4)]).accepted and not engine.held
     assert engine.counters["scene_resets"] == 0 and set(engine.tracks) == {1, 2}
-    # a replay restarting: three frames in a row, 0.4 s apart, far back
-    assert engine.push(0.0, [(1, 0.0, 0.0)]).reason == "stale_timestamp"
-    assert engine.push(0.4, [(1, 0.1, 0.0)]).reason == "stale_timestamp"
+    assert engine.counters["rejected_stale_timestamp"] == 2
+    # a replay restarting: three frames in a row, 0.4 s apart, far back: held, then taken, all
+    assert engine.push(0.0, [(1, 0.0, 0.0)]).reason == HELD
+    assert engine.push(0.4, [(1, 0.1, 0.0)]).reason == HELD
     r = engine.push(0.8, [(1, 0.2, 0.0)])
-    assert r.accepted and engine.counters["scene_resets"] == 1
-    assert list(engine.tracks) == [1] and engine.tracks[1].first_tick == 2
+    assert r.accepted and engine.counters["scene_resets"] == 1 and not engine.held
+    assert list(engine.tracks) == [1] and engine.tracks[1].first_tick == 0
+    assert [p.scene_tick for p in r.predictions] == [1, 2]  # from the run's second frame on
+    c = engine.counters
+    assert c["frames"] == c["accepted"] + c["rejected"]
 
 
-def test_a_clock_far_ahead_is_refused_until_frames_confirm_it(random_model):
+def test_a_clock_far_ahead_is_held_until_frames_confirm_it(random_model):
     cfg = EngineConfig(samples=2, max_forward_jump_s=30.0, jump_confirm_frames=3)
     engine = SceneEngine(random_model, cfg)
     _run(engine, _walkers(5, [1, 2]))  # up to 1.6 s
     dets = [(1, 0.0, 0.0), (2, 1.0, 0.0)]
-    # scattered far-future stamps never agree with each other: each is refused
+    # scattered far-future stamps never agree with each other: each one's run is refused
     for stamp in (5e3, 9e5, 2e3):
-        assert engine.push(stamp, dets).reason == "future_timestamp"
+        assert engine.push(stamp, dets).reason == HELD and engine.held == 1
     assert engine.push(2.0, dets).accepted  # the real clock goes on, the scene unharmed
     assert engine.counters["scene_resets"] == 0 and set(engine.tracks) == {1, 2}
+    assert engine.counters["rejected_future_timestamp"] == 3 and not engine.held
     # a stale frame between two future ones does not end their run; an accepted frame does
-    assert engine.push(1000.0, dets).reason == "future_timestamp"
+    assert engine.push(1000.0, dets).reason == HELD
     assert engine.push(1.0, dets).reason == "stale_timestamp"
-    assert engine.push(1000.4, dets).reason == "future_timestamp"
-    assert engine.push(2.4, dets).accepted
-    assert engine.push(1000.8, dets).reason == "future_timestamp"  # a new run starts
-    assert engine.push(1001.2, dets).reason == "future_timestamp"
-    r = engine.push(1001.6, dets)
-    assert r.accepted and engine.counters["scene_resets"] == 1
+    assert engine.push(1000.4, dets).reason == HELD and engine.held == 2
+    assert engine.push(2.4, dets).accepted and engine.counters["rejected_future_timestamp"] == 5
+    assert engine.push(1000.8, dets).reason == HELD  # a new run starts
+    assert engine.push(1001.2, dets).reason == HELD
+    r = engine.push(1001.6, dets)  # the third: the run is taken, its frames in order
+    assert r.accepted and engine.counters["clock_jumps_taken"] == 1
+    assert engine.counters["scene_resets"] == 0 and [p.scene_tick for p in r.predictions] == [
+        2503,
+        2504,
+    ]
     assert engine.push(1002.0, dets).accepted
     assert engine.push(1e300, dets).reason == "bad_timestamp"  # no clock at all
+    c = engine.counters
+    assert c["frames"] == c["accepted"] + c["rejected"]
+
+
+def test_a_frame_that_runs_ahead_of_the_time_passed_is_held_and_harms_nothing(random_model):
+    """With arrival times (the daemon's): one frame stamped 9 s ahead among frames that come in
+    real time is held and then refused, and the scene predicts what it would have without it;
+    a tracker back after a silence (stamps and arrivals alike later) is taken at once."""
+    cfg = EngineConfig(samples=2)
+    frames = _walkers(24, [1, 2])
+    came = [100.0 + t for t, _ in frames]  # each frame comes at its stamp (+100 s)
+    del frames[12:17], came[12:17]  # a silence of 2.4 s: the tracker saw nobody
+    clean = SceneEngine(random_model, cfg)
+    spoofed = SceneEngine(random_model, cfg)
+    out: dict[str, dict] = {"clean": {}, "spoofed": {}}
+    for k, ((t, dets), at) in enumerate(zip(frames, came, strict=True)):
+        if k == 6:
+            r = spoofed.push(t + 9.0, [(7, 50.0, 50.0)], arrived_s=at - 0.2)
+            assert r.reason == HELD and "max_clock_lead_s" in r.detail, r.detail
+        for name, engine in (("clean", clean), ("spoofed", spoofed)):
+            r = engine.push(t, dets, arrived_s=at)
+            assert r.accepted, r.detail  # after the silence too: at once
+            out[name].update({p.scene_tick: p for p in r.predictions})
+    _compare(out["clean"], out["spoofed"], 0.0)
+    c = spoofed.counters
+    assert c["rejected_future_timestamp"] == 1 and not spoofed.held and 7 not in spoofed.tracks
+    # a tracker whose clock jumped 10 s ahead: its frames agree with each other, so three in a
+    # row are taken, every one of them
+    t, at = frames[-1][0], came[-1]
+    for k in (1, 2):
+        assert spoofed.push(t + 10 + 0.4 * k, frames[-1][1], arrived_s=at + 0.4 * k).reason == HELD
+    r = spoofed.push(t + 10 + 1.2, frames[-1][1], arrived_s=at + 1.2)
+    assert r.accepted and c["clock_jumps_taken"] == 1 and len(r.predictions) == 2
 
 
 def test_gaps_are_bridged_then_restart_then_time_out(random_model):

@@ -68,7 +68,7 @@ def det(stamp: float, ids=(1,)) -> Detections:
 
 
 def test_standby_frames_keep_a_window_per_scene_and_forget_idle_ones():
-    frames = StandbyFrames(window_s=4.0, max_scenes=2)
+    frames = StandbyFrames(window_s=4.0, max_scenes=2, max_clock_lead_s=1.2)
     for k in range(20):
         frames.add("a", det(0.4 * k), now=k)
         assert frames.whole() == (0.4 * k >= 4.0)  # kept since a whole window
@@ -83,6 +83,15 @@ def test_standby_frames_keep_a_window_per_scene_and_forget_idle_ones():
     for k in range(3):  # a restarted clock, confirmed by three frames in a row
         frames.add("a", det(1.0 + 0.4 * k), now=20)
     assert [d.stamp_s for d in frames.before("a", 100.0)] == pytest.approx([1.0, 1.4, 1.8])
+    # stamps that run ahead of the time passed (now), as the engine holds them: one, then
+    # the clock goes on (the run refused) ...
+    frames.add("a", det(9.6), now=20)
+    frames.add("a", det(2.2), now=20)
+    for k in range(2):  # ... then a run of them: held until three agree ...
+        frames.add("a", det(10.0 + 0.4 * k), now=20)
+    assert [d.stamp_s for d in frames.before("a", 100.0)] == pytest.approx([1.0, 1.4, 1.8, 2.2])
+    frames.add("a", det(10.8), now=20)  # ... then kept, all three (the window: 4 s)
+    assert [d.stamp_s for d in frames.before("a", 100.0)] == pytest.approx([10.0, 10.4, 10.8])
     frames.add("b", det(0.0), now=21)
     frames.add("c", det(0.0), now=22)  # a third scene: the one heard from longest ago goes
     assert len(frames) == 2 and frames.before("a", 100.0) == []

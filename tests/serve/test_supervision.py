@@ -400,6 +400,26 @@ def test_a_keep_warm_window_whose_regions_stall_is_given_up(model_and_meta, monk
     assert len(calls) == 1 + daemon_module.KEEP_WARM_STALLS
 
 
+def test_one_frame_stamped_ahead_of_its_scene_is_held_then_refused_not_taken(model_and_meta):
+    """Not lossless: the daemon gives the engine each frame's arrival time, and a frame whose
+    stamp ran 9 s ahead of the time that passed (max_clock_lead_s) does not move the clock."""
+    daemon, _ = make_daemon(model_and_meta, lossless=False)
+    spoof = encode_detections(0.4 * 6 + 9.0, [7], np.array([[50.0, 50.0]]))
+    daemon.start()
+    try:
+        for k in range(20):
+            put(daemon, "a", k)
+            if k == 6:
+                daemon._on_detection("a", len(spoof), lambda: spoof)
+        status = wait_until(lambda: settled(daemon, 21))
+    finally:
+        daemon.stop(2.0)
+    assert status["frames_accepted"] == 20 and status["frames_held"] == 0
+    assert status["rejected_by_reason"] == {"future_timestamp": 1}
+    latest = daemon.latest["a"].pred  # the real clock went on to its last frame
+    assert latest.scene_tick == 19 and sorted(latest.track_ids) == [1, 2]
+
+
 def test_an_exception_in_a_worker_is_counted_and_the_worker_goes_on(model_and_meta, monkeypatch):
     daemon, transport = make_daemon(model_and_meta)
     real_tick = SceneEngine._tick
