@@ -75,12 +75,18 @@ EXIT_OK, EXIT_CONFIG, EXIT_MODEL, EXIT_TRANSPORT, EXIT_WORKER = 0, 2, 3, 4, 5
 
 
 class Inbox:
-    """Bounded FIFO of frames (scene, payload, when it arrived and was queued, codec), in frames
-    and in bytes.
+    """Bounded queue of frames (scene, payload, when it arrived and was queued, codec), in
+    frames and in bytes, one FIFO per scene.
 
     ``put`` runs on a Zenoh thread. When full it refuses the frame (counted by reason), or, with
     ``block``, waits for room, which holds Zenoh's delivery and so, through BLOCK congestion
     control, the publisher: backpressure instead of loss.
+
+    ``get`` takes the oldest frame of the waiting scene that used the least of the worker's
+    recent time (``charge``: what handling each of its frames took, decayed with a half-life of
+    USAGE_HALF_LIFE_S): one scene whose ticks cost more than the worker has (1,000 tracks at
+    20 Hz fits every admission limit) waits while the others have frames, instead of theirs
+    waiting behind its backlog. A scene's own frames keep their order.
     """
 
     def __init__(self, frames: int, max_bytes: int, block: bool, stopping: threading.Event):
@@ -88,14 +94,15 @@ class Inbox:
         self._stopping = stopping
         self.queued_bytes = 0
         self.refused: Counter = Counter()
-        self._items: deque = deque()
-        self._pending: Counter = Counter()
+        self._queues: dict[str, deque[Frame]] = {}  # the scenes with frames waiting
+        self._count = 0
+        self._usage: dict[str, tuple[float, float]] = {}  # scene -> (decayed seconds, at)
         self._cond = threading.Condition()
 
     def _full(self, size: int) -> str | None:
-        if len(self._items) >= self.capacity:
+        if self._count >= self.capacity:
             return "inbox_full"
-        if self._items and self.queued_bytes + size > self.max_bytes:
+        if self._count and self.queued_bytes + size > self.max_bytes:
             return "inbox_bytes_full"
         return None
 
@@ -111,31 +118,53 @@ class Inbox:
                     return False
                 self._cond.wait(0.1)
             now = time.monotonic_ns()
-            self._items.append(Frame(scene, payload, arrived_ns or now, now, codec))
+            queue = self._queues.setdefault(scene, deque())
+            queue.append(Frame(scene, payload, arrived_ns or now, now, codec))
+            self._count += 1
             self.queued_bytes += len(payload)
-            self._pending[scene] += 1
             self._cond.notify_all()
             return True
 
     def get(self, timeout_s: float):
-        """-> (the oldest Frame, whether a newer frame of its scene waits) or None after
+        """-> (the next Frame, whether a newer frame of its scene waits) or None after
         timeout."""
         with self._cond:
-            if not self._items and not self._cond.wait(timeout_s):
+            if not self._count and not self._cond.wait(timeout_s):
                 return None
-            if not self._items:
+            if not self._count:
                 return None
-            frame = self._items.popleft()
+            scene = self._next_scene(time.monotonic())
+            queue = self._queues[scene]
+            frame = queue.popleft()
+            if not queue:
+                del self._queues[scene]
+            self._count -= 1
             self.queued_bytes -= len(frame.payload)
-            self._pending[frame.scene] -= 1
-            newer = self._pending[frame.scene] > 0
-            if not newer:
-                del self._pending[frame.scene]
             self._cond.notify_all()  # a blocked put may go on
-            return frame, newer
+            return frame, bool(queue)
+
+    def charge(self, scene: str, seconds: float) -> None:
+        """What handling a frame of ``scene`` took of the worker's time."""
+        now = time.monotonic()
+        with self._cond:
+            self._usage[scene] = (self._used(scene, now) + seconds, now)
+            if len(self._usage) > USAGE_SCENES:  # the scenes that used least go first
+                for gone in sorted(self._usage, key=lambda s: self._used(s, now))[
+                    : len(self._usage) - USAGE_SCENES // 2
+                ]:
+                    del self._usage[gone]
+
+    def _used(self, scene: str, now: float) -> float:
+        used, at = self._usage.get(scene, (0.0, now))
+        return used * 0.5 ** ((now - at) / USAGE_HALF_LIFE_S)
+
+    def _next_scene(self, now: float) -> str:
+        """The waiting scene that used the least of the worker's recent time, the one whose
+        oldest frame came first among equals (lock held)."""
+        return min(self._queues, key=lambda s: (self._used(s, now), self._queues[s][0].queued_ns))
 
     def __len__(self) -> int:
-        return len(self._items)
+        return self._count
 
 
 class Latest:
@@ -151,6 +180,12 @@ class Latest:
         if payload is None:
             payload = self._encoded[tier] = encode_predictions(**self.fields, tier=tier)
         return payload
+
+
+# Inbox's order: a scene's use of its worker halves every this many seconds; at most
+# USAGE_SCENES scenes are remembered (those that used least are forgotten first).
+USAGE_HALF_LIFE_S = 5.0
+USAGE_SCENES = 4096
 
 
 class Frame(NamedTuple):
@@ -388,7 +423,11 @@ class _SceneWorker:
             self._refusals_logged = refused
         if item is not None:
             self.busy = True
-            self._handle(*item)
+            began = time.monotonic()
+            try:
+                self._handle(*item)
+            finally:  # what the scene cost, for the inbox's fair shares
+                self.inbox.charge(item[0].scene, time.monotonic() - began)
         now = time.monotonic()
         if now >= self._next_idle_check:  # on a timer, whatever the load
             self._forget_idle_scenes(now)

@@ -558,6 +558,26 @@ def test_the_inbox_is_bounded_in_frames_and_in_bytes_and_can_apply_backpressure(
     assert done.wait(10) and blocking.get(1.0)[0].payload == b"2" and not blocking.refused
 
 
+def test_a_scene_that_used_the_worker_most_waits_while_others_have_frames():
+    inbox = Inbox(frames=100, max_bytes=10**6, block=False, stopping=threading.Event())
+    for k in range(3):
+        inbox.put("hog", bytes([k]))
+    inbox.charge("hog", 2.0)  # its ticks took the worker's last seconds
+    inbox.charge("quiet", 0.002)
+    inbox.put("quiet", b"q")  # queued after the hog's three
+    frame, newer = inbox.get(0)
+    assert (frame.scene, newer) == ("quiet", False)
+    # the hog's own frames in their order, each knowing whether a newer one waits
+    got = [inbox.get(0) for _ in range(3)]
+    assert [(f.payload, n) for f, n in got] == [(b"\x00", True), (b"\x01", True), (b"\x02", False)]
+    assert inbox.get(0) is None and len(inbox) == 0 and inbox.queued_bytes == 0
+    # scenes that used the worker alike: the oldest frame first
+    even = Inbox(frames=100, max_bytes=10**6, block=False, stopping=threading.Event())
+    for scene in ("a", "b", "a"):
+        even.put(scene, scene.encode())
+    assert [even.get(0)[0].scene for _ in range(3)] == ["a", "b", "a"]
+
+
 def test_admission_checks_size_scene_and_rate_before_the_payload_is_copied():
     now = [0.0]
     cfg = DaemonConfig(max_message_bytes=100, allowed_scenes=("site-a/**",), max_scene_rate_hz=2.0)
