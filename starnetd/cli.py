@@ -786,7 +786,7 @@ def zenoh_options(f):
         "-m",
         type=click.Choice(["peer", "client", "router"]),
         default=None,
-        help="Zenoh session mode [default: peer, or the config file's].",
+        help="Zenoh session mode [default: peer, or the --zenoh-config file's].",
     )(f)
     return f
 
@@ -822,8 +822,15 @@ def _zenoh_config(base, mode, connect, listen, zenoh_config):
     help="starnetd TOML config (see deploy/starnetd.toml).",
 )
 @click.option("--instance", default=None, help="Instance name [default: <hostname>-<pid>].")
-@click.option("--samples", default=None, type=click.IntRange(1), help="K samples per track.")
-@click.option("--seed", default=None, type=int, help="Noise seed.")
+@click.option(
+    "--samples",
+    default=None,
+    type=click.IntRange(1),
+    help="K samples per track (default: the config's [engine] samples, 20).",
+)
+@click.option(
+    "--seed", default=None, type=int, help="Noise seed (default: the config's [engine] seed, 0)."
+)
 @click.option(
     "--fleet",
     "fleet_name",
@@ -956,14 +963,17 @@ _TIER_OPTION = click.option(
     "--tier",
     type=click.Choice(["full", "compact", "summary"]),
     default=None,
-    help="full: float32 samples; compact: float16 offsets; summary: mean and covariance only.",
+    help="full: float32 samples; compact: float16 offsets; summary: mean and covariance only "
+    "(default: summary for watch and for a wildcard query, full for one scene's).",
 )
 
 
 @main.command()
 @click.argument("scene", default="**")
 @_TIER_OPTION
-@click.option("--duration", default=None, type=float, help="Stop after this many seconds.")
+@click.option(
+    "--duration", default=None, type=float, help="Stop after this many seconds (default: never)."
+)
 @zenoh_options
 def watch(scene, tier, duration, mode, connect, listen, zenoh_config) -> None:
     """Live one-line-per-scene summary of published predictions (SCENE: a name or a key
@@ -1104,6 +1114,8 @@ def dashboard(http_at, max_fps, mode, connect, listen, zenoh_config) -> None:
 @zenoh_options
 def router(mode, connect, listen, zenoh_config) -> None:
     """A Zenoh router in-process (for tests, the demo and small sites)."""
+    if mode not in (None, "router"):
+        raise click.BadParameter(f"{mode!r}: a router runs in router mode", param_hint="--mode")
     from starnetd.tools.commands import router as run_router
 
     run_router(_zenoh_config(None, "router", connect, listen, zenoh_config))
