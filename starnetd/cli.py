@@ -935,9 +935,11 @@ def config_check(file) -> None:
 @zenoh_options
 def replay(file, scene, speed, rate_hz, mode, connect, listen, zenoh_config) -> None:
     """Publish an ETH/UCY-format file (frame ped x y) as detection frames."""
-    from starnetd.config import KeysConfig
+    from starnetd.config import KeysConfig, scene_error
     from starnetd.tools.commands import replay as run_replay
 
+    if (why := scene_error(scene)) is not None:  # the daemon's bad_scene
+        raise click.BadParameter(f"{scene!r}: {why}", param_hint="--scene")
     if speed == "max":
         factor = None
     else:

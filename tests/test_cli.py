@@ -78,6 +78,7 @@ def test_eval_json_contract_for_a_model(data_root):
         (["eval", "--baseline", "cvm", "--dataset", "mars"], "mars"),
         (["eval", "--baseline", "cvm", "--dataset", "zara1", "--streaming"], "--streaming"),
         (["replay", "nofile.txt", "--scene", "x"], "nofile.txt"),
+        (["replay", "README.md", "--scene", "site/*"], "wildcard"),
     ],
 )
 def test_errors_name_the_offending_flag_or_value(args, needle):

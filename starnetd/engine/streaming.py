@@ -110,6 +110,106 @@ class FrameResult:
     predictions: list[TickPrediction] = field(default_factory=list)
 
 
+# The share of the time passed by which a scene's stamps may run ahead of their arrivals for
+# good (_lead_after): far above clocks' drift (parts per million), and enough that varying
+# latencies do not add up (simulated, frames at 2.5 Hz with a latency of standard deviation
+# 100 ms: 0.08 s of lead on average, 0.67 s at most in 200,000 frames; 200 ms: 1.13 s), while
+# frames running ahead move a clock by max_clock_lead_s at most, and again only after ten
+# times as long.
+CLOCK_LEAD_LEAK = 0.1
+
+# clock_verdict's kinds: a frame on the scene's clock (taken if valid), one refused as stale,
+# one far from it (held until a run of them agrees)
+ON_CLOCK, STALE, FAR = "on_clock", "stale", "far"
+
+
+def lead_after(
+    lead: float,
+    last_s: float | None,
+    last_arrived_s: float | None,
+    stamp_s: float,
+    arrived_s: float | None,
+) -> float:
+    """How far a scene's stamps have run ahead of their frames' arrivals once this frame is
+    taken (0 without arrival times). Summed over the frames taken, so that a burst of frames
+    each a little ahead adds up; CLOCK_LEAD_LEAK of the time passed is forgiven (clocks drift,
+    latencies vary); never below 0 (a frame that came late brings it there)."""
+    if last_s is None or last_arrived_s is None or arrived_s is None:
+        return 0.0
+    passed = arrived_s - last_arrived_s
+    return max(0.0, max(0.0, lead - CLOCK_LEAD_LEAK * passed) + (stamp_s - last_s) - passed)
+
+
+def clock_verdict(
+    cfg: EngineConfig,
+    last_s: float | None,
+    last_arrived_s: float | None,
+    lead: float,
+    stamp_s: float,
+    arrived_s: float | None,
+) -> tuple[str, str | None, str | None]:
+    """-> (ON_CLOCK, None, None), (STALE, reason, detail) or (FAR, reason, detail): a frame
+    stamped stamp_s (arrived at arrived_s, None: not known) against a scene whose last taken
+    frame was last_s (None: no clock yet). FAR: more than max_forward_jump_s ahead, or running
+    more than max_clock_lead_s ahead of the time passed (arrival times given), or more than
+    reset_backward_s behind; its reason is what it is refused as if no run takes it. The
+    engine's rule; a fleet's standby frames (serve/fleet.py) keep frames by it too."""
+    if last_s is None:
+        return ON_CLOCK, None, None
+    if stamp_s - last_s > cfg.max_forward_jump_s:
+        return (
+            FAR,
+            "future_timestamp",
+            f"timestamp {stamp_s} is more than max_forward_jump_s={cfg.max_forward_jump_s} "
+            f"after the scene's clock ({last_s})",
+        )
+    if arrived_s is not None and last_arrived_s is not None and stamp_s > last_s:
+        ahead = max(0.0, lead - CLOCK_LEAD_LEAK * (arrived_s - last_arrived_s))
+        ahead += (stamp_s - last_s) - (arrived_s - last_arrived_s)
+        if ahead > cfg.max_clock_lead_s + cfg.tick_tolerance_s:
+            return (
+                FAR,
+                "future_timestamp",
+                f"timestamp {stamp_s} is {stamp_s - last_s:.3f} s after the scene's clock "
+                f"({last_s}), {arrived_s - last_arrived_s:.3f} s after its last frame came: "
+                f"its stamps ran {ahead:.3f} s ahead, more than max_clock_lead_s="
+                f"{cfg.max_clock_lead_s}",
+            )
+    if stamp_s <= last_s:
+        if last_s - stamp_s > cfg.reset_backward_s:
+            return (
+                FAR,
+                "stale_timestamp",
+                f"timestamp {stamp_s} is more than reset_backward_s={cfg.reset_backward_s} "
+                f"before the scene's clock ({last_s})",
+            )
+        return (
+            STALE,
+            "stale_timestamp",
+            f"timestamp {stamp_s} is not after the last accepted one ({last_s})",
+        )
+    return ON_CLOCK, None, None
+
+
+def continues_run(
+    cfg: EngineConfig,
+    first_s: float,
+    first_arrived_s: float | None,
+    newest_s: float,
+    stamp_s: float,
+    arrived_s: float | None,
+) -> bool:
+    """Whether a FAR frame agrees with a held run (its first and newest frames): a little
+    after the newest, and (arrival times given) not running ahead of the time since the first
+    came (a burst of frames each a little ahead of the one before is no run)."""
+    if not 0 < stamp_s - newest_s <= cfg.max_forward_jump_s:
+        return False
+    if arrived_s is None or first_arrived_s is None:
+        return True
+    lead = (stamp_s - first_s) - (arrived_s - first_arrived_s)
+    return lead <= cfg.max_clock_lead_s + cfg.tick_tolerance_s
+
+
 # push's reason for a frame held in a run far from the scene's clock (neither taken nor
 # refused yet: SceneEngine.held counts them)
 HELD = "held"
@@ -208,6 +308,7 @@ class SceneEngine:
         self._next_tick: int | None = None
         self._last_stamp: float | None = None
         self._last_arrival: float | None = None  # when the last accepted frame came (push)
+        self._lead = 0.0  # how far its stamps ran ahead of their arrivals (_lead_after)
         self._prev_frame: dict[object, tuple[float, float]] = {}
         self.drop_held("the scene was reset")
 
@@ -245,7 +346,10 @@ class SceneEngine:
             self.counters["rejected"] += 1
             return FrameResult(False, reason, detail)
         if frame is _CONFIRMED:
-            return FrameResult(True, predictions=self._take_confirmed_run(decode))
+            predictions, refused = self._take_confirmed_run(decode)
+            if refused is not None:  # counted; the run's earlier frames were taken
+                return FrameResult(False, "too_many_tracks", refused, predictions)
+            return FrameResult(True, predictions=predictions)
         self.drop_held("the scene's clock went on")
         return FrameResult(True, predictions=self._accept(stamp_s, frame, decode, arrived_s))
 
@@ -265,9 +369,12 @@ class SceneEngine:
             log.info("%d held frame(s) refused: %s", len(self._held), why)
         self._held = []
 
-    def _take_confirmed_run(self, decode: str) -> list[TickPrediction]:
-        """The held run is a clock that restarted (behind) or went on after a silence (ahead):
-        reset to a clock behind, then take the run's frames in order, the newest last."""
+    def _take_confirmed_run(self, decode: str) -> tuple[list[TickPrediction], str | None]:
+        """The held run is a clock that restarted (behind) or jumped (ahead): reset to a clock
+        behind, then take the run's frames in order, the newest last, each one that the tracks
+        it would add leave within max_tracks (checked as it is taken: the run's frames add
+        tracks one after the other). -> (the predictions, why the newest was refused or
+        None)."""
         run, self._held = self._held, []
         first = run[0]
         if first.behind:
@@ -281,9 +388,17 @@ class SceneEngine:
             self.reset()
         else:
             self.counters["clock_jumps_taken"] += 1
-        predictions = []
+        predictions, refused = [], None
         for k, held in enumerate(run):
             newest = k == len(run) - 1
+            if (over := self._over_capacity(held.stamp_s, held.frame)) is not None:
+                self.counters["rejected_too_many_tracks"] += 1
+                self.counters["rejected"] += 1
+                if newest:
+                    refused = over
+                else:
+                    self.counters["held_resolved"] += 1
+                continue
             try:
                 predictions += self._accept(
                     held.stamp_s,
@@ -297,12 +412,15 @@ class SceneEngine:
                 raise
             if not newest:  # counted held when it came; the newest is this push's frame
                 self.counters["held_resolved"] += 1
-        return predictions
+        self._lead = 0.0  # the run's clock is the scene's now
+        return predictions, refused
 
     def _accept(
         self, stamp_s: float, frame: dict, decode: str, arrived_s: float | None
     ) -> list[TickPrediction]:
         """Run the ticks a valid frame completes -> their predictions (counted accepted)."""
+        # before the ticks: a long silence resets the scene's state in them, not its clock
+        lead = lead_after(self._lead, self._last_stamp, self._last_arrival, stamp_s, arrived_s)
         predictions = []
         try:
             with torch.inference_mode():
@@ -322,7 +440,7 @@ class SceneEngine:
             raise
         self.counters["accepted"] += 1
         self._prev_frame = frame
-        self._last_stamp, self._last_arrival = stamp_s, arrived_s
+        self._lead, self._last_stamp, self._last_arrival = lead, stamp_s, arrived_s
         return predictions
 
     # ---- input checks --------------------------------------------------------------------
@@ -336,62 +454,29 @@ class SceneEngine:
             or abs(stamp_s) > MAX_ABS_STAMP_S
         ):
             return None, "bad_timestamp", f"timestamp {stamp_s!r} is not a finite number of s"
-        last = self._last_stamp
-        if last is not None and stamp_s - last > cfg.max_forward_jump_s:
-            return self._clock_jump(
-                stamp_s,
-                detections,
-                "future_timestamp",
-                f"timestamp {stamp_s} is more than max_forward_jump_s={cfg.max_forward_jump_s} "
-                f"after the scene's clock ({last})",
-                arrived_s,
-            )
-        came = self._last_arrival
-        if last is not None and arrived_s is not None and came is not None:
-            # what the stamp gained beyond the time that passed: a tracker after a silence
-            # gains nothing, one spoofed frame from the future gains its whole jump
-            lead = (stamp_s - last) - (arrived_s - came)
-            if lead > cfg.max_clock_lead_s + cfg.tick_tolerance_s:
-                return self._clock_jump(
-                    stamp_s,
-                    detections,
-                    "future_timestamp",
-                    f"timestamp {stamp_s} is {stamp_s - last:.3f} s after the scene's clock "
-                    f"({last}), {arrived_s - came:.3f} s after its last frame came: "
-                    f"{lead:.3f} s ahead, more than max_clock_lead_s={cfg.max_clock_lead_s}",
-                    arrived_s,
-                )
-        if last is not None and stamp_s <= last:
-            if last - stamp_s > cfg.reset_backward_s:
-                return self._clock_jump(
-                    stamp_s,
-                    detections,
-                    "stale_timestamp",
-                    f"timestamp {stamp_s} is more than reset_backward_s={cfg.reset_backward_s} "
-                    f"before the scene's clock ({last})",
-                    arrived_s,
-                )
-            return (
-                None,
-                "stale_timestamp",
-                (f"timestamp {stamp_s} is not after the last accepted one ({self._last_stamp})"),
-            )
+        kind, reason, detail = clock_verdict(
+            cfg, self._last_stamp, self._last_arrival, self._lead, stamp_s, arrived_s
+        )
+        if kind == FAR:
+            assert reason is not None and detail is not None
+            return self._clock_jump(stamp_s, detections, reason, detail, arrived_s)
+        if kind == STALE:
+            return None, reason, detail
         frame, reason, detail = self._validate_detections(detections)
-        if reason is None:
-            # a track that times out at this frame's tick and is in it again takes a new slot
-            expiring = self._expiring(stamp_s)
-            new = sum(1 for tid in frame if tid not in self.tracks or tid in expiring)
-            live = len(self.tracks) - len(expiring)
-            if len(frame) > cfg.max_tracks or live + new > cfg.max_tracks:
-                return (
-                    None,
-                    "too_many_tracks",
-                    (
-                        f"{len(frame)} detections, {new} new, would "
-                        f"exceed max_tracks={cfg.max_tracks}"
-                    ),
-                )
+        if reason is None and (over := self._over_capacity(stamp_s, frame)) is not None:
+            return None, "too_many_tracks", over
         return frame, reason, detail
+
+    def _over_capacity(self, stamp_s: float, frame: dict) -> str | None:
+        """Why taking the frame now would exceed max_tracks, or None."""
+        cap = self.cfg.max_tracks
+        # a track that times out at this frame's tick and is in it again takes a new slot
+        expiring = self._expiring(stamp_s)
+        new = sum(1 for tid in frame if tid not in self.tracks or tid in expiring)
+        live = len(self.tracks) - len(expiring)
+        if len(frame) > cap or live + new > cap:
+            return f"{len(frame)} detections, {new} new, would exceed max_tracks={cap}"
+        return None
 
     def _clock_jump(
         self, stamp_s: float, detections, reason: str, detail: str, arrived_s: float | None
@@ -410,7 +495,10 @@ class SceneEngine:
             return None, bad, bad_detail
         if len(frame) > cfg.max_tracks:
             return None, "too_many_tracks", f"{len(frame)} detections > max_tracks={cfg.max_tracks}"
-        if self._held and not self._continues(self._held[-1], stamp_s, arrived_s):
+        run = self._held
+        if run and not continues_run(
+            cfg, run[0].stamp_s, run[0].arrived_s, run[-1].stamp_s, stamp_s, arrived_s
+        ):
             self.drop_held(f"timestamp {stamp_s} does not continue their run")
         assert self._last_stamp is not None  # a jump is from the scene's clock
         behind = stamp_s < self._last_stamp
@@ -423,16 +511,6 @@ class SceneEngine:
                 f"({len(self._held)} so far)",
             )
         return _CONFIRMED, None, None
-
-    def _continues(self, held: _Held, stamp_s: float, arrived_s: float | None) -> bool:
-        """Whether a frame far from the scene's clock agrees with the run's newest: a little
-        after it, and (arrival times given) not running ahead of the time between them."""
-        cfg, gained = self.cfg, stamp_s - held.stamp_s
-        if not 0 < gained <= cfg.max_forward_jump_s:
-            return False
-        if arrived_s is None or held.arrived_s is None:
-            return True
-        return gained - (arrived_s - held.arrived_s) <= cfg.max_clock_lead_s + cfg.tick_tolerance_s
 
     def _validate_detections(self, detections):
         frame: dict[object, tuple[float, float]] = {}

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import heapq
 import json
 import logging
 import math
@@ -74,6 +75,12 @@ FAILURES_IN_A_ROW = 50
 EXIT_OK, EXIT_CONFIG, EXIT_MODEL, EXIT_TRANSPORT, EXIT_WORKER = 0, 2, 3, 4, 5
 
 
+# Inbox's order: a scene's use of its worker halves every this many seconds; at most
+# USAGE_SCENES scenes are remembered (those that used least are forgotten first).
+USAGE_HALF_LIFE_S = 5.0
+USAGE_SCENES = 4096
+
+
 class Inbox:
     """Bounded queue of frames (scene, payload, when it arrived and was queued, codec), in
     frames and in bytes, one FIFO per scene.
@@ -87,6 +94,10 @@ class Inbox:
     USAGE_HALF_LIFE_S): one scene whose ticks cost more than the worker has (1,000 tracks at
     20 Hz fits every admission limit) waits while the others have frames, instead of theirs
     waiting behind its backlog. A scene's own frames keep their order.
+
+    The decay is the same for every scene, so scenes compare by log2(use) + at / half-life, a
+    rank that time does not change: the waiting scenes sit in a heap on it (an entry goes stale
+    when its scene is charged or emptied, and is skipped), O(log n) a frame.
     """
 
     def __init__(self, frames: int, max_bytes: int, block: bool, stopping: threading.Event):
@@ -96,7 +107,10 @@ class Inbox:
         self.refused: Counter = Counter()
         self._queues: dict[str, deque[Frame]] = {}  # the scenes with frames waiting
         self._count = 0
-        self._usage: dict[str, tuple[float, float]] = {}  # scene -> (decayed seconds, at)
+        self._rank: dict[str, float] = {}  # log2 of a scene's use + when / half-life
+        # (rank, its oldest frame's queued_ns, scene): a scene's entry is current while its
+        # rank and oldest frame are those
+        self._heap: list[tuple[float, int, str]] = []
         self._cond = threading.Condition()
 
     def _full(self, size: int) -> str | None:
@@ -118,8 +132,12 @@ class Inbox:
                     return False
                 self._cond.wait(0.1)
             now = time.monotonic_ns()
-            queue = self._queues.setdefault(scene, deque())
-            queue.append(Frame(scene, payload, arrived_ns or now, now, codec))
+            frame = Frame(scene, payload, arrived_ns or now, now, codec)
+            queue = self._queues.get(scene)
+            if queue is None:
+                queue = self._queues[scene] = deque()
+                self._enter(scene, frame)
+            queue.append(frame)
             self._count += 1
             self.queued_bytes += len(payload)
             self._cond.notify_all()
@@ -133,10 +151,19 @@ class Inbox:
                 return None
             if not self._count:
                 return None
-            scene = self._next_scene(time.monotonic())
-            queue = self._queues[scene]
+            while True:  # skip the stale entries
+                rank, queued_ns, scene = heapq.heappop(self._heap)
+                queue = self._queues.get(scene)
+                if (
+                    queue
+                    and queue[0].queued_ns == queued_ns
+                    and rank == self._rank.get(scene, -math.inf)
+                ):
+                    break
             frame = queue.popleft()
-            if not queue:
+            if queue:
+                self._enter(scene, queue[0])
+            else:
                 del self._queues[scene]
             self._count -= 1
             self.queued_bytes -= len(frame.payload)
@@ -145,23 +172,29 @@ class Inbox:
 
     def charge(self, scene: str, seconds: float) -> None:
         """What handling a frame of ``scene`` took of the worker's time."""
-        now = time.monotonic()
+        now = time.monotonic() / USAGE_HALF_LIFE_S  # in half-lives
         with self._cond:
-            self._usage[scene] = (self._used(scene, now) + seconds, now)
-            if len(self._usage) > USAGE_SCENES:  # the scenes that used least go first
-                for gone in sorted(self._usage, key=lambda s: self._used(s, now))[
-                    : len(self._usage) - USAGE_SCENES // 2
+            rank = self._rank.get(scene, -math.inf)
+            used = 2.0 ** (rank - now) + seconds  # the decayed use, then this frame's
+            self._rank[scene] = math.log2(used) + now if used > 0 else -math.inf
+            if scene in self._queues:
+                self._enter(scene, self._queues[scene][0])
+            if len(self._rank) > USAGE_SCENES:  # the scenes that used least go first
+                for gone in sorted(self._rank, key=self._rank.__getitem__)[
+                    : len(self._rank) - USAGE_SCENES // 2
                 ]:
-                    del self._usage[gone]
+                    del self._rank[gone]  # their heap entries, if any, are stale: re-entered
+                    if gone in self._queues:
+                        self._enter(gone, self._queues[gone][0])
+            if len(self._heap) > 4 * (len(self._queues) + 16):  # stale entries: rebuild
+                self._heap = [
+                    (self._rank.get(sc, -math.inf), q[0].queued_ns, sc)
+                    for sc, q in self._queues.items()
+                ]
+                heapq.heapify(self._heap)
 
-    def _used(self, scene: str, now: float) -> float:
-        used, at = self._usage.get(scene, (0.0, now))
-        return used * 0.5 ** ((now - at) / USAGE_HALF_LIFE_S)
-
-    def _next_scene(self, now: float) -> str:
-        """The waiting scene that used the least of the worker's recent time, the one whose
-        oldest frame came first among equals (lock held)."""
-        return min(self._queues, key=lambda s: (self._used(s, now), self._queues[s][0].queued_ns))
+    def _enter(self, scene: str, oldest: Frame) -> None:
+        heapq.heappush(self._heap, (self._rank.get(scene, -math.inf), oldest.queued_ns, scene))
 
     def __len__(self) -> int:
         return self._count
@@ -180,12 +213,6 @@ class Latest:
         if payload is None:
             payload = self._encoded[tier] = encode_predictions(**self.fields, tier=tier)
         return payload
-
-
-# Inbox's order: a scene's use of its worker halves every this many seconds; at most
-# USAGE_SCENES scenes are remembered (those that used least are forgotten first).
-USAGE_HALF_LIFE_S = 5.0
-USAGE_SCENES = 4096
 
 
 class Frame(NamedTuple):
@@ -349,13 +376,9 @@ class _SceneWorker:
             window_s,
             max(1, fleet_share),
             max_frames=math.ceil(window_s * max(rate, 1 / ec.dt_s)) + 1,
-            max_forward_jump_s=ec.max_forward_jump_s,
-            confirm=ec.jump_confirm_frames,
+            clock=ec,
+            arrivals=not cfg.lossless,  # as the engine is given them (_handle)
             history_s=history_s,
-            # the engine's lead check, which it runs where it is given arrival times
-            max_clock_lead_s=(
-                math.inf if cfg.lossless else ec.max_clock_lead_s + ec.tick_tolerance_s
-            ),
         )
         self._handing_over: dict[str, float] = {}
         self._awaiting: dict[str, tuple[str, float]] = {}  # scene -> (its owner, since when)
@@ -551,7 +574,9 @@ class _SceneWorker:
         clock.append(time.monotonic_ns())
         self._ticked_at = time.monotonic()
         if new:
-            if not result.accepted:
+            # a held frame (a fleet's rebuilt engine has a clock) or a run taken but its newest
+            # frame keep the engine: it has state, and its held frames are counted
+            if not (result.accepted or result.reason == HELD or result.predictions):
                 self._retired.update(engine.counters)  # the rejection still counts
             else:
                 self.engines[scene] = engine
@@ -565,9 +590,9 @@ class _SceneWorker:
         if result.reason == HELD:  # neither taken nor refused yet (status frames_held)
             return self._log(HELD, log.info, "held a frame of scene %r: %s", scene, result.detail)
         if not result.accepted:
-            return self._reject(
-                result.reason or "rejected", scene, result.detail, already_counted=True
-            )
+            self._reject(result.reason or "rejected", scene, result.detail, already_counted=True)
+            if not result.predictions:  # a held run taken but its newest frame has some
+                return
         self.engines.move_to_end(scene)
         self._last_frame_at[scene] = time.monotonic()
         if self._keep_awake is not None:  # keep-warm applies (_keep_awake_kernel)
@@ -1061,7 +1086,7 @@ class Daemon:
             )
         # scenes here match but none has the track: say so, rather than an empty reply that
         # reads like "no such scene" (a member without matching scenes stays silent)
-        no_track = track is not None and scenes and not matched
+        no_track = track is not None and bool(scenes) and not matched
         if no_track:
             note = (
                 f"track={track!r}: not in the latest tick of the {len(scenes)} matching "
@@ -1071,7 +1096,7 @@ class Daemon:
         with self._queries_lock:
             self._queries["answered"] += 1
             self._queries["cut"] += len(out) < matched
-            self._queries["no_track"] += bool(no_track)
+            self._queries["no_track"] += no_track
         return out, note
 
     def _answers_for(self, scene: str) -> bool:

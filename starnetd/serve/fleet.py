@@ -44,7 +44,8 @@ from collections import OrderedDict, deque
 
 import zenoh
 
-from starnetd.config import FleetConfig, KeysConfig, scene_error
+from starnetd.config import EngineConfig, FleetConfig, KeysConfig, scene_error
+from starnetd.engine.streaming import FAR, STALE, clock_verdict, continues_run, lead_after
 from starnetd.wire.messages import Detections
 
 log = logging.getLogger(__name__)
@@ -83,35 +84,36 @@ class StandbyFrames:
     ``window_s`` of the scene's newest frame (at most ``max_frames`` of them), for at most
     ``max_scenes`` scenes (the one heard from longest ago goes first).
 
-    Kept as the engine would take them: a frame not newer than the last is not kept; a clock
-    that went back restarts the window only after ``confirm`` frames in a row agree, and frames
-    more than ``max_forward_jump_s`` ahead are kept only once ``confirm`` of them in a row
-    agree, all of them then (the engine holds them until then; one spoofed frame wipes
-    nothing)."""
+    Kept as the engine would take them (streaming.clock_verdict and continues_run: the same
+    rule): a stale frame is not kept; frames far from the scene's clock are kept only once
+    ``clock.jump_confirm_frames`` of them in a row agree, all of them then (a clock behind
+    restarts the window), and a frame on the clock refuses them (one spoofed frame wipes
+    nothing). Detections are not checked here as the engine checks them (coordinates, the
+    track limit): a frame it refuses for those is kept, and a takeover's replay refuses it
+    again."""
 
     def __init__(
         self,
         window_s: float,
         max_scenes: int,
         max_frames: int = 512,
-        max_forward_jump_s: float = 60.0,
-        confirm: int = 3,
+        clock: EngineConfig | None = None,
+        arrivals: bool = True,
         history_s: float | None = None,
-        max_clock_lead_s: float = math.inf,
     ):
         """history_s: what one tick's state depends on (window_s by default); a window longer
         than that lets a newcomer publish, exactly, ticks it kept while it waited for a
-        release (each needs history_s of frames before it). max_clock_lead_s: the engine's,
-        where it is given arrival times (``now`` of ``add``)."""
+        release (each needs history_s of frames before it). clock: the engine's config (its
+        clock rule); arrivals: whether the engine is given arrival times (``now`` of ``add``;
+        not in lossless mode)."""
         self.window_s, self.max_scenes, self.max_frames = window_s, max_scenes, max_frames
         self.history_s = window_s if history_s is None else history_s
-        self.max_forward_jump_s, self.confirm = max_forward_jump_s, confirm
-        self.max_clock_lead_s = max_clock_lead_s
-        self._behind: dict[str, list[Detections]] = {}  # frames of a clock that went back
-        # frames far ahead (or running ahead of the time passed), not yet confirmed: (frame,
-        # when it came)
-        self._ahead: dict[str, list[tuple[Detections, float]]] = {}
-        self._kept_at: dict[str, float] = {}  # when the scene's newest kept frame came
+        self.clock = clock or EngineConfig()
+        self.arrivals = arrivals
+        # frames far from the clock, not yet confirmed: (frame, when it came, behind)
+        self._run: dict[str, list[tuple[Detections, float | None, bool]]] = {}
+        self._kept_at: dict[str, float | None] = {}  # when the scene's newest kept frame came
+        self._lead: dict[str, float] = {}  # streaming.lead_after, of the kept frames
         self._frames: OrderedDict[str, deque[Detections]] = OrderedDict()
         self._seen: dict[str, float] = {}
         self._first: dict[str, float] = {}  # the stamp since which a scene is kept whole
@@ -119,7 +121,8 @@ class StandbyFrames:
         self._previous_owner: dict[str, str | None] = {}  # ... as of the frame before it
 
     def add(self, scene: str, det: Detections, now: float, owner: str | None = None) -> None:
-        """Keep a frame; ``owner``: who owned the scene when it came (see ``owner_before``)."""
+        """Keep a frame (``now``: when it came); ``owner``: who owned the scene when it came
+        (see ``owner_before``)."""
         frames = self._frames.get(scene)
         if frames is None:
             frames = self._frames[scene] = deque(maxlen=self.max_frames)
@@ -130,46 +133,50 @@ class StandbyFrames:
         self._seen[scene] = now
         self._previous_owner[scene] = self._owner.get(scene)
         self._owner[scene] = owner
-        if frames and det.stamp_s <= frames[-1].stamp_s:
-            behind = self._behind.setdefault(scene, [])
-            if behind and det.stamp_s <= behind[-1].stamp_s:
-                behind.clear()
-            behind.append(det)
-            if len(behind) < self.confirm:
-                return  # stale, or a restarted clock not yet confirmed
-            frames.clear()  # the scene's clock restarted: the old frames are another stream
-            frames.extend(behind)
-            self._first[scene] = behind[0].stamp_s
-            self._behind.pop(scene)
-            self._kept_at[scene] = now
-            return
-        self._behind.pop(scene, None)
-        if frames and self._far_ahead(det.stamp_s, now, frames[-1].stamp_s, self._kept_at[scene]):
-            ahead = self._ahead.setdefault(scene, [])
-            if ahead and not self._agrees(det.stamp_s, now, *ahead[-1]):
-                ahead.clear()  # does not continue the run: the engine refuses the run
-            ahead.append((det, now))
-            if len(ahead) < self.confirm:
+        arrived = now if self.arrivals else None
+        last = frames[-1].stamp_s if frames else None
+        kind, _, _ = clock_verdict(
+            self.clock,
+            last,
+            self._kept_at.get(scene),
+            self._lead.get(scene, 0.0),
+            det.stamp_s,
+            arrived,
+        )
+        if kind == STALE:
+            return  # the engine refuses it; a held run goes on
+        if kind == FAR:
+            assert last is not None
+            run = self._run.setdefault(scene, [])
+            first = run[0] if run else None
+            if first is not None and not continues_run(
+                self.clock, first[0].stamp_s, first[1], run[-1][0].stamp_s, det.stamp_s, arrived
+            ):
+                run.clear()  # the engine refuses the run this frame does not continue
+            run.append((det, arrived, det.stamp_s < last))
+            if len(run) < self.clock.jump_confirm_frames:
                 return  # held by the engine too
-            frames.extend(d for d, _ in self._ahead.pop(scene)[:-1])  # the run, in order
+            taken = self._run.pop(scene)
+            if taken[0][2]:  # behind: the clock restarted, the old frames are another stream
+                frames.clear()
+                self._first[scene] = taken[0][0].stamp_s
+                self._kept_at[scene] = None
+            for kept, at, _ in taken:
+                self._keep(scene, frames, kept, at)
+            self._lead[scene] = 0.0  # the run's clock is the scene's now
         else:
-            self._ahead.pop(scene, None)  # a frame on the clock: the engine refuses the run
-        frames.append(det)
-        self._kept_at[scene] = now
-        while frames and frames[0].stamp_s < det.stamp_s - self.window_s:
+            self._run.pop(scene, None)  # a frame on the clock: the engine refuses the run
+            self._keep(scene, frames, det, arrived)
+        while frames and frames[0].stamp_s < frames[-1].stamp_s - self.window_s:
             frames.popleft()
 
-    def _far_ahead(self, stamp_s: float, now: float, last_s: float, last_at: float) -> bool:
-        """SceneEngine._validate's frames held ahead of the scene's clock."""
-        gained = stamp_s - last_s
-        return gained > self.max_forward_jump_s or gained - (now - last_at) > self.max_clock_lead_s
-
-    def _agrees(self, stamp_s: float, now: float, prev: Detections, prev_at: float) -> bool:
-        """SceneEngine._continues."""
-        gained = stamp_s - prev.stamp_s
-        return 0 < gained <= self.max_forward_jump_s and (
-            gained - (now - prev_at) <= self.max_clock_lead_s
+    def _keep(self, scene: str, frames: deque, det: Detections, arrived: float | None) -> None:
+        last = frames[-1].stamp_s if frames else None
+        self._lead[scene] = lead_after(
+            self._lead.get(scene, 0.0), last, self._kept_at.get(scene), det.stamp_s, arrived
         )
+        frames.append(det)
+        self._kept_at[scene] = arrived
 
     def before(self, scene: str, stamp_s: float) -> list[Detections]:
         """The kept frames older than stamp_s (the frame being handled is not replayed)."""
@@ -193,9 +200,9 @@ class StandbyFrames:
         self._frames.pop(scene, None)
         self._seen.pop(scene, None)
         self._first.pop(scene, None)
-        self._behind.pop(scene, None)
-        self._ahead.pop(scene, None)
+        self._run.pop(scene, None)
         self._kept_at.pop(scene, None)
+        self._lead.pop(scene, None)
 
     def whole(self, now: float | None = None, quiet_s: float | None = None) -> bool:
         """Whether every scene's window is complete: kept since at least window_s before its

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from starnetd.config import EngineConfig
@@ -342,6 +342,30 @@ def test_a_frame_that_runs_ahead_of_the_time_passed_is_held_and_harms_nothing(ra
     assert r.accepted and c["clock_jumps_taken"] == 1 and len(r.predictions) == 2
 
 
+def test_a_burst_of_frames_each_a_little_ahead_moves_the_clock_by_max_clock_lead_s_at_most(
+    random_model,
+):
+    engine = SceneEngine(random_model, EngineConfig(samples=2))  # max_clock_lead_s 1.2
+    frames = _walkers(10, [1, 2])
+    for t, dets in frames:
+        assert engine.push(t, dets, arrived_s=100.0 + t).accepted
+    t, at = frames[-1][0], 100.0 + frames[-1][0]
+    # eight frames 1 ms apart, each stamped 1.2 s after the one before: the first is within
+    # the lead allowed; after it the stamps have run ahead, and no two more agree as a run
+    burst = [
+        engine.push(t + 1.2 * k, [(1, 0.0, 0.0)], arrived_s=at + 1e-3 * k) for k in range(1, 9)
+    ]
+    assert burst[0].accepted and all(r.reason == HELD for r in burst[1:])
+    assert engine.last_stamp_s == pytest.approx(t + 1.2) and engine.held == 1
+    # the real frames go on: stale while the clock is ahead (1.2 s: the third is at its stamp,
+    # give or take a rounding), then taken
+    real = [engine.push(t + 0.4 * k, frames[-1][1], arrived_s=at + 0.4 * k) for k in range(1, 5)]
+    assert [r.reason for r in real[:2]] == ["stale_timestamp"] * 2 and real[3].accepted
+    c = engine.counters
+    assert c["rejected_future_timestamp"] == 7 and not engine.held
+    assert c["frames"] == c["accepted"] + c["rejected"]
+
+
 def test_gaps_are_bridged_then_restart_then_time_out(random_model):
     cfg = EngineConfig(samples=2, max_gap_ticks=2, track_timeout_s=2.0)
     engine = SceneEngine(random_model, cfg)
@@ -372,21 +396,21 @@ def _assert_consistent(engine):
     assert not set(slots) & set(engine._free_slots)
     assert len(slots) + len(engine._free_slots) == engine.cfg.max_tracks
     c = engine.counters
-    assert c["frames"] == c["accepted"] + c["rejected"]
+    assert c["frames"] == c["accepted"] + c["rejected"] + engine.held
+    assert c["held"] - c["held_resolved"] == engine.held
     for t in engine.tracks.values():
         assert t.first_tick <= t.last_tick + 1
 
 
+_dets = st.lists(
+    st.tuples(st.integers(0, 12), st.floats(-20, 20), st.floats(-20, 20)),
+    max_size=10,
+    unique_by=lambda d: d[0],
+)
+# (kind, stamp step, detections, arrival step): "jump" runs far ahead (held until a run agrees)
 event = st.one_of(
-    st.tuples(
-        st.just("frame"),
-        st.floats(0.05, 1.5),
-        st.lists(
-            st.tuples(st.integers(0, 12), st.floats(-20, 20), st.floats(-20, 20)),
-            max_size=10,
-            unique_by=lambda d: d[0],
-        ),
-    ),
+    st.tuples(st.just("frame"), st.floats(0.05, 1.5), _dets, st.floats(0.0, 2.0)),
+    st.tuples(st.just("jump"), st.floats(1.5, 100.0), _dets, st.floats(0.0, 2.0)),
     st.tuples(
         st.just("bad"),
         st.floats(-1.0, 1.0),
@@ -401,23 +425,34 @@ event = st.one_of(
                 [(1, 2)],
             ]
         ),
+        st.floats(0.0, 2.0),
     ),
-    st.tuples(st.just("back"), st.floats(0.0, 30.0), st.just([])),
+    st.tuples(st.just("back"), st.floats(0.0, 30.0), st.just([]), st.floats(0.0, 2.0)),
 )
+# 1.6 s ahead of the time passed, then two more in real time after it: a run of three (on ticks)
+_RUN_OF_NEW_IDS = [
+    ("jump", 1.6, [(i, 0.0, 0.0) for i in range(4)], 0.0),
+    ("frame", 0.4, [(i, 0.0, 0.0) for i in range(4, 8)], 0.4),
+    ("frame", 0.4, [(i, 0.0, 0.0) for i in range(8, 12)], 0.4),
+]
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.lists(event, min_size=1, max_size=40))
-def test_random_streams_never_raise_and_keep_the_table_consistent(random_model, events):
+@given(st.lists(event, min_size=1, max_size=40), st.booleans())
+# a run ahead, each frame with 4 new ids, beside 4 live tracks: taken in turn within max_tracks
+@example([("frame", 0.4, [(i, 0.0, 0.0) for i in range(20, 24)], 0.4), *_RUN_OF_NEW_IDS], True)
+@example([("frame", 1.5, [(1, 0.0, 0.0)], 0.0)] * 8 + [("back", 30.0, [], 0.0)], True)
+def test_random_streams_never_raise_and_keep_the_table_consistent(random_model, events, arrivals):
     engine = SceneEngine(random_model, EngineConfig(samples=2, pred_len=3, max_tracks=8))
-    t = 0.0
-    for kind, dt, dets in events:
+    t = came = 0.0
+    for kind, dt, dets, waited in events:
         if kind == "back":
             t = max(0.0, t - dt)
         else:
-            t += dt if kind == "frame" else 0.0
-        r = engine.push(t, dets)
-        assert r.accepted or r.reason in REJECT_REASONS
+            t += dt if kind in ("frame", "jump") else 0.0
+        came += waited
+        r = engine.push(t, dets, arrived_s=came if arrivals else None)
+        assert r.accepted or r.reason in (*REJECT_REASONS, HELD)
         for p in r.predictions:
             assert np.isfinite(p.samples).all()
             assert (p.history_len >= 2).all() and (p.history_len <= 8).all()

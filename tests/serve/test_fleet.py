@@ -68,7 +68,7 @@ def det(stamp: float, ids=(1,)) -> Detections:
 
 
 def test_standby_frames_keep_a_window_per_scene_and_forget_idle_ones():
-    frames = StandbyFrames(window_s=4.0, max_scenes=2, max_clock_lead_s=1.2)
+    frames = StandbyFrames(window_s=4.0, max_scenes=2, clock=EngineConfig(reset_backward_s=5.0))
     for k in range(20):
         frames.add("a", det(0.4 * k), now=k)
         assert frames.whole() == (0.4 * k >= 4.0)  # kept since a whole window
@@ -98,6 +98,53 @@ def test_standby_frames_keep_a_window_per_scene_and_forget_idle_ones():
     assert not frames.whole() and frames.whole(now=30, quiet_s=5)  # b, c: quiet since 21, 22
     frames.forget_idle(now=30, idle_s=8.5)  # b was last heard at 21
     assert len(frames) == 1 and frames.before("c", 100.0)
+
+
+@pytest.mark.parametrize("arrivals", [True, False])
+def test_standby_frames_keep_the_frames_the_engine_takes(random_model, arrivals):
+    """One rule for both (streaming.clock_verdict): a takeover replays what the owner took.
+    Frames on the clock, spoofs ahead and behind, clock jumps and restarts, silences."""
+    cfg = EngineConfig(samples=1, pred_len=1, reset_backward_s=5.0, max_forward_jump_s=20.0)
+    engine = SceneEngine(random_model, cfg)
+    taken: list[float] = []
+    real_accept = engine._accept
+
+    def accept(stamp_s, frame, decode, arrived_s):  # what the engine takes, in order
+        taken.append(stamp_s)
+        return real_accept(stamp_s, frame, "none", arrived_s)
+
+    engine._accept = accept  # type: ignore[method-assign]
+    standby = StandbyFrames(1e9, 1, max_frames=100_000, clock=cfg, arrivals=arrivals)
+    rng = np.random.default_rng(3)
+    t, at, since_reset = 0.0, 100.0, []
+    for _ in range(600):
+        u = rng.random()
+        stamp = t
+        if u < 0.7:  # on the clock, with a latency that varies
+            t += 0.4
+            at += 0.4 + rng.uniform(-0.15, 0.15)
+            stamp = t
+        elif u < 0.78:  # one frame stamped ahead, one behind
+            stamp, at = t + rng.uniform(1.5, 40.0), at + 0.01
+        elif u < 0.84:
+            stamp, at = t - rng.uniform(0.0, 20.0), at + 0.01
+        elif u < 0.9:  # the clock jumps ahead, or restarts behind, for good
+            t += rng.choice([1.0, -1.0]) * rng.uniform(2.0, 30.0)
+            at += 0.4
+            stamp = t
+        else:  # a silence
+            gap = rng.uniform(1.0, 8.0)
+            t, at, stamp = t + gap, at + gap, t + gap
+        before, resets = len(taken), engine.counters["scene_resets"]
+        engine.push(stamp, [(1, 0.0, 0.0)], arrived_s=at if arrivals else None)
+        if engine.counters["scene_resets"] > resets:  # a restarted clock: its run, after it
+            since_reset = taken[before:]
+        else:
+            since_reset += taken[before:]
+        standby.add("a", det(stamp), at)
+        assert [d.stamp_s for d in standby.before("a", np.inf)] == since_reset
+    c = engine.counters
+    assert c["clock_jumps_taken"] + c["scene_resets"] > 3 and c["held"] > 20
 
 
 @pytest.mark.parametrize("takeover_frame", [9, 23, 61])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import random
 import subprocess
 import sys
 import threading
@@ -576,6 +577,27 @@ def test_a_scene_that_used_the_worker_most_waits_while_others_have_frames():
     for scene in ("a", "b", "a"):
         even.put(scene, scene.encode())
     assert [even.get(0)[0].scene for _ in range(3)] == ["a", "b", "a"]
+
+
+def test_the_inbox_hands_out_every_frame_once_each_scene_in_order():
+    rng = random.Random(5)
+    inbox = Inbox(frames=10_000, max_bytes=10**9, block=False, stopping=threading.Event())
+    sent: dict[str, list[bytes]] = {}
+    got: dict[str, list[bytes]] = {}
+    for k in range(3000):
+        op = rng.random()
+        if op < 0.5:
+            scene = f"s{rng.randrange(40)}"
+            payload = str(k).encode()
+            assert inbox.put(scene, payload)
+            sent.setdefault(scene, []).append(payload)
+        elif op < 0.8 and (item := inbox.get(0)) is not None:
+            got.setdefault(item[0].scene, []).append(item[0].payload)
+        else:
+            inbox.charge(f"s{rng.randrange(40)}", rng.expovariate(100.0))
+    while (item := inbox.get(0)) is not None:
+        got.setdefault(item[0].scene, []).append(item[0].payload)
+    assert got == sent and len(inbox) == 0 and inbox.queued_bytes == 0
 
 
 def test_admission_checks_size_scene_and_rate_before_the_payload_is_copied():
