@@ -210,6 +210,37 @@ def continues_run(
     return lead <= cfg.max_clock_lead_s + cfg.tick_tolerance_s
 
 
+def validate_detections(cfg: EngineConfig, detections):
+    """-> (the frame {track id: (x, y)}, None, None), or (None, reason, detail) for detections
+    the engine refuses whatever its state: ids, coordinates, duplicates. The engine's check; a
+    fleet's standby frames (serve/fleet.py) skip such frames as it does."""
+    frame: dict[object, tuple[float, float]] = {}
+    limit = cfg.max_abs_coord_m
+    for det in detections:
+        try:
+            tid, x, y = det
+        except (TypeError, ValueError):
+            return None, "bad_track_id", f"detection {det!r} is not (track_id, x, y)"
+        if isinstance(tid, bool) or not isinstance(tid, (int, str)) or tid == "":
+            return None, "bad_track_id", f"track id {tid!r} is not an int or a non-empty str"
+        try:
+            x, y = float(x), float(y)
+        except (TypeError, ValueError):
+            return None, "non_finite", f"track {tid!r}: coordinates {x!r}, {y!r} are not numbers"
+        if not (math.isfinite(x) and math.isfinite(y)):
+            return None, "non_finite", f"track {tid!r}: coordinates ({x}, {y}) are not finite"
+        if abs(x) > limit or abs(y) > limit:
+            return (
+                None,
+                "absurd_coordinate",
+                f"track {tid!r}: ({x}, {y}) is beyond max_abs_coord_m={limit}",
+            )
+        if tid in frame:
+            return None, "duplicate_id", f"track id {tid!r} appears twice in one frame"
+        frame[tid] = (x, y)
+    return frame, None, None
+
+
 # push's reason for a frame held in a run far from the scene's clock (neither taken nor
 # refused yet: SceneEngine.held counts them)
 HELD = "held"
@@ -513,35 +544,7 @@ class SceneEngine:
         return _CONFIRMED, None, None
 
     def _validate_detections(self, detections):
-        frame: dict[object, tuple[float, float]] = {}
-        limit = self.cfg.max_abs_coord_m
-        for det in detections:
-            try:
-                tid, x, y = det
-            except (TypeError, ValueError):
-                return None, "bad_track_id", f"detection {det!r} is not (track_id, x, y)"
-            if isinstance(tid, bool) or not isinstance(tid, (int, str)) or tid == "":
-                return None, "bad_track_id", f"track id {tid!r} is not an int or a non-empty str"
-            try:
-                x, y = float(x), float(y)
-            except (TypeError, ValueError):
-                return (
-                    None,
-                    "non_finite",
-                    f"track {tid!r}: coordinates {x!r}, {y!r} are not numbers",
-                )
-            if not (math.isfinite(x) and math.isfinite(y)):
-                return None, "non_finite", f"track {tid!r}: coordinates ({x}, {y}) are not finite"
-            if abs(x) > limit or abs(y) > limit:
-                return (
-                    None,
-                    "absurd_coordinate",
-                    (f"track {tid!r}: ({x}, {y}) is beyond max_abs_coord_m={limit}"),
-                )
-            if tid in frame:
-                return None, "duplicate_id", f"track id {tid!r} appears twice in one frame"
-            frame[tid] = (x, y)
-        return frame, None, None
+        return validate_detections(self.cfg, detections)
 
     def _expiring(self, stamp_s: float) -> set:
         """The ids of the tracks that time out by the newest tick this frame completes

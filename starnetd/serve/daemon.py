@@ -588,6 +588,8 @@ class _SceneWorker:
                         daemon.fleet.forget_released(scene)  # used: a later wait needs its own
                 log.info("new scene %r", scene)
         if result.reason == HELD:  # neither taken nor refused yet (status frames_held)
+            # a fleet's rebuilt engine, kept on a held first frame, is a scene from now on
+            self._last_frame_at.setdefault(scene, time.monotonic())
             return self._log(HELD, log.info, "held a frame of scene %r: %s", scene, result.detail)
         if not result.accepted:
             self._reject(result.reason or "rejected", scene, result.detail, already_counted=True)
@@ -808,7 +810,7 @@ class _SceneWorker:
         engine = self.engines.pop(scene)
         engine.drop_held("the scene is forgotten")
         self._retired.update(engine.counters)
-        self._last_frame_at.pop(scene)
+        self._last_frame_at.pop(scene, None)
         self._large_arrivals.pop(scene, None)
         self._to_announce.discard(scene)
         self._handing_over.pop(scene, None)

@@ -45,7 +45,14 @@ from collections import OrderedDict, deque
 import zenoh
 
 from starnetd.config import EngineConfig, FleetConfig, KeysConfig, scene_error
-from starnetd.engine.streaming import FAR, STALE, clock_verdict, continues_run, lead_after
+from starnetd.engine.streaming import (
+    FAR,
+    STALE,
+    clock_verdict,
+    continues_run,
+    lead_after,
+    validate_detections,
+)
 from starnetd.wire.messages import Detections
 
 log = logging.getLogger(__name__)
@@ -88,9 +95,10 @@ class StandbyFrames:
     rule): a stale frame is not kept; frames far from the scene's clock are kept only once
     ``clock.jump_confirm_frames`` of them in a row agree, all of them then (a clock behind
     restarts the window), and a frame on the clock refuses them (one spoofed frame wipes
-    nothing). Detections are not checked here as the engine checks them (coordinates, the
-    track limit): a frame it refuses for those is kept, and a takeover's replay refuses it
-    again."""
+    nothing). A frame whose detections the engine refuses (streaming.validate_detections, or
+    more than max_tracks of them) is skipped, as the engine skips it. Only the engine's limit
+    on live tracks plus new ones is not mirrored (it needs the engine's tracks): a frame it
+    refuses for that is kept here, and it moves this clock where the engine's stays."""
 
     def __init__(
         self,
@@ -133,6 +141,9 @@ class StandbyFrames:
         self._seen[scene] = now
         self._previous_owner[scene] = self._owner.get(scene)
         self._owner[scene] = owner
+        frame, bad, _ = validate_detections(self.clock, det.tracks())
+        if bad is not None or len(frame) > self.clock.max_tracks:
+            return  # the engine refuses it before its clock sees it
         arrived = now if self.arrivals else None
         last = frames[-1].stamp_s if frames else None
         kind, _, _ = clock_verdict(

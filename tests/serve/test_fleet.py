@@ -103,7 +103,8 @@ def test_standby_frames_keep_a_window_per_scene_and_forget_idle_ones():
 @pytest.mark.parametrize("arrivals", [True, False])
 def test_standby_frames_keep_the_frames_the_engine_takes(random_model, arrivals):
     """One rule for both (streaming.clock_verdict): a takeover replays what the owner took.
-    Frames on the clock, spoofs ahead and behind, clock jumps and restarts, silences."""
+    Frames on the clock, spoofs ahead and behind, clock jumps and restarts, silences, and
+    frames whose detections the engine refuses (on the clock, or far from it)."""
     cfg = EngineConfig(samples=1, pred_len=1, reset_backward_s=5.0, max_forward_jump_s=20.0)
     engine = SceneEngine(random_model, cfg)
     taken: list[float] = []
@@ -135,16 +136,18 @@ def test_standby_frames_keep_the_frames_the_engine_takes(random_model, arrivals)
         else:  # a silence
             gap = rng.uniform(1.0, 8.0)
             t, at, stamp = t + gap, at + gap, t + gap
+        x = 1e6 if rng.random() < 0.06 else 0.0  # beyond max_abs_coord_m: refused
         before, resets = len(taken), engine.counters["scene_resets"]
-        engine.push(stamp, [(1, 0.0, 0.0)], arrived_s=at if arrivals else None)
+        engine.push(stamp, [(1, x, 0.0)], arrived_s=at if arrivals else None)
         if engine.counters["scene_resets"] > resets:  # a restarted clock: its run, after it
             since_reset = taken[before:]
         else:
             since_reset += taken[before:]
-        standby.add("a", det(stamp), at)
+        standby.add("a", Detections(stamp_s=stamp, ids=[1], xy=np.array([[x, 0.0]])), at)
         assert [d.stamp_s for d in standby.before("a", np.inf)] == since_reset
     c = engine.counters
     assert c["clock_jumps_taken"] + c["scene_resets"] > 3 and c["held"] > 20
+    assert c["rejected_absurd_coordinate"] > 10
 
 
 @pytest.mark.parametrize("takeover_frame", [9, 23, 61])

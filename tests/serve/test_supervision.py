@@ -25,6 +25,7 @@ from starnetd.serve.daemon import (
     EXIT_WORKER,
     STAGES,
     Daemon,
+    Frame,
     Inbox,
     scene_shares,
     supervise,
@@ -34,7 +35,7 @@ from starnetd.serve.daemon import (
 from starnetd.serve.transport import DaemonTransport
 from starnetd.session import open_session
 from starnetd.tools.loopback import loopback_endpoint
-from starnetd.wire.messages import decode_predictions, encode_detections
+from starnetd.wire.messages import Detections, decode_predictions, encode_detections
 
 MODEL = Path(__file__).resolve().parents[2] / "models" / "starnet-zara1.pt"
 
@@ -419,6 +420,47 @@ def test_one_frame_stamped_ahead_of_its_scene_is_held_then_refused_not_taken(mod
     assert status["rejected_by_reason"] == {"future_timestamp": 1}
     latest = daemon.latest["a"].pred  # the real clock went on to its last frame
     assert latest.scene_tick == 19 and sorted(latest.track_ids) == [1, 2]
+
+
+class _OwnAllFleet:
+    """A fleet of one that owns every scene (the worker's takeover path without a network)."""
+
+    instance, leaving = "me", False
+
+    def owner_of(self, scene):
+        return "me"
+
+    def released(self, scene, previous):
+        return None
+
+    def members(self):
+        return {"me"}
+
+    def forget_released(self, scene):
+        pass
+
+    def announce_took(self, scene, tick):
+        pass
+
+
+def test_a_takeover_whose_first_frame_is_held_keeps_a_scene_that_can_be_forgotten(
+    model_and_meta,
+):
+    """The engine rebuilt from the standby frames has a clock: a first live frame 100 s ahead
+    is held, the engine kept (its state replayed), and the scene is forgotten when idle."""
+    daemon, _ = make_daemon(model_and_meta)
+    daemon.fleet = _OwnAllFleet()  # type: ignore[assignment]
+    worker = daemon.workers[0]
+    for k in range(10):  # frames kept while another member served the scene
+        kept = Detections(stamp_s=0.4 * k, ids=[1], xy=np.array([[0.4 * k, 0.0]]))
+        worker.standby.add("a", kept, 100 + 0.4 * k)
+    payload = encode_detections(104.0, [1], np.array([[1.0, 0.0]]))
+    now = time.monotonic_ns()
+    worker._handle(Frame("a", payload, now, now, "msgpack"), False)
+    assert list(worker.engines) == ["a"] and worker.engines["a"].held == 1
+    worker._forget_idle_scenes(time.monotonic() + 1e6)  # no KeyError: it has an idle time
+    retired = worker._retired  # its held frame refused when it was forgotten
+    assert not worker.engines and retired["held"] == retired["held_resolved"] == 1
 
 
 def test_an_exception_in_a_worker_is_counted_and_the_worker_goes_on(model_and_meta, monkeypatch):
