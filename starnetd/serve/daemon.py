@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import contextlib
 import gc
-import heapq
 import json
 import logging
 import math
@@ -75,29 +74,13 @@ FAILURES_IN_A_ROW = 50
 EXIT_OK, EXIT_CONFIG, EXIT_MODEL, EXIT_TRANSPORT, EXIT_WORKER = 0, 2, 3, 4, 5
 
 
-# Inbox's order: a scene's use of its worker halves every this many seconds; at most
-# USAGE_SCENES scenes are remembered (those that used least are forgotten first).
-USAGE_HALF_LIFE_S = 5.0
-USAGE_SCENES = 4096
-
-
 class Inbox:
-    """Bounded queue of frames (scene, payload, when it arrived and was queued, codec), in
-    frames and in bytes, one FIFO per scene.
+    """Bounded FIFO of frames (scene, payload, when it arrived and was queued, codec), in frames
+    and in bytes.
 
     ``put`` runs on a Zenoh thread. When full it refuses the frame (counted by reason), or, with
     ``block``, waits for room, which holds Zenoh's delivery and so, through BLOCK congestion
     control, the publisher: backpressure instead of loss.
-
-    ``get`` takes the oldest frame of the waiting scene that used the least of the worker's
-    recent time (``charge``: what handling each of its frames took, decayed with a half-life of
-    USAGE_HALF_LIFE_S): one scene whose ticks cost more than the worker has (1,000 tracks at
-    20 Hz fits every admission limit) waits while the others have frames, instead of theirs
-    waiting behind its backlog. A scene's own frames keep their order.
-
-    The decay is the same for every scene, so scenes compare by log2(use) + at / half-life, a
-    rank that time does not change: the waiting scenes sit in a heap on it (an entry goes stale
-    when its scene is charged or emptied, and is skipped), O(log n) a frame.
     """
 
     def __init__(self, frames: int, max_bytes: int, block: bool, stopping: threading.Event):
@@ -105,18 +88,14 @@ class Inbox:
         self._stopping = stopping
         self.queued_bytes = 0
         self.refused: Counter = Counter()
-        self._queues: dict[str, deque[Frame]] = {}  # the scenes with frames waiting
-        self._count = 0
-        self._rank: dict[str, float] = {}  # log2 of a scene's use + when / half-life
-        # (rank, its oldest frame's queued_ns, scene): a scene's entry is current while its
-        # rank and oldest frame are those
-        self._heap: list[tuple[float, int, str]] = []
+        self._items: deque = deque()
+        self._pending: Counter = Counter()
         self._cond = threading.Condition()
 
     def _full(self, size: int) -> str | None:
-        if self._count >= self.capacity:
+        if len(self._items) >= self.capacity:
             return "inbox_full"
-        if self._count and self.queued_bytes + size > self.max_bytes:
+        if self._items and self.queued_bytes + size > self.max_bytes:
             return "inbox_bytes_full"
         return None
 
@@ -132,72 +111,31 @@ class Inbox:
                     return False
                 self._cond.wait(0.1)
             now = time.monotonic_ns()
-            frame = Frame(scene, payload, arrived_ns or now, now, codec)
-            queue = self._queues.get(scene)
-            if queue is None:
-                queue = self._queues[scene] = deque()
-                self._enter(scene, frame)
-            queue.append(frame)
-            self._count += 1
+            self._items.append(Frame(scene, payload, arrived_ns or now, now, codec))
             self.queued_bytes += len(payload)
+            self._pending[scene] += 1
             self._cond.notify_all()
             return True
 
     def get(self, timeout_s: float):
-        """-> (the next Frame, whether a newer frame of its scene waits) or None after
+        """-> (the oldest Frame, whether a newer frame of its scene waits) or None after
         timeout."""
         with self._cond:
-            if not self._count and not self._cond.wait(timeout_s):
+            if not self._items and not self._cond.wait(timeout_s):
                 return None
-            if not self._count:
+            if not self._items:
                 return None
-            while True:  # skip the stale entries
-                rank, queued_ns, scene = heapq.heappop(self._heap)
-                queue = self._queues.get(scene)
-                if (
-                    queue
-                    and queue[0].queued_ns == queued_ns
-                    and rank == self._rank.get(scene, -math.inf)
-                ):
-                    break
-            frame = queue.popleft()
-            if queue:
-                self._enter(scene, queue[0])
-            else:
-                del self._queues[scene]
-            self._count -= 1
+            frame = self._items.popleft()
             self.queued_bytes -= len(frame.payload)
+            self._pending[frame.scene] -= 1
+            newer = self._pending[frame.scene] > 0
+            if not newer:
+                del self._pending[frame.scene]
             self._cond.notify_all()  # a blocked put may go on
-            return frame, bool(queue)
-
-    def charge(self, scene: str, seconds: float) -> None:
-        """What handling a frame of ``scene`` took of the worker's time."""
-        now = time.monotonic() / USAGE_HALF_LIFE_S  # in half-lives
-        with self._cond:
-            rank = self._rank.get(scene, -math.inf)
-            used = 2.0 ** (rank - now) + seconds  # the decayed use, then this frame's
-            self._rank[scene] = math.log2(used) + now if used > 0 else -math.inf
-            if scene in self._queues:
-                self._enter(scene, self._queues[scene][0])
-            if len(self._rank) > USAGE_SCENES:  # the scenes that used least go first
-                for gone in sorted(self._rank, key=self._rank.__getitem__)[
-                    : len(self._rank) - USAGE_SCENES // 2
-                ]:
-                    del self._rank[gone]  # their heap entries, if any, are stale: re-entered
-                    if gone in self._queues:
-                        self._enter(gone, self._queues[gone][0])
-            if len(self._heap) > 4 * (len(self._queues) + 16):  # stale entries: rebuild
-                self._heap = [
-                    (self._rank.get(sc, -math.inf), q[0].queued_ns, sc)
-                    for sc, q in self._queues.items()
-                ]
-                heapq.heapify(self._heap)
-
-    def _enter(self, scene: str, oldest: Frame) -> None:
-        heapq.heappush(self._heap, (self._rank.get(scene, -math.inf), oldest.queued_ns, scene))
+            return frame, newer
 
     def __len__(self) -> int:
-        return self._count
+        return len(self._items)
 
 
 class Latest:
@@ -446,11 +384,7 @@ class _SceneWorker:
             self._refusals_logged = refused
         if item is not None:
             self.busy = True
-            began = time.monotonic()
-            try:
-                self._handle(*item)
-            finally:  # what the scene cost, for the inbox's fair shares
-                self.inbox.charge(item[0].scene, time.monotonic() - began)
+            self._handle(*item)
         now = time.monotonic()
         if now >= self._next_idle_check:  # on a timer, whatever the load
             self._forget_idle_scenes(now)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import random
 import subprocess
 import sys
 import threading
@@ -599,47 +598,6 @@ def test_the_inbox_is_bounded_in_frames_and_in_bytes_and_can_apply_backpressure(
     assert not done.wait(0.3)  # held while full: backpressure, nothing refused
     assert blocking.get(1.0)[0].payload == b"1"
     assert done.wait(10) and blocking.get(1.0)[0].payload == b"2" and not blocking.refused
-
-
-def test_a_scene_that_used_the_worker_most_waits_while_others_have_frames():
-    inbox = Inbox(frames=100, max_bytes=10**6, block=False, stopping=threading.Event())
-    for k in range(3):
-        inbox.put("hog", bytes([k]))
-    inbox.charge("hog", 2.0)  # its ticks took the worker's last seconds
-    inbox.charge("quiet", 0.002)
-    inbox.put("quiet", b"q")  # queued after the hog's three
-    frame, newer = inbox.get(0)
-    assert (frame.scene, newer) == ("quiet", False)
-    # the hog's own frames in their order, each knowing whether a newer one waits
-    got = [inbox.get(0) for _ in range(3)]
-    assert [(f.payload, n) for f, n in got] == [(b"\x00", True), (b"\x01", True), (b"\x02", False)]
-    assert inbox.get(0) is None and len(inbox) == 0 and inbox.queued_bytes == 0
-    # scenes that used the worker alike: the oldest frame first
-    even = Inbox(frames=100, max_bytes=10**6, block=False, stopping=threading.Event())
-    for scene in ("a", "b", "a"):
-        even.put(scene, scene.encode())
-    assert [even.get(0)[0].scene for _ in range(3)] == ["a", "b", "a"]
-
-
-def test_the_inbox_hands_out_every_frame_once_each_scene_in_order():
-    rng = random.Random(5)
-    inbox = Inbox(frames=10_000, max_bytes=10**9, block=False, stopping=threading.Event())
-    sent: dict[str, list[bytes]] = {}
-    got: dict[str, list[bytes]] = {}
-    for k in range(3000):
-        op = rng.random()
-        if op < 0.5:
-            scene = f"s{rng.randrange(40)}"
-            payload = str(k).encode()
-            assert inbox.put(scene, payload)
-            sent.setdefault(scene, []).append(payload)
-        elif op < 0.8 and (item := inbox.get(0)) is not None:
-            got.setdefault(item[0].scene, []).append(item[0].payload)
-        else:
-            inbox.charge(f"s{rng.randrange(40)}", rng.expovariate(100.0))
-    while (item := inbox.get(0)) is not None:
-        got.setdefault(item[0].scene, []).append(item[0].payload)
-    assert got == sent and len(inbox) == 0 and inbox.queued_bytes == 0
 
 
 def test_admission_checks_size_scene_and_rate_before_the_payload_is_copied():
