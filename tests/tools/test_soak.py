@@ -25,7 +25,8 @@ def test_a_short_soak_keeps_the_daemon_alive_and_accounts_for_every_message():
     # Nothing lost on the way (everything was published with BLOCK) or inside the daemon.
     assert r["frames_received"] == r["messages"], diagnosis
     assert r["internal_errors"] == 0, diagnosis
-    assert r["accepted"] + r["rejected_total"] == r["messages"], diagnosis
+    # held: far from their scene's clock, neither taken nor refused yet (frames_held)
+    assert r["accepted"] + r["rejected_total"] + r["held"] == r["messages"], diagnosis
     assert r["accepted"] > r["good_frames"] and len(r["rejected"]) >= 8, diagnosis
 
     # A run this short has 25-100 good ticks, so 99 % would mean none missed. The daemon
