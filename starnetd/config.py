@@ -414,10 +414,15 @@ def literal_prefix(keyexpr: str) -> str:
     """The chunks of a key expression before its first wildcard or DSL chunk."""
     parts = []
     for chunk in keyexpr.split("/"):
-        if "*" in chunk or "$" in chunk:
+        if _is_wildcard(chunk):
             break
         parts.append(chunk)
     return "/".join(parts)
+
+
+def _is_wildcard(chunk: str) -> bool:
+    """A key expression chunk that matches more than itself: *, ** or a $* DSL chunk."""
+    return "*" in chunk or "$" in chunk
 
 
 def strip_prefix(key: str, prefix: str) -> str:
@@ -434,7 +439,7 @@ def scene_error(scene: str) -> str | None:
     if not scene:
         return "is empty"
     for chunk in scene.split("/"):
-        if "*" in chunk or "$" in chunk:
+        if _is_wildcard(chunk):
             return f"chunk {chunk!r} is a wildcard: a scene is one concrete key"
     return None
 

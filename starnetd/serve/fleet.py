@@ -414,8 +414,8 @@ class Fleet:
         try:  # anything goes wrong here stays here: this is a Zenoh thread
             if len(sample.payload) > 1024 or len(scene) > 1024:
                 raise ValueError("too large")
-            if scene_error(scene) is not None:  # a wildcard names no scene (admission's rule)
-                raise ValueError(scene_error(scene))
+            if (why := scene_error(scene)) is not None:  # admission's rule: no wildcard
+                raise ValueError(why)
             m = json.loads(sample.payload.to_string())
             instance = str(m["instance"])
             to = None if m.get("to") is None else str(m["to"])
