@@ -6,7 +6,8 @@ name); each of ``workers`` worker threads decodes, steps its own scenes' engines
 the main thread waits for a signal and supervises the workers. Under overload a worker stays
 current: every frame still advances its scene's encoders (encoder steps are never skipped), but
 a frame whose scene already has a newer frame waiting is not decoded (counted as a skipped
-decode), so the newest tick is the one predicted. In ``lossless`` mode (replays, tests) every
+decode), so the newest tick is the one predicted; a scene that takes most of its worker's time
+waits while other scenes have frames (inbox.py). In ``lossless`` mode (replays, tests) every
 frame is decoded and a full inbox blocks Zenoh's delivery instead. torch ops release the GIL, so
 workers with one intra-op thread each run on separate cores.
 
@@ -35,7 +36,6 @@ from collections import Counter, OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -55,6 +55,7 @@ from starnetd.model import native
 from starnetd.model.checkpoint import CheckpointError, load_model
 from starnetd.serve.admission import Admission
 from starnetd.serve.fleet import HANDOVER_KINDS, Fleet, StandbyFrames, replay
+from starnetd.serve.inbox import Frame, Inbox
 from starnetd.serve.ros2_side import Ros2Side
 from starnetd.serve.transport import DaemonTransport, TransportError
 from starnetd.wire.messages import (
@@ -74,70 +75,6 @@ FAILURES_IN_A_ROW = 50
 EXIT_OK, EXIT_CONFIG, EXIT_MODEL, EXIT_TRANSPORT, EXIT_WORKER = 0, 2, 3, 4, 5
 
 
-class Inbox:
-    """Bounded FIFO of frames (scene, payload, when it arrived and was queued, codec), in frames
-    and in bytes.
-
-    ``put`` runs on a Zenoh thread. When full it refuses the frame (counted by reason), or, with
-    ``block``, waits for room, which holds Zenoh's delivery and so, through BLOCK congestion
-    control, the publisher: backpressure instead of loss.
-    """
-
-    def __init__(self, frames: int, max_bytes: int, block: bool, stopping: threading.Event):
-        self.capacity, self.max_bytes, self.block = frames, max_bytes, block
-        self._stopping = stopping
-        self.queued_bytes = 0
-        self.refused: Counter = Counter()
-        self._items: deque = deque()
-        self._pending: Counter = Counter()
-        self._cond = threading.Condition()
-
-    def _full(self, size: int) -> str | None:
-        if len(self._items) >= self.capacity:
-            return "inbox_full"
-        if self._items and self.queued_bytes + size > self.max_bytes:
-            return "inbox_bytes_full"
-        return None
-
-    def put(
-        self, scene: str, payload: bytes, codec: str = "msgpack", arrived_ns: int | None = None
-    ) -> bool:
-        """codec: how the worker decodes the payload ("msgpack" detections, "cdr" people);
-        arrived_ns: when Zenoh's callback got it (monotonic), for the latency breakdown."""
-        with self._cond:
-            while (reason := self._full(len(payload))) is not None:
-                if not self.block or self._stopping.is_set():
-                    self.refused[reason] += 1
-                    return False
-                self._cond.wait(0.1)
-            now = time.monotonic_ns()
-            self._items.append(Frame(scene, payload, arrived_ns or now, now, codec))
-            self.queued_bytes += len(payload)
-            self._pending[scene] += 1
-            self._cond.notify_all()
-            return True
-
-    def get(self, timeout_s: float):
-        """-> (the oldest Frame, whether a newer frame of its scene waits) or None after
-        timeout."""
-        with self._cond:
-            if not self._items and not self._cond.wait(timeout_s):
-                return None
-            if not self._items:
-                return None
-            frame = self._items.popleft()
-            self.queued_bytes -= len(frame.payload)
-            self._pending[frame.scene] -= 1
-            newer = self._pending[frame.scene] > 0
-            if not newer:
-                del self._pending[frame.scene]
-            self._cond.notify_all()  # a blocked put may go on
-            return frame, newer
-
-    def __len__(self) -> int:
-        return len(self._items)
-
-
 class Latest:
     """The last prediction of a scene: the tiers published with it, and any other tier encoded
     once, when a query first asks for it (two queries racing encode the same bytes twice)."""
@@ -151,14 +88,6 @@ class Latest:
         if payload is None:
             payload = self._encoded[tier] = encode_predictions(**self.fields, tier=tier)
         return payload
-
-
-class Frame(NamedTuple):
-    scene: str
-    payload: bytes
-    arrived_ns: int  # Zenoh's callback got it
-    queued_ns: int  # admitted and in the inbox
-    codec: str
 
 
 # The stages of a frame's way through the daemon, timed by the worker (status "stages_ms"):
@@ -384,7 +313,11 @@ class _SceneWorker:
             self._refusals_logged = refused
         if item is not None:
             self.busy = True
-            self._handle(*item)
+            began = time.monotonic()
+            try:
+                self._handle(*item)
+            finally:  # what the scene cost its worker: a heavy one's frames wait (Inbox)
+                self.inbox.charge(item[0].scene, time.monotonic() - began)
         now = time.monotonic()
         if now >= self._next_idle_check:  # on a timer, whatever the load
             self._forget_idle_scenes(now)
@@ -794,6 +727,7 @@ class _SceneWorker:
             "refused": Counter(self.inbox.refused),
             "depth": len(self.inbox),
             "queued_bytes": self.inbox.queued_bytes,
+            "heavy_scenes": self.inbox.heavy_scenes(),
             "scenes": len(self.engines),
             "tracks": sum(len(e.tracks) for e in self.engines.values()),
             "served": {scene: len(e.tracks) for scene, e in self.engines.items()},
@@ -1158,6 +1092,8 @@ class Daemon:
                 "capacity": sum(w.inbox.capacity for w in self.workers),
                 "bytes": sum(p["queued_bytes"] for p in parts),
                 "capacity_bytes": sum(w.inbox.max_bytes for w in self.workers),
+                # scenes that took most of their worker lately: their frames wait for others'
+                "heavy_scenes": sorted(s for p in parts for s in p["heavy_scenes"]),
             },
             "worker_status": [
                 {

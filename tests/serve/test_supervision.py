@@ -24,13 +24,12 @@ from starnetd.serve.daemon import (
     EXIT_WORKER,
     STAGES,
     Daemon,
-    Frame,
-    Inbox,
     scene_shares,
     supervise,
     tick_threads,
     worker_of,
 )
+from starnetd.serve.inbox import Frame
 from starnetd.serve.transport import DaemonTransport
 from starnetd.session import open_session
 from starnetd.tools.loopback import loopback_endpoint
@@ -421,6 +420,56 @@ def test_one_frame_stamped_ahead_of_its_scene_is_held_then_refused_not_taken(mod
     assert latest.scene_tick == 19 and sorted(latest.track_ids) == [1, 2]
 
 
+def test_a_scene_that_takes_most_of_its_worker_waits_while_another_scene_has_a_frame(
+    model_and_meta, monkeypatch
+):
+    """The worker charges each frame's handling to its scene (the inbox's order: test_inbox).
+    The hog's ticks are slowed, so it takes most of the worker on any machine; then, with
+    its backlog waiting behind one of its frames, a light scene's frame goes first."""
+    daemon, _ = make_daemon(model_and_meta)  # lossless: no frame decoded or dropped by speed
+    order: list[str] = []
+    gate, entered = threading.Event(), threading.Event()
+    gate.set()
+    real_push = SceneEngine.push
+
+    def push(self, stamp_s, detections, **kwargs):
+        hog = detections[0][0] == 7
+        order.append("hog" if hog else "light")
+        if hog:
+            entered.set()
+            gate.wait(30)
+            time.sleep(0.05)  # the hog's tick is this much dearer on any machine
+        return real_push(self, stamp_s, detections, **kwargs)
+
+    monkeypatch.setattr(SceneEngine, "push", push)
+    daemon.start()
+    try:
+        k = 0
+        # eight frames at a time: the worker is busy for 0.4 s, then idle until the status
+        # shows them handled (up to 0.1 s): the hog takes more than half of it
+        while daemon.status()["inbox"]["heavy_scenes"] != ["hog"]:
+            assert k < 400, daemon.status()
+            for _ in range(8):
+                put(daemon, "hog", k, ids=(7, 8))
+                k += 1
+            wait_until(lambda n=k: settled(daemon, n))
+        handled = len(order)
+        gate.clear()
+        entered.clear()
+        put(daemon, "hog", k, ids=(7, 8))
+        assert entered.wait(30)  # the worker is in the hog's tick
+        for j in range(1, 4):
+            put(daemon, "hog", k + j, ids=(7, 8))
+        put(daemon, "light", 0)
+        gate.set()
+        status = wait_until(lambda: settled(daemon, k + 5))
+    finally:
+        gate.set()
+        daemon.stop(2.0)
+    assert order[handled:] == ["hog", "light", "hog", "hog", "hog"], order[handled:]
+    assert status["frames_accepted"] == k + 5 and status["frames_rejected"] == 0, status
+
+
 class _OwnAllFleet:
     """A fleet of one that owns every scene (the worker's takeover path without a network)."""
 
@@ -578,26 +627,6 @@ def test_idle_scenes_are_forgotten_on_a_timer_while_another_scene_streams(model_
         assert "once" not in daemon.latest and daemon.status()["scenes"] == 1
     finally:
         daemon.stop(2.0)
-
-
-def test_the_inbox_is_bounded_in_frames_and_in_bytes_and_can_apply_backpressure():
-    stopping = threading.Event()
-    inbox = Inbox(frames=3, max_bytes=100, block=False, stopping=stopping)
-    assert inbox.put("a", b"x" * 60) and not inbox.put("a", b"x" * 60)  # 120 bytes > 100
-    assert inbox.put("a", b"x" * 10) and inbox.put("b", b"x" * 10)
-    assert not inbox.put("b", b"x")  # 4 frames > 3
-    assert inbox.refused == {"inbox_bytes_full": 1, "inbox_full": 1}
-    assert inbox.get(0.1)[0][:2] == ("a", b"x" * 60)
-    big = Inbox(frames=1, max_bytes=100, block=False, stopping=stopping)
-    assert big.put("a", b"x" * 500)  # one frame over the byte limit is let in when alone
-
-    blocking = Inbox(frames=1, max_bytes=100, block=True, stopping=stopping)
-    assert blocking.put("a", b"1")
-    done = threading.Event()
-    threading.Thread(target=lambda: (blocking.put("a", b"2"), done.set()), daemon=True).start()
-    assert not done.wait(0.3)  # held while full: backpressure, nothing refused
-    assert blocking.get(1.0)[0].payload == b"1"
-    assert done.wait(10) and blocking.get(1.0)[0].payload == b"2" and not blocking.refused
 
 
 def test_admission_checks_size_scene_and_rate_before_the_payload_is_copied():

@@ -1,0 +1,190 @@
+"""A worker's inbox: the frames Zenoh's thread hands over, bounded, in the order they are handled.
+
+Frames are handled in arrival order, but for a heavy scene's: a scene whose frames took more
+than HEAVY_SHARE of the worker's time lately (decayed with a half-life of USAGE_HALF_LIFE_S)
+waits while any other scene has a frame waiting, and when the inbox is full a frame of another
+scene takes the place of the heavy scene's oldest (refused as ``inbox_full_heavy_scene``). One
+scene inside every admission limit can cost more than its worker has (1,000 tracks whose stamps
+run faster than real time are taken in runs, each frame a tick); without this, every other
+scene's frames waited behind its backlog and went stale.
+
+Only a scene that takes most of the worker is demoted, not the one that used least first:
+least-used-first put a flood spread over many new scene names, each of which uses little, ahead
+of a healthy scene (measured: the soak's good scene missed ticks under load).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from typing import NamedTuple
+
+# a scene's use of its worker is the time its frames' handling took, halved every this many s
+USAGE_HALF_LIFE_S = 5.0
+# more than this share of the worker's time (over the decayed window) makes a scene heavy
+HEAVY_SHARE = 0.5
+# scenes whose use is remembered; past it, the half that used least are forgotten
+USAGE_SCENES = 4096
+
+
+class Frame(NamedTuple):
+    scene: str
+    payload: bytes
+    arrived_ns: int  # Zenoh's callback got it
+    queued_ns: int  # admitted and in the inbox
+    codec: str
+
+
+class SceneUsage:
+    """How much of one worker's time each scene took lately: seconds charged, decayed with a
+    half-life, against the time the worker had over the same decayed window."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic):
+        self._clock = clock
+        self._began = clock()
+        self._used: dict[str, tuple[float, float]] = {}  # scene -> (decayed s, as of when)
+
+    def charge(self, scene: str, seconds: float) -> None:
+        now = self._clock()
+        self._used[scene] = (self._decayed(scene, now) + seconds, now)
+        if len(self._used) > USAGE_SCENES:
+            for gone in sorted(self._used, key=lambda s: self._decayed(s, now))[
+                : len(self._used) - USAGE_SCENES // 2
+            ]:
+                del self._used[gone]
+
+    def share(self, scene: str) -> float:
+        """The scene's decayed seconds over the worker's decayed seconds since it began."""
+        now = self._clock()
+        # the integral of 0.5 ** (age / half-life) over the worker's life so far
+        window = (USAGE_HALF_LIFE_S / math.log(2)) * (
+            1 - 0.5 ** ((now - self._began) / USAGE_HALF_LIFE_S)
+        )
+        return self._decayed(scene, now) / window if window > 0 else 0.0
+
+    def heavy(self) -> list[str]:
+        """The scenes above HEAVY_SHARE now (at most one: shares sum to 1 at most)."""
+        return [scene for scene in self._used if self.share(scene) > HEAVY_SHARE]
+
+    def _decayed(self, scene: str, now: float) -> float:
+        used, at = self._used.get(scene, (0.0, now))
+        return used * 0.5 ** ((now - at) / USAGE_HALF_LIFE_S)
+
+
+class Inbox:
+    """Bounded queue of frames, in frames and in bytes (see the module's docstring for the
+    order).
+
+    ``put`` runs on a Zenoh thread. When full it refuses the frame (counted by reason), or, with
+    ``block``, waits for room, which holds Zenoh's delivery and so, through BLOCK congestion
+    control, the publisher: backpressure instead of loss (a heavy scene's frames are then not
+    displaced: nothing may be lost).
+    """
+
+    def __init__(
+        self,
+        frames: int,
+        max_bytes: int,
+        block: bool,
+        stopping: threading.Event,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        self.capacity, self.max_bytes, self.block = frames, max_bytes, block
+        self._stopping = stopping
+        self.queued_bytes = 0
+        self.refused: Counter = Counter()
+        self.usage = SceneUsage(clock)
+        self._items: deque[Frame] = deque()  # arrival order, but heavy scenes' frames
+        # a heavy scene's frames, in order; a scene stays here until its queue is empty, so
+        # that its frames are never handled out of order
+        self._heavy: dict[str, deque[Frame]] = {}
+        self._count = 0
+        self._pending: Counter = Counter()  # frames waiting per scene
+        self._cond = threading.Condition()
+
+    def _full(self, size: int) -> str | None:
+        if self._count >= self.capacity:
+            return "inbox_full"
+        if self._count and self.queued_bytes + size > self.max_bytes:
+            return "inbox_bytes_full"
+        return None
+
+    def put(
+        self, scene: str, payload: bytes, codec: str = "msgpack", arrived_ns: int | None = None
+    ) -> bool:
+        """codec: how the worker decodes the payload ("msgpack" detections, "cdr" people);
+        arrived_ns: when Zenoh's callback got it (monotonic), for the latency breakdown."""
+        with self._cond:
+            heavy = scene in self._heavy or self.usage.share(scene) > HEAVY_SHARE
+            while (reason := self._full(len(payload))) is not None:
+                if self.block and not self._stopping.is_set():
+                    self._cond.wait(0.1)
+                elif not self.block and self._heavy and not heavy:
+                    self._displace_heavy()
+                else:
+                    self.refused[reason] += 1
+                    return False
+            now = time.monotonic_ns()
+            frame = Frame(scene, payload, arrived_ns or now, now, codec)
+            if heavy:
+                self._heavy.setdefault(scene, deque()).append(frame)
+            else:
+                self._items.append(frame)
+            self._count += 1
+            self.queued_bytes += len(payload)
+            self._pending[scene] += 1
+            self._cond.notify_all()
+            return True
+
+    def _displace_heavy(self) -> None:
+        """Refuse the oldest waiting frame of a heavy scene (lock held; one waits)."""
+        scene = min(self._heavy, key=lambda s: self._heavy[s][0].queued_ns)
+        self._pop_heavy(scene)
+        self.refused["inbox_full_heavy_scene"] += 1
+
+    def _pop_heavy(self, scene: str) -> Frame:
+        queue = self._heavy[scene]
+        frame = queue.popleft()
+        if not queue:
+            del self._heavy[scene]
+        self._taken(frame)
+        return frame
+
+    def _taken(self, frame: Frame) -> None:
+        self._count -= 1
+        self.queued_bytes -= len(frame.payload)
+        self._pending[frame.scene] -= 1
+        if not self._pending[frame.scene]:
+            del self._pending[frame.scene]
+
+    def get(self, timeout_s: float):
+        """-> (the next Frame, whether a newer frame of its scene waits) or None after
+        timeout."""
+        with self._cond:
+            if not self._count and not self._cond.wait(timeout_s):
+                return None
+            if not self._count:
+                return None
+            if self._items:
+                frame = self._items.popleft()
+                self._taken(frame)
+            else:  # only heavy scenes wait: the one whose frame came first
+                frame = self._pop_heavy(min(self._heavy, key=lambda s: self._heavy[s][0].queued_ns))
+            self._cond.notify_all()  # a blocked put may go on
+            return frame, frame.scene in self._pending
+
+    def charge(self, scene: str, seconds: float) -> None:
+        """What handling a frame of ``scene`` took of the worker's time."""
+        with self._cond:
+            self.usage.charge(scene, seconds)
+
+    def heavy_scenes(self) -> list[str]:
+        """The scenes demoted now: above HEAVY_SHARE, or with frames still in their queue."""
+        with self._cond:
+            return sorted(set(self._heavy) | set(self.usage.heavy()))
+
+    def __len__(self) -> int:
+        return self._count

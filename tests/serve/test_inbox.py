@@ -1,0 +1,154 @@
+"""The worker's inbox: bounded, arrival order, and a scene that takes most of its worker waits.
+
+The scenes' use of the worker is charged by hand on a fake clock here, so that what is heavy is
+exact; test_supervision's daemon test charges it from real handling."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from starnetd.serve.inbox import HEAVY_SHARE, USAGE_HALF_LIFE_S, Inbox, SceneUsage
+
+
+class FakeClock:
+    def __init__(self):
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def drain(inbox: Inbox) -> list[tuple[str, bytes]]:
+    order = []
+    while (item := inbox.get(0)) is not None:
+        order.append(item[0][:2])
+    return order
+
+
+def busy(clock: FakeClock, inbox: Inbox, scene: str, seconds: float, share: float) -> None:
+    """``seconds`` of the worker's time pass, ``share`` of it spent on ``scene``'s frames."""
+    for _ in range(int(seconds * 10)):
+        clock.now += 0.1
+        inbox.charge(scene, 0.1 * share)
+
+
+def test_the_inbox_is_bounded_in_frames_and_in_bytes_and_can_apply_backpressure():
+    stopping = threading.Event()
+    inbox = Inbox(frames=3, max_bytes=100, block=False, stopping=stopping)
+    assert inbox.put("a", b"x" * 60) and not inbox.put("a", b"x" * 60)  # 120 bytes > 100
+    assert inbox.put("a", b"x" * 10) and inbox.put("b", b"x" * 10)
+    assert not inbox.put("b", b"x")  # 4 frames > 3
+    assert inbox.refused == {"inbox_bytes_full": 1, "inbox_full": 1}
+    assert inbox.get(0.1)[0][:2] == ("a", b"x" * 60)
+    big = Inbox(frames=1, max_bytes=100, block=False, stopping=stopping)
+    assert big.put("a", b"x" * 500)  # one frame over the byte limit is let in when alone
+
+    blocking = Inbox(frames=1, max_bytes=100, block=True, stopping=stopping)
+    assert blocking.put("a", b"1")
+    done = threading.Event()
+    threading.Thread(target=lambda: (blocking.put("a", b"2"), done.set()), daemon=True).start()
+    assert not done.wait(0.3)  # held while full: backpressure, nothing refused
+    assert blocking.get(1.0)[0].payload == b"1"
+    assert done.wait(10) and blocking.get(1.0)[0].payload == b"2" and not blocking.refused
+
+
+def test_a_scenes_share_is_of_the_time_its_worker_had_decayed_alike():
+    clock = FakeClock()
+    usage = SceneUsage(clock)
+    for _ in range(600):  # a minute: 30 % of the worker to a, 60 % to b
+        clock.now += 0.1
+        usage.charge("a", 0.03)
+        usage.charge("b", 0.06)
+    assert usage.share("a") == pytest.approx(0.3, rel=0.02)
+    assert usage.share("b") == pytest.approx(0.6, rel=0.02)
+    assert usage.heavy() == ["b"]
+    clock.now += USAGE_HALF_LIFE_S  # idle for a half-life: the use halves, the window does not
+    assert usage.share("b") == pytest.approx(0.3, rel=0.02)
+    assert usage.heavy() == [] and usage.share("never") == 0.0
+
+
+def test_the_first_seconds_of_a_worker_count_as_its_whole_window():
+    clock = FakeClock()
+    usage = SceneUsage(clock)
+    clock.now += 1.0
+    usage.charge("a", 0.8)  # 0.8 s of the worker's first second, which decays to 0.93 s
+    assert 0.8 < usage.share("a") < 0.9
+    assert usage.heavy() == ["a"]
+
+
+def test_light_scenes_keep_arrival_order_however_many_names_they_use():
+    # least-used-first put a flood spread over new names ahead of a healthy scene: no more
+    clock = FakeClock()
+    inbox = Inbox(
+        frames=100, max_bytes=1 << 20, block=False, stopping=threading.Event(), clock=clock
+    )
+    busy(clock, inbox, "good", 10, share=0.3)
+    puts = [("good", b"0"), ("junk-1", b"1"), ("junk-2", b"2"), ("good", b"3"), ("junk-3", b"4")]
+    for scene, payload in puts:
+        assert inbox.put(scene, payload)
+    assert inbox.heavy_scenes() == []
+    assert drain(inbox) == puts
+
+
+def test_a_heavy_scenes_frames_wait_while_another_scene_has_one_and_keep_their_order():
+    clock = FakeClock()
+    inbox = Inbox(
+        frames=100, max_bytes=1 << 20, block=False, stopping=threading.Event(), clock=clock
+    )
+    assert inbox.put("hog", b"h0")  # before it is heavy: its place in arrival order
+    busy(clock, inbox, "hog", 10, share=0.9)
+    assert inbox.usage.share("hog") > HEAVY_SHARE and inbox.heavy_scenes() == ["hog"]
+    for scene, payload in [("hog", b"h1"), ("light", b"l0"), ("hog", b"h2"), ("light", b"l1")]:
+        assert inbox.put(scene, payload)
+    first = inbox.get(0)
+    assert first[0][:2] == ("hog", b"h0") and first[1]  # newer frames of the hog wait
+    assert drain(inbox) == [("light", b"l0"), ("light", b"l1"), ("hog", b"h1"), ("hog", b"h2")]
+
+
+def test_a_scene_no_longer_heavy_rejoins_arrival_order_once_its_frames_are_handled():
+    clock = FakeClock()
+    inbox = Inbox(
+        frames=100, max_bytes=1 << 20, block=False, stopping=threading.Event(), clock=clock
+    )
+    busy(clock, inbox, "hog", 10, share=0.9)
+    assert inbox.put("hog", b"h0")
+    clock.now += 5 * USAGE_HALF_LIFE_S  # quiet since: light now
+    assert inbox.heavy_scenes() == ["hog"]  # its frame still waits in its own queue
+    assert inbox.put("hog", b"h1")  # behind h0, not ahead of it
+    assert inbox.put("light", b"l0")
+    assert drain(inbox) == [("light", b"l0"), ("hog", b"h0"), ("hog", b"h1")]
+    assert inbox.heavy_scenes() == []
+    assert inbox.put("hog", b"h2") and inbox.put("light", b"l1")
+    assert drain(inbox) == [("hog", b"h2"), ("light", b"l1")]
+
+
+def test_a_full_inbox_makes_room_for_another_scene_from_the_heavy_scenes_oldest_frame():
+    clock = FakeClock()
+    inbox = Inbox(frames=3, max_bytes=1 << 20, block=False, stopping=threading.Event(), clock=clock)
+    busy(clock, inbox, "hog", 10, share=0.9)
+    assert inbox.put("hog", b"h0") and inbox.put("hog", b"h1") and inbox.put("hog", b"h2")
+    assert not inbox.put("hog", b"h3")  # its own frame finds the inbox full
+    assert inbox.put("light", b"l0")  # h0 goes
+    assert inbox.refused == {"inbox_full": 1, "inbox_full_heavy_scene": 1}
+    assert len(inbox) == 3 and inbox.queued_bytes == 6
+    assert drain(inbox) == [("light", b"l0"), ("hog", b"h1"), ("hog", b"h2")]
+
+    # full of light frames, nothing heavy to refuse: the newcomer is refused, as before
+    for payload in (b"a", b"b", b"c"):
+        assert inbox.put("light", payload)
+    assert not inbox.put("other", b"d")
+    assert inbox.refused["inbox_full"] == 2
+
+
+def test_a_blocking_inbox_never_refuses_a_heavy_scenes_frame_to_make_room():
+    clock = FakeClock()
+    inbox = Inbox(frames=1, max_bytes=1 << 20, block=True, stopping=threading.Event(), clock=clock)
+    busy(clock, inbox, "hog", 10, share=0.9)
+    assert inbox.put("hog", b"h0")
+    done = threading.Event()
+    threading.Thread(target=lambda: (inbox.put("light", b"l0"), done.set()), daemon=True).start()
+    assert not done.wait(0.3)  # it waits for room, as a lossless inbox does
+    assert inbox.get(1.0)[0][:2] == ("hog", b"h0")
+    assert done.wait(10) and inbox.get(1.0)[0][:2] == ("light", b"l0") and not inbox.refused
