@@ -210,6 +210,35 @@ def continues_run(
     return lead <= cfg.max_clock_lead_s + cfg.tick_tolerance_s
 
 
+def is_stamp(stamp_s) -> bool:
+    """Whether the engine takes stamp_s as a time at all (else: bad_timestamp)."""
+    return (
+        isinstance(stamp_s, (int, float))
+        and not isinstance(stamp_s, bool)
+        and math.isfinite(stamp_s)
+        and abs(stamp_s) <= MAX_ABS_STAMP_S
+    )
+
+
+def last_tick(cfg: EngineConfig, stamp_s: float) -> int:
+    """The newest tick a frame stamped stamp_s completes (ticks are at k * dt_s)."""
+    return math.floor((stamp_s + cfg.tick_tolerance_s) / cfg.dt_s)
+
+
+def supersedes(cfg: EngineConfig, stamp_s: float, newer_s: float) -> bool:
+    """Whether a newer frame of the scene, already waiting, makes a frame's predictions stale
+    on arrival: it completes a later tick, not more than max_forward_jump_s ahead (further, it
+    is held for sure: the frame before it is the newest the scene has). A newer frame within
+    the same tick completes none, so the frame's tick is the newest there is. A stamp that is
+    no time (is_stamp) supersedes nothing and is superseded by nothing."""
+    return (
+        is_stamp(stamp_s)
+        and is_stamp(newer_s)
+        and last_tick(cfg, newer_s) > last_tick(cfg, stamp_s)
+        and newer_s - stamp_s <= cfg.max_forward_jump_s
+    )
+
+
 def validate_detections(cfg: EngineConfig, detections):
     """-> (the frame {track id: (x, y)}, None, None), or (None, reason, detail) for detections
     the engine refuses whatever its state: ids, coordinates, duplicates. The engine's check; a
@@ -455,7 +484,7 @@ class SceneEngine:
         predictions = []
         try:
             with torch.inference_mode():
-                last = math.floor((stamp_s + self.cfg.tick_tolerance_s) / self.cfg.dt_s)
+                last = last_tick(self.cfg, stamp_s)
                 for tick, observed in self._ticks_due(stamp_s, frame):
                     wanted = decode == "all" or (decode == "last" and tick == last)
                     pred = self._tick(tick, observed, wanted)
@@ -478,12 +507,7 @@ class SceneEngine:
 
     def _validate(self, stamp_s, detections, arrived_s: float | None):
         cfg = self.cfg
-        if (
-            not isinstance(stamp_s, (int, float))
-            or isinstance(stamp_s, bool)
-            or not math.isfinite(stamp_s)
-            or abs(stamp_s) > MAX_ABS_STAMP_S
-        ):
+        if not is_stamp(stamp_s):
             return None, "bad_timestamp", f"timestamp {stamp_s!r} is not a finite number of s"
         kind, reason, detail = clock_verdict(
             cfg, self._last_stamp, self._last_arrival, self._lead, stamp_s, arrived_s
@@ -551,7 +575,7 @@ class SceneEngine:
         (_expire at that tick)."""
         if self._next_tick is None:
             return set()
-        newest = math.floor((stamp_s + self.cfg.tick_tolerance_s) / self.cfg.dt_s)
+        newest = last_tick(self.cfg, stamp_s)
         return {tid for tid, t in self.tracks.items() if newest - t.last_tick > self._timeout_ticks}
 
     # ---- time ----------------------------------------------------------------------------
@@ -560,7 +584,7 @@ class SceneEngine:
         """Yield (tick, {track_id: (x, y)}) for every tick this frame completes."""
         cfg = self.cfg
         tol, dt = cfg.tick_tolerance_s, cfg.dt_s
-        last = math.floor((stamp_s + tol) / dt)
+        last = last_tick(cfg, stamp_s)
         if self._next_tick is None:
             self._next_tick = math.ceil((stamp_s - tol) / dt)
         elif last - self._next_tick > self._timeout_ticks + cfg.obs_len:

@@ -5,11 +5,11 @@ then copies it into the bounded inbox of the worker that owns the scene (a fixed
 name); each of ``workers`` worker threads decodes, steps its own scenes' engines and publishes;
 the main thread waits for a signal and supervises the workers. Under overload a worker stays
 current: every frame still advances its scene's encoders (encoder steps are never skipped), but
-a frame whose scene already has a newer frame waiting is not decoded (counted as a skipped
-decode), so the newest tick is the one predicted; a scene that takes most of its worker's time
-waits while other scenes have frames (inbox.py). In ``lossless`` mode (replays, tests) every
-frame is decoded and a full inbox blocks Zenoh's delivery instead. torch ops release the GIL, so
-workers with one intra-op thread each run on separate cores.
+a frame whose scene already has a newer frame waiting that completes a later tick is not decoded
+(counted as a skipped decode), so the newest tick is the one predicted; a scene that takes most
+of its worker's time waits while other scenes have frames (inbox.py). In ``lossless`` mode
+(replays, tests) every frame is decoded and a full inbox blocks Zenoh's delivery instead. torch
+ops release the GIL, so workers with one intra-op thread each run on separate cores.
 
 Supervision (crash-only): an exception in a worker's loop is counted and logged (rate-limited)
 and the worker goes on. A worker thread that dies anyway, or that has work and makes no progress
@@ -50,7 +50,7 @@ from starnetd.engine.cpu import (
     resolve_gemm_dtype,
     sched_idle_reversible,
 )
-from starnetd.engine.streaming import HELD, SceneEngine, TickPrediction
+from starnetd.engine.streaming import HELD, SceneEngine, TickPrediction, supersedes
 from starnetd.model import native
 from starnetd.model.checkpoint import CheckpointError, load_model
 from starnetd.serve.admission import Admission
@@ -250,6 +250,8 @@ class _SceneWorker:
         self._handing_over: dict[str, float] = {}
         self._awaiting: dict[str, tuple[str, float]] = {}  # scene -> (its owner, since when)
         self._to_announce: set[str] = set()
+        # scene -> (its newest waiting frame, decoded ahead by _stale_on_arrival)
+        self._decoded_ahead: dict[str, tuple[Frame, Detections | MessageError]] = {}
         self.replay_ms = LatencyWindow(256)  # a takeover's replay of the standby frames
         self._log = daemon.log_limited
         self._refusals_logged = 0
@@ -388,17 +390,48 @@ class _SceneWorker:
             every = gap if every is None else 0.8 * every + 0.2 * gap
         self._large_arrivals[scene] = (arrived_s, every)
 
-    def _handle(self, frame: Frame, newer_waiting: bool) -> None:
-        daemon, scene = self.daemon, frame.scene
-        clock = [frame.arrived_ns, frame.queued_ns, time.monotonic_ns()]  # stage boundaries
+    def _decode(self, frame: Frame) -> Detections | MessageError:
+        """The frame's detections, or why they are refused; decoded once: a frame decoded
+        ahead, as its scene's newest (_stale_on_arrival), was kept for when it is handled."""
+        kept = self._decoded_ahead.get(frame.scene)
+        if kept is not None and kept[0] is frame:
+            del self._decoded_ahead[frame.scene]
+            return kept[1]
         try:
-            det = daemon.decoders[frame.codec](
+            return self.daemon.decoders[frame.codec](
                 frame.payload,
-                max_bytes=daemon.cfg.max_message_bytes,
-                max_tracks=daemon.engine_cfg.max_tracks,
+                max_bytes=self.daemon.cfg.max_message_bytes,
+                max_tracks=self.daemon.engine_cfg.max_tracks,
             )
         except MessageError as exc:
-            return self._reject(exc.reason, scene, str(exc))
+            return exc
+
+    def _stale_on_arrival(self, frame: Frame, det: Detections, newest: Frame | None) -> bool:
+        """Whether the newest frame of the scene waiting in the inbox completes a later tick
+        (streaming.supersedes): then this frame's predictions need no decode. A tracker at
+        10 Hz sends four frames a tick; a backlog of them must not skip the tick's decode for
+        a newer frame that completes no tick."""
+        if newest is None:
+            return False
+        kept = self._decoded_ahead.get(frame.scene)
+        if kept is None or kept[0] is not newest:  # a frame newer than the one kept came
+            kept = self._decoded_ahead[frame.scene] = (newest, self._decode(newest))
+        newer = kept[1]
+        if isinstance(newer, MessageError):
+            return False
+        return supersedes(self.daemon.engine_cfg, det.stamp_s, newer.stamp_s)
+
+    def _handle(self, frame: Frame, newest: Frame | None) -> None:
+        """newest: the newest frame of the scene still waiting, if any."""
+        daemon, scene = self.daemon, frame.scene
+        clock = [frame.arrived_ns, frame.queued_ns, time.monotonic_ns()]  # stage boundaries
+        det = self._decode(frame)
+        if isinstance(det, MessageError):
+            return self._reject(det.reason, scene, str(det))
+        if daemon.cfg.lossless:
+            decode = "all"
+        else:
+            decode = "none" if self._stale_on_arrival(frame, det, newest) else "last"
         clock.append(time.monotonic_ns())
         released_at = None  # fleet: the stamp up to which a live member served this scene
         if daemon.fleet is not None:
@@ -422,10 +455,6 @@ class _SceneWorker:
                     intra_op_threads(threads, after=self.threads),
                 ):
                     self._rebuild(scene, engine, det, released_at)
-        if daemon.cfg.lossless:
-            decode = "all"
-        else:
-            decode = "none" if newer_waiting else "last"
         threads = tick_threads(daemon.cfg, len(det.ids), time.monotonic() - self._ticked_at)
         if threads < self.threads:
             self.counters["ticks_cold_one_thread"] += 1
@@ -641,9 +670,14 @@ class _SceneWorker:
         exact_from = -math.inf if oldest is None else oldest + self.standby.history_s - 1e-6
         for kept in late:
             exact = kept.stamp_s >= exact_from
-            result = engine.push(kept.stamp_s, kept.tracks(), decode=decode if exact else "none")
+            result = engine.push(
+                kept.stamp_s,
+                kept.det.tracks(),
+                decode=decode if exact else "none",
+                arrived_s=kept.arrived_s,
+            )
             if exact:
-                self._publish(scene, result.predictions, kept, None)
+                self._publish(scene, result.predictions, kept.det, None)
                 self.counters["ticks_caught_up"] += len(result.predictions)
             else:
                 self.counters["ticks_not_caught_up"] += 1
@@ -681,6 +715,7 @@ class _SceneWorker:
         self._large_arrivals.pop(scene, None)
         self._to_announce.discard(scene)
         self._handing_over.pop(scene, None)
+        self._decoded_ahead.pop(scene, None)
         self.daemon.latest.pop(scene, None)
         self.daemon.transport.forget_scene(scene)
         if self.daemon.ros2 is not None:

@@ -41,6 +41,7 @@ import math
 import threading
 import time
 from collections import OrderedDict, deque
+from typing import NamedTuple
 
 import zenoh
 
@@ -86,6 +87,18 @@ def membership_epoch(members: dict[str, float]) -> str:
     return hashlib.blake2b(text.encode(), digest_size=4).hexdigest()
 
 
+class Kept(NamedTuple):
+    """A standby frame and when it came (monotonic s; None where the engine is given no
+    arrival times: lossless mode)."""
+
+    det: Detections
+    arrived_s: float | None
+
+    @property
+    def stamp_s(self) -> float:
+        return self.det.stamp_s
+
+
 class StandbyFrames:
     """The recent decoded frames of each scene, for a takeover's replay: those within
     ``window_s`` of the scene's newest frame (at most ``max_frames`` of them), for at most
@@ -122,7 +135,7 @@ class StandbyFrames:
         self._run: dict[str, list[tuple[Detections, float | None, bool]]] = {}
         self._kept_at: dict[str, float | None] = {}  # when the scene's newest kept frame came
         self._lead: dict[str, float] = {}  # streaming.lead_after, of the kept frames
-        self._frames: OrderedDict[str, deque[Detections]] = OrderedDict()
+        self._frames: OrderedDict[str, deque[Kept]] = OrderedDict()
         self._seen: dict[str, float] = {}
         self._first: dict[str, float] = {}  # the stamp since which a scene is kept whole
         self._owner: dict[str, str | None] = {}  # the owner as of each scene's last frame
@@ -186,14 +199,14 @@ class StandbyFrames:
         self._lead[scene] = lead_after(
             self._lead.get(scene, 0.0), last, self._kept_at.get(scene), det.stamp_s, arrived
         )
-        frames.append(det)
+        frames.append(Kept(det, arrived))
         self._kept_at[scene] = arrived
 
-    def before(self, scene: str, stamp_s: float) -> list[Detections]:
+    def before(self, scene: str, stamp_s: float) -> list[Kept]:
         """The kept frames older than stamp_s (the frame being handled is not replayed)."""
         return [d for d in self._frames.get(scene, ()) if d.stamp_s < stamp_s]
 
-    def between(self, scene: str, after_s: float, before_s: float) -> list[Detections]:
+    def between(self, scene: str, after_s: float, before_s: float) -> list[Kept]:
         """The kept frames with after_s < stamp < before_s."""
         return [d for d in self._frames.get(scene, ()) if after_s < d.stamp_s < before_s]
 
@@ -237,13 +250,14 @@ class StandbyFrames:
         return len(self._frames)
 
 
-def replay(engine, frames: list[Detections]) -> None:
+def replay(engine, frames: list[Kept]) -> None:
     """Bring a fresh SceneEngine to the state its scene's owner has: the frames, in order,
     without decoding (the state is a function of the last obs_len ticks and their gaps, which
-    StandbyFrames' window covers). The replayed frames were counted when they arrived, so the
-    replay's own counters are dropped."""
-    for det in frames:
-        engine.push(det.stamp_s, det.tracks(), decode="none")
+    StandbyFrames' window covers), each with when it came, so that the lead of the scene's
+    stamps over their arrivals (max_clock_lead_s) is the owner's too. The replayed frames
+    were counted when they arrived, so the replay's own counters are dropped."""
+    for kept in frames:
+        engine.push(kept.stamp_s, kept.det.tracks(), decode="none", arrived_s=kept.arrived_s)
     engine.counters.clear()
 
 

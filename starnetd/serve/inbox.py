@@ -103,6 +103,7 @@ class Inbox:
         self._heavy: dict[str, deque[Frame]] = {}
         self._count = 0
         self._pending: Counter = Counter()  # frames waiting per scene
+        self._newest: dict[str, Frame] = {}  # the newest frame waiting per scene
         self._cond = threading.Condition()
 
     def _full(self, size: int) -> str | None:
@@ -136,6 +137,7 @@ class Inbox:
             self._count += 1
             self.queued_bytes += len(payload)
             self._pending[scene] += 1
+            self._newest[scene] = frame
             self._cond.notify_all()
             return True
 
@@ -159,10 +161,11 @@ class Inbox:
         self._pending[frame.scene] -= 1
         if not self._pending[frame.scene]:
             del self._pending[frame.scene]
+            del self._newest[frame.scene]
 
     def get(self, timeout_s: float):
-        """-> (the next Frame, whether a newer frame of its scene waits) or None after
-        timeout."""
+        """-> (the next Frame, the newest frame of its scene still waiting or None) or None
+        after timeout."""
         with self._cond:
             if not self._count and not self._cond.wait(timeout_s):
                 return None
@@ -174,7 +177,7 @@ class Inbox:
             else:  # only heavy scenes wait: the one whose frame came first
                 frame = self._pop_heavy(min(self._heavy, key=lambda s: self._heavy[s][0].queued_ns))
             self._cond.notify_all()  # a blocked put may go on
-            return frame, frame.scene in self._pending
+            return frame, self._newest.get(frame.scene)
 
     def charge(self, scene: str, seconds: float) -> None:
         """What handling a frame of ``scene`` took of the worker's time."""

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from starnetd.config import EngineConfig
 from starnetd.engine.noise import decoder_latent
-from starnetd.engine.streaming import HELD, REJECT_REASONS, SceneEngine
+from starnetd.engine.streaming import HELD, REJECT_REASONS, SceneEngine, last_tick, supersedes
 from starnetd.model.fused import select_rollout
 from starnetd.research import data
 from starnetd.research.batch import collate
@@ -364,6 +364,17 @@ def test_a_burst_of_frames_each_a_little_ahead_moves_the_clock_by_max_clock_lead
     c = engine.counters
     assert c["rejected_future_timestamp"] == 7 and not engine.held
     assert c["frames"] == c["accepted"] + c["rejected"]
+
+
+def test_a_newer_frame_supersedes_one_only_if_it_completes_a_later_tick():
+    cfg = EngineConfig()  # dt 0.4 s, tick_tolerance_s 1e-4 s, max_forward_jump_s 60 s
+    assert [last_tick(cfg, s) for s in (0.35, 0.39995, 0.79, 1.2)] == [0, 1, 1, 3]
+    assert not supersedes(cfg, 0.4, 0.79)  # the same tick: the 10 Hz tracker's next frames
+    assert supersedes(cfg, 0.4, 0.8) and supersedes(cfg, 0.1, 0.4)
+    assert not supersedes(cfg, 0.8, 0.4)  # behind
+    assert not supersedes(cfg, 0.4, 0.4 + 61.0)  # beyond max_forward_jump_s: held for sure
+    for no_time in (math.inf, -math.inf, math.nan, 1.8e308, -1e12):  # the soak sends them
+        assert not supersedes(cfg, 0.4, no_time) and not supersedes(cfg, no_time, 0.4)
 
 
 def test_gaps_are_bridged_then_restart_then_time_out(random_model):

@@ -14,7 +14,7 @@ import pytest
 
 from starnetd.config import EngineConfig, FleetConfig, KeysConfig
 from starnetd.engine.noise import model_samples
-from starnetd.engine.streaming import SceneEngine
+from starnetd.engine.streaming import HELD, SceneEngine
 from starnetd.model.checkpoint import load_model
 from starnetd.research import data
 from starnetd.serve.fleet import (
@@ -183,6 +183,29 @@ def test_a_takeover_replay_predicts_what_the_previous_owner_would_have(data_root
     assert compared > 20
 
 
+def test_a_takeover_holds_a_spoofed_frame_as_the_owner_would():
+    """The replay gives the new owner's engine each kept frame's arrival, so its first live
+    frame is checked for running ahead (max_clock_lead_s) as the owner's would be. Before,
+    the replayed engine had no arrivals and took a frame stamped 9 s ahead: its scene went
+    dark for 9 s."""
+    model, meta = load_model(MODEL)
+    cfg = EngineConfig(dt_s=meta["dt_s"], obs_len=meta["obs_len"], pred_len=meta["pred_len"])
+    standby = StandbyFrames((cfg.obs_len + cfg.max_gap_ticks + 2) * cfg.dt_s, 1, clock=cfg)
+    owner = SceneEngine(model, cfg)
+    at = 100.0
+    for k in range(12):  # in real time: stamps 0.4 s apart, arriving 0.4 s apart
+        det = Detections(stamp_s=0.4 * k, ids=[1, 2], xy=np.array([[0.4 * k, 0], [0, 0.3 * k]]))
+        owner.push(det.stamp_s, det.tracks(), decode="none", arrived_s=at + 0.4 * k)
+        standby.add("a", det, now=at + 0.4 * k)
+    taker = SceneEngine(model, cfg)
+    replay(taker, standby.before("a", np.inf))
+    spoof = [(7, 50.0, 50.0)]
+    stamp, came = 0.4 * 11 + 9.0, at + 0.4 * 12
+    assert owner.push(stamp, spoof, arrived_s=came).reason == HELD
+    assert taker.push(stamp, spoof, arrived_s=came).reason == HELD
+    assert taker.last_stamp_s == owner.last_stamp_s == pytest.approx(0.4 * 11)
+
+
 def test_standby_frames_remember_the_owner_as_of_the_frame_before():
     """A newcomer's first frame as owner asks who owned the scene one frame earlier: that
     member is alive (we joined) and will release it, or gone (we take it at once)."""
@@ -271,7 +294,7 @@ def test_frames_kept_while_waiting_for_a_release_are_exact_given_a_history_befor
         exact_from = standby.oldest("s") + history_s - 1e-6
         out = []
         for f in standby.between("s", released_at, frames[d].stamp_s):
-            for p in taker.push(f.stamp_s, f.tracks()).predictions:
+            for p in taker.push(f.stamp_s, f.det.tracks()).predictions:
                 error = np.abs(p.samples - reference[p.scene_tick].samples).max()
                 out.append((f.stamp_s >= exact_from, float(error)))
         return out

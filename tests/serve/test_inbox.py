@@ -103,7 +103,7 @@ def test_a_heavy_scenes_frames_wait_while_another_scene_has_one_and_keep_their_o
     for scene, payload in [("hog", b"h1"), ("light", b"l0"), ("hog", b"h2"), ("light", b"l1")]:
         assert inbox.put(scene, payload)
     first = inbox.get(0)
-    assert first[0][:2] == ("hog", b"h0") and first[1]  # newer frames of the hog wait
+    assert first[0][:2] == ("hog", b"h0") and first[1].payload == b"h2"  # its newest waits
     assert drain(inbox) == [("light", b"l0"), ("light", b"l1"), ("hog", b"h1"), ("hog", b"h2")]
 
 

@@ -45,6 +45,7 @@ class RecordingTransport:
 
     def __init__(self):
         self.published: list[str] = []  # scenes, one per full-tier message
+        self.full: list[bytes] = []  # the full-tier messages
         self.subscribed = {"full"}  # the tiers someone subscribes to
         self.closed_at: float | None = None
 
@@ -57,6 +58,7 @@ class RecordingTransport:
     def publish(self, scene: str, payload: bytes, tier: str = "full") -> None:
         if tier == "full":
             self.published.append(scene)
+            self.full.append(payload)
 
     def forget_scene(self, scene: str) -> None:
         pass
@@ -420,6 +422,57 @@ def test_one_frame_stamped_ahead_of_its_scene_is_held_then_refused_not_taken(mod
     assert latest.scene_tick == 19 and sorted(latest.track_ids) == [1, 2]
 
 
+def test_a_backlog_skips_a_ticks_decode_only_for_a_newer_frame_that_completes_a_later_tick(
+    model_and_meta, monkeypatch
+):
+    """Not lossless. A tracker at 10 Hz sends four frames a tick: a newer frame waiting that
+    completes no tick does not make the tick's predictions stale. Each frame is decoded once,
+    the newest of a backlog ahead of its turn."""
+    daemon, transport = make_daemon(model_and_meta, lossless=False)
+    decodes: list[float] = []
+    real_decode = daemon.decoders["msgpack"]
+
+    def decode(payload, **limits):
+        det = real_decode(payload, **limits)
+        decodes.append(det.stamp_s)
+        return det
+
+    daemon.decoders["msgpack"] = decode
+    gate, entered = threading.Event(), threading.Event()
+    real_push = SceneEngine.push
+
+    def push(self, *args, **kwargs):
+        entered.set()
+        assert gate.wait(30)
+        return real_push(self, *args, **kwargs)
+
+    monkeypatch.setattr(SceneEngine, "push", push)
+    stamps = [0.0, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9]  # ticks 0, 1 (and three more), 2 (and one)
+
+    def put_at(stamp):
+        payload = encode_detections(stamp, [1, 2], np.array([[stamp, 0.0], [stamp, 1.0]]))
+        daemon._on_detection("a", len(payload), lambda: payload)
+
+    daemon.start()
+    try:
+        put_at(stamps[0])
+        assert entered.wait(30)  # the worker is in frame 0's push: the rest wait behind it
+        for stamp in stamps[1:]:
+            put_at(stamp)
+        gate.set()
+        status = wait_until(lambda: settled(daemon, len(stamps)))
+    finally:
+        gate.set()
+        daemon.stop(2.0)
+    assert status["frames_accepted"] == len(stamps) and status["frames_held"] == 0, status
+    assert sorted(decodes) == stamps  # each once: 0.9 was decoded ahead, as 0.4's newest
+    # tick 1 (0.4) was stale on arrival, its newest waiting frame (0.9) completing tick 2; on
+    # the old rule (any newer frame) 0.8 skipped tick 2's decode too, for 0.9
+    ticks = [decode_predictions(m).tick for m in transport.full]
+    assert ticks and ticks[-1] == 2 and 1 not in ticks, ticks
+    assert status["skipped_decodes"] == 1, status
+
+
 def test_a_scene_that_takes_most_of_its_worker_waits_while_another_scene_has_a_frame(
     model_and_meta, monkeypatch
 ):
@@ -504,7 +557,7 @@ def test_a_takeover_whose_first_frame_is_held_keeps_a_scene_that_can_be_forgotte
         worker.standby.add("a", kept, 100 + 0.4 * k)
     payload = encode_detections(104.0, [1], np.array([[1.0, 0.0]]))
     now = time.monotonic_ns()
-    worker._handle(Frame("a", payload, now, now, "msgpack"), False)
+    worker._handle(Frame("a", payload, now, now, "msgpack"), None)
     assert list(worker.engines) == ["a"] and worker.engines["a"].held == 1
     worker._forget_idle_scenes(time.monotonic() + 1e6)  # no KeyError: it has an idle time
     retired = worker._retired  # its held frame refused when it was forgotten
