@@ -67,6 +67,7 @@ CHURN_IDS_PER_FRAME = 40
 # before its decoder sees them, and the soak would fuzz the rate limiter only.
 KEYS_PER_CATEGORY = 8
 MAX_SCENES = 64
+SCENE_IDLE_S = 2.0  # the daemon forgets a scene silent this long (and so its probe scenes)
 # A churn scene holds up to 240 live tracks: the last 5 frames' 40 ids each (a track times out
 # after 5 unseen ticks) and the new frame's 40.
 MAX_TRACKS = 256
@@ -112,7 +113,7 @@ def daemon_toml() -> str:
         "max_message_bytes = 1048576\n"
         f"max_scenes = {MAX_SCENES}\n"
         "inbox_frames = 4096\n"
-        "scene_idle_s = 2.0\n"
+        f"scene_idle_s = {SCENE_IDLE_S}\n"
         "log_every_s = 10.0\n"
         "torch_threads = 1\n"
         "workers = 1\n"
@@ -611,18 +612,24 @@ class DaemonGone(RuntimeError):
 class _Pacer:
     """Keeps the daemon's backlog of soak's messages short, in time rather than in messages.
 
-    After each chunk of hostile messages comes a probe: a frame on one of two probe scenes that
+    After each chunk of hostile messages comes a probe: a frame on one of the probe scenes that
     the daemon predicts (one track, consecutive ticks). Its prediction means the daemon has
     processed everything sent before it, at once (the status is refreshed only every 0.2 s
     under load). At most ``depth`` chunks are in flight, and the chunk size follows the probes'
     round trip so that a chunk takes about ``chunk_s`` to process, whatever the machine's speed:
-    the good scene's frames then wait about depth x chunk_s at most behind hostile ones. Two
-    probe scenes, alternating, so that a probe never has a newer frame of its scene queued
-    behind it (which would make the daemon skip its decode). Where a probe is not predicted
-    (say, the daemon rate-limits or forgets its scene), the status counters decide instead.
+    the good scene's frames then wait about depth x chunk_s at most behind hostile ones.
+
+    The probe scenes take turns, and one takes a frame at most every DT_S of wall clock, so
+    that its stamps, a tick apart, run no faster than real time: faster, the daemon holds them
+    (max_clock_lead_s), and each probe waited for in vain stalled the soak for a second (about
+    1,000 messages/s). Eight of them: a chunk takes about chunk_s, so each comes round every
+    0.4 to 0.8 s, well within SCENE_IDLE_S. One silent longer (a stall) may be forgotten by the
+    daemon, and its next frame, a first observation, is not predicted. Where a probe is not
+    predicted (that, or the daemon rate-limits it), the status counters decide instead.
     """
 
-    PROBES = ("soak/probe/0", "soak/probe/1")
+    PROBES = tuple(f"soak/probe/{i}" for i in range(8))
+    COLD_S = 0.75 * SCENE_IDLE_S  # a probe scene silent this long may be forgotten
 
     def __init__(self, daemon, session, hostile_session, budget, chunk_s=0.05, depth=1):
         self.daemon, self.session, self.budget = daemon, session, budget
@@ -631,8 +638,11 @@ class _Pacer:
         self.chunks: list[int] = []
         self.fallbacks = 0  # probes not predicted: the status decided
         self.base = self.status()
-        self._ticks = [-1, -1]
-        self._arrived = [0.0, 0.0]  # when each probe scene's latest prediction came
+        n = len(self.PROBES)
+        self._ticks = [-1] * n  # each probe scene's latest tick predicted
+        self._arrived = [0.0] * n  # when each probe scene's latest prediction came
+        self._sent_tick = [-1] * n  # each probe scene's latest tick sent
+        self._put_at = [-math.inf] * n  # when it was sent
         self._cond = threading.Condition()
         self._pubs = [
             hostile_session.declare_publisher(
@@ -641,10 +651,11 @@ class _Pacer:
             for scene in self.PROBES
         ]
         self._sub = session.declare_subscriber("starnet/pred/soak/probe/*", self._on_prediction)
-        self._sent = 0  # probes sent
-        self._in_flight: list[tuple[int, int, float]] = []  # (probe, messages sent, at)
-        for _ in self.PROBES:
-            self._put_probe()  # tick 0 of each probe scene: one observation, no prediction
+        self._turn = 0  # the probe scene whose turn it is
+        # (probe scene, its tick, messages sent, at, whether a prediction is expected)
+        self._in_flight: list[tuple[int, int, int, float, bool]] = []
+        for _ in self.PROBES:  # before the scene table fills: tick 0, one observation each
+            self._put_probe()
         self._in_flight.clear()
 
     def _on_prediction(self, sample: zenoh.Sample) -> None:
@@ -660,12 +671,18 @@ class _Pacer:
             self._cond.notify_all()
 
     def _put_probe(self) -> None:
-        p = self._sent
-        self._sent += 1
-        scene, tick = p % 2, p // 2
+        scene = self._turn
+        self._turn = (scene + 1) % len(self.PROBES)
+        wait = self._put_at[scene] + DT_S - time.monotonic()
+        if wait > 0:  # chunks faster than DT_S / len(PROBES)
+            time.sleep(wait)
+        now = time.monotonic()
+        warm = now - self._put_at[scene] < self.COLD_S
+        tick = self._sent_tick[scene] = self._sent_tick[scene] + 1
+        self._put_at[scene] = now
         self._pubs[scene].put(_pack(_det(tick * DT_S, [1], _f32([0.1 * tick, 0.0]))))
         self.budget.count("probe")
-        self._in_flight.append((p, self.budget.sent, time.monotonic()))
+        self._in_flight.append((scene, tick, self.budget.sent, now, warm))
 
     def status(self) -> dict:
         status = self.daemon.status(self.session) if self.daemon.alive() else None
@@ -680,7 +697,8 @@ class _Pacer:
         """Messages the daemon has finished with since the start: accepted, rejected, or lost
         to an internal error (which the figures then show as unaccounted)."""
         return sum(
-            self.delta(status, k) for k in ("frames_accepted", "frames_rejected", "internal_errors")
+            self.delta(status, k)
+            for k in ("frames_accepted", "frames_rejected", "frames_held", "internal_errors")
         )
 
     def after_chunk(self, timeout_s: float) -> None:
@@ -688,11 +706,11 @@ class _Pacer:
         chunk size to the probes' round trip."""
         self._put_probe()
         while len(self._in_flight) >= self.depth:
-            p, sent, at = self._in_flight.pop(0)
-            scene, tick = p % 2, p // 2
+            scene, tick, sent, at, expected = self._in_flight.pop(0)
             deadline = time.monotonic() + timeout_s
             with self._cond:
-                self._cond.wait_for(lambda: self._ticks[scene] >= tick, 1.0)  # noqa: B023
+                if expected:  # (a first observation is not predicted)
+                    self._cond.wait_for(lambda: self._ticks[scene] >= tick, 1.0)  # noqa: B023
                 predicted = self._ticks[scene] >= tick
                 arrived = self._arrived[scene]
             if not predicted:
