@@ -46,11 +46,16 @@ class SceneUsage:
         self._clock = clock
         self._began = clock()
         self._used: dict[str, tuple[float, float]] = {}  # scene -> (decayed s, as of when)
+        # the scene that used most: all decay alike, so only a charge can change which it is
+        self._top: str | None = None
 
     def charge(self, scene: str, seconds: float) -> None:
         now = self._clock()
-        self._used[scene] = (self._decayed(scene, now) + seconds, now)
-        if len(self._used) > USAGE_SCENES:
+        used = self._decayed(scene, now) + seconds
+        self._used[scene] = (used, now)
+        if self._top is None or used > self._decayed(self._top, now):
+            self._top = scene
+        if len(self._used) > USAGE_SCENES:  # (the top is among those kept)
             for gone in sorted(self._used, key=lambda s: self._decayed(s, now))[
                 : len(self._used) - USAGE_SCENES // 2
             ]:
@@ -66,8 +71,9 @@ class SceneUsage:
         return self._decayed(scene, now) / window if window > 0 else 0.0
 
     def heavy(self) -> list[str]:
-        """The scenes above HEAVY_SHARE now (at most one: shares sum to 1 at most)."""
-        return [scene for scene in self._used if self.share(scene) > HEAVY_SHARE]
+        """The scenes above HEAVY_SHARE now: the top one, if it is (shares sum to 1 at most)."""
+        top = self._top
+        return [top] if top is not None and self.share(top) > HEAVY_SHARE else []
 
     def _decayed(self, scene: str, now: float) -> float:
         used, at = self._used.get(scene, (0.0, now))

@@ -67,6 +67,10 @@ def test_a_scenes_share_is_of_the_time_its_worker_had_decayed_alike():
     clock.now += USAGE_HALF_LIFE_S  # idle for a half-life: the use halves, the window does not
     assert usage.share("b") == pytest.approx(0.3, rel=0.02)
     assert usage.heavy() == [] and usage.share("never") == 0.0
+    for _ in range(300):  # now a takes 90 %: it overtakes b, which charges nothing more
+        clock.now += 0.1
+        usage.charge("a", 0.09)
+    assert usage.heavy() == ["a"] and usage.share("b") < 0.1
 
 
 def test_the_first_seconds_of_a_worker_count_as_its_whole_window():
