@@ -250,8 +250,8 @@ class _SceneWorker:
         self._handing_over: dict[str, float] = {}
         self._awaiting: dict[str, tuple[str, float]] = {}  # scene -> (its owner, since when)
         self._to_announce: set[str] = set()
-        # scene -> (its newest waiting frame, decoded ahead by _stale_on_arrival)
-        self._decoded_ahead: dict[str, tuple[Frame, Detections | MessageError]] = {}
+        # scene -> its waiting frames decoded ahead (_stale_on_arrival), in order
+        self._decoded_ahead: dict[str, deque[tuple[Frame, Detections | MessageError]]] = {}
         self.replay_ms = LatencyWindow(256)  # a takeover's replay of the standby frames
         self._log = daemon.log_limited
         self._refusals_logged = 0
@@ -392,11 +392,21 @@ class _SceneWorker:
 
     def _decode(self, frame: Frame) -> Detections | MessageError:
         """The frame's detections, or why they are refused; decoded once: a frame decoded
-        ahead, as its scene's newest (_stale_on_arrival), was kept for when it is handled."""
-        kept = self._decoded_ahead.get(frame.scene)
-        if kept is not None and kept[0] is frame:
-            del self._decoded_ahead[frame.scene]
-            return kept[1]
+        ahead, as its scene's newest (_stale_on_arrival), was kept for its turn."""
+        ahead = self._decoded_ahead.get(frame.scene)
+        if ahead is not None:
+            # a scene's frames come in order: one kept and older than this was refused since
+            # (a heavy scene's, displaced)
+            while ahead and ahead[0][0].queued_ns < frame.queued_ns:
+                ahead.popleft()
+            kept = ahead.popleft()[1] if ahead and ahead[0][0] is frame else None
+            if not ahead:
+                del self._decoded_ahead[frame.scene]
+            if kept is not None:
+                return kept
+        return self._decode_payload(frame)
+
+    def _decode_payload(self, frame: Frame) -> Detections | MessageError:
         try:
             return self.daemon.decoders[frame.codec](
                 frame.payload,
@@ -410,13 +420,14 @@ class _SceneWorker:
         """Whether the newest frame of the scene waiting in the inbox completes a later tick
         (streaming.supersedes): then this frame's predictions need no decode. A tracker at
         10 Hz sends four frames a tick; a backlog of them must not skip the tick's decode for
-        a newer frame that completes no tick."""
+        a newer frame that completes no tick. The newest is decoded now and kept, in order
+        with the others kept, for its turn."""
         if newest is None:
             return False
-        kept = self._decoded_ahead.get(frame.scene)
-        if kept is None or kept[0] is not newest:  # a frame newer than the one kept came
-            kept = self._decoded_ahead[frame.scene] = (newest, self._decode(newest))
-        newer = kept[1]
+        ahead = self._decoded_ahead.setdefault(frame.scene, deque())
+        if not ahead or ahead[-1][0] is not newest:
+            ahead.append((newest, self._decode_payload(newest)))
+        newer = ahead[-1][1]
         if isinstance(newer, MessageError):
             return False
         return supersedes(self.daemon.engine_cfg, det.stamp_s, newer.stamp_s)
@@ -743,6 +754,8 @@ class _SceneWorker:
     def _forget_idle_scenes(self, now: float) -> None:
         idle_s = self.daemon.cfg.scene_idle_s
         self.standby.forget_idle(now, idle_s)
+        for scene in [s for s in self._decoded_ahead if not self.inbox.waiting(s)]:
+            del self._decoded_ahead[scene]  # what it kept was refused since (displaced)
         for scene in [s for s in self._awaiting if self.standby.oldest(s) is None]:
             del self._awaiting[scene]  # forgotten while waiting for its release
         while self.engines:

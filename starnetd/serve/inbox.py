@@ -107,6 +107,7 @@ class Inbox:
         # a heavy scene's frames, in order; a scene stays here until its queue is empty, so
         # that its frames are never handled out of order
         self._heavy: dict[str, deque[Frame]] = {}
+        self._heavy_frames = self._heavy_bytes = 0  # what the heavy queues hold
         self._count = 0
         self._pending: Counter = Counter()  # frames waiting per scene
         self._newest: dict[str, Frame] = {}  # the newest frame waiting per scene
@@ -124,40 +125,65 @@ class Inbox:
     ) -> bool:
         """codec: how the worker decodes the payload ("msgpack" detections, "cdr" people);
         arrived_ns: when Zenoh's callback got it (monotonic), for the latency breakdown."""
+        size = len(payload)
         with self._cond:
-            heavy = scene in self._heavy or self.usage.share(scene) > HEAVY_SHARE
-            while (reason := self._full(len(payload))) is not None:
+            while (reason := self._full(size)) is not None:
                 if self.block and not self._stopping.is_set():
                     self._cond.wait(0.1)
-                elif not self.block and self._heavy and not heavy:
+                elif (
+                    not self.block and not self._is_heavy(scene) and self._room_by_displacing(size)
+                ):
                     self._displace_heavy()
                 else:
                     self.refused[reason] += 1
                     return False
+            # (after the wait: another put of the scene may have made it heavy meanwhile)
+            heavy = self._is_heavy(scene)
             now = time.monotonic_ns()
             frame = Frame(scene, payload, arrived_ns or now, now, codec)
             if heavy:
                 self._heavy.setdefault(scene, deque()).append(frame)
+                self._heavy_frames += 1
+                self._heavy_bytes += size
             else:
                 self._items.append(frame)
             self._count += 1
-            self.queued_bytes += len(payload)
+            self.queued_bytes += size
             self._pending[scene] += 1
             self._newest[scene] = frame
             self._cond.notify_all()
             return True
 
+    def _is_heavy(self, scene: str) -> bool:
+        """Whether the scene's next frame joins the heavy queue (lock held)."""
+        return scene in self._heavy or self.usage.share(scene) > HEAVY_SHARE
+
+    def _room_by_displacing(self, size: int) -> bool:
+        """Whether refusing heavy scenes' frames would make room for ``size`` bytes: else
+        none is refused for nothing (lock held)."""
+        if not self._heavy_frames:
+            return False
+        left = self._count - self._heavy_frames
+        return left < self.capacity and (
+            not left or self.queued_bytes - self._heavy_bytes + size <= self.max_bytes
+        )
+
     def _displace_heavy(self) -> None:
         """Refuse the oldest waiting frame of a heavy scene (lock held; one waits)."""
         scene = min(self._heavy, key=lambda s: self._heavy[s][0].queued_ns)
-        self._pop_heavy(scene)
+        frame = self._pop_heavy(scene)
         self.refused["inbox_full_heavy_scene"] += 1
+        if self._newest.get(scene) is frame:
+            # it was the scene's only frame in its queue; older ones wait in arrival order
+            self._newest[scene] = next(f for f in reversed(self._items) if f.scene == scene)
 
     def _pop_heavy(self, scene: str) -> Frame:
         queue = self._heavy[scene]
         frame = queue.popleft()
         if not queue:
             del self._heavy[scene]
+        self._heavy_frames -= 1
+        self._heavy_bytes -= len(frame.payload)
         self._taken(frame)
         return frame
 
@@ -189,6 +215,11 @@ class Inbox:
         """What handling a frame of ``scene`` took of the worker's time."""
         with self._cond:
             self.usage.charge(scene, seconds)
+
+    def waiting(self, scene: str) -> bool:
+        """Whether a frame of the scene waits."""
+        with self._cond:
+            return scene in self._pending
 
     def heavy_scenes(self) -> list[str]:
         """The scenes demoted now: above HEAVY_SHARE, or with frames still in their queue."""

@@ -8,6 +8,8 @@ from __future__ import annotations
 import threading
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from starnetd.serve.inbox import HEAVY_SHARE, USAGE_HALF_LIFE_S, Inbox, SceneUsage
 
@@ -146,6 +148,31 @@ def test_a_full_inbox_makes_room_for_another_scene_from_the_heavy_scenes_oldest_
     assert inbox.refused["inbox_full"] == 2
 
 
+def test_a_scenes_newest_is_a_frame_still_waiting_after_its_heavy_frame_is_displaced():
+    clock = FakeClock()
+    inbox = Inbox(frames=3, max_bytes=1 << 20, block=False, stopping=threading.Event(), clock=clock)
+    assert inbox.put("hog", b"h0") and inbox.put("hog", b"h1")  # light yet: arrival order
+    busy(clock, inbox, "hog", 10, share=0.9)
+    assert inbox.put("hog", b"h2")  # heavy now: its own queue, and its newest
+    assert inbox.put("light", b"l0")  # the inbox is full: h2 makes room
+    assert inbox.refused == {"inbox_full_heavy_scene": 1}
+    frame, newest = inbox.get(0)
+    assert frame.payload == b"h0" and newest.payload == b"h1"  # not h2, which is gone
+
+
+def test_no_frame_is_displaced_unless_that_makes_room():
+    clock = FakeClock()
+    inbox = Inbox(frames=10, max_bytes=10, block=False, stopping=threading.Event(), clock=clock)
+    assert inbox.put("light", b"l" * 8)
+    busy(clock, inbox, "hog", 10, share=0.9)
+    assert inbox.put("hog", b"h") and inbox.put("hog", b"h")
+    # 8 light bytes wait: refusing both heavy frames would not make room for 8 more
+    assert not inbox.put("other", b"o" * 8)
+    assert inbox.refused == {"inbox_bytes_full": 1} and len(inbox) == 3
+    assert inbox.put("other", b"o")  # one heavy frame makes room for this one
+    assert inbox.refused == {"inbox_bytes_full": 1, "inbox_full_heavy_scene": 1}
+
+
 def test_a_blocking_inbox_never_refuses_a_heavy_scenes_frame_to_make_room():
     clock = FakeClock()
     inbox = Inbox(frames=1, max_bytes=1 << 20, block=True, stopping=threading.Event(), clock=clock)
@@ -156,3 +183,87 @@ def test_a_blocking_inbox_never_refuses_a_heavy_scenes_frame_to_make_room():
     assert not done.wait(0.3)  # it waits for room, as a lossless inbox does
     assert inbox.get(1.0)[0][:2] == ("hog", b"h0")
     assert done.wait(10) and inbox.get(1.0)[0][:2] == ("light", b"l0") and not inbox.refused
+
+
+def waiting_frames(inbox: Inbox) -> list:
+    """What the inbox holds, light frames first (its internals: the property below checks
+    them against what went in and came out)."""
+    return list(inbox._items) + [f for queue in inbox._heavy.values() for f in queue]
+
+
+OPS = st.lists(
+    st.tuples(
+        st.sampled_from(["put", "put", "get", "charge"]),
+        st.integers(0, 2),  # the scene
+        st.integers(1, 8),  # a put's payload bytes
+        st.floats(0.0, 0.2),  # seconds passed; a charge's share of them
+    ),
+    max_size=120,
+)
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    ops=OPS,
+    capacity=st.integers(1, 5),
+    max_bytes=st.sampled_from([12, 20, 1 << 20]),
+    block=st.booleans(),
+)
+def test_the_inbox_keeps_each_scenes_order_serves_light_frames_first_and_loses_none(
+    ops, capacity, max_bytes, block
+):
+    clock = FakeClock()
+    stopping = threading.Event()
+    if block:
+        stopping.set()  # a full blocking inbox refuses at once then, as at shutdown
+    inbox = Inbox(capacity, max_bytes, block, stopping, clock=clock)
+    put_order: dict[bytes, int] = {}  # payload -> when it was put
+    handled_last: dict[str, int] = {}
+    accepted = handled = 0
+    for step, (op, scene_index, size, seconds) in enumerate(ops):
+        scene = f"s{scene_index}"
+        before = waiting_frames(inbox)
+        heavy_before = set(inbox._heavy)  # the scenes whose frames wait in their own queue
+        light_head = inbox._items[0] if inbox._items else None
+        displaced_before = inbox.refused["inbox_full_heavy_scene"]
+        if op == "put":
+            payload = f"{step}".encode().ljust(size, b".")
+            taken = inbox.put(scene, payload)
+            if taken:
+                accepted += 1
+                put_order[payload] = step
+            gone = [f for f in before if f not in waiting_frames(inbox)]
+            displaced = inbox.refused["inbox_full_heavy_scene"] - displaced_before
+            # only a heavy scene's frames make room, only for another scene's, never blocking
+            assert len(gone) == displaced
+            assert all(f.scene != scene and f.scene in heavy_before for f in gone), gone
+            assert not (block and displaced)
+            assert taken or not displaced  # room made for nothing
+        elif op == "get":
+            item = inbox.get(0)
+            if item is None:
+                assert not before
+                continue
+            frame, newest = item
+            handled += 1
+            if light_head is not None:
+                assert frame is light_head  # the oldest light frame first, if one waits
+            else:  # then the heavy frame that came first
+                assert frame is min(before, key=lambda f: put_order[f.payload])
+            order = put_order[frame.payload]
+            assert order > handled_last.get(frame.scene, -1)  # the scene's own order
+            handled_last[frame.scene] = order
+            left = [f for f in waiting_frames(inbox) if f.scene == frame.scene]
+            assert newest is (max(left, key=lambda f: put_order[f.payload]) if left else None)
+            # nothing older of the scene was passed over: it would have come first
+            assert all(put_order[f.payload] > order for f in left)
+        else:
+            clock.now += seconds
+            inbox.charge(scene, seconds * 0.9)
+        frames = waiting_frames(inbox)
+        assert len(inbox) == len(frames) and inbox.queued_bytes == sum(
+            len(f.payload) for f in frames
+        )
+        assert len(frames) <= capacity
+    refused = sum(v for k, v in inbox.refused.items() if k == "inbox_full_heavy_scene")
+    assert accepted == handled + refused + len(inbox)

@@ -102,6 +102,20 @@ def settled(daemon: Daemon, frames: int):
     return status if done >= frames and status["inbox"]["depth"] == 0 else None
 
 
+def count_decodes(daemon: Daemon) -> list[float]:
+    """The daemon's detections decoder wrapped: -> the stamps it decoded, in order."""
+    decodes: list[float] = []
+    real_decode = daemon.decoders["msgpack"]
+
+    def decode(payload, **limits):
+        det = real_decode(payload, **limits)
+        decodes.append(det.stamp_s)
+        return det
+
+    daemon.decoders["msgpack"] = decode
+    return decodes
+
+
 def before_each_push(monkeypatch, look) -> list:
     """SceneEngine.push wrapped: ``look()`` is called as each tick starts (on the worker's
     thread); -> the list of what it returned, one per tick."""
@@ -429,15 +443,7 @@ def test_a_backlog_skips_a_ticks_decode_only_for_a_newer_frame_that_completes_a_
     completes no tick does not make the tick's predictions stale. Each frame is decoded once,
     the newest of a backlog ahead of its turn."""
     daemon, transport = make_daemon(model_and_meta, lossless=False)
-    decodes: list[float] = []
-    real_decode = daemon.decoders["msgpack"]
-
-    def decode(payload, **limits):
-        det = real_decode(payload, **limits)
-        decodes.append(det.stamp_s)
-        return det
-
-    daemon.decoders["msgpack"] = decode
+    decodes = count_decodes(daemon)
     gate, entered = threading.Event(), threading.Event()
     real_push = SceneEngine.push
 
@@ -471,6 +477,41 @@ def test_a_backlog_skips_a_ticks_decode_only_for_a_newer_frame_that_completes_a_
     ticks = [decode_predictions(m).tick for m in transport.full]
     assert ticks and ticks[-1] == 2 and 1 not in ticks, ticks
     assert status["skipped_decodes"] == 1, status
+
+
+def test_a_steady_backlog_decodes_each_frame_once(model_and_meta, monkeypatch):
+    """Not lossless. Each frame's handling sees a newer one come (put from inside its push):
+    every frame is decoded ahead, as the newest, and that decode is kept for its turn, however
+    many are kept at once."""
+    daemon, _ = make_daemon(model_and_meta, lossless=False)
+    decodes = count_decodes(daemon)
+
+    def put_at(k):  # 10 Hz: stamps 0.1 s apart, 0.4 s of them a tick
+        stamp = round(0.1 * k, 6)
+        payload = encode_detections(stamp, [1, 2], np.array([[stamp, 0.0], [stamp, 1.0]]))
+        daemon._on_detection("a", len(payload), lambda: payload)
+
+    frames = 30
+    sent = [0]
+    real_push = SceneEngine.push
+
+    def push(self, *args, **kwargs):
+        for _ in range(2 if sent[0] < 10 else 1):  # a backlog of ten builds, then holds
+            if sent[0] < frames:
+                sent[0] += 1
+                put_at(sent[0])
+        return real_push(self, *args, **kwargs)
+
+    monkeypatch.setattr(SceneEngine, "push", push)
+    daemon.start()
+    try:
+        put_at(0)
+        status = wait_until(lambda: settled(daemon, frames + 1))
+    finally:
+        daemon.stop(2.0)
+    assert status["frames_accepted"] == frames + 1 and status["frames_held"] == 0, status
+    assert sorted(decodes) == sorted(round(0.1 * k, 6) for k in range(frames + 1)), decodes
+    assert not daemon.workers[0]._decoded_ahead  # nothing kept once nothing waits
 
 
 def test_a_scene_that_takes_most_of_its_worker_waits_while_another_scene_has_a_frame(
