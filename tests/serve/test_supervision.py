@@ -518,12 +518,16 @@ def test_a_scene_that_takes_most_of_its_worker_waits_while_another_scene_has_a_f
     model_and_meta, monkeypatch
 ):
     """The worker charges each frame's handling to its scene (the inbox's order: test_inbox).
-    The hog's ticks are slowed, so it takes most of the worker on any machine; then, with
-    its backlog waiting behind one of its frames, a light scene's frame goes first."""
+    Each of the hog's ticks puts its next frame and is made dearer, so that it takes all of
+    the worker however busy the machine, for two seconds of it: its share then outlasts the
+    waits below by far. Then, with its backlog waiting behind one of its frames, a light
+    scene's frame goes first."""
     daemon, _ = make_daemon(model_and_meta)  # lossless: no frame decoded or dropped by speed
     order: list[str] = []
-    gate, entered = threading.Event(), threading.Event()
+    gate, entered, feeding = threading.Event(), threading.Event(), threading.Event()
     gate.set()
+    feeding.set()
+    fed = [1]  # hog frames put
     real_push = SceneEngine.push
 
     def push(self, stamp_s, detections, **kwargs):
@@ -532,21 +536,22 @@ def test_a_scene_that_takes_most_of_its_worker_waits_while_another_scene_has_a_f
         if hog:
             entered.set()
             gate.wait(30)
-            time.sleep(0.05)  # the hog's tick is this much dearer on any machine
+            if feeding.is_set():  # its next frame waits before this one is done
+                put(daemon, "hog", fed[0], ids=(7, 8))
+                fed[0] += 1
+                time.sleep(0.05)
         return real_push(self, stamp_s, detections, **kwargs)
 
     monkeypatch.setattr(SceneEngine, "push", push)
     daemon.start()
     try:
-        k = 0
-        # eight frames at a time: the worker is busy for 0.4 s, then idle until the status
-        # shows them handled (up to 0.1 s): the hog takes more than half of it
-        while daemon.status()["inbox"]["heavy_scenes"] != ["hog"]:
-            assert k < 400, daemon.status()
-            for _ in range(8):
-                put(daemon, "hog", k, ids=(7, 8))
-                k += 1
-            wait_until(lambda n=k: settled(daemon, n))
+        put(daemon, "hog", 0, ids=(7, 8))
+        usage = daemon.workers[0].inbox.usage
+        wait_until(lambda: fed[0] >= 40 and usage.share("hog") > 0.9, what="the hog's share")
+        wait_until(lambda: daemon.status()["inbox"]["heavy_scenes"] == ["hog"])
+        feeding.clear()
+        wait_until(lambda: settled(daemon, fed[0]))  # (no push runs once it has settled)
+        k = fed[0]
         handled = len(order)
         gate.clear()
         entered.clear()
