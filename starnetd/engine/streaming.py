@@ -164,8 +164,7 @@ def clock_verdict(
             f"after the scene's clock ({last_s})",
         )
     if arrived_s is not None and last_arrived_s is not None and stamp_s > last_s:
-        ahead = max(0.0, lead - CLOCK_LEAD_LEAK * (arrived_s - last_arrived_s))
-        ahead += (stamp_s - last_s) - (arrived_s - last_arrived_s)
+        ahead = lead_after(lead, last_s, last_arrived_s, stamp_s, arrived_s)  # were it taken
         if ahead > cfg.max_clock_lead_s + cfg.tick_tolerance_s:
             return (
                 FAR,

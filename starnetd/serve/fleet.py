@@ -133,7 +133,6 @@ class StandbyFrames:
         self.arrivals = arrivals
         # frames far from the clock, not yet confirmed: (frame, when it came, behind)
         self._run: dict[str, list[tuple[Detections, float | None, bool]]] = {}
-        self._kept_at: dict[str, float | None] = {}  # when the scene's newest kept frame came
         self._lead: dict[str, float] = {}  # streaming.lead_after, of the kept frames
         self._frames: OrderedDict[str, deque[Kept]] = OrderedDict()
         self._seen: dict[str, float] = {}
@@ -162,7 +161,7 @@ class StandbyFrames:
         kind, _, _ = clock_verdict(
             self.clock,
             last,
-            self._kept_at.get(scene),
+            frames[-1].arrived_s if frames else None,
             self._lead.get(scene, 0.0),
             det.stamp_s,
             arrived,
@@ -184,7 +183,6 @@ class StandbyFrames:
             if taken[0][2]:  # behind: the clock restarted, the old frames are another stream
                 frames.clear()
                 self._first[scene] = taken[0][0].stamp_s
-                self._kept_at[scene] = None
             for kept, at, _ in taken:
                 self._keep(scene, frames, kept, at)
             self._lead[scene] = 0.0  # the run's clock is the scene's now
@@ -195,12 +193,15 @@ class StandbyFrames:
             frames.popleft()
 
     def _keep(self, scene: str, frames: deque, det: Detections, arrived: float | None) -> None:
-        last = frames[-1].stamp_s if frames else None
+        newest = frames[-1] if frames else None
         self._lead[scene] = lead_after(
-            self._lead.get(scene, 0.0), last, self._kept_at.get(scene), det.stamp_s, arrived
+            self._lead.get(scene, 0.0),
+            None if newest is None else newest.stamp_s,
+            None if newest is None else newest.arrived_s,
+            det.stamp_s,
+            arrived,
         )
         frames.append(Kept(det, arrived))
-        self._kept_at[scene] = arrived
 
     def before(self, scene: str, stamp_s: float) -> list[Kept]:
         """The kept frames older than stamp_s (the frame being handled is not replayed)."""
@@ -225,7 +226,6 @@ class StandbyFrames:
         self._seen.pop(scene, None)
         self._first.pop(scene, None)
         self._run.pop(scene, None)
-        self._kept_at.pop(scene, None)
         self._lead.pop(scene, None)
 
     def whole(self, now: float | None = None, quiet_s: float | None = None) -> bool:

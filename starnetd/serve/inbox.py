@@ -108,15 +108,15 @@ class Inbox:
         # that its frames are never handled out of order
         self._heavy: dict[str, deque[Frame]] = {}
         self._heavy_frames = self._heavy_bytes = 0  # what the heavy queues hold
-        self._count = 0
         self._pending: Counter = Counter()  # frames waiting per scene
         self._newest: dict[str, Frame] = {}  # the newest frame waiting per scene
         self._cond = threading.Condition()
 
     def _full(self, size: int) -> str | None:
-        if self._count >= self.capacity:
+        count = len(self)
+        if count >= self.capacity:
             return "inbox_full"
-        if self._count and self.queued_bytes + size > self.max_bytes:
+        if count and self.queued_bytes + size > self.max_bytes:
             return "inbox_bytes_full"
         return None
 
@@ -147,7 +147,6 @@ class Inbox:
                 self._heavy_bytes += size
             else:
                 self._items.append(frame)
-            self._count += 1
             self.queued_bytes += size
             self._pending[scene] += 1
             self._newest[scene] = frame
@@ -163,7 +162,7 @@ class Inbox:
         none is refused for nothing (lock held)."""
         if not self._heavy_frames:
             return False
-        left = self._count - self._heavy_frames
+        left = len(self._items)  # what displacing every heavy frame leaves
         return left < self.capacity and (
             not left or self.queued_bytes - self._heavy_bytes + size <= self.max_bytes
         )
@@ -188,7 +187,6 @@ class Inbox:
         return frame
 
     def _taken(self, frame: Frame) -> None:
-        self._count -= 1
         self.queued_bytes -= len(frame.payload)
         self._pending[frame.scene] -= 1
         if not self._pending[frame.scene]:
@@ -199,9 +197,9 @@ class Inbox:
         """-> (the next Frame, the newest frame of its scene still waiting or None) or None
         after timeout."""
         with self._cond:
-            if not self._count and not self._cond.wait(timeout_s):
+            if not len(self) and not self._cond.wait(timeout_s):
                 return None
-            if not self._count:
+            if not len(self):
                 return None
             if self._items:
                 frame = self._items.popleft()
@@ -227,4 +225,4 @@ class Inbox:
             return sorted(set(self._heavy) | set(self.usage.heavy()))
 
     def __len__(self) -> int:
-        return self._count
+        return len(self._items) + self._heavy_frames

@@ -694,8 +694,9 @@ class _Pacer:
         return status.get(key, 0) - self.base.get(key, 0)
 
     def done(self, status: dict) -> int:
-        """Messages the daemon has finished with since the start: accepted, rejected, or lost
-        to an internal error (which the figures then show as unaccounted)."""
+        """Messages the daemon has finished with since the start: accepted, rejected, held
+        (far from their scene's clock: a later frame takes or refuses them), or lost to an
+        internal error (which the figures then show as unaccounted)."""
         return sum(
             self.delta(status, k)
             for k in ("frames_accepted", "frames_rejected", "frames_held", "internal_errors")
