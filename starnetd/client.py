@@ -17,12 +17,14 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from typing import NamedTuple
 
+import numpy as np
 import zenoh
 
 from starnetd.config import PREDICTION_TIERS, KeysConfig, ZenohConfig, scene_error
@@ -58,8 +60,10 @@ class Subscription:
     """Predictions of the scenes a key expression matches, latest wins per scene.
 
     Iterate it (blocks until the next message or ``close()``) or call ``get(timeout_s)``.
-    Counters: ``received`` samples, ``dropped`` (replaced by a newer tick of the same scene
-    before they were read), ``undecodable`` (``last_error`` says why).
+    Counters: ``received`` samples, ``dropped`` (replaced by a later message of the same scene
+    before they were read: the newer tick, but for a fleet's handover, where two members may
+    publish the same ticks and the later to arrive wins), ``undecodable`` (``last_error`` says
+    why).
     """
 
     def __init__(
@@ -71,7 +75,7 @@ class Subscription:
         self.keyexpr = keyexpr
         self._tap = tap
         self.received = self.dropped = self.undecodable = 0
-        self.last_error: MessageError | None = None
+        self.last_error: Exception | None = None
         self._waiting: OrderedDict[str, bytes] = OrderedDict()  # key -> payload, oldest first
         self._cond = threading.Condition()
         self._closed = False
@@ -116,11 +120,12 @@ class Subscription:
                 _, payload = self._waiting.popitem(last=False)
             try:
                 return decode_predictions(payload)
-            except MessageError as exc:
+            except Exception as exc:  # MessageError; anything else is the decoder's bug, and
+                # must not end the thread that reads (a callback's, the dashboard's feed)
                 with self._cond:
                     self.undecodable += 1
                     self.last_error = exc
-                log.warning("undecodable prediction on %s: %s", self.keyexpr, exc)
+                log.warning("undecodable prediction on %s: %r", self.keyexpr, exc)
 
     def __iter__(self) -> Iterator[Predictions]:
         while (p := self.get()) is not None:
@@ -170,7 +175,12 @@ class DetectionPublisher:
         source: str | None = None,
     ) -> bytes:
         """ids: [N] int | str; xy: [N, 2] metres in the scene frame; seq defaults to a count.
-        -> the payload sent."""
+        -> the payload sent. MessageError (non_finite) for a NaN or infinite stamp or
+        position: the daemon would refuse the frame, where the tracker would not hear of it."""
+        finite = np.isfinite(np.asarray(xy, dtype=np.float64))
+        if not (math.isfinite(float(stamp_s)) and finite.all()):
+            where = "stamp_s" if finite.all() else f"xy[{np.flatnonzero(~finite.ravel())[0]}]"
+            raise MessageError("non_finite", f"{where}: must be finite", field=where)
         payload = encode_detections(
             stamp_s, ids, xy, frame=frame, seq=self.sent if seq is None else seq, source=source
         )
@@ -249,7 +259,8 @@ class Client:
         """The latest predictions of each matching scene (the daemons' queryable).
 
         tier None: the daemon's default (summaries for a wildcard, the full message for one
-        scene); track: that track only.
+        scene); track: that track only (ValueError for a string id with a ";", which would
+        end the query's parameter).
         """
         params = {}
         if tier is not None:
@@ -257,6 +268,8 @@ class Client:
                 raise ValueError(f"tier must be one of {PREDICTION_TIERS}, got {tier!r}")
             params["tier"] = tier
         if track is not None:
+            if ";" in str(track):
+                raise ValueError(f"track {track!r}: a ';' ends a query parameter")
             params["track"] = str(track)
         selector = self.keys.prediction_key(scene)
         if params:
@@ -265,12 +278,12 @@ class Client:
         for reply in self.session.get(selector, timeout=timeout_s):
             if reply.ok is None:
                 if reply.err is not None:
-                    notes.append(_error_text(reply.err.payload.to_string()))
+                    notes.append(_error_text(reply.err.payload.to_bytes()))
                 continue
             try:
                 out.append(decode_predictions(reply.ok.payload.to_bytes()))
-            except MessageError as exc:
-                notes.append(f"undecodable reply on {reply.ok.key_expr}: {exc}")
+            except Exception as exc:  # MessageError, or the decoder's bug: a note either way
+                notes.append(f"undecodable reply on {reply.ok.key_expr}: {exc!r}")
         return LatestReply(sorted(out, key=lambda p: p.scene), notes)
 
     # ---- detections --------------------------------------------------------------------
@@ -298,8 +311,9 @@ class Client:
         out = []
         for reply in self.session.get(self.keys.status_key(instance), timeout=timeout_s):
             if reply.ok is not None:
-                with contextlib.suppress(ValueError):
-                    status = json.loads(reply.ok.payload.to_string())
+                # not UTF-8, not JSON, nested past the parser's depth: not a status
+                with contextlib.suppress(ValueError, RecursionError):
+                    status = json.loads(reply.ok.payload.to_bytes())
                     if isinstance(status, dict):
                         out.append(status)
         return sorted(out, key=lambda s: str(s.get("instance")))
@@ -328,7 +342,11 @@ def _deliver(sub: Subscription, callback: Callable[[Predictions], None]) -> None
             log.exception("prediction callback failed on %s", p.scene)
 
 
-def _error_text(text: str) -> str:
-    with contextlib.suppress(ValueError, TypeError, AttributeError):
-        return str(json.loads(text)["error"])
-    return text
+def _error_text(payload: bytes) -> str:
+    """An error reply's text: its JSON's "error", else the payload as text (not UTF-8: its
+    first bytes, shown)."""
+    with contextlib.suppress(ValueError, TypeError, KeyError, RecursionError):
+        return str(json.loads(payload)["error"])
+    with contextlib.suppress(UnicodeDecodeError):
+        return payload.decode()[:500]
+    return repr(payload[:200])

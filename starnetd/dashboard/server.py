@@ -17,8 +17,10 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -33,6 +35,7 @@ log = logging.getLogger(__name__)
 
 HEARTBEAT_S = 5.0  # an SSE comment this often: proxies keep the stream, browsers see it alive
 SCENE_STALE_S = 30.0  # a scene silent this long leaves the list
+RATE_WINDOW_S = 10.0  # a scene's rate: its ticks of the last this many seconds
 
 
 @dataclass(frozen=True)
@@ -127,7 +130,7 @@ class Hub:
 
     def _follow_predictions(self) -> None:
         while not self.stopping.is_set():
-            p = self._sub.get(0.5)
+            p = self._sub.get(0.5)  # an undecodable message is counted there, never raised
             if p is None:
                 continue
             try:
@@ -139,10 +142,9 @@ class Hub:
             with self.changed:
                 entry = self.scenes.get(p.scene)
                 if entry is None:
-                    entry = self.scenes[p.scene] = {"first_at": now, "ticks": 0}
-                entry.update(view=view, at=now, ticks=entry["ticks"] + 1)
-                span = now - entry["first_at"]
-                entry["rate_hz"] = (entry["ticks"] - 1) / span if span > 0 else 0.0
+                    entry = self.scenes[p.scene] = {"arrivals": deque(maxlen=256)}
+                entry.update(view=view, at=now)
+                entry["arrivals"].append(now)
                 self.received += 1
                 self.version += 1
                 self.changed.notify_all()
@@ -151,7 +153,8 @@ class Hub:
         while not self.stopping.is_set():
             try:  # a daemon answering nonsense must not end this thread
                 alive = self.client.instances(timeout_s=1.0)
-                status = {s.get("instance"): s for s in self.client.status(timeout_s=1.0)}
+                replies = self.client.status(timeout_s=1.0)
+                status = {r["instance"]: r for r in replies if isinstance(r.get("instance"), str)}
                 instances = [_instance_row(name, status.get(name)) for name in alive]
             except Exception:
                 log.exception("polling the fleet")
@@ -168,6 +171,8 @@ class Hub:
     # ---- read by the browsers' threads, under ``changed`` --------------------------------
 
     def scene_list(self) -> list[dict]:
+        """age_s: since the scene's newest tick came (the page greys a stale one); rate_hz:
+        over the last RATE_WINDOW_S (a silent scene's falls to 0)."""
         now = time.monotonic()
         return [
             {
@@ -175,7 +180,7 @@ class Hub:
                 "tracks": len(e["view"]["tracks"]),
                 "tick": e["view"]["tick"],
                 "instance": e["view"]["instance"],
-                "rate_hz": round(e["rate_hz"], 2),
+                "rate_hz": round(_recent_rate(e["arrivals"], now), 2),
                 "age_s": round(now - e["at"], 1),
             }
             for name, e in sorted(self.scenes.items())
@@ -190,25 +195,51 @@ class Hub:
         return max(self.scenes, key=lambda s: (len(self.scenes[s]["view"]["tracks"]), s))
 
 
+def _recent_rate(arrivals: deque, now: float) -> float:
+    """Ticks a second over the last RATE_WINDOW_S (or since the first, if later)."""
+    recent = [t for t in arrivals if now - t <= RATE_WINDOW_S]
+    if not recent:
+        return 0.0
+    span = min(RATE_WINDOW_S, now - arrivals[0])
+    return len(recent) / span if span > 0 else 0.0
+
+
 def _instance_row(name: str, status: dict | None) -> dict:
+    """What the page shows of one instance. A status is another process's JSON: a field of
+    the wrong type shows as missing ("–"), and the row as "odd", never as no rows at all."""
     if status is None:
         return {"instance": name, "status": None}
-    lat = status.get("tick_latency_ms") or {}
-    return {
-        "instance": name,
-        "status": "ok",
-        "model": status.get("model"),
-        "uptime_s": round(status.get("uptime_s", 0.0), 1),
+    lat = status.get("tick_latency_ms")
+    lat = lat if isinstance(lat, dict) else {}
+    fields = {
         "scenes": status.get("scenes"),
         "tracks": status.get("tracks"),
         "ticks": status.get("ticks"),
+        "uptime_s": status.get("uptime_s"),
         "latency_p50_ms": lat.get("p50"),
         "latency_p99_ms": lat.get("p99"),
         "frames_received": status.get("frames_received"),
         "frames_rejected": status.get("frames_rejected"),
-        "rejected_by_reason": status.get("rejected_by_reason", {}),
-        "internal_errors": status.get("internal_errors", 0),
+        "internal_errors": status.get("internal_errors"),
     }
+    numbers = {k: _number_or_none(v) for k, v in fields.items()}
+    odd = any(numbers[k] is None and v is not None for k, v in fields.items())
+    reasons = status.get("rejected_by_reason")
+    model = status.get("model")
+    return {
+        "instance": name,
+        "status": "odd" if odd else "ok",
+        "model": model if isinstance(model, str) else None,
+        **numbers,
+        "uptime_s": None if numbers["uptime_s"] is None else round(numbers["uptime_s"], 1),
+        "rejected_by_reason": reasons if isinstance(reasons, dict) else {},
+    }
+
+
+def _number_or_none(value):
+    """A JSON number (not a bool) as it is, anything else None."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    return value if ok else None
 
 
 class _Handler(BaseHTTPRequestHandler):
@@ -277,14 +308,17 @@ class _Handler(BaseHTTPRequestHandler):
                         sent_fleet_at = hub.fleet["at"]
                     name = hub.chosen(wanted)
                     entry = hub.scenes.get(name) if name else None
-                    view = None
+                    view, gone = None, False
                     if entry is not None and (name, entry["view"]["tick"]) != sent_tick:
                         view = entry["view"]
                         sent_tick = (name, view["tick"])
+                    elif entry is None and sent_tick is not None:
+                        # the scene shown went silent (SCENE_STALE_S): the page clears it
+                        gone, sent_tick = True, None
                 chunks = []
                 if fleet is not None:
                     chunks.append(_event("fleet", fleet))
-                if view is not None:
+                if view is not None or gone:
                     chunks.append(_event("scene", view))
                 if chunks:
                     self.wfile.write(b"".join(chunks))

@@ -101,6 +101,8 @@ def read_recording(path: str | os.PathLike) -> Recording:
     raw = np.loadtxt(path, dtype=np.float64, ndmin=2)
     if raw.shape[1] != 4:
         raise DataError(f"{path}: expected 4 tab-separated columns, got {raw.shape[1]}")
+    if len(bad := np.flatnonzero(~np.isfinite(raw).all(axis=1))):
+        raise DataError(f"{path}: row {bad[0] + 1} is not four finite numbers: {raw[bad[0]]}")
     frame_col = np.rint(raw[:, 0]).astype(np.int64)
     ped_col = np.rint(raw[:, 1]).astype(np.int64)
     frames, frame_idx = np.unique(frame_col, return_inverse=True)

@@ -50,6 +50,16 @@ UNKNOWN_TRACK = "unknown_track"
 
 MAX_ID_BYTES = 64
 _INT64_MIN, _INT64_MAX = -(1 << 63), (1 << 63) - 1
+# A prediction's tick, as exact a float as an int (its steps' stamps are (tick + j + 1) * dt_s)
+MAX_ABS_TICK = 1 << 53
+# K and T of a prediction message: far above any model's (20 and 12 shipped), low enough that
+# a message of no tracks cannot declare shapes no array can have
+MAX_SAMPLES, MAX_PRED_LEN = 4096, 4096
+# Arrays and maps in one payload: a valid message has a handful (the map, ids, flat float
+# arrays). msgpack builds every object before any check, and 1 MiB of empty arrays is a
+# million of them (0.3 s and 70 MB to build): the count stops it at the limit.
+MAX_CONTAINERS = 1024
+WEIGHT_SUM_TOLERANCE = 1e-3
 _F32 = np.dtype("<f4")
 _SHOW_CHARS = 48
 
@@ -378,11 +388,15 @@ def decode_predictions(
         "cov",
     )
     scene, tick = _typed(m, "scene", str), _typed(m, "tick", int)
+    if abs(tick) > MAX_ABS_TICK:
+        raise MessageError(
+            "bad_value", f"tick: must be within ±2^53, got {_show(tick)}", field="tick"
+        )
     stamp_s, dt_s = _number(m, "stamp_s"), _number(m, "dt_s")
     model = _typed(m, "model", str)
     if dt_s <= 0:
         raise MessageError("bad_value", f"dt_s: must be > 0, got {_show(m['dt_s'])}", field="dt_s")
-    T, K = _count(m, "pred_len"), _count(m, "samples")
+    T, K = _count(m, "pred_len", MAX_PRED_LEN), _count(m, "samples", MAX_SAMPLES)
     ids = _ids(m, max_tracks)
     history = m["history_len"]
     if not isinstance(history, list):
@@ -404,6 +418,12 @@ def decode_predictions(
                 f"history_len[{i}]: expected an int, got {_show(h)}",
                 field="history_len",
             )
+        if not 1 <= h <= _INT64_MAX:
+            raise MessageError(
+                "bad_value",
+                f"history_len[{i}]: must be >= 1 (an int64), got {_show(h)}",
+                field="history_len",
+            )
     summary = _optional(m, "summary", bool) or False
     N = len(ids)
     positions = _floats(m, "position", (N, 2), "2 per id")
@@ -422,6 +442,13 @@ def decode_predictions(
         weights = _floats(m, "weights", (N, K), "K per id")
         if (weights < 0).any():
             raise MessageError("bad_value", "weights: must be >= 0", field="weights")
+        sums = weights.sum(axis=1)  # [N]; float32 on the wire: a row sums to 1 within 1e-6
+        if len(bad := np.flatnonzero(np.abs(sums - 1) > WEIGHT_SUM_TOLERANCE)):
+            raise MessageError(
+                "bad_value",
+                f"weights: row {bad[0]} sums to {sums[bad[0]]:.6g}, not 1",
+                field="weights",
+            )
     return Predictions(
         scene=scene,
         tick=tick,
@@ -453,9 +480,22 @@ def _unpack(payload, max_bytes: int, schema: str) -> dict:
     size = memoryview(payload).nbytes
     if size > max_bytes:
         raise MessageError("too_large", f"payload: {size} bytes exceeds max_bytes={max_bytes}")
+    containers = _ContainerCount()
     try:
         # Limits default to the payload size, so a forged length cannot make it allocate more.
-        m = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+        m = msgpack.unpackb(
+            payload,
+            raw=False,
+            strict_map_key=False,
+            list_hook=containers.array,
+            object_hook=containers.map,
+        )
+    except _TooManyContainers:
+        raise MessageError(
+            "wrong_type",
+            f"payload: more than {MAX_CONTAINERS} arrays and maps (a message has a few; "
+            f"track ids and numbers are no arrays)",
+        ) from None
     except Exception as exc:
         why = type(exc).__name__ + (f": {_truncate(str(exc))}" if str(exc) else "")
         head = f"; it starts {bytes(memoryview(payload)[:8]).hex(' ')}" if size else ""
@@ -483,6 +523,26 @@ def _unpack(payload, max_bytes: int, schema: str) -> dict:
             field="version",
         )
     return m
+
+
+class _TooManyContainers(Exception):
+    pass
+
+
+class _ContainerCount:
+    """msgpack's hooks, called as each array and map is built: past MAX_CONTAINERS of them
+    the unpacking stops."""
+
+    def __init__(self):
+        self.left = MAX_CONTAINERS
+
+    def _one(self, value):
+        self.left -= 1
+        if self.left < 0:
+            raise _TooManyContainers
+        return value
+
+    array = map = _one
 
 
 def _require(m: dict, *names: str) -> None:
@@ -516,10 +576,12 @@ def _number(m: dict, name: str) -> float:
     return value
 
 
-def _count(m: dict, name: str) -> int:
+def _count(m: dict, name: str, most: int) -> int:
     value = _typed(m, name, int)
-    if value < 1:
-        raise MessageError("bad_value", f"{name}: must be >= 1, got {value}", field=name)
+    if not 1 <= value <= most:
+        raise MessageError(
+            "bad_value", f"{name}: must be within 1..{most}, got {_show(value)}", field=name
+        )
     return value
 
 

@@ -201,3 +201,72 @@ def _settled(client: Client, timeout_s: float = 30.0) -> dict:
         last = (done, status["published"]) if idle else None
         assert time.monotonic() < deadline, status
         time.sleep(0.15)
+
+
+def test_a_rogue_publisher_or_queryable_is_a_note_not_an_exception(daemon, monkeypatch):
+    """Whatever other peers put or reply: latest() and status() give notes and skip what
+    they cannot read; a reading thread (a callback's) outlives a message the decoder chokes
+    on and delivers the next one."""
+    import msgpack
+
+    import starnetd.client as client_module
+    from starnetd.wire.messages import MessageError, encode_predictions
+
+    _, endpoint = daemon
+    fields = dict(
+        scene="rogue",
+        dt_s=0.4,
+        model_id="m",
+        ids=[1],
+        history_len=np.array([2]),
+        positions=np.zeros((1, 2)),
+        samples=np.zeros((2, 3, 1, 2), np.float32),
+    )
+    good = [encode_predictions(tick=k, stamp_s=0.4 * k, **fields) for k in (1, 2)]
+    overflow = msgpack.unpackb(good[0], raw=False)
+    overflow["history_len"] = [(1 << 64) - 1]  # OverflowError from numpy, before its check
+    overflow = msgpack.packb(overflow, use_bin_type=True)
+    errors = [b"\xff\xfe", b'{"message": "busy"}', b"[" * 100_000 + b"]" * 100_000]
+    with Client(connect=[endpoint]) as rogue, Client(connect=[endpoint]) as client:
+
+        def answer(query):
+            for err in errors:
+                query.reply_err(err)
+            query.reply(query.key_expr, overflow)
+
+        rogue.session.declare_queryable("starnet/pred/rogue", answer)
+        rogue.session.declare_queryable(
+            "starnet/status/rogue", lambda q: q.reply(q.key_expr, errors[2])
+        )
+        reply = client.latest("rogue")
+        assert reply.predictions == [] and len(reply.notes) == 4, reply.notes
+        assert "undecodable reply" in reply.notes[3] and "history_len[0]" in reply.notes[3]
+        assert reply.notes[0] == repr(b"\xff\xfe") and reply.notes[1] == '{"message": "busy"}'
+        assert all(s["instance"] != "rogue" for s in client.status())
+        # a decoder's bug (none is known: the decoder is stubbed to have one) is counted
+        real = client_module.decode_predictions
+
+        def buggy(payload):
+            if payload == good[0]:
+                raise OverflowError("a bug")
+            return real(payload)
+
+        monkeypatch.setattr(client_module, "decode_predictions", buggy)
+        seen = []
+        sub = client.subscribe("rogue", callback=seen.append)
+        pub = rogue.session.declare_publisher("starnet/pred/rogue")
+        deadline = time.monotonic() + 30
+        while not seen:
+            assert time.monotonic() < deadline, (sub.undecodable, sub.last_error)
+            for payload in (good[0], good[1]):
+                pub.put(payload)
+                time.sleep(0.05)  # apart: latest-wins would otherwise drop the first
+        assert [p.tick for p in seen][:1] == [2] and sub.undecodable >= 1
+        assert isinstance(sub.last_error, OverflowError)
+        # the robot's own mistakes are errors at once, not frames the daemon drops
+        tracker = client.publisher("rogue-det")
+        with pytest.raises(MessageError, match="xy\\[3\\]") as info:
+            tracker.put(1.0, [1, 2], np.array([[0.0, 1.0], [2.0, np.nan]]))
+        assert info.value.reason == "non_finite" and tracker.sent == 0
+        with pytest.raises(ValueError, match="ends a query parameter"):
+            client.latest("rogue", track="cart;tier=full")

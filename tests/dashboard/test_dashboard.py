@@ -13,6 +13,7 @@ import shutil
 import threading
 import time
 import urllib.request
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,7 @@ from selenium.webdriver.support.ui import WebDriverWait
 from starnetd.client import Client
 from starnetd.config import DaemonConfig, ZenohConfig
 from starnetd.dashboard import Dashboard, DashboardConfig
-from starnetd.dashboard.server import scene_view
+from starnetd.dashboard.server import Hub, _recent_rate, scene_view
 from starnetd.model.checkpoint import load_model
 from starnetd.serve.daemon import Daemon
 from starnetd.serve.transport import DaemonTransport
@@ -211,3 +212,100 @@ def test_json_routes_and_unknown_paths(fleet):
     with pytest.raises(urllib.error.HTTPError) as info:
         urllib.request.urlopen(fleet.url + "nothing-here", timeout=10)
     assert info.value.code == 404
+
+
+class _NoPredictions:
+    dropped = 0
+
+    def get(self, timeout_s):
+        time.sleep(timeout_s)
+
+    def close(self):
+        pass
+
+
+class _FleetOf:
+    """A client whose fleet is what a test says: live names and their status replies."""
+
+    def __init__(self, alive, replies):
+        self.alive, self.replies = alive, replies
+
+    def subscribe(self, *args, **kwargs):
+        return _NoPredictions()
+
+    def instances(self, timeout_s):
+        return self.alive
+
+    def status(self, timeout_s):
+        return self.replies
+
+
+def test_one_odd_status_reply_is_its_own_row_not_an_empty_fleet():
+    """Before, one reply with a field of the wrong type (or an unhashable instance) emptied
+    the whole instance list, the healthy daemons' rows too."""
+    good = {"instance": "good", "scenes": 2, "tracks": 9, "tick_latency_ms": {"p50": 3.0}}
+    odd = {"instance": "odd", "uptime_s": None, "tick_latency_ms": [1], "ticks": "many"}
+    rogue = {"instance": ["not", "a", "name"]}
+    hub = Hub(_FleetOf(["good", "odd"], [good, odd, rogue]), DashboardConfig(fleet_every_s=0.05))
+    hub.start()
+    try:
+        deadline = time.monotonic() + 30
+        while not hub.fleet["instances"]:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        rows = {r["instance"]: r for r in hub.fleet["instances"]}
+    finally:
+        hub.stop()
+    assert rows["good"]["status"] == "ok" and rows["good"]["latency_p50_ms"] == 3.0
+    assert rows["good"]["tracks"] == 9
+    assert rows["odd"]["status"] == "odd" and rows["odd"]["ticks"] is None
+    assert rows["odd"]["latency_p50_ms"] is None and rows["odd"]["uptime_s"] is None
+
+
+def test_a_scene_that_goes_silent_is_cleared_from_the_stream_and_its_rate_falls(fleet):
+    hub = fleet.hub
+    view = {"scene": "ghost", "tick": 7, "instance": None, "tracks": []}
+    with hub.changed:
+        hub.scenes["ghost"] = {"view": view, "at": time.monotonic(), "arrivals": deque([0.0])}
+        hub.version += 1
+        hub.changed.notify_all()
+    scene_events = []
+    with urllib.request.urlopen(fleet.url + "events?scene=ghost", timeout=30) as stream:
+        for line in stream:
+            if line != b"event: scene\n":
+                continue
+            scene_events.append(next(stream))
+            if len(scene_events) == 1:
+                with hub.changed:  # what SCENE_STALE_S does to a silent scene
+                    del hub.scenes["ghost"]
+                    hub.version += 1
+                    hub.changed.notify_all()
+            else:
+                break
+    assert b'"scene":"ghost"' in scene_events[0] and b'"tick":7' in scene_events[0]
+    assert scene_events[1] == b"data: null\n"
+    assert _recent_rate(deque([100.0, 100.4, 100.8]), 101.0) == pytest.approx(3 / 1.0)
+    assert _recent_rate(deque([100.0, 100.4, 100.8]), 200.0) == 0.0  # silent: no rate
+
+
+@pytest.mark.slow
+def test_the_page_grid_stays_bounded_for_a_track_far_away_in_chromium(fleet, browser):
+    """The page once drew a line per metre of the view: 200,000 a frame for a track 100 km
+    off, and a loop that never ended past 2^53 m. The page's own fit() and draw() here."""
+    browser.get(fleet.url + "?scene=plaza/quiet")
+    WebDriverWait(browser, 60, poll_frequency=0.2).until(
+        lambda d: d.find_element(By.ID, "scene-name").text == "plaza/quiet"
+    )
+    for far, step in ((50, "1 m"), (1e5, "1000 m"), (1e17, "1000000000000000 m")):
+        shown = browser.execute_script(
+            """
+            const far = arguments[0];
+            const v = {scene: "far", tick: 1, samples: 1, tracks: [
+              {id: 1, xy: [0, 0], mean: [[1, 0]], ellipses: [], samples: []},
+              {id: 2, xy: [far, far], mean: [[far, far]], ellipses: [], samples: []}]};
+            view = v; bounds = fit(v); draw();
+            return document.getElementById("grid-step").textContent;
+            """,
+            far,
+        )
+        assert shown == step

@@ -285,6 +285,55 @@ def test_prediction_rejects(override, reason, field):
     assert info.value.reason == reason and field in str(info.value)
 
 
+NO_TRACKS = {"ids": [], "history_len": [], "position": b"", "mean": b"", "cov": b""}
+
+
+@pytest.mark.parametrize(
+    "override, field",
+    [
+        # no tracks: every array is empty whatever K and T say; the shapes must still exist
+        ({**NO_TRACKS, "pred_len": 1 << 40}, "pred_len"),
+        ({**NO_TRACKS, "samples": messages.MAX_SAMPLES + 1}, "samples"),
+        ({"tick": (1 << 64) - 1}, "tick"),  # msgpack's uint64: past int64 and float's ints
+        ({"tick": -(1 << 53) - 1}, "tick"),
+        ({"history_len": [(1 << 64) - 1, 2, 2]}, "history_len[0]"),
+        ({"history_len": [2, 0, 2]}, "history_len[1]"),  # the schema's minimum: 1
+        ({"weights": [0.25] * 4 + [0.5] * 4 + [0.25] * 4}, "row 1 sums to 2"),
+        ({"weights": [0.0] * 12}, "row 0 sums to 0"),
+    ],
+)
+def test_a_prediction_with_sizes_or_counts_no_array_can_have_is_a_bad_value(override, field):
+    """Each of these got past the decoder once and raised OverflowError or ValueError from
+    numpy (reshape, np.array) or from step_stamps() later, killing the thread of the
+    dashboard or a client that read it."""
+    m = msgpack.unpackb(encode_predictions(**_prediction_inputs(), tier="summary"), raw=False)
+    with pytest.raises(MessageError) as info:
+        decode_predictions(msgpack.packb({**m, **override}, use_bin_type=True))
+    assert info.value.reason == "bad_value" and field in str(info.value)
+    most = {"tick": 1 << 53, "pred_len": messages.MAX_PRED_LEN, "samples": messages.MAX_SAMPLES}
+    ok = {**m, **NO_TRACKS, **most}
+    decoded = decode_predictions(msgpack.packb(ok, use_bin_type=True))
+    assert decoded.step_stamps().shape == (messages.MAX_PRED_LEN,)
+
+
+@pytest.mark.parametrize("decode", [decode_detections, decode_predictions])
+def test_a_payload_of_a_million_empty_arrays_is_refused_before_they_are_built(decode):
+    """msgpack builds every object before a check sees one: 1 MiB of empty arrays (or maps)
+    took 0.3 s and 70 MB to build for the daemon's worker to refuse it; at 100 frames a second
+    one scene asked for 30 s of CPU a second."""
+    for empty in ([], {}):
+        m = msgpack.unpackb(_det(), raw=False) if decode is decode_detections else {}
+        payload = msgpack.packb({**m, "ids": [empty] * 1_000_000}, use_bin_type=True)
+        assert len(payload) < 1 << 20
+        with pytest.raises(MessageError) as info:
+            decode(payload)
+        assert info.value.reason == "wrong_type", info.value
+        assert f"more than {messages.MAX_CONTAINERS} arrays and maps" in str(info.value)
+    # a message with a few nested fields it does not know is a message
+    extra = {"future": [[1, 2], {"a": [3]}], "more": [[]] * 10}
+    assert decode_detections(_pack(**msgpack.unpackb(_det(), raw=False), **extra)).ids == [1, "b"]
+
+
 def test_encoders_refuse_bad_arguments():
     with pytest.raises(MessageError, match="xy") as info:
         encode_detections(1.0, [1, 2], np.zeros((3, 2)))
