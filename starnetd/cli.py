@@ -490,6 +490,14 @@ def report(results, out, data_root, rerun, threads, columns, datasets) -> None:
     "the failover gap over 10 kills (with --write: README.md's fleet table alone).",
 )
 @click.option(
+    "--neighbours",
+    "neighbours_only",
+    is_flag=True,
+    help="Only a small scene's end to end beside a heavy one on the same worker: alone, beside "
+    "1,000 tracks in real time, beside 1,000 tracks at 8 x real time (with --write: "
+    "README.md's neighbours table alone).",
+)
+@click.option(
     "--checkpoint",
     "checkpoints",
     multiple=True,
@@ -520,6 +528,7 @@ def bench(
     tiers_only,
     dashboard_only,
     fleet_only,
+    neighbours_only,
     checkpoints,
     settings,
     tracks,
@@ -581,6 +590,16 @@ def bench(
 
         flag = "--fleet --quick" if quick else "--fleet"
         return one_part("fleet", flag, fleet_figures(threads, quick), format_fleet)
+    if neighbours_only:
+        from starnetd.tools.bench_neighbours import (
+            default_cases,
+            format_neighbours,
+            neighbour_figures,
+        )
+
+        flag = "--neighbours --quick" if quick else "--neighbours"
+        figures = neighbour_figures(threads, 30 if quick else 100, default_cases(quick))
+        return one_part("neighbours", flag, figures, format_neighbours)
     if dashboard_only:
         from starnetd.tools.bench_dashboard import dashboard_figures, format_dashboard
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from starnetd.config import ZenohConfig
 from starnetd.session import TransportError, open_session
-from starnetd.tools.bench_zenoh import _model_path, _run_case, daemon_status, wait_alive
+from starnetd.tools.bench_zenoh import _model_path, daemon_status, run_case, wait_alive
 from starnetd.tools.loopback import loopback_endpoint, wait_port
 from starnetd.tools.sim import WalkerScene
 from starnetd.wire.messages import decode_predictions, encode_detections
@@ -38,7 +38,7 @@ FLEET = "bench"
 
 
 class _Bus:
-    """A router subprocess and a client session of it (what _run_case needs: ``session``)."""
+    """A router subprocess and a client session of it (what run_case needs: ``session``)."""
 
     def __init__(self):
         self.endpoint = loopback_endpoint()
@@ -116,7 +116,7 @@ def _capacity(bus: _Bus, names: list[str], quick: bool, per_scene: int = 100) ->
     best = 0
     for total in (500, 750, 1000, 1250, 1500, 2000, 2500, 3000, 4000):
         before = sum(bus.status(n)["skipped_decodes"] for n in names)
-        r = _run_case(bus, f"cap{total}", total // per_scene, per_scene, ticks, drain_s=drain_s)
+        r = run_case(bus, f"cap{total}", total // per_scene, per_scene, ticks, drain_s=drain_s)
         skipped = sum(bus.status(n)["skipped_decodes"] for n in names) - before
         if skipped or r["received"] < r["expected"] or r["p99"] > 400.0:
             break

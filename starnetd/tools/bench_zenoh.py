@@ -115,7 +115,7 @@ class DaemonProcess:
             self.proc.kill()
 
 
-def _run_case(
+def run_case(
     d: DaemonProcess,
     tag: str,
     scenes: int,
@@ -168,6 +168,7 @@ def _run_case(
     return {
         "p50": float(np.percentile(arr, 50)),
         "p99": float(np.percentile(arr, 99)),
+        "max": float(arr.max()),
         "received": len(received),
         "expected": expected,
     }
@@ -189,7 +190,7 @@ def e2e_latency(threads: int, workers: int = 1, quick: bool = False) -> dict:
     for name, tag, scenes, per_scene, ticks in cases:
         d = DaemonProcess(threads, workers)
         try:
-            r = _run_case(d, tag, scenes, per_scene, 30 if quick else ticks, drain_s=drain_s)
+            r = run_case(d, tag, scenes, per_scene, 30 if quick else ticks, drain_s=drain_s)
             r["stages_ms"] = d.status()["stages_ms"]
             out[name] = r
         finally:
@@ -209,7 +210,7 @@ def settings_e2e(
             d = DaemonProcess(threads, 1, (setting,) if setting else ())
             try:
                 before = d.status()
-                r = _run_case(d, f"ab{tracks}", 1, tracks, ticks)
+                r = run_case(d, f"ab{tracks}", 1, tracks, ticks)
                 status = d.status()
             finally:
                 d.close()
@@ -253,7 +254,7 @@ def capacity_tracks(d: DaemonProcess, quick: bool = False, per_scene: int = 100)
     # from one scene up: 0 then says that not even one scene of per_scene tracks kept up
     for total in (100, 200, 300, 500, 750, 1000, 1250, 1500, 2000, 2500, 3000, 4000):
         before = d.status()["skipped_decodes"]
-        r = _run_case(d, f"cap{total}", total // per_scene, per_scene, ticks, drain_s=drain_s)
+        r = run_case(d, f"cap{total}", total // per_scene, per_scene, ticks, drain_s=drain_s)
         skipped = d.status()["skipped_decodes"] - before
         if skipped or r["received"] < r["expected"] or r["p99"] > 400.0:
             break
