@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import os
 import sys
 from pathlib import Path
@@ -41,12 +42,32 @@ def _setup_logging(level: str) -> None:
 EXIT_TRANSPORT = 4  # serve.daemon's: Zenoh could not be configured or opened
 
 
+class _Seconds(click.FloatRange):
+    """A wait in seconds: > 0, at most a day; nan (which every comparison of FloatRange's
+    fails, so it passes them) refused too."""
+
+    def convert(self, value, param, ctx):
+        seconds = super().convert(value, param, ctx)
+        if math.isnan(seconds):
+            self.fail(f"{value!r} is not a number of seconds", param, ctx)
+        return seconds
+
+
+_SECONDS = _Seconds(min=0, min_open=True, max=86_400.0)
+
+
 def _transport_error() -> type[Exception]:
     """session.TransportError, imported only when an exception is being matched: the CLI
     starts without zenoh."""
     from starnetd.session import TransportError
 
     return TransportError
+
+
+def _data_error() -> type[Exception]:
+    from starnetd.research.data import DataError
+
+    return DataError
 
 
 class _Commands(click.Group):
@@ -58,6 +79,9 @@ class _Commands(click.Group):
         except _transport_error() as exc:  # evaluated only once an exception propagates
             log.error("%s", exc)
             sys.exit(EXIT_TRANSPORT)
+        except _data_error() as exc:  # a recording or data root that cannot be read
+            log.error("%s", exc)
+            sys.exit(2)
 
 
 @click.group(cls=_Commands)
@@ -948,8 +972,9 @@ def config_check(file) -> None:
     "--rate",
     "rate_hz",
     default=None,
-    type=click.FloatRange(min=0.1),
-    help="Publish at this rate (Hz), upsampling the 2.5 Hz file by interpolation.",
+    type=click.FloatRange(min=0.1, max=1000.0),
+    help="Publish at this rate (Hz), upsampling the 2.5 Hz file by interpolation (to a "
+    "whole number of frames a 0.4 s step: 1 and 3 Hz both give 2.5).",
 )
 @zenoh_options
 def replay(file, scene, speed, rate_hz, mode, connect, listen, zenoh_config) -> None:
@@ -968,8 +993,8 @@ def replay(file, scene, speed, rate_hz, mode, connect, listen, zenoh_config) -> 
             raise click.BadParameter(
                 f"{speed!r} is neither a number nor 'max'", param_hint="--speed"
             ) from None
-        if factor <= 0:
-            raise click.BadParameter("must be > 0", param_hint="--speed")
+        if not factor > 0 or not math.isfinite(factor):  # nan fails the first
+            raise click.BadParameter("must be a finite number > 0", param_hint="--speed")
     run_replay(
         _zenoh_config(None, mode, connect, listen, zenoh_config),
         KeysConfig(),
@@ -993,7 +1018,10 @@ _TIER_OPTION = click.option(
 @click.argument("scene", default="**")
 @_TIER_OPTION
 @click.option(
-    "--duration", default=None, type=float, help="Stop after this many seconds (default: never)."
+    "--duration",
+    default=None,
+    type=_SECONDS,
+    help="Stop after this many seconds (default: never).",
 )
 @zenoh_options
 def watch(scene, tier, duration, mode, connect, listen, zenoh_config) -> None:
@@ -1017,7 +1045,7 @@ def watch(scene, tier, duration, mode, connect, listen, zenoh_config) -> None:
 @click.option("--track", default=None, help="Only this track id.")
 @_TIER_OPTION
 @click.option(
-    "--timeout", default=2.0, show_default=True, type=float, help="Seconds to wait for replies."
+    "--timeout", default=2.0, show_default=True, type=_SECONDS, help="Seconds to wait for replies."
 )
 @zenoh_options
 def query(scene, track, tier, timeout, mode, connect, listen, zenoh_config) -> None:
@@ -1028,6 +1056,8 @@ def query(scene, track, tier, timeout, mode, connect, listen, zenoh_config) -> N
     from starnetd.config import KeysConfig
     from starnetd.tools.commands import query as run_query
 
+    if track is not None and ";" in track:
+        raise click.BadParameter(f"{track!r}: a ';' ends a query parameter", param_hint="--track")
     found = run_query(
         _zenoh_config(None, mode, connect, listen, zenoh_config),
         KeysConfig(),
@@ -1048,7 +1078,7 @@ def query(scene, track, tier, timeout, mode, connect, listen, zenoh_config) -> N
 
 @main.command()
 @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
-@click.option("--timeout", default=2.0, show_default=True, type=float)
+@click.option("--timeout", default=2.0, show_default=True, type=_SECONDS)
 @zenoh_options
 def status(as_json, timeout, mode, connect, listen, zenoh_config) -> None:
     """Status of every live starnetd instance; exits 1 when none answers."""
@@ -1064,32 +1094,41 @@ def status(as_json, timeout, mode, connect, listen, zenoh_config) -> None:
         click.echo(json.dumps(found))
     else:
         for s in found:
-            lat = {k: "–" if v is None else f"{v:.1f}" for k, v in s["tick_latency_ms"].items()}
-            click.echo(
-                f"{s['instance']}: model {s['model']}, up {s['uptime_s']:.0f} s, "
-                f"scenes {s['scenes']}, tracks {s['tracks']}, ticks {s['ticks']}, "
-                f"frames {s['frames_received']} ({s['frames_rejected']} rejected), "
-                f"skipped decodes {s['skipped_decodes']}, latency p50 {lat['p50']} ms "
-                f"p99 {lat['p99']} ms, internal errors {s.get('internal_errors', 0)}"
-            )
-            for w in s.get("worker_status", []):
-                click.echo(
-                    f"  worker {w['index']}: {'alive' if w['alive'] else 'DEAD'}, last progress "
-                    f"{w['last_progress_age_s']:.1f} s ago, scenes {w['scenes']}, inbox "
-                    f"{w['inbox_depth']}"
-                )
-            if s.get("fleet"):
-                f = s["fleet"]
-                served = f["served_scenes"]
-                click.echo(
-                    f"  fleet {f['name']} (epoch {f['epoch']}, {len(f['members'])} members, "
-                    f"weight {f['weight']:g}): serves {len(served)} scenes, "
-                    f"{sum(served.values())} tracks; standby {f['standby_scenes']} scenes; "
-                    f"taken over {f['scenes_taken_over']}, handed over {f['scenes_handed_over']}"
-                )
-                for scene, tracks in served.items():
-                    click.echo(f"    {scene}: {tracks} tracks")
+            try:
+                _echo_status(s)
+            except (KeyError, TypeError, ValueError, AttributeError) as exc:
+                # another version's status (or a peer's JSON): say so, show the others
+                click.echo(f"{s.get('instance')!r}: a status this version cannot show ({exc!r})")
     sys.exit(0 if found else 1)
+
+
+def _echo_status(s: dict) -> None:
+    """One instance's status as lines (a status of another version may lack a field)."""
+    lat = {k: "–" if v is None else f"{v:.1f}" for k, v in s["tick_latency_ms"].items()}
+    click.echo(
+        f"{s['instance']}: model {s['model']}, up {s['uptime_s']:.0f} s, "
+        f"scenes {s['scenes']}, tracks {s['tracks']}, ticks {s['ticks']}, "
+        f"frames {s['frames_received']} ({s['frames_rejected']} rejected), "
+        f"skipped decodes {s['skipped_decodes']}, latency p50 {lat['p50']} ms "
+        f"p99 {lat['p99']} ms, internal errors {s.get('internal_errors', 0)}"
+    )
+    for w in s.get("worker_status", []):
+        click.echo(
+            f"  worker {w['index']}: {'alive' if w['alive'] else 'DEAD'}, last progress "
+            f"{w['last_progress_age_s']:.1f} s ago, scenes {w['scenes']}, inbox "
+            f"{w['inbox_depth']}"
+        )
+    if s.get("fleet"):
+        f = s["fleet"]
+        served = f["served_scenes"]
+        click.echo(
+            f"  fleet {f['name']} (epoch {f['epoch']}, {len(f['members'])} members, "
+            f"weight {f['weight']:g}): serves {len(served)} scenes, "
+            f"{sum(served.values())} tracks; standby {f['standby_scenes']} scenes; "
+            f"taken over {f['scenes_taken_over']}, handed over {f['scenes_handed_over']}"
+        )
+        for scene, tracks in served.items():
+            click.echo(f"    {scene}: {tracks} tracks")
 
 
 @main.command()

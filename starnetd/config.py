@@ -8,6 +8,7 @@ expected, whether it came from a TOML file, a flag or code (``dataclasses.replac
 
 from __future__ import annotations
 
+import json
 import math
 import types
 import typing
@@ -439,6 +440,8 @@ def scene_error(scene: str) -> str | None:
     if not scene:
         return "is empty"
     for chunk in scene.split("/"):
+        if not chunk:
+            return "has an empty chunk (a '/' at an end, or '//'): no key has one"
         if _is_wildcard(chunk):
             return f"chunk {chunk!r} is a wildcard: a scene is one concrete key"
     return None
@@ -496,7 +499,7 @@ class Ros2Config:
     scene_topics: tuple[str, ...] = ()  # "<scene>=<ros name>" overrides, e.g. "site-a/cam3=lab"
     # markers expire this long after RViz receives them: longer than a tick, so they do not
     # flicker, short enough that a track the daemon dropped disappears by itself
-    marker_lifetime_s: float = _range(1.0, above=0)
+    marker_lifetime_s: float = _range(1.0, min=0.001, max=3600.0)  # 0 in RViz: forever
     samples_drawn: int = _range(5, min=0, max=100)  # sample paths drawn per track (<= K)
     qos_depth: int = _range(10, min=1, max=10_000)  # KEEP_LAST depth advertised in the tokens
     # Jazzy <= 0.2.3 and Humble <= 0.1.1 of rmw_zenoh used a string-keyed attachment; later
@@ -523,6 +526,11 @@ class Ros2Config:
                 why = "must hold {scene} once (each scene gets its own topic)"
             if why is not None:
                 raise ConfigError(f"{name} = {value!r}: {why}")
+        for scene in self.people_scenes:
+            if (why := scene_error(scene)) is not None:
+                raise ConfigError(f"people_scenes: {scene!r} {why}")
+        if len(set(self.people_scenes)) < len(self.people_scenes):
+            raise ConfigError(f"people_scenes: a scene is named twice in {self.people_scenes}")
         for entry in self.scene_topics:
             scene, sep, ros_name = entry.partition("=")
             why = _ros_name_error(ros_name, absolute_ok=False, relative_ok=True) if sep else None
@@ -587,7 +595,7 @@ class DaemonConfig:
     # live tracker wants the default: stay current, skip stale decodes, never stall the bus.
     lossless: bool = False
     log_every_s: float = _range(10.0, above=0)  # rate limit of per-reason log lines
-    shutdown_timeout_s: float = _range(2.0, above=0)
+    shutdown_timeout_s: float = _range(2.0, above=0, max=3600.0)
     # a worker with work that makes no progress this long: the daemon withdraws its token and
     # exits with EXIT_WORKER, for systemd or compose to restart it
     stall_timeout_s: float = _range(30.0, min=0.5)
@@ -596,12 +604,12 @@ class DaemonConfig:
     max_query_bytes: int = _range(16 << 20, min=1 << 10)
     # Intra-op threads of each worker. 1 by default: at tens of tracks a step is too small to
     # split, and spinning OpenMP threads on a busy host cost far more than they give.
-    torch_threads: int = _range(1, min=1)
+    torch_threads: int = _range(1, min=1, max=1024)
     # Inference workers, each owning the scenes hashed to it (daemon.worker_of): a slow scene
     # delays only the scenes of its own worker. workers x torch_threads should not exceed the
     # cores. Which split of the cores sustains more tracks is measured by `starnetd bench`
     # (capacity_by_split); on our 2-core machine the two splits tied.
-    workers: int = _range(1, min=1)
+    workers: int = _range(1, min=1, max=1024)
     # With torch_threads > 1: a worker that has ticked nothing for cold_after_s finds its other
     # threads' cores asleep, and waking them is slow on a VM (measured here, 2 vCPUs: the first
     # two parallel ops after 0.4 s idle took 7 and 4 ms, against 0.02 each back to back). Such
@@ -704,7 +712,7 @@ def load_daemon_config(path: str | None = None) -> DaemonConfig:
             values = tomllib.load(f)
     except OSError as exc:
         raise ConfigError(f"config file {path!r}: {exc.strerror}") from exc
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:  # TOML is UTF-8
         raise ConfigError(f"config file {path!r}: {exc}") from exc
     return _build(DaemonConfig, values, str(path))
 
@@ -718,7 +726,8 @@ def to_toml(cfg: DaemonConfig) -> str:
         if isinstance(v, (int, float)):
             return repr(v)
         if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+            # JSON's string escapes are TOML's (\n, \t, \uXXXX); it leaves DEL raw, TOML does not
+            return json.dumps(v, ensure_ascii=False).replace("\x7f", "\\u007f")
         return "[" + ", ".join(value(x) for x in v) + "]"
 
     top, tables = [], []

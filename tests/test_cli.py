@@ -79,6 +79,14 @@ def test_eval_json_contract_for_a_model(data_root):
         (["eval", "--baseline", "cvm", "--dataset", "zara1", "--streaming"], "--streaming"),
         (["replay", "nofile.txt", "--scene", "x"], "nofile.txt"),
         (["replay", "README.md", "--scene", "site/*"], "wildcard"),
+        (["replay", "README.md", "--scene", "site//a"], "empty chunk"),
+        (["replay", "README.md", "--scene", "x", "--speed", "nan"], "--speed"),
+        (["replay", "README.md", "--scene", "x", "--rate", "inf"], "--rate"),
+        (["status", "--timeout", "nan"], "not a number of seconds"),
+        (["status", "--timeout", "-1"], "--timeout"),
+        (["query", "x", "--timeout", "inf"], "--timeout"),
+        (["query", "x", "--track", "a;tier=full"], "ends a query parameter"),
+        (["watch", "--duration", "0"], "--duration"),
     ],
 )
 def test_errors_name_the_offending_flag_or_value(args, needle):
@@ -133,3 +141,11 @@ def test_a_missing_zenoh_config_file_is_named(tmp_path):
     missing = tmp_path / "zenoh-client.json5"
     with pytest.raises(TransportError, match=r"zenoh-client\.json5.*no such file"):
         zenoh_config(ZenohConfig(config_file=str(missing)))
+
+
+def test_a_recording_that_cannot_be_read_is_one_line_and_exit_2(tmp_path, caplog):
+    bad = tmp_path / "bad.txt"
+    bad.write_text("0\t1\t1.0\t2.0\n10\t1\tinf\t2.0\n")
+    r = CliRunner().invoke(main, ["replay", str(bad), "--scene", "x", "-e", "tcp/127.0.0.1:1"])
+    assert r.exit_code == 2 and "row 2 is not four finite numbers" in caplog.text, r.output
+    assert isinstance(r.exception, SystemExit)  # not the DataError's traceback

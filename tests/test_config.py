@@ -68,6 +68,16 @@ def test_every_key_rejects_a_value_of_the_wrong_type(tmp_path, section, f):
         ("zenoh", "mode", '"peers"', "one of 'peer', 'client', 'router'"),
         ("keys", "predictions", '"starnet/pred/"', "trailing"),
         (None, "allowed_scenes", '["a/**", ""]', "not a key expression"),
+        # values that passed and failed later: a join's OverflowError on SIGTERM, threads
+        # that do not exist, markers that never expire (0 s in RViz) or do not encode
+        (None, "shutdown_timeout_s", "1e10", "<= 3600"),
+        (None, "torch_threads", "1099511627776", "<= 1024"),
+        (None, "workers", "100000", "<= 1024"),
+        ("ros2", "marker_lifetime_s", "1e-10", ">= 0.001"),
+        ("ros2", "marker_lifetime_s", "3e9", "<= 3600"),
+        ("ros2", "people_scenes", '["a//b"]', "empty chunk"),
+        ("ros2", "people_scenes", '["*"]', "wildcard"),
+        ("ros2", "people_scenes", '["x", "x"]', "named twice"),
     ],
 )
 def test_out_of_range_values_are_refused_with_what_was_expected(
@@ -125,3 +135,17 @@ def test_config_check_refuses_what_zenoh_would_refuse_later(tmp_path, text, need
     path.write_text(text)
     r = CliRunner().invoke(main, ["config", "check", str(path)])
     assert r.exit_code == 2 and needle in r.output, r.output
+
+
+def test_a_config_file_that_is_not_utf8_is_a_config_error(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_bytes(b'instance = "caf\xe9"\n')  # latin-1
+    with pytest.raises(ConfigError, match="utf-8"):
+        load_daemon_config(str(path))
+
+
+@pytest.mark.parametrize("text", ["a\nb", "tab\there", "x\x01y", "del\x7f", 'q"\\w', "é"])
+def test_the_effective_config_writes_any_string_as_toml_that_reads_back(text):
+    """A newline or a control character came out raw: `config check` printed a config that
+    would not load."""
+    assert tomllib.loads(to_toml(DaemonConfig(model_path=text)))["model_path"] == text

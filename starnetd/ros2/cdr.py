@@ -40,7 +40,13 @@ import xxhash
 from rosbags.typesys.store import Nodetype
 
 from starnetd.ros2.naming import typestore
-from starnetd.wire.messages import MAX_ID_BYTES, Detections, MessageError
+from starnetd.wire.messages import (
+    MAX_ID_BYTES,
+    MAX_NAME_BYTES,
+    Detections,
+    MessageError,
+    name_fits,
+)
 
 MARKERS_TYPE = "visualization_msgs/msg/MarkerArray"
 PLANNER_TYPE = "trajectory_msgs/msg/MultiDOFJointTrajectory"
@@ -275,6 +281,12 @@ def decode_people(
             field="transforms",
         )
     first = transforms[0].header
+    if not name_fits(first.frame_id):
+        raise MessageError(
+            "bad_value",
+            f"header.frame_id: at most {MAX_NAME_BYTES} UTF-8 bytes, got {first.frame_id[:40]!r}",
+            field="frame",
+        )
     ids, xy = [], np.empty((len(transforms), 2), dtype=np.float64)
     for i, t in enumerate(transforms):
         h = t.header

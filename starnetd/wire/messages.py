@@ -49,6 +49,10 @@ REJECT_REASONS = (
 UNKNOWN_TRACK = "unknown_track"
 
 MAX_ID_BYTES = 64
+# a frame's coordinate frame and source names: the ROS 2 side copies the frame into the header
+# of every marker of a tick (3 + samples drawn per track), so a 100 kB name made 8 MB of
+# markers a tick from 10 tracks
+MAX_NAME_BYTES = 256
 _INT64_MIN, _INT64_MAX = -(1 << 63), (1 << 63) - 1
 # A prediction's tick, as exact a float as an int (its steps' stamps are (tick + j + 1) * dt_s)
 MAX_ABS_TICK = 1 << 53
@@ -139,9 +143,9 @@ def decode_detections(
         stamp_s=stamp_s,
         ids=ids,
         xy=xy,
-        frame=_optional(m, "frame", str),
+        frame=_name(m, "frame"),
         seq=_optional(m, "seq", int),
-        source=_optional(m, "source", str),
+        source=_name(m, "source"),
     )
 
 
@@ -562,6 +566,22 @@ def _typed(m: dict, name: str, kind: type):
 
 def _optional(m: dict, name: str, kind: type):
     return None if m.get(name) is None else _typed(m, name, kind)
+
+
+def _name(m: dict, name: str) -> str | None:
+    """An optional informational string of at most MAX_NAME_BYTES (UTF-8)."""
+    value = _optional(m, name, str)
+    if value is not None and not name_fits(value):
+        raise MessageError(
+            "bad_value",
+            f"{name}: at most {MAX_NAME_BYTES} UTF-8 bytes, got {_show(value)}",
+            field=name,
+        )
+    return value
+
+
+def name_fits(value: str) -> bool:
+    return len(value.encode("utf-8", "surrogatepass")) <= MAX_NAME_BYTES
 
 
 def _number(m: dict, name: str) -> float:

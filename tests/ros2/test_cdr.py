@@ -174,6 +174,11 @@ def _people(overrides: dict) -> bytes:
         (b"\x00\x01\x00\x00" + struct.pack("<I", 500) + bytes(100), "bad_length"),
         (PEOPLE[:-9], "bad_length"),
         (_people({(1, "header.frame_id"): "odom"}), "bad_value"),
+        # copied into every marker's header: 100 kB of it made 8 MB of markers from 10 tracks
+        (
+            _people({(0, "header.frame_id"): "m" * 257, (1, "header.frame_id"): "m" * 257}),
+            "bad_value",
+        ),
         (_people({(1, "header.stamp.nanosec"): 1}), "bad_value"),
         (
             _people(
