@@ -539,6 +539,11 @@ class Ros2Config:
                     f"scene_topics: {entry!r}: expected '<scene>=<relative ROS name>'"
                     + (f" (the name {why})" if why else "")
                 )
+        pairs = [entry.split("=", 1) for entry in self.scene_topics]
+        for what, values in (("scene", [p[0] for p in pairs]), ("ROS name", [p[1] for p in pairs])):
+            if len(set(values)) < len(values):  # last-wins, or two scenes on one topic
+                twice = next(v for v in values if values.count(v) > 1)
+                raise ConfigError(f"scene_topics: the {what} {twice!r} is given twice")
 
     @property
     def scene_names(self) -> dict[str, str]:

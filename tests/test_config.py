@@ -78,6 +78,8 @@ def test_every_key_rejects_a_value_of_the_wrong_type(tmp_path, section, f):
         ("ros2", "people_scenes", '["a//b"]', "empty chunk"),
         ("ros2", "people_scenes", '["*"]', "wildcard"),
         ("ros2", "people_scenes", '["x", "x"]', "named twice"),
+        ("ros2", "scene_topics", '["a=lab", "b=lab"]', "ROS name 'lab' is given twice"),
+        ("ros2", "scene_topics", '["a=lab", "a=other"]', "scene 'a' is given twice"),
     ],
 )
 def test_out_of_range_values_are_refused_with_what_was_expected(

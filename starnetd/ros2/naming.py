@@ -11,6 +11,7 @@ against the literal examples of design.md.
 
 from __future__ import annotations
 
+import hashlib
 import struct
 
 import xxhash
@@ -88,6 +89,12 @@ def scene_ros_name(scene: str, overrides: dict[str, str] | None = None) -> str:
             token = "s" + token
         tokens.append(token)
     return "/".join(tokens) or "scene"
+
+
+def clash_suffix(scene: str) -> str:
+    """What a scene's ROS name gets when another scene's came out the same: ``_`` and 8 hex
+    digits of the scene's own name (a ROS token: letters, digits, '_')."""
+    return "_" + hashlib.blake2b(scene.encode(), digest_size=4).hexdigest()
 
 
 def topic_key(domain_id: int, topic: str, dds_type: str, hash_field: str) -> str:

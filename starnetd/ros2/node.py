@@ -25,6 +25,7 @@ import zenoh
 from starnetd.config import Ros2Config
 from starnetd.ros2 import cdr, naming
 from starnetd.session import Demand
+from starnetd.wire.messages import MessageError
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +73,11 @@ class Ros2Node:
         self._next_entity_id = NODE_ID + 1
         self._scenes: dict[str, tuple[Endpoint, Endpoint]] = {}
         self._subscriptions: dict[str, Endpoint] = {}
+        # each scene's ROS name, and whose each name is: two scenes whose names come out
+        # alike (site-a/cam3, site_a/cam3) must not share a topic
+        self._ros_names: dict[str, str] = {}
+        self._scene_of: dict[str, str] = {}
+        self.name_clashes = 0
         self.node_token_key = naming.node_token(
             cfg.domain_id,
             self.zid,
@@ -91,8 +97,34 @@ class Ros2Node:
 
     def topic(self, template: str, scene: str) -> str:
         """A topic template of the config for ``scene`` -> its fully qualified ROS name."""
-        ros_name = naming.scene_ros_name(scene, self.cfg.scene_names)
+        with self._lock:
+            return self._topic(template, scene)
+
+    def _topic(self, template: str, scene: str) -> str:
+        ros_name = self._ros_name(scene)
         return naming.fully_qualified(template.replace("{scene}", ros_name), self.cfg.namespace)
+
+    def _ros_name(self, scene: str) -> str:
+        """naming.scene_ros_name, but a name another scene has already is given a suffix of
+        this scene's own (naming.clash_suffix): the first scene keeps the plain name, and
+        the clash is logged and counted (status ros2.name_clashes). Holds self._lock."""
+        name = self._ros_names.get(scene)
+        if name is not None:
+            return name
+        name = naming.scene_ros_name(scene, self.cfg.scene_names)
+        owner = self._scene_of.get(name)
+        if owner is not None:
+            clash, name = name, name + naming.clash_suffix(scene)
+            self.name_clashes += 1
+            log.warning(
+                "ROS 2: scene %r is %r (it would be %r, as scene %r is)",
+                scene,
+                name,
+                clash,
+                owner,
+            )
+        self._ros_names[scene], self._scene_of[name] = name, scene
+        return name
 
     # ---- out ----------------------------------------------------------------------------
 
@@ -118,36 +150,43 @@ class Ros2Node:
         markers, planner = self._scene_endpoints(scene)
         frame_id = frame_id or self.cfg.frame_id
         distro = self.cfg.distro
+        refused: list[MessageError] = []  # one topic's refusal does not stop the other's
         if self._wanted(markers):
-            payload = cdr.encode_markers(
-                distro,
-                ids=ids,
-                positions=positions,
-                samples=samples,
-                mean=mean,
-                stamp_s=stamp_s,
-                frame_id=frame_id,
-                lifetime_s=self.cfg.marker_lifetime_s,
-                samples_drawn=self.cfg.samples_drawn,
-                weights=weights,
-            )
-            self._put(markers, payload)
+            with _refusal_kept(refused):
+                payload = cdr.encode_markers(
+                    distro,
+                    ids=ids,
+                    positions=positions,
+                    samples=samples,
+                    mean=mean,
+                    stamp_s=stamp_s,
+                    frame_id=frame_id,
+                    lifetime_s=self.cfg.marker_lifetime_s,
+                    samples_drawn=self.cfg.samples_drawn,
+                    weights=weights,
+                )
+                self._put(markers, payload)
         if self._wanted(planner):
-            payload = cdr.encode_planner(
-                distro,
-                ids=ids,
-                positions=positions,
-                mean=mean,
-                stamp_s=stamp_s,
-                dt_s=dt_s,
-                frame_id=frame_id,
-            )
-            self._put(planner, payload)
+            with _refusal_kept(refused):
+                payload = cdr.encode_planner(
+                    distro,
+                    ids=ids,
+                    positions=positions,
+                    mean=mean,
+                    stamp_s=stamp_s,
+                    dt_s=dt_s,
+                    frame_id=frame_id,
+                )
+                self._put(planner, payload)
+        if refused:
+            raise refused[0]
 
     def forget_scene(self, scene: str) -> None:
         """Undeclare the scene's publishers and their tokens (its topics leave the graph)."""
         with self._lock:
             endpoints = self._scenes.pop(scene, ())
+            if scene not in self._subscriptions:  # its name is free once its topics are gone
+                self._scene_of.pop(self._ros_names.pop(scene, ""), None)
         for endpoint in endpoints:
             endpoint.undeclare()
 
@@ -223,7 +262,7 @@ class Ros2Node:
         """An endpoint's key and token; a publisher is declared here, a subscriber by the
         caller. Holds self._lock."""
         cfg = self.cfg
-        topic = self.topic(template, scene)
+        topic = self._topic(template, scene)
         dds_type = naming.dds_type_name(ros_type)
         hash_field = naming.type_hash(ros_type, cfg.distro)
         entity_id = self._next_entity_id
@@ -269,3 +308,12 @@ class Ros2Node:
             with contextlib.suppress(zenoh.ZError):
                 self._node_token.undeclare()
             self._node_token = None
+
+
+@contextlib.contextmanager
+def _refusal_kept(refused: list[MessageError]):
+    """An encoder's MessageError kept for the caller to raise once the other topics went."""
+    try:
+        yield
+    except MessageError as exc:
+        refused.append(exc)

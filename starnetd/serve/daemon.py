@@ -867,7 +867,9 @@ class Daemon:
             payload, distro=distro, **limits
         )
         assert self.transport.session is not None  # open() succeeded
-        self.ros2 = Ros2Side(self.transport.session, self.cfg.ros2, self.cfg.matching_warmup_s)
+        self.ros2 = Ros2Side(
+            self.transport.session, self.cfg.ros2, self.cfg.matching_warmup_s, self.log_limited
+        )
         self.ros2.start(lambda scene, size, read: self._on_detection(scene, size, read, "cdr"))
 
     def stop(self, timeout_s: float) -> None:

@@ -27,11 +27,16 @@ log = logging.getLogger(__name__)
 
 
 class Ros2Side:
-    def __init__(self, session: zenoh.Session, cfg: Ros2Config, matching_warmup_s: float):
+    def __init__(
+        self, session: zenoh.Session, cfg: Ros2Config, matching_warmup_s: float, log_limited=None
+    ):
+        """log_limited(key, emit, msg, *args): the daemon's rate-limited log (a failing scene
+        would log a traceback every tick); None: every line."""
         # Imported here: rosbags and xxhash are the optional extra, needed only when enabled.
         from starnetd.ros2 import Ros2Node
 
         self.cfg = cfg
+        self._log = log_limited or (lambda key, emit, msg, *args: emit(msg, *args))
         self.node = Ros2Node(session, cfg, matching_warmup_s)
         self.counters: Counter = Counter()  # published, skipped, errors (under _cond)
         self._waiting: dict[str, tuple[dict, str | None]] = {}  # scene -> (fields, frame)
@@ -89,7 +94,9 @@ class Ros2Side:
                     )
                     outcome = "published"
                 except Exception:  # a bug here must not end the ROS 2 side: counted, logged
-                    log.exception("ROS 2 publication of scene %r failed", scene)
+                    self._log(
+                        "ros2_publish", log.exception, "ROS 2 publication of scene %r failed", scene
+                    )
                     outcome = "errors"
                 with self._cond:
                     self.counters[outcome] += 1
@@ -105,6 +112,8 @@ class Ros2Side:
             "published": counts.get("published", 0),
             "skipped": counts.get("skipped", 0),
             "errors": counts.get("errors", 0),
+            # scenes whose ROS name another scene had: theirs got a suffix (Ros2Node._ros_name)
+            "name_clashes": self.node.name_clashes,
         }
 
     def close(self) -> None:

@@ -209,3 +209,35 @@ def test_samples_carry_the_attachment_and_forget_scene_leaves_the_graph(bus, nod
 
         node.forget_scene("lab")
         assert Inbox().wait_for(gone)
+
+
+def test_scenes_whose_ros_names_come_out_alike_get_topics_of_their_own(node):
+    """site-a/cam3 and site_a/cam3 are both site_a/cam3 as ROS names: they published on one
+    topic, their markers' namespaces interleaved. The first keeps the name; the second gets
+    a suffix of its own, logged and counted; a forgotten scene's name is free again."""
+    first = node.endpoints("site-a/cam3")[0].topic
+    second = node.endpoints("site_a/cam3")[0].topic
+    assert first == "/starnet/site_a/cam3/markers"
+    suffix = naming.clash_suffix("site_a/cam3")
+    assert second == f"/starnet/site_a/cam3{suffix}/markers" and node.name_clashes == 1
+    assert node.endpoints("site_a/cam3")[0].topic == second  # a scene keeps its name
+    node.forget_scene("site-a/cam3")
+    node.forget_scene("site_a/cam3")
+    assert node.endpoints("site_a/cam3")[0].topic == first and node.name_clashes == 1
+
+
+def test_a_refused_marker_array_does_not_stop_the_planner_message(bus, node):
+    """Weights of the wrong shape are refused by the markers' encoder (the planner does not
+    read them): the planner message still goes, and the refusal is raised after it."""
+    received = Inbox()
+    _, planner = node.endpoints("lab")
+    with open_sender(bus) as robot:
+        robot.declare_subscriber(planner.key, lambda s: received(bytes(s.payload.to_bytes())))
+
+        def poke():
+            with pytest.raises(MessageError, match="weights"):
+                node.publish(
+                    "lab", IDS, POSITIONS, SAMPLES, MEAN, STAMP_S, DT_S, weights=np.ones(2)
+                )
+
+        assert received.wait_for(lambda items: len(items) >= 1, poke=poke)
