@@ -1005,6 +1005,21 @@ def replay(file, scene, speed, rate_hz, mode, connect, listen, zenoh_config) -> 
     )
 
 
+def _scenes_argument(scene: str) -> str:
+    """SCENE of query and watch: a name or a key expression that Zenoh takes (its own error,
+    cut before the source location it names, where it does not)."""
+    import zenoh
+
+    from starnetd.config import KeysConfig
+
+    try:
+        zenoh.KeyExpr(KeysConfig().prediction_key(scene))
+    except zenoh.ZError as exc:
+        why = str(exc).split(" at ", 1)[0]
+        raise click.BadParameter(f"{scene!r}: {why}", param_hint="SCENE") from None
+    return scene
+
+
 _TIER_OPTION = click.option(
     "--tier",
     type=click.Choice(["full", "compact", "summary"]),
@@ -1030,6 +1045,7 @@ def watch(scene, tier, duration, mode, connect, listen, zenoh_config) -> None:
     from starnetd.config import KeysConfig
     from starnetd.tools.commands import watch as run_watch
 
+    _scenes_argument(scene)
     run_watch(
         _zenoh_config(None, mode, connect, listen, zenoh_config),
         KeysConfig(),
@@ -1056,6 +1072,7 @@ def query(scene, track, tier, timeout, mode, connect, listen, zenoh_config) -> N
     from starnetd.config import KeysConfig
     from starnetd.tools.commands import query as run_query
 
+    _scenes_argument(scene)
     if track is not None and ";" in track:
         raise click.BadParameter(f"{track!r}: a ';' ends a query parameter", param_hint="--track")
     found = run_query(

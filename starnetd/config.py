@@ -192,23 +192,26 @@ class TrainConfig:
     # Places (research/data.py SCENES) whose files are left out of the train and val splits:
     # the nested leave-one-scene-out check trains without one to test on it (research/nested.py)
     exclude_scenes: tuple[str, ...] = ()
-    obs_len: int = 8
-    min_obs: int = 2  # shortest history trained on (variable obs length 2..obs_len)
-    pred_len: int = 12
-    samples: int = 20  # K of the variety loss
-    loss: str = "agent"  # "agent": per-agent best-of-K ADE; "scene": eq. 10 as printed
-    batch_windows: int = 64
-    lr: float = 1e-3
-    grad_clip: float = 1.0
-    max_epochs: int = 60
-    patience: int = 8  # epochs without a better validation ADE before stopping
+    obs_len: int = _range(8, min=2, max=100)
+    # shortest history trained on (variable obs length min_obs..obs_len)
+    min_obs: int = _range(2, min=2, max=100)
+    pred_len: int = _range(12, min=1, max=100)
+    samples: int = _range(20, min=1, max=1000)  # K of the variety loss
+    # "agent": per-agent best-of-K ADE; "scene": eq. 10 as printed
+    loss: str = _range("agent", choices=("agent", "scene"))
+    batch_windows: int = _range(64, min=1, max=100_000)
+    lr: float = _range(1e-3, above=0, max=10.0)
+    grad_clip: float = _range(1.0, above=0)
+    max_epochs: int = _range(60, min=0)  # 0: no epoch (a resumed run that is done)
+    patience: int = _range(8, min=1)  # epochs without a better validation ADE before stopping
     # CPU budget (process time, all threads: 2 threads spend it twice as fast); the run stops
     # cleanly before an epoch that would pass it, and can be resumed
-    max_minutes: float = 120.0
-    val_every: int = 1
-    seed: int = 0
-    threads: int = 2
-    full_history_fraction: float = 0.5  # share of batches at obs_len; the rest draw 2..obs_len-1
+    max_minutes: float = _range(120.0, above=0)
+    val_every: int = _range(1, min=1)
+    seed: int = _range(0, min=0, max=2**62)  # numpy's generators take no negative seed
+    threads: int = _range(2, min=1, max=1024)
+    # share of batches at obs_len; the rest draw min_obs..obs_len-1
+    full_history_fraction: float = _range(0.5, min=0.0, max=1.0)
     # Dilation augmentation (research/data.py dilate_window): with probability dilate_prob a
     # training window is spread apart by s, log-uniform in [1, dilate_max]. A no-op for the
     # LSTM baseline (each person's own motion is unchanged). 0 draws nothing from the RNG.
@@ -240,6 +243,8 @@ class TrainConfig:
 
     def __post_init__(self):
         _validate(self)
+        if self.min_obs > self.obs_len:
+            raise ConfigError(f"min_obs = {self.min_obs}: expected <= obs_len ({self.obs_len})")
         if self.interaction_dropout > 0 and self.model.agent_feature == "none":
             raise ConfigError(
                 f"interaction_dropout = {self.interaction_dropout}: expected 0 for a model "

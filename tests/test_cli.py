@@ -87,6 +87,8 @@ def test_eval_json_contract_for_a_model(data_root):
         (["query", "x", "--timeout", "inf"], "--timeout"),
         (["query", "x", "--track", "a;tier=full"], "ends a query parameter"),
         (["watch", "--duration", "0"], "--duration"),
+        (["watch", "a//b"], "empty chunks are forbidden"),
+        (["query", "a?b"], "forbidden characters"),
     ],
 )
 def test_errors_name_the_offending_flag_or_value(args, needle):

@@ -151,3 +151,36 @@ def test_the_effective_config_writes_any_string_as_toml_that_reads_back(text):
     """A newline or a control character came out raw: `config check` printed a config that
     would not load."""
     assert tomllib.loads(to_toml(DaemonConfig(model_path=text)))["model_path"] == text
+
+
+@pytest.mark.parametrize(
+    "override, needle",
+    [
+        ("batch_windows=0", ">= 1"),  # ZeroDivisionError half-way into loading the data
+        ("threads=0", ">= 1"),  # torch's RuntimeError
+        ("loss=bogus", "one of 'agent', 'scene'"),
+        ("lr=-1", "> 0"),
+        ("min_obs=50", "<= obs_len"),
+        ("val_every=0", ">= 1"),
+        ("seed=-1", ">= 0"),
+    ],
+)
+def test_a_training_config_out_of_range_is_a_usage_error_before_any_work(
+    tmp_path, override, needle
+):
+    r = CliRunner().invoke(
+        main,
+        [
+            "train",
+            "--test-set",
+            "zara1",
+            "--out",
+            str(tmp_path / "m.pt"),
+            "--run-dir",
+            str(tmp_path),
+            "--train-config",
+            override,
+        ],
+    )
+    assert r.exit_code == 2 and needle in r.output, r.output
+    assert not (tmp_path / "m.pt").exists()
