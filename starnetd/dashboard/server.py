@@ -44,6 +44,10 @@ class DashboardConfig:
     samples_drawn: int = 5  # of the K samples per track
     ellipse_steps: tuple[int, ...] = (3, 7, 11)  # 0-based prediction steps with a 2σ ellipse
     fleet_every_s: float = 1.0  # how often instances and their status are polled
+    # scenes listed at once: past it, a new scene takes the place of the one silent longest
+    # (a publisher of many names must not grow the hub, nor every browser's fleet event)
+    max_scenes: int = 1000
+    max_streams: int = 64  # browsers streaming at once; one more gets 503 (a thread each)
 
 
 def scene_view(p: Predictions, cfg: DashboardConfig) -> dict:
@@ -105,7 +109,8 @@ class Hub:
         self.version = 0  # bumped on every change, under ``changed``
         self.scenes: dict[str, dict] = {}  # scene -> {"view", "at", "ticks", "rate_hz"}
         self.fleet: dict = {"instances": [], "at": None}
-        self.received = 0
+        self.received = self.scenes_evicted = 0
+        self.streams = 0  # browsers streaming now (under ``changed``)
         self.stopping = threading.Event()
         self._sub = client.subscribe("**", tier="compact")
         self._threads = [
@@ -142,6 +147,9 @@ class Hub:
             with self.changed:
                 entry = self.scenes.get(p.scene)
                 if entry is None:
+                    if len(self.scenes) >= self.cfg.max_scenes:
+                        del self.scenes[min(self.scenes, key=lambda s: self.scenes[s]["at"])]
+                        self.scenes_evicted += 1
                     entry = self.scenes[p.scene] = {"arrivals": deque(maxlen=256)}
                 entry.update(view=view, at=now)
                 entry["arrivals"].append(now)
@@ -261,7 +269,12 @@ class _Handler(BaseHTTPRequestHandler):
         elif url.path == "/api/fleet":
             with self.hub.changed:
                 body = {**self.hub.fleet, "scenes": self.hub.scene_list()}
-                body["hub"] = {"received": self.hub.received, "skipped": self.hub.dropped}
+                body["hub"] = {
+                    "received": self.hub.received,
+                    "skipped": self.hub.dropped,
+                    "scenes_evicted": self.hub.scenes_evicted,
+                    "streams": self.hub.streams,
+                }
             self._json(body)
         elif url.path == "/api/scene":
             with self.hub.changed:
@@ -288,6 +301,20 @@ class _Handler(BaseHTTPRequestHandler):
     def _stream(self, wanted: str | None) -> None:
         """Server-Sent Events: ``fleet`` and ``scene`` events, the newest only, at most
         max_fps a second; a comment every HEARTBEAT_S. Ends when the browser goes."""
+        hub = self.hub
+        with hub.changed:
+            full = hub.streams >= hub.cfg.max_streams
+            hub.streams += not full
+        if full:
+            busy = f"{hub.cfg.max_streams} browsers are streaming: try again later\n"
+            return self._send(HTTPStatus.SERVICE_UNAVAILABLE, "text/plain", busy.encode())
+        try:
+            self._events(wanted)
+        finally:
+            with hub.changed:
+                hub.streams -= 1
+
+    def _events(self, wanted: str | None) -> None:
         hub = self.hub
         self.send_response(HTTPStatus.OK)
         self.send_header("Content-Type", "text/event-stream")

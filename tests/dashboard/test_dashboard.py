@@ -215,9 +215,16 @@ def test_json_routes_and_unknown_paths(fleet):
 
 
 class _NoPredictions:
+    """A subscription that gives what a test puts in ``waiting``, then nothing."""
+
     dropped = 0
 
+    def __init__(self):
+        self.waiting: list = []
+
     def get(self, timeout_s):
+        if self.waiting:
+            return self.waiting.pop(0)
         time.sleep(timeout_s)
 
     def close(self):
@@ -231,7 +238,8 @@ class _FleetOf:
         self.alive, self.replies = alive, replies
 
     def subscribe(self, *args, **kwargs):
-        return _NoPredictions()
+        self.sub = _NoPredictions()
+        return self.sub
 
     def instances(self, timeout_s):
         return self.alive
@@ -309,3 +317,40 @@ def test_the_page_grid_stays_bounded_for_a_track_far_away_in_chromium(fleet, bro
             far,
         )
         assert shown == step
+
+
+def _tick_of(scene: str):
+    samples = np.zeros((2, 3, 1, 2), np.float32)
+    fields = dict(scene=scene, tick=1, stamp_s=0.4, dt_s=0.4, model_id="m", ids=[1])
+    payload = encode_predictions(
+        **fields, history_len=np.array([2]), positions=np.zeros((1, 2)), samples=samples
+    )
+    return decode_predictions(payload)
+
+
+def test_the_hub_holds_at_most_max_scenes_and_the_page_at_most_max_streams():
+    """A publisher of many scene names grew the hub (and every browser's fleet event) without
+    end; every browser streaming holds a thread."""
+    fleet = _FleetOf([], [])
+    board = Dashboard(fleet, "127.0.0.1", 0, DashboardConfig(max_scenes=3, max_streams=1))
+    fleet.sub.waiting = [_tick_of(f"s{i}") for i in range(5)]
+    with board:
+        deadline = time.monotonic() + 30
+        while board.hub.received < 5:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        assert sorted(board.hub.scenes) == ["s2", "s3", "s4"] and board.hub.scenes_evicted == 2
+        with urllib.request.urlopen(board.url + "events", timeout=30) as first:
+            assert first.status == 200
+            with pytest.raises(urllib.error.HTTPError) as info:
+                urllib.request.urlopen(board.url + "events", timeout=30)
+            assert info.value.code == 503
+        deadline = time.monotonic() + 30
+        while True:  # the first stream's thread ends once it finds its browser gone
+            try:
+                with urllib.request.urlopen(board.url + "events", timeout=30) as again:
+                    assert again.status == 200
+                break
+            except urllib.error.HTTPError as exc:
+                assert exc.code == 503 and time.monotonic() < deadline
+                time.sleep(0.1)
