@@ -620,6 +620,12 @@ class DaemonConfig:
     # cores. Which split of the cores sustains more tracks is measured by `starnetd bench`
     # (capacity_by_split); on our 2-core machine the two splits tied.
     workers: int = _range(1, min=1, max=1024)
+    # Scenes pinned to a worker, "<key expression>=<worker index>": the first pin that
+    # includes a scene decides, and the other scenes are hashed over the workers no pin names
+    # (over all of them where every one is named). The worker does not preempt a tick, so a
+    # small scene beside a large one waits for its ticks (`starnetd bench --neighbours`):
+    # ["plaza/**=0"] with workers = 2 keeps the plaza's cameras off every other scene's worker.
+    worker_scenes: tuple[str, ...] = ()
     # With torch_threads > 1: a worker that has ticked nothing for cold_after_s finds its other
     # threads' cores asleep, and waking them is slow on a VM (measured here, 2 vCPUs: the first
     # two parallel ops after 0.4 s idle took 7 and 4 ms, against 0.02 each back to back). Such
@@ -676,6 +682,28 @@ class DaemonConfig:
         for pattern in self.allowed_scenes:
             if not pattern or pattern.startswith("/") or pattern.endswith("/"):
                 raise ConfigError(f"allowed_scenes: {pattern!r} is not a key expression")
+        for pattern, worker in self.worker_pins:
+            if not pattern or pattern.startswith("/") or pattern.endswith("/"):
+                raise ConfigError(f"worker_scenes: {pattern!r} is not a key expression")
+            if not 0 <= worker < self.workers:
+                raise ConfigError(
+                    f"worker_scenes: {pattern}={worker}: expected a worker index below "
+                    f"workers ({self.workers})"
+                )
+
+    @property
+    def worker_pins(self) -> list[tuple[str, int]]:
+        """worker_scenes as (key expression, worker) pairs; ConfigError for an entry that is
+        not "<key expression>=<integer>"."""
+        pins = []
+        for entry in self.worker_scenes:
+            pattern, sep, worker = entry.rpartition("=")
+            if not sep or not worker.strip().isdigit():
+                raise ConfigError(
+                    f"worker_scenes: {entry!r}: expected '<key expression>=<worker index>'"
+                )
+            pins.append((pattern.strip(), int(worker)))
+        return pins
 
 
 def _build(cls, values: dict, where: str):

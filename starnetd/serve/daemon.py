@@ -202,9 +202,32 @@ def model_id(path: str, sha256: str) -> str:
 
 
 def worker_of(scene: str, workers: int) -> int:
-    """The worker that owns ``scene``: a fixed function of the name, so that every frame of a
-    scene goes to the same engine, in order, whichever Zenoh thread delivers it."""
+    """The worker that owns ``scene`` where no pin says (SceneRouting): a fixed function of
+    the name, so that every frame of a scene goes to the same engine, in order, whichever
+    Zenoh thread delivers it."""
     return zlib.crc32(scene.encode()) % workers
+
+
+class SceneRouting:
+    """Which worker owns a scene: the first of DaemonConfig.worker_scenes' pins that includes
+    it, else worker_of over the workers that no pin names. Like worker_of, a fixed function
+    of the scene's name."""
+
+    def __init__(self, cfg: DaemonConfig):
+        try:
+            self.pins = [(zenoh.KeyExpr(pattern), worker) for pattern, worker in cfg.worker_pins]
+        except zenoh.ZError as exc:
+            raise ConfigError(f"worker_scenes: {exc}") from exc
+        named = {worker for _, worker in self.pins}
+        self.free = [i for i in range(cfg.workers) if i not in named] or list(range(cfg.workers))
+
+    def worker_of(self, scene: str) -> int:
+        if self.pins:
+            key = zenoh.KeyExpr(scene)  # admission let only a concrete key through
+            for pattern, worker in self.pins:
+                if pattern.includes(key):
+                    return worker
+        return self.free[worker_of(scene, len(self.free))]
 
 
 def scene_shares(max_scenes: int, workers: int) -> list[int]:
@@ -823,6 +846,7 @@ class Daemon:
         self.latest: dict[str, Latest] = {}  # written by the scene's owner, read by queries
         self.stopping = threading.Event()
         self.admission = Admission(cfg)
+        self.routing = SceneRouting(cfg)
         self.log_limited = RateLimitedLog(cfg.log_every_s)
         self._queries: Counter = Counter()  # on Zenoh threads: under _queries_lock
         self._queries_lock = threading.Lock()
@@ -956,7 +980,7 @@ class Daemon:
                 size,
             )
             return
-        worker = self.workers[worker_of(scene, len(self.workers))]
+        worker = self.workers[self.routing.worker_of(scene)]
         worker.inbox.put(scene, read(), codec, arrived_ns)
 
     def _answer_predictions(self, wanted, params: dict, wildcard: bool):
@@ -1204,8 +1228,9 @@ class Daemon:
 
 def check_config(cfg: DaemonConfig) -> None:
     """What config.py (stdlib only) cannot check: every key, the instance name and every
-    allowed_scenes pattern must make Zenoh key expressions; else ConfigError (exit 2, where a
-    failed declaration would exit 4 and be restarted into the same failure)."""
+    allowed_scenes and worker_scenes pattern must make Zenoh key expressions; else
+    ConfigError (exit 2, where a failed declaration would exit 4 and be restarted into the
+    same failure)."""
     instance = cfg.instance or "instance"
     keys = cfg.keys
     for name, key in (
@@ -1234,6 +1259,7 @@ def check_config(cfg: DaemonConfig) -> None:
         if "*" in key or "$" in key:
             raise ConfigError(f"{name} = {key!r}: expected no wildcard (it names keys we own)")
     Admission(cfg)
+    SceneRouting(cfg)
     if cfg.fleet.name and ("/" in instance or instance in HANDOVER_KINDS):
         raise ConfigError(
             f"instance = {instance!r}: a fleet member's name is one key chunk, not one of "

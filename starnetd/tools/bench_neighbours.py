@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from starnetd.serve.daemon import worker_of
 from starnetd.session import Demand
 from starnetd.tools.bench_zenoh import DaemonProcess, run_case
 from starnetd.tools.sim import WalkerScene
@@ -37,28 +36,41 @@ class Heavy:
     rate_hz: float
     step_s: float = 0.4
     # 2: the daemon has two workers (the threads split between them) and the neighbour is
-    # named so that it hashes to the small scene's other worker
+    # pinned to one of them (DaemonConfig.worker_scenes), the small scene hashed to the other
     workers: int = 1
 
     def label(self) -> str:
         speed = self.step_s * self.rate_hz
-        pace = "in real time" if abs(speed - 1) < 1e-9 else f"{speed:g} x real time"
-        where = "" if self.workers == 1 else f", on the other of {self.workers} workers"
-        return f"beside {self.tracks} tracks at {self.rate_hz:g} Hz, {pace}{where}"
+        if abs(speed - 1) < 1e-9:
+            pace = "in real time"
+        elif abs(speed - 1) <= 0.01 + 1e-9:  # SWEEP_HZ
+            pace = f"in real time but {abs(1 - speed):.0%} slower (every phase)"
+        else:
+            pace = f"{speed:g} x real time"
+        where = "" if self.workers == 1 else f", pinned to the other of {self.workers} workers"
+        return f"beside {self.tracks} tracks at {self.rate_hz:.3g} Hz, {pace}{where}"
+
+
+# The neighbour "in real time" sends 1 % slower than the small scene (its stamps 0.4 s apart,
+# a frame every 0.404 s): over the small scene's 100 frames their phase sweeps a whole period,
+# so the figures hold every phase once (at 2.5 Hz both, the phase was whatever the start left,
+# and a run's p50 was 10 ms or 175 ms by that alone).
+SWEEP_HZ = 2.5 * 0.99
 
 
 def default_cases(quick: bool = False) -> list[Heavy | None]:
-    """Alone (None); beside a heavy scene in real time, and 8 x real time, on the same worker;
-    beside it in real time on another worker."""
+    """Alone (None); beside a heavy scene in real time (SWEEP_HZ), and 8 x real time, on the
+    same worker; beside it in real time on another worker."""
     tracks = 300 if quick else 1000
-    return [None, Heavy(tracks, 2.5), Heavy(tracks, 20.0), Heavy(tracks, 2.5, workers=2)]
+    return [
+        None,
+        Heavy(tracks, SWEEP_HZ),
+        Heavy(tracks, 20.0),
+        Heavy(tracks, SWEEP_HZ, workers=2),
+    ]
 
 
-def heavy_key(workers: int) -> str:
-    """A name for the neighbour on another worker than the small scene's (if there is one)."""
-    small = worker_of(f"{SMALL_TAG}/s0", workers)  # run_case's name for its one scene
-    names = (f"nbheavy{i}" for i in range(1000))
-    return next(n for n in names if workers == 1 or worker_of(n, workers) != small)
+HEAVY_KEY = "nbheavy"
 
 
 class HeavySender:
@@ -106,9 +118,10 @@ def neighbour_figures(
     rows = []
     for heavy in default_cases() if cases is None else cases:
         workers = 1 if heavy is None else heavy.workers
-        d = DaemonProcess(max(threads // workers, 1), workers)
+        pin = (f'worker_scenes = ["{HEAVY_KEY}=0"]',) if workers > 1 else ()
+        d = DaemonProcess(max(threads // workers, 1), workers, pin)
         try:
-            sender = None if heavy is None else HeavySender(d, heavy_key(workers), heavy)
+            sender = None if heavy is None else HeavySender(d, HEAVY_KEY, heavy)
             try:
                 small = run_case(d, SMALL_TAG, 1, SMALL_TRACKS, ticks, drain_s=1.0)
             finally:
@@ -121,6 +134,7 @@ def neighbour_figures(
             {
                 "case": "alone" if heavy is None else heavy.label(),
                 "workers": status["workers"],
+                "worker_status": status["worker_status"],
                 "small": small,
                 "heavy_sent": 0 if sender is None else sender.sent,
                 "heavy_ticks": 0 if sender is None else sender.predicted,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import threading
@@ -13,7 +14,7 @@ import pytest
 import torch
 import zenoh
 
-from starnetd.config import DaemonConfig, ZenohConfig
+from starnetd.config import ConfigError, DaemonConfig, ZenohConfig
 from starnetd.engine.cpu import sched_idle_reversible
 from starnetd.engine.streaming import SceneEngine
 from starnetd.model.checkpoint import load_model
@@ -24,6 +25,7 @@ from starnetd.serve.daemon import (
     EXIT_WORKER,
     STAGES,
     Daemon,
+    SceneRouting,
     scene_shares,
     supervise,
     tick_threads,
@@ -165,6 +167,42 @@ def test_a_full_worker_evicts_its_longest_idle_scene_but_never_an_active_one(mod
     assert status["rejected_by_reason"] == {"too_many_scenes": 6}
     assert status["scenes"] == 4 and status["scenes_evicted"] == 4
     assert set(daemon.latest) == set(new) and set(transport.published) == set(old + new)
+
+
+def test_pinned_scenes_go_to_their_worker_and_the_others_to_the_workers_no_pin_names(
+    model_and_meta,
+):
+    """worker_scenes: a large scene's worker does not preempt its ticks, so a deployment pins
+    its large scenes to a worker of their own; every other scene keeps off that worker."""
+    daemon, _ = make_daemon(
+        model_and_meta, workers=3, worker_scenes=("plaza/**=0", "plaza/north=2", "gate=2")
+    )
+    routing = daemon.routing
+    # "plaza/north=2" comes after "plaza/**=0": the first pin that includes a scene decides
+    assert [routing.worker_of(s) for s in ("plaza/north", "plaza/a/b", "gate")] == [0, 0, 2]
+    others = [f"robot{i}" for i in range(40)]
+    assert {routing.worker_of(s) for s in others} == {1}  # the one worker no pin names
+    # with every worker named, the others are hashed over all of them
+    everyone = SceneRouting(DaemonConfig(workers=2, worker_scenes=("a=0", "b=1")))
+    assert {everyone.worker_of(s) for s in others} == {0, 1}
+    daemon.start()
+    try:
+        for scene in ("plaza/east", "plaza/west", "robot1", "robot2", "gate"):
+            for k in range(3):
+                put(daemon, scene, k)
+        status = wait_until(lambda: settled(daemon, 15))
+    finally:
+        daemon.stop(2.0)
+    assert [w["scenes"] for w in status["worker_status"]] == [2, 2, 1]
+    for bad, needle in (
+        (("plaza/**",), "expected '<key expression>=<worker index>'"),
+        (("plaza/**=3",), "below workers (3)"),
+        (("/plaza=0",), "not a key expression"),
+    ):
+        with pytest.raises(ConfigError, match=re.escape(needle)):
+            DaemonConfig(workers=3, worker_scenes=bad)
+    with pytest.raises(ConfigError, match="worker_scenes"):
+        SceneRouting(DaemonConfig(workers=3, worker_scenes=("plaza?=0",)))
 
 
 def test_a_small_tick_of_an_idle_worker_runs_on_one_thread_a_busy_workers_on_all(

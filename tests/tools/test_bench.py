@@ -399,24 +399,18 @@ def test_the_neighbours_bench_sends_both_scenes_to_one_worker():
     """`starnetd bench --neighbours`, small: the neighbour's frames are sent at its rate and
     predicted, the small scene's beside them, on one daemon per case (the figures are the
     bench's, not checked)."""
-    from starnetd.serve.daemon import worker_of
-    from starnetd.tools.bench_neighbours import (
-        SMALL_TAG,
-        Heavy,
-        format_neighbours,
-        heavy_key,
-        neighbour_figures,
-    )
+    from starnetd.tools.bench_neighbours import Heavy, format_neighbours, neighbour_figures
 
     cases = [Heavy(20, 2.5, workers=2), Heavy(20, 20.0)]
     r = neighbour_figures(threads=1, ticks=5, cases=cases)
     real_time, fast = r["cases"]
     assert [c["case"] for c in r["cases"]] == [
-        "beside 20 tracks at 2.5 Hz, in real time, on the other of 2 workers",
+        "beside 20 tracks at 2.5 Hz, in real time, pinned to the other of 2 workers",
         "beside 20 tracks at 20 Hz, 8 x real time",
     ]
     assert [c["workers"] for c in r["cases"]] == [2, 1]
-    assert worker_of(heavy_key(2), 2) != worker_of(f"{SMALL_TAG}/s0", 2)
+    # the pin put the neighbour on worker 0, the small scene on the other
+    assert [w["scenes"] for w in real_time["worker_status"]] == [1, 1]
     assert all(c["small"]["received"] > 0 and c["heavy_ticks"] > 0 for c in r["cases"])
     # the same seconds of sending: 8 x the frames (their stamps run ahead: few are ticks)
     assert fast["heavy_sent"] > 4 * real_time["heavy_sent"] > 0
