@@ -42,18 +42,18 @@ def _setup_logging(level: str) -> None:
 EXIT_TRANSPORT = 4  # serve.daemon's: Zenoh could not be configured or opened
 
 
-class _Seconds(click.FloatRange):
-    """A wait in seconds: > 0, at most a day; nan (which every comparison of FloatRange's
-    fails, so it passes them) refused too."""
+class _Finite(click.FloatRange):
+    """A FloatRange of finite numbers: nan passes every comparison of FloatRange's (each is
+    false), and inf passes one with no upper bound."""
 
     def convert(self, value, param, ctx):
-        seconds = super().convert(value, param, ctx)
-        if math.isnan(seconds):
-            self.fail(f"{value!r} is not a number of seconds", param, ctx)
-        return seconds
+        number = super().convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return number
 
 
-_SECONDS = _Seconds(min=0, min_open=True, max=86_400.0)
+_SECONDS = _Finite(min=0, min_open=True, max=86_400.0)  # a wait: > 0, at most a day
 
 
 def _transport_error() -> type[Exception]:
@@ -132,7 +132,7 @@ def main(log_level: str) -> None:
     "--max-minutes",
     default=120.0,
     show_default=True,
-    type=click.FloatRange(0.1),
+    type=_Finite(0.1),
     help="CPU-time budget (all threads; counted across resumes): the run stops before an "
     "epoch that would pass it.",
 )
@@ -274,7 +274,7 @@ def train(
     "--dilate",
     default=1.0,
     show_default=True,
-    type=click.FloatRange(min=0.0, min_open=True),
+    type=_Finite(min=0.0, min_open=True),
     help="Spread each test file's people apart by this factor first, each one's own motion "
     "unchanged (transfer test; research/data.py dilate).",
 )
@@ -517,9 +517,9 @@ def report(results, out, data_root, rerun, threads, columns, datasets) -> None:
     "--neighbours",
     "neighbours_only",
     is_flag=True,
-    help="Only a small scene's end to end beside a heavy one on the same worker: alone, beside "
-    "1,000 tracks in real time, beside 1,000 tracks at 8 x real time (with --write: "
-    "README.md's neighbours table alone).",
+    help="Only a small scene's end to end beside a heavy one: alone, beside 1,000 tracks in "
+    "real time and at 8 x real time on its worker, beside them pinned to another worker (with "
+    "--write: README.md's neighbours table alone).",
 )
 @click.option(
     "--checkpoint",
@@ -689,7 +689,7 @@ def soak(messages, seed, model_path, as_json) -> None:
     "duration_s",
     default=20.0,
     show_default=True,
-    type=click.FloatRange(min=1.0),
+    type=_Finite(min=1.0),
     help="Seconds to run before stopping by itself.",
 )
 @click.option(
@@ -697,7 +697,7 @@ def soak(messages, seed, model_path, as_json) -> None:
     "rate_hz",
     default=10.0,
     show_default=True,
-    type=click.FloatRange(min=0.5),
+    type=_Finite(min=0.5),
     help="Detection frames per second published by the simulated tracker.",
 )
 @click.option(
@@ -722,7 +722,7 @@ def soak(messages, seed, model_path, as_json) -> None:
     "--speed",
     default=4.0,
     show_default=True,
-    type=click.FloatRange(min=0.1),
+    type=_Finite(min=0.1),
     help="Replay speed factor (with --data-root).",
 )
 @click.option("--seed", default=0, show_default=True, type=int)
@@ -883,7 +883,7 @@ def _zenoh_config(base, mode, connect, listen, zenoh_config):
 @click.option(
     "--fleet-weight",
     default=None,
-    type=click.FloatRange(min=0, min_open=True),
+    type=_Finite(min=0, min_open=True),
     help="This member's share of the scenes, relative to the others' [default: 1].",
 )
 @zenoh_options
@@ -972,7 +972,7 @@ def config_check(file) -> None:
     "--rate",
     "rate_hz",
     default=None,
-    type=click.FloatRange(min=0.1, max=1000.0),
+    type=_Finite(min=0.1, max=1000.0),
     help="Publish at this rate (Hz), upsampling the 2.5 Hz file by interpolation (to a "
     "whole number of frames a 0.4 s step: 1 and 3 Hz both give 2.5).",
 )
@@ -1157,7 +1157,7 @@ def _echo_status(s: dict) -> None:
     metavar="HOST:PORT",
     help="Where the page is served (0 as the port: a free one).",
 )
-@click.option("--max-fps", default=5.0, show_default=True, type=click.FloatRange(min=0.2))
+@click.option("--max-fps", default=5.0, show_default=True, type=_Finite(min=0.2))
 @zenoh_options
 def dashboard(http_at, max_fps, mode, connect, listen, zenoh_config) -> None:
     """A live web page for a fleet: instances, their status, the scenes, and one scene drawn

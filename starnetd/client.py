@@ -177,8 +177,12 @@ class DetectionPublisher:
         """ids: [N] int | str; xy: [N, 2] metres in the scene frame; seq defaults to a count.
         -> the payload sent. MessageError (non_finite) for a NaN or infinite stamp or
         position: the daemon would refuse the frame, where the tracker would not hear of it."""
-        finite = np.isfinite(np.asarray(xy, dtype=np.float64))
-        if not (math.isfinite(float(stamp_s)) and finite.all()):
+        try:
+            finite = np.isfinite(np.asarray(xy, dtype=np.float64))
+            stamp_finite = math.isfinite(float(stamp_s))
+        except (TypeError, ValueError) as exc:
+            raise MessageError("wrong_type", f"stamp_s or xy: not numbers ({exc})") from None
+        if not (stamp_finite and finite.all()):
             where = "stamp_s" if finite.all() else f"xy[{np.flatnonzero(~finite.ravel())[0]}]"
             raise MessageError("non_finite", f"{where}: must be finite", field=where)
         payload = encode_detections(

@@ -625,6 +625,7 @@ class DaemonConfig:
     # (over all of them where every one is named). The worker does not preempt a tick, so a
     # small scene beside a large one waits for its ticks (`starnetd bench --neighbours`):
     # ["plaza/**=0"] with workers = 2 keeps the plaza's cameras off every other scene's worker.
+    # Each worker still holds max_scenes / workers scenes (and its part of the inbox).
     worker_scenes: tuple[str, ...] = ()
     # With torch_threads > 1: a worker that has ticked nothing for cold_after_s finds its other
     # threads' cores asleep, and waking them is slow on a VM (measured here, 2 vCPUs: the first
@@ -698,7 +699,7 @@ class DaemonConfig:
         pins = []
         for entry in self.worker_scenes:
             pattern, sep, worker = entry.rpartition("=")
-            if not sep or not worker.strip().isdigit():
+            if not sep or not worker.strip().isdecimal() or not worker.strip().isascii():
                 raise ConfigError(
                     f"worker_scenes: {entry!r}: expected '<key expression>=<worker index>'"
                 )

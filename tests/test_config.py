@@ -130,6 +130,8 @@ def test_config_check_prints_the_effective_config_or_exits_2(tmp_path):
         ('instance = "a/*"\n', "expected no wildcard"),
         ('[keys]\npredictions = "starnet//pred"\n', "not a Zenoh key expression"),
         ('allowed_scenes = ["site-a//cam"]\n', "allowed_scenes"),
+        ('workers = 2\nworker_scenes = ["plaza?=1"]\n', "worker_scenes"),
+        ('[ros2]\npeople_scenes = ["cam#1"]\n', "people_scenes: 'cam#1'"),
     ],
 )
 def test_config_check_refuses_what_zenoh_would_refuse_later(tmp_path, text, needle):

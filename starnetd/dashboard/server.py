@@ -204,12 +204,11 @@ class Hub:
 
 
 def _recent_rate(arrivals: deque, now: float) -> float:
-    """Ticks a second over the last RATE_WINDOW_S (or since the first, if later)."""
+    """Ticks a second between the first and the last of those of the last RATE_WINDOW_S (0
+    with fewer than two: a silent scene's falls to 0)."""
     recent = [t for t in arrivals if now - t <= RATE_WINDOW_S]
-    if not recent:
-        return 0.0
-    span = min(RATE_WINDOW_S, now - arrivals[0])
-    return len(recent) / span if span > 0 else 0.0
+    span = recent[-1] - recent[0] if len(recent) > 1 else 0.0
+    return (len(recent) - 1) / span if span > 0 else 0.0
 
 
 def _instance_row(name: str, status: dict | None) -> dict:

@@ -91,10 +91,11 @@ def scene_ros_name(scene: str, overrides: dict[str, str] | None = None) -> str:
     return "/".join(tokens) or "scene"
 
 
-def clash_suffix(scene: str) -> str:
-    """What a scene's ROS name gets when another scene's came out the same: ``_`` and 8 hex
-    digits of the scene's own name (a ROS token: letters, digits, '_')."""
-    return "_" + hashlib.blake2b(scene.encode(), digest_size=4).hexdigest()
+def with_clash_suffix(name: str, scene: str) -> str:
+    """A scene's ROS name when another scene's came out the same: ``_`` and 8 hex digits of
+    the scene's own name after it (a ROS token: letters, digits, '_'; a '_' it ends with is
+    dropped first, since ROS names refuse '__')."""
+    return name.rstrip("_") + "_" + hashlib.blake2b(scene.encode(), digest_size=4).hexdigest()
 
 
 def topic_key(domain_id: int, topic: str, dds_type: str, hash_field: str) -> str:

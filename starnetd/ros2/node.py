@@ -77,6 +77,7 @@ class Ros2Node:
         # alike (site-a/cam3, site_a/cam3) must not share a topic
         self._ros_names: dict[str, str] = {}
         self._scene_of: dict[str, str] = {}
+        self._reserved = {name: scene for scene, name in cfg.scene_names.items()}
         self.name_clashes = 0
         self.node_token_key = naming.node_token(
             cfg.domain_id,
@@ -105,12 +106,29 @@ class Ros2Node:
         return naming.fully_qualified(template.replace("{scene}", ros_name), self.cfg.namespace)
 
     def _ros_name(self, scene: str) -> str:
-        """naming.scene_ros_name, but a name another scene has already is given a suffix of
-        this scene's own (naming.clash_suffix): the first scene keeps the plain name, and
-        the clash is logged and counted (status ros2.name_clashes). Holds self._lock."""
+        """naming.scene_ros_name, but a name another scene has already, or a scene_topics
+        override names (that scene's, whenever it comes), is given a suffix of this scene's
+        own (naming.clash_suffix): the clash is logged and counted (status
+        ros2.name_clashes). Holds self._lock."""
         name = self._ros_names.get(scene)
         if name is not None:
             return name
+        overrides = self.cfg.scene_names
+        name = naming.scene_ros_name(scene, overrides)
+        reserved = scene not in overrides and name in self._reserved
+        owner = self._scene_of.get(name) or (self._reserved.get(name) if reserved else None)
+        if owner is not None:
+            clash, name = name, naming.with_clash_suffix(name, scene)
+            self.name_clashes += 1
+            log.warning(
+                "ROS 2: scene %r is %r (it would be %r, as scene %r is)",
+                scene,
+                name,
+                clash,
+                owner,
+            )
+        self._ros_names[scene], self._scene_of[name] = name, scene
+        return name
         name = naming.scene_ros_name(scene, self.cfg.scene_names)
         owner = self._scene_of.get(name)
         if owner is not None:
@@ -185,10 +203,12 @@ class Ros2Node:
         """Undeclare the scene's publishers and their tokens (its topics leave the graph)."""
         with self._lock:
             endpoints = self._scenes.pop(scene, ())
-            if scene not in self._subscriptions:  # its name is free once its topics are gone
-                self._scene_of.pop(self._ros_names.pop(scene, ""), None)
         for endpoint in endpoints:
             endpoint.undeclare()
+        with self._lock:
+            if scene not in self._subscriptions and scene not in self._scenes:
+                # its name is free once its topics are gone (not before: two publishers on it)
+                self._scene_of.pop(self._ros_names.pop(scene, ""), None)
 
     def endpoints(self, scene: str) -> tuple[Endpoint, Endpoint]:
         """(markers, planner) of a scene, declared if they were not yet."""

@@ -223,7 +223,10 @@ class SceneRouting:
 
     def worker_of(self, scene: str) -> int:
         if self.pins:
-            key = zenoh.KeyExpr(scene)  # admission let only a concrete key through
+            try:
+                key = zenoh.KeyExpr(scene)  # a Zenoh key, or a people scene checked as one
+            except zenoh.ZError:  # none is known to come here; hashed, it is still served
+                return self.free[worker_of(scene, len(self.free))]
             for pattern, worker in self.pins:
                 if pattern.includes(key):
                     return worker
@@ -1260,6 +1263,12 @@ def check_config(cfg: DaemonConfig) -> None:
             raise ConfigError(f"{name} = {key!r}: expected no wildcard (it names keys we own)")
     Admission(cfg)
     SceneRouting(cfg)
+    for scene in cfg.ros2.people_scenes:  # they publish, as any scene, on their own keys
+        for key in (keys.prediction_key(scene), keys.detection_key(scene)):
+            try:
+                zenoh.KeyExpr(key)
+            except zenoh.ZError as exc:
+                raise ConfigError(f"[ros2] people_scenes: {scene!r}: {exc}") from exc
     if cfg.fleet.name and ("/" in instance or instance in HANDOVER_KINDS):
         raise ConfigError(
             f"instance = {instance!r}: a fleet member's name is one key chunk, not one of "

@@ -1,11 +1,12 @@
-"""A small scene's end to end beside a heavy one on the same worker (`starnetd bench
---neighbours`): what one scene's load costs another's robot.
+"""A small scene's end to end beside a heavy one (`starnetd bench --neighbours`): what one
+scene's load costs another's robot.
 
-One daemon per case (one worker, so that both scenes share it), a scene of 10 walkers at
-2.5 Hz in real time, as the bench's end-to-end case sends it, and beside it nothing, a scene of
-1,000 walkers in real time, or the same 1,000 walkers stamped 0.4 s apart but sent at 20 Hz (a
-replay run too fast, a tracker whose clock races: inside every admission limit, but 8 x the
-work a real-time scene brings). The worker does not preempt a tick, so a small scene's frame
+One daemon per case: a scene of 10 walkers at 2.5 Hz in real time, as the bench's end-to-end
+case sends it, and beside it nothing, a scene of 1,000 walkers in real time, or the same
+1,000 walkers stamped 0.4 s apart but sent at 20 Hz (a replay run too fast, a tracker whose
+clock races: inside every admission limit, but 8 x the work a real-time scene brings), all
+on one worker; and the real-time neighbour pinned to the other of two workers
+(DaemonConfig.worker_scenes). The worker does not preempt a tick, so a small scene's frame
 that comes during a heavy tick waits for it; a scene that takes over half of its worker's time
 waits while the others' frames do (serve/inbox.py).
 """

@@ -60,9 +60,11 @@ MAX_ABS_TICK = 1 << 53
 # a message of no tracks cannot declare shapes no array can have
 MAX_SAMPLES, MAX_PRED_LEN = 4096, 4096
 # Arrays and maps in one payload: a valid message has a handful (the map, ids, flat float
-# arrays). msgpack builds every object before any check, and 1 MiB of empty arrays is a
-# million of them (0.3 s and 70 MB to build): the count stops it at the limit.
-MAX_CONTAINERS = 1024
+# arrays), plus what fields a v1 decoder does not know carry (a producer's per-track boxes or
+# attributes: CONTAINERS_PER_TRACK of them a track, for up to max_tracks tracks). msgpack
+# builds every object before any check, and 1 MiB of empty arrays is a million of them (0.3 s
+# and 70 MB to build): the count stops it at the limit.
+MAX_CONTAINERS, CONTAINERS_PER_TRACK = 1024, 4
 WEIGHT_SUM_TOLERANCE = 1e-3
 _F32 = np.dtype("<f4")
 _SHOW_CHARS = 48
@@ -134,7 +136,7 @@ def decode_detections(
     payload: bytes, *, max_bytes: int = 1 << 20, max_tracks: int = 10_000
 ) -> Detections:
     """msgpack bytes -> Detections (xy [N, 2] float64); raises MessageError."""
-    m = _unpack(payload, max_bytes, DETECTIONS_SCHEMA)
+    m = _unpack(payload, max_bytes, DETECTIONS_SCHEMA, max_tracks)
     _require(m, "stamp_s", "ids", "xy")
     stamp_s = _number(m, "stamp_s")
     ids = _ids(m, max_tracks)
@@ -375,7 +377,7 @@ def decode_predictions(
     payload: bytes, *, max_bytes: int = 1 << 26, max_tracks: int = 10_000
 ) -> Predictions:
     """msgpack bytes of any tier -> Predictions (float64 arrays); raises MessageError."""
-    m = _unpack(payload, max_bytes, PREDICTIONS_SCHEMA)
+    m = _unpack(payload, max_bytes, PREDICTIONS_SCHEMA, max_tracks)
     _require(
         m,
         "scene",
@@ -477,14 +479,14 @@ def decode_predictions(
 # ---- decoding helpers ---------------------------------------------------------------------
 
 
-def _unpack(payload, max_bytes: int, schema: str) -> dict:
+def _unpack(payload, max_bytes: int, schema: str, max_tracks: int) -> dict:
     """Size limit, msgpack, map, schema and version checks common to both messages."""
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
     size = memoryview(payload).nbytes
     if size > max_bytes:
         raise MessageError("too_large", f"payload: {size} bytes exceeds max_bytes={max_bytes}")
-    containers = _ContainerCount()
+    containers = _ContainerCount(MAX_CONTAINERS + CONTAINERS_PER_TRACK * max_tracks)
     try:
         # Limits default to the payload size, so a forged length cannot make it allocate more.
         m = msgpack.unpackb(
@@ -497,7 +499,7 @@ def _unpack(payload, max_bytes: int, schema: str) -> dict:
     except _TooManyContainers:
         raise MessageError(
             "wrong_type",
-            f"payload: more than {MAX_CONTAINERS} arrays and maps (a message has a few; "
+            f"payload: more than {containers.most} arrays and maps (a message has a few; "
             f"track ids and numbers are no arrays)",
         ) from None
     except Exception as exc:
@@ -534,11 +536,11 @@ class _TooManyContainers(Exception):
 
 
 class _ContainerCount:
-    """msgpack's hooks, called as each array and map is built: past MAX_CONTAINERS of them
-    the unpacking stops."""
+    """msgpack's hooks, called as each array and map is built: past ``most`` of them the
+    unpacking stops."""
 
-    def __init__(self):
-        self.left = MAX_CONTAINERS
+    def __init__(self, most: int):
+        self.most = self.left = most
 
     def _one(self, value):
         self.left -= 1

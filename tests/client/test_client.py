@@ -256,13 +256,15 @@ def test_a_rogue_publisher_or_queryable_is_a_note_not_an_exception(daemon, monke
         sub = client.subscribe("rogue", callback=seen.append)
         pub = rogue.session.declare_publisher("starnet/pred/rogue")
         deadline = time.monotonic() + 30
-        while not seen:
+        while not sub.undecodable:  # the thread that reads has met the bug...
+            assert time.monotonic() < deadline, sub.received
+            pub.put(good[0])
+            time.sleep(0.05)
+        while not seen:  # ...and goes on reading
             assert time.monotonic() < deadline, (sub.undecodable, sub.last_error)
-            for payload in (good[0], good[1]):
-                pub.put(payload)
-                time.sleep(0.05)  # apart: latest-wins would otherwise drop the first
-        assert [p.tick for p in seen][:1] == [2] and sub.undecodable >= 1
-        assert isinstance(sub.last_error, OverflowError)
+            pub.put(good[1])
+            time.sleep(0.05)
+        assert {p.tick for p in seen} == {2} and isinstance(sub.last_error, OverflowError)
         # the robot's own mistakes are errors at once, not frames the daemon drops
         tracker = client.publisher("rogue-det")
         with pytest.raises(MessageError, match="xy\\[3\\]") as info:

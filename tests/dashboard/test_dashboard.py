@@ -292,7 +292,8 @@ def test_a_scene_that_goes_silent_is_cleared_from_the_stream_and_its_rate_falls(
                 break
     assert b'"scene":"ghost"' in scene_events[0] and b'"tick":7' in scene_events[0]
     assert scene_events[1] == b"data: null\n"
-    assert _recent_rate(deque([100.0, 100.4, 100.8]), 101.0) == pytest.approx(3 / 1.0)
+    assert _recent_rate(deque([100.0, 100.4, 100.8]), 101.0) == pytest.approx(2.5)
+    assert _recent_rate(deque([100.0]), 100.1) == 0.0  # a new scene: no rate yet, not 10 Hz
     assert _recent_rate(deque([100.0, 100.4, 100.8]), 200.0) == 0.0  # silent: no rate
 
 

@@ -218,8 +218,8 @@ def test_scenes_whose_ros_names_come_out_alike_get_topics_of_their_own(node):
     first = node.endpoints("site-a/cam3")[0].topic
     second = node.endpoints("site_a/cam3")[0].topic
     assert first == "/starnet/site_a/cam3/markers"
-    suffix = naming.clash_suffix("site_a/cam3")
-    assert second == f"/starnet/site_a/cam3{suffix}/markers" and node.name_clashes == 1
+    renamed = naming.with_clash_suffix("site_a/cam3", "site_a/cam3")
+    assert second == f"/starnet/{renamed}/markers" and node.name_clashes == 1
     assert node.endpoints("site_a/cam3")[0].topic == second  # a scene keeps its name
     node.forget_scene("site-a/cam3")
     node.forget_scene("site_a/cam3")
@@ -241,3 +241,18 @@ def test_a_refused_marker_array_does_not_stop_the_planner_message(bus, node):
                 )
 
         assert received.wait_for(lambda items: len(items) >= 1, poke=poke)
+
+
+@pytest.mark.parametrize("node", [{"scene_topics": ("site-a/cam3=lab",)}], indirect=True)
+def test_a_clash_suffix_makes_a_ros_name_and_an_override_keeps_its_name(node):
+    """cam- and cam. are both cam_: the second was cam__<hash>, which ROS names refuse. A
+    scene named lab came first and took the name that scene_topics gives site-a/cam3."""
+    from starnetd.config import _ros_name_error
+
+    node.endpoints("cam-")
+    topic = node.endpoints("cam.")[0].topic
+    assert "__" not in topic and _ros_name_error(topic, absolute_ok=True, relative_ok=False) is None
+    plain = node.endpoints("lab")[0].topic
+    assert plain != "/starnet/lab/markers"  # reserved for the override
+    assert node.endpoints("site-a/cam3")[0].topic == "/starnet/lab/markers"
+    assert node.name_clashes == 2

@@ -395,10 +395,10 @@ def test_a_write_rewrites_its_cpu_kinds_section_and_keeps_the_other_kinds_and_th
 
 
 @pytest.mark.slow
-def test_the_neighbours_bench_sends_both_scenes_to_one_worker():
+def test_the_neighbours_bench_sends_its_scenes_to_one_worker_or_pins_them_apart():
     """`starnetd bench --neighbours`, small: the neighbour's frames are sent at its rate and
-    predicted, the small scene's beside them, on one daemon per case (the figures are the
-    bench's, not checked)."""
+    predicted, the small scene's beside them, on one daemon per case, the two-worker case
+    with the neighbour pinned apart (the figures are the bench's, not checked)."""
     from starnetd.tools.bench_neighbours import Heavy, format_neighbours, neighbour_figures
 
     cases = [Heavy(20, 2.5, workers=2), Heavy(20, 20.0)]

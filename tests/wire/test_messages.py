@@ -330,10 +330,21 @@ def test_a_payload_of_a_million_empty_arrays_is_refused_before_they_are_built(de
         with pytest.raises(MessageError) as info:
             decode(payload)
         assert info.value.reason == "wrong_type", info.value
-        assert f"more than {messages.MAX_CONTAINERS} arrays and maps" in str(info.value)
+        most = messages.MAX_CONTAINERS + messages.CONTAINERS_PER_TRACK * 10_000  # max_tracks
+        assert f"more than {most} arrays and maps" in str(info.value)
     # a message with a few nested fields it does not know is a message
     extra = {"future": [[1, 2], {"a": [3]}], "more": [[]] * 10}
     assert decode_detections(_pack(**msgpack.unpackb(_det(), raw=False), **extra)).ids == [1, "b"]
+
+
+def test_fields_a_v1_decoder_does_not_know_may_carry_a_few_arrays_a_track():
+    """Forward compatibility: a producer's per-track boxes and attributes (two containers a
+    track) at max_tracks tracks are ignored, not refused as too many arrays."""
+    n = 1000
+    ids, xy = list(range(n)), np.zeros(2 * n).tolist()
+    boxes, attributes = [[0, 0, 1, 2]] * n, [{"class": "person"}] * n
+    payload = _det(ids=ids, xy=xy, boxes=boxes, attributes=attributes)
+    assert len(decode_detections(payload, max_tracks=n).ids) == n
 
 
 def test_encoders_refuse_bad_arguments():
