@@ -108,7 +108,7 @@ class Ros2Node:
     def _ros_name(self, scene: str) -> str:
         """naming.scene_ros_name, but a name another scene has already, or a scene_topics
         override names (that scene's, whenever it comes), is given a suffix of this scene's
-        own (naming.clash_suffix): the clash is logged and counted (status
+        own (naming.with_clash_suffix): the clash is logged and counted (status
         ros2.name_clashes). Holds self._lock."""
         name = self._ros_names.get(scene)
         if name is not None:
@@ -119,20 +119,6 @@ class Ros2Node:
         owner = self._scene_of.get(name) or (self._reserved.get(name) if reserved else None)
         if owner is not None:
             clash, name = name, naming.with_clash_suffix(name, scene)
-            self.name_clashes += 1
-            log.warning(
-                "ROS 2: scene %r is %r (it would be %r, as scene %r is)",
-                scene,
-                name,
-                clash,
-                owner,
-            )
-        self._ros_names[scene], self._scene_of[name] = name, scene
-        return name
-        name = naming.scene_ros_name(scene, self.cfg.scene_names)
-        owner = self._scene_of.get(name)
-        if owner is not None:
-            clash, name = name, name + naming.clash_suffix(scene)
             self.name_clashes += 1
             log.warning(
                 "ROS 2: scene %r is %r (it would be %r, as scene %r is)",
