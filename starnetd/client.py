@@ -178,7 +178,8 @@ class DetectionPublisher:
         -> the payload sent. MessageError (non_finite) for a NaN or infinite stamp or
         position: the daemon would refuse the frame, where the tracker would not hear of it."""
         try:
-            finite = np.isfinite(np.asarray(xy, dtype=np.float64))
+            xy = np.asarray(xy, dtype=np.float64)  # once: the encoder takes the array as it is
+            finite = np.isfinite(xy)
             stamp_finite = math.isfinite(float(stamp_s))
         except (TypeError, ValueError) as exc:
             raise MessageError("wrong_type", f"stamp_s or xy: not numbers ({exc})") from None

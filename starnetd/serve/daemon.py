@@ -222,15 +222,17 @@ class SceneRouting:
         self.free = [i for i in range(cfg.workers) if i not in named] or list(range(cfg.workers))
 
     def worker_of(self, scene: str) -> int:
-        if self.pins:
-            try:
-                key = zenoh.KeyExpr(scene)  # a Zenoh key, or a people scene checked as one
-            except zenoh.ZError:  # none is known to come here; hashed, it is still served
-                return self.free[worker_of(scene, len(self.free))]
-            for pattern, worker in self.pins:
-                if pattern.includes(key):
-                    return worker
-        return self.free[worker_of(scene, len(self.free))]
+        pinned = self._pinned(scene) if self.pins else None
+        return self.free[worker_of(scene, len(self.free))] if pinned is None else pinned
+
+    def _pinned(self, scene: str) -> int | None:
+        """The worker of the first pin that includes the scene, if one does. A scene is a
+        Zenoh key, or a people scene checked as one; one that is not would be hashed."""
+        try:
+            key = zenoh.KeyExpr(scene)
+        except zenoh.ZError:
+            return None
+        return next((worker for pattern, worker in self.pins if pattern.includes(key)), None)
 
 
 def scene_shares(max_scenes: int, workers: int) -> list[int]:
