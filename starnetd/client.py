@@ -27,7 +27,13 @@ from typing import NamedTuple
 import numpy as np
 import zenoh
 
-from starnetd.config import PREDICTION_TIERS, KeysConfig, ZenohConfig, scene_error
+from starnetd.config import (
+    PREDICTION_TIERS,
+    EngineConfig,
+    KeysConfig,
+    ZenohConfig,
+    scene_error,
+)
 from starnetd.session import MSGPACK, open_session
 from starnetd.wire.messages import (
     MessageError,
@@ -60,10 +66,15 @@ class Subscription:
     """Predictions of the scenes a key expression matches, latest wins per scene.
 
     Iterate it (blocks until the next message or ``close()``) or call ``get(timeout_s)``.
-    Counters: ``received`` samples, ``dropped`` (replaced by a later message of the same scene
-    before they were read: the newer tick, but for a fleet's handover, where two members may
-    publish the same ticks and the later to arrive wins), ``undecodable`` (``last_error`` says
-    why).
+    A scene's ticks are read in order: a message whose tick is not after the last one read of
+    its scene, in the last ``restart_s`` seconds, is skipped (``repeated``). A fleet member
+    that leaves serves on until its scenes are taken, so for a moment two members publish the
+    same ticks, and the one to arrive last may be the older. A tick more than ``restart_s`` of
+    scene time behind is a tracker that restarted its clock (the daemon resets a scene only
+    then: its ``reset_backward_s``), and a scene silent that long may have been forgotten and
+    begun again (``scene_idle_s``): both are read. Counters: ``received`` samples, ``dropped``
+    (replaced by a later message of the same scene before they were read), ``repeated``,
+    ``undecodable`` (``last_error`` says why).
     """
 
     def __init__(
@@ -71,12 +82,16 @@ class Subscription:
         session: zenoh.Session,
         keyexpr: str,
         tap: Callable[[str, bytes], None] | None = None,
+        restart_s: float = EngineConfig().reset_backward_s,
     ):
         self.keyexpr = keyexpr
+        self.restart_s = restart_s
         self._tap = tap
-        self.received = self.dropped = self.undecodable = 0
+        self.received = self.dropped = self.repeated = self.undecodable = 0
         self.last_error: Exception | None = None
         self._waiting: OrderedDict[str, bytes] = OrderedDict()  # key -> payload, oldest first
+        # key -> (tick, stamp_s, time.monotonic()) of the last message read, oldest first
+        self._last_read: OrderedDict[str, tuple[int, float, float]] = OrderedDict()
         self._cond = threading.Condition()
         self._closed = False
         self._sub = session.declare_subscriber(
@@ -117,15 +132,37 @@ class Subscription:
                     self._cond.wait(left)
                 if not self._waiting:
                     return None
-                _, payload = self._waiting.popitem(last=False)
+                key, payload = self._waiting.popitem(last=False)
             try:
-                return decode_predictions(payload)
+                p = decode_predictions(payload)
             except Exception as exc:  # MessageError; anything else is the decoder's bug, and
                 # must not end the thread that reads (a callback's, the dashboard's feed)
                 with self._cond:
                     self.undecodable += 1
                     self.last_error = exc
                 log.warning("undecodable prediction on %s: %r", self.keyexpr, exc)
+                continue
+            with self._cond:
+                if self._repeats(key, p):
+                    self.repeated += 1
+                    continue
+            return p
+
+    def _repeats(self, key: str, p: Predictions) -> bool:
+        """Whether p is a tick of key's scene already read (or older); if not, p is the last
+        read. Called with the lock held."""
+        now = time.monotonic()
+        while self._last_read:  # forget the scenes read longer ago than restart_s
+            oldest = next(iter(self._last_read))
+            if now - self._last_read[oldest][2] <= self.restart_s:
+                break
+            del self._last_read[oldest]
+        last = self._last_read.get(key)
+        if last is not None and p.tick <= last[0] and last[1] - p.stamp_s <= self.restart_s:
+            return True
+        self._last_read.pop(key, None)
+        self._last_read[key] = (p.tick, p.stamp_s, now)  # at the end: the newest read
+        return False
 
     def __iter__(self) -> Iterator[Predictions]:
         while (p := self.get()) is not None:

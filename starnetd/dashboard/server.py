@@ -133,6 +133,11 @@ class Hub:
         """Ticks replaced by a newer one of the same scene before the hub read them."""
         return self._sub.dropped
 
+    @property
+    def repeated(self) -> int:
+        """Ticks not after one the hub had read of the same scene (a fleet's handover)."""
+        return self._sub.repeated
+
     def _follow_predictions(self) -> None:
         while not self.stopping.is_set():
             p = self._sub.get(0.5)  # an undecodable message is counted there, never raised
@@ -271,6 +276,7 @@ class _Handler(BaseHTTPRequestHandler):
                 body["hub"] = {
                     "received": self.hub.received,
                     "skipped": self.hub.dropped,
+                    "repeated": self.hub.repeated,
                     "scenes_evicted": self.hub.scenes_evicted,
                     "streams": self.hub.streams,
                 }

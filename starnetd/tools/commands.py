@@ -129,6 +129,8 @@ def watch(
         stop.wait(duration_s)
         if sub.undecodable:
             echo(f"{sub.undecodable} undecodable messages (last: {sub.last_error})")
+        if sub.repeated:
+            echo(f"{sub.repeated} messages of ticks already shown (a fleet's handover), skipped")
 
 
 def router(zc: ZenohConfig, stop: threading.Event | None = None) -> None:

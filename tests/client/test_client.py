@@ -272,3 +272,51 @@ def test_a_rogue_publisher_or_queryable_is_a_note_not_an_exception(daemon, monke
         assert info.value.reason == "non_finite" and tracker.sent == 0
         with pytest.raises(ValueError, match="ends a query parameter"):
             client.latest("rogue", track="cart;tier=full")
+
+
+def test_a_scene_is_read_in_tick_order_across_a_handover_and_a_restarted_clock(daemon):
+    """Two publishers of one scene (a fleet member leaving and its successor) may send the
+    same ticks, the older last: a tick not after the last one read is skipped and counted; a
+    clock restarted further back than restart_s is read."""
+    from starnetd.wire.messages import encode_predictions
+
+    _, endpoint = daemon
+    fields = dict(
+        scene="handover",
+        dt_s=0.4,
+        model_id="m",
+        ids=[1],
+        history_len=np.array([2]),
+        positions=np.zeros((1, 2)),
+        samples=np.zeros((2, 3, 1, 2), np.float32),
+    )
+    arrived: list[bytes] = []
+    with Client(connect=[endpoint]) as members, Client(connect=[endpoint]) as client:
+        sub = client.subscribe("handover", tap=lambda _key, payload: arrived.append(payload))
+        pub = members.session.declare_publisher("starnet/pred/handover")
+        deadline = time.monotonic() + 30
+        while not pub.matching_status.matching:  # then each put is sent once (reliable)
+            assert time.monotonic() < deadline, "the subscription is not known"
+            time.sleep(0.05)
+
+        def read(tick: int) -> int | None:
+            """tick published once, waited for; -> the tick read (None: none)."""
+            n, deadline = len(arrived), time.monotonic() + 30
+            pub.put(encode_predictions(tick=tick, stamp_s=0.4 * tick, **fields))
+            while len(arrived) == n:
+                assert time.monotonic() < deadline, f"tick {tick} did not arrive"
+                time.sleep(0.01)
+            p = sub.get(0.5)  # it is waiting, or was skipped: the wait ends either way
+            return None if p is None else p.tick
+
+        assert read(40) == 40
+        assert read(40) is None and read(39) is None  # the leaving member's ticks
+        assert sub.repeated == 2 and sub.received == len(arrived) == 3
+        assert read(41) == 41
+        assert read(30) is None  # 4.4 s of scene time behind: restart_s is 10 s by default
+        repeated = sub.repeated
+        assert read(5) == 5 and sub.repeated == repeated  # 14.4 s behind: a restarted clock
+        assert read(6) == 6
+        sub.restart_s = 0.3
+        time.sleep(0.4)  # the scene silent longer than restart_s: forgotten, may begin again
+        assert read(6) == 6 and sub.repeated == repeated
