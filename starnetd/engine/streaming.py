@@ -412,6 +412,33 @@ class SceneEngine:
         self.drop_held("the scene's clock went on")
         return FrameResult(True, predictions=self._accept(stamp_s, frame, decode, arrived_s))
 
+    def takes_next(
+        self,
+        stamp_s: float,
+        ids,
+        arrived_s: float | None,
+        newer_s: float,
+        newer_detections,
+        newer_arrived_s: float | None,
+    ) -> bool:
+        """Whether a newer frame would be taken on the scene's clock just after the frame
+        stamped stamp_s (track ids ``ids``, arrived at arrived_s) is: on the clock, its
+        detections valid, within max_tracks, every track live now or in that frame counted
+        as live (expiry aside: the check errs towards no). A frame's decode may be skipped
+        for a newer one only then: one the engine would hold or refuse (a spoofed stamp, an
+        absurd coordinate) leaves the frame's tick the newest the scene gets."""
+        cfg = self.cfg
+        if not (is_stamp(stamp_s) and is_stamp(newer_s)):
+            return False
+        lead = lead_after(self._lead, self._last_stamp, self._last_arrival, stamp_s, arrived_s)
+        kind, _, _ = clock_verdict(cfg, stamp_s, arrived_s, lead, newer_s, newer_arrived_s)
+        if kind != ON_CLOCK:
+            return False
+        frame, reason, _ = validate_detections(cfg, newer_detections)
+        if reason is not None:
+            return False
+        return len(set(self.tracks).union(ids, frame)) <= cfg.max_tracks
+
     @property
     def held(self) -> int:
         """Frames held now: far from the scene's clock, not yet confirmed nor refused."""

@@ -278,7 +278,7 @@ class _SceneWorker:
         self._handing_over: dict[str, float] = {}
         self._awaiting: dict[str, tuple[str, float]] = {}  # scene -> (its owner, since when)
         self._to_announce: set[str] = set()
-        # scene -> its waiting frames decoded ahead (_stale_on_arrival), in order
+        # scene -> its waiting frames decoded ahead (_superseding), in order
         self._decoded_ahead: dict[str, deque[tuple[Frame, Detections | MessageError]]] = {}
         self.replay_ms = LatencyWindow(256)  # a takeover's replay of the standby frames
         self._log = daemon.log_limited
@@ -420,7 +420,7 @@ class _SceneWorker:
 
     def _decode(self, frame: Frame) -> Detections | MessageError:
         """The frame's detections, or why they are refused; decoded once: a frame decoded
-        ahead, as its scene's newest (_stale_on_arrival), was kept for its turn."""
+        ahead, as its scene's newest (_superseding), was kept for its turn."""
         ahead = self._decoded_ahead.get(frame.scene)
         if ahead is not None:
             # a scene's frames come in order: one kept and older than this was refused since
@@ -444,21 +444,42 @@ class _SceneWorker:
         except MessageError as exc:
             return exc
 
-    def _stale_on_arrival(self, frame: Frame, det: Detections, newest: Frame | None) -> bool:
-        """Whether the newest frame of the scene waiting in the inbox completes a later tick
-        (streaming.supersedes): then this frame's predictions need no decode. A tracker at
-        10 Hz sends four frames a tick; a backlog of them must not skip the tick's decode for
-        a newer frame that completes no tick. The newest is decoded now and kept, in order
-        with the others kept, for its turn."""
+    def _superseding(self, frame: Frame, det: Detections, newest: Frame | None):
+        """The newest frame of the scene waiting in the inbox, decoded, if it completes a
+        later tick (streaming.supersedes), else None: then this frame's predictions may need
+        no decode (_decode_mode). A tracker at 10 Hz sends four frames a tick; a backlog of
+        them must not skip the tick's decode for a newer frame that completes no tick. The
+        newest is decoded now and kept, in order with the others kept, for its turn.
+        -> (newest, its detections) or None."""
         if newest is None:
-            return False
+            return None
         ahead = self._decoded_ahead.setdefault(frame.scene, deque())
         if not ahead or ahead[-1][0] is not newest:
             ahead.append((newest, self._decode_payload(newest)))
         newer = ahead[-1][1]
         if isinstance(newer, MessageError):
-            return False
-        return supersedes(self.daemon.engine_cfg, det.stamp_s, newer.stamp_s)
+            return None
+        if not supersedes(self.daemon.engine_cfg, det.stamp_s, newer.stamp_s):
+            return None
+        return newest, newer
+
+    def _decode_mode(self, engine: SceneEngine, frame: Frame, det: Detections, superseding):
+        """push's decode for a frame: "none" if the newer frame that supersedes it would be
+        taken right after it (SceneEngine.takes_next), "last" otherwise; "all" if lossless."""
+        if self.daemon.cfg.lossless:
+            return "all"
+        if superseding is None:
+            return "last"
+        newest, newer = superseding
+        taken = engine.takes_next(
+            det.stamp_s,
+            det.ids,
+            frame.arrived_ns / 1e9,
+            newer.stamp_s,
+            newer.tracks(),
+            newest.arrived_ns / 1e9,
+        )
+        return "none" if taken else "last"
 
     def _handle(self, frame: Frame, newest: Frame | None) -> None:
         """newest: the newest frame of the scene still waiting, if any."""
@@ -467,10 +488,7 @@ class _SceneWorker:
         det = self._decode(frame)
         if isinstance(det, MessageError):
             return self._reject(det.reason, scene, str(det))
-        if daemon.cfg.lossless:
-            decode = "all"
-        else:
-            decode = "none" if self._stale_on_arrival(frame, det, newest) else "last"
+        superseding = None if daemon.cfg.lossless else self._superseding(frame, det, newest)
         clock.append(time.monotonic_ns())
         released_at = None  # fleet: the stamp up to which a live member served this scene
         if daemon.fleet is not None:
@@ -505,6 +523,7 @@ class _SceneWorker:
         ):
             # lossless (replays as fast as they go): stamps may run ahead of the time passed
             arrived_s = None if daemon.cfg.lossless else frame.arrived_ns / 1e9
+            decode = self._decode_mode(engine, frame, det, superseding)
             result = engine.push(det.stamp_s, det.tracks(), decode=decode, arrived_s=arrived_s)
         clock.append(time.monotonic_ns())
         self._ticked_at = time.monotonic()

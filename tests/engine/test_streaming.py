@@ -377,6 +377,26 @@ def test_a_newer_frame_supersedes_one_only_if_it_completes_a_later_tick():
         assert not supersedes(cfg, 0.4, no_time) and not supersedes(cfg, no_time, 0.4)
 
 
+def test_a_newer_frame_is_taken_next_only_if_on_the_clock_valid_and_within_capacity(
+    random_model,
+):
+    engine = SceneEngine(random_model, EngineConfig(max_tracks=3, decoder_gemm=FLOAT32))
+    engine.push(0.0, [(1, 0.0, 0.0), (2, 0.0, 1.0)], arrived_s=100.0)
+    two = [(1, 0.8, 0.0), (2, 0.8, 1.0)]
+
+    def takes(newer_s, newer, newer_arrived_s=100.8, ids=(1, 2)):
+        return engine.takes_next(0.4, list(ids), 100.4, newer_s, newer, newer_arrived_s)
+
+    assert takes(0.8, two) and takes(0.8, [*two, (3, 0.8, 2.0)])
+    assert not takes(0.8, [*two, (3, 0.8, 2.0)], ids=(1, 2, 4))  # four tracks live: > 3
+    assert not takes(0.8, [(1, 1e9, 0.0), (2, 0.8, 1.0)])  # absurd_coordinate
+    assert not takes(0.8, [(1, 0.8, 0.0), (1, 0.8, 1.0)])  # duplicate_id
+    assert not takes(0.4, two)  # not after the frame before it
+    assert not takes(6.0, two, newer_arrived_s=100.41)  # its stamp ran ahead: held
+    assert not takes(math.nan, two)
+    assert engine.counters["frames"] == 1 and engine.next_tick == 1  # a check, no state
+
+
 def test_gaps_are_bridged_then_restart_then_time_out(random_model):
     cfg = EngineConfig(samples=2, max_gap_ticks=2, track_timeout_s=2.0)
     engine = SceneEngine(random_model, cfg)

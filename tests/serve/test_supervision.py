@@ -517,6 +517,55 @@ def test_a_backlog_skips_a_ticks_decode_only_for_a_newer_frame_that_completes_a_
     assert status["skipped_decodes"] == 1, status
 
 
+@pytest.mark.parametrize(
+    "ids, xy, stamp",
+    [
+        ([1, 2], [[1e9, 0.0], [0.8, 1.0]], 0.8),  # absurd_coordinate
+        ([1, 1], [[0.8, 0.0], [0.8, 1.0]], 0.8),  # duplicate_id
+        ([9], [[50.0, 50.0]], 6.0),  # 5.6 s ahead of the time passed: held (a spoofed stamp)
+    ],
+    ids=["refused", "duplicate", "held"],
+)
+def test_a_newer_frame_the_engine_would_not_take_skips_no_decode(
+    model_and_meta, monkeypatch, ids, xy, stamp
+):
+    """Not lossless. A frame that would complete a later tick, but that the engine refuses or
+    holds, supersedes nothing: the tick before it is decoded and published."""
+    daemon, transport = make_daemon(model_and_meta, lossless=False)
+    gate, entered = threading.Event(), threading.Event()
+    real_push = SceneEngine.push
+
+    def push(self, *args, **kwargs):
+        entered.set()
+        assert gate.wait(30)
+        return real_push(self, *args, **kwargs)
+
+    monkeypatch.setattr(SceneEngine, "push", push)
+
+    def put(stamp, ids, xy):
+        payload = encode_detections(stamp, ids, np.array(xy, dtype=np.float64))
+        daemon._on_detection("a", len(payload), lambda: payload)
+
+    def handled():
+        s = daemon.status()
+        done = s["frames_accepted"] + s["frames_rejected"] + s["frames_held"]
+        return s if done == 3 and s["inbox"]["depth"] == 0 else None
+
+    daemon.start()
+    try:
+        put(0.0, [1, 2], [[0.0, 0.0], [0.0, 1.0]])
+        assert entered.wait(30)  # the worker is in frame 0's push: the rest wait behind it
+        put(0.4, [1, 2], [[0.4, 0.0], [0.4, 1.0]])  # tick 1, then the bad frame behind it
+        put(stamp, ids, xy)
+        gate.set()
+        status = wait_until(handled)
+    finally:
+        gate.set()
+        daemon.stop(2.0)
+    assert status["frames_accepted"] == 2 and status["skipped_decodes"] == 0, status
+    assert [decode_predictions(m).tick for m in transport.full][-1] == 1
+
+
 def test_a_steady_backlog_decodes_each_frame_once(model_and_meta, monkeypatch):
     """Not lossless. Each frame's handling sees a newer one come (put from inside its push):
     every frame is decoded ahead, as the newest, and that decode is kept for its turn, however
