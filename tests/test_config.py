@@ -132,6 +132,8 @@ def test_config_check_prints_the_effective_config_or_exits_2(tmp_path):
         ('allowed_scenes = ["site-a//cam"]\n', "allowed_scenes"),
         ('workers = 2\nworker_scenes = ["plaza?=1"]\n', "worker_scenes"),
         ('[ros2]\npeople_scenes = ["cam#1"]\n', "people_scenes: 'cam#1'"),
+        ('[keys]\ndetections = "starnet/**"\n', "covers keys.predictions's starnet/pred/**"),
+        ('[keys]\ndetections = "*/status/**"\n', "covers keys.status's starnet/status/**"),
     ],
 )
 def test_config_check_refuses_what_zenoh_would_refuse_later(tmp_path, text, needle):

@@ -50,7 +50,7 @@ from starnetd.engine.cpu import (
     resolve_gemm_dtype,
     sched_idle_reversible,
 )
-from starnetd.engine.streaming import HELD, SceneEngine, TickPrediction, supersedes
+from starnetd.engine.streaming import HELD, SceneEngine, TickPrediction, last_tick, supersedes
 from starnetd.model import native
 from starnetd.model.checkpoint import CheckpointError, load_model
 from starnetd.serve.admission import Admission
@@ -348,6 +348,7 @@ class _SceneWorker:
                 self._handle(*item)
             finally:  # what the scene cost its worker: a heavy one's frames wait (Inbox)
                 self.inbox.charge(item[0].scene, time.monotonic() - began)
+            self.busy = False  # handled: a failure in the housekeeping below is not the frame's
         now = time.monotonic()
         if now >= self._next_idle_check:  # on a timer, whatever the load
             self._forget_idle_scenes(now)
@@ -528,12 +529,14 @@ class _SceneWorker:
         clock.append(time.monotonic_ns())
         self._ticked_at = time.monotonic()
         if new:
-            # a held frame (a fleet's rebuilt engine has a clock) or a run taken but its newest
-            # frame keep the engine: it has state, and its held frames are counted
-            if not (result.accepted or result.reason == HELD or result.predictions):
+            # An engine with a clock is kept, whatever became of this frame: it took a frame
+            # (this one, a run's, or one a fleet's rebuild replayed or published as caught up,
+            # which must not be published again on the next frame), or it holds this one.
+            if engine.last_stamp_s is None and result.reason != HELD:
                 self._retired.update(engine.counters)  # the rejection still counts
             else:
                 self.engines[scene] = engine
+                self._last_frame_at[scene] = time.monotonic()  # (idle from now, at worst)
                 if daemon.fleet is not None:
                     self._awaiting.pop(scene, None)
                     if released_at is None:
@@ -542,8 +545,6 @@ class _SceneWorker:
                         daemon.fleet.forget_released(scene)  # used: a later wait needs its own
                 log.info("new scene %r", scene)
         if result.reason == HELD:  # neither taken nor refused yet (status frames_held)
-            # a fleet's rebuilt engine, kept on a held first frame, is a scene from now on
-            self._last_frame_at.setdefault(scene, time.monotonic())
             return self._log(HELD, log.info, "held a frame of scene %r: %s", scene, result.detail)
         if not result.accepted:
             self._reject(result.reason or "rejected", scene, result.detail, already_counted=True)
@@ -656,7 +657,7 @@ class _SceneWorker:
         started = self._handing_over.setdefault(scene, now)
         dt_s = self.daemon.engine_cfg.dt_s
         timeout_s = self.daemon.cfg.fleet.handover_timeout_s
-        tick = round(det.stamp_s / dt_s)
+        tick = last_tick(self.daemon.engine_cfg, det.stamp_s)  # the newest it completes
         taken = fleet.taken(scene, tick, math.ceil(2 * timeout_s / dt_s))
         if taken is None and now - started < timeout_s:
             return True, None  # serve on until the new owner has published
@@ -817,6 +818,14 @@ class _SceneWorker:
         engines = Counter(self._retired)
         for engine in self.engines.values():
             engines.update(engine.counters)
+        # A scene silent longer than track_timeout_s serves none of its tracks: they time out
+        # at its next frame (the engine expires tracks only at a tick), and until then they
+        # are neither live nor predicted.
+        silent_after = time.monotonic() - self.daemon.engine_cfg.track_timeout_s
+        served = {
+            scene: len(e.tracks) if self._last_frame_at[scene] >= silent_after else 0
+            for scene, e in self.engines.items()
+        }
         return {
             "counters": self.counters + engines,
             "refused": Counter(self.inbox.refused),
@@ -824,8 +833,8 @@ class _SceneWorker:
             "queued_bytes": self.inbox.queued_bytes,
             "heavy_scenes": self.inbox.heavy_scenes(),
             "scenes": len(self.engines),
-            "tracks": sum(len(e.tracks) for e in self.engines.values()),
-            "served": {scene: len(e.tracks) for scene, e in self.engines.items()},
+            "tracks": sum(served.values()),
+            "served": served,
             "standby_scenes": len(self.standby),
             # scenes quiet for a window do not count: they cannot fill theirs
             "standby_whole": self.standby.whole(time.monotonic(), self.standby.window_s),
@@ -1282,6 +1291,20 @@ def check_config(cfg: DaemonConfig) -> None:
     ):
         if "*" in key or "$" in key:
             raise ConfigError(f"{name} = {key!r}: expected no wildcard (it names keys we own)")
+    detections = zenoh.KeyExpr(keys.detections)
+    for name, key in (
+        ("keys.predictions", keys.predictions),
+        ("keys.compact", keys.compact),
+        ("keys.summaries", keys.summaries),
+        ("keys.alive", keys.alive),
+        ("keys.status", keys.status),
+        ("keys.fleet", keys.fleet),
+    ):
+        if detections.intersects(zenoh.KeyExpr(f"{key}/**")):
+            raise ConfigError(
+                f"keys.detections = {keys.detections!r} covers {name}'s {key}/**: the daemon "
+                "would take its own messages for detections"
+            )
     Admission(cfg)
     SceneRouting(cfg)
     for scene in cfg.ros2.people_scenes:  # they publish, as any scene, on their own keys

@@ -926,3 +926,134 @@ def test_the_status_breaks_each_predicted_frame_into_stages(model_and_meta):
     # the stages are consecutive pieces of the total
     parts = sum(stages[s]["p50"] for s in STAGES if s != "total")
     assert stages["tick"]["p50"] <= stages["total"]["p50"] and parts > 0
+
+
+class _ReleasingFleet:
+    """A fleet in which we ("me") own scene "a", released to us by "b" (alive) at a stamp."""
+
+    instance, leaving = "me", False
+
+    def __init__(self, released_at: float):
+        self.released_at, self.forgot = released_at, 0
+
+    def owner_of(self, scene):
+        return "me"
+
+    def released(self, scene, by):
+        return self.released_at if by == "b" else None
+
+    def members(self):
+        return {"me": 1.0, "b": 1.0}
+
+    def forget_released(self, scene):
+        self.forgot += 1
+
+    def announce_took(self, scene, tick):
+        pass
+
+
+def test_a_takeover_whose_first_live_frame_is_refused_publishes_the_caught_up_ticks_once(
+    model_and_meta,
+):
+    """b served scene a up to frame 15; we kept frames 16-19 while we waited for its word.
+    The first live frame (20) has a duplicate id: refused, but the rebuilt engine (it has
+    published 16-19) is kept. Before, it was thrown away and frame 21 rebuilt and published
+    16-19 again, the takeover counted twice."""
+    daemon, transport = make_daemon(model_and_meta, lossless=False)
+    daemon.fleet = _ReleasingFleet(released_at=0.4 * 15)
+    worker = daemon.workers[0]
+    base = time.monotonic() - 30  # frames that came in real time, up to now
+    for k in range(20):
+        s = 0.4 * k
+        det = Detections(s, [1, 2], np.array([[s, 0.0], [s, 1.0]]))
+        worker.standby.add("a", det, base + s, "b")
+    worker._awaiting["a"] = ("b", time.monotonic())
+
+    def handle(k: int, ids: list[int]) -> None:
+        s = 0.4 * k
+        payload = encode_detections(s, ids, np.array([[s, 0.0], [s, 1.0]]))
+        came = int((base + s) * 1e9)
+        worker._handle(Frame("a", payload, came, came, "msgpack"), None)
+
+    handle(20, [1, 1])
+    handle(21, [1, 2])
+    assert [decode_predictions(m).tick for m in transport.full] == [16, 17, 18, 19, 21]
+    assert worker.counters["scenes_taken_over"] == 1 and worker.counters["ticks_caught_up"] == 4
+    assert worker.engines["a"].counters["rejected_duplicate_id"] == 1  # the engine kept
+    assert "a" not in worker._awaiting and daemon.fleet.forgot == 1
+    worker._forget_idle_scenes(time.monotonic())  # a scene like any other: it has an age
+    assert worker._make_part()["served"] == {"a": 2}
+
+
+class _TakenFleet(_ReleasingFleet):
+    """We are leaving; "b" owns scene "a" now and said it serves it from tick ``took``."""
+
+    leaving = True
+
+    def __init__(self, took: int):
+        super().__init__(released_at=0.0)
+        self.took = took
+
+    def owner_of(self, scene):
+        return "b"
+
+    def taken(self, scene, tick, recent_ticks):
+        return self.took
+
+
+def test_a_leaving_member_serves_up_to_the_tick_the_new_owner_starts_from(model_and_meta):
+    """Stamps 0.3 s past the 0.4 s grid (a wall clock's phase): the frame at 3.9 s completes
+    tick 9 (the engine's floor), which a new owner publishing from tick 10 leaves to us.
+    Before, the leaver rounded 3.9 / 0.4 to tick 10 and handed tick 9 to nobody."""
+    daemon, _ = make_daemon(model_and_meta, lossless=False)
+    daemon.fleet = _TakenFleet(took=10)
+    worker = daemon.workers[0]
+    worker.engines["a"] = SceneEngine(daemon.model, daemon.engine_cfg)
+
+    def serves(stamp_s: float) -> bool:
+        det = Detections(stamp_s, [1], np.array([[stamp_s, 0.0]]))
+        return worker._serves("a", det, time.monotonic())[0]
+
+    assert serves(3.9) and "a" in worker.engines  # tick 9: ours
+    assert not serves(4.3) and "a" not in worker.engines  # tick 10: the new owner's
+
+
+def test_a_silent_scenes_tracks_are_not_counted_as_served(model_and_meta):
+    """The engine expires tracks at a tick only: a scene whose tracker went quiet still holds
+    them, neither live nor predicted. Status counts none of them once the scene has been
+    silent for track_timeout_s (2 s)."""
+    daemon, _ = make_daemon(model_and_meta)
+    worker = daemon.workers[0]
+    payload = encode_detections(0.0, [1, 2], np.array([[0.0, 0.0], [0.0, 1.0]]))
+    came = time.monotonic_ns()
+    worker._handle(Frame("a", payload, came, came, "msgpack"), None)
+    part = worker._make_part()
+    assert part["served"] == {"a": 2} and part["tracks"] == 2
+    worker._last_frame_at["a"] -= 2.5  # its last frame came 2.5 s ago
+    part = worker._make_part()
+    assert part["served"] == {"a": 0} and part["tracks"] == 0 and part["scenes"] == 1
+
+
+def test_a_fault_after_a_frame_was_handled_does_not_count_it_rejected_too(model_and_meta):
+    """A worker's housekeeping after a frame (here its status refresh) that raises is an
+    internal error, counted, but the frame was accepted: it is not rejected as well."""
+    daemon, _ = make_daemon(model_and_meta)
+    worker = daemon.workers[0]
+    real_refresh, raised = worker._refresh_part, []
+
+    def refresh(force: bool = False) -> None:
+        if worker.engines and not raised:  # once, right after the frame's handling
+            raised.append(True)
+            raise RuntimeError("a fault in housekeeping")
+        real_refresh(force)
+
+    worker._refresh_part = refresh
+    payload = encode_detections(0.0, [1, 2], np.zeros((2, 2)))
+    daemon.start()
+    try:
+        daemon._on_detection("a", len(payload), lambda: payload)
+        status = wait_until(lambda: (s := settled(daemon, 1)) and s["internal_errors"] and s)
+    finally:
+        daemon.stop(2.0)
+    assert status["frames_accepted"] == 1 and status["frames_rejected"] == 0, status
+    assert status["internal_errors"] == 1 and raised
