@@ -522,6 +522,13 @@ def report(results, out, data_root, rerun, threads, columns, datasets) -> None:
     "--write: README.md's neighbours table alone).",
 )
 @click.option(
+    "--baselines",
+    "baselines_only",
+    is_flag=True,
+    help="Only our tick against Social GAN at N = 10, 100, 200, 500, its samples from one "
+    "encoding and from the authors' loop (with --write: README.md's baselines table alone).",
+)
+@click.option(
     "--checkpoint",
     "checkpoints",
     multiple=True,
@@ -553,6 +560,7 @@ def bench(
     dashboard_only,
     fleet_only,
     neighbours_only,
+    baselines_only,
     checkpoints,
     settings,
     tracks,
@@ -624,6 +632,12 @@ def bench(
         flag = "--neighbours --quick" if quick else "--neighbours"
         figures = neighbour_figures(threads, 30 if quick else 100, default_cases(quick))
         return one_part("neighbours", flag, figures, format_neighbours)
+    if baselines_only:
+        from starnetd.tools.bench import baseline_figures, format_baseline_figures
+
+        flag = "--baselines --quick" if quick else "--baselines"
+        figures = baseline_figures(threads, quick)
+        return one_part("baselines", flag, figures, format_baseline_figures)
     if dashboard_only:
         from starnetd.tools.bench_dashboard import dashboard_figures, format_dashboard
 

@@ -19,7 +19,9 @@ jitter; the cost of a tick does not depend on what the people do, only on how ma
   between, which leave the state exactly as decoded ticks would), measured in turn;
 * Social GAN as published: the generator of its released pretrained models (social_gan.py:
   pool once after encoding; embedding 16, hidden 32, bottleneck 8, mlp 64, the pool's 512-wide
-  hidden layer), K = 20 as 20 scenes in one call, random weights: only its cost matters;
+  hidden layer), random weights: only its cost matters; K = 20 samples from one encoding and
+  pool (its noise enters after them), and beside it the authors' evaluation loop (a generator
+  call per sample: the encoder and the pool 20 times, the same predictions);
 * pairwise pooling at every decoder step: a heavier variant, not Social GAN as published, of
   StarNet's LSTM sizes (64) whose decoder pools over all pairs at every step (2 -> 16
   embedding, MLP to 512, bottleneck 8, max over neighbours), random weights; the issue 6
@@ -62,7 +64,13 @@ BENCH_MODEL = "random-init StarNet, default ModelConfig (timing only)"
 SHIPPED_MODEL = "models/best.pt"  # timed beside it: what `starnetd run` serves by default
 SOCIAL_GAN_LABEL = (
     "Social GAN (as published: pool once after encoding; embedding 16, hidden 32, "
-    "bottleneck 8, mlp 64, pool MLP 48 → 512 → 8)"
+    "bottleneck 8, mlp 64, pool MLP 48 → 512 → 8), its K samples from one encoding and pool"
+)
+# What the rows labelled "Social GAN (as published ...)" measured until 2026-12-24: the same
+# predictions, the encoder and the pool run once per sample
+SOCIAL_GAN_LOOP_LABEL = (
+    "Social GAN, the authors' evaluation loop (a generator call per sample: the encoder and "
+    "pool K times)"
 )
 PAIRWISE_LABEL = "pairwise pooling at every decoder step (heavier than Social GAN)"
 
@@ -510,11 +518,16 @@ def pairwise_tick_ms(n: int, samples: int = 20, pred_len: int = 12, steps: int =
 
 
 def social_gan_ms(
-    n: int, samples: int = 20, calls: int = 3, warm: int = 1, cfg: SocialGanConfig | None = None
+    n: int,
+    samples: int = 20,
+    calls: int = 3,
+    warm: int = 1,
+    cfg: SocialGanConfig | None = None,
+    encode_once: bool = True,
 ) -> float:
     """Median ms of one Social GAN generator call (social_gan.py) predicting ``samples``
-    futures of a scene of n walkers, as ``samples`` scenes in one call, float32, no_grad, at
-    torch's current thread count."""
+    futures of a scene of n walkers, float32, no_grad, at torch's current thread count;
+    encode_once=False: as ``samples`` scenes in one call (the authors' loop, batched)."""
     torch.manual_seed(0)
     model = SocialGanGenerator(cfg).eval()
     scene = WalkerScene(n)
@@ -527,10 +540,67 @@ def social_gan_ms(
     with torch.no_grad():
         for i in range(warm + calls):
             t = time.perf_counter()
-            model(obs_traj, samples, noise)
+            model(obs_traj, samples, noise, encode_once=encode_once)
             if i >= warm:
                 times.append(time.perf_counter() - t)
     return 1e3 * statistics.median(times)
+
+
+def social_gan_figures(quick: bool = False, sizes=(10, 100, 200, 500)) -> dict:
+    """Social GAN's ms per call at each size: {"social_gan_ms": its K samples from one
+    encoding and pool, "social_gan_loop_ms": the authors' loop}, at torch's thread count."""
+    out: dict = {"social_gan_ms": {}, "social_gan_loop_ms": {}}
+    for n in sizes:
+        for key, encode_once in (("social_gan_ms", True), ("social_gan_loop_ms", False)):
+            # at N = 500 the smaller sizes' calls have warmed the same kernels and chunk
+            # shapes, and a call takes seconds: one measured call (--quick) or two, no warm-up
+            calls = (1 if quick else 2) if n >= 500 else 3
+            out[key][n] = social_gan_ms(
+                n, calls=calls, warm=0 if n >= 500 else 1, encode_once=encode_once
+            )
+    return out
+
+
+def baseline_figures(threads: int = 2, quick: bool = False) -> dict:
+    """`bench --baselines`: our tick (random-init StarNet, default config, each size alone)
+    and Social GAN in both forms at N = 10, 100, 200, 500, one run on one machine (the
+    pairwise model, minutes at N = 500, runs in the whole bench only). In rounds, each size's
+    three timed one after the other, so that a shared machine's drift falls on all three
+    alike: the medians of the rounds, the tick's lowest and highest beside them."""
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    sizes = (10, 100, 200, 500)
+    cfg, model = EngineConfig(), StarNet().eval()
+    rounds = 1 if quick else 3
+    passes: list[dict] = []
+    for _ in range(rounds):
+        figures: dict = {"tick_ms": {}, "social_gan_ms": {}, "social_gan_loop_ms": {}}
+        for n in sizes:
+            figures["tick_ms"][n] = engine_tick_ms(
+                model, n, cfg.samples, warm=5 if quick else 10, measured=5 if quick else 20
+            )
+            for key, value in social_gan_figures(quick=True, sizes=(n,)).items():
+                figures[key].update(value)
+        passes.append(figures)
+    out: dict = {
+        "cpu": cpu_info(),
+        "threads": threads,
+        "model": BENCH_MODEL,
+        "samples": cfg.samples,
+        "rounds": rounds,
+        "social_gan_config": dataclasses.asdict(SocialGanConfig()),
+    }
+    for key in ("tick_ms", "social_gan_ms", "social_gan_loop_ms"):
+        out[key], spread = _median_and_spread([p[key] for p in passes], sizes)
+        if key == "tick_ms":
+            out["tick_spread_ms"] = spread
+    return out
+
+
+def format_baseline_figures(r: dict) -> str:
+    head = f"{cpu_line(r['cpu'])}; {r['threads']} torch threads; {r['model']}"
+    tick = f"StarNet tick (each size alone; the median of {r['rounds']} rounds)"
+    return "\n".join([head, "", *format_baselines(r, tick), "", *social_gan_lines(r)])
 
 
 def codec_us(repeats: int = 200) -> dict:
@@ -694,6 +764,7 @@ def run_bench(
         "tick_ms": {},
         "tick_interleaved_ms": {},
         "social_gan_ms": {},
+        "social_gan_loop_ms": {},
         "pairwise_ms": {},
         "gflop_per_tick": {},
         "fused_gflop_per_tick": {},
@@ -763,12 +834,8 @@ def run_bench(
     # Social GAN at N = 500 is seconds of compute a call (its pool goes through in 8 MB chunks,
     # so little memory): after the daemon's figures, before the pairwise model's 10 GB steps.
     out["social_gan_config"] = dataclasses.asdict(SocialGanConfig())
-    for n in (10, 100, 200, 500):
-        progress(f"N={n}: Social GAN as published")
-        # at N = 500 the smaller sizes' calls have warmed the same kernels and chunk shapes,
-        # and a call takes seconds: one measured call (--quick) or two, no warm-up
-        calls = (1 if quick else 2) if n >= 500 else 3
-        out["social_gan_ms"][n] = social_gan_ms(n, calls=calls, warm=0 if n >= 500 else 1)
+    progress("Social GAN as published, its samples from one encoding and from the authors' loop")
+    out.update(social_gan_figures(quick))
     # Last: at N = 500 the pairwise model allocates ~10 GB per step, and the machine is slower
     # for a while after that (measured: small-N ticks twice as slow), which must not touch
     # the figures above.
@@ -842,16 +909,24 @@ def target_lines(r: dict) -> list[str]:
 
 
 def social_gan_lines(r: dict) -> list[str]:
-    """Social GAN as published against our tick, one line per size: information, not a target
-    (issue 6's target is against the heavier per-step pairwise model)."""
-    tick, sgan = r["tick_ms"], r.get("social_gan_ms", {})
-    ratios = [f"N = {n}: {sgan[n] / tick[n]:.1f} ×" for n in sgan if n in tick]
-    if not ratios:
-        return []
-    return [f"- {SOCIAL_GAN_LABEL} / tick, for information (not a target): " + ", ".join(ratios)]
+    """Social GAN as published against our tick, a line per form, one ratio per size:
+    information, not a target (issue 6's target is against the heavier per-step pairwise
+    model)."""
+    tick, lines = r["tick_ms"], []
+    for label, key in (
+        (SOCIAL_GAN_LABEL, "social_gan_ms"),
+        (SOCIAL_GAN_LOOP_LABEL, "social_gan_loop_ms"),
+    ):
+        sgan = r.get(key, {})
+        ratios = [f"N = {n}: {sgan[n] / tick[n]:.1f} ×" for n in sgan if n in tick]
+        if ratios:
+            lines.append(f"- {label} / tick, for information (not a target): " + ", ".join(ratios))
+    return lines
 
 
-def format_baselines(r: dict) -> list[str]:
+def format_baselines(
+    r: dict, tick_label: str = "StarNet tick (this table's `tick ms`)"
+) -> list[str]:
     """The baselines' ms per call (K samples of one scene) and their ratio to our tick, one row
     per model, one column per size timed."""
     tick = r["tick_ms"]
@@ -859,6 +934,7 @@ def format_baselines(r: dict) -> list[str]:
         (label, ms)
         for label, ms in (
             (SOCIAL_GAN_LABEL, r.get("social_gan_ms", {})),
+            (SOCIAL_GAN_LOOP_LABEL, r.get("social_gan_loop_ms", {})),
             (PAIRWISE_LABEL, r.get("pairwise_ms", {})),
         )
         if any(n in tick for n in ms)
@@ -872,9 +948,7 @@ def format_baselines(r: dict) -> list[str]:
         "",
         "| model | " + " | ".join(f"N = {n}" for n in sizes) + " |",
         "|---|" + "---|" * len(sizes),
-        "| StarNet tick (this table's `tick ms`) | "
-        + " | ".join(f"{tick[n]:.2f}" for n in sizes)
-        + " |",
+        f"| {tick_label} | " + " | ".join(f"{tick[n]:.2f}" for n in sizes) + " |",
     ]
     for label, ms in rows:
         cells = [f"{ms[n]:.1f} ({ms[n] / tick[n]:.1f}×)" if n in ms else "" for n in sizes]
@@ -1088,7 +1162,10 @@ def benchmarks_markdown(old: str, result: dict, command: str, cpus: int | None) 
         "sections, or of different runs, do not compare, and each section's notes say how its "
         "ratios were taken (a section written before 2026-12-23 divides the medians of figures "
         "timed minutes apart; one whose settings line names no heap ran under glibc's own malloc "
-        "thresholds, where a tick's buffers could be faulted in afresh each tick).\n\n"
+        "thresholds, where a tick's buffers could be faulted in afresh each tick; one with no "
+        "row of Social GAN's K samples from one encoding timed it in the authors' evaluation "
+        "loop only, its encoder and pool once per sample: README.md's baselines table has "
+        "both forms).\n\n"
     )
     return intro + "".join(kinds.values()) + "".join(others)
 

@@ -16,8 +16,11 @@ its hidden layer at 512 whatever mlp_dim says. So one forward pass is:
 4. decoder: pred_len steps of Linear(2 -> 16) on the last displacement, LSTM(16 -> 32),
    Linear(32 -> 2) to the next displacement.
 
-K samples are K copies of the scene in one call, as the authors' evaluation draws them (one
-generator call per sample over a batch of scenes): the encoder and the pool run K times too.
+Only the noise differs between samples, and it enters after the pool: the encoder, the pool
+and the context are the same for all K. ``encode_once`` (the default) runs them once and decodes
+K copies of the context; ``encode_once=False`` takes K copies of the scene from the start, as
+the authors' evaluation draws samples (one generator call per sample), the encoder and the pool
+K times. Both give the same predictions for the same noise (tests/tools/test_bench.py).
 
 The weights are random: the benchmark times it, and a forward pass costs the same whatever the
 weights. Step 2 is O(N^2) per scene; everything else is O(N).
@@ -47,16 +50,16 @@ class SocialGanConfig:
     noise_dim: int = 8
 
 
-def social_gan_flops(cfg: SocialGanConfig, n: int, samples: int) -> dict:
-    """Multiply-adds x 2 of one generator call on ``samples`` copies of a scene of n, by part:
-    {"pool": ..., "rest": ...}; the pool's is exactly quadratic in n."""
+def social_gan_flops(cfg: SocialGanConfig, n: int, samples: int, encode_once: bool = True) -> dict:
+    """Multiply-adds x 2 of one generator call predicting ``samples`` futures of a scene of n,
+    by part: {"pool": ..., "rest": ...}; the pool's is exactly quadratic in n."""
     e, he, hd, b = cfg.embedding_dim, cfg.encoder_h_dim, cfg.decoder_h_dim, cfg.bottleneck_dim
-    pairs = samples * n * n
+    copies = 1 if encode_once else samples  # scenes encoded and pooled
+    pairs = copies * n * n
     pool = pairs * (2 * e + (e + he) * cfg.pool_hidden_dim + cfg.pool_hidden_dim * b)
-    rows = samples * n
-    encoder = rows * cfg.obs_len * (2 * e + 4 * he * (e + he))
-    context = rows * ((he + b) * cfg.mlp_dim + cfg.mlp_dim * (hd - cfg.noise_dim))
-    decoder = rows * cfg.pred_len * (2 * e + 4 * hd * (e + hd) + hd * 2)
+    encoder = copies * n * cfg.obs_len * (2 * e + 4 * he * (e + he))
+    context = copies * n * ((he + b) * cfg.mlp_dim + cfg.mlp_dim * (hd - cfg.noise_dim))
+    decoder = samples * n * cfg.pred_len * (2 * e + 4 * hd * (e + hd) + hd * 2)
     return {"pool": 2.0 * pool, "rest": 2.0 * (encoder + context + decoder)}
 
 
@@ -118,21 +121,29 @@ class SocialGanGenerator(nn.Module):
         self.hidden2pos = nn.Linear(cfg.decoder_h_dim, 2)
 
     def forward(
-        self, obs_traj: torch.Tensor, samples: int, noise: torch.Tensor | None = None
+        self,
+        obs_traj: torch.Tensor,
+        samples: int,
+        noise: torch.Tensor | None = None,
+        encode_once: bool = True,
     ) -> torch.Tensor:
         """obs_traj [obs_len, N, 2] (absolute positions of one scene), noise [samples, Z] or
-        None (drawn) -> predicted positions [samples, pred_len, N, 2]."""
+        None (drawn) -> predicted positions [samples, pred_len, N, 2]. encode_once: the
+        encoder, pool and context once for the K samples (else K times: module docstring)."""
         cfg = self.cfg
         n = obs_traj.shape[1]
         obs_traj_rel = torch.zeros_like(obs_traj)
         obs_traj_rel[1:] = obs_traj[1:] - obs_traj[:-1]
-        # K samples = K copies of the scene in one batch: [obs_len, K * N, 2]
-        rel = obs_traj_rel.repeat(1, samples, 1)
-        _, (h, _) = self.encoder(self.encoder_embedding(rel))  # h [1, K * N, He]
+        copies = 1 if encode_once else samples  # scenes encoded and pooled
+        rel = obs_traj_rel.repeat(1, copies, 1)  # [obs_len, copies * N, 2]
+        _, (h, _) = self.encoder(self.encoder_embedding(rel))  # h [1, copies * N, He]
         h = h[0]
-        end_pos = obs_traj[-1].repeat(samples, 1)  # [K * N, 2]
-        pooled = self.pool_net(h.view(samples, n, -1), end_pos.view(samples, n, 2))
-        context = self.mlp_decoder_context(torch.cat([h, pooled.reshape(samples * n, -1)], 1))
+        end = obs_traj[-1].repeat(copies, 1)  # [copies * N, 2]
+        pooled = self.pool_net(h.view(copies, n, -1), end.view(copies, n, 2))
+        context = self.mlp_decoder_context(torch.cat([h, pooled.reshape(copies * n, -1)], 1))
+        # the K samples' rows: [K * N, ...], sample-major
+        context = context.repeat(samples // copies, 1)
+        rel, end_pos = rel.repeat(1, samples // copies, 1), end.repeat(samples // copies, 1)
         if noise is None:
             noise = torch.randn(samples, cfg.noise_dim)
         z = noise.repeat_interleave(n, dim=0)  # one vector per scene: [K * N, Z]

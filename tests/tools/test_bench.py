@@ -92,6 +92,7 @@ def _table_figures() -> dict:
         "tick_aten_ms": {10: 5.5},
         "decoder_kernels": {"setting": "auto", "running": "native", "build": "starnetd_x"},
         "social_gan_ms": {10: 6.0},
+        "social_gan_loop_ms": {10: 12.0},
         "model": bench.BENCH_MODEL,
         "cpu": {"model": "Test CPU", "capability": "AVX2", "cores": 2},
         "flat": {"long_tick": 100, 10: {"tick_10_ms": 4.0, "tick_100_ms": 4.1}},
@@ -120,7 +121,16 @@ def test_table_renders_every_measured_size():
     assert "| model | N = 10 |" in table
     assert "| StarNet tick (this table's `tick ms`) | 4.00 |" in table
     assert f"| {bench.SOCIAL_GAN_LABEL} | 6.0 (1.5×) |" in table
+    assert f"| {bench.SOCIAL_GAN_LOOP_LABEL} | 12.0 (3.0×) |" in table
     assert f"| {bench.PAIRWISE_LABEL} | 80.0 (20.0×) |" in table
+    assert (
+        f"- {bench.SOCIAL_GAN_LOOP_LABEL} / tick, for information (not a target): N = 10: 3.0 ×"
+        in table
+    )
+    # bench --baselines: the same rows and lines under the CPU that ran them
+    alone = bench.format_baseline_figures({**r, "threads": 2, "rounds": 3})
+    assert alone.startswith("CPU: Test CPU, 2 cores, torch capability AVX2")
+    assert f"| {bench.SOCIAL_GAN_LABEL} | 6.0 (1.5×) |" in alone and "N = 10: 3.0 ×" in alone
     assert f"- {bench.SOCIAL_GAN_LABEL} / tick, for information (not a target): N = 10: 1.5 ×" in (
         table
     )
@@ -165,10 +175,11 @@ def test_table_renders_every_measured_size():
         capacity_tracks=3000,
         pairwise_ms={200: 100.0},
         social_gan_ms={},
+        social_gan_loop_ms={},
     )
     r["tick_ms"][200], r["floor_ms"][200], r["gflop_per_tick"][200] = 4.0, 3.0, 4.0
     table = bench.format_table(r)
-    assert "Social GAN (as published" not in table  # not timed: no row, no ratio line
+    assert "| Social GAN" not in table and "- Social GAN" not in table  # not timed: no row
     assert f"| {bench.PAIRWISE_LABEL} | 100.0 (25.0×) |" in table
     for line in (
         "- ≥ 20 × faster than pairwise at N = 200 (pooling at every decoder step): 25 ×: met",
@@ -219,7 +230,8 @@ def test_social_gan_is_equivariant_to_the_order_of_people():
 
 
 def test_social_gan_pools_over_all_pairs_once():
-    """Its cost grows with N^2: the pool's MLP sees K * N^2 pairs, once per call."""
+    """Its cost grows with N^2: the pool's MLP sees N^2 pairs a call (K N^2 in the authors'
+    evaluation loop, a generator call per sample)."""
     cfg = SocialGanConfig(pred_len=3)
     model = SocialGanGenerator(cfg).eval()
     seen = []
@@ -227,15 +239,35 @@ def test_social_gan_pools_over_all_pairs_once():
         lambda module, args, out: seen.append(args[0].shape[:-1].numel())
     )
     for n in (4, 8, 16):
-        seen.clear()
-        with torch.no_grad():
-            model(torch.randn(cfg.obs_len, n, 2), samples=5)
-        assert sum(seen) == 5 * n * n
-    flops = [social_gan_flops(cfg, n, 20) for n in (100, 200)]
-    assert flops[1]["pool"] == 4 * flops[0]["pool"]
-    assert flops[1]["rest"] == 2 * flops[0]["rest"]
+        for encode_once, pairs in ((True, n * n), (False, 5 * n * n)):
+            seen.clear()
+            with torch.no_grad():
+                model(torch.randn(cfg.obs_len, n, 2), samples=5, encode_once=encode_once)
+            assert sum(seen) == pairs
+    for encode_once in (True, False):
+        flops = [social_gan_flops(cfg, n, 20, encode_once) for n in (100, 200)]
+        assert flops[1]["pool"] == 4 * flops[0]["pool"]
+        assert flops[1]["rest"] == 2 * flops[0]["rest"]
     # at N = 100 the pool is nearly all of it: 48 * 512 + 512 * 8 multiply-adds per pair
     assert flops[0]["pool"] > 20 * flops[0]["rest"]
+    once, loop = social_gan_flops(cfg, 100, 20), social_gan_flops(cfg, 100, 20, False)
+    assert loop["pool"] == 20 * once["pool"] and loop["rest"] > once["rest"]
+
+
+def test_social_gan_predicts_the_same_whether_it_encodes_once_or_per_sample():
+    """The noise enters after the pool: encoding and pooling once for the K samples is the
+    same function as the authors' loop, which repeats them per sample."""
+    torch.manual_seed(2)
+    cfg = SocialGanConfig(pred_len=6)
+    model = SocialGanGenerator(cfg).eval()
+    obs_traj = torch.cumsum(torch.randn(cfg.obs_len, 9, 2), dim=0)
+    noise = torch.randn(4, cfg.noise_dim)
+    with torch.no_grad():
+        once = model(obs_traj, samples=4, noise=noise)
+        loop = model(obs_traj, samples=4, noise=noise, encode_once=False)
+    assert once.shape == (4, 6, 9, 2)
+    torch.testing.assert_close(once, loop)
+    assert not torch.allclose(once[0], once[1])  # the samples differ: their noise does
 
 
 def test_issue_16_targets_are_those_of_the_cpu_kind_and_use_the_daemons_own_tick():
