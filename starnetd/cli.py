@@ -293,6 +293,12 @@ def train(
     help="dtype of the decoder's step GEMM (EngineConfig.decoder_gemm); auto: bfloat16 on a "
     "CPU with AMX or AVX-512 BF16.",
 )
+@click.option(
+    "--allow-trained-on-test",
+    is_flag=True,
+    help="Score a model that trained on (part of) a test recording (models/best.pt trains on "
+    "every set's train files): the result names them, its scores are no test scores.",
+)
 @click.option("--threads", default=2, show_default=True, type=click.IntRange(1))
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def eval_command(
@@ -309,6 +315,7 @@ def eval_command(
     dilate,
     noise,
     decoder_gemm,
+    allow_trained_on_test,
     threads,
     as_json,
 ) -> None:
@@ -341,6 +348,7 @@ def eval_command(
         dilate=dilate,
         noise=noise,
         decoder_gemm=decoder_gemm,
+        allow_trained_on_test=allow_trained_on_test,
     )
     if as_json:
         click.echo(json.dumps(result))
@@ -359,6 +367,8 @@ def format_result(r: dict) -> str:
     ]
     if "ade_top1" in r:
         lines.append(f"  {'most likely':12}{r['ade_top1']:8.4f}{r['fde_top1']:8.4f}")
+    if r.get("trained_on_test"):
+        lines.append(f"  not test scores: the model trained on {', '.join(r['trained_on_test'])}")
     return "\n".join(lines)
 
 

@@ -49,26 +49,24 @@ def test_eval_json_contract_for_a_baseline(data_root):
 
 
 def test_eval_json_contract_for_a_model(data_root):
-    r = CliRunner().invoke(
-        main,
-        [
-            "eval",
-            "--model",
-            "models/starnet-zara1.pt",
-            "--dataset",
-            "eth",
-            "--pred-len",
-            "8",
-            "--data-root",
-            str(data_root),
-            "--json",
-        ],
-    )
+    evaluate = ["eval", "--model", "models/starnet-eth.pt", "--dataset", "eth", "--pred-len", "8"]
+    r = CliRunner().invoke(main, [*evaluate, "--data-root", str(data_root), "--json"])
     assert r.exit_code == 0, r.output
     out = json.loads(r.output.strip().splitlines()[-1])
-    assert (
-        out["pred_len"] == 8 and out["agents"] == 614 and out["model"].endswith("starnet-zara1.pt")
-    )
+    assert out["pred_len"] == 8 and out["agents"] == 614 and out["model"].endswith("starnet-eth.pt")
+    assert out["trained_on_test"] == []
+
+
+def test_eval_refuses_a_model_that_trained_on_the_test_recording(data_root, caplog):
+    """The zara1 fold trains on every other set's train files, biwi_eth_train among them:
+    part of eth's test recording. Scored only when asked, and the result says so."""
+    evaluate = ["eval", "--model", "models/starnet-zara1.pt", "--dataset", "eth", "--pred-len", "8"]
+    evaluate += ["--data-root", str(data_root)]
+    r = CliRunner().invoke(main, evaluate)
+    assert r.exit_code == 2 and "would not be test scores" in caplog.text, caplog.text
+    assert "biwi_eth" in caplog.text and "models/starnet-eth.pt" in caplog.text
+    r = CliRunner().invoke(main, [*evaluate, "--allow-trained-on-test"])
+    assert r.exit_code == 0 and "not test scores: the model trained on biwi_eth" in r.output
 
 
 @pytest.mark.parametrize(

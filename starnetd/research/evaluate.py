@@ -230,6 +230,14 @@ def _columns(pred, w: data.Window) -> list[int]:
     return [column[int(p)] for p in w.ped_ids[w.agents]]
 
 
+def trained_on_test(meta: dict, names) -> list[str]:
+    """The test recordings (file stems) a checkpoint trained on, whole or in part: a test file
+    is the whole recording, its <name>_train and <name>_val parts in other folds' splits (the
+    data's README), so a model that trained on any of them has seen it."""
+    seen = set(meta.get("train_files") or ())
+    return [name for name in names if seen & {name, f"{name}_train", f"{name}_val"}]
+
+
 def run_evaluation(
     dataset: str,
     model_path=None,
@@ -245,12 +253,15 @@ def run_evaluation(
     dilate: float = 1.0,
     noise: str = "gaussian",
     decoder_gemm: str = "float32",
+    allow_trained_on_test: bool = False,
 ) -> dict:
     """One evaluation as the CLI prints it (the JSON contract of ``starnetd eval``).
 
     ``dilate`` = s applies ``data.dilate`` to every test recording first (the transfer test:
     people spread apart, each one's own motion unchanged); streaming replays the dilated files.
-    ``samples`` None: 20, or the model's K learned hypotheses.
+    ``samples`` None: 20, or the model's K learned hypotheses. A model that trained on a test
+    recording (trained_on_test) is refused with a DataError, its scores no test scores, unless
+    ``allow_trained_on_test``; the result names those recordings (``trained_on_test``).
     """
     from starnetd.config import EngineConfig
     from starnetd.model.checkpoint import load_model
@@ -278,8 +289,15 @@ def run_evaluation(
     else:
         model, meta = load_model(model_path)
         name = str(model_path)
+        seen = trained_on_test(meta, [r.name for r in recordings])
+        if seen and not allow_trained_on_test:
+            raise data.DataError(
+                f"{model_path} trained on (part of) the test recording(s) {', '.join(seen)} of "
+                f"{dataset}: its scores there would not be test scores. Score the fold's own "
+                f"model (models/starnet-{dataset}.pt), or allow it (--allow-trained-on-test)"
+            )
         # the CPUs its training budget was spent on, where the checkpoint records them
-        trained_on = {"trained_on": meta.get("trained_on")}
+        trained_on = {"trained_on": meta.get("trained_on"), "trained_on_test": seen}
         samples = model_samples(model, samples)
         if streaming:
             if rotation_deg:

@@ -306,13 +306,18 @@ def render(results: dict, nested: list[dict] | None = None) -> str:
         "",
         "Selection: every checkpoint is the epoch with the best ADE on its fold's validation "
         "windows (the train sets' val splits); no training step and no epoch selection reads a "
-        "test set (which design choices saw test figures: the disclosures below). No "
-        "per-test-set factor exists. The recipe's components (learned hypotheses, the heading "
+        "test set (which design choices saw test figures: the disclosures below). No factor "
+        "differs by test set (one was taken from a test recording's time base: the first "
+        "disclosure). The recipe's components (learned hypotheses, the heading "
         "/ speed decoder frame, speed scaling, dilation) are the ones issue 12 named before "
         "any was trained; its CPU budgets, the nested check's retraining included (stage one 20 "
         "CPU-minutes of one core, stage two 15, and the check's three or four more stage twos "
         "of 15: at most 95 per fold), are within the issue's 60 minutes per fold on 2 cores. "
-        "Three disclosures. The eth ablation rows' test figures (the Ablation table) "
+        "Four disclosures. Speed scaling's range, up to × 1.6, is 0.67 s / 0.4 s: eth's "
+        "annotations are about 0.67 s apart where the files say 0.4 s (the data's README), a "
+        "fact about the eth recording, the eth fold's test set; it was taken from there, not "
+        "fit to a test figure, and every fold trains with it alike. "
+        "The eth ablation rows' test figures (the Ablation table) "
         "were seen before the shipped recipe was started, and speed scaling, which they favour, "
         "is in it although validation does not separate the two rows. The local neighbour "
         "feature (its Ablation row) gained more than bump on the five folds' validation, "
@@ -792,12 +797,41 @@ def horizon_table(results: dict, pred_len: int) -> list[str]:
     return out
 
 
+def same_as_lstm(results: dict, within_m: float = 1e-6) -> list[str]:
+    """The sets whose StarNet cells equal its LSTM's at both horizons, ADE and FDE, to
+    ``within_m`` (the order of float32 sums): the folds that ship their LSTM (the nested
+    check), whose interaction weight is zero."""
+    same = []
+    for ds in data.DATASETS:
+        pairs = [
+            (
+                _cell(results, column="starnet", dataset=ds, pred_len=t),
+                _cell(results, column="lstm", dataset=ds, pred_len=t),
+            )
+            for t in (12, 8)
+        ]
+        if all(a is not None and b is not None for a, b in pairs) and all(
+            abs(a[m] - b[m]) <= within_m for a, b in pairs for m in ("ade", "fde")
+        ):
+            same.append(ds)
+    return same
+
+
 def readme_summary(results: dict) -> str:
     """The README's accuracy block: both horizons, pointing at EVALUATION.md for commands."""
     out = []
     for pred_len in (12, 8):
         out += [f"Best-of-20 at {pred_len} steps ({pred_len * 0.4:.1f} s):", ""]
         out += [*horizon_table(results, pred_len), ""]
+    if same := same_as_lstm(results):
+        out += [
+            f"StarNet (ours) on {', '.join(same)} is its LSTM (the same to 1e-6 m): those folds "
+            "ship their LSTM, the interaction off (its weight zero), by validation (the best "
+            "epoch is stage two's first) or by the nested check's rule, neither of which reads "
+            "a test file (EVALUATION.md, Nested check). Speed scaling's range (up to × 1.6) is "
+            "eth's time base, from the data's README (EVALUATION.md's disclosures).",
+            "",
+        ]
     out.append(
         "Every cell is one `starnetd eval ... --json` run, listed in "
         "[EVALUATION.md](EVALUATION.md) with by-observed-length, rotation, transfer "

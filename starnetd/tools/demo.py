@@ -29,6 +29,7 @@ from starnetd.dashboard import Dashboard
 from starnetd.engine.noise import model_samples
 from starnetd.model.checkpoint import load_model
 from starnetd.research import data
+from starnetd.research.evaluate import trained_on_test
 from starnetd.serve.daemon import Daemon
 from starnetd.serve.transport import DaemonTransport
 from starnetd.tools.commands import replay_frames
@@ -134,6 +135,8 @@ class Source:
     bounds: tuple | None = None
     crowd: Crowd | None = None
     live_errors: LiveErrors | None = None
+    recording: str | None = None  # a replay's file stem, and its set
+    dataset: str | None = None
 
 
 @dataclass
@@ -273,6 +276,8 @@ def _source(
         speed=speed,
         what=f"{dataset} test file {path.name} at {speed:g}x real time",
         live_errors=LiveErrors(truth),
+        recording=rec.name,
+        dataset=dataset,
     )
 
 
@@ -413,6 +418,8 @@ def _report(daemon, model_path, seed, source, received, sent, robot, status, ela
         live = source.live_errors.result()
         result.update(ade=live["ade"], fde=live["fde"], live_pairs=live["pairs"])
         horizon_s = daemon.engine_cfg.pred_len * daemon.engine_cfg.dt_s
+        seen = trained_on_test(daemon.meta, [source.recording] if source.recording else [])
+        result["trained_on_test"] = seen
         if live["pairs"]:
             echo(
                 f"live best-of-{daemon.engine_cfg.samples} "
@@ -423,6 +430,11 @@ def _report(daemon, model_path, seed, source, received, sent, robot, status, ela
             )
         else:
             echo("live ADE/FDE: no received prediction had a track with a complete future")
+        if seen:
+            echo(
+                f"the model trained on (part of) {seen[0]}: these are no test scores; "
+                f"models/starnet-{source.dataset}.pt has not seen it (--model)"
+            )
     return result
 
 

@@ -238,3 +238,18 @@ def test_the_nested_table_shows_each_place_and_what_each_fold_ships():
     )
     assert "- univ: not checked, its best epoch is 0: it is its LSTM." in table
     assert not any(line.startswith("| univ") for line in table)
+
+
+def test_the_accuracy_block_names_the_sets_where_starnet_is_its_lstm():
+    results = {}
+    for ds in ("eth", "hotel", "univ", "zara1", "zara2"):
+        for t in (12, 8):
+            lstm = {"ade": 0.3, "fde": 0.5}
+            star = {"ade": 0.3 + 1e-8, "fde": 0.5} if ds != "zara1" else {"ade": 0.29, "fde": 0.48}
+            results[report._key({"column": "lstm", "dataset": ds, "pred_len": t})] = lstm
+            results[report._key({"column": "starnet", "dataset": ds, "pred_len": t})] = star
+    del results[report._key({"column": "starnet", "dataset": "hotel", "pred_len": 8})]
+    assert report.same_as_lstm(results) == ["eth", "univ", "zara2"]  # hotel: a cell missing
+    assert "StarNet (ours) on eth, univ, zara2 is its LSTM" in report.readme_summary(results)
+    results[report._key({"column": "starnet", "dataset": "eth", "pred_len": 8})]["fde"] = 0.49
+    assert report.same_as_lstm(results) == ["univ", "zara2"]

@@ -121,9 +121,11 @@ def test_the_variant_trains_checkpoints_resumes_and_evaluates(tiny_root, restore
     assert third["epochs"] == 2 and run_finished(run_dir) is True  # stopped by its budget
 
     evaluate = ["eval", "--model", str(out), "--dataset", "zara1", "--data-root", str(tiny_root)]
-    evaluate += ["--samples", "4", "--threads", "1", "--json"]
+    # the tiny fold's test file is its train file: a check of the pipeline, not a score
+    evaluate += ["--allow-trained-on-test", "--samples", "4", "--threads", "1", "--json"]
     batch = _cli(*evaluate)
     stream = _cli(*evaluate, "--streaming")
+    assert batch["trained_on_test"] == ["slice"]
     assert batch["agents"] == stream["agents"] > 0
     for key in ("ade", "fde", "ade_joint", "fde_joint"):
         assert stream[key] == pytest.approx(batch[key], abs=1e-6), key
@@ -143,7 +145,7 @@ def test_learned_hypotheses_train_and_evaluate_with_their_most_likely_one(
     model, _ = load_model(out)
     assert model.cfg.hypotheses == 4 and model.codes.shape == (4, model.cfg.noise_dim)
     evaluate = ["eval", "--model", str(out), "--dataset", "zara1", "--data-root", str(tiny_root)]
-    evaluate += ["--samples", "4", "--threads", "1", "--json"]
+    evaluate += ["--allow-trained-on-test", "--samples", "4", "--threads", "1", "--json"]
     batch = _cli(*evaluate)
     # the most likely hypothesis alone can't beat the best of all four
     assert batch["ade_top1"] >= batch["ade"] and batch["fde_top1"] >= batch["fde"]

@@ -108,3 +108,24 @@ def test_run_demo_end_to_end(tmp_path):
     assert 5 <= len(lines) <= 15  # a line a second, not a line a frame
     again = plot_recording(tmp_path / "again.png", tmp_path / "demo.rec", result["scene"])
     assert again.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    "model, seen", [("best.pt", ["crowds_zara01"]), ("starnet-zara1.pt", [])], ids=["best", "fold"]
+)
+def test_a_replay_says_when_the_model_trained_on_its_file(tmp_path, data_root, model, seen):
+    """models/best.pt trains on every set's train files, crowds_zara01_train among them:
+    its live errors on the zara1 test file are no test scores, and the demo says so."""
+    from starnetd.tools.demo import run_demo
+
+    lines = []
+    result = run_demo(
+        model_path=MODELS / model,
+        duration_s=2.0,
+        out_png=tmp_path / "demo.png",
+        data_root=data_root,
+        dataset="zara1",
+        echo=lines.append,
+    )
+    assert result["trained_on_test"] == seen
+    assert any("these are no test scores" in line for line in lines) == bool(seen), lines
