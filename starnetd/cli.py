@@ -369,6 +369,8 @@ def format_result(r: dict) -> str:
         lines.append(f"  {'most likely':12}{r['ade_top1']:8.4f}{r['fde_top1']:8.4f}")
     if r.get("trained_on_test"):
         lines.append(f"  not test scores: the model trained on {', '.join(r['trained_on_test'])}")
+    elif "trained_on_test" in r and r["trained_on_test"] is None:
+        lines.append("  the checkpoint records no training files: what it has seen is unknown")
     return "\n".join(lines)
 
 
@@ -782,7 +784,11 @@ def demo(
         )
     except CheckpointError as exc:
         raise click.BadParameter(str(exc), param_hint="--model") from exc
-    click.echo(json.dumps({k: v for k, v in result.items() if not isinstance(v, (list, dict))}))
+    # the figures, not the bulky status and per-track lists (trained_on_test is short)
+    shown = {
+        k: v for k, v in result.items() if k == "trained_on_test" or not isinstance(v, (list, dict))
+    }
+    click.echo(json.dumps(shown))
 
 
 @main.command()

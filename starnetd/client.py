@@ -69,12 +69,16 @@ class Subscription:
     A scene's ticks are read in order: a message whose tick is not after the last one read of
     its scene, in the last ``restart_s`` seconds, is skipped (``repeated``). A fleet member
     that leaves serves on until its scenes are taken, so for a moment two members publish the
-    same ticks, and the one to arrive last may be the older. A tick more than ``restart_s`` of
-    scene time behind is a tracker that restarted its clock (the daemon resets a scene only
-    then: its ``reset_backward_s``), and a scene silent that long may have been forgotten and
-    begun again (``scene_idle_s``): both are read. Counters: ``received`` samples, ``dropped``
-    (replaced by a later message of the same scene before they were read), ``repeated``,
-    ``undecodable`` (``last_error`` says why).
+    same ticks, and the one to arrive last may be the older. A tick more than ``restart_s``
+    less a tick of scene time behind is a tracker that restarted its clock (the daemon resets
+    a scene only for a frame more than its ``reset_backward_s`` behind; ticks are on the dt
+    grid, frames anywhere between) and is read; so is any tick of a scene not read for
+    ``restart_s`` seconds (the subscription forgets what it read of it). Give ``restart_s``
+    the daemon's ``reset_backward_s`` where that is not the default. Counters: ``received``
+    samples, ``dropped`` (replaced by a later message of the same scene before they were
+    read: the newer to arrive wins the slot, so in a handover an older tick may replace the
+    newest, which is then dropped and the older skipped), ``repeated``, ``undecodable``
+    (``last_error`` says why).
     """
 
     def __init__(
@@ -158,7 +162,8 @@ class Subscription:
                 break
             del self._last_read[oldest]
         last = self._last_read.get(key)
-        if last is not None and p.tick <= last[0] and last[1] - p.stamp_s <= self.restart_s:
+        behind_s = 0.0 if last is None else last[1] - p.stamp_s
+        if last is not None and p.tick <= last[0] and behind_s <= self.restart_s - p.dt_s:
             return True
         self._last_read.pop(key, None)
         self._last_read[key] = (p.tick, p.stamp_s, now)  # at the end: the newest read
@@ -270,6 +275,7 @@ class Client:
         tier: str = "full",
         callback: Callable[[Predictions], None] | None = None,
         tap: Callable[[str, bytes], None] | None = None,
+        restart_s: float = EngineConfig().reset_backward_s,
     ) -> Subscription:
         """Predictions of ``scene`` (a name or a key expression such as ``site-a/**``).
 
@@ -278,11 +284,12 @@ class Client:
         client calls it for each message (never a Zenoh thread: a slow callback skips ticks,
         it does not stall the session); without one, iterate the subscription. tap(key,
         payload) sees every sample's bytes on Zenoh's thread, before the queue: it must only
-        store (the demo's recording).
+        store (the demo's recording). restart_s: the daemon's reset_backward_s
+        (Subscription: a scene's ticks are read in order).
         """
         if tier not in PREDICTION_TIERS:
             raise ValueError(f"tier must be one of {PREDICTION_TIERS}, got {tier!r}")
-        sub = Subscription(self.session, self.keys.tier_key(tier, scene), tap)
+        sub = Subscription(self.session, self.keys.tier_key(tier, scene), tap, restart_s)
         self._closers.append(sub.close)
         if callback is not None:
             threading.Thread(

@@ -412,32 +412,33 @@ class SceneEngine:
         self.drop_held("the scene's clock went on")
         return FrameResult(True, predictions=self._accept(stamp_s, frame, decode, arrived_s))
 
-    def takes_next(
-        self,
-        stamp_s: float,
-        ids,
-        arrived_s: float | None,
-        newer_s: float,
-        newer_detections,
-        newer_arrived_s: float | None,
-    ) -> bool:
-        """Whether a newer frame would be taken on the scene's clock just after the frame
-        stamped stamp_s (track ids ``ids``, arrived at arrived_s) is: on the clock, its
-        detections valid, within max_tracks, every track live now or in that frame counted
-        as live (expiry aside: the check errs towards no). A frame's decode may be skipped
-        for a newer one only then: one the engine would hold or refuse (a spoofed stamp, an
-        absurd coordinate) leaves the frame's tick the newest the scene gets."""
+    def takes_next(self, stamp_s: float, ids, arrived_s: float | None, run) -> bool:
+        """Whether the frames waiting after the frame stamped stamp_s (track ids ``ids``,
+        arrived at arrived_s) would each be taken on the scene's clock once it is: run, in
+        order, (stamp_s, frame, arrived_s), frame validate_detections's {track id: (x, y)} or
+        None where it refused the detections. Each on the clock of the one before (the lead
+        summed as the engine sums it), every track live now or in any of them counted as live
+        (expiry aside: the check errs towards no). A frame's decode may be skipped for newer
+        ones only then: one the engine would hold or refuse (a spoofed stamp, an absurd
+        coordinate, one track too many) leaves the frame's tick the newest the scene gets."""
         cfg = self.cfg
-        if not (is_stamp(stamp_s) and is_stamp(newer_s)):
+        if not is_stamp(stamp_s):
             return False
         lead = lead_after(self._lead, self._last_stamp, self._last_arrival, stamp_s, arrived_s)
-        kind, _, _ = clock_verdict(cfg, stamp_s, arrived_s, lead, newer_s, newer_arrived_s)
-        if kind != ON_CLOCK:
-            return False
-        frame, reason, _ = validate_detections(cfg, newer_detections)
-        if reason is not None:
-            return False
-        return len(set(self.tracks).union(ids, frame)) <= cfg.max_tracks
+        last_s, last_arrived_s = stamp_s, arrived_s
+        live = set(self.tracks).union(ids)
+        for newer_s, frame, newer_arrived_s in run:
+            if frame is None or not is_stamp(newer_s):
+                return False
+            kind, _, _ = clock_verdict(cfg, last_s, last_arrived_s, lead, newer_s, newer_arrived_s)
+            if kind != ON_CLOCK:
+                return False
+            live.update(frame)
+            if len(frame) > cfg.max_tracks or len(live) > cfg.max_tracks:
+                return False
+            lead = lead_after(lead, last_s, last_arrived_s, newer_s, newer_arrived_s)
+            last_s, last_arrived_s = newer_s, newer_arrived_s
+        return True
 
     @property
     def held(self) -> int:

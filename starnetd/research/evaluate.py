@@ -230,11 +230,14 @@ def _columns(pred, w: data.Window) -> list[int]:
     return [column[int(p)] for p in w.ped_ids[w.agents]]
 
 
-def trained_on_test(meta: dict, names) -> list[str]:
+def trained_on_test(meta: dict, names) -> list[str] | None:
     """The test recordings (file stems) a checkpoint trained on, whole or in part: a test file
     is the whole recording, its <name>_train and <name>_val parts in other folds' splits (the
-    data's README), so a model that trained on any of them has seen it."""
-    seen = set(meta.get("train_files") or ())
+    data's README), so a model that trained on any of them has seen it. None: the checkpoint
+    does not record its training files (unknown)."""
+    if "train_files" not in meta:
+        return None
+    seen = set(meta["train_files"])
     return [name for name in names if seen & {name, f"{name}_train", f"{name}_val"}]
 
 
@@ -261,7 +264,8 @@ def run_evaluation(
     people spread apart, each one's own motion unchanged); streaming replays the dilated files.
     ``samples`` None: 20, or the model's K learned hypotheses. A model that trained on a test
     recording (trained_on_test) is refused with a DataError, its scores no test scores, unless
-    ``allow_trained_on_test``; the result names those recordings (``trained_on_test``).
+    ``allow_trained_on_test``; the result names those recordings (``trained_on_test``; None
+    where the checkpoint does not record what it trained on).
     """
     from starnetd.config import EngineConfig
     from starnetd.model.checkpoint import load_model

@@ -50,7 +50,14 @@ from starnetd.engine.cpu import (
     resolve_gemm_dtype,
     sched_idle_reversible,
 )
-from starnetd.engine.streaming import HELD, SceneEngine, TickPrediction, last_tick, supersedes
+from starnetd.engine.streaming import (
+    HELD,
+    SceneEngine,
+    TickPrediction,
+    last_tick,
+    supersedes,
+    validate_detections,
+)
 from starnetd.model import native
 from starnetd.model.checkpoint import CheckpointError, load_model
 from starnetd.serve.admission import Admission
@@ -279,7 +286,10 @@ class _SceneWorker:
         self._awaiting: dict[str, tuple[str, float]] = {}  # scene -> (its owner, since when)
         self._to_announce: set[str] = set()
         # scene -> its waiting frames decoded ahead (_superseding), in order
-        self._decoded_ahead: dict[str, deque[tuple[Frame, Detections | MessageError]]] = {}
+        # (the frame, decoded, its detections checked: validate_detections's frame or None)
+        self._decoded_ahead: dict[
+            str, deque[tuple[Frame, Detections | MessageError, dict | None]]
+        ] = {}
         self.replay_ms = LatencyWindow(256)  # a takeover's replay of the standby frames
         self._log = daemon.log_limited
         self._refusals_logged = 0
@@ -301,7 +311,8 @@ class _SceneWorker:
         # its intra-op threads: torch_threads, but 1 once a helper could not be set back from
         # SCHED_IDLE (_set_helpers_idle)
         self.threads = daemon.cfg.torch_threads
-        self.busy = False
+        self.busy = False  # handling a frame: a failure is that frame's (rejected)
+        self.working = False  # past the inbox's wait in a step: a hang is a stall (health)
         self.failures_in_a_row = 0
         self.part = self._make_part()
         self.thread = threading.Thread(
@@ -326,11 +337,12 @@ class _SceneWorker:
                     "internal_error", log.exception, "internal error in worker %d", self.index
                 )
             finally:
-                self.busy = False
+                self.busy = self.working = False
                 self.progress_at = time.monotonic()
 
     def _step(self) -> None:
         item = self._next_frame()
+        self.working = True
         refused = sum(self.inbox.refused.values())
         if refused > self._refusals_logged:
             self._log(
@@ -445,51 +457,61 @@ class _SceneWorker:
         except MessageError as exc:
             return exc
 
-    def _superseding(self, frame: Frame, det: Detections, newest: Frame | None):
-        """The newest frame of the scene waiting in the inbox, decoded, if it completes a
-        later tick (streaming.supersedes), else None: then this frame's predictions may need
-        no decode (_decode_mode). A tracker at 10 Hz sends four frames a tick; a backlog of
-        them must not skip the tick's decode for a newer frame that completes no tick. The
-        newest is decoded now and kept, in order with the others kept, for its turn.
-        -> (newest, its detections) or None."""
-        if newest is None:
+    def _superseding(
+        self, frame: Frame, det: Detections, waiting: tuple[Frame, ...]
+    ) -> list[tuple[Frame, Detections, dict | None]] | None:
+        """The frames of the scene waiting in the inbox (oldest first), each decoded and its
+        detections checked (streaming.validate_detections: its frame, or None), if the newest
+        completes a later tick (streaming.supersedes), else None: then this frame's predictions
+        may need no decode (_decode_mode). A tracker at 10 Hz sends four frames a tick; a
+        backlog of them must not skip the tick's decode for a newer frame that completes no
+        tick. Each is decoded and checked once, kept in order for its turn; one that cannot
+        be decoded is left out (the engine never sees it)."""
+        if not waiting:
             return None
         ahead = self._decoded_ahead.setdefault(frame.scene, deque())
-        if not ahead or ahead[-1][0] is not newest:
-            ahead.append((newest, self._decode_payload(newest)))
-        newer = ahead[-1][1]
-        if isinstance(newer, MessageError):
+        for later in waiting:
+            if not ahead or later.queued_ns > ahead[-1][0].queued_ns:
+                decoded = self._decode_payload(later)
+                checked = (
+                    None
+                    if isinstance(decoded, MessageError)
+                    else validate_detections(self.daemon.engine_cfg, decoded.tracks())[0]
+                )
+                ahead.append((later, decoded, checked))
+        newest = ahead[-1][1]
+        if isinstance(newest, MessageError):
             return None
-        if not supersedes(self.daemon.engine_cfg, det.stamp_s, newer.stamp_s):
+        if not supersedes(self.daemon.engine_cfg, det.stamp_s, newest.stamp_s):
             return None
-        return newest, newer
+        still = {id(f) for f in waiting}  # not one displaced since it was decoded
+        return [
+            (f, d, checked)
+            for f, d, checked in ahead
+            if id(f) in still and not isinstance(d, MessageError)
+        ]
 
     def _decode_mode(self, engine: SceneEngine, frame: Frame, det: Detections, superseding):
-        """push's decode for a frame: "none" if the newer frame that supersedes it would be
-        taken right after it (SceneEngine.takes_next), "last" otherwise; "all" if lossless."""
+        """push's decode for a frame: "none" if the frames waiting after it, of which the
+        newest supersedes it, would each be taken in turn (SceneEngine.takes_next), "last"
+        otherwise; "all" if lossless. (Not foreseen: a fleet handing the scene over at one of
+        them, or a heavy scene's frame displaced from a full inbox.)"""
         if self.daemon.cfg.lossless:
             return "all"
         if superseding is None:
             return "last"
-        newest, newer = superseding
-        taken = engine.takes_next(
-            det.stamp_s,
-            det.ids,
-            frame.arrived_ns / 1e9,
-            newer.stamp_s,
-            newer.tracks(),
-            newest.arrived_ns / 1e9,
-        )
+        run = [(d.stamp_s, checked, f.arrived_ns / 1e9) for f, d, checked in superseding]
+        taken = engine.takes_next(det.stamp_s, det.ids, frame.arrived_ns / 1e9, run)
         return "none" if taken else "last"
 
-    def _handle(self, frame: Frame, newest: Frame | None) -> None:
-        """newest: the newest frame of the scene still waiting, if any."""
+    def _handle(self, frame: Frame, waiting: tuple[Frame, ...]) -> None:
+        """waiting: the frames of the scene still waiting, oldest first."""
         daemon, scene = self.daemon, frame.scene
         clock = [frame.arrived_ns, frame.queued_ns, time.monotonic_ns()]  # stage boundaries
         det = self._decode(frame)
         if isinstance(det, MessageError):
             return self._reject(det.reason, scene, str(det))
-        superseding = None if daemon.cfg.lossless else self._superseding(frame, det, newest)
+        superseding = None if daemon.cfg.lossless else self._superseding(frame, det, waiting)
         clock.append(time.monotonic_ns())
         released_at = None  # fleet: the stamp up to which a live member served this scene
         if daemon.fleet is not None:
@@ -823,7 +845,7 @@ class _SceneWorker:
         # are neither live nor predicted.
         silent_after = time.monotonic() - self.daemon.engine_cfg.track_timeout_s
         served = {
-            scene: len(e.tracks) if self._last_frame_at[scene] >= silent_after else 0
+            scene: len(e.tracks) if self._last_frame_at.get(scene, -math.inf) >= silent_after else 0
             for scene, e in self.engines.items()
         }
         return {
@@ -855,7 +877,7 @@ class _SceneWorker:
         if not self.thread.is_alive():
             return f"worker {self.index} died"
         stalled_s = now - self.progress_at
-        if (self.busy or len(self.inbox)) and stalled_s > self.daemon.cfg.stall_timeout_s:
+        if (self.working or len(self.inbox)) and stalled_s > self.daemon.cfg.stall_timeout_s:
             return f"worker {self.index} has work and made no progress for {stalled_s:.1f} s"
         if self.failures_in_a_row >= FAILURES_IN_A_ROW:
             return f"worker {self.index} failed its last {self.failures_in_a_row} steps"

@@ -108,8 +108,8 @@ class Inbox:
         # that its frames are never handled out of order
         self._heavy: dict[str, deque[Frame]] = {}
         self._heavy_frames = self._heavy_bytes = 0  # what the heavy queues hold
-        self._pending: Counter = Counter()  # frames waiting per scene
-        self._newest: dict[str, Frame] = {}  # the newest frame waiting per scene
+        # each scene's waiting frames, in the order they are taken
+        self._waiting: dict[str, deque[Frame]] = {}
         self._cond = threading.Condition()
 
     def _full(self, size: int) -> str | None:
@@ -148,8 +148,7 @@ class Inbox:
             else:
                 self._items.append(frame)
             self.queued_bytes += size
-            self._pending[scene] += 1
-            self._newest[scene] = frame
+            self._waiting.setdefault(scene, deque()).append(frame)
             self._cond.notify_all()
             return True
 
@@ -170,11 +169,8 @@ class Inbox:
     def _displace_heavy(self) -> None:
         """Refuse the oldest waiting frame of a heavy scene (lock held; one waits)."""
         scene = min(self._heavy, key=lambda s: self._heavy[s][0].queued_ns)
-        frame = self._pop_heavy(scene)
+        self._pop_heavy(scene)
         self.refused["inbox_full_heavy_scene"] += 1
-        if self._newest.get(scene) is frame:
-            # it was the scene's only frame in its queue; older ones wait in arrival order
-            self._newest[scene] = next(f for f in reversed(self._items) if f.scene == scene)
 
     def _pop_heavy(self, scene: str) -> Frame:
         queue = self._heavy[scene]
@@ -188,13 +184,16 @@ class Inbox:
 
     def _taken(self, frame: Frame) -> None:
         self.queued_bytes -= len(frame.payload)
-        self._pending[frame.scene] -= 1
-        if not self._pending[frame.scene]:
-            del self._pending[frame.scene]
-            del self._newest[frame.scene]
+        waiting = self._waiting[frame.scene]
+        if waiting[0] is frame:
+            waiting.popleft()
+        else:  # a heavy scene's frame displaced while older ones wait in arrival order
+            waiting.remove(frame)
+        if not waiting:
+            del self._waiting[frame.scene]
 
     def get(self, timeout_s: float):
-        """-> (the next Frame, the newest frame of its scene still waiting or None) or None
+        """-> (the next Frame, the frames of its scene still waiting, oldest first) or None
         after timeout."""
         with self._cond:
             if not len(self) and not self._cond.wait(timeout_s):
@@ -207,7 +206,7 @@ class Inbox:
             else:  # only heavy scenes wait: the one whose frame came first
                 frame = self._pop_heavy(min(self._heavy, key=lambda s: self._heavy[s][0].queued_ns))
             self._cond.notify_all()  # a blocked put may go on
-            return frame, self._newest.get(frame.scene)
+            return frame, tuple(self._waiting.get(frame.scene, ()))
 
     def charge(self, scene: str, seconds: float) -> None:
         """What handling a frame of ``scene`` took of the worker's time."""
@@ -217,7 +216,7 @@ class Inbox:
     def waiting(self, scene: str) -> bool:
         """Whether a frame of the scene waits."""
         with self._cond:
-            return scene in self._pending
+            return scene in self._waiting
 
     def heavy_scenes(self) -> list[str]:
         """The scenes demoted now: above HEAVY_SHARE, or with frames still in their queue."""

@@ -66,11 +66,11 @@ SOCIAL_GAN_LABEL = (
     "Social GAN (as published: pool once after encoding; embedding 16, hidden 32, "
     "bottleneck 8, mlp 64, pool MLP 48 → 512 → 8), its K samples from one encoding and pool"
 )
-# What the rows labelled "Social GAN (as published ...)" measured until 2026-12-24: the same
-# predictions, the encoder and the pool run once per sample
+# What the rows labelled "Social GAN (as published ...)" measured until 2026-12-24 (the JSON's
+# social_gan_ms, as before): the same predictions, the encoder and the pool run per sample
 SOCIAL_GAN_LOOP_LABEL = (
-    "Social GAN, the authors' evaluation loop (a generator call per sample: the encoder and "
-    "pool K times)"
+    "Social GAN, K copies of the scene in one call (the authors' sampling, a generator call "
+    "per sample, batched: the encoder and pool K times)"
 )
 PAIRWISE_LABEL = "pairwise pooling at every decoder step (heavier than Social GAN)"
 
@@ -547,11 +547,11 @@ def social_gan_ms(
 
 
 def social_gan_figures(quick: bool = False, sizes=(10, 100, 200, 500)) -> dict:
-    """Social GAN's ms per call at each size: {"social_gan_ms": its K samples from one
-    encoding and pool, "social_gan_loop_ms": the authors' loop}, at torch's thread count."""
-    out: dict = {"social_gan_ms": {}, "social_gan_loop_ms": {}}
+    """Social GAN's ms per call at each size: {"social_gan_once_ms": its K samples from one
+    encoding and pool, "social_gan_ms": the authors' loop}, at torch's thread count."""
+    out: dict = {"social_gan_once_ms": {}, "social_gan_ms": {}}
     for n in sizes:
-        for key, encode_once in (("social_gan_ms", True), ("social_gan_loop_ms", False)):
+        for key, encode_once in (("social_gan_once_ms", True), ("social_gan_ms", False)):
             # at N = 500 the smaller sizes' calls have warmed the same kernels and chunk
             # shapes, and a call takes seconds: one measured call (--quick) or two, no warm-up
             calls = (1 if quick else 2) if n >= 500 else 3
@@ -574,7 +574,7 @@ def baseline_figures(threads: int = 2, quick: bool = False) -> dict:
     rounds = 1 if quick else 3
     passes: list[dict] = []
     for _ in range(rounds):
-        figures: dict = {"tick_ms": {}, "social_gan_ms": {}, "social_gan_loop_ms": {}}
+        figures: dict = {"tick_ms": {}, "social_gan_once_ms": {}, "social_gan_ms": {}}
         for n in sizes:
             figures["tick_ms"][n] = engine_tick_ms(
                 model, n, cfg.samples, warm=5 if quick else 10, measured=5 if quick else 20
@@ -590,7 +590,7 @@ def baseline_figures(threads: int = 2, quick: bool = False) -> dict:
         "rounds": rounds,
         "social_gan_config": dataclasses.asdict(SocialGanConfig()),
     }
-    for key in ("tick_ms", "social_gan_ms", "social_gan_loop_ms"):
+    for key in ("tick_ms", "social_gan_once_ms", "social_gan_ms"):
         out[key], spread = _median_and_spread([p[key] for p in passes], sizes)
         if key == "tick_ms":
             out["tick_spread_ms"] = spread
@@ -763,8 +763,8 @@ def run_bench(
         "floor_ms": {},
         "tick_ms": {},
         "tick_interleaved_ms": {},
+        "social_gan_once_ms": {},
         "social_gan_ms": {},
-        "social_gan_loop_ms": {},
         "pairwise_ms": {},
         "gflop_per_tick": {},
         "fused_gflop_per_tick": {},
@@ -914,8 +914,8 @@ def social_gan_lines(r: dict) -> list[str]:
     model)."""
     tick, lines = r["tick_ms"], []
     for label, key in (
-        (SOCIAL_GAN_LABEL, "social_gan_ms"),
-        (SOCIAL_GAN_LOOP_LABEL, "social_gan_loop_ms"),
+        (SOCIAL_GAN_LABEL, "social_gan_once_ms"),
+        (SOCIAL_GAN_LOOP_LABEL, "social_gan_ms"),
     ):
         sgan = r.get(key, {})
         ratios = [f"N = {n}: {sgan[n] / tick[n]:.1f} ×" for n in sgan if n in tick]
@@ -933,8 +933,8 @@ def format_baselines(
     rows = [
         (label, ms)
         for label, ms in (
-            (SOCIAL_GAN_LABEL, r.get("social_gan_ms", {})),
-            (SOCIAL_GAN_LOOP_LABEL, r.get("social_gan_loop_ms", {})),
+            (SOCIAL_GAN_LABEL, r.get("social_gan_once_ms", {})),
+            (SOCIAL_GAN_LOOP_LABEL, r.get("social_gan_ms", {})),
             (PAIRWISE_LABEL, r.get("pairwise_ms", {})),
         )
         if any(n in tick for n in ms)
@@ -1163,8 +1163,8 @@ def benchmarks_markdown(old: str, result: dict, command: str, cpus: int | None) 
         "ratios were taken (a section written before 2026-12-23 divides the medians of figures "
         "timed minutes apart; one whose settings line names no heap ran under glibc's own malloc "
         "thresholds, where a tick's buffers could be faulted in afresh each tick; one with no "
-        "row of Social GAN's K samples from one encoding timed it in the authors' evaluation "
-        "loop only, its encoder and pool once per sample: README.md's baselines table has "
+        "row of Social GAN's K samples from one encoding timed it only as K copies of the "
+        "scene in one call, its encoder and pool K times: README.md's baselines table has "
         "both forms).\n\n"
     )
     return intro + "".join(kinds.values()) + "".join(others)

@@ -418,7 +418,7 @@ def _report(daemon, model_path, seed, source, received, sent, robot, status, ela
         live = source.live_errors.result()
         result.update(ade=live["ade"], fde=live["fde"], live_pairs=live["pairs"])
         horizon_s = daemon.engine_cfg.pred_len * daemon.engine_cfg.dt_s
-        seen = trained_on_test(daemon.meta, [source.recording] if source.recording else [])
+        seen = trained_on_test(daemon.meta, [source.recording] if source.recording else []) or []
         result["trained_on_test"] = seen
         if live["pairs"]:
             echo(

@@ -10,7 +10,14 @@ from hypothesis import strategies as st
 
 from starnetd.config import EngineConfig
 from starnetd.engine.noise import decoder_latent
-from starnetd.engine.streaming import HELD, REJECT_REASONS, SceneEngine, last_tick, supersedes
+from starnetd.engine.streaming import (
+    HELD,
+    REJECT_REASONS,
+    SceneEngine,
+    last_tick,
+    supersedes,
+    validate_detections,
+)
 from starnetd.model.fused import select_rollout
 from starnetd.research import data
 from starnetd.research.batch import collate
@@ -377,23 +384,35 @@ def test_a_newer_frame_supersedes_one_only_if_it_completes_a_later_tick():
         assert not supersedes(cfg, 0.4, no_time) and not supersedes(cfg, no_time, 0.4)
 
 
-def test_a_newer_frame_is_taken_next_only_if_on_the_clock_valid_and_within_capacity(
+def test_newer_frames_are_taken_next_only_if_each_is_on_the_clock_valid_and_within_capacity(
     random_model,
 ):
-    engine = SceneEngine(random_model, EngineConfig(max_tracks=3, decoder_gemm=FLOAT32))
+    """SceneEngine.takes_next: the frames waiting after one, each checked as push would take
+    it after the one before (validate_detections's frame, or None where it refused it)."""
+    cfg = EngineConfig(max_tracks=3, decoder_gemm=FLOAT32)
+    engine = SceneEngine(random_model, cfg)
     engine.push(0.0, [(1, 0.0, 0.0), (2, 0.0, 1.0)], arrived_s=100.0)
-    two = [(1, 0.8, 0.0), (2, 0.8, 1.0)]
 
-    def takes(newer_s, newer, newer_arrived_s=100.8, ids=(1, 2)):
-        return engine.takes_next(0.4, list(ids), 100.4, newer_s, newer, newer_arrived_s)
+    def frame(*ids):
+        return validate_detections(cfg, [(i, 0.8, float(i)) for i in ids])[0]
 
-    assert takes(0.8, two) and takes(0.8, [*two, (3, 0.8, 2.0)])
-    assert not takes(0.8, [*two, (3, 0.8, 2.0)], ids=(1, 2, 4))  # four tracks live: > 3
-    assert not takes(0.8, [(1, 1e9, 0.0), (2, 0.8, 1.0)])  # absurd_coordinate
-    assert not takes(0.8, [(1, 0.8, 0.0), (1, 0.8, 1.0)])  # duplicate_id
-    assert not takes(0.4, two)  # not after the frame before it
-    assert not takes(6.0, two, newer_arrived_s=100.41)  # its stamp ran ahead: held
-    assert not takes(math.nan, two)
+    def takes(*run, ids=(1, 2)):
+        return engine.takes_next(0.4, list(ids), 100.4, list(run))
+
+    assert takes((0.8, frame(1, 2), 100.8)) and takes((0.8, frame(1, 2, 3), 100.8))
+    assert not takes((0.8, frame(1, 2, 3), 100.8), ids=(1, 2, 4))  # four tracks live: > 3
+    # a frame in between adds track 3, the newest track 4: four live when the newest comes
+    assert not takes((0.6, frame(1, 2, 3), 100.6), (0.8, frame(1, 2, 4), 100.8))
+    assert not takes((0.8, None, 100.8))  # refused (absurd coordinate, duplicate id)
+    assert not takes((0.4, frame(1, 2), 100.8))  # not after the frame before it
+    assert not takes((6.0, frame(1, 2), 100.41))  # its stamp ran ahead: held
+    assert not takes((math.nan, frame(1, 2), 100.8))
+    # the lead as push sums it, frame by frame: 1.8 s came 1.05 s after 0.4 s (0.35 s
+    # ahead), but 0.05 s after 0.45 s, which came late: 1.3 s ahead of it, more than
+    # max_clock_lead_s (1.2), so push holds it
+    newest = (1.8, frame(1, 2), 101.45)
+    assert takes(newest)
+    assert not takes((0.45, frame(1, 2), 101.4), newest)
     assert engine.counters["frames"] == 1 and engine.next_tick == 1  # a check, no state
 
 

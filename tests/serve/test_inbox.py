@@ -109,7 +109,8 @@ def test_a_heavy_scenes_frames_wait_while_another_scene_has_one_and_keep_their_o
     for scene, payload in [("hog", b"h1"), ("light", b"l0"), ("hog", b"h2"), ("light", b"l1")]:
         assert inbox.put(scene, payload)
     first = inbox.get(0)
-    assert first[0][:2] == ("hog", b"h0") and first[1].payload == b"h2"  # its newest waits
+    assert first[0][:2] == ("hog", b"h0")  # and its later frames wait, in order
+    assert [f.payload for f in first[1]] == [b"h1", b"h2"]
     assert drain(inbox) == [("light", b"l0"), ("light", b"l1"), ("hog", b"h1"), ("hog", b"h2")]
 
 
@@ -148,7 +149,7 @@ def test_a_full_inbox_makes_room_for_another_scene_from_the_heavy_scenes_oldest_
     assert inbox.refused["inbox_full"] == 2
 
 
-def test_a_scenes_newest_is_a_frame_still_waiting_after_its_heavy_frame_is_displaced():
+def test_a_scenes_waiting_frames_are_those_still_waiting_after_its_heavy_frame_is_displaced():
     clock = FakeClock()
     inbox = Inbox(frames=3, max_bytes=1 << 20, block=False, stopping=threading.Event(), clock=clock)
     assert inbox.put("hog", b"h0") and inbox.put("hog", b"h1")  # light yet: arrival order
@@ -156,8 +157,9 @@ def test_a_scenes_newest_is_a_frame_still_waiting_after_its_heavy_frame_is_displ
     assert inbox.put("hog", b"h2")  # heavy now: its own queue, and its newest
     assert inbox.put("light", b"l0")  # the inbox is full: h2 makes room
     assert inbox.refused == {"inbox_full_heavy_scene": 1}
-    frame, newest = inbox.get(0)
-    assert frame.payload == b"h0" and newest.payload == b"h1"  # not h2, which is gone
+    frame, waiting = inbox.get(0)
+    assert frame.payload == b"h0" and [f.payload for f in waiting] == [b"h1"]  # h2 is gone
+    assert inbox.waiting("hog") and inbox.get(0)[1] == () and not inbox.waiting("hog")
 
 
 def test_no_frame_is_displaced_unless_that_makes_room():
@@ -244,7 +246,7 @@ def test_the_inbox_keeps_each_scenes_order_serves_light_frames_first_and_loses_n
             if item is None:
                 assert not before
                 continue
-            frame, newest = item
+            frame, later = item
             handled += 1
             if light_head is not None:
                 assert frame is light_head  # the oldest light frame first, if one waits
@@ -254,7 +256,10 @@ def test_the_inbox_keeps_each_scenes_order_serves_light_frames_first_and_loses_n
             assert order > handled_last.get(frame.scene, -1)  # the scene's own order
             handled_last[frame.scene] = order
             left = [f for f in waiting_frames(inbox) if f.scene == frame.scene]
-            assert newest is (max(left, key=lambda f: put_order[f.payload]) if left else None)
+            # the scene's frames still waiting, in the order they will be taken: its own
+            expected = sorted(left, key=lambda f: put_order[f.payload])
+            assert len(later) == len(expected)
+            assert all(a is b for a, b in zip(later, expected, strict=True))
             # nothing older of the scene was passed over: it would have come first
             assert all(put_order[f.payload] > order for f in left)
         else:

@@ -14,7 +14,7 @@ import pytest
 import torch
 import zenoh
 
-from starnetd.config import ConfigError, DaemonConfig, ZenohConfig
+from starnetd.config import ConfigError, DaemonConfig, EngineConfig, ZenohConfig
 from starnetd.engine.cpu import sched_idle_reversible
 from starnetd.engine.streaming import SceneEngine
 from starnetd.model.checkpoint import load_model
@@ -518,20 +518,33 @@ def test_a_backlog_skips_a_ticks_decode_only_for_a_newer_frame_that_completes_a_
 
 
 @pytest.mark.parametrize(
-    "ids, xy, stamp",
+    "behind, accepted, cfg",
     [
-        ([1, 2], [[1e9, 0.0], [0.8, 1.0]], 0.8),  # absurd_coordinate
-        ([1, 1], [[0.8, 0.0], [0.8, 1.0]], 0.8),  # duplicate_id
-        ([9], [[50.0, 50.0]], 6.0),  # 5.6 s ahead of the time passed: held (a spoofed stamp)
+        ([(0.8, [1, 2], [[1e9, 0.0], [0.8, 1.0]])], 2, {}),  # absurd_coordinate
+        ([(0.8, [1, 1], [[0.8, 0.0], [0.8, 1.0]])], 2, {}),  # duplicate_id
+        ([(6.0, [9], [[50.0, 50.0]])], 2, {}),  # 5.6 s ahead of the time passed: held
+        # a frame in between (tick 2, taken) adds track 3, the newest (within tick 2) brings
+        # track 4: one too many
+        (
+            [
+                (0.8, [1, 2, 3], [[0.8, 0.0], [0.8, 1.0], [0.8, 2.0]]),
+                (0.9, [1, 2, 4], [[0.9, 0.0], [0.9, 1.0], [0.9, 3.0]]),
+            ],
+            3,
+            {"max_tracks": 3},
+        ),
     ],
-    ids=["refused", "duplicate", "held"],
+    ids=["refused", "duplicate", "held", "too-many-tracks-by-then"],
 )
-def test_a_newer_frame_the_engine_would_not_take_skips_no_decode(
-    model_and_meta, monkeypatch, ids, xy, stamp
+def test_newer_frames_the_engine_would_not_take_skip_no_decode(
+    model_and_meta, monkeypatch, behind, accepted, cfg
 ):
-    """Not lossless. A frame that would complete a later tick, but that the engine refuses or
-    holds, supersedes nothing: the tick before it is decoded and published."""
-    daemon, transport = make_daemon(model_and_meta, lossless=False)
+    """Not lossless. Frames waiting behind tick 1's, the newest completing a later tick, but
+    one of which the engine refuses or holds when its turn comes, supersede nothing: tick 1
+    is decoded and published."""
+    daemon, transport = make_daemon(
+        model_and_meta, lossless=False, engine=EngineConfig(**cfg) if cfg else EngineConfig()
+    )
     gate, entered = threading.Event(), threading.Event()
     real_push = SceneEngine.push
 
@@ -546,24 +559,27 @@ def test_a_newer_frame_the_engine_would_not_take_skips_no_decode(
         payload = encode_detections(stamp, ids, np.array(xy, dtype=np.float64))
         daemon._on_detection("a", len(payload), lambda: payload)
 
+    frames = 2 + len(behind)
+
     def handled():
         s = daemon.status()
         done = s["frames_accepted"] + s["frames_rejected"] + s["frames_held"]
-        return s if done == 3 and s["inbox"]["depth"] == 0 else None
+        return s if done == frames and s["inbox"]["depth"] == 0 else None
 
     daemon.start()
     try:
         put(0.0, [1, 2], [[0.0, 0.0], [0.0, 1.0]])
         assert entered.wait(30)  # the worker is in frame 0's push: the rest wait behind it
-        put(0.4, [1, 2], [[0.4, 0.0], [0.4, 1.0]])  # tick 1, then the bad frame behind it
-        put(stamp, ids, xy)
+        put(0.4, [1, 2], [[0.4, 0.0], [0.4, 1.0]])  # tick 1, then the frames behind it
+        for frame in behind:
+            put(*frame)
         gate.set()
         status = wait_until(handled)
     finally:
         gate.set()
         daemon.stop(2.0)
-    assert status["frames_accepted"] == 2 and status["skipped_decodes"] == 0, status
-    assert [decode_predictions(m).tick for m in transport.full][-1] == 1
+    assert status["frames_accepted"] == accepted and status["skipped_decodes"] == 0, status
+    assert 1 in [decode_predictions(m).tick for m in transport.full]
 
 
 def test_a_steady_backlog_decodes_each_frame_once(model_and_meta, monkeypatch):
@@ -690,7 +706,7 @@ def test_a_takeover_whose_first_frame_is_held_keeps_a_scene_that_can_be_forgotte
         worker.standby.add("a", kept, 100 + 0.4 * k)
     payload = encode_detections(104.0, [1], np.array([[1.0, 0.0]]))
     now = time.monotonic_ns()
-    worker._handle(Frame("a", payload, now, now, "msgpack"), None)
+    worker._handle(Frame("a", payload, now, now, "msgpack"), ())
     assert list(worker.engines) == ["a"] and worker.engines["a"].held == 1
     worker._forget_idle_scenes(time.monotonic() + 1e6)  # no KeyError: it has an idle time
     retired = worker._retired  # its held frame refused when it was forgotten
@@ -973,7 +989,7 @@ def test_a_takeover_whose_first_live_frame_is_refused_publishes_the_caught_up_ti
         s = 0.4 * k
         payload = encode_detections(s, ids, np.array([[s, 0.0], [s, 1.0]]))
         came = int((base + s) * 1e9)
-        worker._handle(Frame("a", payload, came, came, "msgpack"), None)
+        worker._handle(Frame("a", payload, came, came, "msgpack"), ())
 
     handle(20, [1, 1])
     handle(21, [1, 2])
@@ -1026,7 +1042,7 @@ def test_a_silent_scenes_tracks_are_not_counted_as_served(model_and_meta):
     worker = daemon.workers[0]
     payload = encode_detections(0.0, [1, 2], np.array([[0.0, 0.0], [0.0, 1.0]]))
     came = time.monotonic_ns()
-    worker._handle(Frame("a", payload, came, came, "msgpack"), None)
+    worker._handle(Frame("a", payload, came, came, "msgpack"), ())
     part = worker._make_part()
     assert part["served"] == {"a": 2} and part["tracks"] == 2
     worker._last_frame_at["a"] -= 2.5  # its last frame came 2.5 s ago

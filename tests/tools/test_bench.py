@@ -91,8 +91,8 @@ def _table_figures() -> dict:
         "tick_shipped_ms": {10: 6.25},
         "tick_aten_ms": {10: 5.5},
         "decoder_kernels": {"setting": "auto", "running": "native", "build": "starnetd_x"},
-        "social_gan_ms": {10: 6.0},
-        "social_gan_loop_ms": {10: 12.0},
+        "social_gan_once_ms": {10: 6.0},
+        "social_gan_ms": {10: 12.0},  # the loop form (its key before the once form came)
         "model": bench.BENCH_MODEL,
         "cpu": {"model": "Test CPU", "capability": "AVX2", "cores": 2},
         "flat": {"long_tick": 100, 10: {"tick_10_ms": 4.0, "tick_100_ms": 4.1}},
@@ -174,8 +174,8 @@ def test_table_renders_every_measured_size():
         gflop_per_tick={10: 0.2, 100: 2.0, 1000: 20.0},
         capacity_tracks=3000,
         pairwise_ms={200: 100.0},
+        social_gan_once_ms={},
         social_gan_ms={},
-        social_gan_loop_ms={},
     )
     r["tick_ms"][200], r["floor_ms"][200], r["gflop_per_tick"][200] = 4.0, 3.0, 4.0
     table = bench.format_table(r)
@@ -248,9 +248,10 @@ def test_social_gan_pools_over_all_pairs_once():
         flops = [social_gan_flops(cfg, n, 20, encode_once) for n in (100, 200)]
         assert flops[1]["pool"] == 4 * flops[0]["pool"]
         assert flops[1]["rest"] == 2 * flops[0]["rest"]
-    # at N = 100 the pool is nearly all of it: 48 * 512 + 512 * 8 multiply-adds per pair
-    assert flops[0]["pool"] > 20 * flops[0]["rest"]
+    # at N = 100 the pool is most of it (48 * 512 + 512 * 8 multiply-adds per pair), where the
+    # decoder's 20 samples weigh less; repeated per sample, nearly all
     once, loop = social_gan_flops(cfg, 100, 20), social_gan_flops(cfg, 100, 20, False)
+    assert once["pool"] > once["rest"] and loop["pool"] > 20 * loop["rest"]
     assert loop["pool"] == 20 * once["pool"] and loop["rest"] > once["rest"]
 
 
