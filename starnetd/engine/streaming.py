@@ -40,7 +40,7 @@ import functools
 import logging
 import math
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -412,7 +412,13 @@ class SceneEngine:
         self.drop_held("the scene's clock went on")
         return FrameResult(True, predictions=self._accept(stamp_s, frame, decode, arrived_s))
 
-    def takes_next(self, stamp_s: float, ids, arrived_s: float | None, run) -> bool:
+    def takes_next(
+        self,
+        stamp_s: float,
+        ids: Iterable,
+        arrived_s: float | None,
+        run: Iterable[tuple[float, dict | None, float | None]],
+    ) -> bool:
         """Whether the frames waiting after the frame stamped stamp_s (track ids ``ids``,
         arrived at arrived_s) would each be taken on the scene's clock once it is: run, in
         order, (stamp_s, frame, arrived_s), frame validate_detections's {track id: (x, y)} or
