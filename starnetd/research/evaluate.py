@@ -231,13 +231,16 @@ def _columns(pred, w: data.Window) -> list[int]:
 
 
 def trained_on_test(meta: dict, names) -> list[str] | None:
-    """The test recordings (file stems) a checkpoint trained on, whole or in part: a test file
-    is the whole recording, its <name>_train and <name>_val parts in other folds' splits (the
-    data's README), so a model that trained on any of them has seen it. None: the checkpoint
-    does not record its training files (unknown)."""
-    if "train_files" not in meta:
+    """The test recordings (file stems) a checkpoint's weights learned from, whole or in part
+    (``learned_from``: its training files and those of the checkpoint it started from; older
+    checkpoints record ``train_files`` alone, which for the shipped folds, trained from their
+    own stage one, is the same). A test file is the whole recording, its <name>_train and
+    <name>_val parts in other folds' splits (the data's README), so a model that learned from
+    any of them has seen it. None: the checkpoint records neither (unknown)."""
+    files = meta.get("learned_from", meta.get("train_files"))
+    if files is None:
         return None
-    seen = set(meta["train_files"])
+    seen = set(files)
     return [name for name in names if seen & {name, f"{name}_train", f"{name}_val"}]
 
 

@@ -156,7 +156,8 @@ def _train(cfg: TrainConfig, data_root, out: Path, run_dir: Path, progress: bool
             pred_len=cfg.pred_len,
             min_obs=cfg.min_obs,
             train_sets=list(cfg.datasets),
-            train_files=train_files(train_recs, cfg.init_from),
+            train_files=sorted(r.name for r in train_recs),
+            learned_from=learned_from(train_recs, cfg.init_from),
             val_metrics=val,
             epoch=state["epoch"],
             train_config=_config_dict(cfg),
@@ -359,14 +360,14 @@ def run_finished(run_dir: Path) -> bool | None:
     return stop_reason(state, *budget, spent) is not None
 
 
-def train_files(recordings, init_from: str | None) -> list[str]:
-    """The files a checkpoint's weights learned from: its own training recordings' and those
-    of the checkpoint it started from (stage one's), which `starnetd eval` checks against the
-    test recordings."""
+def learned_from(recordings, init_from: str | None) -> list[str]:
+    """The files a checkpoint's weights learned from: its own training recordings
+    (``train_files``) and what the checkpoint it started from learned from (stage one's, a
+    frozen host's), which `starnetd eval` checks against the test recordings."""
     names = {r.name for r in recordings}
     if init_from:
         _, meta = load_model(init_from)
-        names.update(meta.get("train_files") or ())
+        names.update(meta.get("learned_from") or meta.get("train_files") or ())
     return sorted(names)
 
 

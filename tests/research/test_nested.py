@@ -143,6 +143,7 @@ def test_a_fold_is_checked_on_each_place_it_never_saw_and_ships_by_the_rule(
         _, meta = load_model(root / "nested" / f"starnet-hotel-without-{place}.pt")
         assert meta["train_config"]["exclude_scenes"] == [place]
         assert not any(f.startswith(files) for f in meta["train_files"])  # never trained on it
+        assert any(f.startswith(files) for f in meta["learned_from"])  # but its frozen host did
         assert meta["train_files"]  # on the other place's
         assert meta["train_config"]["dilate_max"] == 8.0  # the fold's own recipe
         cfg = nested.stage_two_config(star, lstm, exclude_scenes=(place,))
