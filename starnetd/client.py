@@ -165,8 +165,8 @@ class Subscription:
         behind_s = 0.0 if last is None else last[1] - p.stamp_s
         if last is not None and p.tick <= last[0] and behind_s <= self.restart_s - p.dt_s:
             return True
-        self._last_read.pop(key, None)
-        self._last_read[key] = (p.tick, p.stamp_s, now)  # at the end: the newest read
+        self._last_read[key] = (p.tick, p.stamp_s, now)
+        self._last_read.move_to_end(key)  # the newest read last
         return False
 
     def __iter__(self) -> Iterator[Predictions]:

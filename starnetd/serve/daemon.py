@@ -1302,26 +1302,19 @@ def check_config(cfg: DaemonConfig) -> None:
             zenoh.KeyExpr(key)
         except zenoh.ZError as exc:
             raise ConfigError(f"{name}: {key!r} is not a Zenoh key expression: {exc}") from exc
-    for name, key in (
+    owned = (  # the prefixes of the keys this daemon publishes, declares or answers on
         ("keys.predictions", keys.predictions),
         ("keys.compact", keys.compact),
         ("keys.summaries", keys.summaries),
         ("keys.alive", keys.alive),
         ("keys.status", keys.status),
         ("keys.fleet", keys.fleet),
-        ("instance", cfg.instance),
-    ):
+    )
+    for name, key in (*owned, ("instance", cfg.instance)):
         if "*" in key or "$" in key:
             raise ConfigError(f"{name} = {key!r}: expected no wildcard (it names keys we own)")
     detections = zenoh.KeyExpr(keys.detections)
-    for name, key in (
-        ("keys.predictions", keys.predictions),
-        ("keys.compact", keys.compact),
-        ("keys.summaries", keys.summaries),
-        ("keys.alive", keys.alive),
-        ("keys.status", keys.status),
-        ("keys.fleet", keys.fleet),
-    ):
+    for name, key in owned:
         if detections.intersects(zenoh.KeyExpr(f"{key}/**")):
             raise ConfigError(
                 f"keys.detections = {keys.detections!r} covers {name}'s {key}/**: the daemon "

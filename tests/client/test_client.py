@@ -53,6 +53,19 @@ def walkers(k: int, n: int = 5) -> tuple[list[int], np.ndarray]:
     return list(range(n)), np.array([[0.4 * k, 1.5 * i] for i in range(n)])
 
 
+def prediction_fields(scene: str) -> dict:
+    """encode_predictions's fields but tick and stamp_s: one track, K = 2, T = 3."""
+    return dict(
+        scene=scene,
+        dt_s=0.4,
+        model_id="m",
+        ids=[1],
+        history_len=np.array([2]),
+        positions=np.zeros((1, 2)),
+        samples=np.zeros((2, 3, 1, 2), np.float32),
+    )
+
+
 def feed_until(pub, condition, start: int = 0, timeout_s: float = 60.0) -> int:
     """Publish frame after frame (0.4 s of scene time each, as fast as the condition is not
     met) until condition() holds; -> frames sent. DROP publishers lose frames until the
@@ -213,15 +226,7 @@ def test_a_rogue_publisher_or_queryable_is_a_note_not_an_exception(daemon, monke
     from starnetd.wire.messages import MessageError, encode_predictions
 
     _, endpoint = daemon
-    fields = dict(
-        scene="rogue",
-        dt_s=0.4,
-        model_id="m",
-        ids=[1],
-        history_len=np.array([2]),
-        positions=np.zeros((1, 2)),
-        samples=np.zeros((2, 3, 1, 2), np.float32),
-    )
+    fields = prediction_fields("rogue")
     good = [encode_predictions(tick=k, stamp_s=0.4 * k, **fields) for k in (1, 2)]
     overflow = msgpack.unpackb(good[0], raw=False)
     overflow["history_len"] = [(1 << 64) - 1]  # OverflowError from numpy, before its check
@@ -281,15 +286,7 @@ def test_a_scene_is_read_in_tick_order_across_a_handover_and_a_restarted_clock(d
     from starnetd.wire.messages import encode_predictions
 
     _, endpoint = daemon
-    fields = dict(
-        scene="handover",
-        dt_s=0.4,
-        model_id="m",
-        ids=[1],
-        history_len=np.array([2]),
-        positions=np.zeros((1, 2)),
-        samples=np.zeros((2, 3, 1, 2), np.float32),
-    )
+    fields = prediction_fields("handover")
     arrived: list[bytes] = []
     with Client(connect=[endpoint]) as members, Client(connect=[endpoint]) as client:
         sub = client.subscribe("handover", tap=lambda _key, payload: arrived.append(payload))

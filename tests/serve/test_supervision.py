@@ -104,6 +104,19 @@ def settled(daemon: Daemon, frames: int):
     return status if done >= frames and status["inbox"]["depth"] == 0 else None
 
 
+def gate_pushes(monkeypatch) -> tuple[threading.Event, threading.Event]:
+    """SceneEngine.push held until ``gate`` is set; ``entered`` once a push waits there (the
+    frames put meanwhile wait behind it in the inbox)."""
+    gate, entered = threading.Event(), threading.Event()
+
+    def hold() -> None:
+        entered.set()
+        assert gate.wait(30)
+
+    before_each_push(monkeypatch, hold)
+    return gate, entered
+
+
 def count_decodes(daemon: Daemon) -> list[float]:
     """The daemon's detections decoder wrapped: -> the stamps it decoded, in order."""
     decodes: list[float] = []
@@ -482,15 +495,7 @@ def test_a_backlog_skips_a_ticks_decode_only_for_a_newer_frame_that_completes_a_
     the newest of a backlog ahead of its turn."""
     daemon, transport = make_daemon(model_and_meta, lossless=False)
     decodes = count_decodes(daemon)
-    gate, entered = threading.Event(), threading.Event()
-    real_push = SceneEngine.push
-
-    def push(self, *args, **kwargs):
-        entered.set()
-        assert gate.wait(30)
-        return real_push(self, *args, **kwargs)
-
-    monkeypatch.setattr(SceneEngine, "push", push)
+    gate, entered = gate_pushes(monkeypatch)
     stamps = [0.0, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9]  # ticks 0, 1 (and three more), 2 (and one)
 
     def put_at(stamp):
@@ -545,15 +550,7 @@ def test_newer_frames_the_engine_would_not_take_skip_no_decode(
     daemon, transport = make_daemon(
         model_and_meta, lossless=False, engine=EngineConfig(**cfg) if cfg else EngineConfig()
     )
-    gate, entered = threading.Event(), threading.Event()
-    real_push = SceneEngine.push
-
-    def push(self, *args, **kwargs):
-        entered.set()
-        assert gate.wait(30)
-        return real_push(self, *args, **kwargs)
-
-    monkeypatch.setattr(SceneEngine, "push", push)
+    gate, entered = gate_pushes(monkeypatch)
 
     def put(stamp, ids, xy):
         payload = encode_detections(stamp, ids, np.array(xy, dtype=np.float64))
