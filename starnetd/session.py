@@ -46,6 +46,44 @@ def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
     return conf
 
 
+# Links whose address is host:port. Their host is not looked up here: a name that does not
+# resolve yet (DNS, a container still starting) may on the next start, where a malformed
+# address or a port out of range never will.
+PORTED_LINKS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
+
+
+def endpoint_problem(endpoint: str) -> str | None:
+    """Why a Zenoh endpoint could never open (None if it may): for a ported link, an address
+    that is not host:port or a port out of 0..65535 (ASCII digits)."""
+    protocol, slash, rest = endpoint.partition("/")
+    if not slash or not protocol:
+        return "expected <protocol>/<address>"
+    if protocol not in PORTED_LINKS:
+        return None
+    address = rest.split("?", 1)[0].split("#", 1)[0]  # less ?metadata and #config
+    host, colon, port = address.rpartition(":")
+    if not colon or not host or address.endswith("]"):  # "[::1]": an IPv6 host, no port
+        return f"expected host:port, got {address!r}"
+    if not (port.isascii() and port.isdigit()) or int(port) > 65535:
+        return f"port {port!r}: expected 0 to 65535"
+    return None
+
+
+def check_endpoints(zc: ZenohConfig) -> None:
+    """TransportError for what would make every open of a session from ``zc`` fail: a config
+    (file and flags) Zenoh refuses, or an endpoint of its mode with an ``endpoint_problem``."""
+    conf = zenoh_config(zc)
+    mode = json.loads(conf.get_json("mode"))
+    for section in ("listen", "connect"):
+        endpoints = json.loads(conf.get_json(f"{section}/endpoints"))
+        if isinstance(endpoints, dict):  # per mode: {"router": [...], "peer": [...]}
+            endpoints = endpoints.get(mode, [])
+        for endpoint in endpoints:
+            problem = endpoint_problem(endpoint)
+            if problem is not None:
+                raise TransportError(f"zenoh {section} endpoint {endpoint!r}: {problem}")
+
+
 def open_session(zc: ZenohConfig) -> zenoh.Session:
     zenoh.init_log_from_env_or("error")
     try:

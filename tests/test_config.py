@@ -134,6 +134,10 @@ def test_config_check_prints_the_effective_config_or_exits_2(tmp_path):
         ('[ros2]\npeople_scenes = ["cam#1"]\n', "people_scenes: 'cam#1'"),
         ('[keys]\ndetections = "starnet/**"\n', "covers keys.predictions's starnet/pred/**"),
         ('[keys]\ndetections = "*/status/**"\n', "covers keys.status's starnet/status/**"),
+        ('[zenoh]\nlisten = ["bogus"]\n', "zenoh configuration rejected"),
+        ('[zenoh]\nlisten = ["tcp/127.0.0.1:99999"]\n', "port '99999': expected 0 to 65535"),
+        ('[zenoh]\nconnect = ["tcp/127.0.0.1"]\n', "connect endpoint 'tcp/127.0.0.1'"),
+        ('[zenoh]\nconfig_file = "/nonexistent/z.json5"\n', "no such file"),
     ],
 )
 def test_config_check_refuses_what_zenoh_would_refuse_later(tmp_path, text, needle):
@@ -188,3 +192,36 @@ def test_a_training_config_out_of_range_is_a_usage_error_before_any_work(
     )
     assert r.exit_code == 2 and needle in r.output, r.output
     assert not (tmp_path / "m.pt").exists()
+
+
+@pytest.mark.parametrize(
+    "endpoint, refused",
+    [
+        ("tcp/127.0.0.1:0", False),
+        ("tcp/localhost:0", False),
+        ("tcp/127.0.0.1:0?iface=lo", False),  # Zenoh takes ?metadata after the address
+        ("tcp/127.0.0.1", True),
+        ("tcp/127.0.0.1:65536", True),
+        ("tcp/127.0.0.1:-1", True),
+        ("tcp/:0", True),
+    ],
+)
+def test_config_check_refuses_an_endpoint_exactly_when_zenoh_cannot_open_it(endpoint, refused):
+    """The check refuses the endpoints a daemon would fail to listen on at every start (exit 4,
+    restarted into the same failure) and no endpoint that Zenoh opens."""
+    import json
+
+    import zenoh
+
+    from starnetd.session import endpoint_problem
+
+    conf = zenoh.Config()
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    try:
+        zenoh.open(conf).close()
+        opened = True
+    except zenoh.ZError:
+        opened = False
+    assert opened is not refused, f"{endpoint}: the test's premise, Zenoh opened={opened}"
+    assert (endpoint_problem(endpoint) is not None) is refused, endpoint

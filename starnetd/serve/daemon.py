@@ -65,6 +65,7 @@ from starnetd.serve.fleet import HANDOVER_KINDS, Fleet, StandbyFrames, replay
 from starnetd.serve.inbox import Frame, Inbox
 from starnetd.serve.ros2_side import Ros2Side
 from starnetd.serve.transport import DaemonTransport, TransportError
+from starnetd.session import check_endpoints
 from starnetd.wire.messages import (
     Detections,
     MessageError,
@@ -1283,7 +1284,8 @@ class Daemon:
 
 def check_config(cfg: DaemonConfig) -> None:
     """What config.py (stdlib only) cannot check: every key, the instance name and every
-    allowed_scenes and worker_scenes pattern must make Zenoh key expressions; else
+    allowed_scenes and worker_scenes pattern must make Zenoh key expressions, and Zenoh must
+    take the [zenoh] section (its file, endpoints of a form that can open); else
     ConfigError (exit 2, where a failed declaration would exit 4 and be restarted into the
     same failure)."""
     instance = cfg.instance or "instance"
@@ -1320,6 +1322,10 @@ def check_config(cfg: DaemonConfig) -> None:
                 f"keys.detections = {keys.detections!r} covers {name}'s {key}/**: the daemon "
                 "would take its own messages for detections"
             )
+    try:
+        check_endpoints(cfg.zenoh)
+    except TransportError as exc:
+        raise ConfigError(str(exc)) from exc
     Admission(cfg)
     SceneRouting(cfg)
     for scene in cfg.ros2.people_scenes:  # they publish, as any scene, on their own keys
