@@ -73,9 +73,13 @@ def fully_qualified(name: str, namespace: str = "/") -> str:
 
 
 def scene_ros_name(scene: str, overrides: dict[str, str] | None = None) -> str:
-    """A scene as a relative ROS name: an override if one is given, else each '/'-separated part
-    with characters ROS names refuse turned into '_', runs of '_' collapsed, and a leading
-    digit prefixed with 's' (``site-a/cam3`` -> ``site_a/cam3``, ``7`` -> ``s7``)."""
+    """A scene as a relative ROS name: an override if one is given; the scene itself if it is
+    one already; else each '/'-separated part with characters ROS names refuse turned into
+    '_', runs of '_' collapsed, a leading digit prefixed with 's', and a suffix of the scene's
+    own (``with_clash_suffix``: ``site-a/cam3`` -> ``site_a/cam3_<8 hex>``, ``7`` ->
+    ``s7_<8 hex>``). The suffix keeps a name the same whichever scenes come and in what order:
+    without it, site-a/cam3 and site_a/cam3 would share a name that the first to arrive got,
+    and a planner subscribed to it could get another camera's people after a restart."""
     if overrides and scene in overrides:
         return overrides[scene]
     tokens = []
@@ -88,13 +92,14 @@ def scene_ros_name(scene: str, overrides: dict[str, str] | None = None) -> str:
         if token[0].isdigit():
             token = "s" + token
         tokens.append(token)
-    return "/".join(tokens) or "scene"
+    name = "/".join(tokens) or "scene"
+    return name if name == scene else with_clash_suffix(name, scene)
 
 
 def with_clash_suffix(name: str, scene: str) -> str:
-    """A scene's ROS name when another scene's came out the same: ``_`` and 8 hex digits of
-    the scene's own name after it (a ROS token: letters, digits, '_'; a '_' it ends with is
-    dropped first, since ROS names refuse '__')."""
+    """A scene's ROS name when it had to be changed, or another scene's came out the same:
+    ``_`` and 8 hex digits of the scene's own name after it (a ROS token: letters, digits,
+    '_'; a '_' it ends with is dropped first, since ROS names refuse '__')."""
     return name.rstrip("_") + "_" + hashlib.blake2b(scene.encode(), digest_size=4).hexdigest()
 
 

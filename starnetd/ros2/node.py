@@ -19,6 +19,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import zenoh
 
@@ -54,6 +55,14 @@ class Endpoint:
             with contextlib.suppress(zenoh.ZError):
                 decl.undeclare()
         self.declared.clear()
+
+
+class Published(NamedTuple):
+    """What a tick's ``publish`` did: the topics it put ("markers", "planner"; none if nobody
+    wants either) and the encoder's refusal, if one refused its topic."""
+
+    sent: tuple[str, ...]
+    refused: MessageError | None
 
 
 class Ros2Node:
@@ -106,10 +115,10 @@ class Ros2Node:
         return naming.fully_qualified(template.replace("{scene}", ros_name), self.cfg.namespace)
 
     def _ros_name(self, scene: str) -> str:
-        """naming.scene_ros_name, but a name another scene has already, or a scene_topics
-        override names (that scene's, whenever it comes), is given a suffix of this scene's
-        own (naming.with_clash_suffix): the clash is logged and counted (status
-        ros2.name_clashes). Holds self._lock."""
+        """naming.scene_ros_name, but a name a scene_topics override names (that scene's,
+        whenever it comes), or one another scene has already (a scene named as another's
+        suffixed name), is given a suffix of this scene's own (naming.with_clash_suffix): the
+        clash is logged and counted (status ros2.name_clashes). Holds self._lock."""
         name = self._ros_names.get(scene)
         if name is not None:
             return name
@@ -143,17 +152,19 @@ class Ros2Node:
         dt_s: float,
         weights=None,
         frame_id: str | None = None,
-    ) -> None:
+    ) -> Published:
         """Publish one tick of ``scene`` on its MarkerArray and planner topics.
 
         ids: [N]; positions: [N, 2]; samples: [K, T, N, 2] (the engine's layout); mean:
         [N, T, 2]; weights: None, [K] or [K, N]; frame_id: the detections' frame (default
-        cfg.frame_id). A topic nobody subscribes to is not encoded. Raises MessageError for
-        arrays of the wrong shape or with non-finite values.
+        cfg.frame_id). A topic nobody subscribes to is not encoded. Arrays of the wrong shape
+        or with non-finite values are refused (a MessageError in ``refused``) by the encoder
+        that reads them; the other topic still goes.
         """
         markers, planner = self._scene_endpoints(scene)
         frame_id = frame_id or self.cfg.frame_id
         distro = self.cfg.distro
+        sent: list[str] = []
         refused: list[MessageError] = []  # one topic's refusal does not stop the other's
         if self._wanted(markers):
             with _refusal_kept(refused):
@@ -170,6 +181,7 @@ class Ros2Node:
                     weights=weights,
                 )
                 self._put(markers, payload)
+                sent.append("markers")
         if self._wanted(planner):
             with _refusal_kept(refused):
                 payload = cdr.encode_planner(
@@ -182,8 +194,8 @@ class Ros2Node:
                     frame_id=frame_id,
                 )
                 self._put(planner, payload)
-        if refused:
-            raise refused[0]
+                sent.append("planner")
+        return Published(tuple(sent), refused[0] if refused else None)
 
     def forget_scene(self, scene: str) -> None:
         """Undeclare the scene's publishers and their tokens (its topics leave the graph)."""
@@ -318,7 +330,7 @@ class Ros2Node:
 
 @contextlib.contextmanager
 def _refusal_kept(refused: list[MessageError]):
-    """An encoder's MessageError kept for the caller to raise once the other topics went."""
+    """An encoder's MessageError kept for the caller, and the other topic sent all the same."""
     try:
         yield
     except MessageError as exc:

@@ -38,7 +38,7 @@ class Ros2Side:
         self.cfg = cfg
         self._log = log_limited or (lambda key, emit, msg, *args: emit(msg, *args))
         self.node = Ros2Node(session, cfg, matching_warmup_s)
-        self.counters: Counter = Counter()  # published, skipped, errors (under _cond)
+        self.counters: Counter = Counter()  # published, not_wanted, skipped, errors (_cond)
         self._waiting: dict[str, tuple[dict, str | None]] = {}  # scene -> (fields, frame)
         self._forget: set[str] = set()
         self._cond = threading.Condition()
@@ -81,7 +81,7 @@ class Ros2Side:
                     weights = fields.get("weights")  # [N, K] or None
                     given = fields.get("summary")  # the engine's, where it has one
                     mean = summarize(fields["samples"], weights)[0] if given is None else given[0]
-                    self.node.publish(
+                    published = self.node.publish(
                         scene,
                         fields["ids"],
                         fields["positions"],
@@ -92,7 +92,18 @@ class Ros2Side:
                         weights=None if weights is None else weights.T,  # [K, N]
                         frame_id=frame,
                     )
-                    outcome = "published"
+                    if published.refused is not None:
+                        self._log(
+                            "ros2_refused",
+                            log.error,
+                            "ROS 2: scene %r: a topic refused its tick (%s sent): %s",
+                            scene,
+                            ", ".join(published.sent) or "nothing",
+                            published.refused,
+                        )
+                        outcome = "errors"
+                    else:
+                        outcome = "published" if published.sent else "not_wanted"
                 except Exception:  # a bug here must not end the ROS 2 side: counted, logged
                     self._log(
                         "ros2_publish", log.exception, "ROS 2 publication of scene %r failed", scene
@@ -109,7 +120,10 @@ class Ros2Side:
             "distro": self.cfg.distro,
             "domain_id": self.cfg.domain_id,
             "people_scenes": list(self.cfg.people_scenes),
+            # ticks: put on a topic at least; not encoded, as nobody subscribed to either;
+            # replaced by a newer one before their turn; refused by an encoder or failed
             "published": counts.get("published", 0),
+            "not_wanted": counts.get("not_wanted", 0),
             "skipped": counts.get("skipped", 0),
             "errors": counts.get("errors", 0),
             # scenes whose ROS name another scene had: theirs got a suffix (Ros2Node._ros_name)

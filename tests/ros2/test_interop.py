@@ -211,48 +211,62 @@ def test_samples_carry_the_attachment_and_forget_scene_leaves_the_graph(bus, nod
         assert Inbox().wait_for(gone)
 
 
-def test_scenes_whose_ros_names_come_out_alike_get_topics_of_their_own(node):
+def test_scenes_whose_ros_names_come_out_alike_get_topics_of_their_own(bus):
     """site-a/cam3 and site_a/cam3 are both site_a/cam3 as ROS names: they published on one
-    topic, their markers' namespaces interleaved. The first keeps the name; the second gets
-    a suffix of its own, logged and counted; a forgotten scene's name is free again."""
-    first = node.endpoints("site-a/cam3")[0].topic
-    second = node.endpoints("site_a/cam3")[0].topic
-    assert first == "/starnet/site_a/cam3/markers"
-    renamed = naming.with_clash_suffix("site_a/cam3", "site_a/cam3")
-    assert second == f"/starnet/{renamed}/markers" and node.name_clashes == 1
-    assert node.endpoints("site_a/cam3")[0].topic == second  # a scene keeps its name
-    node.forget_scene("site-a/cam3")
-    node.forget_scene("site_a/cam3")
-    assert node.endpoints("site_a/cam3")[0].topic == first and node.name_clashes == 1
+    topic, their markers' namespaces interleaved; then the first to come kept the name, so
+    after a restart the topic could carry the other camera. Now each scene's name is the
+    same whichever comes first: the one that had to be changed has a suffix of its own."""
+    session, _ = bus
+    topics = []
+    for order in (["site-a/cam3", "site_a/cam3"], ["site_a/cam3", "site-a/cam3"]):
+        node = Ros2Node(session, Ros2Config(enabled=True))  # one at a time on the session
+        try:
+            topics.append({scene: node.endpoints(scene)[0].topic for scene in order})
+            assert node.name_clashes == 0
+        finally:
+            node.close()
+    assert topics[0] == topics[1]
+    renamed = naming.with_clash_suffix("site_a/cam3", "site-a/cam3")
+    assert topics[0] == {
+        "site_a/cam3": "/starnet/site_a/cam3/markers",
+        "site-a/cam3": f"/starnet/{renamed}/markers",
+    }
 
 
 def test_a_refused_marker_array_does_not_stop_the_planner_message(bus, node):
     """Weights of the wrong shape are refused by the markers' encoder (the planner does not
-    read them): the planner message still goes, and the refusal is raised after it."""
+    read them): the planner message still goes, and the refusal is returned beside it. Nobody
+    subscribes to the markers: they are encoded while the publisher is young, so it is kept
+    young for as long as the test may take (a 2 s warmup failed it on a slow machine)."""
     received = Inbox()
+    node.matching_warmup_s = 3600.0
     _, planner = node.endpoints("lab")
     with open_sender(bus) as robot:
         robot.declare_subscriber(planner.key, lambda s: received(bytes(s.payload.to_bytes())))
 
         def poke():
-            with pytest.raises(MessageError, match="weights"):
-                node.publish(
-                    "lab", IDS, POSITIONS, SAMPLES, MEAN, STAMP_S, DT_S, weights=np.ones(2)
-                )
+            published = node.publish(
+                "lab", IDS, POSITIONS, SAMPLES, MEAN, STAMP_S, DT_S, weights=np.ones(2)
+            )
+            assert published.sent == ("planner",), published
+            assert published.refused is not None and "weights" in str(published.refused)
 
         assert received.wait_for(lambda items: len(items) >= 1, poke=poke)
 
 
 @pytest.mark.parametrize("node", [{"scene_topics": ("site-a/cam3=lab",)}], indirect=True)
 def test_a_clash_suffix_makes_a_ros_name_and_an_override_keeps_its_name(node):
-    """cam- and cam. are both cam_: the second was cam__<hash>, which ROS names refuse. A
-    scene named lab came first and took the name that scene_topics gives site-a/cam3."""
+    """cam- and cam. are both cam_ as ROS names: each gets a suffix of its own, and neither
+    is cam__<hash>, which ROS names refuse. A scene named lab, whichever comes first, does
+    not take the name that scene_topics gives site-a/cam3."""
     from starnetd.config import _ros_name_error
 
-    node.endpoints("cam-")
-    topic = node.endpoints("cam.")[0].topic
-    assert "__" not in topic and _ros_name_error(topic, absolute_ok=True, relative_ok=False) is None
+    topics = {node.endpoints(scene)[0].topic for scene in ("cam-", "cam.")}
+    assert len(topics) == 2 and node.name_clashes == 0
+    for topic in topics:
+        assert "__" not in topic
+        assert _ros_name_error(topic, absolute_ok=True, relative_ok=False) is None
     plain = node.endpoints("lab")[0].topic
     assert plain != "/starnet/lab/markers"  # reserved for the override
     assert node.endpoints("site-a/cam3")[0].topic == "/starnet/lab/markers"
-    assert node.name_clashes == 2
+    assert node.name_clashes == 1

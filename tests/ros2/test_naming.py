@@ -7,6 +7,7 @@ demo_nodes_cpp package), unless a test says otherwise.
 
 from __future__ import annotations
 
+import re
 import struct
 
 import pytest
@@ -193,14 +194,22 @@ def test_attachment_layouts():
     ("scene", "ros_name"),
     [
         ("lab", "lab"),
-        ("site-a/cam3", "site_a/cam3"),
-        ("7", "s7"),
-        ("a--b//c", "a_b/c"),
-        ("-", "scene"),
+        ("site_a/cam3", "site_a/cam3"),
+        ("site-a/cam3", "site_a/cam3_*"),
+        ("7", "s7_*"),
+        ("a--b//c", "a_b/c_*"),
+        ("-", "scene_*"),
     ],
 )
 def test_scene_ros_names(scene, ros_name):
-    assert naming.scene_ros_name(scene) == ros_name
+    """A scene that is a ROS name keeps it; one that had to be changed gets a suffix of its
+    own, the same every time (so on every run, whichever scenes come first)."""
+    name = naming.scene_ros_name(scene)
+    if ros_name.endswith("_*"):
+        assert name == naming.with_clash_suffix(ros_name[:-2], scene)
+        assert re.fullmatch(re.escape(ros_name[:-1]) + "[0-9a-f]{8}", name), name
+    else:
+        assert name == ros_name
     assert Ros2Config(scene_topics=(f"{scene}=x",)).scene_names == {scene: "x"}
     assert naming.scene_ros_name(scene, {scene: "override"}) == "override"
 

@@ -7,22 +7,28 @@ import time
 from collections import Counter
 
 import numpy as np
+import pytest
 
 from starnetd.config import Ros2Config
+from starnetd.ros2.node import Published
 from starnetd.serve.ros2_side import Ros2Side
-from starnetd.wire.messages import summarize
+from starnetd.wire.messages import MessageError, summarize
 
 
 class RecordingNode:
-    """Stands in for starnetd.ros2.Ros2Node: keeps what publish() was given."""
+    """Stands in for starnetd.ros2.Ros2Node: keeps what publish() was given, and says it did
+    what ``outcome`` says."""
 
     node_fqn = "/recording"
+    name_clashes = 0
 
-    def __init__(self):
+    def __init__(self, outcome: Published | None = None):
         self.published: list[tuple] = []
+        self.outcome = outcome or Published(("markers", "planner"), None)
 
     def publish(self, scene, ids, positions, samples, mean, stamp_s, dt_s, **kw):
         self.published.append((scene, samples, mean, kw))
+        return self.outcome
 
     def forget_scene(self, scene):
         pass
@@ -35,6 +41,7 @@ def side_with(node: RecordingNode) -> Ros2Side:
     """A Ros2Side whose node is ``node`` (its __init__ opens rmw_zenoh endpoints)."""
     side = Ros2Side.__new__(Ros2Side)
     side.cfg, side.node, side.counters = Ros2Config(), node, Counter()
+    side._log = lambda key, emit, msg, *args: emit(msg, *args)
     side._waiting, side._forget, side._stopping = {}, set(), False
     side._cond = threading.Condition()
     side._thread = threading.Thread(target=side._work, daemon=True)
@@ -65,3 +72,30 @@ def test_weighted_samples_reach_the_node_as_k_by_n_with_a_weighted_mean():
     np.testing.assert_allclose(mean, summarize(samples, weights)[0], atol=1e-6)
     assert np.abs(mean - summarize(samples)[0]).max() > 1e-3  # the weights did weigh
     assert side.counters["published"] == 1
+
+
+@pytest.mark.parametrize(
+    "outcome, counted",
+    [
+        (Published(("markers", "planner"), None), "published"),
+        (Published(("planner",), None), "published"),
+        (Published((), None), "not_wanted"),  # nobody subscribed: counted apart, not published
+        (Published(("planner",), MessageError("bad_length", "weights")), "errors"),
+    ],
+)
+def test_a_tick_counts_as_published_only_if_a_topic_went(outcome, counted):
+    N = 2
+    fields = dict(ids=[1, 2], positions=np.zeros((N, 2)), samples=np.zeros((3, 4, N, 2)))
+    fields.update(stamp_s=1.2, dt_s=0.4)
+    side = side_with(RecordingNode(outcome))
+    try:
+        side.offer("s", fields, None)
+        deadline = time.monotonic() + 30
+        while not side.counters.total():
+            assert time.monotonic() < deadline, side.counters
+            time.sleep(0.01)
+        status = side.status()
+    finally:
+        side.close()
+    others = {"published", "not_wanted", "errors"} - {counted}
+    assert status[counted] == 1 and all(status[k] == 0 for k in others), status
