@@ -870,8 +870,8 @@ class _SceneWorker:
         """At most every 0.2 s: status queries read parts that old at worst."""
         now = time.monotonic()
         if force or now - self._part_at >= 0.2:
+            self._part_at = now  # first: a part that fails to make fails this step, not all
             self.part = self._make_part()
-            self._part_at = now
 
     def health(self, now: float) -> str | None:
         """Why this worker can no longer be trusted, or None."""

@@ -144,9 +144,8 @@ class StandbyFrames:
         """Keep a frame (``now``: when it came); ``owner``: who owned the scene when it came
         (see ``owner_before``)."""
         frames = self._frames.get(scene)
-        if frames is None:
+        if frames is None:  # even for a frame refused below: its scene is heard, and bounded
             frames = self._frames[scene] = deque(maxlen=self.max_frames)
-            self._first[scene] = det.stamp_s
             while len(self._frames) > self.max_scenes:
                 self.forget(next(iter(self._frames)))
         self._frames.move_to_end(scene)
@@ -194,6 +193,8 @@ class StandbyFrames:
 
     def _keep(self, scene: str, frames: deque, det: Detections, arrived: float | None) -> None:
         newest = frames[-1] if frames else None
+        if newest is None:  # kept whole since its first frame the engine takes (a refused
+            self._first.setdefault(scene, det.stamp_s)  # one, stamped anything, is not state)
         self._lead[scene] = lead_after(
             self._lead.get(scene, 0.0),
             None if newest is None else newest.stamp_s,
@@ -232,11 +233,12 @@ class StandbyFrames:
         """Whether every scene's window is complete: kept since at least window_s before its
         newest frame (a member that joined only now has not seen enough of them yet). With
         ``now`` and ``quiet_s``, a scene not heard from for quiet_s does not count (it went
-        quiet before its window filled). True when nothing is kept."""
+        quiet before its window filled), nor does one whose every frame was refused (it has
+        no state to miss). True when nothing is kept."""
         return all(
             frames[-1].stamp_s - self._first[scene] >= self.window_s
             for scene, frames in self._frames.items()
-            if now is None or quiet_s is None or now - self._seen[scene] <= quiet_s
+            if frames and (now is None or quiet_s is None or now - self._seen[scene] <= quiet_s)
         )
 
     def forget_idle(self, now: float, idle_s: float) -> None:

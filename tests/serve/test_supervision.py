@@ -998,6 +998,40 @@ def test_a_takeover_whose_first_live_frame_is_refused_publishes_the_caught_up_ti
     assert worker._make_part()["served"] == {"a": 2}
 
 
+class _OthersFleet(_ReleasingFleet):
+    """A fleet in which "b" owns every scene: we keep its frames on standby."""
+
+    def owner_of(self, scene):
+        return "b"
+
+
+def test_a_standby_scene_whose_first_frame_is_refused_does_not_fail_the_worker(model_and_meta):
+    """A new scene's first frame with a duplicate id: every member kept an empty window for
+    it, and each status part (its standby_whole) raised IndexError, every step, until the
+    worker was failed and the whole fleet exited 5. The refused frame starts no window."""
+    daemon, _ = make_daemon(model_and_meta, lossless=False)
+    daemon.fleet = _OthersFleet(released_at=0.0)
+    worker = daemon.workers[0]
+    base = time.monotonic() - 30
+
+    def handle(k: int, ids: list[int]) -> None:
+        s = 0.4 * k
+        payload = encode_detections(s, ids, np.array([[s, 0.0], [s, 1.0]]))
+        came = int((base + s) * 1e9)
+        worker._handle(Frame("new", payload, came, came, "msgpack"), ())
+
+    handle(0, [1, 1])
+    assert worker.failures_in_a_row == 0 and worker.counters["frames_standby"] == 1
+    assert worker._make_part()["standby_whole"]  # a scene with nothing kept lacks nothing
+    assert worker.standby.whole()  # ... heard from lately too (it raised IndexError)
+    window = worker.standby.window_s
+    last = next(k for k in range(1, 1000) if 0.4 * k - 0.4 >= window)  # frame 1's, + window
+    for k in range(1, last + 1):
+        handle(k, [1, 2])
+        assert worker.standby.whole() == (k == last), k  # since frame 1, not the refused 0
+    assert worker.failures_in_a_row == 0
+
+
 class _TakenFleet(_ReleasingFleet):
     """We are leaving; "b" owns scene "a" now and said it serves it from tick ``took``."""
 
