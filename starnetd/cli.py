@@ -1171,7 +1171,9 @@ def _echo_status(s: dict) -> None:
         click.echo(
             f"  fleet {f['name']} (epoch {f['epoch']}, {len(f['members'])} members, "
             f"weight {f['weight']:g}): serves {len(served)} scenes, "
-            f"{sum(served.values())} tracks; standby {f['standby_scenes']} scenes; "
+            f"{sum(served.values())} tracks; standby {f['standby_scenes']} scenes, "
+            f"{f['standby_mib']} MiB ({f['standby_scenes_refused']} new scenes not kept, "
+            f"{f['standby_windows_dropped']} windows dropped); "
             f"taken over {f['scenes_taken_over']}, handed over {f['scenes_handed_over']}"
         )
         for scene, tracks in served.items():

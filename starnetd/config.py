@@ -569,6 +569,8 @@ class FleetConfig:
     # scenes whose recent frames a member keeps for a takeover (all the fleet's scenes reach
     # every member, so this is the fleet's size, not one member's max_scenes)
     standby_scenes: int = _range(4096, min=1)
+    # ... and at most this much memory of their frames (MiB; about 1 KiB per 10-track frame)
+    standby_mib: int = _range(1024, min=1, max=1 << 20)
 
     def __post_init__(self):
         _validate(self)

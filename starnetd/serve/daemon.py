@@ -274,6 +274,7 @@ class _SceneWorker:
         history_s = (ec.obs_len + ec.max_gap_ticks + 2) * ec.dt_s
         window_s = history_s + 2 * cfg.fleet.handover_timeout_s
         fleet_share = scene_shares(cfg.fleet.standby_scenes, cfg.workers)[index]
+        bytes_share = scene_shares(cfg.fleet.standby_mib << 20, cfg.workers)[index]
         rate = cfg.max_scene_rate_hz or 100.0
         self.standby = StandbyFrames(
             window_s,
@@ -282,6 +283,7 @@ class _SceneWorker:
             clock=ec,
             arrivals=not cfg.lossless,  # as the engine is given them (_handle)
             history_s=history_s,
+            max_bytes=bytes_share,
         )
         self._handing_over: dict[str, float] = {}
         self._awaiting: dict[str, tuple[str, float]] = {}  # scene -> (its owner, since when)
@@ -859,6 +861,8 @@ class _SceneWorker:
             "tracks": sum(served.values()),
             "served": served,
             "standby_scenes": len(self.standby),
+            "standby_bytes": self.standby.kept_bytes,
+            "standby_counters": Counter(self.standby.counters),
             # scenes quiet for a window do not count: they cannot fill theirs
             "standby_whole": self.standby.whole(time.monotonic(), self.standby.window_s),
             "replay_ms": self.replay_ms.values(),
@@ -1262,6 +1266,13 @@ class Daemon:
             "members": fleet.members(),
             "served_scenes": dict(sorted(served.items())),  # scene -> tracks
             "standby_scenes": sum(p["standby_scenes"] for p in parts),
+            "standby_mib": round(sum(p["standby_bytes"] for p in parts) / (1 << 20), 1),
+            # bounded (standby_scenes, standby_mib) as the engines are: idle scenes forgotten
+            # for room; new scenes not kept, or the largest window dropped, if none was idle
+            **{
+                f"standby_{name}": sum(p["standby_counters"][name] for p in parts)
+                for name in ("scenes_evicted", "scenes_refused", "windows_dropped")
+            },
             "frames_standby": counters["frames_standby"],
             "scenes_taken_over": counters["scenes_taken_over"],
             "scenes_handed_over": counters["scenes_handed_over"],

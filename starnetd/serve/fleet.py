@@ -38,9 +38,10 @@ import hashlib
 import json
 import logging
 import math
+import sys
 import threading
 import time
-from collections import OrderedDict, deque
+from collections import Counter, OrderedDict, deque
 from typing import NamedTuple
 
 import zenoh
@@ -99,10 +100,30 @@ class Kept(NamedTuple):
         return self.det.stamp_s
 
 
+# What a kept frame's Detections costs in memory besides its ids: the objects and arrays of a
+# frame, and per track xy (float64) and the list's pointer. With the ids' own sizes it came
+# within 1 % of what tracemalloc measured for decoded frames of 1,000 int or str ids (over by
+# up to a quarter for frames of a few tracks).
+KEPT_FRAME_BYTES, KEPT_TRACK_BYTES = 512, 24
+
+
+def kept_cost(det: Detections) -> int:
+    return KEPT_FRAME_BYTES + KEPT_TRACK_BYTES * len(det.ids) + sum(map(sys.getsizeof, det.ids))
+
+
 class StandbyFrames:
     """The recent decoded frames of each scene, for a takeover's replay: those within
     ``window_s`` of the scene's newest frame (at most ``max_frames`` of them), for at most
-    ``max_scenes`` scenes (the one heard from longest ago goes first).
+    ``max_scenes`` scenes and ``max_bytes`` of frames (``kept_bytes``).
+
+    Bounded as the engines are (daemon.py, max_scenes): a scene heard from within
+    ``active_s`` (the engine's track_timeout_s: its tracks are alive) is never forgotten for a
+    newcomer. A new scene takes the place of the one heard from longest ago if that one is
+    idle; else it is not kept (``counters["scenes_refused"]``: a flood of new names wipes no
+    live scene's window). Frames beyond max_bytes make room the same way; if every scene is
+    active, the scene keeping the most bytes loses its window (``windows_dropped``: it is kept
+    whole again a window later; a takeover before then replays what it has, as a member that
+    just joined would).
 
     Kept as the engine would take them (streaming.clock_verdict and continues_run: the same
     rule): a stale frame is not kept; frames far from the scene's clock are kept only once
@@ -121,15 +142,21 @@ class StandbyFrames:
         clock: EngineConfig | None = None,
         arrivals: bool = True,
         history_s: float | None = None,
+        max_bytes: int | None = None,
     ):
         """history_s: what one tick's state depends on (window_s by default); a window longer
         than that lets a newcomer publish, exactly, ticks it kept while it waited for a
         release (each needs history_s of frames before it). clock: the engine's config (its
-        clock rule); arrivals: whether the engine is given arrival times (``now`` of ``add``;
-        not in lossless mode)."""
+        clock rule, its track_timeout_s); arrivals: whether the engine is given arrival times
+        (``now`` of ``add``; not in lossless mode); max_bytes: None, unbounded."""
         self.window_s, self.max_scenes, self.max_frames = window_s, max_scenes, max_frames
+        self.max_bytes = math.inf if max_bytes is None else max_bytes
+        self.kept_bytes = 0
+        self._bytes: dict[str, int] = {}  # each scene's part of kept_bytes
+        self.counters: Counter = Counter()  # scenes_evicted, scenes_refused, windows_dropped
         self.history_s = window_s if history_s is None else history_s
         self.clock = clock or EngineConfig()
+        self.active_s = self.clock.track_timeout_s
         self.arrivals = arrivals
         # frames far from the clock, not yet confirmed: (frame, when it came, behind)
         self._run: dict[str, list[tuple[Detections, float | None, bool]]] = {}
@@ -145,9 +172,11 @@ class StandbyFrames:
         (see ``owner_before``)."""
         frames = self._frames.get(scene)
         if frames is None:  # even for a frame refused below: its scene is heard, and bounded
-            frames = self._frames[scene] = deque(maxlen=self.max_frames)
-            while len(self._frames) > self.max_scenes:
-                self.forget(next(iter(self._frames)))
+            if len(self._frames) >= self.max_scenes and not self._evict_idle(now, scene):
+                self.counters["scenes_refused"] += 1
+                return
+            frames = self._frames[scene] = deque()
+            self._bytes[scene] = 0
         self._frames.move_to_end(scene)
         self._seen[scene] = now
         self._previous_owner[scene] = self._owner.get(scene)
@@ -180,18 +209,22 @@ class StandbyFrames:
                 return  # held by the engine too
             taken = self._run.pop(scene)
             if taken[0][2]:  # behind: the clock restarted, the old frames are another stream
-                frames.clear()
+                self._drop_frames(scene)
                 self._first[scene] = taken[0][0].stamp_s
             for kept, at, _ in taken:
-                self._keep(scene, frames, kept, at)
+                self._keep(scene, frames, kept, at, now)
             self._lead[scene] = 0.0  # the run's clock is the scene's now
         else:
             self._run.pop(scene, None)  # a frame on the clock: the engine refuses the run
-            self._keep(scene, frames, det, arrived)
+            self._keep(scene, frames, det, arrived, now)
         while frames and frames[0].stamp_s < frames[-1].stamp_s - self.window_s:
-            frames.popleft()
+            self._drop_oldest(scene, frames)
 
-    def _keep(self, scene: str, frames: deque, det: Detections, arrived: float | None) -> None:
+    def _keep(
+        self, scene: str, frames: deque, det: Detections, arrived: float | None, now: float
+    ) -> None:
+        cost = kept_cost(det)
+        self._make_room(scene, cost, now)
         newest = frames[-1] if frames else None
         if newest is None:  # kept whole since its first frame the engine takes (a refused
             self._first.setdefault(scene, det.stamp_s)  # one, stamped anything, is not state)
@@ -203,6 +236,45 @@ class StandbyFrames:
             arrived,
         )
         frames.append(Kept(det, arrived))
+        self._bytes[scene] += cost
+        self.kept_bytes += cost
+        if len(frames) > self.max_frames:
+            self._drop_oldest(scene, frames)
+
+    def _drop_oldest(self, scene: str, frames: deque) -> None:
+        cost = kept_cost(frames.popleft().det)
+        self._bytes[scene] -= cost
+        self.kept_bytes -= cost
+
+    def _drop_frames(self, scene: str) -> None:
+        """The scene's window starts again (whole once it has a window's frames again)."""
+        self._frames[scene].clear()
+        self.kept_bytes -= self._bytes[scene]
+        self._bytes[scene] = 0
+        self._first.pop(scene, None)
+
+    def _evict_idle(self, now: float, keep: str) -> bool:
+        """Forget the scene heard from longest ago, unless it is ``keep`` or active (heard
+        from within active_s); -> whether one was forgotten."""
+        victim = next(iter(self._frames), keep)
+        if victim == keep or now - self._seen[victim] <= self.active_s:
+            return False
+        self.forget(victim)
+        self.counters["scenes_evicted"] += 1
+        return True
+
+    def _make_room(self, scene: str, cost: int, now: float) -> None:
+        """Room in max_bytes for a frame of ``scene`` costing ``cost``: idle scenes go first,
+        then the window of the scene keeping most (this one, maybe). A frame over max_bytes on
+        its own is kept all the same."""
+        while self.kept_bytes + cost > self.max_bytes:
+            if self._evict_idle(now, scene):
+                continue
+            hog = max(self._bytes, key=self._bytes.__getitem__)
+            if self._bytes[hog] == 0:
+                return
+            self._drop_frames(hog)
+            self.counters["windows_dropped"] += 1
 
     def before(self, scene: str, stamp_s: float) -> list[Kept]:
         """The kept frames older than stamp_s (the frame being handled is not replayed)."""
@@ -221,6 +293,7 @@ class StandbyFrames:
         return frames[0].stamp_s if frames else None
 
     def forget(self, scene: str) -> None:
+        self.kept_bytes -= self._bytes.pop(scene, 0)
         self._owner.pop(scene, None)
         self._previous_owner.pop(scene, None)
         self._frames.pop(scene, None)

@@ -20,6 +20,7 @@ from starnetd.research import data
 from starnetd.serve.fleet import (
     Fleet,
     StandbyFrames,
+    kept_cost,
     membership_epoch,
     rendezvous_owner,
     replay,
@@ -93,11 +94,62 @@ def test_standby_frames_keep_a_window_per_scene_and_forget_idle_ones():
     frames.add("a", det(10.8), now=20)  # ... then kept, all three (the window: 4 s)
     assert [d.stamp_s for d in frames.before("a", 100.0)] == pytest.approx([10.0, 10.4, 10.8])
     frames.add("b", det(0.0), now=21)
-    frames.add("c", det(0.0), now=22)  # a third scene: the one heard from longest ago goes
+    frames.add("c", det(0.0), now=22)  # a third scene, "a" heard 2 s ago (active): not kept
+    assert len(frames) == 2 and frames.counters == {"scenes_refused": 1}
+    frames.add("c", det(0.0), now=22.5)  # "a" idle for track_timeout_s: it goes
     assert len(frames) == 2 and frames.before("a", 100.0) == []
-    assert not frames.whole() and frames.whole(now=30, quiet_s=5)  # b, c: quiet since 21, 22
+    assert not frames.whole() and frames.whole(now=30, quiet_s=5)  # b, c: quiet since 21, 22.5
     frames.forget_idle(now=30, idle_s=8.5)  # b was last heard at 21
     assert len(frames) == 1 and frames.before("c", 100.0)
+
+
+def test_a_flood_of_new_scene_names_wipes_no_live_scenes_window():
+    """At standby_scenes, a new name took the place of the scene heard from longest ago, live
+    or not: 2,048 new names in 0.2 s wiped a live scene's window, so a takeover then replayed
+    nothing. Now only an idle scene (silent for track_timeout_s) makes room; else the new
+    name is not kept, and counted."""
+    clock = EngineConfig(track_timeout_s=2.0)
+    frames = StandbyFrames(window_s=4.0, max_scenes=2, clock=clock)
+    frames.add("quiet", det(0.0), now=0.0)
+    for k in range(12):
+        frames.add("live", det(0.4 * k), now=0.4 * k)
+    for i in range(100):
+        frames.add(f"junk/{i}", det(5.0), now=5.0)
+    assert len(frames.before("live", 100.0)) >= 10  # "live": its window kept
+    assert frames.counters == {"scenes_evicted": 1, "scenes_refused": 99}  # "quiet" made room
+    frames.add("junk/late", det(9.0), now=9.0)  # "live" silent since 4.4 s: idle now
+    assert frames.before("live", 100.0) == [] and frames.counters["scenes_evicted"] == 2
+
+
+def test_standby_frames_keep_within_their_bytes():
+    """Beyond max_bytes, an idle scene goes first, then the window of the scene keeping
+    most; the count of bytes kept is what the kept frames cost."""
+    one = kept_cost(det(0.0, ids=range(10)))
+    frames = StandbyFrames(
+        window_s=100.0, max_scenes=10, clock=EngineConfig(track_timeout_s=2.0), max_bytes=10 * one
+    )
+
+    def add(scene: str, k: int, start_s: float = 0.0) -> None:  # frame k, in real time
+        frames.add(scene, det(0.4 * k, ids=range(10)), now=start_s + 0.4 * k)
+
+    for k in range(4):
+        add("idle", k)
+    for k in range(6):
+        add("big", k, start_s=10.0)
+    assert frames.kept_bytes == 10 * one and not frames.counters
+    add("small", 0, start_s=12.0)  # "idle" (silent 10 s) goes
+    assert frames.counters == {"scenes_evicted": 1} and frames.kept_bytes == 7 * one
+    for k in range(6, 9):
+        add("big", k, start_s=10.0)
+    assert frames.kept_bytes == 10 * one and not frames.counters["windows_dropped"]
+    add("small", 1, start_s=12.0)  # every scene live: "big" (9 frames) loses its window
+    assert frames.counters["windows_dropped"] == 1
+    assert frames.before("big", 100.0) == [] and len(frames.before("small", 100.0)) == 2
+    assert frames.kept_bytes == 2 * one
+    add("big", 9, start_s=10.0)
+    assert not frames.whole()  # its window starts again from here
+    frames.forget("small")
+    assert frames.kept_bytes == one
 
 
 @pytest.mark.parametrize("arrivals", [True, False])
