@@ -200,6 +200,16 @@ def _published(client: Client) -> dict:
     return client.status("client-test")[0]["published"]
 
 
+def wait_for(predicate, timeout_s: float = 30.0):
+    """predicate's first true result, asked again until then (an AssertionError after
+    timeout_s)."""
+    deadline = time.monotonic() + timeout_s
+    while not (result := predicate()):
+        assert time.monotonic() < deadline, predicate
+        time.sleep(0.05)
+    return result
+
+
 def _settled(client: Client, timeout_s: float = 30.0) -> dict:
     """The status once every frame received is handled and two polls agree (an idle worker
     refreshes its snapshot every 0.1 s)."""
@@ -243,11 +253,18 @@ def test_a_rogue_publisher_or_queryable_is_a_note_not_an_exception(daemon, monke
         rogue.session.declare_queryable(
             "starnet/status/rogue", lambda q: q.reply(q.key_expr, errors[2])
         )
-        reply = client.latest("rogue")
+        # The queryables reach the daemon's router a moment after their declaration: asked
+        # again until they answer (a query before then finds nothing).
+        reply = wait_for(lambda: (r := client.latest("rogue")).notes and r)
         assert reply.predictions == [] and len(reply.notes) == 4, reply.notes
         assert "undecodable reply" in reply.notes[3] and "history_len[0]" in reply.notes[3]
         assert reply.notes[0] == repr(b"\xff\xfe") and reply.notes[1] == '{"message": "busy"}'
-        assert all(s["instance"] != "rogue" for s in client.status())
+        wait_for(  # the rogue's status queryable answers (its reply is not JSON) ...
+            lambda: any(
+                r.ok is not None for r in client.session.get("starnet/status/rogue", timeout=2.0)
+            )
+        )
+        assert all(s["instance"] != "rogue" for s in client.status())  # ... and is skipped
         # a decoder's bug (none is known: the decoder is stubbed to have one) is counted
         real = client_module.decode_predictions
 

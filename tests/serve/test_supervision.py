@@ -471,16 +471,21 @@ def test_one_frame_stamped_ahead_of_its_scene_is_held_then_refused_not_taken(mod
     """Not lossless: the daemon gives the engine each frame's arrival time, and a frame whose
     stamp ran 9 s ahead of the time that passed (max_clock_lead_s) does not move the clock."""
     daemon, _ = make_daemon(model_and_meta, lossless=False)
+    worker = daemon.workers[0]
     spoof = encode_detections(0.4 * 6 + 9.0, [7], np.array([[50.0, 50.0]]))
-    daemon.start()
-    try:
-        for k in range(20):
-            put(daemon, "a", k)
-            if k == 6:
-                daemon._on_detection("a", len(spoof), lambda: spoof)
-        status = wait_until(lambda: settled(daemon, 21))
-    finally:
-        daemon.stop(2.0)
+    base_ns = time.monotonic_ns() - 30 * 10**9  # frames that came in real time, to now
+
+    def handle(payload: bytes, came_s: float) -> None:  # when it came, whatever the test's pace
+        came = base_ns + int(came_s * 1e9)
+        worker._handle(Frame("a", payload, came, came, "msgpack"), ())
+
+    for k in range(20):
+        xy = np.array([[0.4 * k, 0.3 * k], [0.4 * k + 1, 0.3 * k]])
+        handle(encode_detections(0.4 * k, [1, 2], xy), 0.4 * k)
+        if k == 6:
+            handle(spoof, 0.4 * k + 0.01)
+    worker._refresh_part(force=True)
+    status = daemon.status()
     assert status["frames_accepted"] == 20 and status["frames_held"] == 0
     assert status["rejected_by_reason"] == {"future_timestamp": 1}
     latest = daemon.latest["a"].pred  # the real clock went on to its last frame
@@ -726,11 +731,14 @@ def test_an_exception_in_a_worker_is_counted_and_the_worker_goes_on(model_and_me
     try:
         for k in range(6):
             put(daemon, "a", k)
+        # one status, every frame in it (a worker's part is refreshed at most every 0.2 s,
+        # so the publications may run ahead of it)
         status = wait_until(
             lambda: (
-                daemon.status()["internal_errors"] == 1
+                (s := settled(daemon, 6)) is not None
+                and s["internal_errors"] == 1
                 and len(transport.published) >= 3
-                and daemon.status()
+                and s
             )
         )
         assert daemon.health() is None and status["worker_status"][0]["alive"]
@@ -810,7 +818,8 @@ def test_supervise_returns_ok_on_stop(model_and_meta):
 
 
 def test_idle_scenes_are_forgotten_on_a_timer_while_another_scene_streams(model_and_meta):
-    daemon, _ = make_daemon(model_and_meta, scene_idle_s=0.5)
+    idle_s = 0.5
+    daemon, _ = make_daemon(model_and_meta, scene_idle_s=idle_s)
     daemon.start()
     try:
         put(daemon, "once", 0)
@@ -821,9 +830,16 @@ def test_idle_scenes_are_forgotten_on_a_timer_while_another_scene_streams(model_
         while daemon.status()["scenes_forgotten"] == 0:
             assert time.monotonic() < deadline, daemon.status()
             put(daemon, "busy", k)
+            last_put = time.monotonic()
             k += 1
             time.sleep(0.02)
-        assert "once" not in daemon.latest and daemon.status()["scenes"] == 1
+        latest = set(daemon.latest)
+        checked = time.monotonic()
+        assert "once" not in latest
+        # "busy" was idle less than idle_s (since last_put at most) unless this thread was
+        # held up that long: then it may have been forgotten too, rightly
+        if checked - last_put < idle_s:
+            assert "busy" in latest
     finally:
         daemon.stop(2.0)
 
