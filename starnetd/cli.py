@@ -1190,8 +1190,17 @@ def _echo_status(s: dict) -> None:
     help="Where the page is served (0 as the port: a free one).",
 )
 @click.option("--max-fps", default=5.0, show_default=True, type=_Finite(min=0.2))
+@click.option(
+    "--allowed-host",
+    "allowed_hosts",
+    multiple=True,
+    metavar="NAME",
+    help="A host name the page is reached by (repeatable). It always answers to IP addresses "
+    "and localhost; a request for any other Host is refused (403), so that a page elsewhere "
+    "cannot read the fleet by making its own name resolve here (DNS rebinding).",
+)
 @zenoh_options
-def dashboard(http_at, max_fps, mode, connect, listen, zenoh_config) -> None:
+def dashboard(http_at, max_fps, allowed_hosts, mode, connect, listen, zenoh_config) -> None:
     """A live web page for a fleet: instances, their status, the scenes, and one scene drawn
     (?scene=NAME in the URL; the busiest scene when none is named)."""
     from starnetd.client import Client
@@ -1208,7 +1217,10 @@ def dashboard(http_at, max_fps, mode, connect, listen, zenoh_config) -> None:
     )
     try:
         with Dashboard(
-            client, host or "127.0.0.1", int(port), DashboardConfig(max_fps=max_fps)
+            client,
+            host or "127.0.0.1",
+            int(port),
+            DashboardConfig(max_fps=max_fps, allowed_hosts=tuple(allowed_hosts)),
         ) as board:
             click.echo(f"starnetd dashboard on {board.url}")
             wait_for_signal()

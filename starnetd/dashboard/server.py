@@ -15,17 +15,21 @@ frames (its slot is the latest view, never a queue) and never slows the others.
 
 from __future__ import annotations
 
+import base64
+import hashlib
+import ipaddress
 import json
 import logging
 import math
+import re
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
-from urllib.parse import parse_qs, urlparse
+from urllib.parse import parse_qs, urlparse, urlsplit
 
 import numpy as np
 
@@ -48,6 +52,10 @@ class DashboardConfig:
     # (a publisher of many names must not grow the hub, nor every browser's fleet event)
     max_scenes: int = 1000
     max_streams: int = 64  # browsers streaming at once; one more gets 503 (a thread each)
+    # Host names the page answers to besides localhost and IP addresses (a name the board is
+    # reached by on a LAN): any other Host is refused, so that a web page on another origin
+    # cannot read the fleet through a name it made resolve here (DNS rebinding)
+    allowed_hosts: tuple[str, ...] = ()
 
 
 def scene_view(p: Predictions, cfg: DashboardConfig) -> dict:
@@ -110,6 +118,7 @@ class Hub:
         self.scenes: dict[str, dict] = {}  # scene -> {"view", "at", "ticks", "rate_hz"}
         self.fleet: dict = {"instances": [], "at": None}
         self.received = self.scenes_evicted = 0
+        self.refused: Counter = Counter()  # requests refused, by reason (under ``changed``)
         self.streams = 0  # browsers streaming now (under ``changed``)
         self.stopping = threading.Event()
         self._sub = client.subscribe("**", tier="compact")
@@ -127,6 +136,10 @@ class Hub:
         self._sub.close()
         for t in self._threads:
             t.join(5)
+
+    def count(self, reason: str) -> None:
+        with self.changed:
+            self.refused[reason] += 1
 
     @property
     def dropped(self) -> int:
@@ -169,7 +182,7 @@ class Hub:
                 replies = self.client.status(timeout_s=1.0)
                 status = {r["instance"]: r for r in replies if isinstance(r.get("instance"), str)}
                 instances = [_instance_row(name, status.get(name)) for name in alive]
-            except Exception:
+            except Exception:  # the poll itself (each row is built apart)
                 log.exception("polling the fleet")
                 instances = []
             with self.changed:
@@ -218,9 +231,18 @@ def _recent_rate(arrivals: deque, now: float) -> float:
 
 def _instance_row(name: str, status: dict | None) -> dict:
     """What the page shows of one instance. A status is another process's JSON: a field of
-    the wrong type shows as missing ("–"), and the row as "odd", never as no rows at all."""
+    the wrong type or out of range (NaN, an integer past 2**53) shows as missing ("–"), and
+    the row as "odd", never as no rows at all, nor as a fleet event the page cannot parse."""
     if status is None:
         return {"instance": name, "status": None}
+    try:
+        return _status_row(name, status)
+    except Exception:  # nonsense no check foresaw: the row alone is odd
+        log.exception("instance %r: a status the page cannot show", name)
+        return {"instance": name, "status": "odd", "rejected_by_reason": {}}
+
+
+def _status_row(name: str, status: dict) -> dict:
     lat = status.get("tick_latency_ms")
     lat = lat if isinstance(lat, dict) else {}
     fields = {
@@ -237,6 +259,11 @@ def _instance_row(name: str, status: dict | None) -> dict:
     numbers = {k: _number_or_none(v) for k, v in fields.items()}
     odd = any(numbers[k] is None and v is not None for k, v in fields.items())
     reasons = status.get("rejected_by_reason")
+    reasons = reasons if isinstance(reasons, dict) else {}
+    shown = {  # reason -> count, as many as a row can show
+        k: _number_or_none(v) for k, v in list(reasons.items())[:MAX_REASONS] if isinstance(k, str)
+    }
+    odd = odd or len(shown) < len(reasons) or None in shown.values()
     model = status.get("model")
     return {
         "instance": name,
@@ -244,30 +271,83 @@ def _instance_row(name: str, status: dict | None) -> dict:
         "model": model if isinstance(model, str) else None,
         **numbers,
         "uptime_s": None if numbers["uptime_s"] is None else round(numbers["uptime_s"], 1),
-        "rejected_by_reason": reasons if isinstance(reasons, dict) else {},
+        "rejected_by_reason": {k: v for k, v in shown.items() if v is not None},
     }
 
 
+MAX_REASONS = 64  # a row's rejection reasons, at most (the daemon has some twenty)
+
+
 def _number_or_none(value):
-    """A JSON number (not a bool) as it is, anything else None."""
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    return value if ok else None
+    """A JSON number (not a bool) that a browser reads exactly, anything else None: finite,
+    and an integer within 2**53 (Python reads any size; JavaScript's numbers are doubles)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    if isinstance(value, int):
+        return value if abs(value) <= 1 << 53 else None
+    return value if math.isfinite(value) else None
+
+
+def host_allowed(host: str | None, allowed: tuple[str, ...] = ()) -> bool:
+    """Whether a request's Host header names this board: an IP address, localhost (or a name
+    under .localhost), or one of ``allowed``; a request without one (no browser sends that)
+    too. A name that an attacker's DNS points here is none of these."""
+    if host is None:
+        return True
+    try:
+        name = urlsplit("//" + host).hostname
+    except ValueError:  # a bad port or bracket
+        return False
+    if not name:
+        return False
+    if name == "localhost" or name.endswith(".localhost") or name in allowed:
+        return True
+    try:
+        ipaddress.ip_address(name)
+    except ValueError:
+        return False
+    return True
+
+
+def content_security_policy(page: bytes) -> str:
+    """The page may run its own inline script and style (by their hashes) and talk to this
+    origin, nothing else: a script injected anywhere in it would not run."""
+
+    def hashes(tag: bytes) -> str:
+        bodies = re.findall(rb"<%s>(.*?)</%s>" % (tag, tag), page, re.DOTALL)
+        return " ".join(
+            f"'sha256-{base64.b64encode(hashlib.sha256(b).digest()).decode()}'" for b in bodies
+        )
+
+    return (
+        f"default-src 'none'; script-src {hashes(b'script')}; style-src {hashes(b'style')}; "
+        "connect-src 'self'; img-src 'self'; base-uri 'none'; form-action 'none'; "
+        "frame-ancestors 'none'"
+    )
 
 
 class _Handler(BaseHTTPRequestHandler):
     hub: Hub  # set on the subclass made by serve()
     page: bytes
+    csp: str
     timeout = 30  # a browser that stops reading frees its thread (socket timeout)
 
     def log_message(self, fmt, *args) -> None:  # through logging, not stderr
         log.debug("%s %s", self.address_string(), fmt % args)
 
     def do_GET(self) -> None:
+        if not host_allowed(self.headers.get("Host"), self.hub.cfg.allowed_hosts):
+            self.hub.count("refused_host")
+            text = (
+                f"Host {self.headers.get('Host')!r} is not served here (the dashboard answers "
+                "to IP addresses and localhost; more names: --allowed-host NAME)\n"
+            )
+            return self._send(HTTPStatus.FORBIDDEN, "text/plain; charset=utf-8", text.encode())
         url = urlparse(self.path)
         named = parse_qs(url.query).get("scene")
         scene = named[0] if named else None
         if url.path in ("/", "/index.html"):
-            self._send(HTTPStatus.OK, "text/html; charset=utf-8", self.page)
+            self._send(HTTPStatus.OK, "text/html; charset=utf-8", self.page, csp=True)
         elif url.path == "/events":
             self._stream(scene)
         elif url.path == "/api/fleet":
@@ -279,6 +359,7 @@ class _Handler(BaseHTTPRequestHandler):
                     "repeated": self.hub.repeated,
                     "scenes_evicted": self.hub.scenes_evicted,
                     "streams": self.hub.streams,
+                    "refused": dict(self.hub.refused),
                 }
             self._json(body)
         elif url.path == "/api/scene":
@@ -292,16 +373,23 @@ class _Handler(BaseHTTPRequestHandler):
         else:
             self._send(HTTPStatus.NOT_FOUND, "text/plain", b"not found\n")
 
-    def _send(self, code: HTTPStatus, kind: str, body: bytes) -> None:
+    def _send(self, code: HTTPStatus, kind: str, body: bytes, csp: bool = False) -> None:
         self.send_response(code)
         self.send_header("Content-Type", kind)
         self.send_header("Content-Length", str(len(body)))
-        self.send_header("Cache-Control", "no-store")
+        self._common_headers()
+        if csp:
+            self.send_header("Content-Security-Policy", self.csp)
         self.end_headers()
         self.wfile.write(body)
 
+    def _common_headers(self) -> None:
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("X-Content-Type-Options", "nosniff")  # JSON is never run as script
+
     def _json(self, body, code: HTTPStatus = HTTPStatus.OK) -> None:
-        self._send(code, "application/json", json.dumps(body).encode())
+        # allow_nan=False: a NaN that got this far is a bug, not a body the page chokes on
+        self._send(code, "application/json", json.dumps(body, allow_nan=False).encode())
 
     def _stream(self, wanted: str | None) -> None:
         """Server-Sent Events: ``fleet`` and ``scene`` events, the newest only, at most
@@ -323,7 +411,7 @@ class _Handler(BaseHTTPRequestHandler):
         hub = self.hub
         self.send_response(HTTPStatus.OK)
         self.send_header("Content-Type", "text/event-stream")
-        self.send_header("Cache-Control", "no-store")
+        self._common_headers()
         self.end_headers()
         seen_version, sent_tick, sent_fleet_at = -1, None, None
         period = 1.0 / hub.cfg.max_fps
@@ -366,7 +454,8 @@ class _Handler(BaseHTTPRequestHandler):
 
 
 def _event(name: str, body) -> bytes:
-    return f"event: {name}\ndata: {json.dumps(body, separators=(',', ':'))}\n\n".encode()
+    data = json.dumps(body, separators=(",", ":"), allow_nan=False)
+    return f"event: {name}\ndata: {data}\n\n".encode()
 
 
 class Dashboard:
@@ -375,7 +464,11 @@ class Dashboard:
     def __init__(self, client: Client, host: str, port: int, cfg: DashboardConfig | None = None):
         self.hub = Hub(client, cfg or DashboardConfig())
         page = resources.files("starnetd.dashboard").joinpath("index.html").read_bytes()
-        handler = type("Handler", (_Handler,), {"hub": self.hub, "page": page})
+        handler = type(
+            "Handler",
+            (_Handler,),
+            {"hub": self.hub, "page": page, "csp": content_security_policy(page)},
+        )
         self.httpd = ThreadingHTTPServer((host, port), handler)
         self.httpd.daemon_threads = True
         self._thread = threading.Thread(

@@ -26,7 +26,7 @@ from selenium.webdriver.support.ui import WebDriverWait
 from starnetd.client import Client
 from starnetd.config import DaemonConfig, ZenohConfig
 from starnetd.dashboard import Dashboard, DashboardConfig
-from starnetd.dashboard.server import Hub, _recent_rate, scene_view
+from starnetd.dashboard.server import Hub, _recent_rate, host_allowed, scene_view
 from starnetd.model.checkpoint import load_model
 from starnetd.serve.daemon import Daemon
 from starnetd.serve.transport import DaemonTransport
@@ -193,6 +193,9 @@ def test_the_page_draws_the_busiest_scene_and_a_named_one_in_chromium(fleet, bro
     wait.until(lambda d: d.find_element(By.ID, "scene-name").text == "plaza/quiet")
     wait.until(lambda d: int(d.find_element(By.ID, "drawn-tracks").text) >= 1)
     assert "busiest" not in browser.find_element(By.ID, "scene-detail").text
+    # the page's own style ran under its Content-Security-Policy (the script did: it drew)
+    grid = browser.execute_script("return getComputedStyle(document.body).display")
+    assert grid == "grid"
 
 
 def test_json_routes_and_unknown_paths(fleet):
@@ -212,6 +215,40 @@ def test_json_routes_and_unknown_paths(fleet):
     with pytest.raises(urllib.error.HTTPError) as info:
         urllib.request.urlopen(fleet.url + "nothing-here", timeout=10)
     assert info.value.code == 404
+    page = urllib.request.urlopen(fleet.url, timeout=10)
+    assert "script-src 'sha256-" in page.headers["Content-Security-Policy"]
+    assert page.headers["X-Content-Type-Options"] == "nosniff"
+
+
+def test_a_request_for_another_host_name_is_refused_and_counted(fleet):
+    """DNS rebinding: a page on attacker.example makes its name resolve to the board's
+    address, and its script reads the fleet as same-origin. The Host it sends gives it away."""
+    refused = urllib.request.Request(fleet.url + "api/fleet", headers={"Host": "attacker.example"})
+    with pytest.raises(urllib.error.HTTPError) as info:
+        urllib.request.urlopen(refused, timeout=10)
+    assert info.value.code == 403
+    body = json.loads(urllib.request.urlopen(fleet.url + "api/fleet", timeout=10).read())
+    assert body["hub"]["refused"] == {"refused_host": 1}
+
+
+@pytest.mark.parametrize(
+    "host, allowed",
+    [
+        (None, True),
+        ("127.0.0.1:8080", True),
+        ("[::1]:8080", True),
+        ("10.0.0.5", True),
+        ("localhost:8080", True),
+        ("board.localhost", True),
+        ("board.lan:8080", False),
+        ("attacker.example", False),
+        ("[::1", False),
+        ("", False),
+    ],
+)
+def test_the_board_answers_to_addresses_localhost_and_the_names_it_is_given(host, allowed):
+    assert host_allowed(host) is allowed
+    assert host_allowed("board.lan:8080", ("board.lan",))
 
 
 class _NoPredictions:
@@ -254,7 +291,13 @@ def test_one_odd_status_reply_is_its_own_row_not_an_empty_fleet():
     good = {"instance": "good", "scenes": 2, "tracks": 9, "tick_latency_ms": {"p50": 3.0}}
     odd = {"instance": "odd", "uptime_s": None, "tick_latency_ms": [1], "ticks": "many"}
     rogue = {"instance": ["not", "a", "name"]}
-    hub = Hub(_FleetOf(["good", "odd"], [good, odd, rogue]), DashboardConfig(fleet_every_s=0.05))
+    # valid JSON that Python reads: an integer no float holds (OverflowError emptied the
+    # list), NaN (the fleet event then was no JSON the page could parse)
+    huge = json.loads('{"instance": "huge", "ticks": 1' + "0" * 400 + "}")
+    nan = json.loads('{"instance": "nan", "rejected_by_reason": {"x": NaN, "y": 2}}')
+    replies = [good, odd, rogue, huge, nan]
+    alive = ["good", "odd", "huge", "nan"]
+    hub = Hub(_FleetOf(alive, replies), DashboardConfig(fleet_every_s=0.05))
     hub.start()
     try:
         deadline = time.monotonic() + 30
@@ -268,6 +311,9 @@ def test_one_odd_status_reply_is_its_own_row_not_an_empty_fleet():
     assert rows["good"]["tracks"] == 9
     assert rows["odd"]["status"] == "odd" and rows["odd"]["ticks"] is None
     assert rows["odd"]["latency_p50_ms"] is None and rows["odd"]["uptime_s"] is None
+    assert rows["huge"]["status"] == "odd" and rows["huge"]["ticks"] is None
+    assert rows["nan"]["status"] == "odd" and rows["nan"]["rejected_by_reason"] == {"y": 2}
+    json.loads(json.dumps(hub.fleet, allow_nan=False))  # what the page parses
 
 
 def test_a_scene_that_goes_silent_is_cleared_from_the_stream_and_its_rate_falls(fleet):
