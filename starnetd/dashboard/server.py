@@ -6,11 +6,13 @@ browser; a page, two JSON routes and an event stream need no framework).
 
 Data flow: one subscription to the compact tier of every scene (float16 samples: half the bytes
 of the full tier; the client library's latest-wins queue, so a burst never builds a backlog)
--> ``Hub.scenes`` (the newest tick of each scene, turned into a small JSON-ready view: tracks,
-mean paths, a few samples, 2σ ellipses) and a poller of the fleet (liveliness + each
-instance's status) -> each browser's stream thread, which wakes on a change and sends the
-newest view of its scene and of the fleet, at most ``max_fps`` a second: a slow browser skips
-frames (its slot is the latest view, never a queue) and never slows the others.
+-> ``Hub.scenes`` (the newest tick of each scene, as it came) and a poller of the fleet
+(liveliness + each instance's status) -> each browser's stream thread, which wakes on a change
+and sends the newest view of its scene and of the fleet, at most ``max_fps`` a second: a slow
+browser skips frames (its slot is the latest view, never a queue) and never slows the others.
+A tick is turned into its view (tracks, mean paths, a few samples, 2σ ellipses) and its event
+only when a browser shows it, once for all the browsers that do: a thousand scenes nobody
+watches cost their decoding alone.
 """
 
 from __future__ import annotations
@@ -63,9 +65,9 @@ def scene_view(p: Predictions, cfg: DashboardConfig) -> dict:
 
     Per track: id, position, mean path [T, 2], ``samples_drawn`` sampled paths (the most
     probable ones where the samples are weighted), and 2σ ellipses (centre, semi-axes, angle)
-    at ``ellipse_steps``.
+    at ``ellipse_steps``. Whole arrays are rounded and listed at once: per track, that cost
+    325 ms for a 1,000-track tick.
     """
-    tracks = []
     steps = [s for s in cfg.ellipse_steps if s < p.pred_len]
     cov = p.cov[:, steps]  # [N, S, 3] (xx, xy, yy)
     # eigen-decomposition of each 2x2 covariance, in closed form: [N, S]
@@ -74,25 +76,25 @@ def scene_view(p: Predictions, cfg: DashboardConfig) -> dict:
     major = 2 * np.sqrt(np.maximum(half_trace + root, 0))
     minor = 2 * np.sqrt(np.maximum(half_trace - root, 0))
     angle = 0.5 * np.arctan2(2 * cov[..., 1], cov[..., 0] - cov[..., 2])
-    for i, tid in enumerate(p.ids):
-        track = {
-            "id": tid,
-            "xy": _r(p.positions[i]),
-            "mean": _r(p.mean[i]),
-            "ellipses": [
-                [*_r(p.mean[i, s]), _r(major[i, j]), _r(minor[i, j]), round(float(angle[i, j]), 3)]
-                for j, s in enumerate(steps)
-            ],
-        }
-        if p.samples is not None:
-            # weighted samples (learned hypotheses): the most probable ones
-            drawn = (
-                slice(cfg.samples_drawn)
-                if p.weights is None
-                else np.argsort(-p.weights[i], kind="stable")[: cfg.samples_drawn]
-            )
-            track["samples"] = _r(p.samples[i, drawn])
-        tracks.append(track)
+    # [N, S, 4]: centre x, y, semi-axes
+    axes = np.concatenate([p.mean[:, steps], major[..., None], minor[..., None]], axis=-1)
+    ellipses = [
+        [[*a, t] for a, t in zip(track_axes, track_angles, strict=True)]
+        for track_axes, track_angles in zip(_r(axes), np.round(angle, 3).tolist(), strict=True)
+    ]
+    positions, means = _r(p.positions), _r(p.mean)
+    tracks = [
+        {"id": tid, "xy": positions[i], "mean": means[i], "ellipses": ellipses[i]}
+        for i, tid in enumerate(p.ids)
+    ]
+    if p.samples is not None:  # [N, K, T, 2]
+        if p.weights is None:
+            drawn = p.samples[:, : cfg.samples_drawn]
+        else:  # weighted samples (learned hypotheses): the most probable ones
+            order = np.argsort(-p.weights, axis=1, kind="stable")[:, : cfg.samples_drawn]
+            drawn = np.take_along_axis(p.samples, order[:, :, None, None], axis=1)
+        for track, samples in zip(tracks, _r(drawn), strict=True):  # [D, T, 2] each
+            track["samples"] = samples
     return {
         "scene": p.scene,
         "tick": p.tick,
@@ -115,11 +117,15 @@ class Hub:
         self.client, self.cfg = client, cfg
         self.changed = threading.Condition()
         self.version = 0  # bumped on every change, under ``changed``
-        self.scenes: dict[str, dict] = {}  # scene -> {"view", "at", "ticks", "rate_hz"}
+        # scene -> {"tick": its newest Predictions, "at": when it came, "arrivals",
+        # "drawn": drawn()'s, or None until a browser shows it}
+        self.scenes: dict[str, dict] = {}
         self.fleet: dict = {"instances": [], "at": None}
         self.received = self.scenes_evicted = 0
         self.refused: Counter = Counter()  # requests refused, by reason (under ``changed``)
         self.streams = 0  # browsers streaming now (under ``changed``)
+        self._busiest: str | None = None  # chosen()'s, until the next change
+        self._fleet_event: tuple[float | None, bytes] | None = None  # (the poll's "at", event)
         self.stopping = threading.Event()
         self._sub = client.subscribe("**", tier="compact")
         self._threads = [
@@ -152,14 +158,11 @@ class Hub:
         return self._sub.repeated
 
     def _follow_predictions(self) -> None:
+        """Keeps each scene's newest tick as it came: it is drawn (``drawn``) only once a
+        browser shows it, once for all of them."""
         while not self.stopping.is_set():
             p = self._sub.get(0.5)  # an undecodable message is counted there, never raised
             if p is None:
-                continue
-            try:
-                view = scene_view(p, self.cfg)
-            except Exception:  # a view bug must not end the page's feed
-                log.exception("cannot draw scene %r tick %d", p.scene, p.tick)
                 continue
             now = time.monotonic()
             with self.changed:
@@ -169,10 +172,11 @@ class Hub:
                         del self.scenes[min(self.scenes, key=lambda s: self.scenes[s]["at"])]
                         self.scenes_evicted += 1
                     entry = self.scenes[p.scene] = {"arrivals": deque(maxlen=256)}
-                entry.update(view=view, at=now)
+                entry.update(tick=p, at=now, drawn=None)
                 entry["arrivals"].append(now)
                 self.received += 1
                 self.version += 1
+                self._busiest = None
                 self.changed.notify_all()
 
     def _follow_fleet(self) -> None:
@@ -190,6 +194,7 @@ class Hub:
                 now = time.monotonic()
                 for scene in [s for s, e in self.scenes.items() if now - e["at"] > SCENE_STALE_S]:
                     del self.scenes[scene]
+                self._busiest = None
                 self.version += 1
                 self.changed.notify_all()
             self.stopping.wait(self.cfg.fleet_every_s)
@@ -203,9 +208,9 @@ class Hub:
         return [
             {
                 "scene": name,
-                "tracks": len(e["view"]["tracks"]),
-                "tick": e["view"]["tick"],
-                "instance": e["view"]["instance"],
+                "tracks": len(e["tick"].ids),
+                "tick": e["tick"].tick,
+                "instance": e["tick"].instance,
                 "rate_hz": round(_recent_rate(e["arrivals"], now), 2),
                 "age_s": round(now - e["at"], 1),
             }
@@ -213,12 +218,45 @@ class Hub:
         ]
 
     def chosen(self, wanted: str | None) -> str | None:
-        """The scene a browser shows: the one named, else the busiest (most tracks)."""
+        """The scene a browser shows: the one named, else the busiest (most tracks; found
+        once per change, not by every browser)."""
         if wanted:
             return wanted
-        if not self.scenes:
+        if self._busiest is None and self.scenes:
+            self._busiest = max(self.scenes, key=lambda s: (len(self.scenes[s]["tick"].ids), s))
+        return self._busiest
+
+    def fleet_event(self) -> bytes:
+        """The ``fleet`` event of the latest poll, made once for every browser."""
+        if self._fleet_event is None or self._fleet_event[0] != self.fleet["at"]:
+            body = {**self.fleet, "scenes": self.scene_list()}
+            self._fleet_event = (self.fleet["at"], _event("fleet", body))
+        return self._fleet_event[1]
+
+    # ---- drawn for the browsers, outside ``changed`` -----------------------------------
+
+    def drawn(self, name: str) -> tuple[Predictions, dict, bytes] | None:
+        """The scene's newest tick, its view and its ``scene`` event, made once per tick
+        whatever the number of browsers; None if the scene is not listed or cannot be drawn
+        (logged: a view bug must not end a browser's stream)."""
+        with self.changed:
+            entry = self.scenes.get(name)
+            if entry is None:
+                return None
+            tick, drawn = entry["tick"], entry["drawn"]
+        if drawn is not None:
+            return drawn
+        try:
+            view = scene_view(tick, self.cfg)
+        except Exception:
+            log.exception("cannot draw scene %r tick %d", tick.scene, tick.tick)
             return None
-        return max(self.scenes, key=lambda s: (len(self.scenes[s]["view"]["tracks"]), s))
+        drawn = (tick, view, _event("scene", view))
+        with self.changed:
+            entry = self.scenes.get(name)
+            if entry is not None and entry["tick"] is tick:
+                entry["drawn"] = drawn
+        return drawn
 
 
 def _recent_rate(arrivals: deque, now: float) -> float:
@@ -365,8 +403,8 @@ class _Handler(BaseHTTPRequestHandler):
         elif url.path == "/api/scene":
             with self.hub.changed:
                 name = self.hub.chosen(scene)
-                entry = self.hub.scenes.get(name) if name else None
-                view = entry["view"] if entry else None
+            drawn = self.hub.drawn(name) if name else None
+            view = drawn[1] if drawn else None
             self._json(view, HTTPStatus.OK if view else HTTPStatus.NOT_FOUND)
         elif url.path == "/healthz":
             self._send(HTTPStatus.OK, "text/plain", b"ok\n")
@@ -413,7 +451,8 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_header("Content-Type", "text/event-stream")
         self._common_headers()
         self.end_headers()
-        seen_version, sent_tick, sent_fleet_at = -1, None, None
+        seen_version, sent_fleet_at = -1, None
+        sent: tuple[str, Predictions] | None = None  # the scene and tick last sent
         period = 1.0 / hub.cfg.max_fps
         last_write = time.monotonic()
         try:
@@ -424,22 +463,25 @@ class _Handler(BaseHTTPRequestHandler):
                     seen_version = hub.version
                     fleet = None
                     if hub.fleet["at"] != sent_fleet_at:
-                        fleet = {**hub.fleet, "scenes": hub.scene_list()}
+                        fleet = hub.fleet_event()
                         sent_fleet_at = hub.fleet["at"]
                     name = hub.chosen(wanted)
                     entry = hub.scenes.get(name) if name else None
-                    view, gone = None, False
-                    if entry is not None and (name, entry["view"]["tick"]) != sent_tick:
-                        view = entry["view"]
-                        sent_tick = (name, view["tick"])
-                    elif entry is None and sent_tick is not None:
-                        # the scene shown went silent (SCENE_STALE_S): the page clears it
-                        gone, sent_tick = True, None
+                    newer = entry is not None and (
+                        sent is None or sent[0] != name or sent[1] is not entry["tick"]
+                    )
+                    # the scene shown went silent (SCENE_STALE_S): the page clears it
+                    gone = entry is None and sent is not None
                 chunks = []
                 if fleet is not None:
-                    chunks.append(_event("fleet", fleet))
-                if view is not None or gone:
-                    chunks.append(_event("scene", view))
+                    chunks.append(fleet)
+                drawn = hub.drawn(name) if newer and name else None
+                if drawn is not None and name:
+                    chunks.append(drawn[2])
+                    sent = (name, drawn[0])
+                elif gone:
+                    chunks.append(_event("scene", None))
+                    sent = None
                 if chunks:
                     self.wfile.write(b"".join(chunks))
                     self.wfile.flush()

@@ -318,9 +318,14 @@ def test_one_odd_status_reply_is_its_own_row_not_an_empty_fleet():
 
 def test_a_scene_that_goes_silent_is_cleared_from_the_stream_and_its_rate_falls(fleet):
     hub = fleet.hub
-    view = {"scene": "ghost", "tick": 7, "instance": None, "tracks": []}
+    ghost = _tick_of("ghost")
     with hub.changed:
-        hub.scenes["ghost"] = {"view": view, "at": time.monotonic(), "arrivals": deque([0.0])}
+        hub.scenes["ghost"] = {
+            "tick": ghost,
+            "at": time.monotonic(),
+            "arrivals": deque([0.0]),
+            "drawn": None,
+        }
         hub.version += 1
         hub.changed.notify_all()
     scene_events = []
@@ -336,7 +341,7 @@ def test_a_scene_that_goes_silent_is_cleared_from_the_stream_and_its_rate_falls(
                     hub.changed.notify_all()
             else:
                 break
-    assert b'"scene":"ghost"' in scene_events[0] and b'"tick":7' in scene_events[0]
+    assert b'"scene":"ghost"' in scene_events[0] and b'"tick":1' in scene_events[0]
     assert scene_events[1] == b"data: null\n"
     assert _recent_rate(deque([100.0, 100.4, 100.8]), 101.0) == pytest.approx(2.5)
     assert _recent_rate(deque([100.0]), 100.1) == 0.0  # a new scene: no rate yet, not 10 Hz
