@@ -18,12 +18,14 @@ watches cost their decoding alone.
 from __future__ import annotations
 
 import base64
+import contextlib
 import hashlib
 import ipaddress
 import json
 import logging
 import math
 import re
+import socket
 import threading
 import time
 from collections import Counter, deque
@@ -54,6 +56,11 @@ class DashboardConfig:
     # (a publisher of many names must not grow the hub, nor every browser's fleet event)
     max_scenes: int = 1000
     max_streams: int = 64  # browsers streaming at once; one more gets 503 (a thread each)
+    # connections at once, streams included (a thread each); one more gets 503 at once
+    max_connections: int = 128
+    # a request's line and headers must come within this (a client sending a byte every few
+    # seconds held its thread for good: the socket's timeout is per read)
+    head_timeout_s: float = 10.0
     # Host names the page answers to besides localhost and IP addresses (a name the board is
     # reached by on a LAN): any other Host is refused, so that a web page on another origin
     # cannot read the fleet through a name it made resolve here (DNS rebinding)
@@ -141,7 +148,8 @@ class Hub:
         self.stopping.set()
         self._sub.close()
         for t in self._threads:
-            t.join(5)
+            if t.is_alive():
+                t.join(5)
 
     def count(self, reason: str) -> None:
         with self.changed:
@@ -373,6 +381,37 @@ class _Handler(BaseHTTPRequestHandler):
     def log_message(self, fmt, *args) -> None:  # through logging, not stderr
         log.debug("%s %s", self.address_string(), fmt % args)
 
+    def setup(self) -> None:
+        super().setup()
+        self._head_timer = threading.Timer(self.hub.cfg.head_timeout_s, self._head_too_slow)
+        self._head_timer.daemon = True
+        self._head_timer.start()
+
+    def parse_request(self) -> bool:  # the request line is read; this reads the headers
+        try:
+            return super().parse_request()
+        finally:
+            self._head_timer.cancel()
+
+    def finish(self) -> None:
+        self._head_timer.cancel()
+        super().finish()
+
+    def _head_too_slow(self) -> None:
+        self.hub.count("head_timeout")
+        with contextlib.suppress(OSError):  # the handler's read ends; its thread is freed
+            self.connection.shutdown(socket.SHUT_RDWR)
+
+    def do_HEAD(self) -> None:  # health probes
+        if urlparse(self.path).path == "/healthz":
+            self.send_response(HTTPStatus.OK)
+            self.send_header("Content-Type", "text/plain")
+            self.send_header("Content-Length", "3")
+            self._common_headers()
+            self.end_headers()
+        else:
+            self.send_error(HTTPStatus.METHOD_NOT_ALLOWED)
+
     def do_GET(self) -> None:
         if not host_allowed(self.headers.get("Host"), self.hub.cfg.allowed_hosts):
             self.hub.count("refused_host")
@@ -500,6 +539,41 @@ def _event(name: str, body) -> bytes:
     return f"event: {name}\ndata: {data}\n\n".encode()
 
 
+class _Server(ThreadingHTTPServer):
+    """ThreadingHTTPServer with at most ``hub.cfg.max_connections`` connections (a thread
+    each): one more is answered 503 from the accepting thread and closed."""
+
+    daemon_threads = True
+    request_queue_size = 128  # the listen backlog (5 by default: connections queued behind)
+
+    def __init__(self, address, handler, hub: Hub):
+        self.hub = hub
+        self._slots = threading.BoundedSemaphore(hub.cfg.max_connections)
+        super().__init__(address, handler)
+
+    def process_request(self, request, client_address) -> None:
+        if not self._slots.acquire(blocking=False):
+            self.hub.count("too_many_connections")
+            busy = b"too many connections: try again later\n"
+            head = b"HTTP/1.0 503 Service Unavailable\r\nContent-Type: text/plain\r\n"
+            with contextlib.suppress(OSError):  # a fresh socket's buffer takes these bytes
+                request.settimeout(1.0)
+                request.sendall(head + b"Content-Length: %d\r\n\r\n" % len(busy) + busy)
+            self.shutdown_request(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self._slots.release()
+            raise
+
+    def process_request_thread(self, request, client_address) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._slots.release()
+
+
 class Dashboard:
     """The hub and the HTTP server; ``url`` once started."""
 
@@ -511,8 +585,7 @@ class Dashboard:
             (_Handler,),
             {"hub": self.hub, "page": page, "csp": content_security_policy(page)},
         )
-        self.httpd = ThreadingHTTPServer((host, port), handler)
-        self.httpd.daemon_threads = True
+        self.httpd = _Server((host, port), handler, self.hub)
         self._thread = threading.Thread(
             target=self.httpd.serve_forever, name="dashboard-http", daemon=True
         )
@@ -529,10 +602,13 @@ class Dashboard:
         return self
 
     def stop(self) -> None:
+        """Stops what was started and closes the listening socket (also of a board never
+        started: shutdown() would wait for a serve_forever that never ran)."""
         self.hub.stop()
-        self.httpd.shutdown()
+        if self._thread.is_alive():
+            self.httpd.shutdown()
+            self._thread.join(5)
         self.httpd.server_close()
-        self._thread.join(5)
 
     close = stop  # like the clients it is closed with
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import socket
 import threading
 import time
 import urllib.request
@@ -406,3 +407,50 @@ def test_the_hub_holds_at_most_max_scenes_and_the_page_at_most_max_streams():
             except urllib.error.HTTPError as exc:
                 assert exc.code == 503 and time.monotonic() < deadline
                 time.sleep(0.1)
+
+
+def test_connections_beyond_the_limit_get_503_at_once():
+    """ThreadingHTTPServer took every connection with a thread of its own: 400 half-sent
+    requests held 243 threads."""
+    cfg = DashboardConfig(max_connections=2, head_timeout_s=600.0)
+    with Dashboard(_FleetOf([], []), "127.0.0.1", 0, cfg) as board:
+        address = board.httpd.server_address[:2]
+        slow = [socket.create_connection(address, timeout=30) for _ in range(2)]
+        try:
+            for conn in slow:
+                conn.sendall(b"GET /healthz HTTP/1.0\r\n")  # and the rest never
+            with socket.create_connection(address, timeout=30) as third:  # accepted after them
+                third.sendall(b"GET /healthz HTTP/1.0\r\n\r\n")
+                assert third.recv(100).startswith(b"HTTP/1.0 503")
+            assert board.hub.refused["too_many_connections"] == 1
+        finally:
+            for conn in slow:
+                conn.close()
+        deadline = time.monotonic() + 30
+        while True:  # their slots come back once their threads see them closed
+            try:
+                with urllib.request.urlopen(board.url + "healthz", timeout=30) as r:
+                    assert r.status == 200
+                break
+            except urllib.error.HTTPError as exc:
+                assert exc.code == 503 and time.monotonic() < deadline
+                time.sleep(0.05)
+
+
+def test_a_request_head_that_comes_too_slowly_is_cut():
+    """A client sending a byte every few seconds kept its thread for good: the socket's
+    timeout is per read."""
+    cfg = DashboardConfig(head_timeout_s=0.5)
+    with Dashboard(_FleetOf([], []), "127.0.0.1", 0, cfg) as board:
+        with socket.create_connection(board.httpd.server_address[:2], timeout=30) as slow:
+            slow.sendall(b"GET /healthz HTTP/1.0\r\n")
+            assert slow.recv(100) == b""  # closed, with no answer (else a timeout here)
+        assert board.hub.refused["head_timeout"] == 1
+
+
+def test_a_board_never_started_stops_and_frees_its_port():
+    board = Dashboard(_FleetOf([], []), "127.0.0.1", 0)
+    port = board.httpd.server_address[1]
+    board.stop()
+    with socket.socket() as again:
+        again.bind(("127.0.0.1", port))  # the listening socket was closed
