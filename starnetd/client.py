@@ -20,6 +20,7 @@ import logging
 import math
 import threading
 import time
+import weakref
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from typing import NamedTuple
@@ -77,7 +78,8 @@ class Subscription:
     the daemon's ``reset_backward_s`` where that is not the default. Counters: ``received``
     samples, ``dropped`` (replaced by a later message of the same scene before they were
     read: the newer to arrive wins the slot, so in a handover an older tick may replace the
-    newest, which is then dropped and the older skipped), ``repeated``, ``undecodable``
+    newest, which is then dropped and the older skipped; or, with ``max_waiting`` scenes
+    waiting, the one waiting longest, for a new scene's), ``repeated``, ``undecodable``
     (``last_error`` says why).
     """
 
@@ -87,9 +89,11 @@ class Subscription:
         keyexpr: str,
         tap: Callable[[str, bytes], None] | None = None,
         restart_s: float = EngineConfig().reset_backward_s,
+        max_waiting: int = 4096,
     ):
         self.keyexpr = keyexpr
         self.restart_s = restart_s
+        self.max_waiting = max_waiting  # scenes waiting to be read, at most
         self._tap = tap
         self.received = self.dropped = self.repeated = self.undecodable = 0
         self.last_error: Exception | None = None
@@ -112,10 +116,15 @@ class Subscription:
             except Exception:  # the caller's bug must not escape into Zenoh's thread
                 log.exception("subscription tap failed on %s", key)
         with self._cond:
+            if self._closed:
+                return
             self.received += 1
             if key in self._waiting:
                 self.dropped += 1
                 del self._waiting[key]  # re-queued at the end: other scenes go first
+            elif len(self._waiting) >= self.max_waiting:  # a publisher of many names
+                self.dropped += 1
+                self._waiting.popitem(last=False)  # the scene waiting longest
             self._waiting[key] = payload
             self._cond.notify()
 
@@ -125,7 +134,8 @@ class Subscription:
         return len(self._waiting)
 
     def get(self, timeout_s: float | None = None) -> Predictions | None:
-        """The oldest waiting scene's latest message; None on timeout or once closed."""
+        """The oldest waiting scene's latest message; None on timeout or once closed (what
+        was waiting then is let go)."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             with self._cond:
@@ -134,7 +144,7 @@ class Subscription:
                     if left is not None and left <= 0:
                         return None
                     self._cond.wait(left)
-                if not self._waiting:
+                if self._closed:
                     return None
                 key, payload = self._waiting.popitem(last=False)
             try:
@@ -178,6 +188,7 @@ class Subscription:
             if self._closed:
                 return
             self._closed = True
+            self._waiting.clear()
             self._cond.notify_all()
         with contextlib.suppress(zenoh.ZError):  # the session may be closed already
             self._sub.undeclare()
@@ -264,7 +275,8 @@ class Client:
                 zc = ZenohConfig(**{**zc.__dict__, "connect": tuple(connect)})
             session = open_session(zc)
         self.session = session
-        self._closers: list[Callable[[], None]] = []
+        # what close() closes: those still alive (a closed one the caller let go is gone)
+        self._closeables: weakref.WeakSet[Subscription | DetectionPublisher] = weakref.WeakSet()
 
     # ---- predictions -------------------------------------------------------------------
 
@@ -290,7 +302,7 @@ class Client:
         if tier not in PREDICTION_TIERS:
             raise ValueError(f"tier must be one of {PREDICTION_TIERS}, got {tier!r}")
         sub = Subscription(self.session, self.keys.tier_key(tier, scene), tap, restart_s)
-        self._closers.append(sub.close)
+        self._closeables.add(sub)
         if callback is not None:
             threading.Thread(
                 target=_deliver, args=(sub, callback), name=f"starnetd-client {scene}", daemon=True
@@ -342,7 +354,7 @@ class Client:
         if (why := scene_error(scene)) is not None:
             raise ValueError(f"scene {scene!r}: {why}")
         pub = DetectionPublisher(self.session, self.keys.detection_key(scene), block=block)
-        self._closers.append(pub.close)
+        self._closeables.add(pub)
         return pub
 
     # ---- the fleet ---------------------------------------------------------------------
@@ -370,9 +382,11 @@ class Client:
     # ---- lifecycle ---------------------------------------------------------------------
 
     def close(self) -> None:
-        for close in reversed(self._closers):
-            close()
-        self._closers.clear()
+        """Closes its subscriptions (their callback threads end after the callback they are
+        in) and publishers, then its session if it opened it."""
+        for closeable in list(self._closeables):
+            closeable.close()
+        self._closeables.clear()
         if self._owned:
             self.session.close()
 

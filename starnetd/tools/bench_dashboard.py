@@ -71,7 +71,7 @@ def dashboard_figures(
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    board = None
+    board = publisher = None
     try:
         zc = ZenohConfig(mode="client", connect=(endpoint,))
         publisher = _connect(zc)
@@ -157,6 +157,8 @@ def dashboard_figures(
             "dashboard_cpu_percent": round(100 * cpu / elapsed, 1),
         }
     finally:
+        if publisher is not None:  # before the router goes
+            publisher.close()
         if board is not None:
             board.terminate()
             board.wait(10)

@@ -331,6 +331,53 @@ def test_a_scene_is_read_in_tick_order_across_a_handover_and_a_restarted_clock(d
         repeated = sub.repeated
         assert read(5) == 5 and sub.repeated == repeated  # 14.4 s behind: a restarted clock
         assert read(6) == 6
-        sub.restart_s = 0.3
-        time.sleep(0.4)  # the scene silent longer than restart_s: forgotten, may begin again
-        assert read(6) == 6 and sub.repeated == repeated
+        # restart_s above a tick (below it, any tick passed for a restarted clock, and this
+        # could not fail): read again at once, tick 6 repeats ...
+        sub.restart_s = 5.0
+        assert read(6) is None and sub.repeated == repeated + 1
+        time.sleep(5.1)  # ... the scene silent for restart_s: forgotten, it may begin again
+        assert read(6) == 6 and sub.repeated == repeated + 1
+
+
+def test_closed_subscriptions_and_publishers_are_let_go_and_read_nothing(daemon):
+    """The client kept every subscription and publisher it ever made, closed or not (10,000
+    subscribe and close cycles: 20,000 kept, with their unread messages); a closed
+    subscription's get() still gave what was waiting."""
+    import gc
+
+    from starnetd.wire.messages import encode_predictions
+
+    _, endpoint = daemon
+    with Client(connect=[endpoint]) as client:
+        for _ in range(200):
+            client.subscribe("cycle").close()
+            client.publisher("cycle").close()
+        gc.collect()
+        assert len(client._closeables) == 0
+        kept = client.subscribe("kept", tier="summary")
+        assert list(client._closeables) == [kept]  # an open one is closed with the client
+        fields = prediction_fields("waiting")
+        with client.subscribe("waiting") as sub:
+            sub._on_sample(
+                _Sample("starnet/pred/waiting", encode_predictions(tick=1, stamp_s=0.4, **fields))
+            )
+            assert sub.pending == 1
+        assert sub.get(0) is None and sub.pending == 0
+        with client.subscribe("**") as many:  # a publisher of many names: bounded
+            many.max_waiting = 2
+            for scene in ("a", "b", "c"):
+                payload = encode_predictions(tick=1, stamp_s=0.4, **prediction_fields(scene))
+                many._on_sample(_Sample(f"starnet/pred/{scene}", payload))
+            assert many.pending == 2 and many.dropped == 1
+            assert [many.get(0).scene, many.get(0).scene] == ["b", "c"]  # "a" waited longest
+    assert kept._closed
+
+
+class _Sample:
+    """What Zenoh's thread hands a subscription's callback, of a PUT."""
+
+    def __init__(self, key: str, payload: bytes):
+        import zenoh
+
+        self.kind, self.key_expr = zenoh.SampleKind.PUT, key
+        self.payload = zenoh.ZBytes(payload)
