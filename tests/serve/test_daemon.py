@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-from zenoh_helpers import get_status  # tests/serve is on sys.path (prepend mode)
+from zenoh_helpers import get_status, stop  # tests/serve is on sys.path (prepend mode)
 
 from starnetd.config import DaemonConfig, KeysConfig, ZenohConfig
 from starnetd.research import data
@@ -55,11 +55,16 @@ def start_daemon(*args: str) -> subprocess.Popen:
     )
 
 
-def wait_alive(session: zenoh.Session, instance: str, timeout_s: float = 60.0) -> None:
+def wait_alive(
+    session: zenoh.Session, instance: str, proc: subprocess.Popen, timeout_s: float = 60.0
+) -> None:
+    """Until the daemon's token is seen; an AssertionError at once if it exited (its port
+    taken meanwhile, say: exit 4), not after the timeout."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if any(r.ok for r in session.liveliness().get(f"starnet/alive/{instance}", timeout=1.0)):
             return
+        assert proc.poll() is None, f"{instance} exited {proc.returncode} before it was alive"
         time.sleep(0.2)
     raise AssertionError(f"{instance} never became alive")
 
@@ -102,13 +107,11 @@ def daemon(tmp_path_factory):
     )
     session = open_client(endpoint)
     try:
-        wait_alive(session, "t1")
+        wait_alive(session, "t1", proc)
         yield proc, endpoint, session
     finally:
         session.close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(10)
+        stop(proc)
 
 
 def test_replayed_zara1_over_zenoh_scores_like_eval_streaming(daemon, data_root):
@@ -221,11 +224,12 @@ def test_malformed_payloads_are_counted_while_a_good_scene_flows(daemon):
     before = status_before["rejected_by_reason"]
     for k in range(30):
         stamp = 0.4 * k
-        session.put(
+        session.put(  # BLOCK too: a good frame queued behind a burst must not be thinned
             "starnet/det/good",
             encode_detections(
                 stamp, [1, 2, 3], np.array([[0.4 * k, 0.0], [0.0, 0.3 * k], [5.0 - 0.2 * k, 5.0]])
             ),
+            congestion_control=zenoh.CongestionControl.BLOCK,
         )
         if k % 5 == 2:
             for payload in bad_payloads.values():
@@ -300,7 +304,7 @@ def test_predictions_of_a_model_with_learned_hypotheses_carry_its_weights(tmp_pa
         for k in range(12)
     ]
     try:
-        wait_alive(session, "h1")
+        wait_alive(session, "h1", proc)
         collector = Collector(session, "starnet/pred/hyp")
         for stamp, ids, xy in frames:
             session.put("starnet/det/hyp", encode_detections(stamp, ids, xy))
@@ -308,8 +312,7 @@ def test_predictions_of_a_model_with_learned_hypotheses_carry_its_weights(tmp_pa
         assert collector.wait_for(lambda m: any(p.tick == 11 for p in m), 60)
     finally:
         session.close()
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(10)
+        stop(proc)
     model, _ = load_model(model_path)
     engine = SceneEngine(model, EngineConfig(decoder_gemm="float32"))
     offline = {}
@@ -335,7 +338,7 @@ def test_sigterm_withdraws_the_token_and_exits_quickly(tmp_path):
     proc = start_daemon("--model", str(MODEL), "--listen", endpoint, "--instance", "t2")
     session = open_client(endpoint)
     try:
-        wait_alive(session, "t2")
+        wait_alive(session, "t2", proc)
         gone = threading.Event()
 
         def on_token(sample):
@@ -346,8 +349,8 @@ def test_sigterm_withdraws_the_token_and_exits_quickly(tmp_path):
         proc.send_signal(signal.SIGTERM)
         # within its own shutdown bound (plus the interpreter's exit), on any machine: a
         # wall-clock figure here failed once under `stress` with a test run beside it (2.14 s)
-        assert proc.wait(DaemonConfig().shutdown_timeout_s + 5) == 0
-        assert gone.wait(5.0)
+        assert proc.wait(DaemonConfig().shutdown_timeout_s + 20) == 0
+        assert gone.wait(30.0)
         lsub.undeclare()
     finally:
         session.close()
@@ -384,7 +387,7 @@ def test_daemon_survives_a_router_restart():
     session = None
     try:
         session = open_client(endpoint, mode="client")
-        wait_alive(session, "t3")
+        wait_alive(session, "t3", proc)
         collector = Collector(session, "starnet/pred/r")
         k = 0
 
@@ -413,10 +416,8 @@ def test_daemon_survives_a_router_restart():
     finally:
         if session is not None:
             session.close()
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(10)
-        router.send_signal(signal.SIGTERM)
-        router.wait(10)
+        stop(proc)
+        stop(router)
 
 
 @pytest.mark.parametrize(

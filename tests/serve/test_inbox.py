@@ -49,9 +49,12 @@ def test_the_inbox_is_bounded_in_frames_and_in_bytes_and_can_apply_backpressure(
 
     blocking = Inbox(frames=1, max_bytes=100, block=True, stopping=stopping)
     assert blocking.put("a", b"1")
-    done = threading.Event()
-    threading.Thread(target=lambda: (blocking.put("a", b"2"), done.set()), daemon=True).start()
-    assert not done.wait(0.3)  # held while full: backpressure, nothing refused
+    entered, done = threading.Event(), threading.Event()
+    threading.Thread(
+        target=lambda: (entered.set(), blocking.put("a", b"2"), done.set()), daemon=True
+    ).start()
+    assert entered.wait(10) and not done.wait(0.3)  # held while full: backpressure
+    assert not blocking.refused and len(blocking) == 1
     assert blocking.get(1.0)[0].payload == b"1"
     assert done.wait(10) and blocking.get(1.0)[0].payload == b"2" and not blocking.refused
 
@@ -180,9 +183,12 @@ def test_a_blocking_inbox_never_refuses_a_heavy_scenes_frame_to_make_room():
     inbox = Inbox(frames=1, max_bytes=1 << 20, block=True, stopping=threading.Event(), clock=clock)
     busy(clock, inbox, "hog", 10, share=0.9)
     assert inbox.put("hog", b"h0")
-    done = threading.Event()
-    threading.Thread(target=lambda: (inbox.put("light", b"l0"), done.set()), daemon=True).start()
-    assert not done.wait(0.3)  # it waits for room, as a lossless inbox does
+    entered, done = threading.Event(), threading.Event()
+    threading.Thread(
+        target=lambda: (entered.set(), inbox.put("light", b"l0"), done.set()), daemon=True
+    ).start()
+    assert entered.wait(10) and not done.wait(0.3)  # it waits for room, as lossless does
+    assert not inbox.refused and len(inbox) == 1
     assert inbox.get(1.0)[0][:2] == ("hog", b"h0")
     assert done.wait(10) and inbox.get(1.0)[0][:2] == ("light", b"l0") and not inbox.refused
 
