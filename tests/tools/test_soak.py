@@ -16,7 +16,7 @@ def test_a_short_soak_keeps_the_daemon_alive_and_accounts_for_every_message():
     # the warm-up (the RSS check below)
     cfg = SoakConfig(messages=20_000, seed=0, min_good_frames=25, warmup_fraction=0.5)
     r = run_soak(cfg, progress=lambda m: None)
-    shown = ("died", "daemon_exceptions", "rejected", "good_ticks_missed")
+    shown = ("died", "daemon_exceptions", "rejected", "good_ticks_missed", "skipped_decodes")
     diagnosis = {k: r.get(k) for k in shown}
 
     assert r["alive"], diagnosis
@@ -29,13 +29,15 @@ def test_a_short_soak_keeps_the_daemon_alive_and_accounts_for_every_message():
     assert r["accepted"] + r["rejected_total"] + r["held"] == r["messages"], diagnosis
     assert r["accepted"] > r["good_frames"] and len(r["rejected"]) >= 8, diagnosis
 
-    # A run this short has 25-100 good ticks, so 99 % would mean none missed. The daemon
-    # misses one by design when a frame waits longer than a tick (0.4 s) behind others: it
-    # then predicts the newer frame. A stall that long happens on a loaded 2-core CI box with
-    # the pacing's backlog of ~50 ms, rarely; so one missed tick is allowed, 1 % beyond 100.
+    # The daemon misses a good tick only by design: when the tick's frame waited longer than
+    # a tick (0.4 s) behind others, and a newer frame completing a later tick was waiting, it
+    # skips the older frame's decode and predicts the newer (status skipped_decodes). How
+    # often that happens is the machine's speed (a stall on a loaded 2-core box), so each
+    # missed tick must be such a skip, not fewer than 1 % of them missed (the full soak's
+    # 99.9 % figure is BENCHMARKS.md's).
     missed = r["good_ticks_expected"] - r["good_ticks_predicted"]
     assert r["good_ticks_expected"] >= 10, r
-    assert missed <= max(1, r["good_ticks_expected"] // 100), diagnosis
+    assert 0 <= missed <= r["skipped_decodes"], diagnosis
 
     # Generous: the daemon's steady state (about 420 MB, BENCHMARKS.md "Soak") is reached in
     # the warm-up of 10,000 messages; what the rest adds is allocator noise, not a leak.
