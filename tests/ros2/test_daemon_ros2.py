@@ -42,17 +42,19 @@ def stack(tmp_path_factory):
         zenoh=ZenohConfig(listen=(f"tcp/127.0.0.1:{port}",)),
         ros2=Ros2Config(enabled=True, people_scenes=("lab",), frame_id="odom"),
     )
+    assert ZenohSession._instance is None, "another test left zenoh-ros2-sdk's session open"
     daemon = Daemon(cfg, model, meta, DaemonTransport(cfg.zenoh, cfg.keys, cfg.instance))
-    daemon.start()
     messages = write_msg_dir(tmp_path_factory.mktemp("msg"), "jazzy")
     saved = sdk_registry._registry
-    sdk_registry._registry = sdk_registry.MessageRegistry(str(messages))
-    assert ZenohSession._instance is None, "another test left zenoh-ros2-sdk's session open"
-    sdk = ZenohSession.get_instance("127.0.0.1", port)
-    try:
+    sdk = None
+    try:  # whatever fails below, the daemon and the SDK's session do not outlive the module
+        daemon.start()
+        sdk_registry._registry = sdk_registry.MessageRegistry(str(messages))
+        sdk = ZenohSession.get_instance("127.0.0.1", port)
         yield daemon, sdk, port
     finally:
-        sdk.close()
+        if sdk is not None:
+            sdk.close()
         sdk_registry._registry = saved
         daemon.stop(2.0)
 

@@ -43,10 +43,15 @@ def test_peers_share_the_scenes_take_them_on_join_and_hand_them_over_on_stop():
     ep1, ep2 = loopback_endpoint(), loopback_endpoint()
     p1 = member("p1", ep1, (), model_and_meta)
     p2 = member("p2", ep2, (ep1,), model_and_meta)
-    p1.start()
     stopped, got = threading.Event(), defaultdict(set)  # (scene, tick) -> instances
     lock = threading.Lock()
-    client = Client(zenoh_config=ZenohConfig(mode="peer", connect=(ep1,)))
+    try:
+        p1.start()
+        client = Client(zenoh_config=ZenohConfig(mode="peer", connect=(ep1,)))
+    except BaseException:
+        p1.stop(2.0)
+        p2.stop(2.0)
+        raise
 
     def on_sample(key: str, payload: bytes) -> None:
         # every sample, on Zenoh's thread (a tap): the queue behind a subscription's callback
