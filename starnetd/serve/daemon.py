@@ -707,10 +707,23 @@ class _SceneWorker:
         previous, since = self._awaiting.get(scene, (self.standby.owner_before(scene), now))
         if previous in (None, fleet.instance):
             return True, None  # a scene nobody served (as far as we saw)
-        released_at = fleet.released(scene, previous)
+        released_at = fleet.released(scene)
         if released_at is not None:
             if released_at < det.stamp_s:
                 return True, released_at
+            newest = self.standby.newest(scene)
+            if (
+                newest is not None
+                and newest < released_at - self.daemon.engine_cfg.reset_backward_s
+            ):
+                # the scene's clock restarted since the release (the standby took the run
+                # behind, as the engine would): no stamp passes the release for a long while,
+                # and the kept frames are all of the new clock. Taken now, from them.
+                self.counters["release_clock_restarts"] += 1
+                log.info(
+                    "scene %r: its clock restarted behind %s's release; taken", scene, previous
+                )
+                return True, None
             # it served this frame too (we are behind it): we start at the next; no timeout,
             # it did release
             self._awaiting[scene] = (previous, since)
@@ -1279,6 +1292,8 @@ class Daemon:
             # published late on a takeover from a live member (kept while it released them)
             "ticks_caught_up": counters["ticks_caught_up"],
             "release_timeouts": counters["release_timeouts"],  # taken without its release
+            # taken at a clock restarted behind the release (waiting would not have ended)
+            "release_clock_restarts": counters["release_clock_restarts"],
             # kept frames too far behind to be predicted exactly on a takeover: not published
             "ticks_not_caught_up": counters["ticks_not_caught_up"],
             "takeover_replay_ms": LatencyWindow.percentiles_of(

@@ -292,6 +292,10 @@ class StandbyFrames:
         frames = self._frames.get(scene)
         return frames[0].stamp_s if frames else None
 
+    def newest(self, scene: str) -> float | None:
+        frames = self._frames.get(scene)
+        return frames[-1].stamp_s if frames else None
+
     def forget(self, scene: str) -> None:
         self.kept_bytes -= self._bytes.pop(scene, 0)
         self._owner.pop(scene, None)
@@ -527,13 +531,15 @@ class Fleet:
                 while len(heard) > MAX_TAKEOVERS_KEPT:  # bounded, whoever sends them
                     heard.popitem(last=False)
 
-    def released(self, scene: str, by: str) -> float | None:
-        """The stamp of the last frame ``by`` served of ``scene`` before releasing it to us,
-        or None if it has not said so since we declared our token (an older message was for
-        an earlier membership)."""
+    def released(self, scene: str) -> float | None:
+        """The stamp of the last frame a member served of ``scene`` before releasing it to
+        us, or None if none has said so since we declared our token (an older message was
+        for an earlier membership). Whichever member: only one that served the scene
+        releases it, and it need not be the owner we saw before us (two members joined at
+        once, and the other was owner for a moment without serving)."""
         with self._lock:
             message, declared_at = self._heard_of["released"].get(scene), self._declared_at
-        if message is None or message[0] != by or message[2] is None:
+        if message is None or message[2] is None:
             return None
         if declared_at is None or message[3] < declared_at:
             return None

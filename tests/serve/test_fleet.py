@@ -303,16 +303,18 @@ def test_a_release_counts_only_if_addressed_to_us_and_sent_after_we_joined():
         fleet._on_handover("released", _Sample(key, message))
 
     release("m4", 1.0)
-    assert fleet.released("s", "m1") is None  # heard before we declared: an older membership
+    assert fleet.released("s") is None  # heard before we declared: an older membership
     fleet._declared_at = time.monotonic()
     release("m5", 2.0)  # released to another newcomer: not ours
-    assert fleet.released("s", "m1") is None
+    assert fleet.released("s") is None
     release("m4", 3.0)
-    assert fleet.released("s", "m1") == 3.0 and fleet.released("s", "m2") is None
+    assert fleet.released("s") == 3.0
+    release("m4", 3.4, by="m2")  # whoever served it last: the newest word counts
+    assert fleet.released("s") == 3.4
     fleet.forget_released("s")
-    assert fleet.released("s", "m1") is None
+    assert fleet.released("s") is None
     fleet._on_handover("released", _Sample(key, {"instance": "m1"}))  # malformed: ignored
-    assert fleet.released("s", "m1") is None
+    assert fleet.released("s") is None
 
 
 def test_frames_kept_while_waiting_for_a_release_are_exact_given_a_history_before_them():

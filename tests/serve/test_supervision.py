@@ -35,7 +35,12 @@ from starnetd.serve.inbox import Frame
 from starnetd.serve.transport import DaemonTransport
 from starnetd.session import open_session
 from starnetd.tools.loopback import loopback_endpoint
-from starnetd.wire.messages import Detections, decode_predictions, encode_detections
+from starnetd.wire.messages import (
+    Detections,
+    decode_detections,
+    decode_predictions,
+    encode_detections,
+)
 
 MODEL = Path(__file__).resolve().parents[2] / "models" / "starnet-zara1.pt"
 
@@ -968,8 +973,8 @@ class _ReleasingFleet:
     def owner_of(self, scene):
         return "me"
 
-    def released(self, scene, by):
-        return self.released_at if by == "b" else None
+    def released(self, scene, by=None):  # Fleet.released: by whoever (formerly: by ``by``)
+        return self.released_at if by in (None, "b") else None
 
     def members(self):
         return {"me": 1.0, "b": 1.0}
@@ -1046,6 +1051,65 @@ def test_a_standby_scene_whose_first_frame_is_refused_does_not_fail_the_worker(m
         handle(k, [1, 2])
         assert worker.standby.whole() == (k == last), k  # since frame 1, not the refused 0
     assert worker.failures_in_a_row == 0
+
+
+def test_a_release_left_behind_by_a_restarted_clock_does_not_keep_the_scene_dark(
+    model_and_meta,
+):
+    """b served scene a up to stamp 1000 s and released it to us; before our next frame
+    the tracker restarted its clock at 0. We waited for a stamp past 1000 s, with no
+    timeout (it did release): the scene was served by nobody for some 17 minutes. Once the
+    standby takes the restarted clock (three frames agree), we take the scene from them."""
+    daemon, transport = make_daemon(model_and_meta, lossless=False)
+    daemon.fleet = _ReleasingFleet(released_at=1000.0)
+    worker = daemon.workers[0]
+    base_ns = time.monotonic_ns() - 60 * 10**9  # frames that came in real time, to now
+
+    def frame(stamp_s: float, came_s: float) -> Frame:
+        payload = encode_detections(stamp_s, [1, 2], np.array([[stamp_s, 0.0], [stamp_s, 1.0]]))
+        came = base_ns + int(came_s * 1e9)
+        return Frame("a", payload, came, came, "msgpack")
+
+    for k in range(26):  # b's, kept on standby: stamps 990..1000 s
+        s = 990.0 + 0.4 * k
+        det = decode_detections(frame(s, 0.4 * k).payload)
+        worker.standby.add("a", det, (base_ns / 1e9) + 0.4 * k, "b")
+    worker._awaiting["a"] = ("b", time.monotonic())
+    for j in range(12):  # the restarted clock, from 0 s, 20 s of time later
+        worker._handle(frame(0.4 * j, 30.0 + 0.4 * j), ())
+    ticks = [decode_predictions(m).tick for m in transport.full]
+    assert ticks and ticks[-1] == 11, ticks
+    assert worker.counters["release_clock_restarts"] == 1 and "a" not in worker._awaiting
+
+
+class _ThreeFleet(_ReleasingFleet):
+    """b and c live: c joined a moment before us (owner as our previous frame came: never
+    served the scene), b served it and released it to us."""
+
+    def members(self):
+        return {"me": 1.0, "b": 1.0, "c": 1.0}
+
+
+def test_a_release_from_the_member_that_served_counts_whoever_we_saw_own_the_scene(
+    model_and_meta,
+):
+    """c and we joined within a frame; we saw c as the owner, but b served the scene and
+    released it to us. We waited for c's word, never sent: the scene went dark until the
+    handover timeout (ticks 26-31 published by nobody in the review's run)."""
+    daemon, transport = make_daemon(model_and_meta, lossless=False)
+    daemon.fleet = _ThreeFleet(released_at=0.4 * 15)
+    worker = daemon.workers[0]
+    base = time.monotonic() - 30
+    for k in range(20):
+        s = 0.4 * k
+        det = Detections(s, [1, 2], np.array([[s, 0.0], [s, 1.0]]))
+        worker.standby.add("a", det, base + s, "b" if k < 19 else "c")
+    s = 0.4 * 20
+    payload = encode_detections(s, [1, 2], np.array([[s, 0.0], [s, 1.0]]))
+    came = int((base + s) * 1e9)
+    worker._handle(Frame("a", payload, came, came, "msgpack"), ())
+    assert [decode_predictions(m).tick for m in transport.full] == [16, 17, 18, 19, 20]
+    assert worker.counters["release_timeouts"] == 0 and "a" not in worker._awaiting
 
 
 class _TakenFleet(_ReleasingFleet):
