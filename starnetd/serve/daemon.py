@@ -64,7 +64,7 @@ from starnetd.serve.admission import Admission
 from starnetd.serve.fleet import HANDOVER_KINDS, Fleet, StandbyFrames, replay
 from starnetd.serve.inbox import Frame, Inbox
 from starnetd.serve.ros2_side import Ros2Side
-from starnetd.serve.transport import DaemonTransport, TransportError
+from starnetd.serve.transport import DaemonTransport, InstanceNameTaken, TransportError
 from starnetd.session import check_endpoints
 from starnetd.wire.messages import (
     Detections,
@@ -1456,6 +1456,9 @@ def run(cfg: DaemonConfig) -> int:
     try:
         try:
             daemon.start()
+        except InstanceNameTaken as exc:  # two daemons configured alike: a restart won't do
+            log.error("%s", exc)
+            return EXIT_CONFIG
         except TransportError as exc:
             log.error("%s", exc)
             transport.close()

@@ -12,17 +12,23 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import time
 from collections.abc import Callable
 
 import zenoh
 
 from starnetd.config import PREDICTION_TIERS, KeysConfig, ZenohConfig
-from starnetd.session import JSON, MSGPACK, Demand, TransportError, open_session
+from starnetd.session import JSON, MSGPACK, Demand, TransportError, open_session, zenoh_config
 
 log = logging.getLogger(__name__)
 
 # The selector parameters a prediction query may carry (schemas/README.md); others are ignored.
 QUERY_PARAMETERS = ("summary", "full", "track", "tier")
+
+
+class InstanceNameTaken(TransportError):
+    """Another live daemon holds our instance name's token: Zenoh would merge the two tokens
+    into one, so a fleet would count the two as one member, both serving its share."""
 
 
 class DaemonTransport:
@@ -56,6 +62,7 @@ class DaemonTransport:
     ) -> None:
         self.session = open_session(self.zc)
         keys = self.keys
+        self._wait_for_our_name()
 
         def on_sample(sample: zenoh.Sample) -> None:
             scene = keys.scene_of_detection(str(sample.key_expr))
@@ -111,6 +118,26 @@ class DaemonTransport:
             self.keys.alive,
             self.instance,
         )
+
+    def _wait_for_our_name(self) -> None:
+        """InstanceNameTaken if another daemon's token holds our name for longer than a
+        session's lease (plus a second): a token of a predecessor that died without closing
+        (a restart after a crash) lasts until the lease ends, a live daemon's for ever."""
+        assert self.session is not None
+        alive = self.keys.alive_key(self.instance)
+        lease_s = json.loads(zenoh_config(self.zc).get_json("transport/link/tx/lease")) / 1000
+        deadline, logged = time.monotonic() + lease_s + 1.0, False
+        while any(r.ok is not None for r in self.session.liveliness().get(alive, timeout=1.0)):
+            if not logged:
+                log.warning("instance %r: %s is held; waiting for it to go", self.instance, alive)
+                logged = True
+            if time.monotonic() > deadline:
+                self.close()
+                raise InstanceNameTaken(
+                    f"instance {self.instance!r}: another live daemon holds {alive} (waited "
+                    f"{lease_s + 1:.0f} s for it to go): give each daemon its own instance name"
+                )
+            time.sleep(0.5)
 
     def _publisher(self, tier: str, scene: str) -> zenoh.Publisher:
         pub = self._publishers.get((tier, scene))

@@ -430,9 +430,12 @@ def test_daemon_survives_a_router_restart():
         ("bad_value", 2),
         ("port_in_use", 4),
         ("samples_not_hypotheses", 2),
+        ("instance_name_taken", 2),
     ],
 )
 def test_failed_start_exits_with_a_distinct_code(tmp_path, case, code):
+    from starnetd.session import open_session
+
     args = ["--model", str(MODEL), "--listen", loopback_endpoint()]
     blocker = None
     if case == "missing_model":
@@ -465,8 +468,24 @@ def test_failed_start_exits_with_a_distinct_code(tmp_path, case, code):
         blocker.bind(("127.0.0.1", 0))
         blocker.listen()
         args[3] = f"tcp/127.0.0.1:{blocker.getsockname()[1]}"
+    holder = None
+    if case == "instance_name_taken":
+        # another live daemon's token holds the name (Zenoh would merge ours into it); it
+        # is waited for a lease, cut to 1 s here
+        endpoint = loopback_endpoint()
+        holder = open_session(ZenohConfig(listen=(endpoint,)))
+        token = holder.liveliness().declare_token("starnet/alive/twin")
+        lease = tmp_path / "zenoh.json5"
+        lease.write_text('{"transport": {"link": {"tx": {"lease": 1000}}}}')
+        args += ["--connect", endpoint, "--instance", "twin", "--zenoh-config", str(lease)]
+        args += ["--mode", "peer"]
     proc = start_daemon(*args)
-    out, _ = proc.communicate(timeout=60)
+    try:
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if holder is not None:
+            token.undeclare()
+            holder.close()
     if blocker:
         blocker.close()
     assert proc.returncode == code, out
