@@ -421,39 +421,44 @@ class Fleet:
         instance, _, weight = rest.rpartition("/")
         if instance in HANDOVER_KINDS or not instance or len(instance) > MAX_NAME_CHARS:
             return
+        try:
+            w = float(weight)
+        except ValueError:
+            w = math.nan
+        gone = sample.kind == zenoh.SampleKind.DELETE
+        if not gone and not MIN_WEIGHT <= w <= MAX_WEIGHT:
+            log.warning("fleet %s: member token %s: weight out of range", self.cfg.name, rest)
+            return
+        # One hold of the lock for the check and the change: a subscriber's PUT and DELETE in
+        # between would otherwise let the startup query's older PUT bring the member back.
         with self._lock:
             if from_query and instance in self._heard:
                 return
             if not from_query:
                 self._heard.add(instance)
-        try:
-            w = float(weight)
-        except ValueError:
-            w = math.nan
-        if sample.kind == zenoh.SampleKind.DELETE:
-            self._set(instance, None)
-        elif MIN_WEIGHT <= w <= MAX_WEIGHT:
-            self._set(instance, w)
-        else:
-            log.warning("fleet %s: member token %s: weight out of range", self.cfg.name, rest)
+            self._set_locked(instance, None if gone else w)
 
     def _set(self, instance: str, weight: float | None) -> None:
         with self._lock:
-            before = dict(self._members)
-            if weight is None:
-                self._members.pop(instance, None)
-            else:
-                self._members[instance] = weight
-            if self._members != before:
-                self.changes += 1
-                log.info(
-                    "fleet %s: %s %s (epoch %s, %d members)",
-                    self.cfg.name,
-                    instance,
-                    "left" if weight is None else "joined",
-                    membership_epoch(self._members),
-                    len(self._members),
-                )
+            self._set_locked(instance, weight)
+
+    def _set_locked(self, instance: str, weight: float | None) -> None:
+        """_set, the lock held."""
+        before = dict(self._members)
+        if weight is None:
+            self._members.pop(instance, None)
+        else:
+            self._members[instance] = weight
+        if self._members != before:
+            self.changes += 1
+            log.info(
+                "fleet %s: %s %s (epoch %s, %d members)",
+                self.cfg.name,
+                instance,
+                "left" if weight is None else "joined",
+                membership_epoch(self._members),
+                len(self._members),
+            )
 
     def members(self) -> dict[str, float]:
         with self._lock:
