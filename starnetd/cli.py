@@ -519,6 +519,13 @@ def report(results, out, data_root, rerun, threads, columns, datasets) -> None:
     "(with --write: README.md's dashboard table alone).",
 )
 @click.option(
+    "--ros2",
+    "ros2_only",
+    is_flag=True,
+    help="Only the ROS 2 side: the encode ms and bytes of a MarkerArray and a planner message "
+    "at 10 and 100 tracks (with --write: README.md's ros2 table alone; needs the ros2 extra).",
+)
+@click.option(
     "--fleet",
     "fleet_only",
     is_flag=True,
@@ -570,6 +577,7 @@ def bench(
     write_md,
     tiers_only,
     dashboard_only,
+    ros2_only,
     fleet_only,
     neighbours_only,
     baselines_only,
@@ -650,6 +658,10 @@ def bench(
         flag = "--baselines --quick" if quick else "--baselines"
         figures = baseline_figures(threads, quick)
         return one_part("baselines", flag, figures, format_baseline_figures)
+    if ros2_only:
+        from starnetd.tools.bench_ros2 import format_ros2, ros2_figures
+
+        return one_part("ros2", "--ros2", ros2_figures(), format_ros2)
     if dashboard_only:
         from starnetd.tools.bench_dashboard import dashboard_figures, format_dashboard
 

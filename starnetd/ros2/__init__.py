@@ -11,7 +11,7 @@ field how they are filled; deploy/ros2.md how to run it on a robot):
   for planners (one joint per track; the current positions, then the mean path);
 * ``<ns>/starnet/<scene>/people``: tf2_msgs/msg/TFMessage in (child_frame_id = track id).
 
-Imports zenoh, numpy, rosbags, xxhash, starnetd.wire and starnetd.config only.
+Imports zenoh, numpy, rosbags, xxhash, starnetd.wire, starnetd.session and starnetd.config only.
 """
 
 from starnetd.ros2.cdr import (

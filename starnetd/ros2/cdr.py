@@ -2,13 +2,14 @@
 
 Out, per scene and tick:
 
-* ``visualization_msgs/msg/MarkerArray`` for RViz. Each track has its own namespace
-  ``track/<id>`` (RViz lists them; tick one off to hide a person) holding marker 0, a CYLINDER
-  at the current position (0.5 m wide, 1.7 m tall, standing on z = 0); marker 1, the id as
-  TEXT_VIEW_FACING above it; marker 2, the mean path as a LINE_STRIP 8 cm wide from the current
-  position on; and markers 3.. , up to ``samples_drawn`` sampled paths as thin LINE_STRIPs (the
-  highest-weighted samples when weights are given, fainter the lower their weight). Every marker
-  has a lifetime, so the markers of a track the daemon no longer predicts expire by themselves.
+* ``visualization_msgs/msg/MarkerArray`` for RViz, in four namespaces (RViz lists them; tick
+  one off to hide that layer): ``people``, a CYLINDER at each track's current position (0.5 m
+  wide, 1.7 m tall, standing on z = 0); ``labels``, its id as TEXT_VIEW_FACING above it;
+  ``mean``, its mean path as a LINE_STRIP 8 cm wide from the current position on; ``samples``,
+  up to ``samples_drawn`` sampled paths as thin LINE_STRIPs (the highest-weighted samples when
+  weights are given, fainter the lower their weight). A track's markers are numbered by its
+  slot in the scene (``MarkerSlots``), the same while it lasts. Every marker has a lifetime, so
+  the markers of a track the daemon no longer predicts expire by themselves.
 * ``trajectory_msgs/msg/MultiDOFJointTrajectory`` for planners: one "joint" per track,
   ``joint_names[i] = str(id)``; ``points[0]`` holds the current positions at time_from_start 0
   and ``points[j]`` (j >= 1) the mean predicted positions j * dt_s later, one Transform per
@@ -31,6 +32,7 @@ so a distro that changes one is encoded right.
 from __future__ import annotations
 
 import colorsys
+import heapq
 import math
 import struct
 from typing import ClassVar
@@ -54,7 +56,6 @@ PEOPLE_TYPE = "tf2_msgs/msg/TFMessage"
 
 # Marker constants (visualization_msgs/msg/Marker)
 CYLINDER, LINE_STRIP, TEXT_VIEW_FACING, ADD = 3, 4, 9, 0
-POSITION_ID, LABEL_ID, MEAN_ID, FIRST_SAMPLE_ID = 0, 1, 2, 3
 PERSON_HEIGHT_M, PERSON_WIDTH_M = 1.7, 0.5
 MEAN_WIDTH_M, SAMPLE_WIDTH_M, LABEL_HEIGHT_M = 0.08, 0.02, 0.3
 PATH_Z_M = 0.05  # just above the ground grid, so paths are not hidden in it
@@ -83,97 +84,187 @@ def encode_markers(
     lifetime_s: float,
     samples_drawn: int,
     weights=None,
+    slots=None,
 ) -> bytes:
     """One scene's tick as a MarkerArray (CDR, with its encapsulation header).
 
     ids: [N]; positions: [N, 2] current positions; samples: [K, T, N, 2] (the engine's layout);
-    mean: [N, T, 2]; weights: None, [K] or [K, N] non-negative sample weights.
+    mean: [N, T, 2]; weights: None, [K] or [K, N] non-negative sample weights; slots: [N]
+    distinct small ints, each track's marker number (``MarkerSlots``: the same for a track
+    from tick to tick; default 0..N-1). In namespace ``people`` marker ``slot`` is the track,
+    in ``labels`` its id, in ``mean`` its mean path, in ``samples`` markers ``slot * drawn``
+    on its sampled paths. Written field by field (``_MarkerWriter``): through rosbags' objects
+    a 100-track MarkerArray took some 75 ms; rosbags reads it back the same
+    (tests/ros2/test_cdr.py).
     """
     ids, positions, samples, mean = _checked(ids, positions, samples, mean)
-    K = samples.shape[0]
+    K, N = samples.shape[0], samples.shape[2]
     drawn = min(samples_drawn, K)
-    w = _weights(weights, K, len(ids))  # [K, N]
-    b = _builder(distro)
-    header = b.make("std_msgs/msg/Header", stamp=b.time(stamp_s), frame_id=frame_id)
-    lifetime = b.duration(lifetime_s)
-    identity = b.make("geometry_msgs/msg/Quaternion", w=1.0)
-    Point, Color = b.types["geometry_msgs/msg/Point"], b.types["std_msgs/msg/ColorRGBA"]
-    Vector3, Pose = b.types["geometry_msgs/msg/Vector3"], b.types["geometry_msgs/msg/Pose"]
-    path_pose = Pose(position=Point(x=0.0, y=0.0, z=0.0), orientation=identity)
-
-    def marker(ns, marker_id, kind, pose, scale, color, points=(), text=""):
-        return b.make(
-            "visualization_msgs/msg/Marker",
-            header=header,
-            ns=ns,
-            id=marker_id,
-            type=kind,
-            action=ADD,
-            pose=pose,
-            scale=scale,
-            color=color,
-            lifetime=lifetime,
-            points=list(points),
-            text=text,
+    w = _weights(weights, K, N)  # [K, N]
+    slots = list(range(N)) if slots is None else [int(s) for s in slots]
+    if len(slots) != N or len(set(slots)) != N or min(slots, default=0) < 0:
+        raise MessageError("bad_value", f"slots: expected {N} distinct ints >= 0", field="slots")
+    if (max(slots, default=0) + 1) * max(drawn, 1) > _INT32_MAX:
+        raise MessageError("bad_value", "slots: a marker id past int32", field="slots")
+    out = _MarkerWriter(stamp_s, frame_id, lifetime_s, count=N * (3 + drawn))
+    # each path from the current position on, at PATH_Z_M, every point [x, y, z] float64
+    here = positions[:, None, :]  # [N, 1, 2]
+    mean_paths = _at_path_height(np.concatenate([here, mean], axis=1))  # [N, T + 1, 3]
+    by_track = samples.transpose(2, 0, 1, 3)  # [N, K, T, 2]
+    starts = np.broadcast_to(here[:, None], (N, K, 1, 2))
+    sample_paths = _at_path_height(np.concatenate([starts, by_track], axis=2))  # [N,K,T+1,3]
+    order = np.argsort(-w, axis=0, kind="stable")[:drawn]  # [drawn, N]: heaviest first
+    for i, (track_id, slot) in enumerate(zip(ids, slots, strict=True)):
+        label = str(track_id)
+        r, g, b = _track_rgb(label)
+        x, y = float(positions[i, 0]), float(positions[i, 1])
+        out.marker(
+            "people",
+            slot,
+            CYLINDER,
+            (x, y, PERSON_HEIGHT_M / 2),
+            (PERSON_WIDTH_M, PERSON_WIDTH_M, PERSON_HEIGHT_M),
+            (r, g, b, 0.6),
         )
-
-    markers = []
-    pos, mean_l, samples_l = positions.tolist(), mean.tolist(), samples.tolist()
-    for i, track_id in enumerate(ids):
-        ns, label = f"track/{track_id}", str(track_id)
-        x, y = pos[i]
-        r, g, bl = _track_rgb(label)
-        here = Point(x=x, y=y, z=PATH_Z_M)
-        markers.append(
-            marker(
-                ns,
-                POSITION_ID,
-                CYLINDER,
-                Pose(position=Point(x=x, y=y, z=PERSON_HEIGHT_M / 2), orientation=identity),
-                Vector3(x=PERSON_WIDTH_M, y=PERSON_WIDTH_M, z=PERSON_HEIGHT_M),
-                Color(r=r, g=g, b=bl, a=0.6),
-            )
+        out.marker(
+            "labels",
+            slot,
+            TEXT_VIEW_FACING,
+            (x, y, PERSON_HEIGHT_M + 0.3),
+            (0.0, 0.0, LABEL_HEIGHT_M),
+            (1.0, 1.0, 1.0, 1.0),
+            text=label,
         )
-        markers.append(
-            marker(
-                ns,
-                LABEL_ID,
-                TEXT_VIEW_FACING,
-                Pose(position=Point(x=x, y=y, z=PERSON_HEIGHT_M + 0.3), orientation=identity),
-                Vector3(x=0.0, y=0.0, z=LABEL_HEIGHT_M),
-                Color(r=1.0, g=1.0, b=1.0, a=1.0),
-                text=label,
-            )
-        )
-        markers.append(
-            marker(
-                ns,
-                MEAN_ID,
-                LINE_STRIP,
-                path_pose,
-                Vector3(x=MEAN_WIDTH_M, y=0.0, z=0.0),
-                Color(r=r, g=g, b=bl, a=1.0),
-                [here] + [Point(x=px, y=py, z=PATH_Z_M) for px, py in mean_l[i]],
-            )
-        )
-        order = np.argsort(-w[:, i], kind="stable")[:drawn]
-        top = w[order[0], i] if drawn else 1.0
-        for rank, k in enumerate(order.tolist()):
+        out.marker("mean", slot, LINE_STRIP, (0.0, 0.0, 0.0), (MEAN_WIDTH_M, 0.0, 0.0),
+                   (r, g, b, 1.0), points=mean_paths[i])  # fmt: skip
+        top = w[order[0, i], i] if drawn else 1.0
+        for rank, k in enumerate(order[:, i].tolist()):
             alpha = 0.15 + 0.45 * (w[k, i] / top if top > 0 else 1.0)
-            markers.append(
-                marker(
-                    ns,
-                    FIRST_SAMPLE_ID + rank,
-                    LINE_STRIP,
-                    path_pose,
-                    Vector3(x=SAMPLE_WIDTH_M, y=0.0, z=0.0),
-                    Color(r=r, g=g, b=bl, a=float(alpha)),
-                    [here]
-                    + [Point(x=step[i][0], y=step[i][1], z=PATH_Z_M) for step in samples_l[k]],
-                )
+            out.marker(
+                "samples",
+                slot * drawn + rank,
+                LINE_STRIP,
+                (0.0, 0.0, 0.0),
+                (SAMPLE_WIDTH_M, 0.0, 0.0),
+                (r, g, b, float(alpha)),
+                points=sample_paths[i, k],
             )
-    message = b.make(MARKERS_TYPE, markers=markers)
-    return bytes(b.store.serialize_cdr(message, MARKERS_TYPE))
+    del distro  # both distros' Marker is the same field for field (the module's docstring)
+    return out.payload()
+
+
+def _at_path_height(xy: np.ndarray) -> np.ndarray:
+    """[..., 2] -> [..., 3] float64, little-endian, C order, with z = PATH_Z_M."""
+    out = np.empty((*xy.shape[:-1], 3), dtype="<f8")
+    out[..., :2], out[..., 2] = xy, PATH_Z_M
+    return out
+
+
+class MarkerSlots:
+    """Each track's marker number in a scene, the same from tick to tick while the track
+    lasts; a track that is gone frees its number for the next newcomer (the lowest free one
+    first), so numbers stay as few as the tracks seen at once. With a namespace per track
+    instead, RViz added a namespace to its display tree for every track id ever seen and never
+    removed one."""
+
+    def __init__(self):
+        self._of: dict[object, int] = {}
+        self._free: list[int] = []  # a heap
+        self._next = 0
+
+    def assign(self, ids) -> list[int]:
+        """The slots of ``ids`` (this tick's tracks); those of tracks not among them are freed."""
+        present = set(ids)
+        for gone in [t for t in self._of if t not in present]:
+            heapq.heappush(self._free, self._of.pop(gone))
+        slots = []
+        for track_id in ids:
+            slot = self._of.get(track_id)
+            if slot is None:
+                if self._free:
+                    slot = heapq.heappop(self._free)
+                else:
+                    slot, self._next = self._next, self._next + 1
+                self._of[track_id] = slot
+            slots.append(slot)
+        return slots
+
+
+class _MarkerWriter:
+    """visualization_msgs/msg/MarkerArray in little-endian CDR, as rmw_zenoh's Fast CDR writes
+    it: each primitive aligned to its own size from the start of the message (after the
+    4-byte encapsulation header), a string as its length with the NUL, the bytes and the NUL,
+    a sequence as its count and its elements.
+
+    Only three places in a marker need 8-byte alignment or depend on it (its start, the pose,
+    the points); every stretch between them needs 4 at most and starts 4-aligned, so it is
+    the same bytes in every marker of a tick and is made once (``_run``): the header and the
+    namespace before the id, and the empty fields around the text."""
+
+    def __init__(self, stamp_s: float, frame_id: str, lifetime_s: float, count: int):
+        sec, nanosec = _split_seconds(stamp_s, "stamp_s")
+        self._stamped = struct.pack("<iI", sec, nanosec) + _run(
+            _string(frame_id.encode("utf-8", "surrogatepass"))
+        )
+        self._lifetime = struct.pack("<iI", *_split_seconds(lifetime_s, "lifetime_s"))
+        self._before_id: dict[str, bytes] = {}
+        self.buf = bytearray(b"\x00\x01\x00\x00")
+        self.buf += struct.pack("<I", count)
+
+    def payload(self) -> bytes:
+        return bytes(self.buf)
+
+    def _pad(self, size: int) -> None:
+        self.buf += _ZEROS[-(len(self.buf) - 4) % size]
+
+    def marker(self, ns, marker_id, kind, position, scale, rgba, points=None, text="") -> None:
+        buf = self.buf
+        before_id = self._before_id.get(ns)
+        if before_id is None:  # header, ns: from a 4-aligned start to the 4-aligned id
+            before_id = self._before_id[ns] = self._stamped + _run(_string(ns.encode()))
+        self._pad(4)
+        buf += before_id
+        buf += struct.pack("<iii", marker_id, kind, ADD)
+        self._pad(8)
+        # pose (position, identity rotation), scale: float64; color: float32; lifetime;
+        # frame_locked
+        buf += struct.pack("<10d4f", *position, 0.0, 0.0, 0.0, 1.0, *scale, *rgba)
+        buf += self._lifetime + b"\x00"
+        self._pad(4)
+        if points is None or not len(points):
+            buf += b"\x00\x00\x00\x00"
+        else:  # [P, 3] little-endian float64
+            buf += struct.pack("<I", len(points))
+            self._pad(8)
+            buf += points.tobytes()  # C order: a slice of _at_path_height's
+        label = _string(text.encode("utf-8", "surrogatepass"))
+        buf += _BEFORE_TEXT + label + _AFTER_TEXT[len(label) % 4]
+
+
+_ZEROS = [b"\x00" * n for n in range(8)]
+
+
+def _string(text: bytes) -> bytes:
+    """A CDR string from a 4-aligned offset: its length with the NUL, the bytes, the NUL."""
+    return struct.pack("<I", len(text) + 1) + text + b"\x00"
+
+
+def _run(*parts: bytes) -> bytes:
+    """``parts`` written one after the other from a 4-aligned offset, each part (a string or
+    a uint32: 4-byte alignment at most) padded to 4 first, and the whole to 4 after."""
+    out = bytearray()
+    for part in parts:
+        out += _ZEROS[-len(out) % 4] + part
+    return bytes(out + _ZEROS[-len(out) % 4])
+
+
+_EMPTY, _NONE = _string(b""), struct.pack("<I", 0)  # an empty string, an empty sequence
+# after the points (4-aligned): colors, texture_resource, texture (header's stamp and
+# frame_id, format, data), uv_coordinates
+_BEFORE_TEXT = _run(_NONE, _EMPTY, _NONE + _NONE, _EMPTY, _EMPTY, _NONE, _NONE)
+# after the text (4 cases: its length mod 4): mesh_resource, mesh_file (filename, data),
+# mesh_use_embedded_materials (a bool, not padded after)
+_AFTER_TEXT = [_ZEROS[-n % 4] + _run(_EMPTY, _EMPTY, _NONE) + b"\x00" for n in range(4)]
 
 
 def encode_planner(

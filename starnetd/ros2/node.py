@@ -81,6 +81,7 @@ class Ros2Node:
         self._lock = threading.Lock()
         self._next_entity_id = NODE_ID + 1
         self._scenes: dict[str, tuple[Endpoint, Endpoint]] = {}
+        self._slots: dict[str, cdr.MarkerSlots] = {}  # each scene's tracks' marker numbers
         self._subscriptions: dict[str, Endpoint] = {}
         # each scene's ROS name, and whose each name is: two scenes whose names come out
         # alike (site-a/cam3, site_a/cam3) must not share a topic
@@ -168,6 +169,8 @@ class Ros2Node:
         refused: list[MessageError] = []  # one topic's refusal does not stop the other's
         if self._wanted(markers):
             with _refusal_kept(refused):
+                with self._lock:
+                    slots = self._slots.setdefault(scene, cdr.MarkerSlots())
                 payload = cdr.encode_markers(
                     distro,
                     ids=ids,
@@ -179,6 +182,7 @@ class Ros2Node:
                     lifetime_s=self.cfg.marker_lifetime_s,
                     samples_drawn=self.cfg.samples_drawn,
                     weights=weights,
+                    slots=slots.assign(list(ids)),
                 )
                 self._put(markers, payload)
                 sent.append("markers")
@@ -201,6 +205,7 @@ class Ros2Node:
         """Undeclare the scene's publishers and their tokens (its topics leave the graph)."""
         with self._lock:
             endpoints = self._scenes.pop(scene, ())
+            self._slots.pop(scene, None)
         for endpoint in endpoints:
             endpoint.undeclare()
         with self._lock:

@@ -3,9 +3,9 @@ rmw_zenoh topics, tracked people in from a ROS 2 topic.
 
 Out: the workers hand each tick over (``offer``) and go on; a thread of its own encodes and
 publishes it (starnetd.ros2: MarkerArray for RViz, the planner topic), the newest tick of each
-scene only. CDR through rosbags builds a Python object per point, tens of milliseconds for a
-100-track MarkerArray, which must never delay a tick: a tick replaced before the thread got to
-it is counted (``skipped``), not queued.
+scene only: milliseconds to tens of them for a 100-track scene (README's ros2 table), so no
+worker waits for an encode, though the interpreter is shared with them while it runs. A tick
+replaced before the thread got to it is counted (``skipped``), not queued.
 
 In: the people topics' samples go through the daemon's own admission and inbox, tagged as CDR,
 and are decoded by the worker (starnetd.ros2.decode_people) into the same ``Detections`` as a

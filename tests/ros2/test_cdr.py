@@ -53,23 +53,61 @@ def test_markers_read_back(distro):
         )
         assert (m.lifetime.sec, m.lifetime.nanosec, m.action) == (0, 800_000_000, 0)
         assert m.pose.orientation.w == 1.0
-    assert sorted(by_ns) == ["track/11", "track/4", "track/bob"]
-    for i, track_id in enumerate(IDS):
-        ns = by_ns[f"track/{track_id}"]
-        assert sorted(ns) == [cdr.POSITION_ID, cdr.LABEL_ID, cdr.MEAN_ID, 3, 4]
-        body, label, mean = ns[cdr.POSITION_ID], ns[cdr.LABEL_ID], ns[cdr.MEAN_ID]
+    # a namespace per layer, not per track (RViz keeps every namespace it ever saw)
+    assert sorted(by_ns) == ["labels", "mean", "people", "samples"]
+    assert sorted(by_ns["samples"]) == list(range(2 * N))  # slot * drawn + rank
+    for i, track_id in enumerate(IDS):  # slot i: the default, 0..N-1
+        body, label, mean = by_ns["people"][i], by_ns["labels"][i], by_ns["mean"][i]
+        first, second = by_ns["samples"][2 * i], by_ns["samples"][2 * i + 1]
         assert body.type == cdr.CYLINDER
         assert (body.pose.position.x, body.pose.position.y) == tuple(POSITIONS[i])
         assert label.type == cdr.TEXT_VIEW_FACING and label.text == str(track_id)
-        assert mean.type == cdr.LINE_STRIP and mean.scale.x > ns[3].scale.x
+        assert mean.type == cdr.LINE_STRIP and mean.scale.x > first.scale.x
         path = np.array([(p.x, p.y) for p in mean.points])
         np.testing.assert_array_equal(path, np.vstack([POSITIONS[i], MEAN[i]]))
         # the two highest weights are samples 1 (5.0) then 4 (4.0), the first drawn opaquer
-        for marker_id, k in ((3, 1), (4, 4)):
-            drawn = np.array([(p.x, p.y) for p in ns[marker_id].points])
+        for marker, k in ((first, 1), (second, 4)):
+            drawn = np.array([(p.x, p.y) for p in marker.points])
             np.testing.assert_array_equal(drawn, np.vstack([POSITIONS[i], SAMPLES[k, :, i]]))
-        assert ns[3].color.a > ns[4].color.a
+        assert first.color.a > second.color.a
         assert body.color.r == mean.color.r  # one colour per track
+
+
+@pytest.mark.parametrize("distro", ["humble", "jazzy"])
+@pytest.mark.parametrize("frame_id", ["odom", "map", "base_link_7"])
+@pytest.mark.parametrize("ids", [IDS, [], ["a", "bb", "ccc", "dddd", "é", 12345, "x" * 64]])
+def test_markers_are_the_bytes_rosbags_writes_for_them(distro, frame_id, ids):
+    """The MarkerArray is written field by field, not through rosbags: every alignment and
+    field must be CDR's. rosbags reads it and writes it back byte for byte (frame ids and
+    labels of every length mod 4 shift what follows them)."""
+    n = len(ids)
+    rng = np.random.default_rng(n)
+    samples = rng.normal(size=(K, T, n, 2))
+    payload = cdr.encode_markers(
+        distro,
+        ids=ids,
+        positions=rng.normal(size=(n, 2)),
+        samples=samples,
+        mean=samples.mean(axis=0).transpose(1, 0, 2),
+        stamp_s=1_700_000_000.3,
+        frame_id=frame_id,
+        lifetime_s=1.0,
+        samples_drawn=3,
+        weights=rng.random(K),
+        slots=list(range(5, 5 + n)),
+    )
+    store = naming.typestore(distro)
+    message = store.deserialize_cdr(payload, cdr.MARKERS_TYPE)
+    assert len(message.markers) == n * (3 + 3)
+    assert bytes(store.serialize_cdr(message, cdr.MARKERS_TYPE)) == payload
+
+
+def test_marker_slots_stay_with_their_tracks_and_are_reused_once_free():
+    slots = cdr.MarkerSlots()
+    assert slots.assign([7, "a", 9]) == [0, 1, 2]
+    assert slots.assign(["a", 9, 7]) == [1, 2, 0]  # the same, whatever the order
+    assert slots.assign([9, "new"]) == [2, 0]  # 7 and "a" left: the lowest free one first
+    assert slots.assign([9, "new", "b", "c"]) == [2, 0, 1, 3]
 
 
 def test_planner_reads_back():

@@ -154,7 +154,9 @@ def test_people_in_on_ros2_predictions_out_on_markers_and_planner_topics(stack):
     i = planner.joint_names.index("person_1")
     assert planner.points[-1].transforms[i].translation.x > now[i].translation.x + 2.0
     namespaces = {m.ns for m in markers.items[-1].markers}
-    assert namespaces == {f"track/{name}" for name in PEOPLE}
+    assert namespaces == {"people", "labels", "mean", "samples"}
+    labels = {m.text for m in markers.items[-1].markers if m.ns == "labels"}
+    assert labels == set(PEOPLE)
     status = daemon.status()
     assert status["ros2"]["published"] >= 3 and status["ros2"]["errors"] == 0
     assert status["frames_rejected"] == 0

@@ -73,12 +73,12 @@ def test_sdk_subscriber_decodes_our_markers_and_planner_topic(sdk, node, hash_kw
 
     array = markers.items[0]
     by_key = {(m.ns, m.id): m for m in array.markers}
-    for i, track_id in enumerate(IDS):
-        body = by_key[(f"track/{track_id}", cdr.POSITION_ID)]
+    for i, track_id in enumerate(IDS):  # slots in the order the tracks first came
+        body = by_key[("people", i)]
         assert (body.pose.position.x, body.pose.position.y) == pytest.approx(tuple(POSITIONS[i]))
         assert body.header.frame_id == "odom" and body.header.stamp.nanosec == 500_000_000
-        assert by_key[(f"track/{track_id}", cdr.LABEL_ID)].text == str(track_id)
-        mean = by_key[(f"track/{track_id}", cdr.MEAN_ID)]
+        assert by_key[("labels", i)].text == str(track_id)
+        mean = by_key[("mean", i)]
         np.testing.assert_allclose(
             [(p.x, p.y) for p in mean.points], np.vstack([POSITIONS[i], MEAN[i]])
         )

@@ -449,3 +449,14 @@ def test_the_neighbours_bench_sends_its_scenes_to_one_worker_or_pins_them_apart(
     assert fast["heavy_sent"] > 4 * real_time["heavy_sent"] > 0
     table = format_neighbours(r)
     assert "| beside 20 tracks at 20 Hz, 8 x real time | " in table
+
+
+def test_the_ros2_bench_times_both_topics_and_names_the_cpu():
+    from starnetd.tools.bench_ros2 import format_ros2, ros2_figures
+
+    r = ros2_figures(repeats=1, sizes=(3,), drawn=(2,))
+    (row,) = r["rows"]
+    assert row["tracks"] == 3 and row["markers"]["bytes"] > row["planner"]["bytes"] > 0
+    assert row["markers"]["ms"] > 0 and row["planner"]["ms"] > 0
+    table = format_ros2(r)
+    assert "CPU:" in table and "| 3 | 2 |" in table
