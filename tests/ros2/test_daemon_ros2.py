@@ -105,6 +105,7 @@ def settled(daemon) -> bool:
 
 def test_people_in_on_ros2_predictions_out_on_markers_and_planner_topics(stack):
     daemon, sdk, _ = stack
+    rejected_before = daemon.status()["frames_rejected"]  # whatever ran before on the stack
     tracker = Tracker(sdk)
     markers, paths = Inbox(), Inbox()
     subs = [
@@ -159,7 +160,7 @@ def test_people_in_on_ros2_predictions_out_on_markers_and_planner_topics(stack):
     assert labels == set(PEOPLE)
     status = daemon.status()
     assert status["ros2"]["published"] >= 3 and status["ros2"]["errors"] == 0
-    assert status["frames_rejected"] == 0
+    assert status["frames_rejected"] == rejected_before
 
 
 def test_malformed_cdr_on_the_people_topic_is_counted_and_not_fatal(stack):

@@ -143,8 +143,8 @@ def test_malformed_cdr_on_the_input_topic_raises_message_error(bus, node):
     key = endpoint.key.replace("/*", "/" + naming.type_hash(cdr.PEOPLE_TYPE, "jazzy"))
     bad = [b"", b"\x00\x01\x00\x00\xff\xff", b"not CDR at all", b"\x00\x01\x00\x00\x01\x00\x00\x00"]
     with open_sender(bus) as sender:
-        assert frames.wait_for(
-            lambda items: len(items) >= len(bad),
+        assert frames.wait_for(  # each of them, not any four (a poke repeats them all)
+            lambda items: {read() for _, _, read in items} >= set(bad),
             poke=lambda: [sender.put(key, b, attachment=bytes(33)) for b in bad],
         )
     for _, _, read in frames.items:
