@@ -1184,8 +1184,8 @@ def _echo_status(s: dict) -> None:
             f"  fleet {f['name']} (epoch {f['epoch']}, {len(f['members'])} members, "
             f"weight {f['weight']:g}): serves {len(served)} scenes, "
             f"{sum(served.values())} tracks; standby {f['standby_scenes']} scenes, "
-            f"{f['standby_mib']} MiB ({f['standby_scenes_refused']} new scenes not kept, "
-            f"{f['standby_windows_dropped']} windows dropped); "
+            f"{f.get('standby_mib', '?')} MiB ({f.get('standby_scenes_refused', '?')} new "
+            f"scenes not kept, {f.get('standby_frames_trimmed', '?')} frames trimmed); "
             f"taken over {f['scenes_taken_over']}, handed over {f['scenes_handed_over']}"
         )
         for scene, tracks in served.items():

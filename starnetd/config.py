@@ -482,9 +482,10 @@ class Ros2Config:
     """Speaking ROS 2 through rmw_zenoh (starnetd/ros2; deploy/ros2.md says how to deploy it).
 
     Topic templates hold ``{scene}``, replaced by the scene's ROS name: ``scene_topics``
-    entries ``"<scene>=<ros name>"`` first, else the scene with every character ROS names do
-    not allow turned into '_' (``site-a/cam3`` -> ``site_a/cam3``). A template without a
-    leading '/' is relative to ``namespace``, as in ROS.
+    entries ``"<scene>=<ros name>"`` first, else the scene itself if it is a ROS name, else
+    the scene with every character ROS names do not allow turned into '_' and a suffix of its
+    own (``site-a/cam3`` -> ``site_a/cam3_<8 hex digits>``: ros2/naming.py). A template
+    without a leading '/' is relative to ``namespace``, as in ROS.
     """
 
     enabled: bool = False

@@ -87,7 +87,9 @@ def scene_view(p: Predictions, cfg: DashboardConfig) -> dict:
     axes = np.concatenate([p.mean[:, steps], major[..., None], minor[..., None]], axis=-1)
     ellipses = [
         [[*a, t] for a, t in zip(track_axes, track_angles, strict=True)]
-        for track_axes, track_angles in zip(_r(axes), np.round(angle, 3).tolist(), strict=True)
+        for track_axes, track_angles in zip(
+            _r(axes), np.round(angle.astype(np.float64), 3).tolist(), strict=True
+        )
     ]
     positions, means = _r(p.positions), _r(p.mean)
     tracks = [
@@ -253,18 +255,18 @@ class Hub:
                 return None
             tick, drawn = entry["tick"], entry["drawn"]
         if drawn is not None:
-            return drawn
+            return drawn or None  # () : this tick could not be drawn
         try:
             view = scene_view(tick, self.cfg)
-        except Exception:
+            drawn = (tick, view, _event("scene", view))
+        except Exception:  # logged once for the tick, not by every browser at every wake
             log.exception("cannot draw scene %r tick %d", tick.scene, tick.tick)
-            return None
-        drawn = (tick, view, _event("scene", view))
+            drawn = ()
         with self.changed:
             entry = self.scenes.get(name)
             if entry is not None and entry["tick"] is tick:
                 entry["drawn"] = drawn
-        return drawn
+        return drawn or None
 
 
 def _recent_rate(arrivals: deque, now: float) -> float:
@@ -346,7 +348,10 @@ def host_allowed(host: str | None, allowed: tuple[str, ...] = ()) -> bool:
         return False
     if not name:
         return False
-    if name == "localhost" or name.endswith(".localhost") or name in allowed:
+    name = name.rstrip(".")  # "localhost." is localhost (urlsplit lowercased it already)
+    if name == "localhost" or name.endswith(".localhost"):
+        return True
+    if name in {a.lower().rstrip(".") for a in allowed}:  # as a browser sends it: lowercase
         return True
     try:
         ipaddress.ip_address(name)

@@ -564,10 +564,10 @@ class _SceneWorker:
                 self._last_frame_at[scene] = time.monotonic()  # (idle from now, at worst)
                 if daemon.fleet is not None:
                     self._awaiting.pop(scene, None)
+                    # used, or taken without it: a later wait needs its own
+                    daemon.fleet.forget_released(scene)
                     if released_at is None:
                         self._to_announce.add(scene)  # announced at its first published tick
-                    else:
-                        daemon.fleet.forget_released(scene)  # used: a later wait needs its own
                 log.info("new scene %r", scene)
         if result.reason == HELD:  # neither taken nor refused yet (status frames_held)
             return self._log(HELD, log.info, "held a frame of scene %r: %s", scene, result.detail)
@@ -707,31 +707,31 @@ class _SceneWorker:
         previous, since = self._awaiting.get(scene, (self.standby.owner_before(scene), now))
         if previous in (None, fleet.instance):
             return True, None  # a scene nobody served (as far as we saw)
+        timeout_s = self.daemon.cfg.fleet.handover_timeout_s
         released_at = fleet.released(scene)
         if released_at is not None:
             if released_at < det.stamp_s:
                 return True, released_at
-            newest = self.standby.newest(scene)
-            if (
-                newest is not None
-                and newest < released_at - self.daemon.engine_cfg.reset_backward_s
-            ):
-                # the scene's clock restarted since the release (the standby took the run
-                # behind, as the engine would): no stamp passes the release for a long while,
-                # and the kept frames are all of the new clock. Taken now, from them.
+            restarted = self.standby.restarted_at(scene)
+            if restarted is not None and restarted >= since:
+                # the scene's clock restarted behind the release while we waited (the standby
+                # took the run, as the engine would): no stamp passes the release for a long
+                # while, and the kept frames are all of the new clock. Taken now, from them.
                 self.counters["release_clock_restarts"] += 1
-                log.info(
-                    "scene %r: its clock restarted behind %s's release; taken", scene, previous
-                )
+                log.info("scene %r: its clock restarted behind %s's release", scene, previous)
                 return True, None
-            # it served this frame too (we are behind it): we start at the next; no timeout,
-            # it did release
-            self._awaiting[scene] = (previous, since)
-            self.counters["frames_standby"] += 1
-            return False, None
+            # it served this frame too (we are behind it): we start at the next (no handover
+            # timeout, it did release; a backlog's, at most the span a clock may go back)
+            if now - since < self.daemon.engine_cfg.reset_backward_s + timeout_s:
+                self._awaiting[scene] = (previous, since)
+                self.counters["frames_standby"] += 1
+                return False, None
+            self.counters["release_timeouts"] += 1
+            log.warning("scene %r: still behind %s's release; taken", scene, previous)
+            return True, None
         if previous not in fleet.members():
             return True, None  # it left or died without a word: take at once
-        if now - since >= self.daemon.cfg.fleet.handover_timeout_s:
+        if now - since >= timeout_s:
             self.counters["release_timeouts"] += 1
             log.warning("scene %r: %s did not release it in time; taken", scene, previous)
             return True, None
@@ -1281,10 +1281,10 @@ class Daemon:
             "standby_scenes": sum(p["standby_scenes"] for p in parts),
             "standby_mib": round(sum(p["standby_bytes"] for p in parts) / (1 << 20), 1),
             # bounded (standby_scenes, standby_mib) as the engines are: idle scenes forgotten
-            # for room; new scenes not kept, or the largest window dropped, if none was idle
+            # for room; new scenes not kept, or the largest window trimmed, if none was idle
             **{
                 f"standby_{name}": sum(p["standby_counters"][name] for p in parts)
-                for name in ("scenes_evicted", "scenes_refused", "windows_dropped")
+                for name in ("scenes_evicted", "scenes_refused", "frames_trimmed")
             },
             "frames_standby": counters["frames_standby"],
             "scenes_taken_over": counters["scenes_taken_over"],

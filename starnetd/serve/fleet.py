@@ -121,9 +121,8 @@ class StandbyFrames:
     newcomer. A new scene takes the place of the one heard from longest ago if that one is
     idle; else it is not kept (``counters["scenes_refused"]``: a flood of new names wipes no
     live scene's window). Frames beyond max_bytes make room the same way; if every scene is
-    active, the scene keeping the most bytes loses its window (``windows_dropped``: it is kept
-    whole again a window later; a takeover before then replays what it has, as a member that
-    just joined would).
+    active, the scene keeping the most bytes loses its oldest frames (``frames_trimmed``): its
+    window is whole again once room allows, and a takeover meanwhile replays what it kept.
 
     Kept as the engine would take them (streaming.clock_verdict and continues_run: the same
     rule): a stale frame is not kept; frames far from the scene's clock are kept only once
@@ -153,7 +152,8 @@ class StandbyFrames:
         self.max_bytes = math.inf if max_bytes is None else max_bytes
         self.kept_bytes = 0
         self._bytes: dict[str, int] = {}  # each scene's part of kept_bytes
-        self.counters: Counter = Counter()  # scenes_evicted, scenes_refused, windows_dropped
+        self.counters: Counter = Counter()  # scenes_evicted, scenes_refused, frames_trimmed
+        self._restarted_at: dict[str, float] = {}
         self.history_s = window_s if history_s is None else history_s
         self.clock = clock or EngineConfig()
         self.active_s = self.clock.track_timeout_s
@@ -211,6 +211,7 @@ class StandbyFrames:
             if taken[0][2]:  # behind: the clock restarted, the old frames are another stream
                 self._drop_frames(scene)
                 self._first[scene] = taken[0][0].stamp_s
+                self._restarted_at[scene] = now
             for kept, at, _ in taken:
                 self._keep(scene, frames, kept, at, now)
             self._lead[scene] = 0.0  # the run's clock is the scene's now
@@ -253,6 +254,11 @@ class StandbyFrames:
         self._bytes[scene] = 0
         self._first.pop(scene, None)
 
+    def restarted_at(self, scene: str) -> float | None:
+        """When (``add``'s now) the scene's clock last restarted behind, as the engine takes
+        it: a confirmed run of frames far behind."""
+        return self._restarted_at.get(scene)
+
     def _evict_idle(self, now: float, keep: str) -> bool:
         """Forget the scene heard from longest ago, unless it is ``keep`` or active (heard
         from within active_s); -> whether one was forgotten."""
@@ -265,16 +271,21 @@ class StandbyFrames:
 
     def _make_room(self, scene: str, cost: int, now: float) -> None:
         """Room in max_bytes for a frame of ``scene`` costing ``cost``: idle scenes go first,
-        then the window of the scene keeping most (this one, maybe). A frame over max_bytes on
-        its own is kept all the same."""
+        then the oldest frames of the scene keeping most (this one, maybe). A frame over
+        max_bytes on its own is kept all the same."""
         while self.kept_bytes + cost > self.max_bytes:
             if self._evict_idle(now, scene):
                 continue
             hog = max(self._bytes, key=self._bytes.__getitem__)
-            if self._bytes[hog] == 0:
+            frames = self._frames[hog]
+            if not frames:
                 return
-            self._drop_frames(hog)
-            self.counters["windows_dropped"] += 1
+            self._drop_oldest(hog, frames)  # (clearing it all made it cycle, never whole)
+            self.counters["frames_trimmed"] += 1
+            if frames:  # kept whole from its oldest frame now: whole again once room allows
+                self._first[hog] = frames[0].stamp_s
+            else:
+                self._first.pop(hog, None)
 
     def before(self, scene: str, stamp_s: float) -> list[Kept]:
         """The kept frames older than stamp_s (the frame being handled is not replayed)."""
@@ -298,6 +309,7 @@ class StandbyFrames:
 
     def forget(self, scene: str) -> None:
         self.kept_bytes -= self._bytes.pop(scene, 0)
+        self._restarted_at.pop(scene, None)
         self._owner.pop(scene, None)
         self._previous_owner.pop(scene, None)
         self._frames.pop(scene, None)

@@ -241,6 +241,7 @@ def test_a_request_for_another_host_name_is_refused_and_counted(fleet):
         ("10.0.0.5", True),
         ("localhost:8080", True),
         ("board.localhost", True),
+        ("localhost.:8080", True),
         ("board.lan:8080", False),
         ("attacker.example", False),
         ("[::1", False),
@@ -250,6 +251,7 @@ def test_a_request_for_another_host_name_is_refused_and_counted(fleet):
 def test_the_board_answers_to_addresses_localhost_and_the_names_it_is_given(host, allowed):
     assert host_allowed(host) is allowed
     assert host_allowed("board.lan:8080", ("board.lan",))
+    assert host_allowed("board.lan:8080", ("Board.LAN.",))  # browsers send it lowercase
 
 
 class _NoPredictions:

@@ -74,7 +74,7 @@ def test_markers_read_back(distro):
 
 
 @pytest.mark.parametrize("distro", ["humble", "jazzy"])
-@pytest.mark.parametrize("frame_id", ["odom", "map", "base_link_7"])
+@pytest.mark.parametrize("frame_id", ["", "ab", "map", "odom"])  # every length mod 4
 @pytest.mark.parametrize("ids", [IDS, [], ["a", "bb", "ccc", "dddd", "é", 12345, "x" * 64]])
 def test_markers_are_the_bytes_rosbags_writes_for_them(distro, frame_id, ids):
     """The MarkerArray is written field by field, not through rosbags: every alignment and

@@ -122,8 +122,9 @@ def test_a_flood_of_new_scene_names_wipes_no_live_scenes_window():
 
 
 def test_standby_frames_keep_within_their_bytes():
-    """Beyond max_bytes, an idle scene goes first, then the window of the scene keeping
-    most; the count of bytes kept is what the kept frames cost."""
+    """Beyond max_bytes, an idle scene goes first, then the oldest frames of the scene
+    keeping most (clearing its whole window made a scene over its share cycle, never whole);
+    the count of bytes kept is what the kept frames cost."""
     one = kept_cost(det(0.0, ids=range(10)))
     frames = StandbyFrames(
         window_s=100.0, max_scenes=10, clock=EngineConfig(track_timeout_s=2.0), max_bytes=10 * one
@@ -141,15 +142,19 @@ def test_standby_frames_keep_within_their_bytes():
     assert frames.counters == {"scenes_evicted": 1} and frames.kept_bytes == 7 * one
     for k in range(6, 9):
         add("big", k, start_s=10.0)
-    assert frames.kept_bytes == 10 * one and not frames.counters["windows_dropped"]
-    add("small", 1, start_s=12.0)  # every scene live: "big" (9 frames) loses its window
-    assert frames.counters["windows_dropped"] == 1
-    assert frames.before("big", 100.0) == [] and len(frames.before("small", 100.0)) == 2
-    assert frames.kept_bytes == 2 * one
-    add("big", 9, start_s=10.0)
-    assert not frames.whole()  # its window starts again from here
+    assert frames.kept_bytes == 10 * one and not frames.counters["frames_trimmed"]
+    add("small", 1, start_s=12.0)  # every scene live: "big" (9 frames) loses its oldest
+    assert frames.counters["frames_trimmed"] == 1 and frames.kept_bytes == 10 * one
+    assert frames.oldest("big") == pytest.approx(0.4)
+    assert len(frames.before("small", 100.0)) == 2
+    for k in range(9, 60):  # both live, under pressure for good: they slide, never cycle
+        add("big", k, start_s=10.0)
+        add("small", k - 7, start_s=12.0)
+        kept = [len(frames.before(s, 100.0)) for s in ("big", "small")]
+        assert min(kept) >= (4 if k > 20 else 2) and frames.kept_bytes == 10 * one, (k, kept)
+    assert not frames.whole()  # each kept whole only from its oldest frame: not a window
     frames.forget("small")
-    assert frames.kept_bytes == one
+    assert frames.kept_bytes == len(frames.before("big", 100.0)) * one
 
 
 @pytest.mark.parametrize("arrivals", [True, False])

@@ -687,7 +687,7 @@ class _OwnAllFleet:
     def owner_of(self, scene):
         return "me"
 
-    def released(self, scene, previous):
+    def released(self, scene):
         return None
 
     def members(self):
@@ -1063,7 +1063,8 @@ def test_a_release_left_behind_by_a_restarted_clock_does_not_keep_the_scene_dark
     daemon, transport = make_daemon(model_and_meta, lossless=False)
     daemon.fleet = _ReleasingFleet(released_at=1000.0)
     worker = daemon.workers[0]
-    base_ns = time.monotonic_ns() - 60 * 10**9  # frames that came in real time, to now
+    # frames that came in real time, the last of them just now
+    base_ns = time.monotonic_ns() - 35 * 10**9
 
     def frame(stamp_s: float, came_s: float) -> Frame:
         payload = encode_detections(stamp_s, [1, 2], np.array([[stamp_s, 0.0], [stamp_s, 1.0]]))
@@ -1074,12 +1075,33 @@ def test_a_release_left_behind_by_a_restarted_clock_does_not_keep_the_scene_dark
         s = 990.0 + 0.4 * k
         det = decode_detections(frame(s, 0.4 * k).payload)
         worker.standby.add("a", det, (base_ns / 1e9) + 0.4 * k, "b")
-    worker._awaiting["a"] = ("b", time.monotonic())
+    worker._awaiting["a"] = ("b", base_ns / 1e9 + 29.0)  # waiting since just before
     for j in range(12):  # the restarted clock, from 0 s, 20 s of time later
         worker._handle(frame(0.4 * j, 30.0 + 0.4 * j), ())
     ticks = [decode_predictions(m).tick for m in transport.full]
     assert ticks and ticks[-1] == 11, ticks
     assert worker.counters["release_clock_restarts"] == 1 and "a" not in worker._awaiting
+
+
+def test_a_newcomer_only_behind_the_release_waits_for_it(model_and_meta):
+    """Frames 15 s of stamps behind b's release (a backlog: a lossless fleet, a replay at
+    full speed), but no restart: the newcomer waits for a stamp past it, as before (the first
+    version of the restart rule took the scene and published ticks b had published)."""
+    daemon, transport = make_daemon(model_and_meta, lossless=False)
+    daemon.fleet = _ReleasingFleet(released_at=1000.0)
+    worker = daemon.workers[0]
+    base_s = time.monotonic() - 60
+    for k in range(12):
+        s = 980.0 + 0.4 * k
+        det = Detections(s, [1, 2], np.array([[s, 0.0], [s, 1.0]]))
+        worker.standby.add("a", det, base_s + 0.4 * k, "b")
+    worker._awaiting["a"] = ("b", time.monotonic())
+    for s in (984.8, 985.2):
+        payload = encode_detections(s, [1, 2], np.array([[s, 0.0], [s, 1.0]]))
+        came = int((base_s + s - 980.0) * 1e9)
+        worker._handle(Frame("a", payload, came, came, "msgpack"), ())
+    assert transport.full == [] and "a" in worker._awaiting
+    assert worker.counters["release_clock_restarts"] == 0
 
 
 class _ThreeFleet(_ReleasingFleet):
