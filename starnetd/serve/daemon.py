@@ -64,7 +64,12 @@ from starnetd.serve.admission import Admission
 from starnetd.serve.fleet import HANDOVER_KINDS, Fleet, StandbyFrames, replay
 from starnetd.serve.inbox import Frame, Inbox
 from starnetd.serve.ros2_side import Ros2Side
-from starnetd.serve.transport import DaemonTransport, InstanceNameTaken, TransportError
+from starnetd.serve.transport import (
+    DaemonTransport,
+    InstanceNameTaken,
+    StartInterrupted,
+    TransportError,
+)
 from starnetd.session import check_endpoints
 from starnetd.wire.messages import (
     Detections,
@@ -934,9 +939,13 @@ class Daemon:
 
     # ---- lifecycle -----------------------------------------------------------------------
 
-    def start(self) -> None:
+    def start(self, interrupted: threading.Event | None = None) -> None:
+        """interrupted: a stop asked for (a signal) while the transport still waits for our
+        instance name (StartInterrupted)."""
         torch.set_num_threads(self.cfg.torch_threads)
-        self.transport.open(self._on_detection, self._answer_predictions, self._status_bytes)
+        self.transport.open(
+            self._on_detection, self._answer_predictions, self._status_bytes, interrupted
+        )
         if self.cfg.fleet.name:
             assert self.transport.session is not None  # open() succeeded
             self.fleet = Fleet(
@@ -1455,7 +1464,10 @@ def run(cfg: DaemonConfig) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         try:
-            daemon.start()
+            daemon.start(interrupted=stop)
+        except StartInterrupted as exc:  # a signal while the name was waited for
+            log.info("%s", exc)
+            return EXIT_OK
         except InstanceNameTaken as exc:  # two daemons configured alike: a restart won't do
             log.error("%s", exc)
             return EXIT_CONFIG

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import threading
 import time
 from collections.abc import Callable
 
@@ -29,6 +30,10 @@ QUERY_PARAMETERS = ("summary", "full", "track", "tier")
 class InstanceNameTaken(TransportError):
     """Another live daemon holds our instance name's token: Zenoh would merge the two tokens
     into one, so a fleet would count the two as one member, both serving its share."""
+
+
+class StartInterrupted(TransportError):
+    """Asked to stop (SIGTERM) before the daemon had started: nothing was declared."""
 
 
 class DaemonTransport:
@@ -59,10 +64,12 @@ class DaemonTransport:
             [Callable[[str], bool], dict, bool], tuple[list[tuple[str, bytes]], str | None]
         ],
         status: Callable[[], bytes],
+        interrupted: threading.Event | None = None,
     ) -> None:
+        """interrupted: set (a signal) while the name is waited for -> StartInterrupted."""
         self.session = open_session(self.zc)
         keys = self.keys
-        self._wait_for_our_name()
+        self._wait_for_our_name(interrupted or threading.Event())
 
         def on_sample(sample: zenoh.Sample) -> None:
             scene = keys.scene_of_detection(str(sample.key_expr))
@@ -119,7 +126,7 @@ class DaemonTransport:
             self.instance,
         )
 
-    def _wait_for_our_name(self) -> None:
+    def _wait_for_our_name(self, interrupted: threading.Event) -> None:
         """InstanceNameTaken if another daemon's token holds our name for longer than a
         session's lease (plus a second): a token of a predecessor that died without closing
         (a restart after a crash) lasts until the lease ends, a live daemon's for ever."""
@@ -137,7 +144,9 @@ class DaemonTransport:
                     f"instance {self.instance!r}: another live daemon holds {alive} (waited "
                     f"{lease_s + 1:.0f} s for it to go): give each daemon its own instance name"
                 )
-            time.sleep(0.5)
+            if interrupted.wait(0.5):
+                self.close()
+                raise StartInterrupted(f"stopped while waiting for {alive} to go")
 
     def _publisher(self, tier: str, scene: str) -> zenoh.Publisher:
         pub = self._publishers.get((tier, scene))

@@ -492,3 +492,33 @@ def test_failed_start_exits_with_a_distinct_code(tmp_path, case, code):
     assert "pwned" not in out
     errors = [line for line in out.splitlines() if " ERROR " in line]
     assert len(errors) == 1, out
+
+
+def test_sigterm_while_the_instance_name_is_waited_for_exits_at_once():
+    """The wait for a held name (up to a lease and a second, 11 s by default) ignored
+    SIGTERM: a service manager's stop timeout then killed the daemon."""
+    from starnetd.session import open_session
+
+    endpoint = loopback_endpoint()
+    holder = open_session(ZenohConfig(listen=(endpoint,)))
+    token = holder.liveliness().declare_token("starnet/alive/held")
+    proc = start_daemon(
+        "--model", str(MODEL), "--listen", loopback_endpoint(), "--connect", endpoint,
+        "--instance", "held", "--mode", "peer",
+    )  # fmt: skip
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 60
+        while not any("is held; waiting" in line for line in lines):
+            assert proc.poll() is None and time.monotonic() < deadline, "".join(lines)
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0, "".join(lines)
+    finally:
+        stop(proc)
+        token.undeclare()
+        holder.close()
+    reader.join(10)
+    assert any("stopped while waiting" in line for line in lines), "".join(lines)
