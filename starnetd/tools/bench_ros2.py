@@ -6,13 +6,12 @@ time the workers wait for the interpreter."""
 from __future__ import annotations
 
 import functools
-import time
 
 import numpy as np
 
 from starnetd.engine.cpu import cpu_info
 from starnetd.ros2 import cdr
-from starnetd.tools.bench import cpu_line
+from starnetd.tools.bench import _median_us, cpu_line
 
 
 def ros2_figures(repeats: int = 20, sizes=(10, 100), drawn=(5, 20)) -> dict:
@@ -41,13 +40,7 @@ def ros2_figures(repeats: int = 20, sizes=(10, 100), drawn=(5, 20)) -> dict:
 
 
 def _median_ms(encode, repeats: int) -> dict:
-    payload = encode()  # warm
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        encode()
-        times.append(time.perf_counter() - started)
-    return {"ms": round(1e3 * float(np.median(times)), 2), "bytes": len(payload)}
+    return {"ms": round(_median_us(encode, repeats) / 1e3, 2), "bytes": len(encode())}
 
 
 def format_ros2(r: dict) -> str:

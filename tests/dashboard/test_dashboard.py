@@ -400,15 +400,21 @@ def test_the_hub_holds_at_most_max_scenes_and_the_page_at_most_max_streams():
             with pytest.raises(urllib.error.HTTPError) as info:
                 urllib.request.urlopen(board.url + "events", timeout=30)
             assert info.value.code == 503
-        deadline = time.monotonic() + 30
-        while True:  # the first stream's thread ends once it finds its browser gone
-            try:
-                with urllib.request.urlopen(board.url + "events", timeout=30) as again:
-                    assert again.status == 200
-                break
-            except urllib.error.HTTPError as exc:
-                assert exc.code == 503 and time.monotonic() < deadline
-                time.sleep(0.1)
+        # the first stream's thread ends once it finds its browser gone
+        wait_until_served(board.url + "events")
+
+
+def wait_until_served(url: str, timeout_s: float = 30.0) -> None:
+    """Until ``url`` answers 200; a 503 (a slot not given back yet) is asked again."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with urllib.request.urlopen(url, timeout=30) as r:
+                assert r.status == 200
+            return
+        except urllib.error.HTTPError as exc:
+            assert exc.code == 503 and time.monotonic() < deadline
+            time.sleep(0.05)
 
 
 def test_connections_beyond_the_limit_get_503_at_once():
@@ -428,15 +434,7 @@ def test_connections_beyond_the_limit_get_503_at_once():
         finally:
             for conn in slow:
                 conn.close()
-        deadline = time.monotonic() + 30
-        while True:  # their slots come back once their threads see them closed
-            try:
-                with urllib.request.urlopen(board.url + "healthz", timeout=30) as r:
-                    assert r.status == 200
-                break
-            except urllib.error.HTTPError as exc:
-                assert exc.code == 503 and time.monotonic() < deadline
-                time.sleep(0.05)
+        wait_until_served(board.url + "healthz")  # slots come back as their threads end
 
 
 def test_a_request_head_that_comes_too_slowly_is_cut():

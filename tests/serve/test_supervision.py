@@ -37,7 +37,6 @@ from starnetd.session import open_session
 from starnetd.tools.loopback import loopback_endpoint
 from starnetd.wire.messages import (
     Detections,
-    decode_detections,
     decode_predictions,
     encode_detections,
 )
@@ -100,6 +99,19 @@ def wait_until(predicate, timeout_s: float = 30.0, what: str = ""):
         assert time.monotonic() < deadline, what or predicate
         time.sleep(0.02)
     return result
+
+
+def walking(stamp_s: float, ids=(1, 2)) -> Detections:
+    """Tracks ``ids`` at x = stamp_s (a walk along x at 1 m/s), y = 0, 1, ..."""
+    return Detections(stamp_s, list(ids), np.array([[stamp_s, float(i)] for i in range(len(ids))]))
+
+
+def walking_frame(scene: str, stamp_s: float, came_s: float, ids=(1, 2)) -> Frame:
+    """``walking`` as Zenoh's thread hands it over, come at came_s (monotonic s), whatever
+    the test's own pace."""
+    det = walking(stamp_s, ids)
+    came = int(came_s * 1e9)
+    return Frame(scene, encode_detections(stamp_s, det.ids, det.xy), came, came, "msgpack")
 
 
 def settled(daemon: Daemon, frames: int):
@@ -998,19 +1010,10 @@ def test_a_takeover_whose_first_live_frame_is_refused_publishes_the_caught_up_ti
     worker = daemon.workers[0]
     base = time.monotonic() - 30  # frames that came in real time, up to now
     for k in range(20):
-        s = 0.4 * k
-        det = Detections(s, [1, 2], np.array([[s, 0.0], [s, 1.0]]))
-        worker.standby.add("a", det, base + s, "b")
+        worker.standby.add("a", walking(0.4 * k), base + 0.4 * k, "b")
     worker._awaiting["a"] = ("b", time.monotonic())
-
-    def handle(k: int, ids: list[int]) -> None:
-        s = 0.4 * k
-        payload = encode_detections(s, ids, np.array([[s, 0.0], [s, 1.0]]))
-        came = int((base + s) * 1e9)
-        worker._handle(Frame("a", payload, came, came, "msgpack"), ())
-
-    handle(20, [1, 1])
-    handle(21, [1, 2])
+    worker._handle(walking_frame("a", 0.4 * 20, base + 0.4 * 20, ids=(1, 1)), ())
+    worker._handle(walking_frame("a", 0.4 * 21, base + 0.4 * 21), ())
     assert [decode_predictions(m).tick for m in transport.full] == [16, 17, 18, 19, 21]
     assert worker.counters["scenes_taken_over"] == 1 and worker.counters["ticks_caught_up"] == 4
     assert worker.engines["a"].counters["rejected_duplicate_id"] == 1  # the engine kept
@@ -1035,20 +1038,17 @@ def test_a_standby_scene_whose_first_frame_is_refused_does_not_fail_the_worker(m
     worker = daemon.workers[0]
     base = time.monotonic() - 30
 
-    def handle(k: int, ids: list[int]) -> None:
-        s = 0.4 * k
-        payload = encode_detections(s, ids, np.array([[s, 0.0], [s, 1.0]]))
-        came = int((base + s) * 1e9)
-        worker._handle(Frame("new", payload, came, came, "msgpack"), ())
+    def handle(k: int, ids=(1, 2)) -> None:
+        worker._handle(walking_frame("new", 0.4 * k, base + 0.4 * k, ids), ())
 
-    handle(0, [1, 1])
+    handle(0, (1, 1))
     assert worker.failures_in_a_row == 0 and worker.counters["frames_standby"] == 1
     assert worker._make_part()["standby_whole"]  # a scene with nothing kept lacks nothing
     assert worker.standby.whole()  # ... heard from lately too (it raised IndexError)
     window = worker.standby.window_s
     last = next(k for k in range(1, 1000) if 0.4 * k - 0.4 >= window)  # frame 1's, + window
     for k in range(1, last + 1):
-        handle(k, [1, 2])
+        handle(k)
         assert worker.standby.whole() == (k == last), k  # since frame 1, not the refused 0
     assert worker.failures_in_a_row == 0
 
@@ -1063,21 +1063,12 @@ def test_a_release_left_behind_by_a_restarted_clock_does_not_keep_the_scene_dark
     daemon, transport = make_daemon(model_and_meta, lossless=False)
     daemon.fleet = _ReleasingFleet(released_at=1000.0)
     worker = daemon.workers[0]
-    # frames that came in real time, the last of them just now
-    base_ns = time.monotonic_ns() - 35 * 10**9
-
-    def frame(stamp_s: float, came_s: float) -> Frame:
-        payload = encode_detections(stamp_s, [1, 2], np.array([[stamp_s, 0.0], [stamp_s, 1.0]]))
-        came = base_ns + int(came_s * 1e9)
-        return Frame("a", payload, came, came, "msgpack")
-
+    base = time.monotonic() - 35  # frames that came in real time, the last of them just now
     for k in range(26):  # b's, kept on standby: stamps 990..1000 s
-        s = 990.0 + 0.4 * k
-        det = decode_detections(frame(s, 0.4 * k).payload)
-        worker.standby.add("a", det, (base_ns / 1e9) + 0.4 * k, "b")
-    worker._awaiting["a"] = ("b", base_ns / 1e9 + 29.0)  # waiting since just before
+        worker.standby.add("a", walking(990.0 + 0.4 * k), base + 0.4 * k, "b")
+    worker._awaiting["a"] = ("b", base + 29.0)  # waiting since just before
     for j in range(12):  # the restarted clock, from 0 s, 20 s of time later
-        worker._handle(frame(0.4 * j, 30.0 + 0.4 * j), ())
+        worker._handle(walking_frame("a", 0.4 * j, base + 30.0 + 0.4 * j), ())
     ticks = [decode_predictions(m).tick for m in transport.full]
     assert ticks and ticks[-1] == 11, ticks
     assert worker.counters["release_clock_restarts"] == 1 and "a" not in worker._awaiting
@@ -1092,14 +1083,10 @@ def test_a_newcomer_only_behind_the_release_waits_for_it(model_and_meta):
     worker = daemon.workers[0]
     base_s = time.monotonic() - 60
     for k in range(12):
-        s = 980.0 + 0.4 * k
-        det = Detections(s, [1, 2], np.array([[s, 0.0], [s, 1.0]]))
-        worker.standby.add("a", det, base_s + 0.4 * k, "b")
+        worker.standby.add("a", walking(980.0 + 0.4 * k), base_s + 0.4 * k, "b")
     worker._awaiting["a"] = ("b", time.monotonic())
     for s in (984.8, 985.2):
-        payload = encode_detections(s, [1, 2], np.array([[s, 0.0], [s, 1.0]]))
-        came = int((base_s + s - 980.0) * 1e9)
-        worker._handle(Frame("a", payload, came, came, "msgpack"), ())
+        worker._handle(walking_frame("a", s, base_s + s - 980.0), ())
     assert transport.full == [] and "a" in worker._awaiting
     assert worker.counters["release_clock_restarts"] == 0
 
@@ -1123,13 +1110,8 @@ def test_a_release_from_the_member_that_served_counts_whoever_we_saw_own_the_sce
     worker = daemon.workers[0]
     base = time.monotonic() - 30
     for k in range(20):
-        s = 0.4 * k
-        det = Detections(s, [1, 2], np.array([[s, 0.0], [s, 1.0]]))
-        worker.standby.add("a", det, base + s, "b" if k < 19 else "c")
-    s = 0.4 * 20
-    payload = encode_detections(s, [1, 2], np.array([[s, 0.0], [s, 1.0]]))
-    came = int((base + s) * 1e9)
-    worker._handle(Frame("a", payload, came, came, "msgpack"), ())
+        worker.standby.add("a", walking(0.4 * k), base + 0.4 * k, "b" if k < 19 else "c")
+    worker._handle(walking_frame("a", 0.4 * 20, base + 0.4 * 20), ())
     assert [decode_predictions(m).tick for m in transport.full] == [16, 17, 18, 19, 20]
     assert worker.counters["release_timeouts"] == 0 and "a" not in worker._awaiting
 
