@@ -93,10 +93,12 @@ def put(daemon: Daemon, scene: str, k: int, ids=(1, 2)) -> None:
     daemon._on_detection(scene, len(payload), lambda: payload)
 
 
-def wait_until(predicate, timeout_s: float = 30.0, what: str = ""):
+def wait_until(predicate, timeout_s: float = 30.0, what=""):
+    """predicate()'s first true result within timeout_s; else fails with ``what`` (a callable
+    is called then: a status, say, to show why)."""
     deadline = time.monotonic() + timeout_s
     while not (result := predicate()):
-        assert time.monotonic() < deadline, what or predicate
+        assert time.monotonic() < deadline, (what() if callable(what) else what) or predicate
         time.sleep(0.02)
     return result
 
@@ -607,11 +609,16 @@ def test_a_steady_backlog_decodes_each_frame_once(model_and_meta, monkeypatch):
     many are kept at once."""
     daemon, _ = make_daemon(model_and_meta, lossless=False)
     decodes = count_decodes(daemon)
+    # Each frame came at its stamp's pace (a tracker at 10 Hz, frames waiting since), whatever
+    # the test's: put as fast as the worker goes, 3 s of stamps ran up to max_clock_lead_s
+    # ahead of the time passed, and the frames held then depended on the machine's speed
+    # (two held at the end, no third to confirm them: the wait below timed out under load).
+    base_ns = time.monotonic_ns() - 10**10
 
     def put_at(k):  # 10 Hz: stamps 0.1 s apart, 0.4 s of them a tick
         stamp = round(0.1 * k, 6)
         payload = encode_detections(stamp, [1, 2], np.array([[stamp, 0.0], [stamp, 1.0]]))
-        daemon._on_detection("a", len(payload), lambda: payload)
+        daemon.workers[0].inbox.put("a", payload, "msgpack", base_ns + int(stamp * 1e9))
 
     frames = 30
     sent = [0]
@@ -628,7 +635,7 @@ def test_a_steady_backlog_decodes_each_frame_once(model_and_meta, monkeypatch):
     daemon.start()
     try:
         put_at(0)
-        status = wait_until(lambda: settled(daemon, frames + 1))
+        status = wait_until(lambda: settled(daemon, frames + 1), what=daemon.status)
     finally:
         daemon.stop(2.0)
     assert status["frames_accepted"] == frames + 1 and status["frames_held"] == 0, status
