@@ -850,7 +850,7 @@ def zenoh_options(f):
         "--zenoh-config",
         type=click.Path(exists=True, dir_okay=False),
         default=None,
-        help="Zenoh JSON5 config file; the flags below override it.",
+        help="Zenoh JSON5 config file; --mode, --connect and --listen override its keys.",
     )(f)
     f = click.option(
         "--listen",
