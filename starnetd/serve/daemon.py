@@ -1416,8 +1416,47 @@ def check_samples(model, engine: EngineConfig) -> None:
         )
 
 
+class LoadingInterrupted(BaseException):
+    """A stop asked for (a signal) while the model and the kernels load, raised by the signal
+    handler where the main thread is. A BaseException, as KeyboardInterrupt is, so that no
+    ``except Exception`` on the way turns it into a failed load: a kernel build's wait ends
+    (subprocess kills the build) and the daemon exits 0."""
+
+
 def run(cfg: DaemonConfig) -> int:
-    """Run until SIGINT/SIGTERM or a failed worker; -> exit code (EXIT_*)."""
+    """Run until SIGINT/SIGTERM or a failed worker; -> exit code (EXIT_*). SIGHUP is logged
+    and ignored: the config is read once (its default action would end the daemon, which
+    systemd counts as a clean exit and does not restart)."""
+    stop = threading.Event()
+    loaded = threading.Event()  # till then, a stop asked for ends the loading where it is
+
+    def on_signal(signum, _frame):
+        if signum == signal.SIGHUP:
+            log.warning("SIGHUP: ignored (the config is read at start: restart to change it)")
+            return
+        if stop.is_set():
+            log.warning("second signal: exiting now")
+            os._exit(128 + signum)
+        log.info("%s: stopping", signal.Signals(signum).name)
+        stop.set()
+        if not loaded.is_set():
+            raise LoadingInterrupted(signal.Signals(signum).name)
+
+    signals = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    previous = {s: signal.signal(s, on_signal) for s in signals}
+    try:
+        return _run(cfg, stop, loaded)
+    except LoadingInterrupted as exc:  # nothing declared yet
+        log.info("stopped by %s while loading", exc)
+        return EXIT_OK
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+def _run(cfg: DaemonConfig, stop: threading.Event, loaded: threading.Event) -> int:
+    """run's body: ``stop`` is set by a signal; ``loaded`` is set here once the model and
+    the kernels are (a signal before raises LoadingInterrupted where the main thread is)."""
     # before the model and the workers allocate: every later free follows it
     log.info("heap: %s", keep_freed_heap(cfg.heap_keep_mb))
     try:
@@ -1435,6 +1474,9 @@ def run(cfg: DaemonConfig) -> int:
         return EXIT_CONFIG
     log.info("decoder kernels: %s", native.describe(cfg.engine.decoder_kernels))
     del kernels  # cached: every SceneEngine gets the same module
+    loaded.set()
+    if stop.is_set():  # asked between the handler's check and here
+        return EXIT_OK
     instance = cfg.instance or default_instance()
     log.info(
         "model %s: %d parameters, dt %.2f s, obs_len %d, pred_len %d, trained on %s",
@@ -1452,46 +1494,32 @@ def run(cfg: DaemonConfig) -> int:
     except ConfigError as exc:  # the config's engine keys against the checkpoint
         log.error("config and model %s do not fit: %s", cfg.model_path, exc)
         return EXIT_CONFIG
-    stop = threading.Event()
-
-    def on_signal(signum, _frame):
-        if stop.is_set():
-            log.warning("second signal: exiting now")
-            os._exit(128 + signum)
-        log.info("%s: stopping", signal.Signals(signum).name)
-        stop.set()
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        try:
-            daemon.start(interrupted=stop)
-        except StartInterrupted as exc:  # a signal while the name was waited for
-            log.info("%s", exc)
-            return EXIT_OK
-        except InstanceNameTaken as exc:  # two daemons configured alike: a restart won't do
-            log.error("%s", exc)
-            return EXIT_CONFIG
-        except TransportError as exc:
-            log.error("%s", exc)
-            transport.close()
-            return EXIT_TRANSPORT
-        # The start-up's objects (torch, numpy, Zenoh, the model: over 150,000) live as long
-        # as the process; frozen, the collector no longer walks them. Measured in the bench's
-        # end-to-end case before this: a full collection in the middle of the run paused the
-        # worker for 100-300 ms.
-        gc.collect()
-        gc.freeze()
-        log.debug("%d start-up objects frozen out of garbage collection", gc.get_freeze_count())
-        log.info(
-            "running as %s (samples %d, seed %d%s)",
-            instance,
-            daemon.engine_cfg.samples,
-            daemon.engine_cfg.seed,
-            ", lossless" if cfg.lossless else "",
-        )
-        code = supervise(daemon, stop)
-        log.info("stopped" if code == EXIT_OK else "aborted")
-        return code
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+        daemon.start(interrupted=stop)
+    except StartInterrupted as exc:  # a signal while the session opened or the name waited
+        log.info("%s", exc)
+        return EXIT_OK
+    except InstanceNameTaken as exc:  # two daemons configured alike: a restart won't do
+        log.error("%s", exc)
+        return EXIT_CONFIG
+    except TransportError as exc:
+        log.error("%s", exc)
+        transport.close()
+        return EXIT_TRANSPORT
+    # The start-up's objects (torch, numpy, Zenoh, the model: over 150,000) live as long
+    # as the process; frozen, the collector no longer walks them. Measured in the bench's
+    # end-to-end case before this: a full collection in the middle of the run paused the
+    # worker for 100-300 ms.
+    gc.collect()
+    gc.freeze()
+    log.debug("%d start-up objects frozen out of garbage collection", gc.get_freeze_count())
+    log.info(
+        "running as %s (samples %d, seed %d%s)",
+        instance,
+        daemon.engine_cfg.samples,
+        daemon.engine_cfg.seed,
+        ", lossless" if cfg.lossless else "",
+    )
+    code = supervise(daemon, stop)
+    log.info("stopped" if code == EXIT_OK else "aborted")
+    return code

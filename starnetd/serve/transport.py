@@ -66,10 +66,12 @@ class DaemonTransport:
         status: Callable[[], bytes],
         interrupted: threading.Event | None = None,
     ) -> None:
-        """interrupted: set (a signal) while the name is waited for -> StartInterrupted."""
-        self.session = open_session(self.zc)
+        """interrupted: set (a signal) while the session opens or the name is waited for ->
+        StartInterrupted."""
+        interrupted = interrupted or threading.Event()
+        self.session = self._open_session(interrupted)
         keys = self.keys
-        self._wait_for_our_name(interrupted or threading.Event())
+        self._wait_for_our_name(interrupted)
 
         def on_sample(sample: zenoh.Sample) -> None:
             scene = keys.scene_of_detection(str(sample.key_expr))
@@ -125,6 +127,44 @@ class DaemonTransport:
             self.keys.alive,
             self.instance,
         )
+
+    def _open_session(self, interrupted: threading.Event) -> zenoh.Session:
+        """open_session on a thread of its own. zenoh.open blocks in Zenoh's code, where no
+        signal handler runs, for as long as the config's connect timeout when the router does
+        not answer (30 s in deploy/): a stop asked for meanwhile ends the wait at once
+        (StartInterrupted), and a session that opens after all is closed."""
+        log.info(
+            "opening a zenoh session: mode %s, connect %s, listen %s",
+            self.zc.mode or ("from the config file" if self.zc.config_file else "peer"),
+            ", ".join(self.zc.connect) or "-",
+            ", ".join(self.zc.listen) or "-",
+        )
+        lock, done = threading.Lock(), threading.Event()
+        outcome: list[zenoh.Session | Exception] = []
+        abandoned = False
+
+        def opener() -> None:
+            try:
+                result: zenoh.Session | Exception = open_session(self.zc)
+            except Exception as exc:  # the caller's to raise
+                result = exc
+            with lock:
+                outcome.append(result)
+                if abandoned and isinstance(result, zenoh.Session):
+                    result.close()
+            done.set()
+
+        threading.Thread(target=opener, name="starnetd-zenoh-open", daemon=True).start()
+        while not done.wait(0.1):
+            if interrupted.is_set():
+                with lock:  # whichever of the two sees the session closes it
+                    abandoned = True
+                    if outcome and isinstance(outcome[0], zenoh.Session):
+                        outcome[0].close()
+                raise StartInterrupted("stopped while the zenoh session was opening")
+        if isinstance(outcome[0], Exception):
+            raise outcome[0]
+        return outcome[0]
 
     def _wait_for_our_name(self, interrupted: threading.Event) -> None:
         """InstanceNameTaken if another daemon's token holds our name for longer than a

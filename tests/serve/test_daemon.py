@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-from zenoh_helpers import get_status, stop  # tests/serve is on sys.path (prepend mode)
+from zenoh_helpers import LogReader, get_status, stop  # tests/serve is on sys.path (prepend mode)
 
 from starnetd.config import DaemonConfig, KeysConfig, ZenohConfig
 from starnetd.research import data
@@ -506,19 +506,87 @@ def test_sigterm_while_the_instance_name_is_waited_for_exits_at_once():
         "--model", str(MODEL), "--listen", loopback_endpoint(), "--connect", endpoint,
         "--instance", "held", "--mode", "peer",
     )  # fmt: skip
-    lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
-    reader.start()
+    log = LogReader(proc)
     try:
-        deadline = time.monotonic() + 60
-        while not any("is held; waiting" in line for line in lines):
-            assert proc.poll() is None and time.monotonic() < deadline, "".join(lines)
-            time.sleep(0.05)
+        log.wait_for("is held; waiting")
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(30) == 0, "".join(lines)
+        assert proc.wait(30) == 0, log.text
     finally:
         stop(proc)
         token.undeclare()
         holder.close()
-    reader.join(10)
-    assert any("stopped while waiting" in line for line in lines), "".join(lines)
+    assert "stopped while waiting" in log.join()
+
+
+def test_sigterm_while_the_zenoh_session_opens_exits_at_once(tmp_path):
+    """zenoh.open waits for an unanswering router as long as the config's connect timeout
+    (here 300 s; 30 s in deploy/), where no signal handler ran: a service manager's stop
+    timeout killed the daemon, or it exited 4 when the timeout ended."""
+    timeout = tmp_path / "zenoh.json5"
+    timeout.write_text('{"connect": {"timeout_ms": 300000}}')
+    proc = start_daemon(
+        "--model", str(MODEL), "--mode", "client", "--connect", loopback_endpoint(),
+        "--zenoh-config", str(timeout), "--instance", "opening",
+    )  # fmt: skip
+    log = LogReader(proc)
+    try:
+        log.wait_for("opening a zenoh session")
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 0, log.text
+    finally:
+        stop(proc)
+    assert "stopped while the zenoh session was opening" in log.join()
+
+
+def test_sigterm_while_the_kernels_build_ends_the_build_and_exits_0(tmp_path):
+    """A signal while the model and the kernels load (a first start's build: about a
+    minute, here a child that would sleep for 300 s) ends the wait: the build is killed."""
+    script = f"""
+import subprocess, sys
+from starnetd.model import native
+from starnetd.serve.daemon import run
+from starnetd.config import DaemonConfig
+
+def build(setting):
+    print("building", flush=True)
+    subprocess.run([sys.executable, "-c", "import time; time.sleep(300)"])
+    raise AssertionError("the build was waited for to its end")
+
+native.resolve = build
+sys.exit(run(DaemonConfig(model_path={str(MODEL)!r})))
+"""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script], cwd=PROJECT, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    log = LogReader(proc)
+    try:
+        log.wait_for("building")
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 0, log.text
+    finally:
+        stop(proc)
+    assert "waited for to its end" not in log.join()
+
+
+def test_sighup_is_logged_and_ignored():
+    """SIGHUP's default action ended the daemon, which systemd counts as a clean exit and
+    does not restart: the daemon now logs it and serves on."""
+    endpoint = loopback_endpoint()
+    proc = start_daemon(
+        "--model", str(MODEL), "--listen", endpoint, "--instance", "hup", "--mode", "peer"
+    )  # fmt: skip
+    log = LogReader(proc)
+    session = None
+    try:
+        session = open_client(endpoint)
+        wait_alive(session, "hup", proc)
+        proc.send_signal(signal.SIGHUP)
+        log.wait_for("SIGHUP: ignored")
+        assert get_status(session, "hup", timeout_s=10)["instance"] == "hup"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0, log.text
+    finally:
+        if session is not None:
+            session.close()
+        stop(proc)

@@ -6,6 +6,7 @@ import json
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -33,6 +34,32 @@ def start(args: list[str], log: Path) -> subprocess.Popen:
             stdout=out,
             stderr=subprocess.STDOUT,
         )
+
+
+class LogReader:
+    """A child's output (text mode, stdout=PIPE), read as it comes on a thread of its own."""
+
+    def __init__(self, proc: subprocess.Popen):
+        self.proc, self.lines = proc, []
+        self._thread = threading.Thread(target=lambda: self.lines.extend(proc.stdout), daemon=True)
+        self._thread.start()
+
+    @property
+    def text(self) -> str:
+        return "".join(self.lines)
+
+    def wait_for(self, text: str, timeout_s: float = 60.0) -> None:
+        """Until a line holds ``text``; an AssertionError at once if the child exited."""
+        deadline = time.monotonic() + timeout_s
+        while not any(text in line for line in self.lines):
+            assert self.proc.poll() is None, f"exited {self.proc.returncode}:\n{self.text}"
+            assert time.monotonic() < deadline, f"no {text!r} within {timeout_s} s:\n{self.text}"
+            time.sleep(0.05)
+
+    def join(self) -> str:
+        """Everything the child wrote, once it has exited."""
+        self._thread.join(10)
+        return self.text
 
 
 def open_client(endpoint: str, router: subprocess.Popen, timeout_s: float = 30.0):
