@@ -8,6 +8,11 @@ message names the field and the bad value. Nothing else escapes it, whatever the
 Forward compatibility: decoders ignore keys they do not know, so a v1 reader accepts a v1 message
 with extra fields; a change a v1 reader would misread gets a new ``version``.
 
+Integers (version, seq, ids, tick, pred_len, samples, history_len) are msgpack ints or floats of
+a whole value: the JSON Schemas' ``integer`` takes 1.0 (JSON has one kind of number), and some
+languages' msgpack writers send whole numbers as floats. A whole float reads as its int (track id
+17.0 is track 17), within the int's range; 17.5, NaN, inf and booleans are not integers.
+
 Float arrays travel as msgpack bin (little-endian float32, row-major; the compact tier's
 offsets float16) because packing 100 tracks
 x 20 samples x 12 steps as msgpack floats costs a Python call per number; a flat array of numbers
@@ -54,6 +59,7 @@ MAX_ID_BYTES = 64
 # markers a tick from 10 tracks
 MAX_NAME_BYTES = 256
 _INT64_MIN, _INT64_MAX = -(1 << 63), (1 << 63) - 1
+_UINT64_MAX = (1 << 64) - 1  # with _INT64_MIN, the ints msgpack carries (seq's range)
 # A prediction's tick, as exact a float as an int (its steps' stamps are (tick + j + 1) * dt_s)
 MAX_ABS_TICK = 1 << 53
 # K and T of a prediction message: far above any model's (20 and 12 shipped), low enough that
@@ -146,7 +152,7 @@ def decode_detections(
         ids=ids,
         xy=xy,
         frame=_name(m, "frame"),
-        seq=_optional(m, "seq", int),
+        seq=_seq(m),
         source=_name(m, "source"),
     )
 
@@ -393,7 +399,7 @@ def decode_predictions(
         "mean",
         "cov",
     )
-    scene, tick = _typed(m, "scene", str), _typed(m, "tick", int)
+    scene, tick = _typed(m, "scene", str), _int(m, "tick")
     if abs(tick) > MAX_ABS_TICK:
         raise MessageError(
             "bad_value", f"tick: must be within ±2^53, got {_show(tick)}", field="tick"
@@ -417,13 +423,8 @@ def decode_predictions(
             f"history_len: {len(history)} values for {len(ids)} ids",
             field="history_len",
         )
+    history = [_integer(h, f"history_len[{i}]", "history_len") for i, h in enumerate(history)]
     for i, h in enumerate(history):
-        if type(h) is not int:
-            raise MessageError(
-                "wrong_type",
-                f"history_len[{i}]: expected an int, got {_show(h)}",
-                field="history_len",
-            )
         if not 1 <= h <= _INT64_MAX:
             raise MessageError(
                 "bad_value",
@@ -519,12 +520,12 @@ def _unpack(payload, max_bytes: int, schema: str, max_tracks: int) -> dict:
             field="schema",
         )
     _require(m, "version")
-    version = _typed(m, "version", int)
+    m["version"] = version = _int(m, "version")  # 1.0 read as 1 for the caller too
     if version not in SUPPORTED_VERSIONS:
         supported = ", ".join(str(v) for v in SUPPORTED_VERSIONS)
         raise MessageError(
             "unknown_version",
-            f"version: {version} of {schema} is not "
+            f"version: {_show(version)} of {schema} is not "
             f"supported; this decoder reads version(s) {supported}",
             field="version",
         )
@@ -570,6 +571,41 @@ def _optional(m: dict, name: str, kind: type):
     return None if m.get(name) is None else _typed(m, name, kind)
 
 
+def _whole(value) -> int | None:
+    """A wire integer's int: a msgpack int, or a float of a whole value (17.0 -> 17); None for
+    anything else (17.5, NaN, inf, a bool, a str). The caller checks the range."""
+    if type(value) is int:  # exact: a msgpack bool is not an int here
+        return value
+    if type(value) is float and value.is_integer():  # False for NaN and inf
+        return int(value)
+    return None
+
+
+def _integer(value, name: str, field: str) -> int:
+    whole = _whole(value)
+    if whole is None:
+        raise MessageError(
+            "wrong_type", f"{name}: expected an integer, got {_show(value)}", field=field
+        )
+    return whole
+
+
+def _int(m: dict, name: str) -> int:
+    return _integer(m[name], name, name)
+
+
+def _seq(m: dict) -> int | None:
+    """The optional frame counter: any int msgpack carries (int64 or uint64)."""
+    if m.get("seq") is None:
+        return None
+    seq = _int(m, "seq")
+    if not _INT64_MIN <= seq <= _UINT64_MAX:  # a whole float can be any size
+        raise MessageError(
+            "bad_value", f"seq: must be within -2^63..2^64-1, got {_show(m['seq'])}", field="seq"
+        )
+    return seq
+
+
 def _name(m: dict, name: str) -> str | None:
     """An optional informational string of at most MAX_NAME_BYTES (UTF-8)."""
     value = _optional(m, name, str)
@@ -599,7 +635,7 @@ def _number(m: dict, name: str) -> float:
 
 
 def _count(m: dict, name: str, most: int) -> int:
-    value = _typed(m, name, int)
+    value = _int(m, name)
     if not 1 <= value <= most:
         raise MessageError(
             "bad_value", f"{name}: must be within 1..{most}, got {_show(value)}", field=name
@@ -621,15 +657,19 @@ def _ids(m: dict, max_tracks: int) -> list:
         )
     if _all_int64(ids):
         return ids
+    out = []
     for i, tid in enumerate(ids):
-        if not _valid_id(tid):
+        # a whole float is its int: 17.0 and 17 are one track, to the engine's dicts as here
+        as_id = _whole(tid) if type(tid) is float else tid
+        if not _valid_id(as_id):
             raise MessageError(
                 "wrong_type",
                 f"ids[{i}]: a track id is an int64 or a non-empty "
                 f"str of <= {MAX_ID_BYTES} utf-8 bytes, got {_show(tid)}",
                 field="ids",
             )
-    return ids
+        out.append(as_id)
+    return out
 
 
 def _all_int64(ids: list) -> bool:

@@ -1,5 +1,6 @@
 """The wire format: round trips, one crafted payload per reject reason, and the JSON Schemas."""
 
+import functools
 import json
 import math
 import re
@@ -77,6 +78,7 @@ def _as_json(payload: bytes) -> dict:
     return m
 
 
+@functools.cache
 def _validator(name: str) -> jsonschema.Draft202012Validator:
     schema = json.loads((SCHEMAS / name).read_text())
     jsonschema.Draft202012Validator.check_schema(schema)
@@ -632,3 +634,170 @@ def test_track_ids_are_int64_or_short_strings_in_both_directions(ids, bad):
         with pytest.raises(MessageError, match=re.escape(bad)) as err:
             call()
         assert err.value.reason == "wrong_type"
+
+
+# ---- integers: msgpack ints, or floats of a whole value as the schemas' integer ------------
+
+
+def _det_map() -> dict:
+    return msgpack.unpackb(_det(), raw=False)
+
+
+def _prediction_map(N=3) -> dict:
+    payload = encode_predictions(**_prediction_inputs(N=N), tier="summary")
+    return msgpack.unpackb(payload, raw=False)
+
+
+DET = (decode_detections, "detections.v1.schema.json")
+PRED = (decode_predictions, "predictions.v1.schema.json")
+# Each integer field of either message, and how to put a value there; a message of no tracks
+# for K and T, whose arrays are empty whatever they say (others would not match the arrays)
+INTEGER_PLACES = {
+    "version": (*DET, lambda v: _det_map() | {"version": v}),
+    "seq": (*DET, lambda v: _det_map() | {"seq": v}),
+    "ids[0]": (*DET, lambda v: _det_map() | {"ids": [v, "b"]}),
+    "ids[1] among ints": (*DET, lambda v: _det_map() | {"ids": [5, v]}),
+    "predictions version": (*PRED, lambda v: _prediction_map() | {"version": v}),
+    "predictions ids[2]": (*PRED, lambda v: _prediction_map() | {"ids": [100, 101, v]}),
+    "tick": (*PRED, lambda v: _prediction_map() | {"tick": v}),
+    "history_len[1]": (*PRED, lambda v: _prediction_map() | {"history_len": [2, v, 8]}),
+    "pred_len": (*PRED, lambda v: _prediction_map(N=0) | {"pred_len": v}),
+    "samples": (*PRED, lambda v: _prediction_map(N=0) | {"samples": v}),
+}
+# what an integer field may hold on the wire: ints msgpack carries, whole floats (some past an
+# int range once rounded), any float (fractions, NaN, inf, 1e300) and booleans
+integer_values = st.one_of(
+    wire_ints,
+    wire_ints.map(float),
+    st.integers(-(1 << 53), 1 << 53).map(float),
+    st.floats(),
+    st.booleans(),
+    st.sampled_from([1.0, -0.0, 2.0**53, -(2.0**53), 2.0**63, -(2.0**63), 2.0**64, 4096.0]),
+)
+
+
+@FAST
+@given(st.sampled_from(sorted(INTEGER_PLACES)), integer_values, st.booleans())
+def test_an_integer_field_decodes_exactly_when_the_schema_takes_its_value(place, value, f32):
+    """The schemas are the contract: whatever an integer field holds (an int, a float whole or
+    not, float32 or float64, NaN, a bool), the decoder takes the message if and only if the
+    JSON Schema does (JSON Schema's integer takes 1.0)."""
+    decode, schema, message = INTEGER_PLACES[place]
+    if f32 and type(value) is float:  # what a float32 writer has of it: inf past its range
+        with np.errstate(over="ignore"):
+            value = float(np.float32(value))
+    payload = msgpack.packb(message(value), use_bin_type=True, use_single_float=f32)
+    valid = _validator(schema).is_valid(_as_json(payload))
+    try:
+        decode(payload)
+    except MessageError as exc:
+        assert not valid, f"schema-valid {place} = {value!r} refused: {exc}"
+        assert exc.reason in ("wrong_type", "bad_value", "unknown_version"), exc
+    else:
+        assert valid, f"{place} = {value!r} decoded, but the schema refuses it"
+
+
+exact_float_ints = st.integers(-(1 << 53), 1 << 53)  # every one is exactly a float64
+
+
+@FAST
+@given(st.data())
+def test_messages_valid_by_the_schemas_with_floats_for_integers_decode_as_ints(data):
+    """A producer whose msgpack writes whole numbers as floats, as the schemas allow: each
+    integer (version, ids, seq; tick, pred_len, samples, history_len) drawn as int or float,
+    the message is schema-valid and decodes to what the all-int message does, as ints."""
+    as_float = st.booleans()
+
+    def maybe_float(v: int):
+        return float(v) if data.draw(as_float) else v
+
+    ids = data.draw(st.lists(st.one_of(exact_float_ints, st.text(min_size=1, max_size=8))))
+    seq = data.draw(st.one_of(st.none(), exact_float_ints))
+    ints = {"version": 1, "stamp_s": 3.5, "ids": ids, "xy": [0.5] * (2 * len(ids))}
+    ints = _det_map() | ints | ({} if seq is None else {"seq": seq})
+    floats = {
+        **ints,
+        "version": maybe_float(1),
+        "ids": [maybe_float(i) if type(i) is int else i for i in ids],
+    }
+    if seq is not None:
+        floats["seq"] = maybe_float(seq)
+    _validator("detections.v1.schema.json").validate(floats)
+    got, want = (decode_detections(msgpack.packb(m)) for m in (floats, ints))
+    assert (got.ids, got.seq, got.stamp_s) == (want.ids, want.seq, want.stamp_s)
+    np.testing.assert_array_equal(got.xy, want.xy)
+    assert [type(i) for i in got.ids] == [type(i) for i in ids] and type(got.seq) is type(seq)
+
+    N = data.draw(st.integers(0, 4))
+    inputs = _prediction_inputs(N=N, K=3, T=2)
+    inputs["ids"] = data.draw(st.lists(exact_float_ints, min_size=N, max_size=N))
+    inputs["tick"] = data.draw(st.integers(-(1 << 53), 1 << 53))
+    ints = msgpack.unpackb(encode_predictions(**inputs, tier="summary"), raw=False)
+    floats = {k: maybe_float(ints[k]) for k in ("version", "tick", "pred_len", "samples")}
+    floats = ints | floats | {"ids": [maybe_float(i) for i in ints["ids"]]}
+    floats["history_len"] = [maybe_float(h) for h in ints["history_len"]]
+    _validator("predictions.v1.schema.json").validate(_as_json(msgpack.packb(floats)))
+    got, want = (decode_predictions(msgpack.packb(m)) for m in (floats, ints))
+    assert (got.version, got.tick, got.pred_len, got.num_samples, got.ids) == (
+        want.version,
+        want.tick,
+        want.pred_len,
+        want.num_samples,
+        want.ids,
+    )
+    assert all(type(v) is int for v in (got.version, got.tick, got.pred_len, *got.ids))
+    np.testing.assert_array_equal(got.history_len, want.history_len)
+    assert got.history_len.dtype == np.int64
+
+
+def test_the_audits_whole_floats_decode_and_one_track_is_one_track():
+    """version 1.0, id 17.0, seq 1042.0 (detections); tick 4334988211.0, history_len [8.0, 5]
+    (predictions) were schema-valid and refused as wrong_type. 17.0 is track 17: in a frame
+    with 17 the engine's table sees a duplicate, and predictions echo the int."""
+    det = decode_detections(_det(version=1.0, ids=[17.0, "b"], seq=1042.0))
+    assert det.ids == [17, "b"] and type(det.ids[0]) is int and det.seq == 1042
+    assert type(det.seq) is int
+    twice = decode_detections(_det(ids=[17, 17.0]))
+    assert twice.ids == [17, 17] and len(dict((t, xy) for t, *xy in twice.tracks())) == 1
+    m = _prediction_map(N=2) | {"tick": 4334988211.0, "history_len": [8.0, 5], "ids": det.ids}
+    d = decode_predictions(msgpack.packb(m, use_bin_type=True))
+    assert d.tick == 4334988211 and type(d.tick) is int and d.history_len.tolist() == [8, 5]
+    echoed = msgpack.unpackb(encode_predictions(**_prediction_inputs(N=2) | {"ids": d.ids}))
+    assert echoed["ids"] == [17, "b"] and type(echoed["ids"][0]) is int
+
+
+@pytest.mark.parametrize(
+    "place, value, reason, field",
+    [
+        ("version", 1.5, "wrong_type", "version"),
+        ("version", math.nan, "wrong_type", "version"),
+        ("ids[0]", 17.5, "wrong_type", "ids[0]"),
+        ("ids[1] among ints", math.inf, "wrong_type", "ids[1]"),
+        ("ids[0]", 2.0**63, "wrong_type", "ids[0]"),  # a whole float past int64
+        ("seq", 1042.5, "wrong_type", "seq"),
+        ("seq", True, "wrong_type", "seq"),
+        ("seq", -math.inf, "wrong_type", "seq"),
+        ("seq", 2.0**64, "bad_value", "seq"),  # past what an int on the wire can be
+        ("tick", 31.5, "wrong_type", "tick"),
+        ("tick", 2.0**60, "bad_value", "tick"),
+        ("history_len[1]", 5.5, "wrong_type", "history_len[1]"),
+        ("history_len[1]", 0.0, "bad_value", "history_len[1]"),
+        ("pred_len", 12.5, "wrong_type", "pred_len"),
+        ("samples", math.nan, "wrong_type", "samples"),
+        ("samples", 4097.0, "bad_value", "samples"),
+    ],
+)
+def test_an_integer_field_holding_no_whole_number_in_range_is_refused(place, value, reason, field):
+    decode, schema, message = INTEGER_PLACES[place]
+    payload = msgpack.packb(message(value), use_bin_type=True)
+    assert not _validator(schema).is_valid(_as_json(payload))
+    with pytest.raises(MessageError) as info:
+        decode(payload)
+    assert info.value.reason == reason and field in str(info.value), info.value
+
+
+def test_the_readme_lists_every_reject_reason():
+    readme = (SCHEMAS / "README.md").read_text()
+    rejections = readme[readme.index("## Rejections") :]
+    missing = [r for r in REJECT_REASONS if f"`{r}`" not in rejections]
+    assert not missing, f"schemas/README.md, Rejections, does not list {missing}"
