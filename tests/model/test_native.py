@@ -1,9 +1,11 @@
 """model/native: the fused decoder's kernels built for this CPU (the rollout itself is held to
 the reference by test_fused.py on both paths); here their edges: bad arguments, the fallback."""
 
-import os
+import logging
+import signal
+import subprocess
+import sys
 import threading
-import time
 import types
 from pathlib import Path
 
@@ -167,34 +169,135 @@ def test_a_build_is_keyed_by_the_cpu_it_was_made_for():
     assert native.build_digest(avx2) == native.build_digest(avx2)  # a digest, not a random name
 
 
-def test_a_removed_build_is_made_again_and_a_dead_builds_lock_cleared(monkeypatch, tmp_path):
-    """A folder marked built whose library is gone (or broken) is rebuilt, not a permanent
-    fallback; a lock file left by a build that was killed is removed, not waited on forever."""
+def _fake_builds(monkeypatch, tmp_path, error: Exception | None = None) -> list[Path]:
+    """cpp_extension.load, replaced by one that writes the library into the folder it is given
+    (or raises ``error``) and returns a module on torch's OpenMP runtime; -> its folders."""
     from torch.utils import cpp_extension
 
+    folders: list[Path] = []
+
+    def fake_load(name, build_directory, **_):
+        folder = Path(build_directory)
+        folders.append(folder)
+        assert folder.is_dir() and not any(folder.iterdir()), "a fresh folder for each build"
+        if error is not None:
+            (folder / "kernels.o").write_text("half an object file")
+            raise error
+        (folder / f"{name}.so").write_text("the library")
+        module = types.ModuleType(name)
+        module.__file__ = str(folder / f"{name}.so")
+        module.openmp_threads = torch.get_num_threads  # type: ignore[attr-defined]
+        return module
+
+    monkeypatch.setenv(native.BUILD_DIR_ENV, str(tmp_path))
+    monkeypatch.setattr(cpp_extension, "load", fake_load)
+    return folders
+
+
+def test_a_removed_build_is_made_again_in_a_folder_of_its_own(monkeypatch, tmp_path):
+    """A folder marked built whose library is gone (or broken) is rebuilt, not a permanent
+    fallback. The build runs in a new folder renamed into place when done, never in one a
+    killed builder left (its orphaned compiler may still write there), which is removed."""
     name = f"starnetd_kernels_{native.build_digest()}"
     folder = tmp_path / name
     folder.mkdir()
     (folder / native.DONE_MARK).write_text("gone.so\n")
-    lock = folder / native.LOCK_FILE
-    lock.write_text("")
-    old = time.time() - native.STALE_LOCK_S - 60
-    os.utime(lock, (old, old))
-    built = types.ModuleType(name)
-    built.__file__ = str(folder / f"{name}.so")
-    built.openmp_threads = torch.get_num_threads  # type: ignore[attr-defined]  # torch's runtime
-    calls = []
+    (folder / "lock").write_text("")  # cpp_extension's, from a build killed in this folder
+    left = tmp_path / f"{name}.x1y2{native.PARTIAL_SUFFIX}"  # a killed builder's
+    left.mkdir()
+    (left / "kernels.o").write_text("half an object file")
+    builds = _fake_builds(monkeypatch, tmp_path)
+    built = native._build.__wrapped__()
+    assert isinstance(built, types.ModuleType), built
+    assert len(builds) == 1 and builds[0].parent == tmp_path
+    assert builds[0].name.startswith(f"{name}.") and builds[0].name.endswith(".partial")
+    assert sorted(p.name for p in folder.iterdir()) == [native.DONE_MARK, f"{name}.so"]
+    assert built.__file__ == str(folder / f"{name}.so")
+    assert not list(tmp_path.glob(f"*{native.PARTIAL_SUFFIX}*"))
+    assert native._import_built(name, folder) is not None  # marked built: no rebuild next time
 
-    def fake_load(**kwargs):
-        calls.append(kwargs["build_directory"])
-        assert not lock.exists()  # cleared before the build starts
-        return built
 
-    monkeypatch.setenv(native.BUILD_DIR_ENV, str(tmp_path))
-    monkeypatch.setattr(cpp_extension, "load", fake_load)
-    assert native._build.__wrapped__() is built
-    assert calls == [str(folder)]
-    assert (folder / native.DONE_MARK).read_text().strip() == built.__file__
+def test_a_failed_build_leaves_nothing_marked_built_nor_the_lock_held(monkeypatch, tmp_path):
+    builds = _fake_builds(monkeypatch, tmp_path, error=RuntimeError("g++: internal error"))
+    failed = native._build.__wrapped__()
+    assert isinstance(failed, native.NativeUnavailable) and "g++: internal error" in str(failed)
+    name = f"starnetd_kernels_{native.build_digest()}"
+    assert len(builds) == 1 and not builds[0].exists() and not (tmp_path / name).exists()
+    with native.build_lock.held(tmp_path / f"{name}{native.LOCK_SUFFIX}", timeout_s=0):
+        pass
+
+
+# holds the build lock at argv[2] until killed, with build_lock.py loaded alone from argv[1]
+# (importing the package would import torch: seconds)
+_LOCK_HOLDER = """
+import importlib.util, sys
+from pathlib import Path
+spec = importlib.util.spec_from_file_location("build_lock", sys.argv[1])
+build_lock = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(build_lock)
+with build_lock.held(Path(sys.argv[2]), timeout_s=0):
+    print("held", flush=True)
+    sys.stdin.read()
+"""
+
+
+@pytest.fixture
+def lock_holder(tmp_path):
+    """A live process holding the build lock of this CPU's build under tmp_path."""
+    lock = tmp_path / f"starnetd_kernels_{native.build_digest()}{native.LOCK_SUFFIX}"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", _LOCK_HOLDER, native.build_lock.__file__, str(lock)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = holder.stdout.readline()  # type: ignore[union-attr]
+        assert line == "held\n", holder.communicate()
+        yield holder, lock
+    finally:
+        holder.kill()
+        holder.communicate()
+
+
+def test_a_build_lock_held_by_a_killed_process_is_taken_over(monkeypatch, tmp_path, lock_holder):
+    """flock: the kernel releases the lock when its holder dies, SIGKILL included."""
+    holder, lock = lock_holder
+    assert lock.read_text().strip() == str(holder.pid)
+    holder.send_signal(signal.SIGKILL)
+    assert holder.wait(timeout=30) == -signal.SIGKILL
+    builds = _fake_builds(monkeypatch, tmp_path)
+    # a build that waited here would fail, not hang the test
+    monkeypatch.setattr(native, "LOCK_TIMEOUT_S", 0.0)
+    built = native._build.__wrapped__()
+    assert isinstance(built, types.ModuleType), built
+    assert len(builds) == 1
+    assert lock.read_text() == ""  # released by the build, no pid left in it
+
+
+def test_a_build_lock_held_by_a_live_process_fails_after_the_timeout(
+    monkeypatch, tmp_path, lock_holder, caplog
+):
+    """A holder that never finishes: the waiter says once why it waits, then fails naming the
+    lock and its holder; load() raises that as NativeUnavailable (the daemon's start-up: the
+    ATen path for "auto", EXIT_CONFIG for "native"), never hangs."""
+    holder, lock = lock_holder
+    with (
+        caplog.at_level(logging.INFO, logger=native.build_lock.__name__),
+        pytest.raises(native.build_lock.LockTimeout) as failed,
+        native.build_lock.held(lock, timeout_s=0.5, poll_s=0.05),
+    ):
+        pytest.fail("the lock is held by another process")
+    assert str(lock) in str(failed.value) and f"pid {holder.pid}" in str(failed.value)
+    waiting = [r.getMessage() for r in caplog.records if "waiting" in r.getMessage()]
+    assert len(waiting) == 1 and f"pid {holder.pid} holds {lock}" in waiting[0], waiting
+    builds = _fake_builds(monkeypatch, tmp_path)
+    monkeypatch.setattr(native, "LOCK_TIMEOUT_S", 0.0)
+    unavailable = native._build.__wrapped__()
+    assert isinstance(unavailable, native.NativeUnavailable)
+    assert "LockTimeout" in str(unavailable) and f"pid {holder.pid}" in str(unavailable)
+    assert builds == [] and holder.poll() is None  # the holder's build left alone
 
 
 def test_kernels_with_an_openmp_runtime_of_their_own_are_refused(native_kernels):

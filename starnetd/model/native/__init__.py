@@ -9,7 +9,8 @@ AVX2 and AVX-512 with AMX) is never loaded: the compiler's own detection of the 
 feature detection. Where no build is possible ``load()`` raises NativeUnavailable with the
 reason, and the fused rollout runs its ATen path (``EngineConfig.decoder_kernels``: "auto"
 falls back, "native" refuses to start). The daemon resolves this at start-up, before its
-workers: a first build takes a minute.
+workers: a first build takes a minute. Processes that start together build once: the others
+wait on the build's lock (build_lock.py), which a builder that is killed cannot leave held.
 """
 
 from __future__ import annotations
@@ -20,14 +21,18 @@ import importlib.machinery
 import importlib.util
 import logging
 import os
+import shutil
 import sys
 import sysconfig
+import tempfile
 import threading
 import time
 from pathlib import Path
 from types import ModuleType
 
 import torch
+
+from starnetd.model.native import build_lock
 
 log = logging.getLogger(__name__)
 
@@ -83,13 +88,20 @@ def build_root() -> Path:
     return Path(os.environ.get(BUILD_DIR_ENV) or Path.home() / ".cache" / "starnetd" / "native")
 
 
-# written beside a finished build: a process that finds it imports the build directly (a few
-# ms), where cpp_extension.load takes 3 s to import itself and check the build
+# written into a finished build's folder (before it is renamed into place): a process that
+# finds it imports the build directly (a few ms), where cpp_extension.load takes 3 s to import
+# itself and check the build
 DONE_MARK = "built"
-# cpp_extension's lock file in a build folder, and the age past which it is taken as left by a
-# build that was killed (a build takes about a minute): without this every later start would
-# wait on it forever
-LOCK_FILE, STALE_LOCK_S = "lock", 600.0
+# One build of a name at a time, across processes: build_lock.held on ``<name>.lock`` beside
+# the build folders, which a killed builder cannot leave held. A live holder is waited on for
+# up to LOCK_TIMEOUT_S (a build takes about a minute; ten times that is a build that hangs),
+# then load() raises NativeUnavailable naming the lock and the holder's pid: the daemon's
+# start-up then runs the ATen path ("auto") or exits with EXIT_CONFIG ("native"), not hangs.
+LOCK_SUFFIX, LOCK_TIMEOUT_S = ".lock", 600.0
+# A build runs in a folder of its own, ``<name>.<random>.partial``, renamed to ``<name>`` once
+# it is done: a builder killed mid-build leaves its compiler running on as an orphan, writing
+# into that folder, which the next builder never builds in (it clears it, where it can).
+PARTIAL_SUFFIX = ".partial"
 _BUILD_LOCK = threading.Lock()  # one build per process, whichever thread asks first
 
 
@@ -102,23 +114,54 @@ def _import(name: str, library: Path) -> ModuleType:
     return module
 
 
-def _compile(name: str, folder: Path) -> ModuleType:
+def _import_built(name: str, folder: Path) -> ModuleType | ImportError | None:
+    """The finished build in ``folder``; None where there is none; the ImportError of one that
+    is marked built but cannot be imported (its library removed or broken since)."""
+    if not (folder / DONE_MARK).exists():
+        return None
+    try:
+        return _import(name, folder / f"{name}.so")
+    except ImportError as exc:
+        return exc
+
+
+def _compile(name: str, root: Path) -> ModuleType:
+    """Build ``root/name`` under the build lock, unless another process built it meanwhile."""
     from torch.utils import cpp_extension
 
-    folder.mkdir(parents=True, exist_ok=True)
-    lock = folder / LOCK_FILE
-    if lock.exists() and time.time() - lock.stat().st_mtime > STALE_LOCK_S:
-        log.warning("removing %s, left by a build that did not finish", lock)
-        lock.unlink(missing_ok=True)
-    module = cpp_extension.load(
-        name=name,
-        sources=[str(SOURCE)],
-        extra_cflags=list(CFLAGS),
-        extra_ldflags=list(LDFLAGS),
-        build_directory=str(folder),
-        verbose=False,
-    )
-    (folder / DONE_MARK).write_text(f"{module.__file__}\n")
+    folder = root / name
+    with build_lock.held(root / f"{name}{LOCK_SUFFIX}", LOCK_TIMEOUT_S):
+        built = _import_built(name, folder)
+        if isinstance(built, ModuleType):  # built by the process this one waited for
+            return built
+        if built is not None:
+            log.warning("native decoder kernels %s: %s; rebuilding", name, built)
+        # the lock is this process's: any partial build is a dead builder's
+        for left in root.glob(f"{name}.*{PARTIAL_SUFFIX}*"):
+            log.warning("removing %s, left by a build that did not finish", left)
+            shutil.rmtree(left, ignore_errors=True)  # its orphaned compiler may still write
+        partial = Path(tempfile.mkdtemp(prefix=f"{name}.", suffix=PARTIAL_SUFFIX, dir=root))
+        partial.chmod(0o755)  # mkdtemp's 0700 would keep the build from the folder's readers
+        try:
+            module = cpp_extension.load(
+                name=name,
+                sources=[str(SOURCE)],
+                extra_cflags=list(CFLAGS),
+                extra_ldflags=list(LDFLAGS),
+                build_directory=str(partial),
+                verbose=False,
+            )
+            (partial / DONE_MARK).write_text(f"{folder / f'{name}.so'}\n")
+            if folder.exists():  # a build that is broken, or unfinished by an older starnetd
+                old = partial.with_name(f"{partial.name}.old")
+                folder.rename(old)
+                shutil.rmtree(old, ignore_errors=True)
+            partial.rename(folder)
+        except BaseException:
+            shutil.rmtree(partial, ignore_errors=True)
+            raise
+    # loaded from the partial folder's path: the same file, now under the build's own name
+    module.__file__ = str(folder / f"{name}.so")
     return module
 
 
@@ -145,16 +188,9 @@ def _build() -> ModuleType | NativeUnavailable:
     with _BUILD_LOCK:
         try:
             name = f"starnetd_kernels_{build_digest()}"
-            folder = build_root() / name
-            module = None
-            if (folder / DONE_MARK).exists():
-                try:
-                    module = _import(name, folder / f"{name}.so")
-                except ImportError as exc:  # a build removed or broken since: make it again
-                    log.warning("native decoder kernels %s: %s; rebuilding", name, exc)
-                    (folder / DONE_MARK).unlink(missing_ok=True)
-            if module is None:
-                module = _compile(name, folder)
+            root = build_root()
+            built = _import_built(name, root / name)  # without the lock: a finished build
+            module = built if isinstance(built, ModuleType) else _compile(name, root)
             _check_runtime(module)
         except Exception as exc:  # no compiler or ninja, a failed build, no home: all say why
             log.warning("native decoder kernels unavailable (%s): the ATen path runs", exc)
