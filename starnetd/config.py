@@ -8,10 +8,12 @@ expected, whether it came from a TOML file, a flag or code (``dataclasses.replac
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import types
 import typing
+import unicodedata
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 
 
@@ -376,6 +378,23 @@ class KeysConfig:
             raise ConfigError(
                 f"predictions, compact, summaries = {tiers}: expected three distinct keys"
             )
+        prefix = self.detections_prefix
+        if not prefix or self.detections not in (f"{prefix}/**", f"{prefix}/*"):
+            raise ConfigError(
+                f"detections = {self.detections!r}: expected a key prefix and /** (scenes of "
+                "any depth) or /* (one chunk): a scene is the rest of the key after the "
+                "prefix (allowed_scenes chooses among them)"
+            )
+        owned = [(f.name, getattr(self, f.name)) for f in fields(self) if f.name != "detections"]
+        for (a, key_a), (b, key_b) in itertools.combinations(owned, 2):
+            if key_a == key_b or key_a.startswith(key_b + "/") or key_b.startswith(key_a + "/"):
+                raise ConfigError(
+                    f"{a} = {key_a!r} and {b} = {key_b!r} overlap: one's keys would be the "
+                    "other's (a scene's full tier its compact one, say)"
+                )
+        for name, key in [("detections", self.detections), *owned]:
+            if (chunk := verbatim_chunk(key)) is not None:
+                raise ConfigError(f"{name} = {key!r}: {chunk}")
 
     @property
     def detections_prefix(self) -> str:
@@ -426,6 +445,16 @@ def literal_prefix(keyexpr: str) -> str:
     return "/".join(parts)
 
 
+def verbatim_chunk(key: str) -> str | None:
+    """Why a key with a verbatim chunk ('@...') names nothing a watcher finds, or None: no
+    wildcard matches a verbatim chunk, so starnet/status/** or a fleet's watch would never
+    see it."""
+    for chunk in key.split("/"):
+        if chunk.startswith("@"):
+            return f"chunk {chunk!r} is verbatim ('@'): no wildcard matches it"
+    return None
+
+
 def _is_wildcard(chunk: str) -> bool:
     """A key expression chunk that matches more than itself: *, ** or a $* DSL chunk."""
     return "*" in chunk or "$" in chunk
@@ -438,18 +467,27 @@ def strip_prefix(key: str, prefix: str) -> str:
     return key[len(prefix) + 1 :] if key.startswith(prefix + "/") else ""
 
 
+# A scene name's length: it is in every key, log line, status entry and ROS 2 topic of its
+# scene (a 20,000-character name was taken and published on before).
+MAX_SCENE_BYTES = 256
+
+
 def scene_error(scene: str) -> str | None:
     """Why ``scene`` cannot name a scene, or None. A scene is a concrete key: a put on
     ``starnet/det/*`` reaches the daemon with its wildcard, and a scene named ``*`` would
     publish on ``starnet/pred/*``, which every scene's subscribers and queries match."""
     if not scene:
         return "is empty"
+    if len(scene.encode("utf-8", "surrogatepass")) > MAX_SCENE_BYTES:
+        return f"is over {MAX_SCENE_BYTES} UTF-8 bytes"
+    if any(unicodedata.category(c) == "Cc" for c in scene):
+        return "has a control character (a newline, a tab...)"
     for chunk in scene.split("/"):
         if not chunk:
             return "has an empty chunk (a '/' at an end, or '//'): no key has one"
         if _is_wildcard(chunk):
             return f"chunk {chunk!r} is a wildcard: a scene is one concrete key"
-    return None
+    return verbatim_chunk(scene)
 
 
 def _ros_name_error(name: str, *, absolute_ok: bool, relative_ok: bool) -> str | None:

@@ -69,19 +69,97 @@ def endpoint_problem(endpoint: str) -> str | None:
     return None
 
 
+def _endpoints(conf: zenoh.Config, section: str) -> list[str]:
+    """The endpoints a session from ``conf`` opens: ``section`` "listen" or "connect"."""
+    mode = json.loads(conf.get_json("mode")) or "peer"  # Zenoh's default
+    endpoints = json.loads(conf.get_json(f"{section}/endpoints"))
+    if isinstance(endpoints, dict):  # per mode: {"router": [...], "peer": [...]}
+        endpoints = endpoints.get(mode, [])
+    return list(endpoints)
+
+
 def check_endpoints(zc: ZenohConfig) -> None:
     """TransportError for what would make every open of a session from ``zc`` fail: a config
     (file and flags) Zenoh refuses, or an endpoint of its mode with an ``endpoint_problem``."""
     conf = zenoh_config(zc)
-    mode = json.loads(conf.get_json("mode"))
     for section in ("listen", "connect"):
-        endpoints = json.loads(conf.get_json(f"{section}/endpoints"))
-        if isinstance(endpoints, dict):  # per mode: {"router": [...], "peer": [...]}
-            endpoints = endpoints.get(mode, [])
-        for endpoint in endpoints:
+        for endpoint in _endpoints(conf, section):
             problem = endpoint_problem(endpoint)
             if problem is not None:
                 raise TransportError(f"zenoh {section} endpoint {endpoint!r}: {problem}")
+
+
+# The files a Zenoh config may name for TLS and authentication, and which of them are secrets.
+# One that is missing or unreadable fails the session's open as a router that does not answer
+# would (exit 4, restarted for good), its cause only in Zenoh's own log.
+TLS_FILES = (
+    "root_ca_certificate",
+    "listen_certificate",
+    "listen_private_key",
+    "connect_certificate",
+    "connect_private_key",
+)
+AUTH_FILES = (
+    "usrpwd/dictionary_file",
+    "pubkey/public_key_file",
+    "pubkey/private_key_file",
+    "pubkey/known_keys_file",
+)
+SECRET_FILES = frozenset(
+    {
+        "tls/listen_private_key",
+        "tls/connect_private_key",
+        "usrpwd/dictionary_file",
+        "pubkey/private_key_file",
+    }
+)
+# Links that carry TLS; a plain one besides them is allowed on loopback only.
+SECURE_LINKS = ("tls/", "quic/")
+LOOPBACK_HOSTS = ("127.0.0.1", "[::1]", "localhost")
+
+
+def _readable_by_others(path: str) -> bool:
+    return bool(os.stat(path).st_mode & 0o004)
+
+
+def check_security(zc: ZenohConfig) -> None:
+    """TransportError for a security setup that would fail or not hold: a TLS or
+    authentication file that is missing, unreadable or (a secret) readable by every user,
+    a config file holding a password readable by every user, and TLS configured while an
+    endpoint off loopback is plain (the flags and [zenoh] connect/listen replace the file's
+    endpoints: a file's tls/ endpoint is easily lost to them)."""
+    conf = zenoh_config(zc)
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    auth = json.loads(conf.get_json("transport/auth"))
+    named = [(f"tls/{key}", tls.get(key)) for key in TLS_FILES]
+    for key in AUTH_FILES:
+        group, item = key.split("/")
+        named.append((key, (auth.get(group) or {}).get(item)))
+    for key, path in named:
+        if not path:
+            continue
+        where = f"zenoh {key.replace('tls/', 'transport/link/tls/', 1)} {path!r}"
+        if not os.path.isfile(path) or not os.access(path, os.R_OK):
+            raise TransportError(f"{where}: no such file, or not readable by this user")
+        if key in SECRET_FILES and _readable_by_others(path):
+            raise TransportError(f"{where}: a secret readable by every user (chmod o-rwx)")
+    password = (auth.get("usrpwd") or {}).get("password")
+    if password and zc.config_file and _readable_by_others(zc.config_file):
+        raise TransportError(
+            f"zenoh config_file {zc.config_file!r} holds a password and every user can read "
+            "it (chmod o-rwx)"
+        )
+    if not (any(tls.get(key) for key in TLS_FILES) or tls.get("enable_mtls")):
+        return
+    for section in ("listen", "connect"):
+        for endpoint in _endpoints(conf, section):
+            host = endpoint.partition("/")[2].split("?", 1)[0].rpartition(":")[0]
+            if not endpoint.startswith(SECURE_LINKS) and host not in LOOPBACK_HOSTS:
+                raise TransportError(
+                    f"zenoh {section} endpoint {endpoint!r} is plain while TLS is configured "
+                    "(transport/link/tls): it would carry the session unencrypted. Use tls/ "
+                    "(flags and [zenoh] connect/listen replace the config file's endpoints)"
+                )
 
 
 def open_session(zc: ZenohConfig) -> zenoh.Session:

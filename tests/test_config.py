@@ -1,5 +1,6 @@
 """Config validation at load: every key type- and range-checked, errors that name the key."""
 
+import json
 import tomllib
 from dataclasses import fields, is_dataclass
 
@@ -133,7 +134,17 @@ def test_config_check_prints_the_effective_config_or_exits_2(tmp_path):
         ('workers = 2\nworker_scenes = ["plaza?=1"]\n', "worker_scenes"),
         ('[ros2]\npeople_scenes = ["cam#1"]\n', "people_scenes: 'cam#1'"),
         ('[keys]\ndetections = "starnet/**"\n', "covers keys.predictions's starnet/pred/**"),
-        ('[keys]\ndetections = "*/status/**"\n', "covers keys.status's starnet/status/**"),
+        ('[keys]\ndetections = "starnet/status/**"\n', "covers keys.status's starnet/status/**"),
+        # every key made scene '' (bad_scene), or a/det of starnet/a/det
+        ('[keys]\ndetections = "starnet/det"\n', "expected a key prefix and /**"),
+        ('[keys]\ndetections = "*/det/**"\n', "expected a key prefix and /**"),
+        ('[keys]\ndetections = "starnet/*/det"\n', "expected a key prefix and /**"),
+        # scene x's compact tier would be scene compact/x's full one
+        ('[keys]\ncompact = "starnet/pred/compact"\n', "overlap"),
+        ('[keys]\nalive = "starnet/status"\n', "overlap"),
+        # no wildcard matches a verbatim chunk: status/** and a fleet's watch never see it
+        ('instance = "@rv"\n', "is verbatim"),
+        ('[keys]\nstatus = "starnet/@status"\n', "is verbatim"),
         ('[zenoh]\nlisten = ["bogus"]\n', "zenoh configuration rejected"),
         ('[zenoh]\nlisten = ["tcp/127.0.0.1:99999"]\n', "port '99999': expected 0 to 65535"),
         ('[zenoh]\nconnect = ["tcp/127.0.0.1"]\n', "connect endpoint 'tcp/127.0.0.1'"),
@@ -145,6 +156,68 @@ def test_config_check_refuses_what_zenoh_would_refuse_later(tmp_path, text, need
     path.write_text(text)
     r = CliRunner().invoke(main, ["config", "check", str(path)])
     assert r.exit_code == 2 and needle in r.output, r.output
+
+
+def _tls_setup(tmp_path, case: str) -> tuple[str, str | None]:
+    """A [zenoh] section and a client file with TLS (or a password) as ``case`` has it ->
+    (the TOML, what config check must say, None: exit 0)."""
+    for name in ("ca.pem", "me.pem", "me-key.pem"):
+        (tmp_path / name).write_text("-----BEGIN PLACEHOLDER-----\n")  # read by Zenoh at open
+    (tmp_path / "me-key.pem").chmod(0o600)
+    tls = {
+        "root_ca_certificate": str(tmp_path / "ca.pem"),
+        "enable_mtls": True,
+        "connect_certificate": str(tmp_path / "me.pem"),
+        "connect_private_key": str(tmp_path / "me-key.pem"),
+    }
+    connect, mode, auth, expected = "tls/10.0.0.5:7448", "client", {}, None
+    if case == "missing_ca":
+        tls["root_ca_certificate"] = str(tmp_path / "nope.pem")
+        expected = "root_ca_certificate"
+    elif case == "key_readable_by_all":
+        (tmp_path / "me-key.pem").chmod(0o644)
+        expected = "a secret readable by every user"
+    elif case == "plain_connect":  # the file's tls/ endpoint replaced by [zenoh] connect
+        connect, expected = "tcp/10.0.0.5:7447", "is plain while TLS is configured"
+    elif case == "plain_loopback":
+        connect = "tcp/127.0.0.1:7447"
+    elif case == "peer_default_listen":  # Zenoh's peer default: tcp/[::]:0, every interface
+        mode, expected = "peer", "'tcp/[::]:0' is plain while TLS is configured"
+    elif case in ("password", "password_readable_by_all"):
+        tls, connect = {}, "tcp/10.0.0.5:7447"
+        auth = {"usrpwd": {"user": "starnetd", "password": "secret"}}
+        if case == "password_readable_by_all":
+            expected = "holds a password and every user can read it"
+    client = tmp_path / "client.json5"
+    client.write_text(json.dumps({"transport": {"link": {"tls": tls}, "auth": auth}}))
+    client.chmod(0o644 if case == "password_readable_by_all" else 0o640)
+    toml = f'[zenoh]\nmode = "{mode}"\nconnect = ["{connect}"]\nconfig_file = "{client}"\n'
+    return toml, expected
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        "tls",
+        "missing_ca",
+        "key_readable_by_all",
+        "plain_connect",
+        "plain_loopback",
+        "peer_default_listen",
+        "password",
+        "password_readable_by_all",
+    ],
+)
+def test_config_check_refuses_a_security_setup_that_would_fail_or_not_hold(tmp_path, case):
+    """A TLS file missing failed the session's open as a router down would (exit 4, restarted
+    for good); TLS configured beside a plain endpoint off loopback ran unencrypted."""
+    toml, expected = _tls_setup(tmp_path, case)
+    (tmp_path / "c.toml").write_text(toml)
+    r = CliRunner().invoke(main, ["config", "check", str(tmp_path / "c.toml")])
+    if expected is None:
+        assert r.exit_code == 0, r.output
+    else:
+        assert r.exit_code == 2 and expected in r.output, r.output
 
 
 def test_a_config_file_that_is_not_utf8_is_a_config_error(tmp_path):

@@ -41,7 +41,13 @@ import numpy as np
 import torch
 import zenoh
 
-from starnetd.config import PREDICTION_TIERS, ConfigError, DaemonConfig, EngineConfig
+from starnetd.config import (
+    PREDICTION_TIERS,
+    ConfigError,
+    DaemonConfig,
+    EngineConfig,
+    verbatim_chunk,
+)
 from starnetd.engine.cpu import (
     cpu_info,
     heap_state,
@@ -70,7 +76,7 @@ from starnetd.serve.transport import (
     StartInterrupted,
     TransportError,
 )
-from starnetd.session import check_endpoints
+from starnetd.session import check_endpoints, check_security
 from starnetd.wire.messages import (
     Detections,
     MessageError,
@@ -1350,6 +1356,8 @@ def check_config(cfg: DaemonConfig) -> None:
     for name, key in (*owned, ("instance", cfg.instance)):
         if "*" in key or "$" in key:
             raise ConfigError(f"{name} = {key!r}: expected no wildcard (it names keys we own)")
+        if (why := verbatim_chunk(key)) is not None:  # watchers would never see us
+            raise ConfigError(f"{name} = {key!r}: {why}")
     detections = zenoh.KeyExpr(keys.detections)
     for name, key in owned:
         if detections.intersects(zenoh.KeyExpr(f"{key}/**")):
@@ -1359,6 +1367,7 @@ def check_config(cfg: DaemonConfig) -> None:
             )
     try:
         check_endpoints(cfg.zenoh)
+        check_security(cfg.zenoh)
     except TransportError as exc:
         raise ConfigError(str(exc)) from exc
     Admission(cfg)

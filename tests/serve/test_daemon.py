@@ -216,7 +216,9 @@ def test_malformed_payloads_are_counted_while_a_good_scene_flows(daemon):
     # a valid frame on a key that is no one scene: "*" would be published on starnet/pred/*,
     # which the good scene's subscriber (and its queries) match; the bare prefix names none
     spoof = encode_detections(0.0, [666], np.array([[1.0, 1.0]]))
+    # as are a name over 256 bytes and one with a control character (a log line each)
     bad_scenes = ["starnet/det/*", "starnet/det/**", "starnet/det/go$*", "starnet/det"]
+    bad_scenes += ["starnet/det/" + "x" * 257, "starnet/det/new\nline"]
     # the good and the bad scene are owned by different workers
     assert {worker_of("good", 2), worker_of("bad", 2)} == {0, 1}
     status_before = get_status(session, "t1")

@@ -70,6 +70,7 @@ FLOW_TIMEOUT_S = 20.0
 
 def write_config(path: Path, conf: dict) -> Path:
     path.write_text(json.dumps(conf, indent=2))  # JSON is JSON5
+    path.chmod(0o640)  # it may hold a password: the daemon refuses one every user can read
     zenoh.Config.from_file(str(path))  # Zenoh's own schema check, on what we really pass
     return path
 
@@ -138,6 +139,7 @@ def make_certificates(tls_dir: Path, clients: tuple[str, ...]) -> None:
         (user, ca.issue_cert(user, common_name=user)) for user in clients
     ]:
         leaf.private_key_pem.write_to_path(str(tls_dir / f"{name}-key.pem"))
+        (tls_dir / f"{name}-key.pem").chmod(0o600)  # a secret: refused if every user can read it
         (tls_dir / f"{name}.pem").write_bytes(b"".join(p.bytes() for p in leaf.cert_chain_pems))
     for key in tls_dir.glob("*-key.pem"):
         key.chmod(0o600)

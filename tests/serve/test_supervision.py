@@ -878,11 +878,15 @@ def test_admission_checks_size_scene_and_rate_before_the_payload_is_copied():
     # a wildcard names every scene it matches, even inside allowed_scenes
     wildcards = ("site-a/*", "site-a/**", "site-a/cam$*")
     assert [gate.check(s, 10) for s in wildcards] == ["bad_scene"] * 3
+    # a name no watcher or log should carry: over 256 bytes, a control character, verbatim
+    odd = ("site-a/" + "é" * 125, "site-a/cam\n1", "site-a/cam\x7f", "site-a/@cam")
+    assert [gate.check(s, 10) for s in odd] == ["bad_scene"] * 4
+    assert gate.check("site-a/" + "é" * 124, 10) is None  # 255 bytes
     assert [gate.check("site-a/cam1", 10) for _ in range(3)] == [None, None, "rate_limited"]
     now[0] += 0.5  # one more token
     assert gate.check("site-a/cam1", 10) is None and gate.check("site-a/cam1", 10)
     arrived, rejected = gate.snapshot()
-    assert arrived == 11 and sum(rejected.values()) == 8
+    assert arrived == 16 and sum(rejected.values()) == 12
 
     daemon_reads = []
     daemon, _ = make_daemon(
