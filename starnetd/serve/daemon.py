@@ -70,6 +70,7 @@ from starnetd.serve.admission import Admission
 from starnetd.serve.fleet import HANDOVER_KINDS, Fleet, StandbyFrames, replay
 from starnetd.serve.inbox import Frame, Inbox
 from starnetd.serve.ros2_side import Ros2Side
+from starnetd.serve.service_manager import ServiceManager
 from starnetd.serve.transport import (
     DaemonTransport,
     InstanceNameTaken,
@@ -1400,17 +1401,27 @@ def default_instance() -> str:
     return f"{socket.gethostname()}-{os.getpid()}"
 
 
-def supervise(daemon: Daemon, stop: threading.Event, poll_s: float = 0.2) -> int:
+def supervise(
+    daemon: Daemon,
+    stop: threading.Event,
+    poll_s: float = 0.2,
+    manager: ServiceManager | None = None,
+) -> int:
     """Until ``stop`` is set (-> EXIT_OK after a clean stop) or a worker dies or stalls
-    (-> EXIT_WORKER, the token withdrawn first)."""
+    (-> EXIT_WORKER, the token withdrawn first). The service manager's watchdog is kicked
+    from here while the daemon is healthy: this loop stopping is what it watches for."""
+    manager = manager or ServiceManager({})
     while not stop.wait(poll_s):
         problem = daemon.health()
         if problem is not None:
             log.critical(
                 "%s: withdrawing the liveliness token, exiting with %d", problem, EXIT_WORKER
             )
+            manager.stopping(problem)
             daemon.abort(daemon.cfg.shutdown_timeout_s)
             return EXIT_WORKER
+        manager.kick_watchdog()
+    manager.stopping("stopping on a signal")
     daemon.stop(daemon.cfg.shutdown_timeout_s)
     return EXIT_OK
 
@@ -1529,6 +1540,8 @@ def _run(cfg: DaemonConfig, stop: threading.Event, loaded: threading.Event) -> i
         daemon.engine_cfg.seed,
         ", lossless" if cfg.lossless else "",
     )
-    code = supervise(daemon, stop)
+    manager = ServiceManager()
+    manager.ready(f"serving as {instance}")
+    code = supervise(daemon, stop, manager=manager)
     log.info("stopped" if code == EXIT_OK else "aborted")
     return code

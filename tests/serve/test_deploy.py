@@ -272,9 +272,14 @@ def test_unit_runs_as_its_own_user_hardened(unit):
         "KillSignal": "SIGTERM",
         "TimeoutStopSec": "5",
         "Restart": "on-failure",
+        "Type": "notify",  # READY and WATCHDOG from service_manager.py
+        "NotifyAccess": "main",
     }.items():
         assert service.get(key) == value, key
     assert int(service["RestartSec"]) > 0
+    # kicked every WatchdogSec / 2 from the supervisor's loop, which polls every 0.2 s
+    assert int(service["WatchdogSec"]) >= 2
+    assert service["TimeoutStartSec"] == "15min"  # a first start's kernel build, then READY
     assert set(service["RestartPreventExitStatus"].split()) == {str(EXIT_CONFIG), str(EXIT_MODEL)}
     assert "network-online.target" in unit["Unit"]["After"].split()
     assert "network-online.target" in unit["Unit"]["Wants"].split()

@@ -1,0 +1,155 @@
+"""systemd's notify protocol: READY when serving, the watchdog kicked only while healthy."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from zenoh_helpers import LogReader, stop  # tests/serve is on sys.path (prepend mode)
+
+from starnetd.serve.daemon import EXIT_OK, EXIT_WORKER, supervise
+from starnetd.serve.service_manager import ServiceManager
+from starnetd.tools.loopback import loopback_endpoint
+
+PROJECT = Path(__file__).resolve().parents[2]
+MODEL = PROJECT / "models" / "starnet-zara1.pt"
+
+
+class NotifySocket:
+    """What systemd listens on: a Unix datagram socket, each message kept."""
+
+    def __init__(self, address: str):
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(address)
+        self.sock.settimeout(0.2)
+        self.messages: list[str] = []
+
+    def received(self, timeout_s: float = 0.0) -> list[str]:
+        """Every message so far, reading for timeout_s more."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                self.messages.append(self.sock.recv(4096).decode())
+            except TimeoutError:
+                if time.monotonic() >= deadline:
+                    return self.messages
+
+    def wait_for(self, line: str, count: int = 1, timeout_s: float = 60.0) -> list[str]:
+        deadline = time.monotonic() + timeout_s
+        while sum(line in m.splitlines() for m in self.received()) < count:
+            assert time.monotonic() < deadline, f"{count} x {line!r}: {self.messages}"
+        return self.messages
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@pytest.fixture
+def notify_socket(tmp_path):
+    sock = NotifySocket(str(tmp_path / "notify"))
+    yield sock
+    sock.close()
+
+
+def test_messages_reach_the_socket_and_the_watchdog_is_kicked_twice_an_interval(notify_socket):
+    now = [0.0]
+    environ = {"NOTIFY_SOCKET": notify_socket.sock.getsockname(), "WATCHDOG_USEC": "2000000"}
+    manager = ServiceManager(environ, clock=lambda: now[0])
+    assert manager.watchdog_every_s == 1.0
+    manager.ready("serving as a")
+    for t in (0.0, 0.5, 0.99, 1.0, 1.5, 2.1):
+        now[0] = t
+        manager.kick_watchdog()
+    manager.stopping("bye")
+    assert notify_socket.received(0.3) == [
+        "READY=1\nSTATUS=serving as a",
+        "WATCHDOG=1",  # 0.0
+        "WATCHDOG=1",  # 1.0
+        "WATCHDOG=1",  # 2.1
+        "STOPPING=1\nSTATUS=bye",
+    ]
+
+
+def test_an_abstract_socket_address_and_another_process_watchdog():
+    """'@name' is Linux's abstract namespace; WATCHDOG_PID naming another process (a
+    wrapper's) means the watchdog is not ours to kick."""
+    name = f"starnetd-test-{time.monotonic_ns()}"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
+        sock.bind("\0" + name)
+        sock.settimeout(5)
+        environ = {"NOTIFY_SOCKET": "@" + name, "WATCHDOG_USEC": "1000000", "WATCHDOG_PID": "1"}
+        manager = ServiceManager(environ)
+        assert manager.watchdog_every_s is None
+        manager.kick_watchdog()  # nothing sent
+        manager.ready("up")
+        assert sock.recv(4096) == b"READY=1\nSTATUS=up"
+
+
+def test_no_socket_means_nothing_sent_and_a_dead_one_is_counted_not_raised(tmp_path):
+    assert ServiceManager({}).notify("READY=1") is False
+    manager = ServiceManager({"NOTIFY_SOCKET": str(tmp_path / "gone")})
+    assert manager.notify("READY=1") is False and manager.notify("READY=1") is False
+    assert manager.failures == 2
+
+
+class _Sickening:
+    """A daemon whose health check fails from its third call on."""
+
+    def __init__(self):
+        self.calls, self.aborted = 0, False
+        self.cfg = type("Cfg", (), {"shutdown_timeout_s": 1.0})()
+
+    def health(self):
+        self.calls += 1
+        return "worker 0 stalled" if self.calls >= 3 else None
+
+    def abort(self, timeout_s):
+        self.aborted = True
+
+
+def test_the_watchdog_is_not_kicked_once_the_daemon_is_unhealthy(notify_socket):
+    """supervise kicks it after each healthy check; the failing check sends STOPPING with the
+    problem instead, and the daemon exits 5."""
+    environ = {"NOTIFY_SOCKET": notify_socket.sock.getsockname(), "WATCHDOG_USEC": "2000000"}
+    daemon = _Sickening()
+    seconds = itertools.count()  # a second passes between kicks, whatever the machine's pace
+    manager = ServiceManager(environ, clock=lambda: next(seconds))
+    code = supervise(daemon, threading.Event(), poll_s=0.0, manager=manager)
+    assert code == EXIT_WORKER and daemon.aborted
+    assert notify_socket.received(0.3) == [
+        "WATCHDOG=1",
+        "WATCHDOG=1",
+        "STOPPING=1\nSTATUS=worker 0 stalled",
+    ]
+
+
+def test_the_daemon_is_ready_when_serving_kicks_its_watchdog_and_says_it_stops(notify_socket):
+    """A real `starnetd run` as systemd starts a Type=notify unit with WatchdogSec=1."""
+    address = notify_socket.sock.getsockname()
+    environ = {"NOTIFY_SOCKET": address, "WATCHDOG_USEC": "1000000"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "starnetd.cli", "--log-level", "info", "run", "--model",
+         str(MODEL), "--listen", loopback_endpoint(), "--instance", "notified", "--mode", "peer"],
+        cwd=PROJECT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env={**os.environ, **environ},
+    )  # fmt: skip
+    log = LogReader(proc)
+    try:
+        notify_socket.wait_for("READY=1")
+        log.wait_for("running as notified")  # logged once declared, before READY
+        notify_socket.wait_for("WATCHDOG=1", count=2)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == EXIT_OK, log.text
+    finally:
+        stop(proc)
+    messages = notify_socket.received(0.3)
+    assert messages[0] == "READY=1\nSTATUS=serving as notified", messages
+    assert messages[-1] == "STOPPING=1\nSTATUS=stopping on a signal", messages
