@@ -726,7 +726,8 @@ def bfloat16_table(results: dict) -> list[str]:
         "",
         "Same models, the decoder's step GEMM in bfloat16 (the state and the nonlinearities "
         'stay float32). The daemon\'s `decoder_gemm = "auto"` uses it only on a CPU with AMX '
-        "or AVX-512 BF16, where that GEMM is about 3.5x faster; elsewhere bfloat16 is "
+        "or AVX-512 BF16, where that GEMM is several times faster (the README's bfloat16 "
+        "benchmark block, `starnetd bench` on such a CPU); elsewhere bfloat16 is "
         "emulated (slower) with the same roundings, so this table can be made anywhere. The "
         "bfloat16 row runs the rollout as the daemon does: through the native kernels where "
         "they build (MKL's bfloat16 GEMM, its product kept in float32, where torch has it), "
@@ -758,8 +759,10 @@ def bfloat16_table(results: dict) -> list[str]:
         )
         out += [
             "",
-            f"Five-set average moved by at most {worst:.4f} m (ADE or FDE). The bfloat16 row's "
-            f"kernels / bfloat16 GEMM: {', '.join(ran)}.",
+            f"Five-set average moved by at most {1000 * worst:.2f} mm (ADE or FDE), before "
+            "the table's rounding to the millimetre (an average on a rounding boundary shows "
+            "a step of 0.001 for less). The bfloat16 row's kernels / bfloat16 GEMM: "
+            f"{', '.join(ran)}.",
         ]
     out += [
         "",
