@@ -209,7 +209,6 @@ class TrainConfig:
     # CPU budget (process time, all threads: 2 threads spend it twice as fast); the run stops
     # cleanly before an epoch that would pass it, and can be resumed
     max_minutes: float = _range(120.0, above=0)
-    val_every: int = _range(1, min=1)
     seed: int = _range(0, min=0, max=2**62)  # numpy's generators take no negative seed
     threads: int = _range(2, min=1, max=1024)
     # share of batches at obs_len; the rest draw min_obs..obs_len-1

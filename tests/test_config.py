@@ -242,7 +242,6 @@ def test_the_effective_config_writes_any_string_as_toml_that_reads_back(text):
         ("loss=bogus", "one of 'agent', 'scene'"),
         ("lr=-1", "> 0"),
         ("min_obs=50", "<= obs_len"),
-        ("val_every=0", ">= 1"),
         ("seed=-1", ">= 0"),
     ],
 )

@@ -37,7 +37,7 @@ from starnetd.research.evaluate import (
     evaluate_windows,
     model_predictor,
 )
-from starnetd.research.train import WEIGHT_HEAD, train
+from starnetd.research.train import WEIGHT_HEAD, train, without_retired
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +58,7 @@ def stage_two_config(starnet_path: Path, init_from: Path, **changes) -> TrainCon
     """The training config a stage-two checkpoint records, started from ``init_from`` (the
     fold's stage one: the checkpoint records where that was when it trained), with ``changes``."""
     star, meta = load_model(starnet_path)
-    saved = dict(meta["train_config"])
+    saved = without_retired(meta["train_config"])
     model = ModelConfig.from_dict(saved.pop("model"))
     for key in ("datasets", "exclude_scenes"):  # lists in a checkpoint's config
         saved[key] = tuple(saved.get(key, ()))

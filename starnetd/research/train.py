@@ -426,11 +426,21 @@ WEIGHT_HEAD = "weight_head."
 _BUDGET_KEYS = ("max_epochs", "patience", "max_minutes", "threads")
 
 
+# Keys of TrainConfig that older runs and checkpoints record and no run ever read: val_every
+# (every epoch was validated whatever it said) was removed so that no one sets it in vain.
+RETIRED_KEYS = frozenset({"val_every"})
+
+
+def without_retired(config: dict) -> dict:
+    """A recorded training config less RETIRED_KEYS (TrainConfig refuses them now)."""
+    return {k: v for k, v in config.items() if k not in RETIRED_KEYS}
+
+
 def _identity(config: dict) -> dict:
     """The keys that define a run. A key missing from a config written before it existed
     reads as its default, so such a run resumes under a config that leaves it there."""
     defaults = _config_dict(TrainConfig())
-    full = {**defaults, **config}
+    full = {**defaults, **without_retired(config)}
     full["model"] = {**defaults["model"], **config.get("model", {})}
     # a list written as a tuple (exclude_scenes before _config_dict listed it) is the same run
     return {

@@ -179,6 +179,8 @@ def test_a_run_written_before_the_new_keys_resumes_under_their_defaults():
     assert _identity(old) == _identity(_config_dict(fold_config("zara1", max_epochs=3)))
     variant = fold_config("zara1", model={"host_frame": "agent"})
     assert _identity(old) != _identity(_config_dict(variant))
+    # a key no run read, recorded by runs before its removal: the same run
+    assert _identity({**old, "val_every": 1}) == _identity(old)
 
 
 def test_dilation_and_dropout_keys_are_validated():
