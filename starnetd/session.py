@@ -122,6 +122,32 @@ def _readable_by_others(path: str) -> bool:
     return bool(os.stat(path).st_mode & 0o004)
 
 
+def exposure(zc: ZenohConfig) -> str | None:
+    """Why a session from ``zc`` is open to anyone who can reach it, or None: it listens off
+    loopback (Zenoh's peer default, tcp/[::]:0, is every interface) with neither TLS nor
+    authentication configured. Anyone there can then publish detections and predictions and
+    query; the router's access control does not apply to a peer's own listener."""
+    conf = zenoh_config(zc)
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    auth = json.loads(conf.get_json("transport/auth"))
+    if any(tls.get(key) for key in TLS_FILES) or any(
+        any(v for v in (auth.get(group) or {}).values()) for group in ("usrpwd", "pubkey")
+    ):
+        return None
+    exposed = [
+        endpoint
+        for endpoint in _endpoints(conf, "listen")
+        if endpoint.partition("/")[2].split("?", 1)[0].rpartition(":")[0] not in LOOPBACK_HOSTS
+    ]
+    if not exposed:
+        return None
+    return (
+        f"listening on {', '.join(exposed)} with neither TLS nor authentication: anyone who "
+        "reaches it can publish detections and predictions and query (deploy/README.md: a "
+        "client of a router with usrpwd, TLS and access control)"
+    )
+
+
 def check_security(zc: ZenohConfig) -> None:
     """TransportError for a security setup that would fail or not hold: a TLS or
     authentication file that is missing, unreadable or (a secret) readable by every user,

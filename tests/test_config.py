@@ -18,6 +18,7 @@ from starnetd.config import (
     load_daemon_config,
     to_toml,
 )
+from starnetd.session import exposure
 
 SECTIONS = {"engine": EngineConfig, "zenoh": ZenohConfig, "keys": KeysConfig}
 
@@ -297,3 +298,25 @@ def test_config_check_refuses_an_endpoint_exactly_when_zenoh_cannot_open_it(endp
         opened = False
     assert opened is not refused, f"{endpoint}: the test's premise, Zenoh opened={opened}"
     assert (endpoint_problem(endpoint) is not None) is refused, endpoint
+
+
+@pytest.mark.parametrize(
+    "zc, exposed",
+    [
+        (ZenohConfig(), "tcp/[::]:0"),  # Zenoh's peer default: every interface
+        (ZenohConfig(listen=("tcp/0.0.0.0:7447",)), "tcp/0.0.0.0:7447"),
+        (ZenohConfig(listen=("tcp/127.0.0.1:7447", "tcp/[::1]:7448")), None),
+        (ZenohConfig(mode="client", connect=("tcp/10.0.0.5:7447",)), None),  # no listener
+    ],
+)
+def test_a_listener_off_loopback_without_tls_or_authentication_is_warned_of(zc, exposed):
+    why = exposure(zc)
+    assert (why is None) if exposed is None else (why is not None and exposed in why), why
+
+
+def test_authentication_or_tls_is_no_exposure(tmp_path):
+    client = tmp_path / "z.json5"
+    client.write_text(
+        json.dumps({"transport": {"auth": {"usrpwd": {"user": "u", "password": "p"}}}})
+    )
+    assert exposure(ZenohConfig(listen=("tcp/0.0.0.0:7447",), config_file=str(client))) is None

@@ -77,7 +77,7 @@ from starnetd.serve.transport import (
     StartInterrupted,
     TransportError,
 )
-from starnetd.session import check_endpoints, check_security
+from starnetd.session import check_endpoints, check_security, exposure
 from starnetd.wire.messages import (
     Detections,
     MessageError,
@@ -1507,6 +1507,8 @@ def _run(cfg: DaemonConfig, stop: threading.Event, loaded: threading.Event) -> i
         meta["pred_len"],
         ",".join(str(s) for s in meta.get("train_sets", [])),
     )
+    if (open_to_all := exposure(cfg.zenoh)) is not None:
+        log.warning("%s", open_to_all)
     transport = DaemonTransport(cfg.zenoh, cfg.keys, instance, cfg.matching_warmup_s)
     try:
         check_samples(model, cfg.engine)
