@@ -988,6 +988,7 @@ def config_check(file) -> None:
     filled in) as TOML; exit 2 naming the key, the value and what was expected if it is bad."""
     from starnetd.config import ConfigError, load_daemon_config, to_toml
     from starnetd.serve.daemon import EXIT_CONFIG, check_config
+    from starnetd.session import security_warnings
 
     try:
         cfg = load_daemon_config(file)
@@ -995,6 +996,8 @@ def config_check(file) -> None:
     except ConfigError as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(EXIT_CONFIG)
+    for warning in security_warnings(cfg.zenoh):  # what run logs at start
+        click.echo(f"warning: {warning}", err=True)
     click.echo(
         "# effective config; [engine] dt_s, obs_len and pred_len are the checkpoint's at run time"
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import os
 import time
@@ -107,85 +108,105 @@ AUTH_FILES = (
 )
 SECRET_FILES = frozenset(
     {
-        "tls/listen_private_key",
-        "tls/connect_private_key",
-        "usrpwd/dictionary_file",
-        "pubkey/private_key_file",
+        "transport/link/tls/listen_private_key",
+        "transport/link/tls/connect_private_key",
+        "transport/auth/usrpwd/dictionary_file",
+        "transport/auth/pubkey/private_key_file",
     }
 )
-# Links that carry TLS; a plain one besides them is allowed on loopback only.
+# Links that carry TLS; a plain one beside them is allowed where it stays on this host.
 SECURE_LINKS = ("tls/", "quic/")
-LOOPBACK_HOSTS = ("127.0.0.1", "[::1]", "localhost")
+LOCAL_LINKS = ("unixsock-stream/", "unixpipe/")
+
+
+def is_local(endpoint: str) -> bool:
+    """Whether traffic on ``endpoint`` stays on this host: a Unix socket or pipe, or a ported
+    link on a loopback address (127.0.0.0/8, ::1, localhost)."""
+    if endpoint.startswith(LOCAL_LINKS):
+        return True
+    address = endpoint.partition("/")[2].split("?", 1)[0].split("#", 1)[0]
+    host = address.rpartition(":")[0].removeprefix("[").removesuffix("]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a name: it may resolve anywhere
+        return False
 
 
 def _readable_by_others(path: str) -> bool:
     return bool(os.stat(path).st_mode & 0o004)
 
 
-def exposure(zc: ZenohConfig) -> str | None:
-    """Why a session from ``zc`` is open to anyone who can reach it, or None: it listens off
-    loopback (Zenoh's peer default, tcp/[::]:0, is every interface) with neither TLS nor
-    authentication configured. Anyone there can then publish detections and predictions and
-    query; the router's access control does not apply to a peer's own listener."""
+def _security(zc: ZenohConfig) -> tuple[zenoh.Config, dict, dict, list[tuple[str, str]]]:
+    """-> (the config, its tls section, its auth section, [(key, path)] of the files named)."""
     conf = zenoh_config(zc)
     tls = json.loads(conf.get_json("transport/link/tls"))
     auth = json.loads(conf.get_json("transport/auth"))
-    if any(tls.get(key) for key in TLS_FILES) or any(
-        any(v for v in (auth.get(group) or {}).values()) for group in ("usrpwd", "pubkey")
-    ):
-        return None
-    exposed = [
-        endpoint
-        for endpoint in _endpoints(conf, "listen")
-        if endpoint.partition("/")[2].split("?", 1)[0].rpartition(":")[0] not in LOOPBACK_HOSTS
-    ]
-    if not exposed:
-        return None
-    return (
-        f"listening on {', '.join(exposed)} with neither TLS nor authentication: anyone who "
-        "reaches it can publish detections and predictions and query (deploy/README.md: a "
-        "client of a router with usrpwd, TLS and access control)"
-    )
+    named = [(f"transport/link/tls/{key}", tls.get(key)) for key in TLS_FILES]
+    for key in AUTH_FILES:
+        group, item = key.split("/")
+        named.append((f"transport/auth/{key}", (auth.get(group) or {}).get(item)))
+    return conf, tls, auth, [(key, path) for key, path in named if path]
 
 
 def check_security(zc: ZenohConfig) -> None:
-    """TransportError for a security setup that would fail or not hold: a TLS or
-    authentication file that is missing, unreadable or (a secret) readable by every user,
-    a config file holding a password readable by every user, and TLS configured while an
-    endpoint off loopback is plain (the flags and [zenoh] connect/listen replace the file's
-    endpoints: a file's tls/ endpoint is easily lost to them)."""
-    conf = zenoh_config(zc)
-    tls = json.loads(conf.get_json("transport/link/tls"))
-    auth = json.loads(conf.get_json("transport/auth"))
-    named = [(f"tls/{key}", tls.get(key)) for key in TLS_FILES]
-    for key in AUTH_FILES:
-        group, item = key.split("/")
-        named.append((key, (auth.get(group) or {}).get(item)))
+    """TransportError for a security setup that cannot work or would not hold: a TLS or
+    authentication file that is missing or unreadable (the open fails as if the router were
+    down: exit 4, restarted for good), or TLS configured beside a plain endpoint that leaves
+    this host (the flags and [zenoh] connect/listen replace the file's endpoints: its tls/
+    ones are easily lost to them)."""
+    conf, tls, _, named = _security(zc)
     for key, path in named:
-        if not path:
-            continue
-        where = f"zenoh {key.replace('tls/', 'transport/link/tls/', 1)} {path!r}"
         if not os.path.isfile(path) or not os.access(path, os.R_OK):
-            raise TransportError(f"{where}: no such file, or not readable by this user")
-        if key in SECRET_FILES and _readable_by_others(path):
-            raise TransportError(f"{where}: a secret readable by every user (chmod o-rwx)")
-    password = (auth.get("usrpwd") or {}).get("password")
-    if password and zc.config_file and _readable_by_others(zc.config_file):
-        raise TransportError(
-            f"zenoh config_file {zc.config_file!r} holds a password and every user can read "
-            "it (chmod o-rwx)"
-        )
+            raise TransportError(
+                f"zenoh {key} {path!r}: no such file, or not readable by this user"
+            )
     if not (any(tls.get(key) for key in TLS_FILES) or tls.get("enable_mtls")):
         return
     for section in ("listen", "connect"):
         for endpoint in _endpoints(conf, section):
-            host = endpoint.partition("/")[2].split("?", 1)[0].rpartition(":")[0]
-            if not endpoint.startswith(SECURE_LINKS) and host not in LOOPBACK_HOSTS:
-                raise TransportError(
-                    f"zenoh {section} endpoint {endpoint!r} is plain while TLS is configured "
-                    "(transport/link/tls): it would carry the session unencrypted. Use tls/ "
-                    "(flags and [zenoh] connect/listen replace the config file's endpoints)"
+            if not endpoint.startswith(SECURE_LINKS) and not is_local(endpoint):
+                default = (
+                    " (Zenoh's default listen)" if not zc.listen and section == "listen" else ""
                 )
+                raise TransportError(
+                    f"zenoh {section} endpoint {endpoint!r}{default} is plain while TLS is "
+                    "configured (transport/link/tls): it would carry the session unencrypted. "
+                    f"Set [zenoh] {section} (or --{section}) to tls/ or loopback endpoints: "
+                    "they replace the config file's"
+                )
+
+
+def security_warnings(zc: ZenohConfig) -> list[str]:
+    """What makes a session from ``zc`` weaker than it looks, said at start (not refused: in
+    a container, a mounted secret's mode is the host's): a secret or a password-holding
+    config file that every user can read, and a listener off this host with neither TLS nor
+    authentication (Zenoh's peer default, tcp/[::]:0, is every interface; the router's access
+    control does not cover a peer's own listener)."""
+    conf, tls, auth, named = _security(zc)
+    warnings = [
+        f"zenoh {key} {path!r}: a secret every user can read (chmod o-rwx)"
+        for key, path in named
+        if key in SECRET_FILES and os.path.isfile(path) and _readable_by_others(path)
+    ]
+    password = (auth.get("usrpwd") or {}).get("password")
+    if password and zc.config_file and _readable_by_others(zc.config_file):
+        warnings.append(
+            f"zenoh config_file {zc.config_file!r} holds a password every user can read "
+            "(chmod o-rwx)"
+        )
+    authenticated = any(tls.get(key) for key in TLS_FILES) or any(
+        any(value for value in (auth.get(group) or {}).values()) for group in ("usrpwd", "pubkey")
+    )
+    exposed = [e for e in _endpoints(conf, "listen") if not is_local(e)]
+    if exposed and not authenticated:
+        warnings.append(
+            f"listening on {', '.join(exposed)} with neither TLS nor authentication: anyone who "
+            "reaches it can publish detections and predictions and query (deploy/README.md: "
+            "a client of a router with usrpwd, TLS and access control)"
+        )
+    return warnings
 
 
 def open_session(zc: ZenohConfig) -> zenoh.Session:

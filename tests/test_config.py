@@ -18,7 +18,7 @@ from starnetd.config import (
     load_daemon_config,
     to_toml,
 )
-from starnetd.session import exposure
+from starnetd.session import security_warnings
 
 SECTIONS = {"engine": EngineConfig, "zenoh": ZenohConfig, "keys": KeysConfig}
 
@@ -118,7 +118,7 @@ def test_config_check_prints_the_effective_config_or_exits_2(tmp_path):
     r = CliRunner().invoke(main, ["config", "check", str(good)])
     assert r.exit_code == 0, r.output
     printed = tmp_path / "printed.toml"
-    printed.write_text(r.output)
+    printed.write_text(r.stdout)  # the warnings go to stderr
     cfg = load_daemon_config(str(printed))
     assert cfg.workers == 2 and cfg.engine.samples == 5 and cfg.scene_idle_s == 60.0
     bad = _write(tmp_path, None, "scene_idle_s", '"60"')
@@ -161,7 +161,8 @@ def test_config_check_refuses_what_zenoh_would_refuse_later(tmp_path, text, need
 
 def _tls_setup(tmp_path, case: str) -> tuple[str, str | None]:
     """A [zenoh] section and a client file with TLS (or a password) as ``case`` has it ->
-    (the TOML, what config check must say, None: exit 0)."""
+    (the TOML, what config check must say: an error, exit 2; a "warning: ", exit 0; None:
+    nothing, exit 0)."""
     for name in ("ca.pem", "me.pem", "me-key.pem"):
         (tmp_path / name).write_text("-----BEGIN PLACEHOLDER-----\n")  # read by Zenoh at open
     (tmp_path / "me-key.pem").chmod(0o600)
@@ -172,27 +173,34 @@ def _tls_setup(tmp_path, case: str) -> tuple[str, str | None]:
         "connect_private_key": str(tmp_path / "me-key.pem"),
     }
     connect, mode, auth, expected = "tls/10.0.0.5:7448", "client", {}, None
+    listen = None
     if case == "missing_ca":
         tls["root_ca_certificate"] = str(tmp_path / "nope.pem")
         expected = "root_ca_certificate"
-    elif case == "key_readable_by_all":
+    elif case == "key_readable_by_all":  # warned of: a container's mount has the host's mode
         (tmp_path / "me-key.pem").chmod(0o644)
-        expected = "a secret readable by every user"
+        expected = "warning: zenoh transport/link/tls/connect_private_key"
     elif case == "plain_connect":  # the file's tls/ endpoint replaced by [zenoh] connect
         connect, expected = "tcp/10.0.0.5:7447", "is plain while TLS is configured"
     elif case == "plain_loopback":
         connect = "tcp/127.0.0.1:7447"
+    elif case == "plain_loopback_net":
+        connect = "tcp/127.0.0.2:7447"
+    elif case == "unix_socket":
+        mode, listen = "peer", f"unixsock-stream/{tmp_path / 'z.sock'}"
     elif case == "peer_default_listen":  # Zenoh's peer default: tcp/[::]:0, every interface
-        mode, expected = "peer", "'tcp/[::]:0' is plain while TLS is configured"
+        mode, expected = "peer", "'tcp/[::]:0' (Zenoh's default listen) is plain while TLS"
     elif case in ("password", "password_readable_by_all"):
         tls, connect = {}, "tcp/10.0.0.5:7447"
         auth = {"usrpwd": {"user": "starnetd", "password": "secret"}}
         if case == "password_readable_by_all":
-            expected = "holds a password and every user can read it"
+            expected = "warning: zenoh config_file"
     client = tmp_path / "client.json5"
     client.write_text(json.dumps({"transport": {"link": {"tls": tls}, "auth": auth}}))
     client.chmod(0o644 if case == "password_readable_by_all" else 0o640)
     toml = f'[zenoh]\nmode = "{mode}"\nconnect = ["{connect}"]\nconfig_file = "{client}"\n'
+    if listen:
+        toml += f'listen = ["{listen}"]\n'
     return toml, expected
 
 
@@ -204,6 +212,8 @@ def _tls_setup(tmp_path, case: str) -> tuple[str, str | None]:
         "key_readable_by_all",
         "plain_connect",
         "plain_loopback",
+        "plain_loopback_net",
+        "unix_socket",
         "peer_default_listen",
         "password",
         "password_readable_by_all",
@@ -216,7 +226,9 @@ def test_config_check_refuses_a_security_setup_that_would_fail_or_not_hold(tmp_p
     (tmp_path / "c.toml").write_text(toml)
     r = CliRunner().invoke(main, ["config", "check", str(tmp_path / "c.toml")])
     if expected is None:
-        assert r.exit_code == 0, r.output
+        assert r.exit_code == 0 and "warning" not in r.output, r.output
+    elif expected.startswith("warning: "):
+        assert r.exit_code == 0 and expected in r.output, r.output
     else:
         assert r.exit_code == 2 and expected in r.output, r.output
 
@@ -307,16 +319,19 @@ def test_config_check_refuses_an_endpoint_exactly_when_zenoh_cannot_open_it(endp
         (ZenohConfig(listen=("tcp/0.0.0.0:7447",)), "tcp/0.0.0.0:7447"),
         (ZenohConfig(listen=("tcp/127.0.0.1:7447", "tcp/[::1]:7448")), None),
         (ZenohConfig(mode="client", connect=("tcp/10.0.0.5:7447",)), None),  # no listener
+        (ZenohConfig(listen=("unixsock-stream//run/starnetd.sock",)), None),  # this host only
     ],
 )
 def test_a_listener_off_loopback_without_tls_or_authentication_is_warned_of(zc, exposed):
-    why = exposure(zc)
-    assert (why is None) if exposed is None else (why is not None and exposed in why), why
+    warnings = security_warnings(zc)
+    assert warnings == [] if exposed is None else (len(warnings) == 1 and exposed in warnings[0])
 
 
-def test_authentication_or_tls_is_no_exposure(tmp_path):
+def test_authentication_is_no_exposure(tmp_path):
     client = tmp_path / "z.json5"
     client.write_text(
         json.dumps({"transport": {"auth": {"usrpwd": {"user": "u", "password": "p"}}}})
     )
-    assert exposure(ZenohConfig(listen=("tcp/0.0.0.0:7447",), config_file=str(client))) is None
+    client.chmod(0o640)
+    zc = ZenohConfig(listen=("tcp/0.0.0.0:7447",), config_file=str(client))
+    assert security_warnings(zc) == []

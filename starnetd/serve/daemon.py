@@ -77,7 +77,7 @@ from starnetd.serve.transport import (
     StartInterrupted,
     TransportError,
 )
-from starnetd.session import check_endpoints, check_security, exposure
+from starnetd.session import check_endpoints, check_security, security_warnings
 from starnetd.wire.messages import (
     Detections,
     MessageError,
@@ -1462,19 +1462,27 @@ def run(cfg: DaemonConfig) -> int:
         if not loaded.is_set():
             raise LoadingInterrupted(signal.Signals(signum).name)
 
-    signals = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-    previous = {s: signal.signal(s, on_signal) for s in signals}
+    # A clean stop before READY says STOPPING: under Type=notify, an exit before READY is
+    # otherwise a failed start, which Restart=on-failure restarts.
+    manager = ServiceManager()
+    previous: dict = {}
     try:
-        return _run(cfg, stop, loaded)
+        for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # inside the try: a signal
+            previous[s] = signal.signal(s, on_signal)  # as soon as one is set is caught
+        return _run(cfg, stop, loaded, manager)
     except LoadingInterrupted as exc:  # nothing declared yet
         log.info("stopped by %s while loading", exc)
+        manager.stopping(f"stopped by {exc} while loading")
         return EXIT_OK
     finally:
+        loaded.set()  # first: a signal from here on must not raise in this finally
         for s, handler in previous.items():
             signal.signal(s, handler)
 
 
-def _run(cfg: DaemonConfig, stop: threading.Event, loaded: threading.Event) -> int:
+def _run(
+    cfg: DaemonConfig, stop: threading.Event, loaded: threading.Event, manager: ServiceManager
+) -> int:
     """run's body: ``stop`` is set by a signal; ``loaded`` is set here once the model and
     the kernels are (a signal before raises LoadingInterrupted where the main thread is)."""
     # before the model and the workers allocate: every later free follows it
@@ -1496,6 +1504,7 @@ def _run(cfg: DaemonConfig, stop: threading.Event, loaded: threading.Event) -> i
     del kernels  # cached: every SceneEngine gets the same module
     loaded.set()
     if stop.is_set():  # asked between the handler's check and here
+        manager.stopping("stopped while loading")
         return EXIT_OK
     instance = cfg.instance or default_instance()
     log.info(
@@ -1507,8 +1516,8 @@ def _run(cfg: DaemonConfig, stop: threading.Event, loaded: threading.Event) -> i
         meta["pred_len"],
         ",".join(str(s) for s in meta.get("train_sets", [])),
     )
-    if (open_to_all := exposure(cfg.zenoh)) is not None:
-        log.warning("%s", open_to_all)
+    for warning in security_warnings(cfg.zenoh):
+        log.warning("%s", warning)
     transport = DaemonTransport(cfg.zenoh, cfg.keys, instance, cfg.matching_warmup_s)
     try:
         check_samples(model, cfg.engine)
@@ -1520,6 +1529,7 @@ def _run(cfg: DaemonConfig, stop: threading.Event, loaded: threading.Event) -> i
         daemon.start(interrupted=stop)
     except StartInterrupted as exc:  # a signal while the session opened or the name waited
         log.info("%s", exc)
+        manager.stopping(str(exc))
         return EXIT_OK
     except InstanceNameTaken as exc:  # two daemons configured alike: a restart won't do
         log.error("%s", exc)
@@ -1542,7 +1552,6 @@ def _run(cfg: DaemonConfig, stop: threading.Event, loaded: threading.Event) -> i
         daemon.engine_cfg.seed,
         ", lossless" if cfg.lossless else "",
     )
-    manager = ServiceManager()
     manager.ready(f"serving as {instance}")
     code = supervise(daemon, stop, manager=manager)
     log.info("stopped" if code == EXIT_OK else "aborted")

@@ -42,11 +42,13 @@ class NotifySocket:
                 if time.monotonic() >= deadline:
                     return self.messages
 
-    def wait_for(self, line: str, count: int = 1, timeout_s: float = 60.0) -> list[str]:
+    def wait_for(self, line: str, log: LogReader, count: int = 1, timeout_s: float = 60.0):
+        """Until ``count`` messages hold ``line``; at once an AssertionError if the process
+        that ``log`` reads exited."""
         deadline = time.monotonic() + timeout_s
         while sum(line in m.splitlines() for m in self.received()) < count:
-            assert time.monotonic() < deadline, f"{count} x {line!r}: {self.messages}"
-        return self.messages
+            assert log.proc.poll() is None, f"exited {log.proc.returncode}:\n{log.text}"
+            assert time.monotonic() < deadline, f"{count} x {line!r}: {self.messages}\n{log.text}"
 
     def close(self) -> None:
         self.sock.close()
@@ -143,9 +145,9 @@ def test_the_daemon_is_ready_when_serving_kicks_its_watchdog_and_says_it_stops(n
     )  # fmt: skip
     log = LogReader(proc)
     try:
-        notify_socket.wait_for("READY=1")
+        notify_socket.wait_for("READY=1", log)
         log.wait_for("running as notified")  # logged once declared, before READY
-        notify_socket.wait_for("WATCHDOG=1", count=2)
+        notify_socket.wait_for("WATCHDOG=1", log, count=2)
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(30) == EXIT_OK, log.text
     finally:
@@ -153,3 +155,28 @@ def test_the_daemon_is_ready_when_serving_kicks_its_watchdog_and_says_it_stops(n
     messages = notify_socket.received(0.3)
     assert messages[0] == "READY=1\nSTATUS=serving as notified", messages
     assert messages[-1] == "STOPPING=1\nSTATUS=stopping on a signal", messages
+
+
+def test_a_stop_before_ready_says_stopping(notify_socket, tmp_path):
+    """Under Type=notify an exit before READY is a failed start, which Restart=on-failure
+    restarts: a SIGTERM while the Zenoh session opens (a router that does not answer) exits
+    0 having said STOPPING, and never READY."""
+    timeout = tmp_path / "zenoh.json5"
+    timeout.write_text('{"connect": {"timeout_ms": 300000}}')
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "starnetd.cli", "--log-level", "info", "run", "--model",
+         str(MODEL), "--mode", "client", "--connect", loopback_endpoint(), "--zenoh-config",
+         str(timeout), "--instance", "early"],
+        cwd=PROJECT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env={**os.environ, "NOTIFY_SOCKET": notify_socket.sock.getsockname()},
+    )  # fmt: skip
+    log = LogReader(proc)
+    try:
+        log.wait_for("opening a zenoh session")
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == EXIT_OK, log.text
+    finally:
+        stop(proc)
+    assert notify_socket.received(0.3) == [
+        "STOPPING=1\nSTATUS=stopped while the zenoh session was opening"
+    ]

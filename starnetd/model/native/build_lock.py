@@ -6,6 +6,9 @@ that only exists (torch's FileBaton) stays behind and is waited on forever. A ho
 alive but never finishes is waited on for ``timeout_s``, then LockTimeout names the lock and
 the holder's pid, which the holder writes into the file.
 
+For a local cache directory: over NFS flock is a lease a dead host holds until it expires,
+and a pid names nothing across PID namespaces (containers sharing a cache volume).
+
 Standard library only: a test's subprocess loads this file alone to hold the lock, without
 the seconds that importing torch with the package would take.
 """
