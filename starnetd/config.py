@@ -11,9 +11,9 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import re
 import types
 import typing
-import unicodedata
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 
 
@@ -469,6 +469,9 @@ def strip_prefix(key: str, prefix: str) -> str:
 # A scene name's length: it is in every key, log line, status entry and ROS 2 topic of its
 # scene (a 20,000-character name was taken and published on before).
 MAX_SCENE_BYTES = 256
+# Unicode's control characters (category Cc: C0, DEL, C1), searched in C: scene_error runs on
+# Zenoh's thread for every frame.
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f]")
 
 
 def scene_error(scene: str) -> str | None:
@@ -479,7 +482,7 @@ def scene_error(scene: str) -> str | None:
         return "is empty"
     if len(scene.encode("utf-8", "surrogatepass")) > MAX_SCENE_BYTES:
         return f"is over {MAX_SCENE_BYTES} UTF-8 bytes"
-    if any(unicodedata.category(c) == "Cc" for c in scene):
+    if _CONTROL.search(scene):
         return "has a control character (a newline, a tab...)"
     for chunk in scene.split("/"):
         if not chunk:

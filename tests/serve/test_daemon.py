@@ -16,7 +16,12 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-from zenoh_helpers import LogReader, get_status, stop  # tests/serve is on sys.path (prepend mode)
+from zenoh_helpers import (  # tests/serve is on sys.path (prepend mode)
+    LogReader,
+    get_status,
+    stop,
+    unanswered_router,
+)
 
 from starnetd.config import DaemonConfig, KeysConfig, ZenohConfig
 from starnetd.research import data
@@ -508,36 +513,23 @@ def test_sigterm_while_the_instance_name_is_waited_for_exits_at_once():
         "--model", str(MODEL), "--listen", loopback_endpoint(), "--connect", endpoint,
         "--instance", "held", "--mode", "peer",
     )  # fmt: skip
-    log = LogReader(proc)
     try:
-        log.wait_for("is held; waiting")
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(30) == 0, log.text
+        out = LogReader(proc).sigterm_once("is held; waiting", wait_s=30)
     finally:
-        stop(proc)
         token.undeclare()
         holder.close()
-    assert "stopped while waiting" in log.join()
+    assert "stopped while waiting" in out
 
 
 def test_sigterm_while_the_zenoh_session_opens_exits_at_once(tmp_path):
     """zenoh.open waits for an unanswering router as long as the config's connect timeout
     (here 300 s; 30 s in deploy/), where no signal handler ran: a service manager's stop
     timeout killed the daemon, or it exited 4 when the timeout ended."""
-    timeout = tmp_path / "zenoh.json5"
-    timeout.write_text('{"connect": {"timeout_ms": 300000}}')
     proc = start_daemon(
-        "--model", str(MODEL), "--mode", "client", "--connect", loopback_endpoint(),
-        "--zenoh-config", str(timeout), "--instance", "opening",
-    )  # fmt: skip
-    log = LogReader(proc)
-    try:
-        log.wait_for("opening a zenoh session")
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(60) == 0, log.text
-    finally:
-        stop(proc)
-    assert "stopped while the zenoh session was opening" in log.join()
+        "--model", str(MODEL), *unanswered_router(tmp_path), "--instance", "opening"
+    )
+    out = LogReader(proc).sigterm_once("opening a zenoh session")
+    assert "stopped while the zenoh session was opening" in out
 
 
 def test_sigterm_while_the_kernels_build_ends_the_build_and_exits_0(tmp_path):
@@ -561,14 +553,7 @@ sys.exit(run(DaemonConfig(model_path={str(MODEL)!r})))
         [sys.executable, "-c", script], cwd=PROJECT, stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
-    log = LogReader(proc)
-    try:
-        log.wait_for("building")
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(60) == 0, log.text
-    finally:
-        stop(proc)
-    assert "waited for to its end" not in log.join()
+    assert "waited for to its end" not in LogReader(proc).sigterm_once("building")
 
 
 def test_sighup_is_logged_and_ignored():

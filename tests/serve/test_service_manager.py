@@ -13,7 +13,11 @@ import time
 from pathlib import Path
 
 import pytest
-from zenoh_helpers import LogReader, stop  # tests/serve is on sys.path (prepend mode)
+from zenoh_helpers import (  # tests/serve is on sys.path (prepend mode)
+    LogReader,
+    stop,
+    unanswered_router,
+)
 
 from starnetd.serve.daemon import EXIT_OK, EXIT_WORKER, supervise
 from starnetd.serve.service_manager import ServiceManager
@@ -161,22 +165,13 @@ def test_a_stop_before_ready_says_stopping(notify_socket, tmp_path):
     """Under Type=notify an exit before READY is a failed start, which Restart=on-failure
     restarts: a SIGTERM while the Zenoh session opens (a router that does not answer) exits
     0 having said STOPPING, and never READY."""
-    timeout = tmp_path / "zenoh.json5"
-    timeout.write_text('{"connect": {"timeout_ms": 300000}}')
     proc = subprocess.Popen(
         [sys.executable, "-m", "starnetd.cli", "--log-level", "info", "run", "--model",
-         str(MODEL), "--mode", "client", "--connect", loopback_endpoint(), "--zenoh-config",
-         str(timeout), "--instance", "early"],
+         str(MODEL), *unanswered_router(tmp_path), "--instance", "early"],
         cwd=PROJECT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         env={**os.environ, "NOTIFY_SOCKET": notify_socket.sock.getsockname()},
     )  # fmt: skip
-    log = LogReader(proc)
-    try:
-        log.wait_for("opening a zenoh session")
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(60) == EXIT_OK, log.text
-    finally:
-        stop(proc)
+    LogReader(proc).sigterm_once("opening a zenoh session")  # exit 0 (EXIT_OK)
     assert notify_socket.received(0.3) == [
         "STOPPING=1\nSTATUS=stopped while the zenoh session was opening"
     ]

@@ -61,6 +61,27 @@ class LogReader:
         self._thread.join(10)
         return self.text
 
+    def sigterm_once(self, text: str, wait_s: float = 60.0) -> str:
+        """SIGTERM the child once a line holds ``text``; it must exit 0 within wait_s (it is
+        killed otherwise) -> everything it wrote."""
+        try:
+            self.wait_for(text)
+            self.proc.send_signal(signal.SIGTERM)
+            assert self.proc.wait(wait_s) == 0, self.text
+        finally:
+            stop(self.proc)
+        return self.join()
+
+
+def unanswered_router(tmp_path: Path) -> list[str]:
+    """`run` flags for a client of a router that never answers (a free loopback port): its
+    session's open waits out a connect timeout of 300 s."""
+    from starnetd.tools.loopback import loopback_endpoint
+
+    timeout = tmp_path / "zenoh.json5"
+    timeout.write_text('{"connect": {"timeout_ms": 300000}}')
+    return ["--mode", "client", "--connect", loopback_endpoint(), "--zenoh-config", str(timeout)]
+
 
 def open_client(endpoint: str, router: subprocess.Popen, timeout_s: float = 30.0):
     """A client session of the router, once the router accepts connections."""
