@@ -90,6 +90,9 @@ log = logging.getLogger(__name__)
 
 # A worker whose every step raises (e.g. it can no longer publish) is as good as dead.
 FAILURES_IN_A_ROW = 50
+# How often a daemon asks who else answers for its instance name (Daemon._watch_for_twins):
+# two twins publish every scene of theirs twice until the younger leaves.
+TWIN_CHECK_S = 2.0
 
 # Exit codes (README "Commands"; deploy/starnetd.service restarts on 4 and 5, not on 2 or 3).
 EXIT_OK, EXIT_CONFIG, EXIT_MODEL, EXIT_TRANSPORT, EXIT_WORKER = 0, 2, 3, 4, 5
@@ -926,6 +929,7 @@ class Daemon:
         self.transport = transport
         self.ros2: Ros2Side | None = None  # when [ros2] is enabled, from start()
         self.fleet: Fleet | None = None  # when [fleet] name is set, from start()
+        self.twin: str | None = None  # an elder answering for our name (_watch_for_twins)
         # how a worker decodes a payload, by the codec its inbox entry names
         self.decoders: dict[str, Callable[..., Detections]] = {"msgpack": decode_detections}
         self.latest: dict[str, Latest] = {}  # written by the scene's owner, read by queries
@@ -953,6 +957,7 @@ class Daemon:
         self.transport.open(
             self._on_detection, self._answer_predictions, self._status_bytes, interrupted
         )
+        threading.Thread(target=self._watch_for_twins, name="starnetd-twins", daemon=True).start()
         if self.cfg.fleet.name:
             assert self.transport.session is not None  # open() succeeded
             self.fleet = Fleet(
@@ -972,6 +977,22 @@ class Daemon:
         for worker in self.workers:
             worker.thread.start()
 
+    def _watch_for_twins(self) -> None:
+        """Every TWIN_CHECK_S, whether an elder daemon answers for our instance name too
+        (DaemonTransport.elder_twin): if so, ``twin`` says so and the supervisor leaves."""
+        while not self.stopping.wait(TWIN_CHECK_S) and not self.transport.leaving:
+            try:
+                elder = self.transport.elder_twin()
+            except TransportError:  # the session closed meanwhile
+                return
+            if elder is not None and not self.transport.leaving:
+                self.twin = (
+                    f"instance {self.transport.instance!r} is also served by the daemon of "
+                    f"Zenoh id {elder.zid}, which started first: give each daemon its own "
+                    "instance name"
+                )
+                return
+
     def _start_ros2(self) -> None:
         from starnetd.ros2 import decode_people
 
@@ -988,6 +1009,7 @@ class Daemon:
     def stop(self, timeout_s: float) -> None:
         """In a fleet, leave first and serve until our scenes are taken (or the handover
         times out); then the workers (they may still publish), the token and the session."""
+        self.transport.leaving = True
         if self.fleet is not None:
             self.fleet.leave()
             deadline = time.monotonic() + self.cfg.fleet.handover_timeout_s + 0.5
@@ -1037,6 +1059,7 @@ class Daemon:
     def abort(self, timeout_s: float) -> None:
         """The token before the workers (watchers see us gone at once, even if a worker hangs);
         ``stopping`` before both, so that a lossless put blocking a Zenoh thread lets go."""
+        self.transport.leaving = True
         self.stopping.set()
         self._close_ros2()
         self.transport.close()
@@ -1407,11 +1430,17 @@ def supervise(
     poll_s: float = 0.2,
     manager: ServiceManager | None = None,
 ) -> int:
-    """Until ``stop`` is set (-> EXIT_OK after a clean stop) or a worker dies or stalls
-    (-> EXIT_WORKER, the token withdrawn first). The service manager's watchdog is kicked
-    from here while the daemon is healthy: this loop stopping is what it watches for."""
+    """Until ``stop`` is set (-> EXIT_OK after a clean stop), a worker dies or stalls
+    (-> EXIT_WORKER, the token withdrawn first), or an elder twin is found (-> EXIT_CONFIG).
+    The service manager's watchdog is kicked from here while the daemon is healthy: this loop
+    stopping is what it watches for."""
     manager = manager or ServiceManager({})
     while not stop.wait(poll_s):
+        if daemon.twin is not None:  # a restart would only meet the elder again
+            log.critical("%s: leaving, exiting with %d", daemon.twin, EXIT_CONFIG)
+            manager.stopping(daemon.twin)
+            daemon.abort(daemon.cfg.shutdown_timeout_s)
+            return EXIT_CONFIG
         problem = daemon.health()
         if problem is not None:
             log.critical(

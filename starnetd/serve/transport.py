@@ -15,6 +15,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
 
 import zenoh
 
@@ -25,11 +26,24 @@ log = logging.getLogger(__name__)
 
 # The selector parameters a prediction query may carry (schemas/README.md); others are ignored.
 QUERY_PARAMETERS = ("summary", "full", "track", "tier")
+# A status query with this parameter is answered with who answers (Holder's fields), not the
+# status: asked by a daemon of the daemons that answer for its own instance name.
+HOLDER_PARAMETER = "holder"
 
 
 class InstanceNameTaken(TransportError):
     """Another live daemon holds our instance name's token: Zenoh would merge the two tokens
     into one, so a fleet would count the two as one member, both serving its share."""
+
+
+@dataclass(frozen=True, order=True)
+class Holder:
+    """A daemon answering for an instance name, ordered by seniority: the first started
+    (wall clock at its session's open; a tie, the smaller Zenoh id) is the elder."""
+
+    started_ns: int
+    zid: str
+    leaving: bool = field(default=False, compare=False)  # stopping: it goes by itself
 
 
 class StartInterrupted(TransportError):
@@ -56,6 +70,8 @@ class DaemonTransport:
         self.session: zenoh.Session | None = None
         self._publishers: dict[tuple[str, str], zenoh.Publisher] = {}  # (tier, scene)
         self._declared: list = []  # subscribers, queryables, the token: kept alive here
+        self.holder: Holder | None = None  # ours, once the session is open
+        self.leaving = False  # set when the daemon begins to stop: twins then leave us be
 
     def open(
         self,
@@ -70,6 +86,7 @@ class DaemonTransport:
         StartInterrupted."""
         interrupted = interrupted or threading.Event()
         self.session = self._open_session(interrupted)
+        self.holder = Holder(time.time_ns(), str(self.session.zid()))
         keys = self.keys
         self._wait_for_our_name(interrupted)
 
@@ -103,7 +120,12 @@ class DaemonTransport:
         status_key = keys.status_key(self.instance)
 
         def on_status_query(query: zenoh.Query) -> None:
-            query.reply(status_key, status(), encoding=JSON)
+            if HOLDER_PARAMETER in query.parameters:
+                assert self.holder is not None  # set before the declaration
+                holder = asdict(replace(self.holder, leaving=self.leaving))
+                query.reply(status_key, json.dumps(holder), encoding=JSON)
+            else:
+                query.reply(status_key, status(), encoding=JSON)
 
         s = self.session
         try:
@@ -187,6 +209,41 @@ class DaemonTransport:
             if interrupted.wait(0.5):
                 self.close()
                 raise StartInterrupted(f"stopped while waiting for {alive} to go")
+
+    def elder_twin(self, timeout_s: float = 1.0) -> Holder | None:
+        """Another daemon answering for our instance name that is our elder and not leaving,
+        or None. Zenoh merges the tokens of two daemons named alike, so neither a fleet nor
+        the start's check (_wait_for_our_name) tells them apart once both are up: two that
+        started at the same moment, or on two sides of a network split that has healed.
+        Each asks, and the younger one leaves; their status queryables are asked of all
+        (QueryTarget.ALL) and their replies kept apart (a status query by default gets one
+        reply per key: the other twin's is never seen)."""
+        session, ours = self.session, self.holder
+        if session is None or ours is None:
+            raise TransportError("elder_twin before open() or after close()")
+        try:
+            replies = list(
+                session.get(
+                    f"{self.keys.status_key(self.instance)}?{HOLDER_PARAMETER}",
+                    target=zenoh.QueryTarget.ALL,
+                    consolidation=zenoh.ConsolidationMode.NONE,
+                    timeout=timeout_s,
+                )
+            )
+        except zenoh.ZError as exc:  # the session closed meanwhile
+            raise TransportError(f"asking who holds our name: {exc}") from exc
+        elder = None
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            try:
+                answer = json.loads(reply.ok.payload.to_bytes())
+                other = Holder(int(answer["started_ns"]), str(answer["zid"]), answer["leaving"])
+            except (ValueError, KeyError, TypeError):  # a starnetd before holders: its status
+                other = Holder(0, str(reply.replier_id))
+            if other.zid != ours.zid and not other.leaving and other < ours:
+                elder = min(other, elder or other)
+        return elder
 
     def _publisher(self, tier: str, scene: str) -> zenoh.Publisher:
         pub = self._publishers.get((tier, scene))

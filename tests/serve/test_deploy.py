@@ -158,6 +158,9 @@ def test_router_optional_sections_parse_and_have_1x_keys():
         assert allowed("starnetd", "query", key, "egress")
         assert allowed("starnetd", "reply", key, "ingress")
     assert allowed("starnetd", "liveliness_token", alive, "ingress")
+    # a daemon asks who else answers for its instance name (twins), as a dashboard reads status
+    assert allowed("starnetd", "query", status, "ingress")
+    assert allowed("starnetd", "reply", status, "egress")
     fleet = "starnet/fleet/**"  # members' tokens, watches and handover messages
     for message, flow in [
         ("liveliness_token", "ingress"),

@@ -525,6 +525,21 @@ def test_acl_consumers_cannot_forge_predictions_or_read_status(stack, dashboard,
     assert None not in got.messages
 
 
+def test_acl_a_daemon_can_ask_who_answers_for_its_name(stack, sessions):
+    """Twins (two daemons named alike) find each other by asking who answers for their name
+    (DaemonTransport.elder_twin): the ACL must let one starnetd's query reach the other and
+    the reply come back, or twins behind the deploy router never see each other."""
+    from starnetd.serve.transport import HOLDER_PARAMETER
+
+    twin = sessions(stack.config("twin", "starnetd"))
+    selector = f"starnet/status/{stack.instance}?{HOLDER_PARAMETER}"
+    deadline = time.monotonic() + 10
+    while not (got := replies(twin, selector)):  # the ACL'd route comes a moment after open
+        assert time.monotonic() < deadline, f"no holder reply\n{stack.log_tail()}"
+        time.sleep(0.2)
+    assert set(json.loads(got[0].payload.to_bytes())) == {"started_ns", "zid", "leaving"}
+
+
 # --- TLS with mTLS, as the deploy router file ships it (clients on tls/) ------------------------
 
 

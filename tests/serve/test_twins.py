@@ -1,0 +1,148 @@
+"""Two daemons answering for one instance name (twins): Zenoh merges their tokens, so once
+both are up neither a fleet nor the start's check tells them apart, and each publishes its
+scenes. The younger one must find the elder and leave."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+
+import pytest
+import zenoh
+from test_daemon import MODEL, start_daemon, wait_alive
+from zenoh_helpers import LogReader, get_status, stop  # tests/serve is on sys.path
+
+from starnetd.config import KeysConfig, ZenohConfig
+from starnetd.serve.transport import HOLDER_PARAMETER, DaemonTransport, Holder
+from starnetd.session import open_session
+from starnetd.tools.loopback import loopback_endpoint
+
+INSTANCE = "twin"
+
+
+def _nothing(*_args):
+    return [], None
+
+
+@pytest.fixture
+def ours():
+    """Our transport, open as a peer on a port of its own; -> (it, that endpoint)."""
+    endpoint = loopback_endpoint()
+    transport = DaemonTransport(ZenohConfig(listen=(endpoint,)), KeysConfig(), INSTANCE)
+    transport.open(lambda *_: None, _nothing, lambda: b'{"status": "ours"}')
+    yield transport, endpoint
+    transport.close()
+
+
+def _answering(session: zenoh.Session, answer: dict | None) -> zenoh.Queryable:
+    """A queryable on our name's status key, answering a holder query with ``answer`` (None:
+    as a starnetd before holders, its whole status)."""
+
+    def on_query(query: zenoh.Query) -> None:
+        asked_for_holder = HOLDER_PARAMETER in query.parameters
+        body = answer if answer is not None and asked_for_holder else {"instance": INSTANCE}
+        query.reply(f"starnet/status/{INSTANCE}", json.dumps(body))
+
+    return session.declare_queryable(f"starnet/status/{INSTANCE}", on_query, complete=True)
+
+
+def _replies(session: zenoh.Session) -> list[zenoh.Reply]:
+    """Every holder reply to a query for our name, as elder_twin asks it."""
+    return [
+        r
+        for r in session.get(
+            f"starnet/status/{INSTANCE}?{HOLDER_PARAMETER}",
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=2.0,
+        )
+        if r.ok is not None
+    ]
+
+
+def _until_answered_by(session: zenoh.Session, n: int, timeout_s: float = 30.0) -> list:
+    """A queryable is routed to the other sessions a moment after its declaration."""
+    deadline = time.monotonic() + timeout_s
+    while len(replies := _replies(session)) < n:
+        assert time.monotonic() < deadline, f"{len(replies)} of {n} queryables answered"
+        time.sleep(0.1)
+    return replies
+
+
+@pytest.mark.parametrize(
+    "started, leaving, elder",
+    [
+        (-1, False, True),  # started before us: we leave
+        (+1, False, False),  # after us: it leaves
+        (-1, True, False),  # before us, but stopping: it goes by itself
+        (None, False, True),  # a starnetd before holders answers its status: it never leaves
+    ],
+)
+def test_an_elder_twin_is_found_and_a_younger_or_leaving_one_is_not(ours, started, leaving, elder):
+    transport, endpoint = ours
+    assert transport.holder is not None and transport.session is not None
+    answer = None
+    if started is not None:
+        at = transport.holder.started_ns + started * 1_000_000_000
+        answer = {"started_ns": at, "zid": "0" * 32, "leaving": leaving}
+    other = open_session(ZenohConfig(connect=(endpoint,)))
+    try:
+        _answering(other, answer)
+        # both answer us: the default status query (a dashboard's) would get one of the two
+        _until_answered_by(transport.session, 2)
+        found = transport.elder_twin()
+        assert (found is not None) == elder, found
+        if answer is not None and elder:
+            assert found == Holder(answer["started_ns"], answer["zid"])
+    finally:
+        other.close()
+
+
+def test_our_own_reply_is_no_twin(ours):
+    transport, endpoint = ours
+    watcher = open_session(ZenohConfig(connect=(endpoint,)))
+    try:
+        replies = _until_answered_by(watcher, 1)
+        assert json.loads(replies[0].ok.payload.to_bytes())["zid"] == transport.holder.zid
+        assert transport.elder_twin() is None
+        transport.leaving = True  # a stop has begun: twins are told to leave us be
+        assert json.loads(_replies(watcher)[0].ok.payload.to_bytes())["leaving"] is True
+    finally:
+        watcher.close()
+
+
+@pytest.mark.slow
+def test_twins_split_by_the_network_meet_and_the_younger_leaves():
+    """Two daemons named alike, each started alone (a network split, or two at the same
+    moment: both pass the start's check), then joined by a router: the younger one exits 2
+    and says why; the elder keeps serving."""
+    endpoints = [loopback_endpoint(), loopback_endpoint()]
+    procs: list[subprocess.Popen] = []
+    logs: list[LogReader] = []
+    bridge = None
+    try:
+        for endpoint in endpoints:  # the elder first: the younger starts once it is alive
+            proc = start_daemon(
+                "--model", str(MODEL), "--listen", endpoint, "--instance", INSTANCE,
+                "--mode", "peer",
+            )  # fmt: skip
+            procs.append(proc)
+            logs.append(LogReader(proc))
+            lone = open_session(ZenohConfig(connect=(endpoint,)))
+            try:
+                wait_alive(lone, INSTANCE, proc)
+            finally:
+                lone.close()
+        (elder, younger), younger_log = procs, logs[1]
+        bridge = open_session(ZenohConfig(mode="router", connect=tuple(endpoints)))
+        assert younger.wait(60) == 2, younger_log.join()
+        out = younger_log.join()
+        assert "which started first" in out and "give each daemon its own instance name" in out
+        assert elder.poll() is None
+        assert get_status(bridge, INSTANCE, timeout_s=10)["instance"] == INSTANCE
+    finally:
+        if bridge is not None:
+            bridge.close()
+        for proc in procs:
+            stop(proc)
