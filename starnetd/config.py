@@ -534,7 +534,7 @@ class Ros2Config:
     distro: str = _range("jazzy", choices=("humble", "jazzy"))
     domain_id: int = _range(0, min=0, max=232)  # ROS_DOMAIN_ID of the robot
     namespace: str = "/"  # the node's namespace, e.g. "/robot1"
-    node_name: str = "starnetd"
+    node_name: str = "starnetd"  # a fleet member's: <node_name>_<instance> (naming.py)
     enclave: str = "/"  # SROS enclave; "/" = none
     frame_id: str = "map"  # header.frame_id when the detections name no frame
     markers_topic: str = "starnet/{scene}/markers"  # visualization_msgs/MarkerArray, for RViz

@@ -96,6 +96,14 @@ def scene_ros_name(scene: str, overrides: dict[str, str] | None = None) -> str:
     return name if name == scene else with_clash_suffix(name, scene)
 
 
+def member_node_name(node_name: str, instance: str) -> str:
+    """A fleet member's node name, ``<node_name>_<instance>`` (the instance made a ROS token
+    by scene_ros_name's rules: ``m1`` -> ``starnetd_m1``, ``host-1`` -> ``starnetd_host_1_<8
+    hex>``): under one name, `ros2 node list` warns of nodes that share it and `ros2 node
+    info` shows the members' topics as one node's."""
+    return f"{node_name}_{scene_ros_name(instance)}"
+
+
 def with_clash_suffix(name: str, scene: str) -> str:
     """A scene's ROS name when it had to be changed, or another scene's came out the same:
     ``_`` and 8 hex digits of the scene's own name after it (a ROS token: letters, digits,

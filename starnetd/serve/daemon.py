@@ -995,14 +995,20 @@ class Daemon:
 
     def _start_ros2(self) -> None:
         from starnetd.ros2 import decode_people
+        from starnetd.ros2.naming import member_node_name
 
         distro = self.cfg.ros2.distro
         self.decoders["cdr"] = lambda payload, **limits: decode_people(
             payload, distro=distro, **limits
         )
         assert self.transport.session is not None  # open() succeeded
+        ros2 = self.cfg.ros2
+        if self.cfg.fleet.name:  # each member a node of its own
+            ros2 = replace(
+                ros2, node_name=member_node_name(ros2.node_name, self.transport.instance)
+            )
         self.ros2 = Ros2Side(
-            self.transport.session, self.cfg.ros2, self.cfg.matching_warmup_s, self.log_limited
+            self.transport.session, ros2, self.cfg.matching_warmup_s, self.log_limited
         )
         self.ros2.start(lambda scene, size, read: self._on_detection(scene, size, read, "cdr"))
 

@@ -11,7 +11,7 @@ from zenoh_ros2_sdk import ROS2Publisher, ROS2Subscriber
 from zenoh_ros2_sdk import message_registry as sdk_registry
 from zenoh_ros2_sdk.session import ZenohSession
 
-from starnetd.config import DaemonConfig, Ros2Config, ZenohConfig
+from starnetd.config import DaemonConfig, FleetConfig, Ros2Config, ZenohConfig
 from starnetd.model.checkpoint import load_model
 from starnetd.ros2 import cdr, naming
 from starnetd.serve.daemon import Daemon
@@ -190,3 +190,23 @@ def test_malformed_cdr_on_the_people_topic_is_counted_and_not_fatal(stack):
     reasons = status["rejected_by_reason"]
     assert sum(reasons.values()) == status["frames_rejected"] >= before + len(bad)
     assert set(reasons) <= {"unknown_schema", "bad_length", "wrong_type", "missing_field"}
+
+
+def test_each_fleet_member_is_a_ros_node_of_its_own():
+    """Members under one node name: `ros2 node list` warns, `ros2 node info` merges them."""
+    model, meta = load_model(MODEL)
+    cfg = DaemonConfig(
+        model_path=MODEL,
+        instance="m-1",
+        zenoh=ZenohConfig(listen=(f"tcp/127.0.0.1:{free_port()}",)),
+        ros2=Ros2Config(enabled=True),
+        fleet=FleetConfig(name="ros"),
+    )
+    daemon = Daemon(cfg, model, meta, DaemonTransport(cfg.zenoh, cfg.keys, cfg.instance))
+    try:
+        daemon.start()
+        name = naming.member_node_name("starnetd", "m-1")
+        assert daemon.status()["ros2"]["node"] == f"/{name}"
+        assert daemon.ros2 is not None and daemon.ros2.node.node_token_key.endswith(f"/{name}")
+    finally:
+        daemon.stop(2.0)

@@ -214,6 +214,22 @@ def test_scene_ros_names(scene, ros_name):
     assert naming.scene_ros_name(scene, {scene: "override"}) == "override"
 
 
+@pytest.mark.parametrize(
+    ("instance", "node"),
+    [("m1", "starnetd_m1"), ("host-1", "starnetd_host_1_*"), ("1", "starnetd_s1_*")],
+)
+def test_fleet_members_are_nodes_of_their_own_with_names_ros_takes(instance, node):
+    name = naming.member_node_name("starnetd", instance)
+    if node.endswith("_*"):
+        assert re.fullmatch(re.escape(node[:-1]) + "[0-9a-f]{8}", name), name
+    else:
+        assert name == node
+    assert Ros2Config(node_name=name).node_name == name  # a ROS token: the config takes it
+    assert naming.member_node_name("starnetd", "host_1") != naming.member_node_name(
+        "starnetd", "host-1"
+    )
+
+
 def test_fully_qualified_names():
     assert naming.fully_qualified("starnet/lab/markers", "/") == "/starnet/lab/markers"
     assert naming.fully_qualified("starnet/lab/markers", "/robot1") == "/robot1/starnet/lab/markers"
