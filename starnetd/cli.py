@@ -1248,13 +1248,38 @@ def dashboard(http_at, max_fps, allowed_hosts, mode, connect, listen, zenoh_conf
 
 @main.command()
 @zenoh_options
-def router(mode, connect, listen, zenoh_config) -> None:
-    """A Zenoh router in-process (for tests, the demo and small sites)."""
+@click.option(
+    "--check",
+    is_flag=True,
+    help="Validate the config and print the endpoints the router would open and any "
+    "warnings, without opening it: exit 0, or 2 naming what is wrong.",
+)
+def router(mode, connect, listen, zenoh_config, check) -> None:
+    """A Zenoh router in-process (for tests, the demo and small sites). A config that no
+    open could take (access control, auth files, endpoints) exits 2, not 4."""
     if mode not in (None, "router"):
         raise click.BadParameter(f"{mode!r}: a router runs in router mode", param_hint="--mode")
-    from starnetd.tools.commands import router as run_router
+    from starnetd.config import ConfigError
+    from starnetd.tools import commands
 
-    run_router(_zenoh_config(None, "router", connect, listen, zenoh_config))
+    zc = _zenoh_config(None, "router", connect, listen, zenoh_config)
+    try:
+        if not check:
+            commands.router(zc)
+            return
+        opens, warnings = commands.check_router(zc)
+    except ConfigError as exc:
+        from starnetd.serve.daemon import EXIT_CONFIG  # (torch) only once refused
+
+        if check:
+            click.echo(f"error: {exc}", err=True)
+        else:
+            log.error("%s", exc)
+        sys.exit(EXIT_CONFIG)
+    for section in ("listen", "connect"):
+        click.echo(f"{section}: {', '.join(opens[section]) or '(none)'}")
+    for warning in warnings:
+        click.echo(f"warning: {warning}", err=True)
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ from __future__ import annotations
 import ipaddress
 import json
 import os
+import re
 import time
 
 import zenoh
@@ -42,9 +43,12 @@ def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
         if not zc.config_file:  # a file says its own (deploy/zenoh-client.json5: the same)
             conf.insert_json5("connect/retry", json.dumps(RECONNECT))
     except zenoh.ZError as exc:
-        source = f" ({zc.config_file!r} and the flags)" if zc.config_file else ""
-        raise TransportError(f"zenoh configuration{source} rejected: {exc}") from exc
+        raise TransportError(f"zenoh configuration{_source(zc)} rejected: {exc}") from exc
     return conf
+
+
+def _source(zc: ZenohConfig) -> str:
+    return f" ({zc.config_file!r} and the flags)" if zc.config_file else ""
 
 
 # Links whose address is host:port. Their host is not looked up here: a name that does not
@@ -77,6 +81,12 @@ def _endpoints(conf: zenoh.Config, section: str) -> list[str]:
     if isinstance(endpoints, dict):  # per mode: {"router": [...], "peer": [...]}
         endpoints = endpoints.get(mode, [])
     return list(endpoints)
+
+
+def endpoints(zc: ZenohConfig) -> dict[str, list[str]]:
+    """{"listen": [...], "connect": [...]}: the endpoints a session from ``zc`` opens."""
+    conf = zenoh_config(zc)
+    return {section: _endpoints(conf, section) for section in ("listen", "connect")}
 
 
 def check_endpoints(zc: ZenohConfig) -> None:
@@ -207,6 +217,63 @@ def security_warnings(zc: ZenohConfig) -> list[str]:
             "a client of a router with usrpwd, TLS and access control)"
         )
     return warnings
+
+
+# What check_open sets on its copy of a config. A router sleeps scouting/delay (500 ms by
+# default) at every open, whatever it connects to (zenoh's runtime/orchestrator.rs,
+# start_router); with no scouting and no endpoint there is nothing to wait for.
+OFFLINE = {
+    "connect/endpoints": [],
+    "scouting/multicast/enabled": False,
+    "scouting/delay": 0,
+}
+_SOURCE_LOCATION = re.compile(r" at \S+\.rs:\d+\.?")  # " at /root/.cargo/.../usrpwd.rs:76."
+
+
+def _on_loopback(endpoint: str) -> str:
+    """``endpoint`` on 127.0.0.1 port 0, its protocol, ?metadata and #config kept."""
+    protocol, _, rest = endpoint.partition("/")
+    address = rest.split("?", 1)[0].split("#", 1)[0]
+    return f"{protocol}/127.0.0.1:0{rest[len(address) :]}"
+
+
+def check_open(zc: ZenohConfig) -> None:
+    """TransportError for what fails every open of a session from ``zc`` whatever the network:
+    Zenoh reads some sections only in zenoh.open, and fails it as it fails for a router that
+    does not answer (exit 4, restarted for good). So a session from the same config is opened
+    and closed with no connect endpoint, no scouting and no start delay, listening only on
+    its tls/ and quic/ listeners moved to 127.0.0.1 port 0 (to load their certificate and
+    key); a client is opened as a peer (a client with nothing to connect to fails). Medians
+    on a 2-core VM: 0.4 ms for a bare peer, 3 ms for the shipped router, 5 to 6 ms with its
+    usrpwd, TLS and ACL on.
+    Found: access control that does not hold together (a policy naming a subject or a rule
+    that does not exist, a rule id given twice), a usrpwd dictionary or pubkey key file that
+    is missing or malformed, a TLS listener's certificate or key that is not one. Not found:
+    what only a connection tries, such as a client's CA, certificate or password."""
+    conf = zenoh_config(zc)
+    mode = json.loads(conf.get_json("mode")) or "peer"
+    secure = [e for e in _endpoints(conf, "listen") if e.startswith(SECURE_LINKS)]
+    listen = [_on_loopback(e) for e in secure] if mode != "client" else []
+    offline = {**OFFLINE, "mode": "peer" if mode == "client" else mode, "listen/endpoints": listen}
+    try:
+        for key, value in offline.items():
+            conf.insert_json5(key, json.dumps(value))
+        with zenoh.open(conf):
+            pass
+    except zenoh.ZError as exc:
+        why = _SOURCE_LOCATION.sub("", str(exc))
+        tried = f" (tried with {', '.join(secure)} on 127.0.0.1 port 0)" if listen else ""
+        raise TransportError(
+            f"zenoh configuration{_source(zc)} fails every open, whatever the network{tried}: {why}"
+        ) from exc
+
+
+def check_session(zc: ZenohConfig) -> None:
+    """TransportError for a config from which no session could ever open, or that would not
+    hold: check_endpoints, check_security, then check_open (the first two name the field)."""
+    check_endpoints(zc)
+    check_security(zc)
+    check_open(zc)
 
 
 def open_session(zc: ZenohConfig) -> zenoh.Session:

@@ -77,7 +77,7 @@ from starnetd.serve.transport import (
     StartInterrupted,
     TransportError,
 )
-from starnetd.session import check_endpoints, check_security, security_warnings
+from starnetd.session import check_session, security_warnings
 from starnetd.wire.messages import (
     Detections,
     MessageError,
@@ -1356,9 +1356,9 @@ class Daemon:
 def check_config(cfg: DaemonConfig) -> None:
     """What config.py (stdlib only) cannot check: every key, the instance name and every
     allowed_scenes and worker_scenes pattern must make Zenoh key expressions, and Zenoh must
-    take the [zenoh] section (its file, endpoints of a form that can open); else
-    ConfigError (exit 2, where a failed declaration would exit 4 and be restarted into the
-    same failure)."""
+    take the [zenoh] section (its file, endpoints of a form that can open, sections it reads
+    only at open: session.check_open, a few ms); else ConfigError (exit 2, where a failed
+    declaration or open would exit 4 and be restarted into the same failure)."""
     instance = cfg.instance or "instance"
     keys = cfg.keys
     for name, key in (
@@ -1396,8 +1396,7 @@ def check_config(cfg: DaemonConfig) -> None:
                 "would take its own messages for detections"
             )
     try:
-        check_endpoints(cfg.zenoh)
-        check_security(cfg.zenoh)
+        check_session(cfg.zenoh)
     except TransportError as exc:
         raise ConfigError(str(exc)) from exc
     Admission(cfg)

@@ -7,13 +7,20 @@ import signal
 import sys
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 
 from starnetd.client import Client, Predictions
-from starnetd.config import KeysConfig, ZenohConfig
+from starnetd.config import ConfigError, KeysConfig, ZenohConfig
 from starnetd.research import data
-from starnetd.session import open_session
+from starnetd.session import (
+    TransportError,
+    check_session,
+    endpoints,
+    open_session,
+    security_warnings,
+)
 
 log = logging.getLogger(__name__)
 
@@ -133,11 +140,29 @@ def watch(
             echo(f"{sub.repeated} messages of ticks already shown (a fleet's handover), skipped")
 
 
+def check_router(zc: ZenohConfig) -> tuple[dict[str, list[str]], list[str]]:
+    """A router's config, checked as `run` checks the daemon's: ConfigError (exit 2) for one
+    that no open could take, whatever the network; its open would fail with exit 4, which a
+    unit or container restarts into the same failure for ever.
+    -> ({"listen": [...], "connect": [...]}: the endpoints it opens, its security warnings)."""
+    zc = replace(zc, mode="router")
+    try:
+        check_session(zc)
+        return endpoints(zc), security_warnings(zc)
+    except TransportError as exc:
+        raise ConfigError(str(exc)) from exc
+
+
 def router(zc: ZenohConfig, stop: threading.Event | None = None) -> None:
-    """A Zenoh router in this process (zenohd is not installable here)."""
+    """A Zenoh router in this process (zenohd is not installable here), once check_router
+    passes (ConfigError otherwise); a failed open is a TransportError (exit 4)."""
+    zc = replace(zc, mode="router")
+    opens, warnings = check_router(zc)
+    for warning in warnings:
+        log.warning("%s", warning)
     stop = stop or _stop_event()
-    session = open_session(ZenohConfig(**{**zc.__dict__, "mode": "router"}))
-    log.info("zenoh router %s listening on %s", session.zid(), ", ".join(zc.listen) or "default")
+    session = open_session(zc)
+    log.info("zenoh router %s listening on %s", session.zid(), ", ".join(opens["listen"]))
     try:
         stop.wait()
     finally:
