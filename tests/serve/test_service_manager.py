@@ -112,6 +112,7 @@ class _Sickening:
     def __init__(self):
         self.calls, self.aborted = 0, False
         self.cfg = type("Cfg", (), {"shutdown_timeout_s": 1.0})()
+        self.twin = None  # no other daemon answers for its name
 
     def health(self):
         self.calls += 1

@@ -21,6 +21,7 @@ from starnetd.model.checkpoint import load_model
 from starnetd.serve import daemon as daemon_module
 from starnetd.serve.admission import Admission
 from starnetd.serve.daemon import (
+    EXIT_CONFIG,
     EXIT_OK,
     EXIT_WORKER,
     STAGES,
@@ -32,7 +33,7 @@ from starnetd.serve.daemon import (
     worker_of,
 )
 from starnetd.serve.inbox import Frame
-from starnetd.serve.transport import DaemonTransport
+from starnetd.serve.transport import DaemonTransport, Holder
 from starnetd.session import open_session
 from starnetd.tools.loopback import loopback_endpoint
 from starnetd.wire.messages import (
@@ -54,9 +55,14 @@ class RecordingTransport:
         self.full: list[bytes] = []  # the full-tier messages
         self.subscribed = {"full"}  # the tiers someone subscribes to
         self.closed_at: float | None = None
+        self.leaving = False
+        self.elder: Holder | None = None  # another daemon answering for our name
 
     def open(self, *callbacks) -> None:
         pass
+
+    def elder_twin(self) -> Holder | None:
+        return self.elder
 
     def wanted_tiers(self, scene: str, tiers: tuple[str, ...]) -> tuple[str, ...]:
         return tuple(t for t in tiers if t in self.subscribed)
@@ -788,6 +794,25 @@ def test_a_dead_worker_withdraws_the_token_and_exits_with_exit_worker(model_and_
     code = supervise(daemon, threading.Event(), poll_s=0.05)
     assert code == EXIT_WORKER and transport.closed_at is not None
     assert daemon.health() == "worker 0 died"
+
+
+def test_an_elder_twin_found_makes_the_daemon_leave_with_exit_config(model_and_meta):
+    """Two daemons named alike: the younger one's transport finds the elder (asked every
+    TWIN_CHECK_S); the supervisor then aborts it (the token first) and exits 2, which a
+    restart would not fix. Until then it serves as any daemon."""
+    daemon, transport = make_daemon(model_and_meta)
+    daemon.start()
+    try:
+        put(daemon, "a", 0)
+        wait_until(lambda: daemon.status()["frames_received"] == 1)
+        assert daemon.twin is None
+        transport.elder = Holder(1, "e1de4")
+        wait_until(lambda: daemon.twin is not None, what=lambda: daemon.status())
+        assert "Zenoh id e1de4, which started first" in daemon.twin
+        assert supervise(daemon, threading.Event(), poll_s=0.01) == EXIT_CONFIG
+        assert transport.closed_at is not None and transport.leaving
+    finally:
+        daemon.stop(2.0)
 
 
 def test_a_stalled_worker_withdraws_the_token_and_exits_with_exit_worker(
