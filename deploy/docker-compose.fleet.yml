@@ -30,6 +30,14 @@ x-member: &member
   # [fleet] handover_timeout_s), then stops; compose waits 10 s before a SIGKILL.
   stop_grace_period: 10s
 
+# Each member's health check asks for its own instance's status (docker-compose.yml); a
+# member that is down is then unhealthy, whatever the others answer.
+x-health: &health
+  interval: 30s
+  timeout: 10s
+  retries: 3
+  start_period: 30s
+
 services:
   router:
     <<: *image
@@ -55,6 +63,10 @@ services:
               "--zenoh-config", "/etc/starnetd/zenoh-client.json5",
               "--mode", "client", "--connect", "tcp/router:7447",
               "--fleet", "site", "--instance", "starnetd-1"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "starnetd", "status", "--json", "--instance", "starnetd-1",
+             "--connect", "tcp/router:7447", "--mode", "client"]
 
   starnetd-2:
     <<: *member
@@ -63,6 +75,10 @@ services:
               "--zenoh-config", "/etc/starnetd/zenoh-client.json5",
               "--mode", "client", "--connect", "tcp/router:7447",
               "--fleet", "site", "--instance", "starnetd-2"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "starnetd", "status", "--json", "--instance", "starnetd-2",
+             "--connect", "tcp/router:7447", "--mode", "client"]
 
   starnetd-3:
     <<: *member
@@ -71,3 +87,7 @@ services:
               "--zenoh-config", "/etc/starnetd/zenoh-client.json5",
               "--mode", "client", "--connect", "tcp/router:7447",
               "--fleet", "site", "--instance", "starnetd-3"]
+    healthcheck:
+      <<: *health
+      test: ["CMD", "starnetd", "status", "--json", "--instance", "starnetd-3",
+             "--connect", "tcp/router:7447", "--mode", "client"]

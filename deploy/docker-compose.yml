@@ -42,7 +42,8 @@ services:
     command: ["run", "--model", "/app/models/best.pt",
               "--config", "/etc/starnetd/starnetd.toml",
               "--zenoh-config", "/etc/starnetd/zenoh-client.json5",
-              "--mode", "client", "--connect", "tcp/router:7447"]
+              "--mode", "client", "--connect", "tcp/router:7447",
+              "--instance", "starnetd"]
     volumes:
       - ./starnetd.toml:/etc/starnetd/starnetd.toml:ro
       - ./zenoh-client.json5:/etc/starnetd/zenoh-client.json5:ro
@@ -56,8 +57,9 @@ services:
     # unreachable) and 5 (a worker died or stalled) usually clear within them.
     restart: "on-failure:5"
     healthcheck:
-      # Exits 0 when at least one starnetd instance answers its status query.
-      test: ["CMD", "starnetd", "status", "--json",
+      # Exits 0 when this daemon (its --instance) answers its status query: another
+      # daemon on the same router must not stand in for it.
+      test: ["CMD", "starnetd", "status", "--json", "--instance", "starnetd",
              "--connect", "tcp/router:7447", "--mode", "client"]
       interval: 30s
       timeout: 10s

@@ -1051,18 +1051,23 @@ def replay(file, scene, speed, rate_hz, mode, connect, listen, zenoh_config) -> 
 
 
 def _scenes_argument(scene: str) -> str:
-    """SCENE of query and watch: a name or a key expression that Zenoh takes (its own error,
-    cut before the source location it names, where it does not)."""
-    import zenoh
-
+    """SCENE of query and watch: a name or a key expression that Zenoh takes."""
     from starnetd.config import KeysConfig
 
+    _key_argument(KeysConfig().prediction_key(scene), scene, "SCENE")
+    return scene
+
+
+def _key_argument(key: str, value: str, hint: str) -> None:
+    """BadParameter naming ``value`` unless ``key`` (made of it) is a key expression that
+    Zenoh takes (Zenoh's own error, cut before the source location it names)."""
+    import zenoh
+
     try:
-        zenoh.KeyExpr(KeysConfig().prediction_key(scene))
+        zenoh.KeyExpr(key)
     except zenoh.ZError as exc:
         why = str(exc).split(" at ", 1)[0]
-        raise click.BadParameter(f"{scene!r}: {why}", param_hint="SCENE") from None
-    return scene
+        raise click.BadParameter(f"{value!r}: {why}", param_hint=hint) from None
 
 
 _TIER_OPTION = click.option(
@@ -1141,17 +1146,29 @@ def query(scene, track, tier, timeout, mode, connect, listen, zenoh_config) -> N
 @main.command()
 @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
 @click.option("--timeout", default=2.0, show_default=True, type=_SECONDS)
+@click.option(
+    "--instance",
+    default=None,
+    metavar="NAME",
+    help="Only this instance (a key expression: '*' matches one name): exits 1 unless it "
+    "answers. A container's health check names its own daemon, which another on the same "
+    "router would otherwise stand in for.",
+)
 @zenoh_options
-def status(as_json, timeout, mode, connect, listen, zenoh_config) -> None:
-    """Status of every live starnetd instance; exits 1 when none answers."""
+def status(as_json, timeout, instance, mode, connect, listen, zenoh_config) -> None:
+    """Status of every live starnetd instance (or one); exits 1 when none answers."""
     from starnetd.config import KeysConfig
     from starnetd.tools.commands import status as run_status
 
+    keys = KeysConfig()
+    if instance is not None:
+        _key_argument(keys.status_key(instance), instance, "--instance")
     found = run_status(
-        _zenoh_config(None, mode, connect, listen, zenoh_config), KeysConfig(), timeout
+        _zenoh_config(None, mode, connect, listen, zenoh_config), keys, timeout, instance
     )
     if not found:
-        log.error("no starnetd instance answered within %g s", timeout)
+        which = "no starnetd instance" if instance is None else f"instance {instance!r}"
+        log.error("%s answered within %g s", which, timeout)
     if as_json:
         click.echo(json.dumps(found))
     else:

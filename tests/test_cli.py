@@ -84,6 +84,7 @@ def test_eval_refuses_a_model_that_trained_on_the_test_recording(data_root, capl
         (["replay", "README.md", "--scene", "x", "--rate", "nan"], "not a finite number"),
         (["demo", "--duration", "inf"], "not a finite number"),
         (["status", "--timeout", "-1"], "--timeout"),
+        (["status", "--instance", "a//b"], "empty chunks are forbidden"),
         (["query", "x", "--timeout", "inf"], "--timeout"),
         (["query", "x", "--track", "a;tier=full"], "ends a query parameter"),
         (["watch", "--duration", "0"], "--duration"),
@@ -133,6 +134,32 @@ def test_a_zenoh_that_cannot_be_reached_is_one_line_and_exit_4(args):
     )
     assert out.returncode == 4, out.stderr
     assert "Traceback" not in out.stderr and "cannot open a zenoh client session" in out.stderr
+
+
+def test_status_of_one_instance_exits_1_unless_that_one_answers():
+    """A container's health check (deploy/docker-compose*.yml) names its own daemon: with
+    another daemon answering on the same router, the check of one that is down must fail."""
+    from starnetd.config import ZenohConfig
+    from starnetd.session import open_session
+    from starnetd.tools.loopback import loopback_endpoint
+
+    endpoint = loopback_endpoint()
+    other = open_session(ZenohConfig(listen=(endpoint,)))
+    try:
+        other.declare_queryable(
+            "starnet/status/up", lambda q: q.reply("starnet/status/up", '{"instance": "up"}')
+        )
+        flags = ["--json", "-e", endpoint, "--timeout", "5"]
+        answered = CliRunner().invoke(main, ["status", "--instance", "up", *flags])
+        assert answered.exit_code == 0, answered.output
+        assert json.loads(answered.output.splitlines()[-1]) == [{"instance": "up"}]
+        down = CliRunner().invoke(
+            main, ["status", "--instance", "down", *flags[:-2], "--timeout", "1"]
+        )
+        assert down.exit_code == 1 and json.loads(down.output.splitlines()[-1]) == []
+        assert CliRunner().invoke(main, ["status", *flags]).exit_code == 0  # any instance
+    finally:
+        other.close()
 
 
 def test_a_missing_zenoh_config_file_is_named(tmp_path):

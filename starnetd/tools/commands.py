@@ -105,10 +105,12 @@ def query(
     return reply.predictions
 
 
-def status(zc: ZenohConfig, keys: KeysConfig, timeout_s: float = 2.0) -> list[dict]:
-    """The status of every live instance."""
+def status(
+    zc: ZenohConfig, keys: KeysConfig, timeout_s: float = 2.0, instance: str | None = None
+) -> list[dict]:
+    """The status of every live instance, or of those ``instance`` names."""
     with Client(zenoh_config=zc, keys=keys) as client:
-        return client.status(timeout_s=timeout_s)
+        return client.status(instance or "**", timeout_s=timeout_s)
 
 
 def watch(

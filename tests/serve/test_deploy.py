@@ -384,12 +384,19 @@ def test_compose_services_and_files(compose):
     assert daemon["ulimits"]["nice"] == 20  # RLIMIT_NICE: helpers_sched_idle's way back
 
 
-def test_compose_healthcheck_is_starnetd_status(compose):
-    test = compose["services"]["starnetd"]["healthcheck"]["test"]
+def assert_checks_its_own_daemon(service: dict) -> None:
+    """The health check is `starnetd status` of the service's own instance: another daemon
+    on the router must not stand in for it."""
+    test = service["healthcheck"]["test"]
     assert test[:3] == ["CMD", "starnetd", "status"]
     flags = check_command(test[2:])
     assert "--json" in flags
     assert flags["--connect"] == ["tcp/router:7447"] and flags["--mode"] == ["client"]
+    assert flags["--instance"] == check_command(service["command"])["--instance"]
+
+
+def test_compose_healthcheck_is_starnetd_status(compose):
+    assert_checks_its_own_daemon(compose["services"]["starnetd"])
 
 
 def test_fleet_compose_runs_three_members_of_one_fleet_through_the_router(compose):
@@ -406,6 +413,7 @@ def test_fleet_compose_runs_three_members_of_one_fleet_through_the_router(compos
         instances.update(flags["--instance"])
         assert service["depends_on"]["router"]["condition"] == "service_healthy"
         assert service["ulimits"]["nice"] == 20
+        assert_checks_its_own_daemon(service)
         for volume in service["volumes"]:
             assert (DEPLOY / volume.split(":")[0]).exists(), f"{name}: mounts missing {volume}"
         # SIGTERM hands the scenes over first (Daemon.stop): compose must wait for that
