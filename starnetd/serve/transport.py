@@ -236,14 +236,27 @@ class DaemonTransport:
         for reply in replies:
             if reply.ok is None:
                 continue
-            try:
-                answer = json.loads(reply.ok.payload.to_bytes())
-                other = Holder(int(answer["started_ns"]), str(answer["zid"]), answer["leaving"])
-            except (ValueError, KeyError, TypeError):  # a starnetd before holders: its status
-                other = Holder(0, str(reply.replier_id))
-            if other.zid != ours.zid and not other.leaving and other < ours:
+            other = self._holder_of(reply.ok.payload.to_bytes(), reply.replier_id)
+            if other is not None and other.zid != ours.zid and not other.leaving and other < ours:
                 elder = min(other, elder or other)
         return elder
+
+    def _holder_of(self, payload: bytes, replier: zenoh.EntityGlobalId | None) -> Holder | None:
+        """The holder a reply to elder_twin's query names; a starnetd before holders answers
+        its whole status, and ranks as the eldest (it never leaves); anything else, None."""
+        try:
+            answer = json.loads(payload)
+        except (ValueError, RecursionError):
+            return None
+        if not isinstance(answer, dict):
+            return None
+        if "started_ns" not in answer and answer.get("instance") == self.instance:
+            return Holder(0, str(replier.zid) if replier is not None else "unknown")
+        try:
+            started_ns, zid = int(answer["started_ns"]), str(answer["zid"])
+        except (KeyError, TypeError, ValueError):
+            return None
+        return Holder(started_ns, zid, answer.get("leaving", False) is True)
 
     def _publisher(self, tier: str, scene: str) -> zenoh.Publisher:
         pub = self._publishers.get((tier, scene))

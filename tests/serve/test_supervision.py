@@ -815,6 +815,17 @@ def test_an_elder_twin_found_makes_the_daemon_leave_with_exit_config(model_and_m
         daemon.stop(2.0)
 
 
+def test_a_stopping_daemon_says_so_to_its_twins(model_and_meta):
+    """From the start of stop() (a fleet's handover may take handover_timeout_s) its holder
+    reply says leaving, so that a daemon started meanwhile under its name is not the one
+    that goes."""
+    daemon, transport = make_daemon(model_and_meta)
+    daemon.start()
+    assert not transport.leaving
+    daemon.stop(2.0)
+    assert transport.leaving
+
+
 def test_a_stalled_worker_withdraws_the_token_and_exits_with_exit_worker(
     model_and_meta, monkeypatch
 ):

@@ -35,14 +35,11 @@ def ours():
     transport.close()
 
 
-def _answering(session: zenoh.Session, answer: dict | None) -> zenoh.Queryable:
-    """A queryable on our name's status key, answering a holder query with ``answer`` (None:
-    as a starnetd before holders, its whole status)."""
+def _answering(session: zenoh.Session, answer: dict) -> zenoh.Queryable:
+    """A queryable on our name's status key, answering a holder query with ``answer``."""
 
     def on_query(query: zenoh.Query) -> None:
-        asked_for_holder = HOLDER_PARAMETER in query.parameters
-        body = answer if answer is not None and asked_for_holder else {"instance": INSTANCE}
-        query.reply(f"starnet/status/{INSTANCE}", json.dumps(body))
+        query.reply(f"starnet/status/{INSTANCE}", json.dumps(answer))
 
     return session.declare_queryable(f"starnet/status/{INSTANCE}", on_query, complete=True)
 
@@ -70,33 +67,48 @@ def _until_answered_by(session: zenoh.Session, n: int, timeout_s: float = 30.0) 
     return replies
 
 
+OLD_STARNETD = {"instance": INSTANCE, "uptime_s": 5.0}  # before holders: its whole status
+
+
 @pytest.mark.parametrize(
-    "started, leaving, elder",
+    "answers, elder",
     [
-        (-1, False, True),  # started before us: we leave
-        (+1, False, False),  # after us: it leaves
-        (-1, True, False),  # before us, but stopping: it goes by itself
-        (None, False, True),  # a starnetd before holders answers its status: it never leaves
+        ([(-1, False)], 0),  # started before us: we leave
+        ([(+1, False)], None),  # after us: it leaves
+        ([(-1, True)], None),  # before us, but stopping: it goes by itself
+        ([(-1, None)], 0),  # no "leaving": not stopping
+        ([(-1, False), (-2, False)], 1),  # three twins: the eldest is named
+        ([OLD_STARNETD], 0),  # a starnetd before holders never leaves: we do
+        ([{"instance": "other", "uptime_s": 5.0}], None),  # not one of ours
+        ([{"hello": 1}], None),  # something else answering on the key: not a daemon
     ],
 )
-def test_an_elder_twin_is_found_and_a_younger_or_leaving_one_is_not(ours, started, leaving, elder):
+def test_an_elder_twin_is_found_and_a_younger_or_leaving_one_is_not(ours, answers, elder):
     transport, endpoint = ours
     assert transport.holder is not None and transport.session is not None
-    answer = None
-    if started is not None:
-        at = transport.holder.started_ns + started * 1_000_000_000
-        answer = {"started_ns": at, "zid": "0" * 32, "leaving": leaving}
-    other = open_session(ZenohConfig(connect=(endpoint,)))
+    bodies = []
+    for n, answer in enumerate(answers):
+        if isinstance(answer, tuple):
+            started, leaving = answer
+            body = {"started_ns": transport.holder.started_ns + started * 10**9, "zid": f"{n}" * 32}
+            answer = body if leaving is None else {**body, "leaving": leaving}
+        bodies.append(answer)
+    others = [open_session(ZenohConfig(connect=(endpoint,))) for _ in bodies]
     try:
-        _answering(other, answer)
-        # both answer us: the default status query (a dashboard's) would get one of the two
-        _until_answered_by(transport.session, 2)
+        for other, body in zip(others, bodies, strict=True):
+            _answering(other, body)
+        # all answer us: the default status query (a dashboard's) would keep one reply
+        _until_answered_by(transport.session, 1 + len(bodies))
         found = transport.elder_twin()
-        assert (found is not None) == elder, found
-        if answer is not None and elder:
-            assert found == Holder(answer["started_ns"], answer["zid"])
+        if elder is None:
+            assert found is None, found
+        elif "started_ns" in bodies[elder]:
+            assert found == Holder(bodies[elder]["started_ns"], bodies[elder]["zid"]), found
+        else:  # the eldest, named by the Zenoh id that replied
+            assert found == Holder(0, str(others[elder].zid())), found
     finally:
-        other.close()
+        for other in others:
+            other.close()
 
 
 def test_our_own_reply_is_no_twin(ours):
