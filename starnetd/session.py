@@ -163,37 +163,50 @@ def _security(zc: ZenohConfig) -> tuple[zenoh.Config, dict, dict, list[tuple[str
 def check_security(zc: ZenohConfig) -> None:
     """TransportError for a security setup that cannot work or would not hold: a TLS or
     authentication file that is missing or unreadable (the open fails as if the router were
-    down: exit 4, restarted for good), or TLS configured beside a plain endpoint that leaves
-    this host (the flags and [zenoh] connect/listen replace the file's endpoints: its tls/
-    ones are easily lost to them)."""
+    down: exit 4, restarted for good), or TLS configured where every endpoint of a section
+    is plain and one leaves this host (the flags and [zenoh] connect/listen replace the
+    file's endpoints: its tls/ ones are easily lost to them). A plain endpoint beside tls/
+    ones is let be, with a warning (security_warnings): trackers on a private network, say."""
     conf, tls, _, named = _security(zc)
     for key, path in named:
         if not os.path.isfile(path) or not os.access(path, os.R_OK):
             raise TransportError(
                 f"zenoh {key} {path!r}: no such file, or not readable by this user"
             )
+    for section, plain, secure in _plain_beside_tls(zc, conf, tls):
+        if not secure:
+            default = " (Zenoh's default listen)" if not zc.listen and section == "listen" else ""
+            raise TransportError(
+                f"zenoh {section} endpoint {plain[0]!r}{default} is plain while TLS is "
+                "configured (transport/link/tls) and no tls/ endpoint is left: it would "
+                f"carry the session unencrypted. Set [zenoh] {section} (or --{section}) to "
+                "tls/ or loopback endpoints: they replace the config file's"
+            )
+
+
+def _plain_beside_tls(
+    zc: ZenohConfig, conf: zenoh.Config, tls: dict
+) -> list[tuple[str, list[str], list[str]]]:
+    """With TLS configured: [(section, its plain endpoints off this host, its secure ones)]
+    for each section that has plain ones."""
     if not (any(tls.get(key) for key in TLS_FILES) or tls.get("enable_mtls")):
-        return
+        return []
+    found = []
     for section in ("listen", "connect"):
-        for endpoint in _endpoints(conf, section):
-            if not endpoint.startswith(SECURE_LINKS) and not is_local(endpoint):
-                default = (
-                    " (Zenoh's default listen)" if not zc.listen and section == "listen" else ""
-                )
-                raise TransportError(
-                    f"zenoh {section} endpoint {endpoint!r}{default} is plain while TLS is "
-                    "configured (transport/link/tls): it would carry the session unencrypted. "
-                    f"Set [zenoh] {section} (or --{section}) to tls/ or loopback endpoints: "
-                    "they replace the config file's"
-                )
+        opened = _endpoints(conf, section)
+        plain = [e for e in opened if not e.startswith(SECURE_LINKS) and not is_local(e)]
+        if plain:
+            found.append((section, plain, [e for e in opened if e.startswith(SECURE_LINKS)]))
+    return found
 
 
 def security_warnings(zc: ZenohConfig) -> list[str]:
     """What makes a session from ``zc`` weaker than it looks, said at start (not refused: in
     a container, a mounted secret's mode is the host's): a secret or a password-holding
-    config file that every user can read, and a listener off this host with neither TLS nor
-    authentication (Zenoh's peer default, tcp/[::]:0, is every interface; the router's access
-    control does not cover a peer's own listener)."""
+    config file that every user can read, plain endpoints off this host beside TLS ones,
+    and a listener off this host with neither TLS nor authentication (Zenoh's peer default,
+    tcp/[::]:0, is every interface; the router's access control does not cover a peer's own
+    listener)."""
     conf, tls, auth, named = _security(zc)
     warnings = [
         f"zenoh {key} {path!r}: a secret every user can read (chmod o-rwx)"
@@ -209,6 +222,12 @@ def security_warnings(zc: ZenohConfig) -> list[str]:
     authenticated = any(tls.get(key) for key in TLS_FILES) or any(
         any(value for value in (auth.get(group) or {}).values()) for group in ("usrpwd", "pubkey")
     )
+    warnings += [
+        f"zenoh {section} endpoints {', '.join(plain)} are plain beside {', '.join(secure)}: "
+        "what goes over them is not encrypted"
+        for section, plain, secure in _plain_beside_tls(zc, conf, tls)
+        if secure
+    ]
     exposed = [e for e in _endpoints(conf, "listen") if not is_local(e)]
     if exposed and not authenticated:
         warnings.append(

@@ -172,7 +172,7 @@ def _tls_setup(tmp_path, case: str) -> tuple[str, str | None]:
         "connect_certificate": str(tmp_path / "me.pem"),
         "connect_private_key": str(tmp_path / "me-key.pem"),
     }
-    connect, mode, auth, expected = "tls/10.0.0.5:7448", "client", {}, None
+    connect, mode, auth, expected = ["tls/10.0.0.5:7448"], "client", {}, None
     listen = None
     if case == "missing_ca":
         tls["root_ca_certificate"] = str(tmp_path / "nope.pem")
@@ -181,24 +181,27 @@ def _tls_setup(tmp_path, case: str) -> tuple[str, str | None]:
         (tmp_path / "me-key.pem").chmod(0o644)
         expected = "warning: zenoh transport/link/tls/connect_private_key"
     elif case == "plain_connect":  # the file's tls/ endpoint replaced by [zenoh] connect
-        connect, expected = "tcp/10.0.0.5:7447", "is plain while TLS is configured"
+        connect, expected = ["tcp/10.0.0.5:7447"], "is plain while TLS is configured"
+    elif case == "plain_beside_tls":  # a deliberate mix (a private network): warned of
+        connect = ["tls/10.0.0.5:7448", "tcp/10.0.0.6:7447"]
+        expected = "warning: zenoh connect endpoints tcp/10.0.0.6:7447 are plain beside"
     elif case == "plain_loopback":
-        connect = "tcp/127.0.0.1:7447"
+        connect = ["tcp/127.0.0.1:7447"]
     elif case == "plain_loopback_net":
-        connect = "tcp/127.0.0.2:7447"
+        connect = ["tcp/127.0.0.2:7447"]
     elif case == "unix_socket":
         mode, listen = "peer", f"unixsock-stream/{tmp_path / 'z.sock'}"
     elif case == "peer_default_listen":  # Zenoh's peer default: tcp/[::]:0, every interface
         mode, expected = "peer", "'tcp/[::]:0' (Zenoh's default listen) is plain while TLS"
     elif case in ("password", "password_readable_by_all"):
-        tls, connect = {}, "tcp/10.0.0.5:7447"
+        tls, connect = {}, ["tcp/10.0.0.5:7447"]
         auth = {"usrpwd": {"user": "starnetd", "password": "secret"}}
         if case == "password_readable_by_all":
             expected = "warning: zenoh config_file"
     client = tmp_path / "client.json5"
     client.write_text(json.dumps({"transport": {"link": {"tls": tls}, "auth": auth}}))
     client.chmod(0o644 if case == "password_readable_by_all" else 0o640)
-    toml = f'[zenoh]\nmode = "{mode}"\nconnect = ["{connect}"]\nconfig_file = "{client}"\n'
+    toml = f'[zenoh]\nmode = "{mode}"\nconnect = {json.dumps(connect)}\nconfig_file = "{client}"\n'
     if listen:
         toml += f'listen = ["{listen}"]\n'
     return toml, expected
@@ -211,6 +214,7 @@ def _tls_setup(tmp_path, case: str) -> tuple[str, str | None]:
         "missing_ca",
         "key_readable_by_all",
         "plain_connect",
+        "plain_beside_tls",
         "plain_loopback",
         "plain_loopback_net",
         "unix_socket",

@@ -14,6 +14,7 @@ import numpy as np
 from starnetd.client import Client, Predictions
 from starnetd.config import ConfigError, KeysConfig, ZenohConfig
 from starnetd.research import data
+from starnetd.serve.service_manager import ServiceManager
 from starnetd.session import (
     TransportError,
     check_session,
@@ -163,9 +164,15 @@ def router(zc: ZenohConfig, stop: threading.Event | None = None) -> None:
     for warning in warnings:
         log.warning("%s", warning)
     stop = stop or _stop_event()
+    manager = ServiceManager()  # a systemd unit of Type=notify, as deploy/starnetd.service
     session = open_session(zc)
-    log.info("zenoh router %s listening on %s", session.zid(), ", ".join(opens["listen"]))
+    listening = ", ".join(opens["listen"])
+    log.info("zenoh router %s listening on %s", session.zid(), listening)
+    manager.ready(f"routing on {listening}")
     try:
-        stop.wait()
+        # WATCHDOG=1 while this thread lives; Zenoh routes on threads of its own
+        while not stop.wait(manager.watchdog_every_s):
+            manager.kick_watchdog()
     finally:
+        manager.stopping("stopping on a signal")
         session.close()

@@ -171,3 +171,26 @@ def test_daemon_config_check_refuses_a_client_file_with_a_bad_access_control(tmp
     r = CliRunner().invoke(main, ["config", "check", str(toml)])
     assert r.exit_code == 2, r.output
     assert "Subject 'robot' in policy #2 does not exist in subjects list" in r.output
+
+
+@pytest.mark.parametrize(
+    "listen, refused",
+    [
+        (["tcp/0.0.0.0:7447"], True),  # compose's --listen replaced the file's tls/ listener
+        (["tls/127.0.0.1:0", "tcp/10.0.0.5:7447"], False),  # TLS beside a private network
+    ],
+    ids=["tls_lost", "tls_beside_plain"],
+)
+def test_router_check_refuses_tls_lost_to_plain_listeners_and_warns_of_a_mix(
+    tmp_path, listen, refused
+):
+    """--listen replaces the file's endpoints: with TLS on, a plain listener alone would carry
+    everything unencrypted. Beside a tls/ one it may be meant (trackers on the host's private
+    network): said, not refused."""
+    flags = ["--zenoh-config", str(full_router(tmp_path))]
+    r = router_check(*flags, *(f"--listen={endpoint}" for endpoint in listen))
+    if refused:
+        assert r.exit_code == 2 and "no tls/ endpoint is left" in r.output, r.output
+    else:
+        assert r.exit_code == 0, r.output
+        assert "warning: zenoh listen endpoints tcp/10.0.0.5:7447 are plain beside" in r.output

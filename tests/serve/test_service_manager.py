@@ -162,6 +162,30 @@ def test_the_daemon_is_ready_when_serving_kicks_its_watchdog_and_says_it_stops(n
     assert messages[-1] == "STOPPING=1\nSTATUS=stopping on a signal", messages
 
 
+def test_the_router_is_ready_once_it_listens_and_kicks_its_watchdog(notify_socket):
+    """`starnetd router` under a copy of the unit (Type=notify, WatchdogSec): without READY
+    systemd failed its start after TimeoutStartSec and restarted it, again and again."""
+    environ = {"NOTIFY_SOCKET": notify_socket.sock.getsockname(), "WATCHDOG_USEC": "1000000"}
+    endpoint = loopback_endpoint()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "starnetd.cli", "--log-level", "info", "router", "--listen",
+         endpoint],
+        cwd=PROJECT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env={**os.environ, **environ},
+    )  # fmt: skip
+    log = LogReader(proc)
+    try:
+        notify_socket.wait_for("READY=1", log)
+        notify_socket.wait_for("WATCHDOG=1", log, count=2)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == EXIT_OK, log.text
+    finally:
+        stop(proc)
+    messages = notify_socket.received(0.3)
+    assert messages[0] == f"READY=1\nSTATUS=routing on {endpoint}", messages
+    assert messages[-1] == "STOPPING=1\nSTATUS=stopping on a signal", messages
+
+
 def test_a_stop_before_ready_says_stopping(notify_socket, tmp_path):
     """Under Type=notify an exit before READY is a failed start, which Restart=on-failure
     restarts: a SIGTERM while the Zenoh session opens (a router that does not answer) exits
