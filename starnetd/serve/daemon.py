@@ -93,6 +93,8 @@ FAILURES_IN_A_ROW = 50
 # How often a daemon asks who else answers for its instance name (Daemon._watch_for_twins):
 # two twins publish every scene of theirs twice until the younger leaves.
 TWIN_CHECK_S = 2.0
+# What closing the Zenoh session and the ROS side may add to a stop (Daemon.stop_takes_s).
+STOP_MARGIN_S = 2.0
 
 # Exit codes (README "Commands"; deploy/starnetd.service restarts on 4 and 5, not on 2 or 3).
 EXIT_OK, EXIT_CONFIG, EXIT_MODEL, EXIT_TRANSPORT, EXIT_WORKER = 0, 2, 3, 4, 5
@@ -1029,6 +1031,12 @@ class Daemon:
         self._close_ros2()
         self.transport.close()
 
+    def stop_takes_s(self, handover: bool) -> float:
+        """The longest a stop (handover: in a fleet, first serving until our scenes are
+        taken) or an abort takes, with a margin for closing the session and the ROS side."""
+        handing_over = self.cfg.fleet.handover_timeout_s + 0.5 if handover and self.fleet else 0
+        return handing_over + self.cfg.shutdown_timeout_s + STOP_MARGIN_S
+
     def _join_fleet_when_warm(self) -> None:
         """Declare our fleet token once the workers' standby frames cover the window of every
         scene that sends (one window after the start at the earliest). With no frame at all
@@ -1443,7 +1451,7 @@ def supervise(
     while not stop.wait(poll_s):
         if daemon.twin is not None:  # a restart would only meet the elder again
             log.critical("%s: leaving, exiting with %d", daemon.twin, EXIT_CONFIG)
-            manager.stopping(daemon.twin)
+            manager.stopping(daemon.twin, within_s=daemon.stop_takes_s(handover=False))
             daemon.abort(daemon.cfg.shutdown_timeout_s)
             return EXIT_CONFIG
         problem = daemon.health()
@@ -1451,11 +1459,11 @@ def supervise(
             log.critical(
                 "%s: withdrawing the liveliness token, exiting with %d", problem, EXIT_WORKER
             )
-            manager.stopping(problem)
+            manager.stopping(problem, within_s=daemon.stop_takes_s(handover=False))
             daemon.abort(daemon.cfg.shutdown_timeout_s)
             return EXIT_WORKER
         manager.kick_watchdog()
-    manager.stopping("stopping on a signal")
+    manager.stopping("stopping on a signal", within_s=daemon.stop_takes_s(handover=True))
     daemon.stop(daemon.cfg.shutdown_timeout_s)
     return EXIT_OK
 

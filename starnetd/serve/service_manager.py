@@ -5,7 +5,8 @@ starts: systemd orders dependents, and counts the start time, by it. WATCHDOG=1 
 supervisor's loop, only while the daemon's own health check passes: a main thread that hangs
 (a deadlock, the GIL held by a native call that never returns) sends nothing, and systemd
 kills and restarts the daemon, where the liveliness token, kept alive by Zenoh's own threads,
-would go on saying it is alive. STOPPING=1 when a stop begins.
+would go on saying it is alive. STOPPING=1 when a stop begins, with EXTEND_TIMEOUT_USEC for
+as long as the config lets the stop take.
 
 Without $NOTIFY_SOCKET (not started by systemd, or Type=exec) every call does nothing. The
 protocol is one datagram of "KEY=value" lines on a Unix socket; written here rather than
@@ -15,6 +16,7 @@ depending on a binding (systemd-python needs libsystemd's headers to install).
 from __future__ import annotations
 
 import logging
+import math
 import os
 import socket
 import time
@@ -57,8 +59,15 @@ class ServiceManager:
     def ready(self, status: str) -> None:
         self.notify("READY=1", f"STATUS={status}")
 
-    def stopping(self, status: str) -> None:
-        self.notify("STOPPING=1", f"STATUS={status}")
+    def stopping(self, status: str, within_s: float | None = None) -> None:
+        """within_s: how long the stop may take. systemd kills a unit whose stop outlasts
+        its TimeoutStopSec; EXTEND_TIMEOUT_USEC (systemd 236 and later; never a shortening)
+        gives it that long from now, so that a config's longer handover or shutdown timeout
+        is not cut short by the unit's."""
+        lines = ["STOPPING=1", f"STATUS={status}"]
+        if within_s is not None:
+            lines.append(f"EXTEND_TIMEOUT_USEC={math.ceil(within_s * 1e6)}")
+        self.notify(*lines)
 
     def kick_watchdog(self) -> None:
         """WATCHDOG=1 if half the interval has passed since the last one (call it often)."""

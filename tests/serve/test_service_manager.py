@@ -19,7 +19,7 @@ from zenoh_helpers import (  # tests/serve is on sys.path (prepend mode)
     unanswered_router,
 )
 
-from starnetd.serve.daemon import EXIT_OK, EXIT_WORKER, supervise
+from starnetd.serve.daemon import EXIT_OK, EXIT_WORKER, STOP_MARGIN_S, supervise
 from starnetd.serve.service_manager import ServiceManager
 from starnetd.tools.loopback import loopback_endpoint
 
@@ -114,6 +114,9 @@ class _Sickening:
         self.cfg = type("Cfg", (), {"shutdown_timeout_s": 1.0})()
         self.twin = None  # no other daemon answers for its name
 
+    def stop_takes_s(self, handover: bool) -> float:
+        return 3.0
+
     def health(self):
         self.calls += 1
         return "worker 0 stalled" if self.calls >= 3 else None
@@ -134,17 +137,24 @@ def test_the_watchdog_is_not_kicked_once_the_daemon_is_unhealthy(notify_socket):
     assert notify_socket.received(0.3) == [
         "WATCHDOG=1",
         "WATCHDOG=1",
-        "STOPPING=1\nSTATUS=worker 0 stalled",
+        "STOPPING=1\nSTATUS=worker 0 stalled\nEXTEND_TIMEOUT_USEC=3000000",
     ]
 
 
-def test_the_daemon_is_ready_when_serving_kicks_its_watchdog_and_says_it_stops(notify_socket):
-    """A real `starnetd run` as systemd starts a Type=notify unit with WatchdogSec=1."""
+def test_the_daemon_is_ready_when_serving_kicks_its_watchdog_and_says_it_stops(
+    notify_socket, tmp_path
+):
+    """A real `starnetd run` as systemd starts a Type=notify unit with WatchdogSec=1: a fleet
+    member whose config lets a stop take longer than the unit's TimeoutStopSec (5 s) asks for
+    that long when it begins to stop."""
     address = notify_socket.sock.getsockname()
     environ = {"NOTIFY_SOCKET": address, "WATCHDOG_USEC": "1000000"}
+    config = tmp_path / "c.toml"
+    config.write_text("shutdown_timeout_s = 3.0\n[fleet]\nhandover_timeout_s = 8.0\n")
     proc = subprocess.Popen(
         [sys.executable, "-m", "starnetd.cli", "--log-level", "info", "run", "--model",
-         str(MODEL), "--listen", loopback_endpoint(), "--instance", "notified", "--mode", "peer"],
+         str(MODEL), "--listen", loopback_endpoint(), "--instance", "notified", "--mode", "peer",
+         "--config", str(config), "--fleet", "notify-test"],
         cwd=PROJECT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         env={**os.environ, **environ},
     )  # fmt: skip
@@ -159,7 +169,10 @@ def test_the_daemon_is_ready_when_serving_kicks_its_watchdog_and_says_it_stops(n
         stop(proc)
     messages = notify_socket.received(0.3)
     assert messages[0] == "READY=1\nSTATUS=serving as notified", messages
-    assert messages[-1] == "STOPPING=1\nSTATUS=stopping on a signal", messages
+    within_us = round((8.0 + 0.5 + 3.0 + STOP_MARGIN_S) * 1e6)  # Daemon.stop_takes_s
+    assert messages[-1] == (
+        f"STOPPING=1\nSTATUS=stopping on a signal\nEXTEND_TIMEOUT_USEC={within_us}"
+    ), messages
 
 
 def test_the_router_is_ready_once_it_listens_and_kicks_its_watchdog(notify_socket):
