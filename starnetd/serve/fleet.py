@@ -463,6 +463,7 @@ class Fleet:
             self._members[instance] = weight
         if self._members != before:
             self.changes += 1
+            self._drop_releases_served_since_locked()
             log.info(
                 "fleet %s: %s %s (epoch %s, %d members)",
                 self.cfg.name,
@@ -471,6 +472,19 @@ class Fleet:
                 membership_epoch(self._members),
                 len(self._members),
             )
+
+    def _drop_releases_served_since_locked(self) -> None:
+        """A release to us stands for the ownership it began. Once a third member (neither
+        we nor the releaser) owns the scene, that member serves it after the release: a later
+        ownership of ours (that member gone) must not replay from the old stamp and publish
+        again the ticks it had published. Judged only once our own token is among the
+        members: before, our view of who owns what is not yet ours."""
+        if self.instance not in self._members:
+            return
+        released = self._heard_of["released"]
+        for scene, (releaser, *_) in list(released.items()):
+            if rendezvous_owner(scene, self._members) not in (self.instance, releaser):
+                del released[scene]
 
     def members(self) -> dict[str, float]:
         with self._lock:

@@ -322,6 +322,45 @@ def test_a_release_counts_only_if_addressed_to_us_and_sent_after_we_joined():
     assert fleet.released("s") is None
 
 
+def test_a_release_goes_once_a_third_member_has_owned_the_scene():
+    """m1 releases s to us (m4); before we use it, m9 joins and wins s, then dies. Taking s
+    again from m1's old stamp would publish again the ticks m9 published: the release goes
+    when m9 wins s. A change that leaves s ours or m1's keeps it."""
+    fleet = Fleet(None, KeysConfig(), FleetConfig(name="f"), "m4")  # no session: not opened
+    for instance in ("m1", "m4"):
+        fleet._set(instance, 1.0)
+    fleet._declared_at = time.monotonic()
+
+    def owner_with(scene: str, extra: str) -> str | None:
+        return rendezvous_owner(scene, {**fleet.members(), extra: 1.0})
+
+    ours = [s for s in (f"scene{i}" for i in range(500)) if fleet.owner_of(s) == "m4"]
+    scene = next(s for s in ours if owner_with(s, "m9") == "m9")
+    other = next(m for m in (f"x{i}" for i in range(500)) if owner_with(scene, m) == "m4")
+    message = {"scene": scene, "instance": "m1", "tick": 7, "stamp_s": 2.8, "to": "m4"}
+    fleet._on_handover("released", _Sample(f"{fleet.prefix}/released/{scene}", message))
+    assert fleet.released(scene) == 2.8
+    fleet._set(other, 1.0)  # joins, wins other scenes: s stays ours
+    assert fleet.released(scene) == 2.8
+    fleet._set("m9", 1.0)  # wins s
+    assert fleet.released(scene) is None
+    fleet._set("m9", None)  # dies: s is ours again, taken at once (its owner is dead)
+    assert fleet.owns(scene) and fleet.released(scene) is None
+
+
+def test_a_release_heard_before_our_own_token_was_seen_is_kept():
+    """Our view without our own token is not yet ours: a change then drops nothing."""
+    fleet = Fleet(None, KeysConfig(), FleetConfig(name="f"), "m4")
+    fleet._set("m1", 1.0)
+    fleet._declared_at = time.monotonic()
+    third = {"m1": 1.0, "m2": 1.0}  # what we see before our own token: m2 owns the scene
+    scene = next(s for s in (f"scene{i}" for i in range(500)) if rendezvous_owner(s, third) == "m2")
+    message = {"scene": scene, "instance": "m1", "tick": 7, "stamp_s": 2.8, "to": "m4"}
+    fleet._on_handover("released", _Sample(f"{fleet.prefix}/released/{scene}", message))
+    fleet._set("m2", 1.0)
+    assert fleet.released(scene) == 2.8
+
+
 def test_frames_kept_while_waiting_for_a_release_are_exact_given_a_history_before_them():
     """A newcomer behind which the releasing member lags publishes the frames it kept since
     the release: each one exact when history_s of kept frames precede it (the daemon keeps
