@@ -1060,14 +1060,15 @@ def _scenes_argument(scene: str) -> str:
 
 def _key_argument(key: str, value: str, hint: str) -> None:
     """BadParameter naming ``value`` unless ``key`` (made of it) is a key expression that
-    Zenoh takes (Zenoh's own error, cut before the source location it names)."""
+    Zenoh takes (Zenoh's own error, less the Rust source locations it names)."""
     import zenoh
+
+    from starnetd.session import zenoh_error
 
     try:
         zenoh.KeyExpr(key)
     except zenoh.ZError as exc:
-        why = str(exc).split(" at ", 1)[0]
-        raise click.BadParameter(f"{value!r}: {why}", param_hint=hint) from None
+        raise click.BadParameter(f"{value!r}: {zenoh_error(exc)}", param_hint=hint) from None
 
 
 _TIER_OPTION = click.option(

@@ -26,6 +26,14 @@ class TransportError(RuntimeError):
 RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 1.5}
 
 
+_SOURCE_LOCATION = re.compile(r" at \S+\.rs:\d+\.?")  # " at /root/.cargo/.../usrpwd.rs:76."
+
+
+def zenoh_error(exc: zenoh.ZError) -> str:
+    """Zenoh's message less the Rust source locations it names (of no use to an operator)."""
+    return _SOURCE_LOCATION.sub("", str(exc))
+
+
 def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
     """A zenoh.Config from our flags; a --zenoh-config file is the base, flags override it."""
     if zc.config_file and not os.path.isfile(zc.config_file):
@@ -43,7 +51,8 @@ def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
         if not zc.config_file:  # a file says its own (deploy/zenoh-client.json5: the same)
             conf.insert_json5("connect/retry", json.dumps(RECONNECT))
     except zenoh.ZError as exc:
-        raise TransportError(f"zenoh configuration{_source(zc)} rejected: {exc}") from exc
+        why = zenoh_error(exc)
+        raise TransportError(f"zenoh configuration{_source(zc)} rejected: {why}") from exc
     return conf
 
 
@@ -246,7 +255,6 @@ OFFLINE = {
     "scouting/multicast/enabled": False,
     "scouting/delay": 0,
 }
-_SOURCE_LOCATION = re.compile(r" at \S+\.rs:\d+\.?")  # " at /root/.cargo/.../usrpwd.rs:76."
 
 
 def _on_loopback(endpoint: str) -> str:
@@ -280,7 +288,7 @@ def check_open(zc: ZenohConfig) -> None:
         with zenoh.open(conf):
             pass
     except zenoh.ZError as exc:
-        why = _SOURCE_LOCATION.sub("", str(exc))
+        why = zenoh_error(exc)
         tried = f" (tried with {', '.join(secure)} on 127.0.0.1 port 0)" if listen else ""
         raise TransportError(
             f"zenoh configuration{_source(zc)} fails every open, whatever the network{tried}: {why}"
@@ -302,7 +310,8 @@ def open_session(zc: ZenohConfig) -> zenoh.Session:
     except zenoh.ZError as exc:
         endpoints = ", ".join(zc.listen + zc.connect) or "default endpoints"
         mode = zc.mode or (f"{zc.config_file!r}-configured" if zc.config_file else "peer")
-        raise TransportError(f"cannot open a zenoh {mode} session on {endpoints}: {exc}") from exc
+        why = zenoh_error(exc)
+        raise TransportError(f"cannot open a zenoh {mode} session on {endpoints}: {why}") from exc
 
 
 class Demand:

@@ -157,6 +157,7 @@ def test_config_check_refuses_what_zenoh_would_refuse_later(tmp_path, text, need
     path.write_text(text)
     r = CliRunner().invoke(main, ["config", "check", str(path)])
     assert r.exit_code == 2 and needle in r.output, r.output
+    assert ".rs:" not in r.output, r.output  # Zenoh's Rust source locations are cut
 
 
 def _tls_setup(tmp_path, case: str) -> tuple[str, str | None]:

@@ -15,6 +15,7 @@ from collections import Counter, OrderedDict
 import zenoh
 
 from starnetd.config import ConfigError, DaemonConfig, scene_error
+from starnetd.session import zenoh_error
 
 # Why a frame was refused before it was queued.
 ADMISSION_REASONS = ("bad_scene", "too_large", "scene_not_allowed", "rate_limited", "not_a_put")
@@ -28,7 +29,7 @@ class Admission:
         try:
             self._allowed = [zenoh.KeyExpr(p) for p in cfg.allowed_scenes]
         except zenoh.ZError as exc:
-            raise ConfigError(f"allowed_scenes: {exc}") from exc
+            raise ConfigError(f"allowed_scenes: {zenoh_error(exc)}") from exc
         self.rate_hz = 0.0 if cfg.lossless else cfg.max_scene_rate_hz
         self.burst = max(1.0, self.rate_hz)  # one second's worth of frames
         # Buckets of recently seen scenes only: a flood of names must not grow this forever.

@@ -77,7 +77,7 @@ from starnetd.serve.transport import (
     StartInterrupted,
     TransportError,
 )
-from starnetd.session import check_session, security_warnings
+from starnetd.session import check_session, security_warnings, zenoh_error
 from starnetd.wire.messages import (
     Detections,
     MessageError,
@@ -242,7 +242,7 @@ class SceneRouting:
         try:
             self.pins = [(zenoh.KeyExpr(pattern), worker) for pattern, worker in cfg.worker_pins]
         except zenoh.ZError as exc:
-            raise ConfigError(f"worker_scenes: {exc}") from exc
+            raise ConfigError(f"worker_scenes: {zenoh_error(exc)}") from exc
         named = {worker for _, worker in self.pins}
         self.free = [i for i in range(cfg.workers) if i not in named] or list(range(cfg.workers))
 
@@ -1382,7 +1382,8 @@ def check_config(cfg: DaemonConfig) -> None:
         try:
             zenoh.KeyExpr(key)
         except zenoh.ZError as exc:
-            raise ConfigError(f"{name}: {key!r} is not a Zenoh key expression: {exc}") from exc
+            problem = zenoh_error(exc)
+            raise ConfigError(f"{name}: {key!r} is not a Zenoh key expression: {problem}") from exc
     owned = (  # the prefixes of the keys this daemon publishes, declares or answers on
         ("keys.predictions", keys.predictions),
         ("keys.compact", keys.compact),
@@ -1414,7 +1415,7 @@ def check_config(cfg: DaemonConfig) -> None:
             try:
                 zenoh.KeyExpr(key)
             except zenoh.ZError as exc:
-                raise ConfigError(f"[ros2] people_scenes: {scene!r}: {exc}") from exc
+                raise ConfigError(f"[ros2] people_scenes: {scene!r}: {zenoh_error(exc)}") from exc
     if cfg.fleet.name and ("/" in instance or instance in HANDOVER_KINDS):
         raise ConfigError(
             f"instance = {instance!r}: a fleet member's name is one key chunk, not one of "

@@ -20,7 +20,15 @@ from dataclasses import asdict, dataclass, field, replace
 import zenoh
 
 from starnetd.config import PREDICTION_TIERS, KeysConfig, ZenohConfig
-from starnetd.session import JSON, MSGPACK, Demand, TransportError, open_session, zenoh_config
+from starnetd.session import (
+    JSON,
+    MSGPACK,
+    Demand,
+    TransportError,
+    open_session,
+    zenoh_config,
+    zenoh_error,
+)
 
 log = logging.getLogger(__name__)
 
@@ -139,7 +147,7 @@ class DaemonTransport:
             ]
         except zenoh.ZError as exc:
             self.close()
-            raise TransportError(f"zenoh declaration failed: {exc}") from exc
+            raise TransportError(f"zenoh declaration failed: {zenoh_error(exc)}") from exc
         log.info(
             "zenoh %s session %s; subscribed %s; predictions on %s/<scene>; alive %s/%s",
             self.zc.mode or "configured",
@@ -231,7 +239,7 @@ class DaemonTransport:
                 )
             )
         except zenoh.ZError as exc:  # the session closed meanwhile
-            raise TransportError(f"asking who holds our name: {exc}") from exc
+            raise TransportError(f"asking who holds our name: {zenoh_error(exc)}") from exc
         elder = None
         for reply in replies:
             if reply.ok is None:
