@@ -66,15 +66,20 @@ def _source(zc: ZenohConfig) -> str:
 PORTED_LINKS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
 
 
+def _address(endpoint: str) -> str:
+    """An endpoint's address: what follows <protocol>/, less ?metadata and #config."""
+    return endpoint.partition("/")[2].split("?", 1)[0].split("#", 1)[0]
+
+
 def endpoint_problem(endpoint: str) -> str | None:
     """Why a Zenoh endpoint could never open (None if it may): for a ported link, an address
     that is not host:port or a port out of 0..65535 (ASCII digits)."""
-    protocol, slash, rest = endpoint.partition("/")
+    protocol, slash, _ = endpoint.partition("/")
     if not slash or not protocol:
         return "expected <protocol>/<address>"
     if protocol not in PORTED_LINKS:
         return None
-    address = rest.split("?", 1)[0].split("#", 1)[0]  # less ?metadata and #config
+    address = _address(endpoint)
     host, colon, port = address.rpartition(":")
     if not colon or not host or address.endswith("]"):  # "[::1]": an IPv6 host, no port
         return f"expected host:port, got {address!r}"
@@ -143,7 +148,7 @@ def is_local(endpoint: str) -> bool:
     link on a loopback address (127.0.0.0/8, ::1, localhost)."""
     if endpoint.startswith(LOCAL_LINKS):
         return True
-    address = endpoint.partition("/")[2].split("?", 1)[0].split("#", 1)[0]
+    address = _address(endpoint)
     host = address.rpartition(":")[0].removeprefix("[").removesuffix("]")
     if host == "localhost":
         return True
@@ -260,8 +265,7 @@ OFFLINE = {
 def _on_loopback(endpoint: str) -> str:
     """``endpoint`` on 127.0.0.1 port 0, its protocol, ?metadata and #config kept."""
     protocol, _, rest = endpoint.partition("/")
-    address = rest.split("?", 1)[0].split("#", 1)[0]
-    return f"{protocol}/127.0.0.1:0{rest[len(address) :]}"
+    return f"{protocol}/127.0.0.1:0{rest[len(_address(endpoint)) :]}"
 
 
 def check_open(zc: ZenohConfig) -> None:

@@ -1450,19 +1450,15 @@ def supervise(
     stopping is what it watches for."""
     manager = manager or ServiceManager({})
     while not stop.wait(poll_s):
-        if daemon.twin is not None:  # a restart would only meet the elder again
-            log.critical("%s: leaving, exiting with %d", daemon.twin, EXIT_CONFIG)
-            manager.stopping(daemon.twin, within_s=daemon.stop_takes_s(handover=False))
-            daemon.abort(daemon.cfg.shutdown_timeout_s)
-            return EXIT_CONFIG
-        problem = daemon.health()
+        # a twin's restart would only meet the elder again: EXIT_CONFIG, which is not restarted
+        problem, code = daemon.twin, EXIT_CONFIG
+        if problem is None:
+            problem, code = daemon.health(), EXIT_WORKER
         if problem is not None:
-            log.critical(
-                "%s: withdrawing the liveliness token, exiting with %d", problem, EXIT_WORKER
-            )
+            log.critical("%s: withdrawing the liveliness token, exiting with %d", problem, code)
             manager.stopping(problem, within_s=daemon.stop_takes_s(handover=False))
             daemon.abort(daemon.cfg.shutdown_timeout_s)
-            return EXIT_WORKER
+            return code
         manager.kick_watchdog()
     manager.stopping("stopping on a signal", within_s=daemon.stop_takes_s(handover=True))
     daemon.stop(daemon.cfg.shutdown_timeout_s)

@@ -65,6 +65,32 @@ def notify_socket(tmp_path):
     sock.close()
 
 
+def start_notified(notify_socket: NotifySocket, *argv: str, watchdog_usec: int | None = None):
+    """`starnetd ARGV` as systemd starts a Type=notify unit (WatchdogSec: watchdog_usec) ->
+    a LogReader of it."""
+    environ = {"NOTIFY_SOCKET": notify_socket.sock.getsockname()}
+    if watchdog_usec is not None:
+        environ["WATCHDOG_USEC"] = str(watchdog_usec)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "starnetd.cli", "--log-level", "info", *argv],
+        cwd=PROJECT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env={**os.environ, **environ},
+    )  # fmt: skip
+    return LogReader(proc)
+
+
+def serve_until_sigterm(notify_socket: NotifySocket, log: LogReader) -> list[str]:
+    """READY, the watchdog kicked twice, then SIGTERM: exit 0 -> every message it sent."""
+    try:
+        notify_socket.wait_for("READY=1", log)
+        notify_socket.wait_for("WATCHDOG=1", log, count=2)
+        log.proc.send_signal(signal.SIGTERM)
+        assert log.proc.wait(30) == EXIT_OK, log.text
+    finally:
+        stop(log.proc)
+    return notify_socket.received(0.3)
+
+
 def test_messages_reach_the_socket_and_the_watchdog_is_kicked_twice_an_interval(notify_socket):
     now = [0.0]
     environ = {"NOTIFY_SOCKET": notify_socket.sock.getsockname(), "WATCHDOG_USEC": "2000000"}
@@ -147,27 +173,15 @@ def test_the_daemon_is_ready_when_serving_kicks_its_watchdog_and_says_it_stops(
     """A real `starnetd run` as systemd starts a Type=notify unit with WatchdogSec=1: a fleet
     member whose config lets a stop take longer than the unit's TimeoutStopSec (5 s) asks for
     that long when it begins to stop."""
-    address = notify_socket.sock.getsockname()
-    environ = {"NOTIFY_SOCKET": address, "WATCHDOG_USEC": "1000000"}
     config = tmp_path / "c.toml"
     config.write_text("shutdown_timeout_s = 3.0\n[fleet]\nhandover_timeout_s = 8.0\n")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "starnetd.cli", "--log-level", "info", "run", "--model",
-         str(MODEL), "--listen", loopback_endpoint(), "--instance", "notified", "--mode", "peer",
-         "--config", str(config), "--fleet", "notify-test"],
-        cwd=PROJECT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        env={**os.environ, **environ},
+    log = start_notified(
+        notify_socket, "run", "--model", str(MODEL), "--listen", loopback_endpoint(),
+        "--instance", "notified", "--mode", "peer", "--config", str(config),
+        "--fleet", "notify-test", watchdog_usec=1_000_000,
     )  # fmt: skip
-    log = LogReader(proc)
-    try:
-        notify_socket.wait_for("READY=1", log)
-        log.wait_for("running as notified")  # logged once declared, before READY
-        notify_socket.wait_for("WATCHDOG=1", log, count=2)
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(30) == EXIT_OK, log.text
-    finally:
-        stop(proc)
-    messages = notify_socket.received(0.3)
+    messages = serve_until_sigterm(notify_socket, log)
+    assert "running as notified" in log.join()  # logged once declared, before READY
     assert messages[0] == "READY=1\nSTATUS=serving as notified", messages
     within_us = round((8.0 + 0.5 + 3.0 + STOP_MARGIN_S) * 1e6)  # Daemon.stop_takes_s
     assert messages[-1] == (
@@ -178,23 +192,9 @@ def test_the_daemon_is_ready_when_serving_kicks_its_watchdog_and_says_it_stops(
 def test_the_router_is_ready_once_it_listens_and_kicks_its_watchdog(notify_socket):
     """`starnetd router` under a copy of the unit (Type=notify, WatchdogSec): without READY
     systemd failed its start after TimeoutStartSec and restarted it, again and again."""
-    environ = {"NOTIFY_SOCKET": notify_socket.sock.getsockname(), "WATCHDOG_USEC": "1000000"}
     endpoint = loopback_endpoint()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "starnetd.cli", "--log-level", "info", "router", "--listen",
-         endpoint],
-        cwd=PROJECT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        env={**os.environ, **environ},
-    )  # fmt: skip
-    log = LogReader(proc)
-    try:
-        notify_socket.wait_for("READY=1", log)
-        notify_socket.wait_for("WATCHDOG=1", log, count=2)
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(30) == EXIT_OK, log.text
-    finally:
-        stop(proc)
-    messages = notify_socket.received(0.3)
+    log = start_notified(notify_socket, "router", "--listen", endpoint, watchdog_usec=1_000_000)
+    messages = serve_until_sigterm(notify_socket, log)
     assert messages[0] == f"READY=1\nSTATUS=routing on {endpoint}", messages
     assert messages[-1] == "STOPPING=1\nSTATUS=stopping on a signal", messages
 
@@ -203,13 +203,11 @@ def test_a_stop_before_ready_says_stopping(notify_socket, tmp_path):
     """Under Type=notify an exit before READY is a failed start, which Restart=on-failure
     restarts: a SIGTERM while the Zenoh session opens (a router that does not answer) exits
     0 having said STOPPING, and never READY."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "starnetd.cli", "--log-level", "info", "run", "--model",
-         str(MODEL), *unanswered_router(tmp_path), "--instance", "early"],
-        cwd=PROJECT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        env={**os.environ, "NOTIFY_SOCKET": notify_socket.sock.getsockname()},
+    log = start_notified(
+        notify_socket, "run", "--model", str(MODEL), *unanswered_router(tmp_path),
+        "--instance", "early",
     )  # fmt: skip
-    LogReader(proc).sigterm_once("opening a zenoh session")  # exit 0 (EXIT_OK)
+    log.sigterm_once("opening a zenoh session")  # exit 0 (EXIT_OK)
     assert notify_socket.received(0.3) == [
         "STOPPING=1\nSTATUS=stopped while the zenoh session was opening"
     ]
