@@ -24,6 +24,14 @@ if ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null; the
     echo "setup: the dashboard test needs chromium and chromedriver (apt-get install chromium chromium-driver)" >&2
   fi
 fi
+# The dashboard's /metrics tests run a real Prometheus and its promtool (a Debian package).
+if ! command -v prometheus >/dev/null || ! command -v promtool >/dev/null; then
+  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq prometheus >/dev/null
+  else
+    echo "setup: the dashboard's metrics tests need prometheus and promtool (apt-get install prometheus)" >&2
+  fi
+fi
 # The decoder's native kernels (starnetd/model/native) are compiled on the machine that runs
 # them: g++ and ninja (torch.utils.cpp_extension).
 if ! command -v g++ >/dev/null || ! command -v ninja >/dev/null; then

@@ -38,6 +38,7 @@ from urllib.parse import parse_qs, urlparse, urlsplit
 import numpy as np
 
 from starnetd.client import Client, Predictions
+from starnetd.dashboard.metrics import Snapshot, exposition
 
 log = logging.getLogger(__name__)
 
@@ -130,6 +131,8 @@ class Hub:
         # "drawn": drawn()'s, or None until a browser shows it}
         self.scenes: dict[str, dict] = {}
         self.fleet: dict = {"instances": [], "at": None}
+        # instance -> its status as it answered the latest poll (None: alive, no answer)
+        self.statuses: dict[str, dict | None] = {}
         self.received = self.scenes_evicted = 0
         self.refused: Counter = Counter()  # requests refused, by reason (under ``changed``)
         self.streams = 0  # browsers streaming now (under ``changed``)
@@ -196,11 +199,13 @@ class Hub:
                 replies = self.client.status(timeout_s=1.0)
                 status = {r["instance"]: r for r in replies if isinstance(r.get("instance"), str)}
                 instances = [_instance_row(name, status.get(name)) for name in alive]
+                statuses = {name: status.get(name) for name in alive}
             except Exception:  # the poll itself (each row is built apart)
                 log.exception("polling the fleet")
-                instances = []
+                instances, statuses = [], {}
             with self.changed:
                 self.fleet = {"instances": instances, "at": time.time()}
+                self.statuses = statuses
                 now = time.monotonic()
                 for scene in [s for s, e in self.scenes.items() if now - e["at"] > SCENE_STALE_S]:
                     del self.scenes[scene]
@@ -235,6 +240,27 @@ class Hub:
         if self._busiest is None and self.scenes:
             self._busiest = max(self.scenes, key=lambda s: (len(self.scenes[s]["tick"].ids), s))
         return self._busiest
+
+    def counts(self) -> dict:
+        """The hub's own counts (/api/fleet's ``hub``, the dashboard's metrics)."""
+        return {
+            "received": self.received,
+            "skipped": self.dropped,
+            "repeated": self.repeated,
+            "scenes_evicted": self.scenes_evicted,
+            "streams": self.streams,
+            "refused": dict(self.refused),
+        }
+
+    def snapshot(self) -> Snapshot:
+        """What a scrape of /metrics renders: the latest poll, as one consistent whole."""
+        with self.changed:
+            return Snapshot(
+                statuses=dict(self.statuses),
+                polled_at=self.fleet["at"],
+                hub=self.counts(),
+                scenes=self.scene_list(),
+            )
 
     def fleet_event(self) -> bytes:
         """The ``fleet`` event of the latest poll, made once for every browser."""
@@ -435,15 +461,11 @@ class _Handler(BaseHTTPRequestHandler):
         elif url.path == "/api/fleet":
             with self.hub.changed:
                 body = {**self.hub.fleet, "scenes": self.hub.scene_list()}
-                body["hub"] = {
-                    "received": self.hub.received,
-                    "skipped": self.hub.dropped,
-                    "repeated": self.hub.repeated,
-                    "scenes_evicted": self.hub.scenes_evicted,
-                    "streams": self.hub.streams,
-                    "refused": dict(self.hub.refused),
-                }
+                body["hub"] = self.hub.counts()
             self._json(body)
+        elif url.path == "/metrics":
+            metrics, kind = exposition(self.hub.snapshot, self.headers.get("Accept"))
+            self._send(HTTPStatus.OK, kind, metrics)
         elif url.path == "/api/scene":
             with self.hub.changed:
                 name = self.hub.chosen(scene)

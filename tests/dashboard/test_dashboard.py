@@ -7,12 +7,15 @@ STARNETD_SCREENSHOT=PATH also writes the screenshot there (the README's picture 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
 import socket
+import subprocess
 import threading
 import time
+import urllib.parse
 import urllib.request
 from collections import deque
 from pathlib import Path
@@ -31,7 +34,7 @@ from starnetd.dashboard.server import Hub, _recent_rate, host_allowed, scene_vie
 from starnetd.model.checkpoint import load_model
 from starnetd.serve.daemon import Daemon
 from starnetd.serve.transport import DaemonTransport
-from starnetd.tools.loopback import loopback_endpoint
+from starnetd.tools.loopback import free_port, loopback_endpoint, wait_port
 from starnetd.tools.sim import Crowd, SimConfig
 from starnetd.wire.messages import decode_predictions, encode_predictions
 
@@ -454,3 +457,222 @@ def test_a_board_never_started_stops_and_frees_its_port():
     board.stop()
     with socket.socket() as again:
         again.bind(("127.0.0.1", port))  # the listening socket was closed
+
+
+PROMETHEUS = shutil.which("prometheus") or "/usr/bin/prometheus"
+PROMTOOL = shutil.which("promtool") or "/usr/bin/promtool"
+OPENMETRICS = "application/openmetrics-text;version=1.0.0,text/plain;version=0.0.4;q=0.5"
+
+
+def _scrape(url: str, accept: str | None = None) -> tuple[str, str]:
+    """-> (content type, body) of GET url/metrics."""
+    req = urllib.request.Request(url + "metrics", headers={"Accept": accept} if accept else {})
+    with urllib.request.urlopen(req, timeout=10) as r:
+        return r.headers["Content-Type"], r.read().decode()
+
+
+def _samples_of(text: str, parse=None) -> dict[tuple, float]:
+    """(sample name, sorted labels) -> value."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    return {
+        (s.name, tuple(sorted(s.labels.items()))): s.value
+        for family in (parse or text_string_to_metric_families)(text)
+        for s in family.samples
+    }
+
+
+def _promtool_check(text: str) -> None:
+    """promtool's parser and lint: the exposition as Prometheus reads it."""
+    check = subprocess.run(
+        [PROMTOOL, "check", "metrics"], input=text, capture_output=True, text=True, timeout=60
+    )
+    assert check.returncode == 0, check.stdout + check.stderr
+
+
+def test_metrics_are_the_daemons_status_in_both_formats(fleet):
+    """/metrics renders the hub's latest poll: each counter lies between a status asked
+    before the scrape and one asked after it, with the daemon's name as a label."""
+    from prometheus_client.openmetrics.parser import (
+        text_string_to_metric_families as openmetrics_families,
+    )
+
+    up = ("starnetd_up", (("daemon", "dash-test"),))
+    asker = fleet.hub.client
+
+    def status() -> dict:
+        return next(r for r in asker.status(timeout_s=5.0) if r["instance"] == "dash-test")
+
+    deadline = time.monotonic() + 60
+    while True:  # the hub has polled a daemon that has ticked, after ``before`` was asked
+        before, asked = status(), time.time()
+        while (fleet.hub.fleet["at"] or 0) <= asked:
+            assert time.monotonic() < deadline, "the hub does not poll"
+            time.sleep(0.05)
+        kind, text = _scrape(fleet.url)
+        samples = _samples_of(text)
+        if samples.get(up) == 1 and before["ticks"] > 0:
+            break
+        assert time.monotonic() < deadline, text
+        time.sleep(0.2)
+    after = status()
+    assert kind.startswith("text/plain; version=0.0.4")
+    _promtool_check(text)
+    daemon = (("daemon", "dash-test"),)
+    for name, field in (
+        ("starnetd_frames_received_total", "frames_received"),
+        ("starnetd_frames_accepted_total", "frames_accepted"),
+        ("starnetd_ticks_total", "ticks"),
+        ("starnetd_decodes_total", "decodes"),
+    ):
+        assert before[field] <= samples[(name, daemon)] <= after[field], name
+    for tier, n in before["published"].items():
+        key = ("starnetd_published_total", (("daemon", "dash-test"), ("tier", tier)))
+        assert n <= samples[key] <= after["published"][tier], tier
+    p50 = samples[("starnetd_tick_latency_seconds", (*daemon, ("percentile", "50")))]
+    assert 0 < p50 < 10  # seconds, from the status's milliseconds
+    info = ("starnetd_daemon_info", daemon)
+    labels = next(dict(k[1]) for k in samples if k[0] == info[0])
+    assert labels["model"] == before["model"]
+    assert labels["cpu_capability"] == before["decoder_gemm"]["cpu"]["capability"]
+    assert samples[("starnetd_status_fields_unreadable", daemon)] == 0
+    assert samples[("starnetd_dashboard_daemons", ())] == 1
+    assert samples[("starnetd_scene_tracks", (("scene", "plaza/busy"),))] > 0
+    assert not any(k[0].startswith("starnetd_fleet_") for k in samples)  # no fleet: no rows
+
+    kind, text = _scrape(fleet.url, OPENMETRICS)  # what Prometheus asks for
+    assert kind.startswith("application/openmetrics-text; version=1.0.0")
+    assert text.endswith("# EOF\n")
+    assert _samples_of(text, openmetrics_families)[up] == 1
+
+
+def test_a_status_field_that_is_no_number_is_counted_not_rendered():
+    """A status is another process's JSON: a string, a bool, NaN or an integer no float holds
+    where a number should be is left out and counted; the scrape still parses, and the
+    daemon's other fields and the other daemons are rendered."""
+    from starnetd.dashboard.metrics import Snapshot, exposition
+
+    odd = json.loads(
+        '{"instance": "odd", "ticks": "many", "decodes": true, "frames_received": NaN,'
+        ' "frames_accepted": 1' + "0" * 400 + ', "tracks": 7, "scene_resets": [1],'
+        ' "rejected_by_reason": {"bad_value": 2, "x": "y"}, "fleet": 3,'
+        ' "tick_latency_ms": {"p50": 2.5, "p99": null}, "model": 5}'
+    )
+    good = {"instance": "good", "ticks": 12, "stages_ms": {"tick": {"p50": 4.0, "p99": 9.0}}}
+    snap = Snapshot(
+        statuses={"odd": odd, "good": good, "mute": None},
+        polled_at=time.time(),
+        hub={"received": 0, "skipped": 0, "repeated": 0, "scenes_evicted": 0, "streams": 0,
+             "refused": {}},
+        scenes=[{"scene": 'quo"te\\d\nline', "tracks": 1, "age_s": 0.5, "rate_hz": 2.5}],
+    )  # fmt: skip
+    body, _ = exposition(lambda: snap, None)
+    text = body.decode()
+    _promtool_check(text)
+    samples = _samples_of(text)
+    odd_, good_ = (("daemon", "odd"),), (("daemon", "good"),)
+    # ticks, decodes, frames_received, frames_accepted, scene_resets, rejected_by_reason, fleet
+    assert samples[("starnetd_status_fields_unreadable", odd_)] == 7
+    assert samples[("starnetd_tracks", odd_)] == 7
+    assert ("starnetd_ticks_total", odd_) not in samples
+    assert samples[("starnetd_tick_latency_seconds", (*odd_, ("percentile", "50")))] == 0.0025
+    assert ("starnetd_tick_latency_seconds", (*odd_, ("percentile", "99"))) not in samples
+    assert samples[("starnetd_ticks_total", good_)] == 12
+    stage = (*good_, ("percentile", "99"), ("stage", "tick"))
+    assert samples[("starnetd_stage_latency_seconds", stage)] == pytest.approx(0.009)
+    assert samples[("starnetd_status_fields_unreadable", good_)] == 0
+    assert samples[("starnetd_up", (("daemon", "mute"),))] == 0
+    assert samples[("starnetd_up", good_)] == 1
+    info = next(dict(k[1]) for k in samples if k[0] == "starnetd_daemon_info" and odd_[0] in k[1])
+    assert info["model"] == ""  # a number where a name should be
+    assert samples[("starnetd_scene_tracks", (("scene", 'quo"te\\d\nline'),))] == 1
+
+
+@pytest.mark.slow
+def test_prometheus_scrapes_the_fleet_from_the_board(fleet, tmp_path):
+    """A real Prometheus (the Debian package) scrapes /metrics and answers a query with the
+    daemon's counter: its format, content negotiation and labels as a server reads them."""
+    port = free_port()
+    host, board_port = fleet.httpd.server_address[:2]
+    (tmp_path / "prometheus.yml").write_text(
+        "global: {scrape_interval: 1s, scrape_timeout: 1s}\n"
+        "scrape_configs:\n"
+        f"  - job_name: starnetd\n    static_configs: [{{targets: ['{host}:{board_port}']}}]\n"
+    )
+    proc = subprocess.Popen(
+        [PROMETHEUS, f"--config.file={tmp_path / 'prometheus.yml'}",
+         f"--storage.tsdb.path={tmp_path / 'data'}", f"--web.listen-address=127.0.0.1:{port}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    query = 'starnetd_frames_received_total{daemon="dash-test"}'
+    url = f"http://127.0.0.1:{port}/api/v1/query?" + urllib.parse.urlencode({"query": query})
+    try:
+        wait_port(port, proc, timeout_s=60)
+        deadline = time.monotonic() + 60
+        while True:  # ready: it answers 503 until its storage is open
+            with contextlib.suppress(urllib.error.HTTPError):
+                urllib.request.urlopen(f"http://127.0.0.1:{port}/-/ready", timeout=10).close()
+                break
+            assert time.monotonic() < deadline and proc.poll() is None, "prometheus not ready"
+            time.sleep(0.2)
+        while True:
+            with urllib.request.urlopen(url, timeout=10) as r:
+                result = json.load(r)["data"]["result"]
+            if result and float(result[0]["value"][1]) > 0:
+                break
+            assert time.monotonic() < deadline and proc.poll() is None, result
+            time.sleep(0.5)
+        targets = f"http://127.0.0.1:{port}/api/v1/targets"
+        with urllib.request.urlopen(targets, timeout=10) as r:
+            (target,) = json.load(r)["data"]["activeTargets"]
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=30)
+    assert result[0]["metric"]["job"] == "starnetd", result
+    assert target["health"] == "up" and target["lastError"] == "", target
+
+
+ALERTS = PROJECT / "deploy" / "prometheus" / "starnetd-alerts.yml"
+
+
+def _every_series_name() -> set[str]:
+    """The sample names /metrics can give: from a status with every field the table reads."""
+    from starnetd.dashboard.metrics import SERIES, Snapshot, families
+
+    status: dict = {}
+    for series in SERIES:
+        value: object = {"p50": 1.0, "p99": 2.0} if series.window else 1
+        if series.label:
+            value = {"x": value}
+        if series.count:
+            value = [1]
+        at = status
+        for key in series.path[:-1]:
+            at = at.setdefault(key, {})
+        at[series.path[-1]] = value
+    hub = {"received": 0, "skipped": 0, "repeated": 0, "scenes_evicted": 0, "streams": 0}
+    snap = Snapshot(
+        statuses={"d": status},
+        polled_at=time.time(),
+        hub={**hub, "refused": {"x": 1}},
+        scenes=[{"scene": "s", "tracks": 1, "age_s": 0.5, "rate_hz": 2.5}],
+    )
+    names = {s.name for family in families(snap) for s in family.samples}
+    assert len(names) > len(SERIES)  # each series gave one, and the fixed families theirs
+    return names
+
+
+def test_the_shipped_alerts_and_scrape_config_are_valid_and_name_real_metrics():
+    """deploy/prometheus/: promtool reads the config and the rules, the rules' unit tests
+    (alerts_test.yml) pass, and every starnetd_ metric a rule names is one /metrics gives (a
+    typo there is an alert that can never fire)."""
+    import re
+
+    for args in (
+        ["check", "config", str(ALERTS.parent / "prometheus.yml")],
+        ["test", "rules", str(Path(__file__).parent / "alerts_test.yml")],
+    ):
+        check = subprocess.run([PROMTOOL, *args], capture_output=True, text=True, timeout=60)
+        assert check.returncode == 0, check.stdout + check.stderr
+    named = set(re.findall(r"\bstarnetd_\w+", ALERTS.read_text()))
+    assert named and named <= _every_series_name(), named - _every_series_name()
