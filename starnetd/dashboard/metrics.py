@@ -224,6 +224,26 @@ class _Reading:
         return value if isinstance(value, str) else ""
 
 
+SECTIONS = ("fleet", "ros2")  # status sections only some daemons have
+
+
+def fields_missing(status: dict, section: str | None = None) -> list[Path]:
+    """The table's fields that a status lacks, of one of SECTIONS or (None) outside them: a
+    status field renamed in the daemon would leave its metric absent without a word, so the
+    tests ask this of real daemons' statuses."""
+    missing = []
+    for series in SERIES:
+        head = series.path[0] if series.path[0] in SECTIONS else None
+        if head != section:
+            continue
+        value: object = status
+        for key in series.path:
+            value = value.get(key) if isinstance(value, dict) else None
+        if value is None:
+            missing.append(series.path)
+    return missing
+
+
 @dataclass
 class Snapshot:
     """What a scrape renders: the hub's latest poll and its own counts."""

@@ -30,6 +30,7 @@ from selenium.webdriver.support.ui import WebDriverWait
 from starnetd.client import Client
 from starnetd.config import DaemonConfig, ZenohConfig
 from starnetd.dashboard import Dashboard, DashboardConfig
+from starnetd.dashboard.metrics import fields_missing
 from starnetd.dashboard.server import Hub, _recent_rate, host_allowed, scene_view
 from starnetd.model.checkpoint import load_model
 from starnetd.serve.daemon import Daemon
@@ -516,6 +517,7 @@ def test_metrics_are_the_daemons_status_in_both_formats(fleet):
         assert time.monotonic() < deadline, text
         time.sleep(0.2)
     after = status()
+    assert fields_missing(before) == []  # the table reads what the daemon says
     assert kind.startswith("text/plain; version=0.0.4")
     _promtool_check(text)
     daemon = (("daemon", "dash-test"),)

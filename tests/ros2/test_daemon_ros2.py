@@ -12,6 +12,7 @@ from zenoh_ros2_sdk import message_registry as sdk_registry
 from zenoh_ros2_sdk.session import ZenohSession
 
 from starnetd.config import DaemonConfig, FleetConfig, Ros2Config, ZenohConfig
+from starnetd.dashboard.metrics import fields_missing
 from starnetd.model.checkpoint import load_model
 from starnetd.ros2 import cdr, naming
 from starnetd.serve.daemon import Daemon
@@ -160,6 +161,7 @@ def test_people_in_on_ros2_predictions_out_on_markers_and_planner_topics(stack):
     assert labels == set(PEOPLE)
     status = daemon.status()
     assert status["ros2"]["published"] >= 3 and status["ros2"]["errors"] == 0
+    assert fields_missing(status, "ros2") == []  # what the dashboard's metrics read
     assert status["frames_rejected"] == rejected_before
 
 

@@ -14,6 +14,7 @@ import pytest
 
 from starnetd.client import Client
 from starnetd.config import DaemonConfig, FleetConfig, ZenohConfig
+from starnetd.dashboard.metrics import fields_missing
 from starnetd.model.checkpoint import load_model
 from starnetd.serve.daemon import Daemon
 from starnetd.serve.transport import DaemonTransport
@@ -106,6 +107,7 @@ def test_peers_share_the_scenes_take_them_on_join_and_hand_them_over_on_stop():
         assert not twice_on_join, twice_on_join  # both alive: one stops, then the other starts
         joined = p2.status()["fleet"]
         assert joined["release_timeouts"] == 0 and joined["scenes_taken_over"] > 0, joined
+        assert fields_missing(p2.status(), "fleet") == []  # what the dashboard's metrics read
         served = {d.transport.instance: d.status()["fleet"]["served_scenes"] for d in (p1, p2)}
         assert set(served["p1"]) | set(served["p2"]) == set(SCENES)
         assert not set(served["p1"]) & set(served["p2"]) and served["p1"] and served["p2"]
