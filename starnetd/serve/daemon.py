@@ -957,7 +957,12 @@ class Daemon:
         instance name (StartInterrupted)."""
         torch.set_num_threads(self.cfg.torch_threads)
         self.transport.open(
-            self._on_detection, self._answer_predictions, self._status_bytes, interrupted
+            self._on_detection,
+            self._answer_predictions,
+            self._status_bytes,
+            interrupted,
+            # a predecessor stopping as we would (a restart with start-first ordering)
+            leaving_grace_s=self.stop_takes_s(handover=True),
         )
         threading.Thread(target=self._watch_for_twins, name="starnetd-twins", daemon=True).start()
         if self.cfg.fleet.name:
@@ -1034,7 +1039,8 @@ class Daemon:
     def stop_takes_s(self, handover: bool) -> float:
         """The longest a stop (handover: in a fleet, first serving until our scenes are
         taken) or an abort takes, with a margin for closing the session and the ROS side."""
-        handing_over = self.cfg.fleet.handover_timeout_s + 0.5 if handover and self.fleet else 0
+        fleet = self.cfg.fleet
+        handing_over = fleet.handover_timeout_s + 0.5 if handover and fleet.name else 0
         return handing_over + self.cfg.shutdown_timeout_s + STOP_MARGIN_S
 
     def _join_fleet_when_warm(self) -> None:

@@ -89,14 +89,16 @@ class DaemonTransport:
         ],
         status: Callable[[], bytes],
         interrupted: threading.Event | None = None,
+        leaving_grace_s: float = 0.0,
     ) -> None:
         """interrupted: set (a signal) while the session opens or the name is waited for ->
-        StartInterrupted."""
+        StartInterrupted. leaving_grace_s: how much longer than a lease a daemon that holds
+        our name and says it is stopping is waited for (_wait_for_our_name)."""
         interrupted = interrupted or threading.Event()
         self.session = self._open_session(interrupted)
         self.holder = Holder(time.time_ns(), str(self.session.zid()))
         keys = self.keys
-        self._wait_for_our_name(interrupted)
+        self._wait_for_our_name(interrupted, leaving_grace_s)
 
         def on_sample(sample: zenoh.Sample) -> None:
             scene = keys.scene_of_detection(str(sample.key_expr))
@@ -196,18 +198,30 @@ class DaemonTransport:
             raise outcome[0]
         return outcome[0]
 
-    def _wait_for_our_name(self, interrupted: threading.Event) -> None:
+    def _wait_for_our_name(self, interrupted: threading.Event, leaving_grace_s: float) -> None:
         """InstanceNameTaken if another daemon's token holds our name for longer than a
         session's lease (plus a second): a token of a predecessor that died without closing
-        (a restart after a crash) lasts until the lease ends, a live daemon's for ever."""
+        (a restart after a crash) lasts until the lease ends, a live daemon's for ever.
+
+        A holder that says it is stopping (a fleet member handing its scenes over, which
+        takes its handover and shutdown timeouts: more than a lease with deploy/'s config) is
+        a predecessor, not a twin: it is waited for while it says so, up to leaving_grace_s
+        past the lease, and a lease after it last said so (it may be killed meanwhile)."""
         assert self.session is not None
         alive = self.keys.alive_key(self.instance)
         lease_s = json.loads(zenoh_config(self.zc).get_json("transport/link/tx/lease")) / 1000
-        deadline, logged = time.monotonic() + lease_s + 1.0, False
+        deadline = time.monotonic() + lease_s + 1.0
+        latest, logged = deadline + leaving_grace_s, set()
         while any(r.ok is not None for r in self.session.liveliness().get(alive, timeout=1.0)):
-            if not logged:
-                log.warning("instance %r: %s is held; waiting for it to go", self.instance, alive)
-                logged = True
+            holders = self.holders()
+            if holders and all(h.leaving for h in holders):
+                deadline = min(max(deadline, time.monotonic() + lease_s + 1.0), latest)
+                why = "is held by a daemon that is stopping"
+            else:
+                why = "is held"
+            if why not in logged:
+                log.warning("instance %r: %s %s; waiting for it to go", self.instance, alive, why)
+                logged.add(why)
             if time.monotonic() > deadline:
                 self.close()
                 raise InstanceNameTaken(
@@ -226,9 +240,19 @@ class DaemonTransport:
         Each asks, and the younger one leaves; their status queryables are asked of all
         (QueryTarget.ALL) and their replies kept apart (a status query by default gets one
         reply per key: the other twin's is never seen)."""
-        session, ours = self.session, self.holder
-        if session is None or ours is None:
+        ours = self.holder
+        if ours is None:
             raise TransportError("elder_twin before open() or after close()")
+        elders = [
+            h for h in self.holders(timeout_s) if h.zid != ours.zid and not h.leaving and h < ours
+        ]
+        return min(elders, default=None)
+
+    def holders(self, timeout_s: float = 1.0) -> list[Holder]:
+        """Every daemon that answers for our instance name, ours too once it is declared."""
+        session = self.session
+        if session is None:
+            raise TransportError("holders before open() or after close()")
         try:
             replies = list(
                 session.get(
@@ -240,14 +264,12 @@ class DaemonTransport:
             )
         except zenoh.ZError as exc:  # the session closed meanwhile
             raise TransportError(f"asking who holds our name: {zenoh_error(exc)}") from exc
-        elder = None
-        for reply in replies:
-            if reply.ok is None:
-                continue
-            other = self._holder_of(reply.ok.payload.to_bytes(), reply.replier_id)
-            if other is not None and other.zid != ours.zid and not other.leaving and other < ours:
-                elder = min(other, elder or other)
-        return elder
+        found = (
+            self._holder_of(reply.ok.payload.to_bytes(), reply.replier_id)
+            for reply in replies
+            if reply.ok is not None
+        )
+        return [h for h in found if h is not None]
 
     def _holder_of(self, payload: bytes, replier: zenoh.EntityGlobalId | None) -> Holder | None:
         """The holder a reply to elder_twin's query names; a starnetd before holders answers

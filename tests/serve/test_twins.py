@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import threading
 import time
 
 import pytest
@@ -158,3 +159,38 @@ def test_twins_split_by_the_network_meet_and_the_younger_leaves():
             bridge.close()
         for proc in procs:
             stop(proc)
+
+
+@pytest.mark.parametrize("leaving", [True, False])
+def test_a_holder_that_is_stopping_is_waited_for_past_the_lease(tmp_path, leaving):
+    """A daemon started while its predecessor of the same name still hands its scenes over
+    (it says it is leaving) waited only a lease and a second, then exited 2 for good: a
+    handover takes longer (handover_timeout_s + shutdown_timeout_s). Now a stopping holder is
+    waited for, up to leaving_grace_s past the lease; a live one still is not."""
+    from starnetd.serve.transport import InstanceNameTaken
+
+    endpoint = loopback_endpoint()
+    lease = tmp_path / "zenoh.json5"  # a lease of 1 s: a holder waited for 2 s unless leaving
+    lease.write_text('{"transport": {"link": {"tx": {"lease": 1000}}}}')
+    holder = open_session(ZenohConfig(listen=(endpoint,)))
+    token = holder.liveliness().declare_token(f"starnet/alive/{INSTANCE}")
+    _answering(holder, {"started_ns": 1, "zid": "e" * 32, "leaving": leaving})
+    transport = DaemonTransport(
+        ZenohConfig(connect=(endpoint,), config_file=str(lease)), KeysConfig(), INSTANCE
+    )
+    hold_s = 4.0  # the predecessor's stop, past the 2 s a lease gives
+    release = threading.Timer(hold_s, token.undeclare)
+    release.start()
+    started = time.monotonic()
+    try:
+        if leaving:
+            transport.open(lambda *_: None, _nothing, lambda: b"{}", leaving_grace_s=60.0)
+            assert time.monotonic() - started >= hold_s  # it waited for the token to go
+            transport.close()
+        else:
+            with pytest.raises(InstanceNameTaken):
+                transport.open(lambda *_: None, _nothing, lambda: b"{}", leaving_grace_s=60.0)
+    finally:
+        release.cancel()
+        release.join()
+        holder.close()
