@@ -8,6 +8,7 @@ import logging
 import math
 import os
 import sys
+import time
 from pathlib import Path
 
 import click
@@ -31,12 +32,34 @@ DATA_ROOT_HELP = (
 )
 
 
-def _setup_logging(level: str) -> None:
-    logging.basicConfig(
-        level=getattr(logging, level.upper()),
-        stream=sys.stderr,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+class _JsonLines(logging.Formatter):
+    """One JSON object a line (--log-format json), for log stores that index fields (Loki,
+    Elasticsearch, journald's JSON export): a message with a newline or a traceback stays one
+    record, where the text format splits it into lines that read as records of their own."""
+
+    converter = time.gmtime  # ts is UTC (its Z)
+
+    def format(self, record: logging.LogRecord) -> str:
+        line = {
+            "ts": self.formatTime(record, "%Y-%m-%dT%H:%M:%S") + f".{int(record.msecs):03d}Z",
+            "level": record.levelname,
+            "logger": record.name,
+            "message": record.getMessage(),
+        }
+        if record.exc_info:
+            line["exception"] = self.formatException(record.exc_info)
+        if record.stack_info:
+            line["stack"] = self.formatStack(record.stack_info)
+        return json.dumps(line, ensure_ascii=False, default=str)
+
+
+def _setup_logging(level: str, fmt: str = "text") -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    if fmt == "json":
+        handler.setFormatter(_JsonLines())
+    else:
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    logging.basicConfig(level=getattr(logging, level.upper()), handlers=[handler])
 
 
 EXIT_TRANSPORT = 4  # serve.daemon's: Zenoh could not be configured or opened
@@ -93,9 +116,18 @@ class _Commands(click.Group):
     type=click.Choice(["debug", "info", "warning", "error"]),
     help="Logging level.",
 )
-def main(log_level: str) -> None:
+@click.option(
+    "--log-format",
+    default="text",
+    show_default=True,
+    envvar="STARNETD_LOG_FORMAT",
+    type=click.Choice(["text", "json"]),
+    help="Log lines on stderr: text, or one JSON object a line (ts, level, logger, message, "
+    "exception) for log stores that index fields. Also $STARNETD_LOG_FORMAT.",
+)
+def main(log_level: str, log_format: str) -> None:
     """starnetd: StarNet pedestrian trajectory prediction (ETH/UCY) and its streaming engine."""
-    _setup_logging(log_level)
+    _setup_logging(log_level, log_format)
 
 
 @main.command()

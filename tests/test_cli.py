@@ -1,6 +1,7 @@
 """The command line contract other tools depend on."""
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -178,3 +179,35 @@ def test_a_recording_that_cannot_be_read_is_one_line_and_exit_2(tmp_path, caplog
     r = CliRunner().invoke(main, ["replay", str(bad), "--scene", "x", "-e", "tcp/127.0.0.1:1"])
     assert r.exit_code == 2 and "row 2 is not four finite numbers" in caplog.text, r.output
     assert isinstance(r.exception, SystemExit)  # not the DataError's traceback
+
+
+def test_json_logs_are_one_object_a_record_a_traceback_included():
+    """--log-format json: a log store indexes the fields, and a record that spans lines in
+    the text format (a traceback, a message with a newline) is still one line."""
+    import logging
+
+    from starnetd.cli import _JsonLines
+    from starnetd.tools.loopback import free_port
+
+    unreachable = ["-m", "client", "-e", f"tcp/127.0.0.1:{free_port()}"]
+    out = subprocess.run(
+        [sys.executable, "-m", "starnetd.cli", "status", *unreachable],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "STARNETD_LOG_FORMAT": "json"},
+    )
+    assert out.returncode == 4, out.stderr
+    records = [json.loads(line) for line in out.stderr.splitlines()]
+    assert records[-1]["level"] == "ERROR" and records[-1]["logger"] == "starnetd"
+    assert "cannot open a zenoh client session" in records[-1]["message"]
+    assert records[-1]["ts"].endswith("Z")
+
+    try:
+        raise ValueError("two\nlines")
+    except ValueError:
+        record = logging.LogRecord("x", logging.ERROR, __file__, 1, "a\nb %d", (1,), sys.exc_info())
+    line = _JsonLines().format(record)
+    assert "\n" not in line
+    parsed = json.loads(line)
+    assert parsed["message"] == "a\nb 1" and "ValueError: two\nlines" in parsed["exception"]
