@@ -35,12 +35,13 @@ from starnetd.config import (
     ZenohConfig,
     scene_error,
 )
-from starnetd.session import MSGPACK, open_session
+from starnetd.session import MSGPACK, TransportError, open_session, zenoh_error
 from starnetd.wire.messages import (
     MessageError,
     Predictions,
     decode_predictions,
     encode_detections,
+    name_fits,
 )
 
 __all__ = [
@@ -50,9 +51,29 @@ __all__ = [
     "MessageError",
     "Predictions",
     "Subscription",
+    "TransportError",
 ]
 
 log = logging.getLogger(__name__)
+
+# The engine's MAX_ABS_STAMP_S (starnetd/engine/streaming.py, which imports torch): a stamp
+# beyond it is no clock to the daemon (bad_timestamp), such as epoch milli- or nanoseconds.
+MAX_ABS_STAMP_S = 1e11
+# seq's range: the ints msgpack carries
+_SEQ_MIN, _SEQ_MAX = -(1 << 63), (1 << 64) - 1
+# At most one "undecodable prediction" line per subscription this often: a daemon of a newer
+# version publishing 20 scenes at 2.5 Hz would otherwise log 50 lines a second.
+LOG_EVERY_S = 10.0
+
+
+def _key(key: str, what: str, name: str) -> str:
+    """``key`` if it is a key expression, else ValueError naming ``what`` (Zenoh's ZError, a
+    Rust source path in its message, would reach the caller)."""
+    try:
+        zenoh.KeyExpr(key)
+    except zenoh.ZError as exc:
+        raise ValueError(f"{what} {name!r}: {zenoh_error(exc)}") from None
+    return key
 
 
 class LatestReply(NamedTuple):
@@ -80,7 +101,7 @@ class Subscription:
     read: the newer to arrive wins the slot, so in a handover an older tick may replace the
     newest, which is then dropped and the older skipped; or, with ``max_waiting`` scenes
     waiting, the one waiting longest, for a new scene's), ``repeated``, ``undecodable``
-    (``last_error`` says why).
+    (``last_error`` says why; logged at most once per ``LOG_EVERY_S``).
     """
 
     def __init__(
@@ -102,6 +123,9 @@ class Subscription:
         self._last_read: OrderedDict[str, tuple[int, float, float]] = OrderedDict()
         self._cond = threading.Condition()
         self._closed = False
+        self._delivery: threading.Thread | None = None  # the callback's thread, if any
+        self._logged_at: float | None = None  # when an undecodable message was last logged
+        self._unlogged = 0  # undecodable messages since
         self._sub = session.declare_subscriber(
             keyexpr, zenoh.handlers.Callback(self._on_sample, indirect=False)
         )
@@ -135,8 +159,11 @@ class Subscription:
 
     def get(self, timeout_s: float | None = None) -> Predictions | None:
         """The oldest waiting scene's latest message; None on timeout or once closed (what
-        was waiting then is let go)."""
+        was waiting then is let go). It returns within timeout_s (and one decode), however
+        many messages it skips (repeated, undecodable): once its time is up, a skip ends it
+        with None though others may wait (``pending``), so get(0) skips one at most."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        skipped = False
         while True:
             with self._cond:
                 while not self._waiting and not self._closed:
@@ -146,7 +173,12 @@ class Subscription:
                     self._cond.wait(left)
                 if self._closed:
                     return None
+                # a stream of skipped messages (a rogue publisher, many scenes repeating in a
+                # handover) never leaves the queue empty: without this, the wait never ends
+                if skipped and deadline is not None and time.monotonic() >= deadline:
+                    return None
                 key, payload = self._waiting.popitem(last=False)
+            skipped = True
             try:
                 p = decode_predictions(payload)
             except Exception as exc:  # MessageError; anything else is the decoder's bug, and
@@ -154,13 +186,23 @@ class Subscription:
                 with self._cond:
                     self.undecodable += 1
                     self.last_error = exc
-                log.warning("undecodable prediction on %s: %r", self.keyexpr, exc)
+                self._log_undecodable(exc)
                 continue
             with self._cond:
                 if self._repeats(key, p):
                     self.repeated += 1
                     continue
             return p
+
+    def _log_undecodable(self, exc: Exception) -> None:
+        now = time.monotonic()
+        with self._cond:
+            if self._logged_at is not None and now - self._logged_at < LOG_EVERY_S:
+                self._unlogged += 1
+                return
+            since, self._logged_at, self._unlogged = self._unlogged, now, 0
+        more = f" ({since} more since the last line)" if since else ""
+        log.warning("undecodable prediction on %s: %r%s", self.keyexpr, exc, more)
 
     def _repeats(self, key: str, p: Predictions) -> bool:
         """Whether p is a tick of key's scene already read (or older); if not, p is the last
@@ -184,14 +226,19 @@ class Subscription:
             yield p
 
     def close(self) -> None:
+        """Stops the reading; with a callback, returns once the callback in progress (if
+        any) has returned, so none runs after close() (called from the callback itself, at
+        once: the callback must not wait on a thread that closes its subscription)."""
         with self._cond:
-            if self._closed:
-                return
-            self._closed = True
+            closed, self._closed = self._closed, True
             self._waiting.clear()
             self._cond.notify_all()
-        with contextlib.suppress(zenoh.ZError):  # the session may be closed already
-            self._sub.undeclare()
+        if not closed:
+            with contextlib.suppress(zenoh.ZError):  # the session may be closed already
+                self._sub.undeclare()
+        delivery = self._delivery
+        if delivery is not None and delivery is not threading.current_thread():
+            delivery.join()
 
     def __enter__(self) -> Subscription:
         return self
@@ -228,20 +275,53 @@ class DetectionPublisher:
         source: str | None = None,
     ) -> bytes:
         """ids: [N] int | str; xy: [N, 2] metres in the scene frame; seq defaults to a count.
-        -> the payload sent. MessageError (non_finite) for a NaN or infinite stamp or
-        position: the daemon would refuse the frame, where the tracker would not hear of it."""
+        -> the payload sent. MessageError for a frame the daemon would refuse whatever its
+        config, where the tracker would not hear of it, its reason the daemon's count:
+        non_finite (a NaN or infinite stamp or position, or one beyond float32's range,
+        which the wire carries: it would arrive infinite), bad_timestamp (|stamp_s| over
+        MAX_ABS_STAMP_S: epoch milli- or nanoseconds), duplicate_id (an id twice), bad_value
+        (frame or source over 256 UTF-8 bytes, seq beyond -2^63..2^64-1), and the encoder's
+        (wrong_type, bad_length). Not checked: what the daemon's config bounds
+        (max_abs_coord_m, max_tracks, allowed_scenes)."""
         try:
             xy = np.asarray(xy, dtype=np.float64)  # once: the encoder takes the array as it is
-            finite = np.isfinite(xy)
-            stamp_finite = math.isfinite(float(stamp_s))
+            with np.errstate(over="ignore", invalid="ignore"):
+                finite = np.isfinite(xy.astype(np.float32))  # as on the wire
+            stamp = float(stamp_s)
         except (TypeError, ValueError) as exc:
             raise MessageError("wrong_type", f"stamp_s or xy: not numbers ({exc})") from None
-        if not (stamp_finite and finite.all()):
-            where = "stamp_s" if finite.all() else f"xy[{np.flatnonzero(~finite.ravel())[0]}]"
-            raise MessageError("non_finite", f"{where}: must be finite", field=where)
-        payload = encode_detections(
-            stamp_s, ids, xy, frame=frame, seq=self.sent if seq is None else seq, source=source
-        )
+        if not math.isfinite(stamp):
+            raise MessageError("non_finite", "stamp_s: must be finite", field="stamp_s")
+        if not finite.all():
+            i = int(np.flatnonzero(~finite.ravel())[0])
+            value = xy.ravel()[i]
+            beyond = " (beyond float32, which the wire carries)" if np.isfinite(value) else ""
+            raise MessageError(
+                "non_finite", f"xy[{i}]: must be finite, got {value}{beyond}", field="xy"
+            )
+        if abs(stamp) > MAX_ABS_STAMP_S:
+            raise MessageError(
+                "bad_timestamp",
+                f"stamp_s: {stamp} is beyond ±{MAX_ABS_STAMP_S:g} s (milli- or nanoseconds?)",
+                field="stamp_s",
+            )
+        for name, value in (("frame", frame), ("source", source)):
+            if isinstance(value, str) and not name_fits(value):
+                raise MessageError(
+                    "bad_value", f"{name}: over 256 UTF-8 bytes ({value[:40]!r}...)", field=name
+                )
+        seq = self.sent if seq is None else seq
+        if type(seq) is int and not _SEQ_MIN <= seq <= _SEQ_MAX:  # msgpack: OverflowError
+            raise MessageError("bad_value", f"seq: {seq} is beyond -2^63..2^64-1", field="seq")
+        ids = list(ids)  # once: an iterator would be spent by the encoder
+        payload = encode_detections(stamp_s, ids, xy, frame=frame, seq=seq, source=source)
+        if len(set(ids)) < len(ids):  # the encoder took them: ints (numpy's too) and strs
+            seen: set = set()
+            for tid in ids:
+                if tid in seen:
+                    why = f"ids: track id {tid!r} appears twice in one frame"
+                    raise MessageError("duplicate_id", why, field="ids")
+                seen.add(tid)
         self._pub.put(payload)
         self.sent += 1
         return payload
@@ -256,12 +336,14 @@ class Client:
 
     Client(connect=[...]) opens a client-mode session to a router or a daemon listening there;
     Client(zenoh=ZenohConfig(...)) takes the tools' flags; Client(session=s) borrows an open
-    session (and leaves it open on close).
+    session (and leaves it open on close). TransportError (from starnetd.session, exported
+    here) when the session cannot open: in client mode, at once if nothing answers there.
+    A scene or instance that is no key expression is a ValueError.
     """
 
     def __init__(
         self,
-        connect: tuple[str, ...] | list[str] = (),
+        connect: str | tuple[str, ...] | list[str] = (),
         *,
         zenoh_config: ZenohConfig | None = None,
         keys: KeysConfig | None = None,
@@ -269,6 +351,8 @@ class Client:
     ):
         self.keys = keys or KeysConfig()
         self._owned = session is None
+        if isinstance(connect, str):  # one endpoint, not a sequence of one-letter ones
+            connect = (connect,)
         if session is None:
             zc = zenoh_config or ZenohConfig(mode="client" if connect else None)
             if connect:
@@ -301,12 +385,14 @@ class Client:
         """
         if tier not in PREDICTION_TIERS:
             raise ValueError(f"tier must be one of {PREDICTION_TIERS}, got {tier!r}")
-        sub = Subscription(self.session, self.keys.tier_key(tier, scene), tap, restart_s)
+        key = _key(self.keys.tier_key(tier, scene), "scene", scene)
+        sub = Subscription(self.session, key, tap, restart_s)
         self._closeables.add(sub)
         if callback is not None:
-            threading.Thread(
+            sub._delivery = threading.Thread(
                 target=_deliver, args=(sub, callback), name=f"starnetd-client {scene}", daemon=True
-            ).start()
+            )
+            sub._delivery.start()
         return sub
 
     def latest(
@@ -317,7 +403,9 @@ class Client:
         tier: str | None = None,
         timeout_s: float = 2.0,
     ) -> LatestReply:
-        """The latest predictions of each matching scene (the daemons' queryable).
+        """The latest predictions of each matching scene (the daemons' queryable), one per
+        scene: where two daemons answer for a scene (a fleet's handover, daemons not in a
+        fleet fed alike), the reply of the newest tick.
 
         tier None: the daemon's default (summaries for a wildcard, the full message for one
         scene); track: that track only (ValueError for a string id with a ";", which would
@@ -332,20 +420,29 @@ class Client:
             if ";" in str(track):
                 raise ValueError(f"track {track!r}: a ';' ends a query parameter")
             params["track"] = str(track)
-        selector = self.keys.prediction_key(scene)
+        selector = _key(self.keys.prediction_key(scene), "scene", scene)  # no "?" of its own
         if params:
             selector += "?" + ";".join(f"{k}={v}" for k, v in params.items())
-        out, notes = [], []
-        for reply in self.session.get(selector, timeout=timeout_s):
+        newest: dict[str, Predictions] = {}
+        notes: list[str] = []
+        # Every reply: Zenoh's default consolidation keeps one per key, and with no timestamps
+        # on the replies, whichever came first, an older tick as readily as the newest.
+        replies = self.session.get(
+            selector, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE
+        )
+        for reply in replies:
             if reply.ok is None:
                 if reply.err is not None:
                     notes.append(_error_text(reply.err.payload.to_bytes()))
                 continue
             try:
-                out.append(decode_predictions(reply.ok.payload.to_bytes()))
+                p = decode_predictions(reply.ok.payload.to_bytes())
             except Exception as exc:  # MessageError, or the decoder's bug: a note either way
                 notes.append(f"undecodable reply on {reply.ok.key_expr}: {exc!r}")
-        return LatestReply(sorted(out, key=lambda p: p.scene), notes)
+                continue
+            if p.scene not in newest or p.tick > newest[p.scene].tick:
+                newest[p.scene] = p
+        return LatestReply(sorted(newest.values(), key=lambda p: p.scene), notes)
 
     # ---- detections --------------------------------------------------------------------
 
@@ -370,7 +467,8 @@ class Client:
     def status(self, instance: str = "**", timeout_s: float = 2.0) -> list[dict]:
         """The status (JSON, README "Status") of each live daemon, or of one."""
         out = []
-        for reply in self.session.get(self.keys.status_key(instance), timeout=timeout_s):
+        key = _key(self.keys.status_key(instance), "instance", instance)
+        for reply in self.session.get(key, timeout=timeout_s):
             if reply.ok is not None:
                 # not UTF-8, not JSON, nested past the parser's depth: not a status
                 with contextlib.suppress(ValueError, RecursionError):
@@ -382,8 +480,8 @@ class Client:
     # ---- lifecycle ---------------------------------------------------------------------
 
     def close(self) -> None:
-        """Closes its subscriptions (their callback threads end after the callback they are
-        in) and publishers, then its session if it opened it."""
+        """Closes its subscriptions (each once its callback in progress has returned: none
+        runs after close) and publishers, then its session if it opened it."""
         for closeable in list(self._closeables):
             closeable.close()
         self._closeables.clear()

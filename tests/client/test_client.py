@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import subprocess
@@ -12,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from starnetd.client import Client
 from starnetd.config import DaemonConfig, ZenohConfig
@@ -381,3 +383,187 @@ class _Sample:
 
         self.kind, self.key_expr = zenoh.SampleKind.PUT, key
         self.payload = zenoh.ZBytes(payload)
+
+
+def _wait_matching(publisher: zenoh.Publisher) -> None:
+    """Until the publisher knows of a subscriber (then each put reaches it: reliable)."""
+    wait_for(lambda: publisher.matching_status.matching)
+
+
+def test_get_returns_within_its_timeout_while_skipped_messages_keep_coming(daemon, monkeypatch):
+    """get(timeout_s) went on as long as messages it skips (undecodable, as a rogue
+    publisher's; repeated ticks of many scenes in a handover) kept the queue from emptying:
+    40 waiting at 50 ms of decode each held get(0.2) for 2 s."""
+    import starnetd.client as client_module
+    from starnetd.wire.messages import MessageError
+
+    _, endpoint = daemon
+
+    def slow_and_undecodable(payload):
+        time.sleep(0.05)  # the decode's cost, not a wait for a result
+        raise MessageError("not_msgpack", "junk")
+
+    with Client(connect=[endpoint]) as rogue, Client(connect=[endpoint]) as client:
+        sub = client.subscribe("skipped/**")
+        _wait_matching(rogue.session.declare_publisher("starnet/pred/skipped/probe"))
+        for i in range(40):
+            rogue.session.put(f"starnet/pred/skipped/{i}", b"junk")
+        wait_for(lambda: sub.pending == 40)
+        monkeypatch.setattr(client_module, "decode_predictions", slow_and_undecodable)
+        started = time.monotonic()
+        assert sub.get(0.2) is None
+        took = time.monotonic() - started
+        assert took < 1.0 and sub.pending > 0, (took, sub.undecodable)
+
+
+def test_undecodable_messages_are_each_counted_and_logged_once_in_a_while(daemon, caplog):
+    """A warning per undecodable message: a daemon of a newer version, 20 scenes at 2.5 Hz,
+    was 50 lines a second in a robot's log."""
+    _, endpoint = daemon
+    with Client(connect=[endpoint]) as rogue, Client(connect=[endpoint]) as client:
+        sub = client.subscribe("junk/**")
+        _wait_matching(rogue.session.declare_publisher("starnet/pred/junk/probe"))
+        for i in range(20):
+            rogue.session.put(f"starnet/pred/junk/{i}", b"junk")
+        wait_for(lambda: sub.pending == 20)
+        with caplog.at_level(logging.WARNING, logger="starnetd.client"):
+            while sub.pending:
+                assert sub.get(0) is None
+        lines = [r for r in caplog.records if "undecodable prediction" in r.getMessage()]
+        assert sub.undecodable == 20 and len(lines) == 1, (sub.undecodable, len(lines))
+
+
+def test_a_publisher_refuses_at_once_what_the_daemon_refuses_whatever_its_config(daemon):
+    """Each frame here went out and the daemon dropped it (its decoder, or its engine's
+    check that no config changes), the tracker none the wiser: a coordinate beyond float32
+    (the wire's: it arrives infinite), an id twice, epoch milliseconds for seconds, a frame
+    or source name over 256 bytes; a seq past 2^64 was msgpack's OverflowError."""
+    import starnetd.client as client_module
+    from starnetd.config import EngineConfig
+    from starnetd.engine.streaming import MAX_ABS_STAMP_S, is_stamp, validate_detections
+    from starnetd.wire.messages import MessageError, decode_detections, encode_detections
+
+    def daemon_refuses(stamp_s, ids, xy, **named) -> str | None:
+        """Why the daemon drops this frame as the client used to send it."""
+        try:
+            det = decode_detections(encode_detections(stamp_s, ids, xy, **named))
+        except MessageError as exc:
+            return exc.reason
+        if not is_stamp(det.stamp_s):
+            return "bad_timestamp"
+        return validate_detections(EngineConfig(), det.tracks())[1]
+
+    frame = (1.0, [1], [[0.0, 0.0]])
+    cases = [
+        ((1.0, [1, 2], [[0.0, 1.0], [1e39, 0.0]]), {}, "non_finite"),
+        ((1.0, [17, np.int64(17)], [[0.0, 0.0], [1.0, 1.0]]), {}, "duplicate_id"),
+        ((1.7e12, [1], [[0.0, 0.0]]), {}, "bad_timestamp"),
+        (frame, {"frame": "f" * 257}, "bad_value"),
+        (frame, {"source": "é" * 129}, "bad_value"),
+    ]
+    _, endpoint = daemon
+    with Client(connect=[endpoint]) as client:
+        tracker = client.publisher("refused")
+        for args, named, reason in cases:
+            assert daemon_refuses(*args, **named) == reason, (args, named)
+            with pytest.raises(MessageError) as info:
+                tracker.put(*args, **named)
+            assert info.value.reason == reason, (args, named, info.value)
+        with pytest.raises(MessageError, match="seq") as info:
+            tracker.put(*frame, seq=1 << 64)
+        assert info.value.reason == "bad_value" and tracker.sent == 0
+        # the edges go: 1e11 s, 256 bytes, seq 2^64 - 1, numpy ids; float32's largest (the
+        # daemon's max_abs_coord_m, a config, is its own to apply)
+        args = (1e11, np.array([1, 2]), [[0.0, 0.0], [1.0, 1.0]])
+        assert daemon_refuses(*args, frame="f" * 256) is None
+        tracker.put(*args, frame="f" * 256, seq=(1 << 64) - 1)
+        edge = float(np.finfo(np.float32).max)
+        tracker.put(1.0, [1], [[edge, -edge]])
+        assert tracker.sent == 2
+    assert client_module.MAX_ABS_STAMP_S == MAX_ABS_STAMP_S  # the client's copy (no torch)
+
+
+def test_latest_gives_the_newest_tick_of_a_scene_answered_twice(daemon):
+    """Two daemons answering for a scene (a fleet's handover; daemons fed alike): Zenoh's
+    default consolidation kept one reply per key, and with no timestamps on the replies
+    the last to come, here the older tick."""
+    from starnetd.wire.messages import encode_predictions
+
+    _, endpoint = daemon
+    fields = prediction_fields("twice")
+    newer, older = (encode_predictions(tick=t, stamp_s=0.4 * t, **fields) for t in (12, 10))
+
+    def answer(query):  # one replier for two: the replies of one link come in order
+        query.reply("starnet/pred/twice", newer)
+        query.reply("starnet/pred/twice", older)
+
+    with Client(connect=[endpoint]) as members, Client(connect=[endpoint]) as client:
+        members.session.declare_queryable("starnet/pred/**", answer, complete=False)
+        # the queryable reaches the router a moment after its declaration
+        reply = wait_for(lambda: (r := client.latest("twice")).predictions and r)
+        assert [p.tick for p in reply.predictions] == [12] and reply.notes == [], reply
+        assert [p.tick for p in client.latest("twi$*").predictions] == [12]  # a wildcard
+
+
+def test_a_scene_that_is_no_key_expression_is_a_value_error_and_one_endpoint_a_str(daemon):
+    """subscribe, latest and status passed Zenoh's ZError on (its message naming Rust
+    source files), where publisher() gives a ValueError; a "?" in latest's scene became
+    query parameters. Client(connect="tcp/...") took each letter for an endpoint."""
+    _, endpoint = daemon
+    with Client(connect=[endpoint]) as client:
+        calls = {
+            "a//b": lambda: client.subscribe("a//b"),
+            "site?tier=full": lambda: client.latest("site?tier=full"),
+            "x/": lambda: client.status("x/"),
+        }
+        for name, call in calls.items():
+            with pytest.raises(ValueError, match="Invalid Key Expr") as info:
+                call()
+            assert repr(name) in str(info.value) and ".rs:" not in str(info.value)
+    with Client(connect=endpoint) as client:
+        assert client.latest("nothing-here").predictions == []
+
+
+def test_no_callback_runs_once_close_has_returned(daemon):
+    """close() returned while a callback ran on (or was about to be handed a message already
+    taken): a robot's with-block that closes its log file after the client had its callback
+    write to a closed file. A callback that closes its own subscription is not waited for."""
+    from starnetd.wire.messages import encode_predictions
+
+    _, endpoint = daemon
+    payload = encode_predictions(tick=1, stamp_s=0.4, **prediction_fields("closing"))
+    in_callback, closed = threading.Event(), threading.Event()
+    after_close: list[bool] = []
+
+    def slow(_p) -> None:
+        in_callback.set()
+        time.sleep(0.3)  # the callback's own work, not a wait for a result
+        after_close.append(closed.is_set())
+
+    with Client(connect=[endpoint]) as members:
+        pub = members.session.declare_publisher("starnet/pred/closing")
+        client = Client(connect=[endpoint])
+        sub = client.subscribe("closing", callback=slow)
+        _wait_matching(pub)
+        pub.put(payload)
+        assert in_callback.wait(30)
+        client.close()
+        closed.set()
+        assert after_close == [False]
+        assert sub._delivery is not None and not sub._delivery.is_alive()
+
+        done = threading.Event()
+
+        def closes_itself(_p) -> None:
+            own.close()  # returns: its own thread is not joined
+            done.set()
+
+        with Client(connect=[endpoint]) as client:
+            own = client.subscribe("closing", callback=closes_itself)
+            deadline = time.monotonic() + 30
+            while not done.wait(0.05):  # the new subscription is known a moment later
+                assert time.monotonic() < deadline, own.received
+                pub.put(payload)
+            assert own._delivery is not None
+            own._delivery.join(30)
+            assert not own._delivery.is_alive()
