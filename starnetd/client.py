@@ -35,7 +35,7 @@ from starnetd.config import (
     ZenohConfig,
     scene_error,
 )
-from starnetd.session import MSGPACK, TransportError, open_session, zenoh_error
+from starnetd.session import JSON, MSGPACK, TransportError, open_session, zenoh_error
 from starnetd.wire.messages import (
     MessageError,
     Predictions,
@@ -381,7 +381,8 @@ class Client:
         it does not stall the session); without one, iterate the subscription. tap(key,
         payload) sees every sample's bytes on Zenoh's thread, before the queue: it must only
         store (the demo's recording). restart_s: the daemon's reset_backward_s
-        (Subscription: a scene's ticks are read in order).
+        (Subscription: a scene's ticks are read in order). Close it (or use ``with``): one
+        let go unclosed goes on receiving, its latest messages kept, until the client closes.
         """
         if tier not in PREDICTION_TIERS:
             raise ValueError(f"tier must be one of {PREDICTION_TIERS}, got {tier!r}")
@@ -432,8 +433,19 @@ class Client:
         )
         for reply in replies:
             if reply.ok is None:
-                if reply.err is not None:
-                    notes.append(_error_text(reply.err.payload.to_bytes()))
+                if reply.err is None:
+                    continue
+                text = _error_text(reply.err.payload.to_bytes())
+                if text == "Timeout" and reply.err.encoding != JSON:
+                    # Zenoh's own (a daemon's notes are JSON), from this session or a router
+                    # on the way (zenoh/string or zenoh/bytes), once or more: said once
+                    text = (
+                        f"Timeout: a daemon matching {scene!r} did not answer within "
+                        f"{timeout_s:g} s (the replies that came are kept)"
+                    )
+                    if text in notes:
+                        continue
+                notes.append(text)
                 continue
             try:
                 p = decode_predictions(reply.ok.payload.to_bytes())

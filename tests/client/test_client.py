@@ -567,3 +567,30 @@ def test_no_callback_runs_once_close_has_returned(daemon):
             assert own._delivery is not None
             own._delivery.join(30)
             assert not own._delivery.is_alive()
+
+
+def test_a_daemon_that_does_not_answer_is_a_note_that_says_so(daemon):
+    """latest()'s note for a queryable that never answered was Zenoh's bare "Timeout" (what
+    `starnetd query` logged); the replies that came are kept beside it."""
+    from starnetd.wire.messages import encode_predictions
+
+    _, endpoint = daemon
+    payload = encode_predictions(tick=3, stamp_s=1.2, **prediction_fields("hung"))
+    held: list = []  # queries kept unanswered (a hung daemon's)
+    with Client(connect=[endpoint]) as members, Client(connect=[endpoint]) as client:
+        members.session.declare_queryable(
+            "starnet/pred/hung", lambda q: q.reply("starnet/pred/hung", payload), complete=False
+        )
+        members.session.declare_queryable("starnet/pred/**", held.append, complete=False)
+        try:
+            reply = wait_for(
+                lambda: (r := client.latest("hung", timeout_s=0.5)).notes and r.predictions and r
+            )
+            assert [p.tick for p in reply.predictions] == [3]
+            assert reply.notes == [
+                "Timeout: a daemon matching 'hung' did not answer within 0.5 s (the replies "
+                "that came are kept)"
+            ]
+        finally:
+            for query in held:
+                query.drop()
