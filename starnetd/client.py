@@ -330,6 +330,12 @@ class DetectionPublisher:
         with contextlib.suppress(zenoh.ZError):
             self._pub.undeclare()
 
+    def __enter__(self) -> DetectionPublisher:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
 
 class Client:
     """One Zenoh session and the keys of a starnetd deployment.

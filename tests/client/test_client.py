@@ -480,6 +480,10 @@ def test_a_publisher_refuses_at_once_what_the_daemon_refuses_whatever_its_config
         edge = float(np.finfo(np.float32).max)
         tracker.put(1.0, [1], [[edge, -edge]])
         assert tracker.sent == 2
+        with client.publisher("refused") as scoped:  # a publisher is a context manager too
+            scoped.put(*frame)
+        with pytest.raises(zenoh.ZError, match="Undeclared"):
+            scoped.put(*frame)
     assert client_module.MAX_ABS_STAMP_S == MAX_ABS_STAMP_S  # the client's copy (no torch)
 
 
