@@ -975,11 +975,30 @@ def run(
     zenoh_config,
 ) -> None:
     """Run the prediction daemon: subscribe to detections, publish predictions."""
+    from starnetd.serve.lifecycle import EXIT_CONFIG, run_until_signalled  # no torch yet
+
+    def start(stop, loaded, manager) -> int:
+        # a signal while the daemon's modules import (torch: seconds) or its config is
+        # checked raises LoadingInterrupted here: exit 0, as at every later stage
+        from starnetd.serve.daemon import serve
+
+        cfg = _daemon_config(
+            model_path, config_path, instance, samples, seed, fleet_name, fleet_weight,
+            (mode, connect, listen, zenoh_config),
+        )  # fmt: skip
+        return serve(cfg, stop, loaded, manager) if cfg is not None else EXIT_CONFIG
+
+    sys.exit(run_until_signalled(start))
+
+
+def _daemon_config(
+    model_path, config_path, instance, samples, seed, fleet_name, fleet_weight, zenoh_flags
+):
+    """run's config: the file's, with the flags over it, checked (None: refused, logged)."""
     from dataclasses import replace
 
     from starnetd.config import ConfigError, load_daemon_config
-    from starnetd.serve.daemon import EXIT_CONFIG, check_config
-    from starnetd.serve.daemon import run as run_daemon
+    from starnetd.serve.daemon import check_config
 
     try:
         cfg = load_daemon_config(config_path)
@@ -998,14 +1017,14 @@ def run(
             model_path=model_path or cfg.model_path,
             instance=instance or cfg.instance,
             engine=engine,
-            zenoh=_zenoh_config(cfg.zenoh, mode, connect, listen, zenoh_config),
+            zenoh=_zenoh_config(cfg.zenoh, *zenoh_flags),
             fleet=fleet,
         )
         check_config(cfg)
     except ConfigError as exc:
         log.error("%s", exc)
-        sys.exit(EXIT_CONFIG)
-    sys.exit(run_daemon(cfg))
+        return None
+    return cfg
 
 
 @main.group()

@@ -27,7 +27,6 @@ import logging
 import math
 import os
 import resource
-import signal
 import socket
 import threading
 import time
@@ -69,6 +68,14 @@ from starnetd.model.checkpoint import CheckpointError, load_model
 from starnetd.serve.admission import Admission
 from starnetd.serve.fleet import HANDOVER_KINDS, Fleet, StandbyFrames, replay
 from starnetd.serve.inbox import Frame, Inbox
+from starnetd.serve.lifecycle import (
+    EXIT_CONFIG,
+    EXIT_MODEL,
+    EXIT_OK,
+    EXIT_TRANSPORT,
+    EXIT_WORKER,
+    run_until_signalled,
+)
 from starnetd.serve.ros2_side import Ros2Side
 from starnetd.serve.service_manager import ServiceManager
 from starnetd.serve.transport import (
@@ -95,9 +102,6 @@ FAILURES_IN_A_ROW = 50
 TWIN_CHECK_S = 2.0
 # What closing the Zenoh session and the ROS side may add to a stop (Daemon.stop_takes_s).
 STOP_MARGIN_S = 2.0
-
-# Exit codes (README "Commands"; deploy/starnetd.service restarts on 4 and 5, not on 2 or 3).
-EXIT_OK, EXIT_CONFIG, EXIT_MODEL, EXIT_TRANSPORT, EXIT_WORKER = 0, 2, 3, 4, 5
 
 
 class Latest:
@@ -1481,55 +1485,18 @@ def check_samples(model, engine: EngineConfig) -> None:
         )
 
 
-class LoadingInterrupted(BaseException):
-    """A stop asked for (a signal) while the model and the kernels load, raised by the signal
-    handler where the main thread is. A BaseException, as KeyboardInterrupt is, so that no
-    ``except Exception`` on the way turns it into a failed load: a kernel build's wait ends
-    (subprocess kills the build) and the daemon exits 0."""
-
-
 def run(cfg: DaemonConfig) -> int:
-    """Run until SIGINT/SIGTERM or a failed worker; -> exit code (EXIT_*). SIGHUP is logged
-    and ignored: the config is read once (its default action would end the daemon, which
-    systemd counts as a clean exit and does not restart)."""
-    stop = threading.Event()
-    loaded = threading.Event()  # till then, a stop asked for ends the loading where it is
-
-    def on_signal(signum, _frame):
-        if signum == signal.SIGHUP:
-            log.warning("SIGHUP: ignored (the config is read at start: restart to change it)")
-            return
-        if stop.is_set():
-            log.warning("second signal: exiting now")
-            os._exit(128 + signum)
-        log.info("%s: stopping", signal.Signals(signum).name)
-        stop.set()
-        if not loaded.is_set():
-            raise LoadingInterrupted(signal.Signals(signum).name)
-
-    # A clean stop before READY says STOPPING: under Type=notify, an exit before READY is
-    # otherwise a failed start, which Restart=on-failure restarts.
-    manager = ServiceManager()
-    previous: dict = {}
-    try:
-        for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # inside the try: a signal
-            previous[s] = signal.signal(s, on_signal)  # as soon as one is set is caught
-        return _run(cfg, stop, loaded, manager)
-    except LoadingInterrupted as exc:  # nothing declared yet
-        log.info("stopped by %s while loading", exc)
-        manager.stopping(f"stopped by {exc} while loading")
-        return EXIT_OK
-    finally:
-        loaded.set()  # first: a signal from here on must not raise in this finally
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+    """Run until SIGINT/SIGTERM or a failed worker; -> exit code (EXIT_*), a signal's stop
+    at any stage EXIT_OK (lifecycle.run_until_signalled)."""
+    return run_until_signalled(lambda stop, loaded, manager: serve(cfg, stop, loaded, manager))
 
 
-def _run(
+def serve(
     cfg: DaemonConfig, stop: threading.Event, loaded: threading.Event, manager: ServiceManager
 ) -> int:
-    """run's body: ``stop`` is set by a signal; ``loaded`` is set here once the model and
-    the kernels are (a signal before raises LoadingInterrupted where the main thread is)."""
+    """run's body (a lifecycle.Body): ``stop`` is set by a signal; ``loaded`` is set here once
+    the model and the kernels are (a signal before raises LoadingInterrupted where the main
+    thread is)."""
     # before the model and the workers allocate: every later free follows it
     log.info("heap: %s", keep_freed_heap(cfg.heap_keep_mb))
     try:

@@ -532,6 +532,33 @@ def test_sigterm_while_the_zenoh_session_opens_exits_at_once(tmp_path):
     assert "stopped while the zenoh session was opening" in out
 
 
+def test_sigterm_while_the_daemon_imports_exits_0():
+    """`run` set its signal handlers only after importing the daemon (torch and the model:
+    seconds), so a SIGTERM in its first seconds (a `docker stop` right after a start) killed
+    it with the signal's default action: exit 143, nothing said. The handlers now come
+    first; whatever stage the signal lands in, the exit is 0."""
+    script = f"""
+import sys, time
+
+class SlowDaemonImport:  # torch's import, made to last until the signal comes
+    def find_spec(self, name, path=None, target=None):
+        if name == "starnetd.serve.daemon":
+            print("importing the daemon", flush=True)
+            time.sleep(300)
+
+sys.meta_path.insert(0, SlowDaemonImport())
+sys.argv = ["starnetd", "run", "--model", {str(MODEL)!r}, "--listen", {loopback_endpoint()!r}]
+from starnetd.cli import main
+main()
+"""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script], cwd=PROJECT, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    out = LogReader(proc).sigterm_once("importing the daemon")
+    assert "stopped by SIGTERM while loading" in out
+
+
 def test_sigterm_while_the_kernels_build_ends_the_build_and_exits_0(tmp_path):
     """A signal while the model and the kernels load (a first start's build: about a
     minute, here a child that would sleep for 300 s) ends the wait: the build is killed."""
