@@ -1219,8 +1219,10 @@ def status(as_json, timeout, instance, mode, connect, listen, zenoh_config) -> N
         _zenoh_config(None, mode, connect, listen, zenoh_config), keys, timeout, instance
     )
     if not found:
-        which = "no starnetd instance" if instance is None else f"instance {instance!r}"
-        log.error("%s answered within %g s", which, timeout)
+        if instance is None:
+            log.error("no starnetd instance answered within %g s", timeout)
+        else:
+            log.error("instance %r did not answer within %g s", instance, timeout)
     if as_json:
         click.echo(json.dumps(found))
     else:

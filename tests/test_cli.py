@@ -137,7 +137,7 @@ def test_a_zenoh_that_cannot_be_reached_is_one_line_and_exit_4(args):
     assert "Traceback" not in out.stderr and "cannot open a zenoh client session" in out.stderr
 
 
-def test_status_of_one_instance_exits_1_unless_that_one_answers():
+def test_status_of_one_instance_exits_1_unless_that_one_answers(caplog):
     """A container's health check (deploy/docker-compose*.yml) names its own daemon: with
     another daemon answering on the same router, the check of one that is down must fail."""
     from starnetd.config import ZenohConfig
@@ -158,6 +158,7 @@ def test_status_of_one_instance_exits_1_unless_that_one_answers():
             main, ["status", "--instance", "down", *flags[:-2], "--timeout", "1"]
         )
         assert down.exit_code == 1 and json.loads(down.output.splitlines()[-1]) == []
+        assert "instance 'down' did not answer within 1 s" in caplog.text  # not "answered"
         assert CliRunner().invoke(main, ["status", *flags]).exit_code == 0  # any instance
     finally:
         other.close()

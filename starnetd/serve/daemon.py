@@ -1309,7 +1309,8 @@ class Daemon:
                 {
                     "index": w.index,
                     "alive": w.thread.is_alive(),
-                    "last_progress_age_s": round(now - w.progress_at, 3),
+                    # the worker may progress after ``now`` was read
+                    "last_progress_age_s": round(max(0.0, now - w.progress_at), 3),
                     "scenes": p["scenes"],
                     "inbox_depth": p["depth"],
                 }

@@ -528,7 +528,10 @@ def test_acl_consumers_cannot_forge_predictions_or_read_status(stack, dashboard,
 def test_acl_a_daemon_can_ask_who_answers_for_its_name(stack, sessions):
     """Twins (two daemons named alike) find each other by asking who answers for their name
     (DaemonTransport.elder_twin): the ACL must let one starnetd's query reach the other and
-    the reply come back, or twins behind the deploy router never see each other."""
+    the reply come back, or twins behind the deploy router never see each other. At start a
+    daemon first looks for its name's liveliness token (_wait_for_our_name): an ACL that
+    denied starnetd the liveliness query let a second daemon of the name serve until the
+    status check found it, 2 s later."""
     from starnetd.serve.transport import HOLDER_PARAMETER
 
     twin = sessions(stack.config("twin", "starnetd"))
@@ -538,6 +541,10 @@ def test_acl_a_daemon_can_ask_who_answers_for_its_name(stack, sessions):
         assert time.monotonic() < deadline, f"no holder reply\n{stack.log_tail()}"
         time.sleep(0.2)
     assert set(json.loads(got[0].payload.to_bytes())) == {"started_ns", "zid", "leaving"}
+    alive = f"starnet/alive/{stack.instance}"
+    while not [r for r in twin.liveliness().get(alive, timeout=2.0) if r.ok is not None]:
+        assert time.monotonic() < deadline, f"the daemon's token is not seen\n{stack.log_tail()}"
+        time.sleep(0.2)
 
 
 # --- TLS with mTLS, as the deploy router file ships it (clients on tls/) ------------------------
