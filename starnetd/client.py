@@ -432,6 +432,7 @@ class Client:
             selector += "?" + ";".join(f"{k}={v}" for k, v in params.items())
         newest: dict[str, Predictions] = {}
         notes: list[str] = []
+        no_track: list[str] = []  # notes of daemons without the track: moot if one had it
         # Every reply: Zenoh's default consolidation keeps one per key, and with no timestamps
         # on the replies, whichever came first, an older tick as readily as the newest.
         replies = self.session.get(
@@ -441,7 +442,10 @@ class Client:
             if reply.ok is None:
                 if reply.err is None:
                     continue
-                text = _error_text(reply.err.payload.to_bytes())
+                text, reason = _error_text(reply.err.payload.to_bytes())
+                if reason == "no_track":
+                    no_track.append(text)
+                    continue
                 if text == "Timeout" and reply.err.encoding != JSON:
                     # Zenoh's own (a daemon's notes are JSON), from this session or a router
                     # on the way (zenoh/string or zenoh/bytes), once or more: said once
@@ -460,6 +464,8 @@ class Client:
                 continue
             if p.scene not in newest or p.tick > newest[p.scene].tick:
                 newest[p.scene] = p
+        if not newest:  # no daemon had the track: each one's note says where it looked
+            notes += no_track
         return LatestReply(sorted(newest.values(), key=lambda p: p.scene), notes)
 
     # ---- detections --------------------------------------------------------------------
@@ -521,11 +527,13 @@ def _deliver(sub: Subscription, callback: Callable[[Predictions], None]) -> None
             log.exception("prediction callback failed on %s", p.scene)
 
 
-def _error_text(payload: bytes) -> str:
-    """An error reply's text: its JSON's "error", else the payload as text (not UTF-8: its
-    first bytes, shown)."""
-    with contextlib.suppress(ValueError, TypeError, KeyError, RecursionError):
-        return str(json.loads(payload)["error"])
+def _error_text(payload: bytes) -> tuple[str, str | None]:
+    """An error reply's (text, reason): its JSON's "error" and "reason" (None for a daemon
+    from before reasons), else the payload as text (not UTF-8: its first bytes, shown)."""
+    with contextlib.suppress(ValueError, TypeError, KeyError, AttributeError, RecursionError):
+        note = json.loads(payload)
+        reason = note.get("reason")
+        return str(note["error"]), reason if isinstance(reason, str) else None
     with contextlib.suppress(UnicodeDecodeError):
-        return payload.decode()[:500]
-    return repr(payload[:200])
+        return payload.decode()[:500], None
+    return repr(payload[:200]), None

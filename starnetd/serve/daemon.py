@@ -1122,7 +1122,9 @@ class Daemon:
     def _answer_predictions(self, wanted, params: dict, wildcard: bool):
         """-> ([(scene, payload)], note). A wildcard query gets summaries unless ``full=true``;
         a reply holds at most max_query_scenes scenes and max_query_bytes bytes, and the note
-        says when it was cut."""
+        says when it was cut. A note is {"error": text, "reason": bad_tier | cut | no_track}:
+        the reason lets a client that asked several daemons for a track drop the no_track of
+        those that do not have it once one did (schemas/README.md)."""
         cfg = self.cfg
         full = _is_true(params.get("full"))
         summary = _is_true(params["summary"]) if "summary" in params else wildcard and not full
@@ -1131,7 +1133,8 @@ class Daemon:
             with self._queries_lock:
                 self._queries["answered"] += 1
                 self._queries["bad"] += 1
-            return [], f"tier={tier!r}: expected one of {', '.join(PREDICTION_TIERS)}"
+            text = f"tier={tier!r}: expected one of {', '.join(PREDICTION_TIERS)}"
+            return [], {"error": text, "reason": "bad_tier"}
         track = params.get("track")
         # In a fleet, each scene is answered once: by its owner, or (while a leaver serves on
         # until the new owner has published) by the member still serving it. On a join the
@@ -1159,20 +1162,22 @@ class Daemon:
                 size += len(payload)
         note = None
         if len(out) < matched:
-            note = (
+            text = (
                 f"reply cut to {len(out)} of {matched} scenes (max_query_scenes="
                 f"{cfg.max_query_scenes}, max_query_bytes={cfg.max_query_bytes}): narrow "
                 "the key expression, or ask for summaries"
             )
+            note = {"error": text, "reason": "cut"}
         # scenes here match but none has the track: say so, rather than an empty reply that
         # reads like "no such scene" (a member without matching scenes stays silent)
         no_track = track is not None and bool(scenes) and not matched
         if no_track:
-            note = (
+            text = (
                 f"track={track!r}: not in the latest tick of the {len(scenes)} matching "
                 f"scene(s) of {self.transport.instance} (an id as written in decimal, or a "
                 "string id as it is)"
             )
+            note = {"error": text, "reason": "no_track"}
         with self._queries_lock:
             self._queries["answered"] += 1
             self._queries["cut"] += len(out) < matched

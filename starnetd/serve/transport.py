@@ -65,7 +65,8 @@ class DaemonTransport:
     size before ``read()`` copies it out of Zenoh's buffer, and must only enqueue; read is None
     for a sample that is not a PUT.
     answer_predictions(scene_filter, params, wildcard) -> ([(scene, payload)], note) answers
-    `get`; a note (the reply was capped) goes back as an error reply beside the data.
+    `get`; a note ({"error": text, "reason": ...}: the reply was cut, say) goes back as a JSON
+    error reply beside the data.
     status() -> bytes (JSON) answers the status queryable.
     """
 
@@ -85,7 +86,7 @@ class DaemonTransport:
         self,
         on_detection: Callable[[str, int, Callable[[], bytes] | None], None],
         answer_predictions: Callable[
-            [Callable[[str], bool], dict, bool], tuple[list[tuple[str, bytes]], str | None]
+            [Callable[[str], bool], dict, bool], tuple[list[tuple[str, bytes]], dict | None]
         ],
         status: Callable[[], bytes],
         interrupted: threading.Event | None = None,
@@ -123,7 +124,7 @@ class DaemonTransport:
                 for scene, payload in replies:
                     query.reply(keys.prediction_key(scene), payload, encoding=MSGPACK)
                 if note is not None:
-                    query.reply_err(json.dumps({"error": note}), encoding=JSON)
+                    query.reply_err(json.dumps(note), encoding=JSON)
             except Exception:  # zenoh would swallow it and the asker would see no reply
                 log.exception("answering prediction query %s", query.selector)
 

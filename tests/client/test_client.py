@@ -598,3 +598,37 @@ def test_a_daemon_that_does_not_answer_is_a_note_that_says_so(daemon):
         finally:
             for query in held:
                 query.drop()
+
+
+def test_a_track_one_daemon_has_is_no_note_from_those_that_do_not(daemon):
+    """A query for one track across daemons (a fleet: each serves some scenes) got the track
+    from the daemon that has it and, from each of the others with matching scenes, a note
+    that it was not there: read as a failure beside the answer. A daemon's note now says
+    its reason, and no_track notes are kept only when no daemon had the track."""
+    import json
+
+    from starnetd.wire.messages import encode_predictions
+
+    _, endpoint = daemon
+    has_it = {"on": True}
+    note = {"error": "track='1': not in the latest tick of the 1 matching scene(s) of m2",
+            "reason": "no_track"}  # fmt: skip
+    with Client(connect=[endpoint]) as members, Client(connect=[endpoint]) as client:
+
+        def first(query):
+            if has_it["on"]:
+                payload = encode_predictions(tick=3, stamp_s=1.2, **prediction_fields("split/a"))
+                query.reply("starnet/pred/split/a", payload)
+
+        def second(query):
+            query.reply_err(json.dumps(note), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+        members.session.declare_queryable("starnet/pred/split/a", first)
+        members.session.declare_queryable("starnet/pred/split/b", second)
+        reply = wait_for(  # both queryables answer (declared a moment ago)
+            lambda: (r := client.latest("split/**", track=1)).predictions and r
+        )
+        assert [p.scene for p in reply.predictions] == ["split/a"] and reply.notes == [], reply
+        has_it["on"] = False
+        reply = wait_for(lambda: (r := client.latest("split/**", track=1)).notes and r)
+        assert reply.predictions == [] and reply.notes == [note["error"]], reply

@@ -58,7 +58,7 @@ class RecordingTransport:
         self.leaving = False
         self.elder: Holder | None = None  # another daemon answering for our name
 
-    def open(self, *callbacks) -> None:
+    def open(self, *callbacks, leaving_grace_s: float = 0.0) -> None:
         pass
 
     def elder_twin(self) -> Holder | None:
@@ -946,7 +946,8 @@ def test_queries_answer_summaries_to_wildcards_and_are_capped(model_and_meta):
         daemon.stop(2.0)
     every = lambda scene: True  # noqa: E731
     replies, note = daemon._answer_predictions(every, {}, wildcard=True)
-    assert [s for s, _ in replies] == ["q0", "q1", "q2"] and "3 of 5" in note
+    assert [s for s, _ in replies] == ["q0", "q1", "q2"] and "3 of 5" in note["error"]
+    assert note["reason"] == "cut"
     assert all(decode_predictions(p).summary for _, p in replies)
     replies, _ = daemon._answer_predictions(every, {"full": "true"}, wildcard=True)
     assert not any(decode_predictions(p).summary for _, p in replies)
@@ -957,12 +958,13 @@ def test_queries_answer_summaries_to_wildcards_and_are_capped(model_and_meta):
     size = len(daemon.latest["q0"].payload("summary"))
     daemon.cfg = DaemonConfig(model_path=str(MODEL), max_query_bytes=max(1024, 2 * size))
     replies, note = daemon._answer_predictions(every, {}, wildcard=True)
-    assert len(replies) == 2 and "max_query_bytes" in note
+    assert len(replies) == 2 and "max_query_bytes" in note["error"]
     replies, note = daemon._answer_predictions(every, {"tier": "f16"}, wildcard=True)
-    assert replies == [] and "tier='f16'" in note
+    assert replies == [] and "tier='f16'" in note["error"] and note["reason"] == "bad_tier"
     # a track that matching scenes do not hold: an error reply, not a silent empty one
     replies, note = daemon._answer_predictions(every, {"track": "999"}, wildcard=True)
-    assert replies == [] and "track='999'" in note and "5 matching" in note
+    assert replies == [] and "track='999'" in note["error"] and "5 matching" in note["error"]
+    assert note["reason"] == "no_track"
     replies, note = daemon._answer_predictions(lambda s: False, {"track": "999"}, False)
     assert replies == [] and note is None  # no scene here: another member may hold it
     assert daemon.status()["queries"] == {"answered": 8, "cut": 4, "bad": 1, "no_track": 1}
