@@ -39,6 +39,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import reprlib
 from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
@@ -211,10 +212,11 @@ def continues_run(
 
 def is_stamp(stamp_s) -> bool:
     """Whether the engine takes stamp_s as a time at all (else: bad_timestamp)."""
+    # the bound alone, not math.isfinite first: it is False for NaN and infinities too, and
+    # compares an int exactly where isfinite raised OverflowError on one past float's range
     return (
         isinstance(stamp_s, (int, float))
         and not isinstance(stamp_s, bool)
-        and math.isfinite(stamp_s)
         and abs(stamp_s) <= MAX_ABS_STAMP_S
     )
 
@@ -238,33 +240,96 @@ def supersedes(cfg: EngineConfig, stamp_s: float, newer_s: float) -> bool:
     )
 
 
+_INT64_MIN, _INT64_MAX = -(1 << 63), (1 << 63) - 1
+# float() parses "1.5" and b"2" and takes True for 1: none is a coordinate
+_NOT_NUMBERS = (str, bytes, bytearray, bool)
+
+
+class _Brief(reprlib.Repr):
+    """A bad value's repr for a rejection's detail, bounded in size and depth; an int past
+    int64 by its size (repr of 10**5000 raises ValueError, past Python's int-to-str limit)."""
+
+    def repr_int(self, x, level):
+        if not _INT64_MIN <= x <= _INT64_MAX:
+            return f"<an int of {x.bit_length()} bits>"
+        return super().repr_int(x, level)
+
+
+_BRIEF = _Brief()
+# maxstring: a 64-byte id (the wire's longest) shown whole
+_BRIEF.maxlevel, _BRIEF.maxlist, _BRIEF.maxtuple, _BRIEF.maxstring = 2, 4, 4, 80
+
+
+def _is_track_id(tid) -> bool:
+    """An int64 or a non-empty str that UTF-8 can encode: what the wire carries, and what a
+    tick takes. Its noise key hashes str(tid) as UTF-8: a lone surrogate, or an int past
+    Python's int-to-str limit, raised there, half-way through the tick, and reset the scene."""
+    if isinstance(tid, bool):
+        return False
+    if isinstance(tid, int):
+        return _INT64_MIN <= tid <= _INT64_MAX
+    if not isinstance(tid, str) or not tid:
+        return False
+    if tid.isascii():  # O(1), and most ids are
+        return True
+    try:
+        tid.encode()
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 def validate_detections(cfg: EngineConfig, detections):
     """-> (the frame {track id: (x, y)}, None, None), or (None, reason, detail) for detections
     the engine refuses whatever its state: ids, coordinates, duplicates. The engine's check; a
     fleet's standby frames (serve/fleet.py) skip such frames as it does."""
     frame: dict[object, tuple[float, float]] = {}
     limit = cfg.max_abs_coord_m
+    brief = _BRIEF.repr
+    try:
+        detections = iter(detections)
+    except TypeError:
+        return None, "bad_track_id", f"detections {brief(detections)} are not a list"
     for det in detections:
         try:
             tid, x, y = det
         except (TypeError, ValueError):
-            return None, "bad_track_id", f"detection {det!r} is not (track_id, x, y)"
-        if isinstance(tid, bool) or not isinstance(tid, (int, str)) or tid == "":
-            return None, "bad_track_id", f"track id {tid!r} is not an int or a non-empty str"
-        try:
-            x, y = float(x), float(y)
-        except (TypeError, ValueError):
-            return None, "non_finite", f"track {tid!r}: coordinates {x!r}, {y!r} are not numbers"
+            return None, "bad_track_id", f"detection {brief(det)} is not (track_id, x, y)"
+        # exact types first: the common case (the decoder's ints and floats) at its old cost
+        if not ((type(tid) is int and _INT64_MIN <= tid <= _INT64_MAX) or _is_track_id(tid)):
+            return (
+                None,
+                "bad_track_id",
+                f"track id {brief(tid)} is not an int64 or a non-empty str UTF-8 can encode",
+            )
+        if type(x) is not float or type(y) is not float:
+            try:
+                if isinstance(x, _NOT_NUMBERS) or isinstance(y, _NOT_NUMBERS):
+                    raise TypeError
+                x, y = float(x), float(y)
+            except OverflowError:  # an int past float's range
+                return (
+                    None,
+                    "absurd_coordinate",
+                    f"track {brief(tid)}: ({brief(x)}, {brief(y)}) is beyond "
+                    f"max_abs_coord_m={limit}",
+                )
+            except (TypeError, ValueError):
+                return (
+                    None,
+                    "non_finite",
+                    f"track {brief(tid)}: coordinates {brief(x)}, {brief(y)} are not numbers",
+                )
         if not (math.isfinite(x) and math.isfinite(y)):
-            return None, "non_finite", f"track {tid!r}: coordinates ({x}, {y}) are not finite"
+            return None, "non_finite", f"track {brief(tid)}: coordinates ({x}, {y}) are not finite"
         if abs(x) > limit or abs(y) > limit:
             return (
                 None,
                 "absurd_coordinate",
-                f"track {tid!r}: ({x}, {y}) is beyond max_abs_coord_m={limit}",
+                f"track {brief(tid)}: ({x}, {y}) is beyond max_abs_coord_m={limit}",
             )
         if tid in frame:
-            return None, "duplicate_id", f"track id {tid!r} appears twice in one frame"
+            return None, "duplicate_id", f"track id {brief(tid)} appears twice in one frame"
         frame[tid] = (x, y)
     return frame, None, None
 
@@ -541,7 +606,11 @@ class SceneEngine:
     def _validate(self, stamp_s, detections, arrived_s: float | None):
         cfg = self.cfg
         if not is_stamp(stamp_s):
-            return None, "bad_timestamp", f"timestamp {stamp_s!r} is not a finite number of s"
+            return (
+                None,
+                "bad_timestamp",
+                f"timestamp {_BRIEF.repr(stamp_s)} is not a finite number of s",
+            )
         kind, reason, detail = clock_verdict(
             cfg, self._last_stamp, self._last_arrival, self._lead, stamp_s, arrived_s
         )
