@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from starnetd.serve.inbox import HEAVY_SHARE, USAGE_HALF_LIFE_S, Inbox, SceneUsage
+from starnetd.serve.inbox import HEAVY_SHARE, USAGE_HALF_LIFE_S, USAGE_SCENES, Inbox, SceneUsage
 
 
 class FakeClock:
@@ -85,6 +85,24 @@ def test_the_first_seconds_of_a_worker_count_as_its_whole_window():
     usage.charge("a", 0.8)  # 0.8 s of the worker's first second, which decays to 0.93 s
     assert 0.8 < usage.share("a") < 0.9
     assert usage.heavy() == ["a"]
+
+
+def test_a_flood_of_new_scene_names_is_remembered_within_bounds_and_hides_no_heavy_scene():
+    """Admission takes any concrete name: three times USAGE_SCENES of them, each charged a
+    little, keep the table within USAGE_SCENES (the least used forgotten) and the scene that
+    takes 90 % of the worker, charged nothing meanwhile, among those kept and heavy."""
+    clock = FakeClock()
+    inbox = Inbox(
+        frames=10, max_bytes=1 << 20, block=False, stopping=threading.Event(), clock=clock
+    )
+    busy(clock, inbox, "heavy", 10, share=0.9)
+    for i in range(3 * USAGE_SCENES):
+        clock.now += 1e-6
+        inbox.charge(f"flood-{i}", 1e-7)
+        assert len(inbox.usage._used) <= USAGE_SCENES
+    assert inbox.heavy_scenes() == ["heavy"] and inbox.usage.share("heavy") > 0.85
+    assert inbox.put("flood-1", b"x") and inbox.put("heavy", b"y")
+    assert [f.scene for f in (inbox.get(0)[0], inbox.get(0)[0])] == ["flood-1", "heavy"]
 
 
 def test_light_scenes_keep_arrival_order_however_many_names_they_use():
