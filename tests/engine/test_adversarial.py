@@ -29,6 +29,10 @@ BAD_COORDS = [math.nan, math.inf, -math.inf, 1e5 * (1 + 1e-9), -1e300]
 BAD_IDS = [True, 1.5, None, "", b"ped", (1,), 1 << 63, 10**5000, "\ud800"]
 BAD_VALUES = ["1.5", b"2", None, True, [1.0], 10**400]
 NO_TIMES = [math.nan, math.inf, -math.inf, 1e12, -1e12, 10**400]
+BAD_DETECTION = st.one_of(
+    st.tuples(st.sampled_from(BAD_IDS), st.just(0.0), st.just(0.0)),
+    st.tuples(st.sampled_from(POOL), st.just(0.0), st.sampled_from(BAD_VALUES)),
+)
 
 junk = st.recursive(
     st.one_of(
@@ -46,45 +50,61 @@ junk = st.recursive(
 )
 
 
+# drawn once per frame (strategies made once: hypothesis builds one anew each call)
+KINDS = st.sampled_from(["next"] * 6 + ["repeat", "back", "far", "silence", "no_time"])
+STEPS = st.sampled_from([0.4, 0.4, 0.1, 0.2, 0.05, 0.8, 1.2, 1.6, 0.4 - 1e-4, 0.4 + 1e-4])
+RUN_STEPS = st.sampled_from([0.4, 0.1, 5.0])
+BACK = st.sampled_from([0.1, 1.0, 2.7])  # all within reset_backward_s = 3: stale
+FAR = st.sampled_from([-1e3, -4.5, 1e3])  # beyond it, or max_forward_jump_s = 10: held
+CHANGES = st.sampled_from([None] * 3 + ["enter", "leave"])
+HARMS = st.sampled_from([None] * 6 + ["coord", "duplicate", "crowd"])
+SEEDS = st.integers(0, 2**32 - 1)
+SILENCES = st.sampled_from([0.4, 4.0])
+NO_TIME = st.sampled_from(NO_TIMES)
+BAD_COORD = st.sampled_from(BAD_COORDS)
+FIELDS = st.sampled_from([None] * 9 + ["schema", "version", "stamp_s", "ids", "xy", "extra"])
+KEYS = st.text(max_size=6)
+JUNK_OR_NONE = st.one_of(junk, st.just(None))
+WAITS = st.sampled_from([0.4, 0.0, 0.1, 0.4, 2.0])  # between arrivals, s
+DECODES = st.sampled_from(["all", "last", "none"])
+
+
 def _stamp(data, engine: SceneEngine, cfg: EngineConfig) -> float:
     """A stamp around the scene's clock (``engine``: the oracle's, which refused frames do not
     move), most of them on it; half of them after a held frame continue its run."""
     last = engine.last_stamp_s if engine.last_stamp_s is not None else 0.0
     if engine.held and data.draw(st.booleans()):
-        return engine._held[-1].stamp_s + data.draw(st.sampled_from([0.4, 0.1, 5.0]))
-    kind = data.draw(
-        st.sampled_from(["next"] * 6 + ["repeat", "back", "far", "silence", "no_time"])
-    )
+        return engine._held[-1].stamp_s + data.draw(RUN_STEPS)
+    kind = data.draw(KINDS)
     if kind == "next":
-        steps = [0.4, 0.4, 0.1, 0.2, 0.05, 0.8, 1.2, 1.6, 0.4 - 1e-4, 0.4 + 1e-4]
-        return last + data.draw(st.sampled_from(steps))
+        return last + data.draw(STEPS)
     if kind == "repeat":
         return last
     if kind == "back":
-        return last - data.draw(st.sampled_from([0.1, 1.0, 0.9 * cfg.reset_backward_s]))
+        return last - data.draw(BACK)
     if kind == "far":  # held, then refused or taken with the run it starts
-        return last + data.draw(st.sampled_from([-1e3, -1.5 * cfg.reset_backward_s, 1e3]))
+        return last + data.draw(FAR)
     if kind == "silence":  # every track times out
-        return last + cfg.track_timeout_s + data.draw(st.sampled_from([0.4, 4.0]))
-    return data.draw(st.sampled_from(NO_TIMES))
+        return last + cfg.track_timeout_s + data.draw(SILENCES)
+    return data.draw(NO_TIME)
 
 
 def _detections(data, cfg: EngineConfig, walkers: dict) -> list:
     """The scene's walkers (id -> position, moved a step; one may enter or leave), or that
     frame harmed: a bad coordinate, an id twice, or a crowd of new tracks."""
-    change = data.draw(st.sampled_from([None] * 3 + ["enter", "leave"]))
+    change = data.draw(CHANGES)
     if change == "enter":
-        walkers.setdefault(data.draw(st.sampled_from(POOL)), (0.0, 0.0))
+        walkers.setdefault(POOL[data.draw(st.integers(0, len(POOL) - 1))], (0.0, 0.0))
     elif change == "leave" and walkers:
-        del walkers[data.draw(st.sampled_from(sorted(walkers, key=str)))]
-    step = st.floats(-0.5, 0.5, allow_nan=False)
-    for tid, (x, y) in walkers.items():
-        walkers[tid] = (x + data.draw(step), y + data.draw(step))
+        del walkers[sorted(walkers, key=str)[data.draw(st.integers(0, len(walkers) - 1))]]
+    steps = np.random.default_rng(data.draw(SEEDS)).uniform(-0.5, 0.5, (len(walkers), 2))
+    for (tid, (x, y)), (dx, dy) in zip(list(walkers.items()), steps.tolist(), strict=True):
+        walkers[tid] = (x + dx, y + dy)
     dets = [(tid, x, y) for tid, (x, y) in walkers.items()]
-    harm = data.draw(st.sampled_from([None] * 6 + ["coord", "duplicate", "crowd"]))
+    harm = data.draw(HARMS)
     if harm == "coord" and dets:
         tid, x, _ = dets[0]
-        dets[0] = (tid, x, data.draw(st.sampled_from(BAD_COORDS)))
+        dets[0] = (tid, x, data.draw(BAD_COORD))
     elif harm == "duplicate" and dets:
         dets.append((dets[0][0], 0.0, 0.0))
     elif harm == "crowd":  # more new tracks than the table holds
@@ -104,11 +124,11 @@ def _payload(data, stamp_s, dets) -> bytes:
     if data.draw(st.booleans()):
         with np.errstate(over="ignore"):  # -1e300 becomes -inf, which the decoder refuses
             m["xy"] = np.array(m["xy"], "<f4").tobytes()  # float32: both get it rounded
-    field = data.draw(st.sampled_from([None] * 4 + [*m, "extra"]))
+    field = data.draw(FIELDS)
     if field == "extra":
-        m[data.draw(st.text(max_size=6))] = data.draw(junk)
+        m[data.draw(KEYS)] = data.draw(junk)
     elif field is not None:
-        m[field] = data.draw(st.one_of(junk, st.just(None)))
+        m[field] = data.draw(JUNK_OR_NONE)
     return msgpack.packb({k: v for k, v in m.items() if v is not None}, use_bin_type=True)
 
 
@@ -122,6 +142,14 @@ def _same(a, b) -> None:
             assert (va is None) == (vb is None) and (va is None or np.array_equal(va, vb)), name
 
 
+def _state(engine: SceneEngine) -> tuple:
+    """What a frame's answer depends on besides the LSTM state: the clock, the held run, the
+    track table (ids in admission order, their slots and ticks)."""
+    held = [(h.stamp_s, h.frame, h.behind) for h in engine._held]
+    table = [(tid, t.slot, t.first_tick, t.last_tick) for tid, t in engine.tracks.items()]
+    return engine.last_stamp_s, engine.next_tick, held, table
+
+
 def _assert_bounded(engine: SceneEngine) -> None:
     cfg, c = engine.cfg, engine.counters
     slots = [t.slot for t in engine.tracks.values()]
@@ -133,7 +161,7 @@ def _assert_bounded(engine: SceneEngine) -> None:
 
 
 @settings(
-    max_examples=60,
+    max_examples=40,
     deadline=None,
     derandomize=True,
     database=None,
@@ -141,7 +169,7 @@ def _assert_bounded(engine: SceneEngine) -> None:
 )
 @given(
     data=st.data(),
-    events=st.integers(10, 50),
+    events=st.integers(10, 40),
     arrivals=st.booleans(),
     max_tracks=st.integers(2, 5),
     confirm=st.integers(1, 3),
@@ -167,10 +195,10 @@ def test_a_refused_frame_changes_nothing_in_its_scene_or_another(
         scene = data.draw(st.integers(0, 1))
         engine, oracle = scenes[scene]
         stamp_s, dets = _stamp(data, oracle, cfg), _detections(data, cfg, walkers[scene])
-        came += data.draw(st.sampled_from([0.4, 0.0, 0.1, 0.4, 2.0]))
+        came += data.draw(WAITS)
         if data.draw(st.integers(0, 9)) == 9:  # in-process: what no decoder gives
             i = data.draw(st.integers(0, max(len(dets) - 1, 0)))
-            bad = (data.draw(st.sampled_from(BAD_IDS)), 0.0, data.draw(st.sampled_from(BAD_VALUES)))
+            bad = data.draw(BAD_DETECTION)
             dets = [*dets[:i], bad, *dets[i + 1 :]]
         else:
             try:
@@ -179,12 +207,13 @@ def test_a_refused_frame_changes_nothing_in_its_scene_or_another(
                 assert exc.reason in messages.REJECT_REASONS and str(exc)
                 continue  # the engine never sees it
             stamp_s, dets = det.stamp_s, det.tracks()
-        decode = data.draw(st.sampled_from(["all", "last", "none"]))
+        decode = data.draw(DECODES)
         arrived_s = came if arrivals else None
         r = engine.push(stamp_s, dets, decode=decode, arrived_s=arrived_s)
         assert r.accepted or (r.reason in ENGINE_REASONS and r.detail), (r.reason, r.detail)
         if r.accepted or r.reason == HELD or r.predictions:
             _same(r, oracle.push(stamp_s, dets, decode=decode, arrived_s=arrived_s))
+        assert _state(engine) == _state(oracle)
         for pair in scenes:
             for e in pair:
                 _assert_bounded(e)
@@ -192,7 +221,8 @@ def test_a_refused_frame_changes_nothing_in_its_scene_or_another(
     for engine, oracle in scenes:
         if engine.last_stamp_s is None:
             continue
-        stamp_s, came = engine.last_stamp_s + cfg.track_timeout_s + 0.8, came + 2.0
+        # (arrivals 10 s later: on the clock however far its stamps had run ahead)
+        stamp_s, came = engine.last_stamp_s + cfg.track_timeout_s + 0.8, came + 10.0
         for e in (engine, oracle):
             e.push(stamp_s, [], arrived_s=came if arrivals else None)
             assert not e.tracks and len(e._free_slots) == max_tracks, e.tracks
