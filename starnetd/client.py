@@ -227,8 +227,9 @@ class Subscription:
 
     def close(self) -> None:
         """Stops the reading; with a callback, returns once the callback in progress (if
-        any) has returned, so none runs after close() (called from the callback itself, at
-        once: the callback must not wait on a thread that closes its subscription)."""
+        any) has returned, so none runs after close(). Called from a callback (of any
+        subscription: two callbacks closing each other's would each wait for the other), at
+        once; a callback must not wait on a thread that closes its subscription."""
         with self._cond:
             closed, self._closed = self._closed, True
             self._waiting.clear()
@@ -237,7 +238,7 @@ class Subscription:
             with contextlib.suppress(zenoh.ZError):  # the session may be closed already
                 self._sub.undeclare()
         delivery = self._delivery
-        if delivery is not None and delivery is not threading.current_thread():
+        if delivery is not None and not getattr(_in_callback, "active", False):
             delivery.join()
 
     def __enter__(self) -> Subscription:
@@ -519,7 +520,11 @@ class Client:
         self.close()
 
 
+_in_callback = threading.local()  # .active on a delivery thread (Subscription.close)
+
+
 def _deliver(sub: Subscription, callback: Callable[[Predictions], None]) -> None:
+    _in_callback.active = True
     for p in sub:
         try:
             callback(p)

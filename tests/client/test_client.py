@@ -572,6 +572,27 @@ def test_no_callback_runs_once_close_has_returned(daemon):
             own._delivery.join(30)
             assert not own._delivery.is_alive()
 
+        # two callbacks that each close the client, at once: each close() waited for the
+        # other's callback, which waited in its own close(): neither returned
+        both_in = threading.Barrier(2, timeout=30)
+        client = Client(connect=[endpoint])
+
+        def closes_the_client(_p) -> None:
+            both_in.wait()
+            client.close()
+
+        subs = [client.subscribe(s, callback=closes_the_client) for s in ("twice/a", "twice/b")]
+        pubs = [
+            members.session.declare_publisher(f"starnet/pred/{s}") for s in ("twice/a", "twice/b")
+        ]
+        for s, p in zip(("twice/a", "twice/b"), pubs, strict=True):
+            _wait_matching(p)
+            p.put(encode_predictions(tick=1, stamp_s=0.4, **prediction_fields(s)))
+        for sub in subs:
+            assert sub._delivery is not None
+            sub._delivery.join(30)
+            assert not sub._delivery.is_alive(), "two callbacks closing the client deadlocked"
+
 
 def test_a_daemon_that_does_not_answer_is_a_note_that_says_so(daemon):
     """latest()'s note for a queryable that never answered was Zenoh's bare "Timeout" (what
@@ -623,8 +644,9 @@ def test_a_track_one_daemon_has_is_no_note_from_those_that_do_not(daemon):
         def second(query):
             query.reply_err(json.dumps(note), encoding=zenoh.Encoding.APPLICATION_JSON)
 
-        members.session.declare_queryable("starnet/pred/split/a", first)
+        # declared in this order, the note's queryable is known wherever the track's is
         members.session.declare_queryable("starnet/pred/split/b", second)
+        members.session.declare_queryable("starnet/pred/split/a", first)
         reply = wait_for(  # both queryables answer (declared a moment ago)
             lambda: (r := client.latest("split/**", track=1)).predictions and r
         )
