@@ -481,6 +481,12 @@ class Client:
 
     # ---- the fleet ---------------------------------------------------------------------
 
+    def connected(self) -> bool:
+        """Whether the session has a router or a peer now: else every query finds nothing,
+        which reads like a fleet with no daemon."""
+        info = self.session.info
+        return bool(list(info.routers_zid()) or list(info.peers_zid()))
+
     def instances(self, timeout_s: float = 2.0) -> list[str]:
         """Live daemons, from their liveliness tokens."""
         return sorted(

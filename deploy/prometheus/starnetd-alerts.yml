@@ -5,22 +5,30 @@ groups:
   - name: starnetd
     rules:
       - alert: StarnetdDashboardBlind
-        # the dashboard's poll of the fleet is stale or it is not scraped: every other rule
-        # below is then blind
+        # the dashboard has not seen the fleet (its polls failed, or its session has no
+        # router or peer), or it is not scraped: every other rule below is then blind
         expr: starnetd_dashboard_poll_age_seconds > 30 or up{job="starnetd"} == 0
         for: 2m
         labels: {severity: critical}
         annotations:
-          summary: "the starnetd dashboard has not polled the fleet for over 30 s, or is down"
+          summary: "the starnetd dashboard has not seen the fleet for over 30 s, or is down"
 
-      - alert: StarnetdDaemonGone
-        # fewer daemons alive than in the last 15 minutes (a deliberate scale-down fires too,
-        # until the window has passed)
-        expr: max_over_time(starnetd_dashboard_daemons[15m]) - starnetd_dashboard_daemons > 0
+      - alert: StarnetdNoDaemons
+        # the whole fleet is down (or unreachable): no daemon series left for the rules below
+        expr: starnetd_dashboard_daemons == 0
         for: 5m
         labels: {severity: critical}
         annotations:
-          summary: "{{ $value }} starnetd daemon(s) fewer than in the last 15 minutes"
+          summary: "no starnetd daemon is alive"
+
+      - alert: StarnetdDaemonGone
+        # a daemon seen in the last hour whose liveliness token is gone (a deliberate
+        # scale-down fires too, for the rest of that hour: silence it)
+        expr: max_over_time(starnetd_up[1h]) unless starnetd_up
+        for: 5m
+        labels: {severity: critical}
+        annotations:
+          summary: "starnetd {{ $labels.daemon }} has gone"
 
       - alert: StarnetdStatusUnanswered
         # its liveliness token is up but it does not answer status: hung, or its ACL denies it
@@ -54,11 +62,15 @@ groups:
           summary: "starnetd {{ $labels.daemon }} ticks take {{ $value }} s at p99"
 
       - alert: StarnetdInboxFilling
-        expr: starnetd_inbox_frames / starnetd_inbox_capacity_frames > 0.5
+        # per worker: a scene is one worker's, and its inbox fills while the others' are
+        # empty; in frames or in bytes, whichever fills first
+        expr: |
+          max by (daemon) (starnetd_worker_inbox_frames / starnetd_worker_inbox_capacity_frames) > 0.5
+            or max by (daemon) (starnetd_worker_inbox_bytes / starnetd_worker_inbox_capacity_bytes) > 0.5
         for: 2m
         labels: {severity: warning}
         annotations:
-          summary: "starnetd {{ $labels.daemon }}'s inbox is over half full: it does not keep up"
+          summary: "a worker of starnetd {{ $labels.daemon }} has its inbox over half full: it does not keep up"
 
       - alert: StarnetdHandoverTimeouts
         # a fleet member took a scene without its owner's release: the owner died or is cut off

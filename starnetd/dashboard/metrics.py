@@ -1,8 +1,9 @@
 """The fleet as Prometheus metrics: ``GET /metrics`` on the dashboard.
 
 One scrape target for a whole fleet. The dashboard already polls every live daemon's status
-over Zenoh (Hub._follow_fleet), so a scrape renders the latest poll (at most fleet_every_s old,
-its age in starnetd_dashboard_poll_age_seconds) and asks no daemon anything itself. Each
+over Zenoh (Hub._follow_fleet), so a scrape renders the latest poll and asks no daemon anything
+itself: a status is up to fleet_every_s + 2 s old (the poll's two queries wait up to 1 s
+each), and starnetd_dashboard_poll_age_seconds says how long ago a poll last saw the fleet. Each
 daemon's series carry its instance name as the ``daemon`` label: Prometheus's own ``instance``
 label names the target, here the dashboard.
 
@@ -53,6 +54,9 @@ class Series:
     scale: float = 1.0  # the field's unit -> the metric's (ms -> s, MiB -> bytes)
     count: bool = False  # the number of entries of a list or map, not its values
     window: bool = False  # a latency window (or with label, a map of them): per percentile
+    keys: tuple[str, ...] | None = None  # with label: only these entries of the map
+    # a list of objects, one series each: (the field of the label's value, of the number)
+    each: tuple[str, str] | None = None
 
 
 def _counter(name: str, help: str, *path: str, label: str | None = None) -> Series:
@@ -65,6 +69,10 @@ def _gauge(name: str, help: str, *path: str, scale: float = 1.0, count: bool = F
 
 def _latency(name: str, help: str, *path: str, label: str | None = None) -> Series:
     return Series(name, "gauge", help, path, label, scale=1e-3, window=True)
+
+
+def _per_worker(name: str, help: str, field: str) -> Series:
+    return Series(name, "gauge", help, ("worker_status",), "worker", each=("index", field))
 
 
 # fmt: off
@@ -97,7 +105,19 @@ SERIES: tuple[Series, ...] = (
     _gauge("inbox_capacity_bytes", "Bytes the inboxes hold at most.", "inbox", "capacity_bytes"),
     _gauge("heavy_scenes", "Scenes that took most of their worker lately.", "inbox",
            "heavy_scenes", count=True),
-    _counter("queries", "Prediction queries, by outcome.", "queries", label="outcome"),
+    # a scene is one worker's: one inbox fills while the totals above look half empty
+    _per_worker("worker_inbox_frames", "Frames waiting for this worker.", "inbox_depth"),
+    _per_worker("worker_inbox_capacity_frames", "Frames this worker's inbox holds at most.",
+                "inbox_capacity"),
+    _per_worker("worker_inbox_bytes", "Bytes of frames waiting for this worker.",
+                "inbox_bytes"),
+    _per_worker("worker_inbox_capacity_bytes", "Bytes this worker's inbox holds at most.",
+                "inbox_capacity_bytes"),
+    _per_worker("worker_last_progress_age_seconds", "Seconds since this worker last made "
+                "progress (the daemon exits 5 past its stall limit).", "last_progress_age_s"),
+    _counter("queries", "Prediction queries answered.", "queries", "answered"),
+    Series("query_errors", "counter", "Queries answered with an error note, by reason (of "
+           "starnetd_queries_total).", ("queries",), "reason", keys=("cut", "bad", "no_track")),
     _counter("published", "Ticks published, by tier (none: nobody subscribed).", "published",
              label="tier"),
     _counter("internal_errors", "Faults inside the daemon (a bug: its log says where)."),
@@ -168,12 +188,21 @@ class _Reading:
                 return [((), float(len(value)))]
             return self._odd(series.path)
         entries: list[tuple[tuple[str, ...], object]] = [((), value)]
-        if series.label:  # {label value: number (or a window)}
+        if series.each:  # [{label field: ..., value field: number}, ...]
+            if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+                return self._odd(series.path)
+            by, field = series.each
+            entries = [((str(v.get(by)),), v.get(field)) for v in value]
+        elif series.label:  # {label value: number (or a window)}
             if not isinstance(value, dict):
                 return self._odd(series.path)
-            entries = [((str(k),), v) for k, v in value.items()]
+            entries = [
+                ((str(k),), v) for k, v in value.items() if series.keys is None or k in series.keys
+            ]
         out: Samples = []
         for labels, v in entries:
+            if v is None:  # absent (an older daemon's worker without the field)
+                continue
             path = series.path + labels
             if series.window:  # {"p50", "p99", "n"}: a sample per percentile it has
                 if not isinstance(v, dict):
@@ -249,7 +278,9 @@ class Snapshot:
     """What a scrape renders: the hub's latest poll and its own counts."""
 
     statuses: dict  # daemon -> its status dict, or None (alive, no readable status)
-    polled_at: float | None  # time.time() of the poll; None before the first
+    # time.time() of the last poll that saw the fleet (it raised nothing and the dashboard's
+    # session had a router or peer), else of the dashboard's start
+    polled_at: float
     hub: dict  # the dashboard's own counts (Hub.counts())
     scenes: list[dict]  # Hub.scene_list()
 
@@ -319,13 +350,12 @@ def _dashboard_families(snap: Snapshot, now: float) -> Iterator[Metric]:
         "Daemons whose liveliness token is up.",
         value=len(snap.statuses),
     )
-    poll_age = GaugeMetricFamily(
+    yield GaugeMetricFamily(
         PREFIX + "dashboard_poll_age_seconds",
-        "Seconds since the fleet's status was polled (absent before the first poll).",
+        "Seconds since the dashboard's last poll that saw the fleet (a poll that failed, or "
+        "found no router or peer, saw nothing; before the first: since the start).",
+        value=max(0.0, now - snap.polled_at),
     )
-    if snap.polled_at is not None:
-        poll_age.add_metric([], max(0.0, now - snap.polled_at))
-    yield poll_age
     for name, help, key in (
         ("dashboard_predictions_received", "Ticks the dashboard read.", "received"),
         ("dashboard_ticks_skipped", "Ticks replaced by a newer one before read.", "skipped"),

@@ -133,6 +133,9 @@ class Hub:
         self.fleet: dict = {"instances": [], "at": None}
         # instance -> its status as it answered the latest poll (None: alive, no answer)
         self.statuses: dict[str, dict | None] = {}
+        # time.time() of the last poll that saw the fleet (raised nothing, with a router or
+        # a peer to ask), at first the start: how blind the board is (its metrics)
+        self.fleet_seen_at = time.time()
         self.received = self.scenes_evicted = 0
         self.refused: Counter = Counter()  # requests refused, by reason (under ``changed``)
         self.streams = 0  # browsers streaming now (under ``changed``)
@@ -200,12 +203,15 @@ class Hub:
                 status = {r["instance"]: r for r in replies if isinstance(r.get("instance"), str)}
                 instances = [_instance_row(name, status.get(name)) for name in alive]
                 statuses = {name: status.get(name) for name in alive}
+                saw = self.client.connected()
             except Exception:  # the poll itself (each row is built apart)
                 log.exception("polling the fleet")
-                instances, statuses = [], {}
+                instances, statuses, saw = [], {}, False
             with self.changed:
                 self.fleet = {"instances": instances, "at": time.time()}
                 self.statuses = statuses
+                if saw:
+                    self.fleet_seen_at = self.fleet["at"]
                 now = time.monotonic()
                 for scene in [s for s, e in self.scenes.items() if now - e["at"] > SCENE_STALE_S]:
                     del self.scenes[scene]
@@ -257,7 +263,7 @@ class Hub:
         with self.changed:
             return Snapshot(
                 statuses=dict(self.statuses),
-                polled_at=self.fleet["at"],
+                polled_at=self.fleet_seen_at,
                 hub=self.counts(),
                 scenes=self.scene_list(),
             )

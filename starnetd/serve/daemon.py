@@ -1317,7 +1317,11 @@ class Daemon:
                     # the worker may progress after ``now`` was read
                     "last_progress_age_s": round(max(0.0, now - w.progress_at), 3),
                     "scenes": p["scenes"],
+                    # a scene is one worker's: its inbox fills while the others' are empty
                     "inbox_depth": p["depth"],
+                    "inbox_capacity": w.inbox.capacity,
+                    "inbox_bytes": p["queued_bytes"],
+                    "inbox_capacity_bytes": w.inbox.max_bytes,
                 }
                 for w, p in zip(self.workers, parts, strict=True)
             ],

@@ -19,9 +19,19 @@ tests:
       - series: 'starnetd_frames_rejected_total{daemon="b",reason="bad_value"}'
         values: '0+1x30'
       - series: 'starnetd_up{daemon="a"}'
-        values: '1 1 0 0 0 0'
+        values: '1 1 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0'
+      - series: 'starnetd_up{daemon="b"}'  # its token goes after 2 minutes
+        values: '1 1 1 stale'
       - series: 'starnetd_dashboard_daemons'
-        values: '2 2 2 1 1 1 1 1 1 1 1'
+        values: '2 2 2 1x30'
+      - series: 'starnetd_worker_inbox_frames{daemon="a",worker="0"}'
+        values: '0 4000x10'
+      - series: 'starnetd_worker_inbox_frames{daemon="a",worker="1"}'
+        values: '0x10'
+      - series: 'starnetd_worker_inbox_capacity_frames{daemon="a",worker="0"}'
+        values: '4096x10'
+      - series: 'starnetd_worker_inbox_capacity_frames{daemon="a",worker="1"}'
+        values: '4096x10'
     alert_rule_test:
       - eval_time: 4m
         alertname: StarnetdInternalErrors
@@ -44,9 +54,31 @@ tests:
       - eval_time: 4m  # gone a minute: not yet
         alertname: StarnetdDaemonGone
         exp_alerts: []
-      - eval_time: 9m
+      - eval_time: 25m  # and still, long after
         alertname: StarnetdDaemonGone
+        exp_alerts:
+          - exp_labels: {severity: critical, daemon: b}
+            exp_annotations:
+              summary: "starnetd b has gone"
+      - eval_time: 25m  # one daemon is left
+        alertname: StarnetdNoDaemons
+        exp_alerts: []
+      - eval_time: 5m  # one worker's inbox is full, the daemon's total half empty
+        alertname: StarnetdInboxFilling
+        exp_alerts:
+          - exp_labels: {severity: warning, daemon: a}
+            exp_annotations:
+              summary: "a worker of starnetd a has its inbox over half full: it does not keep up"
+  - interval: 1m
+    input_series:  # the whole fleet goes: its series with it
+      - series: 'starnetd_up{daemon="a"}'
+        values: '1 1 stale'
+      - series: 'starnetd_dashboard_daemons'
+        values: '1 1 0x40'
+    alert_rule_test:
+      - eval_time: 40m
+        alertname: StarnetdNoDaemons
         exp_alerts:
           - exp_labels: {severity: critical}
             exp_annotations:
-              summary: "1 starnetd daemon(s) fewer than in the last 15 minutes"
+              summary: "no starnetd daemon is alive"

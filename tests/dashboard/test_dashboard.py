@@ -261,7 +261,7 @@ def test_the_board_answers_to_addresses_localhost_and_the_names_it_is_given(host
 class _NoPredictions:
     """A subscription that gives what a test puts in ``waiting``, then nothing."""
 
-    dropped = 0
+    dropped = repeated = 0
 
     def __init__(self):
         self.waiting: list = []
@@ -290,6 +290,9 @@ class _FleetOf:
 
     def status(self, timeout_s):
         return self.replies
+
+    def connected(self):
+        return True
 
 
 def test_one_odd_status_reply_is_its_own_row_not_an_empty_fleet():
@@ -505,11 +508,19 @@ def test_metrics_are_the_daemons_status_in_both_formats(fleet):
         return next(r for r in asker.status(timeout_s=5.0) if r["instance"] == "dash-test")
 
     deadline = time.monotonic() + 60
-    while True:  # the hub has polled a daemon that has ticked, after ``before`` was asked
-        before, asked = status(), time.time()
-        while (fleet.hub.fleet["at"] or 0) <= asked:
+
+    def polled_since(t: float) -> float:
+        """When the hub's first poll to end after t ended."""
+        while (at := fleet.hub.fleet["at"] or 0) <= t:
             assert time.monotonic() < deadline, "the hub does not poll"
             time.sleep(0.05)
+        return at
+
+    while True:  # the hub has polled a daemon that has ticked, after ``before`` was asked
+        before = status()
+        # the poll that ends next may have been answered before ``before``: the one after it
+        # began once it ended, after ``before``
+        polled_since(polled_since(time.time()))
         kind, text = _scrape(fleet.url)
         samples = _samples_of(text)
         if samples.get(up) == 1 and before["ticks"] > 0:
@@ -639,19 +650,23 @@ ALERTS = PROJECT / "deploy" / "prometheus" / "starnetd-alerts.yml"
 
 def _every_series_name() -> set[str]:
     """The sample names /metrics can give: from a status with every field the table reads."""
-    from starnetd.dashboard.metrics import SERIES, Snapshot, families
+    from starnetd.dashboard.metrics import PREFIX, SERIES, Snapshot, families
 
     status: dict = {}
-    for series in SERIES:
-        value: object = {"p50": 1.0, "p99": 2.0} if series.window else 1
-        if series.label:
-            value = {"x": value}
-        if series.count:
-            value = [1]
+    for series in SERIES:  # merged where series share a field (queries, worker_status)
+        leaf: object = {"p50": 1.0, "p99": 2.0} if series.window else 1
         at = status
         for key in series.path[:-1]:
             at = at.setdefault(key, {})
-        at[series.path[-1]] = value
+        last = series.path[-1]
+        if series.count:
+            at[last] = [1]
+        elif series.each:
+            at.setdefault(last, [{}])[0].update({series.each[0]: 0, series.each[1]: leaf})
+        elif series.label:
+            at.setdefault(last, {})[(series.keys or ("x",))[0]] = leaf
+        else:
+            at[last] = leaf
     hub = {"received": 0, "skipped": 0, "repeated": 0, "scenes_evicted": 0, "streams": 0}
     snap = Snapshot(
         statuses={"d": status},
@@ -660,7 +675,8 @@ def _every_series_name() -> set[str]:
         scenes=[{"scene": "s", "tracks": 1, "age_s": 0.5, "rate_hz": 2.5}],
     )
     names = {s.name for family in families(snap) for s in family.samples}
-    assert len(names) > len(SERIES)  # each series gave one, and the fixed families theirs
+    each = {PREFIX + s.name + ("_total" if s.kind == "counter" else "") for s in SERIES}
+    assert each <= names, each - names  # every row of the table gave its series
     return names
 
 
@@ -678,3 +694,25 @@ def test_the_shipped_alerts_and_scrape_config_are_valid_and_name_real_metrics():
         assert check.returncode == 0, check.stdout + check.stderr
     named = set(re.findall(r"\bstarnetd_\w+", ALERTS.read_text()))
     assert named and named <= _every_series_name(), named - _every_series_name()
+
+
+def test_a_board_that_sees_no_fleet_says_so_in_its_poll_age():
+    """Every poll set the age to 0, the failed ones and those of a session with no router:
+    the alert on a blind dashboard could never fire. Only a poll that saw the fleet does."""
+    blind = _FleetOf([], [])
+    blind.connected = lambda: False
+    hub = Hub(blind, DashboardConfig(fleet_every_s=0.05))
+    started = hub.snapshot().polled_at
+    hub.start()
+    try:
+        deadline = time.monotonic() + 30
+        while (hub.fleet["at"] or 0) <= started:  # it polled after the start, and again
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        assert hub.snapshot().polled_at == started  # blind all along
+        blind.connected = lambda: True
+        while hub.snapshot().polled_at == started:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+    finally:
+        hub.stop()
