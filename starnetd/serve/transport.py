@@ -211,7 +211,8 @@ class DaemonTransport:
         assert self.session is not None
         alive = self.keys.alive_key(self.instance)
         lease_s = json.loads(zenoh_config(self.zc).get_json("transport/link/tx/lease")) / 1000
-        deadline = time.monotonic() + lease_s + 1.0
+        started = time.monotonic()
+        deadline = started + lease_s + 1.0
         latest, logged = deadline + leaving_grace_s, set()
         while any(r.ok is not None for r in self.session.liveliness().get(alive, timeout=1.0)):
             holders = self.holders()
@@ -225,9 +226,12 @@ class DaemonTransport:
                 logged.add(why)
             if time.monotonic() > deadline:
                 self.close()
+                said = any("stopping" in w for w in logged)
+                stopping = " (it said it was stopping)" if said else ""
                 raise InstanceNameTaken(
-                    f"instance {self.instance!r}: another live daemon holds {alive} (waited "
-                    f"{lease_s + 1:.0f} s for it to go): give each daemon its own instance name"
+                    f"instance {self.instance!r}: another daemon holds {alive} (waited "
+                    f"{time.monotonic() - started:.0f} s for it to go{stopping}): give each "
+                    "daemon its own instance name"
                 )
             if interrupted.wait(0.5):
                 self.close()

@@ -179,18 +179,20 @@ def test_a_holder_that_is_stopping_is_waited_for_past_the_lease(tmp_path, leavin
         ZenohConfig(connect=(endpoint,), config_file=str(lease)), KeysConfig(), INSTANCE
     )
     hold_s = 4.0  # the predecessor's stop, past the 2 s a lease gives
+    # a live holder keeps its token (however slowly our session opens, it is still held)
     release = threading.Timer(hold_s, token.undeclare)
-    release.start()
     started = time.monotonic()
     try:
         if leaving:
+            release.start()
             transport.open(lambda *_: None, _nothing, lambda: b"{}", leaving_grace_s=60.0)
             assert time.monotonic() - started >= hold_s  # it waited for the token to go
             transport.close()
         else:
-            with pytest.raises(InstanceNameTaken):
+            with pytest.raises(InstanceNameTaken, match="another daemon holds"):
                 transport.open(lambda *_: None, _nothing, lambda: b"{}", leaving_grace_s=60.0)
     finally:
         release.cancel()
-        release.join()
+        if release.is_alive():
+            release.join()
         holder.close()
