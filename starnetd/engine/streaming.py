@@ -295,8 +295,15 @@ def validate_detections(cfg: EngineConfig, detections):
             tid, x, y = det
         except (TypeError, ValueError):
             return None, "bad_track_id", f"detection {brief(det)} is not (track_id, x, y)"
-        # exact types first: the common case (the decoder's ints and floats) at its old cost
-        if not ((type(tid) is int and _INT64_MIN <= tid <= _INT64_MAX) or _is_track_id(tid)):
+        # exact types first: the common cases (the decoder's ints, ASCII strs, floats) at
+        # their old cost, no call per id
+        if type(tid) is int:
+            valid = _INT64_MIN <= tid <= _INT64_MAX
+        elif type(tid) is str and tid and tid.isascii():
+            valid = True
+        else:
+            valid = _is_track_id(tid)
+        if not valid:
             return (
                 None,
                 "bad_track_id",
