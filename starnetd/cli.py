@@ -15,6 +15,7 @@ import click
 
 from starnetd import __version__
 from starnetd.config import NOISE_KINDS  # stdlib only: the CLI starts without numpy or torch
+from starnetd.serve.lifecycle import EXIT_CONFIG, EXIT_TRANSPORT, run_until_signalled  # stdlib
 
 DATASETS = ["eth", "hotel", "univ", "zara1", "zara2"]  # data.DATASETS, without importing numpy
 
@@ -60,9 +61,6 @@ def _setup_logging(level: str, fmt: str = "text") -> None:
     else:
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     logging.basicConfig(level=getattr(logging, level.upper()), handlers=[handler])
-
-
-EXIT_TRANSPORT = 4  # serve.daemon's: Zenoh could not be configured or opened
 
 
 class _Finite(click.FloatRange):
@@ -975,7 +973,6 @@ def run(
     zenoh_config,
 ) -> None:
     """Run the prediction daemon: subscribe to detections, publish predictions."""
-    from starnetd.serve.lifecycle import EXIT_CONFIG, run_until_signalled  # no torch yet
 
     def start(stop, loaded, manager) -> int:
         # a signal while the daemon's modules import (torch: seconds) or its config is
@@ -1038,7 +1035,7 @@ def config_check(file) -> None:
     """Validate a starnetd TOML config and print the effective config (every key, defaults
     filled in) as TOML; exit 2 naming the key, the value and what was expected if it is bad."""
     from starnetd.config import ConfigError, load_daemon_config, to_toml
-    from starnetd.serve.daemon import EXIT_CONFIG, check_config
+    from starnetd.serve.daemon import check_config
     from starnetd.session import security_warnings
 
     try:
@@ -1340,8 +1337,6 @@ def router(mode, connect, listen, zenoh_config, check) -> None:
             return
         opens, warnings = commands.check_router(zc)
     except ConfigError as exc:
-        from starnetd.serve.daemon import EXIT_CONFIG  # (torch) only once refused
-
         if check:
             click.echo(f"error: {exc}", err=True)
         else:
