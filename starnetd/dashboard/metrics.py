@@ -193,6 +193,8 @@ class _Reading:
                 return self._odd(series.path)
             by, field = series.each
             entries = [((str(v.get(by)),), v.get(field)) for v in value]
+            if len({labels for labels, _ in entries}) < len(entries):  # two series alike:
+                return self._odd(series.path)  # no valid exposition holds both
         elif series.label:  # {label value: number (or a window)}
             if not isinstance(value, dict):
                 return self._odd(series.path)

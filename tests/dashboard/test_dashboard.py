@@ -569,7 +569,8 @@ def test_a_status_field_that_is_no_number_is_counted_not_rendered():
         '{"instance": "odd", "ticks": "many", "decodes": true, "frames_received": NaN,'
         ' "frames_accepted": 1' + "0" * 400 + ', "tracks": 7, "scene_resets": [1],'
         ' "rejected_by_reason": {"bad_value": 2, "x": "y"}, "fleet": 3,'
-        ' "tick_latency_ms": {"p50": 2.5, "p99": null}, "model": 5}'
+        ' "tick_latency_ms": {"p50": 2.5, "p99": null}, "model": 5,'
+        ' "worker_status": [{"index": 0, "inbox_depth": 1}, {"index": 0, "inbox_depth": 2}]}'
     )
     good = {"instance": "good", "ticks": 12, "stages_ms": {"tick": {"p50": 4.0, "p99": 9.0}}}
     snap = Snapshot(
@@ -584,8 +585,11 @@ def test_a_status_field_that_is_no_number_is_counted_not_rendered():
     _promtool_check(text)
     samples = _samples_of(text)
     odd_, good_ = (("daemon", "odd"),), (("daemon", "good"),)
-    # ticks, decodes, frames_received, frames_accepted, scene_resets, rejected_by_reason, fleet
-    assert samples[("starnetd_status_fields_unreadable", odd_)] == 7
+    # ticks, decodes, frames_received, frames_accepted, scene_resets, rejected_by_reason,
+    # fleet, and worker_status (two workers of one index: two series alike, which no valid
+    # exposition holds)
+    assert samples[("starnetd_status_fields_unreadable", odd_)] == 8
+    assert not any(k[0] == "starnetd_worker_inbox_frames" and odd_[0] in k[1] for k in samples)
     assert samples[("starnetd_tracks", odd_)] == 7
     assert ("starnetd_ticks_total", odd_) not in samples
     assert samples[("starnetd_tick_latency_seconds", (*odd_, ("percentile", "50")))] == 0.0025
