@@ -72,6 +72,16 @@ groups:
         annotations:
           summary: "a worker of starnetd {{ $labels.daemon }} has its inbox over half full: it does not keep up"
 
+      - alert: StarnetdSceneSilent
+        # a scene with predictions in the last hour and none now: its tracker, or the daemon
+        # that owns it, stopped (the dashboard drops a scene after 30 s of silence, so its
+        # series end; a camera switched off on purpose fires too, for the rest of the hour)
+        expr: max_over_time(starnetd_scene_tracks[1h]) unless starnetd_scene_tracks
+        for: 2m
+        labels: {severity: warning}
+        annotations:
+          summary: "scene {{ $labels.scene }} has had no prediction for over 30 s"
+
       - alert: StarnetdHandoverTimeouts
         # a fleet member took a scene without its owner's release: the owner died or is cut off
         expr: increase(starnetd_fleet_release_timeouts_total[15m]) > 0

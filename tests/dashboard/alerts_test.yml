@@ -24,6 +24,10 @@ tests:
         values: '1 1 1 stale'
       - series: 'starnetd_dashboard_daemons'
         values: '2 2 2 1x30'
+      - series: 'starnetd_scene_tracks{scene="cam/1"}'  # its tracker stops after 3 minutes
+        values: '5 5 5 5 stale'
+      - series: 'starnetd_scene_tracks{scene="cam/2"}'
+        values: '7x30'
       - series: 'starnetd_worker_inbox_frames{daemon="a",worker="0"}'
         values: '0 4000x10'
       - series: 'starnetd_worker_inbox_frames{daemon="a",worker="1"}'
@@ -63,6 +67,15 @@ tests:
       - eval_time: 25m  # one daemon is left
         alertname: StarnetdNoDaemons
         exp_alerts: []
+      - eval_time: 4m  # silent a minute: not yet
+        alertname: StarnetdSceneSilent
+        exp_alerts: []
+      - eval_time: 10m
+        alertname: StarnetdSceneSilent
+        exp_alerts:
+          - exp_labels: {severity: warning, scene: cam/1}
+            exp_annotations:
+              summary: "scene cam/1 has had no prediction for over 30 s"
       - eval_time: 5m  # one worker's inbox is full, the daemon's total half empty
         alertname: StarnetdInboxFilling
         exp_alerts:
