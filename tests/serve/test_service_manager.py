@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import signal
@@ -71,6 +72,8 @@ def start_notified(notify_socket: NotifySocket, *argv: str, watchdog_usec: int |
     environ = {"NOTIFY_SOCKET": notify_socket.sock.getsockname()}
     if watchdog_usec is not None:
         environ["WATCHDOG_USEC"] = str(watchdog_usec)
+    # faulthandler: a SIGABRT makes it write every thread's stack (serve_until_sigterm)
+    environ["PYTHONFAULTHANDLER"] = "1"
     proc = subprocess.Popen(
         [sys.executable, "-m", "starnetd.cli", "--log-level", "info", *argv],
         cwd=PROJECT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -85,7 +88,14 @@ def serve_until_sigterm(notify_socket: NotifySocket, log: LogReader) -> list[str
         notify_socket.wait_for("READY=1", log)
         notify_socket.wait_for("WATCHDOG=1", log, count=2)
         log.proc.send_signal(signal.SIGTERM)
-        assert log.proc.wait(30) == EXIT_OK, log.text
+        try:
+            code = log.proc.wait(30)
+        except subprocess.TimeoutExpired:  # a stop that hangs: where each thread is
+            log.proc.send_signal(signal.SIGABRT)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                log.proc.wait(10)
+            code = None
+        assert code == EXIT_OK, log.join()
     finally:
         stop(log.proc)
     return notify_socket.received(0.3)
