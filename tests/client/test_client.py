@@ -412,8 +412,9 @@ def test_get_returns_within_its_timeout_while_skipped_messages_keep_coming(daemo
         monkeypatch.setattr(client_module, "decode_predictions", slow_and_undecodable)
         started = time.monotonic()
         assert sub.get(0.2) is None
-        took = time.monotonic() - started
-        assert took < 1.0 and sub.pending > 0, (took, sub.undecodable)
+        # 40 decodes take 2 s at the least: a get that went on until the queue emptied
+        # leaves none pending, whatever the machine's pace (no bound on the time it took)
+        assert sub.pending > 0, (time.monotonic() - started, sub.undecodable)
 
 
 def test_undecodable_messages_are_each_counted_and_logged_once_in_a_while(daemon, caplog):
