@@ -74,6 +74,8 @@ from starnetd.serve.lifecycle import (
     EXIT_OK,
     EXIT_TRANSPORT,
     EXIT_WORKER,
+    HUNG_AFTER_S,
+    exit_if_still_running,
     run_until_signalled,
 )
 from starnetd.serve.ros2_side import Ros2Side
@@ -1041,11 +1043,7 @@ class Daemon:
         self.transport.close()
 
     def stop_takes_s(self, handover: bool) -> float:
-        """The longest a stop (handover: in a fleet, first serving until our scenes are
-        taken) or an abort takes, with a margin for closing the session and the ROS side."""
-        fleet = self.cfg.fleet
-        handing_over = fleet.handover_timeout_s + 0.5 if handover and fleet.name else 0
-        return handing_over + self.cfg.shutdown_timeout_s + STOP_MARGIN_S
+        return stop_takes_s(self.cfg, handover)
 
     def _join_fleet_when_warm(self) -> None:
         """Declare our fleet token once the workers' standby frames cover the window of every
@@ -1458,17 +1456,35 @@ def default_instance() -> str:
     return f"{socket.gethostname()}-{os.getpid()}"
 
 
+def stop_takes_s(cfg: DaemonConfig, handover: bool) -> float:
+    """The longest a stop (handover: in a fleet, first serving until our scenes are taken) or
+    an abort takes with this config, with a margin for closing the session and the ROS side."""
+    handing_over = cfg.fleet.handover_timeout_s + 0.5 if handover and cfg.fleet.name else 0
+    return handing_over + cfg.shutdown_timeout_s + STOP_MARGIN_S
+
+
 def supervise(
     daemon: Daemon,
     stop: threading.Event,
     poll_s: float = 0.2,
     manager: ServiceManager | None = None,
+    hung_after_s: float | None = None,
 ) -> int:
     """Until ``stop`` is set (-> EXIT_OK after a clean stop), a worker dies or stalls
     (-> EXIT_WORKER, the token withdrawn first), or an elder twin is found (-> EXIT_CONFIG).
     The service manager's watchdog is kicked from here while the daemon is healthy: this loop
-    stopping is what it watches for."""
+    stopping is what it watches for. hung_after_s: a stop (or abort) still running this long
+    after the longest it should take (Daemon.stop_takes_s) ends the process, showing every
+    thread's stack (lifecycle.exit_if_still_running); None for a caller that is not the
+    process's own, as a test."""
     manager = manager or ServiceManager({})
+
+    def stopping(status: str, handover: bool) -> None:
+        within_s = daemon.stop_takes_s(handover)
+        if hung_after_s is not None:
+            within_s = exit_if_still_running(within_s + hung_after_s)
+        manager.stopping(status, within_s=within_s)
+
     while not stop.wait(poll_s):
         # a twin's restart would only meet the elder again: EXIT_CONFIG, which is not restarted
         problem, code = daemon.twin, EXIT_CONFIG
@@ -1476,11 +1492,11 @@ def supervise(
             problem, code = daemon.health(), EXIT_WORKER
         if problem is not None:
             log.critical("%s: withdrawing the liveliness token, exiting with %d", problem, code)
-            manager.stopping(problem, within_s=daemon.stop_takes_s(handover=False))
+            stopping(problem, handover=False)
             daemon.abort(daemon.cfg.shutdown_timeout_s)
             return code
         manager.kick_watchdog()
-    manager.stopping("stopping on a signal", within_s=daemon.stop_takes_s(handover=True))
+    stopping("stopping on a signal", handover=True)
     daemon.stop(daemon.cfg.shutdown_timeout_s)
     return EXIT_OK
 
@@ -1575,6 +1591,6 @@ def serve(
         ", lossless" if cfg.lossless else "",
     )
     manager.ready(f"serving as {instance}")
-    code = supervise(daemon, stop, manager=manager)
+    code = supervise(daemon, stop, manager=manager, hung_after_s=HUNG_AFTER_S)
     log.info("stopped" if code == EXIT_OK else "aborted")
     return code

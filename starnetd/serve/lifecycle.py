@@ -8,9 +8,11 @@ signal's default action (exit 143) instead of the clean exit 0 of every later st
 
 from __future__ import annotations
 
+import faulthandler
 import logging
 import os
 import signal
+import sys
 import threading
 from collections.abc import Callable
 
@@ -21,6 +23,15 @@ log = logging.getLogger(__name__)
 # Exit codes (README "Commands"; deploy/starnetd.service restarts on 4 and 5, not on 2 or 3:
 # those repeat on every restart)
 EXIT_OK, EXIT_CONFIG, EXIT_MODEL, EXIT_TRANSPORT, EXIT_WORKER = 0, 2, 3, 4, 5
+EXIT_STOP_HUNG = 1  # faulthandler's exit code (exit_if_still_running)
+
+# A stop still running this long after the longest it should take (Daemon.stop_takes_s, whose
+# own margin covers closing the session and the interpreter's exit: measured under `stress`,
+# up to 1.7 s) hangs. Kept small: compose's stop_grace_period (10 s) must outlast deploy/'s
+# stop (6.5 s) and this, or its SIGKILL comes first and says nothing.
+HUNG_AFTER_S = 3.0
+# from the stacks' writing to the service manager's kill (ServiceManager.stopping's within_s)
+STACKS_WRITTEN_S = 0.5
 
 
 class LoadingInterrupted(BaseException):
@@ -28,6 +39,24 @@ class LoadingInterrupted(BaseException):
     raised by the signal handler where the main thread is. A BaseException, as
     KeyboardInterrupt is, so that no ``except Exception`` on the way turns it into a failed
     load: a kernel build's wait ends (subprocess kills the build) and the daemon exits 0."""
+
+
+def exit_if_still_running(after_s: float) -> float:
+    """From now on, a process still running after_s later writes every thread's stack to
+    stderr and exits EXIT_STOP_HUNG: a stop that hangs (a Zenoh close that never returns, a
+    thread holding the GIL, the interpreter's exit) then ends by itself, showing where it hung,
+    rather than by the service manager's SIGKILL, which shows nothing. faulthandler's timer is
+    a C thread: it needs no GIL. The interpreter's exit cancels it once its modules are torn
+    down. -> how long the service manager should give the stop (ServiceManager.stopping)."""
+    stream = sys.stderr if sys.stderr is not None else sys.__stderr__
+    try:
+        if stream is None:
+            raise ValueError("no stderr")
+        faulthandler.dump_traceback_later(after_s, exit=True, file=stream)
+    except (AttributeError, ValueError, RuntimeError, OSError) as exc:  # stderr has no fd
+        log.warning("a stop that hangs will not end by itself: %s", exc)
+        return after_s
+    return after_s + STACKS_WRITTEN_S
 
 
 # body(stop, loaded, manager) -> exit code: ``stop`` is set by a signal; the body sets

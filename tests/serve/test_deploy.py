@@ -9,7 +9,7 @@ from __future__ import annotations
 import configparser
 import re
 import shlex
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 
 import json5
@@ -28,6 +28,8 @@ from starnetd.config import (
     ZenohConfig,
     load_daemon_config,
 )
+from starnetd.serve.daemon import stop_takes_s
+from starnetd.serve.lifecycle import HUNG_AFTER_S, STACKS_WRITTEN_S
 
 PROJECT = Path(__file__).resolve().parents[2]
 DEPLOY = PROJECT / "deploy"
@@ -416,8 +418,10 @@ def test_fleet_compose_runs_three_members_of_one_fleet_through_the_router(compos
         assert_checks_its_own_daemon(service)
         for volume in service["volumes"]:
             assert (DEPLOY / volume.split(":")[0]).exists(), f"{name}: mounts missing {volume}"
-        # SIGTERM hands the scenes over first (Daemon.stop): compose must wait for that
+        # SIGTERM hands the scenes over first (Daemon.stop): compose must wait for that, and
+        # a stop that hangs must have written its stacks before compose's SIGKILL
         config = load_daemon_config(str(DEPLOY / "starnetd.toml"))
+        config = replace(config, fleet=replace(config.fleet, name=flags["--fleet"][0]))
         grace = float(service["stop_grace_period"].removesuffix("s"))
-        assert config.fleet.handover_timeout_s + 0.5 + config.shutdown_timeout_s < grace
+        assert stop_takes_s(config, handover=True) + HUNG_AFTER_S + STACKS_WRITTEN_S <= grace
     assert len(fleets) == 1 and len(instances) == 3

@@ -21,6 +21,7 @@ from zenoh_helpers import (  # tests/serve is on sys.path (prepend mode)
 )
 
 from starnetd.serve.daemon import EXIT_OK, EXIT_WORKER, STOP_MARGIN_S, supervise
+from starnetd.serve.lifecycle import EXIT_STOP_HUNG, HUNG_AFTER_S, STACKS_WRITTEN_S
 from starnetd.serve.service_manager import ServiceManager
 from starnetd.tools.loopback import loopback_endpoint
 
@@ -193,7 +194,8 @@ def test_the_daemon_is_ready_when_serving_kicks_its_watchdog_and_says_it_stops(
     messages = serve_until_sigterm(notify_socket, log)
     assert "running as notified" in log.join()  # logged once declared, before READY
     assert messages[0] == "READY=1\nSTATUS=serving as notified", messages
-    within_us = round((8.0 + 0.5 + 3.0 + STOP_MARGIN_S) * 1e6)  # Daemon.stop_takes_s
+    takes_s = 8.0 + 0.5 + 3.0 + STOP_MARGIN_S  # Daemon.stop_takes_s, then hung
+    within_us = round((takes_s + HUNG_AFTER_S + STACKS_WRITTEN_S) * 1e6)
     assert messages[-1] == (
         f"STOPPING=1\nSTATUS=stopping on a signal\nEXTEND_TIMEOUT_USEC={within_us}"
     ), messages
@@ -221,3 +223,54 @@ def test_a_stop_before_ready_says_stopping(notify_socket, tmp_path):
     assert notify_socket.received(0.3) == [
         "STOPPING=1\nSTATUS=stopped while the zenoh session was opening"
     ]
+
+
+_SUPERVISED = """
+import sys, threading, time
+from starnetd.serve.daemon import supervise
+
+class Daemon:
+    cfg = type("Cfg", (), {"shutdown_timeout_s": 0.1})()
+    twin = None
+
+    def stop_takes_s(self, handover):
+        return 0.2
+
+    def health(self):
+        return None
+
+    def stop(self, timeout_s):
+        if sys.argv[1] == "stop":
+            time.sleep(600)  # a close that never returns
+
+stop = threading.Event()
+stop.set()  # a signal came
+code = supervise(Daemon(), stop, poll_s=0.01, hung_after_s=float(sys.argv[2]))
+print("supervise returned", code, flush=True)
+if sys.argv[1] == "exit":
+    time.sleep(600)  # the interpreter's exit hangs
+"""
+
+
+@pytest.mark.parametrize("hangs_in", ["stop", "exit", "nowhere"])
+def test_a_stop_that_hangs_ends_the_process_showing_where(hangs_in):
+    """A stop still running hung_after_s past the longest it should take (here 0.2 + 2 s)
+    exits EXIT_STOP_HUNG with every thread's stack on stderr, whether it hangs in the daemon's
+    stop or after it (the interpreter's exit); a stop that ends exits as it says (given a
+    minute: the exit of a process that imported torch takes seconds on a loaded machine)."""
+    hung_after_s = "60" if hangs_in == "nowhere" else "2"
+    proc = subprocess.run(
+        [sys.executable, "-c", _SUPERVISED, hangs_in, hung_after_s],
+        cwd=PROJECT, capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+    if hangs_in == "nowhere":
+        assert proc.returncode == EXIT_OK, proc.stderr
+        assert "Timeout" not in proc.stderr and "supervise returned 0" in proc.stdout
+        return
+    assert proc.returncode == EXIT_STOP_HUNG, (proc.stdout, proc.stderr)
+    assert "Timeout (0:00:02.200000)!" in proc.stderr, proc.stderr  # faulthandler's header
+    if hangs_in == "stop":
+        assert "line" in proc.stderr and "in stop" in proc.stderr, proc.stderr
+        assert "supervise returned" not in proc.stdout
+    else:
+        assert "in <module>" in proc.stderr and "supervise returned 0" in proc.stdout
