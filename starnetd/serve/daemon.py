@@ -1591,6 +1591,14 @@ def serve(
         ", lossless" if cfg.lossless else "",
     )
     manager.ready(f"serving as {instance}")
-    code = supervise(daemon, stop, manager=manager, hung_after_s=HUNG_AFTER_S)
+    try:
+        code = supervise(daemon, stop, manager=manager, hung_after_s=HUNG_AFTER_S)
+    except Exception:  # a bug in the stop or the abort: the session must close all the same
+        log.exception("internal error while stopping: closing the session")
+        code = EXIT_WORKER
+    finally:
+        # Idempotent. A session still open would hold the process for ever: zenoh-python runs
+        # a queryable's callbacks in a non-daemon thread that ends only with its entity.
+        transport.close()
     log.info("stopped" if code == EXIT_OK else "aborted")
     return code

@@ -274,3 +274,45 @@ def test_a_stop_that_hangs_ends_the_process_showing_where(hangs_in):
         assert "supervise returned" not in proc.stdout
     else:
         assert "in <module>" in proc.stderr and "supervise returned 0" in proc.stdout
+
+
+_STOP_RAISES = """
+import sys, threading
+from dataclasses import replace
+from starnetd.config import load_daemon_config
+from starnetd.serve import daemon, fleet
+from starnetd.serve.service_manager import ServiceManager
+
+def close(self):
+    raise RuntimeError("a bug in the fleet's close")
+
+fleet.Fleet.close = close
+stop = threading.Event()
+
+class Manager(ServiceManager):
+    def ready(self, status):
+        stop.set()  # a signal as soon as it serves
+
+cfg = replace(load_daemon_config(sys.argv[1]), model_path=sys.argv[2])
+code = daemon.serve(cfg, stop, threading.Event(), Manager({}))
+print("serve returned", code, flush=True)
+sys.exit(code)
+"""
+
+
+def test_a_stop_that_raises_closes_the_session_and_exits_5(tmp_path):
+    """A bug in the stop (here the fleet's close) left the Zenoh session open, whose queryables'
+    callback threads (zenoh-python's, not daemon threads) then held the process for ever."""
+    config = tmp_path / "c.toml"
+    config.write_text(
+        'instance = "raising"\nshutdown_timeout_s = 1.0\n[fleet]\nname = "raising"\n'
+        f'handover_timeout_s = 1.0\n[zenoh]\nmode = "peer"\nlisten = ["{loopback_endpoint()}"]\n'
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", _STOP_RAISES, str(config), str(MODEL)],
+        cwd=PROJECT, capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+    assert proc.returncode == EXIT_WORKER, (proc.stdout, proc.stderr)
+    assert "serve returned 5" in proc.stdout
+    assert "internal error while stopping" in proc.stderr
+    assert "a bug in the fleet's close" in proc.stderr  # the traceback, logged
