@@ -901,9 +901,23 @@ def zenoh_options(f):
         "-m",
         type=click.Choice(["peer", "client", "router"]),
         default=None,
-        help="Zenoh session mode [default: peer, or the --zenoh-config file's].",
+        help=(
+            "Zenoh session mode [default: peer, or the --zenoh-config file's; a tool given "
+            "--connect alone: client]."
+        ),
     )(f)
     return f
+
+
+def _tool_zenoh_config(mode, connect, listen, zenoh_config):
+    """The session of a tool (replay, watch, query, status, dashboard): as
+    Client(connect=...), a client when it is told where to connect and nothing else names a
+    mode. A peer reaches the daemons it is connected to, and those of a peer fleet it learns
+    of (gossip) some time after its open: a query at once got a part of a peer fleet's scenes,
+    and said nothing. A client's queries are routed by the peer it connects to."""
+    if mode is None and connect and not listen and zenoh_config is None:
+        mode = "client"
+    return _zenoh_config(None, mode, connect, listen, zenoh_config)
 
 
 def _zenoh_config(base, mode, connect, listen, zenoh_config):
@@ -1089,7 +1103,7 @@ def replay(file, scene, speed, rate_hz, mode, connect, listen, zenoh_config) -> 
         if not factor > 0 or not math.isfinite(factor):  # nan fails the first
             raise click.BadParameter("must be a finite number > 0", param_hint="--speed")
     run_replay(
-        _zenoh_config(None, mode, connect, listen, zenoh_config),
+        _tool_zenoh_config(mode, connect, listen, zenoh_config),
         KeysConfig(),
         file,
         scene,
@@ -1146,7 +1160,7 @@ def watch(scene, tier, duration, mode, connect, listen, zenoh_config) -> None:
 
     _scenes_argument(scene)
     run_watch(
-        _zenoh_config(None, mode, connect, listen, zenoh_config),
+        _tool_zenoh_config(mode, connect, listen, zenoh_config),
         KeysConfig(),
         scene,
         tier or "summary",
@@ -1175,7 +1189,7 @@ def query(scene, track, tier, timeout, mode, connect, listen, zenoh_config) -> N
     if track is not None and ";" in track:
         raise click.BadParameter(f"{track!r}: a ';' ends a query parameter", param_hint="--track")
     found = run_query(
-        _zenoh_config(None, mode, connect, listen, zenoh_config),
+        _tool_zenoh_config(mode, connect, listen, zenoh_config),
         KeysConfig(),
         scene,
         track,
@@ -1213,7 +1227,7 @@ def status(as_json, timeout, instance, mode, connect, listen, zenoh_config) -> N
     if instance is not None:
         _key_argument(keys.status_key(instance), instance, "--instance")
     found = run_status(
-        _zenoh_config(None, mode, connect, listen, zenoh_config), keys, timeout, instance
+        _tool_zenoh_config(mode, connect, listen, zenoh_config), keys, timeout, instance
     )
     if not found:
         if instance is None:
@@ -1295,7 +1309,7 @@ def dashboard(http_at, max_fps, allowed_hosts, mode, connect, listen, zenoh_conf
     if not port.isdigit():
         raise click.BadParameter(f"{http_at!r}: expected HOST:PORT", param_hint="--http")
     client = Client(
-        zenoh_config=_zenoh_config(None, mode, connect, listen, zenoh_config),
+        zenoh_config=_tool_zenoh_config(mode, connect, listen, zenoh_config),
         keys=KeysConfig(),
     )
     try:

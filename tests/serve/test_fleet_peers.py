@@ -6,12 +6,15 @@ scenes over with no tick missing."""
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from collections import defaultdict
 
 import pytest
+from click.testing import CliRunner
 
+from starnetd.cli import main as cli_main
 from starnetd.client import Client
 from starnetd.config import DaemonConfig, FleetConfig, ZenohConfig
 from starnetd.dashboard.metrics import fields_missing
@@ -116,6 +119,16 @@ def test_peers_share_the_scenes_take_them_on_join_and_hand_them_over_on_stop():
         assert sorted(p.scene for p in reply.predictions) == sorted(SCENES), reply
         for p in reply.predictions:
             assert p.scene in served[p.instance]
+        # the tools, told to connect to the second member alone: the whole fleet (in peer
+        # mode, a query made at once reached the member connected to, and said nothing)
+        cli = CliRunner()
+        found = cli.invoke(cli_main, ["query", "peers/**", "--tier", "summary", "-e", ep2])
+        assert found.exit_code == 0, found.output
+        scenes = sorted(json.loads(line)["scene"] for line in found.stdout.splitlines())
+        assert scenes == sorted(SCENES), found.output
+        found = cli.invoke(cli_main, ["status", "--json", "-e", ep2])
+        assert found.exit_code == 0, found.output
+        assert sorted(st["instance"] for st in json.loads(found.stdout)) == ["p1", "p2"]
         stop_at = {s: ticks_of(s)[-1] for s in SCENES}
         p1.stop(2.0)  # leaves, serves until p2 took its scenes, then stops
         deadline = time.monotonic() + 30
