@@ -51,7 +51,7 @@ from starnetd.config import EngineConfig
 from starnetd.engine.cpu import resolve_gemm_dtype
 from starnetd.engine.noise import decoder_latent, track_key
 from starnetd.model import native
-from starnetd.model.fused import native_encoder, select_rollout
+from starnetd.model.fused import native_encoder, reference_forced, select_rollout
 from starnetd.model.starnet import CrowdLayout, StarNet, and_still, max_by_group
 
 log = logging.getLogger(__name__)
@@ -392,13 +392,14 @@ class SceneEngine:
             raise ValueError("the streaming engine runs StarNet with its hub (interaction=True)")
         self.model = model.eval()
         self.cfg = cfg
-        self.fused = fused
         if not fused and cfg.decoder_gemm == "bfloat16":
             raise ValueError("decoder_gemm = 'bfloat16' is an option of the fused decoder")
-        self.step_dtype = resolve_gemm_dtype(cfg.decoder_gemm) if fused else torch.float32
         if not fused and cfg.decoder_kernels == "native":
             raise ValueError("decoder_kernels = 'native' is an option of the fused decoder")
-        self.kernels = native.resolve(cfg.decoder_kernels) if fused else None
+        # the environment's debugging switch: the reference, with none of the fused options
+        self.fused = fused and not reference_forced()
+        self.step_dtype = resolve_gemm_dtype(cfg.decoder_gemm) if self.fused else torch.float32
+        self.kernels = native.resolve(cfg.decoder_kernels) if self.fused else None
         # the hub's and the encoder's tick in one native call where the kernels run
         self.native_tick = self.kernels is not None
         self.counters: Counter = Counter()

@@ -40,6 +40,11 @@ from starnetd.model.starnet import (
 REFERENCE_ENV = "STARNETD_REFERENCE_ROLLOUT"
 
 
+def reference_forced() -> bool:
+    """Whether the environment forces the reference decoder (REFERENCE_ENV)."""
+    return os.environ.get(REFERENCE_ENV, "") in ("1", "true", "yes")
+
+
 class FusedUnsupported(ValueError):
     """The model or the inputs break an assumption of the fused layout."""
 
@@ -54,7 +59,9 @@ def select_rollout(
     the environment does not force the reference), else ``StarNet.rollout``. step_dtype: of
     the fused decoder's step GEMM (bfloat16 where the CPU is fast at it: engine/cpu.py);
     kernels: model/native's module, to run the decoder's steps (None: ATen ops from Python)."""
-    if fused and os.environ.get(REFERENCE_ENV, "") not in ("1", "true", "yes"):
+    if reference_forced():  # the fused rollout's options go with it
+        return model.rollout
+    if fused:
         return fused_rollout(model, step_dtype, kernels).rollout
     if step_dtype != torch.float32 or kernels is not None:
         raise FusedUnsupported(

@@ -130,6 +130,38 @@ def test_the_environment_switch_forces_the_reference(monkeypatch, random_model):
     assert select_rollout(random_model, fused=False) == random_model.rollout
 
 
+def test_the_environment_switch_decodes_a_streaming_engine_with_its_default_kernels(
+    monkeypatch, zara1_model, data_root, native_kernels
+):
+    """The switch made every decode of an engine whose kernels load (the default "auto",
+    wherever g++ is) raise FusedUnsupported: the engine asked for the reference with the
+    fused decoder's kernels. Now it runs the reference, as the fused engine predicts."""
+    from starnetd.config import EngineConfig
+    from starnetd.engine.streaming import SceneEngine
+    from starnetd.tools.commands import replay_frames
+
+    path = sorted((data_root / "zara1" / "test").glob("*.txt"))[0]
+    frames = [f for f in replay_frames(data.read_recording(path)) if len(f[1])][:40]
+    cfg = EngineConfig(decoder_kernels="auto")
+
+    def predictions() -> list:
+        engine, out = SceneEngine(zara1_model, cfg), []
+        for stamp, ids, xy in frames:
+            tracks = [(t, float(x), float(y)) for t, (x, y) in zip(ids, xy, strict=True)]
+            out += engine.push(stamp, tracks, decode="all").predictions
+        return out
+
+    fused = predictions()
+    assert fused and select_rollout(zara1_model, True, kernels=native_kernels) is not None
+    monkeypatch.setenv(REFERENCE_ENV, "1")
+    reference = predictions()
+    assert [p.scene_tick for p in reference] == [p.scene_tick for p in fused]
+    for r, f in zip(reference, fused, strict=True):
+        assert r.track_ids == f.track_ids
+        torch.testing.assert_close(torch.as_tensor(r.samples), torch.as_tensor(f.samples),
+                                   atol=1e-4, rtol=0)  # fmt: skip
+
+
 def test_its_assumptions_are_checked(zara1_test):
     b = collate(data.windows(zara1_test)[:2])
     torch.manual_seed(0)
