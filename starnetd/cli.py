@@ -831,6 +831,13 @@ def demo(
         k: v for k, v in result.items() if k == "trained_on_test" or not isinstance(v, (list, dict))
     }
     click.echo(json.dumps(shown))
+    if not result["ticks"]:  # a demo that shows nothing has failed, whatever it ran
+        status = result["status"]
+        raise click.ClickException(
+            f"the robot received no prediction ({result['daemon_ticks']} daemon ticks, "
+            f"{result['frames_rejected']} frames rejected: {status['rejected_by_reason']}, "
+            f"{status.get('internal_errors', 0)} internal errors): see the log above"
+        )
 
 
 @main.command()

@@ -212,3 +212,17 @@ def test_json_logs_are_one_object_a_record_a_traceback_included():
     assert "\n" not in line
     parsed = json.loads(line)
     assert parsed["message"] == "a\nb 1" and "ValueError: two\nlines" in parsed["exception"]
+
+
+def test_a_demo_that_received_no_prediction_exits_1_saying_why(monkeypatch):
+    """`make demo` looked green with a decoder that failed every tick: 0 predictions, no PNG,
+    exit 0. The result here is what that run measured."""
+    import starnetd.tools.demo as demo
+
+    status = {"rejected_by_reason": {"internal_error": 7}, "internal_errors": 8}
+    measured = {"ticks": 0, "daemon_ticks": 8, "frames_rejected": 7, "png": None}
+    monkeypatch.setattr(demo, "run_demo", lambda **_: {**measured, "status": status})
+    r = CliRunner().invoke(main, ["demo", "--duration", "6"])
+    assert r.exit_code == 1, r.output
+    assert "received no prediction (8 daemon ticks, 7 frames rejected" in r.output
+    assert "8 internal errors" in r.output

@@ -1452,6 +1452,15 @@ def _is_true(value: str | None) -> bool:
     return value is not None and value.lower() in ("", "1", "true", "yes")
 
 
+def trained_on(meta: dict) -> str:
+    """What a checkpoint trained on, for the log: its files, and the folds whose train split
+    they are (a fold's train split holds the other sets' files: starnet-zara1.pt never saw
+    zara1, which "trained on zara1" said)."""
+    files = ", ".join(str(f) for f in meta.get("train_files", [])) or "files not recorded"
+    folds = ", ".join(str(s) for s in meta.get("train_sets", []))
+    return f"{files} (the train split of {folds})" if folds else files
+
+
 def default_instance() -> str:
     return f"{socket.gethostname()}-{os.getpid()}"
 
@@ -1552,7 +1561,7 @@ def serve(
         meta["dt_s"],
         meta["obs_len"],
         meta["pred_len"],
-        ",".join(str(s) for s in meta.get("train_sets", [])),
+        trained_on(meta),
     )
     for warning in security_warnings(cfg.zenoh):
         log.warning("%s", warning)

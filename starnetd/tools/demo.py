@@ -237,7 +237,7 @@ def run_demo(
         n = write_recording(record, ((key, payload) for _, key, payload in entries))
         result["record"] = str(record)
         echo(
-            f"recorded {n} messages to {record} (starnetd plot --recording {record} "
+            f"recorded {n} messages to {record} (starnetd plot --stream {record} "
             f"--scene {source.scene})"
         )
     return result

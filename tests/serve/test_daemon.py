@@ -27,7 +27,7 @@ from starnetd.config import DaemonConfig, KeysConfig, ZenohConfig
 from starnetd.research import data
 from starnetd.research.batch import collate
 from starnetd.research.evaluate import ErrorSums, run_evaluation
-from starnetd.serve.daemon import worker_of
+from starnetd.serve.daemon import trained_on, worker_of
 from starnetd.tools.commands import replay
 from starnetd.tools.loopback import free_port, loopback_endpoint
 from starnetd.wire.messages import decode_predictions, encode_detections
@@ -604,3 +604,15 @@ def test_sighup_is_logged_and_ignored():
         if session is not None:
             session.close()
         stop(proc)
+
+
+def test_the_log_names_the_files_a_model_trained_on_not_its_fold():
+    """starnet-zara1.pt is the zara1 fold's: it trained on the other sets' files (the log said
+    "trained on zara1", the one set it never saw)."""
+    from starnetd.model.checkpoint import load_model
+
+    _, meta = load_model(Path(__file__).resolve().parents[2] / "models" / "starnet-zara1.pt")
+    said = trained_on(meta)
+    assert said.startswith("biwi_eth_train, biwi_hotel_train"), said
+    assert "crowds_zara01" not in said and said.endswith("(the train split of zara1)"), said
+    assert trained_on({}) == "files not recorded"

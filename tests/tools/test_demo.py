@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import shlex
 from pathlib import Path
 
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
+from starnetd.cli import main as cli_main
 from starnetd.tools.sim import Crowd, SimConfig
 
 PROJECT = Path(__file__).resolve().parents[2]
@@ -85,7 +88,6 @@ def test_plot_scene_writes_a_png_with_something_drawn(tmp_path):
 @pytest.mark.slow
 def test_run_demo_end_to_end(tmp_path):
     from starnetd.tools.demo import run_demo
-    from starnetd.tools.plot import plot_recording
 
     model = MODELS / "best.pt"
     if not model.exists():
@@ -106,7 +108,12 @@ def test_run_demo_end_to_end(tmp_path):
     assert result["tracks_seen"] > 0
     assert Path(result["png"]).stat().st_size > 10_000
     assert 5 <= len(lines) <= 15  # a line a second, not a line a frame
-    again = plot_recording(tmp_path / "again.png", tmp_path / "demo.rec", result["scene"])
+    # the command the demo suggests, as a user runs it
+    hint = next(line for line in lines if line.startswith("recorded "))
+    argv = shlex.split(hint[hint.index("(starnetd plot ") + 1 : hint.rindex(")")])[1:]
+    again = tmp_path / "again.png"
+    r = CliRunner().invoke(cli_main, [*argv, "--out", str(again)])
+    assert r.exit_code == 0, r.output
     assert again.stat().st_size > 10_000
 
 
