@@ -236,16 +236,16 @@ def test_a_fleet_shares_scenes_takes_over_without_gaps_and_survives_its_router(t
     reference: dict[str, dict] = {}  # scene -> tick -> TickPrediction
     for s, fs in frames.items():
         engine, reference[s] = SceneEngine(model, cfg), {}
-        wanted = {t for (sc, t) in watcher.got if sc == s}
         for stamp, ids, xy in fs:
             if stamp - fs[0][0] > fed_until:
                 break
             # as the members got them: float32 on the wire
             rows = np.asarray(xy, dtype=np.float32).astype(np.float64).tolist()
             tracks = [(t, x, y) for t, (x, y) in zip(ids, rows, strict=True)]
-            # decoded where a member published the tick (decoding leaves the state as it is)
-            decode = "all" if round(stamp / cfg.dt_s) in wanted else "none"
-            result = engine.push(stamp, tracks, decode=decode)
+            # every tick decoded, as a lossless member decodes them: the reference holds each
+            # tick that should have been published, so that `missing` finds the ones that were
+            # not (decoding only the published ticks made it find none, whatever was lost)
+            result = engine.push(stamp, tracks, decode="all")
             reference[s].update((pred.scene_tick, pred) for pred in result.predictions)
 
     phase("reference computed")
@@ -262,7 +262,10 @@ def test_a_fleet_shares_scenes_takes_over_without_gaps_and_survives_its_router(t
         def missing(lo: int, hi: int, s=s, got=got) -> int:
             """The longest run of ticks the single engine predicted and nobody published."""
             run = longest = 0
-            for t in sorted(t for t in reference[s] if lo <= t <= hi):
+            predicted = sorted(t for t in reference[s] if lo <= t <= hi)
+            # a simulated plaza always has people: each of its ticks is one to miss
+            assert not s.startswith("sim/") or len(predicted) == hi - lo + 1, (s, lo, hi)
+            for t in predicted:
                 run = run + 1 if t not in got else 0
                 longest = max(longest, run)
             return longest
