@@ -12,15 +12,29 @@ from starnetd.config import (
     ConfigError,
     DaemonConfig,
     EngineConfig,
+    FleetConfig,
     KeysConfig,
     ModelConfig,
+    Ros2Config,
     ZenohConfig,
     load_daemon_config,
     to_toml,
 )
 from starnetd.session import security_warnings
 
-SECTIONS = {"engine": EngineConfig, "zenoh": ZenohConfig, "keys": KeysConfig}
+SECTIONS = {
+    "engine": EngineConfig,
+    "zenoh": ZenohConfig,
+    "keys": KeysConfig,
+    "ros2": Ros2Config,
+    "fleet": FleetConfig,
+}
+
+
+def test_every_section_of_the_daemon_config_is_covered():
+    """A new section of DaemonConfig must join SECTIONS: its keys are tested below."""
+    nested = {f.name for f in fields(DaemonConfig) if str(f.type).endswith("Config")}
+    assert nested == set(SECTIONS), nested ^ set(SECTIONS)
 
 
 def _keys():

@@ -8,8 +8,8 @@ forces the reference everywhere, to tell a bug of this file from one of the mode
 Assumptions, checked where the layout is built or run (``FusedRollout`` raises
 ``FusedUnsupported`` rather than compute something else): float32 CPU tensors, no autograd (the
 buffers are written in place), W1 and W5 without bias (the q and crowd folds below need them
-linear). Tests hold it to the reference within 1e-5 on the shipped checkpoints and on
-non-default ModelConfig sizes.
+linear). Tests hold it to the reference within 5e-5 on the shipped checkpoints (float
+rounding) and 1e-5 on random weights of non-default ModelConfig sizes.
 """
 
 from __future__ import annotations

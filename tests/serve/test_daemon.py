@@ -559,6 +559,42 @@ main()
     assert "stopped by SIGTERM while loading" in out
 
 
+def test_a_second_signal_during_a_stop_exits_at_once_with_its_code():
+    """An operator's second Ctrl-C (or a service manager's second SIGTERM) ends a stop that
+    takes its time, here one that would last 300 s: exit 128 + the signal, said in the log."""
+    script = """
+import logging, sys, time
+from starnetd.serve.lifecycle import run_until_signalled
+
+logging.basicConfig(level=logging.INFO, stream=sys.stdout)
+
+def body(stop, loaded, manager):
+    loaded.set()
+    print("serving", flush=True)
+    stop.wait()
+    print("stopping slowly", flush=True)
+    time.sleep(300)
+    return 0
+
+sys.exit(run_until_signalled(body))
+"""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script], cwd=PROJECT, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    log = LogReader(proc)
+    try:
+        log.wait_for("serving")
+        proc.send_signal(signal.SIGINT)
+        log.wait_for("stopping slowly")
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 128 + signal.SIGTERM, log.text
+    finally:
+        stop(proc)
+    out = log.join()
+    assert "SIGINT: stopping" in out and "second signal: exiting now" in out, out
+
+
 def test_sigterm_while_the_kernels_build_ends_the_build_and_exits_0(tmp_path):
     """A signal while the model and the kernels load (a first start's build: about a
     minute, here a child that would sleep for 300 s) ends the wait: the build is killed."""
