@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from starnetd.config import ZenohConfig
+from starnetd.config import KeysConfig, ZenohConfig
 from starnetd.session import TransportError, open_session
 from starnetd.tools.bench_zenoh import _model_path, daemon_status, run_case, wait_alive
 from starnetd.tools.loopback import loopback_endpoint, wait_port
@@ -35,6 +35,7 @@ from starnetd.wire.messages import decode_predictions, encode_detections
 
 PROJECT = Path(__file__).resolve().parents[2]
 FLEET = "bench"
+KEYS = KeysConfig()  # the daemon's default keys, which the benchmark runs
 
 
 class _Bus:
@@ -153,14 +154,14 @@ class _Stream:
         self.stopped = threading.Event()
         self.names = [f"failover/s{i}" for i in range(scenes)]
         self.worlds = [WalkerScene(tracks, seed=i) for i in range(scenes)]
-        self.pubs = [bus.session.declare_publisher(f"starnet/det/{n}") for n in self.names]
+        self.pubs = [bus.session.declare_publisher(KEYS.detection_key(n)) for n in self.names]
 
         def on_sample(sample) -> None:
             p = decode_predictions(sample.payload.to_bytes())
             with self._lock:
                 self.arrivals.setdefault(p.scene, []).append((time.monotonic(), p.instance))
 
-        self.sub = bus.session.declare_subscriber("starnet/pred/failover/**", on_sample)
+        self.sub = bus.session.declare_subscriber(KEYS.prediction_key("failover/**"), on_sample)
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
 

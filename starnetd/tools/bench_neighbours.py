@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from starnetd.config import KeysConfig
 from starnetd.session import Demand
 from starnetd.tools.bench_zenoh import DaemonProcess, run_case
 from starnetd.tools.sim import WalkerScene
@@ -26,6 +27,7 @@ from starnetd.wire.messages import encode_detections
 
 SMALL_TRACKS = 10
 SMALL_TAG = "nb"
+KEYS = KeysConfig()  # the daemon's default keys, which the benchmark runs
 
 
 @dataclass(frozen=True)
@@ -81,8 +83,8 @@ class HeavySender:
     def __init__(self, d: DaemonProcess, key: str, heavy: Heavy):
         self.heavy, self.sent, self.predicted = heavy, 0, 0
         self._stop = threading.Event()
-        self._sub = d.session.declare_subscriber(f"starnet/pred/{key}", self._on_prediction)
-        self._pub = d.session.declare_publisher(f"starnet/det/{key}")
+        self._sub = d.session.declare_subscriber(KEYS.prediction_key(key), self._on_prediction)
+        self._pub = d.session.declare_publisher(KEYS.detection_key(key))
         deadline = time.monotonic() + 10.0
         while not Demand(self._pub, 0.0) and time.monotonic() < deadline:
             time.sleep(0.01)  # its first frames would be lost before the daemon's subscriber

@@ -26,6 +26,7 @@ from starnetd.tools.sim import WalkerScene
 from starnetd.wire.messages import decode_predictions, encode_detections
 
 PROJECT = Path(__file__).resolve().parents[2]
+KEYS = KeysConfig()  # the daemon's default keys, which the benchmark runs
 
 
 def _model_path() -> str:
@@ -69,7 +70,7 @@ def wait_alive(
     """Poll the liveliness token until it is there (True) or the process ended or the deadline
     passed (False)."""
     deadline = time.monotonic() + timeout_s
-    key = KeysConfig().alive_key(instance)
+    key = KEYS.alive_key(instance)
     while not any(r.ok for r in session.liveliness().get(key, timeout=1)):
         if time.monotonic() > deadline or proc.poll() is not None:
             return False
@@ -79,7 +80,7 @@ def wait_alive(
 
 def daemon_status(session: zenoh.Session, instance: str, timeout_s: float = 3.0) -> dict | None:
     """The status JSON of one daemon, or None if it does not answer."""
-    for r in session.get(KeysConfig().status_key(instance), timeout=timeout_s):
+    for r in session.get(KEYS.status_key(instance), timeout=timeout_s):
         if r.ok:
             return json.loads(r.ok.payload.to_string())
     return None
@@ -138,8 +139,8 @@ def run_case(
                 latencies.append((now - t0) / 1e6)
                 received.add((p.scene, p.tick))
 
-    sub = d.session.declare_subscriber(f"starnet/pred/{tag}/**", on_sample)
-    pubs = [d.session.declare_publisher(f"starnet/det/{tag}/s{i}") for i in range(scenes)]
+    sub = d.session.declare_subscriber(KEYS.prediction_key(f"{tag}/**"), on_sample)
+    pubs = [d.session.declare_publisher(KEYS.detection_key(f"{tag}/s{i}")) for i in range(scenes)]
     # A publisher sends nothing until it knows of a subscriber (through a router that takes a
     # moment): the first frames would be lost and the case judged on them.
     deadline = time.monotonic() + 10.0

@@ -47,7 +47,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-from starnetd.config import ZenohConfig
+from starnetd.config import KeysConfig, ZenohConfig
 from starnetd.session import open_session
 from starnetd.tools.bench_zenoh import daemon_status, spawn_daemon, wait_alive
 from starnetd.tools.loopback import loopback_endpoint
@@ -58,7 +58,8 @@ log = logging.getLogger(__name__)
 PROJECT = Path(__file__).resolve().parents[2]
 DT_S = 0.4  # the checkpoints' tick; the good scene's frames are stamped on it
 INSTANCE = "soak"
-DET = "starnet/det"
+KEYS = KeysConfig()  # the daemon's default keys, which the soak runs against
+DET = KEYS.detections_prefix
 GOOD_SCENE = "soak/good"
 SCENE_NAMES = 10_000  # distinct churned scene names at most (issue 11)
 CHURN_IDS_PER_FRAME = 40
@@ -543,7 +544,7 @@ class GoodStream:
         self.bad_predictions = 0
         self._cond = threading.Condition()
         self.stop = threading.Event()
-        self.sub = session.declare_subscriber(f"starnet/pred/{GOOD_SCENE}", self._on_prediction)
+        self.sub = session.declare_subscriber(KEYS.prediction_key(GOOD_SCENE), self._on_prediction)
         self.thread = threading.Thread(target=self._run, name="soak-good", daemon=True)
 
     def _on_prediction(self, sample: zenoh.Sample) -> None:
@@ -650,7 +651,9 @@ class _Pacer:
             )
             for scene in self.PROBES
         ]
-        self._sub = session.declare_subscriber("starnet/pred/soak/probe/*", self._on_prediction)
+        self._sub = session.declare_subscriber(
+            KEYS.prediction_key("soak/probe/*"), self._on_prediction
+        )
         self._turn = 0  # the probe scene whose turn it is
         # (probe scene, its tick, messages sent, at, whether a prediction is expected)
         self._in_flight: list[tuple[int, int, int, float, bool]] = []
@@ -659,7 +662,7 @@ class _Pacer:
         self._in_flight.clear()
 
     def _on_prediction(self, sample: zenoh.Sample) -> None:
-        scene = str(sample.key_expr).removeprefix("starnet/pred/")
+        scene = str(sample.key_expr).removeprefix(KEYS.prediction_key(""))
         try:
             tick = decode_predictions(sample.payload.to_bytes()).tick
         except Exception:
