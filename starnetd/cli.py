@@ -634,11 +634,19 @@ def bench(
     # depending on the largest size timed before it.
     keep_freed_heap(DaemonConfig().heap_keep_mb)
 
-    def one_part(block: str, flag: str, figures: dict, render) -> None:
-        """A part measured alone: its README block (with --write), then JSON or the table."""
+    def one_part(block: str, flag: str, measure, render) -> None:
+        """A part measured alone (measure() -> its figures): its block of the --write file,
+        checked before measuring (README.md holds them all), then JSON or the table."""
+        marker = f"<!-- BEGIN {block} -->"
+        if write_md and (not write_md.exists() or marker not in write_md.read_text()):
+            raise click.UsageError(
+                f"{write_md} has no {marker} block to write (README.md holds {flag}'s table)",
+                ctx=click.get_current_context(),
+            )
+        figures = measure()
         if write_md:
             replace_block(
-                Path("README.md"),
+                write_md,
                 block,
                 f"Measured by `starnetd bench {flag} --write {write_md}`:\n\n" + render(figures),
             )
@@ -665,13 +673,17 @@ def bench(
         if len(checkpoints) < 2:
             raise click.UsageError("--checkpoint: give two or more (the reference first)")
         flag = " ".join(f"--checkpoint {c}" for c in checkpoints)
-        figures = checkpoint_figures(checkpoints, measured=10 if quick else 40, threads=threads)
-        return one_part("checkpoints", flag, figures, format_checkpoints)
+        return one_part(
+            "checkpoints",
+            flag,
+            lambda: checkpoint_figures(checkpoints, measured=10 if quick else 40, threads=threads),
+            format_checkpoints,
+        )
     if fleet_only:
         from starnetd.tools.bench_fleet import fleet_figures, format_fleet
 
         flag = "--fleet --quick" if quick else "--fleet"
-        return one_part("fleet", flag, fleet_figures(threads, quick), format_fleet)
+        return one_part("fleet", flag, lambda: fleet_figures(threads, quick), format_fleet)
     if neighbours_only:
         from starnetd.tools.bench_neighbours import (
             default_cases,
@@ -680,27 +692,32 @@ def bench(
         )
 
         flag = "--neighbours --quick" if quick else "--neighbours"
-        figures = neighbour_figures(threads, 30 if quick else 100, default_cases(quick))
-        return one_part("neighbours", flag, figures, format_neighbours)
+        return one_part(
+            "neighbours",
+            flag,
+            lambda: neighbour_figures(threads, 30 if quick else 100, default_cases(quick)),
+            format_neighbours,
+        )
     if baselines_only:
         from starnetd.tools.bench import baseline_figures, format_baseline_figures
 
         flag = "--baselines --quick" if quick else "--baselines"
-        figures = baseline_figures(threads, quick)
-        return one_part("baselines", flag, figures, format_baseline_figures)
+        return one_part(
+            "baselines", flag, lambda: baseline_figures(threads, quick), format_baseline_figures
+        )
     if ros2_only:
         from starnetd.tools.bench_ros2 import format_ros2, ros2_figures
 
-        return one_part("ros2", "--ros2", ros2_figures(), format_ros2)
+        return one_part("ros2", "--ros2", ros2_figures, format_ros2)
     if dashboard_only:
         from starnetd.tools.bench_dashboard import dashboard_figures, format_dashboard
 
-        return one_part("dashboard", "--dashboard", dashboard_figures(), format_dashboard)
+        return one_part("dashboard", "--dashboard", dashboard_figures, format_dashboard)
     if tiers_only:
         import torch
 
         torch.set_num_threads(threads)
-        return one_part("tiers", "--tiers", tier_figures(), format_tiers)
+        return one_part("tiers", "--tiers", tier_figures, format_tiers)
     result = run_bench(
         quick=quick,
         threads=threads,

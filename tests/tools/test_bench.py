@@ -460,3 +460,27 @@ def test_the_ros2_bench_times_both_topics_and_names_the_cpu():
     assert row["markers"]["ms"] > 0 and row["planner"]["ms"] > 0
     table = format_ros2(r)
     assert "CPU:" in table and "| 3 | 2 |" in table
+
+
+def test_a_part_written_to_a_file_without_its_block_is_refused_before_it_measures(tmp_path):
+    """`bench --tiers --write BENCHMARKS.md` (the command README quoted) wrote README.md's tiers
+    block, whatever file it named; a file without the block was left alone silently. Now the
+    file named is written, and one without the block is a usage error before any measuring
+    (a --fleet part takes minutes)."""
+    from click.testing import CliRunner
+
+    from starnetd.cli import main
+
+    target = tmp_path / "BENCHMARKS.md"
+    target.write_text("# no blocks here\n")
+    r = CliRunner().invoke(main, ["bench", "--tiers", "--write", str(target)])
+    assert r.exit_code == 2, r.output
+    assert "has no <!-- BEGIN tiers --> block" in r.output and "README.md" in r.output
+    assert target.read_text() == "# no blocks here\n"
+    readme = tmp_path / "README.md"
+    readme.write_text("before\n<!-- BEGIN tiers -->\nold\n<!-- END tiers -->\nafter\n")
+    r = CliRunner().invoke(main, ["bench", "--tiers", "--write", str(readme)])
+    assert r.exit_code == 0, r.output
+    text = readme.read_text()
+    assert text.startswith("before\n<!-- BEGIN tiers -->\nMeasured by `starnetd bench --tiers")
+    assert "| compact |" in text and "old" not in text and text.endswith("after\n")
