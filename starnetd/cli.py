@@ -1290,7 +1290,7 @@ def _echo_status(s: dict) -> None:
         f = s["fleet"]
         served = f["served_scenes"]
         click.echo(
-            f"  fleet {f['name']} (epoch {f['epoch']}, {len(f['members'])} members, "
+            f"  fleet {f['name']} (epoch {f['epoch']}, members {', '.join(sorted(f['members']))}; "
             f"weight {f['weight']:g}): serves {len(served)} scenes, "
             f"{sum(served.values())} tracks; standby {f['standby_scenes']} scenes, "
             f"{f.get('standby_mib', '?')} MiB ({f.get('standby_scenes_refused', '?')} new "

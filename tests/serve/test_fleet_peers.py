@@ -129,6 +129,9 @@ def test_peers_share_the_scenes_take_them_on_join_and_hand_them_over_on_stop():
         found = cli.invoke(cli_main, ["status", "--json", "-e", ep2])
         assert found.exit_code == 0, found.output
         assert sorted(st["instance"] for st in json.loads(found.stdout)) == ["p1", "p2"]
+        found = cli.invoke(cli_main, ["status", "-e", ep2])
+        assert found.stdout.count("fleet peers (epoch ") == 2, found.output
+        assert found.stdout.count(", members p1, p2; weight 1):") == 2, found.output
         stop_at = {s: ticks_of(s)[-1] for s in SCENES}
         p1.stop(2.0)  # leaves, serves until p2 took its scenes, then stops
         deadline = time.monotonic() + 30
