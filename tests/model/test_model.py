@@ -388,10 +388,18 @@ def test_learned_hypotheses_decode_their_codes_with_weights_that_are_a_distribut
         decoder_latent(model, 0, b.agent_key, b.agent_tick, 20)
 
 
-def test_the_lstm_with_hypotheses_is_still_exactly_dilation_invariant(zara1_test):
-    """Learned hypotheses do not read positions: the no-interaction path stays local."""
+@pytest.mark.parametrize("model_of", ["world", "heading", "lstm-zara1.pt"])
+def test_the_lstm_with_hypotheses_is_still_exactly_dilation_invariant(zara1_test, model_of):
+    """Learned hypotheses do not read positions: the no-interaction path stays local, in
+    either decoder frame, and so does the shipped LSTM (heading frame: the one the shipped
+    models decode in)."""
     torch.manual_seed(13)
-    model = StarNet(ModelConfig(interaction=False, hypotheses=5)).eval()
+    if model_of.endswith(".pt"):
+        model, _ = load_model(Path(__file__).resolve().parents[2] / "models" / model_of)
+        assert not model.cfg.interaction and model.cfg.decoder_frame == "heading"
+    else:
+        cfg = ModelConfig(interaction=False, hypotheses=5, decoder_frame=model_of)
+        model = StarNet(cfg).eval()
     rec = zara1_test[0]
     near = collate(data.windows([rec])[20:30])
     far = collate(data.windows([data.dilate(rec, 8.0)])[20:30])
