@@ -15,7 +15,12 @@ import click
 
 from starnetd import __version__
 from starnetd.config import NOISE_KINDS  # stdlib only: the CLI starts without numpy or torch
-from starnetd.serve.lifecycle import EXIT_CONFIG, EXIT_TRANSPORT, run_until_signalled  # stdlib
+from starnetd.serve.lifecycle import (  # stdlib only
+    EXIT_CONFIG,
+    EXIT_TRANSPORT,
+    exit_without_teardown,
+    run_until_signalled,
+)
 
 DATASETS = ["eth", "hotel", "univ", "zara1", "zara2"]  # data.DATASETS, without importing numpy
 
@@ -1023,7 +1028,7 @@ def run(
         )  # fmt: skip
         return serve(cfg, stop, loaded, manager) if cfg is not None else EXIT_CONFIG
 
-    sys.exit(run_until_signalled(start))
+    exit_without_teardown(run_until_signalled(start))
 
 
 def _daemon_config(

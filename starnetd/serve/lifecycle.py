@@ -8,6 +8,7 @@ signal's default action (exit 143) instead of the clean exit 0 of every later st
 
 from __future__ import annotations
 
+import contextlib
 import faulthandler
 import logging
 import os
@@ -101,3 +102,18 @@ def run_until_signalled(body: Body) -> int:
         loaded.set()  # first: a signal from here on must not raise in this finally
         for s, handler in previous.items():
             signal.signal(s, handler)
+
+
+def exit_without_teardown(code: int) -> None:
+    """End the process with ``code`` once the daemon has stopped (its session closed, its token
+    withdrawn): the logs and standard streams flushed, then os._exit, skipping the
+    interpreter's teardown. That teardown frees torch, numpy and Zenoh object by object, which
+    took 2.4 s after a 20 s replay on a loaded 2-core machine (the log said "stopped" 12 ms
+    after the signal), and it first joins every non-daemon thread: zenoh-python runs callbacks
+    in such threads, and one whose entity outlives the session would hold the exit for ever."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        if stream is not None:
+            with contextlib.suppress(OSError, ValueError):  # a closed or broken pipe
+                stream.flush()
+    os._exit(code)
