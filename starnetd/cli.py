@@ -931,20 +931,23 @@ def zenoh_options(f):
         type=click.Choice(["peer", "client", "router"]),
         default=None,
         help=(
-            "Zenoh session mode [default: peer, or the --zenoh-config file's; a tool given "
-            "--connect alone: client]."
+            "Zenoh session mode [default: peer, or the --zenoh-config file's; query and "
+            "status given one --connect alone: client]."
         ),
     )(f)
     return f
 
 
-def _tool_zenoh_config(mode, connect, listen, zenoh_config):
-    """The session of a tool (replay, watch, query, status, dashboard): as
-    Client(connect=...), a client when it is told where to connect and nothing else names a
-    mode. A peer reaches the daemons it is connected to, and those of a peer fleet it learns
-    of (gossip) some time after its open: a query at once got a part of a peer fleet's scenes,
-    and said nothing. A client's queries are routed by the peer it connects to."""
-    if mode is None and connect and not listen and zenoh_config is None:
+def _question_zenoh_config(mode, connect, listen, zenoh_config):
+    """The session of a question (query, status): a client when it is told one endpoint and
+    nothing else names a mode, as Client(connect=...). A peer reaches the daemons it is
+    connected to, and those of a peer fleet it learns of (gossip) some time after its open: a
+    query at once got a part of a peer fleet's scenes, and said nothing; a client's queries
+    are routed by the peer it connects to. Not with several endpoints (a client connects to
+    one of them), nor for the streams (replay, watch, dashboard), which may start before
+    what they connect to: a client's open fails at once where nobody listens yet, a peer's
+    goes on trying."""
+    if mode is None and len(connect) == 1 and not listen and zenoh_config is None:
         mode = "client"
     return _zenoh_config(None, mode, connect, listen, zenoh_config)
 
@@ -1132,7 +1135,7 @@ def replay(file, scene, speed, rate_hz, mode, connect, listen, zenoh_config) -> 
         if not factor > 0 or not math.isfinite(factor):  # nan fails the first
             raise click.BadParameter("must be a finite number > 0", param_hint="--speed")
     run_replay(
-        _tool_zenoh_config(mode, connect, listen, zenoh_config),
+        _zenoh_config(None, mode, connect, listen, zenoh_config),
         KeysConfig(),
         file,
         scene,
@@ -1189,7 +1192,7 @@ def watch(scene, tier, duration, mode, connect, listen, zenoh_config) -> None:
 
     _scenes_argument(scene)
     run_watch(
-        _tool_zenoh_config(mode, connect, listen, zenoh_config),
+        _zenoh_config(None, mode, connect, listen, zenoh_config),
         KeysConfig(),
         scene,
         tier or "summary",
@@ -1218,7 +1221,7 @@ def query(scene, track, tier, timeout, mode, connect, listen, zenoh_config) -> N
     if track is not None and ";" in track:
         raise click.BadParameter(f"{track!r}: a ';' ends a query parameter", param_hint="--track")
     found = run_query(
-        _tool_zenoh_config(mode, connect, listen, zenoh_config),
+        _question_zenoh_config(mode, connect, listen, zenoh_config),
         KeysConfig(),
         scene,
         track,
@@ -1256,7 +1259,7 @@ def status(as_json, timeout, instance, mode, connect, listen, zenoh_config) -> N
     if instance is not None:
         _key_argument(keys.status_key(instance), instance, "--instance")
     found = run_status(
-        _tool_zenoh_config(mode, connect, listen, zenoh_config), keys, timeout, instance
+        _question_zenoh_config(mode, connect, listen, zenoh_config), keys, timeout, instance
     )
     if not found:
         if instance is None:
@@ -1338,7 +1341,7 @@ def dashboard(http_at, max_fps, allowed_hosts, mode, connect, listen, zenoh_conf
     if not port.isdigit():
         raise click.BadParameter(f"{http_at!r}: expected HOST:PORT", param_hint="--http")
     client = Client(
-        zenoh_config=_tool_zenoh_config(mode, connect, listen, zenoh_config),
+        zenoh_config=_zenoh_config(None, mode, connect, listen, zenoh_config),
         keys=KeysConfig(),
     )
     try:

@@ -226,3 +226,38 @@ def test_a_demo_that_received_no_prediction_exits_1_saying_why(monkeypatch):
     assert r.exit_code == 1, r.output
     assert "received no prediction (8 daemon ticks, 7 frames rejected" in r.output
     assert "8 internal errors" in r.output
+
+
+@pytest.mark.parametrize(
+    "flags, mode",
+    [
+        (["-e", "tcp/127.0.0.1:7447"], "client"),  # routed by the one it connects to
+        (["-e", "tcp/127.0.0.1:7447", "-e", "tcp/127.0.0.1:7448"], None),  # a client: one
+        (["-e", "tcp/127.0.0.1:7447", "-l", "tcp/127.0.0.1:7449"], None),  # a client can't listen
+        (["-e", "tcp/127.0.0.1:7447", "-m", "peer"], "peer"),
+        ([], None),
+    ],
+)
+def test_query_and_status_are_clients_of_one_endpoint_and_streams_stay_peers(
+    monkeypatch, flags, mode
+):
+    """The session mode each tool opens for its flags (None: Zenoh's default, a peer)."""
+    import starnetd.tools.commands as commands
+
+    opened: dict[str, str | None] = {}
+
+    def recorded(name, answer):
+        def run(zc, *args, **kwargs):
+            opened[name] = zc.mode
+            return answer
+
+        return run
+
+    for name, answer in (("query", []), ("status", []), ("watch", None)):
+        monkeypatch.setattr(commands, name, recorded(name, answer))
+    runner = CliRunner()
+    runner.invoke(main, ["query", "s", *flags])
+    runner.invoke(main, ["status", *flags])
+    runner.invoke(main, ["watch", "s", "--duration", "1", *flags])
+    stream_mode = "peer" if "-m" in flags else None
+    assert opened == {"query": mode, "status": mode, "watch": stream_mode}
