@@ -643,7 +643,8 @@ def bench(
         """A part measured alone (measure() -> its figures): its block of the --write file,
         checked before measuring (README.md holds them all), then JSON or the table."""
         marker = f"<!-- BEGIN {block} -->"
-        if write_md and (not write_md.exists() or marker not in write_md.read_text()):
+        text = write_md.read_text() if write_md and write_md.exists() else ""
+        if write_md and not (marker in text and f"<!-- END {block} -->" in text):
             raise click.UsageError(
                 f"{write_md} has no {marker} block to write (README.md holds {flag}'s table)",
                 ctx=click.get_current_context(),

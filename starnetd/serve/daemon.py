@@ -65,6 +65,7 @@ from starnetd.engine.streaming import (
 )
 from starnetd.model import native
 from starnetd.model.checkpoint import CheckpointError, load_model
+from starnetd.model.fused import REFERENCE_ENV, reference_forced
 from starnetd.serve.admission import Admission
 from starnetd.serve.fleet import HANDOVER_KINDS, Fleet, StandbyFrames, replay
 from starnetd.serve.inbox import Frame, Inbox
@@ -78,6 +79,7 @@ from starnetd.serve.lifecycle import (
     exit_if_still_running,
     run_until_signalled,
 )
+from starnetd.serve.ros2_side import CLOSE_WAIT_S as ROS2_CLOSE_WAIT_S
 from starnetd.serve.ros2_side import Ros2Side
 from starnetd.serve.service_manager import ServiceManager
 from starnetd.serve.transport import (
@@ -1467,9 +1469,11 @@ def default_instance() -> str:
 
 def stop_takes_s(cfg: DaemonConfig, handover: bool) -> float:
     """The longest a stop (handover: in a fleet, first serving until our scenes are taken) or
-    an abort takes with this config, with a margin for closing the session and the ROS side."""
+    an abort takes with this config: the ROS side's close, if any, and a margin for closing
+    the session."""
     handing_over = cfg.fleet.handover_timeout_s + 0.5 if handover and cfg.fleet.name else 0
-    return handing_over + cfg.shutdown_timeout_s + STOP_MARGIN_S
+    ros2 = ROS2_CLOSE_WAIT_S if cfg.ros2.enabled else 0
+    return handing_over + cfg.shutdown_timeout_s + ros2 + STOP_MARGIN_S
 
 
 def supervise(
@@ -1572,8 +1576,10 @@ def serve(
     except ConfigError as exc:  # the config's engine keys against the checkpoint
         log.error("config and model %s do not fit: %s", cfg.model_path, exc)
         return EXIT_CONFIG
+    started = False
     try:
         daemon.start(interrupted=stop)
+        started = True
     except StartInterrupted as exc:  # a signal while the session opened or the name waited
         log.info("%s", exc)
         manager.stopping(str(exc))
@@ -1583,8 +1589,13 @@ def serve(
         return EXIT_CONFIG
     except TransportError as exc:
         log.error("%s", exc)
-        transport.close()
         return EXIT_TRANSPORT
+    finally:
+        if not started:  # whatever stopped the start (a bug too): nothing may stay open
+            daemon.stopping.set()
+            transport.close()
+    if reference_forced():
+        log.warning("%s is set: every scene decodes through the reference (slow)", REFERENCE_ENV)
     # The start-up's objects (torch, numpy, Zenoh, the model: over 150,000) live as long
     # as the process; frozen, the collector no longer walks them. Measured in the bench's
     # end-to-end case before this: a full collection in the middle of the run paused the
@@ -1608,6 +1619,7 @@ def serve(
     finally:
         # Idempotent. A session still open would hold the process for ever: zenoh-python runs
         # a queryable's callbacks in a non-daemon thread that ends only with its entity.
+        daemon.stopping.set()
         transport.close()
     log.info("stopped" if code == EXIT_OK else "aborted")
     return code

@@ -24,6 +24,8 @@ from starnetd.config import Ros2Config
 from starnetd.wire.messages import summarize
 
 log = logging.getLogger(__name__)
+# the longest close() waits for the publishing thread (it ends its tick's topics first)
+CLOSE_WAIT_S = 5.0
 
 
 class Ros2Side:
@@ -136,5 +138,5 @@ class Ros2Side:
             self._stopping = True
             self._cond.notify()
         if self._thread.is_alive():
-            self._thread.join(5)
+            self._thread.join(CLOSE_WAIT_S)
         self.node.close()

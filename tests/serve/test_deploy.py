@@ -246,6 +246,7 @@ def test_example_toml_loads_and_sets_every_key_but_the_checkpoints():
         )
         assert set(raw[table]) == expected, table
     assert config.shutdown_timeout_s < 5  # below the unit's TimeoutStopSec
+    assert stop_takes_s(config, handover=True) == 4.0  # as deploy/starnetd.service says
     # a fleet member first serves until its scenes are taken (Daemon.stop), then stops
     assert config.fleet.handover_timeout_s + 0.5 + config.shutdown_timeout_s < 5
     zenoh_conf = load_json5("zenoh-client.json5")

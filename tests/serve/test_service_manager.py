@@ -280,7 +280,7 @@ _STOP_RAISES = """
 import sys, threading
 from dataclasses import replace
 from starnetd.config import load_daemon_config
-from starnetd.serve import daemon, fleet
+from starnetd.serve import daemon, fleet, lifecycle
 from starnetd.serve.service_manager import ServiceManager
 
 def close(self):
@@ -296,7 +296,7 @@ class Manager(ServiceManager):
 cfg = replace(load_daemon_config(sys.argv[1]), model_path=sys.argv[2])
 code = daemon.serve(cfg, stop, threading.Event(), Manager({}))
 print("serve returned", code, flush=True)
-sys.exit(code)
+lifecycle.exit_without_teardown(code)  # as `run` ends (the teardown is not under test)
 """
 
 

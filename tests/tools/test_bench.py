@@ -472,11 +472,12 @@ def test_a_part_written_to_a_file_without_its_block_is_refused_before_it_measure
     from starnetd.cli import main
 
     target = tmp_path / "BENCHMARKS.md"
-    target.write_text("# no blocks here\n")
-    r = CliRunner().invoke(main, ["bench", "--tiers", "--write", str(target)])
-    assert r.exit_code == 2, r.output
-    assert "has no <!-- BEGIN tiers --> block" in r.output and "README.md" in r.output
-    assert target.read_text() == "# no blocks here\n"
+    for text in ("# no blocks here\n", "<!-- BEGIN tiers -->\nan END marker missing\n"):
+        target.write_text(text)
+        r = CliRunner().invoke(main, ["bench", "--tiers", "--write", str(target)])
+        assert r.exit_code == 2, r.output
+        assert "has no <!-- BEGIN tiers --> block" in r.output and "README.md" in r.output
+        assert target.read_text() == text
     readme = tmp_path / "README.md"
     readme.write_text("before\n<!-- BEGIN tiers -->\nold\n<!-- END tiers -->\nafter\n")
     r = CliRunner().invoke(main, ["bench", "--tiers", "--write", str(readme)])
