@@ -234,8 +234,9 @@ def test_a_fleet_shares_scenes_takes_over_without_gaps_and_survives_its_router(t
     cfg = EngineConfig(dt_s=meta["dt_s"], obs_len=meta["obs_len"], pred_len=meta["pred_len"])
     fed_until = down_at - feeder.t0  # scene time (from each scene's first stamp) fed before
     reference: dict[str, dict] = {}  # scene -> tick -> TickPrediction
+    fed_at: dict[str, dict] = {}  # scene -> tick -> when the feeder put its frame
     for s, fs in frames.items():
-        engine, reference[s] = SceneEngine(model, cfg), {}
+        engine, reference[s], fed_at[s] = SceneEngine(model, cfg), {}, {}
         for stamp, ids, xy in fs:
             if stamp - fs[0][0] > fed_until:
                 break
@@ -247,11 +248,13 @@ def test_a_fleet_shares_scenes_takes_over_without_gaps_and_survives_its_router(t
             # not (decoding only the published ticks made it find none, whatever was lost)
             result = engine.push(stamp, tracks, decode="all")
             reference[s].update((pred.scene_tick, pred) for pred in result.predictions)
+            put_at = feeder.t0 + stamp - fs[0][0]  # (the feeder's schedule)
+            fed_at[s].update((pred.scene_tick, put_at) for pred in result.predictions)
 
     phase("reference computed")
 
     # ---- what was measured --------------------------------------------------------------
-    report = {}
+    report, unpublished = {}, {}
     for s in scenes:
         got = set(watcher.ticks(s))
         by_time = sorted((v[0][1], t) for (sc, t), v in watcher.got.items() if sc == s)
@@ -262,6 +265,7 @@ def test_a_fleet_shares_scenes_takes_over_without_gaps_and_survives_its_router(t
         def missing(lo: int, hi: int, s=s, got=got) -> int:
             """The longest run of ticks the single engine predicted and nobody published."""
             run = longest = 0
+            lo = max(lo, min(reference[s]))  # (a window may begin before the first tick)
             predicted = sorted(t for t in reference[s] if lo <= t <= hi)
             # a simulated plaza always has people: each of its ticks is one to miss
             assert not s.startswith("sim/") or len(predicted) == hi - lo + 1, (s, lo, hi)
@@ -270,8 +274,19 @@ def test_a_fleet_shares_scenes_takes_over_without_gaps_and_survives_its_router(t
                 longest = max(longest, run)
             return longest
 
+        # the ticks the killed member had been sent and not yet published when it died: its
+        # backlog, which dies with it (a taker publishes from the frame it takes the scene at)
+        by_killed = [
+            t for (sc, t), v in watcher.got.items() if sc == s and "m2" in (i for i, *_ in v)
+        ]
+        last_of_killed = max(by_killed, default=-1)
+        unpublished[s] = (
+            sum(1 for t, at in fed_at[s].items() if t > last_of_killed and at <= killed_at)
+            if s in victims
+            else 0
+        )
         report[s] = {
-            "kill": missing(tick_after(killed_at) - 3, tick_after(killed_at) + 3),
+            "kill": missing(tick_after(killed_at) - 3 - unpublished[s], tick_after(killed_at) + 3),
             "join": missing(tick_after(joined_from), tick_after(joined_at) + 3),
             "leave": missing(tick_after(left_at) - 3, tick_after(left_at) + 3),
         }
@@ -290,11 +305,19 @@ def test_a_fleet_shares_scenes_takes_over_without_gaps_and_survives_its_router(t
                 publishers_of_leave_duplicates.append(by)
     timing = {"re-formed after": reformed_at - back_at, "resumed after": resumed_at - back_at}
     summary = json.dumps(
-        {"missing": report, "duplicated ticks": duplicates, "router back": timing}, indent=1
+        {
+            "missing": report,
+            "killed member's backlog": {s: unpublished[s] for s in victims},
+            "duplicated ticks": duplicates,
+            "router back": timing,
+        },
+        indent=1,
     )
     print(summary)
     for s, r in report.items():
-        assert r["kill"] <= (1 if s in victims else 0), summary
+        # a victim's scene loses its member's backlog (none to a few ticks, as the machine is
+        # busy) and at most the frame in flight while the router saw the member go
+        assert r["kill"] <= (1 + unpublished[s] if s in victims else 0), summary
         assert r["join"] == 0 and r["leave"] == 0, summary
     # A join moves scenes between live members: the one losing a scene stops, says so, and
     # only then the newcomer publishes. (A kill's duplicates, the dead member's last tick
