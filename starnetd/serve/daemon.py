@@ -1531,11 +1531,17 @@ def run(cfg: DaemonConfig) -> int:
 
 
 def serve(
-    cfg: DaemonConfig, stop: threading.Event, loaded: threading.Event, manager: ServiceManager
+    cfg: DaemonConfig,
+    stop: threading.Event,
+    loaded: threading.Event,
+    manager: ServiceManager,
+    hung_after_s: float | None = HUNG_AFTER_S,
 ) -> int:
     """run's body (a lifecycle.Body): ``stop`` is set by a signal; ``loaded`` is set here once
     the model and the kernels are (a signal before raises LoadingInterrupted where the main
-    thread is)."""
+    thread is). The process's own: from the stop on, a timer ends the process if it is still
+    running hung_after_s past the longest the stop should take (supervise; None: no timer, for
+    a caller that carries on after it)."""
     # before the model and the workers allocate: every later free follows it
     log.info("heap: %s", keep_freed_heap(cfg.heap_keep_mb))
     try:
@@ -1612,7 +1618,7 @@ def serve(
     )
     manager.ready(f"serving as {instance}")
     try:
-        code = supervise(daemon, stop, manager=manager, hung_after_s=HUNG_AFTER_S)
+        code = supervise(daemon, stop, manager=manager, hung_after_s=hung_after_s)
     except Exception:  # a bug in the stop or the abort: the session must close all the same
         log.exception("internal error while stopping: closing the session")
         code = EXIT_WORKER

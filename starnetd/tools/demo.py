@@ -15,6 +15,7 @@ received against what the file says happened.
 from __future__ import annotations
 
 import logging
+import shlex
 import time
 from collections import deque
 from collections.abc import Iterator
@@ -237,8 +238,8 @@ def run_demo(
         n = write_recording(record, ((key, payload) for _, key, payload in entries))
         result["record"] = str(record)
         echo(
-            f"recorded {n} messages to {record} (starnetd plot --stream {record} "
-            f"--scene {source.scene})"
+            f"recorded {n} messages to {record} (starnetd plot --stream "
+            f"{shlex.quote(str(record))} --scene {shlex.quote(source.scene)})"
         )
     return result
 

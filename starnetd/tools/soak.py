@@ -662,7 +662,7 @@ class _Pacer:
         self._in_flight.clear()
 
     def _on_prediction(self, sample: zenoh.Sample) -> None:
-        scene = str(sample.key_expr).removeprefix(KEYS.prediction_key(""))
+        scene = KEYS.scene_of_prediction(str(sample.key_expr))
         try:
             tick = decode_predictions(sample.payload.to_bytes()).tick
         except Exception:

@@ -122,14 +122,16 @@ def test_peers_share_the_scenes_take_them_on_join_and_hand_them_over_on_stop():
         # the tools, told to connect to the second member alone: the whole fleet (in peer
         # mode, a query made at once reached the member connected to, and said nothing)
         cli = CliRunner()
-        found = cli.invoke(cli_main, ["query", "peers/**", "--tier", "summary", "-e", ep2])
+        found = cli.invoke(  # a get ends at its last reply: the timeout costs nothing here
+            cli_main, ["query", "peers/**", "--tier", "summary", "--timeout", "10", "-e", ep2]
+        )
         assert found.exit_code == 0, found.output
         scenes = sorted(json.loads(line)["scene"] for line in found.stdout.splitlines())
         assert scenes == sorted(SCENES), found.output
-        found = cli.invoke(cli_main, ["status", "--json", "-e", ep2])
+        found = cli.invoke(cli_main, ["status", "--json", "--timeout", "10", "-e", ep2])
         assert found.exit_code == 0, found.output
         assert sorted(st["instance"] for st in json.loads(found.stdout)) == ["p1", "p2"]
-        found = cli.invoke(cli_main, ["status", "-e", ep2])
+        found = cli.invoke(cli_main, ["status", "--timeout", "10", "-e", ep2])
         assert found.stdout.count("fleet peers (epoch ") == 2, found.output
         assert found.stdout.count(", members p1, p2; weight 1):") == 2, found.output
         stop_at = {s: ticks_of(s)[-1] for s in SCENES}
