@@ -1492,7 +1492,7 @@ def supervise(
     process's own, as a test."""
     manager = manager or ServiceManager({})
 
-    def stopping(status: str, handover: bool) -> None:
+    def announce_stop(status: str, handover: bool) -> None:
         within_s = daemon.stop_takes_s(handover)
         if hung_after_s is not None:
             within_s = exit_if_still_running(within_s + hung_after_s)
@@ -1505,11 +1505,11 @@ def supervise(
             problem, code = daemon.health(), EXIT_WORKER
         if problem is not None:
             log.critical("%s: withdrawing the liveliness token, exiting with %d", problem, code)
-            stopping(problem, handover=False)
+            announce_stop(problem, handover=False)
             daemon.abort(daemon.cfg.shutdown_timeout_s)
             return code
         manager.kick_watchdog()
-    stopping("stopping on a signal", handover=True)
+    announce_stop("stopping on a signal", handover=True)
     daemon.stop(daemon.cfg.shutdown_timeout_s)
     return EXIT_OK
 
