@@ -247,8 +247,8 @@ stop = threading.Event()
 stop.set()  # a signal came
 code = supervise(Daemon(), stop, poll_s=0.01, hung_after_s=float(sys.argv[2]))
 print("supervise returned", code, flush=True)
-if sys.argv[1] == "exit":
-    time.sleep(600)  # the interpreter's exit hangs
+if sys.argv[1] == "exit":  # the interpreter's exit hangs: it joins a thread that never ends,
+    threading.Thread(target=time.sleep, args=(600,)).start()  # as zenoh-python's callbacks'
 """
 
 
@@ -273,7 +273,7 @@ def test_a_stop_that_hangs_ends_the_process_showing_where(hangs_in):
         assert "line" in proc.stderr and "in stop" in proc.stderr, proc.stderr
         assert "supervise returned" not in proc.stdout
     else:
-        assert "in <module>" in proc.stderr and "supervise returned 0" in proc.stdout
+        assert "in _shutdown" in proc.stderr and "supervise returned 0" in proc.stdout
 
 
 _STOP_RAISES = """
