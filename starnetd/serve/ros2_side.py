@@ -78,7 +78,11 @@ class Ros2Side:
                 self._waiting.clear()
             for scene in forget:
                 self.node.forget_scene(scene)
-            for scene, (fields, frame) in work:
+            for n, (scene, (fields, frame)) in enumerate(work):
+                if self._stopping:  # a stop waits for one publication at most (CLOSE_WAIT_S)
+                    with self._cond:
+                        self.counters["skipped"] += len(work) - n
+                    return
                 try:
                     weights = fields.get("weights")  # [N, K] or None
                     given = fields.get("summary")  # the engine's, where it has one

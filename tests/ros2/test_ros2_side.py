@@ -99,3 +99,42 @@ def test_a_tick_counts_as_published_only_if_a_topic_went(outcome, counted):
         side.close()
     others = {"published", "not_wanted", "errors"} - {counted}
     assert status[counted] == 1 and all(status[k] == 0 for k in others), status
+
+
+class BlockingNode(RecordingNode):
+    """A node whose first publish waits until ``go`` is set, saying so by ``busy``."""
+
+    def __init__(self):
+        super().__init__()
+        self.busy, self.go = threading.Event(), threading.Event()
+
+    def publish(self, *args, **kw):
+        self.busy.set()
+        assert self.go.wait(60), "never let go"
+        return super().publish(*args, **kw)
+
+
+def test_a_close_waits_for_one_publication_and_counts_the_rest_skipped():
+    """The thread looked at its stop only between batches: a close waited for every scene
+    waiting to be published (CLOSE_WAIT_S, a stop's allowance, at most)."""
+    N = 2
+    fields = dict(ids=[1, 2], positions=np.zeros((N, 2)), samples=np.zeros((3, 4, N, 2)))
+    fields.update(stamp_s=1.2, dt_s=0.4)
+    node = BlockingNode()
+    side = side_with(node)
+    with side._cond:  # three scenes in one batch
+        for scene in ("a", "b", "c"):
+            side._waiting[scene] = (fields, None)
+        side._cond.notify()
+    assert node.busy.wait(60)
+    closing = threading.Thread(target=side.close)
+    closing.start()
+    deadline = time.monotonic() + 60
+    while not side._stopping:  # close() has asked
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    node.go.set()
+    closing.join(60)
+    assert not closing.is_alive() and not side._thread.is_alive()
+    assert [p[0] for p in node.published] == ["a"]
+    assert side.counters["published"] == 1 and side.counters["skipped"] == 2, side.counters
