@@ -1257,6 +1257,8 @@ class Daemon:
             },
             # the decoder's elementwise stages: native kernels built for this CPU, or ATen
             "decoder_kernels": native.describe(self.engine_cfg.decoder_kernels),
+            # "reference" where the environment forces it (every engine, its options off)
+            "decoder": f"reference ({REFERENCE_ENV})" if reference_forced() else "fused",
             "uptime_s": now - self._started,
             "workers": len(self.workers),
             "torch_threads": self.cfg.torch_threads,

@@ -195,6 +195,7 @@ def test_replayed_zara1_over_zenoh_scores_like_eval_streaming(daemon, data_root)
     # and what ran the decoder's steps: the kernels built for this CPU ("auto"; setup builds them)
     assert status["decoder_kernels"]["setting"] == "auto"
     assert status["decoder_kernels"]["running"] == "native", status["decoder_kernels"]
+    assert status["decoder"] == "fused"  # STARNETD_REFERENCE_ROLLOUT unset
     offline = run_evaluation(
         "zara1", model_path=MODEL, data_root=data_root, streaming=True, decoder_gemm=gemm["dtype"]
     )
