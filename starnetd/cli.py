@@ -624,7 +624,7 @@ def bench(
     """Per-tick cost vs this machine's compute floor and a pairwise baseline; Zenoh latency."""
     from starnetd.config import DaemonConfig
     from starnetd.engine.cpu import keep_freed_heap
-    from starnetd.research.docs import replace_block
+    from starnetd.research.docs import has_block, replace_block
     from starnetd.tools.bench import (
         benchmarks_markdown,
         cpu_kind_key,
@@ -642,11 +642,10 @@ def bench(
     def one_part(block: str, flag: str, measure, render) -> None:
         """A part measured alone (measure() -> its figures): its block of the --write file,
         checked before measuring (README.md holds them all), then JSON or the table."""
-        marker = f"<!-- BEGIN {block} -->"
-        text = write_md.read_text() if write_md and write_md.exists() else ""
-        if write_md and not (marker in text and f"<!-- END {block} -->" in text):
+        if write_md and not has_block(write_md, block):
             raise click.UsageError(
-                f"{write_md} has no {marker} block to write (README.md holds {flag}'s table)",
+                f"{write_md} has no <!-- BEGIN {block} --> block to write (README.md holds "
+                f"{flag}'s table)",
                 ctx=click.get_current_context(),
             )
         figures = measure()

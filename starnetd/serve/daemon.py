@@ -1584,24 +1584,37 @@ def serve(
     except ConfigError as exc:  # the config's engine keys against the checkpoint
         log.error("config and model %s do not fit: %s", cfg.model_path, exc)
         return EXIT_CONFIG
-    started = False
+    # From the start on, the session closes on every way out (idempotent): one left open holds
+    # the process for ever, as zenoh-python runs a queryable's callbacks in a non-daemon thread
+    # that ends only with its entity.
     try:
-        daemon.start(interrupted=stop)
-        started = True
-    except StartInterrupted as exc:  # a signal while the session opened or the name waited
-        log.info("%s", exc)
-        manager.stopping(str(exc))
-        return EXIT_OK
-    except InstanceNameTaken as exc:  # two daemons configured alike: a restart won't do
-        log.error("%s", exc)
-        return EXIT_CONFIG
-    except TransportError as exc:
-        log.error("%s", exc)
-        return EXIT_TRANSPORT
+        try:
+            daemon.start(interrupted=stop)
+        except StartInterrupted as exc:  # a signal while the session opened or the name waited
+            log.info("%s", exc)
+            manager.stopping(str(exc))
+            return EXIT_OK
+        except InstanceNameTaken as exc:  # two daemons configured alike: a restart won't do
+            log.error("%s", exc)
+            return EXIT_CONFIG
+        except TransportError as exc:
+            log.error("%s", exc)
+            return EXIT_TRANSPORT
+        _ready(cfg, daemon, instance, manager)
+        try:
+            code = supervise(daemon, stop, manager=manager, hung_after_s=hung_after_s)
+        except Exception:  # a bug in the stop or the abort: the session closes all the same
+            log.exception("internal error while stopping: closing the session")
+            code = EXIT_WORKER
     finally:
-        if not started:  # whatever stopped the start (a bug too): nothing may stay open
-            daemon.stopping.set()
-            transport.close()
+        daemon.stopping.set()
+        transport.close()
+    log.info("stopped" if code == EXIT_OK else "aborted")
+    return code
+
+
+def _ready(cfg: DaemonConfig, daemon: Daemon, instance: str, manager: ServiceManager) -> None:
+    """A started daemon: its start-up objects frozen, and READY said."""
     if reference_forced():
         log.warning("%s is set: every scene decodes through the reference (slow)", REFERENCE_ENV)
     # The start-up's objects (torch, numpy, Zenoh, the model: over 150,000) live as long
@@ -1619,15 +1632,3 @@ def serve(
         ", lossless" if cfg.lossless else "",
     )
     manager.ready(f"serving as {instance}")
-    try:
-        code = supervise(daemon, stop, manager=manager, hung_after_s=hung_after_s)
-    except Exception:  # a bug in the stop or the abort: the session must close all the same
-        log.exception("internal error while stopping: closing the session")
-        code = EXIT_WORKER
-    finally:
-        # Idempotent. A session still open would hold the process for ever: zenoh-python runs
-        # a queryable's callbacks in a non-daemon thread that ends only with its entity.
-        daemon.stopping.set()
-        transport.close()
-    log.info("stopped" if code == EXIT_OK else "aborted")
-    return code

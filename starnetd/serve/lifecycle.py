@@ -49,15 +49,15 @@ def exit_if_still_running(after_s: float) -> float:
     rather than by the service manager's SIGKILL, which shows nothing. faulthandler's timer is
     a C thread: it needs no GIL. The interpreter's exit cancels it once its modules are torn
     down. -> how long the service manager should give the stop (ServiceManager.stopping)."""
-    stream = sys.stderr if sys.stderr is not None else sys.__stderr__
-    try:
-        if stream is None:
-            raise ValueError("no stderr")
-        faulthandler.dump_traceback_later(after_s, exit=True, file=stream)
-    except (AttributeError, ValueError, RuntimeError, OSError) as exc:  # stderr has no fd
-        log.warning("a stop that hangs will not end by itself: %s", exc)
-        return after_s
-    return after_s + STACKS_WRITTEN_S
+    stream, why = sys.stderr or sys.__stderr__, "no stderr"
+    if stream is not None:
+        try:
+            faulthandler.dump_traceback_later(after_s, exit=True, file=stream)
+            return after_s + STACKS_WRITTEN_S
+        except (AttributeError, ValueError, RuntimeError, OSError) as exc:  # stderr has no fd
+            why = str(exc)
+    log.warning("a stop that hangs will not end by itself: %s", why)
+    return after_s
 
 
 # body(stop, loaded, manager) -> exit code: ``stop`` is set by a signal; the body sets
